@@ -1,0 +1,41 @@
+"""ovs_jax: optimal visual servoing for differentially flat vehicles, in JAX.
+
+After Sheckells, Garimella & Kobilarov, "Optimal Visual Servoing for
+Differentially Flat Underactuated Systems", IROS 2016. See README.md for the API.
+"""
+
+from ._bezier import BezierSpec as BezierSpec
+from ._bezier import basis_matrix as basis_matrix
+from ._bezier import bernstein as bernstein
+from ._bezier import boundary_values as boundary_values
+from ._bezier import control_points as control_points
+from ._bezier import evaluate as evaluate_bezier
+from ._bezier import fit_weights as fit_weights
+from ._bezier import particular_solution as particular_solution
+from ._camera import Camera as Camera
+from ._camera import Projection as Projection
+from ._camera import back_project as back_project
+from ._camera import body_to_camera_rotation as body_to_camera_rotation
+from ._camera import in_view as in_view
+from ._camera import project_points as project_points
+from ._camera import world_to_camera as world_to_camera
+from ._quadrotor import QuadrotorParams as QuadrotorParams
+from ._quadrotor import State as State
+from ._quadrotor import dynamics as dynamics
+from ._quadrotor import flat_to_controls as flat_to_controls
+from ._quadrotor import flat_to_state as flat_to_state
+from ._quadrotor import flat_to_state_and_controls as flat_to_state_and_controls
+from ._quadrotor import integrate as integrate
+from ._quadrotor import rk4_step as rk4_step
+from ._quadrotor import rotation_from_flat as rotation_from_flat
+from ._quadrotor import state_to_flat as state_to_flat
+from ._rotations import rotation_from_rpy as rotation_from_rpy
+from ._rotations import yaw_rotation as yaw_rotation
+
+__version__ = "0.1.0"
+from ._cost import Weights as Weights
+from ._solver import SolverInfo as SolverInfo
+from ._solver import SolverStatus as SolverStatus
+from ._trajectory import HoverGoal as HoverGoal
+from ._trajectory import Trajectory as Trajectory
+from ._trajectory import optimize_trajectory as optimize_trajectory

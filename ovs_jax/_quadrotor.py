@@ -1,0 +1,382 @@
+"""Quadrotor: parameters, state, differential-flatness maps and dynamics (DESIGN.md §3).
+
+Flat outputs ``y = (x, y, z, γ)``. A *flat sample* is an array ``(d+1, 4)`` whose
+row j is the j-th time derivative of y (rows y, ẏ, ÿ, y⃛, y⁗); translational part
+``y_t = y[:3]``.
+
+Heading construction (the authors' C++, chosen here): with ``a = ÿ_t - g``,
+
+    z_B = a/‖a‖,  y_C = (-sin γ, cos γ, 0),
+    x_B = y_C × z_B / ‖y_C × z_B‖,  y_B = z_B × x_B,  R = [x_B y_B z_B],
+
+so x_B stays in the vertical plane of the heading and γ is the usual Z-Y-X yaw
+(at hover R = Rz(γ)). Thrust ``T = m‖a‖``. Rates are exact: with R(a, γ) above,
+
+    ω̂ = Rᵀ Ṙ,  Ṙ = ∂R/∂a · y⃛_t + ∂R/∂γ · γ̇          (a forward-mode jvp)
+    ω̇ = d/dt ω(a, γ, y⃛_t, γ̇) along (y⃛_t, γ̇, y⁗_t, γ̈)  (a second jvp)
+    τ = J ω̇ + ω × J ω.
+
+These agree with the closed forms ``ω_x = -m y_B·y⃛_t / T``, ``ω_y = m x_B·y⃛_t / T``
+(tests check both). Guards: ‖a‖ → 0 (free fall) and ‖y_C × z_B‖ → 0 (z_B
+horizontal along the heading) use a floored norm, so the map stays finite there
+(the attitude is undefined at those points; the output is degenerate, not NaN).
+
+Dynamics (paper §III-A): ṗ = v, v̇ = R e3 T/m + g + w/m, Ṙ = R ω̂,
+ω̇ = J⁻¹(J ω × ω + τ). Controls are ordered ``u = (τ_x, τ_y, τ_z, T)``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ._rotations import hat, orthonormalize, vee, yaw_rotation
+from ._validation import as_float_array, check_positive, is_concrete
+
+NORM_FLOOR = 1e-9
+"""Floor used by the guarded norms in the flatness map."""
+
+
+def _leaf_is_value(v) -> bool:
+    if isinstance(v, jax.core.Tracer) or v is None:
+        return False
+    return isinstance(v, int | float | list | tuple | np.ndarray | np.number | jax.Array)
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class QuadrotorParams:
+    """Rigid-body quadrotor parameters (defaults: DESIGN.md §6).
+
+    Attributes:
+      mass: m [kg], > 0.
+      inertia: J [kg·m²], ``(3, 3)`` symmetric positive definite (a ``(3,)``
+        diagonal is accepted).
+      gravity: |g| [m/s²] > 0; gravity acts along ``-z_W``.
+    """
+
+    mass: float | jax.Array = 0.5
+    inertia: jax.Array = dataclasses.field(
+        default_factory=lambda: np.diag([2.32e-3, 2.32e-3, 4.41e-3])
+    )
+    gravity: float | jax.Array = 9.81
+
+    def __post_init__(self):
+        if not all(_leaf_is_value(v) for v in (self.mass, self.inertia, self.gravity)):
+            return
+        check_positive(self.mass, "mass")
+        check_positive(self.gravity, "gravity")
+        j = np.asarray(self.inertia, dtype=float)
+        if j.shape == (3,):
+            check_positive(j, "inertia")
+            j = np.diag(j)
+        if j.shape != (3, 3):
+            raise ValueError(f"inertia must have shape (3,) or (3, 3), got {j.shape}")
+        if not np.all(np.isfinite(j)):
+            raise ValueError("inertia contains non-finite values")
+        if not np.allclose(j, j.T) or np.any(np.linalg.eigvalsh(0.5 * (j + j.T)) <= 0):
+            raise ValueError(f"inertia must be symmetric positive definite, got {j.tolist()}")
+        object.__setattr__(self, "inertia", j)
+
+    @property
+    def gravity_vector(self) -> jax.Array:
+        """``g = (0, 0, -|g|)``."""
+        z = jnp.zeros_like(jnp.asarray(self.gravity))
+        return jnp.stack([z, z, -jnp.asarray(self.gravity)])
+
+    @property
+    def hover_thrust(self):
+        """``m |g|`` [N]."""
+        return self.mass * self.gravity
+
+    def replace(self, **changes) -> QuadrotorParams:
+        """Copy with some fields changed."""
+        return dataclasses.replace(self, **changes)
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class State:
+    """Vehicle state ``x = (p, v, R, ω)``; every field may carry leading batch dims.
+
+    Attributes:
+      position: p ``(..., 3)`` [m] in W.
+      velocity: v ``(..., 3)`` [m/s] in W.
+      rotation: R = R_WB ``(..., 3, 3)``.
+      angular_velocity: ω ``(..., 3)`` [rad/s] in B.
+    """
+
+    position: jax.Array
+    velocity: jax.Array
+    rotation: jax.Array
+    angular_velocity: jax.Array
+
+    def __post_init__(self):
+        leaves = (self.position, self.velocity, self.rotation, self.angular_velocity)
+        if not all(_leaf_is_value(v) for v in leaves) or all(np.ndim(v) == 0 for v in leaves):
+            return  # tracers, or a pytree of in_axes / placeholders
+        p = as_float_array(self.position, "State.position", (3,), batch=True, finite=False)
+        v = as_float_array(self.velocity, "State.velocity", (3,), batch=True, finite=False)
+        r = as_float_array(self.rotation, "State.rotation", (3, 3), batch=True, finite=False)
+        w = as_float_array(
+            self.angular_velocity, "State.angular_velocity", (3,), batch=True, finite=False
+        )
+        for name, val in (("position", p), ("velocity", v), ("rotation", r),
+                          ("angular_velocity", w)):
+            object.__setattr__(self, name, val)
+
+    def check(self, name: str = "state") -> State:
+        """Raise ``ValueError`` naming ``name`` if a field is non-finite or R is not a
+        rotation (|RᵀR - I| > 1e-6 or det R ≤ 0). Returns self. Concrete values only."""
+        for field in ("position", "velocity", "rotation", "angular_velocity"):
+            val = getattr(self, field)
+            if is_concrete(val) and not np.all(np.isfinite(np.asarray(val))):
+                raise ValueError(f"{name}.{field} contains non-finite values (NaN or inf)")
+        if is_concrete(self.rotation):
+            rr = np.asarray(self.rotation)
+            err = np.abs(np.swapaxes(rr, -1, -2) @ rr - np.eye(3)).max() if rr.size else 0.0
+            if err > 1e-6 or np.any(np.linalg.det(rr) <= 0):
+                raise ValueError(
+                    f"{name}.rotation must be a rotation matrix (max |RᵀR - I| = {err:.2e})"
+                )
+        return self
+
+    @classmethod
+    def at_rest(cls, position, yaw: float = 0.0) -> State:
+        """Hovering at ``position`` with heading ``yaw``: v = 0, ω = 0, R = Rz(yaw)."""
+        position = as_float_array(position, "position", (3,))
+        return cls(position, jnp.zeros(3), yaw_rotation(jnp.asarray(yaw, float)), jnp.zeros(3))
+
+    def replace(self, **changes) -> State:
+        """Copy with some fields changed."""
+        return dataclasses.replace(self, **changes)
+
+
+def _safe_norm(x):
+    """‖x‖ floored at NORM_FLOOR, with a NaN-free gradient at 0 (double where)."""
+    n2 = jnp.sum(x * x, axis=-1, keepdims=True)
+    ok = n2 > NORM_FLOOR**2
+    return jnp.where(ok, jnp.sqrt(jnp.where(ok, n2, 1.0)), NORM_FLOOR)
+
+
+def rotation_from_flat(acc_minus_gravity, yaw):
+    """Attitude from ``a = ÿ_t - g`` ``(3,)`` and heading γ ``()`` (authors' construction,
+    see module docstring).  Returns R_WB ``(3, 3)``."""
+    z_b = acc_minus_gravity / _safe_norm(acc_minus_gravity)
+    y_c = jnp.stack([-jnp.sin(yaw), jnp.cos(yaw), jnp.zeros_like(yaw)])
+    x_b = jnp.cross(y_c, z_b)
+    x_b = x_b / _safe_norm(x_b)
+    y_b = jnp.cross(z_b, x_b)
+    return jnp.stack([x_b, y_b, z_b], axis=1)
+
+
+def _omega(acc, yaw, jerk, yaw_rate):
+    r, r_dot = jax.jvp(rotation_from_flat, (acc, yaw), (jerk, yaw_rate))
+    return vee(r.T @ r_dot)
+
+
+def _flat_map_single(flat, params: QuadrotorParams):
+    """One flat sample ``(5, 4)`` -> (p, v, R, ω, T, τ)."""
+    g = params.gravity_vector
+    p, v = flat[0, :3], flat[1, :3]
+    acc = flat[2, :3] - g
+    jerk, snap = flat[3, :3], flat[4, :3]
+    yaw, yaw_rate, yaw_acc = flat[0, 3], flat[1, 3], flat[2, 3]
+    r = rotation_from_flat(acc, yaw)
+    omega, omega_dot = jax.jvp(
+        _omega, (acc, yaw, jerk, yaw_rate), (jerk, yaw_rate, snap, yaw_acc)
+    )
+    thrust = params.mass * _safe_norm(acc)[0]
+    j = jnp.asarray(params.inertia)
+    torque = j @ omega_dot + jnp.cross(omega, j @ omega)
+    return p, v, r, omega, thrust, torque
+
+
+def _check_flat(flat, rows: int):
+    return as_float_array(flat, "flat", (rows, 4), batch=True)
+
+
+def flat_to_state_and_controls(flat, params: QuadrotorParams | None = None):
+    """Full flatness map ψ, α of one or many flat samples.
+
+    Args:
+      flat: ``(..., 5, 4)`` rows y, ẏ, ÿ, y⃛, y⁗ of (x, y, z, γ).
+      params: :class:`QuadrotorParams` (default parameters if None).
+
+    Returns:
+      ``(State, thrust (...,), torque (..., 3))``.
+    """
+    params = QuadrotorParams() if params is None else params
+    flat = _check_flat(flat, 5)
+    fn = _flat_map_single
+    for _ in range(flat.ndim - 2):
+        fn = jax.vmap(fn, in_axes=(0, None))
+    p, v, r, w, t, tau = fn(flat, params)
+    return State(p, v, r, w), t, tau
+
+
+def flat_to_state(flat, params: QuadrotorParams | None = None) -> State:
+    """ψ: state (p, v, R, ω) from flat derivatives ``(..., 4 or 5, 4)`` (rows 0..3 used)."""
+    flat = as_float_array(flat, "flat", (None, 4), batch=True)
+    if flat.shape[-2] < 4:
+        raise ValueError(f"flat needs derivatives 0..3 (4 rows), got {flat.shape[-2]} rows")
+    pad = jnp.zeros(flat.shape[:-2] + (5 - min(flat.shape[-2], 5), 4), flat.dtype)
+    flat5 = jnp.concatenate([flat[..., :5, :], pad], axis=-2)
+    return flat_to_state_and_controls(flat5, params)[0]
+
+
+def flat_to_controls(flat, params: QuadrotorParams | None = None):
+    """α: controls from flat derivatives ``(..., 5, 4)``.
+
+    Returns ``(thrust (...,), torque (..., 3))``; stack as ``u = (τ, T)`` for
+    :func:`dynamics`.
+    """
+    _, t, tau = flat_to_state_and_controls(flat, params)
+    return t, tau
+
+
+def hover_flat_boundary(position, yaw, order: int = 3):
+    """Flat derivatives ``(order+1, 4)`` of hovering at ``position`` with heading ``yaw``
+    (row 0 = (p, γ), all higher rows zero)."""
+    row0 = jnp.concatenate([jnp.asarray(position), jnp.asarray(yaw)[None]])
+    return jnp.concatenate([row0[None], jnp.zeros((order, 4), row0.dtype)], axis=0)
+
+
+def state_to_flat(
+    state: State,
+    params: QuadrotorParams,
+    thrust=None,
+    thrust_rate=0.0,
+    yaw_acceleration=0.0,
+    yaw_jerk=0.0,
+):
+    """Inverse flatness map: flat derivatives 0..3 ``(4, 4)`` of a single state.
+
+    The state fixes p, v, R, ω; the thrust T and its rate Ṫ are not part of it and
+    are inputs (from the control being applied). Then
+      ``γ = atan2(x_B,y, x_B,x)``, ``ÿ_t = (T/m) z_B + g``,
+      ``y⃛_t = (Ṫ/m) z_B + (T/m)(ω_y x_B - ω_x y_B)``,
+      ``γ̇ = (ω_z ‖y_C × z_B‖ - ω_y y_C·z_B) / (x_C·x_B)`` (inverse of the exact ω_z),
+      and γ̈, γ⃛ are inputs (default 0).
+    Default thrust: ``m|g| / max(R_33, 0.5)``, the thrust that holds altitude.
+    """
+    r = state.rotation
+    x_b, y_b, z_b = r[:, 0], r[:, 1], r[:, 2]
+    w = state.angular_velocity
+    m = params.mass
+    if thrust is None:
+        thrust = params.hover_thrust / jnp.maximum(z_b[2], 0.5)
+    yaw = jnp.arctan2(x_b[1], x_b[0])
+    x_c = jnp.stack([jnp.cos(yaw), jnp.sin(yaw), 0.0 * yaw])
+    y_c = jnp.stack([-jnp.sin(yaw), jnp.cos(yaw), 0.0 * yaw])
+    acc = thrust / m * z_b + params.gravity_vector
+    jerk = thrust_rate / m * z_b + thrust / m * (w[1] * x_b - w[0] * y_b)
+    cross_norm = _safe_norm(jnp.cross(y_c, z_b))[0]
+    denom = jnp.dot(x_c, x_b)
+    yaw_rate = (w[2] * cross_norm - w[1] * jnp.dot(y_c, z_b)) / jnp.where(
+        jnp.abs(denom) > NORM_FLOOR, denom, NORM_FLOOR
+    )
+    one = jnp.ones_like(yaw)
+    rows = [
+        jnp.concatenate([state.position, yaw[None]]),
+        jnp.concatenate([state.velocity, yaw_rate[None]]),
+        jnp.concatenate([acc, (yaw_acceleration * one)[None]]),
+        jnp.concatenate([jerk, (yaw_jerk * one)[None]]),
+    ]
+    return jnp.stack(rows)
+
+
+def dynamics(state: State, control, params: QuadrotorParams, force=None) -> State:
+    """Continuous-time dynamics ``ẋ = f(x, u)`` (paper §III-A).
+
+    Args:
+      state: :class:`State` (single, no batch dims).
+      control: ``(4,)`` ``u = (τ_x, τ_y, τ_z, T)`` [N·m, N].
+      params: :class:`QuadrotorParams`.
+      force: optional ``(3,)`` external force w [N] in W.
+
+    Returns:
+      The time derivative as a :class:`State` (fields ṗ, v̇, Ṙ, ω̇).
+    """
+    j = jnp.asarray(params.inertia)
+    r, w = state.rotation, state.angular_velocity
+    tau, thrust = control[:3], control[3]
+    acc = r[:, 2] * thrust / params.mass + params.gravity_vector
+    if force is not None:
+        acc = acc + force / params.mass
+    w_dot = jnp.linalg.solve(j, jnp.cross(j @ w, w) + tau)
+    return State(state.velocity, acc, r @ hat(w), w_dot)
+
+
+def _axpy(a, x: State, y: State) -> State:
+    return jax.tree_util.tree_map(lambda xi, yi: yi + a * xi, x, y)
+
+
+def rk4_step(state: State, stage_controls, dt, params: QuadrotorParams, force=None) -> State:
+    """One RK4 step with R re-orthonormalized afterwards.
+
+    ``stage_controls`` ``(3, 4)``: controls at t, t + dt/2, t + dt (for a
+    zero-order hold pass the same row three times).
+    """
+    u0, um, u1 = stage_controls[0], stage_controls[1], stage_controls[2]
+    k1 = dynamics(state, u0, params, force)
+    k2 = dynamics(_axpy(0.5 * dt, k1, state), um, params, force)
+    k3 = dynamics(_axpy(0.5 * dt, k2, state), um, params, force)
+    k4 = dynamics(_axpy(dt, k3, state), u1, params, force)
+    incr = jax.tree_util.tree_map(lambda a, b, c, d: (a + 2 * b + 2 * c + d) / 6.0, k1, k2, k3, k4)
+    new = _axpy(dt, incr, state)
+    return new.replace(rotation=orthonormalize(new.rotation))
+
+
+def integrate(
+    state0: State,
+    controls,
+    dt,
+    params: QuadrotorParams | None = None,
+    *,
+    key=None,
+    force_noise_std=0.0,
+) -> State:
+    """Integrate the dynamics with RK4 over ``S`` steps of ``dt`` (a ``lax.scan``).
+
+    Args:
+      state0: initial :class:`State` (no batch dims; vmap for batches).
+      controls: ``(S, 4)`` controls held over each step (zero-order hold, what a
+        500 Hz controller does), or ``(S, 3, 4)`` controls at each step's RK4 stage
+        times t, t + dt/2, t + dt (to reproduce a smooth control signal exactly).
+      dt: step [s] (500 Hz: 0.002).
+      params: :class:`QuadrotorParams`.
+      key: ``jax.random`` key for the force noise (required if ``force_noise_std > 0``).
+      force_noise_std: σ [N]; a force ``w_k ~ N(0, σ² I)`` in W is drawn per step
+        and held over it (paper §III: σ = 1 N).
+
+    Returns:
+      :class:`State` with fields of leading size ``S + 1`` (including state0).
+    """
+    params = QuadrotorParams() if params is None else params
+    state0.check("state0")
+    controls = as_float_array(controls, "controls")
+    if controls.ndim == 2 and controls.shape[-1] == 4:
+        controls = jnp.repeat(controls[:, None, :], 3, axis=1)
+    elif not (controls.ndim == 3 and controls.shape[1:] == (3, 4)):
+        raise ValueError(f"controls must have shape (S, 4) or (S, 3, 4), got {controls.shape}")
+    check_positive(dt, "dt")
+    check_positive(force_noise_std, "force_noise_std", allow_zero=True)
+    num_steps = controls.shape[0]
+    if key is None:
+        if isinstance(force_noise_std, int | float) and force_noise_std > 0:
+            raise ValueError("key is required when force_noise_std > 0")
+        forces = jnp.zeros((num_steps, 3), controls.dtype)
+    else:
+        forces = force_noise_std * jax.random.normal(key, (num_steps, 3), controls.dtype)
+
+    def step(x, inputs):
+        u, f = inputs
+        x1 = rk4_step(x, u, dt, params, f)
+        return x1, x1
+
+    _, traj = jax.lax.scan(step, state0, (controls, forces))
+    return jax.tree_util.tree_map(lambda a, b: jnp.concatenate([a[None], b]), state0, traj)

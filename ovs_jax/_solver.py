@@ -1,0 +1,229 @@
+"""Structured Gauss–Newton / Levenberg–Marquardt over Bézier nullspace weights.
+
+The decision variable is ``S`` ``(n_free, m)`` (ξ = S.ravel()). Flat derivatives at
+the samples are affine in S,
+
+    F[k, d, j] = F_R[k, d, j] + Σ_l G[d, k, l] S[l, j],
+
+(G = t_f^{-d} Φ_d B_N, F_R the particular solution's derivatives), and sample k's
+residual r_k depends on S only through F[k]. So the Gauss–Newton matrices are
+assembled from per-sample Jacobians ``A_k = ∂r_k/∂F[k]`` ``(r, (d+1) m)`` — exact,
+from ``jax.jacfwd`` — as
+
+    JᵀJ = Σ_k L_kᵀ (A_kᵀ A_k) L_k,   Jᵀh = Σ_k L_kᵀ A_kᵀ r_k,
+
+with ``L_k = ∂F[k]/∂S`` the constant map above, never forming the dense
+``(Σ_k r, n_free m)`` Jacobian. A step solves ``(JᵀJ + λ D) δ = -Jᵀh``
+(D = diag(JᵀJ) + tiny·I, Levenberg–Marquardt), then a vectorized backtracking line
+search tries α ∈ {1, ½, ¼, ⅛} in one batched evaluation and keeps the largest with
+Armijo decrease. λ shrinks after full steps and grows after rejected ones.
+
+Stops (inside jit, never raising) with a :class:`SolverStatus`: CONVERGED when the
+relative cost decrease of an accepted step falls below ``rtol`` or the step below
+``xtol``, or when no step decreases the cost even at large damping; MAX_ITERATIONS;
+NONFINITE when the cost is NaN/inf.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import enum
+from collections.abc import Callable
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+
+class SolverStatus(enum.IntEnum):
+    """Result codes of the trajectory solver (``SolverInfo.status``)."""
+
+    CONVERGED = 0
+    MAX_ITERATIONS = 1
+    NONFINITE = 2
+
+
+@dataclasses.dataclass(frozen=True)
+class SolverOptions:
+    """Static solver configuration (hashable).
+
+    Attributes:
+      max_iterations: iteration cap.
+      rtol: stop when an accepted step lowers the cost by less than ``rtol·cost``.
+      xtol: stop when ``‖αδ‖ ≤ xtol (‖ξ‖ + xtol)``.
+      initial_damping: λ₀ (relative to diag(JᵀJ)).
+      jacobian: ``"exact"`` (structured autodiff) or ``"forward_difference"``
+        (dense one-sided differences of the whole residual, the paper's method;
+        for benchmarks).
+      fd_step: relative step of the forward differences.
+    """
+
+    max_iterations: int = 50
+    rtol: float = 1e-7
+    xtol: float = 1e-9
+    initial_damping: float = 1e-4
+    jacobian: str = "exact"
+    fd_step: float = 1e-6
+
+    def __post_init__(self):
+        if self.jacobian not in ("exact", "forward_difference"):
+            raise ValueError(f"jacobian must be 'exact' or 'forward_difference', got "
+                             f"{self.jacobian!r}")
+        if int(self.max_iterations) < 0:
+            raise ValueError(f"max_iterations must be >= 0, got {self.max_iterations}")
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class SolverInfo:
+    """What the solver did.
+
+    Attributes:
+      status: ``()`` int, a :class:`SolverStatus`.
+      num_iterations: ``()`` int, iterations taken.
+      cost: ``()`` final cost J = ½‖h‖².
+      initial_cost: ``()`` cost of the initial guess.
+      cost_history: ``(max_iterations + 1,)`` cost after each iteration
+        (entry 0 = initial); entries past ``num_iterations`` repeat the final cost.
+      gradient_norm: ``()`` ‖Jᵀh‖ at the solution.
+    """
+
+    status: jax.Array
+    num_iterations: jax.Array
+    cost: jax.Array
+    initial_cost: jax.Array
+    cost_history: jax.Array
+    gradient_norm: jax.Array
+
+    @property
+    def converged(self):
+        """``status == CONVERGED``."""
+        return self.status == SolverStatus.CONVERGED
+
+
+class _Carry(NamedTuple):
+    s: jax.Array
+    cost: jax.Array
+    damping: jax.Array
+    iteration: jax.Array
+    status: jax.Array  # -1 while running
+    history: jax.Array
+    grad_norm: jax.Array
+
+
+_STEPS = (1.0, 0.5, 0.25, 0.125)
+
+
+def solve_structured(
+    sample_residual: Callable,
+    basis,
+    offset,
+    s0,
+    options: SolverOptions,
+):
+    """Minimize ``½ Σ_k ‖r_k(F_R[k] + G[:, k] S)‖²`` over S.
+
+    Args:
+      sample_residual: ``(flat (d+1, m), k ()) -> (r,)``, pure and jittable.
+      basis: G ``(d+1, K, n_free)``.
+      offset: F_R ``(K, d+1, m)``.
+      s0: ``(n_free, m)`` initial weights.
+      options: :class:`SolverOptions`.
+
+    Returns:
+      ``(S (n_free, m), SolverInfo)``.
+    """
+    num_samples = offset.shape[0]
+    ks = jnp.arange(num_samples)
+    n_free, m = s0.shape
+    n = n_free * m
+
+    def flats(s):
+        return offset + jnp.einsum("dkl,lj->kdj", basis, s)
+
+    def residuals(s):
+        return jax.vmap(sample_residual)(flats(s), ks)
+
+    def cost_of(s):
+        r = residuals(s)
+        return 0.5 * jnp.sum(r * r)
+
+    def normal_exact(s):
+        f = flats(s)
+        r = jax.vmap(sample_residual)(f, ks)
+        a = jax.vmap(jax.jacfwd(sample_residual))(f, ks)  # (K, r, d+1, m)
+        a = a.reshape(a.shape[0], a.shape[1], -1)
+        gram = jnp.einsum("kri,krj->kij", a, a).reshape(num_samples, *f.shape[1:], *f.shape[1:])
+        g = jnp.einsum("kri,kr->ki", a, r).reshape(f.shape)
+        tmp = jnp.einsum("dkl,kdjei->kljei", basis, gram)
+        hess = jnp.einsum("kljei,ekq->ljqi", tmp, basis).reshape(n, n)
+        grad = jnp.einsum("dkl,kdj->lj", basis, g).reshape(n)
+        return 0.5 * jnp.sum(r * r), grad, hess
+
+    def normal_fd(s):
+        r0 = residuals(s).reshape(-1)
+        x0 = s.reshape(-1)
+        eps = options.fd_step * (1.0 + jnp.abs(x0))
+
+        def column(i):
+            e = jnp.zeros(n, x0.dtype).at[i].set(eps[i])
+            return (residuals((x0 + e).reshape(s.shape)).reshape(-1) - r0) / eps[i]
+
+        jac = jax.lax.map(column, jnp.arange(n)).T  # (R, n)
+        return 0.5 * jnp.sum(r0 * r0), jac.T @ r0, jac.T @ jac
+
+    normal = normal_exact if options.jacobian == "exact" else normal_fd
+    steps = jnp.asarray(_STEPS, s0.dtype)
+
+    def body(c: _Carry) -> _Carry:
+        cost, grad, hess = normal(c.s)
+        diag = jnp.diag(hess)
+        scale = diag + 1e-9 * (jnp.max(diag) + 1.0)
+        lhs = hess + c.damping * jnp.diag(scale)
+        delta = -jnp.linalg.solve(lhs, grad).reshape(c.s.shape)
+        slope = jnp.dot(grad, delta.reshape(-1))  # < 0 for a descent direction
+        trial_costs = jax.vmap(lambda a: cost_of(c.s + a * delta))(steps)
+        armijo = (trial_costs <= cost + 1e-4 * steps * slope) & jnp.isfinite(trial_costs)
+        any_ok = jnp.any(armijo)
+        idx = jnp.argmax(armijo)  # first (largest) step that passes
+        alpha = steps[idx]
+        new_cost = jnp.where(any_ok, trial_costs[idx], cost)
+        new_s = jnp.where(any_ok, c.s + alpha * delta, c.s)
+        damping = jnp.where(
+            any_ok, jnp.where(idx == 0, c.damping / 3.0, c.damping * 2.0), c.damping * 10.0
+        )
+        damping = jnp.clip(damping, 1e-12, 1e16)
+        it = c.iteration + 1
+        rel_drop = (cost - new_cost) / jnp.maximum(cost, 1e-300)
+        step_norm = alpha * jnp.linalg.norm(delta)
+        small = any_ok & (
+            (rel_drop <= options.rtol)
+            | (step_norm <= options.xtol * (jnp.linalg.norm(c.s) + options.xtol))
+        )
+        stuck = (~any_ok) & (damping >= 1e15)
+        status = jnp.where(
+            ~jnp.isfinite(cost) | ~jnp.all(jnp.isfinite(grad)),
+            SolverStatus.NONFINITE,
+            jnp.where(
+                small | stuck,
+                SolverStatus.CONVERGED,
+                jnp.where(it >= options.max_iterations, SolverStatus.MAX_ITERATIONS, -1),
+            ),
+        )
+        history = c.history.at[it].set(new_cost)
+        history = jnp.where(jnp.arange(history.shape[0]) > it, new_cost, history)
+        return _Carry(new_s, new_cost, damping, it, status.astype(jnp.int32), history,
+                      jnp.linalg.norm(grad))
+
+    cost0 = cost_of(s0)
+    history0 = jnp.full((options.max_iterations + 1,), cost0)
+    status0 = jnp.where(
+        jnp.isfinite(cost0),
+        jnp.where(options.max_iterations == 0, SolverStatus.MAX_ITERATIONS, -1),
+        SolverStatus.NONFINITE,
+    ).astype(jnp.int32)
+    carry0 = _Carry(s0, cost0, jnp.asarray(options.initial_damping, s0.dtype),
+                    jnp.asarray(0, jnp.int32), status0, history0, jnp.asarray(jnp.inf, s0.dtype))
+    out = jax.lax.while_loop(lambda c: c.status < 0, body, carry0)
+    info = SolverInfo(out.status, out.iteration, out.cost, cost0, out.history, out.grad_norm)
+    return out.s, info

@@ -1,0 +1,100 @@
+"""Input checks at the Python boundary.
+
+Every public entry point converts its inputs with these helpers before any JAX
+tracing happens, so that bad input fails with an error naming the argument
+instead of a NaN or a shape error deep inside XLA. Under ``jax.jit`` /
+``jax.vmap`` the values are tracers: shapes are still checked (they are static),
+value checks (finiteness, positivity) are skipped because the values are unknown.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+
+def is_concrete(x) -> bool:
+    """True when ``x`` has a value now (not a tracer inside jit/vmap/grad)."""
+    return not isinstance(x, jax.core.Tracer)
+
+
+def _shape_str(shape: Sequence[int | None]) -> str:
+    return "(" + ", ".join("*" if s is None else str(s) for s in shape) + ")"
+
+
+def as_float_array(
+    x,
+    name: str,
+    shape: Sequence[int | None] | None = None,
+    *,
+    batch: bool = False,
+    finite: bool = True,
+):
+    """Convert ``x`` to a floating JAX array and check its shape and values.
+
+    Args:
+      x: array-like.
+      name: argument name used in error messages.
+      shape: expected trailing shape; ``None`` entries match any size.
+      batch: if True, any number of leading batch dimensions is allowed in front
+        of ``shape``.
+      finite: if True (default) reject NaN / inf when the value is concrete.
+
+    Returns:
+      A floating ``jax.Array`` (float64 when x64 is enabled, else float32).
+
+    Raises:
+      TypeError: ``x`` is not numeric.
+      ValueError: wrong shape or non-finite values.
+    """
+    if isinstance(x, jax.core.Tracer):
+        arr = x if jnp.issubdtype(x.dtype, jnp.floating) else x.astype(jnp.result_type(float))
+    else:
+        try:
+            np_arr = np.asarray(x)
+        except Exception as exc:  # pragma: no cover - exotic objects
+            raise TypeError(f"{name} must be array-like, got {type(x).__name__}") from exc
+        if np_arr.dtype == object or not (
+            np.issubdtype(np_arr.dtype, np.number) or np_arr.dtype == bool
+        ):
+            raise TypeError(f"{name} must be numeric, got dtype {np_arr.dtype}")
+        if np.issubdtype(np_arr.dtype, np.complexfloating):
+            raise TypeError(f"{name} must be real, got dtype {np_arr.dtype}")
+        if finite and not np.all(np.isfinite(np_arr)):
+            raise ValueError(f"{name} contains non-finite values (NaN or inf)")
+        arr = jnp.asarray(x)
+        if not jnp.issubdtype(arr.dtype, jnp.floating):
+            arr = arr.astype(jnp.result_type(float))
+    if shape is not None:
+        shape = tuple(shape)
+        ok = arr.ndim == len(shape) or (batch and arr.ndim >= len(shape))
+        if ok and len(shape) > 0:
+            tail = arr.shape[arr.ndim - len(shape) :]
+            ok = all(s is None or s == t for s, t in zip(shape, tail, strict=True))
+        if not ok:
+            expect = ("(..., " + _shape_str(shape)[1:]) if batch else _shape_str(shape)
+            raise ValueError(f"{name} must have shape {expect}, got {tuple(arr.shape)}")
+    return arr
+
+
+def check_positive(x, name: str, *, allow_zero: bool = False):
+    """Raise ``ValueError`` unless every concrete entry of ``x`` is > 0 (or >= 0)."""
+    if is_concrete(x):
+        a = np.asarray(x)
+        bad = (a < 0) if allow_zero else (a <= 0)
+        if np.any(bad) or not np.all(np.isfinite(a)):
+            rel = ">= 0" if allow_zero else "> 0"
+            raise ValueError(f"{name} must be finite and {rel}, got {a.tolist()}")
+
+
+def check_int(x, name: str, *, minimum: int | None = None) -> int:
+    """Return ``x`` as a Python int, checking its type and lower bound."""
+    if isinstance(x, bool) or not isinstance(x, int | np.integer):
+        raise TypeError(f"{name} must be an int, got {type(x).__name__}")
+    x = int(x)
+    if minimum is not None and x < minimum:
+        raise ValueError(f"{name} must be >= {minimum}, got {x}")
+    return x
