@@ -74,13 +74,12 @@ class Camera:
         K = np.asarray(as_float_array(K, "K", (3, 3)))
         if abs(K[0, 1]) > 1e-12 or np.any(np.abs(K[2] - [0, 0, 1]) > 1e-12) or abs(K[1, 0]) > 0:
             raise ValueError(f"K must be [[fx, 0, cx], [0, fy, cy], [0, 0, 1]], got {K.tolist()}")
-        return cls(float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2]), width, height,
-                   pitch)
+        return cls(
+            float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2]), width, height, pitch
+        )
 
     @classmethod
-    def from_fov(
-        cls, horizontal_fov: float, width: int, height: int, pitch: float = 0.0
-    ) -> Camera:
+    def from_fov(cls, horizontal_fov: float, width: int, height: int, pitch: float = 0.0) -> Camera:
         """Square-pixel camera with the given horizontal field of view [rad],
         ``fx = fy = (width/2) / tan(fov/2)``, principal point at the image centre
         ``((width-1)/2, (height-1)/2)``."""
@@ -211,8 +210,9 @@ def smooth_depth(z, near: float = DEFAULT_NEAR, softness: float = 0.05):
     return near + softness * jax.nn.softplus((z - near) / softness)
 
 
-def project_points_smooth(camera: Camera, points_world, position, rotation,
-                          near: float = DEFAULT_NEAR):
+def project_points_smooth(
+    camera: Camera, points_world, position, rotation, near: float = DEFAULT_NEAR
+):
     """Guarded projection for costs: :func:`camera_to_pixels` with depth replaced by
     :func:`smooth_depth`. ``(..., M, 3) -> (..., M, 2)``; always finite."""
     pc = world_to_camera(points_world, position, rotation, camera)
@@ -240,8 +240,9 @@ def pixels_to_camera(camera: Camera, pixels, depth):
     camera frame: ``X = (u - cx) Z / fx``, ``Y = (v - cy) Z / fy``.
     ``(..., 2), (...) -> (..., 3)``."""
     u, v = pixels[..., 0], pixels[..., 1]
-    return jnp.stack([(u - camera.cx) * depth / camera.fx, (v - camera.cy) * depth / camera.fy,
-                      depth], -1)
+    return jnp.stack(
+        [(u - camera.cx) * depth / camera.fx, (v - camera.cy) * depth / camera.fy, depth], -1
+    )
 
 
 def back_project(camera: Camera, pixels, depth, position, rotation):

@@ -23,9 +23,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._camera import Camera, project_points_smooth
-from ._quadrotor import QuadrotorParams, _flat_map_single
-from ._rotations import rotation_error
+from ._camera import DEFAULT_NEAR, Camera, project_points_smooth, smooth_depth
+from ._quadrotor import QuadrotorParams, _flat_map_single, rotation_from_flat
+from ._rotations import rotation_error, vee
 
 
 def _vec(default):
@@ -50,6 +50,12 @@ class Weights:
       velocity: ``(3,)`` Q on v.
       angular_velocity: ``(3,)`` Q on ω.
       image: scalar H (0 gives PBVS).
+      thrust_bounds: ``(2,)`` [T_min, T_max] [N] (default [1.2, 15] ≈ [0.25, 3] m|g|).
+      thrust_bound_weight: w_T of the one-sided penalty
+        ``sqrt(w_T)·max(T_min - T, 0)`` and ``sqrt(w_T)·max(T - T_max, 0)``. Not in
+        the paper: without it the authors' cost (R on *total* thrust) lets OVS plans
+        dive through near-zero thrust, where the attitude is undefined and the
+        torques spike.
     """
 
     control: jax.Array = _vec([3e4, 3e4, 3e4, 0.8])
@@ -59,10 +65,21 @@ class Weights:
     velocity: jax.Array = _vec([0.1, 0.1, 0.1])
     angular_velocity: jax.Array = _vec([4.0, 4.0, 10.0])
     image: float | jax.Array = 0.01
+    thrust_bounds: jax.Array = _vec([1.2, 15.0])
+    thrust_bound_weight: float | jax.Array = 1e3
 
     def __post_init__(self):
-        shapes = dict(control=(4,), control_reference=(4,), position=(3,), attitude=(3,),
-                      velocity=(3,), angular_velocity=(3,), image=())
+        shapes = dict(
+            control=(4,),
+            control_reference=(4,),
+            position=(3,),
+            attitude=(3,),
+            velocity=(3,),
+            angular_velocity=(3,),
+            image=(),
+            thrust_bounds=(2,),
+            thrust_bound_weight=(),
+        )
         for name, shape in shapes.items():
             val = getattr(self, name)
             if not _is_value(val):
@@ -100,6 +117,110 @@ def _sqrt(w):
     return jnp.sqrt(jnp.maximum(w, 0.0))
 
 
+POSE_INDEX = np.array([0, 1, 2, 8, 9, 10, 3])
+"""Entries of a flattened ``(5, 4)`` flat sample that the image term depends on:
+position (row 0, x y z), acceleration ÿ_t (row 2) and yaw (row 0, col 3)."""
+
+
+def control_state_residual(
+    flat, weights: Weights, params: QuadrotorParams, goal_position, goal_rotation
+):
+    """Control-effort and state-error blocks of one sample (unscaled by h).
+
+    ``flat (5, 4) -> (18,)``: ``sqrt(R)(u - u_ref)`` (4), ``sqrt(Q_p)(p - p_f)`` (3),
+    ``sqrt(Q_R) e_R`` (3), ``sqrt(Q_v) v`` (3), ``sqrt(Q_ω) ω`` (3), thrust bounds (2).
+    """
+    p, v, r, w, thrust, torque = _flat_map_single(flat, params)
+    u = jnp.concatenate([torque, thrust[None]])
+    return jnp.concatenate(
+        [
+            _sqrt(weights.control) * (u - weights.control_reference),
+            _sqrt(weights.position) * (p - goal_position),
+            _sqrt(weights.attitude) * rotation_error(r, goal_rotation),
+            _sqrt(weights.velocity) * v,
+            _sqrt(weights.angular_velocity) * w,
+            _sqrt(weights.thrust_bound_weight)
+            * jnp.stack(
+                [
+                    jnp.maximum(weights.thrust_bounds[0] - thrust, 0.0),
+                    jnp.maximum(thrust - weights.thrust_bounds[1], 0.0),
+                ]
+            ),
+        ]
+    )
+
+
+def image_residual(
+    pose,
+    params: QuadrotorParams,
+    camera: Camera,
+    points_world,
+    goal_pixels,
+    feature_weights,
+    image_weight,
+):
+    """Image block ``sqrt(H w_i) (P(x, P_i) - p_i)`` of one sample (unscaled by h).
+
+    Args:
+      pose: ``(7,)`` = (p (3), ÿ_t (3), γ): all the image term depends on.
+      points_world ``(M, 3)``, goal_pixels ``(M, 2)``, feature_weights ``(M,)``.
+
+    Returns:
+      ``(2M,)``.
+    """
+    r = rotation_from_flat(pose[3:6] - params.gravity_vector, pose[6])
+    pix = project_points_smooth(camera, points_world, pose[:3], r)
+    err = (pix - goal_pixels) * _sqrt(image_weight * feature_weights)[:, None]
+    return err.reshape(-1)
+
+
+def image_residual_and_jacobian(
+    pose,
+    params: QuadrotorParams,
+    camera: Camera,
+    points_world,
+    goal_pixels,
+    feature_weights,
+    image_weight,
+):
+    """:func:`image_residual` and its exact Jacobian w.r.t. ``pose`` ``(2M, 7)``, by hand.
+
+    With P_B = R_WBᵀ(P - p), P_C = R_BCᵀ P_B, ``u = fx X/Ẑ + cx``, ``v = fy Y/Ẑ + cy``
+    (Ẑ = smooth_depth(Z), dẐ/dZ = sigmoid((Z - near)/s)):
+      ∂P_C/∂p = -R_BCᵀ R_WBᵀ,   ∂P_C/∂θ = R_BCᵀ [P_B]×  for R_WB ← R_WB exp([δθ]×),
+    and ``∂θ/∂(ÿ_t, γ) = vee(R_WBᵀ ∂R_WB/∂(ÿ_t, γ))`` (one ``jax.jacfwd`` of the 3×3
+    attitude map). Much cheaper than forward-mode through the projection of M points.
+    """
+    acc, yaw = pose[3:6] - params.gravity_vector, pose[6]
+    r_wb = rotation_from_flat(acc, yaw)
+    dr = jax.jacfwd(rotation_from_flat, argnums=(0, 1))(acc, yaw)  # (3,3,3), (3,3)
+    dr = jnp.concatenate([dr[0], dr[1][..., None]], axis=-1)  # (3, 3, 4)
+    dtheta = vee(jnp.einsum("ji,jkc->cik", r_wb, dr)).T  # (3, 4): ∂θ/∂(acc, yaw)
+    r_bc = camera.body_to_camera
+    p_b = (points_world - pose[:3]) @ r_wb  # (M, 3)
+    p_c = p_b @ r_bc
+    x, y, z = p_c[:, 0], p_c[:, 1], p_c[:, 2]
+    zs = smooth_depth(z)
+    dzs = jax.nn.sigmoid((z - DEFAULT_NEAR) / 0.05)
+    u = camera.fx * x / zs + camera.cx
+    v = camera.fy * y / zs + camera.cy
+    sw = _sqrt(image_weight * feature_weights)  # (M,)
+    res = (jnp.stack([u, v], -1) - goal_pixels) * sw[:, None]
+    fu, fv = camera.fx / zs, camera.fy / zs  # ∂u/∂X, ∂v/∂Y
+    cu, cv = -camera.fx * x / zs**2 * dzs, -camera.fy * y / zs**2 * dzs  # ∂u/∂Z, ∂v/∂Z
+    r_cw = (r_wb @ r_bc).T  # rows: camera axes in W
+    # ∂P_C/∂p = -R_CW; ∂P_C,i/∂θ = (c_i × P_B)ᵀ with c_i = R_BC[:, i] (elementwise forms).
+    du_dp = -(fu[:, None] * r_cw[0] + cu[:, None] * r_cw[2])
+    dv_dp = -(fv[:, None] * r_cw[1] + cv[:, None] * r_cw[2])
+    c0, c1, c2 = (jnp.cross(r_bc[:, i], p_b) for i in range(3))
+    du_dth = fu[:, None] * c0 + cu[:, None] * c2
+    dv_dth = fv[:, None] * c1 + cv[:, None] * c2
+    jac_u = jnp.concatenate([du_dp, du_dth @ dtheta], -1) * sw[:, None]  # (M, 7)
+    jac_v = jnp.concatenate([dv_dp, dv_dth @ dtheta], -1) * sw[:, None]
+    jac = jnp.stack([jac_u, jac_v], 1)  # (M, 2, 7)
+    return res.reshape(-1), jac.reshape(-1, 7)
+
+
 def sample_residual(
     flat,
     weights: Weights,
@@ -125,26 +246,63 @@ def sample_residual(
       time_step: h = t_f/N.
 
     Returns:
-      ``(4 + 12 + 2M,)`` residual.
+      ``(18 + 2M,)`` residual, times sqrt(h).
     """
-    p, v, r, w, thrust, torque = _flat_map_single(flat, params)
-    u = jnp.concatenate([torque, thrust[None]])
-    blocks = [
-        _sqrt(weights.control) * (u - weights.control_reference),
-        _sqrt(weights.position) * (p - goal_position),
-        _sqrt(weights.attitude) * rotation_error(r, goal_rotation),
-        _sqrt(weights.velocity) * v,
-        _sqrt(weights.angular_velocity) * w,
-    ]
+    blocks = [control_state_residual(flat, weights, params, goal_position, goal_rotation)]
     if points_world.shape[0] > 0:
-        pix = project_points_smooth(camera, points_world, p, r)
-        err = (pix - goal_pixels) * _sqrt(weights.image * feature_weights)[:, None]
-        blocks.append(err.reshape(-1))
+        pose = flat.reshape(-1)[POSE_INDEX]
+        blocks.append(
+            image_residual(
+                pose, params, camera, points_world, goal_pixels, feature_weights, weights.image
+            )
+        )
     return jnp.concatenate(blocks) * jnp.sqrt(time_step)
 
 
-def mean_pixel_error(camera: Camera, points_world, goal_pixels, feature_weights, position,
-                     rotation):
+def sample_normal(
+    flat,
+    weights: Weights,
+    params: QuadrotorParams,
+    camera: Camera,
+    goal_position,
+    goal_rotation,
+    points_world,
+    goal_pixels,
+    feature_weights,
+    time_step,
+):
+    """Per-sample Gauss–Newton terms ``(½‖r‖², Aᵀr (20,), AᵀA (20, 20))`` of
+    :func:`sample_residual`, with ``A = ∂r/∂flat`` exact from ``jax.jacfwd``.
+
+    Structure: the image block depends on 7 of the 20 flat entries
+    (:data:`POSE_INDEX`); its Jacobian comes from :func:`image_residual_and_jacobian`
+    and its 7×7 Gram matrix is scattered into the 20×20 one.
+    """
+    sh = jnp.sqrt(time_step)
+
+    def cs(f):
+        return control_state_residual(f, weights, params, goal_position, goal_rotation) * sh
+
+    r1 = cs(flat)
+    a1 = jax.jacfwd(cs)(flat).reshape(r1.shape[0], -1)
+    cost = 0.5 * jnp.sum(r1 * r1)
+    grad = a1.T @ r1
+    gram = a1.T @ a1
+    if points_world.shape[0] > 0:
+        z = flat.reshape(-1)[POSE_INDEX]
+        r2, a2 = image_residual_and_jacobian(
+            z, params, camera, points_world, goal_pixels, feature_weights, weights.image
+        )
+        r2, a2 = r2 * sh, a2 * sh
+        cost = cost + 0.5 * jnp.sum(r2 * r2)
+        grad = grad.at[POSE_INDEX].add(a2.T @ r2)
+        gram = gram.at[POSE_INDEX[:, None], POSE_INDEX[None, :]].add(a2.T @ a2)
+    return cost, grad, gram
+
+
+def mean_pixel_error(
+    camera: Camera, points_world, goal_pixels, feature_weights, position, rotation
+):
     """Weighted mean image distance ``Σ_i w_i ‖P(x, P_i) - p_i‖ / Σ_i w_i`` [px] of one
     pose (guarded projection; 0 when there are no features)."""
     if points_world.shape[0] == 0:

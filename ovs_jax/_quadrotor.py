@@ -67,6 +67,8 @@ class QuadrotorParams:
     def __post_init__(self):
         if not all(_leaf_is_value(v) for v in (self.mass, self.inertia, self.gravity)):
             return
+        if np.ndim(self.mass) > 0:
+            return  # a batch of parameters (e.g. a vmapped output): checked when created
         check_positive(self.mass, "mass")
         check_positive(self.gravity, "gravity")
         j = np.asarray(self.inertia, dtype=float)
@@ -124,8 +126,12 @@ class State:
         w = as_float_array(
             self.angular_velocity, "State.angular_velocity", (3,), batch=True, finite=False
         )
-        for name, val in (("position", p), ("velocity", v), ("rotation", r),
-                          ("angular_velocity", w)):
+        for name, val in (
+            ("position", p),
+            ("velocity", v),
+            ("rotation", r),
+            ("angular_velocity", w),
+        ):
             object.__setattr__(self, name, val)
 
     def check(self, name: str = "state") -> State:
@@ -186,9 +192,7 @@ def _flat_map_single(flat, params: QuadrotorParams):
     jerk, snap = flat[3, :3], flat[4, :3]
     yaw, yaw_rate, yaw_acc = flat[0, 3], flat[1, 3], flat[2, 3]
     r = rotation_from_flat(acc, yaw)
-    omega, omega_dot = jax.jvp(
-        _omega, (acc, yaw, jerk, yaw_rate), (jerk, yaw_rate, snap, yaw_acc)
-    )
+    omega, omega_dot = jax.jvp(_omega, (acc, yaw, jerk, yaw_rate), (jerk, yaw_rate, snap, yaw_acc))
     thrust = params.mass * _safe_norm(acc)[0]
     j = jnp.asarray(params.inertia)
     torque = j @ omega_dot + jnp.cross(omega, j @ omega)

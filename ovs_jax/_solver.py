@@ -67,8 +67,9 @@ class SolverOptions:
 
     def __post_init__(self):
         if self.jacobian not in ("exact", "forward_difference"):
-            raise ValueError(f"jacobian must be 'exact' or 'forward_difference', got "
-                             f"{self.jacobian!r}")
+            raise ValueError(
+                f"jacobian must be 'exact' or 'forward_difference', got {self.jacobian!r}"
+            )
         if int(self.max_iterations) < 0:
             raise ValueError(f"max_iterations must be >= 0, got {self.max_iterations}")
 
@@ -114,12 +115,27 @@ class _Carry(NamedTuple):
 _STEPS = (1.0, 0.5, 0.25, 0.125)
 
 
+def normal_from_residual(sample_residual: Callable) -> Callable:
+    """Per-sample Gauss–Newton terms from a residual by ``jax.jacfwd``.
+
+    Returns ``(flat, k) -> (r, A)`` with ``A = ∂r/∂flat`` reshaped ``(r, (d+1) m)``.
+    """
+
+    def fn(flat, k):
+        r = sample_residual(flat, k)
+        a = jax.jacfwd(sample_residual)(flat, k)
+        return r, a.reshape(r.shape[0], -1)
+
+    return fn
+
+
 def solve_structured(
     sample_residual: Callable,
     basis,
     offset,
     s0,
     options: SolverOptions,
+    sample_normal: Callable | None = None,
 ):
     """Minimize ``½ Σ_k ‖r_k(F_R[k] + G[:, k] S)‖²`` over S.
 
@@ -129,6 +145,9 @@ def solve_structured(
       offset: F_R ``(K, d+1, m)``.
       s0: ``(n_free, m)`` initial weights.
       options: :class:`SolverOptions`.
+      sample_normal: optional ``(flat, k) -> (½‖r‖², A_kᵀ r_k ((d+1) m,),
+        A_kᵀ A_k ((d+1) m, (d+1) m))``, exploiting more structure than a dense
+        ``jacfwd`` (default: built from :func:`normal_from_residual`).
 
     Returns:
       ``(S (n_free, m), SolverInfo)``.
@@ -137,6 +156,12 @@ def solve_structured(
     ks = jnp.arange(num_samples)
     n_free, m = s0.shape
     n = n_free * m
+    if sample_normal is None:
+        jac_fn = normal_from_residual(sample_residual)
+
+        def sample_normal(flat, k):
+            r, a = jac_fn(flat, k)
+            return 0.5 * jnp.sum(r * r), a.T @ r, a.T @ a
 
     def flats(s):
         return offset + jnp.einsum("dkl,lj->kdj", basis, s)
@@ -150,15 +175,13 @@ def solve_structured(
 
     def normal_exact(s):
         f = flats(s)
-        r = jax.vmap(sample_residual)(f, ks)
-        a = jax.vmap(jax.jacfwd(sample_residual))(f, ks)  # (K, r, d+1, m)
-        a = a.reshape(a.shape[0], a.shape[1], -1)
-        gram = jnp.einsum("kri,krj->kij", a, a).reshape(num_samples, *f.shape[1:], *f.shape[1:])
-        g = jnp.einsum("kri,kr->ki", a, r).reshape(f.shape)
+        costs, g, gram = jax.vmap(sample_normal)(f, ks)
+        gram = gram.reshape(num_samples, *f.shape[1:], *f.shape[1:])
+        g = g.reshape(f.shape)
         tmp = jnp.einsum("dkl,kdjei->kljei", basis, gram)
         hess = jnp.einsum("kljei,ekq->ljqi", tmp, basis).reshape(n, n)
         grad = jnp.einsum("dkl,kdj->lj", basis, g).reshape(n)
-        return 0.5 * jnp.sum(r * r), grad, hess
+        return jnp.sum(costs), grad, hess
 
     def normal_fd(s):
         r0 = residuals(s).reshape(-1)
@@ -169,7 +192,7 @@ def solve_structured(
             e = jnp.zeros(n, x0.dtype).at[i].set(eps[i])
             return (residuals((x0 + e).reshape(s.shape)).reshape(-1) - r0) / eps[i]
 
-        jac = jax.lax.map(column, jnp.arange(n)).T  # (R, n)
+        jac = jax.lax.map(column, jnp.arange(n)).T  # (R, n), one residual pass per column
         return 0.5 * jnp.sum(r0 * r0), jac.T @ r0, jac.T @ jac
 
     normal = normal_exact if options.jacobian == "exact" else normal_fd
@@ -182,7 +205,17 @@ def solve_structured(
         lhs = hess + c.damping * jnp.diag(scale)
         delta = -jnp.linalg.solve(lhs, grad).reshape(c.s.shape)
         slope = jnp.dot(grad, delta.reshape(-1))  # < 0 for a descent direction
-        trial_costs = jax.vmap(lambda a: cost_of(c.s + a * delta))(steps)
+        # Full step first; the shorter ones are only evaluated if it fails Armijo.
+        full = cost_of(c.s + delta)
+        full_ok = (full <= cost + 1e-4 * slope) & jnp.isfinite(full)
+
+        def backtrack(_):
+            return jax.vmap(lambda a: cost_of(c.s + a * delta))(steps[1:])
+
+        rest = jax.lax.cond(
+            full_ok, lambda _: jnp.full(steps.shape[0] - 1, jnp.inf, full.dtype), backtrack, None
+        )
+        trial_costs = jnp.concatenate([full[None], rest])
         armijo = (trial_costs <= cost + 1e-4 * steps * slope) & jnp.isfinite(trial_costs)
         any_ok = jnp.any(armijo)
         idx = jnp.argmax(armijo)  # first (largest) step that passes
@@ -212,8 +245,9 @@ def solve_structured(
         )
         history = c.history.at[it].set(new_cost)
         history = jnp.where(jnp.arange(history.shape[0]) > it, new_cost, history)
-        return _Carry(new_s, new_cost, damping, it, status.astype(jnp.int32), history,
-                      jnp.linalg.norm(grad))
+        return _Carry(
+            new_s, new_cost, damping, it, status.astype(jnp.int32), history, jnp.linalg.norm(grad)
+        )
 
     cost0 = cost_of(s0)
     history0 = jnp.full((options.max_iterations + 1,), cost0)
@@ -222,8 +256,15 @@ def solve_structured(
         jnp.where(options.max_iterations == 0, SolverStatus.MAX_ITERATIONS, -1),
         SolverStatus.NONFINITE,
     ).astype(jnp.int32)
-    carry0 = _Carry(s0, cost0, jnp.asarray(options.initial_damping, s0.dtype),
-                    jnp.asarray(0, jnp.int32), status0, history0, jnp.asarray(jnp.inf, s0.dtype))
+    carry0 = _Carry(
+        s0,
+        cost0,
+        jnp.asarray(options.initial_damping, s0.dtype),
+        jnp.asarray(0, jnp.int32),
+        status0,
+        history0,
+        jnp.asarray(jnp.inf, s0.dtype),
+    )
     out = jax.lax.while_loop(lambda c: c.status < 0, body, carry0)
     info = SolverInfo(out.status, out.iteration, out.cost, cost0, out.history, out.grad_norm)
     return out.s, info

@@ -14,6 +14,8 @@ from __future__ import annotations
 import dataclasses
 import functools
 import math
+from collections.abc import Callable
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -21,7 +23,7 @@ import numpy as np
 
 from . import _bezier as bz
 from ._camera import Camera
-from ._cost import Weights, mean_pixel_error, sample_residual
+from ._cost import Weights, mean_pixel_error, sample_normal, sample_residual
 from ._quadrotor import (
     QuadrotorParams,
     State,
@@ -47,11 +49,17 @@ class HoverGoal:
     yaw: float | jax.Array = 0.0
 
     def __post_init__(self):
-        if isinstance(self.position, jax.core.Tracer) or self.position is None \
-                or np.ndim(self.position) == 0:
+        if (
+            isinstance(self.position, jax.core.Tracer)
+            or self.position is None
+            or np.ndim(self.position) == 0
+        ):
             return
-        object.__setattr__(self, "position", as_float_array(self.position, "goal.position",
-                                                            (3,), batch=True, finite=False))
+        object.__setattr__(
+            self,
+            "position",
+            as_float_array(self.position, "goal.position", (3,), batch=True, finite=False),
+        )
 
 
 @jax.tree_util.register_dataclass
@@ -110,8 +118,10 @@ class Trajectory:
           ``(State, thrust, torque)`` with leading dim T (a scalar t gives T = 1).
         """
         if self.control_points.ndim != 2:
-            raise ValueError("Trajectory.at works on one trajectory; index a batch first, "
-                             "e.g. jax.tree_util.tree_map(lambda a: a[i], traj)")
+            raise ValueError(
+                "Trajectory.at works on one trajectory; index a batch first, "
+                "e.g. jax.tree_util.tree_map(lambda a: a[i], traj)"
+            )
         return flat_to_state_and_controls(self.flat_outputs(t), self.params)
 
     def __getitem__(self, i) -> Trajectory:
@@ -128,21 +138,62 @@ def _wrap_angle(a):
     return (a + jnp.pi) % (2 * jnp.pi) - jnp.pi
 
 
-def _core(
-    start_pos, start_vel, start_rot, start_omega, start_thrust, start_thrust_rate,
-    goal_pos, goal_yaw,
-    points, pixels, feature_mask,
-    camera, t_f, weights, params,
-    init_points, init_t_f, init_offset,
-    *, spec: bz.BezierSpec, num_segments: int, options: SolverOptions, has_init: bool,
-    has_thrust: bool, smooth_weight: float,
+class _Problem(NamedTuple):
+    """Everything a solve needs, built by :func:`_setup` (exposed for tests)."""
+
+    s_init: jax.Array  # (n_free, 4)
+    basis: jax.Array  # (5, N+1, n_free)
+    offset: jax.Array  # (N+1, 5, 4)
+    k_r: jax.Array  # (n_k, 4)
+    times: jax.Array  # (N+1,)
+    residual: Callable  # (flat (5, 4), k) -> (r,)
+    normal: Callable  # (flat, k) -> (cost, grad (20,), gram (20, 20))
+
+    def flats(self, s):
+        """Flat derivatives at the samples ``(N+1, 5, 4)`` for weights S."""
+        return self.offset + jnp.einsum("dkl,lj->kdj", self.basis, s)
+
+    def residual_vector(self, s):
+        """The stacked residual h(ξ), ξ = S.ravel(): ``(Σ_k r,)``."""
+        ks = jnp.arange(self.offset.shape[0])
+        return jax.vmap(self.residual)(self.flats(s), ks).reshape(-1)
+
+
+def _setup(
+    start_pos,
+    start_vel,
+    start_rot,
+    start_omega,
+    start_thrust,
+    start_thrust_rate,
+    goal_pos,
+    goal_yaw,
+    points,
+    pixels,
+    feature_mask,
+    camera,
+    t_f,
+    weights,
+    params,
+    init_points,
+    init_t_f,
+    init_offset,
+    *,
+    spec: bz.BezierSpec,
+    num_segments: int,
+    options: SolverOptions,
+    has_init: bool,
+    has_thrust: bool,
+    smooth_weight: float,
 ):
-    """One solve (no batch dims). See :func:`optimize_trajectory`."""
+    """Boundary conditions, initial guess and residual of one solve (no batch dims)."""
+    del options
     dtype = start_pos.dtype
     b = spec.boundary_order
     start = State(start_pos, start_vel, start_rot, start_omega)
-    y0 = state_to_flat(start, params, thrust=start_thrust if has_thrust else None,
-                       thrust_rate=start_thrust_rate)
+    y0 = state_to_flat(
+        start, params, thrust=start_thrust if has_thrust else None, thrust_rate=start_thrust_rate
+    )
     yaw_goal = y0[0, 3] + _wrap_angle(goal_yaw - y0[0, 3])
     y1 = hover_flat_boundary(goal_pos, yaw_goal, b)
     k_r = bz.particular_solution(spec, bz.boundary_values(y0[: b + 1], y1, t_f))
@@ -155,7 +206,8 @@ def _core(
         d_init = bz.evaluate(init_points, t_init, init_t_f, FLAT_ORDER)
         d_init = d_init.at[0, :, 3].set(y0[0, 3] + _wrap_angle(d_init[0, :, 3] - y0[0, 3]))
         past_end = (init_offset + times > init_t_f)[None, :, None] & (
-            jnp.arange(FLAT_ORDER + 1) > 0)[:, None, None]
+            jnp.arange(FLAT_ORDER + 1) > 0
+        )[:, None, None]
         d_init = jnp.where(past_end, 0.0, d_init)
         scale = t_f ** jnp.arange(FLAT_ORDER + 1)
         s_init = bz.fit_derivatives(spec, k_r, s_samples, d_init * scale[:, None, None])
@@ -167,40 +219,92 @@ def _core(
     nk = spec.num_control_points
     b_null = jnp.asarray(spec.nullspace, dtype)
     inv_tf = 1.0 / t_f
-    phis = jnp.stack([bz.basis_matrix(s_samples, nk, d) * inv_tf**d
-                      for d in range(FLAT_ORDER + 1)])  # (d+1, K, n_k)
+    phis = jnp.stack(
+        [bz.basis_matrix(s_samples, nk, d) * inv_tf**d for d in range(FLAT_ORDER + 1)]
+    )  # (d+1, K, n_k)
     basis = phis @ b_null  # (d+1, K, n_free)
     offset = jnp.einsum("dkn,nj->kdj", phis, k_r)
 
-    m = points.shape[0]
     count = jnp.sum(feature_mask)
     fw = feature_mask / jnp.where(count > 0, count, 1.0)
     goal_rot = yaw_rotation(yaw_goal)
     h = t_f / num_segments
 
+    problem = (weights, params, camera, goal_pos, goal_rot, points, pixels, fw, h)
+
     def residual(flat, k):
         del k
-        return sample_residual(flat, weights, params, camera, goal_pos, goal_rot, points,
-                               pixels, fw, h)
+        return sample_residual(flat, *problem)
 
-    s_opt, info = solve_structured(residual, basis, offset, s_init, options)
+    def normal(flat, k):
+        del k
+        return sample_normal(flat, *problem)
+
+    return _Problem(s_init, basis, offset, k_r, times, residual, normal)
+
+
+def _core(
+    *args,
+    spec: bz.BezierSpec,
+    num_segments: int,
+    options: SolverOptions,
+    has_init: bool,
+    has_thrust: bool,
+    smooth_weight: float,
+):
+    """One solve (no batch dims). See :func:`optimize_trajectory`."""
+    prob = _setup(
+        *args,
+        spec=spec,
+        num_segments=num_segments,
+        options=options,
+        has_init=has_init,
+        has_thrust=has_thrust,
+        smooth_weight=smooth_weight,
+    )
+    points, pixels, feature_mask, camera, params = args[8], args[9], args[10], args[11], args[14]
+    t_f = args[12]
+    basis, offset, times = prob.basis, prob.offset, prob.times
+    s_opt, info = solve_structured(prob.residual, basis, offset, prob.s_init, options, prob.normal)
+    k_r = prob.k_r
+    m = points.shape[0]
     k_opt = bz.control_points(spec, s_opt, k_r)
     flats = offset + jnp.einsum("dkl,lj->kdj", basis, s_opt)
     st, thrust, torque = flat_to_state_and_controls(flats, params)
     if m > 0:
         img = jax.vmap(lambda p, r: mean_pixel_error(camera, points, pixels, feature_mask, p, r))(
-            st.position, st.rotation)
+            st.position, st.rotation
+        )
     else:
         img = jnp.zeros_like(times)
-    return Trajectory(times, st.position, st.velocity, st.rotation, st.angular_velocity,
-                      thrust, torque, img, k_opt, t_f, info, params)
+    return Trajectory(
+        times,
+        st.position,
+        st.velocity,
+        st.rotation,
+        st.angular_velocity,
+        thrust,
+        torque,
+        img,
+        k_opt,
+        t_f,
+        info,
+        params,
+    )
 
 
 @functools.lru_cache(maxsize=128)
 def _compiled(in_axes: tuple, static: tuple):
     spec, num_segments, options, has_init, has_thrust, smooth_weight = static
-    fn = functools.partial(_core, spec=spec, num_segments=num_segments, options=options,
-                           has_init=has_init, has_thrust=has_thrust, smooth_weight=smooth_weight)
+    fn = functools.partial(
+        _core,
+        spec=spec,
+        num_segments=num_segments,
+        options=options,
+        has_init=has_init,
+        has_thrust=has_thrust,
+        smooth_weight=smooth_weight,
+    )
     if any(a is not None for a in in_axes):
         fn = jax.vmap(fn, in_axes=in_axes)
     return jax.jit(fn)
@@ -270,6 +374,54 @@ def optimize_trajectory(
       ValueError / TypeError: malformed input (shapes, NaN/inf, t_f ≤ 0, H > 0
       with no features, goal equal to start).
     """
+    args, in_axes, static = _prepare(
+        start,
+        goal,
+        points_world,
+        goal_pixels,
+        camera,
+        t_f,
+        weights=weights,
+        params=params,
+        num_control_points=num_control_points,
+        num_segments=num_segments,
+        init=init,
+        init_offset=init_offset,
+        max_iterations=max_iterations,
+        feature_mask=feature_mask,
+        start_thrust=start_thrust,
+        start_thrust_rate=start_thrust_rate,
+        rtol=rtol,
+        jacobian=jacobian,
+        smooth_weight=smooth_weight,
+    )
+    return _compiled(in_axes, static)(*args)
+
+
+def _prepare(
+    start,
+    goal,
+    points_world,
+    goal_pixels,
+    camera,
+    t_f,
+    *,
+    weights,
+    params,
+    num_control_points,
+    num_segments,
+    init,
+    init_offset,
+    max_iterations,
+    feature_mask,
+    start_thrust,
+    start_thrust_rate,
+    rtol,
+    jacobian,
+    smooth_weight,
+):
+    """Validate the inputs of :func:`optimize_trajectory` and lay out the jitted call:
+    returns ``(args, in_axes, static)``."""
     weights = Weights() if weights is None else weights
     params = QuadrotorParams() if params is None else params
     if not isinstance(start, State):
@@ -295,26 +447,36 @@ def optimize_trajectory(
     pts = as_float_array(points_world, "points_world", (None, 3), batch=True)
     pix = as_float_array(goal_pixels, "goal_pixels", (None, 2), batch=True)
     if pts.shape[:-1] != pix.shape[:-1]:
-        raise ValueError(f"points_world {pts.shape} and goal_pixels {pix.shape} must hold the "
-                         "same number of features")
+        raise ValueError(
+            f"points_world {pts.shape} and goal_pixels {pix.shape} must hold the "
+            "same number of features"
+        )
     num_features = pts.shape[-2]
-    mask = (jnp.ones(pts.shape[:-1], sp.dtype) if feature_mask is None
-            else as_float_array(feature_mask, "feature_mask", (num_features,), batch=True))
+    mask = (
+        jnp.ones(pts.shape[:-1], sp.dtype)
+        if feature_mask is None
+        else as_float_array(feature_mask, "feature_mask", (num_features,), batch=True)
+    )
     check_positive(mask, "feature_mask", allow_zero=True)
     tf = bz.checked_final_time(t_f)
     if is_concrete(weights.image) and np.any(np.asarray(weights.image) > 0):
         if num_features == 0:
-            raise ValueError("weights.image > 0 (OVS) needs at least one feature, got M = 0; "
-                             "use Weights.pbvs() for a plan without features")
+            raise ValueError(
+                "weights.image > 0 (OVS) needs at least one feature, got M = 0; "
+                "use Weights.pbvs() for a plan without features"
+            )
         if is_concrete(mask) and np.any(np.asarray(mask).sum(-1) <= 0):
             raise ValueError("feature_mask masks every feature but weights.image > 0")
     if is_concrete(sp) and is_concrete(gp) and sp.ndim == 1 and gp.ndim == 1:
-        dist = float(jnp.linalg.norm(gp - sp))
+        dist = float(np.linalg.norm(np.asarray(gp) - np.asarray(sp)))
         if dist < 1e-9:
             raise ValueError("goal.position equals start.position: nothing to plan")
     has_thrust = start_thrust is not None
-    st = (as_float_array(start_thrust, "start_thrust", batch=True) if has_thrust
-          else jnp.zeros((), sp.dtype))
+    st = (
+        as_float_array(start_thrust, "start_thrust", batch=True)
+        if has_thrust
+        else jnp.zeros((), sp.dtype)
+    )
     if has_thrust:
         check_positive(st, "start_thrust")
     str_ = as_float_array(start_thrust_rate, "start_thrust_rate", batch=True)
@@ -328,8 +490,26 @@ def optimize_trajectory(
         ipts = jnp.zeros((spec.num_control_points, 4), sp.dtype)
         itf, ioff = jnp.ones((), sp.dtype), jnp.zeros((), sp.dtype)
 
-    args = (sp, sv, sr, sw, st, str_, gp, gy, pts, pix, mask, camera, tf, weights, params,
-            ipts, itf, ioff)
+    args = (
+        sp,
+        sv,
+        sr,
+        sw,
+        st,
+        str_,
+        gp,
+        gy,
+        pts,
+        pix,
+        mask,
+        camera,
+        tf,
+        weights,
+        params,
+        ipts,
+        itf,
+        ioff,
+    )
     core_ndim = (1, 1, 2, 1, 0, 0, 1, 0, 2, 2, 1, None, 0, None, None, 2, 0, 0)
     in_axes, sizes = [], set()
     for a, nd in zip(args, core_ndim, strict=True):
@@ -345,7 +525,13 @@ def optimize_trajectory(
     if len(sizes) > 1:
         raise ValueError(f"batched inputs disagree on the batch size: {sorted(sizes)}")
     static = (spec, num_segments, options, has_init, has_thrust, float(smooth_weight))
-    return _compiled(tuple(in_axes), static)(*args)
+    return args, tuple(in_axes), static
+
+
+def static_kwargs(static: tuple) -> dict:
+    """The keyword form of the static configuration tuple of :func:`_prepare`."""
+    names = ("spec", "num_segments", "options", "has_init", "has_thrust", "smooth_weight")
+    return dict(zip(names, static, strict=True))
 
 
 def straight_line_distance(start: State, goal: HoverGoal):
