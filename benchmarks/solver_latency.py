@@ -1,0 +1,166 @@
+"""Solver latency on the paper-size problem (n_k = 20, N = 64, M = 100), CPU.
+
+Prints median wall times (after compilation) and their ratios, all measured in
+this run:
+  (a) exact structured Gauss–Newton, warm-started as in MPC re-planning
+      (previous plan shifted by 0.1 s, the state perturbed as by force noise),
+  (b) a cold solve to convergence,
+  (c) the same warm-started GN with a forward-difference Jacobian (the paper's method),
+  (d) scipy.optimize.least_squares on the same residual from the same warm start,
+  (e) 7 speeds in one batched (vmapped) call vs 7 sequential calls.
+
+Run:  python benchmarks/solver_latency.py [--repeats 20]
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+
+import jax
+
+jax.config.update("jax_enable_x64", True)
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+
+import ovs_jax as ov  # noqa: E402
+from ovs_jax import _trajectory as tj  # noqa: E402
+
+
+def timed(fn, repeats):
+    out = jax.block_until_ready(fn())  # warm-up (and compile)
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        out = jax.block_until_ready(fn())
+        times.append(time.perf_counter() - t0)
+    return statistics.median(times), out
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--repeats", type=int, default=20)
+    args = parser.parse_args()
+    rng = np.random.default_rng(0)
+    cam = ov.Camera.default()
+    m = 100
+    pts = np.stack([np.full(m, 18.0), rng.uniform(-2, 6, m), rng.uniform(0.2, 5, m)], 1)
+    goal = ov.HoverGoal(np.array([8.0, 2.0, 2.0]), 0.0)
+    pix = np.asarray(ov.project_points(cam, pts, goal.position, ov.yaw_rotation(0.0)).pixels)
+    start = ov.State.at_rest([0.0, 0.0, 2.0])
+    t_f = 3.0
+    print(f"devices: {jax.devices()}; n_k = 20, N = 64, M = {m}")
+
+    t0 = time.perf_counter()
+    plan = jax.block_until_ready(
+        ov.optimize_trajectory(start, goal, pts, pix, cam, t_f, max_iterations=100)
+    )
+    print(f"compile + first cold solve: {time.perf_counter() - t0:.1f} s")
+
+    # The MPC re-plan: 0.1 s into the plan, state perturbed (force noise ~ 1 N for 0.1 s).
+    off = 0.1
+    st, thrust, _ = plan.at(off)
+    flat = plan.flat_outputs(off)[0]
+    s1 = jax.tree_util.tree_map(lambda a: a[0], st)
+    s1 = s1.replace(velocity=s1.velocity + np.array([0.05, -0.05, 0.03]))
+    tdot = float(ov.QuadrotorParams().mass * jnp.dot(s1.rotation[:, 2], flat[3, :3]))
+    warm_kw = dict(
+        init=plan,
+        init_offset=off,
+        start_thrust=thrust[0],
+        start_thrust_rate=tdot,
+        max_iterations=10,
+        rtol=1e-4,
+    )
+
+    def warm(jacobian="exact"):
+        return ov.optimize_trajectory(
+            s1, goal, pts, pix, cam, t_f - off, jacobian=jacobian, **warm_kw
+        )
+
+    t0 = time.perf_counter()
+    jax.block_until_ready(warm())
+    compile_a = time.perf_counter() - t0
+    ta, ra = timed(warm, args.repeats)
+    tb, rb = timed(
+        lambda: ov.optimize_trajectory(start, goal, pts, pix, cam, t_f, max_iterations=100),
+        max(3, args.repeats // 4),
+    )
+    tc, rc = timed(lambda: warm("forward_difference"), max(3, args.repeats // 4))
+
+    # (d) scipy on the same residual h(ξ), from the same warm start.
+    from scipy.optimize import least_squares
+
+    targs, _, static = tj._prepare(
+        s1,
+        goal,
+        pts,
+        pix,
+        cam,
+        t_f - off,
+        weights=ov.Weights(),
+        params=ov.QuadrotorParams(),
+        num_control_points=20,
+        num_segments=64,
+        feature_mask=None,
+        jacobian="exact",
+        smooth_weight=1e-3,
+        **warm_kw,
+    )
+    prob = tj._setup(*targs, **tj.static_kwargs(static))
+    shape = prob.s_init.shape
+    h = jax.jit(lambda x: prob.residual_vector(x.reshape(shape)))
+    h(np.asarray(prob.s_init).ravel())
+
+    def scipy_solve():
+        return least_squares(
+            lambda x: np.asarray(h(x)),
+            np.asarray(prob.s_init).ravel(),
+            method="trf",
+            ftol=1e-4,
+            max_nfev=2000,
+        )
+
+    td, rd = timed(scipy_solve, 3)
+
+    speeds = jnp.array([4.0, 3.8, 3.6, 3.4, 3.2, 3.0, 2.8])
+    batch = lambda: ov.optimize_trajectory(start, goal, pts, pix, cam, speeds)  # noqa: E731
+    t0 = time.perf_counter()
+    jax.block_until_ready(batch())
+    compile_e = time.perf_counter() - t0
+    te_batch, _ = timed(batch, 3)
+
+    def sequential():
+        return [ov.optimize_trajectory(start, goal, pts, pix, cam, float(s)) for s in speeds]
+
+    te_seq, _ = timed(sequential, 3)
+
+    print(f"\ncompile: warm-start solver {compile_a:.1f} s, batched sweep {compile_e:.1f} s")
+    print(
+        f"(a) exact structured GN, warm start (MPC re-plan): {ta * 1e3:8.2f} ms median "
+        f"({int(ra.info.num_iterations)} iterations, cost {float(ra.info.initial_cost):.2f}"
+        f" -> {float(ra.info.cost):.2f}) = {1 / ta:.0f} Hz"
+    )
+    print(
+        f"(b) cold solve to convergence:                  {tb * 1e3:8.2f} ms "
+        f"({int(rb.info.num_iterations)} iterations)"
+    )
+    print(
+        f"(c) forward-difference GN, same warm start:     {tc * 1e3:8.2f} ms "
+        f"({int(rc.info.num_iterations)} iterations, cost -> {float(rc.info.cost):.2f})"
+    )
+    print(
+        f"(d) scipy least_squares (trf, 2-point):         {td * 1e3:8.2f} ms "
+        f"({rd.nfev} evaluations, cost -> {rd.cost:.2f})"
+    )
+    print(f"(e) 7 speeds batched: {te_batch * 1e3:.1f} ms; sequential: {te_seq * 1e3:.1f} ms")
+    print("\nratios (same run):")
+    print(f"  (c)/(a) forward-difference vs exact: {tc / ta:6.1f}x  (target >= 20x)")
+    print(f"  (d)/(a) scipy vs exact:              {td / ta:6.1f}x")
+    print(f"  (e) sequential / batched:            {te_seq / te_batch:6.2f}x")
+    print(f"  (a) target <= 5 ms: {'met' if ta <= 5e-3 else 'NOT met'} ({ta * 1e3:.2f} ms)")
+
+
+if __name__ == "__main__":
+    main()
