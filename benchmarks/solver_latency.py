@@ -71,7 +71,7 @@ def main():
         start_thrust=thrust[0],
         start_thrust_rate=tdot,
         max_iterations=10,
-        rtol=1e-4,
+        rtol=1e-3,
     )
 
     def warm(jacobian="exact"):
@@ -108,17 +108,17 @@ def main():
         smooth_weight=1e-3,
         **warm_kw,
     )
-    prob = tj._setup(*targs, **tj.static_kwargs(static))
+    prob = tj._setup(*targs, config=static)
     shape = prob.s_init.shape
     h = jax.jit(lambda x: prob.residual_vector(x.reshape(shape)))
     h(np.asarray(prob.s_init).ravel())
 
-    def scipy_solve():
+    def scipy_solve():  # same relative tolerance as (a)
         return least_squares(
             lambda x: np.asarray(h(x)),
             np.asarray(prob.s_init).ravel(),
             method="trf",
-            ftol=1e-4,
+            ftol=1e-3,
             max_nfev=2000,
         )
 

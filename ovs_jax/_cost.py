@@ -18,6 +18,7 @@ the camera give a large, finite residual, never inf/NaN.
 from __future__ import annotations
 
 import dataclasses
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -221,33 +222,38 @@ def image_residual_and_jacobian(
     return res.reshape(-1), jac.reshape(-1, 7)
 
 
-def sample_residual(
-    flat,
-    weights: Weights,
-    params: QuadrotorParams,
-    camera: Camera,
-    goal_position,
-    goal_rotation,
-    points_world,
-    goal_pixels,
-    feature_weights,
-    time_step,
-):
-    """Residual of one sample.
+class SampleProblem(NamedTuple):
+    """The data every sample's residual shares.
 
-    Args:
-      flat: ``(5, 4)`` flat derivatives at t_k.
-      weights, params, camera: see :class:`Weights`, :class:`QuadrotorParams`,
-        :class:`Camera`.
+    Attributes:
+      weights, params, camera: :class:`Weights`, :class:`QuadrotorParams`, :class:`Camera`.
       goal_position: ``(3,)``; goal_rotation: ``(3, 3)`` (= Rz(γ_f)).
       points_world: ``(M, 3)`` feature points P_i in the planning frame.
       goal_pixels: ``(M, 2)`` their pixels p_i in the goal image.
       feature_weights: ``(M,)`` w_i (1/M for M equal features; 0 masks a slot).
       time_step: h = t_f/N.
+    """
+
+    weights: Weights
+    params: QuadrotorParams
+    camera: Camera
+    goal_position: jax.Array
+    goal_rotation: jax.Array
+    points_world: jax.Array
+    goal_pixels: jax.Array
+    feature_weights: jax.Array
+    time_step: jax.Array
+
+
+def sample_residual(flat, problem: SampleProblem):
+    """Residual of one sample: ``flat (5, 4)`` flat derivatives at t_k, the
+    :class:`SampleProblem` data.
 
     Returns:
       ``(18 + 2M,)`` residual, times sqrt(h).
     """
+    weights, params, camera, goal_position, goal_rotation = problem[:5]
+    points_world, goal_pixels, feature_weights, time_step = problem[5:]
     blocks = [control_state_residual(flat, weights, params, goal_position, goal_rotation)]
     if points_world.shape[0] > 0:
         pose = flat.reshape(-1)[POSE_INDEX]
@@ -259,18 +265,7 @@ def sample_residual(
     return jnp.concatenate(blocks) * jnp.sqrt(time_step)
 
 
-def sample_normal(
-    flat,
-    weights: Weights,
-    params: QuadrotorParams,
-    camera: Camera,
-    goal_position,
-    goal_rotation,
-    points_world,
-    goal_pixels,
-    feature_weights,
-    time_step,
-):
+def sample_normal(flat, problem: SampleProblem):
     """Per-sample Gauss–Newton terms ``(½‖r‖², Aᵀr (20,), AᵀA (20, 20))`` of
     :func:`sample_residual`, with ``A = ∂r/∂flat`` exact from ``jax.jacfwd``.
 
@@ -278,6 +273,8 @@ def sample_normal(
     (:data:`POSE_INDEX`); its Jacobian comes from :func:`image_residual_and_jacobian`
     and its 7×7 Gram matrix is scattered into the 20×20 one.
     """
+    weights, params, camera, goal_position, goal_rotation = problem[:5]
+    points_world, goal_pixels, feature_weights, time_step = problem[5:]
     sh = jnp.sqrt(time_step)
 
     def cs(f):

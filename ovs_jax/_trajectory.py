@@ -23,7 +23,7 @@ import numpy as np
 
 from . import _bezier as bz
 from ._camera import Camera
-from ._cost import Weights, mean_pixel_error, sample_normal, sample_residual
+from ._cost import SampleProblem, Weights, mean_pixel_error, sample_normal, sample_residual
 from ._quadrotor import (
     QuadrotorParams,
     State,
@@ -138,6 +138,17 @@ def _wrap_angle(a):
     return (a + jnp.pi) % (2 * jnp.pi) - jnp.pi
 
 
+class _Static(NamedTuple):
+    """Static (trace-time) configuration of one solve; hashable, a jit cache key."""
+
+    spec: bz.BezierSpec
+    num_segments: int
+    options: SolverOptions
+    has_init: bool
+    has_thrust: bool
+    smooth_weight: float
+
+
 class _Problem(NamedTuple):
     """Everything a solve needs, built by :func:`_setup` (exposed for tests)."""
 
@@ -179,15 +190,11 @@ def _setup(
     init_t_f,
     init_offset,
     *,
-    spec: bz.BezierSpec,
-    num_segments: int,
-    options: SolverOptions,
-    has_init: bool,
-    has_thrust: bool,
-    smooth_weight: float,
+    config: _Static,
 ):
     """Boundary conditions, initial guess and residual of one solve (no batch dims)."""
-    del options
+    spec, num_segments = config.spec, config.num_segments
+    has_init, has_thrust, smooth_weight = config.has_init, config.has_thrust, config.smooth_weight
     dtype = start_pos.dtype
     b = spec.boundary_order
     start = State(start_pos, start_vel, start_rot, start_omega)
@@ -230,38 +237,23 @@ def _setup(
     goal_rot = yaw_rotation(yaw_goal)
     h = t_f / num_segments
 
-    problem = (weights, params, camera, goal_pos, goal_rot, points, pixels, fw, h)
+    problem = SampleProblem(weights, params, camera, goal_pos, goal_rot, points, pixels, fw, h)
 
     def residual(flat, k):
         del k
-        return sample_residual(flat, *problem)
+        return sample_residual(flat, problem)
 
     def normal(flat, k):
         del k
-        return sample_normal(flat, *problem)
+        return sample_normal(flat, problem)
 
     return _Problem(s_init, basis, offset, k_r, times, residual, normal)
 
 
-def _core(
-    *args,
-    spec: bz.BezierSpec,
-    num_segments: int,
-    options: SolverOptions,
-    has_init: bool,
-    has_thrust: bool,
-    smooth_weight: float,
-):
+def _core(*args, config: _Static):
     """One solve (no batch dims). See :func:`optimize_trajectory`."""
-    prob = _setup(
-        *args,
-        spec=spec,
-        num_segments=num_segments,
-        options=options,
-        has_init=has_init,
-        has_thrust=has_thrust,
-        smooth_weight=smooth_weight,
-    )
+    prob = _setup(*args, config=config)
+    spec, options = config.spec, config.options
     points, pixels, feature_mask, camera, params = args[8], args[9], args[10], args[11], args[14]
     t_f = args[12]
     basis, offset, times = prob.basis, prob.offset, prob.times
@@ -294,17 +286,8 @@ def _core(
 
 
 @functools.lru_cache(maxsize=128)
-def _compiled(in_axes: tuple, static: tuple):
-    spec, num_segments, options, has_init, has_thrust, smooth_weight = static
-    fn = functools.partial(
-        _core,
-        spec=spec,
-        num_segments=num_segments,
-        options=options,
-        has_init=has_init,
-        has_thrust=has_thrust,
-        smooth_weight=smooth_weight,
-    )
+def _compiled(in_axes: tuple, static: _Static):
+    fn = functools.partial(_core, config=static)
     if any(a is not None for a in in_axes):
         fn = jax.vmap(fn, in_axes=in_axes)
     return jax.jit(fn)
@@ -524,14 +507,8 @@ def _prepare(
             sizes.add(a.shape[0])
     if len(sizes) > 1:
         raise ValueError(f"batched inputs disagree on the batch size: {sorted(sizes)}")
-    static = (spec, num_segments, options, has_init, has_thrust, float(smooth_weight))
+    static = _Static(spec, num_segments, options, has_init, has_thrust, float(smooth_weight))
     return args, tuple(in_axes), static
-
-
-def static_kwargs(static: tuple) -> dict:
-    """The keyword form of the static configuration tuple of :func:`_prepare`."""
-    names = ("spec", "num_segments", "options", "has_init", "has_thrust", "smooth_weight")
-    return dict(zip(names, static, strict=True))
 
 
 def straight_line_distance(start: State, goal: HoverGoal):

@@ -56,7 +56,7 @@ def test_jacobian_matches_finite_differences(features, camera):
         jacobian="exact",
         smooth_weight=1e-3,
     )
-    prob = tj._setup(*args, **tj.static_kwargs(static))
+    prob = tj._setup(*args, config=static)
     s0 = prob.s_init + 0.1 * np.random.default_rng(0).normal(size=prob.s_init.shape)
     h = jax.jit(prob.residual_vector)
     # Central differences of the full residual h(ξ), all columns in one batched call.
@@ -152,7 +152,7 @@ def test_batched_sweep_equals_loop_and_does_not_recompile(features, camera):
     # A second batched call with new data of the same shapes reuses the compiled code.
     fn = tj._compiled(
         (None,) * 12 + (0,) + (None,) * 5,
-        (
+        tj._Static(
             bz.BezierSpec(12, 3, 4),
             16,
             tj.SolverOptions(max_iterations=30, rtol=1e-7),
