@@ -44,7 +44,8 @@ def as_float_array(
       finite: if True (default) reject NaN / inf when the value is concrete.
 
     Returns:
-      A floating ``jax.Array`` (float64 when x64 is enabled, else float32).
+      A floating array: ``x`` itself if it is already a floating JAX array or
+      tracer, otherwise a floating NumPy array (jit transfers it once).
 
     Raises:
       TypeError: ``x`` is not numeric.
@@ -65,9 +66,11 @@ def as_float_array(
             raise TypeError(f"{name} must be real, got dtype {np_arr.dtype}")
         if finite and not np.all(np.isfinite(np_arr)):
             raise ValueError(f"{name} contains non-finite values (NaN or inf)")
-        arr = jnp.asarray(x)
-        if not jnp.issubdtype(arr.dtype, jnp.floating):
-            arr = arr.astype(jnp.result_type(float))
+        if isinstance(x, jax.Array):
+            arr = x if jnp.issubdtype(x.dtype, jnp.floating) else x.astype(jnp.result_type(float))
+        else:
+            # Stay in NumPy (no device transfer per argument); jit moves it once.
+            arr = np_arr if np.issubdtype(np_arr.dtype, np.floating) else np_arr.astype(float)
     if shape is not None:
         shape = tuple(shape)
         ok = arr.ndim == len(shape) or (batch and arr.ndim >= len(shape))
