@@ -33,7 +33,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._rotations import hat, orthonormalize, vee, yaw_rotation
+from ._rotations import hat, orthonormalize, yaw_rotation
 from ._validation import as_float_array, check_positive, is_concrete
 
 NORM_FLOOR = 1e-9
@@ -179,9 +179,21 @@ def rotation_from_flat(acc_minus_gravity, yaw):
     return jnp.stack([x_b, y_b, z_b], axis=1)
 
 
+def _matvec(a, x):
+    """``a @ x`` for a small ``(3, 3)`` matrix as an elementwise sum (fuses on CPU)."""
+    return jnp.sum(a * x[None, :], axis=-1)
+
+
+def _skew_part_of_rt_rdot(r, r_dot):
+    """``vee(Rᵀ Ṙ)`` from column dot products (no small matmul)."""
+    col = lambda m, i: m[:, i]  # noqa: E731
+    dot = lambda i, j: jnp.sum(col(r, i) * col(r_dot, j))  # noqa: E731  (RᵀṘ)[i, j]
+    return 0.5 * jnp.stack([dot(2, 1) - dot(1, 2), dot(0, 2) - dot(2, 0), dot(1, 0) - dot(0, 1)])
+
+
 def _omega(acc, yaw, jerk, yaw_rate):
     r, r_dot = jax.jvp(rotation_from_flat, (acc, yaw), (jerk, yaw_rate))
-    return vee(r.T @ r_dot)
+    return _skew_part_of_rt_rdot(r, r_dot)
 
 
 def _flat_map_single(flat, params: QuadrotorParams):
@@ -195,7 +207,7 @@ def _flat_map_single(flat, params: QuadrotorParams):
     omega, omega_dot = jax.jvp(_omega, (acc, yaw, jerk, yaw_rate), (jerk, yaw_rate, snap, yaw_acc))
     thrust = params.mass * _safe_norm(acc)[0]
     j = jnp.asarray(params.inertia)
-    torque = j @ omega_dot + jnp.cross(omega, j @ omega)
+    torque = _matvec(j, omega_dot) + jnp.cross(omega, _matvec(j, omega))
     return p, v, r, omega, thrust, torque
 
 
