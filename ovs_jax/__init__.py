@@ -34,8 +34,18 @@ from ._rotations import yaw_rotation as yaw_rotation
 
 __version__ = "0.1.0"
 from ._cost import Weights as Weights
+from ._goal_pose import GoalPose as GoalPose
+from ._goal_pose import GoalPoseStatus as GoalPoseStatus
+from ._goal_pose import estimate_goal_pose as estimate_goal_pose
+from ._pnp import PnPResult as PnPResult
+from ._pnp import PnPStatus as PnPStatus
+from ._pnp import solve_pnp_4dof as solve_pnp_4dof
 from ._solver import SolverInfo as SolverInfo
 from ._solver import SolverStatus as SolverStatus
 from ._trajectory import HoverGoal as HoverGoal
 from ._trajectory import Trajectory as Trajectory
 from ._trajectory import optimize_trajectory as optimize_trajectory
+from ._vision import FeatureMatches as FeatureMatches
+from ._vision import backproject_depth as backproject_depth
+from ._vision import match_features as match_features
+from ._vision import to_gray_uint8 as to_gray_uint8

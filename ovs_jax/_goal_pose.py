@@ -1,0 +1,183 @@
+"""Goal pose from a goal image (paper §II-A): features → depth → constrained PnP."""
+
+from __future__ import annotations
+
+import dataclasses
+import enum
+
+import numpy as np
+
+from ._camera import Camera
+from ._pnp import PnPStatus, gravity_from_body, solve_pnp_4dof
+from ._vision import backproject_depth, match_features, to_gray_uint8
+
+
+class GoalPoseStatus(enum.IntEnum):
+    """Why :func:`estimate_goal_pose` did or did not produce a pose."""
+
+    OK = 0
+    NO_FEATURES = 1  # no keypoints in one of the images (e.g. blank)
+    NO_MATCHES = 2  # keypoints, but none passed the ratio test
+    TOO_FEW_CORRESPONDENCES = 3  # fewer than 2 matches with valid depth
+    TOO_FEW_INLIERS = 4  # RANSAC consensus below min_inliers
+    NONFINITE = 5  # the solve produced NaN/inf
+
+
+@dataclasses.dataclass(frozen=True)
+class GoalPose:
+    """Result of :func:`estimate_goal_pose` (NumPy arrays; NaN pose unless ``ok``).
+
+    Frames: G is the current body's gravity-aligned frame (origin at the current
+    body, z up, x along the current heading): the planning frame of
+    :func:`ovs_jax.optimize_trajectory` with start state position 0 and rotation
+    ``R_GB = Ry(pitch) Rx(roll)``.
+
+    Attributes:
+      status: :class:`GoalPoseStatus`.
+      position: ``(3,)`` goal body position in G [m].
+      yaw: goal heading relative to the current heading [rad].
+      T_cam_goal: ``(4, 4)`` pose of the goal camera in the current camera's optical
+        frame, ``X_cur = T_cam_goal @ X_goal``.
+      points_world: ``(K, 3)`` inlier 3D points in G (for ``optimize_trajectory``).
+      goal_pixels: ``(K, 2)`` their pixels in the goal image.
+      pixels: ``(K, 2)`` their pixels in the current image.
+      num_matches: matches after the ratio test.
+      num_valid_depth: matches with a valid depth.
+      num_inliers: K.
+      reprojection_rmse: RMS goal-image reprojection error of the inliers [px].
+    """
+
+    status: GoalPoseStatus
+    position: np.ndarray
+    yaw: float
+    T_cam_goal: np.ndarray
+    points_world: np.ndarray
+    goal_pixels: np.ndarray
+    pixels: np.ndarray
+    num_matches: int
+    num_valid_depth: int
+    num_inliers: int
+    reprojection_rmse: float
+
+    @property
+    def ok(self) -> bool:
+        """``status == OK``."""
+        return self.status == GoalPoseStatus.OK
+
+
+def _failure(status, num_matches=0, num_valid=0) -> GoalPose:
+    nan = np.full(3, np.nan)
+    return GoalPose(
+        GoalPoseStatus(status),
+        nan,
+        float("nan"),
+        np.full((4, 4), np.nan),
+        np.zeros((0, 3)),
+        np.zeros((0, 2)),
+        np.zeros((0, 2)),
+        num_matches,
+        num_valid,
+        0,
+        float("nan"),
+    )
+
+
+def estimate_goal_pose(
+    image,
+    depth,
+    goal_image,
+    camera: Camera,
+    *,
+    roll: float = 0.0,
+    pitch: float = 0.0,
+    detector: str = "sift",
+    ratio: float = 0.85,
+    max_features: int | None = None,
+    threshold: float = 10.0,
+    iterations: int = 200,
+    min_inliers: int = 8,
+    seed: int = 0,
+) -> GoalPose:
+    """Estimate the upright goal pose from the current image + depth and a goal image.
+
+    Steps (paper §II-A): keypoints and ratio-test matches
+    (:func:`ovs_jax.match_features`), back-projection of the current keypoints with
+    the depth map (invalid depths skipped), then the 4-DoF PnP with RANSAC and
+    Gauss–Newton (:func:`ovs_jax.solve_pnp_4dof`).
+
+    Args:
+      image: current image, ``(height, width)`` gray or ``(height, width, 3)`` BGR.
+      depth: ``(height, width)`` metric depth along the optical axis [m].
+      goal_image: goal image, same size.
+      camera: :class:`Camera` of both images.
+      roll, pitch: current body roll and pitch (IMU) [rad].
+      detector, ratio, max_features: see :func:`ovs_jax.match_features`.
+      threshold, iterations: RANSAC inlier threshold [px] and samples.
+      min_inliers: consensus needed for status OK (DESIGN.md §6 failure rule: 8).
+      seed: RANSAC seed.
+
+    Returns:
+      :class:`GoalPose` whose ``status`` says why when there is no pose.
+
+    Raises:
+      TypeError / ValueError: an image or depth map of the wrong type or size.
+    """
+    if not isinstance(camera, Camera):
+        raise TypeError(f"camera must be an ovs_jax.Camera, got {type(camera).__name__}")
+    expect = (camera.height, camera.width)
+    for name, img in (("image", image), ("goal_image", goal_image)):
+        gray = to_gray_uint8(img, name)
+        if gray.shape != expect:
+            raise ValueError(
+                f"{name} has size {gray.shape[::-1]} (W, H) but the camera is {expect[::-1]}"
+            )
+    depth = np.asarray(depth)
+    if depth.shape != expect:
+        raise ValueError(f"depth must have shape {expect}, got {depth.shape}")
+    matches = match_features(
+        image, goal_image, detector=detector, ratio=ratio, max_features=max_features
+    )
+    if matches.num_keypoints == 0 or matches.num_goal_keypoints == 0:
+        return _failure(GoalPoseStatus.NO_FEATURES)
+    m = len(matches.pixels)
+    if m == 0:
+        return _failure(GoalPoseStatus.NO_MATCHES)
+    pts_c, valid = backproject_depth(camera, matches.pixels, depth)
+    nv = int(valid.sum())
+    if nv < 2:
+        return _failure(GoalPoseStatus.TOO_FEW_CORRESPONDENCES, m, nv)
+    pts_c, pix, gpix = pts_c[valid], matches.pixels[valid], matches.goal_pixels[valid]
+    res = solve_pnp_4dof(
+        pts_c,
+        gpix,
+        camera,
+        roll=roll,
+        pitch=pitch,
+        threshold=threshold,
+        iterations=iterations,
+        min_inliers=min(min_inliers, max(nv, 2)),
+        seed=seed,
+    )
+    status = int(res.status)
+    inl = np.asarray(res.inliers)
+    k = int(inl.sum())
+    if status == PnPStatus.NONFINITE:
+        return _failure(GoalPoseStatus.NONFINITE, m, nv)
+    if status != PnPStatus.OK or k < min_inliers:
+        out = _failure(GoalPoseStatus.TOO_FEW_INLIERS, m, nv)
+        return dataclasses.replace(out, num_inliers=k)
+    r_g_c = np.asarray(gravity_from_body(roll, pitch) @ camera.body_to_camera)
+    pts_g = pts_c[inl] @ r_g_c.T
+    return GoalPose(
+        GoalPoseStatus.OK,
+        np.asarray(res.position),
+        float(res.yaw),
+        np.asarray(res.T_cam_goal),
+        pts_g,
+        gpix[inl],
+        pix[inl],
+        m,
+        nv,
+        k,
+        float(res.rmse),
+    )

@@ -1,0 +1,163 @@
+"""OpenCV at the edge: image conversion, feature matching, depth back-projection.
+
+Nothing here is jitted; it produces NumPy arrays for the JAX PnP of
+:mod:`ovs_jax._pnp`. Images are OpenCV layout: ``(H, W)`` grayscale or
+``(H, W, 3)`` BGR (``(H, W, 4)`` BGRA accepted).
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import cv2
+import numpy as np
+
+from ._camera import Camera
+
+DETECTORS = ("sift", "orb")
+
+
+class FeatureMatches(NamedTuple):
+    """Matched keypoints between a current image and a goal image.
+
+    Attributes:
+      pixels: ``(M, 2)`` float64 (u, v) of the keypoints in the current image.
+      goal_pixels: ``(M, 2)`` float64 (u, v) of their matches in the goal image.
+      distance: ``(M,)`` descriptor distance of each match.
+      num_keypoints: keypoints detected in the current image.
+      num_goal_keypoints: keypoints detected in the goal image.
+    """
+
+    pixels: np.ndarray
+    goal_pixels: np.ndarray
+    distance: np.ndarray
+    num_keypoints: int
+    num_goal_keypoints: int
+
+
+def to_gray_uint8(image, name: str = "image") -> np.ndarray:
+    """Convert an image to 8-bit grayscale ``(H, W)`` for OpenCV.
+
+    Accepted: ``uint8`` (as is); ``uint16`` (divided by 257); floating point,
+    taken as [0, 1] when its maximum is ≤ 1 and as [0, 255] otherwise, then
+    clipped and rounded; 1, 3 (BGR) or 4 (BGRA) channels.
+
+    Raises:
+      TypeError: not a NumPy array, or an unsupported dtype.
+      ValueError: empty, wrong number of dimensions/channels, or NaN/inf pixels.
+    """
+    if not isinstance(image, np.ndarray):
+        raise TypeError(f"{name} must be a numpy array, got {type(image).__name__}")
+    if image.size == 0:
+        raise ValueError(f"{name} is empty (shape {image.shape})")
+    if image.ndim == 3 and image.shape[2] == 1:
+        image = image[:, :, 0]
+    if image.ndim not in (2, 3) or (image.ndim == 3 and image.shape[2] not in (3, 4)):
+        raise ValueError(f"{name} must be (H, W), (H, W, 3) or (H, W, 4), got {image.shape}")
+    if image.dtype == np.uint8:
+        img = image
+    elif image.dtype == np.uint16:
+        img = (image // 257).astype(np.uint8)
+    elif np.issubdtype(image.dtype, np.floating):
+        if not np.all(np.isfinite(image)):
+            raise ValueError(f"{name} contains non-finite pixels")
+        scale = 255.0 if float(image.max()) <= 1.0 else 1.0
+        img = np.clip(np.rint(image * scale), 0, 255).astype(np.uint8)
+    else:
+        raise TypeError(f"{name} must be uint8, uint16 or floating point, got {image.dtype}")
+    if img.ndim == 3:
+        code = cv2.COLOR_BGR2GRAY if img.shape[2] == 3 else cv2.COLOR_BGRA2GRAY
+        img = cv2.cvtColor(np.ascontiguousarray(img), code)
+    return np.ascontiguousarray(img)
+
+
+def _detector(kind: str, max_features: int | None):
+    if kind == "sift":
+        return cv2.SIFT_create(nfeatures=int(max_features or 0)), cv2.NORM_L2
+    if kind == "orb":
+        return cv2.ORB_create(nfeatures=int(max_features or 2000)), cv2.NORM_HAMMING
+    raise ValueError(f"detector must be one of {DETECTORS}, got {kind!r}")
+
+
+def match_features(
+    image,
+    goal_image,
+    *,
+    detector: str = "sift",
+    ratio: float = 0.85,
+    max_features: int | None = None,
+) -> FeatureMatches:
+    """Detect, describe and match keypoints with Lowe's ratio test.
+
+    For each current keypoint the two nearest goal descriptors (brute force,
+    L2 for SIFT, Hamming for ORB) are found; the match is kept when
+    ``d_1 < ratio · d_2``. SIFT is the default (SURF, the paper's choice, is
+    non-free and not in the pip wheels); ORB is the fast option.
+
+    Args:
+      image: current image (see :func:`to_gray_uint8` for accepted formats).
+      goal_image: goal image.
+      detector: ``"sift"`` or ``"orb"``.
+      ratio: Lowe ratio in (0, 1] (the authors used 0.85).
+      max_features: cap on keypoints per image (None: SIFT unlimited, ORB 2000).
+
+    Returns:
+      :class:`FeatureMatches` (possibly empty, e.g. for a blank image).
+    """
+    if not (0.0 < float(ratio) <= 1.0):
+        raise ValueError(f"ratio must be in (0, 1], got {ratio}")
+    if max_features is not None and int(max_features) < 1:
+        raise ValueError(f"max_features must be >= 1 or None, got {max_features}")
+    gray = to_gray_uint8(image, "image")
+    goal = to_gray_uint8(goal_image, "goal_image")
+    det, norm = _detector(detector, max_features)
+    kp1, d1 = det.detectAndCompute(gray, None)
+    kp2, d2 = det.detectAndCompute(goal, None)
+    empty = FeatureMatches(np.zeros((0, 2)), np.zeros((0, 2)), np.zeros(0), len(kp1), len(kp2))
+    if d1 is None or d2 is None or len(kp1) == 0 or len(kp2) < 2:
+        return empty
+    pairs = cv2.BFMatcher(norm).knnMatch(d1, d2, k=2)
+    good = [p[0] for p in pairs if len(p) == 2 and p[0].distance < ratio * p[1].distance]
+    if not good:
+        return empty
+    pix = np.array([kp1[m.queryIdx].pt for m in good], dtype=np.float64)
+    gpix = np.array([kp2[m.trainIdx].pt for m in good], dtype=np.float64)
+    dist = np.array([m.distance for m in good], dtype=np.float64)
+    return FeatureMatches(pix, gpix, dist, len(kp1), len(kp2))
+
+
+def backproject_depth(camera: Camera, pixels, depth_map):
+    """Back-project pixels into the camera frame with a metric depth map.
+
+    Depth (along the optical axis) is read at the rounded pixel
+    ``depth_map[round(v), round(u)]``; the point is
+    ``((u - cx) Z / fx, (v - cy) Z / fy, Z)`` at the keypoint's sub-pixel (u, v).
+    Pixels outside the map, and depths ≤ 0, NaN or inf, are marked invalid.
+
+    Args:
+      camera: :class:`Camera` (its size must match the depth map).
+      pixels: ``(M, 2)`` (u, v).
+      depth_map: ``(height, width)`` float depths [m].
+
+    Returns:
+      ``(points (M, 3) float64, valid (M,) bool)``; invalid rows are zero.
+    """
+    depth_map = np.asarray(depth_map)
+    if depth_map.shape != (camera.height, camera.width):
+        raise ValueError(
+            f"depth map must have shape (height, width) = "
+            f"{(camera.height, camera.width)}, got {depth_map.shape}"
+        )
+    if not np.issubdtype(depth_map.dtype, np.floating):
+        raise TypeError(f"depth map must be floating point (metres), got {depth_map.dtype}")
+    pixels = np.asarray(pixels, dtype=np.float64).reshape(-1, 2)
+    cols = np.rint(pixels[:, 0]).astype(np.int64)
+    rows = np.rint(pixels[:, 1]).astype(np.int64)
+    inside = (cols >= 0) & (cols < camera.width) & (rows >= 0) & (rows < camera.height)
+    z = np.zeros(len(pixels))
+    z[inside] = depth_map[rows[inside], cols[inside]]
+    valid = inside & np.isfinite(z) & (z > 0)
+    z = np.where(valid, z, 0.0)
+    fx, fy, cx, cy = (float(camera.fx), float(camera.fy), float(camera.cx), float(camera.cy))
+    pts = np.stack([(pixels[:, 0] - cx) * z / fx, (pixels[:, 1] - cy) * z / fy, z], -1)
+    return pts, valid
