@@ -16,7 +16,8 @@ points give 4 equations in 5 unknowns (x₆ = 1): a line ``x_p + β n``, and
 ``cos²ψ + sin²ψ = 1`` is a quadratic in β: up to two poses per sample.
 
 RANSAC scores every hypothesis (``iterations`` samples × 2 roots, all at once,
-vectorized) with the MSAC cost ``Σ min(e², τ²)``; the best pose is refined by
+vectorized) with the MSAC cost ``Σ min(e², τ²)``, preemptively: all on 64
+random points, the best 16 on all points. The best pose is refined by
 Gauss–Newton on the inliers' reprojection error (re-selecting inliers once).
 """
 
@@ -33,6 +34,11 @@ import numpy as np
 from ._camera import DEFAULT_NEAR, Camera
 from ._rotations import pitch_rotation, roll_rotation, yaw_rotation
 from ._validation import as_float_array, check_int, check_positive
+
+PREEMPTIVE_POINTS = 64
+"""RANSAC scores every hypothesis on this many random points first ..."""
+PREEMPTIVE_KEEP = 16
+"""... and only the best this many on all points (preemptive RANSAC)."""
 
 
 class PnPStatus(enum.IntEnum):
@@ -201,7 +207,8 @@ def _pnp_core(
     bearings = bearings / jnp.linalg.norm(bearings, axis=-1, keepdims=True)
     rows = _linear_rows(points_g, bearings)  # (N, 3, 6)
     n = points_c.shape[0]
-    del weights, n
+    del weights
+    n_pad = n
     # Valid points come first (solve_pnp_4dof pads at the end): sample 2 distinct of them.
     num_valid = jnp.maximum(jnp.sum(valid), 2)
     k1, k2 = jax.random.split(key)
@@ -215,9 +222,22 @@ def _pnp_core(
     systems = jnp.concatenate([rows2[i], rows2[j]], axis=1)  # (H, 4, 6)
     poses, ok = jax.vmap(_minimal_poses)(systems)  # (H, 2, 4), (H, 2)
     poses, ok = poses.reshape(-1, 4), ok.reshape(-1)
-    errs = jax.vmap(lambda p: _errors(p, points_g, pixels, camera, r_bc))(poses)  # (2H, N)
-    msac = jnp.sum(jnp.where(valid[None], jnp.minimum(errs, threshold) ** 2, 0.0), -1)
-    msac = jnp.where(ok & jnp.isfinite(msac), msac, jnp.inf)
+    # Preemptive scoring: every hypothesis on a random subset of the valid points,
+    # then the best few on all of them (MSAC cost Σ min(e², τ²)).
+    sub = jax.random.randint(
+        jax.random.fold_in(key, 7), (min(PREEMPTIVE_POINTS, n_pad),), 0, num_valid
+    )
+
+    def msac_cost(p, pts, pix, mask):
+        e = _errors(p, pts, pix, camera, r_bc)
+        return jnp.sum(jnp.where(mask, jnp.minimum(e, threshold) ** 2, 0.0), -1)
+
+    quick = jax.vmap(lambda p: msac_cost(p, points_g[sub], pixels[sub], valid[sub]))(poses)
+    quick = jnp.where(ok & jnp.isfinite(quick), quick, jnp.inf)
+    top = jnp.argsort(quick)[:PREEMPTIVE_KEEP]
+    msac = jax.vmap(lambda p: msac_cost(p, points_g, pixels, valid))(poses[top])
+    msac = jnp.where(jnp.isfinite(quick[top]) & jnp.isfinite(msac), msac, jnp.inf)
+    poses = poses[top]
     best = poses[jnp.argmin(msac)]
 
     def refine(p):
@@ -259,7 +279,7 @@ def solve_pnp_4dof(
     pitch: float = 0.0,
     threshold: float = 10.0,
     iterations: int = 200,
-    refine_iterations: int = 10,
+    refine_iterations: int = 6,
     min_inliers: int = 4,
     seed: int = 0,
 ) -> PnPResult:
