@@ -40,6 +40,13 @@ from ._goal_pose import estimate_goal_pose as estimate_goal_pose
 from ._pnp import PnPResult as PnPResult
 from ._pnp import PnPStatus as PnPStatus
 from ._pnp import solve_pnp_4dof as solve_pnp_4dof
+from ._render import Render as Render
+from ._render import SceneArrays as SceneArrays
+from ._render import render as render
+from ._render import scene_arrays as scene_arrays
+from ._scene import Scene as Scene
+from ._scene import SceneError as SceneError
+from ._scene import load_scene as load_scene
 from ._solver import SolverInfo as SolverInfo
 from ._solver import SolverStatus as SolverStatus
 from ._trajectory import HoverGoal as HoverGoal

@@ -266,6 +266,28 @@ def fit_derivatives(spec: BezierSpec, k_particular, s_samples, targets, row_weig
     return jnp.linalg.lstsq(ab, y - a @ k_particular, rcond=None)[0]
 
 
+@functools.lru_cache(maxsize=64)
+def sample_bases(num_control_points: int, num_samples: int, max_order: int) -> np.ndarray:
+    """Φ_d at the uniform samples ``s_k = k/(K-1)``, d = 0..max_order, as NumPy
+    float64 constants: ``(max_order + 1, K, n_k)`` (built once per layout)."""
+    s = np.linspace(0.0, 1.0, num_samples)
+    out = np.stack([basis_matrix_np(s, num_control_points, d) for d in range(max_order + 1)])
+    out.setflags(write=False)
+    return out
+
+
+@functools.lru_cache(maxsize=64)
+def derivative_fit_operator(spec: BezierSpec, num_samples: int, max_order: int) -> np.ndarray:
+    """Pseudo-inverse of ``[Φ_0; ...; Φ_D] B_N`` at the uniform samples (a constant):
+    :func:`fit_derivatives` with unit row weights is ``S = P (Y - A K_R)``.
+    ``(n_free, (D+1) K)``."""
+    phis = sample_bases(spec.num_control_points, num_samples, max_order)
+    a = phis.reshape(-1, spec.num_control_points) @ spec.nullspace
+    out = np.linalg.pinv(a)
+    out.setflags(write=False)
+    return out
+
+
 def checked_final_time(t_f, name: str = "t_f"):
     """Validate a final time (scalar or batch): finite and > 0."""
     t_f = as_float_array(t_f, name)

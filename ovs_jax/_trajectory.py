@@ -217,7 +217,13 @@ def _setup(
         )[:, None, None]
         d_init = jnp.where(past_end, 0.0, d_init)
         scale = t_f ** jnp.arange(FLAT_ORDER + 1)
-        s_init = bz.fit_derivatives(spec, k_r, s_samples, d_init * scale[:, None, None])
+        targets = d_init * scale[:, None, None]  # normalized-time derivatives
+        phis0 = jnp.asarray(
+            bz.sample_bases(spec.num_control_points, num_segments + 1, FLAT_ORDER), dtype
+        )
+        resid = (targets - jnp.einsum("dkn,nj->dkj", phis0, k_r)).reshape(-1, 4)
+        op = jnp.asarray(bz.derivative_fit_operator(spec, num_segments + 1, FLAT_ORDER), dtype)
+        s_init = op @ resid  # = bz.fit_derivatives(...), with a constant pseudo-inverse
     else:
         ramp = _smooth_ramp(s_samples)[:, None]
         y_init = y0[0][None] + ramp * (y1[0] - y0[0])[None]
@@ -226,8 +232,9 @@ def _setup(
     nk = spec.num_control_points
     b_null = jnp.asarray(spec.nullspace, dtype)
     inv_tf = 1.0 / t_f
-    phis = jnp.stack(
-        [bz.basis_matrix(s_samples, nk, d) * inv_tf**d for d in range(FLAT_ORDER + 1)]
+    phis = (
+        jnp.asarray(bz.sample_bases(nk, num_segments + 1, FLAT_ORDER), dtype)
+        * (inv_tf ** jnp.arange(FLAT_ORDER + 1))[:, None, None]
     )  # (d+1, K, n_k)
     basis = phis @ b_null  # (d+1, K, n_free)
     offset = jnp.einsum("dkn,nj->kdj", phis, k_r)

@@ -55,6 +55,44 @@ def _demo(args: argparse.Namespace) -> int:
     return 0
 
 
+def _render(args: argparse.Namespace) -> int:
+    import math
+    from pathlib import Path
+
+    import cv2
+    import jax
+
+    jax.config.update("jax_enable_x64", True)
+    import numpy as np
+
+    import ovs_jax as ov
+
+    scene = ov.load_scene(args.scene)
+    camera = ov.Camera.default().replace(pitch=math.radians(args.camera_pitch))
+    rot = ov.rotation_from_rpy(
+        math.radians(args.roll), math.radians(args.pitch), math.radians(args.yaw)
+    )
+    view = ov.render(ov.scene_arrays(scene), camera, np.asarray(args.position, float), rot)
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    if not cv2.imwrite(str(out), np.asarray(view.bgr)):
+        print(f"ovs: error: cannot write {out}", file=sys.stderr)
+        return 1
+    depth = np.asarray(view.depth)
+    finite = np.isfinite(depth)
+    far = float(depth[finite].max()) if finite.any() else 1.0
+    scaled = np.where(finite, 255.0 * (1.0 - np.clip(depth / far, 0, 1)), 0).astype(np.uint8)
+    depth_png = out.with_name(out.stem + "_depth" + out.suffix)
+    cv2.imwrite(str(depth_png), cv2.applyColorMap(scaled, cv2.COLORMAP_VIRIDIS))
+    np.save(out.with_name(out.stem + "_depth.npy"), depth)
+    print(
+        f"wrote {out}, {depth_png} (viridis: near = bright, sky = darkest) and "
+        f"{out.with_name(out.stem + '_depth.npy')} (metres, inf = sky); "
+        f"depth {float(depth[finite].min()):.2f}–{far:.2f} m"
+    )
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of ``ovs``."""
     parser = argparse.ArgumentParser(prog="ovs", description=__doc__)
@@ -65,6 +103,27 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--rows", type=int, default=9, help="rows of the printed table")
     demo.add_argument("--seed", type=int, default=0)
     demo.set_defaults(func=_demo)
+    ren = sub.add_parser("render", help="render the camera view of a pose in the scene")
+    ren.add_argument(
+        "--position",
+        type=float,
+        nargs=3,
+        default=[8.0, 2.0, 2.0],
+        metavar=("X", "Y", "Z"),
+        help="body position [m] (default: the goal)",
+    )
+    ren.add_argument("--yaw", type=float, default=0.0, help="yaw [deg]")
+    ren.add_argument("--roll", type=float, default=0.0, help="roll [deg]")
+    ren.add_argument("--pitch", type=float, default=0.0, help="body pitch [deg]")
+    ren.add_argument(
+        "--camera-pitch",
+        type=float,
+        default=0.0,
+        help="camera mount pitch [deg] (0 front, 90 down)",
+    )
+    ren.add_argument("--scene", default=None, help="scene JSON file (default: the packaged one)")
+    ren.add_argument("--out", default="view.png", help="output PNG (depth written beside it)")
+    ren.set_defaults(func=_render)
     return parser
 
 

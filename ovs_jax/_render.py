@@ -1,0 +1,234 @@
+"""A ray-casting renderer of textured quads in JAX (jitted, vmappable over poses).
+
+For every pixel (u, v) the camera ray in W is ``d = R_WB R_BC K⁻¹ (u, v, 1)``
+(its camera-z component is 1, so the ray parameter *is* the depth along the
+optical axis). Against quad q (plane normal n, corner o, edges e_u, e_v):
+
+    Z = n·(o - p) / n·d,   (a, b) = G⁻¹ [e_u·r, e_v·r],  r = p + Z d - o,
+
+with G the Gram matrix of (e_u, e_v); the pixel sees the nearest quad with
+0 ≤ a, b ≤ 1 and Z > near. The texture is sampled trilinearly from a mip
+pyramid: the level is ``log2`` of the pixel footprint on the surface in texels,
+``Z‖d‖ / (f |cos θ|) / texel``, so features stay stable across distances.
+Pixels that hit nothing get the sky colour and depth ``inf``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ._camera import DEFAULT_NEAR, Camera
+from ._scene import Scene
+from ._validation import as_float_array
+
+NO_HIT_DEPTH = np.inf
+"""Depth reported where a pixel's ray hits nothing."""
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class SceneArrays:
+    """A :class:`~ovs_jax._scene.Scene` as a pytree of JAX arrays (see :func:`scene_arrays`)."""
+
+    origins: jax.Array  # (Q, 3)
+    edge_u: jax.Array  # (Q, 3)
+    edge_v: jax.Array  # (Q, 3)
+    normals: jax.Array  # (Q, 3) unit
+    gram_inv: jax.Array  # (Q, 2, 2)
+    texture_index: jax.Array  # (Q,) int32
+    repeat: jax.Array  # (Q, 2)
+    texel_size: jax.Array  # (Q,) metres per level-0 texel
+    mip_buffer: jax.Array  # (T * total, 3) all levels of all textures, flattened
+    sky: jax.Array  # (3,)
+    level_sizes: tuple[int, ...] = dataclasses.field(metadata=dict(static=True))
+    level_offsets: tuple[int, ...] = dataclasses.field(metadata=dict(static=True))
+    texels_per_texture: int = dataclasses.field(metadata=dict(static=True))
+
+
+def scene_arrays(scene: Scene, dtype=None) -> SceneArrays:
+    """Pack a loaded scene for :func:`render` (float64 when x64 is on)."""
+    dtype = dtype or jnp.result_type(float)
+    u, v = scene.u, scene.v
+    n = np.cross(u, v)
+    n /= np.linalg.norm(n, axis=-1, keepdims=True)
+    gram = np.stack(
+        [
+            np.stack([np.sum(u * u, -1), np.sum(u * v, -1)], -1),
+            np.stack([np.sum(u * v, -1), np.sum(v * v, -1)], -1),
+        ],
+        -2,
+    )
+    sizes = tuple(int(lv.shape[1]) for lv in scene.mip_levels)
+    offsets = tuple(int(x) for x in np.cumsum([0] + [s * s for s in sizes[:-1]]))
+    total = int(sum(s * s for s in sizes))
+    num_tex = scene.mip_levels[0].shape[0]
+    flat = np.concatenate([lv.reshape(num_tex, -1, 3) for lv in scene.mip_levels], axis=1)
+    texel = (
+        np.sqrt(
+            np.linalg.norm(u, axis=-1)
+            / scene.repeat[:, 0]
+            * np.linalg.norm(v, axis=-1)
+            / scene.repeat[:, 1]
+        )
+        / sizes[0]
+    )
+    f = lambda a: jnp.asarray(a, dtype)  # noqa: E731
+    return SceneArrays(
+        f(scene.origins),
+        f(u),
+        f(v),
+        f(n),
+        f(np.linalg.inv(gram)),
+        jnp.asarray(scene.texture_index, jnp.int32),
+        f(scene.repeat),
+        f(texel),
+        jnp.asarray(flat.reshape(-1, 3), jnp.float32),
+        f(scene.sky),
+        sizes,
+        offsets,
+        total,
+    )
+
+
+class Render(NamedTuple):
+    """One rendered view (OpenCV layout).
+
+    Attributes:
+      bgr: ``(H, W, 3)`` uint8.
+      gray: ``(H, W)`` uint8 (``0.114 B + 0.587 G + 0.299 R``, as OpenCV).
+      depth: ``(H, W)`` depth along the optical axis [m]; ``inf`` where nothing is hit.
+      quad: ``(H, W)`` int32 index of the quad seen (-1: sky).
+    """
+
+    bgr: jax.Array
+    gray: jax.Array
+    depth: jax.Array
+    quad: jax.Array
+
+
+def _sample(scene: SceneArrays, tex, a, b, rep, level):
+    """Trilinear texture lookup: ``(P,)`` inputs -> ``(P, 3)`` BGR in [0, 1]."""
+    num_levels = len(scene.level_sizes)
+    lo = jnp.clip(jnp.floor(level), 0, num_levels - 1).astype(jnp.int32)
+    hi = jnp.minimum(lo + 1, num_levels - 1)
+    frac = jnp.clip(level - lo, 0.0, 1.0)[:, None]
+    sizes = jnp.asarray(scene.level_sizes, jnp.int32)
+    offsets = jnp.asarray(scene.level_offsets, jnp.int32)
+    base = tex * scene.texels_per_texture
+
+    def bilinear(lvl):
+        size = sizes[lvl]
+        sz = size.astype(a.dtype)
+        x = a * rep[:, 0] * sz - 0.5
+        y = (1.0 - b) * rep[:, 1] * sz - 0.5
+        x0, y0 = jnp.floor(x), jnp.floor(y)
+        wx, wy = (x - x0)[:, None], (y - y0)[:, None]
+        x0i, y0i = x0.astype(jnp.int32), y0.astype(jnp.int32)
+
+        def tap(dx, dy):
+            col = jnp.mod(x0i + dx, size)
+            row = jnp.mod(y0i + dy, size)
+            return jnp.take(scene.mip_buffer, base + offsets[lvl] + row * size + col, axis=0)
+
+        top = tap(0, 0) * (1 - wx) + tap(1, 0) * wx
+        bot = tap(0, 1) * (1 - wx) + tap(1, 1) * wx
+        return top * (1 - wy) + bot * wy
+
+    return bilinear(lo) * (1 - frac) + bilinear(hi) * frac
+
+
+def _render_core(scene: SceneArrays, camera: Camera, position, rotation) -> Render:
+    h, w = camera.height, camera.width
+    dtype = scene.origins.dtype
+    camera = jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype), camera)
+    position, rotation = position.astype(dtype), rotation.astype(dtype)
+    cols, rows = jnp.meshgrid(jnp.arange(w, dtype=dtype), jnp.arange(h, dtype=dtype))
+    rays_c = jnp.stack(
+        [(cols - camera.cx) / camera.fx, (rows - camera.cy) / camera.fy, jnp.ones_like(cols)], -1
+    ).reshape(-1, 3)
+    r_wc = (rotation @ camera.body_to_camera).astype(dtype)
+    d = rays_c @ r_wc.T  # (P, 3)
+
+    # Per quad, n·d, e_u·d and e_v·d are affine in the pixel (u, v): c·(u, v, 1) with
+    # c = K⁻ᵀ R_WCᵀ x. Evaluating them as such keeps each quad one fused pass.
+    kinv = jnp.array(
+        [
+            [1.0 / camera.fx, 0.0, -camera.cx / camera.fx],
+            [0.0, 1.0 / camera.fy, -camera.cy / camera.fy],
+            [0.0, 0.0, 1.0],
+        ],
+        dtype,
+    )
+    m = r_wc @ kinv  # d = m (u, v, 1)
+    uu, vv = cols.reshape(-1), rows.reshape(-1)
+
+    def affine(x):
+        c = x @ m
+        return c[0] * uu + c[1] * vv + c[2]
+
+    def hit_quad(best, q):
+        best_z, best_q = best
+        o, eu, ev, n = scene.origins[q], scene.edge_u[q], scene.edge_v[q], scene.normals[q]
+        denom = affine(n)
+        ok_den = jnp.abs(denom) > 1e-12
+        z = jnp.dot(o - position, n) / jnp.where(ok_den, denom, 1.0)
+        rel_p = position - o
+        ru = jnp.dot(rel_p, eu) + z * affine(eu)
+        rv = jnp.dot(rel_p, ev) + z * affine(ev)
+        gi = scene.gram_inv[q]
+        a = gi[0, 0] * ru + gi[0, 1] * rv
+        b = gi[1, 0] * ru + gi[1, 1] * rv
+        inside = ok_den & (z > DEFAULT_NEAR) & (a >= 0) & (a <= 1) & (b >= 0) & (b <= 1)
+        closer = inside & (z < best_z)
+        return (jnp.where(closer, z, best_z), jnp.where(closer, q, best_q)), None
+
+    num_q = scene.origins.shape[0]
+    init = (jnp.full(d.shape[0], jnp.inf, dtype), jnp.full(d.shape[0], -1, jnp.int32))
+    (depth, quad), _ = jax.lax.scan(hit_quad, init, jnp.arange(num_q, dtype=jnp.int32))
+    hit = quad >= 0
+    qi = jnp.maximum(quad, 0)
+    z = jnp.where(hit, depth, 1.0)
+    rel = position + z[:, None] * d - scene.origins[qi]
+    ru = jnp.sum(rel * scene.edge_u[qi], -1)
+    rv = jnp.sum(rel * scene.edge_v[qi], -1)
+    gi = scene.gram_inv[qi]
+    a = jnp.clip(gi[:, 0, 0] * ru + gi[:, 0, 1] * rv, 0.0, 1.0)
+    b = jnp.clip(gi[:, 1, 0] * ru + gi[:, 1, 1] * rv, 0.0, 1.0)
+    dn = jnp.linalg.norm(d, axis=-1)
+    cos = jnp.abs(jnp.sum(d * scene.normals[qi], -1)) / dn
+    f = jnp.sqrt(camera.fx * camera.fy)
+    footprint = z * dn / (f * jnp.maximum(cos, 0.05)) / scene.texel_size[qi]
+    level = jnp.log2(jnp.maximum(footprint, 1.0))
+    color = _sample(scene, scene.texture_index[qi], a, b, scene.repeat[qi], level)
+    color = jnp.where(hit[:, None], color, scene.sky.astype(color.dtype)[None])
+    bgr = jnp.clip(jnp.round(color * 255.0), 0, 255).astype(jnp.uint8).reshape(h, w, 3)
+    gray_f = color @ jnp.asarray([0.114, 0.587, 0.299], color.dtype)
+    gray = jnp.clip(jnp.round(gray_f * 255.0), 0, 255).astype(jnp.uint8).reshape(h, w)
+    depth = jnp.where(hit, depth, NO_HIT_DEPTH).reshape(h, w)
+    return Render(bgr, gray, depth, quad.reshape(h, w))
+
+
+render_jit = jax.jit(_render_core)
+
+
+def render(scene: SceneArrays, camera: Camera, position, rotation) -> Render:
+    """Render the camera view of a body pose (jitted; vmap over poses for batches).
+
+    Args:
+      scene: :class:`SceneArrays` from :func:`scene_arrays`.
+      camera: :class:`Camera`.
+      position: ``(3,)`` body position [m]; rotation: ``(3, 3)`` R_WB.
+
+    Returns:
+      :class:`Render` with image ``(H, W, 3)``/``(H, W)`` uint8, depth ``(H, W)``.
+    """
+    if not isinstance(scene, SceneArrays):
+        raise TypeError("scene must be SceneArrays (ovs_jax.scene_arrays(ovs_jax.load_scene()))")
+    position = as_float_array(position, "position", (3,))
+    rotation = as_float_array(rotation, "rotation", (3, 3))
+    return render_jit(scene, camera, position, rotation)
