@@ -43,7 +43,7 @@ class SceneArrays:
     texture_index: jax.Array  # (Q,) int32
     repeat: jax.Array  # (Q, 2)
     texel_size: jax.Array  # (Q,) metres per level-0 texel
-    mip_buffer: jax.Array  # (T * total, 3) all levels of all textures, flattened
+    mip_buffer: jax.Array  # (T * total, 12) uint8 2×2 BGR blocks, all levels, flattened
     sky: jax.Array  # (3,)
     level_sizes: tuple[int, ...] = dataclasses.field(metadata=dict(static=True))
     level_offsets: tuple[int, ...] = dataclasses.field(metadata=dict(static=True))
@@ -67,7 +67,18 @@ def scene_arrays(scene: Scene, dtype=None) -> SceneArrays:
     offsets = tuple(int(x) for x in np.cumsum([0] + [s * s for s in sizes[:-1]]))
     total = int(sum(s * s for s in sizes))
     num_tex = scene.mip_levels[0].shape[0]
-    flat = np.concatenate([lv.reshape(num_tex, -1, 3) for lv in scene.mip_levels], axis=1)
+    # Each texel stores its 2×2 bilinear neighbourhood (itself, right, below, below-right,
+    # wrapping at the edges), BGR uint8: one 12-byte gather per lookup instead of four.
+    blocks = []
+    for lv in scene.mip_levels:
+        right = np.roll(lv, -1, axis=2)
+        below = np.roll(lv, -1, axis=1)
+        both = np.roll(right, -1, axis=1)
+        blk = np.concatenate([lv, right, below, both], axis=-1)
+        blocks.append(
+            np.clip(np.rint(blk * 255.0), 0, 255).astype(np.uint8).reshape(num_tex, -1, 12)
+        )
+    flat = np.concatenate(blocks, axis=1)
     texel = (
         np.sqrt(
             np.linalg.norm(u, axis=-1)
@@ -87,7 +98,7 @@ def scene_arrays(scene: Scene, dtype=None) -> SceneArrays:
         jnp.asarray(scene.texture_index, jnp.int32),
         f(scene.repeat),
         f(texel),
-        jnp.asarray(flat.reshape(-1, 3), jnp.float32),
+        jnp.asarray(flat.reshape(-1, 12)),
         f(scene.sky),
         sizes,
         offsets,
@@ -112,11 +123,9 @@ class Render(NamedTuple):
 
 
 def _sample(scene: SceneArrays, tex, a, b, rep, level):
-    """Trilinear texture lookup: ``(P,)`` inputs -> ``(P, 3)`` BGR in [0, 1]."""
+    """Bilinear lookup in the nearest mip level: ``(P,)`` inputs -> ``(P, 3)`` BGR in [0, 1]."""
     num_levels = len(scene.level_sizes)
-    lo = jnp.clip(jnp.floor(level), 0, num_levels - 1).astype(jnp.int32)
-    hi = jnp.minimum(lo + 1, num_levels - 1)
-    frac = jnp.clip(level - lo, 0.0, 1.0)[:, None]
+    nearest = jnp.clip(jnp.round(level), 0, num_levels - 1).astype(jnp.int32)
     sizes = jnp.asarray(scene.level_sizes, jnp.int32)
     offsets = jnp.asarray(scene.level_offsets, jnp.int32)
     base = tex * scene.texels_per_texture
@@ -130,16 +139,15 @@ def _sample(scene: SceneArrays, tex, a, b, rep, level):
         wx, wy = (x - x0)[:, None], (y - y0)[:, None]
         x0i, y0i = x0.astype(jnp.int32), y0.astype(jnp.int32)
 
-        def tap(dx, dy):
-            col = jnp.mod(x0i + dx, size)
-            row = jnp.mod(y0i + dy, size)
-            return jnp.take(scene.mip_buffer, base + offsets[lvl] + row * size + col, axis=0)
-
-        top = tap(0, 0) * (1 - wx) + tap(1, 0) * wx
-        bot = tap(0, 1) * (1 - wx) + tap(1, 1) * wx
+        col = jnp.mod(x0i, size)
+        row = jnp.mod(y0i, size)
+        blk = jnp.take(scene.mip_buffer, base + offsets[lvl] + row * size + col, axis=0)
+        blk = blk.astype(a.dtype).reshape(-1, 4, 3) / 255.0
+        top = blk[:, 0] * (1 - wx) + blk[:, 1] * wx
+        bot = blk[:, 2] * (1 - wx) + blk[:, 3] * wx
         return top * (1 - wy) + bot * wy
 
-    return bilinear(lo) * (1 - frac) + bilinear(hi) * frac
+    return bilinear(nearest)
 
 
 def _render_core(scene: SceneArrays, camera: Camera, position, rotation) -> Render:
@@ -171,39 +179,77 @@ def _render_core(scene: SceneArrays, camera: Camera, position, rotation) -> Rend
         c = x @ m
         return c[0] * uu + c[1] * vv + c[2]
 
-    def hit_quad(best, q):
-        best_z, best_q = best
+    dn = jnp.linalg.norm(rays_c, axis=-1)  # |d| (R_WC is a rotation)
+    f_geo = jnp.sqrt(camera.fx * camera.fy)
+
+    def test_quad(best, q):
+        best_z, best_q, best_a, best_b, best_lvl = best
         o, eu, ev, n = scene.origins[q], scene.edge_u[q], scene.edge_v[q], scene.normals[q]
         denom = affine(n)
         ok_den = jnp.abs(denom) > 1e-12
         z = jnp.dot(o - position, n) / jnp.where(ok_den, denom, 1.0)
-        rel_p = position - o
-        ru = jnp.dot(rel_p, eu) + z * affine(eu)
-        rv = jnp.dot(rel_p, ev) + z * affine(ev)
+        # (a, b) = G⁻¹ [e_u·r, e_v·r] with r = (p - o) + z d: with g_a = G⁻¹ row 0 applied to
+        # (e_u, e_v), a = g_a·(p - o) + z g_a·d, one affine form per coordinate.
         gi = scene.gram_inv[q]
-        a = gi[0, 0] * ru + gi[0, 1] * rv
-        b = gi[1, 0] * ru + gi[1, 1] * rv
+        ga = gi[0, 0] * eu + gi[0, 1] * ev
+        gb = gi[1, 0] * eu + gi[1, 1] * ev
+        rel_p = position - o
+        a = jnp.dot(rel_p, ga) + z * affine(ga)
+        b = jnp.dot(rel_p, gb) + z * affine(gb)
         inside = ok_den & (z > DEFAULT_NEAR) & (a >= 0) & (a <= 1) & (b >= 0) & (b <= 1)
         closer = inside & (z < best_z)
-        return (jnp.where(closer, z, best_z), jnp.where(closer, q, best_q)), None
+        # Pixel footprint on the surface in texels (its log2 is the mip level).
+        foot = z / (jnp.maximum(jnp.abs(denom), 0.05 * dn) * scene.texel_size[q])
+        pick = lambda new, old: jnp.where(closer, new, old)  # noqa: E731
+        return (
+            pick(z, best_z),
+            pick(q, best_q),
+            pick(a, best_a),
+            pick(b, best_b),
+            pick(foot, best_lvl),
+        )
+
+    corners = jnp.stack(
+        [
+            scene.origins,
+            scene.origins + scene.edge_u,
+            scene.origins + scene.edge_v,
+            scene.origins + scene.edge_u + scene.edge_v,
+        ],
+        1,
+    )  # (Q, 4, 3)
+    corners_c = (corners - position) @ r_wc  # camera frame
+    xc, yc, zc = corners_c[..., 0], corners_c[..., 1], corners_c[..., 2]
+    # Outside one frustum plane with all four corners -> the quad cannot be seen.
+    lo_u, hi_u = (-0.5 - camera.cx) / camera.fx, (w - 0.5 - camera.cx) / camera.fx
+    lo_v, hi_v = (-0.5 - camera.cy) / camera.fy, (h - 0.5 - camera.cy) / camera.fy
+    culled = (
+        jnp.all(zc <= DEFAULT_NEAR, -1)
+        | jnp.all(xc < lo_u * zc, -1)
+        | jnp.all(xc > hi_u * zc, -1)
+        | jnp.all(yc < lo_v * zc, -1)
+        | jnp.all(yc > hi_v * zc, -1)
+    )
+
+    def hit_quad(best, q):
+        # Quads are one-sided (seen from the side u × v points to); back-facing and
+        # out-of-frustum quads skip their full-image pass (when not under vmap).
+        facing = jnp.dot(position - scene.origins[q], scene.normals[q]) > 0
+        return jax.lax.cond(facing & ~culled[q], test_quad, lambda b, _: b, best, q), None
 
     num_q = scene.origins.shape[0]
-    init = (jnp.full(d.shape[0], jnp.inf, dtype), jnp.full(d.shape[0], -1, jnp.int32))
-    (depth, quad), _ = jax.lax.scan(hit_quad, init, jnp.arange(num_q, dtype=jnp.int32))
+    p_count = uu.shape[0]
+    init = (
+        jnp.full(p_count, jnp.inf, dtype),
+        jnp.full(p_count, -1, jnp.int32),
+        jnp.zeros(p_count, dtype),
+        jnp.zeros(p_count, dtype),
+        jnp.zeros(p_count, dtype),
+    )
+    (depth, quad, a, b, level), _ = jax.lax.scan(hit_quad, init, jnp.arange(num_q, dtype=jnp.int32))
     hit = quad >= 0
     qi = jnp.maximum(quad, 0)
-    z = jnp.where(hit, depth, 1.0)
-    rel = position + z[:, None] * d - scene.origins[qi]
-    ru = jnp.sum(rel * scene.edge_u[qi], -1)
-    rv = jnp.sum(rel * scene.edge_v[qi], -1)
-    gi = scene.gram_inv[qi]
-    a = jnp.clip(gi[:, 0, 0] * ru + gi[:, 0, 1] * rv, 0.0, 1.0)
-    b = jnp.clip(gi[:, 1, 0] * ru + gi[:, 1, 1] * rv, 0.0, 1.0)
-    dn = jnp.linalg.norm(d, axis=-1)
-    cos = jnp.abs(jnp.sum(d * scene.normals[qi], -1)) / dn
-    f = jnp.sqrt(camera.fx * camera.fy)
-    footprint = z * dn / (f * jnp.maximum(cos, 0.05)) / scene.texel_size[qi]
-    level = jnp.log2(jnp.maximum(footprint, 1.0))
+    level = jnp.log2(jnp.maximum(level * dn * dn / f_geo, 1.0))
     color = _sample(scene, scene.texture_index[qi], a, b, scene.repeat[qi], level)
     color = jnp.where(hit[:, None], color, scene.sky.astype(color.dtype)[None])
     bgr = jnp.clip(jnp.round(color * 255.0), 0, 255).astype(jnp.uint8).reshape(h, w, 3)
