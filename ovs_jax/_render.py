@@ -160,7 +160,6 @@ def _render_core(scene: SceneArrays, camera: Camera, position, rotation) -> Rend
         [(cols - camera.cx) / camera.fx, (rows - camera.cy) / camera.fy, jnp.ones_like(cols)], -1
     ).reshape(-1, 3)
     r_wc = (rotation @ camera.body_to_camera).astype(dtype)
-    d = rays_c @ r_wc.T  # (P, 3)
 
     # Per quad, n·d, e_u·d and e_v·d are affine in the pixel (u, v): c·(u, v, 1) with
     # c = K⁻ᵀ R_WCᵀ x. Evaluating them as such keeps each quad one fused pass.
