@@ -7,8 +7,10 @@ optical axis). Against quad q (plane normal n, corner o, edges e_u, e_v):
     Z = n·(o - p) / n·d,   (a, b) = G⁻¹ [e_u·r, e_v·r],  r = p + Z d - o,
 
 with G the Gram matrix of (e_u, e_v); the pixel sees the nearest quad with
-0 ≤ a, b ≤ 1 and Z > near. The texture is sampled trilinearly from a mip
-pyramid: the level is ``log2`` of the pixel footprint on the surface in texels,
+0 ≤ a, b ≤ 1 and Z > near. Quads are one-sided (visible from the side
+``e_u × e_v`` points to); back-facing and out-of-frustum quads are culled. The
+texture is sampled bilinearly in the nearest level of a mip pyramid: the level
+is ``log2`` of the pixel footprint on the surface in texels,
 ``Z‖d‖ / (f |cos θ|) / texel``, so features stay stable across distances.
 Pixels that hit nothing get the sky colour and depth ``inf``.
 """

@@ -10,7 +10,8 @@ A scene is a JSON file::
      "boxes": [{"name", "min": [..], "max": [..], "front", "sides",
                 "side_repeat": [ru, rv]}]}   # optional
 
-A quad covers ``origin + a u + b v`` for a, b ∈ [0, 1]; its texture's column runs
+A quad covers ``origin + a u + b v`` for a, b ∈ [0, 1] and is seen only from the
+side ``u × v`` points to (one-sided, for back-face culling); its texture's column runs
 along u and its rows run against v (image up = +v), repeated ``repeat`` times. A
 box becomes five quads (no bottom) with outward normals: the ``front`` texture on
 its -x face (the one the default camera looks at), ``sides`` on the others.

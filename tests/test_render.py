@@ -155,3 +155,14 @@ def test_render_bad_input(arrays, camera):
         ov.render(arrays, camera, np.array([0, 0, math.nan]), np.eye(3))
     with pytest.raises(TypeError, match="SceneArrays"):
         ov.render(None, camera, np.zeros(3), np.eye(3))
+
+
+def test_goal_pose_from_rendered_start_view(views, camera):
+    # The whole front end on the default scenario: start view + depth vs goal view.
+    start, goal = views["start"], views["goal"]
+    res = ov.estimate_goal_pose(
+        np.asarray(start.bgr), np.asarray(start.depth), np.asarray(goal.bgr), camera
+    )
+    assert res.ok and res.num_inliers >= 50
+    np.testing.assert_allclose(res.position, GOAL - START, atol=0.05)
+    assert abs(math.degrees(res.yaw)) < 0.3
