@@ -12,12 +12,13 @@ Minimal solver (upright P2P). Let d_i = R_BC K⁻¹ (p_i, 1) be the goal-pixel
 bearing in the goal body frame. With ``x = (cos ψ, sin ψ, t', 1)``,
 ``t' = Rz(ψ)ᵀ t``, ``Rz(ψ)ᵀ(P - t) = M(P) x`` is linear in x, and the collinearity
 ``d_i × M(P_i) x = 0`` gives two independent linear equations per point. Two
-points give 4 equations in 5 unknowns (x₆ = 1): a line ``x_p + β n``, and
-``cos²ψ + sin²ψ = 1`` is a quadratic in β: up to two poses per sample.
+points give 4 equations; eliminating t' (3 unknowns) with the left null vector
+of its coefficient block leaves one linear equation in (cos ψ, sin ψ), a line
+meeting the unit circle in up to two headings: up to two poses per sample.
 
 RANSAC scores every hypothesis (``iterations`` samples × 2 roots, all at once,
-vectorized) with the MSAC cost ``Σ min(e², τ²)``, preemptively: all on 64
-random points, the best 16 on all points. The best pose is refined by
+vectorized) with the MSAC cost ``Σ min(e², τ²)``, preemptively: all on 32
+random points, the best 8 on all points. The best pose is refined by
 Gauss–Newton on the inliers' reprojection error (re-selecting inliers once).
 """
 
@@ -35,9 +36,9 @@ from ._camera import DEFAULT_NEAR, Camera
 from ._rotations import pitch_rotation, roll_rotation, yaw_rotation
 from ._validation import as_float_array, check_int, check_positive
 
-PREEMPTIVE_POINTS = 64
+PREEMPTIVE_POINTS = 32
 """RANSAC scores every hypothesis on this many random points first ..."""
-PREEMPTIVE_KEEP = 16
+PREEMPTIVE_KEEP = 8
 """... and only the best this many on all points (preemptive RANSAC)."""
 
 
@@ -58,7 +59,7 @@ class PnPResult(NamedTuple):
       yaw: ``()`` goal heading ψ relative to the current heading [rad].
       T_cam_goal: ``(4, 4)`` pose of the goal camera in the current camera frame
         (``X_cur = T_cam_goal @ X_goal``).
-      inliers: ``(N,)`` bool.
+      inliers: ``(N,)`` bool (a NumPy array).
       num_inliers: ``()`` int.
       rmse: ``()`` RMS reprojection error of the inliers [px].
       status: ``()`` int, a :class:`PnPStatus`.
@@ -127,31 +128,51 @@ def _pose_from_x(x):
     return jnp.concatenate([t, yaw[None]])
 
 
-_MINORS = np.array([[c for c in range(5) if c != j] for j in range(5)])
+def _cross_inverse_sym(m):
+    """Inverse of a 3×3 matrix by its adjugate (cross products of columns), elementwise."""
+    c0, c1, c2 = m[:, 0], m[:, 1], m[:, 2]
+    adj = jnp.stack([jnp.cross(c1, c2), jnp.cross(c2, c0), jnp.cross(c0, c1)])  # rows
+    det = jnp.dot(c0, adj[0])
+    return adj / jnp.where(jnp.abs(det) > 1e-300, det, 1e-300), det
 
 
 def _minimal_poses(system):
     """Two candidate poses ``(2, 4)`` and validity ``(2,)`` from a 2-point system (4, 6).
 
-    ``A₅ x₅ = -a₆`` (x₆ = 1) has the solutions ``x₅ = x_p + β n`` with n the
-    generalized cross product of A₅'s rows (signed 4×4 minors, no SVD) and x_p the
-    minimum-norm particular solution; ``cos²ψ + sin²ψ = 1`` is a quadratic in β.
+    The system reads ``B (cos ψ, sin ψ) - H t' + a₆ = 0`` with H ``(4, 3)`` (rows of
+    ``hat(d_i)``). The left null vector y of H (its 3×3 cofactors, no SVD or LU)
+    eliminates t': ``yᵀB (cos ψ, sin ψ) = -yᵀa₆``, a line meeting the unit circle
+    in up to two headings; then ``t' = (HᵀH)⁻¹ Hᵀ (B (c, s) + a₆)`` and t = Rz(ψ) t'.
     """
-    a5, a6 = system[:, :5], system[:, 5]
-    minors = jnp.linalg.det(jnp.transpose(a5[:, _MINORS], (1, 0, 2)))  # (5,)
-    n = minors * jnp.array([1.0, -1.0, 1.0, -1.0, 1.0])
-    gram = a5 @ a5.T
-    xp = a5.T @ jnp.linalg.solve(gram + 1e-14 * jnp.trace(gram) * jnp.eye(4), -a6)
-    qa = n[0] ** 2 + n[1] ** 2
-    qb = 2 * (xp[0] * n[0] + xp[1] * n[1])
-    qc = xp[0] ** 2 + xp[1] ** 2 - 1.0
-    disc = qb * qb - 4 * qa * qc
-    sq = jnp.sqrt(jnp.maximum(disc, 0.0))
-    qa_s = jnp.where(qa > 1e-30, qa, 1e-30)
-    betas = jnp.stack([(-qb + sq) / (2 * qa_s), (-qb - sq) / (2 * qa_s)])
-    xs = xp[None] + betas[:, None] * n[None]
-    poses = jax.vmap(_pose_from_x)(xs)
-    ok = jnp.all(jnp.isfinite(poses), -1) & (disc > -1e-9 * (qb * qb + 1.0)) & (qa > 1e-30)
+    bmat, hmat, a6 = system[:, :2], -system[:, 2:5], system[:, 5]
+    # Left null vector of H: y_i = (-1)^i det(H without row i).
+    minors = []
+    for i in range(4):
+        rows = [r for r in range(4) if r != i]
+        sub = hmat[jnp.array(rows)]
+        minors.append((-1.0) ** i * jnp.dot(sub[0], jnp.cross(sub[1], sub[2])))
+    y = jnp.stack(minors)
+    alpha, beta = y @ bmat
+    gamma = -jnp.dot(y, a6)
+    r = jnp.sqrt(alpha * alpha + beta * beta)
+    ratio = gamma / jnp.where(r > 1e-300, r, 1e-300)
+    phi = jnp.arctan2(beta, alpha)
+    spread = jnp.arccos(jnp.clip(ratio, -1.0, 1.0))
+    yaws = jnp.stack([phi + spread, phi - spread])
+    hth_inv, det = _cross_inverse_sym(hmat.T @ hmat)
+
+    def pose(yaw):
+        rhs = bmat @ jnp.stack([jnp.cos(yaw), jnp.sin(yaw)]) + a6
+        t_local = hth_inv @ (hmat.T @ rhs)
+        return jnp.concatenate([yaw_rotation(yaw) @ t_local, yaw[None]])
+
+    poses = jax.vmap(pose)(yaws)
+    ok = (
+        jnp.all(jnp.isfinite(poses), -1)
+        & (jnp.abs(ratio) <= 1.0 + 1e-9)
+        & (r > 1e-300)
+        & (jnp.abs(det) > 1e-300)
+    )
     return jnp.where(ok[:, None], poses, 0.0), ok
 
 
@@ -184,12 +205,13 @@ def _pnp_core(
     roll,
     pitch,
     threshold,
-    key,
+    seed,
     *,
     iterations: int,
     refine_iterations: int,
     min_inliers: int,
 ):
+    key = jax.random.key(seed)
     weights = valid
     valid = valid > 0
     r_bc = camera.body_to_camera
@@ -266,8 +288,11 @@ def _pnp_core(
 
 
 def _bucket(n: int) -> int:
-    """Pad sizes to powers of two (≥ 16) so varying match counts reuse compiled code."""
-    return max(16, 1 << (max(n, 1) - 1).bit_length())
+    """Pad sizes to a multiple of 64 (powers of two above 1024) so that varying match
+    counts reuse a few compiled shapes."""
+    if n > 1024:
+        return 1 << (n - 1).bit_length()
+    return max(64, -(-n // 64) * 64)
 
 
 def solve_pnp_4dof(
@@ -279,7 +304,7 @@ def solve_pnp_4dof(
     pitch: float = 0.0,
     threshold: float = 10.0,
     iterations: int = 200,
-    refine_iterations: int = 6,
+    refine_iterations: int = 4,
     min_inliers: int = 4,
     seed: int = 0,
 ) -> PnPResult:
@@ -325,9 +350,9 @@ def solve_pnp_4dof(
         float(roll),
         float(pitch),
         float(threshold),
-        jax.random.key(seed),
+        np.uint32(seed),
         iterations=iterations,
         refine_iterations=refine_iterations,
         min_inliers=min_inliers,
     )
-    return out._replace(inliers=out.inliers[:n])
+    return out._replace(inliers=np.asarray(out.inliers)[:n])
