@@ -44,6 +44,11 @@ from ._render import Render as Render
 from ._render import SceneArrays as SceneArrays
 from ._render import render as render
 from ._render import scene_arrays as scene_arrays
+from ._research import FreeTimeResult as FreeTimeResult
+from ._research import TuneResult as TuneResult
+from ._research import optimize_final_time as optimize_final_time
+from ._research import tune_weights as tune_weights
+from ._research import tuning_objective as tuning_objective
 from ._scene import Scene as Scene
 from ._scene import SceneError as SceneError
 from ._scene import load_scene as load_scene

@@ -305,6 +305,9 @@ def mean_pixel_error(
     if points_world.shape[0] == 0:
         return jnp.zeros((), position.dtype)
     pix = project_points_smooth(camera, points_world, position, rotation)
-    dist = jnp.linalg.norm(pix - goal_pixels, axis=-1)
+    d2 = jnp.sum((pix - goal_pixels) ** 2, axis=-1)
+    nonzero = d2 > 0
+    # ‖·‖ with a NaN-free gradient at 0 (double where); its kink there remains.
+    dist = jnp.where(nonzero, jnp.sqrt(jnp.where(nonzero, d2, 1.0)), 0.0)
     total = jnp.sum(feature_weights)
     return jnp.sum(feature_weights * dist) / jnp.where(total > 0, total, 1.0)

@@ -147,6 +147,7 @@ class _Static(NamedTuple):
     has_init: bool
     has_thrust: bool
     smooth_weight: float
+    polish_iterations: int = 0
 
 
 class _Problem(NamedTuple):
@@ -257,6 +258,79 @@ def _setup(
     return _Problem(s_init, basis, offset, k_r, times, residual, normal)
 
 
+def _cost_gradient(s, args, config: _Static):
+    """``∂J/∂S`` at S for the problem defined by ``args``: ``(n_free, 4)``."""
+    prob = _setup(*args, config=config)
+    return jax.grad(lambda w: 0.5 * jnp.sum(prob.residual_vector(w) ** 2))(s)
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(0,))
+def _optimal_weights(config: _Static, args):
+    """``S*(θ) = argmin_S J(S; θ)`` by the structured Gauss–Newton solver, with a
+    reverse-mode rule from the implicit function theorem (see :func:`_optimal_weights_bwd`).
+
+    θ = ``args``: every input of the solve (start, goal, features, camera, t_f,
+    weights, parameters). Returns ``(S*, SolverInfo)``.
+    """
+    prob = _setup(*args, config=config)
+    s, info = solve_structured(
+        prob.residual, prob.basis, prob.offset, prob.s_init, config.options, prob.normal
+    )
+    if config.polish_iterations > 0:
+        s, info = _newton_polish(s, info, prob, args, config)
+    return s, info
+
+
+def _newton_polish(s, info, prob, args, config: _Static):
+    """Exact Newton steps ``S ← S - H⁻¹ ∂J/∂S`` (exact Hessian) after Gauss–Newton, each
+    kept only if it does not raise the cost: quadratic convergence to the stationary
+    point that implicit differentiation assumes."""
+    n = s.size
+
+    def cost(w):
+        return 0.5 * jnp.sum(prob.residual_vector(w) ** 2)
+
+    def step(_, carry):
+        w, c = carry
+        g = _cost_gradient(w, args, config)
+        h = jax.jacfwd(_cost_gradient, argnums=0)(w, args, config).reshape(n, n)
+        new = w - jnp.linalg.solve(0.5 * (h + h.T), g.reshape(n)).reshape(w.shape)
+        c_new = cost(new)
+        ok = jnp.isfinite(c_new) & (c_new <= c)
+        return jnp.where(ok, new, w), jnp.where(ok, c_new, c)
+
+    s, c = jax.lax.fori_loop(0, config.polish_iterations, step, (s, info.cost))
+    g = _cost_gradient(s, args, config)
+    return s, dataclasses.replace(info, cost=c, gradient_norm=jnp.linalg.norm(g))
+
+
+def _optimal_weights_fwd(config, args):
+    s, info = _optimal_weights(config, args)
+    return (s, info), (s, args)
+
+
+def _optimal_weights_bwd(config, residuals, cotangents):
+    """Implicit differentiation at the optimum.
+
+    Stationarity ``g(S*, θ) = ∂J/∂S (S*, θ) = 0`` gives ``dS*/dθ = -H⁻¹ ∂g/∂θ`` with
+    the exact Hessian ``H = ∂g/∂S`` (not the Gauss–Newton one). For a cotangent S̄:
+    solve ``H λ = S̄`` and return ``θ̄ = -(∂g/∂θ)ᵀ λ`` (one VJP). No iteration is
+    differentiated; the cost is one 4(n_k - 8)-square Hessian and one solve.
+    """
+    s, args = residuals
+    s_bar = cotangents[0]
+    n = s.size
+    hess = jax.jacfwd(_cost_gradient, argnums=0)(s, args, config).reshape(n, n)
+    hess = 0.5 * (hess + hess.T)
+    lam = jnp.linalg.solve(hess, s_bar.reshape(n)).reshape(s.shape)
+    _, vjp = jax.vjp(lambda a: _cost_gradient(s, a, config), args)
+    (args_bar,) = vjp(-lam)
+    return (args_bar,)
+
+
+_optimal_weights.defvjp(_optimal_weights_fwd, _optimal_weights_bwd)
+
+
 def _core(*args, config: _Static):
     """One solve (no batch dims). See :func:`optimize_trajectory`."""
     prob = _setup(*args, config=config)
@@ -264,7 +338,11 @@ def _core(*args, config: _Static):
     points, pixels, feature_mask, camera, params = args[8], args[9], args[10], args[11], args[14]
     t_f = args[12]
     basis, offset, times = prob.basis, prob.offset, prob.times
-    s_opt, info = solve_structured(prob.residual, basis, offset, prob.s_init, options, prob.normal)
+    del options
+    s_opt, info = _optimal_weights(config, args)
+    # The optimal cost, recomputed outside the custom VJP so that it is differentiable
+    # in θ (∂J/∂S = 0 at S*, so dJ*/dθ = ∂J/∂θ: the envelope theorem).
+    info = dataclasses.replace(info, cost=0.5 * jnp.sum(prob.residual_vector(s_opt) ** 2))
     k_r = prob.k_r
     m = points.shape[0]
     k_opt = bz.control_points(spec, s_opt, k_r)
@@ -321,6 +399,7 @@ def optimize_trajectory(
     rtol: float = 1e-7,
     jacobian: str = "exact",
     smooth_weight: float = 1e-3,
+    polish_iterations: int = 0,
 ) -> Trajectory:
     """Optimize a dynamically feasible trajectory from ``start`` to the hover ``goal``.
 
@@ -350,6 +429,9 @@ def optimize_trajectory(
         altitude-hold thrust ``m|g|/R_33`` and Ṫ = 0.
       rtol: relative cost-decrease tolerance.
       jacobian: ``"exact"`` (default) or ``"forward_difference"`` (the paper's method).
+      polish_iterations: exact-Newton steps after Gauss–Newton (0: none). Use a
+        few (e.g. 3) when differentiating the solution or comparing it with finite
+        differences: they converge S* to machine precision.
       smooth_weight: weight w of the snap rows in the eq. 2 (cold-start)
         initialization. A warm start instead fits derivatives 0..4 of ``init``.
 
@@ -384,6 +466,7 @@ def optimize_trajectory(
         rtol=rtol,
         jacobian=jacobian,
         smooth_weight=smooth_weight,
+        polish_iterations=polish_iterations,
     )
     return _compiled(in_axes, static)(*args)
 
@@ -409,6 +492,7 @@ def _prepare(
     rtol,
     jacobian,
     smooth_weight,
+    polish_iterations=0,
 ):
     """Validate the inputs of :func:`optimize_trajectory` and lay out the jitted call:
     returns ``(args, in_axes, static)``."""
@@ -514,7 +598,10 @@ def _prepare(
             sizes.add(a.shape[0])
     if len(sizes) > 1:
         raise ValueError(f"batched inputs disagree on the batch size: {sorted(sizes)}")
-    static = _Static(spec, num_segments, options, has_init, has_thrust, float(smooth_weight))
+    polish_iterations = check_int(polish_iterations, "polish_iterations", minimum=0)
+    static = _Static(
+        spec, num_segments, options, has_init, has_thrust, float(smooth_weight), polish_iterations
+    )
     return args, tuple(in_axes), static
 
 

@@ -93,6 +93,57 @@ def _render(args: argparse.Namespace) -> int:
     return 0
 
 
+def _tune(args: argparse.Namespace) -> int:
+    import jax
+
+    jax.config.update("jax_enable_x64", True)
+    import numpy as np
+
+    import ovs_jax as ov
+
+    rng = np.random.default_rng(args.seed)
+    camera = ov.Camera.default()
+    start = ov.State.at_rest([0.0, 0.0, 2.0])
+    goal = ov.HoverGoal(np.array([8.0, 2.0, 2.0]), 0.0)
+    m = args.features
+    points = np.stack([np.full(m, 18.0), rng.uniform(-2, 6, m), rng.uniform(0.2, 5, m)], 1)
+    pixels = ov.project_points(camera, points, goal.position, ov.yaw_rotation(0.0)).pixels
+    print(
+        f"tuning H{' and R_T' if args.thrust_weight else ''} on t_f = {args.tf} s, "
+        f"{m} synthetic facade features, RMS thrust budget {args.budget} N, "
+        f"{args.steps} optax adam steps (lr {args.lr})"
+    )
+    res = ov.tune_weights(
+        start,
+        goal,
+        points,
+        pixels,
+        camera,
+        np.asarray(args.tf, float),
+        thrust_budget=args.budget,
+        steps=args.steps,
+        learning_rate=args.lr,
+        tune_thrust_weight=args.thrust_weight,
+        num_control_points=args.control_points,
+        num_segments=args.segments,
+    )
+    print("step  objective  max err[px]  worst RMS T[N]        H       R_T")
+    for i, h in enumerate(res.history):
+        print(
+            f"{i:4d} {h['objective']:10.2f} {h['max_pixel_error']:12.1f} "
+            f"{h['rms_thrust']:14.3f} {h['image']:9.5f} {h['thrust']:9.4f}"
+        )
+    print(
+        f"before: H = {float(res.initial_weights.image):.5f}, "
+        f"R_T = {float(np.asarray(res.initial_weights.control)[3]):.4f}"
+    )
+    print(
+        f"after:  H = {float(res.weights.image):.5f}, "
+        f"R_T = {float(np.asarray(res.weights.control)[3]):.4f}"
+    )
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of ``ovs``."""
     parser = argparse.ArgumentParser(prog="ovs", description=__doc__)
@@ -124,13 +175,27 @@ def build_parser() -> argparse.ArgumentParser:
     ren.add_argument("--scene", default=None, help="scene JSON file (default: the packaged one)")
     ren.add_argument("--out", default="view.png", help="output PNG (depth written beside it)")
     ren.set_defaults(func=_render)
+    tune = sub.add_parser("tune", help="tune the OVS weights with optax (implicit gradients)")
+    tune.add_argument(
+        "--tf", type=float, nargs="+", default=[3.6, 3.2, 2.8], help="final times of the batch [s]"
+    )
+    tune.add_argument("--budget", type=float, default=6.5, help="RMS thrust budget [N]")
+    tune.add_argument("--steps", type=int, default=5)
+    tune.add_argument("--lr", type=float, default=0.3, help="adam learning rate (log-weights)")
+    tune.add_argument("--thrust-weight", action="store_true", help="also tune R_T")
+    tune.add_argument("--features", type=int, default=50)
+    tune.add_argument("--control-points", type=int, default=20)
+    tune.add_argument("--segments", type=int, default=64)
+    tune.add_argument("--seed", type=int, default=0)
+    tune.set_defaults(func=_tune)
     return parser
 
 
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the ``ovs`` console script."""
     args = build_parser().parse_args(argv)
-    if getattr(args, "tf", 1.0) <= 0:
+    tfs = args.tf if isinstance(getattr(args, "tf", None), list) else [getattr(args, "tf", 1.0)]
+    if min(tfs) <= 0:
         print("ovs: error: --tf must be > 0", file=sys.stderr)
         return 2
     if getattr(args, "features", 1) < 1:

@@ -1,0 +1,104 @@
+"""Implicit gradients through the solver, free final time, optax tuning (small problems)."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from conftest import facade_features
+
+import ovs_jax as ov
+
+START = ov.State.at_rest([0.0, 0.0, 2.0])
+SMALL = dict(
+    num_control_points=12, num_segments=16, max_iterations=100, rtol=1e-10, polish_iterations=3
+)
+
+
+@pytest.fixture(scope="module")
+def small_features():
+    return facade_features(20)
+
+
+def _loss_fn(pts, pix, camera):
+    def loss(h, t_f, goal_x):
+        goal = ov.HoverGoal(jnp.stack([goal_x, 2.0, 2.0]), 0.0)
+        t = ov.optimize_trajectory(
+            START, goal, pts, pix, camera, t_f, weights=ov.Weights().replace(image=h), **SMALL
+        )
+        return 1e-4 * jnp.mean(t.image_error**2) + jnp.mean(t.thrust**2)
+
+    return loss
+
+
+def test_implicit_gradients_match_central_differences(small_features, camera):
+    pts, pix = small_features
+    loss = _loss_fn(pts, pix, camera)
+    x0 = (0.01, 3.0, 8.0)
+    grads = jax.grad(loss, argnums=(0, 1, 2))(*map(jnp.asarray, x0))
+    for i, step in enumerate((1e-5, 1e-4, 1e-4)):
+        up, down = list(x0), list(x0)
+        up[i] += step
+        down[i] -= step
+        fd = (loss(*map(jnp.asarray, up)) - loss(*map(jnp.asarray, down))) / (2 * step)
+        assert float(grads[i]) == pytest.approx(float(fd), rel=1e-4), i
+
+
+def test_gradient_under_vmap_over_speeds(small_features, camera):
+    pts, pix = small_features
+    goal = ov.HoverGoal(np.array([8.0, 2.0, 2.0]), 0.0)
+    kw = {**SMALL, "polish_iterations": 0}
+
+    def per_speed(t_f):
+        t = ov.optimize_trajectory(START, goal, pts, pix, camera, t_f, **kw)
+        return jnp.mean(t.thrust**2, axis=-1)
+
+    speeds = jnp.array([3.6, 3.0])
+    vmapped = jax.vmap(jax.grad(per_speed))(speeds)
+    # The same implicit gradients as one speed at a time (which the test above checks
+    # against finite differences).
+    single = [float(jax.grad(per_speed)(tf)) for tf in speeds]
+    np.testing.assert_allclose(vmapped, single, rtol=1e-8)
+    assert bool(jnp.all(vmapped < 0))  # more time, less thrust
+
+
+def test_free_final_time_lowers_the_combined_cost(small_features, camera):
+    pts, pix = small_features
+    goal = ov.HoverGoal(np.array([8.0, 2.0, 2.0]), 0.0)
+    res = ov.optimize_final_time(
+        START,
+        goal,
+        pts,
+        pix,
+        camera,
+        3.0,
+        time_weight=5.0,
+        steps=4,
+        num_control_points=12,
+        num_segments=16,
+    )
+    assert res.objective < res.history[0][1]
+    assert res.t_f != pytest.approx(3.0)
+    assert float(res.trajectory.t_f) == pytest.approx(res.t_f)
+    with pytest.raises(ValueError, match="time_weight"):
+        ov.optimize_final_time(START, goal, pts, pix, camera, 3.0, time_weight=-1.0)
+
+
+def test_tuning_reduces_the_objective(small_features, camera):
+    pts, pix = small_features
+    goal = ov.HoverGoal(np.array([8.0, 2.0, 2.0]), 0.0)
+    res = ov.tune_weights(
+        START,
+        goal,
+        pts,
+        pix,
+        camera,
+        [3.4, 2.8],
+        thrust_budget=8.0,
+        steps=3,
+        learning_rate=0.5,
+        num_control_points=12,
+        num_segments=16,
+    )
+    objectives = [h["objective"] for h in res.history]
+    assert min(objectives[1:]) < objectives[0]
+    assert float(res.weights.image) != pytest.approx(0.01)
