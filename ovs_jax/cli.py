@@ -6,7 +6,9 @@ import argparse
 import sys
 
 
-def _demo(args: argparse.Namespace) -> int:
+def _canonical_problem(num_features: int, seed: int):
+    """The demo/tune problem: start (0, 0, 2) at rest, goal (8, 2, 2) yaw 0, landmarks
+    on a synthetic facade 10 m beyond the goal and their goal-camera pixels."""
     import jax
 
     jax.config.update("jax_enable_x64", True)
@@ -14,14 +16,23 @@ def _demo(args: argparse.Namespace) -> int:
 
     import ovs_jax as ov
 
-    rng = np.random.default_rng(args.seed)
+    rng = np.random.default_rng(seed)
     camera = ov.Camera.default()
     start = ov.State.at_rest([0.0, 0.0, 2.0])
     goal = ov.HoverGoal(np.array([8.0, 2.0, 2.0]), 0.0)
-    m = args.features
-    # Synthetic landmarks on a facade 10 m beyond the goal, seen from the goal camera.
+    m = num_features
     points = np.stack([np.full(m, 18.0), rng.uniform(-2, 6, m), rng.uniform(0.2, 5, m)], 1)
     pixels = ov.project_points(camera, points, goal.position, ov.yaw_rotation(0.0)).pixels
+    return camera, start, goal, points, pixels
+
+
+def _demo(args: argparse.Namespace) -> int:
+    import numpy as np
+
+    import ovs_jax as ov
+
+    camera, start, goal, points, pixels = _canonical_problem(args.features, args.seed)
+    m = args.features
     print(
         f"start {np.asarray(start.position)} -> goal {np.asarray(goal.position)}, "
         f"t_f = {args.tf} s, {m} facade features (synthetic, no images)"
@@ -94,20 +105,12 @@ def _render(args: argparse.Namespace) -> int:
 
 
 def _tune(args: argparse.Namespace) -> int:
-    import jax
-
-    jax.config.update("jax_enable_x64", True)
     import numpy as np
 
     import ovs_jax as ov
 
-    rng = np.random.default_rng(args.seed)
-    camera = ov.Camera.default()
-    start = ov.State.at_rest([0.0, 0.0, 2.0])
-    goal = ov.HoverGoal(np.array([8.0, 2.0, 2.0]), 0.0)
+    camera, start, goal, points, pixels = _canonical_problem(args.features, args.seed)
     m = args.features
-    points = np.stack([np.full(m, 18.0), rng.uniform(-2, 6, m), rng.uniform(0.2, 5, m)], 1)
-    pixels = ov.project_points(camera, points, goal.position, ov.yaw_rotation(0.0)).pixels
     print(
         f"tuning H{' and R_T' if args.thrust_weight else ''} on t_f = {args.tf} s, "
         f"{m} synthetic facade features, RMS thrust budget {args.budget} N, "
