@@ -69,8 +69,9 @@ def as_float_array(
         if isinstance(x, jax.Array):
             arr = x if jnp.issubdtype(x.dtype, jnp.floating) else x.astype(jnp.result_type(float))
         else:
-            # Stay in NumPy (no device transfer per argument); jit moves it once.
-            arr = np_arr if np.issubdtype(np_arr.dtype, np.floating) else np_arr.astype(float)
+            # Stay in NumPy (no device transfer per argument); jit moves it once. Use
+            # JAX's default float (float32 unless x64 is on) so dtypes stay consistent.
+            arr = np_arr.astype(jnp.result_type(float), copy=False)
     if shape is not None:
         shape = tuple(shape)
         ok = arr.ndim == len(shape) or (batch and arr.ndim >= len(shape))
