@@ -25,7 +25,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._rotations import pitch_rotation
-from ._validation import as_float_array, check_int, check_positive, is_concrete
+from ._validation import as_float_array, check_int, check_positive, is_host_value
 
 FRONT_CAMERA_ROTATION = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
 """``R_BC`` of a front-facing camera (columns = camera axes in the body frame)."""
@@ -55,7 +55,7 @@ class Camera:
     def __post_init__(self):
         # Skip checks for tracers / placeholder leaves created by JAX internals.
         leaves = (self.fx, self.fy, self.cx, self.cy, self.pitch)
-        if not all(_is_number(v) for v in leaves):
+        if not all(is_host_value(v) for v in leaves):
             return
         check_int(self.width, "Camera.width", minimum=1)
         check_int(self.height, "Camera.height", minimum=1)
@@ -118,12 +118,6 @@ class Camera:
     def replace(self, **changes) -> Camera:
         """Copy with some fields changed."""
         return dataclasses.replace(self, **changes)
-
-
-def _is_number(v) -> bool:
-    if isinstance(v, int | float | np.ndarray | np.number):
-        return True
-    return isinstance(v, jax.Array) and is_concrete(v)
 
 
 def body_to_camera_rotation(pitch=0.0) -> jax.Array:

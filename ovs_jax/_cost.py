@@ -27,6 +27,7 @@ import numpy as np
 from ._camera import DEFAULT_NEAR, Camera, project_points_smooth, smooth_depth
 from ._quadrotor import QuadrotorParams, _flat_map_single, rotation_from_flat
 from ._rotations import rotation_error, vee
+from ._validation import is_host_value
 
 
 def _vec(default):
@@ -83,7 +84,7 @@ class Weights:
         )
         for name, shape in shapes.items():
             val = getattr(self, name)
-            if not _is_value(val):
+            if not is_host_value(val):
                 continue  # tracer or a JAX placeholder
             arr = np.asarray(val, dtype=float)
             if arr.ndim == 0 and shape != ():
@@ -104,14 +105,6 @@ class Weights:
     def pbvs(cls, **changes) -> Weights:
         """The PBVS weights: the defaults with the image term off (H = 0)."""
         return cls(**{"image": 0.0, **changes})
-
-
-def _is_value(v) -> bool:
-    if isinstance(v, jax.core.Tracer):
-        return False
-    if isinstance(v, jax.Array):
-        return True
-    return isinstance(v, int | float | list | tuple | np.ndarray | np.number)
 
 
 def _sqrt(w):

@@ -34,16 +34,10 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._rotations import hat, orthonormalize, yaw_rotation
-from ._validation import as_float_array, check_positive, is_concrete
+from ._validation import as_float_array, check_positive, is_concrete, is_host_value
 
 NORM_FLOOR = 1e-9
 """Floor used by the guarded norms in the flatness map."""
-
-
-def _leaf_is_value(v) -> bool:
-    if isinstance(v, jax.core.Tracer) or v is None:
-        return False
-    return isinstance(v, int | float | list | tuple | np.ndarray | np.number | jax.Array)
 
 
 @jax.tree_util.register_dataclass
@@ -65,7 +59,7 @@ class QuadrotorParams:
     gravity: float | jax.Array = 9.81
 
     def __post_init__(self):
-        if not all(_leaf_is_value(v) for v in (self.mass, self.inertia, self.gravity)):
+        if not all(is_host_value(v) for v in (self.mass, self.inertia, self.gravity)):
             return
         if np.ndim(self.mass) > 0:
             return  # a batch of parameters (e.g. a vmapped output): checked when created
@@ -118,7 +112,7 @@ class State:
 
     def __post_init__(self):
         leaves = (self.position, self.velocity, self.rotation, self.angular_velocity)
-        if not all(_leaf_is_value(v) for v in leaves) or all(np.ndim(v) == 0 for v in leaves):
+        if not all(is_host_value(v) for v in leaves) or all(np.ndim(v) == 0 for v in leaves):
             return  # tracers, or a pytree of in_axes / placeholders
         p = as_float_array(self.position, "State.position", (3,), batch=True, finite=False)
         v = as_float_array(self.velocity, "State.velocity", (3,), batch=True, finite=False)

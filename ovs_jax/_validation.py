@@ -21,6 +21,15 @@ def is_concrete(x) -> bool:
     return not isinstance(x, jax.core.Tracer)
 
 
+def is_host_value(v) -> bool:
+    """True for a concrete, numeric-looking leaf (a number, list, NumPy or concrete
+    JAX array): what ``__post_init__`` validation should check. False for tracers,
+    None and the placeholder objects JAX puts in pytrees (vmap axes, sentinels)."""
+    if isinstance(v, jax.core.Tracer) or v is None:
+        return False
+    return isinstance(v, int | float | list | tuple | np.ndarray | np.number | jax.Array)
+
+
 def _shape_str(shape: Sequence[int | None]) -> str:
     return "(" + ", ".join("*" if s is None else str(s) for s in shape) + ")"
 
