@@ -239,31 +239,30 @@ def fit_weights(
     return jnp.linalg.lstsq(ab, target, rcond=None)[0]
 
 
-def fit_derivatives(spec: BezierSpec, k_particular, s_samples, targets, row_weights=None):
+def fit_derivatives(spec: BezierSpec, k_particular, targets):
     """Least-squares fit of S to sampled derivatives of a known curve (MPC warm start).
 
-    Minimizes ``Σ_d c_d² Σ_j ‖Φ_d(s_j) K - Y_d[j]‖²`` with ``K = B_N S + K_R``, where
-    ``Y_d`` are *normalized-time* derivatives (``t_f^d y^{(d)}``). Fitting all
-    derivatives, not just positions, keeps the high derivatives (snap → torque)
-    of the previous plan, which a position-only fit of a degree-19 curve does not.
+    Minimizes ``Σ_d Σ_j ‖Φ_d(s_j) K - Y_d[j]‖²`` with ``K = B_N S + K_R`` at the
+    uniform samples ``s_j = j/(T-1)``, where ``Y_d`` are *normalized-time*
+    derivatives (``t_f^d y^{(d)}``). Fitting all derivatives, not just positions,
+    keeps the high derivatives (snap → torque) of the previous plan, which a
+    position-only fit of a degree-19 curve does not. The pseudo-inverse is a
+    constant per layout (:func:`derivative_fit_operator`).
 
     Args:
       spec: :class:`BezierSpec`.
       k_particular: ``(n_k, m)``.
-      s_samples: ``(T,)``.
-      targets: ``(D+1, T, m)`` normalized-time derivatives 0..D.
-      row_weights: ``(D+1,)`` c_d (default 1).
+      targets: ``(D+1, T, m)`` normalized-time derivatives 0..D at the uniform samples.
 
     Returns:
       ``(n_k - 2(b+1), m)`` S.
     """
-    nk = spec.num_control_points
-    num_orders = targets.shape[0]
-    c = jnp.ones(num_orders) if row_weights is None else jnp.asarray(row_weights)
-    a = jnp.concatenate([basis_matrix(s_samples, nk, d) * c[d] for d in range(num_orders)])
-    y = jnp.concatenate([targets[d] * c[d] for d in range(num_orders)])
-    ab = a @ jnp.asarray(spec.nullspace)
-    return jnp.linalg.lstsq(ab, y - a @ k_particular, rcond=None)[0]
+    num_orders, num_samples, m = targets.shape
+    dtype = targets.dtype
+    phis = jnp.asarray(sample_bases(spec.num_control_points, num_samples, num_orders - 1), dtype)
+    resid = (targets - jnp.einsum("dkn,nj->dkj", phis, k_particular)).reshape(-1, m)
+    op = jnp.asarray(derivative_fit_operator(spec, num_samples, num_orders - 1), dtype)
+    return op @ resid
 
 
 @functools.lru_cache(maxsize=64)
@@ -278,8 +277,8 @@ def sample_bases(num_control_points: int, num_samples: int, max_order: int) -> n
 
 @functools.lru_cache(maxsize=64)
 def derivative_fit_operator(spec: BezierSpec, num_samples: int, max_order: int) -> np.ndarray:
-    """Pseudo-inverse of ``[Φ_0; ...; Φ_D] B_N`` at the uniform samples (a constant):
-    :func:`fit_derivatives` with unit row weights is ``S = P (Y - A K_R)``.
+    """Pseudo-inverse P of ``A B_N``, ``A = [Φ_0; ...; Φ_D]`` at the uniform samples (a
+    constant): :func:`fit_derivatives` is ``S = P (Y - A K_R)``.
     ``(n_free, (D+1) K)``."""
     phis = sample_bases(spec.num_control_points, num_samples, max_order)
     a = phis.reshape(-1, spec.num_control_points) @ spec.nullspace

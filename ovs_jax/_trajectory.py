@@ -219,12 +219,7 @@ def _setup(
         d_init = jnp.where(past_end, 0.0, d_init)
         scale = t_f ** jnp.arange(FLAT_ORDER + 1)
         targets = d_init * scale[:, None, None]  # normalized-time derivatives
-        phis0 = jnp.asarray(
-            bz.sample_bases(spec.num_control_points, num_segments + 1, FLAT_ORDER), dtype
-        )
-        resid = (targets - jnp.einsum("dkn,nj->dkj", phis0, k_r)).reshape(-1, 4)
-        op = jnp.asarray(bz.derivative_fit_operator(spec, num_segments + 1, FLAT_ORDER), dtype)
-        s_init = op @ resid  # = bz.fit_derivatives(...), with a constant pseudo-inverse
+        s_init = bz.fit_derivatives(spec, k_r, targets)
     else:
         ramp = _smooth_ramp(s_samples)[:, None]
         y_init = y0[0][None] + ramp * (y1[0] - y0[0])[None]
