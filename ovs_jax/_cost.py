@@ -42,7 +42,9 @@ class Weights:
     Defaults are the authors' values (DESIGN.md §4): R = diag(3e4, 3e4, 3e4, 0.8)
     on (τ_x, τ_y, τ_z, T) with u_ref = 0 (total thrust, not deviation from
     hover); Q on ω = (4, 4, 10) and on v = 0.1; zero on position and attitude
-    (the boundary conditions pin the goal); image weight H = 0.01.
+    (the boundary conditions pin the goal); image weight H = 0.01. Every leaf may
+    carry the same leading batch dims (weights stacked for a ``vmap``, e.g. OVS and
+    PBVS trials in one call).
 
     Attributes:
       control: ``(4,)`` diagonal R.
@@ -89,13 +91,16 @@ class Weights:
             arr = np.asarray(val, dtype=float)
             if arr.ndim == 0 and shape != ():
                 arr = np.full(shape, float(arr))
-            if arr.shape != shape:
-                raise ValueError(f"Weights.{name} must have shape {shape}, got {arr.shape}")
+            if arr.shape[arr.ndim - len(shape) :] != shape:
+                raise ValueError(
+                    f"Weights.{name} must have shape {shape} (optionally with leading "
+                    f"batch dims), got {arr.shape}"
+                )
             if not np.all(np.isfinite(arr)) or np.any(arr < 0):
                 raise ValueError(f"Weights.{name} must be finite and >= 0, got {arr.tolist()}")
             if name == "control" and np.any(arr <= 0):
                 raise ValueError(f"Weights.control must be > 0 (R > 0), got {arr.tolist()}")
-            object.__setattr__(self, name, arr if shape != () else float(arr))
+            object.__setattr__(self, name, float(arr) if arr.ndim == 0 else arr)
 
     def replace(self, **changes) -> Weights:
         """Copy with some weights changed, e.g. ``weights.replace(image=0.05)``."""

@@ -199,8 +199,14 @@ def _setup(
     dtype = start_pos.dtype
     b = spec.boundary_order
     start = State(start_pos, start_vel, start_rot, start_omega)
+    # start_thrust_rate holds (Ṫ, γ̈, γ⃛): the control-dependent start derivatives.
     y0 = state_to_flat(
-        start, params, thrust=start_thrust if has_thrust else None, thrust_rate=start_thrust_rate
+        start,
+        params,
+        thrust=start_thrust if has_thrust else None,
+        thrust_rate=start_thrust_rate[0],
+        yaw_acceleration=start_thrust_rate[1],
+        yaw_jerk=start_thrust_rate[2],
     )
     yaw_goal = y0[0, 3] + _wrap_angle(goal_yaw - y0[0, 3])
     y1 = hover_flat_boundary(goal_pos, yaw_goal, b)
@@ -213,7 +219,10 @@ def _setup(
         t_init = jnp.clip(init_offset + times, 0.0, init_t_f)
         d_init = bz.evaluate(init_points, t_init, init_t_f, FLAT_ORDER)
         d_init = d_init.at[0, :, 3].set(y0[0, 3] + _wrap_angle(d_init[0, :, 3] - y0[0, 3]))
-        past_end = (init_offset + times > init_t_f)[None, :, None] & (
+        # Past the previous plan's end it hovers (zero derivatives). The relative
+        # tolerance keeps its last sample (offset + t_f' == t_f up to rounding) from
+        # being masked: zeroing that sample's snap skews the whole fit.
+        past_end = (init_offset + times > init_t_f * (1.0 + 1e-9))[None, :, None] & (
             jnp.arange(FLAT_ORDER + 1) > 0
         )[:, None, None]
         d_init = jnp.where(past_end, 0.0, d_init)
@@ -391,6 +400,8 @@ def optimize_trajectory(
     feature_mask=None,
     start_thrust=None,
     start_thrust_rate=0.0,
+    start_yaw_acceleration=0.0,
+    start_yaw_jerk=0.0,
     rtol: float = 1e-7,
     jacobian: str = "exact",
     smooth_weight: float = 1e-3,
@@ -422,6 +433,9 @@ def optimize_trajectory(
       start_thrust, start_thrust_rate: T and Ṫ at the start [N, N/s] (the state
         does not contain them; MPC passes the control being applied). Default:
         altitude-hold thrust ``m|g|/R_33`` and Ṫ = 0.
+      start_yaw_acceleration, start_yaw_jerk: γ̈ and γ⃛ at the start [rad/s², rad/s³]
+        (they depend on τ_z and its rate, not on the state; MPC passes the values
+        of the plan being flown, so that consecutive plans join smoothly). Default 0.
       rtol: relative cost-decrease tolerance.
       jacobian: ``"exact"`` (default) or ``"forward_difference"`` (the paper's method).
       polish_iterations: exact-Newton steps after Gauss–Newton (0: none). Use a
@@ -458,6 +472,8 @@ def optimize_trajectory(
         feature_mask=feature_mask,
         start_thrust=start_thrust,
         start_thrust_rate=start_thrust_rate,
+        start_yaw_acceleration=start_yaw_acceleration,
+        start_yaw_jerk=start_yaw_jerk,
         rtol=rtol,
         jacobian=jacobian,
         smooth_weight=smooth_weight,
@@ -486,6 +502,8 @@ def _prepare(
     start_thrust_rate,
     rtol,
     jacobian,
+    start_yaw_acceleration=0.0,
+    start_yaw_jerk=0.0,
     smooth_weight,
     polish_iterations=0,
 ):
@@ -548,7 +566,15 @@ def _prepare(
     )
     if has_thrust:
         check_positive(st, "start_thrust")
-    str_ = as_float_array(start_thrust_rate, "start_thrust_rate", batch=True)
+    rates = [
+        as_float_array(v, name, batch=True)
+        for v, name in (
+            (start_thrust_rate, "start_thrust_rate"),
+            (start_yaw_acceleration, "start_yaw_acceleration"),
+            (start_yaw_jerk, "start_yaw_jerk"),
+        )
+    ]
+    str_ = jnp.stack(jnp.broadcast_arrays(*rates), -1)  # (..., 3): Ṫ, γ̈, γ⃛
     has_init = init is not None
     if has_init:
         if not isinstance(init, Trajectory):
@@ -579,7 +605,7 @@ def _prepare(
         itf,
         ioff,
     )
-    core_ndim = (1, 1, 2, 1, 0, 0, 1, 0, 2, 2, 1, None, 0, None, None, 2, 0, 0)
+    core_ndim = (1, 1, 2, 1, 0, 1, 1, 0, 2, 2, 1, None, 0, None, None, 2, 0, 0)
     in_axes, sizes = [], set()
     for a, nd in zip(args, core_ndim, strict=True):
         if nd is None:

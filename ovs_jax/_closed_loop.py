@@ -1,0 +1,539 @@
+"""Closed-loop visual servoing in simulation: MPC with OVS or PBVS (paper §III).
+
+Every ``replan_period`` (0.1 s) the controller senses, re-plans from the current
+true state (attitude, velocity and rates known, as in the paper) with a warm
+start, and the plan's controls are executed at 500 Hz (``control_period``) with a
+force noise ``w ~ N(0, σ² I)`` (σ = 1 N) through the RK4 dynamics.
+
+Two fidelities share the planning and execution code of this module:
+
+* ``rendered`` (:func:`run_rendered_trial`): the camera view and depth are
+  rendered (:mod:`ovs_jax._render`), the goal pose and the feature
+  correspondences come from OpenCV features + the 4-DoF RANSAC PnP
+  (:func:`ovs_jax.estimate_goal_pose`) — the paper's setup. A Python loop around
+  jitted pieces.
+* ``ideal`` (:func:`run_ideal_trials`): no images; the features are the
+  ground-truth projections of the goal-image landmarks that are in the field of
+  view, the goal pose is the true one. Fully jitted: a ``lax.scan`` over
+  re-plans, ``vmap``-ped over trials (speeds × methods × seeds), optionally
+  sharded over all JAX devices.
+
+Planning frame. The goal pose and feature points estimated in the current body's
+gravity-aligned frame G are moved into the world frame with the true current
+position and heading before planning. The cost is invariant to a rotation about
+gravity plus a translation, so this is the same plan as one made in G; it only
+lets consecutive plans share a frame for warm starts.
+
+Horizon. A re-plan at time t plans over ``max(t_f - t, min_horizon)`` seconds:
+the original deadline while it lasts, then a receding floor (1 s) to settle.
+
+Stopping and failure (DESIGN.md §6). A trial stops when the vehicle is within
+``goal_tolerance`` of the goal and slower than ``speed_tolerance``, or at
+``t_f + margin``. It fails when a re-plan has fewer than ``min_features``
+features (RANSAC inliers when rendered; landmarks in view when ideal) or the
+vehicle's altitude drops below ``ground_clearance``. A re-plan whose solve is
+non-finite keeps flying the last good plan (counted in ``replan_failures``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import math
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from . import _bezier as bz
+from ._camera import Camera, camera_to_pixels, in_view, world_to_camera
+from ._cost import Weights
+from ._quadrotor import QuadrotorParams, State, flat_to_state_and_controls, rk4_step
+from ._rotations import yaw_rotation
+from ._solver import SolverOptions, SolverStatus
+from ._trajectory import FLAT_ORDER, HoverGoal, Trajectory, _core, _Static
+from ._validation import as_float_array, check_int, check_positive
+
+
+@dataclasses.dataclass(frozen=True)
+class MPCOptions:
+    """Configuration of the closed loop (static: hashable, a jit cache key).
+
+    Attributes:
+      replan_period: re-plan interval [s] (paper: 10 Hz).
+      control_period: control/integration step [s] (paper: 500 Hz); must divide
+        ``replan_period``.
+      force_noise_std: σ of the external force noise [N] (paper: 1 N).
+      margin: a trial runs at most ``t_f + margin`` [s].
+      min_horizon: floor of the re-planning horizon [s].
+      cold_iterations, warm_iterations: Gauss–Newton caps of the first plan and
+        of warm-started re-plans.
+      rtol: relative cost-decrease tolerance of the solver.
+      goal_tolerance, speed_tolerance: convergence: ``|p - p_f| <`` [m] and
+        ``|v| <`` [m/s].
+      min_features: failure below this many features at a re-plan (DESIGN.md §6: 8).
+      ground_clearance: failure when the altitude drops below this [m].
+      max_features: features passed to the planner per re-plan (a random subset
+        of the inliers when there are more; padded slots are masked).
+      num_control_points, num_segments: n_k and N of the plans (paper: 20, 64).
+    """
+
+    replan_period: float = 0.1
+    control_period: float = 0.002
+    force_noise_std: float = 1.0
+    margin: float = 1.0
+    min_horizon: float = 1.0
+    cold_iterations: int = 50
+    warm_iterations: int = 10
+    rtol: float = 1e-3
+    goal_tolerance: float = 0.1
+    speed_tolerance: float = 0.1
+    min_features: int = 8
+    ground_clearance: float = 0.05
+    max_features: int = 100
+    num_control_points: int = 20
+    num_segments: int = 64
+
+    def __post_init__(self):
+        for name in (
+            "replan_period",
+            "control_period",
+            "min_horizon",
+            "goal_tolerance",
+            "speed_tolerance",
+        ):
+            check_positive(getattr(self, name), f"MPCOptions.{name}")
+        for name in ("force_noise_std", "margin"):
+            check_positive(getattr(self, name), f"MPCOptions.{name}", allow_zero=True)
+        ratio = self.replan_period / self.control_period
+        if abs(ratio - round(ratio)) > 1e-9 or round(ratio) < 1:
+            raise ValueError(
+                f"MPCOptions.control_period ({self.control_period}) must divide "
+                f"replan_period ({self.replan_period})"
+            )
+        check_int(self.min_features, "MPCOptions.min_features", minimum=1)
+        check_int(self.max_features, "MPCOptions.max_features", minimum=1)
+        check_int(self.cold_iterations, "MPCOptions.cold_iterations", minimum=1)
+        check_int(self.warm_iterations, "MPCOptions.warm_iterations", minimum=1)
+
+    @property
+    def steps_per_replan(self) -> int:
+        """Control steps between re-plans (50 at 10 Hz / 500 Hz)."""
+        return round(self.replan_period / self.control_period)
+
+    def num_replans(self, t_f: float) -> int:
+        """Re-plans of a trial that runs its full ``t_f + margin``."""
+        return math.ceil((float(t_f) + self.margin) / self.replan_period - 1e-9) + 1
+
+    def static(self, warm: bool) -> _Static:
+        """The solver's static configuration for a cold or warm-started plan."""
+        opts = SolverOptions(
+            max_iterations=self.warm_iterations if warm else self.cold_iterations, rtol=self.rtol
+        )
+        spec = bz.BezierSpec(self.num_control_points, 3, 4)
+        return _Static(spec, self.num_segments, opts, warm, True, 1e-3)
+
+
+@dataclasses.dataclass(frozen=True)
+class Scenario:
+    """Where a trial flies: start state, goal pose, camera and vehicle.
+
+    ``Scenario.default()`` is DESIGN.md §6: start (0, 0, 2) m at rest with yaw 0,
+    goal (8, 2, 2) m with yaw 0, the 640×480 60° front camera, m = 0.5 kg.
+    """
+
+    start: State
+    goal: HoverGoal
+    camera: Camera
+    params: QuadrotorParams
+
+    @classmethod
+    def default(cls) -> Scenario:
+        """The default scenario of DESIGN.md §6."""
+        return cls(
+            State.at_rest([0.0, 0.0, 2.0], 0.0),
+            HoverGoal(np.array([8.0, 2.0, 2.0]), 0.0),
+            Camera.default(),
+            QuadrotorParams(),
+        )
+
+    @property
+    def distance(self) -> float:
+        """Straight-line start–goal distance ``|Δp|`` [m] (``s_nom = |Δp| / t_f``)."""
+        return float(np.linalg.norm(np.asarray(self.goal.position) - self.start.position))
+
+
+class Landmarks(NamedTuple):
+    """Goal-image landmarks: keypoints of the goal image with known 3D positions.
+
+    Attributes:
+      points: ``(M, 3)`` world positions [m].
+      goal_pixels: ``(M, 2)`` their pixels in the goal image.
+    """
+
+    points: np.ndarray
+    goal_pixels: np.ndarray
+
+
+def goal_landmarks(
+    goal_image, goal_depth, scenario: Scenario, *, max_landmarks: int = 100, detector="sift"
+) -> Landmarks:
+    """Landmarks from the goal view: the ``max_landmarks`` strongest keypoints of the
+    goal image with a valid depth, back-projected into the world with the goal pose,
+    ``P = p_f + R_f R_BC K⁻¹ (u, v, 1) Z``.
+
+    Used for the ground-truth image error (both fidelities) and as the features of
+    the ideal fidelity. Raises ``ValueError`` when fewer than 8 remain.
+    """
+    import cv2
+
+    from ._vision import _detector, backproject_depth, to_gray_uint8
+
+    check_int(max_landmarks, "max_landmarks", minimum=1)
+    gray = to_gray_uint8(np.asarray(goal_image), "goal_image")
+    det, _ = _detector(detector, None)
+    kps = sorted(det.detect(gray, None), key=lambda k: -k.response)
+    del cv2
+    pix = np.array([k.pt for k in kps], dtype=np.float64).reshape(-1, 2)
+    pts_c, valid = backproject_depth(scenario.camera, pix, np.asarray(goal_depth))
+    pix, pts_c = pix[valid], pts_c[valid]
+    # Keep distinct locations (SIFT reports several orientations at one point).
+    _, first = np.unique(np.round(pix, 1), axis=0, return_index=True)
+    keep = np.sort(first)[:max_landmarks]
+    if keep.size < 8:
+        raise ValueError(f"the goal image has only {keep.size} landmarks with valid depth (< 8)")
+    r_wc = np.asarray(yaw_rotation(float(scenario.goal.yaw)) @ scenario.camera.body_to_camera)
+    points = np.asarray(scenario.goal.position) + pts_c[keep] @ r_wc.T
+    return Landmarks(points, pix[keep])
+
+
+# ----------------------------------------------------------------------------- pure pieces
+
+
+class Sensed(NamedTuple):
+    """Ground-truth view of the landmarks from a pose (see :func:`landmark_view`)."""
+
+    pixels: jax.Array  # (M, 2), NaN where behind
+    visible: jax.Array  # (M,) bool
+    count: jax.Array  # () int
+    error: jax.Array  # () mean |pixel - goal pixel| over visible (NaN if none)
+
+
+def landmark_view(camera: Camera, landmarks_points, goal_pixels, position, rotation) -> Sensed:
+    """Project the landmarks into the true camera: in-view mask and the
+    ground-truth image error ``mean_{i visible} |P(x, P_i) - p_i|``.
+    ``(M, 3), (M, 2), (3,), (3, 3) -> Sensed``; jittable."""
+    pc = world_to_camera(landmarks_points, position, rotation, camera)
+    z = pc[:, 2]
+    front = z > 0.1
+    pix = camera_to_pixels(pc.at[:, 2].set(jnp.where(front, z, 1.0)), camera)
+    pix = jnp.where(front[:, None], pix, jnp.nan)
+    visible = in_view(camera, pix, z)
+    count = jnp.sum(visible)
+    dist = jnp.where(visible, jnp.linalg.norm(jnp.nan_to_num(pix) - goal_pixels, axis=-1), 0.0)
+    error = jnp.where(count > 0, jnp.sum(dist) / jnp.maximum(count, 1), jnp.nan)
+    return Sensed(pix, visible, count, error)
+
+
+def _start_rates(plan: Trajectory, age):
+    """Thrust T and the control-dependent start derivatives (Ṫ, γ̈, γ⃛) of a plan at
+    time ``age`` (zero rates past its t_f, where it hovers)."""
+    flat = bz.evaluate(plan.control_points, jnp.clip(age, 0.0, plan.t_f)[None], plan.t_f, 3)[:, 0]
+    f = plan.params.mass * (flat[2, :3] - plan.params.gravity_vector)
+    thrust = jnp.linalg.norm(f)
+    rates = jnp.stack([plan.params.mass * jnp.dot(f, flat[3, :3]) / thrust, flat[2, 3], flat[3, 3]])
+    return thrust, jnp.where(age < plan.t_f, rates, 0.0)
+
+
+def plan_step(
+    state: State,
+    goal_position,
+    goal_yaw,
+    points,
+    goal_pixels,
+    mask,
+    camera: Camera,
+    horizon,
+    weights: Weights,
+    params: QuadrotorParams,
+    previous: Trajectory | None,
+    age,
+    options: MPCOptions,
+) -> Trajectory:
+    """One (re-)plan from ``state`` (pure, jittable): cold when ``previous`` is None,
+    else warm-started from ``previous`` shifted by ``age`` [s], with the start thrust
+    and the control-dependent derivatives (Ṫ, γ̈, γ⃛) continuous with what
+    ``previous`` commands at ``age``."""
+    dtype = state.position.dtype
+    if previous is None:
+        thrust = params.mass * params.gravity / state.rotation[2, 2]
+        rate = jnp.zeros((3,), dtype)
+        init = (
+            jnp.zeros((options.num_control_points, 4), dtype),
+            jnp.ones((), dtype),
+            jnp.zeros((), dtype),
+        )
+    else:
+        thrust, rate = _start_rates(previous, age)
+        init = (previous.control_points, previous.t_f, age)
+    args = (
+        state.position,
+        state.velocity,
+        state.rotation,
+        state.angular_velocity,
+        jnp.asarray(thrust, dtype),
+        jnp.asarray(rate, dtype),
+        goal_position,
+        goal_yaw,
+        points,
+        goal_pixels,
+        mask,
+        camera,
+        horizon,
+        weights,
+        params,
+        *init,
+    )
+    plan = _core(*args, config=options.static(previous is not None))
+    # Same pytree shapes for cold and warm plans (the MPC loop carries either):
+    # cost_history padded with its final value to cold_iterations + 1 entries.
+    hist = plan.info.cost_history
+    pad = max(options.cold_iterations, options.warm_iterations) + 1 - hist.shape[0]
+    hist = jnp.concatenate([hist, jnp.repeat(hist[-1:], pad)])
+    return dataclasses.replace(plan, info=dataclasses.replace(plan.info, cost_history=hist))
+
+
+class Flight(NamedTuple):
+    """One re-plan interval flown (see :func:`execute_plan`)."""
+
+    state: State  # the state at the end
+    positions: jax.Array  # (S, 3) positions after each control step
+    thrust: jax.Array  # (S,) applied thrust
+    torque: jax.Array  # (S, 3) applied torques
+
+
+def execute_plan(state: State, plan: Trajectory, age, key, options: MPCOptions) -> Flight:
+    """Fly ``plan`` from its time ``age`` for one re-plan period: S = steps_per_replan
+    RK4 steps of ``control_period`` with the plan's controls at the stage times
+    (t, t + dt/2, t + dt) and a force ``w_k ~ N(0, σ² I)`` held over each step."""
+    s, dt = options.steps_per_replan, options.control_period
+    dtype = state.position.dtype
+    t = age + dt * jnp.arange(2 * s + 1, dtype=dtype) / 2.0
+    flat = bz.evaluate(plan.control_points, jnp.clip(t, 0.0, plan.t_f), plan.t_f, FLAT_ORDER)
+    past = (t > plan.t_f)[None, :, None] & (jnp.arange(FLAT_ORDER + 1) > 0)[:, None, None]
+    flat = jnp.moveaxis(jnp.where(past, 0.0, flat), 0, 1)  # (2S+1, 5, 4)
+    _, thrust, torque = flat_to_state_and_controls(flat, plan.params)
+    u = jnp.concatenate([torque, thrust[:, None]], -1)  # (2S+1, 4)
+    stages = jnp.stack([u[0:-1:2], u[1::2], u[2::2]], 1)  # (S, 3, 4)
+    forces = options.force_noise_std * jax.random.normal(key, (s, 3), dtype)
+
+    def step(x, inputs):
+        uk, fk = inputs
+        x1 = rk4_step(x, uk, dt, plan.params, fk)
+        return x1, x1.position
+
+    final, positions = jax.lax.scan(step, state, (stages, forces))
+    return Flight(final, positions, stages[:, 0, 3], stages[:, 0, :3])
+
+
+def _tree_where(cond, a, b):
+    return jax.tree_util.tree_map(lambda x, y: jnp.where(cond, x, y), a, b)
+
+
+def _plan_ok(plan: Trajectory):
+    return (plan.info.status != SolverStatus.NONFINITE) & jnp.all(jnp.isfinite(plan.control_points))
+
+
+def _stop_flags(state: State, goal_position, t, t_f, options: MPCOptions):
+    """(converged, timed out, crashed) at a re-plan instant."""
+    near = (jnp.linalg.norm(state.position - goal_position) < options.goal_tolerance) & (
+        jnp.linalg.norm(state.velocity) < options.speed_tolerance
+    )
+    timeout = t >= t_f + options.margin - 1e-9
+    crashed = state.position[2] < options.ground_clearance
+    return near, timeout, crashed
+
+
+# ----------------------------------------------------------------------------- ideal
+
+
+class IdealTrace(NamedTuple):
+    """Per-trial arrays of the jitted ideal loop (leading dims: trials, re-plans)."""
+
+    time: jax.Array  # (R,) re-plan times
+    active: jax.Array  # (R,) the vehicle was flying the interval after this re-plan
+    error: jax.Array  # (R,) ground-truth image error at the re-plan (NaN if none)
+    count: jax.Array  # (R,) landmarks in view
+    positions: jax.Array  # (R, S, 3) flown positions
+    thrust: jax.Array  # (R, S)
+    torque: jax.Array  # (R, S, 3)
+    plan_positions: jax.Array  # (R, N+1, 3) each re-plan's planned path
+    replan_ok: jax.Array  # (R,)
+    failed: jax.Array  # ()
+    failure_time: jax.Array  # () (NaN when not failed)
+    final_position: jax.Array  # (3,)
+    start_position: jax.Array  # (3,)
+
+
+def _ideal_trial(t_f, weights, key, fixed, *, options: MPCOptions, num_replans: int):
+    """One ideal-fidelity trial (no batch dims). ``fixed``: (start, goal position, goal
+    yaw, landmark points, goal pixels, camera, params)."""
+    start, goal_p, goal_yaw, pts, gpix, camera, params = fixed
+    sensed0 = landmark_view(camera, pts, gpix, start.position, start.rotation)
+    plan0 = plan_step(
+        start,
+        goal_p,
+        goal_yaw,
+        pts,
+        gpix,
+        sensed0.visible.astype(pts.dtype),
+        camera,
+        t_f,
+        weights,
+        params,
+        None,
+        0.0,
+        options,
+    )
+    nan = jnp.full((), jnp.nan, pts.dtype)
+
+    def body(carry, i):
+        state, plan, age, active, failed, fail_t = carry
+        t = i * options.replan_period
+        seen = landmark_view(camera, pts, gpix, state.position, state.rotation)
+        near, timeout, crashed = _stop_flags(state, goal_p, t, t_f, options)
+        fail_now = active & ((seen.count < options.min_features) | crashed)
+        flying = active & ~(fail_now | near | timeout)
+        horizon = jnp.maximum(t_f - t, options.min_horizon)
+        new = plan_step(
+            state,
+            goal_p,
+            goal_yaw,
+            pts,
+            gpix,
+            seen.visible.astype(pts.dtype),
+            camera,
+            horizon,
+            weights,
+            params,
+            plan,
+            age,
+            options,
+        )
+        ok = _plan_ok(new)
+        plan = _tree_where(ok, new, plan)
+        age = jnp.where(ok, 0.0, age)
+        flight = execute_plan(state, plan, age, jax.random.fold_in(key, i), options)
+        out = (
+            t,
+            flying,
+            jnp.where(active, seen.error, nan),
+            seen.count,
+            flight.positions,
+            flight.thrust,
+            flight.torque,
+            plan.position,
+            ok,
+        )
+        state = _tree_where(flying, flight.state, state)
+        carry = (
+            state,
+            plan,
+            age + options.replan_period,
+            flying,
+            failed | fail_now,
+            jnp.where(fail_now, t, fail_t),
+        )
+        return carry, out
+
+    init = (start, plan0, jnp.zeros((), pts.dtype), jnp.asarray(True), jnp.asarray(False), nan)
+    (state, *_, failed, fail_t), outs = jax.lax.scan(
+        body, init, jnp.arange(num_replans, dtype=pts.dtype)
+    )
+    return IdealTrace(*outs, failed, fail_t, state.position, start.position)
+
+
+@functools.lru_cache(maxsize=16)
+def _ideal_fn(options: MPCOptions, num_replans: int, num_devices: int):
+    fn = jax.vmap(
+        functools.partial(_ideal_trial, options=options, num_replans=num_replans),
+        in_axes=(0, 0, 0, None),
+    )
+    if num_devices > 1:
+        from jax.sharding import Mesh, PartitionSpec
+
+        mesh = Mesh(np.array(jax.devices()[:num_devices]), ("trials",))
+        spec = PartitionSpec("trials")
+        fn = jax.shard_map(
+            fn, mesh=mesh, in_specs=(spec, spec, spec, PartitionSpec()), out_specs=spec
+        )
+    return jax.jit(fn)
+
+
+def _stack_weights(weights: list[Weights]) -> Weights:
+    leaves = [jax.tree_util.tree_leaves(w) for w in weights]
+    treedef = jax.tree_util.tree_structure(weights[0])
+    stacked = [jnp.stack([jnp.asarray(x[i]) for x in leaves]) for i in range(len(leaves[0]))]
+    return jax.tree_util.tree_unflatten(treedef, stacked)
+
+
+def run_ideal_trials(
+    scenario: Scenario,
+    landmarks: Landmarks,
+    t_f,
+    weights: list[Weights],
+    seeds,
+    *,
+    options: MPCOptions | None = None,
+    devices: int | str = 1,
+    num_replans: int | None = None,
+) -> IdealTrace:
+    """Run B ideal-fidelity trials in one jitted, vmapped call.
+
+    Args:
+      scenario: :class:`Scenario`.
+      landmarks: :class:`Landmarks` (the features; ground-truth projections).
+      t_f: ``(B,)`` final times [s] (> 0).
+      weights: B :class:`Weights` (OVS or ``Weights.pbvs()`` per trial).
+      seeds: ``(B,)`` ints, the force-noise seeds.
+      options: :class:`MPCOptions`.
+      devices: 1, a device count, or ``"all"``: shard the trials over that many
+        JAX devices (``jax.shard_map``; the batch is padded to a multiple).
+      num_replans: scan length (default: enough for the largest t_f + margin);
+        fixing it across calls avoids recompiles.
+
+    Returns:
+      :class:`IdealTrace` with leading dim B (NumPy arrays).
+    """
+    options = MPCOptions() if options is None else options
+    t_f = as_float_array(t_f, "t_f", (None,))
+    b = t_f.shape[0]
+    if b == 0:
+        raise ValueError("no trials: t_f is empty")
+    check_positive(t_f, "t_f")
+    if len(weights) != b or len(seeds) != b:
+        raise ValueError(f"t_f, weights and seeds must have the same length, got {b}, "
+                         f"{len(weights)}, {len(seeds)}")
+    n_dev = jax.device_count() if devices == "all" else check_int(devices, "devices", minimum=1)
+    if n_dev > jax.device_count():
+        raise ValueError(f"devices={n_dev} but JAX sees {jax.device_count()} device(s)")
+    if num_replans is None:
+        num_replans = options.num_replans(float(np.max(np.asarray(t_f))))
+    pad = (-b) % n_dev
+    idx = np.concatenate([np.arange(b), np.zeros(pad, int)])
+    keys = jnp.stack([jax.random.PRNGKey(int(seeds[i])) for i in idx])
+    w = _stack_weights([weights[i] for i in idx])
+    pts = as_float_array(landmarks.points, "landmarks.points", (None, 3))
+    gpix = as_float_array(landmarks.goal_pixels, "landmarks.goal_pixels", (pts.shape[0], 2))
+    fixed = (
+        jax.tree_util.tree_map(jnp.asarray, scenario.start),
+        jnp.asarray(scenario.goal.position, pts.dtype),
+        jnp.asarray(scenario.goal.yaw, pts.dtype),
+        pts,
+        gpix,
+        scenario.camera,
+        scenario.params,
+    )
+    out = _ideal_fn(options, int(num_replans), n_dev)(t_f[idx], w, keys, fixed)
+    return jax.tree_util.tree_map(lambda a: np.asarray(a)[:b], out)
