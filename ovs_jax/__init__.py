@@ -58,6 +58,8 @@ from ._trajectory import HoverGoal as HoverGoal
 from ._trajectory import Trajectory as Trajectory
 from ._trajectory import optimize_trajectory as optimize_trajectory
 from ._vision import FeatureMatches as FeatureMatches
+from ._vision import ImageFeatures as ImageFeatures
 from ._vision import backproject_depth as backproject_depth
+from ._vision import describe_image as describe_image
 from ._vision import match_features as match_features
 from ._vision import to_gray_uint8 as to_gray_uint8

@@ -513,8 +513,10 @@ def run_ideal_trials(
         raise ValueError("no trials: t_f is empty")
     check_positive(t_f, "t_f")
     if len(weights) != b or len(seeds) != b:
-        raise ValueError(f"t_f, weights and seeds must have the same length, got {b}, "
-                         f"{len(weights)}, {len(seeds)}")
+        raise ValueError(
+            f"t_f, weights and seeds must have the same length, got {b}, "
+            f"{len(weights)}, {len(seeds)}"
+        )
     n_dev = jax.device_count() if devices == "all" else check_int(devices, "devices", minimum=1)
     if n_dev > jax.device_count():
         raise ValueError(f"devices={n_dev} but JAX sees {jax.device_count()} device(s)")
@@ -537,3 +539,349 @@ def run_ideal_trials(
     )
     out = _ideal_fn(options, int(num_replans), n_dev)(t_f[idx], w, keys, fixed)
     return jax.tree_util.tree_map(lambda a: np.asarray(a)[:b], out)
+
+
+# ----------------------------------------------------------------------------- records
+
+
+@dataclasses.dataclass
+class TrialRecord:
+    """What one closed-loop trial did (NumPy; both fidelities).
+
+    Per re-plan (R entries, 10 Hz): ``replan_times``, ``pixel_error`` (the authors'
+    image error: mean pixel distance of the matched pairs used for the pose, i.e.
+    the RANSAC inliers; ideal: of the landmarks in view), ``gt_pixel_error``
+    (goal-image landmarks projected into the true camera, mean over those in view),
+    ``num_matches`` (ratio-test matches; ideal: landmarks in view),
+    ``num_inliers`` (RANSAC inliers; ideal: landmarks in view), ``num_visible``
+    (landmarks in view), ``plan_positions`` ``(R, N+1, 3)`` (the plan flown after
+    that re-plan). Per control step (K = 500 Hz samples): ``times``,
+    ``positions`` ``(K + 1, 3)`` (from the start), ``thrust`` ``(K,)``, ``torque``
+    ``(K, 3)``.
+    """
+
+    method: str
+    fidelity: str
+    t_f: float
+    s_nom: float
+    seed: int
+    replan_times: np.ndarray
+    pixel_error: np.ndarray
+    gt_pixel_error: np.ndarray
+    num_matches: np.ndarray
+    num_inliers: np.ndarray
+    num_visible: np.ndarray
+    plan_positions: np.ndarray
+    times: np.ndarray
+    positions: np.ndarray
+    thrust: np.ndarray
+    torque: np.ndarray
+    failed: bool
+    failure_time: float | None
+    replan_failures: int
+    goal_position: np.ndarray
+
+    def metrics(self) -> dict:
+        """The ``results.json`` fields of this trial (None where a value does not exist)."""
+
+        def stat(fn, a):
+            a = np.asarray(a, float)
+            a = a[np.isfinite(a)]
+            return float(fn(a)) if a.size else None
+
+        k = self.thrust.size
+        return {
+            "method": self.method,
+            "t_f": float(self.t_f),
+            "s_nom": float(self.s_nom),
+            "seed": int(self.seed),
+            "fidelity": self.fidelity,
+            "failed": bool(self.failed),
+            "failure_time": None if self.failure_time is None else float(self.failure_time),
+            "avg_pixel_error": stat(np.mean, self.pixel_error),
+            "max_pixel_error": stat(np.max, self.pixel_error),
+            "avg_gt_pixel_error": stat(np.mean, self.gt_pixel_error),
+            "max_gt_pixel_error": stat(np.max, self.gt_pixel_error),
+            "rms_thrust": float(np.sqrt(np.mean(self.thrust**2))) if k else None,
+            "rms_torque": float(np.sqrt(np.mean(np.sum(self.torque**2, -1)))) if k else None,
+            "final_position_error": float(np.linalg.norm(self.positions[-1] - self.goal_position)),
+            "duration": float(self.times[-1]),
+            "replan_failures": int(self.replan_failures),
+        }
+
+
+def records_from_ideal(
+    trace: IdealTrace, methods, t_f, seeds, scenario: Scenario, options: MPCOptions
+) -> list[TrialRecord]:
+    """Split a batched :class:`IdealTrace` into per-trial :class:`TrialRecord` s (the
+    intervals after the trial stopped are dropped)."""
+    out = []
+    s = options.steps_per_replan
+    for b in range(len(methods)):
+        active = np.asarray(trace.active[b], bool)
+        n_fly = int(active.sum())  # flying intervals are a prefix
+        # re-plans that happened: the flying ones plus the one at which it stopped
+        n_rep = min(n_fly + 1, active.size)
+        err = np.asarray(trace.error[b][:n_rep], float)
+        count = np.asarray(trace.count[b][:n_rep], int)
+        pos = np.concatenate(
+            [trace.start_position[b][None], trace.positions[b][:n_fly].reshape(-1, 3)]
+        )
+        failed = bool(trace.failed[b])
+        out.append(
+            TrialRecord(
+                method=methods[b],
+                fidelity="ideal",
+                t_f=float(t_f[b]),
+                s_nom=scenario.distance / float(t_f[b]),
+                seed=int(seeds[b]),
+                replan_times=np.asarray(trace.time[b][:n_rep], float),
+                pixel_error=err,
+                gt_pixel_error=err.copy(),
+                num_matches=count,
+                num_inliers=count.copy(),
+                num_visible=count.copy(),
+                plan_positions=np.asarray(trace.plan_positions[b][:n_fly]),
+                times=options.control_period * np.arange(n_fly * s + 1),
+                positions=pos,
+                thrust=np.asarray(trace.thrust[b][:n_fly]).reshape(-1),
+                torque=np.asarray(trace.torque[b][:n_fly]).reshape(-1, 3),
+                failed=failed,
+                failure_time=float(trace.failure_time[b]) if failed else None,
+                replan_failures=int((~np.asarray(trace.replan_ok[b][:n_fly], bool)).sum()),
+                goal_position=np.asarray(scenario.goal.position, float),
+            )
+        )
+    return out
+
+
+# ----------------------------------------------------------------------------- rendered
+
+
+class ReplanEvent(NamedTuple):
+    """Passed to the ``observer`` of :func:`run_rendered_trial` at every re-plan."""
+
+    index: int
+    time: float
+    state: State
+    image: np.ndarray  # (H, W, 3) BGR current view
+    pose: object  # GoalPose
+    plan: Trajectory | None  # the plan flown from here (None when the trial stops)
+    gt_pixel_error: float
+    stopped: str | None  # None, "converged", "timeout" or "failed"
+
+
+_plan_jit = jax.jit(plan_step, static_argnames=("options",))
+_execute_jit = jax.jit(execute_plan, static_argnames=("options",))
+_landmark_view_jit = jax.jit(landmark_view)
+
+
+def _yaw_roll_pitch(r: np.ndarray):
+    """Heading, roll and pitch of ``R_WB = Rz(ψ) Ry(θ) Rx(φ)``."""
+    yaw = math.atan2(r[1, 0], r[0, 0])
+    r_gb = np.asarray(yaw_rotation(-yaw)) @ r
+    pitch = math.asin(float(np.clip(-r_gb[2, 0], -1.0, 1.0)))
+    roll = math.atan2(r_gb[2, 1], r_gb[2, 2])
+    return yaw, roll, pitch
+
+
+class Renderer:
+    """Float32 renderer of a scene for the closed loop (``__call__(position, rotation)``
+    → :class:`~ovs_jax._render.Render` as NumPy)."""
+
+    def __init__(self, scene, camera: Camera):
+        from ._render import render_jit, scene_arrays
+        from ._scene import Scene
+
+        if not isinstance(scene, Scene):
+            raise TypeError(f"scene must be an ovs_jax.Scene, got {type(scene).__name__}")
+        self._scene = scene_arrays(scene, jnp.float32)
+        self._camera = jax.tree_util.tree_map(lambda a: jnp.asarray(a, jnp.float32), camera)
+        self._render = render_jit
+
+    def __call__(self, position, rotation):
+        out = self._render(
+            self._scene,
+            self._camera,
+            jnp.asarray(position, jnp.float32),
+            jnp.asarray(rotation, jnp.float32),
+        )
+        return jax.tree_util.tree_map(np.asarray, out)
+
+
+def run_rendered_trial(
+    scenario: Scenario,
+    renderer: Renderer,
+    goal_image,
+    landmarks: Landmarks,
+    t_f: float,
+    weights: Weights,
+    seed: int,
+    *,
+    method: str = "ovs",
+    options: MPCOptions | None = None,
+    detector: str = "sift",
+    max_features: int | None = 1000,
+    observer=None,
+) -> TrialRecord:
+    """One rendered-fidelity closed-loop trial (the paper's setup).
+
+    Every re-plan: render the true view + depth, :func:`ovs_jax.estimate_goal_pose`
+    against ``goal_image`` (roll/pitch from the true attitude, as from an IMU),
+    move the goal and inlier points into the world with the true pose, re-plan
+    (warm), fly one period. ``observer(ReplanEvent)`` is called at every re-plan
+    (e.g. a Rerun logger); it sees host data only. ``goal_image`` may be its
+    :class:`~ovs_jax.ImageFeatures` (described once); ``detector`` and
+    ``max_features`` (keypoints per image, default 1000 to bound the matching
+    time) go to :func:`ovs_jax.estimate_goal_pose`.
+
+    Returns:
+      :class:`TrialRecord` (a lost trial is recorded as failed, never raised).
+    """
+    from ._goal_pose import estimate_goal_pose
+    from ._vision import ImageFeatures, describe_image
+
+    options = MPCOptions() if options is None else options
+    check_positive(t_f, "t_f")
+    if not isinstance(goal_image, ImageFeatures):
+        goal_image = describe_image(goal_image, detector=detector, max_features=max_features)
+    camera, params = scenario.camera, scenario.params
+    dtype = jnp.result_type(float)
+    state = jax.tree_util.tree_map(lambda a: jnp.asarray(a, dtype), scenario.start)
+    goal_true = np.asarray(scenario.goal.position, float)
+    lm_pts = jnp.asarray(landmarks.points, dtype)
+    lm_pix = jnp.asarray(landmarks.goal_pixels, dtype)
+    key = jax.random.PRNGKey(int(seed))
+    rng = np.random.default_rng(int(seed))
+    m_max = options.max_features
+    plan, age = None, 0.0
+    rec = dict(t=[], err=[], gt=[], matches=[], inliers=[], visible=[], plans=[])
+    positions = [np.asarray(state.position)]
+    thrusts, torques = [], []
+    failed, failure_time, replan_failures = False, None, 0
+    for i in range(options.num_replans(t_f)):
+        t = i * options.replan_period
+        r = np.asarray(state.rotation)
+        p = np.asarray(state.position)
+        view = renderer(p, r)
+        yaw, roll, pitch = _yaw_roll_pitch(r)
+        pose = estimate_goal_pose(
+            view.bgr,
+            view.depth,
+            goal_image,
+            camera,
+            roll=roll,
+            pitch=pitch,
+            detector=detector,
+            max_features=max_features,
+            min_inliers=options.min_features,
+            seed=int(seed) * 100_003 + i,
+        )
+        seen = _landmark_view_jit(camera, lm_pts, lm_pix, state.position, state.rotation)
+        err = (
+            float(np.mean(np.linalg.norm(pose.pixels - pose.goal_pixels, axis=-1)))
+            if pose.num_inliers > 0 and pose.pixels.shape[0] > 0
+            else float("nan")
+        )
+        rec["t"].append(t)
+        rec["err"].append(err)
+        rec["gt"].append(float(seen.error))
+        rec["matches"].append(pose.num_matches)
+        rec["inliers"].append(pose.num_inliers)
+        rec["visible"].append(int(seen.count))
+        near, timeout, crashed = (
+            bool(f) for f in _stop_flags(state, jnp.asarray(goal_true, dtype), t, t_f, options)
+        )
+        stopped = None
+        if pose.num_inliers < options.min_features or crashed:
+            failed, failure_time, stopped = True, t, "failed"
+        elif near:
+            stopped = "converged"
+        elif timeout:
+            stopped = "timeout"
+        if stopped is None and pose.ok:
+            rot_g = np.asarray(yaw_rotation(yaw))
+            goal_p = p + rot_g @ pose.position
+            goal_yaw = yaw + pose.yaw
+            pts = p + pose.points_world @ rot_g.T
+            gpix = pose.goal_pixels
+            if pts.shape[0] > m_max:
+                pick = np.sort(rng.choice(pts.shape[0], m_max, replace=False))
+                pts, gpix = pts[pick], gpix[pick]
+            mask = np.zeros(m_max)
+            mask[: pts.shape[0]] = 1.0
+            pts = np.concatenate([pts, np.zeros((m_max - pts.shape[0], 3))])
+            gpix = np.concatenate([gpix, np.zeros((m_max - gpix.shape[0], 2))])
+            horizon = max(t_f - t, options.min_horizon)
+            new = _plan_jit(
+                state,
+                jnp.asarray(goal_p, dtype),
+                jnp.asarray(goal_yaw, dtype),
+                jnp.asarray(pts, dtype),
+                jnp.asarray(gpix, dtype),
+                jnp.asarray(mask, dtype),
+                camera,
+                jnp.asarray(horizon, dtype),
+                weights,
+                params,
+                plan,
+                jnp.asarray(age, dtype),
+                options=options,
+            )
+            if bool(_plan_ok(new)):
+                plan, age = new, 0.0
+            else:
+                replan_failures += 1
+        elif stopped is None:
+            replan_failures += 1
+        if stopped is None and plan is None:
+            failed, failure_time, stopped = True, t, "failed"  # no plan to fly at all
+        if observer is not None:
+            observer(
+                ReplanEvent(
+                    i,
+                    t,
+                    state,
+                    view.bgr,
+                    pose,
+                    None if stopped else plan,
+                    float(seen.error),
+                    stopped,
+                )
+            )
+        if stopped is not None:
+            break
+        rec["plans"].append(np.asarray(plan.position))
+        flight = _execute_jit(
+            state, plan, jnp.asarray(age, dtype), jax.random.fold_in(key, i), options=options
+        )
+        state = flight.state
+        age += options.replan_period
+        positions.append(np.asarray(flight.positions))
+        thrusts.append(np.asarray(flight.thrust))
+        torques.append(np.asarray(flight.torque))
+    n_k = len(thrusts) * options.steps_per_replan
+    return TrialRecord(
+        method=method,
+        fidelity="rendered",
+        t_f=float(t_f),
+        s_nom=scenario.distance / float(t_f),
+        seed=int(seed),
+        replan_times=np.asarray(rec["t"]),
+        pixel_error=np.asarray(rec["err"]),
+        gt_pixel_error=np.asarray(rec["gt"]),
+        num_matches=np.asarray(rec["matches"], int),
+        num_inliers=np.asarray(rec["inliers"], int),
+        num_visible=np.asarray(rec["visible"], int),
+        plan_positions=np.asarray(rec["plans"]).reshape(-1, options.num_segments + 1, 3),
+        times=options.control_period * np.arange(n_k + 1),
+        positions=np.concatenate([positions[0][None], *positions[1:]])
+        if thrusts
+        else positions[0][None],
+        thrust=np.concatenate(thrusts) if thrusts else np.zeros(0),
+        torque=np.concatenate(torques) if torques else np.zeros((0, 3)),
+        failed=failed,
+        failure_time=failure_time,
+        replan_failures=replan_failures,
+        goal_position=goal_true,
+    )

@@ -9,7 +9,7 @@ import numpy as np
 
 from ._camera import Camera
 from ._pnp import PnPStatus, gravity_from_body, solve_pnp_4dof
-from ._vision import backproject_depth, match_features, to_gray_uint8
+from ._vision import ImageFeatures, backproject_depth, match_features, to_gray_uint8
 
 
 class GoalPoseStatus(enum.IntEnum):
@@ -108,7 +108,8 @@ def estimate_goal_pose(
     Args:
       image: current image, ``(height, width)`` gray or ``(height, width, 3)`` BGR.
       depth: ``(height, width)`` metric depth along the optical axis [m].
-      goal_image: goal image, same size.
+      goal_image: goal image, same size, or its :class:`~ovs_jax.ImageFeatures` from
+        :func:`ovs_jax.describe_image` (a fixed goal described once).
       camera: :class:`Camera` of both images.
       roll, pitch: current body roll and pitch (IMU) [rad].
       detector, ratio, max_features: see :func:`ovs_jax.match_features`.
@@ -126,10 +127,10 @@ def estimate_goal_pose(
         raise TypeError(f"camera must be an ovs_jax.Camera, got {type(camera).__name__}")
     expect = (camera.height, camera.width)
     for name, img in (("image", image), ("goal_image", goal_image)):
-        gray = to_gray_uint8(img, name)
-        if gray.shape != expect:
+        shape = img.shape if isinstance(img, ImageFeatures) else to_gray_uint8(img, name).shape
+        if tuple(shape) != expect:
             raise ValueError(
-                f"{name} has size {gray.shape[::-1]} (W, H) but the camera is {expect[::-1]}"
+                f"{name} has size {tuple(shape)[::-1]} (W, H) but the camera is {expect[::-1]}"
             )
     depth = np.asarray(depth)
     if depth.shape != expect:

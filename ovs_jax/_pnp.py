@@ -288,9 +288,9 @@ def _pnp_core(
 
 
 def _bucket(n: int) -> int:
-    """Pad sizes to a multiple of 64 (powers of two above 1024) so that varying match
+    """Pad sizes to a multiple of 64 (powers of two above 512) so that varying match
     counts reuse a few compiled shapes."""
-    if n > 1024:
+    if n > 512:
         return 1 << (n - 1).bit_length()
     return max(64, -(-n // 64) * 64)
 

@@ -71,6 +71,40 @@ def to_gray_uint8(image, name: str = "image") -> np.ndarray:
     return np.ascontiguousarray(img)
 
 
+class ImageFeatures(NamedTuple):
+    """Keypoints and descriptors of one image (see :func:`describe_image`); pass it
+    as ``goal_image`` to :func:`match_features` / :func:`ovs_jax.estimate_goal_pose`
+    to describe a fixed goal image once instead of at every call.
+
+    Attributes:
+      pixels: ``(K, 2)`` keypoint (u, v).
+      descriptors: ``(K, D)`` (float32 for SIFT, uint8 for ORB), or None when K = 0.
+      detector: ``"sift"`` or ``"orb"``; max_features: the cap used.
+      shape: ``(H, W)`` of the image.
+    """
+
+    pixels: np.ndarray
+    descriptors: np.ndarray | None
+    detector: str
+    max_features: int | None
+    shape: tuple[int, int]
+
+
+def describe_image(image, *, detector: str = "sift", max_features: int | None = None):
+    """Detect and describe keypoints of an image once: :class:`ImageFeatures`."""
+    _check_max_features(max_features)
+    gray = to_gray_uint8(image, "image")
+    det, _ = _detector(detector, max_features)
+    kps, desc = det.detectAndCompute(gray, None)
+    pix = np.array([k.pt for k in kps], dtype=np.float64).reshape(-1, 2)
+    return ImageFeatures(pix, desc, detector, max_features, gray.shape)
+
+
+def _check_max_features(max_features):
+    if max_features is not None and int(max_features) < 1:
+        raise ValueError(f"max_features must be >= 1 or None, got {max_features}")
+
+
 def _detector(kind: str, max_features: int | None):
     if kind == "sift":
         return cv2.SIFT_create(nfeatures=int(max_features or 0)), cv2.NORM_L2
@@ -96,7 +130,7 @@ def match_features(
 
     Args:
       image: current image (see :func:`to_gray_uint8` for accepted formats).
-      goal_image: goal image.
+      goal_image: goal image, or its :class:`ImageFeatures` (computed once).
       detector: ``"sift"`` or ``"orb"``.
       ratio: Lowe ratio in (0, 1] (the authors used 0.85).
       max_features: cap on keypoints per image (None: SIFT unlimited, ORB 2000).
@@ -106,24 +140,31 @@ def match_features(
     """
     if not (0.0 < float(ratio) <= 1.0):
         raise ValueError(f"ratio must be in (0, 1], got {ratio}")
-    if max_features is not None and int(max_features) < 1:
-        raise ValueError(f"max_features must be >= 1 or None, got {max_features}")
-    gray = to_gray_uint8(image, "image")
-    goal = to_gray_uint8(goal_image, "goal_image")
-    det, norm = _detector(detector, max_features)
-    kp1, d1 = det.detectAndCompute(gray, None)
-    kp2, d2 = det.detectAndCompute(goal, None)
-    empty = FeatureMatches(np.zeros((0, 2)), np.zeros((0, 2)), np.zeros(0), len(kp1), len(kp2))
-    if d1 is None or d2 is None or len(kp1) == 0 or len(kp2) < 2:
+    _check_max_features(max_features)
+    if isinstance(goal_image, ImageFeatures):
+        if (goal_image.detector, goal_image.max_features) != (detector, max_features):
+            raise ValueError(
+                f"goal features were computed with detector={goal_image.detector!r}, "
+                f"max_features={goal_image.max_features}; this call asks for "
+                f"detector={detector!r}, max_features={max_features}"
+            )
+        goal = goal_image
+    else:
+        goal = describe_image(goal_image, detector=detector, max_features=max_features)
+    cur = describe_image(image, detector=detector, max_features=max_features)
+    _, norm = _detector(detector, max_features)
+    n1, n2 = len(cur.pixels), len(goal.pixels)
+    empty = FeatureMatches(np.zeros((0, 2)), np.zeros((0, 2)), np.zeros(0), n1, n2)
+    if cur.descriptors is None or goal.descriptors is None or n1 == 0 or n2 < 2:
         return empty
-    pairs = cv2.BFMatcher(norm).knnMatch(d1, d2, k=2)
+    pairs = cv2.BFMatcher(norm).knnMatch(cur.descriptors, goal.descriptors, k=2)
     good = [p[0] for p in pairs if len(p) == 2 and p[0].distance < ratio * p[1].distance]
     if not good:
         return empty
-    pix = np.array([kp1[m.queryIdx].pt for m in good], dtype=np.float64)
-    gpix = np.array([kp2[m.trainIdx].pt for m in good], dtype=np.float64)
+    pix = cur.pixels[[m.queryIdx for m in good]]
+    gpix = goal.pixels[[m.trainIdx for m in good]]
     dist = np.array([m.distance for m in good], dtype=np.float64)
-    return FeatureMatches(pix, gpix, dist, len(kp1), len(kp2))
+    return FeatureMatches(pix, gpix, dist, n1, n2)
 
 
 def backproject_depth(camera: Camera, pixels, depth_map):

@@ -147,6 +147,54 @@ def _tune(args: argparse.Namespace) -> int:
     return 0
 
 
+def _sweep(args: argparse.Namespace) -> int:
+    import jax
+
+    jax.config.update("jax_enable_x64", True)
+    if args.devices != "1":
+        devices = "all" if args.devices == "all" else int(args.devices)
+    else:
+        devices = 1
+    from ._closed_loop import MPCOptions
+    from ._sweep import PAPER_FINAL_TIMES, TRACK_FINAL_TIMES, SweepConfig, run_sweep
+
+    tfs = args.tf or (TRACK_FINAL_TIMES if args.mode == "track" else PAPER_FINAL_TIMES)
+    try:
+        config = SweepConfig(
+            fidelity=args.fidelity,
+            mode=args.mode,
+            final_times=tuple(tfs),
+            methods=tuple(args.methods),
+            seeds=args.seeds,
+            scene=args.scene,
+            detector=args.detector,
+            max_features=None if args.max_features == 0 else args.max_features,
+            options=MPCOptions(force_noise_std=args.noise),
+            devices=devices,
+            batch_size=args.batch_size,
+        )
+    except ValueError as e:
+        print(f"ovs: error: {e}", file=sys.stderr)
+        return 2
+    recorder = None
+    if args.rerun:
+        from ._recording import SweepRecorder
+
+        recorder = SweepRecorder(args.rerun)
+    rows = run_sweep(
+        config, args.out, resume=args.resume, progress=not args.no_progress, recorder=recorder
+    )
+    if recorder is not None:
+        recorder.close()
+    from ._figures import format_table
+
+    print(format_table(rows, config.mode))
+    print(f"wrote {args.out}/results.json, table.md, image_error.png, trajectories.png")
+    if args.rerun:
+        print(f"wrote {args.rerun} (open it with: rerun {args.rerun})")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of ``ovs``."""
     parser = argparse.ArgumentParser(prog="ovs", description=__doc__)
@@ -191,15 +239,51 @@ def build_parser() -> argparse.ArgumentParser:
     tune.add_argument("--segments", type=int, default=64)
     tune.add_argument("--seed", type=int, default=0)
     tune.set_defaults(func=_tune)
+    sw = sub.add_parser(
+        "sweep",
+        help="closed-loop OVS vs PBVS over speeds (paper Tables I–II; III with --mode track)",
+    )
+    sw.add_argument("--fidelity", choices=("rendered", "ideal"), default="rendered")
+    sw.add_argument(
+        "--mode", choices=("mpc", "track"), default="mpc", help="mpc: §III; track: plan once, §IV"
+    )
+    sw.add_argument(
+        "--tf",
+        type=float,
+        nargs="+",
+        default=None,
+        help="final times [s] (default: 4.0 3.8 3.6 3.4 3.2 3.0 2.8; track: 6.0 5.0 4.0 3.5)",
+    )
+    sw.add_argument("--methods", nargs="+", choices=("ovs", "pbvs"), default=["ovs", "pbvs"])
+    sw.add_argument("--seeds", type=int, default=1, help="force-noise seeds per cell")
+    sw.add_argument("--out", default="sweep", help="output folder (default ./sweep)")
+    sw.add_argument("--resume", action="store_true", help="continue the sweep in --out")
+    sw.add_argument("--noise", type=float, default=1.0, help="force noise σ [N] (default 1)")
+    sw.add_argument("--detector", choices=("sift", "orb"), default="sift")
+    sw.add_argument(
+        "--max-features", type=int, default=1000, help="keypoints per image (0: unlimited)"
+    )
+    sw.add_argument("--devices", default="1", help="ideal fidelity: 1, N or 'all' JAX devices")
+    sw.add_argument(
+        "--batch-size", type=int, default=None, help="ideal fidelity: trials per jitted call"
+    )
+    sw.add_argument("--scene", default=None, help="scene JSON file (default: the packaged one)")
+    sw.add_argument("--rerun", default=None, metavar="FILE.rrd", help="write a Rerun recording")
+    sw.add_argument("--no-progress", action="store_true", help="no progress bar")
+    sw.set_defaults(func=_sweep)
     return parser
 
 
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the ``ovs`` console script."""
     args = build_parser().parse_args(argv)
-    tfs = args.tf if isinstance(getattr(args, "tf", None), list) else [getattr(args, "tf", 1.0)]
+    tf = getattr(args, "tf", None)
+    tfs = tf if isinstance(tf, list) else [1.0 if tf is None else tf]
     if min(tfs) <= 0:
         print("ovs: error: --tf must be > 0", file=sys.stderr)
+        return 2
+    if getattr(args, "seeds", 1) < 1:
+        print("ovs: error: --seeds must be >= 1", file=sys.stderr)
         return 2
     if getattr(args, "features", 1) < 1:
         print("ovs: error: --features must be >= 1", file=sys.stderr)

@@ -1,0 +1,173 @@
+"""Tables and figures of a sweep (an edge module: matplotlib and file output).
+
+``table.md`` is laid out like the paper's Tables I–II (and III for the tracking
+mode): one row per t_f, OVS and PBVS side by side, ``mean ± std`` over seeds,
+"Failure" where every seed failed and "k/n failed" where some did (their
+statistics then cover the trials that did not fail). ``image_error.png`` shows
+the error tracks (the paper's Figs. 5/6b), ``trajectories.png`` the flown 3D
+paths (Fig. 6a).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+_COLUMNS_MPC = (
+    ("Avg. pixel error (px)", "avg_pixel_error", 1),
+    ("Max pixel error (px)", "max_pixel_error", 1),
+    ("Avg. GT pixel error (px)", "avg_gt_pixel_error", 1),
+    ("Max GT pixel error (px)", "max_gt_pixel_error", 1),
+    ("RMS torque (N·m)", "rms_torque", 4),
+    ("RMS thrust (N)", "rms_thrust", 2),
+)
+_COLUMNS_TRACK = (
+    ("Avg. pixel error (px)", "avg_pixel_error", 1),
+    ("Avg. GT pixel error (px)", "avg_gt_pixel_error", 1),
+    ("Final position error (m)", "final_position_error", 2),
+)
+
+
+def _cell(rows: list[dict], field: str, digits: int) -> str:
+    if not rows:
+        return "–"
+    failed = [r for r in rows if r["failed"]]
+    ok = [r[field] for r in rows if not r["failed"] and r[field] is not None]
+    if len(failed) == len(rows):
+        return "Failure"
+    vals = np.asarray(ok, float)
+    text = (
+        f"{vals.mean():.{digits}f}"
+        if vals.size == 1
+        else (f"{vals.mean():.{digits}f} ± {vals.std(ddof=1):.{digits}f}")
+    )
+    if failed:
+        text += f" ({len(failed)}/{len(rows)} failed)"
+    return text
+
+
+def format_table(rows: list[dict], mode: str = "mpc") -> str:
+    """Markdown tables of a sweep's trial dicts (see module doc)."""
+    columns = _COLUMNS_TRACK if mode == "track" else _COLUMNS_MPC
+    methods = [m for m in ("ovs", "pbvs") if any(r["method"] == m for r in rows)]
+    tfs = sorted({r["t_f"] for r in rows}, reverse=True)
+    lines = []
+    groups = [columns[:2], columns[2:4], columns[4:]] if mode != "track" else [columns]
+    for group in groups:
+        head = ["t_f (s)", "s_nom (m/s)"]
+        for title, _, _ in group:
+            head += [f"{title} {m.upper()}" for m in methods]
+        lines.append("| " + " | ".join(head) + " |")
+        lines.append("|" + "---|" * len(head))
+        for tf in tfs:
+            sel = [r for r in rows if r["t_f"] == tf]
+            cells = [f"{tf:.1f}", f"{sel[0]['s_nom']:.2f}"]
+            for _, field, digits in group:
+                for m in methods:
+                    cells.append(_cell([r for r in sel if r["method"] == m], field, digits))
+            lines.append("| " + " | ".join(cells) + " |")
+        lines.append("")
+    return "\n".join(lines)
+
+
+def write_table(path, rows: list[dict], config) -> None:
+    """Write ``table.md`` for a sweep (header states fidelity, mode and seeds)."""
+    fails = [r for r in rows if r["failed"]]
+    head = (
+        f"# Sweep results ({config.fidelity} fidelity, {config.mode} mode, "
+        f"{config.seeds} seed(s) per cell)\n\n"
+        "Pixel error: the authors' definition (mean pixel distance of the matched "
+        "feature pairs used for the pose); GT: goal-image landmarks projected into the "
+        "true camera. Mean ± std over seeds; *Failure*: every seed failed "
+        f"(fewer than {config.options.min_features} RANSAC inliers, or ground hit).\n\n"
+    )
+    if fails:
+        times = ", ".join(
+            f"{r['method'].upper()} t_f={r['t_f']:g} s seed {r['seed']} "
+            f"at {r['failure_time']:.1f} s"
+            for r in fails
+        )
+        head += f"Failures: {times}.\n\n"
+    Path(path).write_text(head + format_table(rows, config.mode))
+
+
+def write_figures(out_dir, rows: list[dict], scenario, landmarks) -> None:
+    """``image_error.png`` (error tracks, seed 0, failures as red ×) and
+    ``trajectories.png`` (3D flown paths, seed 0, start/goal marked)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from ._sweep import load_track
+
+    out = Path(out_dir)
+    tfs = sorted({r["t_f"] for r in rows}, reverse=True)
+    shown = tfs if len(tfs) <= 4 else [tfs[0], tfs[len(tfs) // 3], tfs[2 * len(tfs) // 3], tfs[-1]]
+    cmap = plt.get_cmap("viridis")
+    colors = {tf: cmap(i / max(len(shown) - 1, 1)) for i, tf in enumerate(shown)}
+    style = {"ovs": "-", "pbvs": "--"}
+
+    fig, axes = plt.subplots(1, 2, figsize=(12, 4.5), sharey=True)
+    for ax, key, title in (
+        (axes[0], "pixel_error", "image error (matched pairs)"),
+        (axes[1], "gt_pixel_error", "ground-truth image error (landmarks)"),
+    ):
+        for r in rows:
+            if r["seed"] != 0 or r["t_f"] not in colors:
+                continue
+            tr = load_track(out, r["method"], r["t_f"], 0)
+            if tr is None:
+                continue
+            ax.plot(
+                tr["replan_times"],
+                tr[key],
+                style[r["method"]],
+                color=colors[r["t_f"]],
+                label=f"{r['method'].upper()} t_f={r['t_f']:g} s ({r['s_nom']:.2f} m/s)",
+            )
+            if r["failed"]:
+                finite = np.isfinite(tr[key])
+                y = tr[key][finite][-1] if finite.any() else 0.0
+                ax.plot([r["failure_time"]], [y], "x", color="red", ms=12, mew=3)
+        ax.set_title(title)
+        ax.set_xlabel("time (s)")
+        ax.grid(alpha=0.3)
+    axes[0].set_ylabel("mean pixel error (px)")
+    axes[0].legend(fontsize=7, ncol=2)
+    fig.suptitle("OVS (solid) vs PBVS (dashed); red × = failure")
+    fig.tight_layout()
+    fig.savefig(out / "image_error.png", dpi=110)
+    plt.close(fig)
+
+    fig = plt.figure(figsize=(8, 6))
+    ax = fig.add_subplot(projection="3d")
+    for r in rows:
+        if r["seed"] != 0 or r["t_f"] not in colors:
+            continue
+        tr = load_track(out, r["method"], r["t_f"], 0)
+        if tr is None:
+            continue
+        p = tr["positions"]
+        ax.plot(
+            p[:, 0],
+            p[:, 1],
+            p[:, 2],
+            style[r["method"]],
+            color=colors[r["t_f"]],
+            label=f"{r['method'].upper()} {r['s_nom']:.2f} m/s",
+        )
+        if r["failed"]:
+            ax.scatter(*p[-1], marker="x", color="red", s=80)
+    s, g = np.asarray(scenario.start.position), np.asarray(scenario.goal.position)
+    ax.scatter(*s, color="black", s=40, label="start")
+    ax.scatter(*g, color="green", marker="*", s=120, label="goal")
+    ax.set_xlabel("x (m)")
+    ax.set_ylabel("y (m)")
+    ax.set_zlabel("z (m)")
+    ax.legend(fontsize=7)
+    ax.set_title("flown paths (seed 0): OVS solid, PBVS dashed")
+    fig.tight_layout()
+    fig.savefig(out / "trajectories.png", dpi=110)
+    plt.close(fig)

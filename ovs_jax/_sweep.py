@@ -1,0 +1,321 @@
+"""The speed sweep of the paper's Tables I–II (an edge module: file I/O, progress).
+
+:func:`run_sweep` runs OVS and PBVS closed-loop trials over final times and seeds
+(:mod:`ovs_jax._closed_loop`), writes ``results.json`` after every finished trial
+(or batch of ideal trials) so an interrupted sweep keeps its work and
+``resume=True`` continues it, keeps each trial's tracks in ``tracks/*.npz`` and
+at the end writes ``table.md``, ``image_error.png`` and ``trajectories.png``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import os
+import sys
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+
+from ._closed_loop import MPCOptions, Scenario, TrialRecord
+
+PAPER_FINAL_TIMES = (4.0, 3.8, 3.6, 3.4, 3.2, 3.0, 2.8)
+"""The seven t_f of the paper's Tables I–II [s]."""
+TRACK_FINAL_TIMES = (6.0, 5.0, 4.0, 3.5)
+"""The four t_f of the paper's Table III (§IV, plan once and track) [s]."""
+METHODS = ("ovs", "pbvs")
+FIDELITIES = ("rendered", "ideal")
+MODES = ("mpc", "track")
+RESULT_FIELDS = (
+    "method",
+    "t_f",
+    "s_nom",
+    "seed",
+    "fidelity",
+    "failed",
+    "failure_time",
+    "avg_pixel_error",
+    "max_pixel_error",
+    "avg_gt_pixel_error",
+    "max_gt_pixel_error",
+    "rms_thrust",
+    "rms_torque",
+    "final_position_error",
+)
+"""The documented per-trial fields of ``results.json`` (extra fields may follow)."""
+
+
+@dataclasses.dataclass(frozen=True)
+class SweepConfig:
+    """What :func:`run_sweep` runs.
+
+    Attributes:
+      fidelity: ``"rendered"`` (images, OpenCV, RANSAC) or ``"ideal"`` (jitted,
+        ground-truth landmark projections).
+      mode: ``"mpc"`` (re-plan at 10 Hz, paper §III) or ``"track"`` (plan once,
+        track with a velocity controller with position feedback, paper §IV).
+      final_times: t_f values [s]; ``s_nom = |Δp| / t_f``.
+      methods: subset of ``("ovs", "pbvs")``.
+      seeds: number of force-noise seeds per (method, t_f) (seeds 0..n-1).
+      scene: scene JSON path (None: the default scene).
+      detector, max_features: feature front end (rendered fidelity).
+      options: :class:`~ovs_jax._closed_loop.MPCOptions`.
+      devices: ideal fidelity: 1, a count or ``"all"`` (shard trials over devices).
+      batch_size: ideal fidelity: trials per jitted call (None: all at once);
+        results are written after each batch.
+      num_landmarks: goal-image landmarks (ground-truth error; ideal features).
+    """
+
+    fidelity: str = "rendered"
+    mode: str = "mpc"
+    final_times: tuple[float, ...] = PAPER_FINAL_TIMES
+    methods: tuple[str, ...] = METHODS
+    seeds: int = 1
+    scene: str | None = None
+    detector: str = "sift"
+    max_features: int | None = 1000
+    options: MPCOptions = dataclasses.field(default_factory=MPCOptions)
+    devices: int | str = 1
+    batch_size: int | None = None
+    num_landmarks: int = 100
+
+    def __post_init__(self):
+        if self.fidelity not in FIDELITIES:
+            raise ValueError(f"fidelity must be one of {FIDELITIES}, got {self.fidelity!r}")
+        if self.mode not in MODES:
+            raise ValueError(f"mode must be one of {MODES}, got {self.mode!r}")
+        bad = [m for m in self.methods if m not in METHODS]
+        if bad or not self.methods:
+            raise ValueError(f"methods must be a non-empty subset of {METHODS}, got {self.methods}")
+        tfs = tuple(float(t) for t in self.final_times)
+        if not tfs or not all(math.isfinite(t) and t > 0 for t in tfs):
+            raise ValueError(f"final_times must be finite and > 0, got {self.final_times}")
+        object.__setattr__(self, "final_times", tfs)
+        object.__setattr__(self, "methods", tuple(self.methods))
+        if int(self.seeds) < 1:
+            raise ValueError(f"seeds must be >= 1, got {self.seeds}")
+        if self.batch_size is not None and int(self.batch_size) < 1:
+            raise ValueError(f"batch_size must be >= 1 or None, got {self.batch_size}")
+
+    def trials(self) -> list[tuple[str, float, int]]:
+        """All (method, t_f, seed) of the sweep, in run order."""
+        return [
+            (m, t, s) for t in self.final_times for m in self.methods for s in range(self.seeds)
+        ]
+
+
+def _key(method, t_f, seed, fidelity, mode) -> tuple:
+    return (method, round(float(t_f), 6), int(seed), fidelity, mode)
+
+
+def _track_name(method, t_f, seed) -> str:
+    return f"{method}_tf{float(t_f):.3f}_seed{int(seed)}.npz"
+
+
+def _write_json_atomic(path: Path, obj) -> None:
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    tmp.write_text(json.dumps(obj, indent=1, allow_nan=False))
+    os.replace(tmp, path)
+
+
+def _save_track(path: Path, rec: TrialRecord) -> None:
+    np.savez_compressed(
+        path,
+        replan_times=rec.replan_times,
+        pixel_error=rec.pixel_error,
+        gt_pixel_error=rec.gt_pixel_error,
+        num_inliers=rec.num_inliers,
+        num_visible=rec.num_visible,
+        times=rec.times,
+        positions=rec.positions,
+    )
+
+
+class _Progress:
+    """A one-line progress bar on stderr (no dependency)."""
+
+    def __init__(self, total: int, enabled: bool):
+        self.total, self.done, self.enabled, self.start = total, 0, enabled, time.time()
+
+    def update(self, n: int, label: str) -> None:
+        self.done += n
+        if not self.enabled:
+            return
+        width = 28
+        fill = int(width * self.done / max(self.total, 1))
+        elapsed = time.time() - self.start
+        sys.stderr.write(
+            f"\r[{'#' * fill}{'-' * (width - fill)}] {self.done}/{self.total} "
+            f"{label:<34} {elapsed:6.0f} s"
+        )
+        if self.done >= self.total:
+            sys.stderr.write("\n")
+        sys.stderr.flush()
+
+
+def run_sweep(
+    config: SweepConfig,
+    out_dir,
+    *,
+    resume: bool = False,
+    progress: bool = True,
+    recorder=None,
+    on_trial: Callable[[dict], None] | None = None,
+) -> list[dict]:
+    """Run the sweep and write ``results.json``, ``table.md``, ``image_error.png``,
+    ``trajectories.png`` (and ``tracks/``) into ``out_dir``.
+
+    Args:
+      config: :class:`SweepConfig`.
+      out_dir: output folder (created).
+      resume: keep the trials already in ``out_dir/results.json`` and run the rest;
+        without it an existing ``results.json`` is replaced.
+      progress: print a progress bar on stderr.
+      recorder: optional Rerun recorder (:class:`ovs_jax._recording.SweepRecorder`).
+      on_trial: called with each trial's result dict after it is written.
+
+    Returns:
+      The list of trial dicts of ``results.json`` (sorted like :meth:`SweepConfig.trials`).
+    """
+    import jax
+
+    from . import _closed_loop as cl
+    from ._cost import Weights
+    from ._scene import load_scene
+
+    out = Path(out_dir)
+    (out / "tracks").mkdir(parents=True, exist_ok=True)
+    results_path = out / "results.json"
+    done: dict[tuple, dict] = {}
+    if resume and results_path.exists():
+        for t in json.loads(results_path.read_text())["trials"]:
+            done[_key(t["method"], t["t_f"], t["seed"], t["fidelity"], t.get("mode", "mpc"))] = t
+    fid, mode = config.fidelity, config.mode
+    todo = [tr for tr in config.trials() if _key(*tr, fid, mode) not in done]
+    scenario = Scenario.default()
+    scene = load_scene(config.scene)
+    renderer = cl.Renderer(scene, scenario.camera)
+    goal_view = renderer(np.asarray(scenario.goal.position), np.asarray(_yaw_matrix(scenario)))
+    landmarks = cl.goal_landmarks(
+        goal_view.bgr, goal_view.depth, scenario, max_landmarks=config.num_landmarks
+    )
+    weights = {"ovs": Weights(), "pbvs": Weights.pbvs()}
+    bar = _Progress(len(todo), progress)
+    if progress and len(todo) < len(config.trials()):
+        sys.stderr.write(f"resuming: {len(config.trials()) - len(todo)} trials already done\n")
+
+    def finish(rec: TrialRecord):
+        row = {**rec.metrics(), "mode": mode}
+        _save_track(out / "tracks" / _track_name(rec.method, rec.t_f, rec.seed), rec)
+        done[_key(rec.method, rec.t_f, rec.seed, fid, mode)] = row
+        _write_json_atomic(results_path, {"trials": _ordered(config, done, fid, mode)})
+        if recorder is not None:
+            recorder.log_trial(rec, scenario, landmarks, goal_view.bgr)
+        if on_trial is not None:
+            on_trial(row)
+
+    if fid == "ideal" and mode == "mpc":
+        opts = config.options
+        num_replans = opts.num_replans(max(config.final_times))
+        bs = len(todo) if config.batch_size is None else int(config.batch_size)
+        for lo in range(0, len(todo), max(bs, 1)):
+            chunk = todo[lo : lo + bs]
+            padded = chunk + [chunk[-1]] * (bs - len(chunk))  # fixed shapes: one compile
+            trace = cl.run_ideal_trials(
+                scenario,
+                landmarks,
+                [t for _, t, _ in padded],
+                [weights[m] for m, _, _ in padded],
+                [s for _, _, s in padded],
+                options=opts,
+                devices=config.devices,
+                num_replans=num_replans,
+            )
+            n = len(chunk)
+            recs = cl.records_from_ideal(
+                jax.tree_util.tree_map(lambda a, n=n: a[:n], trace),
+                [m for m, _, _ in chunk],
+                [t for _, t, _ in chunk],
+                [s for _, _, s in chunk],
+                scenario,
+                opts,
+            )
+            for rec in recs:
+                finish(rec)
+            bar.update(len(chunk), f"ideal batch of {len(chunk)}")
+    else:
+        from ._tracking import run_tracking_trial
+        from ._vision import describe_image
+
+        goal_features = describe_image(
+            goal_view.bgr, detector=config.detector, max_features=config.max_features
+        )
+        for method, t_f, seed in todo:
+            common = dict(method=method, options=config.options)
+            if mode == "track":
+                rec = run_tracking_trial(
+                    scenario,
+                    renderer,
+                    goal_features,
+                    landmarks,
+                    t_f,
+                    weights[method],
+                    seed,
+                    fidelity=fid,
+                    detector=config.detector,
+                    max_features=config.max_features,
+                    **common,
+                )
+            else:
+                observer = None
+                if recorder is not None:
+                    observer = recorder.observer(method, t_f, seed)
+                rec = cl.run_rendered_trial(
+                    scenario,
+                    renderer,
+                    goal_features,
+                    landmarks,
+                    t_f,
+                    weights[method],
+                    seed,
+                    detector=config.detector,
+                    max_features=config.max_features,
+                    observer=observer,
+                    **common,
+                )
+            finish(rec)
+            bar.update(1, f"{method} t_f={t_f:g} seed {seed}")
+    rows = _ordered(config, done, fid, mode)
+    _write_json_atomic(results_path, {"trials": rows})
+    from ._figures import write_figures, write_table
+
+    write_table(out / "table.md", rows, config)
+    write_figures(out, rows, scenario, landmarks)
+    return rows
+
+
+def _yaw_matrix(scenario: Scenario):
+    from ._rotations import yaw_rotation
+
+    return yaw_rotation(float(scenario.goal.yaw))
+
+
+def _ordered(config: SweepConfig, done: dict, fid: str, mode: str) -> list[dict]:
+    """The finished trials of this sweep in run order, then any others kept from a
+    resumed file."""
+    keys = [_key(*tr, fid, mode) for tr in config.trials()]
+    rows = [done[k] for k in keys if k in done]
+    rows += [v for k, v in done.items() if k not in set(keys)]
+    return rows
+
+
+def load_track(out_dir, method: str, t_f: float, seed: int) -> dict | None:
+    """A trial's saved tracks (``tracks/*.npz``) as a dict of arrays, or None."""
+    path = Path(out_dir) / "tracks" / _track_name(method, t_f, seed)
+    if not path.exists():
+        return None
+    with np.load(path) as data:
+        return {k: data[k] for k in data.files}
