@@ -466,7 +466,11 @@ def _ideal_fn(options: MPCOptions, num_replans: int, num_devices: int):
         mesh = Mesh(np.array(jax.devices()[:num_devices]), ("trials",))
         spec = PartitionSpec("trials")
         fn = jax.shard_map(
-            fn, mesh=mesh, in_specs=(spec, spec, spec, PartitionSpec()), out_specs=spec
+            fn,
+            mesh=mesh,
+            in_specs=(spec, spec, spec, PartitionSpec()),
+            out_specs=spec,
+            check_vma=False,  # the solver's lax.cond branches mix per-shard and replicated values
         )
     return jax.jit(fn)
 
