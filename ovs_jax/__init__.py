@@ -33,6 +33,16 @@ from ._rotations import rotation_from_rpy as rotation_from_rpy
 from ._rotations import yaw_rotation as yaw_rotation
 
 __version__ = "0.1.0"
+from ._closed_loop import Landmarks as Landmarks
+from ._closed_loop import MPCOptions as MPCOptions
+from ._closed_loop import Renderer as Renderer
+from ._closed_loop import ReplanEvent as ReplanEvent
+from ._closed_loop import Scenario as Scenario
+from ._closed_loop import TrialRecord as TrialRecord
+from ._closed_loop import goal_landmarks as goal_landmarks
+from ._closed_loop import records_from_ideal as records_from_ideal
+from ._closed_loop import run_ideal_trials as run_ideal_trials
+from ._closed_loop import run_rendered_trial as run_rendered_trial
 from ._cost import Weights as Weights
 from ._goal_pose import GoalPose as GoalPose
 from ._goal_pose import GoalPoseStatus as GoalPoseStatus
@@ -40,6 +50,8 @@ from ._goal_pose import estimate_goal_pose as estimate_goal_pose
 from ._pnp import PnPResult as PnPResult
 from ._pnp import PnPStatus as PnPStatus
 from ._pnp import solve_pnp_4dof as solve_pnp_4dof
+from ._recording import SweepRecorder as SweepRecorder
+from ._recording import recorded_entities as recorded_entities
 from ._render import Render as Render
 from ._render import SceneArrays as SceneArrays
 from ._render import render as render
@@ -54,6 +66,10 @@ from ._scene import SceneError as SceneError
 from ._scene import load_scene as load_scene
 from ._solver import SolverInfo as SolverInfo
 from ._solver import SolverStatus as SolverStatus
+from ._sweep import SweepConfig as SweepConfig
+from ._sweep import run_sweep as run_sweep
+from ._tracking import TrackingGains as TrackingGains
+from ._tracking import run_tracking_trial as run_tracking_trial
 from ._trajectory import HoverGoal as HoverGoal
 from ._trajectory import Trajectory as Trajectory
 from ._trajectory import optimize_trajectory as optimize_trajectory

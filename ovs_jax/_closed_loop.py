@@ -370,6 +370,7 @@ class IdealTrace(NamedTuple):
     torque: jax.Array  # (R, S, 3)
     plan_positions: jax.Array  # (R, N+1, 3) each re-plan's planned path
     replan_ok: jax.Array  # (R,)
+    rotation: jax.Array  # (R, 3, 3) attitude at each re-plan
     failed: jax.Array  # ()
     failure_time: jax.Array  # () (NaN when not failed)
     final_position: jax.Array  # (3,)
@@ -435,6 +436,7 @@ def _ideal_trial(t_f, weights, key, fixed, *, options: MPCOptions, num_replans: 
             flight.torque,
             plan.position,
             ok,
+            state.rotation,
         )
         state = _tree_where(flying, flight.state, state)
         carry = (
@@ -561,7 +563,7 @@ class TrialRecord:
     (landmarks in view), ``plan_positions`` ``(R, N+1, 3)`` (the plan flown after
     that re-plan). Per control step (K = 500 Hz samples): ``times``,
     ``positions`` ``(K + 1, 3)`` (from the start), ``thrust`` ``(K,)``, ``torque``
-    ``(K, 3)``.
+    ``(K, 3)``; ``replan_rotations`` ``(R, 3, 3)``: the attitude at each re-plan.
     """
 
     method: str
@@ -584,6 +586,7 @@ class TrialRecord:
     failure_time: float | None
     replan_failures: int
     goal_position: np.ndarray
+    replan_rotations: np.ndarray | None = None
 
     def metrics(self) -> dict:
         """The ``results.json`` fields of this trial (None where a value does not exist)."""
@@ -654,6 +657,7 @@ def records_from_ideal(
                 failure_time=float(trace.failure_time[b]) if failed else None,
                 replan_failures=int((~np.asarray(trace.replan_ok[b][:n_fly], bool)).sum()),
                 goal_position=np.asarray(scenario.goal.position, float),
+                replan_rotations=np.asarray(trace.rotation[b][:n_rep]),
             )
         )
     return out
@@ -759,7 +763,7 @@ def run_rendered_trial(
     rng = np.random.default_rng(int(seed))
     m_max = options.max_features
     plan, age = None, 0.0
-    rec = dict(t=[], err=[], gt=[], matches=[], inliers=[], visible=[], plans=[])
+    rec = dict(t=[], err=[], gt=[], matches=[], inliers=[], visible=[], plans=[], rot=[])
     positions = [np.asarray(state.position)]
     thrusts, torques = [], []
     failed, failure_time, replan_failures = False, None, 0
@@ -788,6 +792,7 @@ def run_rendered_trial(
             else float("nan")
         )
         rec["t"].append(t)
+        rec["rot"].append(r)
         rec["err"].append(err)
         rec["gt"].append(float(seen.error))
         rec["matches"].append(pose.num_matches)
@@ -888,4 +893,5 @@ def run_rendered_trial(
         failure_time=failure_time,
         replan_failures=replan_failures,
         goal_position=goal_true,
+        replan_rotations=np.asarray(rec["rot"]),
     )

@@ -213,7 +213,7 @@ def run_sweep(
         done[_key(rec.method, rec.t_f, rec.seed, fid, mode)] = row
         _write_json_atomic(results_path, {"trials": _ordered(config, done, fid, mode)})
         if recorder is not None:
-            recorder.log_trial(rec, scenario, landmarks, goal_view.bgr)
+            recorder.log_trial(rec, scenario, landmarks, goal_view.bgr, scene=scene)
         if on_trial is not None:
             on_trial(row)
 

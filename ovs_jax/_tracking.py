@@ -242,4 +242,5 @@ def run_tracking_trial(
         failed=failed,
         failure_time=end * options.control_period if failed else None,
         replan_failures=0,
+        replan_rotations=rotations[: end + 1 : s],
     )

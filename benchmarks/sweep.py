@@ -1,0 +1,135 @@
+"""Closed-loop simulation speed (issue 6).
+
+(a) One rendered-fidelity MPC trial (default scene, t_f = 3 s, OVS): wall time
+    after compilation and the real-time factor RTF = simulated s / wall s
+    (target ≥ 1), with SIFT (default) and ORB front ends, and where the time goes.
+(b) Ideal fidelity: 7 speeds × 2 methods × S seeds (default 32) in one jitted,
+    vmapped call: trials per second after compilation, against the same trials
+    one jitted call per trial (batch 1; a sample of them, extrapolated).
+
+    python benchmarks/sweep.py [--seeds 32] [--skip-rendered] [--devices all]
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import jax
+
+jax.config.update("jax_enable_x64", True)
+
+import numpy as np  # noqa: E402
+
+import ovs_jax as ov  # noqa: E402
+from ovs_jax import _closed_loop as cl  # noqa: E402
+from ovs_jax._sweep import PAPER_FINAL_TIMES  # noqa: E402
+
+
+def rendered(sc, renderer, goal, landmarks):
+    print("(a) rendered trial, OVS, t_f = 3.0 s")
+    for det in ("sift", "orb"):
+        feats = ov.describe_image(goal.bgr, detector=det, max_features=1000)
+        t0 = time.perf_counter()
+        cl.run_rendered_trial(sc, renderer, feats, landmarks, 3.0, ov.Weights(), 0, detector=det)
+        first = time.perf_counter() - t0
+        walls, sims = [], []
+        for seed in (1, 2):
+            t0 = time.perf_counter()
+            rec = cl.run_rendered_trial(
+                sc, renderer, feats, landmarks, 3.0, ov.Weights(), seed, detector=det
+            )
+            walls.append(time.perf_counter() - t0)
+            sims.append(rec.times[-1])
+            fail = f", failed at {rec.failure_time:.1f} s" if rec.failed else ""
+        wall, sim = float(np.median(walls)), float(np.median(sims))
+        print(
+            f"  {det:4s}: first trial (with compilation) {first:6.1f} s; then {wall:5.2f} s wall "
+            f"for {sim:.1f} s simulated -> RTF {sim / wall:4.2f} "
+            f"({1e3 * wall / (sim / 0.1 + 1):.0f} ms per re-plan){fail}"
+        )
+    # where a re-plan's time goes (SIFT)
+    view = renderer(np.array([2.0, 0.5, 2.5]), np.eye(3))
+    feats = ov.describe_image(goal.bgr, max_features=1000)
+    n = 5
+    t0 = time.perf_counter()
+    for _ in range(n):
+        renderer(np.array([2.0, 0.5, 2.5]), np.eye(3))
+    t1 = time.perf_counter()
+    for _ in range(n):
+        ov.describe_image(view.bgr, max_features=1000)
+    t2 = time.perf_counter()
+    for _ in range(n):
+        ov.estimate_goal_pose(view.bgr, view.depth, feats, sc.camera, max_features=1000)
+    t3 = time.perf_counter()
+    print(
+        f"  per re-plan: render {1e3 * (t1 - t0) / n:.0f} ms, SIFT detect+describe "
+        f"{1e3 * (t2 - t1) / n:.0f} ms, whole goal pose (SIFT + match + PnP) "
+        f"{1e3 * (t3 - t2) / n:.0f} ms; the plan and 50 RK4 steps are the rest"
+    )
+
+
+def ideal(sc, landmarks, seeds: int, devices):
+    tfs, methods, seed_ids = [], [], []
+    for tf in PAPER_FINAL_TIMES:
+        for m in ("ovs", "pbvs"):
+            for s in range(seeds):
+                tfs.append(tf)
+                methods.append(m)
+                seed_ids.append(s)
+    weights = [ov.Weights() if m == "ovs" else ov.Weights.pbvs() for m in methods]
+    opts = cl.MPCOptions()
+    nr = opts.num_replans(max(tfs))
+    b = len(tfs)
+    print(
+        f"(b) ideal fidelity: {b} trials (7 speeds x 2 methods x {seeds} seeds), devices={devices}"
+    )
+    t0 = time.perf_counter()
+    cl.run_ideal_trials(sc, landmarks, tfs, weights, seed_ids, devices=devices, num_replans=nr)
+    first = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    trace = cl.run_ideal_trials(
+        sc, landmarks, tfs, weights, [s + 1000 for s in seed_ids], devices=devices, num_replans=nr
+    )
+    batched = time.perf_counter() - t0
+    # one trial per call (batch 1), a sample of 6, extrapolated
+    pick = np.linspace(0, b - 1, 6).round().astype(int)
+    cl.run_ideal_trials(sc, landmarks, [tfs[0]], [weights[0]], [0], num_replans=nr)
+    t0 = time.perf_counter()
+    for i in pick:
+        cl.run_ideal_trials(sc, landmarks, [tfs[i]], [weights[i]], [seed_ids[i]], num_replans=nr)
+    single = (time.perf_counter() - t0) / len(pick)
+    fails = {
+        m: int(np.sum(np.asarray(trace.failed)[np.array(methods) == m])) for m in ("ovs", "pbvs")
+    }
+    print(f"  first call (compile + run) {first:.1f} s")
+    print(
+        f"  batched: {batched:.1f} s -> {b / batched:.1f} trials/s "
+        f"({b * (max(tfs) + opts.margin) / batched:.0f} simulated s per wall s at most)"
+    )
+    print(
+        f"  one trial per call: {single:.2f} s/trial -> {1 / single:.1f} trials/s; "
+        f"batched / single throughput = {single * b / batched:.2f}x"
+    )
+    print(f"  failures: OVS {fails['ovs']}/{b // 2}, PBVS {fails['pbvs']}/{b // 2}")
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--seeds", type=int, default=32)
+    ap.add_argument("--devices", default="1")
+    ap.add_argument("--skip-rendered", action="store_true")
+    args = ap.parse_args()
+    devices = "all" if args.devices == "all" else int(args.devices)
+    print(f"JAX {jax.__version__} on {jax.devices()[0].platform} x{jax.device_count()}")
+    sc = cl.Scenario.default()
+    renderer = cl.Renderer(ov.load_scene(), sc.camera)
+    goal = renderer(np.asarray(sc.goal.position), np.eye(3))
+    landmarks = cl.goal_landmarks(goal.bgr, goal.depth, sc)
+    if not args.skip_rendered:
+        rendered(sc, renderer, goal, landmarks)
+    ideal(sc, landmarks, args.seeds, devices)
+
+
+if __name__ == "__main__":
+    main()

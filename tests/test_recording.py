@@ -1,0 +1,62 @@
+"""Rerun recordings of trials (issue 7), read back with rerun-sdk's own reader.
+
+The ideal sweep here has the batch size, scan length and options of
+test_closed_loop's sweep, so in one pytest process it reuses that compilation.
+"""
+
+import numpy as np
+import pytest
+
+import ovs_jax as ov
+from ovs_jax import _closed_loop as cl
+from ovs_jax._recording import SweepRecorder, recorded_entities, trial_name
+from ovs_jax.cli import main
+
+
+@pytest.fixture(scope="module")
+def sweep_rrd(tmp_path_factory):
+    out = tmp_path_factory.mktemp("rr")
+    rrd = out / "sweep.rrd"
+    args = ["sweep", "--fidelity", "ideal", "--tf", "3.0", "2.8", "--batch-size", "4"]
+    assert main([*args, "--out", str(out), "--rerun", str(rrd), "--no-progress"]) == 0
+    return rrd
+
+
+def test_sweep_recording_has_every_trial(sweep_rrd):
+    ent = recorded_entities(sweep_rrd)
+    assert "/goal_image" in ent and "/world/landmarks" in ent
+    assert any(k.startswith("/world/scene/") for k in ent)
+    for method in ("ovs", "pbvs"):
+        for tf in (3.0, 2.8):
+            name = trial_name(method, tf, 0)
+            assert f"/world/{name}/flown" in ent
+            assert f"/world/{name}/vehicle/camera" in ent
+            for series in ("gt_pixel_error", "inliers", "thrust", "torque_norm"):
+                assert f"/plots/{series}/{name}" in ent, (series, name)
+            times = ent[f"/world/{name}/vehicle"]
+            assert times[0] == 0.0
+            assert np.allclose(np.diff(times), 0.1)  # one pose per re-plan
+            assert len(ent[f"/world/{name}/plan"]) >= 10
+    # PBVS at t_f = 2.8 s loses its features in the ideal sweep: its failure is marked
+    assert f"/world/{trial_name('pbvs', 2.8, 0)}/failure" in ent
+    assert f"/world/{trial_name('ovs', 3.0, 0)}/failure" not in ent
+
+
+def test_observer_logs_camera_view_and_matches(tmp_path):
+    sc = cl.Scenario.default()
+    renderer = cl.Renderer(ov.load_scene(), sc.camera)
+    goal = renderer(np.asarray(sc.goal.position), np.eye(3))
+    start = renderer(np.asarray(sc.start.position), np.eye(3))
+    pose = ov.estimate_goal_pose(start.bgr, start.depth, goal.bgr, sc.camera)
+    assert pose.ok
+    rrd = tmp_path / "one.rrd"
+    recorder = SweepRecorder(rrd)
+    log = recorder.observer("ovs", 3.0, 0)
+    for i, t in enumerate((0.0, 0.1, 0.2)):
+        log(cl.ReplanEvent(i, t, sc.start, start.bgr, pose, None, 100.0, None))
+    recorder.close()
+    ent = recorded_entities(rrd)
+    base = f"/world/{trial_name('ovs', 3.0, 0)}/vehicle/camera/image"
+    assert ent[base] == pytest.approx([0.0, 0.1, 0.2])
+    for child in ("matches", "goal_pixels", "errors"):
+        assert ent[f"{base}/{child}"] == pytest.approx([0.0, 0.1, 0.2])
