@@ -84,17 +84,18 @@ def ideal(sc, landmarks, seeds: int, devices):
     print(
         f"(b) ideal fidelity: {b} trials (7 speeds x 2 methods x {seeds} seeds), devices={devices}"
     )
+    # Compile ahead of time (same cached function the call below uses), then run once.
     t0 = time.perf_counter()
-    cl.run_ideal_trials(sc, landmarks, tfs, weights, seed_ids, devices=devices, num_replans=nr)
+    cl.compile_ideal_trials(sc, landmarks, b, options=opts, devices=devices, num_replans=nr)
     first = time.perf_counter() - t0
     t0 = time.perf_counter()
     trace = cl.run_ideal_trials(
-        sc, landmarks, tfs, weights, [s + 1000 for s in seed_ids], devices=devices, num_replans=nr
+        sc, landmarks, tfs, weights, seed_ids, devices=devices, num_replans=nr
     )
     batched = time.perf_counter() - t0
     # one trial per call (batch 1), a sample of 6, extrapolated
     pick = np.linspace(0, b - 1, 6).round().astype(int)
-    cl.run_ideal_trials(sc, landmarks, [tfs[0]], [weights[0]], [0], num_replans=nr)
+    cl.compile_ideal_trials(sc, landmarks, 1, options=opts, num_replans=nr)
     t0 = time.perf_counter()
     for i in pick:
         cl.run_ideal_trials(sc, landmarks, [tfs[i]], [weights[i]], [seed_ids[i]], num_replans=nr)
@@ -102,7 +103,7 @@ def ideal(sc, landmarks, seeds: int, devices):
     fails = {
         m: int(np.sum(np.asarray(trace.failed)[np.array(methods) == m])) for m in ("ovs", "pbvs")
     }
-    print(f"  first call (compile + run) {first:.1f} s")
+    print(f"  compilation {first:.1f} s")
     print(
         f"  batched: {batched:.1f} s -> {b / batched:.1f} trials/s "
         f"({b * (max(tfs) + opts.margin) / batched:.0f} simulated s per wall s at most)"

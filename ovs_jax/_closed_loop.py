@@ -477,6 +477,21 @@ def _ideal_fn(options: MPCOptions, num_replans: int, num_devices: int):
     return jax.jit(fn)
 
 
+def check_trial_inputs(scenario, landmarks, weights) -> None:
+    """Type and shape checks shared by the trial runners (clear errors at the boundary)."""
+    if not isinstance(scenario, Scenario):
+        raise TypeError(f"scenario must be an ovs_jax.Scenario, got {type(scenario).__name__}")
+    if not isinstance(landmarks, Landmarks):
+        raise TypeError(f"landmarks must be ovs_jax.Landmarks, got {type(landmarks).__name__}")
+    pts = as_float_array(landmarks.points, "landmarks.points", (None, 3))
+    as_float_array(landmarks.goal_pixels, "landmarks.goal_pixels", (pts.shape[0], 2))
+    if pts.shape[0] == 0:
+        raise ValueError("landmarks is empty")
+    for w in weights if isinstance(weights, list | tuple) else [weights]:
+        if not isinstance(w, Weights):
+            raise TypeError(f"weights must be ovs_jax.Weights, got {type(w).__name__}")
+
+
 def _stack_weights(weights: list[Weights]) -> Weights:
     leaves = [jax.tree_util.tree_leaves(w) for w in weights]
     treedef = jax.tree_util.tree_structure(weights[0])
@@ -512,7 +527,18 @@ def run_ideal_trials(
     Returns:
       :class:`IdealTrace` with leading dim B (NumPy arrays).
     """
+    executable, args, b = _ideal_call(
+        scenario, landmarks, t_f, weights, seeds, options, devices, num_replans
+    )
+    out = executable(*args)
+    return jax.tree_util.tree_map(lambda a: np.asarray(a)[:b], out)
+
+
+def _ideal_call(scenario, landmarks, t_f, weights, seeds, options, devices, num_replans):
+    """Validate and lay out the arguments of :func:`run_ideal_trials`; returns the
+    compiled executable, its arguments and the number of real (unpadded) trials."""
     options = MPCOptions() if options is None else options
+    check_trial_inputs(scenario, landmarks, list(weights))
     t_f = as_float_array(t_f, "t_f", (None,))
     b = t_f.shape[0]
     if b == 0:
@@ -543,8 +569,39 @@ def run_ideal_trials(
         scenario.camera,
         scenario.params,
     )
-    out = _ideal_fn(options, int(num_replans), n_dev)(t_f[idx], w, keys, fixed)
-    return jax.tree_util.tree_map(lambda a: np.asarray(a)[:b], out)
+    args = (t_f[idx], w, keys, fixed)
+    return _ideal_executable(options, int(num_replans), n_dev, args), args, b
+
+
+_EXECUTABLES: dict = {}
+
+
+def _ideal_executable(options: MPCOptions, num_replans: int, n_dev: int, args):
+    """The compiled ideal sweep for this configuration and these argument shapes
+    (ahead-of-time compiled once and cached, so that compilation can be timed apart)."""
+    leaves, tree = jax.tree_util.tree_flatten(args)
+    avals = tuple((np.shape(a), str(getattr(a, "dtype", type(a)))) for a in leaves)
+    key = (options, num_replans, n_dev, tree, avals)
+    if key not in _EXECUTABLES:
+        _EXECUTABLES[key] = _ideal_fn(options, num_replans, n_dev).lower(*args).compile()
+    return _EXECUTABLES[key]
+
+
+def compile_ideal_trials(
+    scenario: Scenario,
+    landmarks: Landmarks,
+    num_trials: int,
+    *,
+    options: MPCOptions | None = None,
+    devices: int | str = 1,
+    num_replans: int,
+) -> None:
+    """Compile :func:`run_ideal_trials` for ``num_trials`` trials ahead of time (for
+    timing compilation separately); later calls with these shapes reuse it."""
+    n = check_int(num_trials, "num_trials", minimum=1)
+    _ideal_call(
+        scenario, landmarks, [1.0] * n, [Weights()] * n, [0] * n, options, devices, num_replans
+    )
 
 
 # ----------------------------------------------------------------------------- records
@@ -717,6 +774,96 @@ class Renderer:
         return jax.tree_util.tree_map(np.asarray, out)
 
 
+def sense_rendered(
+    renderer: Renderer,
+    state: State,
+    goal_image,
+    camera: Camera,
+    *,
+    detector,
+    max_features,
+    min_inliers: int,
+    seed: int,
+):
+    """Render the true view of ``state`` and estimate the goal pose from it (roll and
+    pitch from the true attitude, as from an IMU). Returns ``(view, pose, error)`` with
+    ``error`` the authors' image error: the mean pixel distance of the inlier pairs
+    (NaN without inliers)."""
+    from ._goal_pose import estimate_goal_pose
+
+    r = np.asarray(state.rotation)
+    view = renderer(np.asarray(state.position), r)
+    _, roll, pitch = _yaw_roll_pitch(r)
+    pose = estimate_goal_pose(
+        view.bgr,
+        view.depth,
+        goal_image,
+        camera,
+        roll=roll,
+        pitch=pitch,
+        detector=detector,
+        max_features=max_features,
+        min_inliers=min_inliers,
+        seed=seed,
+    )
+    error = (
+        float(np.mean(np.linalg.norm(pose.pixels - pose.goal_pixels, axis=-1)))
+        if pose.num_inliers > 0 and pose.pixels.shape[0] > 0
+        else float("nan")
+    )
+    return view, pose, error
+
+
+def pose_in_world(pose, state: State):
+    """A :class:`~ovs_jax.GoalPose` (frame G of ``state``) moved into the world with the
+    state's position and heading: ``(goal position (3,), goal yaw, points (K, 3),
+    goal pixels (K, 2))``."""
+    p = np.asarray(state.position)
+    yaw = _yaw_roll_pitch(np.asarray(state.rotation))[0]
+    rot_g = np.asarray(yaw_rotation(yaw))
+    return (
+        p + rot_g @ pose.position,
+        yaw + pose.yaw,
+        p + pose.points_world @ rot_g.T,
+        pose.goal_pixels,
+    )
+
+
+def plan_from_host(
+    state,
+    goal_position,
+    goal_yaw,
+    points,
+    goal_pixels,
+    mask,
+    camera,
+    horizon,
+    weights,
+    params,
+    previous,
+    age,
+    options: MPCOptions,
+) -> Trajectory:
+    """:func:`plan_step` (jitted) on host values, converted to JAX's default float."""
+    dtype = jnp.result_type(float)
+    f = functools.partial(jnp.asarray, dtype=dtype)
+    return _plan_jit(
+        state,
+        f(goal_position),
+        f(goal_yaw),
+        f(points),
+        f(goal_pixels),
+        f(mask),
+        camera,
+        f(horizon),
+        weights,
+        params,
+        previous,
+        f(age),
+        options=options,
+    )
+
+
 def run_rendered_trial(
     scenario: Scenario,
     renderer: Renderer,
@@ -746,11 +893,13 @@ def run_rendered_trial(
     Returns:
       :class:`TrialRecord` (a lost trial is recorded as failed, never raised).
     """
-    from ._goal_pose import estimate_goal_pose
     from ._vision import ImageFeatures, describe_image
 
     options = MPCOptions() if options is None else options
     check_positive(t_f, "t_f")
+    check_trial_inputs(scenario, landmarks, weights)
+    if not isinstance(renderer, Renderer):
+        raise TypeError(f"renderer must be an ovs_jax.Renderer, got {type(renderer).__name__}")
     if not isinstance(goal_image, ImageFeatures):
         goal_image = describe_image(goal_image, detector=detector, max_features=max_features)
     camera, params = scenario.camera, scenario.params
@@ -769,30 +918,19 @@ def run_rendered_trial(
     failed, failure_time, replan_failures = False, None, 0
     for i in range(options.num_replans(t_f)):
         t = i * options.replan_period
-        r = np.asarray(state.rotation)
-        p = np.asarray(state.position)
-        view = renderer(p, r)
-        yaw, roll, pitch = _yaw_roll_pitch(r)
-        pose = estimate_goal_pose(
-            view.bgr,
-            view.depth,
+        view, pose, err = sense_rendered(
+            renderer,
+            state,
             goal_image,
             camera,
-            roll=roll,
-            pitch=pitch,
             detector=detector,
             max_features=max_features,
             min_inliers=options.min_features,
             seed=int(seed) * 100_003 + i,
         )
         seen = _landmark_view_jit(camera, lm_pts, lm_pix, state.position, state.rotation)
-        err = (
-            float(np.mean(np.linalg.norm(pose.pixels - pose.goal_pixels, axis=-1)))
-            if pose.num_inliers > 0 and pose.pixels.shape[0] > 0
-            else float("nan")
-        )
         rec["t"].append(t)
-        rec["rot"].append(r)
+        rec["rot"].append(np.asarray(state.rotation))
         rec["err"].append(err)
         rec["gt"].append(float(seen.error))
         rec["matches"].append(pose.num_matches)
@@ -809,11 +947,7 @@ def run_rendered_trial(
         elif timeout:
             stopped = "timeout"
         if stopped is None and pose.ok:
-            rot_g = np.asarray(yaw_rotation(yaw))
-            goal_p = p + rot_g @ pose.position
-            goal_yaw = yaw + pose.yaw
-            pts = p + pose.points_world @ rot_g.T
-            gpix = pose.goal_pixels
+            goal_p, goal_yaw, pts, gpix = pose_in_world(pose, state)
             if pts.shape[0] > m_max:
                 pick = np.sort(rng.choice(pts.shape[0], m_max, replace=False))
                 pts, gpix = pts[pick], gpix[pick]
@@ -822,20 +956,20 @@ def run_rendered_trial(
             pts = np.concatenate([pts, np.zeros((m_max - pts.shape[0], 3))])
             gpix = np.concatenate([gpix, np.zeros((m_max - gpix.shape[0], 2))])
             horizon = max(t_f - t, options.min_horizon)
-            new = _plan_jit(
+            new = plan_from_host(
                 state,
-                jnp.asarray(goal_p, dtype),
-                jnp.asarray(goal_yaw, dtype),
-                jnp.asarray(pts, dtype),
-                jnp.asarray(gpix, dtype),
-                jnp.asarray(mask, dtype),
+                goal_p,
+                goal_yaw,
+                pts,
+                gpix,
+                mask,
                 camera,
-                jnp.asarray(horizon, dtype),
+                horizon,
                 weights,
                 params,
                 plan,
-                jnp.asarray(age, dtype),
-                options=options,
+                age,
+                options,
             )
             if bool(_plan_ok(new)):
                 plan, age = new, 0.0

@@ -108,18 +108,20 @@ def write_figures(out_dir, rows: list[dict], scenario, landmarks) -> None:
     cmap = plt.get_cmap("viridis")
     colors = {tf: cmap(i / max(len(shown) - 1, 1)) for i, tf in enumerate(shown)}
     style = {"ovs": "-", "pbvs": "--"}
+    shown_tracks = [
+        (r, tr)
+        for r in rows
+        if r["seed"] == 0 and r["t_f"] in colors
+        for tr in [load_track(out, r["method"], r["t_f"], 0)]
+        if tr is not None
+    ]
 
     fig, axes = plt.subplots(1, 2, figsize=(12, 4.5), sharey=True)
     for ax, key, title in (
         (axes[0], "pixel_error", "image error (matched pairs)"),
         (axes[1], "gt_pixel_error", "ground-truth image error (landmarks)"),
     ):
-        for r in rows:
-            if r["seed"] != 0 or r["t_f"] not in colors:
-                continue
-            tr = load_track(out, r["method"], r["t_f"], 0)
-            if tr is None:
-                continue
+        for r, tr in shown_tracks:
             ax.plot(
                 tr["replan_times"],
                 tr[key],
@@ -143,12 +145,7 @@ def write_figures(out_dir, rows: list[dict], scenario, landmarks) -> None:
 
     fig = plt.figure(figsize=(8, 6))
     ax = fig.add_subplot(projection="3d")
-    for r in rows:
-        if r["seed"] != 0 or r["t_f"] not in colors:
-            continue
-        tr = load_track(out, r["method"], r["t_f"], 0)
-        if tr is None:
-            continue
+    for r, tr in shown_tracks:
         p = tr["positions"]
         ax.plot(
             p[:, 0],

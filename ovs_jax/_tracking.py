@@ -31,13 +31,16 @@ from ._closed_loop import (
     Scenario,
     TrialRecord,
     _landmark_view_jit,
-    _plan_jit,
-    _yaw_roll_pitch,
+    check_trial_inputs,
+    plan_from_host,
+    pose_in_world,
+    sense_rendered,
 )
 from ._cost import Weights
-from ._quadrotor import flat_to_state_and_controls, rk4_step, rotation_from_flat
-from ._rotations import vee, yaw_rotation
+from ._quadrotor import State, flat_to_state_and_controls, rk4_step, rotation_from_flat
+from ._rotations import vee
 from ._trajectory import FLAT_ORDER, Trajectory
+from ._validation import check_positive
 
 
 @dataclasses.dataclass(frozen=True)
@@ -107,10 +110,12 @@ def run_tracking_trial(
     Returns:
       :class:`~ovs_jax._closed_loop.TrialRecord` (``plan_positions`` holds the one plan).
     """
-    from ._goal_pose import estimate_goal_pose
-
     options = MPCOptions() if options is None else options
     gains = TrackingGains() if gains is None else gains
+    check_positive(t_f, "t_f")
+    check_trial_inputs(scenario, landmarks, weights)
+    if fidelity not in ("rendered", "ideal"):
+        raise ValueError(f"fidelity must be 'rendered' or 'ideal', got {fidelity!r}")
     camera, params = scenario.camera, scenario.params
     dtype = jnp.result_type(float)
     state = jax.tree_util.tree_map(lambda a: jnp.asarray(a, dtype), scenario.start)
@@ -119,30 +124,21 @@ def run_tracking_trial(
     goal_true = np.asarray(scenario.goal.position, float)
 
     def sense(p, r, i):
-        """(authors' error, inliers, GT view, pose) at a pose."""
+        """(authors' error, inliers, GT view) at a pose."""
         seen = _landmark_view_jit(
             camera, lm_pts, lm_pix, jnp.asarray(p, dtype), jnp.asarray(r, dtype)
         )
         if fidelity == "ideal":
             return float(seen.error), int(seen.count), seen, None
-        view = renderer(p, r)
-        _, roll, pitch = _yaw_roll_pitch(np.asarray(r))
-        pose = estimate_goal_pose(
-            view.bgr,
-            view.depth,
+        _, pose, err = sense_rendered(
+            renderer,
+            State(p, np.zeros(3), r, np.zeros(3)),
             goal_features,
             camera,
-            roll=roll,
-            pitch=pitch,
             detector=detector,
             max_features=max_features,
             min_inliers=options.min_features,
             seed=int(seed) * 100_003 + i,
-        )
-        err = (
-            float(np.mean(np.linalg.norm(pose.pixels - pose.goal_pixels, axis=-1)))
-            if pose.num_inliers > 0 and pose.pixels.shape[0] > 0
-            else float("nan")
         )
         return err, pose.num_inliers, seen, pose
 
@@ -160,10 +156,7 @@ def run_tracking_trial(
         goal_p, goal_yaw = goal_true, float(scenario.goal.yaw)
         pts, gpix, mask = landmarks.points, landmarks.goal_pixels, np.asarray(seen0.visible, float)
     elif pose0.ok:
-        yaw = _yaw_roll_pitch(r0)[0]
-        rot_g = np.asarray(yaw_rotation(yaw))
-        goal_p, goal_yaw = p0 + rot_g @ pose0.position, yaw + pose0.yaw
-        pts, gpix = p0 + pose0.points_world @ rot_g.T, pose0.goal_pixels
+        goal_p, goal_yaw, pts, gpix = pose_in_world(pose0, state)
         mask = np.ones(len(pts))
     else:
         return TrialRecord(
@@ -183,20 +176,20 @@ def run_tracking_trial(
             failure_time=0.0,
             replan_failures=0,
         )
-    plan = _plan_jit(
+    plan = plan_from_host(
         state,
-        jnp.asarray(goal_p, dtype),
-        jnp.asarray(goal_yaw, dtype),
-        jnp.asarray(pts, dtype),
-        jnp.asarray(gpix, dtype),
-        jnp.asarray(mask, dtype),
+        goal_p,
+        goal_yaw,
+        pts,
+        gpix,
+        mask,
         camera,
-        jnp.asarray(t_f, dtype),
+        t_f,
         weights,
         params,
         None,
-        jnp.zeros((), dtype),
-        options=options,
+        0.0,
+        options,
     )
     s = options.steps_per_replan
     n_rep = options.num_replans(t_f)

@@ -143,6 +143,19 @@ def test_bad_configuration_is_rejected():
             [ov.Weights(), ov.Weights()],
             [0],
         )
+    lm = cl.Landmarks(np.zeros((8, 3)), np.zeros((8, 2)))
+    with pytest.raises(TypeError, match="weights"):
+        cl.run_ideal_trials(cl.Scenario.default(), lm, [3.0], [{"image": 0.01}], [0])
+    with pytest.raises(ValueError, match="landmarks.goal_pixels"):
+        cl.run_ideal_trials(
+            cl.Scenario.default(),
+            cl.Landmarks(np.zeros((8, 3)), np.zeros((7, 2))),
+            [3.0],
+            [ov.Weights()],
+            [0],
+        )
+    with pytest.raises(ValueError, match="t_f"):
+        cl.run_ideal_trials(cl.Scenario.default(), lm, [np.nan], [ov.Weights()], [0])
     assert main(["sweep", "--seeds", "0", "--out", "unused"]) == 2
 
 

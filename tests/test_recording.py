@@ -36,7 +36,8 @@ def test_sweep_recording_has_every_trial(sweep_rrd):
             times = ent[f"/world/{name}/vehicle"]
             assert times[0] == 0.0
             assert np.allclose(np.diff(times), 0.1)  # one pose per re-plan
-            assert len(ent[f"/world/{name}/plan"]) >= 10
+            # a plan per flown re-plan interval (PBVS at 2.8 s fails after ~0.5 s)
+            assert len(ent[f"/world/{name}/plan"]) >= (20 if method == "ovs" else 3)
     # PBVS at t_f = 2.8 s loses its features in the ideal sweep: its failure is marked
     assert f"/world/{trial_name('pbvs', 2.8, 0)}/failure" in ent
     assert f"/world/{trial_name('ovs', 3.0, 0)}/failure" not in ent
