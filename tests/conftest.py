@@ -1,7 +1,23 @@
-"""Shared test set-up: float64 everywhere, fixed seeds, shared problems."""
+"""Shared test set-up: float64 everywhere, fixed seeds, shared problems.
+
+Compilations are cached on disk for the session (JAX's persistent compilation
+cache in a fresh temporary folder, passed on to subprocesses and the notebook's
+kernel through ``JAX_COMPILATION_CACHE_DIR``), so that a function compiled by one
+test process is not compiled again by another.
+"""
+
+import os
+import tempfile
 
 import jax
 
+os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", tempfile.mkdtemp(prefix="ovs_jax_xla_cache_"))
+os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "1")
+jax.config.update("jax_compilation_cache_dir", os.environ["JAX_COMPILATION_CACHE_DIR"])
+jax.config.update(
+    "jax_persistent_cache_min_compile_time_secs",
+    float(os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"]),
+)
 jax.config.update("jax_enable_x64", True)
 
 import numpy as np  # noqa: E402
