@@ -15,7 +15,8 @@ Entity layout (``<trial>`` = ``ovs_tf3.00_s0`` etc.):
   joined by ``.../camera/image/errors`` segments.
 * ``goal_image``: the goal view (static) with its landmarks.
 * ``plots/pixel_error/<trial>``, ``plots/gt_pixel_error/<trial>``,
-  ``plots/inliers/<trial>``, ``plots/visible/<trial>``, ``plots/thrust/<trial>``,
+  ``plots/inliers/<trial>``, ``plots/matches/<trial>``, ``plots/visible/<trial>``,
+  ``plots/thrust/<trial>``,
   ``plots/torque_norm/<trial>``: time series.
 
 Nothing is logged from jitted code: the recorder consumes the host-side
@@ -183,6 +184,7 @@ class SweepRecorder:
                 ("pixel_error", record.pixel_error[i]),
                 ("gt_pixel_error", record.gt_pixel_error[i]),
                 ("inliers", record.num_inliers[i]),
+                ("matches", record.num_matches[i]),
                 ("visible", record.num_visible[i]),
             ):
                 if np.isfinite(val):
@@ -218,7 +220,11 @@ class SweepRecorder:
                 rrb.Vertical(
                     rrb.TimeSeriesView(origin="plots/pixel_error", name="image error (px)"),
                     rrb.TimeSeriesView(origin="plots/gt_pixel_error", name="GT image error (px)"),
-                    rrb.TimeSeriesView(origin="plots/inliers", name="RANSAC inliers"),
+                    rrb.Tabs(
+                        rrb.TimeSeriesView(origin="plots/inliers", name="RANSAC inliers"),
+                        rrb.TimeSeriesView(origin="plots/matches", name="ratio-test matches"),
+                        rrb.TimeSeriesView(origin="plots/visible", name="landmarks in view"),
+                    ),
                     rrb.Tabs(
                         rrb.TimeSeriesView(origin="plots/thrust", name="thrust (N)"),
                         rrb.TimeSeriesView(origin="plots/torque_norm", name="|torque| (N·m)"),

@@ -23,6 +23,9 @@ def sweep_rrd(tmp_path_factory):
 
 
 def test_sweep_recording_has_every_trial(sweep_rrd):
+    import rerun.chunk as rrc
+
+    assert rrc.RrdReader(str(sweep_rrd)).blueprints(), "no default blueprint in the file"
     ent = recorded_entities(sweep_rrd)
     assert "/goal_image" in ent and "/world/landmarks" in ent
     assert any(k.startswith("/world/scene/") for k in ent)
@@ -31,7 +34,7 @@ def test_sweep_recording_has_every_trial(sweep_rrd):
             name = trial_name(method, tf, 0)
             assert f"/world/{name}/flown" in ent
             assert f"/world/{name}/vehicle/camera" in ent
-            for series in ("gt_pixel_error", "inliers", "thrust", "torque_norm"):
+            for series in ("gt_pixel_error", "inliers", "matches", "thrust", "torque_norm"):
                 assert f"/plots/{series}/{name}" in ent, (series, name)
             times = ent[f"/world/{name}/vehicle"]
             assert times[0] == 0.0
