@@ -70,6 +70,8 @@ def main():
         init_offset=off,
         start_thrust=thrust[0],
         start_thrust_rate=tdot,
+        start_yaw_acceleration=float(flat[2, 3]),
+        start_yaw_jerk=float(flat[3, 3]),
         max_iterations=10,
         rtol=1e-3,
     )

@@ -80,7 +80,12 @@ def write_table(path, rows: list[dict], config) -> None:
         "Pixel error: the authors' definition (mean pixel distance of the matched "
         "feature pairs used for the pose); GT: goal-image landmarks projected into the "
         "true camera. Mean ± std over seeds; *Failure*: every seed failed "
-        f"(fewer than {config.options.min_features} RANSAC inliers, or ground hit).\n\n"
+        + (
+            "(ground hit; in track mode nothing is re-planned, so losing the features "
+            "does not stop the vehicle).\n\n"
+            if config.mode == "track"
+            else f"(fewer than {config.options.min_features} RANSAC inliers, or ground hit).\n\n"
+        )
     )
     if fails:
         times = ", ".join(
