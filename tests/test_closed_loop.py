@@ -13,6 +13,7 @@ import textwrap
 
 import numpy as np
 import pytest
+from conftest import facade_features
 
 import ovs_jax as ov
 from ovs_jax import _closed_loop as cl
@@ -227,3 +228,26 @@ def test_tracking_mode_reaches_the_goal(tmp_path):
     assert row["mode"] == "track" and not row["failed"]
     assert row["final_position_error"] < 0.3
     assert row["avg_gt_pixel_error"] < 150.0
+
+
+def test_warm_started_replans_continue_the_flown_plan():
+    """Noise-free re-plans along the flown plan: each warm start costs no more than the
+    plan it continues (regression: the yaw acceleration/jerk at the start and the
+    previous plan's last sample must carry over; either bug made it cost 6x more)."""
+    import jax
+    import jax.numpy as jnp
+
+    sc = cl.Scenario.default()
+    pts, pix = facade_features(100)
+    opts = cl.MPCOptions(force_noise_std=0.0)
+    state = jax.tree_util.tree_map(jnp.asarray, sc.start)
+    args = (sc.goal.position, 0.0, pts, pix, np.ones(100), sc.camera)
+    plan = cl.plan_from_host(state, *args, 3.0, ov.Weights(), sc.params, None, 0.0, opts)
+    for i in range(4):
+        state = cl.execute_plan(state, plan, 0.0, jax.random.PRNGKey(0), opts).state
+        new = cl.plan_from_host(
+            state, *args, 3.0 - 0.1 * (i + 1), ov.Weights(), sc.params, plan, 0.1, opts
+        )
+        assert float(new.info.initial_cost) < float(plan.info.cost), i
+        assert int(new.info.status) != ov.SolverStatus.NONFINITE
+        plan = new
