@@ -198,6 +198,23 @@ def evaluate(control_pts, times, t_f, max_order: int = 0):
     return jnp.stack(out)
 
 
+def evaluate_held(control_pts, times, t_f, max_order: int = 0):
+    """:func:`evaluate` for a plan that hovers after its end: derivatives of order ≥ 1
+    are zero for ``t > t_f`` (position and yaw hold their final values).
+
+    The comparison has a relative tolerance, ``t > t_f (1 + 1e-9)``, so that a sample
+    meant to be exactly at the end (``offset + t'_f`` with ``offset + t'_f = t_f`` up
+    to rounding) keeps the end's derivatives: zeroing its snap would skew a fit.
+
+    Returns ``(max_order + 1, T, m)`` like :func:`evaluate`.
+    """
+    out = evaluate(control_pts, times, t_f, max_order)
+    past = (jnp.asarray(times) > t_f * (1.0 + 1e-9))[None, :, None] & (
+        jnp.arange(max_order + 1) > 0
+    )[:, None, None]
+    return jnp.where(past, 0.0, out)
+
+
 def fit_weights(
     spec: BezierSpec,
     k_particular,

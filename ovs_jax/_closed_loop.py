@@ -239,11 +239,11 @@ def landmark_view(camera: Camera, landmarks_points, goal_pixels, position, rotat
 def _start_rates(plan: Trajectory, age):
     """Thrust T and the control-dependent start derivatives (Ṫ, γ̈, γ⃛) of a plan at
     time ``age`` (zero rates past its t_f, where it hovers)."""
-    flat = bz.evaluate(plan.control_points, jnp.clip(age, 0.0, plan.t_f)[None], plan.t_f, 3)[:, 0]
+    flat = bz.evaluate_held(plan.control_points, jnp.asarray(age)[None], plan.t_f, 3)[:, 0]
     f = plan.params.mass * (flat[2, :3] - plan.params.gravity_vector)
     thrust = jnp.linalg.norm(f)
     rates = jnp.stack([plan.params.mass * jnp.dot(f, flat[3, :3]) / thrust, flat[2, 3], flat[3, 3]])
-    return thrust, jnp.where(age < plan.t_f, rates, 0.0)
+    return thrust, rates
 
 
 def plan_step(
@@ -320,9 +320,8 @@ def execute_plan(state: State, plan: Trajectory, age, key, options: MPCOptions) 
     s, dt = options.steps_per_replan, options.control_period
     dtype = state.position.dtype
     t = age + dt * jnp.arange(2 * s + 1, dtype=dtype) / 2.0
-    flat = bz.evaluate(plan.control_points, jnp.clip(t, 0.0, plan.t_f), plan.t_f, FLAT_ORDER)
-    past = (t > plan.t_f)[None, :, None] & (jnp.arange(FLAT_ORDER + 1) > 0)[:, None, None]
-    flat = jnp.moveaxis(jnp.where(past, 0.0, flat), 0, 1)  # (2S+1, 5, 4)
+    flat = jnp.moveaxis(bz.evaluate_held(plan.control_points, t, plan.t_f, FLAT_ORDER), 0, 1)
+    # flat: (2S+1, 5, 4)
     _, thrust, torque = flat_to_state_and_controls(flat, plan.params)
     u = jnp.concatenate([torque, thrust[:, None]], -1)  # (2S+1, 4)
     stages = jnp.stack([u[0:-1:2], u[1::2], u[2::2]], 1)  # (S, 3, 4)

@@ -74,9 +74,7 @@ def tracking_control(state, ref_flat, params, gains: TrackingGains):
 @functools.partial(jax.jit, static_argnames=("num_steps", "dt", "noise", "gains"))
 def _track(state, plan: Trajectory, key, *, num_steps: int, dt: float, noise: float, gains):
     times = dt * jnp.arange(num_steps, dtype=state.position.dtype)
-    flat = bz.evaluate(plan.control_points, jnp.clip(times, 0.0, plan.t_f), plan.t_f, FLAT_ORDER)
-    past = (times > plan.t_f)[None, :, None] & (jnp.arange(FLAT_ORDER + 1) > 0)[:, None, None]
-    refs = jnp.moveaxis(jnp.where(past, 0.0, flat), 0, 1)  # (S, 5, 4)
+    refs = jnp.moveaxis(bz.evaluate_held(plan.control_points, times, plan.t_f, FLAT_ORDER), 0, 1)
     forces = noise * jax.random.normal(key, (num_steps, 3), state.position.dtype)
 
     def step(x, inputs):

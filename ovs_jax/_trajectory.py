@@ -216,16 +216,9 @@ def _setup(
     times = s_samples * t_f
     if has_init:
         # Warm start: fit all derivatives 0..4 of the previous plan, shifted by init_offset.
-        t_init = jnp.clip(init_offset + times, 0.0, init_t_f)
-        d_init = bz.evaluate(init_points, t_init, init_t_f, FLAT_ORDER)
+        # Past the previous plan's end it hovers (zero derivatives).
+        d_init = bz.evaluate_held(init_points, init_offset + times, init_t_f, FLAT_ORDER)
         d_init = d_init.at[0, :, 3].set(y0[0, 3] + _wrap_angle(d_init[0, :, 3] - y0[0, 3]))
-        # Past the previous plan's end it hovers (zero derivatives). The relative
-        # tolerance keeps its last sample (offset + t_f' == t_f up to rounding) from
-        # being masked: zeroing that sample's snap skews the whole fit.
-        past_end = (init_offset + times > init_t_f * (1.0 + 1e-9))[None, :, None] & (
-            jnp.arange(FLAT_ORDER + 1) > 0
-        )[:, None, None]
-        d_init = jnp.where(past_end, 0.0, d_init)
         scale = t_f ** jnp.arange(FLAT_ORDER + 1)
         targets = d_init * scale[:, None, None]  # normalized-time derivatives
         s_init = bz.fit_derivatives(spec, k_r, targets)
