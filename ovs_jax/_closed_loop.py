@@ -47,7 +47,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import _bezier as bz
-from ._camera import Camera, camera_to_pixels, in_view, world_to_camera
+from ._camera import Camera, in_view, project_points
 from ._cost import Weights
 from ._quadrotor import QuadrotorParams, State, flat_to_state_and_controls, rk4_step
 from ._rotations import yaw_rotation
@@ -186,15 +186,12 @@ def goal_landmarks(
     Used for the ground-truth image error (both fidelities) and as the features of
     the ideal fidelity. Raises ``ValueError`` when fewer than 8 remain.
     """
-    import cv2
-
     from ._vision import _detector, backproject_depth, to_gray_uint8
 
     check_int(max_landmarks, "max_landmarks", minimum=1)
     gray = to_gray_uint8(np.asarray(goal_image), "goal_image")
     det, _ = _detector(detector, None)
     kps = sorted(det.detect(gray, None), key=lambda k: -k.response)
-    del cv2
     pix = np.array([k.pt for k in kps], dtype=np.float64).reshape(-1, 2)
     pts_c, valid = backproject_depth(scenario.camera, pix, np.asarray(goal_depth))
     pix, pts_c = pix[valid], pts_c[valid]
@@ -224,12 +221,9 @@ def landmark_view(camera: Camera, landmarks_points, goal_pixels, position, rotat
     """Project the landmarks into the true camera: in-view mask and the
     ground-truth image error ``mean_{i visible} |P(x, P_i) - p_i|``.
     ``(M, 3), (M, 2), (3,), (3, 3) -> Sensed``; jittable."""
-    pc = world_to_camera(landmarks_points, position, rotation, camera)
-    z = pc[:, 2]
-    front = z > 0.1
-    pix = camera_to_pixels(pc.at[:, 2].set(jnp.where(front, z, 1.0)), camera)
-    pix = jnp.where(front[:, None], pix, jnp.nan)
-    visible = in_view(camera, pix, z)
+    proj = project_points(camera, landmarks_points, position, rotation, near=0.1)
+    pix = proj.pixels
+    visible = in_view(camera, pix, proj.depth)
     count = jnp.sum(visible)
     dist = jnp.where(visible, jnp.linalg.norm(jnp.nan_to_num(pix) - goal_pixels, axis=-1), 0.0)
     error = jnp.where(count > 0, jnp.sum(dist) / jnp.maximum(count, 1), jnp.nan)
@@ -380,22 +374,27 @@ def _ideal_trial(t_f, weights, key, fixed, *, options: MPCOptions, num_replans: 
     """One ideal-fidelity trial (no batch dims). ``fixed``: (start, goal position, goal
     yaw, landmark points, goal pixels, camera, params)."""
     start, goal_p, goal_yaw, pts, gpix, camera, params = fixed
+
+    def replan(state, visible, horizon, previous, age):
+        mask = visible.astype(pts.dtype)
+        return plan_step(
+            state,
+            goal_p,
+            goal_yaw,
+            pts,
+            gpix,
+            mask,
+            camera,
+            horizon,
+            weights,
+            params,
+            previous,
+            age,
+            options,
+        )
+
     sensed0 = landmark_view(camera, pts, gpix, start.position, start.rotation)
-    plan0 = plan_step(
-        start,
-        goal_p,
-        goal_yaw,
-        pts,
-        gpix,
-        sensed0.visible.astype(pts.dtype),
-        camera,
-        t_f,
-        weights,
-        params,
-        None,
-        0.0,
-        options,
-    )
+    plan0 = replan(start, sensed0.visible, t_f, None, 0.0)
     nan = jnp.full((), jnp.nan, pts.dtype)
 
     def body(carry, i):
@@ -406,21 +405,7 @@ def _ideal_trial(t_f, weights, key, fixed, *, options: MPCOptions, num_replans: 
         fail_now = active & ((seen.count < options.min_features) | crashed)
         flying = active & ~(fail_now | near | timeout)
         horizon = jnp.maximum(t_f - t, options.min_horizon)
-        new = plan_step(
-            state,
-            goal_p,
-            goal_yaw,
-            pts,
-            gpix,
-            seen.visible.astype(pts.dtype),
-            camera,
-            horizon,
-            weights,
-            params,
-            plan,
-            age,
-            options,
-        )
+        new = replan(state, seen.visible, horizon, plan, age)
         ok = _plan_ok(new)
         plan = _tree_where(ok, new, plan)
         age = jnp.where(ok, 0.0, age)
@@ -455,7 +440,6 @@ def _ideal_trial(t_f, weights, key, fixed, *, options: MPCOptions, num_replans: 
     return IdealTrace(*outs, failed, fail_t, state.position, start.position)
 
 
-@functools.lru_cache(maxsize=16)
 def _ideal_fn(options: MPCOptions, num_replans: int, num_devices: int):
     fn = jax.vmap(
         functools.partial(_ideal_trial, options=options, num_replans=num_replans),
@@ -476,19 +460,22 @@ def _ideal_fn(options: MPCOptions, num_replans: int, num_devices: int):
     return jax.jit(fn)
 
 
-def check_trial_inputs(scenario, landmarks, weights) -> None:
-    """Type and shape checks shared by the trial runners (clear errors at the boundary)."""
+def check_trial_inputs(scenario, landmarks, weights):
+    """Type and shape checks shared by the trial runners (clear errors at the boundary).
+    Returns the landmark points ``(M, 3)`` and goal pixels ``(M, 2)`` in JAX's default
+    float."""
     if not isinstance(scenario, Scenario):
         raise TypeError(f"scenario must be an ovs_jax.Scenario, got {type(scenario).__name__}")
     if not isinstance(landmarks, Landmarks):
         raise TypeError(f"landmarks must be ovs_jax.Landmarks, got {type(landmarks).__name__}")
     pts = as_float_array(landmarks.points, "landmarks.points", (None, 3))
-    as_float_array(landmarks.goal_pixels, "landmarks.goal_pixels", (pts.shape[0], 2))
+    gpix = as_float_array(landmarks.goal_pixels, "landmarks.goal_pixels", (pts.shape[0], 2))
     if pts.shape[0] == 0:
         raise ValueError("landmarks is empty")
     for w in weights if isinstance(weights, list | tuple) else [weights]:
         if not isinstance(w, Weights):
             raise TypeError(f"weights must be ovs_jax.Weights, got {type(w).__name__}")
+    return jnp.asarray(pts), jnp.asarray(gpix)
 
 
 def _stack_weights(weights: list[Weights]) -> Weights:
@@ -537,7 +524,7 @@ def _ideal_call(scenario, landmarks, t_f, weights, seeds, options, devices, num_
     """Validate and lay out the arguments of :func:`run_ideal_trials`; returns the
     compiled executable, its arguments and the number of real (unpadded) trials."""
     options = MPCOptions() if options is None else options
-    check_trial_inputs(scenario, landmarks, list(weights))
+    pts, gpix = check_trial_inputs(scenario, landmarks, list(weights))
     t_f = as_float_array(t_f, "t_f", (None,))
     b = t_f.shape[0]
     if b == 0:
@@ -557,8 +544,6 @@ def _ideal_call(scenario, landmarks, t_f, weights, seeds, options, devices, num_
     idx = np.concatenate([np.arange(b), np.zeros(pad, int)])
     keys = jnp.stack([jax.random.PRNGKey(int(seeds[i])) for i in idx])
     w = _stack_weights([weights[i] for i in idx])
-    pts = as_float_array(landmarks.points, "landmarks.points", (None, 3))
-    gpix = as_float_array(landmarks.goal_pixels, "landmarks.goal_pixels", (pts.shape[0], 2))
     fixed = (
         jax.tree_util.tree_map(jnp.asarray, scenario.start),
         jnp.asarray(scenario.goal.position, pts.dtype),
@@ -642,7 +627,7 @@ class TrialRecord:
     failure_time: float | None
     replan_failures: int
     goal_position: np.ndarray
-    replan_rotations: np.ndarray | None = None
+    replan_rotations: np.ndarray
 
     def metrics(self) -> dict:
         """The ``results.json`` fields of this trial (None where a value does not exist)."""
@@ -775,7 +760,8 @@ class Renderer:
 
 def sense_rendered(
     renderer: Renderer,
-    state: State,
+    position,
+    rotation,
     goal_image,
     camera: Camera,
     *,
@@ -784,14 +770,15 @@ def sense_rendered(
     min_inliers: int,
     seed: int,
 ):
-    """Render the true view of ``state`` and estimate the goal pose from it (roll and
-    pitch from the true attitude, as from an IMU). Returns ``(view, pose, error)`` with
+    """Render the true view of the pose (``position`` ``(3,)``, ``rotation`` ``(3, 3)``)
+    and estimate the goal pose from it (roll and pitch from the true attitude, as from
+    an IMU). Returns ``(view, pose, error)`` with
     ``error`` the authors' image error: the mean pixel distance of the inlier pairs
     (NaN without inliers)."""
     from ._goal_pose import estimate_goal_pose
 
-    r = np.asarray(state.rotation)
-    view = renderer(np.asarray(state.position), r)
+    r = np.asarray(rotation)
+    view = renderer(np.asarray(position), r)
     _, roll, pitch = _yaw_roll_pitch(r)
     pose = estimate_goal_pose(
         view.bgr,
@@ -896,7 +883,7 @@ def run_rendered_trial(
 
     options = MPCOptions() if options is None else options
     check_positive(t_f, "t_f")
-    check_trial_inputs(scenario, landmarks, weights)
+    lm_pts, lm_pix = check_trial_inputs(scenario, landmarks, weights)
     if not isinstance(renderer, Renderer):
         raise TypeError(f"renderer must be an ovs_jax.Renderer, got {type(renderer).__name__}")
     if not isinstance(goal_image, ImageFeatures):
@@ -905,21 +892,20 @@ def run_rendered_trial(
     dtype = jnp.result_type(float)
     state = jax.tree_util.tree_map(lambda a: jnp.asarray(a, dtype), scenario.start)
     goal_true = np.asarray(scenario.goal.position, float)
-    lm_pts = jnp.asarray(landmarks.points, dtype)
-    lm_pix = jnp.asarray(landmarks.goal_pixels, dtype)
     key = jax.random.PRNGKey(int(seed))
     rng = np.random.default_rng(int(seed))
     m_max = options.max_features
     plan, age = None, 0.0
     rec = dict(t=[], err=[], gt=[], matches=[], inliers=[], visible=[], plans=[], rot=[])
-    positions = [np.asarray(state.position)]
-    thrusts, torques = [], []
+    positions = [np.asarray(state.position)[None]]
+    thrusts, torques = [np.zeros(0)], [np.zeros((0, 3))]
     failed, failure_time, replan_failures = False, None, 0
     for i in range(options.num_replans(t_f)):
         t = i * options.replan_period
         view, pose, err = sense_rendered(
             renderer,
-            state,
+            state.position,
+            state.rotation,
             goal_image,
             camera,
             detector=detector,
@@ -1002,7 +988,7 @@ def run_rendered_trial(
         positions.append(np.asarray(flight.positions))
         thrusts.append(np.asarray(flight.thrust))
         torques.append(np.asarray(flight.torque))
-    n_k = len(thrusts) * options.steps_per_replan
+    thrust = np.concatenate(thrusts)
     return TrialRecord(
         method=method,
         fidelity="rendered",
@@ -1016,12 +1002,10 @@ def run_rendered_trial(
         num_inliers=np.asarray(rec["inliers"], int),
         num_visible=np.asarray(rec["visible"], int),
         plan_positions=np.asarray(rec["plans"]).reshape(-1, options.num_segments + 1, 3),
-        times=options.control_period * np.arange(n_k + 1),
-        positions=np.concatenate([positions[0][None], *positions[1:]])
-        if thrusts
-        else positions[0][None],
-        thrust=np.concatenate(thrusts) if thrusts else np.zeros(0),
-        torque=np.concatenate(torques) if torques else np.zeros((0, 3)),
+        times=options.control_period * np.arange(thrust.size + 1),
+        positions=np.concatenate(positions),
+        thrust=thrust,
+        torque=np.concatenate(torques),
         failed=failed,
         failure_time=failure_time,
         replan_failures=replan_failures,

@@ -180,8 +180,6 @@ def run_sweep(
     Returns:
       The list of trial dicts of ``results.json`` (sorted like :meth:`SweepConfig.trials`).
     """
-    import jax
-
     from . import _closed_loop as cl
     from ._cost import Weights
     from ._scene import load_scene
@@ -234,9 +232,8 @@ def run_sweep(
                 devices=config.devices,
                 num_replans=num_replans,
             )
-            n = len(chunk)
-            recs = cl.records_from_ideal(
-                jax.tree_util.tree_map(lambda a, n=n: a[:n], trace),
+            recs = cl.records_from_ideal(  # one record per real (unpadded) trial
+                trace,
                 [m for m, _, _ in chunk],
                 [t for _, t, _ in chunk],
                 [s for _, _, s in chunk],
@@ -253,39 +250,16 @@ def run_sweep(
         goal_features = describe_image(
             goal_view.bgr, detector=config.detector, max_features=config.max_features
         )
+        front_end = dict(
+            options=config.options, detector=config.detector, max_features=config.max_features
+        )
         for method, t_f, seed in todo:
-            common = dict(method=method, options=config.options)
+            args = (scenario, renderer, goal_features, landmarks, t_f, weights[method], seed)
             if mode == "track":
-                rec = run_tracking_trial(
-                    scenario,
-                    renderer,
-                    goal_features,
-                    landmarks,
-                    t_f,
-                    weights[method],
-                    seed,
-                    fidelity=fid,
-                    detector=config.detector,
-                    max_features=config.max_features,
-                    **common,
-                )
+                rec = run_tracking_trial(*args, fidelity=fid, method=method, **front_end)
             else:
-                observer = None
-                if recorder is not None:
-                    observer = recorder.observer(method, t_f, seed)
-                rec = cl.run_rendered_trial(
-                    scenario,
-                    renderer,
-                    goal_features,
-                    landmarks,
-                    t_f,
-                    weights[method],
-                    seed,
-                    detector=config.detector,
-                    max_features=config.max_features,
-                    observer=observer,
-                    **common,
-                )
+                observer = None if recorder is None else recorder.observer(method, t_f, seed)
+                rec = cl.run_rendered_trial(*args, method=method, observer=observer, **front_end)
             finish(rec)
             bar.update(1, f"{method} t_f={t_f:g} seed {seed}")
     rows = _ordered(config, done, fid, mode)
@@ -308,7 +282,8 @@ def _ordered(config: SweepConfig, done: dict, fid: str, mode: str) -> list[dict]
     resumed file."""
     keys = [_key(*tr, fid, mode) for tr in config.trials()]
     rows = [done[k] for k in keys if k in done]
-    rows += [v for k, v in done.items() if k not in set(keys)]
+    own = set(keys)
+    rows += [v for k, v in done.items() if k not in own]
     return rows
 
 

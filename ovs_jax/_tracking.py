@@ -37,7 +37,7 @@ from ._closed_loop import (
     sense_rendered,
 )
 from ._cost import Weights
-from ._quadrotor import State, flat_to_state_and_controls, rk4_step, rotation_from_flat
+from ._quadrotor import flat_to_state_and_controls, rk4_step, rotation_from_flat
 from ._rotations import vee
 from ._trajectory import FLAT_ORDER, Trajectory
 from ._validation import check_positive
@@ -111,14 +111,12 @@ def run_tracking_trial(
     options = MPCOptions() if options is None else options
     gains = TrackingGains() if gains is None else gains
     check_positive(t_f, "t_f")
-    check_trial_inputs(scenario, landmarks, weights)
+    lm_pts, lm_pix = check_trial_inputs(scenario, landmarks, weights)
     if fidelity not in ("rendered", "ideal"):
         raise ValueError(f"fidelity must be 'rendered' or 'ideal', got {fidelity!r}")
     camera, params = scenario.camera, scenario.params
     dtype = jnp.result_type(float)
     state = jax.tree_util.tree_map(lambda a: jnp.asarray(a, dtype), scenario.start)
-    lm_pts = jnp.asarray(landmarks.points, dtype)
-    lm_pix = jnp.asarray(landmarks.goal_pixels, dtype)
     goal_true = np.asarray(scenario.goal.position, float)
 
     def sense(p, r, i):
@@ -130,7 +128,8 @@ def run_tracking_trial(
             return float(seen.error), int(seen.count), seen, None
         _, pose, err = sense_rendered(
             renderer,
-            State(p, np.zeros(3), r, np.zeros(3)),
+            p,
+            r,
             goal_features,
             camera,
             detector=detector,
@@ -173,6 +172,7 @@ def run_tracking_trial(
             failed=True,
             failure_time=0.0,
             replan_failures=0,
+            replan_rotations=r0[None],
         )
     plan = plan_from_host(
         state,
