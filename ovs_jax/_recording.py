@@ -163,16 +163,18 @@ class SweepRecorder:
             ),
             static=True,
         )
-        steps = max(1, round(0.1 / max(record.times[1] - record.times[0], 1e-9)))
+        # the flown sample at each re-plan time (positions[j] is at times[j])
+        at_replan = np.minimum(
+            np.searchsorted(record.times, record.replan_times - 1e-9), record.positions.shape[0] - 1
+        )
         for i, t in enumerate(record.replan_times):
             rec.set_time(TIMELINE, duration=float(t))
-            k = min(i * steps, record.positions.shape[0] - 1)
-            rot = (
-                record.replan_rotations[i]
-                if record.replan_rotations is not None and i < len(record.replan_rotations)
-                else np.eye(3)
+            rec.log(
+                f"{root}/vehicle",
+                rr.Transform3D(
+                    translation=record.positions[at_replan[i]], mat3x3=record.replan_rotations[i]
+                ),
             )
-            rec.log(f"{root}/vehicle", rr.Transform3D(translation=record.positions[k], mat3x3=rot))
             if i < len(record.plan_positions):
                 rec.log(
                     f"{root}/plan",

@@ -64,3 +64,39 @@ def test_observer_logs_camera_view_and_matches(tmp_path):
     assert ent[base] == pytest.approx([0.0, 0.1, 0.2])
     for child in ("matches", "goal_pixels", "errors"):
         assert ent[f"{base}/{child}"] == pytest.approx([0.0, 0.1, 0.2])
+
+
+def test_trial_that_stops_at_the_start_is_recorded(tmp_path):
+    """A trial that fails at its first re-plan (nothing flown) still logs its pose and
+    failure marker (this used to raise an IndexError)."""
+    sc = cl.Scenario.default()
+    rec = cl.TrialRecord(
+        "ovs",
+        "ideal",
+        3.0,
+        2.75,
+        0,
+        np.zeros(1),
+        np.array([np.nan]),
+        np.array([np.nan]),
+        np.zeros(1, int),
+        np.zeros(1, int),
+        np.zeros(1, int),
+        np.zeros((0, 65, 3)),
+        np.zeros(1),
+        np.array([[0.0, 0.0, 2.0]]),
+        np.zeros(0),
+        np.zeros((0, 3)),
+        True,
+        0.0,
+        0,
+        np.array([8.0, 2.0, 2.0]),
+        np.eye(3)[None],
+    )
+    recorder = SweepRecorder(tmp_path / "t0.rrd")
+    lm = cl.Landmarks(np.zeros((8, 3)), np.zeros((8, 2)))
+    recorder.log_trial(rec, sc, lm, np.zeros((480, 640, 3), np.uint8))
+    recorder.close()
+    ent = recorded_entities(tmp_path / "t0.rrd")
+    assert ent[f"/world/{trial_name('ovs', 3.0, 0)}/vehicle"] == [0.0]
+    assert ent[f"/world/{trial_name('ovs', 3.0, 0)}/failure"] == [0.0]
