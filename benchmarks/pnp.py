@@ -9,13 +9,19 @@ tilt). Prints position error, yaw error, success rate (position error < 5 cm,
 yaw error < 0.5°) and median time per solve, for N ∈ {100, 300, 1000},
 outliers ∈ {0, 30, 50} %, noise ∈ {0.5, 2} px.
 
-Run:  python benchmarks/pnp.py [--trials 10]
+Errors are medians over trials; the yaw error is the wrapped angle difference.
+By default the process is pinned to one core (``--cores 1``, see
+``ovs_jax.limit_cpu_cores``): XLA's 2-thread CPU runtime is slower on programs
+this small. ``--cores 0`` uses every core. OpenCV runs under the same setting.
+
+Run:  python benchmarks/pnp.py [--trials 100] [--cores 1]
 """
 
 from __future__ import annotations
 
 import argparse
 import math
+import os
 import statistics
 import sys
 import time
@@ -57,10 +63,20 @@ def opencv_pose(cam, p_cur, pix, roll, pitch):
     return pos, yaw
 
 
+def yaw_error_deg(a, b):
+    """|a - b| wrapped to [0°, 180°]."""
+    return abs(math.degrees(math.remainder(a - b, 2 * math.pi)))
+
+
 def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--trials", type=int, default=10)
+    parser.add_argument("--trials", type=int, default=100)
+    parser.add_argument("--cores", type=int, default=1, help="pin to this many cores (0: all)")
     args = parser.parse_args()
+    if args.cores > 0:
+        print(f"pinned to CPUs {ov.limit_cpu_cores(args.cores)}")
+    else:
+        print(f"all CPUs: {sorted(os.sched_getaffinity(0))}")
     print(f"{'N':>5} {'out%':>5} {'noise':>5} | {'ovs_jax 4-DoF':^34} | {'OpenCV 6-DoF':^34}")
     print(
         f"{'':>17} | {'pos cm':>8} {'yaw °':>7} {'succ':>5} {'ms':>7} | "
@@ -81,7 +97,7 @@ def main():
                     )
                     dt = time.perf_counter() - t0
                     pe = float(np.linalg.norm(np.asarray(res.position) - t))
-                    ye = math.degrees(abs(float(res.yaw) - yaw))
+                    ye = yaw_error_deg(float(res.yaw), yaw)
                     rows["ours"].append((pe, ye, dt))
                     t0 = time.perf_counter()
                     pos, yw = opencv_pose(cam, p, pix, roll, pitch)
@@ -90,7 +106,7 @@ def main():
                         rows["cv"].append((math.inf, math.inf, dt))
                     else:
                         rows["cv"].append(
-                            (float(np.linalg.norm(pos - t)), math.degrees(abs(yw - yaw)), dt)
+                            (float(np.linalg.norm(pos - t)), yaw_error_deg(yw, yaw), dt)
                         )
                 line = f"{n:5d} {out * 100:5.0f} {noise:5.1f} |"
                 for key in ("ours", "cv"):

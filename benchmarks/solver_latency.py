@@ -9,12 +9,18 @@ this run:
   (d) scipy.optimize.least_squares on the same residual from the same warm start,
   (e) 7 speeds in one batched (vmapped) call vs 7 sequential calls.
 
-Run:  python benchmarks/solver_latency.py [--repeats 20]
+By default the process is pinned to one core (``--cores 1``, see
+``ovs_jax.limit_cpu_cores``): XLA's 2-thread CPU runtime is slower on programs this
+small; every variant, scipy included, runs under the same setting. ``--cores 0``
+uses every core.
+
+Run:  python benchmarks/solver_latency.py [--repeats 20] [--cores 1]
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import statistics
 import time
 
@@ -41,7 +47,12 @@ def timed(fn, repeats):
 def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--repeats", type=int, default=20)
+    parser.add_argument("--cores", type=int, default=1, help="pin to this many cores (0: all)")
     args = parser.parse_args()
+    if args.cores > 0:
+        print(f"pinned to CPUs {ov.limit_cpu_cores(args.cores)}")
+    else:
+        print(f"all CPUs: {sorted(os.sched_getaffinity(0))}")
     rng = np.random.default_rng(0)
     cam = ov.Camera.default()
     m = 100

@@ -61,6 +61,7 @@ from ._research import TuneResult as TuneResult
 from ._research import optimize_final_time as optimize_final_time
 from ._research import tune_weights as tune_weights
 from ._research import tuning_objective as tuning_objective
+from ._runtime import limit_cpu_cores as limit_cpu_cores
 from ._scene import Scene as Scene
 from ._scene import SceneError as SceneError
 from ._scene import load_scene as load_scene

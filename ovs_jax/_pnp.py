@@ -18,8 +18,12 @@ meeting the unit circle in up to two headings: up to two poses per sample.
 
 RANSAC scores every hypothesis (``iterations`` samples × 2 roots, all at once,
 vectorized) with the MSAC cost ``Σ min(e², τ²)``, preemptively: all on 32
-random points, the best 8 on all points. The best pose is refined by
-Gauss–Newton on the inliers' reprojection error (re-selecting inliers once).
+random points, the best 8 on all points (the sample indices come from a seeded
+NumPy generator on the host). The best pose is refined by Gauss–Newton (exact
+Jacobian by hand) on the reprojection error of the points within the RANSAC
+threshold, then once more on those within ``NOISE_GATE`` σ̂ (σ̂ from the median
+inlier error), which drops outliers that fell inside the threshold by chance.
+The heading is returned in (-π, π].
 """
 
 from __future__ import annotations
@@ -42,6 +46,20 @@ PREEMPTIVE_KEEP = 8
 """... and only the best this many on all points (preemptive RANSAC)."""
 
 
+NOISE_GATE = 4.0
+"""Final refinement keeps points within this many noise σ̂ (P(Rayleigh > 4σ) = 3e-4) ..."""
+MIN_GATE = 1.0
+"""... but never a gate tighter than this [px]."""
+RAYLEIGH_MEDIAN = float(np.sqrt(2.0 * np.log(2.0)))
+
+
+def _masked_median(x, mask):
+    """Median of ``x[mask]`` (lower median; 0 when the mask is empty)."""
+    srt = jnp.sort(jnp.where(mask, x, jnp.inf))
+    count = jnp.sum(mask)
+    return jnp.where(count > 0, srt[jnp.maximum(count - 1, 0) // 2], 0.0)
+
+
 class PnPStatus(enum.IntEnum):
     """Result codes of :func:`solve_pnp_4dof`."""
 
@@ -56,7 +74,7 @@ class PnPResult(NamedTuple):
 
     Attributes:
       position: ``(3,)`` goal body position in the current gravity-aligned frame G.
-      yaw: ``()`` goal heading ψ relative to the current heading [rad].
+      yaw: ``()`` goal heading ψ relative to the current heading [rad], in (-π, π].
       T_cam_goal: ``(4, 4)`` pose of the goal camera in the current camera frame
         (``X_cur = T_cam_goal @ X_goal``).
       inliers: ``(N,)`` bool (a NumPy array).
@@ -79,22 +97,61 @@ def gravity_from_body(roll, pitch):
     return pitch_rotation(pitch) @ roll_rotation(roll)
 
 
+def _rows_times(x, m):
+    """``x @ m`` for ``x (..., 3)`` and a small ``m (3, 3)`` as broadcast multiply-adds
+    (fuses with the surrounding elementwise code; a dot of depth 3 does not)."""
+    return x[..., 0:1] * m[0] + x[..., 1:2] * m[1] + x[..., 2:3] * m[2]
+
+
+def _to_goal_camera(params, points_g, r_bc):
+    """``q = R_BCᵀ Rz(ψ)ᵀ (P - t)`` ``(..., 3)`` for params (t, ψ), elementwise: the
+    heading rotation by its cos/sin, the constant mount by :func:`_rows_times`.
+    Also returns ``l = Rz(ψ)ᵀ (P - t)`` (so that ``∂l/∂ψ = (l_y, -l_x, 0)``)."""
+    d = points_g - params[:3]
+    c, s = jnp.cos(params[3]), jnp.sin(params[3])
+    local = jnp.stack([c * d[..., 0] + s * d[..., 1], c * d[..., 1] - s * d[..., 0], d[..., 2]], -1)
+    return _rows_times(local, r_bc), local
+
+
 def _project(params, points_g, camera: Camera, r_bc):
-    """Pixels and depth of G-frame points in the goal camera at params (t, ψ)."""
-    t, yaw = params[:3], params[3]
-    q = (points_g - t) @ yaw_rotation(yaw) @ r_bc  # rows: R_BCᵀ Rz(ψ)ᵀ (P - t)
-    z = q[:, 2]
+    """Pixels and depth of G-frame points in the goal camera at params (t, ψ):
+    ``q = R_BCᵀ Rz(ψ)ᵀ (P - t)``, ``p = (fx q_x/q_z + cx, fy q_y/q_z + cy)``."""
+    q, _ = _to_goal_camera(params, points_g, r_bc)
+    z = q[..., 2]
     zs = jnp.where(z > DEFAULT_NEAR, z, 1.0)
     pix = jnp.stack(
-        [camera.fx * q[:, 0] / zs + camera.cx, camera.fy * q[:, 1] / zs + camera.cy], -1
+        [camera.fx * q[..., 0] / zs + camera.cx, camera.fy * q[..., 1] / zs + camera.cy], -1
     )
     return pix, z
 
 
 def _errors(params, points_g, pixels, camera, r_bc):
     pix, z = _project(params, points_g, camera, r_bc)
-    e = jnp.linalg.norm(pix - pixels, axis=-1)
+    d = pix - pixels
+    e = jnp.sqrt(d[..., 0] ** 2 + d[..., 1] ** 2)
     return jnp.where(z > DEFAULT_NEAR, e, jnp.inf)
+
+
+def _residual_and_jacobian(params, points_g, pixels, sqrt_w, camera: Camera, r_bc):
+    """Weighted reprojection residual ``(N, 2)`` and its exact Jacobian ``(N, 2, 4)``
+    w.r.t. (t, ψ), by hand: with ``M = Rz(ψ) R_BC`` and ``l = Rz(ψ)ᵀ(P - t)``,
+    ``q = R_BCᵀ l``, ``∂q/∂t = -Mᵀ``, ``∂q/∂ψ = R_BCᵀ (l_y, -l_x, 0)``, then
+    ``∂u/∂q = (fx/q_z, 0, -fx q_x/q_z²)``, ``∂v/∂q = (0, fy/q_z, -fy q_y/q_z²)``.
+    Points with ``q_z ≤ near`` get zero residual and Jacobian."""
+    q, local = _to_goal_camera(params, points_g, r_bc)
+    m = _rows_times(yaw_rotation(params[3]), r_bc)  # row j: ∂q/∂t_j = -m[j]
+    dq_dyaw = _rows_times(jnp.stack([local[:, 1], -local[:, 0], jnp.zeros_like(q[:, 0])], -1), r_bc)
+    z = q[:, 2]
+    ok = z > DEFAULT_NEAR
+    zs = jnp.where(ok, z, 1.0)
+    fu, fv = camera.fx / zs, camera.fy / zs
+    pu, pv = fu * q[:, 0], fv * q[:, 1]  # u - cx, v - cy
+    res = jnp.stack([pu + camera.cx - pixels[:, 0], pv + camera.cy - pixels[:, 1]], -1)
+    dqs = [-m[0], -m[1], -m[2], dq_dyaw]  # ∂q/∂(t_x, t_y, t_z, ψ)
+    du = jnp.stack([fu * g[..., 0] - pu / zs * g[..., 2] for g in dqs], -1)
+    dv = jnp.stack([fv * g[..., 1] - pv / zs * g[..., 2] for g in dqs], -1)
+    w = jnp.where(ok, sqrt_w, 0.0)
+    return res * w[:, None], jnp.stack([du, dv], 1) * w[:, None, None]
 
 
 def _linear_rows(points_g, bearings):
@@ -177,43 +234,50 @@ def _minimal_poses(system):
 
 
 def _gauss_newton(params, points_g, pixels, weights, camera, r_bc, iterations: int):
-    """Fixed-count LM-damped Gauss–Newton on ``Σ w_i ‖proj_i - p_i‖²`` over (t, ψ)."""
+    """Fixed-count LM-damped Gauss–Newton on ``Σ w_i ‖proj_i - p_i‖²`` over (t, ψ),
+    with the exact Jacobian of :func:`_residual_and_jacobian`; a step is kept only if
+    it does not raise the cost."""
+    sqrt_w = jnp.sqrt(weights)
 
-    def residual(p):
-        pix, _ = _project(p, points_g, camera, r_bc)
-        return ((pix - pixels) * jnp.sqrt(weights)[:, None]).reshape(-1)
+    def cost(p):
+        r, _ = _residual_and_jacobian(p, points_g, pixels, sqrt_w, camera, r_bc)
+        return jnp.sum(r * r)
 
-    def step(_, p):
-        r = residual(p)
-        j = jax.jacfwd(residual)(p)
-        h = j.T @ j
-        g = j.T @ r
+    def step(_, carry):
+        p, c = carry
+        r, j = _residual_and_jacobian(p, points_g, pixels, sqrt_w, camera, r_bc)
+        h = jnp.sum(j[..., :, None] * j[..., None, :], axis=(0, 1))  # JᵀJ, fused
+        g = jnp.sum(j * r[..., None], axis=(0, 1))
         delta = -jnp.linalg.solve(h + 1e-9 * (jnp.trace(h) + 1.0) * jnp.eye(4), g)
         new = p + delta
-        better = jnp.sum(residual(new) ** 2) <= jnp.sum(r * r)
-        return jnp.where(better & jnp.all(jnp.isfinite(new)), new, p)
+        c_new = cost(new)
+        better = (c_new <= c) & jnp.all(jnp.isfinite(new))
+        return jnp.where(better, new, p), jnp.where(better, c_new, c)
 
-    return jax.lax.fori_loop(0, iterations, step, params)
+    return jax.lax.fori_loop(0, iterations, step, (params, cost(params)), unroll=True)[0]
 
 
-@functools.partial(jax.jit, static_argnames=("iterations", "refine_iterations", "min_inliers"))
+@functools.partial(
+    jax.jit, static_argnames=("width", "height", "iterations", "refine_iterations", "min_inliers")
+)
 def _pnp_core(
-    points_c,
-    pixels,
-    valid,
-    camera: Camera,
-    roll,
-    pitch,
-    threshold,
-    seed,
+    data,
+    scalars,
+    samples,
     *,
+    width: int,
+    height: int,
     iterations: int,
     refine_iterations: int,
     min_inliers: int,
 ):
-    key = jax.random.key(seed)
-    weights = valid
-    valid = valid > 0
+    """The jitted solve. Inputs are packed by :func:`solve_pnp_4dof` into three
+    arrays (one host-to-device copy each): ``data (N, 6)`` = (P_C, pixel, valid),
+    ``scalars (8,)`` = (roll, pitch, threshold, fx, fy, cx, cy, camera pitch) and the
+    RANSAC ``samples``."""
+    points_c, pixels, valid = data[:, :3], data[:, 3:5], data[:, 5] > 0
+    roll, pitch, threshold = scalars[0], scalars[1], scalars[2]
+    camera = Camera(*scalars[3:7], width, height, scalars[7])
     r_bc = camera.body_to_camera
     r_gb = gravity_from_body(roll, pitch)
     points_g = points_c @ (r_gb @ r_bc).T
@@ -228,15 +292,10 @@ def _pnp_core(
     bearings = kinv_pix @ r_bc.T
     bearings = bearings / jnp.linalg.norm(bearings, axis=-1, keepdims=True)
     rows = _linear_rows(points_g, bearings)  # (N, 3, 6)
-    n = points_c.shape[0]
-    del weights
-    n_pad = n
-    # Valid points come first (solve_pnp_4dof pads at the end): sample 2 distinct of them.
-    num_valid = jnp.maximum(jnp.sum(valid), 2)
-    k1, k2 = jax.random.split(key)
-    i = jax.random.randint(k1, (iterations,), 0, num_valid)
-    j = jax.random.randint(k2, (iterations,), 0, num_valid - 1)
-    j = j + (j >= i)
+    # Sample indices (drawn on the host, see solve_pnp_4dof): 2 distinct valid points
+    # per hypothesis, then the preemptive subset.
+    i, j = samples[:iterations], samples[iterations : 2 * iterations]
+    sub = samples[2 * iterations :]
     # Per point keep the two rows of hat(d) M that do not drop d's largest component.
     drop = jnp.argmax(jnp.abs(bearings), -1)  # row k of hat(d) lacks d_k
     keep = jnp.stack([jnp.where(drop == 0, 1, 0), jnp.where(drop == 2, 1, 2)], -1)  # (N, 2)
@@ -246,9 +305,6 @@ def _pnp_core(
     poses, ok = poses.reshape(-1, 4), ok.reshape(-1)
     # Preemptive scoring: every hypothesis on a random subset of the valid points,
     # then the best few on all of them (MSAC cost Σ min(e², τ²)).
-    sub = jax.random.randint(
-        jax.random.fold_in(key, 7), (min(PREEMPTIVE_POINTS, n_pad),), 0, num_valid
-    )
 
     def msac_cost(p, pts, pix, mask):
         e = _errors(p, pts, pix, camera, r_bc)
@@ -256,19 +312,27 @@ def _pnp_core(
 
     quick = jax.vmap(lambda p: msac_cost(p, points_g[sub], pixels[sub], valid[sub]))(poses)
     quick = jnp.where(ok & jnp.isfinite(quick), quick, jnp.inf)
-    top = jnp.argsort(quick)[:PREEMPTIVE_KEEP]
+    top = jax.lax.top_k(-quick, min(PREEMPTIVE_KEEP, quick.shape[0]))[1]
     msac = jax.vmap(lambda p: msac_cost(p, points_g, pixels, valid))(poses[top])
     msac = jnp.where(jnp.isfinite(quick[top]) & jnp.isfinite(msac), msac, jnp.inf)
     poses = poses[top]
     best = poses[jnp.argmin(msac)]
 
-    def refine(p):
-        inl = valid & (_errors(p, points_g, pixels, camera, r_bc) < threshold)
+    def refine(p, gate):
+        inl = valid & (_errors(p, points_g, pixels, camera, r_bc) < gate)
         return _gauss_newton(
             p, points_g, pixels, inl.astype(p.dtype), camera, r_bc, refine_iterations
         )
 
-    pose = refine(refine(best))
+    pose = refine(best, threshold)
+    # Last round on a gate from the inliers' own noise level: outliers that fell
+    # within the RANSAC threshold by chance would otherwise bias the fit. With
+    # isotropic pixel noise σ the error norm is Rayleigh, median = σ √(2 ln 2).
+    e = _errors(pose, points_g, pixels, camera, r_bc)
+    inl = valid & (e < threshold)
+    sigma = _masked_median(e, inl) / RAYLEIGH_MEDIAN
+    pose = refine(pose, jnp.clip(NOISE_GATE * sigma, MIN_GATE, threshold))
+    pose = pose.at[3].set(jnp.arctan2(jnp.sin(pose[3]), jnp.cos(pose[3])))  # ψ in (-π, π]
     e = _errors(pose, points_g, pixels, camera, r_bc)
     inliers = valid & (e < threshold)
     num = jnp.sum(inliers)
@@ -304,7 +368,7 @@ def solve_pnp_4dof(
     pitch: float = 0.0,
     threshold: float = 10.0,
     iterations: int = 200,
-    refine_iterations: int = 4,
+    refine_iterations: int = 2,
     min_inliers: int = 4,
     seed: int = 0,
 ) -> PnPResult:
@@ -336,21 +400,28 @@ def solve_pnp_4dof(
     min_inliers = check_int(min_inliers, "min_inliers", minimum=2)
     n = pts.shape[0]
     size = _bucket(n)
-    pts_p = np.zeros((size, 3))
-    pix_p = np.zeros((size, 2))
-    pts_p[:n], pix_p[:n] = np.asarray(pts), np.asarray(pix)
-    pts_p[n:, 2] = 1.0
-    valid = np.zeros(size)
-    valid[:n] = 1.0
+    dtype = jnp.result_type(float)  # float64 with x64 on, else float32
+    data = np.zeros((size, 6), dtype)
+    data[:n, :3], data[:n, 3:5], data[:n, 5] = pts, pix, 1.0
+    data[n:, 2] = 1.0  # padded slots: a harmless point 1 m ahead, masked by valid = 0
+    scalars = np.array(
+        [roll, pitch, threshold, camera.fx, camera.fy, camera.cx, camera.cy, camera.pitch],
+        dtype,
+    )
+    # RANSAC samples from a seeded NumPy generator (the edge; cheaper than a JAX PRNG
+    # inside the solve): pairs of distinct valid points, then the preemptive subset.
+    rng = np.random.default_rng(seed)
+    num = max(n, 2)
+    i = rng.integers(0, num, iterations)
+    j = rng.integers(0, num - 1, iterations)
+    sub = rng.integers(0, num, min(PREEMPTIVE_POINTS, size))
+    samples = np.concatenate([i, j + (j >= i), sub]).astype(np.int32)
     out = _pnp_core(
-        pts_p,
-        pix_p,
-        valid,
-        camera,
-        float(roll),
-        float(pitch),
-        float(threshold),
-        np.uint32(seed),
+        data,
+        scalars,
+        samples,
+        width=camera.width,
+        height=camera.height,
         iterations=iterations,
         refine_iterations=refine_iterations,
         min_inliers=min_inliers,

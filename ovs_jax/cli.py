@@ -151,6 +151,17 @@ def _sweep(args: argparse.Namespace) -> int:
     import jax
 
     jax.config.update("jax_enable_x64", True)
+    if args.cores < 0:
+        print("ovs: error: --cores must be >= 0", file=sys.stderr)
+        return 2
+    if args.cores > 0:
+        from ._runtime import limit_cpu_cores
+
+        try:
+            limit_cpu_cores(args.cores)
+        except (ValueError, OSError) as exc:
+            print(f"ovs: error: --cores: {exc}", file=sys.stderr)
+            return 2
     if args.devices != "1":
         devices = "all" if args.devices == "all" else int(args.devices)
     else:
@@ -270,6 +281,13 @@ def build_parser() -> argparse.ArgumentParser:
     sw.add_argument("--scene", default=None, help="scene JSON file (default: the packaged one)")
     sw.add_argument("--rerun", default=None, metavar="FILE.rrd", help="write a Rerun recording")
     sw.add_argument("--no-progress", action="store_true", help="no progress bar")
+    sw.add_argument(
+        "--cores",
+        type=int,
+        default=0,
+        help="pin the process to this many CPU cores (0: all; 1 is faster for the "
+        "rendered loop's small per-frame programs on 2-core machines)",
+    )
     sw.set_defaults(func=_sweep)
     return parser
 

@@ -13,11 +13,11 @@ from ovs_jax._pnp import gravity_from_body
 PHOTO = Path(matplotlib.get_data_path()) / "sample_data" / "grace_hopper.jpg"
 
 
-def synthetic(n, outlier_frac, noise, *, roll=0.05, pitch=-0.08, seed=0, depth=(3.0, 7.0)):
+def synthetic(n, outlier_frac, noise, *, roll=0.05, pitch=-0.08, seed=0, depth=(3.0, 7.0), yaw=0.3):
     """Points in the current camera frame and their goal pixels for a known upright goal."""
     cam = ov.Camera.default()
     rng = np.random.default_rng(seed)
-    t, yaw = np.array([1.5, -0.7, 0.3]), 0.3
+    t = np.array([1.5, -0.7, 0.3])
     pix_goal = rng.uniform([0, 0], [639, 479], size=(n, 2))
     z = rng.uniform(*depth, n)
     r_bc = np.asarray(cam.body_to_camera)
@@ -67,6 +67,38 @@ def test_outliers_and_noise_at_5m():
     # T_cam_goal maps the goal camera into the current one.
     r_gc = np.asarray(gravity_from_body(roll, pitch) @ cam.body_to_camera)
     np.testing.assert_allclose(np.asarray(res.T_cam_goal)[:3, 3], r_gc.T @ t, atol=0.01)
+
+
+@pytest.mark.parametrize("yaw", [3.1, -3.1])
+def test_yaw_is_wrapped_near_pi(yaw):
+    """The minimal solver's roots span (-2π, 2π]; the reported ψ is in (-π, π]
+    (before the fix, 3.1 came back as 3.1 - 2π for most seeds)."""
+    for seed in range(4):
+        cam, p, pix, t, _, roll, pitch = synthetic(60, 0.3, 1.0, seed=seed, yaw=yaw)
+        res = ov.solve_pnp_4dof(p, pix, cam, roll=roll, pitch=pitch, seed=seed)
+        assert -math.pi < float(res.yaw) <= math.pi
+        assert abs(float(res.yaw) - yaw) < math.radians(0.5)
+
+
+def test_hand_jacobian_matches_autodiff():
+    """The refinement's by-hand Jacobian equals jax.jacfwd of its residual."""
+    import jax
+
+    cam = ov.Camera.default().replace(pitch=0.2)
+    r_bc = cam.body_to_camera
+    rng = np.random.default_rng(0)
+    pts = rng.uniform([3, -2, -1], [7, 2, 1], (40, 3))
+    pix = rng.uniform(0, 600, (40, 2))
+    sqrt_w = np.sqrt(rng.uniform(0.5, 1.0, 40))
+    x = np.array([0.3, -0.2, 0.1, 0.4])
+
+    def residual(v):
+        return _pnp._residual_and_jacobian(v, pts, pix, sqrt_w, cam, r_bc)[0]
+
+    res, jac = _pnp._residual_and_jacobian(x, pts, pix, sqrt_w, cam, r_bc)
+    np.testing.assert_allclose(jac, jax.jacfwd(residual)(x), rtol=1e-10, atol=1e-9)
+    proj, _ = _pnp._project(x, pts, cam, r_bc)
+    np.testing.assert_allclose(res, (np.asarray(proj) - pix) * sqrt_w[:, None], atol=1e-9)
 
 
 def test_too_few_points_and_bad_input():
