@@ -475,6 +475,25 @@ def optimize_trajectory(
     return _compiled(in_axes, static)(*args)
 
 
+def _read_only(tree):
+    for leaf in jax.tree_util.tree_leaves(tree):
+        if isinstance(leaf, np.ndarray):
+            leaf.setflags(write=False)
+    return tree
+
+
+@functools.lru_cache(maxsize=1)
+def _default_weights() -> Weights:
+    """The default :class:`Weights`, built (and validated) once; its arrays are read-only."""
+    return _read_only(Weights())
+
+
+@functools.lru_cache(maxsize=1)
+def _default_params() -> QuadrotorParams:
+    """The default :class:`QuadrotorParams`, built once; its arrays are read-only."""
+    return _read_only(QuadrotorParams())
+
+
 def _prepare(
     start,
     goal,
@@ -502,8 +521,8 @@ def _prepare(
 ):
     """Validate the inputs of :func:`optimize_trajectory` and lay out the jitted call:
     returns ``(args, in_axes, static)``."""
-    weights = Weights() if weights is None else weights
-    params = QuadrotorParams() if params is None else params
+    weights = _default_weights() if weights is None else weights
+    params = _default_params() if params is None else params
     if not isinstance(start, State):
         raise TypeError(f"start must be an ovs_jax.State, got {type(start).__name__}")
     if not isinstance(goal, HoverGoal):

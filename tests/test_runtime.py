@@ -1,0 +1,29 @@
+import os
+import subprocess
+import sys
+
+import pytest
+
+import ovs_jax as ov
+
+
+def test_limit_cpu_cores_pins_a_fresh_process():
+    """In a subprocess (pinning is process-wide): the process then runs on one CPU."""
+    code = (
+        "import os, ovs_jax as ov; cpus = ov.limit_cpu_cores(1); "
+        "assert sorted(os.sched_getaffinity(0)) == cpus and len(cpus) == 1, cpus; print(cpus)"
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, timeout=120, check=False
+    )
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip().startswith("[")
+
+
+def test_limit_cpu_cores_rejects_bad_counts():
+    available = len(os.sched_getaffinity(0))
+    with pytest.raises(ValueError, match="num_cores"):
+        ov.limit_cpu_cores(0)
+    with pytest.raises(ValueError, match="available"):
+        ov.limit_cpu_cores(available + 1)
+    assert len(os.sched_getaffinity(0)) == available  # nothing changed
