@@ -18,7 +18,7 @@ meeting the unit circle in up to two headings: up to two poses per sample.
 
 RANSAC scores every hypothesis (``iterations`` samples × 2 roots, all at once,
 vectorized) with the MSAC cost ``Σ min(e², τ²)``, preemptively: all on 32
-random points, the best 8 on all points (the sample indices come from a seeded
+random points, the best 32 on all points (the sample indices come from a seeded
 NumPy generator on the host). The best pose is refined by Gauss–Newton (exact
 Jacobian by hand) on the reprojection error of the points within the RANSAC
 threshold, then once more on those within ``NOISE_GATE`` σ̂ (σ̂ from the median
@@ -42,7 +42,7 @@ from ._validation import as_float_array, check_int, check_positive
 
 PREEMPTIVE_POINTS = 32
 """RANSAC scores every hypothesis on this many random points first ..."""
-PREEMPTIVE_KEEP = 8
+PREEMPTIVE_KEEP = 32
 """... and only the best this many on all points (preemptive RANSAC)."""
 
 

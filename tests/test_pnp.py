@@ -101,6 +101,28 @@ def test_hand_jacobian_matches_autodiff():
     np.testing.assert_allclose(res, (np.asarray(proj) - pix) * sqrt_w[:, None], atol=1e-9)
 
 
+def test_preemptive_ransac_survives_a_second_structure():
+    """Correspondences from a rendered closed-loop frame (tests/data/pnp_two_modes.npz:
+    235 matches, 151 consistent with the true goal, 59 with a pose 5 m away along a
+    facade). The preemptive stage ranks hypotheses on 32 random points; keeping only the
+    best 8 for the full score failed for 16 of 2000 seeds (e.g. 6: that subset held few
+    true inliers, all 8 came from the wrong structure, and the closed loop flew to
+    it). Keeping 32 failed for none. Every seed here must find the true pose."""
+    data = np.load(Path(__file__).parent / "data" / "pnp_two_modes.npz")
+    cam = ov.Camera.default()
+    for seed in (6, 54, 94, 124, *range(12)):
+        res = ov.solve_pnp_4dof(
+            data["points_c"],
+            data["goal_pixels"],
+            cam,
+            roll=float(data["roll"]),
+            pitch=float(data["pitch"]),
+            seed=seed,
+        )
+        assert np.linalg.norm(np.asarray(res.position) - data["true_position"]) < 0.05, seed
+        assert int(res.num_inliers) >= 140
+
+
 def test_too_few_points_and_bad_input():
     cam = ov.Camera.default()
     res = ov.solve_pnp_4dof(np.array([[0.0, 0.0, 5.0]]), np.array([[320.0, 240.0]]), cam)
