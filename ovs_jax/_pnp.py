@@ -38,7 +38,7 @@ import numpy as np
 
 from ._camera import DEFAULT_NEAR, Camera
 from ._rotations import pitch_rotation, roll_rotation, yaw_rotation
-from ._validation import as_float_array, check_int, check_positive
+from ._validation import as_float_array, check_int, check_positive, default_float
 
 PREEMPTIVE_POINTS = 32
 """RANSAC scores every hypothesis on this many random points first ..."""
@@ -400,7 +400,7 @@ def solve_pnp_4dof(
     min_inliers = check_int(min_inliers, "min_inliers", minimum=2)
     n = pts.shape[0]
     size = _bucket(n)
-    dtype = jnp.result_type(float)  # float64 with x64 on, else float32
+    dtype = default_float()  # float64 with x64 on, else float32
     data = np.zeros((size, 6), dtype)
     data[:n, :3], data[:n, 3:5], data[:n, 5] = pts, pix, 1.0
     data[n:, 2] = 1.0  # padded slots: a harmless point 1 m ahead, masked by valid = 0

@@ -13,8 +13,18 @@ its CPU threads (jax-ml/jax#1539).
 from __future__ import annotations
 
 import os
+import warnings
 
 from ._validation import check_int
+
+
+def _jax_backends_started() -> bool:
+    try:
+        from jax._src import xla_bridge
+    except ImportError:  # pragma: no cover - layout of a future JAX
+        return False
+    started = getattr(xla_bridge, "backends_are_initialized", None)
+    return bool(started()) if started is not None else False
 
 
 def limit_cpu_cores(num_cores: int) -> list[int]:
@@ -22,7 +32,9 @@ def limit_cpu_cores(num_cores: int) -> list[int]:
     to the first ``num_cores`` CPUs it may run on.
 
     Call it before the first JAX computation: XLA sizes its thread pool then.
-    Called later, it still moves the existing threads onto those cores.
+    Called later, it moves the existing threads onto those cores but the pool keeps
+    its size, and threads sharing a core can be slower than before (measured: a warm
+    re-plan took longer, a PnP solve less); a ``RuntimeWarning`` says so.
 
     Args:
       num_cores: ≥ 1; at most the number of CPUs available to the process.
@@ -43,6 +55,13 @@ def limit_cpu_cores(num_cores: int) -> list[int]:
             f"num_cores = {num_cores} but only {len(allowed)} CPUs are available: {allowed}"
         )
     cpus = set(allowed[:num_cores])
+    if _jax_backends_started():
+        warnings.warn(
+            "limit_cpu_cores called after JAX started its CPU backend: XLA's thread pool "
+            "keeps its size; call it before the first JAX computation",
+            RuntimeWarning,
+            stacklevel=2,
+        )
     try:
         threads = [int(t) for t in os.listdir("/proc/self/task")]
     except OSError:  # pragma: no cover - no procfs

@@ -552,7 +552,7 @@ def _prepare(
         )
     num_features = pts.shape[-2]
     mask = (
-        jnp.ones(pts.shape[:-1], sp.dtype)
+        np.ones(pts.shape[:-1], sp.dtype)
         if feature_mask is None
         else as_float_array(feature_mask, "feature_mask", (num_features,), batch=True)
     )
@@ -574,7 +574,7 @@ def _prepare(
     st = (
         as_float_array(start_thrust, "start_thrust", batch=True)
         if has_thrust
-        else jnp.zeros((), sp.dtype)
+        else np.zeros((), sp.dtype)
     )
     if has_thrust:
         check_positive(st, "start_thrust")
@@ -586,7 +586,9 @@ def _prepare(
             (start_yaw_jerk, "start_yaw_jerk"),
         )
     ]
-    str_ = jnp.stack(jnp.broadcast_arrays(*rates), -1)  # (..., 3): Ṫ, γ̈, γ⃛
+    # Host arrays stay in NumPy (an eager jnp op costs tens of µs); tracers need jnp.
+    xp = jnp if any(isinstance(r, jax.core.Tracer) for r in rates) else np
+    str_ = xp.stack(xp.broadcast_arrays(*rates), -1)  # (..., 3): Ṫ, γ̈, γ⃛
     has_init = init is not None
     if has_init:
         if not isinstance(init, Trajectory):
@@ -594,8 +596,8 @@ def _prepare(
         ipts, itf = init.control_points, init.t_f
         ioff = as_float_array(init_offset, "init_offset")
     else:
-        ipts = jnp.zeros((spec.num_control_points, 4), sp.dtype)
-        itf, ioff = jnp.ones((), sp.dtype), jnp.zeros((), sp.dtype)
+        ipts = np.zeros((spec.num_control_points, 4), sp.dtype)
+        itf, ioff = np.ones((), sp.dtype), np.zeros((), sp.dtype)
 
     args = (
         sp,

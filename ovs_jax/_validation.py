@@ -30,6 +30,12 @@ def is_host_value(v) -> bool:
     return isinstance(v, int | float | list | tuple | np.ndarray | np.number | jax.Array)
 
 
+def default_float():
+    """JAX's default float dtype now: float64 with ``jax_enable_x64``, else float32
+    (what ``jnp.result_type(float)`` gives, without its dispatch cost)."""
+    return np.dtype(np.float64 if jax.config.jax_enable_x64 else np.float32)
+
+
 def _shape_str(shape: Sequence[int | None]) -> str:
     return "(" + ", ".join("*" if s is None else str(s) for s in shape) + ")"
 
@@ -61,26 +67,25 @@ def as_float_array(
       ValueError: wrong shape or non-finite values.
     """
     if isinstance(x, jax.core.Tracer):
-        arr = x if jnp.issubdtype(x.dtype, jnp.floating) else x.astype(jnp.result_type(float))
+        arr = x if jnp.issubdtype(x.dtype, jnp.floating) else x.astype(default_float())
     else:
         try:
             np_arr = np.asarray(x)
         except Exception as exc:  # pragma: no cover - exotic objects
             raise TypeError(f"{name} must be array-like, got {type(x).__name__}") from exc
-        if np_arr.dtype == object or not (
-            np.issubdtype(np_arr.dtype, np.number) or np_arr.dtype == bool
-        ):
-            raise TypeError(f"{name} must be numeric, got dtype {np_arr.dtype}")
-        if np.issubdtype(np_arr.dtype, np.complexfloating):
+        kind = np_arr.dtype.kind
+        if kind == "c":
             raise TypeError(f"{name} must be real, got dtype {np_arr.dtype}")
-        if finite and not np.all(np.isfinite(np_arr)):
+        if kind not in "fiub":
+            raise TypeError(f"{name} must be numeric, got dtype {np_arr.dtype}")
+        if finite and kind == "f" and not np.isfinite(np_arr).all():
             raise ValueError(f"{name} contains non-finite values (NaN or inf)")
         if isinstance(x, jax.Array):
-            arr = x if jnp.issubdtype(x.dtype, jnp.floating) else x.astype(jnp.result_type(float))
+            arr = x if kind == "f" else x.astype(default_float())
         else:
             # Stay in NumPy (no device transfer per argument); jit moves it once. Use
             # JAX's default float (float32 unless x64 is on) so dtypes stay consistent.
-            arr = np_arr.astype(jnp.result_type(float), copy=False)
+            arr = np_arr.astype(default_float(), copy=False)
     if shape is not None:
         shape = tuple(shape)
         ok = arr.ndim == len(shape) or (batch and arr.ndim >= len(shape))

@@ -27,3 +27,16 @@ def test_limit_cpu_cores_rejects_bad_counts():
     with pytest.raises(ValueError, match="available"):
         ov.limit_cpu_cores(available + 1)
     assert len(os.sched_getaffinity(0)) == available  # nothing changed
+
+
+def test_limit_cpu_cores_warns_after_jax_started():
+    code = (
+        "import warnings, jax.numpy as jnp, ovs_jax as ov; jnp.ones(2).block_until_ready()\n"
+        "with warnings.catch_warnings(record=True) as w:\n"
+        "    warnings.simplefilter('always'); ov.limit_cpu_cores(1)\n"
+        "assert any(issubclass(x.category, RuntimeWarning) for x in w), w"
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, timeout=120, check=False
+    )
+    assert out.returncode == 0, out.stderr
