@@ -318,20 +318,19 @@ def _pnp_core(
     poses = poses[top]
     best = poses[jnp.argmin(msac)]
 
-    def refine(p, gate):
-        inl = valid & (_errors(p, points_g, pixels, camera, r_bc) < gate)
+    def refine(p, inliers):
         return _gauss_newton(
-            p, points_g, pixels, inl.astype(p.dtype), camera, r_bc, refine_iterations
+            p, points_g, pixels, inliers.astype(p.dtype), camera, r_bc, refine_iterations
         )
 
-    pose = refine(best, threshold)
+    e = _errors(best, points_g, pixels, camera, r_bc)
+    pose = refine(best, valid & (e < threshold))
     # Last round on a gate from the inliers' own noise level: outliers that fell
     # within the RANSAC threshold by chance would otherwise bias the fit. With
     # isotropic pixel noise σ the error norm is Rayleigh, median = σ √(2 ln 2).
     e = _errors(pose, points_g, pixels, camera, r_bc)
-    inl = valid & (e < threshold)
-    sigma = _masked_median(e, inl) / RAYLEIGH_MEDIAN
-    pose = refine(pose, jnp.clip(NOISE_GATE * sigma, MIN_GATE, threshold))
+    sigma = _masked_median(e, valid & (e < threshold)) / RAYLEIGH_MEDIAN
+    pose = refine(pose, valid & (e < jnp.clip(NOISE_GATE * sigma, MIN_GATE, threshold)))
     pose = pose.at[3].set(jnp.arctan2(jnp.sin(pose[3]), jnp.cos(pose[3])))  # ψ in (-π, π]
     e = _errors(pose, points_g, pixels, camera, r_bc)
     inliers = valid & (e < threshold)

@@ -587,7 +587,7 @@ def _prepare(
         )
     ]
     # Host arrays stay in NumPy (an eager jnp op costs tens of µs); tracers need jnp.
-    xp = jnp if any(isinstance(r, jax.core.Tracer) for r in rates) else np
+    xp = np if all(is_concrete(r) for r in rates) else jnp
     str_ = xp.stack(xp.broadcast_arrays(*rates), -1)  # (..., 3): Ṫ, γ̈, γ⃛
     has_init = init is not None
     if has_init:
