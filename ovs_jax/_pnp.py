@@ -18,12 +18,12 @@ meeting the unit circle in up to two headings: up to two poses per sample.
 
 RANSAC scores every hypothesis (``iterations`` samples × 2 roots, all at once,
 vectorized) with the MSAC cost ``Σ min(e², τ²)``, preemptively: all on 32
-random points, the best 32 on all points (the sample indices come from a seeded
-NumPy generator on the host). The best pose is refined by Gauss–Newton (exact
-Jacobian by hand) on the reprojection error of the points within the RANSAC
-threshold, then once more on those within ``NOISE_GATE`` σ̂ (σ̂ from the median
-inlier error), which drops outliers that fell inside the threshold by chance.
-The heading is returned in (-π, π].
+random points, the best 32 on all points (the sample indices come from a
+counter-based integer hash of the seed, inside the solve). The best pose is
+refined by Gauss–Newton (exact Jacobian by hand) on the reprojection error of
+the points within the RANSAC threshold, then once more on those within
+``NOISE_GATE`` σ̂ (σ̂ from the median inlier error), which drops outliers that
+fell inside the threshold by chance. The heading is returned in (-π, π].
 """
 
 from __future__ import annotations
@@ -53,11 +53,29 @@ MIN_GATE = 1.0
 RAYLEIGH_MEDIAN = float(np.sqrt(2.0 * np.log(2.0)))
 
 
+def _as_sort_key(x):
+    """Non-negative floats (inf included) as integers of the same order (their IEEE
+    bits): XLA's CPU sort is several times faster on one integer operand than on
+    floats or on (key, index) pairs."""
+    return jax.lax.bitcast_convert_type(x, jnp.int64 if x.dtype == jnp.float64 else jnp.int32)
+
+
 def _masked_median(x, mask):
-    """Median of ``x[mask]`` (lower median; 0 when the mask is empty)."""
-    srt = jnp.sort(jnp.where(mask, x, jnp.inf))
+    """Median of the non-negative ``x[mask]`` (lower median; 0 when the mask is empty)."""
+    srt = jnp.sort(_as_sort_key(jnp.where(mask, x, jnp.inf)))
     count = jnp.sum(mask)
-    return jnp.where(count > 0, srt[jnp.maximum(count - 1, 0) // 2], 0.0)
+    median = jax.lax.bitcast_convert_type(srt[jnp.maximum(count - 1, 0) // 2], x.dtype)
+    return jnp.where(count > 0, median, 0.0)
+
+
+def _smallest(x, k: int):
+    """Indices of the k smallest of the non-negative ``x (n,)`` (ties to the lower
+    index), by one integer sort: the index goes into the low mantissa bits of the key,
+    so values equal to about 2⁻⁴⁴ (float64; 2⁻¹⁴ float32) relative count as ties."""
+    bits = max(1, (x.shape[0] - 1).bit_length())
+    key = _as_sort_key(x)
+    key = (key & ~((1 << bits) - 1)) | jnp.arange(x.shape[0], dtype=key.dtype)
+    return (jnp.sort(key)[:k] & ((1 << bits) - 1)).astype(jnp.int32)
 
 
 class PnPStatus(enum.IntEnum):
@@ -70,7 +88,8 @@ class PnPStatus(enum.IntEnum):
 
 
 class PnPResult(NamedTuple):
-    """Goal pose from :func:`solve_pnp_4dof`.
+    """Goal pose from :func:`solve_pnp_4dof` (NumPy values: the solve's outputs come
+    back from the device in one copy).
 
     Attributes:
       position: ``(3,)`` goal body position in the current gravity-aligned frame G.
@@ -83,13 +102,13 @@ class PnPResult(NamedTuple):
       status: ``()`` int, a :class:`PnPStatus`.
     """
 
-    position: jax.Array
-    yaw: jax.Array
-    T_cam_goal: jax.Array
-    inliers: jax.Array
-    num_inliers: jax.Array
-    rmse: jax.Array
-    status: jax.Array
+    position: np.ndarray
+    yaw: np.floating
+    T_cam_goal: np.ndarray
+    inliers: np.ndarray
+    num_inliers: np.integer
+    rmse: np.floating
+    status: np.integer
 
 
 def gravity_from_body(roll, pitch):
@@ -104,54 +123,86 @@ def _rows_times(x, m):
 
 
 def _to_goal_camera(params, points_g, r_bc):
-    """``q = R_BCᵀ Rz(ψ)ᵀ (P - t)`` ``(..., 3)`` for params (t, ψ), elementwise: the
-    heading rotation by its cos/sin, the constant mount by :func:`_rows_times`.
+    """``q = R_BCᵀ Rz(ψ)ᵀ (P - t)`` for params (t, ψ) ``(..., 4)`` and points ``(..., 3)``
+    (broadcast against each other), as three component arrays: the heading rotation by
+    its cos/sin, the constant mount ``R_BC`` by scalar multiply-adds. Component arrays
+    (no stacking on a last axis of 3) let XLA fuse the whole projection into one loop.
     Also returns ``l = Rz(ψ)ᵀ (P - t)`` (so that ``∂l/∂ψ = (l_y, -l_x, 0)``)."""
-    d = points_g - params[:3]
-    c, s = jnp.cos(params[3]), jnp.sin(params[3])
-    local = jnp.stack([c * d[..., 0] + s * d[..., 1], c * d[..., 1] - s * d[..., 0], d[..., 2]], -1)
-    return _rows_times(local, r_bc), local
+    dx, dy, dz = (points_g[..., k] - params[..., k] for k in range(3))
+    c, s = jnp.cos(params[..., 3]), jnp.sin(params[..., 3])
+    local = (c * dx + s * dy, c * dy - s * dx, dz)
+    q = tuple(
+        local[0] * r_bc[0, k] + local[1] * r_bc[1, k] + local[2] * r_bc[2, k] for k in range(3)
+    )
+    return q, local
+
+
+def _pixel_offsets(q, camera: Camera):
+    """``(fx q_x/q_z, fy q_y/q_z)`` (pixel minus principal point), ``1/q_z`` and
+    ``q_z > near``, with ``q_z`` replaced by 1 where it is not (no division by ~0)."""
+    ok = q[2] > DEFAULT_NEAR
+    inv_z = 1.0 / jnp.where(ok, q[2], 1.0)
+    return camera.fx * q[0] * inv_z, camera.fy * q[1] * inv_z, inv_z, ok
 
 
 def _project(params, points_g, camera: Camera, r_bc):
-    """Pixels and depth of G-frame points in the goal camera at params (t, ψ):
-    ``q = R_BCᵀ Rz(ψ)ᵀ (P - t)``, ``p = (fx q_x/q_z + cx, fy q_y/q_z + cy)``."""
+    """Pixels ``(..., 2)`` and depth ``(...)`` of G-frame points in the goal camera at
+    params (t, ψ): ``q = R_BCᵀ Rz(ψ)ᵀ (P - t)``, ``p = (fx q_x/q_z + cx, fy q_y/q_z + cy)``."""
     q, _ = _to_goal_camera(params, points_g, r_bc)
-    z = q[..., 2]
-    zs = jnp.where(z > DEFAULT_NEAR, z, 1.0)
-    pix = jnp.stack(
-        [camera.fx * q[..., 0] / zs + camera.cx, camera.fy * q[..., 1] / zs + camera.cy], -1
-    )
-    return pix, z
+    pu, pv, _, _ = _pixel_offsets(q, camera)
+    return jnp.stack([pu + camera.cx, pv + camera.cy], -1), q[2]
 
 
 def _errors(params, points_g, pixels, camera, r_bc):
-    pix, z = _project(params, points_g, camera, r_bc)
-    d = pix - pixels
-    e = jnp.sqrt(d[..., 0] ** 2 + d[..., 1] ** 2)
-    return jnp.where(z > DEFAULT_NEAR, e, jnp.inf)
+    """Reprojection error norms ``‖p(P_i; t, ψ) - p_i‖`` (inf behind the camera);
+    params ``(..., 4)``, points ``(..., 3)`` and pixels ``(..., 2)`` broadcast."""
+    q, _ = _to_goal_camera(params, points_g, r_bc)
+    pu, pv, _, ok = _pixel_offsets(q, camera)
+    du = pu + camera.cx - pixels[..., 0]
+    dv = pv + camera.cy - pixels[..., 1]
+    return jnp.where(ok, jnp.sqrt(du * du + dv * dv), jnp.inf)
 
 
-def _residual_and_jacobian(params, points_g, pixels, sqrt_w, camera: Camera, r_bc):
-    """Weighted reprojection residual ``(N, 2)`` and its exact Jacobian ``(N, 2, 4)``
-    w.r.t. (t, ψ), by hand: with ``M = Rz(ψ) R_BC`` and ``l = Rz(ψ)ᵀ(P - t)``,
-    ``q = R_BCᵀ l``, ``∂q/∂t = -Mᵀ``, ``∂q/∂ψ = R_BCᵀ (l_y, -l_x, 0)``, then
-    ``∂u/∂q = (fx/q_z, 0, -fx q_x/q_z²)``, ``∂v/∂q = (0, fy/q_z, -fy q_y/q_z²)``.
-    Points with ``q_z ≤ near`` get zero residual and Jacobian."""
+def _squared_errors_batch(poses, points_g, pixels, camera: Camera, r_bc):
+    """Squared reprojection errors ``(H, K)`` of K points under H poses (t, ψ) ``(H, 4)``
+    at once, through each pose's projection matrix ``Π = K R_BCᵀ Rz(ψ)ᵀ [I | -t]``:
+    ``(U, V, Z) = Π (P, 1)`` by one matrix product, then
+    ``e² = ((U - u Z)² + (V - v Z)²) / Z²`` (one division per point; inf where
+    ``Z ≤ near``; Z is the goal camera's depth because K's last row is (0, 0, 1))."""
+    c, s = jnp.cos(poses[:, 3]), jnp.sin(poses[:, 3])
+    z, o = jnp.zeros_like(c), jnp.ones_like(c)
+    rz_t = jnp.stack(
+        [jnp.stack([c, s, z], -1), jnp.stack([-s, c, z], -1), jnp.stack([z, z, o], -1)], -2
+    )
+    a = (camera.K @ r_bc.T) @ rz_t  # (H, 3, 3)
+    pi = jnp.concatenate([a, -(a @ poses[:, :3, None])], -1)  # (H, 3, 4)
+    homogeneous = jnp.concatenate([points_g, jnp.ones_like(points_g[:, :1])], -1)  # (K, 4)
+    x = jnp.einsum("hij,kj->hik", pi, homogeneous)  # (H, 3, K)
+    u, v, depth = x[:, 0], x[:, 1], x[:, 2]
+    ok = depth > DEFAULT_NEAR
+    du, dv = u - pixels[:, 0] * depth, v - pixels[:, 1] * depth
+    return jnp.where(ok, (du * du + dv * dv) / jnp.where(ok, depth * depth, 1.0), jnp.inf)
+
+
+def _jacobian_rows(params, points_g, pixels, sqrt_w, camera: Camera, r_bc):
+    """Rows ``A (N, 10) = √w_i [∂u_i/∂x (4), ∂v_i/∂x (4), u_i - ū_i, v_i - v̄_i]`` of
+    the reprojection residual and its exact Jacobian w.r.t. x = (t, ψ), so that one
+    product ``AᵀA`` holds JᵀJ, Jᵀr and the cost. By hand: with ``M = Rz(ψ) R_BC`` and
+    ``l = Rz(ψ)ᵀ(P - t)``, ``q = R_BCᵀ l``, ``∂q/∂t = -Mᵀ``,
+    ``∂q/∂ψ = R_BCᵀ (l_y, -l_x, 0)``, then ``∂u/∂q = (fx/q_z, 0, -fx q_x/q_z²)``,
+    ``∂v/∂q = (0, fy/q_z, -fy q_y/q_z²)``. Points with ``q_z ≤ near`` get zero rows."""
     q, local = _to_goal_camera(params, points_g, r_bc)
+    pu, pv, inv_z, ok = _pixel_offsets(q, camera)
     m = _rows_times(yaw_rotation(params[3]), r_bc)  # row j: ∂q/∂t_j = -m[j]
-    dq_dyaw = _rows_times(jnp.stack([local[:, 1], -local[:, 0], jnp.zeros_like(q[:, 0])], -1), r_bc)
-    z = q[:, 2]
-    ok = z > DEFAULT_NEAR
-    zs = jnp.where(ok, z, 1.0)
-    fu, fv = camera.fx / zs, camera.fy / zs
-    pu, pv = fu * q[:, 0], fv * q[:, 1]  # u - cx, v - cy
-    res = jnp.stack([pu + camera.cx - pixels[:, 0], pv + camera.cy - pixels[:, 1]], -1)
-    dqs = [-m[0], -m[1], -m[2], dq_dyaw]  # ∂q/∂(t_x, t_y, t_z, ψ)
-    du = jnp.stack([fu * g[..., 0] - pu / zs * g[..., 2] for g in dqs], -1)
-    dv = jnp.stack([fv * g[..., 1] - pv / zs * g[..., 2] for g in dqs], -1)
+    dq_dyaw = tuple(local[1] * r_bc[0, k] - local[0] * r_bc[1, k] for k in range(3))
     w = jnp.where(ok, sqrt_w, 0.0)
-    return res * w[:, None], jnp.stack([du, dv], 1) * w[:, None, None]
+    fu, fv = camera.fx * inv_z * w, camera.fy * inv_z * w
+    ru, rv = pu * inv_z * w, pv * inv_z * w
+    dqs = [(-m[j, 0], -m[j, 1], -m[j, 2]) for j in range(3)] + [dq_dyaw]
+    du = [fu * g[0] - ru * g[2] for g in dqs]
+    dv = [fv * g[1] - rv * g[2] for g in dqs]
+    res = [(pu + camera.cx - pixels[:, 0]) * w, (pv + camera.cy - pixels[:, 1]) * w]
+    return jnp.stack(du + dv + res, -1)
 
 
 def _linear_rows(points_g, bearings):
@@ -233,37 +284,77 @@ def _minimal_poses(system):
     return jnp.where(ok[:, None], poses, 0.0), ok
 
 
-def _gauss_newton(params, points_g, pixels, weights, camera, r_bc, iterations: int):
-    """Fixed-count LM-damped Gauss–Newton on ``Σ w_i ‖proj_i - p_i‖²`` over (t, ψ),
-    with the exact Jacobian of :func:`_residual_and_jacobian`; a step is kept only if
-    it does not raise the cost."""
-    sqrt_w = jnp.sqrt(weights)
-
-    def cost(p):
-        r, _ = _residual_and_jacobian(p, points_g, pixels, sqrt_w, camera, r_bc)
-        return jnp.sum(r * r)
+def _gauss_newton(params, errors, mask, points_g, pixels, camera, r_bc, iterations: int):
+    """Fixed-count Gauss–Newton on ``Σ_mask ‖proj_i - p_i‖²`` over (t, ψ) from params
+    (whose :func:`_errors` are given), with the exact Jacobian of
+    :func:`_jacobian_rows` (one ``AᵀA`` per iteration gives the normal equations and
+    the cost at the trial pose). A trial whose cost is not above the best so far
+    becomes the best, and its (slightly damped) GN step the next trial; otherwise the
+    next trial is halfway back to the best. The errors at the last trial decide on it.
+    Returns the pose and its errors ``(N,)``."""
+    if iterations == 0:
+        return params, errors
+    w = mask.astype(params.dtype)  # 0/1 weights: their square roots are themselves
 
     def step(_, carry):
-        p, c = carry
-        r, j = _residual_and_jacobian(p, points_g, pixels, sqrt_w, camera, r_bc)
-        h = jnp.sum(j[..., :, None] * j[..., None, :], axis=(0, 1))  # JᵀJ, fused
-        g = jnp.sum(j * r[..., None], axis=(0, 1))
+        best, c_best, trial = carry
+        a = _jacobian_rows(trial, points_g, pixels, w, camera, r_bc)
+        m = a.T @ a
+        h, g, c = m[:4, :4] + m[4:8, 4:8], m[:4, 8] + m[4:8, 9], m[8, 8] + m[9, 9]
         delta = -jnp.linalg.solve(h + 1e-9 * (jnp.trace(h) + 1.0) * jnp.eye(4), g)
-        new = p + delta
-        c_new = cost(new)
-        better = (c_new <= c) & jnp.all(jnp.isfinite(new))
-        return jnp.where(better, new, p), jnp.where(better, c_new, c)
+        ok = c <= c_best  # False for a NaN cost
+        back = jnp.where(jnp.all(jnp.isfinite(trial)), 0.5 * (best + trial), best)
+        return (
+            jnp.where(ok, trial, best),
+            jnp.where(ok, c, c_best),
+            jnp.where(ok, trial + delta, back),
+        )
 
-    return jax.lax.fori_loop(0, iterations, step, (params, cost(params)), unroll=True)[0]
+    init = (params, jnp.asarray(jnp.inf, params.dtype), params)
+    best, c_best, trial = jax.lax.fori_loop(0, iterations, step, init, unroll=True)
+    e_trial = _errors(trial, points_g, pixels, camera, r_bc)
+    keep = (jnp.sum(jnp.where(mask, e_trial**2, 0.0)) <= c_best) & jnp.all(jnp.isfinite(trial))
+    if iterations == 1:  # then best is params
+        return jnp.where(keep, trial, best), jnp.where(keep, e_trial, errors)
+    e_best = jax.lax.cond(
+        keep, lambda: e_trial, lambda: _errors(best, points_g, pixels, camera, r_bc)
+    )
+    return jnp.where(keep, trial, best), e_best
+
+
+def _hash32(x):
+    """A 32-bit integer mix ("lowbias32", C. Wellons): uint32 -> uint32, every output
+    bit depends on every input bit. Counter-based sampling: ``hash(k ^ hash(seed))``."""
+    x = x ^ (x >> 16)
+    x = x * jnp.uint32(0x7FEB352D)
+    x = x ^ (x >> 15)
+    x = x * jnp.uint32(0x846CA68B)
+    return x ^ (x >> 16)
+
+
+def _ransac_samples(seed, num_valid, iterations: int, subset: int):
+    """Sample indices from a counter-based hash of ``seed``: ``iterations`` pairs
+    (i, j) of distinct indices in [0, n) and ``subset`` indices for the preemptive
+    stage. Modulo bias is below n / 2³² (n = number of valid points, at least 2)."""
+    key = _hash32(seed.astype(jnp.uint32) + jnp.uint32(0x9E3779B9))
+    x = _hash32(jnp.arange(2 * iterations + subset, dtype=jnp.uint32) ^ key)
+    n = jnp.maximum(num_valid, 2).astype(jnp.uint32)
+    i = (x[:iterations] % n).astype(jnp.int32)
+    j = (x[iterations : 2 * iterations] % (n - 1)).astype(jnp.int32)
+    sub = (x[2 * iterations :] % n).astype(jnp.int32)
+    return i, j + (j >= i), sub
+
+
+NUM_SCALARS = 9
+"""Scalars packed after the points in :func:`_pnp_core`'s input: roll, pitch,
+threshold, fx, fy, cx, cy, camera pitch, seed."""
 
 
 @functools.partial(
     jax.jit, static_argnames=("width", "height", "iterations", "refine_iterations", "min_inliers")
 )
 def _pnp_core(
-    data,
-    scalars,
-    samples,
+    packed,
     *,
     width: int,
     height: int,
@@ -271,10 +362,13 @@ def _pnp_core(
     refine_iterations: int,
     min_inliers: int,
 ):
-    """The jitted solve. Inputs are packed by :func:`solve_pnp_4dof` into three
-    arrays (one host-to-device copy each): ``data (N, 6)`` = (P_C, pixel, valid),
-    ``scalars (8,)`` = (roll, pitch, threshold, fx, fy, cx, cy, camera pitch) and the
-    RANSAC ``samples``."""
+    """The jitted solve. Its input is packed by :func:`solve_pnp_4dof` into one array
+    (one host-to-device copy): ``packed (S·6 + NUM_SCALARS,)`` = S rows of
+    (P_C, pixel, valid) (valid rows first), then the scalars (:data:`NUM_SCALARS`).
+    Its output is one array too (one copy back), unpacked by :func:`_unpack`:
+    ``(position (3), yaw, T_cam_goal (16), num_inliers, rmse, status, inliers (S))``."""
+    size = (packed.shape[0] - NUM_SCALARS) // 6
+    data, scalars = packed[: size * 6].reshape(size, 6), packed[size * 6 :]
     points_c, pixels, valid = data[:, :3], data[:, 3:5], data[:, 5] > 0
     roll, pitch, threshold = scalars[0], scalars[1], scalars[2]
     camera = Camera(*scalars[3:7], width, height, scalars[7])
@@ -292,10 +386,11 @@ def _pnp_core(
     bearings = kinv_pix @ r_bc.T
     bearings = bearings / jnp.linalg.norm(bearings, axis=-1, keepdims=True)
     rows = _linear_rows(points_g, bearings)  # (N, 3, 6)
-    # Sample indices (drawn on the host, see solve_pnp_4dof): 2 distinct valid points
-    # per hypothesis, then the preemptive subset.
-    i, j = samples[:iterations], samples[iterations : 2 * iterations]
-    sub = samples[2 * iterations :]
+    # 2 distinct valid points per hypothesis (valid rows come first), then the
+    # preemptive subset.
+    i, j, sub = _ransac_samples(
+        scalars[8], jnp.sum(valid), iterations, min(PREEMPTIVE_POINTS, size)
+    )
     # Per point keep the two rows of hat(d) M that do not drop d's largest component.
     drop = jnp.argmax(jnp.abs(bearings), -1)  # row k of hat(d) lacks d_k
     keep = jnp.stack([jnp.where(drop == 0, 1, 0), jnp.where(drop == 2, 1, 2)], -1)  # (N, 2)
@@ -306,33 +401,29 @@ def _pnp_core(
     # Preemptive scoring: every hypothesis on a random subset of the valid points,
     # then the best few on all of them (MSAC cost Σ min(e², τ²)).
 
-    def msac_cost(p, pts, pix, mask):
-        e = _errors(p, pts, pix, camera, r_bc)
-        return jnp.sum(jnp.where(mask, jnp.minimum(e, threshold) ** 2, 0.0), -1)
+    def msac_cost(p, pts, pix, mask):  # (H, 4), (K, ...) -> (H,)
+        e2 = _squared_errors_batch(p, pts, pix, camera, r_bc)
+        return jnp.sum(jnp.where(mask, jnp.minimum(e2, threshold * threshold), 0.0), -1)
 
-    quick = jax.vmap(lambda p: msac_cost(p, points_g[sub], pixels[sub], valid[sub]))(poses)
+    quick = msac_cost(poses, points_g[sub], pixels[sub], valid[sub])
     quick = jnp.where(ok & jnp.isfinite(quick), quick, jnp.inf)
-    top = jax.lax.top_k(-quick, min(PREEMPTIVE_KEEP, quick.shape[0]))[1]
-    msac = jax.vmap(lambda p: msac_cost(p, points_g, pixels, valid))(poses[top])
+    top = _smallest(quick, min(PREEMPTIVE_KEEP, quick.shape[0]))
+    msac = msac_cost(poses[top], points_g, pixels, valid)
     msac = jnp.where(jnp.isfinite(quick[top]) & jnp.isfinite(msac), msac, jnp.inf)
     poses = poses[top]
     best = poses[jnp.argmin(msac)]
 
-    def refine(p, inliers):
-        return _gauss_newton(
-            p, points_g, pixels, inliers.astype(p.dtype), camera, r_bc, refine_iterations
-        )
+    def refine(p, e, inliers):
+        return _gauss_newton(p, e, inliers, points_g, pixels, camera, r_bc, refine_iterations)
 
     e = _errors(best, points_g, pixels, camera, r_bc)
-    pose = refine(best, valid & (e < threshold))
+    pose, e = refine(best, e, valid & (e < threshold))
     # Last round on a gate from the inliers' own noise level: outliers that fell
     # within the RANSAC threshold by chance would otherwise bias the fit. With
     # isotropic pixel noise σ the error norm is Rayleigh, median = σ √(2 ln 2).
-    e = _errors(pose, points_g, pixels, camera, r_bc)
     sigma = _masked_median(e, valid & (e < threshold)) / RAYLEIGH_MEDIAN
-    pose = refine(pose, valid & (e < jnp.clip(NOISE_GATE * sigma, MIN_GATE, threshold)))
+    pose, e = refine(pose, e, valid & (e < jnp.clip(NOISE_GATE * sigma, MIN_GATE, threshold)))
     pose = pose.at[3].set(jnp.arctan2(jnp.sin(pose[3]), jnp.cos(pose[3])))  # ψ in (-π, π]
-    e = _errors(pose, points_g, pixels, camera, r_bc)
     inliers = valid & (e < threshold)
     num = jnp.sum(inliers)
     rmse = jnp.sqrt(jnp.sum(jnp.where(inliers, e, 0.0) ** 2) / jnp.maximum(num, 1))
@@ -347,7 +438,23 @@ def _pnp_core(
     rot = r_g_cc.T @ yaw_rotation(pose[3]) @ r_bc
     trans = r_g_cc.T @ pose[:3]
     t_cam_goal = jnp.eye(4, dtype=pose.dtype).at[:3, :3].set(rot).at[:3, 3].set(trans)
-    return PnPResult(pose[:3], pose[3], t_cam_goal, inliers, num, rmse, status.astype(jnp.int32))
+    return jnp.concatenate(
+        [pose, t_cam_goal.reshape(-1), jnp.stack([num, rmse, status]).astype(pose.dtype), inliers]
+    )
+
+
+def _unpack(out, n: int) -> PnPResult:
+    """:class:`PnPResult` (NumPy values) from :func:`_pnp_core`'s output vector."""
+    out = np.asarray(out)
+    return PnPResult(
+        out[:3],
+        out[3],
+        out[4:20].reshape(4, 4),
+        out[23 : 23 + n] > 0,
+        np.int64(out[20]),
+        out[21],
+        np.int32(out[22]),
+    )
 
 
 def _bucket(n: int) -> int:
@@ -367,7 +474,7 @@ def solve_pnp_4dof(
     pitch: float = 0.0,
     threshold: float = 10.0,
     iterations: int = 200,
-    refine_iterations: int = 2,
+    refine_iterations: int = 1,
     min_inliers: int = 4,
     seed: int = 0,
 ) -> PnPResult:
@@ -383,7 +490,8 @@ def solve_pnp_4dof(
       iterations: RANSAC samples of 2 points (authors: 200).
       refine_iterations: Gauss–Newton iterations per refinement round.
       min_inliers: fewer inliers gives status TOO_FEW_INLIERS.
-      seed: PRNG seed for the samples.
+      seed: seed of the RANSAC samples (an int; the same seed gives the same
+        samples; used modulo 2³¹, or 2²⁴ without x64).
 
     Returns:
       :class:`PnPResult`; the goal's position and yaw are in the current
@@ -397,32 +505,23 @@ def solve_pnp_4dof(
     iterations = check_int(iterations, "iterations", minimum=1)
     refine_iterations = check_int(refine_iterations, "refine_iterations", minimum=0)
     min_inliers = check_int(min_inliers, "min_inliers", minimum=2)
+    dtype = default_float()  # float64 with x64, else float32
+    seed = check_int(seed, "seed") % (1 << (31 if dtype == np.float64 else 24))  # exact in dtype
     n = pts.shape[0]
     size = _bucket(n)
-    dtype = default_float()  # float64 with x64 on, else float32
-    data = np.zeros((size, 6), dtype)
+    packed = np.zeros(size * 6 + NUM_SCALARS, dtype)
+    data = packed[: size * 6].reshape(size, 6)
     data[:n, :3], data[:n, 3:5], data[:n, 5] = pts, pix, 1.0
     data[n:, 2] = 1.0  # padded slots: a harmless point 1 m ahead, masked by valid = 0
-    scalars = np.array(
-        [roll, pitch, threshold, camera.fx, camera.fy, camera.cx, camera.cy, camera.pitch],
-        dtype,
-    )
-    # RANSAC samples from a seeded NumPy generator (the edge; cheaper than a JAX PRNG
-    # inside the solve): pairs of distinct valid points, then the preemptive subset.
-    rng = np.random.default_rng(seed)
-    num = max(n, 2)
-    i = rng.integers(0, num, iterations)
-    j = rng.integers(0, num - 1, iterations)
-    sub = rng.integers(0, num, min(PREEMPTIVE_POINTS, size))
-    samples = np.concatenate([i, j + (j >= i), sub]).astype(np.int32)
+    packed[size * 6 :] = (
+        roll, pitch, threshold, camera.fx, camera.fy, camera.cx, camera.cy, camera.pitch, seed
+    )  # fmt: skip
     out = _pnp_core(
-        data,
-        scalars,
-        samples,
+        packed,
         width=camera.width,
         height=camera.height,
         iterations=iterations,
         refine_iterations=refine_iterations,
         min_inliers=min_inliers,
     )
-    return out._replace(inliers=np.asarray(out.inliers)[:n])
+    return _unpack(out, n)

@@ -93,9 +93,10 @@ def test_hand_jacobian_matches_autodiff():
     x = np.array([0.3, -0.2, 0.1, 0.4])
 
     def residual(v):
-        return _pnp._residual_and_jacobian(v, pts, pix, sqrt_w, cam, r_bc)[0]
+        return _pnp._jacobian_rows(v, pts, pix, sqrt_w, cam, r_bc)[:, 8:]
 
-    res, jac = _pnp._residual_and_jacobian(x, pts, pix, sqrt_w, cam, r_bc)
+    rows = _pnp._jacobian_rows(x, pts, pix, sqrt_w, cam, r_bc)
+    res, jac = rows[:, 8:], np.stack([rows[:, :4], rows[:, 4:8]], 1)
     np.testing.assert_allclose(jac, jax.jacfwd(residual)(x), rtol=1e-10, atol=1e-9)
     proj, _ = _pnp._project(x, pts, cam, r_bc)
     np.testing.assert_allclose(res, (np.asarray(proj) - pix) * sqrt_w[:, None], atol=1e-9)
@@ -105,12 +106,13 @@ def test_preemptive_ransac_survives_a_second_structure():
     """Correspondences from a rendered closed-loop frame (tests/data/pnp_two_modes.npz:
     235 matches, 151 consistent with the true goal, 59 with a pose 5 m away along a
     facade). The preemptive stage ranks hypotheses on 32 random points; keeping only the
-    best 8 for the full score failed for 16 of 2000 seeds (e.g. 6: that subset held few
-    true inliers, all 8 came from the wrong structure, and the closed loop flew to
-    it). Keeping 32 failed for none. Every seed here must find the true pose."""
+    best 8 for the full score failed for 11 of 2000 seeds (e.g. 102: that subset held
+    few true inliers, all 8 came from the wrong structure, and in the closed loop the
+    vehicle flew to it). Keeping 32 failed for none. Every seed here must find the
+    true pose."""
     data = np.load(Path(__file__).parent / "data" / "pnp_two_modes.npz")
     cam = ov.Camera.default()
-    for seed in (6, 54, 94, 124, *range(12)):
+    for seed in (102, 334, 592, 891, *range(12)):
         res = ov.solve_pnp_4dof(
             data["points_c"],
             data["goal_pixels"],
