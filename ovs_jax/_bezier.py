@@ -49,12 +49,17 @@ def _difference_matrix(num_points: int, order: int) -> np.ndarray:
 def bernstein(s, degree: int):
     """Bernstein polynomials ``b_{i,n}(s)``, i = 0..n.  ``(T,) -> (T, n+1)``.
 
-    Evaluated as ``C(n,i) s^i (1-s)^(n-i)`` (stable for the degrees used here, n ≲ 30).
+    Evaluated as ``C(n,i) s^i (1-s)^(n-i)`` (stable for the degrees used here, n ≲ 30),
+    the powers by repeated multiplication (one fused elementwise pass; ``pow`` with
+    array exponents costs several times more).
     """
-    s = jnp.asarray(s)[..., None]
-    i = np.arange(degree + 1)
-    binom = np.array([math.comb(degree, k) for k in i], dtype=float)
-    return binom * s**i * (1.0 - s) ** (degree - i)
+    s = jnp.asarray(s)
+    t = 1.0 - s
+    ps, ts = [jnp.ones_like(s)], [jnp.ones_like(s)]
+    for _ in range(degree):
+        ps.append(ps[-1] * s)
+        ts.append(ts[-1] * t)
+    return jnp.stack([math.comb(degree, k) * ps[k] * ts[degree - k] for k in range(degree + 1)], -1)
 
 
 def basis_matrix(s, num_control_points: int, order: int = 0):

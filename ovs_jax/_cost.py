@@ -182,7 +182,8 @@ def image_residual_and_jacobian(
     feature_weights,
     image_weight,
 ):
-    """:func:`image_residual` and its exact Jacobian w.r.t. ``pose`` ``(2M, 7)``, by hand.
+    """:func:`image_residual` ``(2M,)`` and its exact Jacobian w.r.t. ``pose``, by hand,
+    transposed: ``(7, 2M)``.
 
     With P_B = R_WBᵀ(P - p), P_C = R_BCᵀ P_B, ``u = fx X/Ẑ + cx``, ``v = fy Y/Ẑ + cy``
     (Ẑ = smooth_depth(Z), dẐ/dZ = sigmoid((Z - near)/s)):
@@ -216,8 +217,10 @@ def image_residual_and_jacobian(
     dv_dth = fv[:, None] * c1 + cv[:, None] * c2
     jac_u = jnp.concatenate([du_dp, du_dth @ dtheta], -1) * sw[:, None]  # (M, 7)
     jac_v = jnp.concatenate([dv_dp, dv_dth @ dtheta], -1) * sw[:, None]
-    jac = jnp.stack([jac_u, jac_v], 1)  # (M, 2, 7)
-    return res.reshape(-1), jac.reshape(-1, 7)
+    # Transposed (7, M, 2) -> (7, 2M): the Gram matrix is then a product over the
+    # contiguous last axis (twice as fast on CPU as over the leading one).
+    jac_t = jnp.stack([jac_u.T, jac_v.T], -1)
+    return res.reshape(-1), jac_t.reshape(7, -1)
 
 
 class SampleProblem(NamedTuple):
@@ -278,20 +281,22 @@ def sample_normal(flat, problem: SampleProblem):
     def cs(f):
         return control_state_residual(f, weights, params, goal_position, goal_rotation) * sh
 
-    r1 = cs(flat)
-    a1 = jax.jacfwd(cs)(flat).reshape(r1.shape[0], -1)
+    # Forward mode over the 20 flat entries, kept tangent-major (20, r): jacfwd's
+    # (r, 20) layout would make the Gram product contract over the leading axis.
+    tangents = jnp.eye(flat.size, dtype=flat.dtype).reshape(flat.size, *flat.shape)
+    r1, a1t = jax.vmap(lambda t: jax.jvp(cs, (flat,), (t,)), out_axes=(None, 0))(tangents)
     cost = 0.5 * jnp.sum(r1 * r1)
-    grad = a1.T @ r1
-    gram = a1.T @ a1
+    grad = a1t @ r1
+    gram = a1t @ a1t.T
     if points_world.shape[0] > 0:
         z = flat.reshape(-1)[POSE_INDEX]
-        r2, a2 = image_residual_and_jacobian(
+        r2, a2t = image_residual_and_jacobian(
             z, params, camera, points_world, goal_pixels, feature_weights, weights.image
         )
-        r2, a2 = r2 * sh, a2 * sh
+        r2, a2t = r2 * sh, a2t * sh
         cost = cost + 0.5 * jnp.sum(r2 * r2)
-        grad = grad.at[POSE_INDEX].add(a2.T @ r2)
-        gram = gram.at[POSE_INDEX[:, None], POSE_INDEX[None, :]].add(a2.T @ a2)
+        grad = grad.at[POSE_INDEX].add(a2t @ r2)
+        gram = gram.at[POSE_INDEX[:, None], POSE_INDEX[None, :]].add(a2t @ a2t.T)
     return cost, grad, gram
 
 

@@ -15,7 +15,7 @@ import dataclasses
 import functools
 import math
 from collections.abc import Callable
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -33,7 +33,7 @@ from ._quadrotor import (
 )
 from ._rotations import yaw_rotation
 from ._solver import SolverInfo, SolverOptions, solve_structured
-from ._validation import as_float_array, check_int, check_positive, is_concrete
+from ._validation import as_float_array, check_int, check_positive, default_float, is_concrete
 
 FLAT_ORDER = 4
 """Highest flat derivative the quadrotor maps need (snap, for the torques)."""
@@ -368,11 +368,72 @@ def _core(*args, config: _Static):
 
 
 @functools.lru_cache(maxsize=128)
-def _compiled(in_axes: tuple, static: _Static):
+def _compiled(in_axes: tuple, static: _Static, layout: _PackedLayout | None = None):
+    """The jitted solve for this batch layout and configuration. With a ``layout``
+    (see :func:`_pack`) it takes the packed arrays ``(unbatched (n,), batched (B, m))``
+    instead of the argument tuple."""
     fn = functools.partial(_core, config=static)
-    if any(a is not None for a in in_axes):
-        fn = jax.vmap(fn, in_axes=in_axes)
-    return jax.jit(fn)
+    if layout is None:
+        if any(a is not None for a in in_axes):
+            fn = jax.vmap(fn, in_axes=in_axes)
+        return jax.jit(fn)
+
+    def packed_fn(flat, flat_batched):
+        if any(a is not None for a in in_axes):
+            return jax.vmap(lambda b: fn(*_unpack(layout, flat, b)))(flat_batched)
+        return fn(*_unpack(layout, flat, flat_batched))
+
+    return jax.jit(packed_fn)
+
+
+class _PackedLayout(NamedTuple):
+    """Where each leaf of the argument tuple sits in the packed arrays (a cache key)."""
+
+    treedef: Any
+    shapes: tuple  # per leaf: its shape without the batch dim
+    batched: tuple  # per leaf: bool
+
+
+def _pack(args, in_axes):
+    """The argument tuple as two host arrays, so that a call makes two host-to-device
+    copies instead of one per leaf (~30 leaves, ~20 µs each): the unbatched leaves
+    raveled into ``(n,)``, the batched ones into ``(B, m)``. Returns
+    ``(layout, flat, flat_batched)``, or None when a leaf is a tracer or not of the
+    default float dtype (then the arguments are passed as they are)."""
+    dtype = default_float()
+    leaves, treedef, shapes, batched = [], [], [], []
+    for arg, axis in zip(args, in_axes, strict=True):
+        for leaf in jax.tree_util.tree_leaves(arg):
+            if not is_concrete(leaf):
+                return None
+            a = np.asarray(leaf)
+            if a.dtype != dtype and not isinstance(leaf, float | int):
+                return None
+            leaves.append(a)
+            batched.append(axis is not None)
+            shapes.append(a.shape[1:] if axis is not None else a.shape)
+    treedef = jax.tree_util.tree_structure(args)
+    flat = [a.ravel() for a, b in zip(leaves, batched, strict=True) if not b]
+    flat = np.concatenate(flat).astype(dtype, copy=False) if flat else np.zeros(0, dtype)
+    rows = [a.reshape(a.shape[0], -1) for a, b in zip(leaves, batched, strict=True) if b]
+    flat_batched = (
+        np.concatenate(rows, 1).astype(dtype, copy=False) if rows else np.zeros((0,), dtype)
+    )
+    return _PackedLayout(treedef, tuple(shapes), tuple(batched)), flat, flat_batched
+
+
+def _unpack(layout: _PackedLayout, flat, flat_batched):
+    """Inverse of :func:`_pack` for one batch element (``flat_batched (m,)``)."""
+    leaves, i, j = [], 0, 0
+    for shape, batched in zip(layout.shapes, layout.batched, strict=True):
+        size = math.prod(shape)
+        if batched:
+            leaves.append(flat_batched[j : j + size].reshape(shape))
+            j += size
+        else:
+            leaves.append(flat[i : i + size].reshape(shape))
+            i += size
+    return jax.tree_util.tree_unflatten(layout.treedef, leaves)
 
 
 def optimize_trajectory(
@@ -472,7 +533,11 @@ def optimize_trajectory(
         smooth_weight=smooth_weight,
         polish_iterations=polish_iterations,
     )
-    return _compiled(in_axes, static)(*args)
+    packed = _pack(args, in_axes)
+    if packed is None:
+        return _compiled(in_axes, static)(*args)
+    layout, flat, flat_batched = packed
+    return _compiled(in_axes, static, layout)(flat, flat_batched)
 
 
 def _read_only(tree):

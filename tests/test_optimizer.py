@@ -5,7 +5,6 @@ import pytest
 from conftest import facade_features
 
 import ovs_jax as ov
-from ovs_jax import _bezier as bz
 from ovs_jax import _trajectory as tj
 
 START = ov.State.at_rest([0.0, 0.0, 2.0])
@@ -150,20 +149,17 @@ def test_batched_sweep_equals_loop_and_does_not_recompile(features, camera):
         np.testing.assert_allclose(batch.thrust[i], one.thrust, atol=1e-8)
         np.testing.assert_allclose(batch.image_error[i], one.image_error, atol=1e-8)
     # A second batched call with new data of the same shapes reuses the compiled code.
-    fn = tj._compiled(
-        (None,) * 12 + (0,) + (None,) * 5,
-        tj._Static(
-            bz.BezierSpec(12, 3, 4),
-            16,
-            tj.SolverOptions(max_iterations=30, rtol=1e-7),
-            False,
-            False,
-            1e-3,
-        ),
-    )
-    before = fn._cache_size()
+    misses = tj._compiled.cache_info().misses
     _small(pts + 0.1, pix, camera, speeds * 1.1)
-    assert fn._cache_size() == before == 1
+    assert tj._compiled.cache_info().misses == misses
+    args, in_axes, static = tj._prepare(
+        START, GOAL, pts[:20] + 0.1, pix[:20], camera, speeds * 1.1,
+        weights=None, params=None, num_control_points=12, num_segments=16, init=None,
+        init_offset=0.0, max_iterations=30, feature_mask=None, start_thrust=None,
+        start_thrust_rate=0.0, rtol=1e-7, jacobian="exact", smooth_weight=1e-3,
+    )  # fmt: skip
+    layout = tj._pack(args, in_axes)[0]
+    assert tj._compiled(in_axes, static, layout)._cache_size() == 1
 
 
 def test_warm_start_from_previous_plan_converges_fast(plans, features, camera):
