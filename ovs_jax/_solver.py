@@ -51,7 +51,9 @@ class SolverOptions:
       max_iterations: iteration cap.
       rtol: stop when an accepted step lowers the cost by less than ``rtol·cost``.
       xtol: stop when ``‖αδ‖ ≤ xtol (‖ξ‖ + xtol)``.
-      initial_damping: λ₀ (relative to diag(JᵀJ)).
+      initial_damping: λ₀ (relative to diag(JᵀJ)). 1e-3: from a warm start, an
+        undamped first step (1e-4) overshot (gain ratio 0.18) and the re-plan took
+        3 iterations instead of 2.
       jacobian: ``"exact"`` (structured autodiff) or ``"forward_difference"``
         (dense one-sided differences of the whole residual, the paper's method;
         for benchmarks).
@@ -61,7 +63,7 @@ class SolverOptions:
     max_iterations: int = 50
     rtol: float = 1e-7
     xtol: float = 1e-9
-    initial_damping: float = 1e-4
+    initial_damping: float = 1e-3
     jacobian: str = "exact"
     fd_step: float = 1e-6
 

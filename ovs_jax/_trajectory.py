@@ -328,6 +328,25 @@ def _optimal_weights_bwd(config, residuals, cotangents):
 _optimal_weights.defvjp(_optimal_weights_fwd, _optimal_weights_bwd)
 
 
+@functools.partial(jax.custom_jvp, nondiff_argnums=(0,))
+def _optimal_cost(config: _Static, value, s, args):
+    """``J(S, θ)`` whose value the solver already computed (``value``): returns it, and
+    differentiates as ``dJ = ∂J/∂S dS + ∂J/∂θ dθ`` (the tangent of ``value`` is ignored)."""
+    del s, args
+    return value
+
+
+@_optimal_cost.defjvp
+def _optimal_cost_jvp(config, primals, tangents):
+    value, s, args = primals
+    _, ds, dargs = tangents
+
+    def cost(w, a):
+        return 0.5 * jnp.sum(_setup(*a, config=config).residual_vector(w) ** 2)
+
+    return value, jax.jvp(cost, (s, args), (ds, dargs))[1]
+
+
 def _core(*args, config: _Static):
     """One solve (no batch dims). See :func:`optimize_trajectory`."""
     prob = _setup(*args, config=config)
@@ -337,9 +356,9 @@ def _core(*args, config: _Static):
     basis, offset, times = prob.basis, prob.offset, prob.times
     del options
     s_opt, info = _optimal_weights(config, args)
-    # The optimal cost, recomputed outside the custom VJP so that it is differentiable
-    # in θ (∂J/∂S = 0 at S*, so dJ*/dθ = ∂J/∂θ: the envelope theorem).
-    info = dataclasses.replace(info, cost=0.5 * jnp.sum(prob.residual_vector(s_opt) ** 2))
+    # The optimal cost, differentiable in θ (∂J/∂S = 0 at S*, so dJ*/dθ = ∂J/∂θ: the
+    # envelope theorem) without a second evaluation when nothing is differentiated.
+    info = dataclasses.replace(info, cost=_optimal_cost(config, info.cost, s_opt, args))
     k_r = prob.k_r
     m = points.shape[0]
     k_opt = bz.control_points(spec, s_opt, k_r)
