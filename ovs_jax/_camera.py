@@ -154,9 +154,7 @@ def world_to_camera(points_world, position, rotation, camera: Camera):
     """
     r_wc = rotation @ camera.body_to_camera
     d = points_world - position[..., None, :]
-    # Σ_j d_j R_WC[j, :] as broadcast multiply-adds: fuses with the projection that
-    # follows (a batched dot of depth 3 does not, and is slower on CPU).
-    return sum(d[..., j : j + 1] * r_wc[..., None, j, :] for j in range(3))
+    return jnp.einsum("...ji,...mj->...mi", r_wc, d)
 
 
 def camera_to_pixels(points_camera, camera: Camera):
@@ -212,10 +210,7 @@ def project_points_smooth(
     """Guarded projection for costs: :func:`camera_to_pixels` with depth replaced by
     :func:`smooth_depth`. ``(..., M, 3) -> (..., M, 2)``; always finite."""
     pc = world_to_camera(points_world, position, rotation, camera)
-    z = smooth_depth(pc[..., 2], near)
-    return jnp.stack(
-        [camera.fx * pc[..., 0] / z + camera.cx, camera.fy * pc[..., 1] / z + camera.cy], -1
-    )
+    return camera_to_pixels(pc.at[..., 2].set(smooth_depth(pc[..., 2], near)), camera)
 
 
 def in_view(camera: Camera, pixels, depth, *, margin: float = 0.0, near: float = DEFAULT_NEAR):

@@ -106,7 +106,9 @@ class SolverInfo:
 
 class _Carry(NamedTuple):
     s: jax.Array
-    cost: jax.Array
+    cost: jax.Array  # at s; with grad and hess, the normal equations at s
+    grad: jax.Array
+    hess: jax.Array
     damping: jax.Array
     iteration: jax.Array
     status: jax.Array  # -1 while running
@@ -201,7 +203,7 @@ def solve_structured(
     steps = jnp.asarray(_STEPS, s0.dtype)
 
     def body(c: _Carry) -> _Carry:
-        cost, grad, hess = normal(c.s)
+        cost, grad, hess = c.cost, c.grad, c.hess
         diag = jnp.diag(hess)
         scale = diag + 1e-9 * (jnp.max(diag) + 1.0)
         lhs = hess + c.damping * jnp.diag(scale)
@@ -247,11 +249,26 @@ def solve_structured(
         )
         history = c.history.at[it].set(new_cost)
         history = jnp.where(jnp.arange(history.shape[0]) > it, new_cost, history)
+        # The next iteration's normal equations, only if there is one and the point
+        # moved (a rejected step keeps them; the last iteration needs none).
+        next_cost, next_grad, next_hess = jax.lax.cond(
+            (status < 0) & any_ok,
+            lambda: normal(new_s),
+            lambda: (new_cost, grad, hess),
+        )
         return _Carry(
-            new_s, new_cost, damping, it, status.astype(jnp.int32), history, jnp.linalg.norm(grad)
+            new_s,
+            next_cost,
+            next_grad,
+            next_hess,
+            damping,
+            it,
+            status.astype(jnp.int32),
+            history,
+            jnp.linalg.norm(grad),
         )
 
-    cost0 = cost_of(s0)
+    cost0, grad0, hess0 = normal(s0)
     history0 = jnp.full((options.max_iterations + 1,), cost0)
     status0 = jnp.where(
         jnp.isfinite(cost0),
@@ -261,6 +278,8 @@ def solve_structured(
     carry0 = _Carry(
         s0,
         cost0,
+        grad0,
+        hess0,
         jnp.asarray(options.initial_damping, s0.dtype),
         jnp.asarray(0, jnp.int32),
         status0,
