@@ -51,9 +51,9 @@ class SolverOptions:
       max_iterations: iteration cap.
       rtol: stop when an accepted step lowers the cost by less than ``rtol·cost``.
       xtol: stop when ``‖αδ‖ ≤ xtol (‖ξ‖ + xtol)``.
-      initial_damping: λ₀ (relative to diag(JᵀJ)). 1e-3: from a warm start, an
-        undamped first step (1e-4) overshot (gain ratio 0.18) and the re-plan took
-        3 iterations instead of 2.
+      initial_damping: λ₀ (relative to diag(JᵀJ)). 1e-3: from an MPC warm start
+        the first step at 1e-4 overshot (gain ratio 0.18) and a re-plan took 3
+        iterations instead of 2.
       jacobian: ``"exact"`` (structured autodiff) or ``"forward_difference"``
         (dense one-sided differences of the whole residual, the paper's method;
         for benchmarks).
