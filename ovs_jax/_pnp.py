@@ -169,11 +169,7 @@ def _squared_errors_batch(poses, points_g, pixels, camera: Camera, r_bc):
     ``(U, V, Z) = Π (P, 1)`` by one matrix product, then
     ``e² = ((U - u Z)² + (V - v Z)²) / Z²`` (one division per point; inf where
     ``Z ≤ near``; Z is the goal camera's depth because K's last row is (0, 0, 1))."""
-    c, s = jnp.cos(poses[:, 3]), jnp.sin(poses[:, 3])
-    z, o = jnp.zeros_like(c), jnp.ones_like(c)
-    rz_t = jnp.stack(
-        [jnp.stack([c, s, z], -1), jnp.stack([-s, c, z], -1), jnp.stack([z, z, o], -1)], -2
-    )
+    rz_t = jnp.swapaxes(yaw_rotation(poses[:, 3]), -1, -2)  # Rz(ψ)ᵀ, (H, 3, 3)
     a = (camera.K @ r_bc.T) @ rz_t  # (H, 3, 3)
     pi = jnp.concatenate([a, -(a @ poses[:, :3, None])], -1)  # (H, 3, 4)
     homogeneous = jnp.concatenate([points_g, jnp.ones_like(points_g[:, :1])], -1)  # (K, 4)

@@ -420,7 +420,7 @@ def _pack(args, in_axes):
     ``(layout, flat, flat_batched)``, or None when a leaf is a tracer or not of the
     default float dtype (then the arguments are passed as they are)."""
     dtype = default_float()
-    leaves, treedef, shapes, batched = [], [], [], []
+    leaves, shapes, batched = [], [], []
     for arg, axis in zip(args, in_axes, strict=True):
         for leaf in jax.tree_util.tree_leaves(arg):
             if not is_concrete(leaf):
