@@ -25,8 +25,13 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._camera import DEFAULT_NEAR, Camera, project_points_smooth, smooth_depth
-from ._quadrotor import QuadrotorParams, _flat_map_single, rotation_from_flat
-from ._rotations import rotation_error, vee
+from ._quadrotor import (
+    QuadrotorParams,
+    _flat_map_components,
+    _torque_components,
+    rotation_from_flat,
+)
+from ._rotations import vee
 from ._validation import is_host_value
 
 
@@ -121,32 +126,47 @@ POSE_INDEX = np.array([0, 1, 2, 8, 9, 10, 3])
 position (row 0, x y z), acceleration ÿ_t (row 2) and yaw (row 0, col 3)."""
 
 
+def control_state_rows(
+    flat, weights: Weights, params: QuadrotorParams, goal_position, goal_rotation
+):
+    """Control-effort and state-error rows of flat samples ``(..., 5, 4)`` (unscaled by h),
+    as a tuple of 18 arrays of shape ``(...)``: ``sqrt(R)(u - u_ref)`` (4),
+    ``sqrt(Q_p)(p - p_f)`` (3), ``sqrt(Q_R) e_R`` (3), ``sqrt(Q_v) v`` (3),
+    ``sqrt(Q_ω) ω`` (3), thrust bounds (2).
+
+    Separate component arrays instead of one concatenated vector: a forward-mode
+    Jacobian of the tuple fuses into one elementwise loop per sample and tangent
+    (a concatenated output makes XLA recompute the shared tangents per row).
+    ``e_R = vee(R_fᵀR)`` as in :func:`ovs_jax._rotations.rotation_error`, with the
+    columns of R = [x_B y_B z_B].
+    """
+    x_b, y_b, z_b, omega, omega_dot, thrust = _flat_map_components(flat, params)
+    u = (*_torque_components(params, omega, omega_dot), thrust)
+    cols = (x_b, y_b, z_b)
+
+    def e(a, b):  # (R_fᵀ R)[a, b]
+        return sum(goal_rotation[c, a] * cols[b][c] for c in range(3))
+
+    e_r = (e(2, 1) - e(1, 2), e(0, 2) - e(2, 0), e(1, 0) - e(0, 1))
+    w = weights
+    s_u, s_p, s_r = _sqrt(w.control), _sqrt(w.position), _sqrt(w.attitude)
+    s_v, s_w, s_t = _sqrt(w.velocity), _sqrt(w.angular_velocity), _sqrt(w.thrust_bound_weight)
+    return (
+        *(s_u[i] * (u[i] - w.control_reference[i]) for i in range(4)),
+        *(s_p[i] * (flat[..., 0, i] - goal_position[i]) for i in range(3)),
+        *(s_r[i] * 0.5 * e_r[i] for i in range(3)),
+        *(s_v[i] * flat[..., 1, i] for i in range(3)),
+        *(s_w[i] * omega[i] for i in range(3)),
+        s_t * jnp.maximum(w.thrust_bounds[0] - thrust, 0.0),
+        s_t * jnp.maximum(thrust - w.thrust_bounds[1], 0.0),
+    )
+
+
 def control_state_residual(
     flat, weights: Weights, params: QuadrotorParams, goal_position, goal_rotation
 ):
-    """Control-effort and state-error blocks of one sample (unscaled by h).
-
-    ``flat (5, 4) -> (18,)``: ``sqrt(R)(u - u_ref)`` (4), ``sqrt(Q_p)(p - p_f)`` (3),
-    ``sqrt(Q_R) e_R`` (3), ``sqrt(Q_v) v`` (3), ``sqrt(Q_ω) ω`` (3), thrust bounds (2).
-    """
-    p, v, r, w, thrust, torque = _flat_map_single(flat, params)
-    u = jnp.concatenate([torque, thrust[None]])
-    return jnp.concatenate(
-        [
-            _sqrt(weights.control) * (u - weights.control_reference),
-            _sqrt(weights.position) * (p - goal_position),
-            _sqrt(weights.attitude) * rotation_error(r, goal_rotation),
-            _sqrt(weights.velocity) * v,
-            _sqrt(weights.angular_velocity) * w,
-            _sqrt(weights.thrust_bound_weight)
-            * jnp.stack(
-                [
-                    jnp.maximum(weights.thrust_bounds[0] - thrust, 0.0),
-                    jnp.maximum(thrust - weights.thrust_bounds[1], 0.0),
-                ]
-            ),
-        ]
-    )
+    """:func:`control_state_rows` stacked: ``flat (..., 5, 4) -> (..., 18)``."""
+    return jnp.stack(control_state_rows(flat, weights, params, goal_position, goal_rotation), -1)
 
 
 def image_residual(
@@ -279,12 +299,13 @@ def sample_normal(flat, problem: SampleProblem):
     sh = jnp.sqrt(time_step)
 
     def cs(f):
-        return control_state_residual(f, weights, params, goal_position, goal_rotation) * sh
+        return control_state_rows(f, weights, params, goal_position, goal_rotation)
 
     # Forward mode over the 20 flat entries, kept tangent-major (20, r): jacfwd's
     # (r, 20) layout would make the Gram product contract over the leading axis.
     tangents = jnp.eye(flat.size, dtype=flat.dtype).reshape(flat.size, *flat.shape)
     r1, a1t = jax.vmap(lambda t: jax.jvp(cs, (flat,), (t,)), out_axes=(None, 0))(tangents)
+    r1, a1t = jnp.stack(r1) * sh, jnp.stack(a1t, -1) * sh  # (18,), (20, 18)
     cost = 0.5 * jnp.sum(r1 * r1)
     grad = a1t @ r1
     gram = a1t @ a1t.T

@@ -10,14 +10,12 @@ Heading construction (the authors' C++, chosen here): with ``a = ÿ_t - g``,
     x_B = y_C × z_B / ‖y_C × z_B‖,  y_B = z_B × x_B,  R = [x_B y_B z_B],
 
 so x_B stays in the vertical plane of the heading and γ is the usual Z-Y-X yaw
-(at hover R = Rz(γ)). Thrust ``T = m‖a‖``. Rates are exact: with R(a, γ) above,
-
-    ω̂ = Rᵀ Ṙ,  Ṙ = ∂R/∂a · y⃛_t + ∂R/∂γ · γ̇          (a forward-mode jvp)
-    ω̇ = d/dt ω(a, γ, y⃛_t, γ̇) along (y⃛_t, γ̇, y⁗_t, γ̈)  (a second jvp)
-    τ = J ω̇ + ω × J ω.
-
-These agree with the closed forms ``ω_x = -m y_B·y⃛_t / T``, ``ω_y = m x_B·y⃛_t / T``
-(tests check both). Guards: ‖a‖ → 0 (free fall) and ‖y_C × z_B‖ → 0 (z_B
+(at hover R = Rz(γ)). Thrust ``T = m‖a‖``. Rates are exact closed forms
+(:func:`_flat_map_components`, DESIGN.md §3 with the paper's typos corrected):
+``ω_x = -m y_B·y⃛_t / T``, ``ω_y = m x_B·y⃛_t / T``,
+``ω_z = (γ̇ x_C·x_B + ω_y y_C·z_B)/‖y_C × z_B‖`` and their time derivatives; they
+equal ``vee(Rᵀ Ṙ)`` and its derivative from forward-mode autodiff of R(a, γ) to
+rounding. Guards: ‖a‖ → 0 (free fall) and ‖y_C × z_B‖ → 0 (z_B
 horizontal along the heading) use a floored norm, so the map stays finite there
 (the attitude is undefined at those points; the output is degenerate, not NaN).
 
@@ -173,36 +171,94 @@ def rotation_from_flat(acc_minus_gravity, yaw):
     return jnp.stack([x_b, y_b, z_b], axis=1)
 
 
-def _matvec(a, x):
-    """``a @ x`` for a small ``(3, 3)`` matrix as an elementwise sum (fuses on CPU)."""
-    return jnp.sum(a * x[None, :], axis=-1)
+def _floored_norm(n2):
+    """``(sqrt(n2) floored at NORM_FLOOR, n2 > NORM_FLOOR²)`` with a NaN-free gradient."""
+    ok = n2 > NORM_FLOOR**2
+    return jnp.where(ok, jnp.sqrt(jnp.where(ok, n2, 1.0)), NORM_FLOOR), ok
 
 
-def _skew_part_of_rt_rdot(r, r_dot):
-    """``vee(Rᵀ Ṙ)`` from column dot products (no small matmul)."""
-    col = lambda m, i: m[:, i]  # noqa: E731
-    dot = lambda i, j: jnp.sum(col(r, i) * col(r_dot, j))  # noqa: E731  (RᵀṘ)[i, j]
-    return 0.5 * jnp.stack([dot(2, 1) - dot(1, 2), dot(0, 2) - dot(2, 0), dot(1, 0) - dot(0, 1)])
+def _dot3(a, b):
+    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
 
 
-def _omega(acc, yaw, jerk, yaw_rate):
-    r, r_dot = jax.jvp(rotation_from_flat, (acc, yaw), (jerk, yaw_rate))
-    return _skew_part_of_rt_rdot(r, r_dot)
+def _cross3(a, b):
+    return (a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0])
 
 
-def _flat_map_single(flat, params: QuadrotorParams):
-    """One flat sample ``(5, 4)`` -> (p, v, R, ω, T, τ)."""
-    g = params.gravity_vector
-    p, v = flat[0, :3], flat[1, :3]
-    acc = flat[2, :3] - g
-    jerk, snap = flat[3, :3], flat[4, :3]
-    yaw, yaw_rate, yaw_acc = flat[0, 3], flat[1, 3], flat[2, 3]
-    r = rotation_from_flat(acc, yaw)
-    omega, omega_dot = jax.jvp(_omega, (acc, yaw, jerk, yaw_rate), (jerk, yaw_rate, snap, yaw_acc))
-    thrust = params.mass * _safe_norm(acc)[0]
+def _flat_map_components(flat, params: QuadrotorParams):
+    """Attitude, rates and thrust of flat samples ``(..., 5, 4)`` in closed form.
+
+    With ``a = ÿ_t - g``, ``j = y⃛_t``, ``s = y⁗_t`` and the authors' heading
+    construction (module docstring; ``n = y_C × z_B``, ``x_B = n/‖n‖``):
+
+        Ṫ/T = z_B·j/‖a‖,  ω_x = -y_B·j/‖a‖,  ω_y = x_B·j/‖a‖,
+        ω_z = (γ̇ x_C·x_B + ω_y y_C·z_B)/‖n‖,
+        ω̇_x = -y_B·s/‖a‖ + ω_y ω_z - 2 ω_x Ṫ/T,   ω̇_y = x_B·s/‖a‖ - ω_x ω_z - 2 ω_y Ṫ/T,
+        ω̇_z = (d/dt(γ̇ x_C·x_B + ω_y y_C·z_B) - ω_z d‖n‖/dt)/‖n‖,
+
+    (DESIGN.md §3 with T = m‖a‖), using ẋ_C = γ̇ y_C, ẏ_C = -γ̇ x_C,
+    ẋ_B = ω_z y_B - ω_y z_B, ż_B = ω_y x_B - ω_x y_B and
+    ``d‖n‖/dt = -(y_C·z_B) d(y_C·z_B)/dt / ‖n‖`` (‖n‖² = 1 - (y_C·z_B)²). Where a
+    norm is floored its rate is taken as 0 (degenerate attitude, finite output).
+    Components are separate arrays of the batch shape (everything fuses elementwise;
+    no nested ``jvp``, so derivatives of this map stay cheap to compile and run).
+
+    Returns:
+      ``(x_B, y_B, z_B, ω, ω̇)`` as 3-tuples of ``(...)`` arrays, and ``T (...)``.
+    """
+    acc = (flat[..., 2, 0], flat[..., 2, 1], flat[..., 2, 2] + params.gravity)
+    jerk = tuple(flat[..., 3, i] for i in range(3))
+    snap = tuple(flat[..., 4, i] for i in range(3))
+    yaw, yaw_rate, yaw_acc = flat[..., 0, 3], flat[..., 1, 3], flat[..., 2, 3]
+    a_norm, a_ok = _floored_norm(_dot3(acc, acc))
+    inv_a = 1.0 / a_norm
+    z_b = tuple(a * inv_a for a in acc)
+    c, s = jnp.cos(yaw), jnp.sin(yaw)
+    n = (c * z_b[2], s * z_b[2], -s * z_b[1] - c * z_b[0])  # y_C × z_B
+    n_norm, n_ok = _floored_norm(_dot3(n, n))
+    inv_n = 1.0 / n_norm
+    x_b = tuple(a * inv_n for a in n)
+    y_b = _cross3(z_b, x_b)
+    thrust_rate_rel = jnp.where(a_ok, _dot3(z_b, jerk), 0.0) * inv_a  # Ṫ/T
+    wx = -_dot3(y_b, jerk) * inv_a
+    wy = _dot3(x_b, jerk) * inv_a
+    # Projections on the heading frame: x_C = (c, s, 0), y_C = (-s, c, 0).
+    xc_xb, xc_yb, xc_zb = (c * v[0] + s * v[1] for v in (x_b, y_b, z_b))
+    yc_xb, yc_yb, yc_zb = (c * v[1] - s * v[0] for v in (x_b, y_b, z_b))
+    wz = (yaw_rate * xc_xb + wy * yc_zb) * inv_n
+    wx_dot = -_dot3(y_b, snap) * inv_a + wy * wz - 2.0 * wx * thrust_rate_rel
+    wy_dot = _dot3(x_b, snap) * inv_a - wx * wz - 2.0 * wy * thrust_rate_rel
+    yc_zb_dot = -yaw_rate * xc_zb + wy * yc_xb - wx * yc_yb
+    xc_xb_dot = yaw_rate * yc_xb + wz * xc_yb - wy * xc_zb
+    n_norm_dot = jnp.where(n_ok, -yc_zb * yc_zb_dot * inv_n, 0.0)
+    num_dot = yaw_acc * xc_xb + yaw_rate * xc_xb_dot + wy_dot * yc_zb + wy * yc_zb_dot
+    wz_dot = (num_dot - wz * n_norm_dot) * inv_n
+    omega, omega_dot = (wx, wy, wz), (wx_dot, wy_dot, wz_dot)
+    return x_b, y_b, z_b, omega, omega_dot, params.mass * a_norm
+
+
+def _torque_components(params: QuadrotorParams, omega, omega_dot):
+    """``τ = J ω̇ + ω × J ω`` on 3-tuples of component arrays."""
     j = jnp.asarray(params.inertia)
-    torque = _matvec(j, omega_dot) + jnp.cross(omega, _matvec(j, omega))
-    return p, v, r, omega, thrust, torque
+    j_omega = tuple(_dot3(j[i], omega) for i in range(3))
+    gyro = _cross3(omega, j_omega)
+    return tuple(_dot3(j[i], omega_dot) + gyro[i] for i in range(3))
+
+
+def _flat_map(flat, params: QuadrotorParams):
+    """Flat samples ``(..., 5, 4)`` -> (p, v, R, ω, T, τ) with leading dims ``...``
+    (closed forms of :func:`_flat_map_components`; τ from :func:`_torque_components`)."""
+    x_b, y_b, z_b, omega, omega_dot, thrust = _flat_map_components(flat, params)
+    torque = _torque_components(params, omega, omega_dot)
+    rot = jnp.stack([jnp.stack(v, -1) for v in (x_b, y_b, z_b)], -1)
+    return (
+        flat[..., 0, :3],
+        flat[..., 1, :3],
+        rot,
+        jnp.stack(omega, -1),
+        thrust,
+        jnp.stack(torque, -1),
+    )
 
 
 def _check_flat(flat, rows: int):
@@ -221,10 +277,7 @@ def flat_to_state_and_controls(flat, params: QuadrotorParams | None = None):
     """
     params = QuadrotorParams() if params is None else params
     flat = _check_flat(flat, 5)
-    fn = _flat_map_single
-    for _ in range(flat.ndim - 2):
-        fn = jax.vmap(fn, in_axes=(0, None))
-    p, v, r, w, t, tau = fn(flat, params)
+    p, v, r, w, t, tau = _flat_map(flat, params)
     return State(p, v, r, w), t, tau
 
 

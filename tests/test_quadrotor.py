@@ -5,6 +5,7 @@ import pytest
 
 import ovs_jax as ov
 from ovs_jax import _bezier as bz
+from ovs_jax._rotations import vee
 
 DT = 0.002  # 500 Hz
 
@@ -55,26 +56,40 @@ def test_hover_gives_yaw_rotation_and_weight(params):
     np.testing.assert_allclose(st.position, np.broadcast_to([1.0, 2, 3], (7, 3)))
 
 
+def _rates_by_autodiff(flat, params):
+    """ω = vee(RᵀṘ) with Ṙ a jvp of R(a, γ) along (y⃛_t, γ̇), and ω̇ a second jvp along
+    (y⃛_t, γ̇, y⁗_t, γ̈): the route DESIGN.md §3 calls simplest, independent of the
+    closed forms the package implements."""
+    g = params.gravity_vector
+
+    def omega(acc, yaw, jerk, yaw_rate):
+        r, r_dot = jax.jvp(ov.rotation_from_flat, (acc, yaw), (jerk, yaw_rate))
+        return vee(r.T @ r_dot)
+
+    def one(f):
+        primals = (f[2, :3] - g, f[0, 3], f[3, :3], f[1, 3])
+        return jax.jvp(omega, primals, (f[3, :3], f[1, 3], f[4, :3], f[2, 3]))
+
+    return jax.vmap(one)(flat)
+
+
 def test_rates_match_closed_forms_and_inverse_map(params):
     k = _random_flat_curve(5)
     t = jnp.linspace(0.1, 2.4, 9)
     flat = jnp.moveaxis(bz.evaluate(k, t, 2.5, 4), 0, 1)
-    st, thrust, _ = ov.flat_to_state_and_controls(flat, params)
+    st, thrust, torque = ov.flat_to_state_and_controls(flat, params)
+    # The closed forms against forward-mode autodiff of the attitude map.
+    w_ad, w_dot_ad = _rates_by_autodiff(flat, params)
+    np.testing.assert_allclose(st.angular_velocity, w_ad, atol=1e-12)
+    j = params.inertia
+    torque_ad = w_dot_ad @ j.T + jnp.cross(w_ad, w_ad @ j.T)
+    np.testing.assert_allclose(torque, torque_ad, atol=1e-12, rtol=1e-10)
+    assert float(jnp.abs(w_dot_ad).max()) > 0.1  # a sample with real angular acceleration
     r, jerk, m = st.rotation, flat[:, 3, :3], params.mass
     wx = -m * jnp.einsum("ki,ki->k", r[:, :, 1], jerk) / thrust
     wy = m * jnp.einsum("ki,ki->k", r[:, :, 0], jerk) / thrust
-    np.testing.assert_allclose(st.angular_velocity[:, 0], wx, atol=1e-12)
-    np.testing.assert_allclose(st.angular_velocity[:, 1], wy, atol=1e-12)
-    # Exact ω_z of the authors' heading construction (DESIGN.md §3).
-    yaw, yaw_rate = flat[:, 0, 3], flat[:, 1, 3]
-    x_c = jnp.stack([jnp.cos(yaw), jnp.sin(yaw), 0 * yaw], -1)
-    y_c = jnp.stack([-jnp.sin(yaw), jnp.cos(yaw), 0 * yaw], -1)
-    cr = jnp.linalg.norm(jnp.cross(y_c, r[:, :, 2]), axis=-1)
-    wz = (
-        yaw_rate * jnp.einsum("ki,ki->k", x_c, r[:, :, 0])
-        + wy * jnp.einsum("ki,ki->k", y_c, r[:, :, 2])
-    ) / cr
-    np.testing.assert_allclose(st.angular_velocity[:, 2], wz, atol=1e-12)
+    np.testing.assert_allclose(w_ad[:, 0], wx, atol=1e-12)
+    np.testing.assert_allclose(w_ad[:, 1], wy, atol=1e-12)
     # state_to_flat inverts ψ given T, Ṫ and the yaw derivatives.
     for i in range(0, 9, 4):
         si = jax.tree_util.tree_map(lambda a, i=i: a[i], st)
