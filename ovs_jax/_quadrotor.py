@@ -153,11 +153,16 @@ class State:
         return dataclasses.replace(self, **changes)
 
 
-def _safe_norm(x):
-    """‖x‖ floored at NORM_FLOOR, with a NaN-free gradient at 0 (double where)."""
-    n2 = jnp.sum(x * x, axis=-1, keepdims=True)
+def _floored_norm(n2):
+    """``(sqrt(n2) floored at NORM_FLOOR, n2 > NORM_FLOOR²)`` with a NaN-free gradient
+    at 0 (double where)."""
     ok = n2 > NORM_FLOOR**2
-    return jnp.where(ok, jnp.sqrt(jnp.where(ok, n2, 1.0)), NORM_FLOOR)
+    return jnp.where(ok, jnp.sqrt(jnp.where(ok, n2, 1.0)), NORM_FLOOR), ok
+
+
+def _safe_norm(x):
+    """‖x‖ over the last axis (kept) floored at NORM_FLOOR (see :func:`_floored_norm`)."""
+    return _floored_norm(jnp.sum(x * x, axis=-1, keepdims=True))[0]
 
 
 def rotation_from_flat(acc_minus_gravity, yaw):
@@ -169,12 +174,6 @@ def rotation_from_flat(acc_minus_gravity, yaw):
     x_b = x_b / _safe_norm(x_b)
     y_b = jnp.cross(z_b, x_b)
     return jnp.stack([x_b, y_b, z_b], axis=1)
-
-
-def _floored_norm(n2):
-    """``(sqrt(n2) floored at NORM_FLOOR, n2 > NORM_FLOOR²)`` with a NaN-free gradient."""
-    ok = n2 > NORM_FLOOR**2
-    return jnp.where(ok, jnp.sqrt(jnp.where(ok, n2, 1.0)), NORM_FLOOR), ok
 
 
 def _dot3(a, b):
