@@ -202,8 +202,10 @@ def image_residual_and_jacobian(
     feature_weights,
     image_weight,
 ):
-    """:func:`image_residual` ``(2M,)`` and its exact Jacobian w.r.t. ``pose``, by hand,
-    transposed: ``(7, 2M)``.
+    """:func:`image_residual` ``(2M,)`` and its exact Jacobian, by hand, factored as
+    ``∂r/∂pose = J₆ L``: ``J₆ᵀ`` ``(6, 2M)`` w.r.t. (p, θ) (θ the body rotation
+    increment) and ``L = blockdiag(I₃, ∂θ/∂(ÿ_t, γ))`` ``(6, 7)``, so that the Gram
+    matrix is formed in 6 columns and lifted (``Lᵀ J₆ᵀJ₆ L``).
 
     With P_B = R_WBᵀ(P - p), P_C = R_BCᵀ P_B, ``u = fx X/Ẑ + cx``, ``v = fy Y/Ẑ + cy``
     (Ẑ = smooth_depth(Z), dẐ/dZ = sigmoid((Z - near)/s)):
@@ -235,12 +237,14 @@ def image_residual_and_jacobian(
     c0, c1, c2 = (jnp.cross(r_bc[:, i], p_b) for i in range(3))
     du_dth = fu[:, None] * c0 + cu[:, None] * c2
     dv_dth = fv[:, None] * c1 + cv[:, None] * c2
-    jac_u = jnp.concatenate([du_dp, du_dth @ dtheta], -1) * sw[:, None]  # (M, 7)
-    jac_v = jnp.concatenate([dv_dp, dv_dth @ dtheta], -1) * sw[:, None]
-    # Transposed (7, M, 2) -> (7, 2M): the Gram matrix is then a product over the
+    jac_u = jnp.concatenate([du_dp, du_dth], -1) * sw[:, None]  # (M, 6): ∂u/∂(p, θ)
+    jac_v = jnp.concatenate([dv_dp, dv_dth], -1) * sw[:, None]
+    # Transposed (6, M, 2) -> (6, 2M): the Gram matrix is then a product over the
     # contiguous last axis (twice as fast on CPU as over the leading one).
-    jac_t = jnp.stack([jac_u.T, jac_v.T], -1)
-    return res.reshape(-1), jac_t.reshape(7, -1)
+    jac_t = jnp.stack([jac_u.T, jac_v.T], -1).reshape(6, -1)
+    eye = jnp.eye(3, dtype=dtheta.dtype)
+    lift = jnp.block([[eye, jnp.zeros((3, 4), dtheta.dtype)], [jnp.zeros_like(eye), dtheta]])
+    return res.reshape(-1), jac_t, lift
 
 
 class SampleProblem(NamedTuple):
@@ -311,13 +315,14 @@ def sample_normal(flat, problem: SampleProblem):
     gram = a1t @ a1t.T
     if points_world.shape[0] > 0:
         z = flat.reshape(-1)[POSE_INDEX]
-        r2, a2t = image_residual_and_jacobian(
+        r2, a2t, lift = image_residual_and_jacobian(
             z, params, camera, points_world, goal_pixels, feature_weights, weights.image
         )
         r2, a2t = r2 * sh, a2t * sh
         cost = cost + 0.5 * jnp.sum(r2 * r2)
-        grad = grad.at[POSE_INDEX].add(a2t @ r2)
-        gram = gram.at[POSE_INDEX[:, None], POSE_INDEX[None, :]].add(a2t @ a2t.T)
+        # Normal equations in (p, θ) (6×6), lifted to the 7 pose entries: J₇ = J₆ L.
+        grad = grad.at[POSE_INDEX].add(lift.T @ (a2t @ r2))
+        gram = gram.at[POSE_INDEX[:, None], POSE_INDEX[None, :]].add(lift.T @ (a2t @ a2t.T) @ lift)
     return cost, grad, gram
 
 
