@@ -1,7 +1,8 @@
 """Solver latency on the paper-size problem (n_k = 20, N = 64, M = 100), CPU.
 
 Prints median wall times (after compilation) and their ratios, all measured in
-this run:
+this run ((a) and (c) interleaved, call by call, so that both see the same
+machine phases):
   (a) exact structured Gauss–Newton, warm-started as in MPC re-planning
       (previous plan shifted by 0.1 s, the state perturbed as by force noise),
   (b) a cold solve to convergence,
@@ -14,7 +15,7 @@ By default the process is pinned to one core (``--cores 1``, see
 small; every variant, scipy included, runs under the same setting. ``--cores 0``
 uses every core.
 
-Run:  python benchmarks/solver_latency.py [--repeats 20] [--cores 1]
+Run:  python benchmarks/solver_latency.py [--repeats 30] [--cores 1]
 """
 
 from __future__ import annotations
@@ -44,9 +45,25 @@ def timed(fn, repeats):
     return statistics.median(times), out
 
 
+def timed_interleaved(fns, rounds, calls):
+    """Median time per call of each function, the functions called in turn
+    (``calls[name]`` calls per round), so that all of them see the same machine
+    phases: this machine's speed drifts by up to 2x within minutes, which a
+    back-to-back measurement would fold into the ratio."""
+    outs = {k: jax.block_until_ready(f()) for k, f in fns.items()}
+    times = {k: [] for k in fns}
+    for _ in range(rounds):
+        for k, f in fns.items():
+            for _ in range(calls[k]):
+                t0 = time.perf_counter()
+                outs[k] = jax.block_until_ready(f())
+                times[k].append(time.perf_counter() - t0)
+    return {k: (statistics.median(v), outs[k]) for k, v in times.items()}
+
+
 def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--repeats", type=int, default=20)
+    parser.add_argument("--repeats", type=int, default=30)
     parser.add_argument("--cores", type=int, default=1, help="pin to this many cores (0: all)")
     args = parser.parse_args()
     if args.cores > 0:
@@ -95,12 +112,16 @@ def main():
     t0 = time.perf_counter()
     jax.block_until_ready(warm())
     compile_a = time.perf_counter() - t0
-    ta, ra = timed(warm, args.repeats)
+    # (a) and (c) interleaved: 4 warm calls per forward-difference call, per round.
+    rounds = max(3, args.repeats // 2)
+    res = timed_interleaved(
+        {"a": warm, "c": lambda: warm("forward_difference")}, rounds, {"a": 4, "c": 1}
+    )
+    (ta, ra), (tc, rc) = res["a"], res["c"]
     tb, rb = timed(
         lambda: ov.optimize_trajectory(start, goal, pts, pix, cam, t_f, max_iterations=100),
         max(3, args.repeats // 4),
     )
-    tc, rc = timed(lambda: warm("forward_difference"), max(3, args.repeats // 4))
 
     # (d) scipy on the same residual h(ξ), from the same warm start.
     from scipy.optimize import least_squares
