@@ -53,7 +53,7 @@ class Weights:
 
     Attributes:
       control: ``(4,)`` diagonal R.
-      control_reference: ``(4,)`` u_ref.
+      control_reference: ``(4,)`` u_ref (any finite values; the others are >= 0).
       position: ``(3,)`` Q on p - p_f.
       attitude: ``(3,)`` Q on the attitude error.
       velocity: ``(3,)`` Q on v.
@@ -101,7 +101,9 @@ class Weights:
                     f"Weights.{name} must have shape {shape} (optionally with leading "
                     f"batch dims), got {arr.shape}"
                 )
-            if not np.all(np.isfinite(arr)) or np.any(arr < 0):
+            if not np.all(np.isfinite(arr)):
+                raise ValueError(f"Weights.{name} must be finite, got {arr.tolist()}")
+            if name != "control_reference" and np.any(arr < 0):
                 raise ValueError(f"Weights.{name} must be finite and >= 0, got {arr.tolist()}")
             if name == "control" and np.any(arr <= 0):
                 raise ValueError(f"Weights.control must be > 0 (R > 0), got {arr.tolist()}")

@@ -42,7 +42,7 @@ def test_control_state_rows_match_the_flat_map(params):
     flat = rng.normal(size=(6, 5, 4)) * np.array([1.0, 2.0, 3.0, 5.0, 10.0])[:, None]
     w = ov.Weights(
         control=np.array([3e4, 2e4, 1e4, 0.8]),
-        control_reference=np.array([0.01, 0.02, 0.0, 4.9]),
+        control_reference=np.array([0.01, -0.02, 0.0, 4.9]),  # a reference may be < 0
         position=np.array([1.0, 2.0, 3.0]),
         attitude=np.array([4.0, 5.0, 6.0]),
         thrust_bounds=np.array([4.0, 6.0]),
@@ -256,6 +256,8 @@ def test_bad_optimizer_input(features, camera):
         ov.optimize_trajectory(np.zeros(3), GOAL, pts, pix, camera, T_F)
     with pytest.raises(ValueError, match="Weights.image"):
         ov.Weights(image=-1.0)
+    with pytest.raises(ValueError, match="Weights.control_reference must be finite"):
+        ov.Weights(control_reference=np.array([0.0, np.nan, 0.0, 4.9]))
 
 
 def test_pbvs_without_features_is_allowed(camera):
