@@ -170,6 +170,10 @@ class _Problem(NamedTuple):
         ks = jnp.arange(self.offset.shape[0])
         return jax.vmap(self.residual)(self.flats(s), ks).reshape(-1)
 
+    def cost(self, s):
+        """``J = ½ h(ξ)ᵀ h(ξ)`` for weights S: ``()``."""
+        return 0.5 * jnp.sum(self.residual_vector(s) ** 2)
+
 
 def _setup(
     start_pos,
@@ -258,7 +262,7 @@ def _setup(
 def _cost_gradient(s, args, config: _Static):
     """``∂J/∂S`` at S for the problem defined by ``args``: ``(n_free, 4)``."""
     prob = _setup(*args, config=config)
-    return jax.grad(lambda w: 0.5 * jnp.sum(prob.residual_vector(w) ** 2))(s)
+    return jax.grad(prob.cost)(s)
 
 
 @functools.partial(jax.custom_vjp, nondiff_argnums=(0,))
@@ -284,15 +288,12 @@ def _newton_polish(s, info, prob, args, config: _Static):
     point that implicit differentiation assumes."""
     n = s.size
 
-    def cost(w):
-        return 0.5 * jnp.sum(prob.residual_vector(w) ** 2)
-
     def step(_, carry):
         w, c = carry
         g = _cost_gradient(w, args, config)
         h = jax.jacfwd(_cost_gradient, argnums=0)(w, args, config).reshape(n, n)
         new = w - jnp.linalg.solve(0.5 * (h + h.T), g.reshape(n)).reshape(w.shape)
-        c_new = cost(new)
+        c_new = prob.cost(new)
         ok = jnp.isfinite(c_new) & (c_new <= c)
         return jnp.where(ok, new, w), jnp.where(ok, c_new, c)
 
@@ -342,7 +343,7 @@ def _optimal_cost_jvp(config, primals, tangents):
     _, ds, dargs = tangents
 
     def cost(w, a):
-        return 0.5 * jnp.sum(_setup(*a, config=config).residual_vector(w) ** 2)
+        return _setup(*a, config=config).cost(w)
 
     return value, jax.jvp(cost, (s, args), (ds, dargs))[1]
 
@@ -392,13 +393,12 @@ def _compiled(in_axes: tuple, static: _Static, layout: _PackedLayout | None = No
     (see :func:`_pack`) it takes the packed arrays ``(unbatched (n,), batched (B, m))``
     instead of the argument tuple."""
     fn = functools.partial(_core, config=static)
+    batched = any(a is not None for a in in_axes)
     if layout is None:
-        if any(a is not None for a in in_axes):
-            fn = jax.vmap(fn, in_axes=in_axes)
-        return jax.jit(fn)
+        return jax.jit(jax.vmap(fn, in_axes=in_axes) if batched else fn)
 
     def packed_fn(flat, flat_batched):
-        if any(a is not None for a in in_axes):
+        if batched:
             return jax.vmap(lambda b: fn(*_unpack(layout, flat, b)))(flat_batched)
         return fn(*_unpack(layout, flat, flat_batched))
 
