@@ -128,6 +128,15 @@ POSE_INDEX = np.array([0, 1, 2, 8, 9, 10, 3])
 position (row 0, x y z), acceleration ÿ_t (row 2) and yaw (row 0, col 3)."""
 
 
+DYNAMIC_INDEX = np.array([3, 7, 8, 9, 10, 11, 12, 13, 14, 16, 17, 18])
+"""Entries of a flattened ``(5, 4)`` flat sample that the control and attitude rows
+depend on: yaw, its rate and acceleration, and ÿ_t, y⃛_t, y⁗_t (x y z). The yaw
+jerk and snap (entries 15, 19) enter no row of the cost."""
+
+_PV_INDEX = np.array([0, 1, 2, 4, 5, 6])  # flat entries p (x y z) and v (x y z)
+_PV_ROWS = np.array([4, 5, 6, 10, 11, 12])  # their rows in control_state_rows
+
+
 def control_state_rows(
     flat, weights: Weights, params: QuadrotorParams, goal_position, goal_rotation
 ):
@@ -171,6 +180,22 @@ def control_state_residual(
     return jnp.stack(control_state_rows(flat, weights, params, goal_position, goal_rotation), -1)
 
 
+def _camera_points(points_world, position, r_wc):
+    """Components ``(X, Y, Z)`` ``(M,)`` each of ``P_C = R_WCᵀ (P - p)`` for
+    ``points_world (M, 3)``, ``position (3,)``, ``r_wc = R_WB R_BC (3, 3)``, written
+    as elementwise sums (a 100 × 3 by 3 × 3 matrix product per sample is mostly
+    call overhead as a dot)."""
+    d = tuple(points_world[:, c] - position[c] for c in range(3))
+    return tuple(d[0] * r_wc[0, i] + d[1] * r_wc[1, i] + d[2] * r_wc[2, i] for i in range(3))
+
+
+def _guarded_pixels(camera: Camera, x, y, z):
+    """``u = fx X/Ẑ + cx``, ``v = fy Y/Ẑ + cy`` with ``Ẑ = smooth_depth(Z)``; also
+    returns Ẑ."""
+    zs = smooth_depth(z)
+    return camera.fx * x / zs + camera.cx, camera.fy * y / zs + camera.cy, zs
+
+
 def image_residual(
     pose,
     params: QuadrotorParams,
@@ -187,7 +212,8 @@ def image_residual(
       points_world ``(M, 3)``, goal_pixels ``(M, 2)``, feature_weights ``(M,)``.
 
     Returns:
-      ``(2M,)``.
+      ``(2M,)`` ordered (u_1, v_1, u_2, v_2, ...): the guarded projection of
+      :func:`ovs_jax._camera.project_points_smooth`.
     """
     r = rotation_from_flat(pose[3:6] - params.gravity_vector, pose[6])
     pix = project_points_smooth(camera, points_world, pose[:3], r)
@@ -195,7 +221,7 @@ def image_residual(
     return err.reshape(-1)
 
 
-def image_residual_and_jacobian(
+def image_normal(
     pose,
     params: QuadrotorParams,
     camera: Camera,
@@ -204,49 +230,50 @@ def image_residual_and_jacobian(
     feature_weights,
     image_weight,
 ):
-    """:func:`image_residual` ``(2M,)`` and its exact Jacobian, by hand, factored as
-    ``∂r/∂pose = J₆ L``: ``J₆ᵀ`` ``(6, 2M)`` w.r.t. (p, θ) (θ the body rotation
-    increment) and ``L = blockdiag(I₃, ∂θ/∂(ÿ_t, γ))`` ``(6, 7)``, so that the Gram
-    matrix is formed in 6 columns and lifted (``Lᵀ J₆ᵀJ₆ L``).
+    """Gauss–Newton terms of the image block of one sample, exact and by hand:
+    ``(‖r‖² (), J₇ᵀ r (7,), J₇ᵀ J₇ (7, 7))`` with r = :func:`image_residual` of
+    ``pose (7,)`` and ``J₇ = ∂r/∂pose`` (unscaled by h).
 
-    With P_B = R_WBᵀ(P - p), P_C = R_BCᵀ P_B, ``u = fx X/Ẑ + cx``, ``v = fy Y/Ẑ + cy``
-    (Ẑ = smooth_depth(Z), dẐ/dZ = sigmoid((Z - near)/s)):
-      ∂P_C/∂p = -R_BCᵀ R_WBᵀ,   ∂P_C/∂θ = R_BCᵀ [P_B]×  for R_WB ← R_WB exp([δθ]×),
-    and ``∂θ/∂(ÿ_t, γ) = vee(R_WBᵀ ∂R_WB/∂(ÿ_t, γ))`` (one ``jax.jacfwd`` of the 3×3
-    attitude map). Much cheaper than forward-mode through the projection of M points.
+    In the camera frame, with ``(X, Y, Z) = P_C``, ``Ẑ = smooth_depth(Z)``,
+    ``σ = dẐ/dZ`` and ``a = fx/Ẑ``, ``b = -fx X σ/Ẑ²``, ``c = fy/Ẑ``,
+    ``d = -fy Y σ/Ẑ²`` (∂(u, v)/∂P_C = [[a, 0, b], [0, c, d]]), the rows of point i
+    w.r.t. a camera translation t_C and rotation increment θ_C
+    (``∂P_C/∂t_C = -I``, ``∂P_C/∂θ_C = [P_C]×``) are
+
+        J_u = √w_i (-a, 0, -b, -bY, bX - aZ, aY),
+        J_v = √w_i (0, -c, -d, cZ - dY, dX, -cX).
+
+    One product of the ``(7, 2M)`` rows ``[J_Cᵀ; rᵀ]`` with themselves gives the
+    Gram matrix G_C = Σ_i (J_uᵀJ_u + J_vᵀJ_v), the gradient g_C = J_Cᵀ r and ‖r‖².
+    The pose enters through ``(t_C, θ_C) = M (p, ÿ_t, γ)`` with
+    ``M = [[R_CW, 0], [0, R_CB ∂θ/∂(ÿ_t, γ)]]`` (6 × 7; ``∂P_C/∂p = -R_CW``,
+    ``∂P_C/∂θ_B = [P_C]× R_CB`` for R_WB ← R_WB exp([δθ_B]×), and
+    ``∂θ_B/∂(ÿ_t, γ) = vee(R_WBᵀ ∂R_WB/∂(ÿ_t, γ))`` from one ``jax.jacfwd`` of the
+    3×3 attitude map), so ``J₇ᵀJ₇ = Mᵀ G_C M`` and ``J₇ᵀ r = Mᵀ g_C``.
     """
     acc, yaw = pose[3:6] - params.gravity_vector, pose[6]
     r_wb = rotation_from_flat(acc, yaw)
     dr = jax.jacfwd(rotation_from_flat, argnums=(0, 1))(acc, yaw)  # (3,3,3), (3,3)
     dr = jnp.concatenate([dr[0], dr[1][..., None]], axis=-1)  # (3, 3, 4)
-    dtheta = vee(jnp.einsum("ji,jkc->cik", r_wb, dr)).T  # (3, 4): ∂θ/∂(acc, yaw)
+    dtheta = vee(jnp.einsum("ji,jkc->cik", r_wb, dr)).T  # (3, 4): ∂θ_B/∂(acc, yaw)
     r_bc = camera.body_to_camera
-    p_b = (points_world - pose[:3]) @ r_wb  # (M, 3)
-    p_c = p_b @ r_bc
-    x, y, z = p_c[:, 0], p_c[:, 1], p_c[:, 2]
-    zs = smooth_depth(z)
-    dzs = jax.nn.sigmoid((z - DEFAULT_NEAR) / 0.05)
-    u = camera.fx * x / zs + camera.cx
-    v = camera.fy * y / zs + camera.cy
-    sw = _sqrt(image_weight * feature_weights)  # (M,)
-    res = (jnp.stack([u, v], -1) - goal_pixels) * sw[:, None]
-    fu, fv = camera.fx / zs, camera.fy / zs  # ∂u/∂X, ∂v/∂Y
-    cu, cv = -camera.fx * x / zs**2 * dzs, -camera.fy * y / zs**2 * dzs  # ∂u/∂Z, ∂v/∂Z
-    r_cw = (r_wb @ r_bc).T  # rows: camera axes in W
-    # ∂P_C/∂p = -R_CW; ∂P_C,i/∂θ = (c_i × P_B)ᵀ with c_i = R_BC[:, i] (elementwise forms).
-    du_dp = -(fu[:, None] * r_cw[0] + cu[:, None] * r_cw[2])
-    dv_dp = -(fv[:, None] * r_cw[1] + cv[:, None] * r_cw[2])
-    c0, c1, c2 = (jnp.cross(r_bc[:, i], p_b) for i in range(3))
-    du_dth = fu[:, None] * c0 + cu[:, None] * c2
-    dv_dth = fv[:, None] * c1 + cv[:, None] * c2
-    jac_u = jnp.concatenate([du_dp, du_dth], -1) * sw[:, None]  # (M, 6): ∂u/∂(p, θ)
-    jac_v = jnp.concatenate([dv_dp, dv_dth], -1) * sw[:, None]
-    # Transposed (6, M, 2) -> (6, 2M): the Gram matrix is then a product over the
-    # contiguous last axis (twice as fast on CPU as over the leading one).
-    jac_t = jnp.stack([jac_u.T, jac_v.T], -1).reshape(6, -1)
-    eye = jnp.eye(3, dtype=dtheta.dtype)
-    lift = jnp.block([[eye, jnp.zeros((3, 4), dtheta.dtype)], [jnp.zeros_like(eye), dtheta]])
-    return res.reshape(-1), jac_t, lift
+    r_wc = r_wb @ r_bc
+    x, y, z = _camera_points(points_world, pose[:3], r_wc)
+    u, v, zs = _guarded_pixels(camera, x, y, z)
+    dzs = jax.nn.sigmoid((z - DEFAULT_NEAR) / 0.05)  # dẐ/dZ
+    sw = _sqrt(image_weight * feature_weights)
+    ru, rv = (u - goal_pixels[:, 0]) * sw, (v - goal_pixels[:, 1]) * sw
+    zeros = jnp.zeros_like(ru)
+    inv_z = sw / zs
+    a, c = camera.fx * inv_z, camera.fy * inv_z
+    b, d = -a * x * dzs / zs, -c * y * dzs / zs
+    ju = (-a, zeros, -b, -b * y, b * x - a * z, a * y, ru)
+    jv = (zeros, -c, -d, c * z - d * y, d * x, -c * x, rv)
+    rows = jnp.concatenate([jnp.stack(ju), jnp.stack(jv)], -1)  # (7, 2M): [J_Cᵀ; rᵀ]
+    gram = rows @ rows.T  # [[G_C, g_C], [g_Cᵀ, ‖r‖²]]
+    zero = jnp.zeros((3, 3), r_wc.dtype)
+    lift = jnp.block([[r_wc.T, jnp.zeros((3, 4), r_wc.dtype)], [zero, r_bc.T @ dtheta]])
+    return gram[6, 6], lift.T @ gram[:6, 6], lift.T @ gram[:6, :6] @ lift
 
 
 class SampleProblem(NamedTuple):
@@ -296,9 +323,11 @@ def sample_normal(flat, problem: SampleProblem):
     """Per-sample Gauss–Newton terms ``(½‖r‖², Aᵀr (20,), AᵀA (20, 20))`` of
     :func:`sample_residual`, with ``A = ∂r/∂flat`` exact from ``jax.jacfwd``.
 
-    Structure: the image block depends on 7 of the 20 flat entries
-    (:data:`POSE_INDEX`); its Jacobian comes from :func:`image_residual_and_jacobian`
-    and its 7×7 Gram matrix is scattered into the 20×20 one.
+    Structure: the control and attitude rows depend on 12 of the 20 flat entries
+    (:data:`DYNAMIC_INDEX`), the position and velocity rows on one entry each; the
+    image block depends on 7 of the 20 flat entries
+    (:data:`POSE_INDEX`); its terms come from :func:`image_normal` and its 7×7 Gram matrix is
+    scattered into the 20×20 one.
     """
     weights, params, camera, goal_position, goal_rotation = problem[:5]
     points_world, goal_pixels, feature_weights, time_step = problem[5:]
@@ -307,24 +336,33 @@ def sample_normal(flat, problem: SampleProblem):
     def cs(f):
         return control_state_rows(f, weights, params, goal_position, goal_rotation)
 
-    # Forward mode over the 20 flat entries, kept tangent-major (20, r): jacfwd's
-    # (r, 20) layout would make the Gram product contract over the leading axis.
-    tangents = jnp.eye(flat.size, dtype=flat.dtype).reshape(flat.size, *flat.shape)
-    r1, a1t = jax.vmap(lambda t: jax.jvp(cs, (flat,), (t,)), out_axes=(None, 0))(tangents)
-    r1, a1t = jnp.stack(r1) * sh, jnp.stack(a1t, -1) * sh  # (18,), (20, 18)
+    # Forward mode over the 12 flat entries the control and attitude rows depend on
+    # (DYNAMIC_INDEX), kept tangent-major (12, r): jacfwd's (r, 12) layout would make
+    # the Gram product contract over the leading axis. The position and velocity
+    # rows sqrt(Q)(p - p_f), sqrt(Q) v have constant diagonal Jacobians (added below).
+    eye = jnp.eye(flat.size, dtype=flat.dtype)[DYNAMIC_INDEX].reshape(-1, *flat.shape)
+    r1, a1t = jax.vmap(lambda t: jax.jvp(cs, (flat,), (t,)), out_axes=(None, 0))(eye)
+    r1, a1t = jnp.stack(r1) * sh, jnp.stack(a1t, -1) * sh  # (18,), (12, 18)
     cost = 0.5 * jnp.sum(r1 * r1)
-    grad = a1t @ r1
-    gram = a1t @ a1t.T
+    s_pv = jnp.concatenate([_sqrt(weights.position), _sqrt(weights.velocity)]) * sh
+    grad = jnp.zeros(flat.size, flat.dtype)
+    grad = grad.at[DYNAMIC_INDEX].set(a1t @ r1).at[_PV_INDEX].set(s_pv * r1[_PV_ROWS])
+    gram = jnp.zeros((flat.size, flat.size), flat.dtype)
+    gram = gram.at[DYNAMIC_INDEX[:, None], DYNAMIC_INDEX[None, :]].set(a1t @ a1t.T)
+    gram = gram.at[_PV_INDEX, _PV_INDEX].set(s_pv * s_pv)
     if points_world.shape[0] > 0:
-        z = flat.reshape(-1)[POSE_INDEX]
-        r2, a2t, lift = image_residual_and_jacobian(
-            z, params, camera, points_world, goal_pixels, feature_weights, weights.image
+        sq2, g2, gram2 = image_normal(
+            flat.reshape(-1)[POSE_INDEX],
+            params,
+            camera,
+            points_world,
+            goal_pixels,
+            feature_weights,
+            weights.image,
         )
-        r2, a2t = r2 * sh, a2t * sh
-        cost = cost + 0.5 * jnp.sum(r2 * r2)
-        # Normal equations in (p, θ) (6×6), lifted to the 7 pose entries: J₇ = J₆ L.
-        grad = grad.at[POSE_INDEX].add(lift.T @ (a2t @ r2))
-        gram = gram.at[POSE_INDEX[:, None], POSE_INDEX[None, :]].add(lift.T @ (a2t @ a2t.T) @ lift)
+        cost = cost + 0.5 * time_step * sq2
+        grad = grad.at[POSE_INDEX].add(time_step * g2)
+        gram = gram.at[POSE_INDEX[:, None], POSE_INDEX[None, :]].add(time_step * gram2)
     return cost, grad, gram
 
 

@@ -26,6 +26,7 @@ Dynamics (paper §III-A): ṗ = v, v̇ = R e3 T/m + g + w/m, Ṙ = R ω̂,
 from __future__ import annotations
 
 import dataclasses
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -165,23 +166,53 @@ def _safe_norm(x):
     return _floored_norm(jnp.sum(x * x, axis=-1, keepdims=True))[0]
 
 
-def rotation_from_flat(acc_minus_gravity, yaw):
-    """Attitude from ``a = ÿ_t - g`` ``(3,)`` and heading γ ``()`` (authors' construction,
-    see module docstring).  Returns R_WB ``(3, 3)``."""
-    z_b = acc_minus_gravity / _safe_norm(acc_minus_gravity)
-    y_c = jnp.stack([-jnp.sin(yaw), jnp.cos(yaw), jnp.zeros_like(yaw)])
-    x_b = jnp.cross(y_c, z_b)
-    x_b = x_b / _safe_norm(x_b)
-    y_b = jnp.cross(z_b, x_b)
-    return jnp.stack([x_b, y_b, z_b], axis=1)
-
-
 def _dot3(a, b):
     return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
 
 
 def _cross3(a, b):
     return (a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0])
+
+
+class _Attitude(NamedTuple):
+    """The body axes of the heading construction (3-tuples of ``(...)`` arrays) and
+    the norms behind them (see :func:`_attitude_components`)."""
+
+    x_b: tuple
+    y_b: tuple
+    z_b: tuple
+    inv_a: jax.Array  # 1/‖a‖ (floored norm)
+    a_ok: jax.Array  # ‖a‖ above the floor
+    inv_n: jax.Array  # 1/‖n‖
+    n_ok: jax.Array
+    a_norm: jax.Array
+    cos_yaw: jax.Array
+    sin_yaw: jax.Array
+
+
+def _attitude_components(acc, yaw):
+    """``z_B = a/‖a‖``, ``n = y_C × z_B``, ``x_B = n/‖n‖``, ``y_B = z_B × x_B`` with
+    ``y_C = (-sin γ, cos γ, 0)``, for ``acc`` a 3-tuple of ``(...)`` arrays (a = ÿ_t - g)
+    and ``yaw (...)``; norms floored at NORM_FLOOR (:func:`_floored_norm`).
+    Returns an :class:`_Attitude`."""
+    a_norm, a_ok = _floored_norm(_dot3(acc, acc))
+    inv_a = 1.0 / a_norm
+    z_b = tuple(a * inv_a for a in acc)
+    c, s = jnp.cos(yaw), jnp.sin(yaw)
+    n = (c * z_b[2], s * z_b[2], -s * z_b[1] - c * z_b[0])  # y_C × z_B
+    n_norm, n_ok = _floored_norm(_dot3(n, n))
+    inv_n = 1.0 / n_norm
+    x_b = tuple(a * inv_n for a in n)
+    return _Attitude(x_b, _cross3(z_b, x_b), z_b, inv_a, a_ok, inv_n, n_ok, a_norm, c, s)
+
+
+def rotation_from_flat(acc_minus_gravity, yaw):
+    """Attitude from ``a = ÿ_t - g`` ``(..., 3)`` and heading γ ``(...)`` (authors'
+    construction, see module docstring; :func:`_attitude_components`).
+    Returns R_WB ``(..., 3, 3)``, columns x_B, y_B, z_B."""
+    acc = tuple(acc_minus_gravity[..., i] for i in range(3))
+    att = _attitude_components(acc, yaw)
+    return jnp.stack([jnp.stack(v, -1) for v in (att.x_b, att.y_b, att.z_b)], -1)
 
 
 def _flat_map_components(flat, params: QuadrotorParams):
@@ -209,15 +240,9 @@ def _flat_map_components(flat, params: QuadrotorParams):
     jerk = tuple(flat[..., 3, i] for i in range(3))
     snap = tuple(flat[..., 4, i] for i in range(3))
     yaw, yaw_rate, yaw_acc = flat[..., 0, 3], flat[..., 1, 3], flat[..., 2, 3]
-    a_norm, a_ok = _floored_norm(_dot3(acc, acc))
-    inv_a = 1.0 / a_norm
-    z_b = tuple(a * inv_a for a in acc)
-    c, s = jnp.cos(yaw), jnp.sin(yaw)
-    n = (c * z_b[2], s * z_b[2], -s * z_b[1] - c * z_b[0])  # y_C × z_B
-    n_norm, n_ok = _floored_norm(_dot3(n, n))
-    inv_n = 1.0 / n_norm
-    x_b = tuple(a * inv_n for a in n)
-    y_b = _cross3(z_b, x_b)
+    att = _attitude_components(acc, yaw)
+    x_b, y_b, z_b, inv_a, a_ok, inv_n, n_ok = att[:7]
+    c, s = att.cos_yaw, att.sin_yaw
     thrust_rate_rel = jnp.where(a_ok, _dot3(z_b, jerk), 0.0) * inv_a  # Ṫ/T
     wx = -_dot3(y_b, jerk) * inv_a
     wy = _dot3(x_b, jerk) * inv_a
@@ -233,7 +258,7 @@ def _flat_map_components(flat, params: QuadrotorParams):
     num_dot = yaw_acc * xc_xb + yaw_rate * xc_xb_dot + wy_dot * yc_zb + wy * yc_zb_dot
     wz_dot = (num_dot - wz * n_norm_dot) * inv_n
     omega, omega_dot = (wx, wy, wz), (wx_dot, wy_dot, wz_dot)
-    return x_b, y_b, z_b, omega, omega_dot, params.mass * a_norm
+    return x_b, y_b, z_b, omega, omega_dot, params.mass * att.a_norm
 
 
 def _torque_components(params: QuadrotorParams, omega, omega_dot):

@@ -69,16 +69,25 @@ def test_control_state_rows_match_the_flat_map(params):
 
 
 def test_jacobian_matches_finite_differences(features, camera):
+    """The structured normal equations (hand-written image block, forward mode over
+    the flat entries the other rows depend on) against central differences of h,
+    every weight non-zero and a turning goal, so that no block is left out."""
     pts, pix = features
     pts, pix = pts[:15], pix[:15]
+    weights = ov.Weights(
+        control_reference=np.array([0.01, -0.02, 0.0, 4.0]),
+        position=np.array([1.0, 2.0, 3.0]),
+        attitude=np.array([4.0, 5.0, 6.0]),
+        image=0.05,
+    )
     args, _, static = tj._prepare(
         START,
-        GOAL,
+        ov.HoverGoal(GOAL.position, 0.3),
         pts,
         pix,
         camera,
         T_F,
-        weights=ov.Weights(),
+        weights=weights,
         params=ov.QuadrotorParams(),
         num_control_points=12,
         num_segments=10,
