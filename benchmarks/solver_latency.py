@@ -8,7 +8,11 @@ machine phases):
   (b) a cold solve to convergence,
   (c) the same warm-started GN with a forward-difference Jacobian (the paper's method),
   (d) scipy.optimize.least_squares on the same residual from the same warm start,
-  (e) 7 speeds in one batched (vmapped) call vs 7 sequential calls.
+  (e) 7 speeds in one batched (vmapped) call vs 7 sequential calls,
+  (f) the ceiling of (c)/(a): (a) with max_iterations = 0 (input checks, boundary
+      conditions, warm-start fit, the initial normal equations, the outputs; timed
+      interleaved with (a) and (c)). Even if every iteration of (a) took no time,
+      (c)/(a) could not exceed (c)/(f).
 
 By default the process is pinned to one core (``--cores 1``, see
 ``ovs_jax.limit_cpu_cores``): XLA's 2-thread CPU runtime is slower on programs this
@@ -104,20 +108,26 @@ def main():
         rtol=1e-3,
     )
 
-    def warm(jacobian="exact"):
+    def warm(jacobian="exact", **changes):
         return ov.optimize_trajectory(
-            s1, goal, pts, pix, cam, t_f - off, jacobian=jacobian, **warm_kw
+            s1, goal, pts, pix, cam, t_f - off, jacobian=jacobian, **{**warm_kw, **changes}
         )
 
     t0 = time.perf_counter()
     jax.block_until_ready(warm())
     compile_a = time.perf_counter() - t0
-    # (a) and (c) interleaved: 4 warm calls per forward-difference call, per round.
+    # (a), (c) and (f) interleaved: 4 warm calls per forward-difference call, per round.
     rounds = max(3, args.repeats // 2)
     res = timed_interleaved(
-        {"a": warm, "c": lambda: warm("forward_difference")}, rounds, {"a": 4, "c": 1}
+        {
+            "a": warm,
+            "c": lambda: warm("forward_difference"),
+            "f": lambda: warm(max_iterations=0),
+        },
+        rounds,
+        {"a": 4, "c": 1, "f": 2},
     )
-    (ta, ra), (tc, rc) = res["a"], res["c"]
+    (ta, ra), (tc, rc), (tf0, _) = res["a"], res["c"], res["f"]
     tb, rb = timed(
         lambda: ov.optimize_trajectory(start, goal, pts, pix, cam, t_f, max_iterations=100),
         max(3, args.repeats // 4),
@@ -189,10 +199,12 @@ def main():
         f"({rd.nfev} evaluations, cost -> {rd.cost:.2f})"
     )
     print(f"(e) 7 speeds batched: {te_batch * 1e3:.1f} ms; sequential: {te_seq * 1e3:.1f} ms")
+    print(f"(f) (a) with 0 iterations (fixed work + initial normal equations): {tf0 * 1e3:.2f} ms")
     print("\nratios (same run):")
     print(f"  (c)/(a) forward-difference vs exact: {tc / ta:6.1f}x  (target >= 20x)")
     print(f"  (d)/(a) scipy vs exact:              {td / ta:6.1f}x")
     print(f"  (e) sequential / batched:            {te_seq / te_batch:6.2f}x")
+    print(f"  (c)/(f) ceiling of (c)/(a):          {tc / tf0:6.1f}x  (iterations of (a) free)")
     print(f"  (a) target <= 5 ms: {'met' if ta <= 5e-3 else 'NOT met'} ({ta * 1e3:.2f} ms)")
 
 
