@@ -271,8 +271,9 @@ def image_normal(
     jv = (zeros, -c, -d, c * z - d * y, d * x, -c * x, rv)
     rows = jnp.concatenate([jnp.stack(ju), jnp.stack(jv)], -1)  # (7, 2M): [J_Cᵀ; rᵀ]
     gram = rows @ rows.T  # [[G_C, g_C], [g_Cᵀ, ‖r‖²]]
-    zero = jnp.zeros((3, 3), r_wc.dtype)
-    lift = jnp.block([[r_wc.T, jnp.zeros((3, 4), r_wc.dtype)], [zero, r_bc.T @ dtheta]])
+    lift = jnp.block(
+        [[r_wc.T, jnp.zeros((3, 4), r_wc.dtype)], [jnp.zeros((3, 3), r_wc.dtype), r_bc.T @ dtheta]]
+    )  # M (6, 7)
     return gram[6, 6], lift.T @ gram[:6, 6], lift.T @ gram[:6, :6] @ lift
 
 
@@ -325,9 +326,9 @@ def sample_normal(flat, problem: SampleProblem):
 
     Structure: the control and attitude rows depend on 12 of the 20 flat entries
     (:data:`DYNAMIC_INDEX`), the position and velocity rows on one entry each; the
-    image block depends on 7 of the 20 flat entries
-    (:data:`POSE_INDEX`); its terms come from :func:`image_normal` and its 7×7 Gram matrix is
-    scattered into the 20×20 one.
+    image block depends on 7 (:data:`POSE_INDEX`), and its terms come from
+    :func:`image_normal` (the same residual as :func:`image_residual`, written in
+    camera-frame components), its 7×7 Gram matrix scattered into the 20×20 one.
     """
     weights, params, camera, goal_position, goal_rotation = problem[:5]
     points_world, goal_pixels, feature_weights, time_step = problem[5:]

@@ -241,7 +241,8 @@ def _flat_map_components(flat, params: QuadrotorParams):
     snap = tuple(flat[..., 4, i] for i in range(3))
     yaw, yaw_rate, yaw_acc = flat[..., 0, 3], flat[..., 1, 3], flat[..., 2, 3]
     att = _attitude_components(acc, yaw)
-    x_b, y_b, z_b, inv_a, a_ok, inv_n, n_ok = att[:7]
+    x_b, y_b, z_b = att.x_b, att.y_b, att.z_b
+    inv_a, a_ok, inv_n, n_ok = att.inv_a, att.a_ok, att.inv_n, att.n_ok
     c, s = att.cos_yaw, att.sin_yaw
     thrust_rate_rel = jnp.where(a_ok, _dot3(z_b, jerk), 0.0) * inv_a  # Ṫ/T
     wx = -_dot3(y_b, jerk) * inv_a
