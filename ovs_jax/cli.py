@@ -1,46 +1,55 @@
-"""The ``ovs`` command line (an edge module: argument parsing and printing only)."""
+"""The ``ovs`` command line: plan, render, tune and run the paper's speed sweep.
+
+An edge module: argument parsing and printing only; the work is done by the
+library (``ovs_jax``). Every command turns on float64 first (the numerics are
+validated in it).
+"""
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
+import math
 import sys
+from pathlib import Path
 
+import cv2
+import jax
+import numpy as np
 
-def _canonical_problem(num_features: int, seed: int):
-    """The demo/tune problem: start (0, 0, 2) at rest, goal (8, 2, 2) yaw 0, landmarks
-    on a synthetic facade 10 m beyond the goal and their goal-camera pixels."""
-    import jax
+from .experiments.figures import format_table
+from .experiments.problems import facade_problem
+from .experiments.recording import SweepRecorder
+from .experiments.sweep import PAPER_FINAL_TIMES, TRACK_FINAL_TIMES, SweepConfig, run_sweep
+from .geometry.camera import Camera
+from .geometry.rotations import rotation_from_rpy
+from .planning.optimize import optimize_trajectory
+from .planning.research import tune_weights
+from .planning.solver import SolverStatus
+from .runtime import limit_cpu_cores
+from .simulation.types import MPCOptions
+from .world.render import render, scene_arrays
+from .world.scene import load_scene
 
-    jax.config.update("jax_enable_x64", True)
-    import numpy as np
-
-    import ovs_jax as ov
-
-    rng = np.random.default_rng(seed)
-    camera = ov.Camera.default()
-    start = ov.State.at_rest([0.0, 0.0, 2.0])
-    goal = ov.HoverGoal(np.array([8.0, 2.0, 2.0]), 0.0)
-    m = num_features
-    points = np.stack([np.full(m, 18.0), rng.uniform(-2, 6, m), rng.uniform(0.2, 5, m)], 1)
-    pixels = ov.project_points(camera, points, goal.position, ov.yaw_rotation(0.0)).pixels
-    return camera, start, goal, points, pixels
+__all__ = ["build_parser", "main"]
 
 
 def _demo(args: argparse.Namespace) -> int:
-    import numpy as np
-
-    import ovs_jax as ov
-
-    camera, start, goal, points, pixels = _canonical_problem(args.features, args.seed)
+    problem = facade_problem(args.features, args.seed, t_f=args.tf)
+    start, goal = problem.start, problem.goal
     m = args.features
     print(
         f"start {np.asarray(start.position)} -> goal {np.asarray(goal.position)}, "
         f"t_f = {args.tf} s, {m} facade features (synthetic, no images)"
     )
-    for name, weights in (("OVS", ov.Weights()), ("PBVS", ov.Weights.pbvs())):
-        traj = ov.optimize_trajectory(start, goal, points, pixels, camera, args.tf, weights=weights)
+    ovs_weights = problem.weights
+    for name, weights in (
+        ("OVS", ovs_weights),
+        ("PBVS", dataclasses.replace(ovs_weights, image=0.0)),
+    ):
+        traj = optimize_trajectory(*problem.arguments(), weights=weights)
         info = traj.info
-        status = ov.SolverStatus(int(info.status)).name
+        status = SolverStatus(int(info.status)).name
         print(
             f"\n{name}: {status} after {int(info.num_iterations)} iterations, "
             f"cost {float(info.initial_cost):.2f} -> {float(info.cost):.2f}"
@@ -67,23 +76,12 @@ def _demo(args: argparse.Namespace) -> int:
 
 
 def _render(args: argparse.Namespace) -> int:
-    import math
-    from pathlib import Path
-
-    import cv2
-    import jax
-
-    jax.config.update("jax_enable_x64", True)
-    import numpy as np
-
-    import ovs_jax as ov
-
-    scene = ov.load_scene(args.scene)
-    camera = ov.Camera.default().replace(pitch=math.radians(args.camera_pitch))
-    rot = ov.rotation_from_rpy(
+    scene = load_scene(args.scene)
+    camera = Camera.default().replace(pitch=math.radians(args.camera_pitch))
+    rot = rotation_from_rpy(
         math.radians(args.roll), math.radians(args.pitch), math.radians(args.yaw)
     )
-    view = ov.render(ov.scene_arrays(scene), camera, np.asarray(args.position, float), rot)
+    view = render(scene_arrays(scene), camera, np.asarray(args.position, float), rot)
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     if not cv2.imwrite(str(out), np.asarray(view.bgr)):
@@ -105,23 +103,15 @@ def _render(args: argparse.Namespace) -> int:
 
 
 def _tune(args: argparse.Namespace) -> int:
-    import numpy as np
-
-    import ovs_jax as ov
-
-    camera, start, goal, points, pixels = _canonical_problem(args.features, args.seed)
+    problem = facade_problem(args.features, args.seed)
     m = args.features
     print(
         f"tuning H{' and R_T' if args.thrust_weight else ''} on t_f = {args.tf} s, "
         f"{m} synthetic facade features, RMS thrust budget {args.budget} N, "
         f"{args.steps} optax adam steps (lr {args.lr})"
     )
-    res = ov.tune_weights(
-        start,
-        goal,
-        points,
-        pixels,
-        camera,
+    res = tune_weights(
+        *problem.arguments()[:5],
         np.asarray(args.tf, float),
         thrust_budget=args.budget,
         steps=args.steps,
@@ -148,15 +138,10 @@ def _tune(args: argparse.Namespace) -> int:
 
 
 def _sweep(args: argparse.Namespace) -> int:
-    import jax
-
-    jax.config.update("jax_enable_x64", True)
     if args.cores < 0:
         print("ovs: error: --cores must be >= 0", file=sys.stderr)
         return 2
     if args.cores > 0:
-        from ._runtime import limit_cpu_cores
-
         try:
             limit_cpu_cores(args.cores)
         except (ValueError, OSError) as exc:
@@ -166,9 +151,6 @@ def _sweep(args: argparse.Namespace) -> int:
         devices = "all" if args.devices == "all" else int(args.devices)
     else:
         devices = 1
-    from ._closed_loop import MPCOptions
-    from ._sweep import PAPER_FINAL_TIMES, TRACK_FINAL_TIMES, SweepConfig, run_sweep
-
     tfs = args.tf or (TRACK_FINAL_TIMES if args.mode == "track" else PAPER_FINAL_TIMES)
     try:
         config = SweepConfig(
@@ -189,16 +171,12 @@ def _sweep(args: argparse.Namespace) -> int:
         return 2
     recorder = None
     if args.rerun:
-        from ._recording import SweepRecorder
-
         recorder = SweepRecorder(args.rerun)
     rows = run_sweep(
         config, args.out, resume=args.resume, progress=not args.no_progress, recorder=recorder
     )
     if recorder is not None:
         recorder.close()
-    from ._figures import format_table
-
     print(format_table(rows, config.mode))
     print(f"wrote {args.out}/results.json, table.md, image_error.png, trajectories.png")
     if args.rerun:
@@ -294,6 +272,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the ``ovs`` console script."""
+    jax.config.update("jax_enable_x64", True)
     args = build_parser().parse_args(argv)
     tf = getattr(args, "tf", None)
     tfs = tf if isinstance(tf, list) else [1.0 if tf is None else tf]

@@ -36,9 +36,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._camera import DEFAULT_NEAR, Camera
-from ._rotations import pitch_rotation, roll_rotation, yaw_rotation
-from ._validation import as_float_array, check_int, check_positive, default_float
+from ..geometry.camera import DEFAULT_NEAR, Camera
+from ..geometry.rotations import pitch_rotation, roll_rotation, yaw_rotation
+from ..validation import as_float_array, check_int, check_positive, default_float
 
 PREEMPTIVE_POINTS = 32
 """RANSAC scores every hypothesis on this many random points first ..."""

@@ -15,7 +15,7 @@ from __future__ import annotations
 import os
 import warnings
 
-from ._validation import check_int
+from .validation import check_int
 
 
 def _jax_backends_started() -> bool:

@@ -14,6 +14,10 @@ from pathlib import Path
 
 import numpy as np
 
+from .results import load_track
+
+__all__ = ["format_table", "write_figures", "write_table"]
+
 _COLUMNS_MPC = (
     ("Avg. pixel error (px)", "avg_pixel_error", 1),
     ("Max pixel error (px)", "max_pixel_error", 1),
@@ -104,8 +108,6 @@ def write_figures(out_dir, rows: list[dict], scenario, landmarks) -> None:
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-
-    from ._sweep import load_track
 
     out = Path(out_dir)
     tfs = sorted({r["t_f"] for r in rows}, reverse=True)

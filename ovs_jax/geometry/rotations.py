@@ -77,3 +77,8 @@ def rotation_error(r, r_goal):
     """Smooth attitude error ``vee(R_gᵀR - RᵀR_g)/2`` (≈ axis·sin(angle), zero at R = R_g)."""
     e = jnp.swapaxes(r_goal, -1, -2) @ r
     return vee(e)
+
+
+def wrap_angle(a):
+    """Angle ``a`` wrapped into ``[-π, π)``: ``(a + π) mod 2π - π``. Shape-preserving."""
+    return (a + jnp.pi) % (2 * jnp.pi) - jnp.pi

@@ -2,8 +2,7 @@
 
 Gradients of anything computed from :func:`ovs_jax.optimize_trajectory` with respect
 to its inputs (weights, t_f, goal, feature points, camera intrinsics, ...) come from
-the implicit function theorem at the optimum (``_optimal_weights`` in
-:mod:`ovs_jax._trajectory`), so ``jax.grad`` works through the solve without
+the implicit function theorem at the optimum (:func:`ovs_jax.planning.implicit.optimal_weights`), so ``jax.grad`` works through the solve without
 differentiating its iterations. Pass ``polish_iterations`` (a few exact Newton
 steps) when gradients must match finite differences closely.
 """
@@ -19,8 +18,16 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from ._cost import Weights
-from ._trajectory import optimize_trajectory
+from ..vehicles.defaults import default_vehicle
+from .optimize import optimize_trajectory
+
+__all__ = [
+    "FreeTimeResult",
+    "TuneResult",
+    "optimize_final_time",
+    "tune_weights",
+    "tuning_objective",
+]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -122,8 +129,8 @@ class TuneResult:
         ``rms_thrust`` (worst over the batch), ``image`` (H), ``thrust`` (R_T).
     """
 
-    weights: Weights
-    initial_weights: Weights
+    weights: object
+    initial_weights: object
     history: list
 
 
@@ -153,14 +160,16 @@ def tune_weights(
     final_times,
     *,
     thrust_budget: float,
-    weights: Weights | None = None,
+    weights=None,
     tune_thrust_weight: bool = False,
     steps: int = 5,
     learning_rate: float = 0.2,
     optimizer: Callable | None = None,
     **solve_kwargs,
 ) -> TuneResult:
-    """Tune the image weight H (and optionally the thrust weight R_T) with optax.
+    """Tune the image weight H (and optionally the thrust weight R_T) with optax
+    (for vehicles whose controls end with a thrust and whose weights have
+    ``image`` and ``control`` fields, as the quadrotor's :class:`~ovs_jax.Weights`).
 
     Minimizes :func:`tuning_objective` over ``log H`` (and ``log R_T``) by gradient
     descent (``optax.adam(learning_rate)`` unless ``optimizer`` is given), every
@@ -170,7 +179,7 @@ def tune_weights(
     Returns:
       :class:`TuneResult` with the best weights seen (lowest objective).
     """
-    weights = Weights() if weights is None else weights
+    weights = default_vehicle().default_weights() if weights is None else weights
     final_times = jnp.asarray(final_times, jnp.result_type(float))
     if final_times.ndim != 1 or final_times.shape[0] < 1:
         raise ValueError(f"final_times must be a non-empty 1-D array, got {final_times.shape}")

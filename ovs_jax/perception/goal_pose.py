@@ -7,9 +7,9 @@ import enum
 
 import numpy as np
 
-from ._camera import Camera
-from ._pnp import PnPStatus, gravity_from_body, solve_pnp_4dof
-from ._vision import ImageFeatures, backproject_depth, match_features, to_gray_uint8
+from ..geometry.camera import Camera
+from .pnp import PnPStatus, gravity_from_body, solve_pnp_4dof
+from .features import ImageFeatures, backproject_depth, match_features, to_gray_uint8
 
 
 class GoalPoseStatus(enum.IntEnum):

@@ -24,9 +24,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._camera import DEFAULT_NEAR, Camera
-from ._scene import Scene
-from ._validation import as_float_array
+from ..geometry.camera import DEFAULT_NEAR, Camera
+from ..validation import as_float_array
+from .scene import Scene
+
+__all__ = ["NO_HIT_DEPTH", "Render", "Renderer", "SceneArrays", "render", "render_jit", "scene_arrays"]
 
 NO_HIT_DEPTH = np.inf
 """Depth reported where a pixel's ray hits nothing."""
@@ -279,3 +281,24 @@ def render(scene: SceneArrays, camera: Camera, position, rotation) -> Render:
     position = as_float_array(position, "position", (3,))
     rotation = as_float_array(rotation, "rotation", (3, 3))
     return render_jit(scene, camera, position, rotation)
+
+
+class Renderer:
+    """A float32 renderer of one scene for one camera, on host values:
+    ``renderer(position (3,), rotation (3, 3))`` → :class:`Render` of NumPy arrays.
+    The closed loop's sensor."""
+
+    def __init__(self, scene: Scene, camera: Camera):
+        if not isinstance(scene, Scene):
+            raise TypeError(f"scene must be an ovs_jax.world.Scene, got {type(scene).__name__}")
+        self._scene = scene_arrays(scene, jnp.float32)
+        self._camera = jax.tree_util.tree_map(lambda a: jnp.asarray(a, jnp.float32), camera)
+
+    def __call__(self, position, rotation) -> Render:
+        out = render_jit(
+            self._scene,
+            self._camera,
+            jnp.asarray(position, jnp.float32),
+            jnp.asarray(rotation, jnp.float32),
+        )
+        return jax.tree_util.tree_map(np.asarray, out)

@@ -12,7 +12,7 @@ from typing import NamedTuple
 import cv2
 import numpy as np
 
-from ._camera import Camera
+from ..geometry.camera import Camera
 
 DETECTORS = ("sift", "orb")
 
@@ -92,20 +92,23 @@ class ImageFeatures(NamedTuple):
 
 def describe_image(image, *, detector: str = "sift", max_features: int | None = None):
     """Detect and describe keypoints of an image once: :class:`ImageFeatures`."""
-    _check_max_features(max_features)
+    check_max_features(max_features)
     gray = to_gray_uint8(image, "image")
-    det, _ = _detector(detector, max_features)
+    det, _ = make_detector(detector, max_features)
     kps, desc = det.detectAndCompute(gray, None)
     pix = np.array([k.pt for k in kps], dtype=np.float64).reshape(-1, 2)
     return ImageFeatures(pix, desc, detector, max_features, gray.shape)
 
 
-def _check_max_features(max_features):
+def check_max_features(max_features):
+    """Raise ``ValueError`` unless ``max_features`` is None or an int >= 1."""
     if max_features is not None and int(max_features) < 1:
         raise ValueError(f"max_features must be >= 1 or None, got {max_features}")
 
 
-def _detector(kind: str, max_features: int | None):
+def make_detector(kind: str, max_features: int | None):
+    """The OpenCV detector ``"sift"`` or ``"orb"`` keeping at most ``max_features``
+    keypoints (None: SIFT all, ORB 2000), and its descriptor norm for matching."""
     if kind == "sift":
         return cv2.SIFT_create(nfeatures=int(max_features or 0)), cv2.NORM_L2
     if kind == "orb":
@@ -140,7 +143,7 @@ def match_features(
     """
     if not (0.0 < float(ratio) <= 1.0):
         raise ValueError(f"ratio must be in (0, 1], got {ratio}")
-    _check_max_features(max_features)
+    check_max_features(max_features)
     if isinstance(goal_image, ImageFeatures):
         if (goal_image.detector, goal_image.max_features) != (detector, max_features):
             raise ValueError(
@@ -152,7 +155,7 @@ def match_features(
     else:
         goal = describe_image(goal_image, detector=detector, max_features=max_features)
     cur = describe_image(image, detector=detector, max_features=max_features)
-    _, norm = _detector(detector, max_features)
+    _, norm = make_detector(detector, max_features)
     n1, n2 = len(cur.pixels), len(goal.pixels)
     empty = FeatureMatches(np.zeros((0, 2)), np.zeros((0, 2)), np.zeros(0), n1, n2)
     if cur.descriptors is None or goal.descriptors is None or n1 == 0 or n2 < 2:

@@ -1,7 +1,7 @@
 """The speed sweep of the paper's Tables I–II (an edge module: file I/O, progress).
 
 :func:`run_sweep` runs OVS and PBVS closed-loop trials over final times and seeds
-(:mod:`ovs_jax._closed_loop`), writes ``results.json`` after every finished trial
+(:mod:`ovs_jax.simulation`), writes ``results.json`` after every finished trial
 (or batch of ideal trials) so an interrupted sweep keeps its work and
 ``resume=True`` continues it, keeps each trial's tracks in ``tracks/*.npz`` and
 at the end writes ``table.md``, ``image_error.png`` and ``trajectories.png``.
@@ -10,9 +10,7 @@ at the end writes ``table.md``, ``image_error.png`` and ``trajectories.png``.
 from __future__ import annotations
 
 import dataclasses
-import json
 import math
-import os
 import sys
 import time
 from collections.abc import Callable
@@ -20,7 +18,27 @@ from pathlib import Path
 
 import numpy as np
 
-from ._closed_loop import MPCOptions, Scenario, TrialRecord
+from ..geometry.rotations import yaw_rotation
+from ..perception.features import describe_image
+from ..perception.landmarks import goal_landmarks
+from ..simulation.ideal import records_from_ideal, run_ideal_trials
+from ..simulation.rendered import run_rendered_trial
+from ..simulation.tracking import run_tracking_trial
+from ..simulation.types import MPCOptions, Scenario, TrialRecord
+from ..world.render import Renderer
+from ..world.scene import load_scene
+from .figures import write_figures, write_table
+from .results import load_results, ordered_rows, save_track, track_file_name, trial_key, write_json_atomic
+
+__all__ = [
+    "FIDELITIES",
+    "METHODS",
+    "MODES",
+    "PAPER_FINAL_TIMES",
+    "TRACK_FINAL_TIMES",
+    "SweepConfig",
+    "run_sweep",
+]
 
 PAPER_FINAL_TIMES = (4.0, 3.8, 3.6, 3.4, 3.2, 3.0, 2.8)
 """The seven t_f of the paper's Tables I–II [s]."""
@@ -29,25 +47,6 @@ TRACK_FINAL_TIMES = (6.0, 5.0, 4.0, 3.5)
 METHODS = ("ovs", "pbvs")
 FIDELITIES = ("rendered", "ideal")
 MODES = ("mpc", "track")
-RESULT_FIELDS = (
-    "method",
-    "t_f",
-    "s_nom",
-    "seed",
-    "fidelity",
-    "failed",
-    "failure_time",
-    "avg_pixel_error",
-    "max_pixel_error",
-    "avg_gt_pixel_error",
-    "max_gt_pixel_error",
-    "rms_thrust",
-    "rms_torque",
-    "final_position_error",
-)
-"""The documented per-trial fields of ``results.json`` (extra fields may follow)."""
-
-
 @dataclasses.dataclass(frozen=True)
 class SweepConfig:
     """What :func:`run_sweep` runs.
@@ -62,7 +61,7 @@ class SweepConfig:
       seeds: number of force-noise seeds per (method, t_f) (seeds 0..n-1).
       scene: scene JSON path (None: the default scene).
       detector, max_features: feature front end (rendered fidelity).
-      options: :class:`~ovs_jax._closed_loop.MPCOptions`.
+      options: :class:`~ovs_jax.MPCOptions`.
       devices: ideal fidelity: 1, a count or ``"all"`` (shard trials over devices).
       batch_size: ideal fidelity: trials per jitted call (None: all at once);
         results are written after each batch.
@@ -107,33 +106,6 @@ class SweepConfig:
         ]
 
 
-def _key(method, t_f, seed, fidelity, mode) -> tuple:
-    return (method, round(float(t_f), 6), int(seed), fidelity, mode)
-
-
-def _track_name(method, t_f, seed) -> str:
-    return f"{method}_tf{float(t_f):.3f}_seed{int(seed)}.npz"
-
-
-def _write_json_atomic(path: Path, obj) -> None:
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    tmp.write_text(json.dumps(obj, indent=1, allow_nan=False))
-    os.replace(tmp, path)
-
-
-def _save_track(path: Path, rec: TrialRecord) -> None:
-    np.savez_compressed(
-        path,
-        replan_times=rec.replan_times,
-        pixel_error=rec.pixel_error,
-        gt_pixel_error=rec.gt_pixel_error,
-        num_inliers=rec.num_inliers,
-        num_visible=rec.num_visible,
-        times=rec.times,
-        positions=rec.positions,
-    )
-
-
 class _Progress:
     """A one-line progress bar on stderr (no dependency)."""
 
@@ -174,42 +146,43 @@ def run_sweep(
       resume: keep the trials already in ``out_dir/results.json`` and run the rest;
         without it an existing ``results.json`` is replaced.
       progress: print a progress bar on stderr.
-      recorder: optional Rerun recorder (:class:`ovs_jax._recording.SweepRecorder`).
+      recorder: optional Rerun recorder (:class:`ovs_jax.experiments.recording.SweepRecorder`).
       on_trial: called with each trial's result dict after it is written.
 
     Returns:
       The list of trial dicts of ``results.json`` (sorted like :meth:`SweepConfig.trials`).
     """
-    from . import _closed_loop as cl
-    from ._cost import Weights
-    from ._scene import load_scene
-
     out = Path(out_dir)
     (out / "tracks").mkdir(parents=True, exist_ok=True)
     results_path = out / "results.json"
     done: dict[tuple, dict] = {}
     if resume and results_path.exists():
-        for t in json.loads(results_path.read_text())["trials"]:
-            done[_key(t["method"], t["t_f"], t["seed"], t["fidelity"], t.get("mode", "mpc"))] = t
+        done.update(load_results(results_path))
     fid, mode = config.fidelity, config.mode
-    todo = [tr for tr in config.trials() if _key(*tr, fid, mode) not in done]
+    todo = [tr for tr in config.trials() if trial_key(*tr, fid, mode) not in done]
     scenario = Scenario.default()
     scene = load_scene(config.scene)
-    renderer = cl.Renderer(scene, scenario.camera)
-    goal_view = renderer(np.asarray(scenario.goal.position), np.asarray(_yaw_matrix(scenario)))
-    landmarks = cl.goal_landmarks(
-        goal_view.bgr, goal_view.depth, scenario, max_landmarks=config.num_landmarks
+    renderer = Renderer(scene, scenario.camera)
+    goal_rotation = np.asarray(yaw_rotation(float(scenario.goal.yaw)))
+    goal_view = renderer(np.asarray(scenario.goal.position), goal_rotation)
+    landmarks = goal_landmarks(
+        goal_view.bgr,
+        goal_view.depth,
+        scenario.camera,
+        scenario.goal,
+        max_landmarks=config.num_landmarks,
     )
-    weights = {"ovs": Weights(), "pbvs": Weights.pbvs()}
+    ovs_weights = scenario.vehicle.default_weights()
+    weights = {"ovs": ovs_weights, "pbvs": dataclasses.replace(ovs_weights, image=0.0)}
     bar = _Progress(len(todo), progress)
     if progress and len(todo) < len(config.trials()):
         sys.stderr.write(f"resuming: {len(config.trials()) - len(todo)} trials already done\n")
 
     def finish(rec: TrialRecord):
         row = {**rec.metrics(), "mode": mode}
-        _save_track(out / "tracks" / _track_name(rec.method, rec.t_f, rec.seed), rec)
-        done[_key(rec.method, rec.t_f, rec.seed, fid, mode)] = row
-        _write_json_atomic(results_path, {"trials": _ordered(config, done, fid, mode)})
+        save_track(out / "tracks" / track_file_name(rec.method, rec.t_f, rec.seed), rec)
+        done[trial_key(rec.method, rec.t_f, rec.seed, fid, mode)] = row
+        write_json_atomic(results_path, {"trials": ordered_rows(config.trials(), done, fid, mode)})
         if recorder is not None:
             recorder.log_trial(rec, scenario, landmarks, goal_view.bgr, scene=scene)
         if on_trial is not None:
@@ -222,7 +195,7 @@ def run_sweep(
         for lo in range(0, len(todo), max(bs, 1)):
             chunk = todo[lo : lo + bs]
             padded = chunk + [chunk[-1]] * (bs - len(chunk))  # fixed shapes: one compile
-            trace = cl.run_ideal_trials(
+            trace = run_ideal_trials(
                 scenario,
                 landmarks,
                 [t for _, t, _ in padded],
@@ -232,7 +205,7 @@ def run_sweep(
                 devices=config.devices,
                 num_replans=num_replans,
             )
-            recs = cl.records_from_ideal(  # one record per real (unpadded) trial
+            recs = records_from_ideal(  # one record per real (unpadded) trial
                 trace,
                 [m for m, _, _ in chunk],
                 [t for _, t, _ in chunk],
@@ -244,9 +217,6 @@ def run_sweep(
                 finish(rec)
             bar.update(len(chunk), f"ideal batch of {len(chunk)}")
     else:
-        from ._tracking import run_tracking_trial
-        from ._vision import describe_image
-
         goal_features = describe_image(
             goal_view.bgr, detector=config.detector, max_features=config.max_features
         )
@@ -259,38 +229,11 @@ def run_sweep(
                 rec = run_tracking_trial(*args, fidelity=fid, method=method, **front_end)
             else:
                 observer = None if recorder is None else recorder.observer(method, t_f, seed)
-                rec = cl.run_rendered_trial(*args, method=method, observer=observer, **front_end)
+                rec = run_rendered_trial(*args, method=method, observer=observer, **front_end)
             finish(rec)
             bar.update(1, f"{method} t_f={t_f:g} seed {seed}")
-    rows = _ordered(config, done, fid, mode)
-    _write_json_atomic(results_path, {"trials": rows})
-    from ._figures import write_figures, write_table
-
+    rows = ordered_rows(config.trials(), done, fid, mode)
+    write_json_atomic(results_path, {"trials": rows})
     write_table(out / "table.md", rows, config)
     write_figures(out, rows, scenario, landmarks)
     return rows
-
-
-def _yaw_matrix(scenario: Scenario):
-    from ._rotations import yaw_rotation
-
-    return yaw_rotation(float(scenario.goal.yaw))
-
-
-def _ordered(config: SweepConfig, done: dict, fid: str, mode: str) -> list[dict]:
-    """The finished trials of this sweep in run order, then any others kept from a
-    resumed file."""
-    keys = [_key(*tr, fid, mode) for tr in config.trials()]
-    rows = [done[k] for k in keys if k in done]
-    own = set(keys)
-    rows += [v for k, v in done.items() if k not in own]
-    return rows
-
-
-def load_track(out_dir, method: str, t_f: float, seed: int) -> dict | None:
-    """A trial's saved tracks (``tracks/*.npz``) as a dict of arrays, or None."""
-    path = Path(out_dir) / "tracks" / _track_name(method, t_f, seed)
-    if not path.exists():
-        return None
-    with np.load(path) as data:
-        return {k: data[k] for k in data.files}

@@ -26,7 +26,7 @@ import math
 import jax.numpy as jnp
 import numpy as np
 
-from ._validation import as_float_array, check_int, check_positive
+from ..validation import as_float_array, check_int, check_positive
 
 
 @functools.lru_cache(maxsize=64)

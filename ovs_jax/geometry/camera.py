@@ -1,4 +1,4 @@
-"""Pinhole camera rigidly mounted on the vehicle body (DESIGN.md §1).
+"""Pinhole camera rigidly mounted on the vehicle body (docs/design.md §1).
 
 Frames: world W (z up), body B (x forward, y left, z up), camera C (OpenCV
 optical: x right, y down, z forward). The camera sits at the body origin with
@@ -24,8 +24,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._rotations import pitch_rotation
-from ._validation import as_float_array, check_int, check_positive, is_host_value
+from .rotations import pitch_rotation
+from ..validation import as_float_array, check_int, check_positive, is_host_value
 
 FRONT_CAMERA_ROTATION = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
 """``R_BC`` of a front-facing camera (columns = camera axes in the body frame)."""

@@ -30,6 +30,8 @@ from pathlib import Path
 
 import numpy as np
 
+__all__ = ["SweepRecorder", "recorded_entities", "trial_name"]
+
 TIMELINE = "sim_time"
 
 
@@ -191,13 +193,12 @@ class SweepRecorder:
             ):
                 if np.isfinite(val):
                     rec.log(f"plots/{key}/{name}", rr.Scalars([float(val)]))
-        thrust = record.thrust
-        torque = np.linalg.norm(record.torque, axis=-1) if record.torque.size else thrust
+        series = scenario.vehicle.control_series(record.controls)
         stride = 10  # 50 Hz is plenty for a plot
-        for j in range(0, thrust.size, stride):
+        for j in range(0, record.controls.shape[0], stride):
             rec.set_time(TIMELINE, duration=float(record.times[j]))
-            rec.log(f"plots/thrust/{name}", rr.Scalars([float(thrust[j])]))
-            rec.log(f"plots/torque_norm/{name}", rr.Scalars([float(torque[j])]))
+            for key, values in series.items():
+                rec.log(f"plots/{key}/{name}", rr.Scalars([float(values[j])]))
         if record.failed:
             rec.set_time(TIMELINE, duration=float(record.failure_time))
             rec.log(

@@ -1,0 +1,43 @@
+"""Planning: Bézier flat outputs, the planning problem, the OVS cost, the structured
+Gauss–Newton solver, implicit differentiation and the :func:`optimize_trajectory`
+entry point (paper §II-B–D)."""
+
+from . import bezier as bezier
+from . import cost as cost
+from . import discretization as discretization
+from . import implicit as implicit
+from . import optimize as optimize
+from . import research as research
+from . import solver as solver
+from .optimize import optimize_trajectory as optimize_trajectory
+from .problem import Features as Features
+from .problem import PlannerConfig as PlannerConfig
+from .problem import PlanningProblem as PlanningProblem
+from .problem import WarmStart as WarmStart
+from .research import optimize_final_time as optimize_final_time
+from .research import tune_weights as tune_weights
+from .solver import SolverInfo as SolverInfo
+from .solver import SolverOptions as SolverOptions
+from .solver import SolverStatus as SolverStatus
+from .trajectory import Trajectory as Trajectory
+
+__all__ = [
+    "Features",
+    "PlannerConfig",
+    "PlanningProblem",
+    "SolverInfo",
+    "SolverOptions",
+    "SolverStatus",
+    "Trajectory",
+    "WarmStart",
+    "bezier",
+    "cost",
+    "discretization",
+    "implicit",
+    "optimize",
+    "optimize_final_time",
+    "optimize_trajectory",
+    "research",
+    "solver",
+    "tune_weights",
+]

@@ -1,0 +1,238 @@
+"""The OVS cost of one trajectory sample (paper §II-B; docs/design.md §4).
+
+At every sample k = 0..N (t_k = k t_f / N) the residual stacks the vehicle's
+control-effort and state-error rows (:meth:`~ovs_jax.vehicles.FlatVehicle.cost_rows`;
+for the quadrotor :mod:`ovs_jax.vehicles.quadrotor.cost_rows`) and the image block
+
+    sqrt(H w_i) (P(x_k, P_i) - p_i),  i = 1..M,  w_i = mask_i / Σ mask,
+
+and the whole vector is multiplied by sqrt(h), h = t_f/N, so that
+``J = ½ hᵀh ≈ ½ ∫ L dt`` (a Riemann sum; the authors multiplied every residual by
+the step). PBVS is the same problem with H = 0. The projection P uses the smooth
+depth guard of :func:`ovs_jax.geometry.camera.smooth_depth`, so points behind or too
+close to the camera give a large, finite residual, never inf/NaN.
+"""
+
+from __future__ import annotations
+
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from ..geometry.camera import DEFAULT_NEAR, Camera, project_points_smooth, smooth_depth
+from ..geometry.rotations import vee
+
+__all__ = [
+    "SampleData",
+    "image_normal",
+    "image_residual",
+    "mean_pixel_error",
+    "sample_normal",
+    "sample_residual",
+]
+
+
+def _sqrt(w):
+    return jnp.sqrt(jnp.maximum(w, 0.0))
+
+
+def _camera_points(points_world, position, r_wc):
+    """Components ``(X, Y, Z)`` ``(M,)`` each of ``P_C = R_WCᵀ (P - p)`` for
+    ``points_world (M, 3)``, ``position (3,)``, ``r_wc = R_WB R_BC (3, 3)``, written
+    as elementwise sums (a 100 × 3 by 3 × 3 matrix product per sample is mostly
+    call overhead as a dot)."""
+    d = tuple(points_world[:, c] - position[c] for c in range(3))
+    return tuple(d[0] * r_wc[0, i] + d[1] * r_wc[1, i] + d[2] * r_wc[2, i] for i in range(3))
+
+
+def _guarded_pixels(camera: Camera, x, y, z):
+    """``u = fx X/Ẑ + cx``, ``v = fy Y/Ẑ + cy`` with ``Ẑ = smooth_depth(Z)``; also
+    returns Ẑ."""
+    zs = smooth_depth(z)
+    return camera.fx * x / zs + camera.cx, camera.fy * y / zs + camera.cy, zs
+
+
+def image_residual(
+    pose, vehicle, camera: Camera, points_world, goal_pixels, feature_weights, image_weight
+):
+    """Image block ``sqrt(H w_i) (P(x, P_i) - p_i)`` of one sample (unscaled by h).
+
+    Args:
+      pose: ``(k,)`` the entries ``vehicle.pose_index`` of the flat sample (for the
+        quadrotor (p (3), ÿ_t (3), γ)): all the image term depends on.
+      vehicle: the :class:`~ovs_jax.vehicles.FlatVehicle` (its ``body_pose``).
+      camera: the :class:`~ovs_jax.Camera` that projects the points.
+      points_world ``(M, 3)``, goal_pixels ``(M, 2)``, feature_weights ``(M,)``.
+      image_weight: H.
+
+    Returns:
+      ``(2M,)`` ordered (u_1, v_1, u_2, v_2, ...): the guarded projection of
+      :func:`ovs_jax.geometry.camera.project_points_smooth`.
+    """
+    position, rotation = vehicle.body_pose(pose)
+    pix = project_points_smooth(camera, points_world, position, rotation)
+    err = (pix - goal_pixels) * _sqrt(image_weight * feature_weights)[:, None]
+    return err.reshape(-1)
+
+
+def image_normal(
+    pose, vehicle, camera: Camera, points_world, goal_pixels, feature_weights, image_weight
+):
+    """Gauss–Newton terms of the image block of one sample, exact and by hand:
+    ``(‖r‖² (), J_kᵀ r (k,), J_kᵀ J_k (k, k))`` with r = :func:`image_residual` of
+    ``pose (k,)`` and ``J_k = ∂r/∂pose`` (unscaled by h).
+
+    In the camera frame, with ``(X, Y, Z) = P_C``, ``Ẑ = smooth_depth(Z)``,
+    ``σ = dẐ/dZ`` and ``a = fx/Ẑ``, ``b = -fx X σ/Ẑ²``, ``c = fy/Ẑ``,
+    ``d = -fy Y σ/Ẑ²`` (∂(u, v)/∂P_C = [[a, 0, b], [0, c, d]]), the rows of point i
+    w.r.t. a camera translation t_C and rotation increment θ_C
+    (``∂P_C/∂t_C = -I``, ``∂P_C/∂θ_C = [P_C]×``) are
+
+        J_u = √w_i (-a, 0, -b, -bY, bX - aZ, aY),
+        J_v = √w_i (0, -c, -d, cZ - dY, dX, -cX).
+
+    One product of the ``(7, 2M)`` rows ``[J_Cᵀ; rᵀ]`` with themselves gives the
+    Gram matrix G_C = Σ_i (J_uᵀJ_u + J_vᵀJ_v), the gradient g_C = J_Cᵀ r and ‖r‖².
+    The pose enters through ``(t_C, θ_C) = M pose`` with
+    ``M = [[R_CW ∂p/∂pose], [R_CB ∂θ_B/∂pose]]`` (6 × k; ``∂P_C/∂p = -R_CW``,
+    ``∂P_C/∂θ_B = [P_C]× R_CB`` for R_WB ← R_WB exp([δθ_B]×), and
+    ``∂θ_B/∂pose = vee(R_WBᵀ ∂R_WB/∂pose)``), ``(p, R_WB) = vehicle.body_pose(pose)``
+    differentiated by one ``jax.jacfwd``; so ``J_kᵀJ_k = Mᵀ G_C M`` and
+    ``J_kᵀ r = Mᵀ g_C``.
+    """
+    position, r_wb = vehicle.body_pose(pose)
+    dp, dr = jax.jacfwd(vehicle.body_pose)(pose)  # (3, k), (3, 3, k)
+    dtheta = vee(jnp.einsum("ji,jkc->cik", r_wb, dr)).T  # (3, k): ∂θ_B/∂pose
+    r_bc = camera.body_to_camera
+    r_wc = r_wb @ r_bc
+    x, y, z = _camera_points(points_world, position, r_wc)
+    u, v, zs = _guarded_pixels(camera, x, y, z)
+    dzs = jax.nn.sigmoid((z - DEFAULT_NEAR) / 0.05)  # dẐ/dZ
+    sw = _sqrt(image_weight * feature_weights)
+    ru, rv = (u - goal_pixels[:, 0]) * sw, (v - goal_pixels[:, 1]) * sw
+    zeros = jnp.zeros_like(ru)
+    inv_z = sw / zs
+    a, c = camera.fx * inv_z, camera.fy * inv_z
+    b, d = -a * x * dzs / zs, -c * y * dzs / zs
+    ju = (-a, zeros, -b, -b * y, b * x - a * z, a * y, ru)
+    jv = (zeros, -c, -d, c * z - d * y, d * x, -c * x, rv)
+    rows = jnp.concatenate([jnp.stack(ju), jnp.stack(jv)], -1)  # (7, 2M): [J_Cᵀ; rᵀ]
+    gram = rows @ rows.T  # [[G_C, g_C], [g_Cᵀ, ‖r‖²]]
+    lift = jnp.concatenate([r_wc.T @ dp, r_bc.T @ dtheta], axis=0)  # M (6, k)
+    return gram[6, 6], lift.T @ gram[:6, 6], lift.T @ gram[:6, :6] @ lift
+
+
+class SampleData(NamedTuple):
+    """The data every sample's residual shares (built by
+    :func:`ovs_jax.planning.discretization.discretize` from a
+    :class:`~ovs_jax.planning.PlanningProblem`).
+
+    Attributes:
+      weights: the vehicle's cost weights (``weights.image`` is H).
+      vehicle: the :class:`~ovs_jax.vehicles.FlatVehicle`.
+      camera: the :class:`~ovs_jax.Camera`.
+      goal_position: ``(3,)``; goal_rotation: ``(3, 3)`` R_WB at the goal.
+      points_world: ``(M, 3)`` feature points P_i in the planning frame.
+      goal_pixels: ``(M, 2)`` their pixels p_i in the goal image.
+      feature_weights: ``(M,)`` w_i (1/M for M equal features; 0 masks a slot).
+      time_step: h = t_f/N.
+    """
+
+    weights: Any
+    vehicle: Any
+    camera: Camera
+    goal_position: jax.Array
+    goal_rotation: jax.Array
+    points_world: jax.Array
+    goal_pixels: jax.Array
+    feature_weights: jax.Array
+    time_step: jax.Array
+
+
+def _image_args(flat, data: SampleData):
+    pose = flat.reshape(-1)[data.vehicle.pose_index]
+    return (
+        pose,
+        data.vehicle,
+        data.camera,
+        data.points_world,
+        data.goal_pixels,
+        data.feature_weights,
+        data.weights.image,
+    )
+
+
+def sample_residual(flat, data: SampleData):
+    """Residual of one sample: ``flat (d+1, m)`` flat derivatives at t_k.
+
+    Returns:
+      ``(n_rows + 2M,)`` residual (the vehicle's rows, then the image block), times sqrt(h).
+    """
+    rows = data.vehicle.cost_rows(flat, data.weights, data.goal_position, data.goal_rotation)
+    blocks = [jnp.stack(rows, -1)]
+    if data.points_world.shape[0] > 0:
+        blocks.append(image_residual(*_image_args(flat, data)))
+    return jnp.concatenate(blocks) * jnp.sqrt(data.time_step)
+
+
+def sample_normal(flat, data: SampleData):
+    """Per-sample Gauss–Newton terms ``(½‖r‖², Aᵀr (n,), AᵀA (n, n))`` of
+    :func:`sample_residual`, n = (d+1) m, with ``A = ∂r/∂flat`` exact.
+
+    Structure (the vehicle's ``cost_structure``): the nonlinear control and state rows
+    depend on the entries ``dynamic_index`` only (forward mode along those; for the
+    quadrotor 12 of 20), the ``diagonal_index`` entries each enter one row linearly
+    (a constant diagonal Jacobian, ``vehicle.diagonal_scales``); the image block
+    depends on the ``pose_index`` entries, and its terms come from
+    :func:`image_normal` (the same residual as :func:`image_residual`, written in
+    camera-frame components), its k×k Gram matrix scattered into the n×n one.
+    """
+    vehicle, weights = data.vehicle, data.weights
+    structure = vehicle.cost_structure
+    dyn, diag_idx, diag_rows = (
+        structure.dynamic_index,
+        structure.diagonal_index,
+        structure.diagonal_rows,
+    )
+    sh = jnp.sqrt(data.time_step)
+
+    def rows_of(f):
+        return vehicle.cost_rows(f, weights, data.goal_position, data.goal_rotation)
+
+    # Forward mode over the entries the nonlinear rows depend on, kept tangent-major
+    # (n_dyn, r): jacfwd's (r, n_dyn) layout would make the Gram product contract over
+    # the leading axis. The diagonal rows are added below as constants.
+    eye = jnp.eye(flat.size, dtype=flat.dtype)[dyn].reshape(-1, *flat.shape)
+    r1, a1t = jax.vmap(lambda t: jax.jvp(rows_of, (flat,), (t,)), out_axes=(None, 0))(eye)
+    r1, a1t = jnp.stack(r1) * sh, jnp.stack(a1t, -1) * sh  # (r,), (n_dyn, r)
+    cost = 0.5 * jnp.sum(r1 * r1)
+    s_diag = vehicle.diagonal_scales(weights) * sh
+    grad = jnp.zeros(flat.size, flat.dtype)
+    grad = grad.at[dyn].set(a1t @ r1).at[diag_idx].set(s_diag * r1[diag_rows])
+    gram = jnp.zeros((flat.size, flat.size), flat.dtype)
+    gram = gram.at[dyn[:, None], dyn[None, :]].set(a1t @ a1t.T)
+    gram = gram.at[diag_idx, diag_idx].set(s_diag * s_diag)
+    if data.points_world.shape[0] > 0:
+        sq2, g2, gram2 = image_normal(*_image_args(flat, data))
+        pose_index = vehicle.pose_index
+        cost = cost + 0.5 * data.time_step * sq2
+        grad = grad.at[pose_index].add(data.time_step * g2)
+        gram = gram.at[pose_index[:, None], pose_index[None, :]].add(data.time_step * gram2)
+    return cost, grad, gram
+
+
+def mean_pixel_error(
+    camera: Camera, points_world, goal_pixels, feature_weights, position, rotation
+):
+    """Weighted mean image distance ``Σ_i w_i ‖P(x, P_i) - p_i‖ / Σ_i w_i`` [px] of one
+    pose (guarded projection; 0 when there are no features)."""
+    if points_world.shape[0] == 0:
+        return jnp.zeros((), position.dtype)
+    pix = project_points_smooth(camera, points_world, position, rotation)
+    d2 = jnp.sum((pix - goal_pixels) ** 2, axis=-1)
+    nonzero = d2 > 0
+    # ‖·‖ with a NaN-free gradient at 0 (double where); its kink there remains.
+    dist = jnp.where(nonzero, jnp.sqrt(jnp.where(nonzero, d2, 1.0)), 0.0)
+    total = jnp.sum(feature_weights)
+    return jnp.sum(feature_weights * dist) / jnp.where(total > 0, total, 1.0)

@@ -1,0 +1,130 @@
+"""From a :class:`~ovs_jax.planning.PlanningProblem` to the least-squares problem the
+solver sees (paper eq. 1–2; docs/design.md §2).
+
+Boundary conditions: the start's flat derivatives 0..b (from the vehicle's
+``start_boundary``) and the goal's (``goal_boundary``) stacked as ``B K = Y``; the
+particular solution ``K_R = pinv(B) Y`` and the nullspace basis ``B_N`` give every
+``K = B_N S + K_R`` that meets them exactly. At the samples t_k = k t_f / N the flat
+derivatives are affine in S, ``F[k] = F_R[k] + G[:, k] S`` with
+``G = t_f^{-d} Φ_d B_N``. The initial S fits a smooth straight line (cold) or the
+previous plan (warm).
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from . import bezier as bz
+from .cost import SampleData, sample_normal, sample_residual
+from .problem import PlannerConfig, PlanningProblem
+
+__all__ = ["Discretization", "discretize", "smooth_ramp"]
+
+
+def smooth_ramp(s):
+    """Septic timing law ``35s⁴ - 84s⁵ + 70s⁶ - 20s⁷``: 0→1 with zero 1st–3rd derivatives."""
+    return s**4 * (35.0 - 84.0 * s + 70.0 * s**2 - 20.0 * s**3)
+
+
+class Discretization(NamedTuple):
+    """The sampled least-squares problem of one solve (see the module docstring).
+
+    Attributes:
+      s_init: ``(n_free, m)`` initial nullspace weights S.
+      basis: G ``(d+1, N+1, n_free)``.
+      offset: F_R ``(N+1, d+1, m)``.
+      k_r: ``(n_k, m)`` particular solution K_R.
+      times: ``(N+1,)`` sample times [s].
+      data: the :class:`~ovs_jax.planning.cost.SampleData` every sample shares.
+    """
+
+    s_init: jax.Array
+    basis: jax.Array
+    offset: jax.Array
+    k_r: jax.Array
+    times: jax.Array
+    data: SampleData
+
+    def residual(self, flat, k):
+        """Sample residual ``(flat (d+1, m), k) -> (r,)`` (:func:`sample_residual`)."""
+        del k
+        return sample_residual(flat, self.data)
+
+    def normal(self, flat, k):
+        """Sample normal equations ``(flat, k) -> (½‖r‖², Aᵀr, AᵀA)`` (:func:`sample_normal`)."""
+        del k
+        return sample_normal(flat, self.data)
+
+    def flats(self, s):
+        """Flat derivatives at the samples ``(N+1, d+1, m)`` for weights S."""
+        return self.offset + jnp.einsum("dkl,lj->kdj", self.basis, s)
+
+    def residual_vector(self, s):
+        """The stacked residual h(ξ), ξ = S.ravel(): ``(Σ_k r,)``."""
+        ks = jnp.arange(self.offset.shape[0])
+        return jax.vmap(self.residual)(self.flats(s), ks).reshape(-1)
+
+    def cost(self, s):
+        """``J = ½ h(ξ)ᵀ h(ξ)`` for weights S: ``()``."""
+        return 0.5 * jnp.sum(self.residual_vector(s) ** 2)
+
+
+def discretize(problem: PlanningProblem, config: PlannerConfig) -> Discretization:
+    """Boundary conditions, initial guess, bases and sample data of one solve (no batch dims)."""
+    spec, num_segments = config.spec, config.num_segments
+    vehicle, t_f = problem.vehicle, problem.t_f
+    dtype = problem.start.position.dtype
+    order = vehicle.flat_order
+    b = spec.boundary_order
+    y0 = vehicle.start_boundary(problem.start, problem.start_derivatives)
+    goal = vehicle.goal_boundary(problem.goal.position, problem.goal.yaw, y0[0])
+    y1 = goal.flat
+    k_r = bz.particular_solution(spec, bz.boundary_values(y0[: b + 1], y1, t_f))
+
+    s_samples = jnp.linspace(0.0, 1.0, num_segments + 1, dtype=dtype)
+    times = s_samples * t_f
+    warm = problem.warm_start
+    if warm is not None:
+        # Warm start: fit all derivatives 0..d of the previous plan, shifted by its
+        # offset. Past the previous plan's end it hovers (zero derivatives).
+        d_init = bz.evaluate_held(warm.control_points, warm.offset + times, warm.t_f, order)
+        d_init = d_init.at[0].set(vehicle.align_flat(d_init[0], y0[0]))
+        scale = t_f ** jnp.arange(order + 1)
+        targets = d_init * scale[:, None, None]  # normalized-time derivatives
+        s_init = bz.fit_derivatives(spec, k_r, targets)
+    else:
+        ramp = smooth_ramp(s_samples)[:, None]
+        y_init = y0[0][None] + ramp * (y1[0] - y0[0])[None]
+        s_init = bz.fit_weights(
+            spec, k_r, s_samples, y_init, t_f, smooth_weight=config.smooth_weight
+        )
+
+    nk = spec.num_control_points
+    b_null = jnp.asarray(spec.nullspace, dtype)
+    inv_tf = 1.0 / t_f
+    phis = (
+        jnp.asarray(bz.sample_bases(nk, num_segments + 1, order), dtype)
+        * (inv_tf ** jnp.arange(order + 1))[:, None, None]
+    )  # (d+1, K, n_k)
+    basis = phis @ b_null  # (d+1, K, n_free)
+    offset = jnp.einsum("dkn,nj->kdj", phis, k_r)
+
+    features = problem.features
+    count = jnp.sum(features.mask)
+    feature_weights = features.mask / jnp.where(count > 0, count, 1.0)
+    data = SampleData(
+        weights=problem.weights,
+        vehicle=vehicle,
+        camera=problem.camera,
+        goal_position=problem.goal.position,
+        goal_rotation=goal.rotation,
+        points_world=features.points,
+        goal_pixels=features.pixels,
+        feature_weights=feature_weights,
+        time_step=t_f / num_segments,
+    )
+    return Discretization(s_init, basis, offset, k_r, times, data)
+

@@ -1,0 +1,446 @@
+"""OVS / PBVS trajectory optimization: the public entry point (paper §II-B–D).
+
+:func:`optimize_trajectory` checks its arguments and builds a
+:class:`~ovs_jax.planning.PlanningProblem` (:func:`prepare`), then runs
+:func:`solve` — boundary conditions and initial guess (:mod:`.discretization`),
+the structured Gauss–Newton solver (:mod:`.solver`, differentiable through
+:mod:`.implicit`), the plan sampled back through the vehicle's flatness map — as
+one jitted function. Batches (speed sweeps) are a ``vmap`` of it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import math
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ..geometry.camera import Camera
+from ..validation import as_float_array, check_int, check_positive, default_float, is_concrete
+from ..vehicles.defaults import default_vehicle
+from ..vehicles.protocol import FlatVehicle
+from ..vehicles.state import HoverGoal, State
+from . import bezier as bz
+from .cost import mean_pixel_error
+from .discretization import discretize
+from .implicit import optimal_cost, optimal_weights
+from .problem import Features, PlannerConfig, PlanningProblem, WarmStart
+from .solver import SolverOptions
+from .trajectory import Trajectory
+
+__all__ = [
+    "PreparedProblem",
+    "final_time_for_speed",
+    "optimize_trajectory",
+    "prepare",
+    "solve",
+    "straight_line_distance",
+]
+
+
+def solve(problem: PlanningProblem, config: PlannerConfig) -> Trajectory:
+    """One solve (no batch dims; pure and jittable). See :func:`optimize_trajectory`."""
+    disc = discretize(problem, config)
+    s_opt, info = optimal_weights(config, problem)
+    # The optimal cost, differentiable in θ (∂J/∂S = 0 at S*, so dJ*/dθ = ∂J/∂θ: the
+    # envelope theorem) without a second evaluation when nothing is differentiated.
+    info = dataclasses.replace(info, cost=optimal_cost(config, info.cost, s_opt, problem))
+    k_opt = bz.control_points(config.spec, s_opt, disc.k_r)
+    st, controls = problem.vehicle.flat_to_state_and_controls(disc.flats(s_opt))
+    features = problem.features
+    if features.points.shape[0] > 0:
+        img = jax.vmap(
+            lambda p, r: mean_pixel_error(
+                problem.camera, features.points, features.pixels, features.mask, p, r
+            )
+        )(st.position, st.rotation)
+    else:
+        img = jnp.zeros_like(disc.times)
+    return Trajectory(
+        times=disc.times,
+        position=st.position,
+        velocity=st.velocity,
+        rotation=st.rotation,
+        angular_velocity=st.angular_velocity,
+        controls=controls,
+        image_error=img,
+        control_points=k_opt,
+        t_f=problem.t_f,
+        info=info,
+        vehicle=problem.vehicle,
+    )
+
+
+_UNBATCHED = None
+_CORE_NDIMS = dict(
+    start=(1, 1, 2, 1),
+    start_derivatives=0,  # every leaf a per-start scalar
+    goal=(1, 0),
+    features=(2, 2, 1),
+    camera=_UNBATCHED,
+    t_f=(0,),
+    weights=_UNBATCHED,
+    vehicle=_UNBATCHED,
+    warm_start=(2, 0, 0),
+)
+
+
+def batch_axes(problem: PlanningProblem) -> tuple:
+    """Per leaf of ``problem`` (in ``tree_leaves`` order): 0 where the leaf carries one
+    leading batch dimension beyond its unbatched rank, else None.
+
+    Raises ``ValueError`` for more than one batch dim or batch sizes that disagree.
+    """
+    axes, sizes = [], set()
+    for field in dataclasses.fields(PlanningProblem):
+        leaves = jax.tree_util.tree_leaves(getattr(problem, field.name))
+        nds = _CORE_NDIMS[field.name]
+        if nds is _UNBATCHED or not leaves:  # never batched, or an absent (None) field
+            axes += [None] * len(leaves)
+            continue
+        nds = (nds,) * len(leaves) if isinstance(nds, int) else nds
+        for leaf, nd in zip(leaves, nds, strict=True):
+            extra = np.ndim(leaf) - nd
+            if extra > 1:
+                raise ValueError(
+                    f"at most one batch dimension is supported, got shape {np.shape(leaf)} "
+                    f"in {field.name}"
+                )
+            axes.append(0 if extra == 1 else None)
+            if extra == 1:
+                sizes.add(np.shape(leaf)[0])
+    if len(sizes) > 1:
+        raise ValueError(f"batched inputs disagree on the batch size: {sorted(sizes)}")
+    return tuple(axes)
+
+
+class PreparedProblem(NamedTuple):
+    """What :func:`prepare` returns.
+
+    Attributes:
+      problem: the checked :class:`~ovs_jax.planning.PlanningProblem` (host arrays).
+      config: its :class:`~ovs_jax.planning.PlannerConfig`.
+      axes: :func:`batch_axes` of ``problem``.
+    """
+
+    problem: PlanningProblem
+    config: PlannerConfig
+    axes: tuple
+
+
+class _PackedLayout(NamedTuple):
+    """Where each leaf of the problem sits in the packed arrays (a cache key)."""
+
+    treedef: Any
+    shapes: tuple  # per leaf: its shape without the batch dim
+    batched: tuple  # per leaf: bool
+
+
+def _pack(problem: PlanningProblem, axes: tuple):
+    """The problem as two host arrays, so that a call makes two host-to-device copies
+    instead of one per leaf (~30 leaves, ~20 µs each): the unbatched leaves raveled
+    into ``(n,)``, the batched ones into ``(B, m)``. Returns ``(layout, flat,
+    flat_batched)``, or None when a leaf is a tracer or not of the default float dtype
+    (then the problem is passed as it is)."""
+    dtype = default_float()
+    leaves, treedef = jax.tree_util.tree_flatten(problem)
+    arrays, shapes, batched = [], [], []
+    for leaf, axis in zip(leaves, axes, strict=True):
+        if not is_concrete(leaf):
+            return None
+        a = np.asarray(leaf)
+        if a.dtype != dtype and not isinstance(leaf, float | int):
+            return None
+        arrays.append(a)
+        batched.append(axis is not None)
+        shapes.append(a.shape[1:] if axis is not None else a.shape)
+    flat = [a.ravel() for a, b in zip(arrays, batched, strict=True) if not b]
+    flat = np.concatenate(flat).astype(dtype, copy=False) if flat else np.zeros(0, dtype)
+    rows = [a.reshape(a.shape[0], -1) for a, b in zip(arrays, batched, strict=True) if b]
+    flat_batched = (
+        np.concatenate(rows, 1).astype(dtype, copy=False) if rows else np.zeros((0,), dtype)
+    )
+    return _PackedLayout(treedef, tuple(shapes), tuple(batched)), flat, flat_batched
+
+
+def _unpack(layout: _PackedLayout, flat, flat_batched) -> PlanningProblem:
+    """Inverse of :func:`_pack` for one batch element (``flat_batched (m,)``)."""
+    leaves, i, j = [], 0, 0
+    for shape, batched in zip(layout.shapes, layout.batched, strict=True):
+        size = math.prod(shape)
+        if batched:
+            leaves.append(flat_batched[j : j + size].reshape(shape))
+            j += size
+        else:
+            leaves.append(flat[i : i + size].reshape(shape))
+            i += size
+    return jax.tree_util.tree_unflatten(layout.treedef, leaves)
+
+
+@functools.lru_cache(maxsize=128)
+def compiled_solve(axes: tuple, config: PlannerConfig, layout: _PackedLayout | None = None):
+    """The jitted :func:`solve` for this batch layout and configuration. With a
+    ``layout`` (see :func:`_pack`) it takes the packed arrays ``(unbatched (n,),
+    batched (B, m))``; without, the problem's leaves as a list."""
+    batched = any(a is not None for a in axes)
+    if layout is None:
+
+        def from_leaves(treedef, leaves):
+            return solve(jax.tree_util.tree_unflatten(treedef, leaves), config)
+
+        @functools.partial(jax.jit, static_argnums=0)
+        def leaves_fn(treedef, leaves):
+            if batched:
+                return jax.vmap(lambda ls: from_leaves(treedef, ls), in_axes=(list(axes),))(leaves)
+            return from_leaves(treedef, leaves)
+
+        return leaves_fn
+
+    def packed_fn(flat, flat_batched):
+        if batched:
+            return jax.vmap(lambda b: solve(_unpack(layout, flat, b), config))(flat_batched)
+        return solve(_unpack(layout, flat, flat_batched), config)
+
+    return jax.jit(packed_fn)
+
+
+def optimize_trajectory(
+    start: State,
+    goal: HoverGoal,
+    points_world,
+    goal_pixels,
+    camera: Camera,
+    t_f,
+    *,
+    weights=None,
+    vehicle: FlatVehicle | None = None,
+    num_control_points: int = 20,
+    num_segments: int = 64,
+    init: Trajectory | None = None,
+    init_offset=0.0,
+    max_iterations: int = 50,
+    feature_mask=None,
+    start_derivatives=None,
+    rtol: float = 1e-7,
+    jacobian: str = "exact",
+    smooth_weight: float = 1e-3,
+    polish_iterations: int = 0,
+) -> Trajectory:
+    """Optimize a dynamically feasible trajectory from ``start`` to the hover ``goal``.
+
+    Minimizes ``J(ξ) = ½ h(ξ)ᵀ h(ξ)`` (:mod:`ovs_jax.planning.cost`) over the Bézier
+    nullspace weights ξ = vec(S) with ``K = B_N S + K_R`` (paper eq. 1), so the
+    boundary conditions (for the quadrotor p, v, R, ω, T, Ṫ at the start; hover at the
+    goal) hold exactly. OVS: ``weights.image > 0``; PBVS: ``Weights.pbvs()`` (H = 0).
+
+    Args:
+      start: current :class:`~ovs_jax.State` (any state, e.g. mid-flight for MPC).
+      goal: :class:`~ovs_jax.HoverGoal`; its yaw is unwrapped to within π of the start
+        heading.
+      points_world: ``(M, 3)`` feature points P_i in the planning frame.
+      goal_pixels: ``(M, 2)`` their pixels p_i in the goal image.
+      camera: the :class:`~ovs_jax.Camera` whose projection the image term uses.
+      t_f: final time [s] > 0. ``(B,)`` solves a speed sweep in one call.
+      weights: the vehicle's cost weights (default: ``vehicle.default_weights()``,
+        for the quadrotor the authors' OVS :class:`~ovs_jax.Weights`).
+      vehicle: the :class:`~ovs_jax.vehicles.FlatVehicle` (default:
+        :func:`ovs_jax.vehicles.default_vehicle`, the paper's quadrotor).
+      num_control_points: n_k (> 2(b+1); > 8 for the quadrotor); num_segments: N.
+      init: a previous :class:`Trajectory` to warm-start from (MPC); the new
+        initial guess fits its flat outputs at ``init_offset + t`` (clipped to its t_f).
+      init_offset: [s], time elapsed on ``init`` since it was planned.
+      max_iterations: Gauss–Newton iteration cap.
+      feature_mask: optional ``(M,)`` weights in [0, 1]; 0 masks a padded slot.
+        Feature weights are ``mask_i / Σ mask``.
+      start_derivatives: what the start state does not fix (vehicle-specific; for the
+        quadrotor a :class:`~ovs_jax.vehicles.StartDerivatives` with T, Ṫ, γ̈, γ⃛ —
+        MPC passes the values of the plan being flown, so that consecutive plans join
+        smoothly). Default: ``vehicle.default_start()`` (the quadrotor's
+        altitude-hold thrust ``m|g|/max(R_33, 0.5)``, zero rates).
+      rtol: relative cost-decrease tolerance.
+      jacobian: ``"exact"`` (default) or ``"forward_difference"`` (the paper's method).
+      smooth_weight: weight w of the snap rows in the eq. 2 (cold-start)
+        initialization. A warm start instead fits derivatives 0..d of ``init``.
+      polish_iterations: exact-Newton steps after Gauss–Newton (0: none). Use a
+        few (e.g. 3) when differentiating the solution or comparing it with finite
+        differences: they converge S* to machine precision.
+
+    Batching: a leading batch dim on ``t_f``, on the start state fields, on the
+    goal fields, on ``points_world`` / ``goal_pixels`` / ``feature_mask`` or on the
+    start derivatives (all batched ones the same size B) vmaps the solve; the result
+    has leading dim B.
+
+    Returns:
+      :class:`Trajectory` (check ``traj.info.status``; never raises inside jit).
+
+    Raises:
+      ValueError / TypeError: malformed input (shapes, NaN/inf, t_f ≤ 0, H > 0
+      with no features, goal equal to start).
+    """
+    problem, config, axes = prepare(
+        start,
+        goal,
+        points_world,
+        goal_pixels,
+        camera,
+        t_f,
+        weights=weights,
+        vehicle=vehicle,
+        num_control_points=num_control_points,
+        num_segments=num_segments,
+        init=init,
+        init_offset=init_offset,
+        max_iterations=max_iterations,
+        feature_mask=feature_mask,
+        start_derivatives=start_derivatives,
+        rtol=rtol,
+        jacobian=jacobian,
+        smooth_weight=smooth_weight,
+        polish_iterations=polish_iterations,
+    )
+    packed = _pack(problem, axes)
+    if packed is None:
+        leaves, treedef = jax.tree_util.tree_flatten(problem)
+        return compiled_solve(axes, config)(treedef, leaves)
+    layout, flat, flat_batched = packed
+    return compiled_solve(axes, config, layout)(flat, flat_batched)
+
+
+def _check_start_derivatives(start_derivatives):
+    """Every leaf of the vehicle's start derivatives a float array (finite when concrete)."""
+    leaves, treedef = jax.tree_util.tree_flatten_with_path(start_derivatives)
+    checked = [
+        as_float_array(leaf, "start_derivatives" + jax.tree_util.keystr(path), batch=True)
+        for path, leaf in leaves
+    ]
+    return jax.tree_util.tree_unflatten(treedef, checked)
+
+
+def prepare(
+    start,
+    goal,
+    points_world,
+    goal_pixels,
+    camera,
+    t_f,
+    *,
+    weights=None,
+    vehicle=None,
+    num_control_points: int = 20,
+    num_segments: int = 64,
+    init=None,
+    init_offset=0.0,
+    max_iterations: int = 50,
+    feature_mask=None,
+    start_derivatives=None,
+    rtol: float = 1e-7,
+    jacobian: str = "exact",
+    smooth_weight: float = 1e-3,
+    polish_iterations: int = 0,
+) -> PreparedProblem:
+    """Check the arguments of :func:`optimize_trajectory` (same meaning) and build the
+    :class:`~ovs_jax.planning.PlanningProblem`, its :class:`~ovs_jax.planning.PlannerConfig`
+    and its batch axes."""
+    vehicle = default_vehicle() if vehicle is None else vehicle
+    if not isinstance(start, State):
+        raise TypeError(f"start must be an ovs_jax.State, got {type(start).__name__}")
+    if not isinstance(goal, HoverGoal):
+        raise TypeError(f"goal must be an ovs_jax.HoverGoal, got {type(goal).__name__}")
+    if not isinstance(camera, Camera):
+        raise TypeError(f"camera must be an ovs_jax.Camera, got {type(camera).__name__}")
+    if not isinstance(vehicle, FlatVehicle):
+        raise TypeError(
+            f"vehicle must implement ovs_jax.vehicles.FlatVehicle, got {type(vehicle).__name__}"
+        )
+    weights = vehicle.default_weights() if weights is None else weights
+    if not hasattr(weights, "image"):
+        raise TypeError(
+            f"weights must be the vehicle's cost weights (e.g. ovs_jax.Weights), "
+            f"got {type(weights).__name__}"
+        )
+    start.check("start")
+    spec = bz.BezierSpec(
+        check_int(num_control_points, "num_control_points"),
+        vehicle.boundary_order,
+        vehicle.flat_dim,
+    )
+    num_segments = check_int(num_segments, "num_segments", minimum=2)
+    max_iterations = check_int(max_iterations, "max_iterations", minimum=0)
+    options = SolverOptions(max_iterations=max_iterations, rtol=float(rtol), jacobian=jacobian)
+
+    sp = as_float_array(start.position, "start.position", (3,), batch=True)
+    state = State(
+        sp,
+        as_float_array(start.velocity, "start.velocity", (3,), batch=True),
+        as_float_array(start.rotation, "start.rotation", (3, 3), batch=True),
+        as_float_array(start.angular_velocity, "start.angular_velocity", (3,), batch=True),
+    )
+    gp = as_float_array(goal.position, "goal.position", (3,), batch=True)
+    gy = as_float_array(goal.yaw, "goal.yaw")
+    pts = as_float_array(points_world, "points_world", (None, 3), batch=True)
+    pix = as_float_array(goal_pixels, "goal_pixels", (None, 2), batch=True)
+    if pts.shape[:-1] != pix.shape[:-1]:
+        raise ValueError(
+            f"points_world {pts.shape} and goal_pixels {pix.shape} must hold the "
+            "same number of features"
+        )
+    num_features = pts.shape[-2]
+    mask = (
+        np.ones(pts.shape[:-1], sp.dtype)
+        if feature_mask is None
+        else as_float_array(feature_mask, "feature_mask", (num_features,), batch=True)
+    )
+    check_positive(mask, "feature_mask", allow_zero=True)
+    tf = bz.checked_final_time(t_f)
+    if is_concrete(weights.image) and np.any(np.asarray(weights.image) > 0):
+        if num_features == 0:
+            raise ValueError(
+                "weights.image > 0 (OVS) needs at least one feature, got M = 0; "
+                "use Weights.pbvs() for a plan without features"
+            )
+        if is_concrete(mask) and np.any(np.asarray(mask).sum(-1) <= 0):
+            raise ValueError("feature_mask masks every feature but weights.image > 0")
+    if is_concrete(sp) and is_concrete(gp) and sp.ndim == 1 and gp.ndim == 1:
+        dist = float(np.linalg.norm(np.asarray(gp) - np.asarray(sp)))
+        if dist < 1e-9:
+            raise ValueError("goal.position equals start.position: nothing to plan")
+    start_derivatives = _check_start_derivatives(
+        vehicle.default_start() if start_derivatives is None else start_derivatives
+    )
+    warm_start = None
+    if init is not None:
+        if not isinstance(init, Trajectory):
+            raise TypeError(f"init must be a Trajectory, got {type(init).__name__}")
+        warm_start = WarmStart(
+            init.control_points, init.t_f, as_float_array(init_offset, "init_offset")
+        )
+    problem = PlanningProblem(
+        start=state,
+        start_derivatives=start_derivatives,
+        goal=HoverGoal(gp, gy),
+        features=Features(pts, pix, mask),
+        camera=camera,
+        t_f=tf,
+        weights=weights,
+        vehicle=vehicle,
+        warm_start=warm_start,
+    )
+    polish_iterations = check_int(polish_iterations, "polish_iterations", minimum=0)
+    config = PlannerConfig(spec, num_segments, options, float(smooth_weight), polish_iterations)
+    return PreparedProblem(problem, config, batch_axes(problem))
+
+
+def straight_line_distance(start: State, goal: HoverGoal):
+    """``|Δp|`` between start and goal positions [m] (for ``t_f = |Δp| / s_nom``)."""
+    return jnp.linalg.norm(jnp.asarray(goal.position) - jnp.asarray(start.position), axis=-1)
+
+
+def final_time_for_speed(distance: float, nominal_speed: float) -> float:
+    """``t_f = Δp / s_nom`` (paper §II-B)."""
+    if not (nominal_speed > 0 and math.isfinite(nominal_speed)):
+        raise ValueError(f"nominal_speed must be finite and > 0, got {nominal_speed}")
+    return float(distance) / float(nominal_speed)

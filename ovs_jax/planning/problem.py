@@ -1,0 +1,105 @@
+"""The planning problem: everything one trajectory optimization reads, as one pytree.
+
+:class:`PlanningProblem` carries the data (its leaves can be traced, batched with
+``vmap`` and differentiated); :class:`PlannerConfig` carries the static
+configuration (Bézier layout, sample count, solver options), a jit cache key.
+:func:`ovs_jax.optimize_trajectory` builds both from its arguments and checks them;
+the MPC loop of :mod:`ovs_jax.simulation` builds them directly.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+import jax
+
+from ..geometry.camera import Camera
+from ..vehicles.state import HoverGoal, State
+from .bezier import BezierSpec
+from .solver import SolverOptions
+
+__all__ = ["Features", "PlannerConfig", "PlanningProblem", "WarmStart"]
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class Features:
+    """The matched features of the image term.
+
+    Attributes:
+      points: ``(M, 3)`` feature points P_i in the planning frame [m].
+      pixels: ``(M, 2)`` their pixels p_i in the goal image [px].
+      mask: ``(M,)`` weights in [0, 1]; 0 masks a padded slot. The feature weights
+        of the cost are ``mask_i / Σ mask``.
+    """
+
+    points: jax.Array
+    pixels: jax.Array
+    mask: jax.Array
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class WarmStart:
+    """A previous plan to start from (MPC): the new initial guess fits its flat
+    derivatives at ``offset + t`` (past its ``t_f`` it hovers).
+
+    Attributes:
+      control_points: ``(n_k', m)`` its Bézier control points.
+      t_f: ``()`` its final time [s].
+      offset: ``()`` time elapsed on it since it was planned [s].
+    """
+
+    control_points: jax.Array
+    t_f: jax.Array
+    offset: jax.Array
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class PlanningProblem:
+    """One OVS/PBVS trajectory optimization (no batch dims inside the solver).
+
+    Attributes:
+      start: the current :class:`~ovs_jax.State`.
+      start_derivatives: what the state does not fix but the start boundary needs
+        (vehicle-specific; the quadrotor's
+        :class:`~ovs_jax.vehicles.StartDerivatives`).
+      goal: the equilibrium :class:`~ovs_jax.HoverGoal`.
+      features: :class:`Features` of the image term.
+      camera: the :class:`~ovs_jax.Camera` that projects them.
+      t_f: ``()`` final time [s].
+      weights: the vehicle's cost weights (``weights.image`` is H; 0 gives PBVS).
+      vehicle: the :class:`~ovs_jax.vehicles.FlatVehicle`.
+      warm_start: a :class:`WarmStart`, or None for a cold start (paper eq. 2).
+    """
+
+    start: State
+    start_derivatives: Any
+    goal: HoverGoal
+    features: Features
+    camera: Camera
+    t_f: jax.Array
+    weights: Any
+    vehicle: Any
+    warm_start: WarmStart | None = None
+
+
+@dataclasses.dataclass(frozen=True)
+class PlannerConfig:
+    """Static configuration of a solve (hashable: a jit cache key).
+
+    Attributes:
+      spec: the :class:`~ovs_jax.planning.bezier.BezierSpec` (n_k, b, m).
+      num_segments: N; the cost is sampled at t_k = k t_f / N, k = 0..N.
+      options: :class:`~ovs_jax.planning.solver.SolverOptions`.
+      smooth_weight: weight of the snap rows of the cold-start fit (paper eq. 2).
+      polish_iterations: exact-Newton steps after Gauss–Newton (0: none).
+    """
+
+    spec: BezierSpec
+    num_segments: int
+    options: SolverOptions
+    smooth_weight: float = 1e-3
+    polish_iterations: int = 0

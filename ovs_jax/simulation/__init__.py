@@ -1,0 +1,39 @@
+"""The closed loop: MPC visual servoing in simulation (paper §III–IV).
+
+:mod:`.types` (options, scenario, records), :mod:`.mpc` (one re-plan and one flown
+interval, pure and jittable), :mod:`.ideal` (ground-truth features, whole batches
+jitted), :mod:`.rendered` (images, OpenCV, RANSAC), :mod:`.tracking` (plan once,
+then track).
+"""
+
+from . import ideal as ideal
+from . import mpc as mpc
+from . import rendered as rendered
+from . import tracking as tracking
+from . import types as types
+from .ideal import records_from_ideal as records_from_ideal
+from .ideal import run_ideal_trials as run_ideal_trials
+from .mpc import ReplanInputs as ReplanInputs
+from .rendered import run_rendered_trial as run_rendered_trial
+from .tracking import run_tracking_trial as run_tracking_trial
+from .types import MPCOptions as MPCOptions
+from .types import ReplanEvent as ReplanEvent
+from .types import Scenario as Scenario
+from .types import TrialRecord as TrialRecord
+
+__all__ = [
+    "MPCOptions",
+    "ReplanEvent",
+    "ReplanInputs",
+    "Scenario",
+    "TrialRecord",
+    "ideal",
+    "mpc",
+    "records_from_ideal",
+    "rendered",
+    "run_ideal_trials",
+    "run_rendered_trial",
+    "run_tracking_trial",
+    "tracking",
+    "types",
+]

@@ -1,0 +1,242 @@
+"""Closed-loop visual servoing in simulation: MPC with OVS or PBVS (paper §III).
+
+Every ``replan_period`` (0.1 s) the controller senses, re-plans from the current
+true state (attitude, velocity and rates known, as in the paper) with a warm
+start, and the plan's controls are executed at 500 Hz (``control_period``) with a
+force noise ``w ~ N(0, σ² I)`` (σ = 1 N) through the RK4 dynamics.
+
+This module holds the pure, jittable pieces of one MPC step, which both fidelities
+share:
+
+* ``rendered`` (:func:`ovs_jax.simulation.rendered.run_rendered_trial`): the camera view and depth are
+  rendered (:mod:`ovs_jax.world.render`), the goal pose and the feature
+  correspondences come from OpenCV features + the 4-DoF RANSAC PnP
+  (:func:`ovs_jax.perception.estimate_goal_pose`) — the paper's setup. A Python loop around
+  jitted pieces.
+* ``ideal`` (:func:`ovs_jax.simulation.ideal.run_ideal_trials`): no images; the features are the
+  ground-truth projections of the goal-image landmarks that are in the field of
+  view, the goal pose is the true one. Fully jitted: a ``lax.scan`` over
+  re-plans, ``vmap``-ped over trials (speeds × methods × seeds), optionally
+  sharded over all JAX devices.
+
+Planning frame. The goal pose and feature points estimated in the current body's
+gravity-aligned frame G are moved into the world frame with the true current
+position and heading before planning. The cost is invariant to a rotation about
+gravity plus a translation, so this is the same plan as one made in G; it only
+lets consecutive plans share a frame for warm starts.
+
+Horizon. A re-plan at time t plans over ``max(t_f - t, min_horizon)`` seconds:
+the original deadline while it lasts, then a receding floor (1 s) to settle.
+
+Stopping and failure (docs/design.md §6). A trial stops when the vehicle is within
+``goal_tolerance`` of the goal and slower than ``speed_tolerance``, or at
+``t_f + margin``. It fails when a re-plan has fewer than ``min_features``
+features (RANSAC inliers when rendered; landmarks in view when ideal) or the
+vehicle's altitude drops below ``ground_clearance``. A re-plan whose solve is
+non-finite keeps flying the last good plan (counted in ``replan_failures``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from ..geometry.camera import Camera, in_view, project_points
+from ..planning import bezier as bz
+from ..planning.optimize import solve
+from ..planning.problem import Features, PlanningProblem, WarmStart
+from ..planning.solver import SolverStatus
+from ..planning.trajectory import Trajectory
+from ..vehicles.state import HoverGoal, State
+from .types import MPCOptions
+
+__all__ = [
+    "Flight",
+    "Sensed",
+    "execute_plan",
+    "execute_plan_jit",
+    "landmark_view",
+    "landmark_view_jit",
+    "mpc_problem",
+    "plan_ok",
+    "plan_step",
+    "replan",
+    "replan_jit",
+    "replan_on_host",
+    "ReplanInputs",
+    "stop_flags",
+    "tree_where",
+]
+
+
+class Sensed(NamedTuple):
+    """Ground-truth view of the landmarks from a pose (see :func:`landmark_view`)."""
+
+    pixels: jax.Array  # (M, 2), NaN where behind
+    visible: jax.Array  # (M,) bool
+    count: jax.Array  # () int
+    error: jax.Array  # () mean |pixel - goal pixel| over visible (NaN if none)
+
+
+def landmark_view(camera: Camera, landmarks_points, goal_pixels, position, rotation) -> Sensed:
+    """Project the landmarks into the true camera: in-view mask and the
+    ground-truth image error ``mean_{i visible} |P(x, P_i) - p_i|``.
+    ``(M, 3), (M, 2), (3,), (3, 3) -> Sensed``; jittable."""
+    proj = project_points(camera, landmarks_points, position, rotation, near=0.1)
+    pix = proj.pixels
+    visible = in_view(camera, pix, proj.depth)
+    count = jnp.sum(visible)
+    dist = jnp.where(visible, jnp.linalg.norm(jnp.nan_to_num(pix) - goal_pixels, axis=-1), 0.0)
+    error = jnp.where(count > 0, jnp.sum(dist) / jnp.maximum(count, 1), jnp.nan)
+    return Sensed(pix, visible, count, error)
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class ReplanInputs:
+    """What one MPC re-plan reads (a pytree; see :func:`mpc_problem`).
+
+    Attributes:
+      state: the current :class:`~ovs_jax.State` (true attitude and rates, as in the paper).
+      goal: the goal pose estimated at this re-plan (:class:`~ovs_jax.HoverGoal`).
+      features: the matched :class:`~ovs_jax.planning.Features` (padded slots masked).
+      camera: the :class:`~ovs_jax.Camera`.
+      horizon: ``()`` the plan's final time [s].
+      weights: the vehicle's cost weights.
+      vehicle: the :class:`~ovs_jax.vehicles.FlatVehicle`.
+      previous: the plan being flown (None for the first plan).
+      age: ``()`` time flown on ``previous`` since it was planned [s].
+    """
+
+    state: State
+    goal: HoverGoal
+    features: Features
+    camera: Camera
+    horizon: jax.Array
+    weights: Any
+    vehicle: Any
+    previous: Trajectory | None
+    age: jax.Array
+
+
+def mpc_problem(inputs: ReplanInputs) -> PlanningProblem:
+    """The :class:`~ovs_jax.planning.PlanningProblem` of one (re-)plan (pure, jittable):
+    cold when ``inputs.previous`` is None (the vehicle's ``hover_start``), else
+    warm-started from ``previous`` shifted by ``age`` [s], with the start derivatives
+    (for the quadrotor T, Ṫ, γ̈, γ⃛) continuous with what ``previous`` commands at
+    ``age`` (the vehicle's ``start_from_plan``)."""
+    state, vehicle, previous = inputs.state, inputs.vehicle, inputs.previous
+    dtype = state.position.dtype
+    if previous is None:
+        start, warm = vehicle.hover_start(state), None
+    else:
+        flat = bz.evaluate_held(
+            previous.control_points,
+            jnp.asarray(inputs.age)[None],
+            previous.t_f,
+            vehicle.boundary_order,
+        )[:, 0]
+        start = vehicle.start_from_plan(flat)
+        warm = WarmStart(previous.control_points, previous.t_f, jnp.asarray(inputs.age, dtype))
+    start = jax.tree_util.tree_map(lambda a: jnp.asarray(a, dtype), start)
+    return PlanningProblem(
+        start=state,
+        start_derivatives=start,
+        goal=inputs.goal,
+        features=inputs.features,
+        camera=inputs.camera,
+        t_f=jnp.asarray(inputs.horizon, dtype),
+        weights=inputs.weights,
+        vehicle=vehicle,
+        warm_start=warm,
+    )
+
+
+def plan_step(problem: PlanningProblem, options: MPCOptions) -> Trajectory:
+    """Solve one MPC planning problem (pure, jittable) with the cold or warm iteration
+    cap of ``options``; the plan's ``cost_history`` is padded to
+    ``max(cold, warm iterations) + 1`` entries so that cold and warm plans have the
+    same pytree shapes (the MPC loop carries either)."""
+    warm = problem.warm_start is not None
+    plan = solve(problem, options.planner_config(problem.vehicle, warm))
+    hist = plan.info.cost_history
+    pad = max(options.cold_iterations, options.warm_iterations) + 1 - hist.shape[0]
+    hist = jnp.concatenate([hist, jnp.repeat(hist[-1:], pad)])
+    return dataclasses.replace(plan, info=dataclasses.replace(plan.info, cost_history=hist))
+
+
+def replan(inputs: ReplanInputs, options: MPCOptions) -> Trajectory:
+    """One MPC re-plan: :func:`plan_step` of :func:`mpc_problem` (pure, jittable)."""
+    return plan_step(mpc_problem(inputs), options)
+
+
+replan_jit = jax.jit(replan, static_argnames=("options",))
+""":func:`replan`, jitted (``options`` static)."""
+
+
+def replan_on_host(inputs: ReplanInputs, options: MPCOptions) -> Trajectory:
+    """:func:`replan` (jitted) on inputs of host values, their arrays converted to JAX's
+    default float."""
+    dtype = jnp.result_type(float)
+    inputs = jax.tree_util.tree_map(lambda a: jnp.asarray(a, dtype), inputs)
+    return replan_jit(inputs, options=options)
+
+
+class Flight(NamedTuple):
+    """One re-plan interval flown (see :func:`execute_plan`)."""
+
+    state: State  # the state at the end
+    positions: jax.Array  # (S, 3) positions after each control step
+    controls: jax.Array  # (S, n_u) applied controls
+
+
+def execute_plan(state: State, plan: Trajectory, age, key, options: MPCOptions) -> Flight:
+    """Fly ``plan`` from its time ``age`` for one re-plan period: S = steps_per_replan
+    integration steps (``plan.vehicle.step``) of ``control_period`` with the plan's
+    controls at the stage times (t, t + dt/2, t + dt) and a force ``w_k ~ N(0, σ² I)``
+    held over each step."""
+    vehicle = plan.vehicle
+    s, dt = options.steps_per_replan, options.control_period
+    dtype = state.position.dtype
+    t = age + dt * jnp.arange(2 * s + 1, dtype=dtype) / 2.0
+    flat = bz.evaluate_held(plan.control_points, t, plan.t_f, vehicle.flat_order)
+    _, u = vehicle.flat_to_state_and_controls(jnp.moveaxis(flat, 0, 1))  # (2S+1, n_u)
+    stages = jnp.stack([u[0:-1:2], u[1::2], u[2::2]], 1)  # (S, 3, n_u)
+    forces = options.force_noise_std * jax.random.normal(key, (s, 3), dtype)
+
+    def step(x, inputs):
+        uk, fk = inputs
+        x1 = vehicle.step(x, uk, dt, fk)
+        return x1, x1.position
+
+    final, positions = jax.lax.scan(step, state, (stages, forces))
+    return Flight(final, positions, stages[:, 0])
+
+
+execute_plan_jit = jax.jit(execute_plan, static_argnames=("options",))
+""":func:`execute_plan`, jitted (``options`` static)."""
+landmark_view_jit = jax.jit(landmark_view)
+""":func:`landmark_view`, jitted."""
+
+
+def tree_where(cond, a, b):
+    """Leafwise ``where(cond, a, b)`` of two pytrees of the same structure."""
+    return jax.tree_util.tree_map(lambda x, y: jnp.where(cond, x, y), a, b)
+
+
+def plan_ok(plan: Trajectory):
+    """The solve did not fail (status not NONFINITE, control points finite): ``()`` bool."""
+    return (plan.info.status != SolverStatus.NONFINITE) & jnp.all(jnp.isfinite(plan.control_points))
+
+
+def stop_flags(state: State, goal_position, t, t_f, options: MPCOptions):
+    """(converged, timed out, crashed) at a re-plan instant."""
+    near = (jnp.linalg.norm(state.position - goal_position) < options.goal_tolerance) & (
+        jnp.linalg.norm(state.velocity) < options.speed_tolerance
+    )
+    timeout = t >= t_f + options.margin - 1e-9
+    crashed = state.position[2] < options.ground_clearance
+    return near, timeout, crashed

@@ -1,0 +1,243 @@
+"""The closed loop's configuration and records: :class:`MPCOptions`,
+:class:`Scenario`, :class:`ReplanEvent` and :class:`TrialRecord`."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Any, NamedTuple
+
+import numpy as np
+
+import jax.numpy as jnp
+
+from ..geometry.camera import Camera
+from ..perception.landmarks import Landmarks
+from ..planning.bezier import BezierSpec
+from ..planning.problem import PlannerConfig
+from ..planning.solver import SolverOptions
+from ..planning.trajectory import Trajectory
+from ..validation import as_float_array, check_int, check_positive
+from ..vehicles.defaults import default_vehicle
+from ..vehicles.protocol import FlatVehicle
+from ..vehicles.state import HoverGoal, State
+
+__all__ = ["MPCOptions", "ReplanEvent", "Scenario", "TrialRecord", "check_trial_inputs"]
+
+
+@dataclasses.dataclass(frozen=True)
+class MPCOptions:
+    """Configuration of the closed loop (static: hashable, a jit cache key).
+
+    Attributes:
+      replan_period: re-plan interval [s] (paper: 10 Hz).
+      control_period: control/integration step [s] (paper: 500 Hz); must divide
+        ``replan_period``.
+      force_noise_std: σ of the external force noise [N] (paper: 1 N).
+      margin: a trial runs at most ``t_f + margin`` [s].
+      min_horizon: floor of the re-planning horizon [s].
+      cold_iterations, warm_iterations: Gauss–Newton caps of the first plan and
+        of warm-started re-plans.
+      rtol: relative cost-decrease tolerance of the solver.
+      goal_tolerance, speed_tolerance: convergence: ``|p - p_f| <`` [m] and
+        ``|v| <`` [m/s].
+      min_features: failure below this many features at a re-plan (docs/design.md §6: 8).
+      ground_clearance: failure when the altitude drops below this [m].
+      max_features: features passed to the planner per re-plan (a random subset
+        of the inliers when there are more; padded slots are masked).
+      num_control_points, num_segments: n_k and N of the plans (paper: 20, 64).
+    """
+
+    replan_period: float = 0.1
+    control_period: float = 0.002
+    force_noise_std: float = 1.0
+    margin: float = 1.0
+    min_horizon: float = 1.0
+    cold_iterations: int = 50
+    warm_iterations: int = 10
+    rtol: float = 1e-3
+    goal_tolerance: float = 0.1
+    speed_tolerance: float = 0.1
+    min_features: int = 8
+    ground_clearance: float = 0.05
+    max_features: int = 100
+    num_control_points: int = 20
+    num_segments: int = 64
+
+    def __post_init__(self):
+        for name in (
+            "replan_period",
+            "control_period",
+            "min_horizon",
+            "goal_tolerance",
+            "speed_tolerance",
+        ):
+            check_positive(getattr(self, name), f"MPCOptions.{name}")
+        for name in ("force_noise_std", "margin"):
+            check_positive(getattr(self, name), f"MPCOptions.{name}", allow_zero=True)
+        ratio = self.replan_period / self.control_period
+        if abs(ratio - round(ratio)) > 1e-9 or round(ratio) < 1:
+            raise ValueError(
+                f"MPCOptions.control_period ({self.control_period}) must divide "
+                f"replan_period ({self.replan_period})"
+            )
+        check_int(self.min_features, "MPCOptions.min_features", minimum=1)
+        check_int(self.max_features, "MPCOptions.max_features", minimum=1)
+        check_int(self.cold_iterations, "MPCOptions.cold_iterations", minimum=1)
+        check_int(self.warm_iterations, "MPCOptions.warm_iterations", minimum=1)
+
+    @property
+    def steps_per_replan(self) -> int:
+        """Control steps between re-plans (50 at 10 Hz / 500 Hz)."""
+        return round(self.replan_period / self.control_period)
+
+    def num_replans(self, t_f: float) -> int:
+        """Re-plans of a trial that runs its full ``t_f + margin``."""
+        return math.ceil((float(t_f) + self.margin) / self.replan_period - 1e-9) + 1
+
+    def planner_config(self, vehicle, warm: bool) -> PlannerConfig:
+        """The solver's static configuration for a cold or warm-started plan of ``vehicle``."""
+        opts = SolverOptions(
+            max_iterations=self.warm_iterations if warm else self.cold_iterations, rtol=self.rtol
+        )
+        spec = BezierSpec(self.num_control_points, vehicle.boundary_order, vehicle.flat_dim)
+        return PlannerConfig(spec, self.num_segments, opts, 1e-3)
+
+
+@dataclasses.dataclass(frozen=True)
+class Scenario:
+    """Where a trial flies: start state, goal pose, camera and vehicle.
+
+    ``Scenario.default()`` is the default scenario of docs/design.md §6: start
+    (0, 0, 2) m at rest with yaw 0, goal (8, 2, 2) m with yaw 0, the 640×480 60°
+    front camera, the default quadrotor (m = 0.5 kg).
+
+    Attributes:
+      start: the start :class:`~ovs_jax.State`.
+      goal: the goal :class:`~ovs_jax.HoverGoal` (the controller does not know it:
+        it comes from the goal image at every re-plan).
+      camera: the :class:`~ovs_jax.Camera` on the vehicle.
+      vehicle: the :class:`~ovs_jax.vehicles.FlatVehicle`.
+    """
+
+    start: State
+    goal: HoverGoal
+    camera: Camera
+    vehicle: FlatVehicle
+
+    @classmethod
+    def default(cls) -> Scenario:
+        """The default scenario of docs/design.md §6."""
+        return cls(
+            State.at_rest([0.0, 0.0, 2.0], 0.0),
+            HoverGoal(np.array([8.0, 2.0, 2.0]), 0.0),
+            Camera.default(),
+            default_vehicle(),
+        )
+
+    @property
+    def distance(self) -> float:
+        """Straight-line start–goal distance ``|Δp|`` [m] (``s_nom = |Δp| / t_f``)."""
+        return float(np.linalg.norm(np.asarray(self.goal.position) - self.start.position))
+
+
+class ReplanEvent(NamedTuple):
+    """Passed to the ``observer`` of :func:`run_rendered_trial` at every re-plan."""
+
+    index: int
+    time: float
+    state: State
+    image: np.ndarray  # (H, W, 3) BGR current view
+    pose: Any  # ovs_jax.perception.GoalPose
+    plan: Trajectory | None  # the plan flown from here (None when the trial stops)
+    gt_pixel_error: float
+    stopped: str | None  # None, "converged", "timeout" or "failed"
+
+
+@dataclasses.dataclass
+class TrialRecord:
+    """What one closed-loop trial did (NumPy; both fidelities).
+
+    Per re-plan (R entries, 10 Hz): ``replan_times``, ``pixel_error`` (the authors'
+    image error: mean pixel distance of the matched pairs used for the pose, i.e.
+    the RANSAC inliers; ideal: of the landmarks in view), ``gt_pixel_error``
+    (goal-image landmarks projected into the true camera, mean over those in view),
+    ``num_matches`` (ratio-test matches; ideal: landmarks in view),
+    ``num_inliers`` (RANSAC inliers; ideal: landmarks in view), ``num_visible``
+    (landmarks in view), ``plan_positions`` ``(R, N+1, 3)`` (the plan flown after
+    that re-plan). Per control step (K = 500 Hz samples): ``times``,
+    ``positions`` ``(K + 1, 3)`` (from the start), ``controls`` ``(K, n_u)`` (the
+    applied controls; for the quadrotor u = (τ_x, τ_y, τ_z, T)); ``replan_rotations`` ``(R, 3, 3)``: the attitude at each re-plan.
+    ``effort``: the vehicle's control-effort figures
+    (:meth:`~ovs_jax.vehicles.FlatVehicle.effort_metrics`, for the quadrotor
+    ``rms_thrust`` and ``rms_torque``; None when nothing was flown).
+    """
+
+    method: str
+    fidelity: str
+    t_f: float
+    s_nom: float
+    seed: int
+    replan_times: np.ndarray
+    pixel_error: np.ndarray
+    gt_pixel_error: np.ndarray
+    num_matches: np.ndarray
+    num_inliers: np.ndarray
+    num_visible: np.ndarray
+    plan_positions: np.ndarray
+    times: np.ndarray
+    positions: np.ndarray
+    controls: np.ndarray
+    failed: bool
+    failure_time: float | None
+    replan_failures: int
+    goal_position: np.ndarray
+    replan_rotations: np.ndarray
+    effort: dict
+
+    def metrics(self) -> dict:
+        """The ``results.json`` fields of this trial (None where a value does not exist)."""
+
+        def stat(fn, a):
+            a = np.asarray(a, float)
+            a = a[np.isfinite(a)]
+            return float(fn(a)) if a.size else None
+
+        return {
+            "method": self.method,
+            "t_f": float(self.t_f),
+            "s_nom": float(self.s_nom),
+            "seed": int(self.seed),
+            "fidelity": self.fidelity,
+            "failed": bool(self.failed),
+            "failure_time": None if self.failure_time is None else float(self.failure_time),
+            "avg_pixel_error": stat(np.mean, self.pixel_error),
+            "max_pixel_error": stat(np.max, self.pixel_error),
+            "avg_gt_pixel_error": stat(np.mean, self.gt_pixel_error),
+            "max_gt_pixel_error": stat(np.max, self.gt_pixel_error),
+            **self.effort,
+            "final_position_error": float(np.linalg.norm(self.positions[-1] - self.goal_position)),
+            "duration": float(self.times[-1]),
+            "replan_failures": int(self.replan_failures),
+        }
+
+
+def check_trial_inputs(scenario, landmarks, weights):
+    """Type and shape checks shared by the trial runners (clear errors at the boundary).
+    Returns the landmark points ``(M, 3)`` and goal pixels ``(M, 2)`` in JAX's default
+    float."""
+    if not isinstance(scenario, Scenario):
+        raise TypeError(f"scenario must be an ovs_jax.Scenario, got {type(scenario).__name__}")
+    if not isinstance(landmarks, Landmarks):
+        raise TypeError(f"landmarks must be ovs_jax.Landmarks, got {type(landmarks).__name__}")
+    pts = as_float_array(landmarks.points, "landmarks.points", (None, 3))
+    gpix = as_float_array(landmarks.goal_pixels, "landmarks.goal_pixels", (pts.shape[0], 2))
+    if pts.shape[0] == 0:
+        raise ValueError("landmarks is empty")
+    for w in weights if isinstance(weights, list | tuple) else [weights]:
+        if not hasattr(w, "image"):
+            raise TypeError(
+                f"weights must be the vehicle's cost weights (e.g. ovs_jax.Weights), "
+                f"got {type(w).__name__}"
+            )
+    return jnp.asarray(pts), jnp.asarray(gpix)

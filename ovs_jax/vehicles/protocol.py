@@ -1,0 +1,129 @@
+"""The vehicle seam: what the planner, the cost and the closed loop need of a vehicle.
+
+:mod:`ovs_jax.planning` and :mod:`ovs_jax.simulation` reach a vehicle only through
+the :class:`FlatVehicle` protocol below. A vehicle is a frozen pytree (its physical
+parameters are leaves, so they can be traced, batched and differentiated) whose
+class attributes describe its flat outputs. :class:`~ovs_jax.vehicles.Quadrotor`
+implements it; docs/design.md §2 ("The vehicle seam") explains each member.
+
+Notation: m flat outputs, boundary order b (derivatives 0..b of the flat outputs are
+fixed at both ends), flat order d (the maps need derivatives 0..d). A *flat sample*
+is an array ``(d+1, m)``: row j holds the j-th time derivative of the flat outputs.
+"""
+
+from __future__ import annotations
+
+from typing import Any, ClassVar, NamedTuple, Protocol, runtime_checkable
+
+import jax
+import numpy as np
+
+from .state import State
+
+__all__ = ["CostRowStructure", "FlatVehicle", "GoalBoundary"]
+
+
+class CostRowStructure(NamedTuple):
+    """Which entries of a flattened flat sample ``(d+1) m`` the control/state rows use.
+
+    Attributes:
+      dynamic_index: the entries the nonlinear rows depend on (the planner takes
+        forward-mode derivatives along these only).
+      diagonal_index: entries that each enter exactly one row, linearly.
+      diagonal_rows: the row each of those entries enters (same length).
+    """
+
+    dynamic_index: np.ndarray
+    diagonal_index: np.ndarray
+    diagonal_rows: np.ndarray
+
+
+class GoalBoundary(NamedTuple):
+    """The flat boundary values at the goal and the goal attitude.
+
+    Attributes:
+      flat: ``(b+1, m)`` derivatives 0..b of the flat outputs at the goal.
+      rotation: ``(3, 3)`` R_WB at the goal (for attitude-error rows).
+    """
+
+    flat: jax.Array
+    rotation: jax.Array
+
+
+@runtime_checkable
+class FlatVehicle(Protocol):
+    """A differentially flat vehicle carrying a camera (see the module docstring).
+
+    Class attributes:
+      flat_dim: m.
+      boundary_order: b; the Bézier curves need more than 2(b+1) control points.
+      flat_order: d.
+      num_controls: n_u, the length of a control vector.
+      pose_index: ``(k,)`` entries of a flattened flat sample that the body pose
+        depends on (the image term's inputs).
+      cost_structure: :class:`CostRowStructure` of :meth:`cost_rows`.
+    """
+
+    flat_dim: ClassVar[int]
+    boundary_order: ClassVar[int]
+    flat_order: ClassVar[int]
+    num_controls: ClassVar[int]
+    pose_index: ClassVar[np.ndarray]
+    cost_structure: ClassVar[CostRowStructure]
+
+    def default_weights(self) -> Any:
+        """The vehicle's default cost weights (with an ``image`` field, H)."""
+
+    def default_start(self) -> Any:
+        """The ``start`` argument of :meth:`start_boundary` when the caller gives none."""
+
+    def flat_to_state_and_controls(self, flat) -> tuple[State, jax.Array]:
+        """Flat samples ``(..., d+1, m)`` → (:class:`State` ``(...)``, controls ``(..., n_u)``)."""
+
+    def named_controls(self, controls) -> Any:
+        """Controls ``(..., n_u)`` as a named tuple of their physical parts."""
+
+    def body_pose(self, pose) -> tuple[jax.Array, jax.Array]:
+        """``pose (k,)`` (entries :attr:`pose_index` of a flat sample) → position
+        ``(3,)`` and attitude R_WB ``(3, 3)`` of the body frame that carries the camera
+        (the :class:`~ovs_jax.Camera` sits at its origin with its own mount pitch);
+        differentiable."""
+
+    def start_boundary(self, state: State, start) -> jax.Array:
+        """Flat derivatives 0..b ``(b+1, m)`` at a start ``state``; ``start`` holds what
+        the state does not fix (vehicle-specific, e.g. thrust and its rate): a pytree
+        whose leaves are scalars (a leading batch dim batches the solve)."""
+
+    def goal_boundary(self, goal_position, goal_yaw, start_flat) -> GoalBoundary:
+        """The equilibrium goal's flat boundary values, angles unwrapped to within π of
+        the start's flat outputs ``start_flat (m,)``."""
+
+    def align_flat(self, values, reference) -> jax.Array:
+        """Flat output values ``(..., m)`` with angular outputs unwrapped to within π of
+        ``reference (m,)``."""
+
+    def cost_rows(self, flat, weights, goal_position, goal_rotation) -> tuple:
+        """Control-effort and state-error rows of flat samples ``(..., d+1, m)`` as a
+        tuple of ``(...)`` arrays (unscaled by the time step)."""
+
+    def diagonal_scales(self, weights) -> jax.Array:
+        """Derivatives of the rows ``cost_structure.diagonal_rows`` with respect to the
+        entries ``cost_structure.diagonal_index``."""
+
+    def start_from_plan(self, flat) -> Any:
+        """The ``start`` argument of :meth:`start_boundary` that continues a plan whose
+        flat derivatives at the re-planning instant are ``flat (b+1, m)``."""
+
+    def hover_start(self, state: State) -> Any:
+        """The ``start`` argument of a first plan from ``state`` (no plan flown yet)."""
+
+    def effort_metrics(self, controls) -> dict:
+        """Control-effort figures ``{name: float | None}`` of applied controls
+        ``(K, n_u)`` (host arrays), reported per trial."""
+
+    def control_series(self, controls) -> dict:
+        """Scalar series ``{name: (K,)}`` of applied controls ``(K, n_u)`` to plot."""
+
+    def step(self, state: State, stage_controls, dt, force) -> State:
+        """One integration step of ``dt`` [s] with controls ``(3, n_u)`` at t, t + dt/2,
+        t + dt and an external force ``(3,)`` [N] in W."""

@@ -1,0 +1,24 @@
+"""The rendered world: scene files (:mod:`.scene`) and the JAX ray-casting renderer
+(:mod:`.render`)."""
+
+from . import render as render
+from . import scene as scene
+from .render import Render as Render
+from .render import Renderer as Renderer
+from .render import SceneArrays as SceneArrays
+from .render import scene_arrays as scene_arrays
+from .scene import Scene as Scene
+from .scene import SceneError as SceneError
+from .scene import load_scene as load_scene
+
+__all__ = [
+    "Render",
+    "Renderer",
+    "Scene",
+    "SceneArrays",
+    "SceneError",
+    "load_scene",
+    "render",
+    "scene",
+    "scene_arrays",
+]
