@@ -42,7 +42,7 @@ from test_pnp import synthetic  # noqa: E402
 def opencv_pose(cam, p_cur, pix, roll, pitch):
     """6-DoF RANSAC PnP with OpenCV, converted to the goal pose in G."""
     r_bc = np.asarray(cam.body_to_camera)
-    r_gc = np.asarray(ov._pnp.gravity_from_body(roll, pitch)) @ r_bc
+    r_gc = np.asarray(ov.perception.pnp.gravity_from_body(roll, pitch)) @ r_bc
     p_g = p_cur @ r_gc.T  # same points, in G
     ok, rvec, tvec, inl = cv2.solvePnPRansac(
         p_g.astype(np.float64),
@@ -89,11 +89,11 @@ def main():
                 for trial in range(args.trials):
                     cam, p, pix, t, yaw, roll, pitch = synthetic(n, out, noise, seed=trial)
                     jax.block_until_ready(
-                        ov.solve_pnp_4dof(p, pix, cam, roll=roll, pitch=pitch, seed=trial)
+                        ov.perception.solve_pnp_4dof(p, pix, cam, roll=roll, pitch=pitch, seed=trial)
                     )
                     t0 = time.perf_counter()
                     res = jax.block_until_ready(
-                        ov.solve_pnp_4dof(p, pix, cam, roll=roll, pitch=pitch, seed=trial)
+                        ov.perception.solve_pnp_4dof(p, pix, cam, roll=roll, pitch=pitch, seed=trial)
                     )
                     dt = time.perf_counter() - t0
                     pe = float(np.linalg.norm(np.asarray(res.position) - t))

@@ -38,16 +38,16 @@ def main():
     rng = np.random.default_rng(0)
     poses = np.stack([np.linspace(0, 8, 8), np.linspace(0, 2, 8), 2 + rng.uniform(0, 1, 8)], 1)
     rots = np.stack(
-        [np.asarray(ov.rotation_from_rpy(0.0, p, 0.0)) for p in rng.uniform(-0.3, 0.3, 8)]
+        [np.asarray(ov.geometry.rotation_from_rpy(0.0, p, 0.0)) for p in rng.uniform(-0.3, 0.3, 8)]
     )
     for dtype in (jnp.float64, jnp.float32):
-        arrays = ov.scene_arrays(scene, dtype)
-        single = lambda a=arrays: ov.render(a, cam, poses[3], rots[3])  # noqa: E731
+        arrays = ov.world.scene_arrays(scene, dtype)
+        single = lambda a=arrays: ov.world.render.render(a, cam, poses[3], rots[3])  # noqa: E731
         t0 = time.perf_counter()
         jax.block_until_ready(single())
         compile_s = time.perf_counter() - t0
         ms = timed(single) * 1e3
-        batch_fn = jax.jit(jax.vmap(lambda p, r, a=arrays: ov.render(a, cam, p, r)))
+        batch_fn = jax.jit(jax.vmap(lambda p, r, a=arrays: ov.world.render.render(a, cam, p, r)))
         pb, rb = poses.astype(dtype), rots.astype(dtype)
         tb = timed(lambda f=batch_fn, pb=pb, rb=rb: f(pb, rb), 5)
         print(

@@ -79,7 +79,7 @@ def main():
     m = 100
     pts = np.stack([np.full(m, 18.0), rng.uniform(-2, 6, m), rng.uniform(0.2, 5, m)], 1)
     goal = ov.HoverGoal(np.array([8.0, 2.0, 2.0]), 0.0)
-    pix = np.asarray(ov.project_points(cam, pts, goal.position, ov.yaw_rotation(0.0)).pixels)
+    pix = np.asarray(ov.geometry.project_points(cam, pts, goal.position, ov.geometry.yaw_rotation(0.0)).pixels)
     start = ov.State.at_rest([0.0, 0.0, 2.0])
     t_f = 3.0
     print(f"devices: {jax.devices()}; n_k = 20, N = 64, M = {m}")
@@ -96,7 +96,7 @@ def main():
     flat = plan.flat_outputs(off)[0]
     s1 = jax.tree_util.tree_map(lambda a: a[0], st)
     s1 = s1.replace(velocity=s1.velocity + np.array([0.05, -0.05, 0.03]))
-    tdot = float(ov.QuadrotorParams().mass * jnp.dot(s1.rotation[:, 2], flat[3, :3]))
+    tdot = float(ov.Quadrotor().mass * jnp.dot(s1.rotation[:, 2], flat[3, :3]))
     warm_kw = dict(
         init=plan,
         init_offset=off,
@@ -144,7 +144,7 @@ def main():
         cam,
         t_f - off,
         weights=ov.Weights(),
-        params=ov.QuadrotorParams(),
+        vehicle=ov.Quadrotor(),
         num_control_points=20,
         num_segments=64,
         feature_mask=None,

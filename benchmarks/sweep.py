@@ -29,7 +29,7 @@ from ovs_jax._sweep import PAPER_FINAL_TIMES  # noqa: E402
 def rendered(sc, renderer, goal, landmarks):
     print("(a) rendered trial, OVS, t_f = 3.0 s")
     for det in ("sift", "orb"):
-        feats = ov.describe_image(goal.bgr, detector=det, max_features=1000)
+        feats = ov.perception.describe_image(goal.bgr, detector=det, max_features=1000)
         t0 = time.perf_counter()
         cl.run_rendered_trial(sc, renderer, feats, landmarks, 3.0, ov.Weights(), 0, detector=det)
         first = time.perf_counter() - t0
@@ -50,14 +50,14 @@ def rendered(sc, renderer, goal, landmarks):
         )
     # where a re-plan's time goes (SIFT)
     view = renderer(np.array([2.0, 0.5, 2.5]), np.eye(3))
-    feats = ov.describe_image(goal.bgr, max_features=1000)
+    feats = ov.perception.describe_image(goal.bgr, max_features=1000)
     n = 5
     t0 = time.perf_counter()
     for _ in range(n):
         renderer(np.array([2.0, 0.5, 2.5]), np.eye(3))
     t1 = time.perf_counter()
     for _ in range(n):
-        ov.describe_image(view.bgr, max_features=1000)
+        ov.perception.describe_image(view.bgr, max_features=1000)
     t2 = time.perf_counter()
     for _ in range(n):
         ov.estimate_goal_pose(view.bgr, view.depth, feats, sc.camera, max_features=1000)

@@ -17,6 +17,10 @@ import warnings
 
 from .validation import check_int
 
+__all__ = [
+    "limit_cpu_cores",
+]
+
 
 def _jax_backends_started() -> bool:
     try:

@@ -15,6 +15,15 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+__all__ = [
+    "as_float_array",
+    "check_int",
+    "check_positive",
+    "default_float",
+    "is_concrete",
+    "is_host_value",
+]
+
 
 def is_concrete(x) -> bool:
     """True when ``x`` has a value now (not a tracer inside jit/vmap/grad)."""

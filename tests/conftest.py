@@ -1,4 +1,5 @@
-"""Shared test set-up: float64 everywhere, fixed seeds, shared problems.
+"""Shared test set-up: float64 everywhere, fixed seeds, shared fixtures (the shared
+problems are in ``problems.py``).
 
 Compilations are cached on disk for the session (JAX's persistent compilation
 cache in a fresh temporary folder, passed on to subprocesses and the notebook's
@@ -32,16 +33,5 @@ def camera():
 
 
 @pytest.fixture(scope="session")
-def params():
-    return ov.QuadrotorParams()
-
-
-def facade_features(num=100, seed=0, x=18.0):
-    """Points on a facade plane x = const ahead of the goal, and their goal pixels."""
-    rng = np.random.default_rng(seed)
-    pts = np.stack([np.full(num, x), rng.uniform(-2.0, 6.0, num), rng.uniform(0.2, 5.0, num)], 1)
-    cam = ov.Camera.default()
-    pix = np.asarray(
-        ov.project_points(cam, pts, np.array([8.0, 2.0, 2.0]), ov.yaw_rotation(0.0)).pixels
-    )
-    return pts, pix
+def quadrotor():
+    return ov.Quadrotor()

@@ -28,7 +28,14 @@ from ..simulation.types import MPCOptions, Scenario, TrialRecord
 from ..world.render import Renderer
 from ..world.scene import load_scene
 from .figures import write_figures, write_table
-from .results import load_results, ordered_rows, save_track, track_file_name, trial_key, write_json_atomic
+from .results import (
+    load_results,
+    ordered_rows,
+    save_track,
+    track_file_name,
+    trial_key,
+    write_json_atomic,
+)
 
 __all__ = [
     "FIDELITIES",
@@ -47,6 +54,8 @@ TRACK_FINAL_TIMES = (6.0, 5.0, 4.0, 3.5)
 METHODS = ("ovs", "pbvs")
 FIDELITIES = ("rendered", "ideal")
 MODES = ("mpc", "track")
+
+
 @dataclasses.dataclass(frozen=True)
 class SweepConfig:
     """What :func:`run_sweep` runs.

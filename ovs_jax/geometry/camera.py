@@ -24,8 +24,24 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .rotations import pitch_rotation
 from ..validation import as_float_array, check_int, check_positive, is_host_value
+from .rotations import pitch_rotation
+
+__all__ = [
+    "DEFAULT_NEAR",
+    "FRONT_CAMERA_ROTATION",
+    "Camera",
+    "Projection",
+    "back_project",
+    "body_to_camera_rotation",
+    "camera_to_pixels",
+    "in_view",
+    "pixels_to_camera",
+    "project_points",
+    "project_points_smooth",
+    "smooth_depth",
+    "world_to_camera",
+]
 
 FRONT_CAMERA_ROTATION = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
 """``R_BC`` of a front-facing camera (columns = camera axes in the body frame)."""

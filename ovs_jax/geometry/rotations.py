@@ -4,6 +4,18 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 
+__all__ = [
+    "hat",
+    "orthonormalize",
+    "pitch_rotation",
+    "roll_rotation",
+    "rotation_error",
+    "rotation_from_rpy",
+    "vee",
+    "wrap_angle",
+    "yaw_rotation",
+]
+
 
 def hat(w):
     """Skew matrix ``ŵ`` with ``ŵ x = w × x``.  ``(..., 3) -> (..., 3, 3)``."""

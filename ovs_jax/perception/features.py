@@ -14,6 +14,18 @@ import numpy as np
 
 from ..geometry.camera import Camera
 
+__all__ = [
+    "DETECTORS",
+    "FeatureMatches",
+    "ImageFeatures",
+    "backproject_depth",
+    "check_max_features",
+    "describe_image",
+    "make_detector",
+    "match_features",
+    "to_gray_uint8",
+]
+
 DETECTORS = ("sift", "orb")
 
 

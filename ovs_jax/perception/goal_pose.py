@@ -8,8 +8,14 @@ import enum
 import numpy as np
 
 from ..geometry.camera import Camera
-from .pnp import PnPStatus, gravity_from_body, solve_pnp_4dof
 from .features import ImageFeatures, backproject_depth, match_features, to_gray_uint8
+from .pnp import PnPStatus, gravity_from_body, solve_pnp_4dof
+
+__all__ = [
+    "GoalPose",
+    "GoalPoseStatus",
+    "estimate_goal_pose",
+]
 
 
 class GoalPoseStatus(enum.IntEnum):

@@ -40,6 +40,17 @@ from ..geometry.camera import DEFAULT_NEAR, Camera
 from ..geometry.rotations import pitch_rotation, roll_rotation, yaw_rotation
 from ..validation import as_float_array, check_int, check_positive, default_float
 
+__all__ = [
+    "PnPResult",
+    "PnPStatus",
+    "gravity_from_body",
+    "jacobian_rows",
+    "linear_rows",
+    "minimal_poses",
+    "project_goal_camera",
+    "solve_pnp_4dof",
+]
+
 PREEMPTIVE_POINTS = 32
 """RANSAC scores every hypothesis on this many random points first ..."""
 PREEMPTIVE_KEEP = 32
@@ -145,7 +156,7 @@ def _pixel_offsets(q, camera: Camera):
     return camera.fx * q[0] * inv_z, camera.fy * q[1] * inv_z, inv_z, ok
 
 
-def _project(params, points_g, camera: Camera, r_bc):
+def project_goal_camera(params, points_g, camera: Camera, r_bc):
     """Pixels ``(..., 2)`` and depth ``(...)`` of G-frame points in the goal camera at
     params (t, ψ): ``q = R_BCᵀ Rz(ψ)ᵀ (P - t)``, ``p = (fx q_x/q_z + cx, fy q_y/q_z + cy)``."""
     q, _ = _to_goal_camera(params, points_g, r_bc)
@@ -180,7 +191,7 @@ def _squared_errors_batch(poses, points_g, pixels, camera: Camera, r_bc):
     return jnp.where(ok, (du * du + dv * dv) / jnp.where(ok, depth * depth, 1.0), jnp.inf)
 
 
-def _jacobian_rows(params, points_g, pixels, sqrt_w, camera: Camera, r_bc):
+def jacobian_rows(params, points_g, pixels, sqrt_w, camera: Camera, r_bc):
     """Rows ``A (N, 10) = √w_i [∂u_i/∂x (4), ∂v_i/∂x (4), u_i - ū_i, v_i - v̄_i]`` of
     the reprojection residual and its exact Jacobian w.r.t. x = (t, ψ), so that one
     product ``AᵀA`` holds JᵀJ, Jᵀr and the cost. By hand: with ``M = Rz(ψ) R_BC`` and
@@ -201,7 +212,7 @@ def _jacobian_rows(params, points_g, pixels, sqrt_w, camera: Camera, r_bc):
     return jnp.stack(du + dv + res, -1)
 
 
-def _linear_rows(points_g, bearings):
+def linear_rows(points_g, bearings):
     """``hat(d_i) M(P_i)``: ``(N, 3), (N, 3) -> (N, 3, 6)``."""
     px, py, pz = points_g[:, 0], points_g[:, 1], points_g[:, 2]
     o, z = jnp.ones_like(px), jnp.zeros_like(px)
@@ -240,7 +251,7 @@ def _cross_inverse_sym(m):
     return adj / jnp.where(jnp.abs(det) > 1e-300, det, 1e-300), det
 
 
-def _minimal_poses(system):
+def minimal_poses(system):
     """Two candidate poses ``(2, 4)`` and validity ``(2,)`` from a 2-point system (4, 6).
 
     The system reads ``B (cos ψ, sin ψ) - H t' + a₆ = 0`` with H ``(4, 3)`` (rows of
@@ -283,7 +294,7 @@ def _minimal_poses(system):
 def _gauss_newton(params, errors, mask, points_g, pixels, camera, r_bc, iterations: int):
     """Fixed-count Gauss–Newton on ``Σ_mask ‖proj_i - p_i‖²`` over (t, ψ) from params
     (whose :func:`_errors` are given), with the exact Jacobian of
-    :func:`_jacobian_rows` (one ``AᵀA`` per iteration gives the normal equations and
+    :func:`jacobian_rows` (one ``AᵀA`` per iteration gives the normal equations and
     the cost at the trial pose). A trial whose cost is not above the best so far
     becomes the best, and its (slightly damped) GN step the next trial; otherwise the
     next trial is halfway back to the best. The errors at the last trial decide on it.
@@ -294,7 +305,7 @@ def _gauss_newton(params, errors, mask, points_g, pixels, camera, r_bc, iteratio
 
     def step(_, carry):
         best, c_best, trial = carry
-        a = _jacobian_rows(trial, points_g, pixels, w, camera, r_bc)
+        a = jacobian_rows(trial, points_g, pixels, w, camera, r_bc)
         m = a.T @ a
         h, g, c = m[:4, :4] + m[4:8, 4:8], m[:4, 8] + m[4:8, 9], m[8, 8] + m[9, 9]
         delta = -jnp.linalg.solve(h + 1e-9 * (jnp.trace(h) + 1.0) * jnp.eye(4), g)
@@ -381,7 +392,7 @@ def _pnp_core(
     )
     bearings = kinv_pix @ r_bc.T
     bearings = bearings / jnp.linalg.norm(bearings, axis=-1, keepdims=True)
-    rows = _linear_rows(points_g, bearings)  # (N, 3, 6)
+    rows = linear_rows(points_g, bearings)  # (N, 3, 6)
     # 2 distinct valid points per hypothesis (valid rows come first), then the
     # preemptive subset.
     i, j, sub = _ransac_samples(
@@ -392,7 +403,7 @@ def _pnp_core(
     keep = jnp.stack([jnp.where(drop == 0, 1, 0), jnp.where(drop == 2, 1, 2)], -1)  # (N, 2)
     rows2 = jnp.take_along_axis(rows, keep[:, :, None], axis=1)  # (N, 2, 6)
     systems = jnp.concatenate([rows2[i], rows2[j]], axis=1)  # (H, 4, 6)
-    poses, ok = jax.vmap(_minimal_poses)(systems)  # (H, 2, 4), (H, 2)
+    poses, ok = jax.vmap(minimal_poses)(systems)  # (H, 2, 4), (H, 2)
     poses, ok = poses.reshape(-1, 4), ok.reshape(-1)
     # Preemptive scoring: every hypothesis on a random subset of the valid points,
     # then the best few on all of them (MSAC cost Σ min(e², τ²)).

@@ -28,6 +28,23 @@ import numpy as np
 
 from ..validation import as_float_array, check_int, check_positive
 
+__all__ = [
+    "BezierSpec",
+    "basis_matrix",
+    "basis_matrix_np",
+    "bernstein",
+    "boundary_values",
+    "checked_final_time",
+    "control_points",
+    "derivative_fit_operator",
+    "evaluate",
+    "evaluate_held",
+    "fit_derivatives",
+    "fit_weights",
+    "particular_solution",
+    "sample_bases",
+]
+
 
 @functools.lru_cache(maxsize=64)
 def _difference_matrix(num_points: int, order: int) -> np.ndarray:

@@ -127,4 +127,3 @@ def discretize(problem: PlanningProblem, config: PlannerConfig) -> Discretizatio
         time_step=t_f / num_segments,
     )
     return Discretization(s_init, basis, offset, k_r, times, data)
-

@@ -33,12 +33,17 @@ from .solver import SolverOptions
 from .trajectory import Trajectory
 
 __all__ = [
+    "PackedLayout",
     "PreparedProblem",
+    "batch_axes",
+    "compiled_solve",
     "final_time_for_speed",
     "optimize_trajectory",
+    "pack_problem",
     "prepare",
     "solve",
     "straight_line_distance",
+    "unpack_problem",
 ]
 
 
@@ -132,7 +137,7 @@ class PreparedProblem(NamedTuple):
     axes: tuple
 
 
-class _PackedLayout(NamedTuple):
+class PackedLayout(NamedTuple):
     """Where each leaf of the problem sits in the packed arrays (a cache key)."""
 
     treedef: Any
@@ -140,7 +145,7 @@ class _PackedLayout(NamedTuple):
     batched: tuple  # per leaf: bool
 
 
-def _pack(problem: PlanningProblem, axes: tuple):
+def pack_problem(problem: PlanningProblem, axes: tuple):
     """The problem as two host arrays, so that a call makes two host-to-device copies
     instead of one per leaf (~30 leaves, ~20 µs each): the unbatched leaves raveled
     into ``(n,)``, the batched ones into ``(B, m)``. Returns ``(layout, flat,
@@ -164,11 +169,11 @@ def _pack(problem: PlanningProblem, axes: tuple):
     flat_batched = (
         np.concatenate(rows, 1).astype(dtype, copy=False) if rows else np.zeros((0,), dtype)
     )
-    return _PackedLayout(treedef, tuple(shapes), tuple(batched)), flat, flat_batched
+    return PackedLayout(treedef, tuple(shapes), tuple(batched)), flat, flat_batched
 
 
-def _unpack(layout: _PackedLayout, flat, flat_batched) -> PlanningProblem:
-    """Inverse of :func:`_pack` for one batch element (``flat_batched (m,)``)."""
+def unpack_problem(layout: PackedLayout, flat, flat_batched) -> PlanningProblem:
+    """Inverse of :func:`pack_problem` for one batch element (``flat_batched (m,)``)."""
     leaves, i, j = [], 0, 0
     for shape, batched in zip(layout.shapes, layout.batched, strict=True):
         size = math.prod(shape)
@@ -182,9 +187,9 @@ def _unpack(layout: _PackedLayout, flat, flat_batched) -> PlanningProblem:
 
 
 @functools.lru_cache(maxsize=128)
-def compiled_solve(axes: tuple, config: PlannerConfig, layout: _PackedLayout | None = None):
+def compiled_solve(axes: tuple, config: PlannerConfig, layout: PackedLayout | None = None):
     """The jitted :func:`solve` for this batch layout and configuration. With a
-    ``layout`` (see :func:`_pack`) it takes the packed arrays ``(unbatched (n,),
+    ``layout`` (see :func:`pack_problem`) it takes the packed arrays ``(unbatched (n,),
     batched (B, m))``; without, the problem's leaves as a list."""
     batched = any(a is not None for a in axes)
     if layout is None:
@@ -202,8 +207,8 @@ def compiled_solve(axes: tuple, config: PlannerConfig, layout: _PackedLayout | N
 
     def packed_fn(flat, flat_batched):
         if batched:
-            return jax.vmap(lambda b: solve(_unpack(layout, flat, b), config))(flat_batched)
-        return solve(_unpack(layout, flat, flat_batched), config)
+            return jax.vmap(lambda b: solve(unpack_problem(layout, flat, b), config))(flat_batched)
+        return solve(unpack_problem(layout, flat, flat_batched), config)
 
     return jax.jit(packed_fn)
 
@@ -302,7 +307,7 @@ def optimize_trajectory(
         smooth_weight=smooth_weight,
         polish_iterations=polish_iterations,
     )
-    packed = _pack(problem, axes)
+    packed = pack_problem(problem, axes)
     if packed is None:
         leaves, treedef = jax.tree_util.tree_flatten(problem)
         return compiled_solve(axes, config)(treedef, leaves)

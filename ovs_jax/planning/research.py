@@ -2,7 +2,9 @@
 
 Gradients of anything computed from :func:`ovs_jax.optimize_trajectory` with respect
 to its inputs (weights, t_f, goal, feature points, camera intrinsics, ...) come from
-the implicit function theorem at the optimum (:func:`ovs_jax.planning.implicit.optimal_weights`), so ``jax.grad`` works through the solve without
+the implicit function theorem at the optimum
+(:func:`ovs_jax.planning.implicit.optimal_weights`), so ``jax.grad`` works through the
+solve without
 differentiating its iterations. Pass ``polish_iterations`` (a few exact Newton
 steps) when gradients must match finite differences closely.
 """

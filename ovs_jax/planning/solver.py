@@ -34,6 +34,14 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
+__all__ = [
+    "SolverInfo",
+    "SolverOptions",
+    "SolverStatus",
+    "normal_from_residual",
+    "solve_structured",
+]
+
 
 class SolverStatus(enum.IntEnum):
     """Result codes of the trajectory solver (``SolverInfo.status``)."""

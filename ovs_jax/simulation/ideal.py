@@ -72,7 +72,13 @@ class IdealScene(NamedTuple):
 
 def _ideal_trial(t_f, weights, key, fixed: IdealScene, *, options: MPCOptions, num_replans: int):
     """One ideal-fidelity trial (no batch dims)."""
-    start, goal, pts, gpix, camera = fixed.start, fixed.goal, fixed.points, fixed.goal_pixels, fixed.camera
+    start, goal, pts, gpix, camera = (
+        fixed.start,
+        fixed.goal,
+        fixed.points,
+        fixed.goal_pixels,
+        fixed.camera,
+    )
     goal_p = goal.position
 
     def replan_from(state, visible, horizon, previous, age):

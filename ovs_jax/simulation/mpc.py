@@ -8,8 +8,8 @@ force noise ``w ~ N(0, σ² I)`` (σ = 1 N) through the RK4 dynamics.
 This module holds the pure, jittable pieces of one MPC step, which both fidelities
 share:
 
-* ``rendered`` (:func:`ovs_jax.simulation.rendered.run_rendered_trial`): the camera view and depth are
-  rendered (:mod:`ovs_jax.world.render`), the goal pose and the feature
+* ``rendered`` (:func:`ovs_jax.simulation.rendered.run_rendered_trial`): the camera
+  view and depth are rendered (:mod:`ovs_jax.world.render`), the goal pose and the feature
   correspondences come from OpenCV features + the 4-DoF RANSAC PnP
   (:func:`ovs_jax.perception.estimate_goal_pose`) — the paper's setup. A Python loop around
   jitted pieces.

@@ -234,9 +234,7 @@ def run_rendered_trial(
         age += options.replan_period
         positions.append(np.asarray(flight.positions))
         controls.append(np.asarray(flight.controls))
-    controls = (
-        np.concatenate(controls) if controls else np.zeros((0, vehicle.num_controls))
-    )
+    controls = np.concatenate(controls) if controls else np.zeros((0, vehicle.num_controls))
     return TrialRecord(
         method=method,
         fidelity="rendered",

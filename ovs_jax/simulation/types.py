@@ -7,9 +7,8 @@ import dataclasses
 import math
 from typing import Any, NamedTuple
 
-import numpy as np
-
 import jax.numpy as jnp
+import numpy as np
 
 from ..geometry.camera import Camera
 from ..perception.landmarks import Landmarks
@@ -167,7 +166,8 @@ class TrialRecord:
     (landmarks in view), ``plan_positions`` ``(R, N+1, 3)`` (the plan flown after
     that re-plan). Per control step (K = 500 Hz samples): ``times``,
     ``positions`` ``(K + 1, 3)`` (from the start), ``controls`` ``(K, n_u)`` (the
-    applied controls; for the quadrotor u = (τ_x, τ_y, τ_z, T)); ``replan_rotations`` ``(R, 3, 3)``: the attitude at each re-plan.
+    applied controls; for the quadrotor u = (τ_x, τ_y, τ_z, T)); ``replan_rotations``
+    ``(R, 3, 3)``: the attitude at each re-plan.
     ``effort``: the vehicle's control-effort figures
     (:meth:`~ovs_jax.vehicles.FlatVehicle.effort_metrics`, for the quadrotor
     ``rms_thrust`` and ``rms_torque``; None when nothing was flown).

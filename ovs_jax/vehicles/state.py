@@ -82,8 +82,6 @@ class State:
         return dataclasses.replace(self, **changes)
 
 
-
-
 @jax.tree_util.register_dataclass
 @dataclasses.dataclass(frozen=True)
 class HoverGoal:

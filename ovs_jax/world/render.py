@@ -28,7 +28,15 @@ from ..geometry.camera import DEFAULT_NEAR, Camera
 from ..validation import as_float_array
 from .scene import Scene
 
-__all__ = ["NO_HIT_DEPTH", "Render", "Renderer", "SceneArrays", "render", "render_jit", "scene_arrays"]
+__all__ = [
+    "NO_HIT_DEPTH",
+    "Render",
+    "Renderer",
+    "SceneArrays",
+    "render",
+    "render_jit",
+    "scene_arrays",
+]
 
 NO_HIT_DEPTH = np.inf
 """Depth reported where a pixel's ray hits nothing."""

@@ -29,6 +29,13 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+__all__ = [
+    "DEFAULT_SCENE",
+    "Scene",
+    "SceneError",
+    "load_scene",
+]
+
 TEXTURE_SIZE = 512
 """Textures are resized to this square size (a power of two, for the mip pyramid)."""
 

@@ -52,9 +52,7 @@ DIAGONAL_ROWS = np.array([4, 5, 6, 10, 11, 12])
 """The rows of :func:`control_state_rows` that those entries enter."""
 
 
-def control_state_rows(
-    flat, weights: Weights, params, goal_position, goal_rotation
-):
+def control_state_rows(flat, weights: Weights, params, goal_position, goal_rotation):
     """Control-effort and state-error rows of flat samples ``(..., 5, 4)`` (unscaled by h),
     as a tuple of 18 arrays of shape ``(...)``: ``sqrt(R)(u - u_ref)`` (4),
     ``sqrt(Q_p)(p - p_f)`` (3), ``sqrt(Q_R) e_R`` (3), ``sqrt(Q_v) v`` (3),
@@ -76,7 +74,11 @@ def control_state_rows(
     e_r = (e(2, 1) - e(1, 2), e(0, 2) - e(2, 0), e(1, 0) - e(0, 1))
     w = weights
     s_u, s_p, s_r = sqrt_weight(w.control), sqrt_weight(w.position), sqrt_weight(w.attitude)
-    s_v, s_w, s_t = sqrt_weight(w.velocity), sqrt_weight(w.angular_velocity), sqrt_weight(w.thrust_bound_weight)
+    s_v, s_w, s_t = (
+        sqrt_weight(w.velocity),
+        sqrt_weight(w.angular_velocity),
+        sqrt_weight(w.thrust_bound_weight),
+    )
     return (
         *(s_u[i] * (u[i] - w.control_reference[i]) for i in range(4)),
         *(s_p[i] * (flat[..., 0, i] - goal_position[i]) for i in range(3)),
@@ -88,12 +90,9 @@ def control_state_rows(
     )
 
 
-def control_state_residual(
-    flat, weights: Weights, params, goal_position, goal_rotation
-):
+def control_state_residual(flat, weights: Weights, params, goal_position, goal_rotation):
     """:func:`control_state_rows` stacked: ``flat (..., 5, 4) -> (..., 18)``."""
     return jnp.stack(control_state_rows(flat, weights, params, goal_position, goal_rotation), -1)
-
 
 
 def diagonal_scales(weights: Weights):

@@ -273,5 +273,3 @@ def state_to_flat(
         jnp.concatenate([jerk, (yaw_jerk * one)[None]]),
     ]
     return jnp.stack(rows)
-
-

@@ -131,7 +131,6 @@ class Quadrotor:
         """``m |g|`` [N]."""
         return self.mass * self.gravity
 
-
     def replace(self, **changes) -> Quadrotor:
         """Copy with some fields changed."""
         return dataclasses.replace(self, **changes)

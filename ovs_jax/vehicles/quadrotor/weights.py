@@ -98,5 +98,3 @@ class Weights:
     def pbvs(cls, **changes) -> Weights:
         """The PBVS weights: the defaults with the image term off (H = 0)."""
         return cls(**{"image": 0.0, **changes})
-
-

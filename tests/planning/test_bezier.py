@@ -9,9 +9,9 @@ from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
 import ovs_jax as ov
-from ovs_jax import _bezier as bz
+from ovs_jax.planning import bezier as bz
 
-SPEC = ov.BezierSpec(20, 3, 4)
+SPEC = ov.planning.bezier.BezierSpec(20, 3, 4)
 
 
 @jax.jit
@@ -98,9 +98,9 @@ def test_least_squares_init_recovers_curve_in_span():
 
 def test_bad_bezier_parameters():
     with pytest.raises(ValueError, match="num_control_points"):
-        ov.BezierSpec(8, 3)
+        ov.planning.bezier.BezierSpec(8, 3)
     with pytest.raises(TypeError, match="num_control_points"):
-        ov.BezierSpec(20.5, 3)
+        ov.planning.bezier.BezierSpec(20.5, 3)
     with pytest.raises(ValueError, match="t_f"):
         bz.checked_final_time(0.0)
     with pytest.raises(ValueError, match="t_f"):

@@ -2,10 +2,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from conftest import facade_features
+from problems import facade_features
 
 import ovs_jax as ov
-from ovs_jax import _trajectory as tj
+from ovs_jax.planning import optimize as opt
 
 START = ov.State.at_rest([0.0, 0.0, 2.0])
 GOAL = ov.HoverGoal(np.array([8.0, 2.0, 2.0]), 0.0)
@@ -31,100 +31,6 @@ def _effort(traj, weights):
     return float(h * jnp.sum(u * u * weights.control))
 
 
-def test_control_state_rows_match_the_flat_map(params):
-    """The component-form rows of the cost against the same terms built from the
-    flatness map and ``rotation_error``, every weight non-zero (the defaults leave
-    position and attitude at 0)."""
-    from ovs_jax._cost import control_state_residual
-    from ovs_jax._rotations import rotation_error
-
-    rng = np.random.default_rng(3)
-    flat = rng.normal(size=(6, 5, 4)) * np.array([1.0, 2.0, 3.0, 5.0, 10.0])[:, None]
-    w = ov.Weights(
-        control=np.array([3e4, 2e4, 1e4, 0.8]),
-        control_reference=np.array([0.01, -0.02, 0.0, 4.9]),  # a reference may be < 0
-        position=np.array([1.0, 2.0, 3.0]),
-        attitude=np.array([4.0, 5.0, 6.0]),
-        thrust_bounds=np.array([4.0, 6.0]),
-    )
-    goal_p, goal_r = np.array([8.0, 2.0, 2.0]), ov.yaw_rotation(0.7)
-    got = control_state_residual(jnp.asarray(flat), w, params, goal_p, goal_r)
-    st, thrust, torque = ov.flat_to_state_and_controls(flat, params)
-    u = jnp.concatenate([torque, thrust[:, None]], -1)
-    expected = jnp.concatenate(
-        [
-            jnp.sqrt(w.control) * (u - w.control_reference),
-            jnp.sqrt(w.position) * (st.position - goal_p),
-            jnp.sqrt(w.attitude) * rotation_error(st.rotation, goal_r),
-            jnp.sqrt(w.velocity) * st.velocity,
-            jnp.sqrt(w.angular_velocity) * st.angular_velocity,
-            jnp.sqrt(w.thrust_bound_weight)
-            * jnp.stack([jnp.maximum(4.0 - thrust, 0.0), jnp.maximum(thrust - 6.0, 0.0)], -1),
-        ],
-        -1,
-    )
-    np.testing.assert_allclose(got, expected, rtol=1e-12, atol=1e-9)
-    assert float(jnp.abs(expected[:, 7:10]).min()) > 0  # the attitude rows are exercised
-    assert float(jnp.abs(expected[:, 16:]).max()) > 0  # and a thrust bound
-
-
-def test_jacobian_matches_finite_differences(features, camera):
-    """The structured normal equations (hand-written image block, forward mode over
-    the flat entries the other rows depend on) against central differences of h,
-    every weight non-zero and a turning goal, so that no block is left out."""
-    pts, pix = features
-    pts, pix = pts[:15], pix[:15]
-    weights = ov.Weights(
-        control_reference=np.array([0.01, -0.02, 0.0, 4.0]),
-        position=np.array([1.0, 2.0, 3.0]),
-        attitude=np.array([4.0, 5.0, 6.0]),
-        image=0.05,
-    )
-    args, _, static = tj._prepare(
-        START,
-        ov.HoverGoal(GOAL.position, 0.3),
-        pts,
-        pix,
-        camera,
-        T_F,
-        weights=weights,
-        params=ov.QuadrotorParams(),
-        num_control_points=12,
-        num_segments=10,
-        init=None,
-        init_offset=0.0,
-        max_iterations=5,
-        feature_mask=None,
-        start_thrust=None,
-        start_thrust_rate=0.0,
-        rtol=1e-7,
-        jacobian="exact",
-        smooth_weight=1e-3,
-    )
-    prob = tj._setup(*args, config=static)
-    s0 = prob.s_init + 0.1 * np.random.default_rng(0).normal(size=prob.s_init.shape)
-    h = jax.jit(prob.residual_vector)
-    # Central differences of the full residual h(ξ), all columns in one batched call.
-    x0, eps = np.asarray(s0).ravel(), 1e-6
-    e = np.eye(x0.size) * eps
-    hv = jax.jit(jax.vmap(lambda x: h(x.reshape(s0.shape))))
-    jac_fd = np.asarray((hv(x0 + e) - hv(x0 - e)) / (2 * eps)).T
-    r = np.asarray(h(s0))
-    # The solver's structured normal equations, from exact per-sample Jacobians.
-    ks = jnp.arange(prob.offset.shape[0])
-    _, grad_k, gram_k = jax.vmap(prob.normal)(prob.flats(s0), ks)
-    basis = prob.basis
-    g = grad_k.reshape(-1, 5, 4)
-    grad = np.asarray(jnp.einsum("dkl,kdj->lj", basis, g)).ravel()
-    gram = gram_k.reshape(-1, 5, 4, 5, 4)
-    hess = np.asarray(jnp.einsum("dkl,kdjei,ekq->ljqi", basis, gram, basis)).reshape(grad.size, -1)
-    np.testing.assert_allclose(grad, jac_fd.T @ r, rtol=1e-6, atol=1e-6 * np.abs(grad).max())
-    np.testing.assert_allclose(hess, jac_fd.T @ jac_fd, rtol=1e-6, atol=1e-6 * np.abs(hess).max())
-    # And the dense autodiff Jacobian of h equals the central differences.
-    jac_ad = np.asarray(jax.jit(jax.jacfwd(lambda s: h(s.reshape(s0.shape))))(jnp.asarray(x0)))
-    np.testing.assert_allclose(jac_ad, jac_fd, rtol=1e-6, atol=1e-6 * np.abs(jac_ad).max())
-
-
 def test_ovs_keeps_features_closer_than_pbvs(plans):
     ovs, pbvs = plans
     for t in (ovs, pbvs):
@@ -136,29 +42,29 @@ def test_ovs_keeps_features_closer_than_pbvs(plans):
 
 
 @pytest.mark.parametrize("which", [0, 1])
-def test_plans_meet_boundary_conditions_exactly(plans, which, params):
+def test_plans_meet_boundary_conditions_exactly(plans, which, quadrotor):
     t = plans[which]
     np.testing.assert_allclose(t.position[0], START.position, atol=1e-9)
     np.testing.assert_allclose(t.position[-1], GOAL.position, atol=1e-9)
     for arr in (t.velocity[0], t.velocity[-1], t.angular_velocity[0], t.angular_velocity[-1]):
         np.testing.assert_allclose(arr, 0.0, atol=1e-9)
     np.testing.assert_allclose(t.rotation[0], np.eye(3), atol=1e-9)
-    np.testing.assert_allclose(t.rotation[-1], ov.yaw_rotation(GOAL.yaw), atol=1e-9)
-    np.testing.assert_allclose(t.thrust[jnp.array([0, -1])], params.mass * 9.81, rtol=1e-9)
+    np.testing.assert_allclose(t.rotation[-1], ov.geometry.yaw_rotation(GOAL.yaw), atol=1e-9)
+    np.testing.assert_allclose(t.thrust[jnp.array([0, -1])], quadrotor.mass * 9.81, rtol=1e-9)
 
 
 @pytest.mark.parametrize("which", [0, 1])
-def test_planned_controls_reproduce_planned_states(plans, which, params):
+def test_planned_controls_reproduce_planned_states(plans, which, quadrotor):
     t = plans[which]
     dt = 0.002
     steps = int(round(T_F / dt))
     times = jnp.arange(steps) * dt
     stage = jnp.stack([times, times + dt / 2, times + dt], 1).reshape(-1)
-    _, thrust, torque = t.at(stage)
-    u = jnp.concatenate([torque, thrust[:, None]], -1).reshape(steps, 3, 4)
-    flown = jax.jit(lambda u: ov.integrate(START, u, dt, params))(u)
+    _, u = t.at(stage)
+    u = u.reshape(steps, 3, 4)
+    flown = jax.jit(lambda u: ov.vehicles.quadrotor.integrate(START, u, dt, quadrotor))(u)
     idx = np.arange(0, steps + 1, 25)
-    ref, _, _ = t.at(idx * dt)
+    ref, _ = t.at(idx * dt)
     # Open-loop over 3 s at 500 Hz: RK4 error only (it shrinks ~16x per halving of dt).
     np.testing.assert_allclose(flown.position[idx], ref.position, atol=2e-5)
     np.testing.assert_allclose(flown.velocity[idx], ref.velocity, atol=2e-5)
@@ -195,24 +101,22 @@ def test_batched_sweep_equals_loop_and_does_not_recompile(features, camera):
         np.testing.assert_allclose(batch.thrust[i], one.thrust, atol=1e-8)
         np.testing.assert_allclose(batch.image_error[i], one.image_error, atol=1e-8)
     # A second batched call with new data of the same shapes reuses the compiled code.
-    misses = tj._compiled.cache_info().misses
+    misses = opt.compiled_solve.cache_info().misses
     _small(pts + 0.1, pix, camera, speeds * 1.1)
-    assert tj._compiled.cache_info().misses == misses
-    args, in_axes, static = tj._prepare(
+    assert opt.compiled_solve.cache_info().misses == misses
+    problem, config, axes = opt.prepare(
         START, GOAL, pts[:20] + 0.1, pix[:20], camera, speeds * 1.1,
-        weights=None, params=None, num_control_points=12, num_segments=16, init=None,
-        init_offset=0.0, max_iterations=30, feature_mask=None, start_thrust=None,
-        start_thrust_rate=0.0, rtol=1e-7, jacobian="exact", smooth_weight=1e-3,
+        num_control_points=12, num_segments=16, max_iterations=30,
     )  # fmt: skip
-    layout = tj._pack(args, in_axes)[0]
-    assert tj._compiled(in_axes, static, layout)._cache_size() == 1
+    layout = opt.pack_problem(problem, axes)[0]
+    assert opt.compiled_solve(axes, config, layout)._cache_size() == 1
 
 
 def test_warm_start_from_previous_plan_converges_fast(plans, features, camera):
     pts, pix = features
     ovs = plans[0]
     off = 0.1
-    st, thrust, _ = ovs.at(off)
+    st, u = ovs.at(off)
     flat = ovs.flat_outputs(off)[0]
     s1 = jax.tree_util.tree_map(lambda a: a[0], st)
     tdot = 0.5 * jnp.dot(s1.rotation[:, 2], flat[3, :3])
@@ -225,8 +129,7 @@ def test_warm_start_from_previous_plan_converges_fast(plans, features, camera):
         T_F - off,
         init=ovs,
         init_offset=off,
-        start_thrust=thrust[0],
-        start_thrust_rate=tdot,
+        start_derivatives=ov.vehicles.StartDerivatives(thrust=u[0, 3], thrust_rate=tdot),
         max_iterations=5,
     )
     cold = ov.optimize_trajectory(
@@ -237,8 +140,7 @@ def test_warm_start_from_previous_plan_converges_fast(plans, features, camera):
         camera,
         T_F - off,
         max_iterations=0,
-        start_thrust=thrust[0],
-        start_thrust_rate=tdot,
+        start_derivatives=ov.vehicles.StartDerivatives(thrust=u[0, 3], thrust_rate=tdot),
     )
     assert float(warm.info.initial_cost) < float(cold.info.initial_cost)
     assert float(warm.info.cost) <= float(warm.info.initial_cost)

@@ -11,7 +11,7 @@ rng = np.random.default_rng(0)
 m = 30
 pts = np.stack([np.full(m, 18.0), rng.uniform(-2, 6, m), rng.uniform(0.2, 5, m)], 1)
 goal = ov.HoverGoal(np.array([8.0, 2.0, 2.0]), 0.0)
-pix = ov.project_points(cam, pts, goal.position, ov.yaw_rotation(0.0)).pixels
+pix = ov.geometry.project_points(cam, pts, goal.position, ov.geometry.yaw_rotation(0.0)).pixels
 t = ov.optimize_trajectory(ov.State.at_rest([0.0, 0, 2]), goal, pts, pix, cam, 3.0,
                            num_control_points=12, num_segments=16)
 assert t.position.dtype == np.float32, t.position.dtype

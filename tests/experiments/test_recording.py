@@ -1,15 +1,15 @@
-"""Rerun recordings of trials (issue 7), read back with rerun-sdk's own reader.
+"""Rerun recordings of trials (ovs_jax.experiments.recording), read back with
+rerun-sdk's own reader.
 
-The ideal sweep here has the batch size, scan length and options of
-test_closed_loop's sweep, so in one pytest process it reuses that compilation.
+The ideal sweep here has the batch size, scan length and options of test_sweep's
+sweep, so it reuses that compilation (JAX's persistent cache, set up in conftest).
 """
 
 import numpy as np
 import pytest
 
 import ovs_jax as ov
-from ovs_jax import _closed_loop as cl
-from ovs_jax._recording import SweepRecorder, recorded_entities, trial_name
+from ovs_jax.experiments.recording import SweepRecorder, recorded_entities, trial_name
 from ovs_jax.cli import main
 
 
@@ -47,8 +47,8 @@ def test_sweep_recording_has_every_trial(sweep_rrd):
 
 
 def test_observer_logs_camera_view_and_matches(tmp_path):
-    sc = cl.Scenario.default()
-    renderer = cl.Renderer(ov.load_scene(), sc.camera)
+    sc = ov.Scenario.default()
+    renderer = ov.world.Renderer(ov.load_scene(), sc.camera)
     goal = renderer(np.asarray(sc.goal.position), np.eye(3))
     start = renderer(np.asarray(sc.start.position), np.eye(3))
     pose = ov.estimate_goal_pose(start.bgr, start.depth, goal.bgr, sc.camera)
@@ -57,7 +57,7 @@ def test_observer_logs_camera_view_and_matches(tmp_path):
     recorder = SweepRecorder(rrd)
     log = recorder.observer("ovs", 3.0, 0)
     for i, t in enumerate((0.0, 0.1, 0.2)):
-        log(cl.ReplanEvent(i, t, sc.start, start.bgr, pose, None, 100.0, None))
+        log(ov.simulation.ReplanEvent(i, t, sc.start, start.bgr, pose, None, 100.0, None))
     recorder.close()
     ent = recorded_entities(rrd)
     base = f"/world/{trial_name('ovs', 3.0, 0)}/vehicle/camera/image"
@@ -69,8 +69,8 @@ def test_observer_logs_camera_view_and_matches(tmp_path):
 def test_trial_that_stops_at_the_start_is_recorded(tmp_path):
     """A trial that fails at its first re-plan (nothing flown) still logs its pose and
     failure marker (this used to raise an IndexError)."""
-    sc = cl.Scenario.default()
-    rec = cl.TrialRecord(
+    sc = ov.Scenario.default()
+    rec = ov.simulation.TrialRecord(
         "ovs",
         "ideal",
         3.0,
@@ -85,16 +85,16 @@ def test_trial_that_stops_at_the_start_is_recorded(tmp_path):
         np.zeros((0, 65, 3)),
         np.zeros(1),
         np.array([[0.0, 0.0, 2.0]]),
-        np.zeros(0),
-        np.zeros((0, 3)),
+        np.zeros((0, 4)),
         True,
         0.0,
         0,
         np.array([8.0, 2.0, 2.0]),
         np.eye(3)[None],
+        {"rms_thrust": None, "rms_torque": None},
     )
     recorder = SweepRecorder(tmp_path / "t0.rrd")
-    lm = cl.Landmarks(np.zeros((8, 3)), np.zeros((8, 2)))
+    lm = ov.perception.Landmarks(np.zeros((8, 3)), np.zeros((8, 2)))
     recorder.log_trial(rec, sc, lm, np.zeros((480, 640, 3), np.uint8))
     recorder.close()
     ent = recorded_entities(tmp_path / "t0.rrd")

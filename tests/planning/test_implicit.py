@@ -1,10 +1,10 @@
-"""Implicit gradients through the solver, free final time, optax tuning (small problems)."""
+"""Implicit gradients through the solver (ovs_jax.planning.implicit), on small problems."""
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from conftest import facade_features
+from problems import facade_features
 
 import ovs_jax as ov
 
@@ -61,46 +61,3 @@ def test_gradient_under_vmap_over_speeds(loss_and_grad):
         single = grad(h[i], tf, goal_x[i])
         np.testing.assert_allclose([g[i] for g in vmapped], single, rtol=1e-8)
     assert bool(jnp.all(vmapped[1] < 0))  # more time, less thrust
-
-
-def test_free_final_time_lowers_the_combined_cost(small_features, camera):
-    pts, pix = small_features
-    goal = ov.HoverGoal(np.array([8.0, 2.0, 2.0]), 0.0)
-    res = ov.optimize_final_time(
-        START,
-        goal,
-        pts,
-        pix,
-        camera,
-        3.0,
-        time_weight=5.0,
-        steps=4,
-        num_control_points=12,
-        num_segments=16,
-    )
-    assert res.objective < res.history[0][1]
-    assert res.t_f != pytest.approx(3.0)
-    assert float(res.trajectory.t_f) == pytest.approx(res.t_f)
-    with pytest.raises(ValueError, match="time_weight"):
-        ov.optimize_final_time(START, goal, pts, pix, camera, 3.0, time_weight=-1.0)
-
-
-def test_tuning_reduces_the_objective(small_features, camera):
-    pts, pix = small_features
-    goal = ov.HoverGoal(np.array([8.0, 2.0, 2.0]), 0.0)
-    res = ov.tune_weights(
-        START,
-        goal,
-        pts,
-        pix,
-        camera,
-        [3.4, 2.8],
-        thrust_budget=8.0,
-        steps=3,
-        learning_rate=0.5,
-        num_control_points=12,
-        num_segments=16,
-    )
-    objectives = [h["objective"] for h in res.history]
-    assert min(objectives[1:]) < objectives[0]
-    assert float(res.weights.image) != pytest.approx(0.01)

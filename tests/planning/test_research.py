@@ -1,0 +1,61 @@
+"""The research API on the implicit gradients (ovs_jax.planning.research): free final
+time and optax weight tuning, on small problems."""
+
+import numpy as np
+import pytest
+from problems import facade_features
+
+import ovs_jax as ov
+
+START = ov.State.at_rest([0.0, 0.0, 2.0])
+SMALL = dict(
+    num_control_points=12, num_segments=16, max_iterations=100, rtol=1e-10, polish_iterations=3
+)
+
+
+@pytest.fixture(scope="module")
+def small_features():
+    return facade_features(20)
+
+
+def test_free_final_time_lowers_the_combined_cost(small_features, camera):
+    pts, pix = small_features
+    goal = ov.HoverGoal(np.array([8.0, 2.0, 2.0]), 0.0)
+    res = ov.planning.optimize_final_time(
+        START,
+        goal,
+        pts,
+        pix,
+        camera,
+        3.0,
+        time_weight=5.0,
+        steps=4,
+        num_control_points=12,
+        num_segments=16,
+    )
+    assert res.objective < res.history[0][1]
+    assert res.t_f != pytest.approx(3.0)
+    assert float(res.trajectory.t_f) == pytest.approx(res.t_f)
+    with pytest.raises(ValueError, match="time_weight"):
+        ov.planning.optimize_final_time(START, goal, pts, pix, camera, 3.0, time_weight=-1.0)
+
+
+def test_tuning_reduces_the_objective(small_features, camera):
+    pts, pix = small_features
+    goal = ov.HoverGoal(np.array([8.0, 2.0, 2.0]), 0.0)
+    res = ov.planning.tune_weights(
+        START,
+        goal,
+        pts,
+        pix,
+        camera,
+        [3.4, 2.8],
+        thrust_budget=8.0,
+        steps=3,
+        learning_rate=0.5,
+        num_control_points=12,
+        num_segments=16,
+    )
+    objectives = [h["objective"] for h in res.history]
+    assert min(objectives[1:]) < objectives[0]
+    assert float(res.weights.image) != pytest.approx(0.01)
