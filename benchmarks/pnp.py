@@ -35,7 +35,7 @@ import numpy as np  # noqa: E402
 
 import ovs_jax as ov  # noqa: E402
 
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tests"))
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tests" / "perception"))
 from test_pnp import synthetic  # noqa: E402
 
 
@@ -89,11 +89,15 @@ def main():
                 for trial in range(args.trials):
                     cam, p, pix, t, yaw, roll, pitch = synthetic(n, out, noise, seed=trial)
                     jax.block_until_ready(
-                        ov.perception.solve_pnp_4dof(p, pix, cam, roll=roll, pitch=pitch, seed=trial)
+                        ov.perception.solve_pnp_4dof(
+                            p, pix, cam, roll=roll, pitch=pitch, seed=trial
+                        )
                     )
                     t0 = time.perf_counter()
                     res = jax.block_until_ready(
-                        ov.perception.solve_pnp_4dof(p, pix, cam, roll=roll, pitch=pitch, seed=trial)
+                        ov.perception.solve_pnp_4dof(
+                            p, pix, cam, roll=roll, pitch=pitch, seed=trial
+                        )
                     )
                     dt = time.perf_counter() - t0
                     pe = float(np.linalg.norm(np.asarray(res.position) - t))

@@ -36,7 +36,10 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 import ovs_jax as ov  # noqa: E402
-from ovs_jax import _trajectory as tj  # noqa: E402
+from ovs_jax.experiments.problems import facade_problem  # noqa: E402
+from ovs_jax.planning.discretization import discretize  # noqa: E402
+from ovs_jax.planning.optimize import prepare  # noqa: E402
+from ovs_jax.vehicles import StartDerivatives  # noqa: E402
 
 
 def timed(fn, repeats):
@@ -74,14 +77,9 @@ def main():
         print(f"pinned to CPUs {ov.limit_cpu_cores(args.cores)}")
     else:
         print(f"all CPUs: {sorted(os.sched_getaffinity(0))}")
-    rng = np.random.default_rng(0)
-    cam = ov.Camera.default()
     m = 100
-    pts = np.stack([np.full(m, 18.0), rng.uniform(-2, 6, m), rng.uniform(0.2, 5, m)], 1)
-    goal = ov.HoverGoal(np.array([8.0, 2.0, 2.0]), 0.0)
-    pix = np.asarray(ov.geometry.project_points(cam, pts, goal.position, ov.geometry.yaw_rotation(0.0)).pixels)
-    start = ov.State.at_rest([0.0, 0.0, 2.0])
-    t_f = 3.0
+    problem = facade_problem(m)  # the shared problem of the tests and `ovs demo`
+    start, goal, pts, pix, cam, t_f = problem.arguments()
     print(f"devices: {jax.devices()}; n_k = 20, N = 64, M = {m}")
 
     t0 = time.perf_counter()
@@ -92,7 +90,7 @@ def main():
 
     # The MPC re-plan: 0.1 s into the plan, state perturbed (force noise ~ 1 N for 0.1 s).
     off = 0.1
-    st, thrust, _ = plan.at(off)
+    st, u = plan.at(off)
     flat = plan.flat_outputs(off)[0]
     s1 = jax.tree_util.tree_map(lambda a: a[0], st)
     s1 = s1.replace(velocity=s1.velocity + np.array([0.05, -0.05, 0.03]))
@@ -100,10 +98,12 @@ def main():
     warm_kw = dict(
         init=plan,
         init_offset=off,
-        start_thrust=thrust[0],
-        start_thrust_rate=tdot,
-        start_yaw_acceleration=float(flat[2, 3]),
-        start_yaw_jerk=float(flat[3, 3]),
+        start_derivatives=StartDerivatives(
+            thrust=u[0, 3],
+            thrust_rate=tdot,
+            yaw_acceleration=float(flat[2, 3]),
+            yaw_jerk=float(flat[3, 3]),
+        ),
         max_iterations=10,
         rtol=1e-3,
     )
@@ -136,23 +136,8 @@ def main():
     # (d) scipy on the same residual h(ξ), from the same warm start.
     from scipy.optimize import least_squares
 
-    targs, _, static = tj._prepare(
-        s1,
-        goal,
-        pts,
-        pix,
-        cam,
-        t_f - off,
-        weights=ov.Weights(),
-        vehicle=ov.Quadrotor(),
-        num_control_points=20,
-        num_segments=64,
-        feature_mask=None,
-        jacobian="exact",
-        smooth_weight=1e-3,
-        **warm_kw,
-    )
-    prob = tj._setup(*targs, config=static)
+    prepared = prepare(s1, goal, pts, pix, cam, t_f - off, **warm_kw)
+    prob = discretize(prepared.problem, prepared.config)
     shape = prob.s_init.shape
     h = jax.jit(lambda x: prob.residual_vector(x.reshape(shape)))
     h(np.asarray(prob.s_init).ravel())

@@ -1,4 +1,4 @@
-"""Closed-loop simulation speed (issue 6).
+"""Closed-loop simulation speed.
 
 (a) One rendered-fidelity MPC trial (default scene, t_f = 3 s, OVS): wall time
     after compilation and the real-time factor RTF = simulated s / wall s
@@ -22,8 +22,9 @@ jax.config.update("jax_enable_x64", True)
 import numpy as np  # noqa: E402
 
 import ovs_jax as ov  # noqa: E402
-from ovs_jax import _closed_loop as cl  # noqa: E402
-from ovs_jax._sweep import PAPER_FINAL_TIMES  # noqa: E402
+from ovs_jax import perception, simulation, world  # noqa: E402
+from ovs_jax.experiments.sweep import PAPER_FINAL_TIMES  # noqa: E402
+from ovs_jax.simulation.ideal import compile_ideal_trials  # noqa: E402
 
 
 def rendered(sc, renderer, goal, landmarks):
@@ -31,12 +32,14 @@ def rendered(sc, renderer, goal, landmarks):
     for det in ("sift", "orb"):
         feats = ov.perception.describe_image(goal.bgr, detector=det, max_features=1000)
         t0 = time.perf_counter()
-        cl.run_rendered_trial(sc, renderer, feats, landmarks, 3.0, ov.Weights(), 0, detector=det)
+        simulation.run_rendered_trial(
+            sc, renderer, feats, landmarks, 3.0, ov.Weights(), 0, detector=det
+        )
         first = time.perf_counter() - t0
         walls, sims = [], []
         for seed in (1, 2):
             t0 = time.perf_counter()
-            rec = cl.run_rendered_trial(
+            rec = simulation.run_rendered_trial(
                 sc, renderer, feats, landmarks, 3.0, ov.Weights(), seed, detector=det
             )
             walls.append(time.perf_counter() - t0)
@@ -78,7 +81,7 @@ def ideal(sc, landmarks, seeds: int, devices):
                 methods.append(m)
                 seed_ids.append(s)
     weights = [ov.Weights() if m == "ovs" else ov.Weights.pbvs() for m in methods]
-    opts = cl.MPCOptions()
+    opts = ov.MPCOptions()
     nr = opts.num_replans(max(tfs))
     b = len(tfs)
     print(
@@ -86,19 +89,21 @@ def ideal(sc, landmarks, seeds: int, devices):
     )
     # Compile ahead of time (same cached function the call below uses), then run once.
     t0 = time.perf_counter()
-    cl.compile_ideal_trials(sc, landmarks, b, options=opts, devices=devices, num_replans=nr)
+    compile_ideal_trials(sc, landmarks, b, options=opts, devices=devices, num_replans=nr)
     first = time.perf_counter() - t0
     t0 = time.perf_counter()
-    trace = cl.run_ideal_trials(
+    trace = simulation.run_ideal_trials(
         sc, landmarks, tfs, weights, seed_ids, devices=devices, num_replans=nr
     )
     batched = time.perf_counter() - t0
     # one trial per call (batch 1), a sample of 6, extrapolated
     pick = np.linspace(0, b - 1, 6).round().astype(int)
-    cl.compile_ideal_trials(sc, landmarks, 1, options=opts, num_replans=nr)
+    compile_ideal_trials(sc, landmarks, 1, options=opts, num_replans=nr)
     t0 = time.perf_counter()
     for i in pick:
-        cl.run_ideal_trials(sc, landmarks, [tfs[i]], [weights[i]], [seed_ids[i]], num_replans=nr)
+        simulation.run_ideal_trials(
+            sc, landmarks, [tfs[i]], [weights[i]], [seed_ids[i]], num_replans=nr
+        )
     single = (time.perf_counter() - t0) / len(pick)
     fails = {
         m: int(np.sum(np.asarray(trace.failed)[np.array(methods) == m])) for m in ("ovs", "pbvs")
@@ -123,10 +128,10 @@ def main():
     args = ap.parse_args()
     devices = "all" if args.devices == "all" else int(args.devices)
     print(f"JAX {jax.__version__} on {jax.devices()[0].platform} x{jax.device_count()}")
-    sc = cl.Scenario.default()
-    renderer = cl.Renderer(ov.load_scene(), sc.camera)
+    sc = ov.Scenario.default()
+    renderer = world.Renderer(ov.load_scene(), sc.camera)
     goal = renderer(np.asarray(sc.goal.position), np.eye(3))
-    landmarks = cl.goal_landmarks(goal.bgr, goal.depth, sc)
+    landmarks = perception.goal_landmarks(goal.bgr, goal.depth, sc.camera, sc.goal)
     if not args.skip_rendered:
         rendered(sc, renderer, goal, landmarks)
     ideal(sc, landmarks, args.seeds, devices)

@@ -2,8 +2,8 @@
 
 Tunes the image weight H (and the thrust weight R_T) to minimize the worst image
 error over a batch of speeds subject to an RMS-thrust budget
-(:func:`ovs_jax.tuning_objective`), on the paper-size problem with synthetic facade
-features, and prints the objective, worst pixel error and worst RMS thrust per step
+(:func:`ovs_jax.planning.research.tuning_objective`), on the paper-size problem with
+synthetic facade features, and prints the objective, worst pixel error and worst RMS thrust per step
 and the wall time of one objective + gradient evaluation.
 
 Run:  python benchmarks/tune.py [--steps 5]

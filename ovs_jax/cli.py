@@ -186,7 +186,11 @@ def _sweep(args: argparse.Namespace) -> int:
 
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of ``ovs``."""
-    parser = argparse.ArgumentParser(prog="ovs", description=__doc__)
+    parser = argparse.ArgumentParser(
+        prog="ovs",
+        description="Optimal visual servoing (Sheckells et al., IROS 2016) in JAX: plan, "
+        "render, tune and run the paper's speed sweep.",
+    )
     sub = parser.add_subparsers(dest="command", required=True)
     demo = sub.add_parser("demo", help="plan OVS and PBVS trajectories to a goal and print them")
     demo.add_argument("--tf", type=float, default=3.0, help="final time [s] (default 3.0)")

@@ -21,7 +21,6 @@ jax.config.update(
 )
 jax.config.update("jax_enable_x64", True)
 
-import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 
 import ovs_jax as ov  # noqa: E402

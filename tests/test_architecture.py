@@ -159,11 +159,7 @@ def test_no_function_imports_a_module_of_the_package():
 
 
 def test_no_module_is_much_longer_than_500_lines():
-    long = {
-        m: n
-        for m, p in MODULES.items()
-        if (n := len(p.read_text().splitlines())) > MAX_LINES
-    }
+    long = {m: n for m, p in MODULES.items() if (n := len(p.read_text().splitlines())) > MAX_LINES}
     assert not long, long
 
 

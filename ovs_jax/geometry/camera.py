@@ -106,7 +106,7 @@ class Camera:
 
     @classmethod
     def default(cls) -> Camera:
-        """The default scenario's camera (DESIGN.md §6): 640×480, 60° horizontal FOV,
+        """The default scenario's camera (docs/design.md §6): 640×480, 60° horizontal FOV,
         ``fx = fy ≈ 554.3`` px, front-facing."""
         return cls.from_fov(math.radians(60.0), 640, 480)
 

@@ -109,18 +109,22 @@ def estimate_goal_pose(
     Steps (paper §II-A): keypoints and ratio-test matches
     (:func:`ovs_jax.match_features`), back-projection of the current keypoints with
     the depth map (invalid depths skipped), then the 4-DoF PnP with RANSAC and
-    Gauss–Newton (:func:`ovs_jax.solve_pnp_4dof`).
+    Gauss–Newton (:func:`ovs_jax.perception.solve_pnp_4dof`).
 
     Args:
       image: current image, ``(height, width)`` gray or ``(height, width, 3)`` BGR.
       depth: ``(height, width)`` metric depth along the optical axis [m].
-      goal_image: goal image, same size, or its :class:`~ovs_jax.ImageFeatures` from
-        :func:`ovs_jax.describe_image` (a fixed goal described once).
+      goal_image: goal image, same size, or its :class:`~ovs_jax.perception.ImageFeatures`
+        from :func:`ovs_jax.perception.describe_image` (a fixed goal described once).
       camera: :class:`Camera` of both images.
-      roll, pitch: current body roll and pitch (IMU) [rad].
-      detector, ratio, max_features: see :func:`ovs_jax.match_features`.
-      threshold, iterations: RANSAC inlier threshold [px] and samples.
-      min_inliers: consensus needed for status OK (DESIGN.md §6 failure rule: 8).
+      roll: current body roll (IMU) [rad].
+      pitch: current body pitch (IMU) [rad].
+      detector: ``"sift"`` or ``"orb"`` (:func:`ovs_jax.perception.match_features`).
+      ratio: Lowe's ratio-test threshold (the authors' 0.85).
+      max_features: keypoints kept per image (None: all).
+      threshold: RANSAC inlier threshold [px].
+      iterations: RANSAC samples.
+      min_inliers: consensus needed for status OK (docs/design.md §6 failure rule: 8).
       seed: RANSAC seed.
 
     Returns:

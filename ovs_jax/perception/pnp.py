@@ -1,7 +1,7 @@
 """Constrained 4-DoF PnP: an upright goal pose (position + yaw) with RANSAC + Gauss–Newton.
 
 Frames. The current body's gravity-aligned frame G has the current body origin
-and heading, z up (DESIGN.md §1). With the IMU's roll φ and pitch θ of the
+and heading, z up (docs/design.md §1). With the IMU's roll φ and pitch θ of the
 current body, ``R_GB = Ry(θ) Rx(φ)``. A 3D point measured in the current
 camera's optical frame is ``P_G = R_GB R_BC P_C``. The goal body is upright in
 G: position t, attitude ``Rz(ψ)``; the goal camera sees
@@ -492,7 +492,8 @@ def solve_pnp_4dof(
         (from depth back-projection).
       pixels: ``(N, 2)`` their pixels in the goal image.
       camera: :class:`Camera` (same intrinsics and mount for both images).
-      roll, pitch: current body roll and pitch relative to gravity [rad] (IMU).
+      roll: current body roll relative to gravity [rad] (IMU).
+      pitch: current body pitch relative to gravity [rad] (IMU).
       threshold: RANSAC inlier threshold [px] (authors: 10).
       iterations: RANSAC samples of 2 points (authors: 200).
       refine_iterations: Gauss–Newton iterations per refinement round.

@@ -21,7 +21,6 @@ import jax
 import jax.numpy as jnp
 
 from ..geometry.camera import DEFAULT_NEAR, Camera, project_points_smooth, smooth_depth
-from ..geometry.rotations import vee
 
 __all__ = [
     "SampleData",
@@ -63,7 +62,9 @@ def image_residual(
         quadrotor (p (3), ÿ_t (3), γ)): all the image term depends on.
       vehicle: the :class:`~ovs_jax.vehicles.FlatVehicle` (its ``body_pose``).
       camera: the :class:`~ovs_jax.Camera` that projects the points.
-      points_world ``(M, 3)``, goal_pixels ``(M, 2)``, feature_weights ``(M,)``.
+      points_world: ``(M, 3)`` feature points P_i.
+      goal_pixels: ``(M, 2)`` their goal-image pixels p_i.
+      feature_weights: ``(M,)`` w_i.
       image_weight: H.
 
     Returns:
@@ -97,13 +98,11 @@ def image_normal(
     The pose enters through ``(t_C, θ_C) = M pose`` with
     ``M = [[R_CW ∂p/∂pose], [R_CB ∂θ_B/∂pose]]`` (6 × k; ``∂P_C/∂p = -R_CW``,
     ``∂P_C/∂θ_B = [P_C]× R_CB`` for R_WB ← R_WB exp([δθ_B]×), and
-    ``∂θ_B/∂pose = vee(R_WBᵀ ∂R_WB/∂pose)``), ``(p, R_WB) = vehicle.body_pose(pose)``
-    differentiated by one ``jax.jacfwd``; so ``J_kᵀJ_k = Mᵀ G_C M`` and
-    ``J_kᵀ r = Mᵀ g_C``.
+    ``∂θ_B/∂pose = vee(R_WBᵀ ∂R_WB/∂pose)``, both from
+    ``vehicle.body_pose_jacobian``), so ``J_kᵀJ_k = Mᵀ G_C M`` and ``J_kᵀ r = Mᵀ g_C``.
     """
     position, r_wb = vehicle.body_pose(pose)
-    dp, dr = jax.jacfwd(vehicle.body_pose)(pose)  # (3, k), (3, 3, k)
-    dtheta = vee(jnp.einsum("ji,jkc->cik", r_wb, dr)).T  # (3, k): ∂θ_B/∂pose
+    dp, dtheta = vehicle.body_pose_jacobian(pose)  # (3, k) each: ∂p/∂pose, ∂θ_B/∂pose
     r_bc = camera.body_to_camera
     r_wc = r_wb @ r_bc
     x, y, z = _camera_points(points_world, position, r_wc)

@@ -283,8 +283,9 @@ def optimize_trajectory(
       :class:`Trajectory` (check ``traj.info.status``; never raises inside jit).
 
     Raises:
-      ValueError / TypeError: malformed input (shapes, NaN/inf, t_f ≤ 0, H > 0
-      with no features, goal equal to start).
+      ValueError: malformed input (shapes, NaN/inf, t_f ≤ 0, H > 0 with no
+        features, goal equal to start).
+      TypeError: an argument of the wrong type.
     """
     problem, config, axes = prepare(
         start,

@@ -16,11 +16,13 @@ from __future__ import annotations
 from typing import Any, ClassVar, NamedTuple, Protocol, runtime_checkable
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
+from ..geometry.rotations import vee
 from .state import State
 
-__all__ = ["CostRowStructure", "FlatVehicle", "GoalBoundary"]
+__all__ = ["CostRowStructure", "FlatVehicle", "GoalBoundary", "body_pose_jacobian"]
 
 
 class CostRowStructure(NamedTuple):
@@ -89,6 +91,11 @@ class FlatVehicle(Protocol):
         (the :class:`~ovs_jax.Camera` sits at its origin with its own mount pitch);
         differentiable."""
 
+    def body_pose_jacobian(self, pose) -> tuple[jax.Array, jax.Array]:
+        """``(∂p/∂pose (3, k), ∂θ_B/∂pose (3, k))`` of :meth:`body_pose`, with the body
+        rotation increment ``δθ_B = vee(R_WBᵀ δR_WB)`` (:func:`body_pose_jacobian`
+        computes it by forward-mode autodiff for any vehicle)."""
+
     def start_boundary(self, state: State, start) -> jax.Array:
         """Flat derivatives 0..b ``(b+1, m)`` at a start ``state``; ``start`` holds what
         the state does not fix (vehicle-specific, e.g. thrust and its rate): a pytree
@@ -127,3 +134,12 @@ class FlatVehicle(Protocol):
     def step(self, state: State, stage_controls, dt, force) -> State:
         """One integration step of ``dt`` [s] with controls ``(3, n_u)`` at t, t + dt/2,
         t + dt and an external force ``(3,)`` [N] in W."""
+
+
+def body_pose_jacobian(vehicle, pose):
+    """``(∂p/∂pose (3, k), ∂θ_B/∂pose (3, k))`` of ``vehicle.body_pose`` at ``pose (k,)``
+    by one ``jax.jacfwd``: ``∂θ_B/∂pose_j = vee(R_WBᵀ ∂R_WB/∂pose_j)``. A vehicle can
+    return this from its ``body_pose_jacobian``, or something cheaper of its own."""
+    r_wb = vehicle.body_pose(pose)[1]
+    dp, dr = jax.jacfwd(vehicle.body_pose)(pose)  # (3, k), (3, 3, k)
+    return dp, vee(jnp.einsum("ji,jkc->cik", r_wb, dr)).T

@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 
 import ovs_jax as ov
-from ovs_jax.experiments.recording import SweepRecorder, recorded_entities, trial_name
 from ovs_jax.cli import main
+from ovs_jax.experiments.recording import SweepRecorder, recorded_entities, trial_name
 
 
 @pytest.fixture(scope="module")

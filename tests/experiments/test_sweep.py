@@ -6,19 +6,13 @@ run once per module and shared; the resumed sweep reuses its compiled function
 """
 
 import json
-import os
-import subprocess
-import sys
-import textwrap
 
 import numpy as np
 import pytest
-from problems import facade_features
 
-import ovs_jax as ov
+from ovs_jax.cli import main
 from ovs_jax.experiments.results import RESULT_FIELDS
 from ovs_jax.experiments.sweep import SweepConfig, run_sweep
-from ovs_jax.cli import main
 
 SWEEP_ARGS = ["--fidelity", "ideal", "--seeds", "2", "--tf", "3.0", "2.8", "--batch-size", "4"]
 

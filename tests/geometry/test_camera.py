@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 import ovs_jax as ov
+from ovs_jax import geometry as geo
 
 
 def test_default_camera_matches_design(camera):
@@ -21,10 +22,10 @@ def test_default_camera_matches_design(camera):
 
 def test_front_camera_axes(camera):
     # A point straight ahead of the body (+x_B) is at the principal point.
-    proj = ov.geometry.project_points(camera, np.array([[5.0, 0.0, 0.0]]), np.zeros(3), np.eye(3))
+    proj = geo.project_points(camera, np.array([[5.0, 0.0, 0.0]]), np.zeros(3), np.eye(3))
     np.testing.assert_allclose(proj.pixels[0], [camera.cx, camera.cy], atol=1e-12)
     # Body left (+y_B) is image left (u < cx); body up (+z_B) is image up (v < cy).
-    proj = ov.geometry.project_points(
+    proj = geo.project_points(
         camera, np.array([[5.0, 1.0, 0.0], [5.0, 0.0, 1.0]]), np.zeros(3), np.eye(3)
     )
     assert proj.pixels[0, 0] < camera.cx and proj.pixels[1, 1] < camera.cy
@@ -32,7 +33,7 @@ def test_front_camera_axes(camera):
 
 def test_pitched_camera_looks_down():
     cam = ov.Camera.default().replace(pitch=math.pi / 2)
-    proj = ov.geometry.project_points(cam, np.array([[0.0, 0.0, -3.0]]), np.zeros(3), np.eye(3))
+    proj = geo.project_points(cam, np.array([[0.0, 0.0, -3.0]]), np.zeros(3), np.eye(3))
     assert bool(proj.in_front[0])
     np.testing.assert_allclose(proj.pixels[0], [cam.cx, cam.cy], atol=1e-9)
 
@@ -42,40 +43,40 @@ def test_projection_backprojection_round_trip_batched(camera):
     pixels = rng.uniform([0, 0], [639, 479], size=(4, 50, 2))
     depth = rng.uniform(0.5, 30.0, size=(4, 50))
     pos = rng.normal(size=(4, 3))
-    rot = jax.vmap(ov.geometry.rotation_from_rpy)(*rng.uniform(-0.5, 0.5, size=(3, 4)))
-    back = jax.jit(ov.geometry.back_project)(camera, pixels, depth, pos, rot)
-    proj = jax.jit(jax.vmap(ov.geometry.project_points, in_axes=(None, 0, 0, 0)))(camera, back, pos, rot)
+    rot = jax.vmap(geo.rotation_from_rpy)(*rng.uniform(-0.5, 0.5, size=(3, 4)))
+    back = jax.jit(geo.back_project)(camera, pixels, depth, pos, rot)
+    proj = jax.jit(jax.vmap(geo.project_points, in_axes=(None, 0, 0, 0)))(camera, back, pos, rot)
     np.testing.assert_allclose(proj.pixels, pixels, atol=1e-9)
     np.testing.assert_allclose(proj.depth, depth, rtol=1e-12)
-    assert bool(jnp.all(ov.geometry.camera.in_view(camera, proj.pixels, proj.depth)))
+    assert bool(jnp.all(geo.camera.in_view(camera, proj.pixels, proj.depth)))
 
 
 def test_in_view_agrees_with_pixel_bounds(camera):
     u = np.array([-0.6, -0.5, 100.0, 639.49, 639.5, 320.0, 320.0])
     v = np.array([240.0, 240.0, -0.51, 240.0, 240.0, 479.49, 479.5])
     expected = np.array([False, True, False, True, False, True, False])
-    got = ov.geometry.camera.in_view(camera, np.stack([u, v], -1), np.full(7, 3.0))
+    got = geo.camera.in_view(camera, np.stack([u, v], -1), np.full(7, 3.0))
     np.testing.assert_array_equal(got, expected)
     # The same bounds, through actual projections of points on a plane 5 m ahead.
     rng = np.random.default_rng(2)
     pts = np.stack([np.full(500, 5.0), rng.uniform(-5, 5, 500), rng.uniform(-4, 4, 500)], 1)
-    proj = ov.geometry.project_points(camera, pts, np.zeros(3), np.eye(3))
+    proj = geo.project_points(camera, pts, np.zeros(3), np.eye(3))
     inside = (
         (proj.pixels[:, 0] >= -0.5)
         & (proj.pixels[:, 0] < 639.5)
         & (proj.pixels[:, 1] >= -0.5)
         & (proj.pixels[:, 1] < 479.5)
     )
-    np.testing.assert_array_equal(ov.geometry.camera.in_view(camera, proj.pixels, proj.depth), inside)
+    np.testing.assert_array_equal(geo.camera.in_view(camera, proj.pixels, proj.depth), inside)
     assert 0 < int(inside.sum()) < 500
 
 
 def test_point_behind_camera_is_reported(camera):
     pts = np.array([[-5.0, 0.1, 0.2], [5.0, 0.1, 0.2]])
-    proj = ov.geometry.project_points(camera, pts, np.zeros(3), np.eye(3))
+    proj = geo.project_points(camera, pts, np.zeros(3), np.eye(3))
     assert not bool(proj.in_front[0]) and bool(proj.in_front[1])
     assert np.all(np.isnan(proj.pixels[0]))  # no plausible-looking pixel
-    assert not bool(ov.geometry.camera.in_view(camera, proj.pixels, proj.depth)[0])
+    assert not bool(geo.camera.in_view(camera, proj.pixels, proj.depth)[0])
 
 
 def test_camera_bad_input():
@@ -89,8 +90,8 @@ def test_camera_bad_input():
         ov.Camera.from_matrix(np.ones((3, 3)), 640, 480)
     cam = ov.Camera.default()
     with pytest.raises(ValueError, match="points_world"):
-        ov.geometry.project_points(cam, np.zeros((5, 2)), np.zeros(3), np.eye(3))
+        geo.project_points(cam, np.zeros((5, 2)), np.zeros(3), np.eye(3))
     with pytest.raises(ValueError, match="non-finite"):
-        ov.geometry.project_points(cam, np.full((5, 3), np.inf), np.zeros(3), np.eye(3))
+        geo.project_points(cam, np.full((5, 3), np.inf), np.zeros(3), np.eye(3))
     with pytest.raises(ValueError, match="depth"):
-        ov.geometry.back_project(cam, np.zeros((3, 2)), np.array([1.0, -1.0, 2.0]), np.zeros(3), np.eye(3))
+        geo.back_project(cam, np.zeros((3, 2)), np.array([1.0, -1.0, 2.0]), np.zeros(3), np.eye(3))

@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 import ovs_jax as ov
+from ovs_jax.perception import GoalPoseStatus
 
 PHOTO = Path(matplotlib.get_data_path()) / "sample_data" / "grace_hopper.jpg"
 START = np.array([0.0, 0.0, 2.0])
@@ -57,17 +58,17 @@ def test_goal_pose_failures_are_statuses(warped_photo):
     cam, current, depth, goal, t, yaw = warped_photo
     blank = np.zeros_like(goal)
     res = ov.estimate_goal_pose(blank, depth, goal, cam)
-    assert res.status == ov.perception.GoalPoseStatus.NO_FEATURES and not res.ok
+    assert res.status == GoalPoseStatus.NO_FEATURES and not res.ok
     assert np.all(np.isnan(res.position))
     res = ov.estimate_goal_pose(current, np.full_like(depth, np.nan), goal, cam)
-    assert res.status == ov.perception.GoalPoseStatus.TOO_FEW_CORRESPONDENCES
+    assert res.status == GoalPoseStatus.TOO_FEW_CORRESPONDENCES
     res = ov.estimate_goal_pose(current, np.zeros_like(depth), goal, cam)
-    assert res.status == ov.perception.GoalPoseStatus.TOO_FEW_CORRESPONDENCES
+    assert res.status == GoalPoseStatus.TOO_FEW_CORRESPONDENCES
     noise = np.random.default_rng(0).integers(0, 256, goal.shape).astype(np.uint8)
     res = ov.estimate_goal_pose(noise, depth, goal, cam, ratio=0.05)
     assert res.status in (
-        ov.perception.GoalPoseStatus.NO_MATCHES,
-        ov.perception.GoalPoseStatus.TOO_FEW_INLIERS,
+        GoalPoseStatus.NO_MATCHES,
+        GoalPoseStatus.TOO_FEW_INLIERS,
     )
     assert not res.ok and np.all(np.isnan(res.position))
     with pytest.raises(ValueError, match="image has size"):

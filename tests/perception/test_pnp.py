@@ -108,7 +108,7 @@ def test_preemptive_ransac_survives_a_second_structure():
     few true inliers, all 8 came from the wrong structure, and in the closed loop the
     vehicle flew to it). Keeping 32 failed for none. Every seed here must find the
     true pose."""
-    data = np.load(Path(__file__).parent / "data" / "pnp_two_modes.npz")
+    data = np.load(Path(__file__).parents[1] / "data" / "pnp_two_modes.npz")
     cam = ov.Camera.default()
     for seed in (102, 334, 592, 891, *range(12)):
         res = ov.perception.solve_pnp_4dof(

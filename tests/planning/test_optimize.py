@@ -6,6 +6,7 @@ from problems import facade_features
 
 import ovs_jax as ov
 from ovs_jax.planning import optimize as opt
+from ovs_jax.vehicles import quadrotor as qr
 
 START = ov.State.at_rest([0.0, 0.0, 2.0])
 GOAL = ov.HoverGoal(np.array([8.0, 2.0, 2.0]), 0.0)
@@ -62,7 +63,7 @@ def test_planned_controls_reproduce_planned_states(plans, which, quadrotor):
     stage = jnp.stack([times, times + dt / 2, times + dt], 1).reshape(-1)
     _, u = t.at(stage)
     u = u.reshape(steps, 3, 4)
-    flown = jax.jit(lambda u: ov.vehicles.quadrotor.integrate(START, u, dt, quadrotor))(u)
+    flown = jax.jit(lambda u: qr.integrate(START, u, dt, quadrotor))(u)
     idx = np.arange(0, steps + 1, 25)
     ref, _ = t.at(idx * dt)
     # Open-loop over 3 s at 500 Hz: RK4 error only (it shrinks ~16x per halving of dt).

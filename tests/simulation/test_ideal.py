@@ -70,16 +70,16 @@ def test_sharded_sweep_equals_single_device(tmp_path):
         sc = ov.Scenario.default()
         rng = np.random.default_rng(0)
         pts = np.stack([np.full(40, 18.0), rng.uniform(-2, 6, 40), rng.uniform(0.2, 5, 40)], 1)
-        pix = np.asarray(ov.geometry.project_points(sc.camera, pts, sc.goal.position, np.eye(3)).pixels)
+        proj = ov.geometry.project_points(sc.camera, pts, sc.goal.position, np.eye(3))
+        pix = np.asarray(proj.pixels)
         opts = ov.MPCOptions(num_control_points=12, num_segments=16, margin=0.0,
                              cold_iterations=10, warm_iterations=3)
         args = (sc, ov.perception.Landmarks(pts, pix), [2.5, 2.5, 2.0, 2.0, 2.5],
                 [ov.Weights(), ov.Weights.pbvs()] * 2 + [ov.Weights()], [0, 0, 1, 1, 2])
         rest = (["ovs", "pbvs"] * 2 + ["ovs"], args[2], args[4], sc, opts)
-        one = ov.simulation.records_from_ideal(ov.simulation.run_ideal_trials(*args, options=opts), *rest)
-        four = ov.simulation.records_from_ideal(
-            ov.simulation.run_ideal_trials(*args, options=opts, devices="all"), *rest
-        )
+        one = sim.records_from_ideal(sim.run_ideal_trials(*args, options=opts), *rest)
+        sharded = sim.run_ideal_trials(*args, options=opts, devices="all")
+        four = sim.records_from_ideal(sharded, *rest)
         for a, b in zip(one, four):
             assert a.metrics().keys() == b.metrics().keys()
             for k, v in a.metrics().items():

@@ -6,6 +6,7 @@ import numpy as np
 
 import ovs_jax as ov
 from ovs_jax.geometry.rotations import rotation_error
+from ovs_jax.vehicles import quadrotor as qr
 from ovs_jax.vehicles.quadrotor.cost_rows import control_state_residual
 
 
@@ -24,7 +25,7 @@ def test_control_state_rows_match_the_flat_map(quadrotor):
     )
     goal_p, goal_r = np.array([8.0, 2.0, 2.0]), ov.geometry.yaw_rotation(0.7)
     got = control_state_residual(jnp.asarray(flat), w, quadrotor, goal_p, goal_r)
-    st, thrust, torque = ov.vehicles.quadrotor.flat_to_state_and_controls(flat, quadrotor)
+    st, thrust, torque = qr.flat_to_state_and_controls(flat, quadrotor)
     u = jnp.concatenate([torque, thrust[:, None]], -1)
     expected = jnp.concatenate(
         [

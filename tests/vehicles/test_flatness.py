@@ -7,6 +7,7 @@ import numpy as np
 import ovs_jax as ov
 from ovs_jax.geometry.rotations import vee
 from ovs_jax.planning import bezier as bz
+from ovs_jax.vehicles import quadrotor as qr
 
 
 def _random_flat_curve(seed, num_points=7):
@@ -19,9 +20,9 @@ def _random_flat_curve(seed, num_points=7):
 def test_hover_gives_yaw_rotation_and_weight(quadrotor):
     yaws = jnp.linspace(-3.0, 3.0, 7)
     flat = jnp.zeros((7, 5, 4)).at[:, 0, 3].set(yaws).at[:, 0, :3].set(jnp.array([1.0, 2, 3]))
-    st, thrust, torque = jax.jit(
-        jax.vmap(lambda f: ov.vehicles.quadrotor.flat_to_state_and_controls(f, quadrotor))
-    )(flat)
+    st, thrust, torque = jax.jit(jax.vmap(lambda f: qr.flat_to_state_and_controls(f, quadrotor)))(
+        flat
+    )
     np.testing.assert_allclose(st.rotation, jax.vmap(ov.geometry.yaw_rotation)(yaws), atol=1e-12)
     np.testing.assert_allclose(thrust, quadrotor.mass * 9.81, rtol=1e-12)
     np.testing.assert_allclose(torque, 0.0, atol=1e-12)
@@ -36,7 +37,7 @@ def _rates_by_autodiff(flat, quadrotor):
     g = quadrotor.gravity_vector
 
     def omega(acc, yaw, jerk, yaw_rate):
-        r, r_dot = jax.jvp(ov.vehicles.quadrotor.rotation_from_flat, (acc, yaw), (jerk, yaw_rate))
+        r, r_dot = jax.jvp(qr.rotation_from_flat, (acc, yaw), (jerk, yaw_rate))
         return vee(r.T @ r_dot)
 
     def one(f):
@@ -50,7 +51,7 @@ def test_rates_match_closed_forms_and_inverse_map(quadrotor):
     k = _random_flat_curve(5)
     t = jnp.linspace(0.1, 2.4, 9)
     flat = jnp.moveaxis(bz.evaluate(k, t, 2.5, 4), 0, 1)
-    st, thrust, torque = ov.vehicles.quadrotor.flat_to_state_and_controls(flat, quadrotor)
+    st, thrust, torque = qr.flat_to_state_and_controls(flat, quadrotor)
     # The closed forms against forward-mode autodiff of the attitude map.
     w_ad, w_dot_ad = _rates_by_autodiff(flat, quadrotor)
     np.testing.assert_allclose(st.angular_velocity, w_ad, atol=1e-12)
@@ -67,7 +68,7 @@ def test_rates_match_closed_forms_and_inverse_map(quadrotor):
     for i in range(0, 9, 4):
         si = jax.tree_util.tree_map(lambda a, i=i: a[i], st)
         tdot = m * jnp.dot(r[i, :, 2], flat[i, 3, :3])
-        back = ov.vehicles.quadrotor.state_to_flat(
+        back = qr.state_to_flat(
             si,
             quadrotor,
             thrust=thrust[i],

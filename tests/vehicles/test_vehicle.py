@@ -7,6 +7,7 @@ import pytest
 
 import ovs_jax as ov
 from ovs_jax.planning import bezier as bz
+from ovs_jax.vehicles import quadrotor as qr
 
 DT = 0.002
 
@@ -47,18 +48,29 @@ def test_bad_quadrotor_input(quadrotor):
     with pytest.raises(ValueError, match="inertia"):
         ov.Quadrotor(inertia=np.ones((2, 2)))
     with pytest.raises(ValueError, match="flat"):
-        ov.vehicles.quadrotor.flat_to_state_and_controls(np.zeros((5, 3)), quadrotor)
+        qr.flat_to_state_and_controls(np.zeros((5, 3)), quadrotor)
     with pytest.raises(ValueError, match="non-finite"):
-        ov.vehicles.quadrotor.flat_to_state_and_controls(np.full((5, 4), np.nan), quadrotor)
+        qr.flat_to_state_and_controls(np.full((5, 4), np.nan), quadrotor)
     with pytest.raises(ValueError, match="State.position"):
         ov.State(np.zeros(2), np.zeros(3), np.eye(3), np.zeros(3))
     s0 = ov.State.at_rest([0.0, 0.0, 1.0])
     with pytest.raises(ValueError, match="controls"):
-        ov.vehicles.quadrotor.integrate(s0, np.zeros((10, 3)), DT, quadrotor)
+        qr.integrate(s0, np.zeros((10, 3)), DT, quadrotor)
     with pytest.raises(ValueError, match="dt"):
-        ov.vehicles.quadrotor.integrate(s0, np.zeros((10, 4)), -DT, quadrotor)
+        qr.integrate(s0, np.zeros((10, 4)), -DT, quadrotor)
     with pytest.raises(ValueError, match="key"):
-        ov.vehicles.quadrotor.integrate(s0, np.zeros((10, 4)), DT, quadrotor, force_noise_std=1.0)
+        qr.integrate(s0, np.zeros((10, 4)), DT, quadrotor, force_noise_std=1.0)
     bad = s0.replace(rotation=2 * np.eye(3))
     with pytest.raises(ValueError, match="state0.rotation"):
-        ov.vehicles.quadrotor.integrate(bad, np.zeros((10, 4)), DT, quadrotor)
+        qr.integrate(bad, np.zeros((10, 4)), DT, quadrotor)
+
+
+def test_body_pose_jacobian_matches_autodiff_of_the_body_pose(quadrotor):
+    """The quadrotor's hand-placed pose Jacobian against the protocol's generic one
+    (forward-mode autodiff of ``body_pose``), at a tilted, turning sample."""
+    pose = jnp.array([1.0, -2.0, 3.0, 2.5, -1.0, 4.0, 0.7])
+    mine = quadrotor.body_pose_jacobian(pose)
+    generic = ov.vehicles.protocol.body_pose_jacobian(quadrotor, pose)
+    for a, b in zip(mine, generic, strict=True):
+        np.testing.assert_allclose(a, b, atol=1e-14)
+    assert float(jnp.abs(mine[1][:, 3:]).max()) > 0.05  # the attitude does depend on ÿ, γ

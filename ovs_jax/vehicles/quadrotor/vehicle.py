@@ -18,7 +18,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ...geometry.rotations import wrap_angle, yaw_rotation
+from ...geometry.rotations import vee, wrap_angle, yaw_rotation
 from ...validation import check_positive, is_host_value
 from ..protocol import CostRowStructure, GoalBoundary
 from ..state import State
@@ -157,6 +157,17 @@ class Quadrotor:
     def body_pose(self, pose):
         """``pose = (p (3), ÿ_t (3), γ)`` → (p, R_WB = R(ÿ_t - g, γ))."""
         return pose[:3], flatness.rotation_from_flat(pose[3:6] - self.gravity_vector, pose[6])
+
+    def body_pose_jacobian(self, pose):
+        """``∂p/∂pose = [I 0]`` and ``∂θ_B/∂pose = [0, vee(R_WBᵀ ∂R/∂(ÿ_t, γ))]`` ``(3, 7)``
+        each: one ``jax.jacfwd`` of the attitude map over its 4 inputs."""
+        acc, yaw = pose[3:6] - self.gravity_vector, pose[6]
+        r_wb = flatness.rotation_from_flat(acc, yaw)
+        dr = jax.jacfwd(flatness.rotation_from_flat, argnums=(0, 1))(acc, yaw)
+        dr = jnp.concatenate([dr[0], dr[1][..., None]], axis=-1)  # (3, 3, 4)
+        dtheta = vee(jnp.einsum("ji,jkc->cik", r_wb, dr)).T  # (3, 4)
+        zeros = jnp.zeros((3, 3), pose.dtype)
+        return jnp.eye(3, 7, dtype=pose.dtype), jnp.concatenate([zeros, dtheta], axis=1)
 
     def start_boundary(self, state: State, start: StartDerivatives):
         """Flat derivatives 0..3 ``(4, 4)`` at ``state`` (:func:`.flatness.state_to_flat`)."""

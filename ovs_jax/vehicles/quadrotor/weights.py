@@ -40,7 +40,7 @@ class Weights:
       velocity: ``(3,)`` Q on v.
       angular_velocity: ``(3,)`` Q on ω.
       image: scalar H (0 gives PBVS).
-      thrust_bounds: ``(2,)`` [T_min, T_max] [N] (default [1.2, 15] ≈ [0.25, 3] m|g|).
+      thrust_bounds: ``(2,)`` (T_min, T_max) in N (default (1.2, 15) ≈ (0.25, 3) m|g|).
       thrust_bound_weight: w_T of the one-sided penalty
         ``sqrt(w_T)·max(T_min - T, 0)`` and ``sqrt(w_T)·max(T - T_max, 0)``. Not in
         the paper: without it the authors' cost (R on *total* thrust) lets OVS plans

@@ -1,0 +1,44 @@
+site_name: ovs_jax
+site_description: Optimal visual servoing for differentially flat vehicles, in JAX
+repo_url: https://github.com/ovs-jax/ovs_jax
+docs_dir: docs
+site_dir: build/site
+strict: true
+nav:
+  - Home: index.md
+  - Design notes: design.md
+  - Benchmarks: benchmarks.md
+  - API reference:
+      - Top level: api/index.md
+      - geometry: api/geometry.md
+      - vehicles: api/vehicles.md
+      - planning: api/planning.md
+      - perception: api/perception.md
+      - world: api/world.md
+      - simulation: api/simulation.md
+      - experiments: api/experiments.md
+  - Changelog: changelog.md
+exclude_docs: |
+  sweep/
+  sweep_track/
+plugins:
+  - search
+  - mkdocstrings:
+      handlers:
+        python:
+          options:
+            docstring_style: google
+            docstring_options:
+              warn_missing_types: false
+            show_source: false
+            show_root_heading: true
+            show_submodules: false
+            members_order: source
+            filters: ["!^_"]
+            show_if_no_docstring: false
+            merge_init_into_class: true
+            show_signature_annotations: false
+markdown_extensions:
+  - tables
+  - toc:
+      permalink: true
