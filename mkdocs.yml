@@ -17,7 +17,6 @@ nav:
       - world: api/world.md
       - simulation: api/simulation.md
       - experiments: api/experiments.md
-  - Changelog: changelog.md
 exclude_docs: |
   sweep/
   sweep_track/

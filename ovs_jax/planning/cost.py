@@ -149,16 +149,17 @@ class SampleData(NamedTuple):
     time_step: jax.Array
 
 
-def _image_args(flat, data: SampleData):
-    pose = flat.reshape(-1)[data.vehicle.pose_index]
-    return (
-        pose,
-        data.vehicle,
-        data.camera,
-        data.points_world,
-        data.goal_pixels,
-        data.feature_weights,
-        data.weights.image,
+def _image_block(fn, flat, data: SampleData):
+    """``fn`` (:func:`image_residual` or :func:`image_normal`) of one sample's pose
+    entries, with the sample data's vehicle, camera, features and image weight."""
+    return fn(
+        flat.reshape(-1)[data.vehicle.pose_index],
+        vehicle=data.vehicle,
+        camera=data.camera,
+        points_world=data.points_world,
+        goal_pixels=data.goal_pixels,
+        feature_weights=data.feature_weights,
+        image_weight=data.weights.image,
     )
 
 
@@ -171,7 +172,7 @@ def sample_residual(flat, data: SampleData):
     rows = data.vehicle.cost_rows(flat, data.weights, data.goal_position, data.goal_rotation)
     blocks = [jnp.stack(rows, -1)]
     if data.points_world.shape[0] > 0:
-        blocks.append(image_residual(*_image_args(flat, data)))
+        blocks.append(_image_block(image_residual, flat, data))
     return jnp.concatenate(blocks) * jnp.sqrt(data.time_step)
 
 
@@ -213,7 +214,7 @@ def sample_normal(flat, data: SampleData):
     gram = gram.at[dyn[:, None], dyn[None, :]].set(a1t @ a1t.T)
     gram = gram.at[diag_idx, diag_idx].set(s_diag * s_diag)
     if data.points_world.shape[0] > 0:
-        sq2, g2, gram2 = image_normal(*_image_args(flat, data))
+        sq2, g2, gram2 = _image_block(image_normal, flat, data)
         pose_index = vehicle.pose_index
         cost = cost + 0.5 * data.time_step * sq2
         grad = grad.at[pose_index].add(data.time_step * g2)
