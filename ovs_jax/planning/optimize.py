@@ -13,7 +13,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import math
-from typing import Any, NamedTuple
+from typing import Any, NamedTuple, Protocol
 
 import jax
 import jax.numpy as jnp
@@ -94,30 +94,41 @@ _CORE_NDIMS = dict(
 )
 
 
+def _core_ndims(problem: PlanningProblem) -> tuple:
+    """Per leaf of ``problem``: its unbatched rank, or None for a leaf never batched."""
+    ndims = []
+    for field in dataclasses.fields(PlanningProblem):
+        count = len(jax.tree_util.tree_leaves(getattr(problem, field.name)))
+        nds = _CORE_NDIMS[field.name]
+        if nds is _UNBATCHED or count == 0:  # never batched, or an absent (None) field
+            ndims += [None] * count
+        else:
+            ndims += [nds] * count if isinstance(nds, int) else list(nds)
+    return tuple(ndims)
+
+
+_NDIMS_BY_TREEDEF: dict = {}
+
+
 def batch_axes(problem: PlanningProblem) -> tuple:
     """Per leaf of ``problem`` (in ``tree_leaves`` order): 0 where the leaf carries one
     leading batch dimension beyond its unbatched rank, else None.
 
     Raises ``ValueError`` for more than one batch dim or batch sizes that disagree.
     """
+    leaves, treedef = jax.tree_util.tree_flatten(problem)
+    if treedef not in _NDIMS_BY_TREEDEF:
+        _NDIMS_BY_TREEDEF[treedef] = _core_ndims(problem)
     axes, sizes = [], set()
-    for field in dataclasses.fields(PlanningProblem):
-        leaves = jax.tree_util.tree_leaves(getattr(problem, field.name))
-        nds = _CORE_NDIMS[field.name]
-        if nds is _UNBATCHED or not leaves:  # never batched, or an absent (None) field
-            axes += [None] * len(leaves)
-            continue
-        nds = (nds,) * len(leaves) if isinstance(nds, int) else nds
-        for leaf, nd in zip(leaves, nds, strict=True):
-            extra = np.ndim(leaf) - nd
-            if extra > 1:
-                raise ValueError(
-                    f"at most one batch dimension is supported, got shape {np.shape(leaf)} "
-                    f"in {field.name}"
-                )
-            axes.append(0 if extra == 1 else None)
-            if extra == 1:
-                sizes.add(np.shape(leaf)[0])
+    for leaf, nd in zip(leaves, _NDIMS_BY_TREEDEF[treedef], strict=True):
+        extra = 0 if nd is None else np.ndim(leaf) - nd
+        if extra > 1:
+            raise ValueError(
+                f"at most one batch dimension is supported, got shape {np.shape(leaf)}"
+            )
+        axes.append(0 if extra == 1 else None)
+        if extra == 1:
+            sizes.add(np.shape(leaf)[0])
     if len(sizes) > 1:
         raise ValueError(f"batched inputs disagree on the batch size: {sorted(sizes)}")
     return tuple(axes)
@@ -318,12 +329,28 @@ def optimize_trajectory(
 
 def _check_start_derivatives(start_derivatives):
     """Every leaf of the vehicle's start derivatives a float array (finite when concrete)."""
-    leaves, treedef = jax.tree_util.tree_flatten_with_path(start_derivatives)
-    checked = [
-        as_float_array(leaf, "start_derivatives" + jax.tree_util.keystr(path), batch=True)
-        for path, leaf in leaves
-    ]
+    leaves, treedef = jax.tree_util.tree_flatten(start_derivatives)
+    try:
+        checked = [as_float_array(leaf, "start_derivatives", batch=True) for leaf in leaves]
+    except (TypeError, ValueError):  # again, for a message that names the field
+        for path, leaf in jax.tree_util.tree_flatten_with_path(start_derivatives)[0]:
+            as_float_array(leaf, "start_derivatives" + jax.tree_util.keystr(path), batch=True)
+        raise
+    if all(c is leaf for c, leaf in zip(checked, leaves, strict=True)):
+        return start_derivatives
     return jax.tree_util.tree_unflatten(treedef, checked)
+
+
+@functools.lru_cache(maxsize=64)
+def _is_flat_vehicle(cls: type) -> bool:
+    """Whether instances of ``cls`` implement :class:`FlatVehicle` (checked once per class:
+    a protocol ``isinstance`` inspects every member)."""
+    return all(hasattr(cls, name) for name in _PROTOCOL_MEMBERS)
+
+
+_PROTOCOL_MEMBERS = tuple(
+    name for name in dir(FlatVehicle) if not name.startswith("_") and name not in dir(Protocol)
+) + tuple(FlatVehicle.__annotations__)
 
 
 def prepare(
@@ -358,7 +385,7 @@ def prepare(
         raise TypeError(f"goal must be an ovs_jax.HoverGoal, got {type(goal).__name__}")
     if not isinstance(camera, Camera):
         raise TypeError(f"camera must be an ovs_jax.Camera, got {type(camera).__name__}")
-    if not isinstance(vehicle, FlatVehicle):
+    if not _is_flat_vehicle(type(vehicle)):
         raise TypeError(
             f"vehicle must implement ovs_jax.vehicles.FlatVehicle, got {type(vehicle).__name__}"
         )
@@ -378,13 +405,15 @@ def prepare(
     max_iterations = check_int(max_iterations, "max_iterations", minimum=0)
     options = SolverOptions(max_iterations=max_iterations, rtol=float(rtol), jacobian=jacobian)
 
-    sp = as_float_array(start.position, "start.position", (3,), batch=True)
-    state = State(
-        sp,
+    fields = (
+        as_float_array(start.position, "start.position", (3,), batch=True),
         as_float_array(start.velocity, "start.velocity", (3,), batch=True),
         as_float_array(start.rotation, "start.rotation", (3, 3), batch=True),
         as_float_array(start.angular_velocity, "start.angular_velocity", (3,), batch=True),
     )
+    old = (start.position, start.velocity, start.rotation, start.angular_velocity)
+    state = start if all(a is b for a, b in zip(fields, old, strict=True)) else State(*fields)
+    sp = state.position
     gp = as_float_array(goal.position, "goal.position", (3,), batch=True)
     gy = as_float_array(goal.yaw, "goal.yaw")
     pts = as_float_array(points_world, "points_world", (None, 3), batch=True)
