@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import importlib.metadata
 import math
 import sys
 from pathlib import Path
@@ -190,6 +191,9 @@ def build_parser() -> argparse.ArgumentParser:
         prog="ovs",
         description="Optimal visual servoing (Sheckells et al., IROS 2016) in JAX: plan, "
         "render, tune and run the paper's speed sweep.",
+    )
+    parser.add_argument(
+        "--version", action="version", version=f"ovs {importlib.metadata.version('ovs_jax')}"
     )
     sub = parser.add_subparsers(dest="command", required=True)
     demo = sub.add_parser("demo", help="plan OVS and PBVS trajectories to a goal and print them")

@@ -1,5 +1,8 @@
+import importlib.metadata
+
 import cv2
 import numpy as np
+import pytest
 
 from ovs_jax.cli import main
 
@@ -19,3 +22,10 @@ def test_ovs_demo_prints_both_plans(capsys):
     out = capsys.readouterr().out
     assert "OVS: CONVERGED" in out and "PBVS: CONVERGED" in out
     assert main(["demo", "--tf", "-1"]) == 2
+
+
+def test_ovs_version(capsys):
+    with pytest.raises(SystemExit) as exit_info:
+        main(["--version"])
+    assert exit_info.value.code == 0
+    assert capsys.readouterr().out.strip() == f"ovs {importlib.metadata.version('ovs_jax')}"

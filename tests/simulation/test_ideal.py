@@ -13,7 +13,7 @@ import pytest
 import ovs_jax as ov
 
 
-def test_trial_that_loses_every_feature_fails_instead_of_raising(sweep_dir):
+def test_trial_that_loses_every_feature_fails_instead_of_raising():
     sc = ov.Scenario.default()
     lm = ov.perception.Landmarks(
         np.array([[-30.0, y, z] for y in np.linspace(-3, 3, 10) for z in (1, 2, 3, 4, 5)] * 2),
