@@ -8,9 +8,7 @@ from problems import example_problems
 import ovs_jax as ov
 
 PROBLEMS = {p.name: p for p in example_problems(num_features=20)}
-# The static configuration of test_optimize.py's small solves: the compiled solver is shared
-# through the persistent compilation cache.
-SMALL = dict(num_control_points=12, num_segments=16, max_iterations=30)
+SMALL = dict(num_control_points=12, num_segments=16, max_iterations=60, rtol=1e-10)
 _SOLVED: dict = {}
 
 
