@@ -20,8 +20,8 @@ Entity layout (``<trial>`` = ``ovs_tf3.00_s0`` etc.):
   ``plots/torque_norm/<trial>``: time series.
 
 Nothing is logged from jitted code: the recorder consumes the host-side
-:class:`~ovs_jax._closed_loop.TrialRecord` and
-:class:`~ovs_jax._closed_loop.ReplanEvent` objects.
+:class:`~ovs_jax.simulation.TrialRecord` and
+:class:`~ovs_jax.simulation.ReplanEvent` objects.
 """
 
 from __future__ import annotations
@@ -54,7 +54,7 @@ class SweepRecorder:
     """Writes a Rerun recording of a sweep's trials to ``path`` (``.rrd``).
 
     Use :meth:`observer` as the ``observer`` of
-    :func:`~ovs_jax._closed_loop.run_rendered_trial` (camera images and matched
+    :func:`~ovs_jax.simulation.run_rendered_trial` (camera images and matched
     features at every re-plan) and :meth:`log_trial` after each trial (paths,
     plans, poses, time series); :meth:`close` writes the default blueprint (3D
     view, camera views and error plots side by side) and flushes.

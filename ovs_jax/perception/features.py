@@ -1,7 +1,7 @@
 """OpenCV at the edge: image conversion, feature matching, depth back-projection.
 
 Nothing here is jitted; it produces NumPy arrays for the JAX PnP of
-:mod:`ovs_jax._pnp`. Images are OpenCV layout: ``(H, W)`` grayscale or
+:mod:`ovs_jax.perception.pnp`. Images are OpenCV layout: ``(H, W)`` grayscale or
 ``(H, W, 3)`` BGR (``(H, W, 4)`` BGRA accepted).
 """
 

@@ -107,7 +107,7 @@ def estimate_goal_pose(
     """Estimate the upright goal pose from the current image + depth and a goal image.
 
     Steps (paper §II-A): keypoints and ratio-test matches
-    (:func:`ovs_jax.match_features`), back-projection of the current keypoints with
+    (:func:`ovs_jax.perception.match_features`), back-projection of the current keypoints with
     the depth map (invalid depths skipped), then the 4-DoF PnP with RANSAC and
     Gauss–Newton (:func:`ovs_jax.perception.solve_pnp_4dof`).
 

@@ -29,7 +29,7 @@ class Trajectory:
       image_error: ``(N+1,)`` mean pixel distance of the M features along the plan.
       control_points: ``(n_k, m)`` Bézier control points K of the flat outputs.
       t_f: ``()`` final time [s].
-      info: :class:`~ovs_jax.SolverInfo`.
+      info: :class:`~ovs_jax.planning.SolverInfo`.
       vehicle: the :class:`~ovs_jax.vehicles.FlatVehicle` it was planned for.
     """
 

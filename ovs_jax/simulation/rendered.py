@@ -124,7 +124,7 @@ def run_rendered_trial(
     move the goal and inlier points into the world with the true pose, re-plan
     (warm), fly one period. ``observer(ReplanEvent)`` is called at every re-plan
     (e.g. a Rerun logger); it sees host data only. ``goal_image`` may be its
-    :class:`~ovs_jax.ImageFeatures` (described once); ``detector`` and
+    :class:`~ovs_jax.perception.ImageFeatures` (described once); ``detector`` and
     ``max_features`` (keypoints per image, default 1000 to bound the matching
     time) go to :func:`ovs_jax.estimate_goal_pose`.
 
@@ -135,7 +135,7 @@ def run_rendered_trial(
     check_positive(t_f, "t_f")
     lm_pts, lm_pix = check_trial_inputs(scenario, landmarks, weights)
     if not isinstance(renderer, Renderer):
-        raise TypeError(f"renderer must be an ovs_jax.Renderer, got {type(renderer).__name__}")
+        raise TypeError(f"renderer must be an ovs_jax.world.Renderer, got {type(renderer).__name__}")
     if not isinstance(goal_image, ImageFeatures):
         goal_image = describe_image(goal_image, detector=detector, max_features=max_features)
     camera, vehicle = scenario.camera, scenario.vehicle

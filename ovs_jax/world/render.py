@@ -45,7 +45,7 @@ NO_HIT_DEPTH = np.inf
 @jax.tree_util.register_dataclass
 @dataclasses.dataclass(frozen=True)
 class SceneArrays:
-    """A :class:`~ovs_jax._scene.Scene` as a pytree of JAX arrays (see :func:`scene_arrays`)."""
+    """A :class:`~ovs_jax.world.Scene` as a pytree of JAX arrays (see :func:`scene_arrays`)."""
 
     origins: jax.Array  # (Q, 3)
     edge_u: jax.Array  # (Q, 3)
@@ -285,7 +285,7 @@ def render(scene: SceneArrays, camera: Camera, position, rotation) -> Render:
       :class:`Render` with image ``(H, W, 3)``/``(H, W)`` uint8, depth ``(H, W)``.
     """
     if not isinstance(scene, SceneArrays):
-        raise TypeError("scene must be SceneArrays (ovs_jax.scene_arrays(ovs_jax.load_scene()))")
+        raise TypeError("scene must be SceneArrays (ovs_jax.world.scene_arrays(ovs_jax.load_scene()))")
     position = as_float_array(position, "position", (3,))
     rotation = as_float_array(rotation, "rotation", (3, 3))
     return render_jit(scene, camera, position, rotation)

@@ -16,7 +16,7 @@ along u and its rows run against v (image up = +v), repeated ``repeat`` times. A
 box becomes five quads (no bottom) with outward normals: the ``front`` texture on
 its -x face (the one the default camera looks at), ``sides`` on the others.
 Textures are loaded with OpenCV, resized to ``TEXTURE_SIZE`` square and stored as
-a mip pyramid for :mod:`ovs_jax._render`.
+a mip pyramid for :mod:`ovs_jax.world.render`.
 """
 
 from __future__ import annotations
@@ -44,7 +44,7 @@ DEFAULT_SCENE = "default.json"
 
 @dataclasses.dataclass(frozen=True)
 class Scene:
-    """A loaded scene (NumPy arrays; see :func:`ovs_jax.render` for the pytree).
+    """A loaded scene (NumPy arrays; see :func:`ovs_jax.world.render.render` for the pytree).
 
     Attributes:
       names: quad names, Q of them.
