@@ -135,7 +135,9 @@ def run_rendered_trial(
     check_positive(t_f, "t_f")
     lm_pts, lm_pix = check_trial_inputs(scenario, landmarks, weights)
     if not isinstance(renderer, Renderer):
-        raise TypeError(f"renderer must be an ovs_jax.world.Renderer, got {type(renderer).__name__}")
+        raise TypeError(
+            f"renderer must be an ovs_jax.world.Renderer, got {type(renderer).__name__}"
+        )
     if not isinstance(goal_image, ImageFeatures):
         goal_image = describe_image(goal_image, detector=detector, max_features=max_features)
     camera, vehicle = scenario.camera, scenario.vehicle

@@ -229,7 +229,9 @@ def check_trial_inputs(scenario, landmarks, weights):
     if not isinstance(scenario, Scenario):
         raise TypeError(f"scenario must be an ovs_jax.Scenario, got {type(scenario).__name__}")
     if not isinstance(landmarks, Landmarks):
-        raise TypeError(f"landmarks must be ovs_jax.perception.Landmarks, got {type(landmarks).__name__}")
+        raise TypeError(
+            f"landmarks must be ovs_jax.perception.Landmarks, got {type(landmarks).__name__}"
+        )
     pts = as_float_array(landmarks.points, "landmarks.points", (None, 3))
     gpix = as_float_array(landmarks.goal_pixels, "landmarks.goal_pixels", (pts.shape[0], 2))
     if pts.shape[0] == 0:

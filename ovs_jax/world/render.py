@@ -285,7 +285,9 @@ def render(scene: SceneArrays, camera: Camera, position, rotation) -> Render:
       :class:`Render` with image ``(H, W, 3)``/``(H, W)`` uint8, depth ``(H, W)``.
     """
     if not isinstance(scene, SceneArrays):
-        raise TypeError("scene must be SceneArrays (ovs_jax.world.scene_arrays(ovs_jax.load_scene()))")
+        raise TypeError(
+            "scene must be SceneArrays (ovs_jax.world.scene_arrays(ovs_jax.load_scene()))"
+        )
     position = as_float_array(position, "position", (3,))
     rotation = as_float_array(rotation, "rotation", (3, 3))
     return render_jit(scene, camera, position, rotation)
