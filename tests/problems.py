@@ -7,3 +7,16 @@ from ovs_jax.experiments.problems import (  # noqa: F401
     facade_features,
     facade_problem,
 )
+
+_CANONICAL = facade_problem(0)
+START = _CANONICAL.start
+"""The canonical start: (0, 0, 2) m at rest, heading 0."""
+GOAL = _CANONICAL.goal
+"""The canonical goal: hover at (8, 2, 2) m, heading 0."""
+T_F = _CANONICAL.t_f
+"""The canonical final time [s]."""
+
+SMALL_DIFFERENTIABLE = dict(
+    num_control_points=12, num_segments=16, max_iterations=100, rtol=1e-10, polish_iterations=3
+)
+"""Small solves converged tightly and polished, for gradients against finite differences."""

@@ -4,14 +4,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from problems import facade_features
+from problems import SMALL_DIFFERENTIABLE, START, facade_features
 
 import ovs_jax as ov
 
-START = ov.State.at_rest([0.0, 0.0, 2.0])
-SMALL = dict(
-    num_control_points=12, num_segments=16, max_iterations=100, rtol=1e-10, polish_iterations=3
-)
+SMALL = SMALL_DIFFERENTIABLE
 
 
 @pytest.fixture(scope="module")

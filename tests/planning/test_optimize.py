@@ -2,15 +2,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from problems import facade_features
+from problems import GOAL, START, T_F, facade_features
 
 import ovs_jax as ov
 from ovs_jax.planning import optimize as opt
 from ovs_jax.vehicles import quadrotor as qr
-
-START = ov.State.at_rest([0.0, 0.0, 2.0])
-GOAL = ov.HoverGoal(np.array([8.0, 2.0, 2.0]), 0.0)
-T_F = 3.0
 
 
 @pytest.fixture(scope="module")
