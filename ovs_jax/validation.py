@@ -16,13 +16,52 @@ import jax.numpy as jnp
 import numpy as np
 
 __all__ = [
+    "MAX_IMAGE_PIXELS",
+    "MAX_IMAGE_SIDE",
     "as_float_array",
+    "check_image_size",
+    "check_rotation",
     "check_int",
     "check_positive",
     "default_float",
     "is_concrete",
     "is_host_value",
 ]
+
+
+MAX_IMAGE_SIDE = 16384
+"""Largest image (and camera) width or height accepted [px]."""
+MAX_IMAGE_PIXELS = 1 << 26
+"""Largest image (and camera) pixel count accepted (67 M: every real sensor fits; a
+30000 × 30000 camera would make the renderer allocate hundreds of GB)."""
+
+
+def check_image_size(width: int, height: int, name: str) -> None:
+    """Raise ``ValueError`` unless ``1 ≤ width, height ≤ MAX_IMAGE_SIDE`` and
+    ``width · height ≤ MAX_IMAGE_PIXELS``."""
+    if not (1 <= width <= MAX_IMAGE_SIDE and 1 <= height <= MAX_IMAGE_SIDE):
+        raise ValueError(
+            f"{name} is {width}×{height} px; width and height must be in 1..{MAX_IMAGE_SIDE}"
+        )
+    if width * height > MAX_IMAGE_PIXELS:
+        raise ValueError(
+            f"{name} is {width}×{height} = {width * height} px; at most {MAX_IMAGE_PIXELS} "
+            "pixels are supported"
+        )
+
+
+def check_rotation(r, name: str, *, tol: float = 1e-6):
+    """Raise ``ValueError`` unless every concrete ``(..., 3, 3)`` ``r`` is a rotation:
+    ``‖RᵀR - I‖_max ≤ tol`` and ``det R > 0``. Tracers pass (values unknown)."""
+    if not is_concrete(r):
+        return
+    a = np.asarray(r, dtype=np.float64)
+    err = np.abs(np.swapaxes(a, -1, -2) @ a - np.eye(3)).max(initial=0.0)
+    if not err <= tol or np.any(np.linalg.det(a) <= 0):
+        raise ValueError(
+            f"{name} must be a rotation matrix (orthonormal, det +1): |RᵀR - I| = {err:.2e}"
+            + ("" if np.all(np.linalg.det(a) > 0) else ", det ≤ 0")
+        )
 
 
 def is_concrete(x) -> bool:

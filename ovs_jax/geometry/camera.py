@@ -24,7 +24,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ..validation import as_float_array, check_int, check_positive, is_host_value
+from ..validation import (
+    as_float_array,
+    check_image_size,
+    check_int,
+    check_positive,
+    is_host_value,
+)
 from .rotations import pitch_rotation
 
 __all__ = [
@@ -58,6 +64,10 @@ class Camera:
     Fields ``fx, fy, cx, cy`` [px] and ``pitch`` [rad] are pytree leaves (they
     can be traced and differentiated); ``width`` and ``height`` [px] are static.
     Build one directly, with :meth:`from_matrix` (3×3 K) or :meth:`from_fov`.
+
+    Raises ``ValueError`` for fx, fy ≤ 0, non-finite values, or a size outside
+    ``1..MAX_IMAGE_SIDE`` (16384) px per side / above ``MAX_IMAGE_PIXELS`` (2²⁶) in all
+    (:mod:`ovs_jax.validation`).
     """
 
     fx: float | jax.Array
@@ -75,6 +85,7 @@ class Camera:
             return
         check_int(self.width, "Camera.width", minimum=1)
         check_int(self.height, "Camera.height", minimum=1)
+        check_image_size(self.width, self.height, "the camera")
         check_positive(self.fx, "Camera.fx")
         check_positive(self.fy, "Camera.fy")
         for name in ("cx", "cy", "pitch"):

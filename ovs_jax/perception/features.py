@@ -13,9 +13,11 @@ import cv2
 import numpy as np
 
 from ..geometry.camera import Camera
+from ..validation import check_image_size
 
 __all__ = [
     "DETECTORS",
+    "MIN_IMAGE_SIDE",
     "FeatureMatches",
     "ImageFeatures",
     "backproject_depth",
@@ -56,12 +58,15 @@ def to_gray_uint8(image, name: str = "image") -> np.ndarray:
 
     Raises:
       TypeError: not a NumPy array, or an unsupported dtype.
-      ValueError: empty, wrong number of dimensions/channels, or NaN/inf pixels.
+      ValueError: empty, larger than :data:`ovs_jax.validation.MAX_IMAGE_PIXELS`, wrong
+        number of dimensions/channels, or NaN/inf pixels.
     """
     if not isinstance(image, np.ndarray):
         raise TypeError(f"{name} must be a numpy array, got {type(image).__name__}")
     if image.size == 0:
         raise ValueError(f"{name} is empty (shape {image.shape})")
+    if image.ndim >= 2:
+        check_image_size(image.shape[1], image.shape[0], name)
     if image.ndim == 3 and image.shape[2] == 1:
         image = image[:, :, 0]
     if image.ndim not in (2, 3) or (image.ndim == 3 and image.shape[2] not in (3, 4)):
@@ -102,19 +107,37 @@ class ImageFeatures(NamedTuple):
     shape: tuple[int, int]
 
 
+MIN_IMAGE_SIDE = 2
+"""Images narrower or lower than this have no keypoints (OpenCV's ORB fails on them)."""
+
+
 def describe_image(image, *, detector: str = "sift", max_features: int | None = None):
-    """Detect and describe keypoints of an image once: :class:`ImageFeatures`."""
+    """Detect and describe keypoints of an image once: :class:`ImageFeatures`.
+
+    An image with a side below :data:`MIN_IMAGE_SIDE` has no keypoints (K = 0).
+    """
     check_max_features(max_features)
     gray = to_gray_uint8(image, "image")
     det, _ = make_detector(detector, max_features)
-    kps, desc = det.detectAndCompute(gray, None)
+    if min(gray.shape) < MIN_IMAGE_SIDE:
+        return ImageFeatures(np.zeros((0, 2)), None, detector, max_features, gray.shape)
+    try:
+        kps, desc = det.detectAndCompute(gray, None)
+    except cv2.error as exc:  # pragma: no cover - OpenCV's own limits beyond the checks
+        raise ValueError(
+            f"OpenCV {detector} cannot describe the {gray.shape} image: {exc}"
+        ) from exc
     pix = np.array([k.pt for k in kps], dtype=np.float64).reshape(-1, 2)
     return ImageFeatures(pix, desc, detector, max_features, gray.shape)
 
 
 def check_max_features(max_features):
     """Raise ``ValueError`` unless ``max_features`` is None or an int >= 1."""
-    if max_features is not None and int(max_features) < 1:
+    if max_features is None:
+        return
+    if isinstance(max_features, bool) or not isinstance(max_features, int | np.integer):
+        raise TypeError(f"max_features must be an int or None, got {type(max_features).__name__}")
+    if int(max_features) < 1:
         raise ValueError(f"max_features must be >= 1 or None, got {max_features}")
 
 

@@ -8,8 +8,9 @@ import enum
 import numpy as np
 
 from ..geometry.camera import Camera
+from ..validation import check_int
 from .features import ImageFeatures, backproject_depth, match_features, to_gray_uint8
-from .pnp import PnPStatus, gravity_from_body, solve_pnp_4dof
+from .pnp import MIN_POINTS, PnPStatus, gravity_from_body, solve_pnp_4dof
 
 __all__ = [
     "GoalPose",
@@ -70,22 +71,22 @@ class GoalPose:
         """``status == OK``."""
         return self.status == GoalPoseStatus.OK
 
-
-def _failure(status, num_matches=0, num_valid=0) -> GoalPose:
-    nan = np.full(3, np.nan)
-    return GoalPose(
-        GoalPoseStatus(status),
-        nan,
-        float("nan"),
-        np.full((4, 4), np.nan),
-        np.zeros((0, 3)),
-        np.zeros((0, 2)),
-        np.zeros((0, 2)),
-        num_matches,
-        num_valid,
-        0,
-        float("nan"),
-    )
+    @classmethod
+    def failure(cls, status, num_matches: int = 0, num_valid_depth: int = 0) -> GoalPose:
+        """No pose: ``status`` (not OK), NaN position, yaw and ``T_cam_goal``, no inliers."""
+        return cls(
+            GoalPoseStatus(status),
+            np.full(3, np.nan),
+            float("nan"),
+            np.full((4, 4), np.nan),
+            np.zeros((0, 3)),
+            np.zeros((0, 2)),
+            np.zeros((0, 2)),
+            num_matches,
+            num_valid_depth,
+            0,
+            float("nan"),
+        )
 
 
 def estimate_goal_pose(
@@ -124,7 +125,8 @@ def estimate_goal_pose(
       max_features: keypoints kept per image (None: all).
       threshold: RANSAC inlier threshold [px].
       iterations: RANSAC samples.
-      min_inliers: consensus needed for status OK (docs/design.md §6 failure rule: 8).
+      min_inliers: consensus needed for status OK (docs/design.md §6 failure rule: 8;
+        at least 3).
       seed: RANSAC seed.
 
     Returns:
@@ -135,6 +137,7 @@ def estimate_goal_pose(
     """
     if not isinstance(camera, Camera):
         raise TypeError(f"camera must be an ovs_jax.Camera, got {type(camera).__name__}")
+    min_inliers = check_int(min_inliers, "min_inliers", minimum=MIN_POINTS)
     expect = (camera.height, camera.width)
     for name, img in (("image", image), ("goal_image", goal_image)):
         shape = img.shape if isinstance(img, ImageFeatures) else to_gray_uint8(img, name).shape
@@ -149,14 +152,14 @@ def estimate_goal_pose(
         image, goal_image, detector=detector, ratio=ratio, max_features=max_features
     )
     if matches.num_keypoints == 0 or matches.num_goal_keypoints == 0:
-        return _failure(GoalPoseStatus.NO_FEATURES)
+        return GoalPose.failure(GoalPoseStatus.NO_FEATURES)
     m = len(matches.pixels)
     if m == 0:
-        return _failure(GoalPoseStatus.NO_MATCHES)
+        return GoalPose.failure(GoalPoseStatus.NO_MATCHES)
     pts_c, valid = backproject_depth(camera, matches.pixels, depth)
     nv = int(valid.sum())
-    if nv < 2:
-        return _failure(GoalPoseStatus.TOO_FEW_CORRESPONDENCES, m, nv)
+    if nv < MIN_POINTS:
+        return GoalPose.failure(GoalPoseStatus.TOO_FEW_CORRESPONDENCES, m, nv)
     pts_c, pix, gpix = pts_c[valid], matches.pixels[valid], matches.goal_pixels[valid]
     res = solve_pnp_4dof(
         pts_c,
@@ -166,16 +169,16 @@ def estimate_goal_pose(
         pitch=pitch,
         threshold=threshold,
         iterations=iterations,
-        min_inliers=min(min_inliers, max(nv, 2)),
+        min_inliers=min(min_inliers, nv),
         seed=seed,
     )
     status = int(res.status)
     inl = np.asarray(res.inliers)
     k = int(inl.sum())
     if status == PnPStatus.NONFINITE:
-        return _failure(GoalPoseStatus.NONFINITE, m, nv)
+        return GoalPose.failure(GoalPoseStatus.NONFINITE, m, nv)
     if status != PnPStatus.OK or k < min_inliers:
-        out = _failure(GoalPoseStatus.TOO_FEW_INLIERS, m, nv)
+        out = GoalPose.failure(GoalPoseStatus.TOO_FEW_INLIERS, m, nv)
         return dataclasses.replace(out, num_inliers=k)
     r_g_c = np.asarray(gravity_from_body(roll, pitch) @ camera.body_to_camera)
     pts_g = pts_c[inl] @ r_g_c.T

@@ -41,6 +41,7 @@ from ..geometry.rotations import pitch_rotation, roll_rotation, yaw_rotation
 from ..validation import as_float_array, check_int, check_positive, default_float
 
 __all__ = [
+    "MIN_POINTS",
     "PnPResult",
     "PnPStatus",
     "gravity_from_body",
@@ -51,6 +52,9 @@ __all__ = [
     "solve_pnp_4dof",
 ]
 
+MIN_POINTS = 3
+"""Fewest correspondences (and inliers) a pose is accepted from: any two fit the
+2-point minimal solver exactly."""
 PREEMPTIVE_POINTS = 32
 """RANSAC scores every hypothesis on this many random points first ..."""
 PREEMPTIVE_KEEP = 32
@@ -439,7 +443,8 @@ def _pnp_core(
         PnPStatus.NONFINITE,
         jnp.where(num < min_inliers, PnPStatus.TOO_FEW_INLIERS, PnPStatus.OK),
     )
-    status = jnp.where(jnp.sum(valid) < 2, PnPStatus.TOO_FEW_POINTS, status)
+    # Any 2 points fit the 2-point solver exactly: at least 3 are needed to test a pose.
+    status = jnp.where(jnp.sum(valid) < MIN_POINTS, PnPStatus.TOO_FEW_POINTS, status)
     # T_cam_goal: goal camera (R_G,Cg = Rz(ψ) R_BC, origin t) in the current camera frame.
     r_g_cc = r_gb @ r_bc
     rot = r_g_cc.T @ yaw_rotation(pose[3]) @ r_bc
@@ -453,14 +458,16 @@ def _pnp_core(
 def _unpack(out, n: int) -> PnPResult:
     """:class:`PnPResult` (NumPy values) from :func:`_pnp_core`'s output vector."""
     out = np.asarray(out)
+    status = np.int32(out[22])
+    pose = out[:20] if status == PnPStatus.OK else np.full(20, np.nan, out.dtype)
     return PnPResult(
-        out[:3],
-        out[3],
-        out[4:20].reshape(4, 4),
+        pose[:3],
+        pose[3],
+        pose[4:20].reshape(4, 4),
         out[23 : 23 + n] > 0,
         np.int64(out[20]),
         out[21],
-        np.int32(out[22]),
+        status,
     )
 
 
@@ -497,13 +504,17 @@ def solve_pnp_4dof(
       threshold: RANSAC inlier threshold [px] (authors: 10).
       iterations: RANSAC samples of 2 points (authors: 200).
       refine_iterations: Gauss–Newton iterations per refinement round.
-      min_inliers: fewer inliers gives status TOO_FEW_INLIERS.
+      min_inliers: fewer inliers gives status TOO_FEW_INLIERS (at least
+        :data:`MIN_POINTS` = 3: any two points fit the 2-point solver exactly, so a
+        consensus of two says nothing).
       seed: seed of the RANSAC samples (an int; the same seed gives the same
         samples; used modulo 2³¹, or 2²⁴ without x64).
 
     Returns:
       :class:`PnPResult`; the goal's position and yaw are in the current
-      gravity-aligned body frame G. ``inliers`` has length N.
+      gravity-aligned body frame G. ``inliers`` has length N. Unless the status is
+      OK, ``position``, ``yaw`` and ``T_cam_goal`` are NaN (no pose; fewer than
+      :data:`MIN_POINTS` points gives TOO_FEW_POINTS).
     """
     pts = as_float_array(points_3d, "points_3d", (None, 3))
     pix = as_float_array(pixels, "pixels", (None, 2))
@@ -512,7 +523,7 @@ def solve_pnp_4dof(
     check_positive(threshold, "threshold")
     iterations = check_int(iterations, "iterations", minimum=1)
     refine_iterations = check_int(refine_iterations, "refine_iterations", minimum=0)
-    min_inliers = check_int(min_inliers, "min_inliers", minimum=2)
+    min_inliers = check_int(min_inliers, "min_inliers", minimum=MIN_POINTS)
     dtype = default_float()  # float64 with x64, else float32
     seed = check_int(seed, "seed") % (1 << (31 if dtype == np.float64 else 24))  # exact in dtype
     n = pts.shape[0]

@@ -7,7 +7,9 @@ particular solution ``K_R = pinv(B) Y`` and the nullspace basis ``B_N`` give eve
 ``K = B_N S + K_R`` that meets them exactly. At the samples t_k = k t_f / N the flat
 derivatives are affine in S, ``F[k] = F_R[k] + G[:, k] S`` with
 ``G = t_f^{-d} Φ_d B_N``. The initial S fits a smooth straight line (cold) or the
-previous plan (warm).
+previous plan (warm: its derivatives when it has the same layout, its positions
+when it has another number of control points; with ``compare_cold_start`` whichever
+of the warm fit and the cold start costs less).
 """
 
 from __future__ import annotations
@@ -21,7 +23,7 @@ from . import bezier as bz
 from .cost import SampleData, sample_normal, sample_residual
 from .problem import PlannerConfig, PlanningProblem
 
-__all__ = ["Discretization", "discretize", "smooth_ramp"]
+__all__ = ["Discretization", "cold_start", "discretize", "smooth_ramp"]
 
 
 def smooth_ramp(s):
@@ -72,6 +74,14 @@ class Discretization(NamedTuple):
         return 0.5 * jnp.sum(self.residual_vector(s) ** 2)
 
 
+def cold_start(spec, config: PlannerConfig, k_r, s_samples, start_flat, goal_flat, t_f):
+    """The cold-start weights S (paper eq. 2): the fit of a straight line from
+    ``start_flat (m,)`` to ``goal_flat (m,)`` under the septic :func:`smooth_ramp`."""
+    ramp = smooth_ramp(s_samples)[:, None]
+    y_init = start_flat[None] + ramp * (goal_flat - start_flat)[None]
+    return bz.fit_weights(spec, k_r, s_samples, y_init, t_f, smooth_weight=config.smooth_weight)
+
+
 def discretize(problem: PlanningProblem, config: PlannerConfig) -> Discretization:
     """Boundary conditions, initial guess, bases and sample data of one solve (no batch dims)."""
     spec, num_segments = config.spec, config.num_segments
@@ -87,7 +97,16 @@ def discretize(problem: PlanningProblem, config: PlannerConfig) -> Discretizatio
     s_samples = jnp.linspace(0.0, 1.0, num_segments + 1, dtype=dtype)
     times = s_samples * t_f
     warm = problem.warm_start
-    if warm is not None:
+    if warm is not None and warm.control_points.shape[-2] != spec.num_control_points:
+        # A previous plan of another layout: its derivatives of a different degree
+        # cannot be matched all at once (a lower degree fits them wildly), so fit its
+        # positions with the cold start's smoothing instead (paper eq. 2).
+        y_prev = bz.evaluate_held(warm.control_points, warm.offset + times, warm.t_f, 0)[0]
+        y_prev = vehicle.align_flat(y_prev, y0[0])
+        s_init = bz.fit_weights(
+            spec, k_r, s_samples, y_prev, t_f, smooth_weight=config.smooth_weight
+        )
+    elif warm is not None:
         # Warm start: fit all derivatives 0..d of the previous plan, shifted by its
         # offset. Past the previous plan's end it hovers (zero derivatives).
         d_init = bz.evaluate_held(warm.control_points, warm.offset + times, warm.t_f, order)
@@ -96,11 +115,7 @@ def discretize(problem: PlanningProblem, config: PlannerConfig) -> Discretizatio
         targets = d_init * scale[:, None, None]  # normalized-time derivatives
         s_init = bz.fit_derivatives(spec, k_r, targets)
     else:
-        ramp = smooth_ramp(s_samples)[:, None]
-        y_init = y0[0][None] + ramp * (y1[0] - y0[0])[None]
-        s_init = bz.fit_weights(
-            spec, k_r, s_samples, y_init, t_f, smooth_weight=config.smooth_weight
-        )
+        s_init = cold_start(spec, config, k_r, s_samples, y0[0], y1[0], t_f)
 
     nk = spec.num_control_points
     b_null = jnp.asarray(spec.nullspace, dtype)
@@ -126,4 +141,11 @@ def discretize(problem: PlanningProblem, config: PlannerConfig) -> Discretizatio
         feature_weights=feature_weights,
         time_step=t_f / num_segments,
     )
-    return Discretization(s_init, basis, offset, k_r, times, data)
+    disc = Discretization(s_init, basis, offset, k_r, times, data)
+    if warm is not None and config.compare_cold_start:
+        # Start from the better of the warm fit and the cold start (a NaN warm cost
+        # picks the cold start).
+        s_cold = cold_start(spec, config, k_r, s_samples, y0[0], y1[0], t_f)
+        better = disc.cost(s_init) <= disc.cost(s_cold)
+        disc = disc._replace(s_init=jnp.where(better, s_init, s_cold))
+    return disc

@@ -19,7 +19,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ..geometry.camera import Camera
+from ..geometry.camera import DEFAULT_NEAR, Camera, world_to_camera
 from ..validation import as_float_array, check_int, check_positive, default_float, is_concrete
 from ..vehicles.defaults import default_vehicle
 from ..vehicles.protocol import FlatVehicle
@@ -29,7 +29,7 @@ from .cost import mean_pixel_error
 from .discretization import discretize
 from .implicit import optimal_cost, optimal_weights
 from .problem import Features, PlannerConfig, PlanningProblem, WarmStart
-from .solver import SolverOptions
+from .solver import SolverOptions, SolverStatus
 from .trajectory import Trajectory
 
 __all__ = [
@@ -57,14 +57,26 @@ def solve(problem: PlanningProblem, config: PlannerConfig) -> Trajectory:
     k_opt = bz.control_points(config.spec, s_opt, disc.k_r)
     st, controls = problem.vehicle.flat_to_state_and_controls(disc.flats(s_opt))
     features = problem.features
+    status = info.status
     if features.points.shape[0] > 0:
-        img = jax.vmap(
-            lambda p, r: mean_pixel_error(
+
+        def seen(p, r):  # mean pixel error, and whether any feature is in front
+            err = mean_pixel_error(
                 problem.camera, features.points, features.pixels, features.mask, p, r
             )
-        )(st.position, st.rotation)
+            depth = world_to_camera(features.points, p, r, problem.camera)[:, 2]
+            return err, jnp.any((depth > DEFAULT_NEAR) & (features.mask > 0))
+
+        img, in_front = jax.vmap(seen)(st.position, st.rotation)
+        # At the goal (the last sample, hovering there) the features must be in front
+        # of the camera: their goal pixels were seen from there.
+        blind = (jnp.asarray(problem.weights.image) > 0) & ~in_front[-1]
+        status = jnp.where(
+            (status != SolverStatus.NONFINITE) & blind, SolverStatus.FEATURES_BEHIND_CAMERA, status
+        )
     else:
         img = jnp.zeros_like(disc.times)
+    info = dataclasses.replace(info, status=status.astype(info.status.dtype))
     return Trajectory(
         times=disc.times,
         position=st.position,
@@ -267,7 +279,12 @@ def optimize_trajectory(
         :func:`ovs_jax.vehicles.default_vehicle`, the paper's quadrotor).
       num_control_points: n_k (> 2(b+1); > 8 for the quadrotor); num_segments: N.
       init: a previous :class:`Trajectory` to warm-start from (MPC); the new
-        initial guess fits its flat outputs at ``init_offset + t`` (clipped to its t_f).
+        initial guess fits its flat outputs at ``init_offset + t`` (past its t_f it
+        hovers): all derivatives when it has ``num_control_points`` control points,
+        its positions (with the cold start's smoothing) when it has another number.
+        The solve starts from whichever of this fit and the cold start (eq. 2)
+        costs less, so a poor ``init`` cannot end worse than where a cold solve
+        begins.
       init_offset: [s], time elapsed on ``init`` since it was planned.
       max_iterations: Gauss–Newton iteration cap.
       feature_mask: optional ``(M,)`` weights in [0, 1]; 0 masks a padded slot.
@@ -291,7 +308,10 @@ def optimize_trajectory(
     has leading dim B.
 
     Returns:
-      :class:`Trajectory` (check ``traj.info.status``; never raises inside jit).
+      :class:`Trajectory` (check ``traj.info.status``, a :class:`SolverStatus`: an OVS
+      plan whose features are all behind the camera at the goal pose, where their
+      goal pixels were seen from, is ``FEATURES_BEHIND_CAMERA``; never raises inside
+      jit).
 
     Raises:
       ValueError: malformed input (shapes, NaN/inf, t_f ≤ 0, H > 0 with no
@@ -450,6 +470,12 @@ def prepare(
     if init is not None:
         if not isinstance(init, Trajectory):
             raise TypeError(f"init must be a Trajectory, got {type(init).__name__}")
+        m = init.control_points.shape[-1]
+        if m != spec.num_outputs or init.control_points.shape[-2] < 2:
+            raise ValueError(
+                f"init has control points of shape {tuple(init.control_points.shape)}: a "
+                f"plan of another vehicle (this one has {spec.num_outputs} flat outputs)"
+            )
         warm_start = WarmStart(
             init.control_points, init.t_f, as_float_array(init_offset, "init_offset")
         )
@@ -465,7 +491,9 @@ def prepare(
         warm_start=warm_start,
     )
     polish_iterations = check_int(polish_iterations, "polish_iterations", minimum=0)
-    config = PlannerConfig(spec, num_segments, options, float(smooth_weight), polish_iterations)
+    config = PlannerConfig(
+        spec, num_segments, options, float(smooth_weight), polish_iterations, init is not None
+    )
     return PreparedProblem(problem, config, batch_axes(problem))
 
 

@@ -96,6 +96,10 @@ class PlannerConfig:
       options: :class:`~ovs_jax.planning.solver.SolverOptions`.
       smooth_weight: weight of the snap rows of the cold-start fit (paper eq. 2).
       polish_iterations: exact-Newton steps after Gauss–Newton (0: none).
+      compare_cold_start: with a warm start, start from whichever of the warm fit and
+        the cold start (eq. 2) costs less (the one-shot
+        :func:`ovs_jax.optimize_trajectory` does; the MPC loop, whose warm starts are
+        its own previous plans, does not pay for the extra evaluations).
     """
 
     spec: BezierSpec
@@ -103,3 +107,4 @@ class PlannerConfig:
     options: SolverOptions
     smooth_weight: float = 1e-3
     polish_iterations: int = 0
+    compare_cold_start: bool = False

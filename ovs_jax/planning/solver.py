@@ -44,11 +44,19 @@ __all__ = [
 
 
 class SolverStatus(enum.IntEnum):
-    """Result codes of the trajectory solver (``SolverInfo.status``)."""
+    """Result codes of the trajectory solver (``SolverInfo.status``).
+
+    CONVERGED, MAX_ITERATIONS and NONFINITE come from the iterations.
+    FEATURES_BEHIND_CAMERA is set by :func:`ovs_jax.planning.solve` on an OVS plan
+    (H > 0) with no (unmasked) feature in front of the camera at the goal pose: the
+    goal pixels cannot be the features' projections there, so the image term is
+    meaningless whatever the iterations did.
+    """
 
     CONVERGED = 0
     MAX_ITERATIONS = 1
     NONFINITE = 2
+    FEATURES_BEHIND_CAMERA = 3
 
 
 @dataclasses.dataclass(frozen=True)

@@ -233,10 +233,13 @@ def plan_ok(plan: Trajectory):
 
 
 def stop_flags(state: State, goal_position, t, t_f, options: MPCOptions):
-    """(converged, timed out, crashed) at a re-plan instant."""
+    """(converged, timed out, crashed) at a re-plan instant; a state that is not finite
+    (a diverged flight) counts as crashed."""
     near = (jnp.linalg.norm(state.position - goal_position) < options.goal_tolerance) & (
         jnp.linalg.norm(state.velocity) < options.speed_tolerance
     )
     timeout = t >= t_f + options.margin - 1e-9
-    crashed = state.position[2] < options.ground_clearance
+    crashed = (state.position[2] < options.ground_clearance) | ~jnp.all(
+        jnp.isfinite(state.position)
+    )
     return near, timeout, crashed

@@ -19,12 +19,12 @@ import numpy as np
 from ..geometry.camera import Camera
 from ..geometry.rotations import yaw_rotation
 from ..perception.features import ImageFeatures, describe_image
-from ..perception.goal_pose import estimate_goal_pose
+from ..perception.goal_pose import GoalPose, GoalPoseStatus, estimate_goal_pose
 from ..perception.landmarks import Landmarks
 from ..planning.problem import Features
 from ..validation import check_positive
 from ..vehicles.state import HoverGoal, State
-from ..world.render import Renderer
+from ..world.render import Render, Renderer
 from .mpc import (
     ReplanInputs,
     execute_plan_jit,
@@ -63,9 +63,19 @@ def sense_rendered(
     and estimate the goal pose from it (roll and pitch from the true attitude, as from
     an IMU). Returns ``(view, pose, error)`` with
     ``error`` the authors' image error: the mean pixel distance of the inlier pairs
-    (NaN without inliers)."""
-    r = np.asarray(rotation)
-    view = renderer(np.asarray(position), r)
+    (NaN without inliers). A non-finite pose (a diverged flight) gives a blank view and
+    a NONFINITE :class:`~ovs_jax.perception.GoalPose`."""
+    r, position = np.asarray(rotation), np.asarray(position)
+    if not (np.all(np.isfinite(position)) and np.all(np.isfinite(r))):  # a diverged flight
+        h, w = camera.height, camera.width
+        blank = Render(
+            np.zeros((h, w, 3), np.uint8),
+            np.zeros((h, w), np.uint8),
+            np.full((h, w), np.inf),
+            np.full((h, w), -1, np.int32),
+        )
+        return blank, GoalPose.failure(GoalPoseStatus.NONFINITE), float("nan")
+    view = renderer(position, r)
     _, roll, pitch = yaw_roll_pitch(r)
     pose = estimate_goal_pose(
         view.bgr,

@@ -15,7 +15,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..geometry.rotations import yaw_rotation
-from ..validation import as_float_array, is_concrete, is_host_value
+from ..validation import as_float_array, check_rotation, is_concrete, is_host_value
 
 __all__ = ["HoverGoal", "State"]
 
@@ -62,13 +62,7 @@ class State:
             val = getattr(self, field)
             if is_concrete(val) and not np.all(np.isfinite(np.asarray(val))):
                 raise ValueError(f"{name}.{field} contains non-finite values (NaN or inf)")
-        if is_concrete(self.rotation):
-            rr = np.asarray(self.rotation)
-            err = np.abs(np.swapaxes(rr, -1, -2) @ rr - np.eye(3)).max() if rr.size else 0.0
-            if err > 1e-6 or np.any(np.linalg.det(rr) <= 0):
-                raise ValueError(
-                    f"{name}.rotation must be a rotation matrix (max |RᵀR - I| = {err:.2e})"
-                )
+        check_rotation(self.rotation, f"{name}.rotation")
         return self
 
     @classmethod

@@ -25,10 +25,11 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..geometry.camera import DEFAULT_NEAR, Camera
-from ..validation import as_float_array
+from ..validation import as_float_array, check_rotation
 from .scene import Scene
 
 __all__ = [
+    "MAX_RENDER_PIXELS",
     "NO_HIT_DEPTH",
     "Render",
     "Renderer",
@@ -281,6 +282,10 @@ def render(scene: SceneArrays, camera: Camera, position, rotation) -> Render:
       camera: :class:`Camera`.
       position: ``(3,)`` body position [m]; rotation: ``(3, 3)`` R_WB.
 
+    Raises:
+      ValueError: a non-finite position, a rotation that is not orthonormal with
+        det +1 (to 1e-6), or a camera above :data:`MAX_RENDER_PIXELS`.
+
     Returns:
       :class:`Render` with image ``(H, W, 3)``/``(H, W)`` uint8, depth ``(H, W)``.
     """
@@ -288,9 +293,28 @@ def render(scene: SceneArrays, camera: Camera, position, rotation) -> Render:
         raise TypeError(
             "scene must be SceneArrays (ovs_jax.world.scene_arrays(ovs_jax.load_scene()))"
         )
+    position, rotation = _checked_pose(camera, position, rotation)
+    return render_jit(scene, camera, position, rotation)
+
+
+MAX_RENDER_PIXELS = 4096 * 4096
+"""Largest camera the renderer draws (its per-pixel buffers take ~0.2 kB each)."""
+
+
+def _checked_pose(camera, position, rotation):
+    """The checks of every public entry of the renderer: a :class:`Camera` of at most
+    :data:`MAX_RENDER_PIXELS`, a finite ``(3,)`` position, a ``(3, 3)`` rotation."""
+    if not isinstance(camera, Camera):
+        raise TypeError(f"camera must be an ovs_jax.Camera, got {type(camera).__name__}")
+    if camera.width * camera.height > MAX_RENDER_PIXELS:
+        raise ValueError(
+            f"the camera is {camera.width}×{camera.height} px; the renderer draws at most "
+            f"{MAX_RENDER_PIXELS} pixels (4096²)"
+        )
     position = as_float_array(position, "position", (3,))
     rotation = as_float_array(rotation, "rotation", (3, 3))
-    return render_jit(scene, camera, position, rotation)
+    check_rotation(rotation, "rotation")
+    return position, rotation
 
 
 class Renderer:
@@ -301,10 +325,15 @@ class Renderer:
     def __init__(self, scene: Scene, camera: Camera):
         if not isinstance(scene, Scene):
             raise TypeError(f"scene must be an ovs_jax.world.Scene, got {type(scene).__name__}")
+        _checked_pose(camera, np.zeros(3), np.eye(3))
+        self._camera_checked = camera
         self._scene = scene_arrays(scene, jnp.float32)
         self._camera = jax.tree_util.tree_map(lambda a: jnp.asarray(a, jnp.float32), camera)
 
     def __call__(self, position, rotation) -> Render:
+        """Render the view from body pose ``(position (3,), R_WB (3, 3))`` (checked:
+        finite, R a rotation); NumPy arrays."""
+        position, rotation = _checked_pose(self._camera_checked, position, rotation)
         out = render_jit(
             self._scene,
             self._camera,

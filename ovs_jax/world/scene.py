@@ -4,7 +4,7 @@ A scene is a JSON file::
 
     {"sky": [B, G, R],                       # optional background colour
      "textures": {"name": {"package": "skimage", "path": "data/brick.png"}
-                          | {"file": "relative/or/absolute.png"}},
+                          | {"file": "path/relative/to/the/scene/file.png"}},
      "quads": [{"name", "origin": [x,y,z], "u": [..], "v": [..], "texture",
                 "repeat": [ru, rv]}],        # repeat optional, default [1, 1]
      "boxes": [{"name", "min": [..], "max": [..], "front", "sides",
@@ -17,6 +17,14 @@ box becomes five quads (no bottom) with outward normals: the ``front`` texture o
 its -x face (the one the default camera looks at), ``sides`` on the others.
 Textures are loaded with OpenCV, resized to ``TEXTURE_SIZE`` square and stored as
 a mip pyramid for :mod:`ovs_jax.world.render`.
+
+Scene files are meant to be shared, so a scene cannot read the disk at large: a
+``"file"`` texture must resolve (symbolic links followed) inside the scene file's own
+folder, or inside a folder the caller allows (``allow_paths``, ``ovs --allow-path``);
+a ``"package"`` texture must resolve inside that installed package. Every field is
+checked for type, shape, finiteness and range (:data:`LIMITS`), and any texture that
+cannot be used gets the same message (a missing file, an unreadable one and one
+outside the allowed folders are not told apart).
 """
 
 from __future__ import annotations
@@ -31,6 +39,7 @@ import numpy as np
 
 __all__ = [
     "DEFAULT_SCENE",
+    "LIMITS",
     "Scene",
     "SceneError",
     "load_scene",
@@ -40,6 +49,20 @@ TEXTURE_SIZE = 512
 """Textures are resized to this square size (a power of two, for the mip pyramid)."""
 
 DEFAULT_SCENE = "default.json"
+
+LIMITS = dict(
+    coordinate=1e5,  # |origin|, |u|, |v|, box corners [m]
+    repeat=1e4,  # texture repeats per quad edge
+    quads=10_000,  # quads, boxes counting 5 each
+    textures=256,
+    scene_bytes=16 << 20,  # the scene file
+    texture_bytes=64 << 20,  # one texture file
+    texture_pixels=1 << 26,  # one decoded texture
+)
+"""What a scene file may hold (a value outside these limits is a :class:`SceneError`)."""
+_TOP_FIELDS = {"description", "sky", "textures", "quads", "boxes"}
+_QUAD_FIELDS = {"name", "origin", "u", "v", "texture", "repeat"}
+_BOX_FIELDS = {"name", "min", "max", "front", "sides", "side_repeat"}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -71,40 +94,105 @@ class SceneError(ValueError):
     """A malformed scene file; the message names the file and the field."""
 
 
-def _vec(obj, key, where, n=3):
+def _vec(obj, key, where, n=3, limit=LIMITS["coordinate"]):
+    """``obj[key]`` as ``(n,)`` finite float64 with ``|x| ≤ limit``."""
     if key not in obj:
         raise SceneError(f"{where}: missing field '{key}'")
-    try:
-        arr = np.asarray(obj[key], dtype=np.float64)
-    except (TypeError, ValueError) as exc:
-        raise SceneError(f"{where}: field '{key}' must be {n} numbers") from exc
-    if arr.shape != (n,) or not np.all(np.isfinite(arr)):
-        raise SceneError(f"{where}: field '{key}' must be {n} finite numbers, got {obj[key]!r}")
+    val = obj[key]
+    ok = (
+        isinstance(val, list)
+        and len(val) == n
+        and all(isinstance(x, int | float) and not isinstance(x, bool) for x in val)
+    )
+    arr = np.asarray(val, dtype=np.float64) if ok else None
+    if arr is None or not np.all(np.isfinite(arr)) or np.any(np.abs(arr) > limit):
+        raise SceneError(
+            f"{where}: field '{key}' must be a list of {n} finite numbers of magnitude "
+            f"≤ {limit:g}, got {_short(val)}"
+        )
     return arr
 
 
-def _load_texture(spec, name, base: Path, where) -> np.ndarray:
-    if not isinstance(spec, dict):
-        raise SceneError(f"{where}: texture '{name}' must be an object")
+def _short(val) -> str:
+    text = repr(val)
+    return text if len(text) <= 60 else text[:57] + "..."
+
+
+def _name(obj, key, where) -> str:
+    val = obj[key]
+    if not isinstance(val, str) or not val:
+        raise SceneError(f"{where}: field '{key}' must be a non-empty string, got {_short(val)}")
+    return val
+
+
+def _check_fields(obj, allowed, where):
+    if not isinstance(obj, dict):
+        raise SceneError(f"{where}: must be an object, got {_short(obj)}")
+    unknown = sorted(set(obj) - allowed)
+    if unknown:
+        raise SceneError(f"{where}: unknown field(s) {unknown}; allowed: {sorted(allowed)}")
+
+
+def _inside(path: Path, folders) -> bool:
+    return any(path.is_relative_to(folder) for folder in folders)
+
+
+def _texture_path(spec, base: Path, allow_paths) -> Path | None:
+    """The resolved file of a texture spec, or None where it may not be used."""
     if "package" in spec:
-        if "path" not in spec:
-            raise SceneError(f"{where}: texture '{name}': missing field 'path'")
+        package, rel = spec["package"], spec.get("path")
+        if (
+            not isinstance(package, str)
+            or not isinstance(rel, str)
+            or set(spec)
+            != {
+                "package",
+                "path",
+            }
+        ):
+            return None
         try:
-            path = Path(str(importlib.resources.files(spec["package"]).joinpath(spec["path"])))
-        except ModuleNotFoundError as exc:
-            raise SceneError(
-                f"{where}: texture '{name}': package '{spec['package']}' is not installed"
-            ) from exc
+            root = Path(str(importlib.resources.files(package))).resolve()
+        except (ModuleNotFoundError, TypeError, ValueError):
+            return None
+        folders = [root]
     elif "file" in spec:
-        path = Path(spec["file"])
-        path = path if path.is_absolute() else base / path
+        rel = spec["file"]
+        if not isinstance(rel, str) or set(spec) != {"file"}:
+            return None
+        root, folders = base, [base, *allow_paths]
     else:
-        raise SceneError(f"{where}: texture '{name}' needs 'file' or 'package' + 'path'")
-    if not path.is_file():
-        raise SceneError(f"{where}: texture '{name}': file not found: {path}")
-    img = cv2.imread(str(path), cv2.IMREAD_COLOR)
-    if img is None:
-        raise SceneError(f"{where}: texture '{name}': cannot read image file {path}")
+        return None
+    rel_path = Path(rel)
+    if rel_path.is_absolute():
+        if not allow_paths:
+            return None
+        path = rel_path.resolve()
+    else:
+        if ".." in rel_path.parts:
+            return None
+        path = (root / rel_path).resolve()
+    return path if _inside(path, folders) else None
+
+
+def _load_texture(spec, name, base: Path, allow_paths, where) -> np.ndarray:
+    if not isinstance(spec, dict):
+        raise SceneError(f"{where}: texture '{name}' must be an object, got {_short(spec)}")
+    path = _texture_path(spec, base, allow_paths)
+    img = None
+    if path is not None and path.is_file() and path.stat().st_size <= LIMITS["texture_bytes"]:
+        try:
+            img = cv2.imread(str(path), cv2.IMREAD_COLOR)
+        except cv2.error:
+            img = None
+    if img is None or img.size == 0 or img.shape[0] * img.shape[1] > LIMITS["texture_pixels"]:
+        allowed = ", ".join(str(p) for p in (base, *allow_paths))
+        raise SceneError(
+            f"{where}: texture '{name}' {_short(spec)} cannot be used: a texture must be a "
+            f"readable image file (≤ {LIMITS['texture_bytes'] >> 20} MB) given as "
+            f"{{'file': a path inside the scene's folder or an allowed folder ({allowed})}} "
+            "or {'package': an installed package, 'path': a path inside it}"
+        )
     img = cv2.resize(img, (TEXTURE_SIZE, TEXTURE_SIZE), interpolation=cv2.INTER_AREA)
     return img.astype(np.float32) / 255.0
 
@@ -125,17 +213,26 @@ def _mip_pyramid(textures: np.ndarray) -> tuple[np.ndarray, ...]:
     return tuple(levels)
 
 
+def _repeat(obj, key, where):
+    rep = _vec(obj, key, where, 2, LIMITS["repeat"]) if key in obj else np.ones(2)
+    if np.any(rep <= 0):
+        raise SceneError(f"{where}: field '{key}' must be positive, got {rep.tolist()}")
+    return rep.tolist()
+
+
 def _box_quads(box, where):
+    _check_fields(box, _BOX_FIELDS, where)
     lo, hi = _vec(box, "min", where), _vec(box, "max", where)
     if np.any(hi - lo <= 0):
         raise SceneError(f"{where}: 'max' must exceed 'min' in every axis")
     for key in ("front", "sides"):
         if key not in box:
             raise SceneError(f"{where}: missing field '{key}'")
-    sr = box.get("side_repeat", [1, 1])
+        _name(box, key, where)
+    sr = _repeat(box, "side_repeat", where)
     (x0, y0, z0), (x1, y1, z1) = lo, hi
     lx, ly, lz = hi - lo
-    name = box.get("name", where)
+    name = _name(box, "name", where) if "name" in box else where
     faces = [  # (suffix, origin, u, v, texture key); u × v points outward
         ("front", (x0, y1, z0), (0, -ly, 0), (0, 0, lz), "front"),
         ("back", (x1, y0, z0), (0, ly, 0), (0, 0, lz), "sides"),
@@ -146,9 +243,9 @@ def _box_quads(box, where):
     return [
         dict(
             name=f"{name}.{suffix}",
-            origin=o,
-            u=u,
-            v=v,
+            origin=[float(x) for x in o],
+            u=[float(x) for x in u],
+            v=[float(x) for x in v],
             texture=box[key],
             repeat=[1, 1] if key == "front" else sr,
         )
@@ -156,68 +253,108 @@ def _box_quads(box, where):
     ]
 
 
-def load_scene(path: str | Path | None = None) -> Scene:
+def _read_json(path: Path, where: str):
+    try:
+        if path.stat().st_size > LIMITS["scene_bytes"]:
+            raise SceneError(f"{where}: larger than {LIMITS['scene_bytes'] >> 20} MB")
+        return json.loads(path.read_text(encoding="utf-8"))
+    except FileNotFoundError as exc:
+        raise SceneError(f"scene file not found: {path}") from exc
+    except IsADirectoryError as exc:
+        raise SceneError(f"scene file is a folder: {path}") from exc
+    except (OSError, UnicodeDecodeError) as exc:
+        raise SceneError(f"{where}: cannot read the scene file: {exc}") from exc
+    except json.JSONDecodeError as exc:
+        raise SceneError(f"{where}: invalid JSON: {exc}") from exc
+    except RecursionError as exc:
+        raise SceneError(f"{where}: nested too deeply") from exc
+
+
+def _list(data, key, where) -> list:
+    val = data.get(key, [])
+    if not isinstance(val, list):
+        raise SceneError(f"{where}: field '{key}' must be a list, got {_short(val)}")
+    return val
+
+
+def load_scene(path: str | Path | None = None, *, allow_paths=()) -> Scene:
     """Load and validate a scene file (default: the packaged default scene).
 
+    Args:
+      path: the scene JSON file (None: :data:`DEFAULT_SCENE` of the package).
+      allow_paths: folders a ``"file"`` texture may also resolve inside (besides the
+        scene file's own folder); absolute texture paths are refused without them.
+
+    Returns:
+      :class:`Scene`.
+
     Raises:
-      SceneError (a ValueError): a missing or malformed field, a degenerate quad, or a
-        texture that cannot be found or read; the message names the file and field.
+      SceneError (a ValueError): a missing, malformed or out-of-range field
+        (:data:`LIMITS`), a degenerate quad, or a texture that cannot be used; the
+        message names the file and the field.
     """
     if path is None:
         path = Path(str(importlib.resources.files("ovs_jax").joinpath("scenes", DEFAULT_SCENE)))
+    if not isinstance(path, str | Path):
+        raise TypeError(f"path must be a str or Path, got {type(path).__name__}")
+    allowed = []
+    for folder in (allow_paths,) if isinstance(allow_paths, str | Path) else allow_paths:
+        folder = Path(folder).resolve()
+        if not folder.is_dir():
+            raise SceneError(f"allowed texture folder is not a folder: {folder}")
+        allowed.append(folder)
     path = Path(path)
     where = str(path)
-    try:
-        data = json.loads(path.read_text())
-    except FileNotFoundError as exc:
-        raise SceneError(f"scene file not found: {path}") from exc
-    except json.JSONDecodeError as exc:
-        raise SceneError(f"{where}: invalid JSON: {exc}") from exc
-    if not isinstance(data, dict):
-        raise SceneError(f"{where}: the top level must be an object")
-    if "textures" not in data or not isinstance(data["textures"], dict) or not data["textures"]:
+    data = _read_json(path, where)
+    _check_fields(data, _TOP_FIELDS, f"{where}: the top level")
+    textures = data.get("textures")
+    if not isinstance(textures, dict) or not textures:
         raise SceneError(f"{where}: missing field 'textures' (a non-empty object)")
-    quads = list(data.get("quads", []))
-    for i, box in enumerate(data.get("boxes", [])):
+    if len(textures) > LIMITS["textures"]:
+        raise SceneError(f"{where}: more than {LIMITS['textures']} textures")
+    quads = _list(data, "quads", where)
+    boxes = _list(data, "boxes", where)
+    if len(quads) + 5 * len(boxes) > LIMITS["quads"]:
+        raise SceneError(f"{where}: more than {LIMITS['quads']} quads (a box counts 5)")
+    quads = list(quads)
+    for i, box in enumerate(boxes):
         quads += _box_quads(box, f"{where}: boxes[{i}]")
     if not quads:
         raise SceneError(f"{where}: the scene has no 'quads' or 'boxes'")
-    tex_names = tuple(data["textures"])
-    used = {}
+    tex_names = tuple(textures)
     names, origins, us, vs, idx, reps = [], [], [], [], [], []
     for i, q in enumerate(quads):
-        w = f"{where}: quads[{i}] ({q.get('name', '?')})"
+        w = f"{where}: quads[{i}]"
+        _check_fields(q, _QUAD_FIELDS, w)
+        name = _name(q, "name", w) if "name" in q else f"quad{i}"
+        w = f"{w} ({name})"
         o, u, v = _vec(q, "origin", w), _vec(q, "u", w), _vec(q, "v", w)
         if np.linalg.norm(np.cross(u, v)) < 1e-9 * max(1.0, np.linalg.norm(u) * np.linalg.norm(v)):
             raise SceneError(f"{w}: degenerate quad (u and v are parallel or zero)")
         if "texture" not in q:
             raise SceneError(f"{w}: missing field 'texture'")
-        if q["texture"] not in data["textures"]:
+        if _name(q, "texture", w) not in textures:
             raise SceneError(f"{w}: texture '{q['texture']}' is not defined in 'textures'")
-        rep = _vec(q, "repeat", w, 2) if "repeat" in q else np.ones(2)
-        if np.any(rep <= 0):
-            raise SceneError(f"{w}: 'repeat' must be positive")
-        used[q["texture"]] = True
-        names.append(str(q.get("name", f"quad{i}")))
+        names.append(name)
         origins.append(o)
         us.append(u)
         vs.append(v)
         idx.append(tex_names.index(q["texture"]))
-        reps.append(rep)
-    textures = np.stack(
-        [_load_texture(data["textures"][n], n, path.parent, where) for n in tex_names]
+        reps.append(_repeat(q, "repeat", w))
+    images = np.stack(
+        [_load_texture(textures[n], n, path.parent.resolve(), allowed, where) for n in tex_names]
     )
-    sky = np.asarray(data.get("sky", [235, 206, 170]), dtype=np.float64)
-    if sky.shape != (3,):
-        raise SceneError(f"{where}: 'sky' must be 3 numbers (B, G, R)")
+    sky = _vec(data, "sky", where, 3, 255.0) if "sky" in data else np.array([235.0, 206, 170])
+    if np.any(sky < 0):
+        raise SceneError(f"{where}: field 'sky' must be 3 numbers (B, G, R) in [0, 255]")
     return Scene(
         tuple(names),
         np.array(origins),
         np.array(us),
         np.array(vs),
         np.array(idx, dtype=np.int32),
-        np.array(reps),
+        np.array(reps, dtype=np.float64),
         tex_names,
-        _mip_pyramid(textures),
+        _mip_pyramid(images),
         sky / 255.0,
     )
