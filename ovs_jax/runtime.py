@@ -1,4 +1,5 @@
-"""Process-level runtime settings (the edge: touches the OS, not the math).
+"""Process-level runtime settings (the edge: touches the OS, not the math; imports
+only the standard library, so that the command line can use it before JAX loads).
 
 XLA's CPU runtime sizes its thread pool from the process's CPU affinity when the
 backend starts, and runs independent kernels of one program on several threads.
@@ -8,16 +9,24 @@ threads cost more than the parallelism gains: measured here, a warm MPC re-plan
 takes about half as long on one pinned core as on two. :func:`limit_cpu_cores`
 pins the process; it is the approach JAX's maintainers recommend for limiting
 its CPU threads (jax-ml/jax#1539).
+
+:func:`interrupt_exits` makes Ctrl-C end a command promptly: Python runs its SIGINT
+handler only between bytecodes of the main thread, so during an XLA compilation (C++,
+minutes) a KeyboardInterrupt waits, and one raised inside JAX's tracing machinery has
+crashed the interpreter (SIGSEGV).
 """
 
 from __future__ import annotations
 
+import contextlib
 import os
+import signal
+import sys
+import threading
 import warnings
 
-from .validation import check_int
-
 __all__ = [
+    "interrupt_exits",
     "limit_cpu_cores",
 ]
 
@@ -50,7 +59,10 @@ def limit_cpu_cores(num_cores: int) -> list[int]:
       ValueError: ``num_cores`` < 1 or more than the CPUs available.
       OSError: the platform has no ``sched_setaffinity`` (e.g. macOS).
     """
-    num_cores = check_int(num_cores, "num_cores", minimum=1)
+    if isinstance(num_cores, bool) or not isinstance(num_cores, int):
+        raise TypeError(f"num_cores must be an int, got {type(num_cores).__name__}")
+    if num_cores < 1:
+        raise ValueError(f"num_cores must be >= 1, got {num_cores}")
     if not hasattr(os, "sched_setaffinity"):
         raise OSError("limit_cpu_cores needs os.sched_setaffinity (Linux)")
     allowed = sorted(os.sched_getaffinity(0))
@@ -77,3 +89,51 @@ def limit_cpu_cores(num_cores: int) -> list[int]:
             pass
     os.sched_setaffinity(0, cpus)
     return sorted(cpus)
+
+
+@contextlib.contextmanager
+def interrupt_exits(status: int = 130, message: str = "interrupted"):
+    """Within the block, SIGINT (Ctrl-C) ends the process at once with exit status
+    ``status`` (130 = 128 + SIGINT, the shell's convention), after writing ``message``
+    to stderr — whatever the main thread is doing, compiling included.
+
+    How: the C-level signal handler writes the signal number to a pipe
+    (:func:`signal.set_wakeup_fd`) and a watcher thread, blocked on that pipe, wakes
+    and calls :func:`os._exit` (no KeyboardInterrupt unwinds through JAX, no
+    interpreter teardown races XLA's threads). What the block writes must therefore
+    be safe to stop at any instant: the sweep writes its files to a temporary name
+    and renames them. Outside the main thread this does nothing. The previous
+    handler is restored on exit.
+    """
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    read_fd, write_fd = os.pipe()
+    os.set_blocking(write_fd, False)
+
+    def watch():
+        while True:
+            try:
+                data = os.read(read_fd, 64)
+            except OSError:
+                return
+            if not data:
+                return
+            if signal.SIGINT in data:
+                with contextlib.suppress(Exception):
+                    sys.stdout.flush()
+                os.write(2, f"\novs: {message}\n".encode())
+                os._exit(status)
+
+    old_handler = signal.signal(signal.SIGINT, lambda signum, frame: None)
+    old_fd = signal.set_wakeup_fd(write_fd, warn_on_full_buffer=False)
+    watcher = threading.Thread(target=watch, name="sigint-watcher", daemon=True)
+    watcher.start()
+    try:
+        yield
+    finally:
+        signal.set_wakeup_fd(old_fd)
+        signal.signal(signal.SIGINT, old_handler)
+        os.close(write_fd)
+        watcher.join(timeout=1.0)
+        os.close(read_fd)

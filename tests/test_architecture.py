@@ -10,6 +10,8 @@
 
 import ast
 import importlib
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -27,9 +29,12 @@ STAGE_RANK = {
     "world": 3,
     "simulation": 4,
     "experiments": 5,
-    "cli": 6,
-    "": 7,  # the top-level __init__
+    "commands": 6,
+    "cli": 7,
+    "": 8,  # the top-level __init__
 }
+LOCAL_IMPORTS_ALLOWED = {("ovs_jax.cli", "ovs_jax.commands")}
+"""The command line loads the library only after installing its interrupt handling."""
 MAX_LINES = 550
 
 
@@ -153,9 +158,20 @@ def test_no_function_imports_a_module_of_the_package():
     local = [
         f"{module}:{node.lineno} imports {target} inside a function"
         for module, target, _, node, is_local in _internal_edges()
-        if is_local
+        if is_local and (module, target) not in LOCAL_IMPORTS_ALLOWED
     ]
     assert not local, "\n".join(local)
+
+
+def test_the_command_line_and_the_top_level_start_without_jax():
+    """``import ovs_jax`` and ``ovs --help`` import no JAX (the names load on first use)."""
+    code = (
+        "import sys, ovs_jax, ovs_jax.cli; "
+        "assert 'jax' not in sys.modules, 'jax'; "
+        "ovs_jax.Camera; assert 'jax' in sys.modules"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert out.returncode == 0, out.stderr
 
 
 def test_no_module_is_much_longer_than_500_lines():

@@ -58,9 +58,17 @@ def write_json_atomic(path: Path, obj) -> None:
 
 
 def save_track(path: Path, rec) -> None:
-    """A :class:`~ovs_jax.simulation.TrialRecord`'s per-re-plan and flown tracks as ``.npz``."""
+    """A :class:`~ovs_jax.simulation.TrialRecord`'s per-re-plan and flown tracks as ``.npz``
+    (written to a temporary file, then renamed: an interrupt never leaves half a file)."""
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "wb") as fh:
+        _write_track(fh, rec)
+    os.replace(tmp, path)
+
+
+def _write_track(fh, rec) -> None:
     np.savez_compressed(
-        path,
+        fh,
         replan_times=rec.replan_times,
         pixel_error=rec.pixel_error,
         gt_pixel_error=rec.gt_pixel_error,
@@ -91,8 +99,30 @@ def load_track(out_dir, method: str, t_f: float, seed: int) -> dict | None:
 
 
 def load_results(path) -> dict[tuple, dict]:
-    """The trials of a ``results.json`` keyed by :func:`trial_key`."""
+    """The trials of a ``results.json`` keyed by :func:`trial_key`.
+
+    Raises:
+      ValueError: the file is not valid JSON (e.g. truncated), not an object with a
+        ``"trials"`` list, or a trial lacks a documented field or has one of the
+        wrong type; the message names the file (which is left as it is).
+    """
+    path = Path(path)
+    try:
+        data = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError, RecursionError) as exc:
+        raise ValueError(f"{path}: not a readable results file ({exc})") from exc
+    if not isinstance(data, dict) or not isinstance(data.get("trials"), list):
+        raise ValueError(f'{path}: not a results file (expected {{"trials": [...]}})')
     done = {}
-    for t in json.loads(Path(path).read_text())["trials"]:
-        done[trial_key(t["method"], t["t_f"], t["seed"], t["fidelity"], t.get("mode", "mpc"))] = t
+    for i, t in enumerate(data["trials"]):
+        missing = [f for f in RESULT_FIELDS if not isinstance(t, dict) or f not in t]
+        if missing:
+            raise ValueError(f"{path}: trial {i} is incomplete: missing {missing}")
+        try:
+            key = trial_key(t["method"], t["t_f"], t["seed"], t["fidelity"], t.get("mode", "mpc"))
+        except (TypeError, ValueError) as exc:
+            raise ValueError(f"{path}: trial {i} has a field of the wrong type ({exc})") from exc
+        if key in done:
+            raise ValueError(f"{path}: trial {i} repeats {key[:3]}")
+        done[key] = t
     return done

@@ -16,10 +16,11 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 
+import jax
 import numpy as np
 
 from ..geometry.rotations import yaw_rotation
-from ..perception.features import describe_image
+from ..perception.features import DETECTORS, check_max_features, describe_image
 from ..perception.landmarks import goal_landmarks
 from ..simulation.ideal import records_from_ideal, run_ideal_trials
 from ..simulation.rendered import run_rendered_trial
@@ -39,6 +40,7 @@ from .results import (
 
 __all__ = [
     "FIDELITIES",
+    "IDEAL_CHUNK",
     "METHODS",
     "MODES",
     "PAPER_FINAL_TIMES",
@@ -72,9 +74,11 @@ class SweepConfig:
       detector, max_features: feature front end (rendered fidelity).
       options: :class:`~ovs_jax.MPCOptions`.
       devices: ideal fidelity: 1, a count or ``"all"`` (shard trials over devices).
-      batch_size: ideal fidelity: trials per jitted call (None: all at once);
-        results are written after each batch.
+      batch_size: ideal fidelity: trials per jitted call (None: :data:`IDEAL_CHUNK`
+        per device); results are written after each call.
       num_landmarks: goal-image landmarks (ground-truth error; ideal features).
+      allow_paths: folders the scene's ``"file"`` textures may also come from
+        (:func:`ovs_jax.load_scene`).
     """
 
     fidelity: str = "rendered"
@@ -89,6 +93,7 @@ class SweepConfig:
     devices: int | str = 1
     batch_size: int | None = None
     num_landmarks: int = 100
+    allow_paths: tuple[str, ...] = ()
 
     def __post_init__(self):
         if self.fidelity not in FIDELITIES:
@@ -107,6 +112,21 @@ class SweepConfig:
             raise ValueError(f"seeds must be >= 1, got {self.seeds}")
         if self.batch_size is not None and int(self.batch_size) < 1:
             raise ValueError(f"batch_size must be >= 1 or None, got {self.batch_size}")
+        if self.detector not in DETECTORS:
+            raise ValueError(f"detector must be one of {DETECTORS}, got {self.detector!r}")
+        check_max_features(self.max_features)
+        if self.devices != "all" and (
+            isinstance(self.devices, bool)
+            or not isinstance(self.devices, int)
+            or not 1 <= self.devices <= jax.device_count()
+        ):
+            raise ValueError(
+                f"devices must be 'all' or a count in 1..{jax.device_count()} (the JAX "
+                f"devices here), got {self.devices!r}"
+            )
+        if int(self.num_landmarks) < 1:
+            raise ValueError(f"num_landmarks must be >= 1, got {self.num_landmarks}")
+        object.__setattr__(self, "allow_paths", tuple(str(p) for p in self.allow_paths))
 
     def trials(self) -> list[tuple[str, float, int]]:
         """All (method, t_f, seed) of the sweep, in run order."""
@@ -115,11 +135,22 @@ class SweepConfig:
         ]
 
 
+IDEAL_CHUNK = 8
+"""Ideal fidelity without ``batch_size``: trials per jitted call and device (results are
+written after each call)."""
+
+
 class _Progress:
     """A one-line progress bar on stderr (no dependency)."""
 
     def __init__(self, total: int, enabled: bool):
         self.total, self.done, self.enabled, self.start = total, 0, enabled, time.time()
+
+    def note(self, text: str) -> None:
+        """A line of its own (e.g. "compiling ..."), when enabled."""
+        if self.enabled:
+            sys.stderr.write(text + "\n")
+            sys.stderr.flush()
 
     def update(self, n: int, label: str) -> None:
         self.done += n
@@ -162,15 +193,19 @@ def run_sweep(
       The list of trial dicts of ``results.json`` (sorted like :meth:`SweepConfig.trials`).
     """
     out = Path(out_dir)
-    (out / "tracks").mkdir(parents=True, exist_ok=True)
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"the output folder {out} is a file")
     results_path = out / "results.json"
     done: dict[tuple, dict] = {}
     if resume and results_path.exists():
-        done.update(load_results(results_path))
+        done.update(load_results(results_path))  # a damaged file raises, changing nothing
     fid, mode = config.fidelity, config.mode
     todo = [tr for tr in config.trials() if trial_key(*tr, fid, mode) not in done]
     scenario = Scenario.default()
-    scene = load_scene(config.scene)
+    scene = load_scene(config.scene, allow_paths=config.allow_paths)
+    (out / "tracks").mkdir(parents=True, exist_ok=True)
+    bar = _Progress(len(todo), progress)
+    bar.note("rendering the goal view and its landmarks (compiles the renderer) ...")
     renderer = Renderer(scene, scenario.camera)
     goal_rotation = np.asarray(yaw_rotation(float(scenario.goal.yaw)))
     goal_view = renderer(np.asarray(scenario.goal.position), goal_rotation)
@@ -183,7 +218,6 @@ def run_sweep(
     )
     ovs_weights = scenario.vehicle.default_weights()
     weights = {"ovs": ovs_weights, "pbvs": dataclasses.replace(ovs_weights, image=0.0)}
-    bar = _Progress(len(todo), progress)
     if progress and len(todo) < len(config.trials()):
         sys.stderr.write(f"resuming: {len(config.trials()) - len(todo)} trials already done\n")
 
@@ -200,7 +234,13 @@ def run_sweep(
     if fid == "ideal" and mode == "mpc":
         opts = config.options
         num_replans = opts.num_replans(max(config.final_times))
-        bs = len(todo) if config.batch_size is None else int(config.batch_size)
+        n_dev = jax.device_count() if config.devices == "all" else int(config.devices)
+        bs = config.batch_size or min(len(todo), IDEAL_CHUNK * n_dev)
+        if todo:
+            bar.note(
+                f"compiling the ideal closed loop for batches of {bs} trials (once; "
+                "minutes on a busy machine) ..."
+            )
         for lo in range(0, len(todo), max(bs, 1)):
             chunk = todo[lo : lo + bs]
             padded = chunk + [chunk[-1]] * (bs - len(chunk))  # fixed shapes: one compile
@@ -232,6 +272,8 @@ def run_sweep(
         front_end = dict(
             options=config.options, detector=config.detector, max_features=config.max_features
         )
+        if todo:
+            bar.note("compiling the planner and the front end (during the first trial) ...")
         for method, t_f, seed in todo:
             args = (scenario, renderer, goal_features, landmarks, t_f, weights[method], seed)
             if mode == "track":

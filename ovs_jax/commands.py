@@ -1,0 +1,193 @@
+"""The work of the ``ovs`` commands (:mod:`ovs_jax.cli` parses their arguments).
+
+An edge module: it calls the library and prints; every command runs in float64
+(the numerics are validated in it). Each function takes the parsed
+``argparse.Namespace`` and returns the exit status.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import math
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from .experiments.figures import format_table
+from .experiments.problems import facade_problem
+from .experiments.recording import SweepRecorder
+from .experiments.sweep import PAPER_FINAL_TIMES, TRACK_FINAL_TIMES, SweepConfig, run_sweep
+from .geometry.camera import Camera
+from .geometry.rotations import rotation_from_rpy
+from .planning.optimize import optimize_trajectory
+from .planning.research import tune_weights
+from .planning.solver import SolverStatus
+from .runtime import limit_cpu_cores
+from .simulation.types import MPCOptions
+from .world.render import render, scene_arrays
+from .world.scene import load_scene
+
+__all__ = ["COMMANDS", "USER_ERRORS", "demo", "render_view", "sweep", "tune"]
+
+USER_ERRORS = (ValueError, TypeError, OSError, cv2.error)
+"""What a command may raise on bad input (SceneError is a ValueError): reported by
+:func:`ovs_jax.cli.main` in one line, without a traceback unless ``--debug``."""
+
+
+def demo(args: argparse.Namespace) -> int:
+    """``ovs demo``: plan OVS and PBVS to the default goal on synthetic features and
+    print both plans."""
+    problem = facade_problem(args.features, args.seed, t_f=args.tf)
+    start, goal = problem.start, problem.goal
+    m = args.features
+    print(
+        f"start {np.asarray(start.position)} -> goal {np.asarray(goal.position)}, "
+        f"t_f = {args.tf} s, {m} facade features (synthetic, no images)"
+    )
+    ovs_weights = problem.weights
+    for name, weights in (
+        ("OVS", ovs_weights),
+        ("PBVS", dataclasses.replace(ovs_weights, image=0.0)),
+    ):
+        traj = optimize_trajectory(*problem.arguments(), weights=weights)
+        info = traj.info
+        status = SolverStatus(int(info.status)).name
+        print(
+            f"\n{name}: {status} after {int(info.num_iterations)} iterations, "
+            f"cost {float(info.initial_cost):.2f} -> {float(info.cost):.2f}"
+        )
+        print(
+            f"  image error mean {float(traj.image_error.mean()):.1f} px, max "
+            f"{float(traj.image_error.max()):.1f} px; RMS thrust "
+            f"{float(np.sqrt(np.mean(np.square(traj.thrust)))):.2f} N; RMS |torque| "
+            f"{float(np.sqrt(np.mean(np.sum(np.square(traj.torque), -1)))):.4f} N·m"
+        )
+        print("     t[s]    x[m]    y[m]    z[m]  |v|[m/s]  pitch[°]   T[N]   |τ|[N·m]  err[px]")
+        idx = np.linspace(0, traj.times.shape[0] - 1, args.rows).round().astype(int)
+        for k in idx:
+            r = np.asarray(traj.rotation[k])
+            pitch = np.degrees(np.arcsin(np.clip(-r[2, 0], -1, 1)))
+            p = np.asarray(traj.position[k])
+            print(
+                f"  {float(traj.times[k]):7.3f} {p[0]:7.3f} {p[1]:7.3f} {p[2]:7.3f} "
+                f"{float(np.linalg.norm(traj.velocity[k])):8.3f} {pitch:9.2f} "
+                f"{float(traj.thrust[k]):6.3f} {float(np.linalg.norm(traj.torque[k])):10.5f} "
+                f"{float(traj.image_error[k]):8.1f}"
+            )
+    return 0
+
+
+def render_view(args: argparse.Namespace) -> int:
+    """``ovs render``: the camera view and depth of a body pose in a scene, as files."""
+    out = Path(args.out)
+    if not cv2.haveImageWriter(str(out)):
+        raise ValueError(f"--out {out}: OpenCV cannot write this image format (use .png)")
+    scene = load_scene(args.scene, allow_paths=args.allow_path)
+    camera = Camera.default().replace(pitch=math.radians(args.camera_pitch))
+    rot = rotation_from_rpy(
+        math.radians(args.roll), math.radians(args.pitch), math.radians(args.yaw)
+    )
+    view = render(scene_arrays(scene), camera, np.asarray(args.position, float), rot)
+    try:
+        out.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise OSError(f"--out {out}: cannot create its folder: {exc.strerror}") from exc
+    if not cv2.imwrite(str(out), np.asarray(view.bgr)):
+        raise OSError(f"cannot write {out}")
+    depth = np.asarray(view.depth)
+    finite = np.isfinite(depth)
+    far = float(depth[finite].max()) if finite.any() else 1.0
+    scaled = np.where(finite, 255.0 * (1.0 - np.clip(depth / far, 0, 1)), 0).astype(np.uint8)
+    depth_png = out.with_name(out.stem + "_depth" + out.suffix)
+    cv2.imwrite(str(depth_png), cv2.applyColorMap(scaled, cv2.COLORMAP_VIRIDIS))
+    depth_npy = out.with_name(out.stem + "_depth.npy")
+    np.save(depth_npy, depth)
+    seen = (
+        f"depth {float(depth[finite].min()):.2f}–{far:.2f} m"
+        if finite.any()
+        else "nothing in view (every pixel is sky)"
+    )
+    print(
+        f"wrote {out}, {depth_png} (viridis: near = bright, sky = darkest) and "
+        f"{depth_npy} (metres, inf = sky); {seen}"
+    )
+    return 0
+
+
+def tune(args: argparse.Namespace) -> int:
+    """``ovs tune``: tune the OVS weights with optax through the implicit gradients."""
+    problem = facade_problem(args.features, args.seed)
+    m = args.features
+    print(
+        f"tuning H{' and R_T' if args.thrust_weight else ''} on t_f = {args.tf} s, "
+        f"{m} synthetic facade features, RMS thrust budget {args.budget} N, "
+        f"{args.steps} optax adam steps (lr {args.lr})"
+    )
+    res = tune_weights(
+        *problem.arguments()[:5],
+        np.asarray(args.tf, float),
+        thrust_budget=args.budget,
+        steps=args.steps,
+        learning_rate=args.lr,
+        tune_thrust_weight=args.thrust_weight,
+        num_control_points=args.control_points,
+        num_segments=args.segments,
+    )
+    print("step  objective  max err[px]  worst RMS T[N]        H       R_T")
+    for i, h in enumerate(res.history):
+        print(
+            f"{i:4d} {h['objective']:10.2f} {h['max_pixel_error']:12.1f} "
+            f"{h['rms_thrust']:14.3f} {h['image']:9.5f} {h['thrust']:9.4f}"
+        )
+    print(
+        f"before: H = {float(res.initial_weights.image):.5f}, "
+        f"R_T = {float(np.asarray(res.initial_weights.control)[3]):.4f}"
+    )
+    print(
+        f"after:  H = {float(res.weights.image):.5f}, "
+        f"R_T = {float(np.asarray(res.weights.control)[3]):.4f}"
+    )
+    return 0
+
+
+def sweep(args: argparse.Namespace) -> int:
+    """``ovs sweep``: the closed-loop speed sweep (:func:`ovs_jax.run_sweep`)."""
+    if args.cores > 0:
+        try:
+            limit_cpu_cores(args.cores)
+        except (ValueError, OSError) as exc:
+            raise ValueError(f"--cores: {exc}") from exc
+    tfs = args.tf or (TRACK_FINAL_TIMES if args.mode == "track" else PAPER_FINAL_TIMES)
+    config = SweepConfig(
+        fidelity=args.fidelity,
+        mode=args.mode,
+        final_times=tuple(tfs),
+        methods=tuple(args.methods),
+        seeds=args.seeds,
+        scene=args.scene,
+        detector=args.detector,
+        max_features=None if args.max_features == 0 else args.max_features,
+        options=MPCOptions(force_noise_std=args.noise),
+        devices=args.devices,
+        batch_size=args.batch_size,
+        allow_paths=tuple(args.allow_path),
+    )
+    recorder = None
+    if args.rerun:
+        recorder = SweepRecorder(args.rerun)
+    rows = run_sweep(
+        config, args.out, resume=args.resume, progress=not args.no_progress, recorder=recorder
+    )
+    if recorder is not None:
+        recorder.close()
+    print(format_table(rows, config.mode))
+    print(f"wrote {args.out}/results.json, table.md, image_error.png, trajectories.png")
+    if args.rerun:
+        print(f"wrote {args.rerun} (open it with: rerun {args.rerun})")
+    return 0
+
+
+COMMANDS = {"demo": demo, "render": render_view, "tune": tune, "sweep": sweep}
+"""The function of each ``ovs`` command."""
