@@ -97,4 +97,7 @@ def test_bad_sweep_configuration_is_rejected():
         SweepConfig(fidelity="photoreal")
     with pytest.raises(ValueError, match="final_times"):
         SweepConfig(final_times=(3.0, -1.0))
-    assert main(["sweep", "--seeds", "0", "--out", "unused"]) == 2
+    with pytest.raises(ValueError, match="max_features"):
+        SweepConfig(max_features=-1)
+    with pytest.raises(ValueError, match="devices"):
+        SweepConfig(devices="2")

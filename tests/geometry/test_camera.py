@@ -95,3 +95,12 @@ def test_camera_bad_input():
         geo.project_points(cam, np.full((5, 3), np.inf), np.zeros(3), np.eye(3))
     with pytest.raises(ValueError, match="depth"):
         geo.back_project(cam, np.zeros((3, 2)), np.array([1.0, -1.0, 2.0]), np.zeros(3), np.eye(3))
+
+
+def test_camera_size_is_capped():
+    """A 30000 × 30000 camera hung the renderer; it is refused at construction."""
+    with pytest.raises(ValueError, match="width and height must be in"):
+        ov.Camera.from_fov(1.0, 30000, 30000)
+    with pytest.raises(ValueError, match="pixels are supported"):
+        ov.Camera.from_fov(1.0, 16000, 16000)
+    assert ov.Camera.from_fov(1.0, 5472, 3648).width == 5472  # a 20 MP sensor

@@ -27,3 +27,24 @@ def test_match_features_bad_input():
         ov.perception.match_features(np.zeros((0, 0), np.uint8), goal)
     with pytest.raises(ValueError, match="detector"):
         ov.perception.match_features(goal, goal, detector="surf")
+
+
+@pytest.mark.parametrize("detector", ["orb", "sift"])
+@pytest.mark.parametrize("shape", [(1, 1), (1, 100), (100, 1)])
+def test_images_too_small_for_keypoints_have_none(detector, shape):
+    """ORB raised a raw cv2.error on a 1×1 image."""
+    image = np.full(shape, 128, np.uint8)
+    feats = ov.perception.describe_image(image, detector=detector)
+    assert feats.pixels.shape == (0, 2) and feats.descriptors is None
+    matches = ov.perception.match_features(image, image, detector=detector)
+    assert matches.pixels.shape == (0, 2)
+
+
+def test_images_too_large_and_bad_max_features_are_refused():
+    huge = np.broadcast_to(np.zeros(1, np.uint8), (20000, 100))  # a view: no memory
+    with pytest.raises(ValueError, match="width and height must be in"):
+        ov.perception.describe_image(huge)
+    with pytest.raises(ValueError, match="max_features"):
+        ov.perception.describe_image(np.zeros((8, 8), np.uint8), max_features=-5)
+    with pytest.raises(TypeError, match="max_features"):
+        ov.perception.describe_image(np.zeros((8, 8), np.uint8), max_features=2.5)

@@ -127,9 +127,25 @@ def test_too_few_points_and_bad_input():
     cam = ov.Camera.default()
     res = ov.perception.solve_pnp_4dof(np.array([[0.0, 0.0, 5.0]]), np.array([[320.0, 240.0]]), cam)
     assert int(res.status) == ov.perception.PnPStatus.TOO_FEW_POINTS
+    with pytest.raises(ValueError, match="min_inliers must be >= 3"):
+        ov.perception.solve_pnp_4dof(np.zeros((5, 3)), np.zeros((5, 2)), cam, min_inliers=2)
     with pytest.raises(ValueError, match="points_3d"):
         ov.perception.solve_pnp_4dof(np.zeros((5, 2)), np.zeros((5, 2)), cam)
     with pytest.raises(ValueError, match="differ"):
         ov.perception.solve_pnp_4dof(np.zeros((5, 3)), np.zeros((4, 2)), cam)
     with pytest.raises(ValueError, match="non-finite"):
         ov.perception.solve_pnp_4dof(np.full((5, 3), np.nan), np.zeros((5, 2)), cam)
+
+
+@pytest.mark.parametrize("n", [0, 1, 2])
+def test_failures_return_no_pose(n):
+    """0 points gave yaw 1.5708 with a failure status, and any 2 points fit the 2-point
+    solver exactly (a pose 11 m off came back OK): a failure is NaN, 2 points too few."""
+    cam = ov.Camera.default()
+    rng = np.random.default_rng(0)
+    pts = np.stack([rng.uniform(-1, 1, n), rng.uniform(-1, 1, n), rng.uniform(4, 6, n)], -1)
+    pix = rng.uniform(100, 400, (n, 2))
+    res = ov.perception.solve_pnp_4dof(pts, pix, cam, min_inliers=3)
+    assert int(res.status) == ov.perception.PnPStatus.TOO_FEW_POINTS
+    assert np.all(np.isnan(res.position)) and np.isnan(res.yaw)
+    assert np.all(np.isnan(res.T_cam_goal))

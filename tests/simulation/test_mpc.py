@@ -32,3 +32,11 @@ def test_warm_started_replans_continue_the_flown_plan():
         assert float(new.info.initial_cost) < float(plan.info.cost), i
         assert int(new.info.status) != ov.SolverStatus.NONFINITE
         plan = new
+
+
+def test_a_diverged_state_counts_as_crashed():
+    """A NaN state (a flight that diverged) stops the trial instead of flying on."""
+    nan_state = ov.State.at_rest([0.0, 0.0, 2.0]).replace(position=jnp.full(3, jnp.nan))
+    opts = ov.MPCOptions()
+    _, _, crashed = ov.simulation.mpc.stop_flags(nan_state, jnp.zeros(3), 0.0, 3.0, opts)
+    assert bool(crashed)

@@ -17,3 +17,22 @@ def test_rendered_trial_without_goal_features_records_failure():
     assert rec.num_inliers[0] == 0 and rec.controls.shape == (0, 4)
     m = rec.metrics()
     assert m["avg_pixel_error"] is None and m["avg_gt_pixel_error"] is not None
+
+
+def test_a_diverged_pose_is_sensed_as_nothing_instead_of_raising(camera):
+    """The renderer refuses non-finite poses; the closed loop's sensor turns a diverged
+    pose into a NONFINITE goal pose (the trial then fails) instead of raising."""
+    renderer = ov.world.Renderer(ov.load_scene(), camera)
+    view, pose, error = ov.simulation.rendered.sense_rendered(
+        renderer,
+        np.array([np.nan, 0.0, 2.0]),
+        np.eye(3),
+        np.zeros((camera.height, camera.width, 3), np.uint8),
+        camera,
+        detector="orb",
+        max_features=100,
+        min_inliers=8,
+        seed=0,
+    )
+    assert pose.status == ov.perception.GoalPoseStatus.NONFINITE and pose.num_inliers == 0
+    assert np.isnan(error) and np.isinf(view.depth).all()

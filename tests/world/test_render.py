@@ -108,3 +108,20 @@ def test_render_bad_input(arrays, camera):
         ov.world.render.render(arrays, camera, np.array([0, 0, math.nan]), np.eye(3))
     with pytest.raises(TypeError, match="SceneArrays"):
         ov.world.render.render(None, camera, np.zeros(3), np.eye(3))
+
+
+def test_render_refuses_a_pose_that_is_not_a_rotation(arrays, camera, scene):
+    """A scaled or sheared "rotation" would give wrong depths, silently."""
+    renderer = ov.world.Renderer(scene, camera)
+    for bad in (1.1 * np.eye(3), np.diag([1.0, 1.0, -1.0]), np.eye(3) + 1e-3 * np.ones((3, 3))):
+        with pytest.raises(ValueError, match="rotation"):
+            ov.world.render.render(arrays, camera, GOAL, bad)
+        with pytest.raises(ValueError, match="rotation"):
+            renderer(GOAL, bad)
+    with pytest.raises(ValueError, match="non-finite"):
+        renderer(np.array([np.inf, 0.0, 0.0]), np.eye(3))
+    big = ov.Camera.from_fov(1.0, 8000, 6000)  # a valid camera, too large to render
+    with pytest.raises(ValueError, match="renderer draws at most"):
+        ov.world.render.render(arrays, big, GOAL, np.eye(3))
+    with pytest.raises(ValueError, match="renderer draws at most"):
+        ov.world.Renderer(scene, big)
