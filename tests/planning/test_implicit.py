@@ -2,7 +2,6 @@
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 import pytest
 from problems import SMALL_DIFFERENTIABLE, START, facade_features
 
@@ -17,9 +16,9 @@ def small_features():
 
 
 @pytest.fixture(scope="module")
-def loss_and_grad(small_features, camera):
-    """The loss of a plan in (H, t_f, goal x) and its jitted gradient, compiled once for
-    the module."""
+def loss_and_batched_grad(small_features, camera):
+    """The loss of a plan in (H, t_f, goal x), jitted, and its implicit gradient vmapped
+    over a batch of (H, t_f, goal x), jitted: two compilations for the module."""
     pts, pix = small_features
 
     def loss(h, t_f, goal_x):
@@ -29,32 +28,26 @@ def loss_and_grad(small_features, camera):
         )
         return 1e-4 * jnp.mean(t.image_error**2) + jnp.mean(t.thrust**2)
 
-    return jax.jit(loss), jax.jit(jax.grad(loss, argnums=(0, 1, 2)))
+    return jax.jit(loss), jax.jit(jax.vmap(jax.grad(loss, argnums=(0, 1, 2))))
 
 
-X0 = (0.01, 3.0, 8.0)
+H, GOAL_X = 0.01, 8.0
+FINAL_TIMES = (3.0, 3.6)
+STEPS = (1e-5, 1e-4, 1e-4)
 
 
-def test_implicit_gradients_match_central_differences(loss_and_grad):
-    loss, grad = loss_and_grad
-    grads = grad(*map(jnp.asarray, X0))
-    for i, step in enumerate((1e-5, 1e-4, 1e-4)):
-        up, down = list(X0), list(X0)
-        up[i] += step
-        down[i] -= step
-        fd = (loss(*map(jnp.asarray, up)) - loss(*map(jnp.asarray, down))) / (2 * step)
-        assert float(grads[i]) == pytest.approx(float(fd), rel=1e-4), i
-
-
-def test_gradient_under_vmap_over_speeds(loss_and_grad):
-    _, grad = loss_and_grad
-    h = jnp.full(2, X0[0])
-    speeds = jnp.array([3.6, 3.0])
-    goal_x = jnp.full(2, X0[2])
-    vmapped = jax.jit(jax.vmap(grad))(h, speeds, goal_x)
-    # The same implicit gradients as one speed at a time (which the test above checks
-    # against finite differences).
-    for i, tf in enumerate(speeds):
-        single = grad(h[i], tf, goal_x[i])
-        np.testing.assert_allclose([g[i] for g in vmapped], single, rtol=1e-8)
-    assert bool(jnp.all(vmapped[1] < 0))  # more time, less thrust
+def test_implicit_gradients_under_vmap_match_central_differences(loss_and_batched_grad):
+    """The gradients of a batch of two speeds, each against central differences of the
+    whole solve at its own point."""
+    loss, batched_grad = loss_and_batched_grad
+    n = len(FINAL_TIMES)
+    grads = batched_grad(jnp.full(n, H), jnp.asarray(FINAL_TIMES), jnp.full(n, GOAL_X))
+    for b, t_f in enumerate(FINAL_TIMES):
+        x0 = (H, t_f, GOAL_X)
+        for i, step in enumerate(STEPS):
+            up, down = list(x0), list(x0)
+            up[i] += step
+            down[i] -= step
+            fd = (loss(*map(jnp.asarray, up)) - loss(*map(jnp.asarray, down))) / (2 * step)
+            assert float(grads[i][b]) == pytest.approx(float(fd), rel=1e-4), (b, i)
+    assert bool(jnp.all(grads[1] < 0))  # more time, less thrust

@@ -5,7 +5,6 @@ import json
 import os
 import subprocess
 import sys
-import textwrap
 
 import numpy as np
 import pytest
@@ -56,45 +55,58 @@ def test_bad_trial_configuration_is_rejected():
         ov.simulation.run_ideal_trials(ov.Scenario.default(), lm, [np.nan], [ov.Weights()], [0])
 
 
+# The sharded test reuses the program compiled by the first test (same shapes: 4 trials,
+# 100 landmarks, default options, the re-plans of t_f = 3 s), so that only the sharded
+# program compiles in its subprocess.
+SHARDED_TRIALS = dict(t_f=[3.0, 3.0, 2.8, 2.8], seeds=[0, 0, 1, 1], methods=["ovs", "pbvs"] * 2)
+SHARDED_CALL = """
+import sys, jax
+jax.config.update("jax_enable_x64", True)
+import numpy as np, ovs_jax as ov
+assert jax.device_count() == 3
+sc, opts = ov.Scenario.default(), ov.MPCOptions()
+data = np.load(sys.argv[1])
+trials = dict(t_f=[3.0, 3.0, 2.8, 2.8], seeds=[0, 0, 1, 1], methods=["ovs", "pbvs"] * 2)
+weights = [ov.Weights() if m == "ovs" else ov.Weights.pbvs() for m in trials["methods"]]
+trace = ov.simulation.run_ideal_trials(
+    sc, ov.perception.Landmarks(data["points"], data["pixels"]), trials["t_f"], weights,
+    trials["seeds"], num_replans=opts.num_replans(3.0), devices="all")
+recs = ov.simulation.records_from_ideal(
+    trace, trials["methods"], trials["t_f"], trials["seeds"], sc, opts)
+np.savez(sys.argv[2], **{f"{f}{i}": getattr(r, f) for i, r in enumerate(recs)
+                          for f in ("positions", "controls", "gt_pixel_error")},
+         failed=[r.failed for r in recs])
+"""
+
+
 def test_sharded_sweep_equals_single_device(tmp_path):
-    """4 host devices (XLA_FLAGS) give the same trials as one device, to 1e-6: the
-    per-device batch differs (2 vs 5), which changes XLA's floating-point order."""
-    code = textwrap.dedent(
-        """
-        import jax
-        jax.config.update("jax_enable_x64", True)
-        import numpy as np, ovs_jax as ov
-        from ovs_jax import simulation as sim
-        from ovs_jax.perception import Landmarks
-        assert jax.device_count() == 4
-        sc = ov.Scenario.default()
-        rng = np.random.default_rng(0)
-        pts = np.stack([np.full(40, 18.0), rng.uniform(-2, 6, 40), rng.uniform(0.2, 5, 40)], 1)
-        proj = ov.geometry.project_points(sc.camera, pts, sc.goal.position, np.eye(3))
-        pix = np.asarray(proj.pixels)
-        opts = ov.MPCOptions(num_control_points=12, num_segments=16, margin=0.0,
-                             cold_iterations=10, warm_iterations=3)
-        args = (sc, ov.perception.Landmarks(pts, pix), [2.5, 2.5, 2.0, 2.0, 2.5],
-                [ov.Weights(), ov.Weights.pbvs()] * 2 + [ov.Weights()], [0, 0, 1, 1, 2])
-        rest = (["ovs", "pbvs"] * 2 + ["ovs"], args[2], args[4], sc, opts)
-        one = sim.records_from_ideal(sim.run_ideal_trials(*args, options=opts), *rest)
-        sharded = sim.run_ideal_trials(*args, options=opts, devices="all")
-        four = sim.records_from_ideal(sharded, *rest)
-        for a, b in zip(one, four):
-            assert a.metrics().keys() == b.metrics().keys()
-            for k, v in a.metrics().items():
-                if isinstance(v, float):
-                    np.testing.assert_allclose(v, b.metrics()[k], rtol=1e-6, atol=1e-9)
-                else:
-                    assert v == b.metrics()[k], k
-            for f in ("positions", "controls", "gt_pixel_error"):
-                np.testing.assert_allclose(getattr(a, f), getattr(b, f), rtol=1e-6, atol=1e-6)
-        print("OK", len(one))
-        """
-    )
-    env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=4"}
+    """3 host devices (XLA_FLAGS; 4 trials padded to 6) give the same trials as one
+    device, to 1e-6: the per-device batch differs (2 vs 4), which changes XLA's
+    floating-point order."""
+    sc, opts = ov.Scenario.default(), ov.MPCOptions()
+    rng = np.random.default_rng(0)
+    pts = np.stack([np.full(100, 18.0), rng.uniform(-2, 6, 100), rng.uniform(0.2, 5, 100)], 1)
+    pix = np.asarray(ov.geometry.project_points(sc.camera, pts, sc.goal.position, np.eye(3)).pixels)
+    np.savez(tmp_path / "landmarks.npz", points=pts, pixels=pix)
+    t_f, seeds, methods = (SHARDED_TRIALS[k] for k in ("t_f", "seeds", "methods"))
+    weights = [ov.Weights() if m == "ovs" else ov.Weights.pbvs() for m in methods]
+    trace = ov.simulation.run_ideal_trials(
+        sc, ov.perception.Landmarks(pts, pix), t_f, weights, seeds,
+        num_replans=opts.num_replans(3.0),
+    )  # fmt: skip
+    one = ov.simulation.records_from_ideal(trace, methods, t_f, seeds, sc, opts)
+    env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=3"}
     out = subprocess.run(
-        [sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=600
+        [sys.executable, "-c", SHARDED_CALL, tmp_path / "landmarks.npz", tmp_path / "out.npz"],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=600,
     )
     assert out.returncode == 0, out.stderr[-3000:]
-    assert "OK 5" in out.stdout
+    sharded = np.load(tmp_path / "out.npz")
+    assert list(sharded["failed"]) == [r.failed for r in one]
+    assert not all(r.failed for r in one)  # real flights, not trials lost at t = 0
+    for i, rec in enumerate(one):
+        for f in ("positions", "controls", "gt_pixel_error"):
+            np.testing.assert_allclose(getattr(rec, f), sharded[f"{f}{i}"], rtol=1e-6, atol=1e-6)
