@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import math
+import sys
 from pathlib import Path
 
 import cv2
@@ -46,6 +47,7 @@ def demo(args: argparse.Namespace) -> int:
         f"start {np.asarray(start.position)} -> goal {np.asarray(goal.position)}, "
         f"t_f = {args.tf} s, {m} facade features (synthetic, no images)"
     )
+    print("(the first solve compiles the planner: up to a minute)", file=sys.stderr, flush=True)
     ovs_weights = problem.weights
     for name, weights in (
         ("OVS", ovs_weights),
@@ -125,6 +127,7 @@ def tune(args: argparse.Namespace) -> int:
         f"{m} synthetic facade features, RMS thrust budget {args.budget} N, "
         f"{args.steps} optax adam steps (lr {args.lr})"
     )
+    print("(the first step compiles the solve and its gradient: minutes)", file=sys.stderr)
     res = tune_weights(
         *problem.arguments()[:5],
         np.asarray(args.tf, float),

@@ -29,6 +29,7 @@ from ..validation import (
     check_image_size,
     check_int,
     check_positive,
+    check_rotation,
     is_host_value,
 )
 from .rotations import pitch_rotation
@@ -210,6 +211,7 @@ def project_points(
     points_world = as_float_array(points_world, "points_world", (None, 3), batch=True)
     position = as_float_array(position, "position", (3,), batch=True)
     rotation = as_float_array(rotation, "rotation", (3, 3), batch=True)
+    check_rotation(rotation, "rotation")
     pc = world_to_camera(points_world, position, rotation, camera)
     z = pc[..., 2]
     in_front = z > near
@@ -283,6 +285,7 @@ def back_project(camera: Camera, pixels, depth, position, rotation):
     depth = as_float_array(depth, "depth", (None,), batch=True)
     position = as_float_array(position, "position", (3,), batch=True)
     rotation = as_float_array(rotation, "rotation", (3, 3), batch=True)
+    check_rotation(rotation, "rotation")
     if depth.shape[-1] != pixels.shape[-2]:
         raise ValueError(
             f"depth must have one value per pixel: depth {depth.shape} vs pixels {pixels.shape}"

@@ -104,3 +104,12 @@ def test_camera_size_is_capped():
     with pytest.raises(ValueError, match="pixels are supported"):
         ov.Camera.from_fov(1.0, 16000, 16000)
     assert ov.Camera.from_fov(1.0, 5472, 3648).width == 5472  # a 20 MP sensor
+
+
+def test_projections_refuse_a_pose_that_is_not_a_rotation(camera):
+    for fn, args in (
+        (geo.project_points, (np.ones((2, 3)),)),
+        (geo.back_project, (np.zeros((2, 2)), np.ones(2))),
+    ):
+        with pytest.raises(ValueError, match="rotation"):
+            fn(camera, *args, np.zeros(3), 2.0 * np.eye(3))
