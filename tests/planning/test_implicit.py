@@ -16,9 +16,10 @@ def small_features():
 
 
 @pytest.fixture(scope="module")
-def loss_and_batched_grad(small_features, camera):
-    """The loss of a plan in (H, t_f, goal x), jitted, and its implicit gradient vmapped
-    over a batch of (H, t_f, goal x), jitted: two compilations for the module."""
+def loss_and_grad(small_features, camera):
+    """The loss of a plan in (H, t_f, goal x) and its implicit gradient, each jitted:
+    two compilations for the module (gradients under ``vmap`` are exercised by the
+    batched tuning of ``test_research``)."""
     pts, pix = small_features
 
     def loss(h, t_f, goal_x):
@@ -28,7 +29,7 @@ def loss_and_batched_grad(small_features, camera):
         )
         return 1e-4 * jnp.mean(t.image_error**2) + jnp.mean(t.thrust**2)
 
-    return jax.jit(loss), jax.jit(jax.vmap(jax.grad(loss, argnums=(0, 1, 2))))
+    return jax.jit(loss), jax.jit(jax.grad(loss, argnums=(0, 1, 2)))
 
 
 H, GOAL_X = 0.01, 8.0
@@ -36,18 +37,19 @@ FINAL_TIMES = (3.0, 3.6)
 STEPS = (1e-5, 1e-4, 1e-4)
 
 
-def test_implicit_gradients_under_vmap_match_central_differences(loss_and_batched_grad):
-    """The gradients of a batch of two speeds, each against central differences of the
-    whole solve at its own point."""
-    loss, batched_grad = loss_and_batched_grad
-    n = len(FINAL_TIMES)
-    grads = batched_grad(jnp.full(n, H), jnp.asarray(FINAL_TIMES), jnp.full(n, GOAL_X))
-    for b, t_f in enumerate(FINAL_TIMES):
+def test_implicit_gradients_match_central_differences(loss_and_grad):
+    """The gradients at two speeds, each against central differences of the whole
+    solve."""
+    loss, grad = loss_and_grad
+    slopes = []
+    for t_f in FINAL_TIMES:
         x0 = (H, t_f, GOAL_X)
+        grads = grad(*map(jnp.asarray, x0))
+        slopes.append(float(grads[1]))
         for i, step in enumerate(STEPS):
             up, down = list(x0), list(x0)
             up[i] += step
             down[i] -= step
             fd = (loss(*map(jnp.asarray, up)) - loss(*map(jnp.asarray, down))) / (2 * step)
-            assert float(grads[i][b]) == pytest.approx(float(fd), rel=1e-4), (b, i)
-    assert bool(jnp.all(grads[1] < 0))  # more time, less thrust
+            assert float(grads[i]) == pytest.approx(float(fd), rel=1e-4), (t_f, i)
+    assert max(slopes) < 0  # more time, less thrust

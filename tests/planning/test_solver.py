@@ -12,11 +12,28 @@ SMALL = dict(num_control_points=12, num_segments=16, max_iterations=60, rtol=1e-
 _SOLVED: dict = {}
 
 
+SLOTS = max(len(p.points_world) for p in PROBLEMS.values())
+
+
 def _solve(name: str, jacobian: str) -> ov.Trajectory:
+    """The problem solved with its features padded to ``SLOTS`` masked slots, so that
+    every problem shares one compiled solve per Jacobian."""
     if (name, jacobian) not in _SOLVED:
         p = PROBLEMS[name]
+        m = len(p.points_world)
+        pad = ((0, SLOTS - m), (0, 0))
+        points = np.pad(p.points_world, pad) + np.pad(np.zeros((m, 3)), pad, constant_values=1.0)
         _SOLVED[name, jacobian] = ov.optimize_trajectory(
-            *p.arguments(), weights=p.weights, jacobian=jacobian, **SMALL
+            p.start,
+            p.goal,
+            points,
+            np.pad(p.goal_pixels, pad),
+            p.camera,
+            p.t_f,
+            weights=p.weights,
+            feature_mask=np.arange(SLOTS) < m,
+            jacobian=jacobian,
+            **SMALL,
         )
     return _SOLVED[name, jacobian]
 
