@@ -126,7 +126,7 @@ def test_every_option_has_help():
     assert not missing, missing
 
 
-@pytest.mark.parametrize("delay", [0.5, 6.0])
+@pytest.mark.parametrize("delay", [1.5, 6.0])  # after the handler is in, while JAX loads; later
 def test_ctrl_c_exits_130_at_once_while_loading_or_compiling(tmp_path, delay):
     """SIGINT while a sweep compiled took ~1 minute to act, then the process died with
     SIGSEGV; one while JAX imported was swallowed (the sweep ran to its end)."""
