@@ -49,26 +49,26 @@ def track_file_name(method, t_f, seed) -> str:
     return f"{method}_tf{float(t_f):.3f}_seed{int(seed)}.npz"
 
 
+def _replace_atomically(path: Path, write) -> None:
+    """``write(file)`` into a temporary file beside ``path``, then rename it over
+    ``path``: a reader (or an interrupt) never sees a half-written file."""
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "wb") as fh:
+        write(fh)
+    os.replace(tmp, path)
+
+
 def write_json_atomic(path: Path, obj) -> None:
     """Write ``obj`` as JSON to a temporary file, then rename it over ``path``: a
     reader (or a crash) never sees a half-written file."""
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    tmp.write_text(json.dumps(obj, indent=1, allow_nan=False))
-    os.replace(tmp, path)
+    text = json.dumps(obj, indent=1, allow_nan=False).encode()
+    _replace_atomically(path, lambda fh: fh.write(text))
 
 
 def save_track(path: Path, rec) -> None:
     """A :class:`~ovs_jax.simulation.TrialRecord`'s per-re-plan and flown tracks as ``.npz``
     (written to a temporary file, then renamed: an interrupt never leaves half a file)."""
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "wb") as fh:
-        _write_track(fh, rec)
-    os.replace(tmp, path)
-
-
-def _write_track(fh, rec) -> None:
-    np.savez_compressed(
-        fh,
+    tracks = dict(
         replan_times=rec.replan_times,
         pixel_error=rec.pixel_error,
         gt_pixel_error=rec.gt_pixel_error,
@@ -77,6 +77,7 @@ def _write_track(fh, rec) -> None:
         times=rec.times,
         positions=rec.positions,
     )
+    _replace_atomically(path, lambda fh: np.savez_compressed(fh, **tracks))
 
 
 def ordered_rows(trials, done: dict, fid: str, mode: str) -> list[dict]:

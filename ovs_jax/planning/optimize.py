@@ -59,18 +59,16 @@ def solve(problem: PlanningProblem, config: PlannerConfig) -> Trajectory:
     features = problem.features
     status = info.status
     if features.points.shape[0] > 0:
-
-        def seen(p, r):  # mean pixel error, and whether any feature is in front
-            err = mean_pixel_error(
+        img = jax.vmap(
+            lambda p, r: mean_pixel_error(
                 problem.camera, features.points, features.pixels, features.mask, p, r
             )
-            depth = world_to_camera(features.points, p, r, problem.camera)[:, 2]
-            return err, jnp.any((depth > DEFAULT_NEAR) & (features.mask > 0))
-
-        img, in_front = jax.vmap(seen)(st.position, st.rotation)
+        )(st.position, st.rotation)
         # At the goal (the last sample, hovering there) the features must be in front
         # of the camera: their goal pixels were seen from there.
-        blind = (jnp.asarray(problem.weights.image) > 0) & ~in_front[-1]
+        depth = world_to_camera(features.points, st.position[-1], st.rotation[-1], problem.camera)
+        in_front = jnp.any((depth[:, 2] > DEFAULT_NEAR) & (features.mask > 0))
+        blind = (jnp.asarray(problem.weights.image) > 0) & ~in_front
         status = jnp.where(
             (status != SolverStatus.NONFINITE) & blind, SolverStatus.FEATURES_BEHIND_CAMERA, status
         )

@@ -293,7 +293,8 @@ def render(scene: SceneArrays, camera: Camera, position, rotation) -> Render:
         raise TypeError(
             "scene must be SceneArrays (ovs_jax.world.scene_arrays(ovs_jax.load_scene()))"
         )
-    position, rotation = _checked_pose(camera, position, rotation)
+    _check_camera(camera)
+    position, rotation = _checked_pose(position, rotation)
     return render_jit(scene, camera, position, rotation)
 
 
@@ -301,9 +302,8 @@ MAX_RENDER_PIXELS = 4096 * 4096
 """Largest camera the renderer draws (its per-pixel buffers take ~0.2 kB each)."""
 
 
-def _checked_pose(camera, position, rotation):
-    """The checks of every public entry of the renderer: a :class:`Camera` of at most
-    :data:`MAX_RENDER_PIXELS`, a finite ``(3,)`` position, a ``(3, 3)`` rotation."""
+def _check_camera(camera) -> None:
+    """A :class:`Camera` of at most :data:`MAX_RENDER_PIXELS`."""
     if not isinstance(camera, Camera):
         raise TypeError(f"camera must be an ovs_jax.Camera, got {type(camera).__name__}")
     if camera.width * camera.height > MAX_RENDER_PIXELS:
@@ -311,6 +311,10 @@ def _checked_pose(camera, position, rotation):
             f"the camera is {camera.width}×{camera.height} px; the renderer draws at most "
             f"{MAX_RENDER_PIXELS} pixels (4096²)"
         )
+
+
+def _checked_pose(position, rotation):
+    """A finite ``(3,)`` position and a ``(3, 3)`` rotation (orthonormal, det +1)."""
     position = as_float_array(position, "position", (3,))
     rotation = as_float_array(rotation, "rotation", (3, 3))
     check_rotation(rotation, "rotation")
@@ -325,15 +329,14 @@ class Renderer:
     def __init__(self, scene: Scene, camera: Camera):
         if not isinstance(scene, Scene):
             raise TypeError(f"scene must be an ovs_jax.world.Scene, got {type(scene).__name__}")
-        _checked_pose(camera, np.zeros(3), np.eye(3))
-        self._camera_checked = camera
+        _check_camera(camera)
         self._scene = scene_arrays(scene, jnp.float32)
         self._camera = jax.tree_util.tree_map(lambda a: jnp.asarray(a, jnp.float32), camera)
 
     def __call__(self, position, rotation) -> Render:
         """Render the view from body pose ``(position (3,), R_WB (3, 3))`` (checked:
         finite, R a rotation); NumPy arrays."""
-        position, rotation = _checked_pose(self._camera_checked, position, rotation)
+        position, rotation = _checked_pose(position, rotation)
         out = render_jit(
             self._scene,
             self._camera,
