@@ -1,23 +1,28 @@
 """Solver latency on the paper-size problem (n_k = 20, N = 64, M = 100), CPU.
 
-Prints median wall times (after compilation) and their ratios, all measured in
-this run ((a) and (c) interleaved, call by call, so that both see the same
-machine phases):
-  (a) exact structured Gauss–Newton, warm-started as in MPC re-planning
+Prints median wall times (after compilation) and their ratios, all measured in this
+run, the contenders timed interleaved, call by call, so that they see the same
+machine phases (this machine's speed drifts by up to 2x within minutes):
+
+  (a) the prepared re-planner (``ovs_jax.simulation.Replanner``), warm MPC re-plan
       (previous plan shifted by 0.1 s, the state perturbed as by force noise),
-  (b) a cold solve to convergence,
-  (c) the same warm-started GN with a forward-difference Jacobian (the paper's method),
-  (d) scipy.optimize.least_squares on the same residual from the same warm start,
-  (e) 7 speeds in one batched (vmapped) call vs 7 sequential calls,
-  (f) the ceiling of (c)/(a): (a) with max_iterations = 0 (input checks, boundary
-      conditions, warm-start fit, the initial normal equations, the outputs; timed
-      interleaved with (a) and (c)). Even if every iteration of (a) took no time,
-      (c)/(a) could not exceed (c)/(f).
+      converged mode (to rtol 1e-3, at most 10 iterations), and the same re-plan
+      through the one-shot ``optimize_trajectory`` (input checks, packing);
+  (b) the prepared re-planner with k = 1 and k = 2 real-time iterations, and k = 0
+      (the fixed cost: boundary conditions, warm-start fit, outputs);
+  (c) per-iteration cost, exact structured normal equations vs a forward-difference
+      Jacobian (the paper's method): (t(k = 2) - t(k = 0)) / 2 of real-time
+      iterations, fixed cost excluded;
+  (d) optimistix.LevenbergMarquardt on the public residual
+      (``ovs_jax.planning.least_squares.residual``) of the same re-plan, from the
+      same warm start, to the cost (a) reaches: the fewest max_steps that get there;
+      scipy.optimize.least_squares likewise;
+  (e) a cold solve to convergence;
+  (f) 7 speeds in one batched (vmapped) one-shot call vs 7 sequential calls.
 
 By default the process is pinned to one core (``--cores 1``, see
 ``ovs_jax.limit_cpu_cores``): XLA's 2-thread CPU runtime is slower on programs this
-small; every variant, scipy included, runs under the same setting. ``--cores 0``
-uses every core.
+small; every variant, optimistix and scipy included, runs under the same setting.
 
 Run:  python benchmarks/solver_latency.py [--repeats 30] [--cores 1]
 """
@@ -25,6 +30,7 @@ Run:  python benchmarks/solver_latency.py [--repeats 30] [--cores 1]
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import os
 import statistics
 import time
@@ -38,7 +44,10 @@ import numpy as np  # noqa: E402
 import ovs_jax as ov  # noqa: E402
 from ovs_jax.experiments.problems import facade_problem  # noqa: E402
 from ovs_jax.planning.discretization import discretize  # noqa: E402
-from ovs_jax.planning.optimize import prepare  # noqa: E402
+from ovs_jax.planning.least_squares import cost as ls_cost  # noqa: E402
+from ovs_jax.planning.least_squares import residual  # noqa: E402
+from ovs_jax.simulation import Replanner  # noqa: E402
+from ovs_jax.simulation.mpc import ReplanInputs, mpc_problem  # noqa: E402
 from ovs_jax.vehicles import StartDerivatives  # noqa: E402
 
 
@@ -52,16 +61,15 @@ def timed(fn, repeats):
     return statistics.median(times), out
 
 
-def timed_interleaved(fns, rounds, calls):
+def timed_interleaved(fns, rounds, calls=None):
     """Median time per call of each function, the functions called in turn
-    (``calls[name]`` calls per round), so that all of them see the same machine
-    phases: this machine's speed drifts by up to 2x within minutes, which a
-    back-to-back measurement would fold into the ratio."""
+    (``calls[name]`` calls per round)."""
+    calls = calls or {}
     outs = {k: jax.block_until_ready(f()) for k, f in fns.items()}
     times = {k: [] for k in fns}
     for _ in range(rounds):
         for k, f in fns.items():
-            for _ in range(calls[k]):
+            for _ in range(calls.get(k, 1)):
                 t0 = time.perf_counter()
                 outs[k] = jax.block_until_ready(f())
                 times[k].append(time.perf_counter() - t0)
@@ -80,7 +88,8 @@ def main():
     m = 100
     problem = facade_problem(m)  # the shared problem of the tests and `ovs demo`
     start, goal, pts, pix, cam, t_f = problem.arguments()
-    print(f"devices: {jax.devices()}; n_k = 20, N = 64, M = {m}")
+    vehicle = ov.vehicles.default_vehicle()
+    print(f"JAX {jax.__version__}, {jax.devices()}; n_k = 20, N = 64, M = {m}")
 
     t0 = time.perf_counter()
     plan = jax.block_until_ready(
@@ -94,7 +103,21 @@ def main():
     flat = plan.flat_outputs(off)[0]
     s1 = jax.tree_util.tree_map(lambda a: a[0], st)
     s1 = s1.replace(velocity=s1.velocity + np.array([0.05, -0.05, 0.03]))
-    tdot = float(ov.Quadrotor().mass * jnp.dot(s1.rotation[:, 2], flat[3, :3]))
+    horizon = t_f - off
+    features = ov.planning.Features(pts, pix, np.ones(m))
+    weights = ov.Weights()
+
+    def replanner(iterations):
+        rti = None if iterations == "converge" else iterations
+        return Replanner(vehicle, cam, weights, ov.MPCOptions(realtime_iterations=rti))
+
+    planners = {k: replanner(k) for k in ("converge", 0, 1, 2)}
+
+    def prepared(k):
+        return lambda: planners[k].replan(s1, goal, features, horizon, plan, off)
+
+    # The same re-plan through the one-shot API (checks and packing per call).
+    tdot = float(vehicle.mass * jnp.dot(s1.rotation[:, 2], flat[3, :3]))
     warm_kw = dict(
         init=plan,
         init_offset=off,
@@ -108,89 +131,151 @@ def main():
         rtol=1e-3,
     )
 
-    def warm(jacobian="exact", **changes):
-        return ov.optimize_trajectory(
-            s1, goal, pts, pix, cam, t_f - off, jacobian=jacobian, **{**warm_kw, **changes}
-        )
+    def one_shot():
+        return ov.optimize_trajectory(s1, goal, pts, pix, cam, horizon, **warm_kw)
 
-    t0 = time.perf_counter()
-    jax.block_until_ready(warm())
-    compile_a = time.perf_counter() - t0
-    # (a), (c) and (f) interleaved: 4 warm calls per forward-difference call, per round.
+    def fixed(k, jacobian):
+        kw = {**warm_kw, "max_iterations": k, "fixed_iterations": True, "jacobian": jacobian}
+        return lambda: ov.optimize_trajectory(s1, goal, pts, pix, cam, horizon, **kw)
+
     rounds = max(3, args.repeats // 2)
+    t0 = time.perf_counter()
+    jax.block_until_ready([prepared(k)() for k in planners])
+    print(f"compile the prepared re-planners: {time.perf_counter() - t0:.1f} s")
     res = timed_interleaved(
         {
-            "a": warm,
-            "c": lambda: warm("forward_difference"),
-            "f": lambda: warm(max_iterations=0),
+            "prepared": prepared("converge"),
+            "one_shot": one_shot,
+            "k0": prepared(0),
+            "k1": prepared(1),
+            "k2": prepared(2),
+        },
+        rounds * 2,
+    )
+    ta, ra = res["prepared"]
+    t_one, _ = res["one_shot"]
+    tk0, tk1, tk2 = res["k0"][0], res["k1"][0], res["k2"][0]
+
+    per_iter = timed_interleaved(
+        {
+            "ex0": fixed(0, "exact"),
+            "ex2": fixed(2, "exact"),
+            "fd0": fixed(0, "forward_difference"),
+            "fd2": fixed(2, "forward_difference"),
         },
         rounds,
-        {"a": 4, "c": 1, "f": 2},
     )
-    (ta, ra), (tc, rc), (tf0, _) = res["a"], res["c"], res["f"]
+    it_exact = (per_iter["ex2"][0] - per_iter["ex0"][0]) / 2
+    it_fd = (per_iter["fd2"][0] - per_iter["fd0"][0]) / 2
+
+    # (d) optimistix and scipy on the public residual of the same re-plan, same start.
+    options = ov.MPCOptions()
+    inputs = ReplanInputs(
+        state=s1,
+        goal=goal,
+        features=features,
+        camera=cam,
+        horizon=jnp.asarray(horizon),
+        weights=weights,
+        vehicle=vehicle,
+        previous=plan,
+        age=jnp.asarray(off),
+    )
+    disc = jax.jit(lambda i: discretize(mpc_problem(i), options.planner_config(vehicle, True)))(
+        inputs
+    )
+    y0 = disc.s_init.reshape(-1)
+    target = float(ra.info.cost)
+    assert abs(float(ls_cost(y0, disc)) - float(ra.info.initial_cost)) <= 1e-9 * target
+    optx_row, scipy_row = _optimistix(disc, y0, target, rounds), _scipy(disc, y0, target)
+
     tb, rb = timed(
         lambda: ov.optimize_trajectory(start, goal, pts, pix, cam, t_f, max_iterations=100),
         max(3, args.repeats // 4),
     )
-
-    # (d) scipy on the same residual h(ξ), from the same warm start.
-    from scipy.optimize import least_squares
-
-    prepared = prepare(s1, goal, pts, pix, cam, t_f - off, **warm_kw)
-    prob = discretize(prepared.problem, prepared.config)
-    shape = prob.s_init.shape
-    h = jax.jit(lambda x: prob.residual_vector(x.reshape(shape)))
-    h(np.asarray(prob.s_init).ravel())
-
-    def scipy_solve():  # same relative tolerance as (a)
-        return least_squares(
-            lambda x: np.asarray(h(x)),
-            np.asarray(prob.s_init).ravel(),
-            method="trf",
-            ftol=1e-3,
-            max_nfev=2000,
-        )
-
-    td, rd = timed(scipy_solve, 3)
-
     speeds = jnp.array([4.0, 3.8, 3.6, 3.4, 3.2, 3.0, 2.8])
     batch = lambda: ov.optimize_trajectory(start, goal, pts, pix, cam, speeds)  # noqa: E731
-    t0 = time.perf_counter()
     jax.block_until_ready(batch())
-    compile_e = time.perf_counter() - t0
-    te_batch, _ = timed(batch, 3)
+    te = timed_interleaved(
+        {
+            "batch": batch,
+            "seq": lambda: [ov.optimize_trajectory(start, goal, pts, pix, cam, s) for s in speeds],
+        },
+        3,
+    )
 
-    def sequential():
-        return [ov.optimize_trajectory(start, goal, pts, pix, cam, float(s)) for s in speeds]
+    print(
+        f"\nwarm re-plan: cost {float(ra.info.initial_cost):.3f} -> {target:.3f} in "
+        f"{int(ra.info.num_iterations)} iterations (converged mode)"
+    )
+    print(f"(a) prepared re-planner, converged mode:   {ta * 1e3:7.2f} ms median  (target <= 1.0)")
+    print(
+        f"    one-shot optimize_trajectory, same:     {t_one * 1e3:7.2f} ms  -> prepared "
+        f"{t_one / ta:.2f}x faster"
+    )
+    print(f"(b) prepared, k = 1 real-time iteration:   {tk1 * 1e3:7.2f} ms  (target <= 0.6)")
+    print(f"    prepared, k = 2:                        {tk2 * 1e3:7.2f} ms")
+    print(f"    prepared, k = 0 (fixed cost only):      {tk0 * 1e3:7.2f} ms")
+    print(
+        f"(c) per iteration, fixed cost excluded: exact {it_exact * 1e3:.2f} ms, "
+        f"forward differences {it_fd * 1e3:.2f} ms -> {it_fd / it_exact:.1f}x (target >= 20x)"
+    )
+    print(f"(d) optimistix LM to cost <= {target:.3f}: {optx_row}")
+    print(f"    -> vs (a): {optx_row.time / ta:.0f}x (target >= 100x)")
+    print(
+        f"    scipy least_squares (trf, 2-point): {scipy_row}  -> vs (a): "
+        f"{scipy_row.time / ta:.0f}x"
+    )
+    print(
+        f"(e) cold solve to convergence: {tb * 1e3:.1f} ms ({int(rb.info.num_iterations)} "
+        "iterations)"
+    )
+    print(
+        f"(f) 7 speeds batched: {te['batch'][0] * 1e3:.1f} ms; sequential: "
+        f"{te['seq'][0] * 1e3:.1f} ms -> {te['seq'][0] / te['batch'][0]:.2f}x"
+    )
 
-    te_seq, _ = timed(sequential, 3)
 
-    print(f"\ncompile: warm-start solver {compile_a:.1f} s, batched sweep {compile_e:.1f} s")
-    print(
-        f"(a) exact structured GN, warm start (MPC re-plan): {ta * 1e3:8.2f} ms median "
-        f"({int(ra.info.num_iterations)} iterations, cost {float(ra.info.initial_cost):.2f}"
-        f" -> {float(ra.info.cost):.2f}) = {1 / ta:.0f} Hz"
+@dataclasses.dataclass
+class _Row:
+    time: float
+    steps: int
+    cost: float
+
+    def __str__(self):
+        return f"{self.time * 1e3:.1f} ms, {self.steps} steps, cost {self.cost:.3f}"
+
+
+def _optimistix(disc, y0, target, rounds) -> _Row:
+    """The fewest ``max_steps`` of optimistix.LevenbergMarquardt that reach ``target``
+    (a doubling search), timed."""
+    import optimistix as optx
+
+    solver = optx.LevenbergMarquardt(rtol=1e-12, atol=1e-12)
+    for steps in (1, 2, 4, 8, 16, 32, 64, 128, 256, 512, 1024):
+        fn = jax.jit(
+            lambda y, a, steps=steps: (
+                optx.least_squares(residual, solver, y, a, max_steps=steps, throw=False).value
+            )
+        )
+        y = jax.block_until_ready(fn(y0, disc))
+        cost = float(ls_cost(y, disc))
+        if cost <= target * (1 + 1e-9):
+            break
+    t, _ = timed_interleaved({"optx": lambda: fn(y0, disc)}, max(3, rounds // 2))["optx"]
+    return _Row(t, steps, cost)
+
+
+def _scipy(disc, y0, target) -> _Row:
+    from scipy.optimize import least_squares
+
+    h = jax.jit(residual)
+    h(y0, disc)
+    t0 = time.perf_counter()
+    out = least_squares(
+        lambda y: np.asarray(h(y, disc)), np.asarray(y0), method="trf", ftol=1e-3, max_nfev=2000
     )
-    print(
-        f"(b) cold solve to convergence:                  {tb * 1e3:8.2f} ms "
-        f"({int(rb.info.num_iterations)} iterations)"
-    )
-    print(
-        f"(c) forward-difference GN, same warm start:     {tc * 1e3:8.2f} ms "
-        f"({int(rc.info.num_iterations)} iterations, cost -> {float(rc.info.cost):.2f})"
-    )
-    print(
-        f"(d) scipy least_squares (trf, 2-point):         {td * 1e3:8.2f} ms "
-        f"({rd.nfev} evaluations, cost -> {rd.cost:.2f})"
-    )
-    print(f"(e) 7 speeds batched: {te_batch * 1e3:.1f} ms; sequential: {te_seq * 1e3:.1f} ms")
-    print(f"(f) (a) with 0 iterations (fixed work + initial normal equations): {tf0 * 1e3:.2f} ms")
-    print("\nratios (same run):")
-    print(f"  (c)/(a) forward-difference vs exact: {tc / ta:6.1f}x  (target >= 20x)")
-    print(f"  (d)/(a) scipy vs exact:              {td / ta:6.1f}x")
-    print(f"  (e) sequential / batched:            {te_seq / te_batch:6.2f}x")
-    print(f"  (c)/(f) ceiling of (c)/(a):          {tc / tf0:6.1f}x  (iterations of (a) free)")
-    print(f"  (a) target <= 5 ms: {'met' if ta <= 5e-3 else 'NOT met'} ({ta * 1e3:.2f} ms)")
+    return _Row(time.perf_counter() - t0, int(out.nfev), float(out.cost))
 
 
 if __name__ == "__main__":

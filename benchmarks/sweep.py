@@ -3,11 +3,14 @@
 (a) One rendered-fidelity MPC trial (default scene, t_f = 3 s, OVS): wall time
     after compilation and the real-time factor RTF = simulated s / wall s
     (target ≥ 1), with SIFT (default) and ORB front ends, and where the time goes.
-(b) Ideal fidelity: 7 speeds × 2 methods × S seeds (default 32) in one jitted,
-    vmapped call: trials per second after compilation, against the same trials
-    one jitted call per trial (batch 1; a sample of them, extrapolated).
+(b) Ideal fidelity: 7 speeds × 2 methods × S seeds (default 32) in jitted, vmapped
+    batches of ``IDEAL_CHUNK`` trials per device in order of final time, as
+    ``ovs sweep --fidelity ideal`` runs them: compile time, trials per second after
+    compilation, against the same trials one jitted call per trial (batch 1; a
+    sample of them, extrapolated), in the same run.
 
     python benchmarks/sweep.py [--seeds 32] [--skip-rendered] [--devices all]
+                               [--iterations K|converge]
 """
 
 from __future__ import annotations
@@ -23,7 +26,7 @@ import numpy as np  # noqa: E402
 
 import ovs_jax as ov  # noqa: E402
 from ovs_jax import perception, simulation, world  # noqa: E402
-from ovs_jax.experiments.sweep import PAPER_FINAL_TIMES  # noqa: E402
+from ovs_jax.experiments.sweep import IDEAL_CHUNK, PAPER_FINAL_TIMES  # noqa: E402
 from ovs_jax.simulation.ideal import compile_ideal_trials  # noqa: E402
 
 
@@ -72,52 +75,68 @@ def rendered(sc, renderer, goal, landmarks):
     )
 
 
-def ideal(sc, landmarks, seeds: int, devices):
+def ideal(sc, landmarks, seeds: int, devices, options):
     tfs, methods, seed_ids = [], [], []
-    for tf in PAPER_FINAL_TIMES:
+    for tf in PAPER_FINAL_TIMES:  # the sweep's order: one final time after another
         for m in ("ovs", "pbvs"):
             for s in range(seeds):
                 tfs.append(tf)
                 methods.append(m)
                 seed_ids.append(s)
     weights = [ov.Weights() if m == "ovs" else ov.Weights.pbvs() for m in methods]
-    opts = ov.MPCOptions()
-    nr = opts.num_replans(max(tfs))
+    nr = options.num_replans(max(tfs))
     b = len(tfs)
+    n_dev = jax.device_count() if devices == "all" else devices
+    chunk = min(b, IDEAL_CHUNK * n_dev)
     print(
-        f"(b) ideal fidelity: {b} trials (7 speeds x 2 methods x {seeds} seeds), devices={devices}"
+        f"(b) ideal fidelity: {b} trials (7 speeds x 2 methods x {seeds} seeds), "
+        f"devices={devices}, batches of {chunk} (in order of t_f), "
+        f"realtime_iterations={options.realtime_iterations}"
     )
-    # Compile ahead of time (same cached function the call below uses), then run once.
     t0 = time.perf_counter()
-    compile_ideal_trials(sc, landmarks, b, options=opts, devices=devices, num_replans=nr)
+    compile_ideal_trials(sc, landmarks, chunk, options=options, devices=devices, num_replans=nr)
     first = time.perf_counter() - t0
+    failed = np.zeros(b, bool)
     t0 = time.perf_counter()
-    trace = simulation.run_ideal_trials(
-        sc, landmarks, tfs, weights, seed_ids, devices=devices, num_replans=nr
-    )
+    for lo in range(0, b, chunk):
+        idx = list(range(lo, min(lo + chunk, b)))
+        idx += [idx[-1]] * (chunk - len(idx))  # fixed shapes: one compile
+        trace = simulation.run_ideal_trials(
+            sc,
+            landmarks,
+            [tfs[i] for i in idx],
+            [weights[i] for i in idx],
+            [seed_ids[i] for i in idx],
+            options=options,
+            devices=devices,
+            num_replans=nr,
+        )
+        n = min(chunk, b - lo)
+        failed[lo : lo + n] = np.asarray(trace.failed)[:n]
     batched = time.perf_counter() - t0
     # one trial per call (batch 1), a sample of 6, extrapolated
     pick = np.linspace(0, b - 1, 6).round().astype(int)
-    compile_ideal_trials(sc, landmarks, 1, options=opts, num_replans=nr)
+    compile_ideal_trials(sc, landmarks, 1, options=options, num_replans=nr)
     t0 = time.perf_counter()
     for i in pick:
         simulation.run_ideal_trials(
-            sc, landmarks, [tfs[i]], [weights[i]], [seed_ids[i]], num_replans=nr
+            sc, landmarks, [tfs[i]], [weights[i]], [seed_ids[i]], options=options, num_replans=nr
         )
     single = (time.perf_counter() - t0) / len(pick)
-    fails = {
-        m: int(np.sum(np.asarray(trace.failed)[np.array(methods) == m])) for m in ("ovs", "pbvs")
-    }
-    print(f"  compilation {first:.1f} s")
+    methods = np.array(methods)
+    print(f"  compilation (batch of {chunk}): {first:.1f} s (target <= 25 s)")
     print(
-        f"  batched: {batched:.1f} s -> {b / batched:.1f} trials/s "
-        f"({b * (max(tfs) + opts.margin) / batched:.0f} simulated s per wall s at most)"
+        f"  batched: {batched:.1f} s for {b} trials -> {b / batched:.2f} trials/s "
+        "(target: 448 in <= 60 s)"
     )
     print(
-        f"  one trial per call: {single:.2f} s/trial -> {1 / single:.1f} trials/s; "
-        f"batched / single throughput = {single * b / batched:.2f}x"
+        f"  one trial per call: {single:.2f} s/trial -> {1 / single:.2f} trials/s; "
+        f"batched / single throughput = {single * b / batched:.2f}x (target >= 4x)"
     )
-    print(f"  failures: OVS {fails['ovs']}/{b // 2}, PBVS {fails['pbvs']}/{b // 2}")
+    print(
+        f"  failures: OVS {failed[methods == 'ovs'].sum()}/{b // 2}, "
+        f"PBVS {failed[methods == 'pbvs'].sum()}/{b // 2}"
+    )
 
 
 def main():
@@ -125,7 +144,16 @@ def main():
     ap.add_argument("--seeds", type=int, default=32)
     ap.add_argument("--devices", default="1")
     ap.add_argument("--skip-rendered", action="store_true")
+    ap.add_argument(
+        "--iterations",
+        default=None,
+        help="real-time iterations K or 'converge' (default: MPCOptions')",
+    )
     args = ap.parse_args()
+    options = ov.MPCOptions()
+    if args.iterations is not None:
+        rti = None if args.iterations == "converge" else int(args.iterations)
+        options = ov.MPCOptions(realtime_iterations=rti)
     devices = "all" if args.devices == "all" else int(args.devices)
     print(f"JAX {jax.__version__} on {jax.devices()[0].platform} x{jax.device_count()}")
     sc = ov.Scenario.default()
@@ -134,7 +162,7 @@ def main():
     landmarks = perception.goal_landmarks(goal.bgr, goal.depth, sc.camera, sc.goal)
     if not args.skip_rendered:
         rendered(sc, renderer, goal, landmarks)
-    ideal(sc, landmarks, args.seeds, devices)
+    ideal(sc, landmarks, args.seeds, devices, options)
 
 
 if __name__ == "__main__":

@@ -31,6 +31,24 @@ def _devices(text: str):
     return n
 
 
+def _iterations(text: str):
+    """``converge`` or a real-time iteration budget ≥ 1."""
+    if text == "converge":
+        return text
+    try:
+        n = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"must be 'converge' or an integer >= 1, got {text!r}"
+        ) from None
+    if n < 1:
+        raise argparse.ArgumentTypeError(f"must be 'converge' or an integer >= 1, got {n}")
+    return n
+
+
+_iterations.__name__ = "'converge' or K >= 1"
+
+
 def _at_least(minimum: int):
     def parse(text: str) -> int:
         try:
@@ -163,6 +181,13 @@ def build_parser() -> argparse.ArgumentParser:
     sw.add_argument("--resume", action="store_true", help="continue the sweep in --out")
     sw.add_argument("--noise", type=float, default=1.0, help="force noise σ [N] (default 1)")
     sw.add_argument(
+        "--iterations",
+        type=_iterations,
+        default=None,
+        help="warm re-plans: K real-time iterations (exactly K, branch-free) or 'converge' "
+        "(to the tolerance, at most 10); default: the MPCOptions default",
+    )
+    sw.add_argument(
         "--detector",
         choices=("sift", "orb"),
         default="sift",
@@ -184,7 +209,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--batch-size",
         type=positive,
         default=None,
-        help="ideal fidelity: trials per jitted call (default 8 per device)",
+        help="ideal fidelity: trials per jitted call (default 32 per device)",
     )
     _scene_options(sw)
     sw.add_argument("--rerun", default=None, metavar="FILE.rrd", help="write a Rerun recording")

@@ -172,7 +172,7 @@ def sweep(args: argparse.Namespace) -> int:
         scene=args.scene,
         detector=args.detector,
         max_features=None if args.max_features == 0 else args.max_features,
-        options=MPCOptions(force_noise_std=args.noise),
+        options=_loop_options(args),
         devices=args.devices,
         batch_size=args.batch_size,
         allow_paths=tuple(args.allow_path),
@@ -190,6 +190,14 @@ def sweep(args: argparse.Namespace) -> int:
     if args.rerun:
         print(f"wrote {args.rerun} (open it with: rerun {args.rerun})")
     return 0
+
+
+def _loop_options(args) -> MPCOptions:
+    """The sweep's :class:`MPCOptions` from ``--noise`` and ``--iterations``."""
+    if args.iterations is None:
+        return MPCOptions(force_noise_std=args.noise)
+    rti = None if args.iterations == "converge" else args.iterations
+    return MPCOptions(force_noise_std=args.noise, realtime_iterations=rti)
 
 
 COMMANDS = {"demo": demo, "render": render_view, "tune": tune, "sweep": sweep}

@@ -164,3 +164,42 @@ def check_int(x, name: str, *, minimum: int | None = None) -> int:
     if minimum is not None and x < minimum:
         raise ValueError(f"{name} must be >= {minimum}, got {x}")
     return x
+
+
+def register_checked_dataclass(cls):
+    """Register a frozen dataclass whose ``__post_init__`` checks its values as a JAX
+    pytree (like ``jax.tree_util.register_dataclass``: fields with
+    ``metadata=dict(static=True)`` are static, the others leaves) whose unflatten
+    bypasses those checks.
+
+    JAX's transformations and libraries built on it (optimistix, equinox) rebuild
+    pytrees with placeholder leaves — tangents, ``None``, scalars standing for
+    arrays — which the checks of a user-built instance would rightly refuse. The
+    checks run where users build instances, not where JAX rebuilds them.
+    """
+    import dataclasses
+
+    fields = dataclasses.fields(cls)
+    data = tuple(f.name for f in fields if not f.metadata.get("static", False))
+    meta = tuple(f.name for f in fields if f.metadata.get("static", False))
+    keys = tuple(jax.tree_util.GetAttrKey(n) for n in data)
+
+    def flatten_with_keys(obj):
+        return (
+            [(k, getattr(obj, n)) for k, n in zip(keys, data, strict=True)],
+            tuple(getattr(obj, n) for n in meta),
+        )
+
+    def flatten(obj):
+        return [getattr(obj, n) for n in data], tuple(getattr(obj, n) for n in meta)
+
+    def unflatten(aux, leaves):
+        obj = object.__new__(cls)
+        for n, v in zip(data, leaves, strict=True):
+            object.__setattr__(obj, n, v)
+        for n, v in zip(meta, aux, strict=True):
+            object.__setattr__(obj, n, v)
+        return obj
+
+    jax.tree_util.register_pytree_with_keys(cls, flatten_with_keys, unflatten, flatten)
+    return cls

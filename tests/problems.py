@@ -16,7 +16,8 @@ GOAL = _CANONICAL.goal
 T_F = _CANONICAL.t_f
 """The canonical final time [s]."""
 
-SMALL_DIFFERENTIABLE = dict(
-    num_control_points=12, num_segments=16, max_iterations=100, rtol=1e-10, polish_iterations=3
-)
-"""Small solves converged tightly and polished, for gradients against finite differences."""
+SMALL_DIFFERENTIABLE = dict(num_control_points=12, num_segments=16)
+"""A small layout for gradient tests (default solver settings)."""
+TIGHT = dict(max_iterations=100, rtol=1e-10, polish_iterations=3)
+"""Solver settings that converge to machine precision: the reference of finite
+differences of the whole solve."""

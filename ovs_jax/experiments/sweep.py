@@ -135,9 +135,10 @@ class SweepConfig:
         ]
 
 
-IDEAL_CHUNK = 8
+IDEAL_CHUNK = 32
 """Ideal fidelity without ``batch_size``: trials per jitted call and device (results are
-written after each call)."""
+written after each call). The trials run in order of final time, so a chunk holds
+trials of one or two final times and its loop stops soon after its last trial does."""
 
 
 class _Progress:

@@ -31,6 +31,7 @@ from ..validation import (
     check_positive,
     check_rotation,
     is_host_value,
+    register_checked_dataclass,
 )
 from .rotations import pitch_rotation
 
@@ -57,7 +58,7 @@ DEFAULT_NEAR = 0.05
 """Default near-plane depth [m]: points with ``Z ≤ near`` count as not visible."""
 
 
-@jax.tree_util.register_dataclass
+@register_checked_dataclass
 @dataclasses.dataclass(frozen=True)
 class Camera:
     """Pinhole intrinsics plus the mount pitch of a body-fixed camera.

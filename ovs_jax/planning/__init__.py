@@ -6,9 +6,12 @@ from . import bezier as bezier
 from . import cost as cost
 from . import discretization as discretization
 from . import implicit as implicit
+from . import least_squares as least_squares
 from . import optimize as optimize
 from . import research as research
 from . import solver as solver
+from .least_squares import LeastSquaresProblem as LeastSquaresProblem
+from .least_squares import least_squares_problem as least_squares_problem
 from .optimize import optimize_trajectory as optimize_trajectory
 from .problem import Features as Features
 from .problem import PlannerConfig as PlannerConfig
@@ -23,6 +26,7 @@ from .trajectory import Trajectory as Trajectory
 
 __all__ = [
     "Features",
+    "LeastSquaresProblem",
     "PlannerConfig",
     "PlanningProblem",
     "SolverInfo",
@@ -34,6 +38,8 @@ __all__ = [
     "cost",
     "discretization",
     "implicit",
+    "least_squares",
+    "least_squares_problem",
     "optimize",
     "optimize_final_time",
     "optimize_trajectory",

@@ -19,6 +19,7 @@ from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from ..geometry.camera import DEFAULT_NEAR, Camera, project_points_smooth, smooth_depth
 
@@ -27,6 +28,7 @@ __all__ = [
     "image_normal",
     "image_residual",
     "mean_pixel_error",
+    "sample_cost",
     "sample_normal",
     "sample_residual",
 ]
@@ -71,10 +73,19 @@ def image_residual(
       ``(2M,)`` ordered (u_1, v_1, u_2, v_2, ...): the guarded projection of
       :func:`ovs_jax.geometry.camera.project_points_smooth`.
     """
-    position, rotation = vehicle.body_pose(pose)
-    pix = project_points_smooth(camera, points_world, position, rotation)
-    err = (pix - goal_pixels) * _sqrt(image_weight * feature_weights)[:, None]
-    return err.reshape(-1)
+    ru, rv = _pixel_errors(pose, vehicle, camera, points_world, goal_pixels)
+    sw = _sqrt(image_weight * feature_weights)
+    return jnp.stack([ru * sw, rv * sw], -1).reshape(-1)
+
+
+def _pixel_errors(pose, vehicle, camera: Camera, points_world, goal_pixels):
+    """``(u - p_u, v - p_v)`` ``(M,)`` each: the guarded projection of the points from
+    the body pose of ``pose``, in elementwise camera-frame components (no small
+    matrix products, which batch poorly on CPU)."""
+    position, r_wb = vehicle.body_pose(pose)
+    x, y, z = _camera_points(points_world, position, r_wb @ camera.body_to_camera)
+    u, v, _ = _guarded_pixels(camera, x, y, z)
+    return u - goal_pixels[:, 0], v - goal_pixels[:, 1]
 
 
 def image_normal(
@@ -93,8 +104,9 @@ def image_normal(
         J_u = √w_i (-a, 0, -b, -bY, bX - aZ, aY),
         J_v = √w_i (0, -c, -d, cZ - dY, dX, -cX).
 
-    One product of the ``(7, 2M)`` rows ``[J_Cᵀ; rᵀ]`` with themselves gives the
-    Gram matrix G_C = Σ_i (J_uᵀJ_u + J_vᵀJ_v), the gradient g_C = J_Cᵀ r and ‖r‖².
+    The 28 distinct entries of ``[[G_C, g_C], [g_Cᵀ, ‖r‖²]]`` (the Gram matrix
+    G_C = Σ_i (J_uᵀJ_u + J_vᵀJ_v), the gradient g_C = J_Cᵀ r and ‖r‖²) are each one
+    multiply-and-sum over the points, the rows never formed.
     The pose enters through ``(t_C, θ_C) = M pose`` with
     ``M = [[R_CW ∂p/∂pose], [R_CB ∂θ_B/∂pose]]`` (6 × k; ``∂P_C/∂p = -R_CW``,
     ``∂P_C/∂θ_B = [P_C]× R_CB`` for R_WB ← R_WB exp([δθ_B]×), and
@@ -110,16 +122,19 @@ def image_normal(
     dzs = jax.nn.sigmoid((z - DEFAULT_NEAR) / 0.05)  # dẐ/dZ
     sw = _sqrt(image_weight * feature_weights)
     ru, rv = (u - goal_pixels[:, 0]) * sw, (v - goal_pixels[:, 1]) * sw
-    zeros = jnp.zeros_like(ru)
     inv_z = sw / zs
     a, c = camera.fx * inv_z, camera.fy * inv_z
     b, d = -a * x * dzs / zs, -c * y * dzs / zs
-    ju = (-a, zeros, -b, -b * y, b * x - a * z, a * y, ru)
-    jv = (zeros, -c, -d, c * z - d * y, d * x, -c * x, rv)
-    rows = jnp.concatenate([jnp.stack(ju), jnp.stack(jv)], -1)  # (7, 2M): [J_Cᵀ; rᵀ]
-    gram = rows @ rows.T  # [[G_C, g_C], [g_Cᵀ, ‖r‖²]]
+    ju = (-a, None, -b, -b * y, b * x - a * z, a * y, ru)
+    jv = (None, -c, -d, c * z - d * y, d * x, -c * x, rv)
+    gram = _symmetric_gram(ju, jv, ru)  # [[G_C, g_C], [g_Cᵀ, ‖r‖²]]
     lift = jnp.concatenate([r_wc.T @ dp, r_bc.T @ dtheta], axis=0)  # M (6, k)
-    return gram[6, 6], lift.T @ gram[:6, 6], lift.T @ gram[:6, :6] @ lift
+    # Mᵀ g_C and Mᵀ G_C M as broadcast sums: under vmap, batched dots of 6 × 7
+    # matrices run as loops of tiny products.
+    grad = jnp.sum(lift * gram[:6, 6:7], axis=0)
+    mid = jnp.sum(gram[:6, :6, None] * lift[None, :, :], axis=1)  # G_C M (6, k)
+    hess = jnp.sum(lift[:, :, None] * mid[:, None, :], axis=0)
+    return gram[6, 6], grad, hess
 
 
 class SampleData(NamedTuple):
@@ -149,6 +164,22 @@ class SampleData(NamedTuple):
     time_step: jax.Array
 
 
+_PAIRS = [(i, j) for i in range(7) for j in range(i, 7)]
+_PAIR_INDEX = np.array([[_PAIRS.index((min(i, j), max(i, j))) for j in range(7)] for i in range(7)])
+
+
+def _symmetric_gram(ju, jv, like):
+    """``Σ_i (J_u,iᵀ J_u,i + J_v,iᵀ J_v,i)`` for the 7 components (each ``(M,)`` or
+    None for a structural zero) of the rows of every point: the 28 distinct entries
+    as one stacked multiply-and-reduce (the ``(7, 2M)`` rows are never formed), then
+    mirrored into ``(7, 7)``."""
+    entries = []
+    for i, j in _PAIRS:
+        terms = [p[i] * p[j] for p in (ju, jv) if p[i] is not None and p[j] is not None]
+        entries.append(jnp.sum(sum(terms[1:], terms[0])) if terms else jnp.zeros((), like.dtype))
+    return jnp.stack(entries)[_PAIR_INDEX]
+
+
 def _image_block(fn, flat, data: SampleData):
     """``fn`` (:func:`image_residual` or :func:`image_normal`) of one sample's pose
     entries, with the sample data's vehicle, camera, features and image weight."""
@@ -176,6 +207,63 @@ def sample_residual(flat, data: SampleData):
     return jnp.concatenate(blocks) * jnp.sqrt(data.time_step)
 
 
+def sample_cost(flat, data: SampleData):
+    """``½‖r‖²`` of :func:`sample_residual` for ``flat (d+1, m)``, without forming
+    the residual vector: ``½ h (Σ_j row_j² + H Σ_i w_i ‖P(x, P_i) - p_i‖²)``: ``()``.
+    The solver's line search evaluates this."""
+    rows = data.vehicle.cost_rows(flat, data.weights, data.goal_position, data.goal_rotation)
+    total = sum(r * r for r in rows)
+    if data.points_world.shape[0] > 0:
+        ru, rv = _pixel_errors(
+            flat.reshape(-1)[data.vehicle.pose_index],
+            data.vehicle,
+            data.camera,
+            data.points_world,
+            data.goal_pixels,
+        )
+        w = jnp.maximum(data.weights.image * data.feature_weights, 0.0)
+        total = total + jnp.sum(w * (ru * ru + rv * rv))
+    return 0.5 * data.time_step * total
+
+
+class _NormalLayout(NamedTuple):
+    """Constant gather indices that place the blocks of :func:`sample_normal` into the
+    ``(n,)`` gradient and ``(n, n)`` Gram matrix (an index past the values selects 0)."""
+
+    grad_index: np.ndarray  # (n,) into [Aᵀr of the nonlinear rows, of the diagonal rows]
+    gram_index: np.ndarray  # (n, n) into [their Gram blocks]
+    grad_image_index: np.ndarray  # (n,) into the image block's gradient
+    gram_image_index: np.ndarray  # (n, n) into the image block's Gram matrix
+
+
+_LAYOUTS: dict = {}
+
+
+def _normal_layout(vehicle, n: int) -> _NormalLayout:
+    """The :class:`_NormalLayout` of a vehicle's cost structure (cached per class)."""
+    key = (type(vehicle), n)
+    if key not in _LAYOUTS:
+        structure = vehicle.cost_structure
+        dyn = np.asarray(structure.dynamic_index)
+        diag = np.asarray(structure.diagonal_index)
+        pose = np.asarray(vehicle.pose_index)
+        nd, ng, npose = len(dyn), len(diag), len(pose)
+        grad_index = np.full(n, nd + ng)
+        grad_index[dyn] = np.arange(nd)
+        grad_index[diag] = nd + np.arange(ng)
+        gram_index = np.full((n, n), nd * nd + ng)
+        gram_index[dyn[:, None], dyn[None, :]] = np.arange(nd * nd).reshape(nd, nd)
+        gram_index[diag, diag] = nd * nd + np.arange(ng)
+        grad_image_index = np.full(n, npose)
+        grad_image_index[pose] = np.arange(npose)
+        gram_image_index = np.full((n, n), npose * npose)
+        gram_image_index[pose[:, None], pose[None, :]] = np.arange(npose * npose).reshape(
+            npose, npose
+        )
+        _LAYOUTS[key] = _NormalLayout(grad_index, gram_index, grad_image_index, gram_image_index)
+    return _LAYOUTS[key]
+
+
 def sample_normal(flat, data: SampleData):
     """Per-sample Gauss–Newton terms ``(½‖r‖², Aᵀr (n,), AᵀA (n, n))`` of
     :func:`sample_residual`, n = (d+1) m, with ``A = ∂r/∂flat`` exact.
@@ -186,15 +274,12 @@ def sample_normal(flat, data: SampleData):
     (a constant diagonal Jacobian, ``vehicle.diagonal_scales``); the image block
     depends on the ``pose_index`` entries, and its terms come from
     :func:`image_normal` (the same residual as :func:`image_residual`, written in
-    camera-frame components), its k×k Gram matrix scattered into the n×n one.
+    camera-frame components), its k×k Gram matrix placed into the n×n one by a
+    constant gather.
     """
     vehicle, weights = data.vehicle, data.weights
     structure = vehicle.cost_structure
-    dyn, diag_idx, diag_rows = (
-        structure.dynamic_index,
-        structure.diagonal_index,
-        structure.diagonal_rows,
-    )
+    dyn, diag_rows = structure.dynamic_index, structure.diagonal_rows
     sh = jnp.sqrt(data.time_step)
 
     def rows_of(f):
@@ -208,17 +293,19 @@ def sample_normal(flat, data: SampleData):
     r1, a1t = jnp.stack(r1) * sh, jnp.stack(a1t, -1) * sh  # (r,), (n_dyn, r)
     cost = 0.5 * jnp.sum(r1 * r1)
     s_diag = vehicle.diagonal_scales(weights) * sh
-    grad = jnp.zeros(flat.size, flat.dtype)
-    grad = grad.at[dyn].set(a1t @ r1).at[diag_idx].set(s_diag * r1[diag_rows])
-    gram = jnp.zeros((flat.size, flat.size), flat.dtype)
-    gram = gram.at[dyn[:, None], dyn[None, :]].set(a1t @ a1t.T)
-    gram = gram.at[diag_idx, diag_idx].set(s_diag * s_diag)
+    # Every entry of the (n,) gradient and (n, n) Gram matrix gathered by constant
+    # indices from the blocks' values (scatters into zeros run as loops on CPU).
+    layout = _normal_layout(vehicle, flat.size)
+    zero = jnp.zeros(1, flat.dtype)
+    gram_dyn = (a1t @ a1t.T).reshape(-1)
+    grad = jnp.concatenate([a1t @ r1, s_diag * r1[diag_rows], zero])[layout.grad_index]
+    gram = jnp.concatenate([gram_dyn, s_diag * s_diag, zero])[layout.gram_index]
     if data.points_world.shape[0] > 0:
         sq2, g2, gram2 = _image_block(image_normal, flat, data)
-        pose_index = vehicle.pose_index
-        cost = cost + 0.5 * data.time_step * sq2
-        grad = grad.at[pose_index].add(data.time_step * g2)
-        gram = gram.at[pose_index[:, None], pose_index[None, :]].add(data.time_step * gram2)
+        h = data.time_step
+        cost = cost + 0.5 * h * sq2
+        grad = grad + jnp.concatenate([h * g2, zero])[layout.grad_image_index]
+        gram = gram + jnp.concatenate([h * gram2.reshape(-1), zero])[layout.gram_image_index]
     return cost, grad, gram
 
 

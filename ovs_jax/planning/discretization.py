@@ -14,13 +14,15 @@ of the warm fit and the cold start costs less).
 
 from __future__ import annotations
 
+import functools
 from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from . import bezier as bz
-from .cost import SampleData, sample_normal, sample_residual
+from .cost import SampleData, sample_cost, sample_normal, sample_residual
 from .problem import PlannerConfig, PlanningProblem
 
 __all__ = ["Discretization", "cold_start", "discretize", "smooth_ramp"]
@@ -41,6 +43,8 @@ class Discretization(NamedTuple):
       k_r: ``(n_k, m)`` particular solution K_R.
       times: ``(N+1,)`` sample times [s].
       data: the :class:`~ovs_jax.planning.cost.SampleData` every sample shares.
+      unit_basis: Φ_d B_N ``(d+1, N+1, n_free)``, a constant of the layout.
+      basis_scale: ``(d+1,)`` t_f^{-d}: ``basis = basis_scale[:, None, None] * unit_basis``.
     """
 
     s_init: jax.Array
@@ -49,6 +53,8 @@ class Discretization(NamedTuple):
     k_r: jax.Array
     times: jax.Array
     data: SampleData
+    unit_basis: jax.Array
+    basis_scale: jax.Array
 
     def residual(self, flat, k):
         """Sample residual ``(flat (d+1, m), k) -> (r,)`` (:func:`sample_residual`)."""
@@ -60,6 +66,11 @@ class Discretization(NamedTuple):
         del k
         return sample_normal(flat, self.data)
 
+    def sample_cost(self, flat, k):
+        """Sample cost ``(flat, k) -> ½‖r‖²`` (:func:`sample_cost`)."""
+        del k
+        return sample_cost(flat, self.data)
+
     def flats(self, s):
         """Flat derivatives at the samples ``(N+1, d+1, m)`` for weights S."""
         return self.offset + jnp.einsum("dkl,lj->kdj", self.basis, s)
@@ -70,8 +81,17 @@ class Discretization(NamedTuple):
         return jax.vmap(self.residual)(self.flats(s), ks).reshape(-1)
 
     def cost(self, s):
-        """``J = ½ h(ξ)ᵀ h(ξ)`` for weights S: ``()``."""
-        return 0.5 * jnp.sum(self.residual_vector(s) ** 2)
+        """``J = ½ h(ξ)ᵀ h(ξ)`` for weights S: ``()`` (summed per sample, the residual
+        vector never formed)."""
+        return jnp.sum(jax.vmap(lambda f: sample_cost(f, self.data))(self.flats(s)))
+
+
+@functools.lru_cache(maxsize=64)
+def _unit_basis(num_control_points, num_samples, order, spec) -> np.ndarray:
+    """Φ_d B_N at the uniform samples, d = 0..order (a NumPy constant per layout)."""
+    out = bz.sample_bases(num_control_points, num_samples, order) @ np.asarray(spec.nullspace)
+    out.setflags(write=False)
+    return out
 
 
 def cold_start(spec, config: PlannerConfig, k_r, s_samples, start_flat, goal_flat, t_f):
@@ -126,6 +146,8 @@ def discretize(problem: PlanningProblem, config: PlannerConfig) -> Discretizatio
     )  # (d+1, K, n_k)
     basis = phis @ b_null  # (d+1, K, n_free)
     offset = jnp.einsum("dkn,nj->kdj", phis, k_r)
+    basis_scale = inv_tf ** jnp.arange(order + 1, dtype=dtype)
+    unit_basis = jnp.asarray(_unit_basis(nk, num_segments + 1, order, spec), dtype)
 
     features = problem.features
     count = jnp.sum(features.mask)
@@ -141,7 +163,7 @@ def discretize(problem: PlanningProblem, config: PlannerConfig) -> Discretizatio
         feature_weights=feature_weights,
         time_step=t_f / num_segments,
     )
-    disc = Discretization(s_init, basis, offset, k_r, times, data)
+    disc = Discretization(s_init, basis, offset, k_r, times, data, unit_basis, basis_scale)
     if warm is not None and config.compare_cold_start:
         # Start from the better of the warm fit and the cold start (a NaN warm cost
         # picks the cold start).

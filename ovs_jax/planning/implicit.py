@@ -21,7 +21,14 @@ from .discretization import Discretization, discretize
 from .problem import PlannerConfig, PlanningProblem
 from .solver import SolverInfo, solve_structured
 
-__all__ = ["cost_gradient", "optimal_cost", "optimal_weights"]
+__all__ = ["DIFFERENTIATION_POLISH", "cost_gradient", "optimal_cost", "optimal_weights"]
+
+DIFFERENTIATION_POLISH = 2
+"""Exact-Newton polishing steps that run whenever the solve is differentiated in
+reverse mode (at least this many; more when ``PlannerConfig.polish_iterations``
+asks for more). The implicit rule assumes ∂J/∂S = 0 at S*; a solve stopped by its
+relative tolerance (1e-7) leaves a gradient of the optimum off by ~1e-3 relative,
+two Newton steps bring it to ~1e-6."""
 
 
 def cost_gradient(s, problem: PlanningProblem, config: PlannerConfig):
@@ -39,14 +46,23 @@ def optimal_weights(config: PlannerConfig, problem: PlanningProblem):
     """
     disc = discretize(problem, config)
     s, info = solve_structured(
-        disc.residual, disc.basis, disc.offset, disc.s_init, config.options, disc.normal
+        disc.residual,
+        disc.unit_basis,
+        disc.offset,
+        disc.s_init,
+        config.options,
+        disc.normal,
+        disc.sample_cost,
+        disc.basis_scale,
     )
     if config.polish_iterations > 0:
-        s, info = _newton_polish(s, info, disc, problem, config)
+        s, info = _newton_polish(s, info, disc, problem, config, config.polish_iterations)
     return s, info
 
 
-def _newton_polish(s, info: SolverInfo, disc: Discretization, problem, config: PlannerConfig):
+def _newton_polish(
+    s, info: SolverInfo, disc: Discretization, problem, config: PlannerConfig, iterations: int
+):
     """Exact Newton steps ``S ← S - H⁻¹ ∂J/∂S`` (exact Hessian) after Gauss–Newton, each
     kept only if it does not raise the cost: quadratic convergence to the stationary
     point that implicit differentiation assumes."""
@@ -61,13 +77,20 @@ def _newton_polish(s, info: SolverInfo, disc: Discretization, problem, config: P
         ok = jnp.isfinite(c_new) & (c_new <= c)
         return jnp.where(ok, new, w), jnp.where(ok, c_new, c)
 
-    s, c = jax.lax.fori_loop(0, config.polish_iterations, step, (s, info.cost))
+    s, c = jax.lax.fori_loop(0, iterations, step, (s, info.cost))
     g = cost_gradient(s, problem, config)
     return s, dataclasses.replace(info, cost=c, gradient_norm=jnp.linalg.norm(g))
 
 
 def _optimal_weights_fwd(config, problem):
+    """The solve, then (when the configuration polishes less) the
+    :data:`DIFFERENTIATION_POLISH` Newton steps that make S* stationary enough for
+    the implicit rule: a differentiated solve returns the polished optimum."""
     s, info = optimal_weights(config, problem)
+    extra = DIFFERENTIATION_POLISH - config.polish_iterations
+    if extra > 0:
+        disc = discretize(problem, config)
+        s, info = _newton_polish(s, info, disc, problem, config, extra)
     return (s, info), (s, problem)
 
 

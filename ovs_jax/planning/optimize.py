@@ -255,6 +255,7 @@ def optimize_trajectory(
     jacobian: str = "exact",
     smooth_weight: float = 1e-3,
     polish_iterations: int = 0,
+    fixed_iterations: bool = False,
 ) -> Trajectory:
     """Optimize a dynamically feasible trajectory from ``start`` to the hover ``goal``.
 
@@ -298,7 +299,12 @@ def optimize_trajectory(
         initialization. A warm start instead fits derivatives 0..d of ``init``.
       polish_iterations: exact-Newton steps after Gauss–Newton (0: none). Use a
         few (e.g. 3) when differentiating the solution or comparing it with finite
-        differences: they converge S* to machine precision.
+        differences: they converge S* to machine precision. When the solve is
+        differentiated (``jax.grad``, ``jax.vjp``) at least
+        :data:`~ovs_jax.planning.implicit.DIFFERENTIATION_POLISH` steps run anyway.
+      fixed_iterations: run exactly ``max_iterations`` iterations, branch-free
+        (real-time iterations; see :class:`~ovs_jax.planning.SolverOptions`): for
+        batches (``vmap``) and a bounded cost per MPC tick.
 
     Batching: a leading batch dim on ``t_f``, on the start state fields, on the
     goal fields, on ``points_world`` / ``goal_pixels`` / ``feature_mask`` or on the
@@ -336,6 +342,7 @@ def optimize_trajectory(
         jacobian=jacobian,
         smooth_weight=smooth_weight,
         polish_iterations=polish_iterations,
+        fixed_iterations=fixed_iterations,
     )
     packed = pack_problem(problem, axes)
     if packed is None:
@@ -392,6 +399,7 @@ def prepare(
     jacobian: str = "exact",
     smooth_weight: float = 1e-3,
     polish_iterations: int = 0,
+    fixed_iterations: bool = False,
 ) -> PreparedProblem:
     """Check the arguments of :func:`optimize_trajectory` (same meaning) and build the
     :class:`~ovs_jax.planning.PlanningProblem`, its :class:`~ovs_jax.planning.PlannerConfig`
@@ -421,7 +429,14 @@ def prepare(
     )
     num_segments = check_int(num_segments, "num_segments", minimum=2)
     max_iterations = check_int(max_iterations, "max_iterations", minimum=0)
-    options = SolverOptions(max_iterations=max_iterations, rtol=float(rtol), jacobian=jacobian)
+    if not isinstance(fixed_iterations, bool):
+        raise TypeError(f"fixed_iterations must be a bool, got {type(fixed_iterations).__name__}")
+    options = SolverOptions(
+        max_iterations=max_iterations,
+        rtol=float(rtol),
+        jacobian=jacobian,
+        fixed_iterations=fixed_iterations,
+    )
 
     fields = (
         as_float_array(start.position, "start.position", (3,), batch=True),

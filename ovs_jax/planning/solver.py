@@ -33,6 +33,7 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import jax.scipy.linalg  # noqa: F401  (jax.scipy.linalg.cho_solve)
 
 __all__ = [
     "SolverInfo",
@@ -74,6 +75,16 @@ class SolverOptions:
         (dense one-sided differences of the whole residual, the paper's method;
         for benchmarks).
       fd_step: relative step of the forward differences.
+      fixed_iterations: real-time iterations: run exactly ``max_iterations``
+        iterations (an iterate that met the tolerance stays where it is), each with
+        one trial point (no line search: a rejected step only raises the
+        Levenberg–Marquardt damping) and no data-dependent branch, so that a
+        ``vmap``-ped batch costs the work of its iterations (the convergence mode's
+        ``while_loop`` runs every element until the slowest stops and evaluates both
+        branches of its line search). ``num_iterations`` still counts the iterations
+        up to convergence; a status of MAX_ITERATIONS means the tolerance was not met.
+      unroll_limit: in the fixed mode, budgets up to this many iterations are
+        unrolled into straight-line code (no loop overhead; larger programs).
     """
 
     max_iterations: int = 50
@@ -82,6 +93,8 @@ class SolverOptions:
     initial_damping: float = 1e-3
     jacobian: str = "exact"
     fd_step: float = 1e-6
+    fixed_iterations: bool = False
+    unroll_limit: int = 3
 
     def __post_init__(self):
         if self.jacobian not in ("exact", "forward_difference"):
@@ -156,6 +169,8 @@ def solve_structured(
     s0,
     options: SolverOptions,
     sample_normal: Callable | None = None,
+    sample_cost: Callable | None = None,
+    basis_scale=None,
 ):
     """Minimize ``½ Σ_k ‖r_k(F_R[k] + G[:, k] S)‖²`` over S.
 
@@ -168,6 +183,12 @@ def solve_structured(
       sample_normal: optional ``(flat, k) -> (½‖r‖², A_kᵀ r_k ((d+1) m,),
         A_kᵀ A_k ((d+1) m, (d+1) m))``, exploiting more structure than a dense
         ``jacfwd`` (default: built from :func:`normal_from_residual`).
+      sample_cost: optional ``(flat, k) -> ½‖r_k‖²`` without forming r_k (the line
+        search evaluates it; default: from ``sample_residual``).
+      basis_scale: optional ``(d+1,)`` c_d: then G = c_d · ``basis`` (for the
+        planner c_d = t_f^{-d} and ``basis`` the constant Φ_d B_N, so that under
+        ``vmap`` over final times the products with the basis stay products with a
+        constant, which batch into large matrix products).
 
     Returns:
       ``(S (n_free, m), SolverInfo)``.
@@ -183,21 +204,27 @@ def solve_structured(
             r, a = jac_fn(flat, k)
             return 0.5 * jnp.sum(r * r), a.T @ r, a.T @ a
 
+    scale = jnp.ones(basis.shape[0], s0.dtype) if basis_scale is None else basis_scale
+
     def flats(s):
-        return offset + jnp.einsum("dkl,lj->kdj", basis, s)
+        return offset + jnp.einsum("dkl,lj->kdj", basis, s) * scale[:, None]
 
     def residuals(s):
         return jax.vmap(sample_residual)(flats(s), ks)
 
     def cost_of(s):
+        if sample_cost is not None:
+            return jnp.sum(jax.vmap(sample_cost)(flats(s), ks))
         r = residuals(s)
         return 0.5 * jnp.sum(r * r)
 
     def normal_exact(s):
         f = flats(s)
         costs, g, gram = jax.vmap(sample_normal)(f, ks)
-        gram = gram.reshape(num_samples, *f.shape[1:], *f.shape[1:])
-        g = g.reshape(f.shape)
+        d1, m_ = f.shape[1:]
+        gram = gram.reshape(num_samples, d1, m_, d1, m_)
+        gram = gram * (scale[:, None, None, None] * scale[None, None, :, None])
+        g = g.reshape(f.shape) * scale[:, None]
         tmp = jnp.einsum("dkl,kdjei->kljei", basis, gram)
         hess = jnp.einsum("kljei,ekq->ljqi", tmp, basis).reshape(n, n)
         grad = jnp.einsum("dkl,kdj->lj", basis, g).reshape(n)
@@ -218,35 +245,50 @@ def solve_structured(
     normal = normal_exact if options.jacobian == "exact" else normal_fd
     steps = jnp.asarray(_STEPS, s0.dtype)
 
-    def body(c: _Carry) -> _Carry:
-        cost, grad, hess = c.cost, c.grad, c.hess
-        diag = jnp.diag(hess)
+    def iterate(c: _Carry, cost, grad, hess, one_trial: bool):
+        """One damped Gauss–Newton step from ``c.s`` with the normal equations
+        (cost, grad, hess) there: (new S, new cost, damping, accepted, done)."""
+        # (jnp.diag lowers through a platform-dependent cond; an explicit gather and
+        # mask keep the loop body free of any cond)
+        eye = jnp.eye(n, dtype=hess.dtype)
+        diag = jnp.sum(hess * eye, axis=1)
         scale = diag + 1e-9 * (jnp.max(diag) + 1.0)
-        lhs = hess + c.damping * jnp.diag(scale)
-        delta = -jnp.linalg.solve(lhs, grad).reshape(c.s.shape)
+        lhs = hess + c.damping * scale[:, None] * eye
+        # lhs is symmetric positive definite: Cholesky (a NaN from a numerically
+        # indefinite one fails the step, which raises the damping).
+        delta = -jax.scipy.linalg.cho_solve(jax.scipy.linalg.cho_factor(lhs), grad)
+        delta = delta.reshape(c.s.shape)
         slope = jnp.dot(grad, delta.reshape(-1))  # < 0 for a descent direction
-        # Full step first; the shorter ones are only evaluated if it fails Armijo.
         full = cost_of(c.s + delta)
         full_ok = (full <= cost + 1e-4 * slope) & jnp.isfinite(full)
+        if one_trial:
+            # Real-time iterations: one trial point, no branch. The full step is kept
+            # if it passes Armijo; else the next iteration retries from here with
+            # more damping (Levenberg–Marquardt).
+            any_ok, alpha, new_cost = full_ok, 1.0, full
+            damping = jnp.where(full_ok, c.damping / 3.0, c.damping * 10.0)
+        else:
+            # Full step first; the shorter ones are only evaluated if it fails Armijo.
+            def backtrack(_):
+                return jax.vmap(lambda a: cost_of(c.s + a * delta))(steps[1:])
 
-        def backtrack(_):
-            return jax.vmap(lambda a: cost_of(c.s + a * delta))(steps[1:])
-
-        rest = jax.lax.cond(
-            full_ok, lambda _: jnp.full(steps.shape[0] - 1, jnp.inf, full.dtype), backtrack, None
-        )
-        trial_costs = jnp.concatenate([full[None], rest])
-        armijo = (trial_costs <= cost + 1e-4 * steps * slope) & jnp.isfinite(trial_costs)
-        any_ok = jnp.any(armijo)
-        idx = jnp.argmax(armijo)  # first (largest) step that passes
-        alpha = steps[idx]
-        new_cost = jnp.where(any_ok, trial_costs[idx], cost)
+            rest = jax.lax.cond(
+                full_ok,
+                lambda _: jnp.full(steps.shape[0] - 1, jnp.inf, full.dtype),
+                backtrack,
+                None,
+            )
+            trial_costs = jnp.concatenate([full[None], rest])
+            armijo = (trial_costs <= cost + 1e-4 * steps * slope) & jnp.isfinite(trial_costs)
+            any_ok = jnp.any(armijo)
+            idx = jnp.argmax(armijo)  # first (largest) step that passes
+            alpha, new_cost = steps[idx], trial_costs[idx]
+            damping = jnp.where(
+                any_ok, jnp.where(idx == 0, c.damping / 3.0, c.damping * 2.0), c.damping * 10.0
+            )
+        new_cost = jnp.where(any_ok, new_cost, cost)
         new_s = jnp.where(any_ok, c.s + alpha * delta, c.s)
-        damping = jnp.where(
-            any_ok, jnp.where(idx == 0, c.damping / 3.0, c.damping * 2.0), c.damping * 10.0
-        )
         damping = jnp.clip(damping, 1e-12, 1e16)
-        it = c.iteration + 1
         rel_drop = (cost - new_cost) / jnp.maximum(cost, 1e-300)
         step_norm = alpha * jnp.linalg.norm(delta)
         small = any_ok & (
@@ -254,17 +296,31 @@ def solve_structured(
             | (step_norm <= options.xtol * (jnp.linalg.norm(c.s) + options.xtol))
         )
         stuck = (~any_ok) & (damping >= 1e15)
-        status = jnp.where(
+        return new_s, new_cost, damping, any_ok, small | stuck
+
+    def status_after(cost, grad, done, it):
+        return jnp.where(
             ~jnp.isfinite(cost) | ~jnp.all(jnp.isfinite(grad)),
             SolverStatus.NONFINITE,
             jnp.where(
-                small | stuck,
+                done,
                 SolverStatus.CONVERGED,
                 jnp.where(it >= options.max_iterations, SolverStatus.MAX_ITERATIONS, -1),
             ),
-        )
-        history = c.history.at[it].set(new_cost)
-        history = jnp.where(jnp.arange(history.shape[0]) > it, new_cost, history)
+        ).astype(jnp.int32)
+
+    def with_history(history, it, new_cost):
+        history = history.at[it].set(new_cost)
+        return jnp.where(jnp.arange(history.shape[0]) > it, new_cost, history)
+
+    if options.fixed_iterations:
+        return _solve_fixed(s0, cost_of, normal, iterate, status_after, with_history, options)
+
+    def body(c: _Carry) -> _Carry:
+        cost, grad, hess = c.cost, c.grad, c.hess
+        new_s, new_cost, damping, any_ok, done = iterate(c, cost, grad, hess, False)
+        it = c.iteration + 1
+        status = status_after(cost, grad, done, it)
         # The next iteration's normal equations, only if there is one and the point
         # moved (a rejected step keeps them; the last iteration needs none).
         next_cost, next_grad, next_hess = jax.lax.cond(
@@ -279,8 +335,8 @@ def solve_structured(
             next_hess,
             damping,
             it,
-            status.astype(jnp.int32),
-            history,
+            status,
+            with_history(c.history, it, new_cost),
             jnp.linalg.norm(grad),
         )
 
@@ -304,4 +360,70 @@ def solve_structured(
     )
     out = jax.lax.while_loop(lambda c: c.status < 0, body, carry0)
     info = SolverInfo(out.status, out.iteration, out.cost, cost0, out.history, out.grad_norm)
+    return out.s, info
+
+
+def _solve_fixed(s0, cost_of, normal, iterate, status_after, with_history, options):
+    """Exactly ``options.max_iterations`` iterations (real-time iterations): each
+    evaluates the normal equations at the current S and the cost at one trial point
+    (a rejected step raises the damping for the next); an iterate that met the
+    tolerance (or failed) is frozen by ``jnp.where``. No
+    data-dependent branch, so under ``vmap`` a batch costs its iterations' work.
+    ``num_iterations`` counts the iterations that moved or tried to (up to
+    convergence)."""
+    k = options.max_iterations
+    dtype = s0.dtype
+    if k == 0:
+        cost0 = cost_of(s0)
+        status = jnp.where(
+            jnp.isfinite(cost0), SolverStatus.MAX_ITERATIONS, SolverStatus.NONFINITE
+        ).astype(jnp.int32)
+        info = SolverInfo(
+            status,
+            jnp.asarray(0, jnp.int32),
+            cost0,
+            cost0,
+            cost0[None],
+            jnp.asarray(jnp.inf, dtype),
+        )
+        return s0, info
+
+    def body(i, c: _Carry) -> _Carry:
+        cost, grad, hess = normal(c.s)
+        # the cost at S from the normal equations: the initial cost on iteration 0
+        history = jnp.where(i == 0, jnp.full_like(c.history, cost), c.history)
+        running = c.status < 0
+        new_s, new_cost, damping, _, done = iterate(c, cost, grad, hess, True)
+        it = c.iteration + running.astype(jnp.int32)
+        status = status_after(cost, grad, done, it)
+        keep = ~running | (status == SolverStatus.NONFINITE)
+        history = jnp.where(running, with_history(history, it, new_cost), history)
+        return _Carry(
+            jnp.where(keep, c.s, new_s),
+            jnp.where(keep, c.cost, new_cost),
+            grad,
+            hess,
+            jnp.where(running, damping, c.damping),
+            it,
+            jnp.where(running, status, c.status),
+            history,
+            jnp.where(running, jnp.linalg.norm(grad), c.grad_norm),
+        )
+
+    n = s0.size
+    carry0 = _Carry(
+        s0,
+        jnp.asarray(jnp.nan, dtype),
+        jnp.zeros(n, dtype),
+        jnp.zeros((n, n), dtype),
+        jnp.asarray(options.initial_damping, dtype),
+        jnp.asarray(0, jnp.int32),
+        jnp.asarray(-1, jnp.int32),
+        jnp.zeros((k + 1,), dtype),
+        jnp.asarray(jnp.inf, dtype),
+    )
+    out = jax.lax.fori_loop(0, k, body, carry0, unroll=k <= options.unroll_limit)
+    info = SolverInfo(
+        out.status, out.iteration, out.cost, out.history[0], out.history, out.grad_norm
+    )
     return out.s, info

@@ -3,18 +3,20 @@
 :mod:`.types` (options, scenario, records), :mod:`.mpc` (one re-plan and one flown
 interval, pure and jittable), :mod:`.ideal` (ground-truth features, whole batches
 jitted), :mod:`.rendered` (images, OpenCV, RANSAC), :mod:`.tracking` (plan once,
-then track).
+then track), :mod:`.replanner` (the prepared re-planner those two call).
 """
 
 from . import ideal as ideal
 from . import mpc as mpc
 from . import rendered as rendered
+from . import replanner as replanner
 from . import tracking as tracking
 from . import types as types
 from .ideal import records_from_ideal as records_from_ideal
 from .ideal import run_ideal_trials as run_ideal_trials
 from .mpc import ReplanInputs as ReplanInputs
 from .rendered import run_rendered_trial as run_rendered_trial
+from .replanner import Replanner as Replanner
 from .tracking import run_tracking_trial as run_tracking_trial
 from .types import MPCOptions as MPCOptions
 from .types import ReplanEvent as ReplanEvent
@@ -25,12 +27,14 @@ __all__ = [
     "MPCOptions",
     "ReplanEvent",
     "ReplanInputs",
+    "Replanner",
     "Scenario",
     "TrialRecord",
     "ideal",
     "mpc",
     "records_from_ideal",
     "rendered",
+    "replanner",
     "run_ideal_trials",
     "run_rendered_trial",
     "run_tracking_trial",

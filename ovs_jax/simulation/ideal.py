@@ -70,8 +70,26 @@ class IdealScene(NamedTuple):
     vehicle: object
 
 
+class _FlownPlan(NamedTuple):
+    """What the ideal loop keeps of the plan being flown (the rest of a
+    :class:`~ovs_jax.planning.Trajectory` is never read, so XLA drops its work)."""
+
+    control_points: jax.Array  # (n_k, m)
+    t_f: jax.Array  # ()
+    vehicle: object
+    position: jax.Array  # (N+1, 3) the planned path, recorded
+
+
+def _flown(plan) -> _FlownPlan:
+    return _FlownPlan(plan.control_points, plan.t_f, plan.vehicle, plan.position)
+
+
 def _ideal_trial(t_f, weights, key, fixed: IdealScene, *, options: MPCOptions, num_replans: int):
-    """One ideal-fidelity trial (no batch dims)."""
+    """One ideal-fidelity trial (no batch dims): a ``while_loop`` over re-plans that
+    ends when the trial stops (converged, timed out or failed) or after
+    ``num_replans``; entries of the trace past the stop keep their fill values (NaN
+    error, inactive). Under ``vmap`` a batch loops until its last trial stops, so
+    batches of similar final times waste little work."""
     start, goal, pts, gpix, camera = (
         fixed.start,
         fixed.goal,
@@ -80,12 +98,13 @@ def _ideal_trial(t_f, weights, key, fixed: IdealScene, *, options: MPCOptions, n
         fixed.camera,
     )
     goal_p = goal.position
+    dtype = pts.dtype
 
     def replan_from(state, visible, horizon, previous, age):
         inputs = ReplanInputs(
             state=state,
             goal=goal,
-            features=Features(pts, gpix, visible.astype(pts.dtype)),
+            features=Features(pts, gpix, visible.astype(dtype)),
             camera=camera,
             horizon=horizon,
             weights=weights,
@@ -96,11 +115,25 @@ def _ideal_trial(t_f, weights, key, fixed: IdealScene, *, options: MPCOptions, n
         return replan(inputs, options)
 
     sensed0 = landmark_view(camera, pts, gpix, start.position, start.rotation)
-    plan0 = replan_from(start, sensed0.visible, t_f, None, 0.0)
-    nan = jnp.full((), jnp.nan, pts.dtype)
+    plan0 = _flown(replan_from(start, sensed0.visible, t_f, None, 0.0))
+    nan = jnp.full((), jnp.nan, dtype)
+    steps = options.steps_per_replan
+    n_u = fixed.vehicle.num_controls
+    r = num_replans
+    trace0 = (
+        options.replan_period * jnp.arange(r, dtype=dtype),  # time
+        jnp.zeros(r, bool),  # active
+        jnp.full(r, jnp.nan, dtype),  # error
+        jnp.zeros(r, jnp.int32),  # count
+        jnp.zeros((r, steps, 3), dtype),  # positions
+        jnp.zeros((r, steps, n_u), dtype),  # controls
+        jnp.zeros((r, *plan0.position.shape), dtype),  # plan positions
+        jnp.zeros(r, bool),  # replan ok
+        jnp.zeros((r, 3, 3), dtype),  # rotation
+    )
 
-    def body(carry, i):
-        state, plan, age, active, failed, fail_t = carry
+    def body(carry):
+        i, state, plan, age, active, failed, fail_t, trace = carry
         t = i * options.replan_period
         seen = landmark_view(camera, pts, gpix, state.position, state.rotation)
         near, timeout, crashed = stop_flags(state, goal_p, t, t_f, options)
@@ -109,36 +142,47 @@ def _ideal_trial(t_f, weights, key, fixed: IdealScene, *, options: MPCOptions, n
         horizon = jnp.maximum(t_f - t, options.min_horizon)
         new = replan_from(state, seen.visible, horizon, plan, age)
         ok = plan_ok(new)
-        plan = tree_where(ok, new, plan)
+        plan = tree_where(ok, _flown(new), plan)
         age = jnp.where(ok, 0.0, age)
         flight = execute_plan(state, plan, age, jax.random.fold_in(key, i), options)
-        out = (
+        row = (
             t,
             flying,
             jnp.where(active, seen.error, nan),
-            seen.count,
+            seen.count.astype(jnp.int32),
             flight.positions,
             flight.controls,
             plan.position,
             ok,
             state.rotation,
         )
+        trace = tuple(buf.at[i].set(v) for buf, v in zip(trace, row, strict=True))
         state = tree_where(flying, flight.state, state)
-        carry = (
+        return (
+            i + 1,
             state,
             plan,
             age + options.replan_period,
             flying,
             failed | fail_now,
             jnp.where(fail_now, t, fail_t),
+            trace,
         )
-        return carry, out
 
-    init = (start, plan0, jnp.zeros((), pts.dtype), jnp.asarray(True), jnp.asarray(False), nan)
-    (state, *_, failed, fail_t), outs = jax.lax.scan(
-        body, init, jnp.arange(num_replans, dtype=pts.dtype)
+    init = (
+        jnp.asarray(0, jnp.int32),
+        start,
+        plan0,
+        jnp.zeros((), dtype),
+        jnp.asarray(True),
+        jnp.asarray(False),
+        nan,
+        trace0,
     )
-    return IdealTrace(*outs, failed, fail_t, state.position, start.position)
+    _, state, _, _, _, failed, fail_t, trace = jax.lax.while_loop(
+        lambda c: c[4] & (c[0] < r), body, init
+    )
+    return IdealTrace(*trace, failed, fail_t, state.position, start.position)
 
 
 def _ideal_fn(options: MPCOptions, num_replans: int, num_devices: int):
@@ -154,7 +198,7 @@ def _ideal_fn(options: MPCOptions, num_replans: int, num_devices: int):
             mesh=mesh,
             in_specs=(spec, spec, spec, PartitionSpec()),
             out_specs=spec,
-            check_vma=False,  # the solver's lax.cond branches mix per-shard and replicated values
+            check_vma=False,  # the cold solve's lax.cond branches mix shard and replicated values
         )
     return jax.jit(fn)
 

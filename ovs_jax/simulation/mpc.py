@@ -163,7 +163,7 @@ def plan_step(problem: PlanningProblem, options: MPCOptions) -> Trajectory:
     warm = problem.warm_start is not None
     plan = solve(problem, options.planner_config(problem.vehicle, warm))
     hist = plan.info.cost_history
-    pad = max(options.cold_iterations, options.warm_iterations) + 1 - hist.shape[0]
+    pad = options.max_history - hist.shape[0]
     hist = jnp.concatenate([hist, jnp.repeat(hist[-1:], pad)])
     return dataclasses.replace(plan, info=dataclasses.replace(plan.info, cost_history=hist))
 

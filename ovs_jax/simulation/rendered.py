@@ -21,18 +21,11 @@ from ..geometry.rotations import yaw_rotation
 from ..perception.features import ImageFeatures, describe_image
 from ..perception.goal_pose import GoalPose, GoalPoseStatus, estimate_goal_pose
 from ..perception.landmarks import Landmarks
-from ..planning.problem import Features
 from ..validation import check_positive
 from ..vehicles.state import HoverGoal, State
 from ..world.render import Render, Renderer
-from .mpc import (
-    ReplanInputs,
-    execute_plan_jit,
-    landmark_view_jit,
-    plan_ok,
-    replan_on_host,
-    stop_flags,
-)
+from .mpc import execute_plan_jit, landmark_view_jit, plan_ok, stop_flags
+from .replanner import Replanner
 from .types import MPCOptions, ReplanEvent, Scenario, TrialRecord, check_trial_inputs
 
 __all__ = ["pose_in_world", "run_rendered_trial", "sense_rendered", "yaw_roll_pitch"]
@@ -157,6 +150,7 @@ def run_rendered_trial(
     key = jax.random.PRNGKey(int(seed))
     rng = np.random.default_rng(int(seed))
     m_max = options.max_features
+    replanner = Replanner(vehicle, camera, weights, options, max_features=m_max)
     plan, age = None, 0.0
     rec = dict(t=[], err=[], gt=[], matches=[], inliers=[], visible=[], plans=[], rot=[])
     positions = [np.asarray(state.position)[None]]
@@ -198,23 +192,13 @@ def run_rendered_trial(
             if pts.shape[0] > m_max:
                 pick = np.sort(rng.choice(pts.shape[0], m_max, replace=False))
                 pts, gpix = pts[pick], gpix[pick]
-            mask = np.zeros(m_max)
-            mask[: pts.shape[0]] = 1.0
-            pts = np.concatenate([pts, np.zeros((m_max - pts.shape[0], 3))])
-            gpix = np.concatenate([gpix, np.zeros((m_max - gpix.shape[0], 2))])
+            features = replanner.features(pts, gpix)
             horizon = max(t_f - t, options.min_horizon)
-            inputs = ReplanInputs(
-                state=state,
-                goal=HoverGoal(goal_p, goal_yaw),
-                features=Features(pts, gpix, mask),
-                camera=camera,
-                horizon=horizon,
-                weights=weights,
-                vehicle=vehicle,
-                previous=plan,
-                age=age,
-            )
-            new = replan_on_host(inputs, options)
+            goal = HoverGoal(goal_p, goal_yaw)
+            if plan is None:
+                new = replanner.plan(state, goal, features, horizon)
+            else:
+                new = replanner.replan(state, goal, features, horizon, plan, age)
             if bool(plan_ok(new)):
                 plan, age = new, 0.0
             else:

@@ -25,8 +25,9 @@ from ..planning.trajectory import Trajectory
 from ..validation import check_positive
 from ..vehicles.state import HoverGoal
 from ..world.render import Renderer
-from .mpc import ReplanInputs, landmark_view_jit, replan_on_host
+from .mpc import landmark_view_jit
 from .rendered import pose_in_world, sense_rendered
+from .replanner import Replanner
 from .types import MPCOptions, Scenario, TrialRecord, check_trial_inputs
 
 __all__ = ["run_tracking_trial"]
@@ -138,18 +139,8 @@ def run_tracking_trial(
             replan_rotations=r0[None],
             effort=vehicle.effort_metrics(np.zeros((0, vehicle.num_controls))),
         )
-    inputs = ReplanInputs(
-        state=state,
-        goal=HoverGoal(goal_p, goal_yaw),
-        features=Features(pts, gpix, mask),
-        camera=camera,
-        horizon=t_f,
-        weights=weights,
-        vehicle=vehicle,
-        previous=None,
-        age=0.0,
-    )
-    plan = replan_on_host(inputs, options)
+    replanner = Replanner(vehicle, camera, weights, options, max_features=mask.shape[0])
+    plan = replanner.plan(state, HoverGoal(goal_p, goal_yaw), Features(pts, gpix, mask), t_f)
     s = options.steps_per_replan
     n_rep = options.num_replans(t_f)
     pos, rot, u = _track(

@@ -45,6 +45,14 @@ class MPCOptions:
       max_features: features passed to the planner per re-plan (a random subset
         of the inliers when there are more; padded slots are masked).
       num_control_points, num_segments: n_k and N of the plans (paper: 20, 64).
+      realtime_iterations: k real-time iterations per warm re-plan: exactly k
+        Gauss–Newton/LM iterations from the warm start, branch-free
+        (``SolverOptions.fixed_iterations``); None iterates to ``rtol`` with at most
+        ``warm_iterations``. The first (cold) plan always iterates to convergence.
+        Default 2: in the ideal sweep with 32 seeds, k = 2 kept every cell's mean
+        image error within 2 px of the converged re-plans at the paper's speeds
+        except the fastest, with the same failures, at under half the time
+        (docs/benchmarks.md).
     """
 
     replan_period: float = 0.1
@@ -62,6 +70,7 @@ class MPCOptions:
     max_features: int = 100
     num_control_points: int = 20
     num_segments: int = 64
+    realtime_iterations: int | None = 2
 
     def __post_init__(self):
         for name in (
@@ -84,11 +93,18 @@ class MPCOptions:
         check_int(self.max_features, "MPCOptions.max_features", minimum=1)
         check_int(self.cold_iterations, "MPCOptions.cold_iterations", minimum=1)
         check_int(self.warm_iterations, "MPCOptions.warm_iterations", minimum=1)
+        if self.realtime_iterations is not None:
+            check_int(self.realtime_iterations, "MPCOptions.realtime_iterations", minimum=1)
 
     @property
     def steps_per_replan(self) -> int:
         """Control steps between re-plans (50 at 10 Hz / 500 Hz)."""
         return round(self.replan_period / self.control_period)
+
+    @property
+    def max_history(self) -> int:
+        """Entries of a plan's ``cost_history`` in the loop: the largest iteration budget + 1."""
+        return max(self.cold_iterations, self.warm_iterations, self.realtime_iterations or 0) + 1
 
     def num_replans(self, t_f: float) -> int:
         """Re-plans of a trial that runs its full ``t_f + margin``."""
@@ -96,9 +112,12 @@ class MPCOptions:
 
     def planner_config(self, vehicle, warm: bool) -> PlannerConfig:
         """The solver's static configuration for a cold or warm-started plan of ``vehicle``."""
-        opts = SolverOptions(
-            max_iterations=self.warm_iterations if warm else self.cold_iterations, rtol=self.rtol
-        )
+        realtime = warm and self.realtime_iterations is not None
+        if realtime:
+            iterations = self.realtime_iterations
+        else:
+            iterations = self.warm_iterations if warm else self.cold_iterations
+        opts = SolverOptions(max_iterations=iterations, rtol=self.rtol, fixed_iterations=realtime)
         spec = BezierSpec(self.num_control_points, vehicle.boundary_order, vehicle.flat_dim)
         return PlannerConfig(spec, self.num_segments, opts, 1e-3)
 

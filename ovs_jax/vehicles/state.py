@@ -15,12 +15,18 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..geometry.rotations import yaw_rotation
-from ..validation import as_float_array, check_rotation, is_concrete, is_host_value
+from ..validation import (
+    as_float_array,
+    check_rotation,
+    is_concrete,
+    is_host_value,
+    register_checked_dataclass,
+)
 
 __all__ = ["HoverGoal", "State"]
 
 
-@jax.tree_util.register_dataclass
+@register_checked_dataclass
 @dataclasses.dataclass(frozen=True)
 class State:
     """Vehicle state ``x = (p, v, R, ω)``; every field may carry leading batch dims.
@@ -76,7 +82,7 @@ class State:
         return dataclasses.replace(self, **changes)
 
 
-@jax.tree_util.register_dataclass
+@register_checked_dataclass
 @dataclasses.dataclass(frozen=True)
 class HoverGoal:
     """An equilibrium goal pose: at rest at ``position`` ``(..., 3)`` [m] with heading

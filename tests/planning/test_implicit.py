@@ -3,7 +3,7 @@
 import jax
 import jax.numpy as jnp
 import pytest
-from problems import SMALL_DIFFERENTIABLE, START, facade_features
+from problems import SMALL_DIFFERENTIABLE, START, TIGHT, facade_features
 
 import ovs_jax as ov
 
@@ -17,19 +17,29 @@ def small_features():
 
 @pytest.fixture(scope="module")
 def loss_and_grad(small_features, camera):
-    """The loss of a plan in (H, t_f, goal x) and its implicit gradient, each jitted:
-    two compilations for the module (gradients under ``vmap`` are exercised by the
-    batched tuning of ``test_research``)."""
+    """The loss of a plan in (H, t_f, goal x), solved to machine precision (the
+    finite-difference reference), and its implicit gradient with the default solver
+    settings, each jitted: two compilations for the module (gradients under ``vmap``
+    are exercised by the batched tuning of ``test_research``)."""
     pts, pix = small_features
 
-    def loss(h, t_f, goal_x):
+    def loss(h, t_f, goal_x, **settings):
         goal = ov.HoverGoal(jnp.stack([goal_x, 2.0, 2.0]), 0.0)
         t = ov.optimize_trajectory(
-            START, goal, pts, pix, camera, t_f, weights=ov.Weights().replace(image=h), **SMALL
+            START,
+            goal,
+            pts,
+            pix,
+            camera,
+            t_f,
+            weights=ov.Weights().replace(image=h),
+            **SMALL,
+            **settings,
         )
         return 1e-4 * jnp.mean(t.image_error**2) + jnp.mean(t.thrust**2)
 
-    return jax.jit(loss), jax.jit(jax.grad(loss, argnums=(0, 1, 2)))
+    tight = jax.jit(lambda *x: loss(*x, **TIGHT))
+    return tight, jax.jit(jax.grad(loss, argnums=(0, 1, 2)))
 
 
 H, GOAL_X = 0.01, 8.0
@@ -38,8 +48,9 @@ STEPS = (1e-5, 1e-4, 1e-4)
 
 
 def test_implicit_gradients_match_central_differences(loss_and_grad):
-    """The gradients at two speeds, each against central differences of the whole
-    solve."""
+    """The gradients with default solver settings (the solve polished because it is
+    differentiated) at two speeds, each against central differences of the whole
+    solve converged to machine precision: within 1e-4 relative."""
     loss, grad = loss_and_grad
     slopes = []
     for t_f in FINAL_TIMES:

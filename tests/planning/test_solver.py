@@ -59,3 +59,43 @@ def test_exact_and_forward_difference_jacobians_reach_the_same_optimum(name):
     np.testing.assert_allclose(float(fd.info.cost), float(exact.info.cost), rtol=1e-5)
     np.testing.assert_allclose(fd.position, exact.position, atol=1e-3)
     assert int(exact.info.num_iterations) <= int(fd.info.num_iterations) + 5
+
+
+def test_real_time_iterations_run_exactly_k_branch_free_iterations():
+    """The fixed-iteration mode: no data-dependent branch in the solver's program (no
+    ``cond``, no ``while`` whose trip count depends on the data), costs that never
+    rise, and with enough iterations the optimum of the convergence mode."""
+    import jax
+
+    from ovs_jax.planning.solver import SolverOptions, solve_structured
+
+    p = PROBLEMS["turning_goal"]
+    kw = dict(SMALL, weights=p.weights, fixed_iterations=True)
+    args = (p.start, p.goal, p.points_world, p.goal_pixels, p.camera, p.t_f)
+    disc = ov.planning.least_squares_problem(*args, **{**kw, "fixed_iterations": False}).args
+    options = SolverOptions(max_iterations=5, fixed_iterations=True, unroll_limit=0)
+
+    def solve(d):
+        return solve_structured(
+            d.residual,
+            d.unit_basis,
+            d.offset,
+            d.s_init,
+            options,
+            d.normal,
+            d.sample_cost,
+            d.basis_scale,
+        )
+
+    for unroll in (0, 5):
+        options = SolverOptions(max_iterations=5, fixed_iterations=True, unroll_limit=unroll)
+        jaxpr = str(jax.make_jaxpr(solve)(disc))
+        assert " cond[" not in jaxpr
+        assert "while[" not in jaxpr or unroll == 0  # a fori_loop of static length
+    t = ov.optimize_trajectory(*args, **kw)
+    history = np.asarray(t.info.cost_history)
+    assert history.shape == (SMALL["max_iterations"] + 1,)
+    assert np.all(np.diff(history) <= 1e-9 * history[0])  # roundoff of two cost sums
+    assert int(t.info.status) == ov.SolverStatus.CONVERGED
+    converged = _solve("turning_goal", "exact")
+    np.testing.assert_allclose(float(t.info.cost), float(converged.info.cost), rtol=1e-6)

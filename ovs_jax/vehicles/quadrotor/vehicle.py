@@ -19,7 +19,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ...geometry.rotations import vee, wrap_angle, yaw_rotation
-from ...validation import check_positive, is_host_value
+from ...validation import check_positive, is_host_value, register_checked_dataclass
 from ..protocol import CostRowStructure, GoalBoundary
 from ..state import State
 from . import cost_rows, dynamics, flatness, tracking
@@ -49,7 +49,7 @@ class QuadrotorControls(NamedTuple):
     thrust: jax.Array
 
 
-@jax.tree_util.register_dataclass
+@register_checked_dataclass
 @dataclasses.dataclass(frozen=True)
 class StartDerivatives:
     """What a quadrotor's state does not fix but its start boundary needs.
@@ -73,7 +73,7 @@ class StartDerivatives:
             check_positive(self.thrust, "start_derivatives.thrust")
 
 
-@jax.tree_util.register_dataclass
+@register_checked_dataclass
 @dataclasses.dataclass(frozen=True)
 class Quadrotor:
     """Rigid-body quadrotor parameters and its flat-vehicle maps (defaults: the

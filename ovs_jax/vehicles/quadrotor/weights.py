@@ -11,7 +11,7 @@ import dataclasses
 import jax
 import numpy as np
 
-from ...validation import is_host_value
+from ...validation import is_host_value, register_checked_dataclass
 
 __all__ = ["Weights"]
 
@@ -20,7 +20,7 @@ def _vec(default):
     return dataclasses.field(default_factory=lambda: np.asarray(default, dtype=float))
 
 
-@jax.tree_util.register_dataclass
+@register_checked_dataclass
 @dataclasses.dataclass(frozen=True)
 class Weights:
     """Cost weights (all leaves, so they can be traced, vmapped and differentiated).
