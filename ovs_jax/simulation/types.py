@@ -49,10 +49,9 @@ class MPCOptions:
         Gauss–Newton/LM iterations from the warm start, branch-free
         (``SolverOptions.fixed_iterations``); None iterates to ``rtol`` with at most
         ``warm_iterations``. The first (cold) plan always iterates to convergence.
-        Default 2: in the ideal sweep with 32 seeds, k = 2 kept every cell's mean
-        image error within 2 px of the converged re-plans at the paper's speeds
-        except the fastest, with the same failures, at under half the time
-        (docs/benchmarks.md).
+        Default 2: in the ideal sweep with 32 seeds, k = 2 had the same failures
+        as converged re-plans and OVS mean image errors 0.1–4.1 px above them, at
+        a fraction of the time (docs/benchmarks.md).
     """
 
     replan_period: float = 0.1
@@ -94,7 +93,7 @@ class MPCOptions:
         check_int(self.cold_iterations, "MPCOptions.cold_iterations", minimum=1)
         check_int(self.warm_iterations, "MPCOptions.warm_iterations", minimum=1)
         if self.realtime_iterations is not None:
-            check_int(self.realtime_iterations, "MPCOptions.realtime_iterations", minimum=1)
+            check_int(self.realtime_iterations, "MPCOptions.realtime_iterations", minimum=0)
 
     @property
     def steps_per_replan(self) -> int:

@@ -54,7 +54,7 @@ def test_the_replanner_checks_its_constant_inputs_once():
     with pytest.raises(ValueError, match="capacity of 4"):
         replanner.features(np.ones((5, 3)), np.ones((5, 2)))
     with pytest.raises(ValueError, match="realtime_iterations"):
-        ov.MPCOptions(realtime_iterations=0)
+        ov.MPCOptions(realtime_iterations=-1)
 
 
 def test_a_diverged_state_counts_as_crashed():
