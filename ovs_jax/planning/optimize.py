@@ -13,7 +13,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import math
-from typing import Any, NamedTuple, Protocol
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -22,7 +22,7 @@ import numpy as np
 from ..geometry.camera import DEFAULT_NEAR, Camera, world_to_camera
 from ..validation import as_float_array, check_int, check_positive, default_float, is_concrete
 from ..vehicles.defaults import default_vehicle
-from ..vehicles.protocol import FlatVehicle
+from ..vehicles.protocol import FlatVehicle, is_flat_vehicle
 from ..vehicles.state import HoverGoal, State
 from . import bezier as bz
 from .cost import mean_pixel_error
@@ -366,18 +366,6 @@ def _check_start_derivatives(start_derivatives):
     return jax.tree_util.tree_unflatten(treedef, checked)
 
 
-@functools.lru_cache(maxsize=64)
-def _is_flat_vehicle(cls: type) -> bool:
-    """Whether instances of ``cls`` implement :class:`FlatVehicle` (checked once per class:
-    a protocol ``isinstance`` inspects every member)."""
-    return all(hasattr(cls, name) for name in _PROTOCOL_MEMBERS)
-
-
-_PROTOCOL_MEMBERS = tuple(
-    name for name in dir(FlatVehicle) if not name.startswith("_") and name not in dir(Protocol)
-) + tuple(FlatVehicle.__annotations__)
-
-
 def prepare(
     start,
     goal,
@@ -411,7 +399,7 @@ def prepare(
         raise TypeError(f"goal must be an ovs_jax.HoverGoal, got {type(goal).__name__}")
     if not isinstance(camera, Camera):
         raise TypeError(f"camera must be an ovs_jax.Camera, got {type(camera).__name__}")
-    if not _is_flat_vehicle(type(vehicle)):
+    if not is_flat_vehicle(vehicle):
         raise TypeError(
             f"vehicle must implement ovs_jax.vehicles.FlatVehicle, got {type(vehicle).__name__}"
         )

@@ -5,8 +5,9 @@ to its inputs (weights, t_f, goal, feature points, camera intrinsics, ...) come 
 the implicit function theorem at the optimum
 (:func:`ovs_jax.planning.implicit.optimal_weights`), so ``jax.grad`` works through the
 solve without
-differentiating its iterations. Pass ``polish_iterations`` (a few exact Newton
-steps) when gradients must match finite differences closely.
+differentiating its iterations; a differentiated solve is polished by exact Newton
+steps (:data:`ovs_jax.planning.implicit.DIFFERENTIATION_POLISH`), so the gradients
+match finite differences of a tightly converged solve.
 """
 
 from __future__ import annotations

@@ -18,10 +18,10 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..geometry.camera import Camera
-from ..planning.optimize import _is_flat_vehicle
 from ..planning.problem import Features
 from ..planning.trajectory import Trajectory
 from ..validation import check_int, default_float
+from ..vehicles.protocol import is_flat_vehicle
 from ..vehicles.state import HoverGoal, State
 from .mpc import ReplanInputs, replan
 from .types import MPCOptions
@@ -80,7 +80,7 @@ class Replanner:
         *,
         max_features: int | None = None,
     ):
-        if not _is_flat_vehicle(type(vehicle)):
+        if not is_flat_vehicle(vehicle):
             raise TypeError(
                 f"vehicle must implement ovs_jax.vehicles.FlatVehicle, got {type(vehicle).__name__}"
             )

@@ -13,6 +13,7 @@ is an array ``(d+1, m)``: row j holds the j-th time derivative of the flat outpu
 
 from __future__ import annotations
 
+import functools
 from typing import Any, ClassVar, NamedTuple, Protocol, runtime_checkable
 
 import jax
@@ -22,7 +23,13 @@ import numpy as np
 from ..geometry.rotations import vee
 from .state import State
 
-__all__ = ["CostRowStructure", "FlatVehicle", "GoalBoundary", "body_pose_jacobian"]
+__all__ = [
+    "CostRowStructure",
+    "FlatVehicle",
+    "GoalBoundary",
+    "body_pose_jacobian",
+    "is_flat_vehicle",
+]
 
 
 class CostRowStructure(NamedTuple):
@@ -143,3 +150,19 @@ def body_pose_jacobian(vehicle, pose):
     r_wb = vehicle.body_pose(pose)[1]
     dp, dr = jax.jacfwd(vehicle.body_pose)(pose)  # (3, k), (3, 3, k)
     return dp, vee(jnp.einsum("ji,jkc->cik", r_wb, dr)).T
+
+
+@functools.lru_cache(maxsize=64)
+def _implements(cls: type) -> bool:
+    return all(hasattr(cls, name) for name in _PROTOCOL_MEMBERS)
+
+
+_PROTOCOL_MEMBERS = tuple(
+    name for name in dir(FlatVehicle) if not name.startswith("_") and name not in dir(Protocol)
+) + tuple(FlatVehicle.__annotations__)
+
+
+def is_flat_vehicle(vehicle) -> bool:
+    """Whether ``vehicle`` implements :class:`FlatVehicle` (every member present;
+    checked once per class: a protocol ``isinstance`` inspects every member)."""
+    return _implements(type(vehicle))
