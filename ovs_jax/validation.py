@@ -9,6 +9,7 @@ value checks (finiteness, positivity) are skipped because the values are unknown
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Sequence
 
 import jax
@@ -177,8 +178,6 @@ def register_checked_dataclass(cls):
     arrays — which the checks of a user-built instance would rightly refuse. The
     checks run where users build instances, not where JAX rebuilds them.
     """
-    import dataclasses
-
     fields = dataclasses.fields(cls)
     data = tuple(f.name for f in fields if not f.metadata.get("static", False))
     meta = tuple(f.name for f in fields if f.metadata.get("static", False))

@@ -36,6 +36,7 @@ __all__ = [
     "PackedLayout",
     "PreparedProblem",
     "batch_axes",
+    "check_planner_constants",
     "compiled_solve",
     "final_time_for_speed",
     "optimize_trajectory",
@@ -366,6 +367,26 @@ def _check_start_derivatives(start_derivatives):
     return jax.tree_util.tree_unflatten(treedef, checked)
 
 
+def check_planner_constants(camera, vehicle, weights):
+    """Check the inputs that stay fixed over a flight: ``camera`` a
+    :class:`~ovs_jax.Camera`, ``vehicle`` a :class:`~ovs_jax.vehicles.FlatVehicle`,
+    ``weights`` its cost weights (None: ``vehicle.default_weights()``). Returns the
+    weights; raises ``TypeError`` naming the argument."""
+    if not isinstance(camera, Camera):
+        raise TypeError(f"camera must be an ovs_jax.Camera, got {type(camera).__name__}")
+    if not is_flat_vehicle(vehicle):
+        raise TypeError(
+            f"vehicle must implement ovs_jax.vehicles.FlatVehicle, got {type(vehicle).__name__}"
+        )
+    weights = vehicle.default_weights() if weights is None else weights
+    if not hasattr(weights, "image"):
+        raise TypeError(
+            f"weights must be the vehicle's cost weights (e.g. ovs_jax.Weights), "
+            f"got {type(weights).__name__}"
+        )
+    return weights
+
+
 def prepare(
     start,
     goal,
@@ -397,18 +418,7 @@ def prepare(
         raise TypeError(f"start must be an ovs_jax.State, got {type(start).__name__}")
     if not isinstance(goal, HoverGoal):
         raise TypeError(f"goal must be an ovs_jax.HoverGoal, got {type(goal).__name__}")
-    if not isinstance(camera, Camera):
-        raise TypeError(f"camera must be an ovs_jax.Camera, got {type(camera).__name__}")
-    if not is_flat_vehicle(vehicle):
-        raise TypeError(
-            f"vehicle must implement ovs_jax.vehicles.FlatVehicle, got {type(vehicle).__name__}"
-        )
-    weights = vehicle.default_weights() if weights is None else weights
-    if not hasattr(weights, "image"):
-        raise TypeError(
-            f"weights must be the vehicle's cost weights (e.g. ovs_jax.Weights), "
-            f"got {type(weights).__name__}"
-        )
+    weights = check_planner_constants(camera, vehicle, weights)
     start.check("start")
     spec = bz.BezierSpec(
         check_int(num_control_points, "num_control_points"),

@@ -18,10 +18,10 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..geometry.camera import Camera
+from ..planning.optimize import check_planner_constants
 from ..planning.problem import Features
 from ..planning.trajectory import Trajectory
 from ..validation import check_int, default_float
-from ..vehicles.protocol import is_flat_vehicle
 from ..vehicles.state import HoverGoal, State
 from .mpc import ReplanInputs, replan
 from .types import MPCOptions
@@ -54,7 +54,8 @@ class Replanner:
     Args:
       vehicle: the :class:`~ovs_jax.vehicles.FlatVehicle`.
       camera: the :class:`~ovs_jax.Camera` the image term projects with.
-      weights: the vehicle's cost weights (``weights.image = 0``: PBVS).
+      weights: the vehicle's cost weights (``weights.image = 0``: PBVS; None: the
+        vehicle's defaults).
       options: :class:`~ovs_jax.MPCOptions` (iteration budgets, real-time
         iterations, n_k, N).
       max_features: the feature capacity M: every call passes ``(M, 3)`` points,
@@ -80,17 +81,7 @@ class Replanner:
         *,
         max_features: int | None = None,
     ):
-        if not is_flat_vehicle(vehicle):
-            raise TypeError(
-                f"vehicle must implement ovs_jax.vehicles.FlatVehicle, got {type(vehicle).__name__}"
-            )
-        if not isinstance(camera, Camera):
-            raise TypeError(f"camera must be an ovs_jax.Camera, got {type(camera).__name__}")
-        if not hasattr(weights, "image"):
-            raise TypeError(
-                f"weights must be the vehicle's cost weights (e.g. ovs_jax.Weights), "
-                f"got {type(weights).__name__}"
-            )
+        weights = check_planner_constants(camera, vehicle, weights)
         if not isinstance(options, MPCOptions):
             raise TypeError(f"options must be an ovs_jax.MPCOptions, got {type(options).__name__}")
         leaves = jax.tree_util.tree_leaves(weights)
