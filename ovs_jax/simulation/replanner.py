@@ -23,29 +23,10 @@ from ..planning.problem import Features
 from ..planning.trajectory import Trajectory
 from ..validation import check_int, default_float
 from ..vehicles.state import HoverGoal, State
-from .mpc import ReplanInputs, replan
+from .mpc import ReplanInputs, replan_jit
 from .types import MPCOptions
 
 __all__ = ["Replanner"]
-
-
-def _replan(constant, state, goal, features, horizon, previous, age, *, options):
-    camera, weights, vehicle = constant
-    inputs = ReplanInputs(
-        state=state,
-        goal=goal,
-        features=features,
-        camera=camera,
-        horizon=horizon,
-        weights=weights,
-        vehicle=vehicle,
-        previous=previous,
-        age=age,
-    )
-    return replan(inputs, options)
-
-
-_replan_jit = jax.jit(_replan, static_argnames=("options",))
 
 
 class Replanner:
@@ -133,6 +114,16 @@ class Replanner:
             lambda a: jnp.asarray(a, dtype), (state, goal, features, horizon, age)
         )
         state, goal, features, horizon, age = args
-        return _replan_jit(
-            self._constant, state, goal, features, horizon, previous, age, options=self.options
+        camera, weights, vehicle = self._constant
+        inputs = ReplanInputs(
+            state=state,
+            goal=goal,
+            features=features,
+            camera=camera,
+            horizon=horizon,
+            weights=weights,
+            vehicle=vehicle,
+            previous=previous,
+            age=age,
         )
+        return replan_jit(inputs, options=self.options)
