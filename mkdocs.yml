@@ -7,6 +7,7 @@ strict: true
 nav:
   - Home: index.md
   - Design notes: design.md
+  - Sweeps on many cores and clusters: parallel.md
   - Benchmarks: benchmarks.md
   - API reference:
       - Top level: api/index.md

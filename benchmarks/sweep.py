@@ -9,14 +9,29 @@
     compilation, against the same trials one jitted call per trial (batch 1; a
     sample of them, extrapolated), in the same run.
 
-    python benchmarks/sweep.py [--seeds 32] [--skip-rendered] [--devices all]
-                               [--iterations K|converge]
+(c) Trials on worker processes: the default rendered sweep (``ovs sweep``: 7 speeds
+    × 2 methods, 14 trials) as a user runs it, one fresh ``ovs sweep`` process per
+    run, with ``--workers 1`` and ``--workers W`` (default 2), alternating, after a
+    warm-up run that fills a fresh persistent compilation cache (so every run loads
+    its compiled programs from it, as repeated runs do): the wall times, their ratio
+    (target ≥ 1.7× on 2 cores) and whether every trial's row and tracks are
+    identical between the two.
+
+    python benchmarks/sweep.py [--seeds 32] [--skip-rendered] [--skip-ideal]
+                               [--skip-workers] [--workers W] [--pairs P]
+                               [--devices all] [--iterations K|converge]
 """
 
 from __future__ import annotations
 
 import argparse
+import json
+import os
+import subprocess
+import sys
+import tempfile
 import time
+from pathlib import Path
 
 import jax
 
@@ -139,11 +154,75 @@ def ideal(sc, landmarks, seeds: int, devices, options):
     )
 
 
+def _sweep_process(out: Path, workers: int, env: dict, extra=()) -> float:
+    """One ``ovs sweep`` process (default rendered sweep); its wall time [s]."""
+    cmd = [sys.executable, "-m", "ovs_jax.cli", "sweep", "--out", str(out), "--no-progress"]
+    cmd += ["--workers", str(workers), "--overwrite", *extra]
+    t0 = time.perf_counter()
+    subprocess.run(cmd, env=env, check=True, stdout=subprocess.DEVNULL)
+    return time.perf_counter() - t0
+
+
+def _same_trials(a: Path, b: Path) -> tuple[int, int]:
+    """``(trials compared, trials whose row or tracks differ)`` of two sweep folders."""
+    rows_a = {
+        (r["method"], r["t_f"], r["seed"]): r
+        for r in json.loads((a / "results.json").read_text())["trials"]
+    }
+    rows_b = {
+        (r["method"], r["t_f"], r["seed"]): r
+        for r in json.loads((b / "results.json").read_text())["trials"]
+    }
+    differ = sum(rows_a[k] != rows_b.get(k) for k in rows_a) + len(set(rows_b) - set(rows_a))
+    for track in (a / "tracks").iterdir():
+        with np.load(track) as x, np.load(b / "tracks" / track.name) as y:
+            same = (np.array_equal(x[f], y[f], equal_nan=x[f].dtype.kind == "f") for f in x.files)
+            if x.files != y.files or not all(same):
+                differ += 1
+    return len(rows_a), differ
+
+
+def workers(num_workers: int, pairs: int):
+    cpus = len(os.sched_getaffinity(0))
+    print(
+        f"(c) the default rendered sweep (14 trials) in fresh `ovs sweep` processes, "
+        f"--workers 1 vs --workers {num_workers}, {pairs} pair(s) alternating; {cpus} CPUs"
+    )
+    with tempfile.TemporaryDirectory(prefix="ovs_workers_") as tmp:
+        tmp = Path(tmp)
+        env = {**os.environ, "JAX_COMPILATION_CACHE_DIR": str(tmp / "xla")}
+        t0 = time.perf_counter()
+        _sweep_process(tmp / "warm", num_workers, env, ["--tf", "3.0"])
+        print(f"  warm-up (compiles once into a fresh cache): {time.perf_counter() - t0:.0f} s")
+        times = {1: [], num_workers: []}
+        for i in range(pairs):
+            order = (1, num_workers) if i % 2 == 0 else (num_workers, 1)
+            for w in order:
+                times[w].append(_sweep_process(tmp / f"w{w}_{i}", w, env))
+        serial, parallel = (float(np.median(times[w])) for w in (1, num_workers))
+        print(
+            f"  --workers 1: {serial:.1f} s; --workers {num_workers}: {parallel:.1f} s "
+            f"(medians of {pairs}) -> {serial / parallel:.2f}x (target >= 1.7x)"
+        )
+        compared, differ = 0, 0
+        for i in range(pairs):
+            n, d = _same_trials(tmp / f"w1_{i}", tmp / f"w{num_workers}_{i}")
+            compared, differ = compared + n, differ + d
+        print(
+            f"  per-trial results (row and tracks), workers vs serial: {compared - differ}/"
+            f"{compared} identical"
+        )
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seeds", type=int, default=32)
     ap.add_argument("--devices", default="1")
     ap.add_argument("--skip-rendered", action="store_true")
+    ap.add_argument("--skip-ideal", action="store_true")
+    ap.add_argument("--skip-workers", action="store_true")
+    ap.add_argument("--workers", type=int, default=2, help="(c): workers against 1")
+    ap.add_argument("--pairs", type=int, default=1, help="(c): runs of each, alternating")
     ap.add_argument(
         "--iterations",
         default=None,
@@ -162,7 +241,10 @@ def main():
     landmarks = perception.goal_landmarks(goal.bgr, goal.depth, sc.camera, sc.goal)
     if not args.skip_rendered:
         rendered(sc, renderer, goal, landmarks)
-    ideal(sc, landmarks, args.seeds, devices, options)
+    if not args.skip_ideal:
+        ideal(sc, landmarks, args.seeds, devices, options)
+    if not args.skip_workers:
+        workers(args.workers, args.pairs)
 
 
 if __name__ == "__main__":

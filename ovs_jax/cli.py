@@ -31,6 +31,19 @@ def _devices(text: str):
     return n
 
 
+def _workers(text: str):
+    """``--workers``: 'auto' or a count ≥ 1."""
+    if text == "auto":
+        return text
+    try:
+        n = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be 'auto' or a count >= 1, got {text!r}") from None
+    if n < 1:
+        raise argparse.ArgumentTypeError(f"must be 'auto' or a count >= 1, got {n}")
+    return n
+
+
 def _iterations(text: str):
     """``converge`` or a real-time iteration budget ≥ 1."""
     if text == "converge":
@@ -179,6 +192,25 @@ def build_parser() -> argparse.ArgumentParser:
     sw.add_argument("--seeds", type=positive, default=1, help="force-noise seeds per cell")
     sw.add_argument("--out", default="sweep", help="output folder (default ./sweep)")
     sw.add_argument("--resume", action="store_true", help="continue the sweep in --out")
+    sw.add_argument(
+        "--overwrite", action="store_true", help="replace the sweep in --out (its results.json)"
+    )
+    sw.add_argument(
+        "--workers",
+        type=_workers,
+        default="auto",
+        help="worker processes, each on its own core: N, or 'auto' (default: one per core "
+        "for rendered trials; 1 for ideal ones, which are jitted batches or cheap, and "
+        "with --rerun, whose camera views are logged in this process)",
+    )
+    sw.add_argument(
+        "--cluster",
+        default=None,
+        metavar="ADDRESS",
+        help="run the trials on a Dask cluster: 'local' (one started here, of --workers "
+        "processes) or a scheduler address such as tcp://host:8786 (pip install "
+        "'ovs_jax[cluster]')",
+    )
     sw.add_argument("--noise", type=float, default=1.0, help="force noise σ [N] (default 1)")
     sw.add_argument(
         "--iterations",

@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import math
+import os
 import sys
 from pathlib import Path
 
@@ -25,7 +26,7 @@ from .geometry.rotations import rotation_from_rpy
 from .planning.optimize import optimize_trajectory
 from .planning.research import tune_weights
 from .planning.solver import SolverStatus
-from .runtime import limit_cpu_cores
+from .runtime import available_cpus, enable_compilation_cache, limit_cpu_cores
 from .simulation.types import MPCOptions
 from .world.render import render, scene_arrays
 from .world.scene import load_scene
@@ -163,6 +164,7 @@ def sweep(args: argparse.Namespace) -> int:
         except (ValueError, OSError) as exc:
             raise ValueError(f"--cores: {exc}") from exc
     tfs = args.tf or (TRACK_FINAL_TIMES if args.mode == "track" else PAPER_FINAL_TIMES)
+    enable_compilation_cache()  # workers and later runs load what this one compiles
     config = SweepConfig(
         fidelity=args.fidelity,
         mode=args.mode,
@@ -176,12 +178,19 @@ def sweep(args: argparse.Namespace) -> int:
         devices=args.devices,
         batch_size=args.batch_size,
         allow_paths=tuple(args.allow_path),
+        workers=_sweep_workers(args, len(tfs) * len(args.methods) * args.seeds),
+        cluster=args.cluster,
     )
     recorder = None
     if args.rerun:
         recorder = SweepRecorder(args.rerun)
     rows = run_sweep(
-        config, args.out, resume=args.resume, progress=not args.no_progress, recorder=recorder
+        config,
+        args.out,
+        resume=args.resume,
+        overwrite=args.overwrite,
+        progress=not args.no_progress,
+        recorder=recorder,
     )
     if recorder is not None:
         recorder.close()
@@ -190,6 +199,23 @@ def sweep(args: argparse.Namespace) -> int:
     if args.rerun:
         print(f"wrote {args.rerun} (open it with: rerun {args.rerun})")
     return 0
+
+
+def _sweep_workers(args, num_trials: int) -> int:
+    """``--workers``: a count, or for 'auto' one per available core (at most one per
+    trial) for rendered trials, which are host-bound (rendering, OpenCV, one small
+    jitted program after another); 1 for ideal ones (jitted batches or cheap trials;
+    tracing the loop is ~15 s of Python per process) and with ``--rerun`` (camera
+    views are logged live, in this process)."""
+    if args.workers != "auto":
+        return args.workers
+    if args.fidelity == "ideal" or args.rerun:
+        return 1
+    try:
+        cores = len(available_cpus())  # after --cores, which pins this process
+    except OSError:  # pragma: no cover - no affinity API (macOS)
+        cores = os.cpu_count() or 1
+    return max(1, min(cores, num_trials))
 
 
 def _loop_options(args) -> MPCOptions:

@@ -26,8 +26,13 @@ import threading
 import warnings
 
 __all__ = [
+    "DEFAULT_CACHE_DIR",
+    "available_cpus",
+    "enable_compilation_cache",
     "interrupt_exits",
     "limit_cpu_cores",
+    "pin_to_cpus",
+    "prepare_worker",
 ]
 
 
@@ -63,20 +68,44 @@ def limit_cpu_cores(num_cores: int) -> list[int]:
         raise TypeError(f"num_cores must be an int, got {type(num_cores).__name__}")
     if num_cores < 1:
         raise ValueError(f"num_cores must be >= 1, got {num_cores}")
-    if not hasattr(os, "sched_setaffinity"):
-        raise OSError("limit_cpu_cores needs os.sched_setaffinity (Linux)")
-    allowed = sorted(os.sched_getaffinity(0))
+    allowed = available_cpus()
     if num_cores > len(allowed):
         raise ValueError(
             f"num_cores = {num_cores} but only {len(allowed)} CPUs are available: {allowed}"
         )
-    cpus = set(allowed[:num_cores])
+    return pin_to_cpus(allowed[:num_cores], stacklevel=3)
+
+
+def available_cpus() -> list[int]:
+    """The CPU ids this process may run on (its affinity), sorted.
+
+    Raises:
+      OSError: the platform has no ``sched_getaffinity`` (e.g. macOS).
+    """
+    if not hasattr(os, "sched_getaffinity"):
+        raise OSError("pinning to CPU cores needs os.sched_setaffinity (Linux)")
+    return sorted(os.sched_getaffinity(0))
+
+
+def pin_to_cpus(cpus, *, stacklevel: int = 2) -> list[int]:
+    """Pin this process (all its current threads) to the CPU ids ``cpus``.
+
+    Same caveat as :func:`limit_cpu_cores` (call it before the first JAX computation).
+
+    Raises:
+      ValueError: ``cpus`` is empty or names a CPU the process may not run on.
+      OSError: the platform has no ``sched_setaffinity``.
+    """
+    cpus = {int(c) for c in cpus}
+    allowed = set(available_cpus())
+    if not cpus or not cpus <= allowed:
+        raise ValueError(f"cpus must be a non-empty subset of {sorted(allowed)}, got {cpus}")
     if _jax_backends_started():
         warnings.warn(
-            "limit_cpu_cores called after JAX started its CPU backend: XLA's thread pool "
-            "keeps its size; call it before the first JAX computation",
+            "CPU pinning after JAX started its CPU backend: XLA's thread pool "
+            "keeps its size; pin before the first JAX computation",
             RuntimeWarning,
-            stacklevel=2,
+            stacklevel=stacklevel,
         )
     try:
         threads = [int(t) for t in os.listdir("/proc/self/task")]
@@ -89,6 +118,52 @@ def limit_cpu_cores(num_cores: int) -> list[int]:
             pass
     os.sched_setaffinity(0, cpus)
     return sorted(cpus)
+
+
+DEFAULT_CACHE_DIR = os.path.join(
+    os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache"),
+    "ovs_jax",
+    "xla",
+)
+"""Where :func:`enable_compilation_cache` keeps compiled programs unless
+``JAX_COMPILATION_CACHE_DIR`` says otherwise."""
+
+
+def enable_compilation_cache(path: str | None = None) -> str:
+    """Turn on JAX's persistent compilation cache, so that a program compiled by one
+    process (a sweep's driver or one of its workers, or an earlier run) is loaded
+    from disk by the next instead of compiled again.
+
+    The folder: ``path``, else ``$JAX_COMPILATION_CACHE_DIR``, else
+    :data:`DEFAULT_CACHE_DIR`. Only programs that took ≥ 1 s to compile are kept
+    (``$JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS`` overrides). Imports JAX.
+
+    Returns:
+      The cache folder.
+    """
+    import jax
+
+    folder = path or os.environ.get("JAX_COMPILATION_CACHE_DIR") or DEFAULT_CACHE_DIR
+    os.makedirs(folder, exist_ok=True)
+    jax.config.update("jax_compilation_cache_dir", folder)
+    min_secs = float(os.environ.get("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "1"))
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", min_secs)
+    return folder
+
+
+def prepare_worker(cpu: int | None = None) -> None:
+    """Set up a fresh worker process of a sweep before its first JAX computation:
+    pinned to the CPU ``cpu`` (None: not pinned), float64 on (as in every ``ovs``
+    command), the persistent compilation cache on (:func:`enable_compilation_cache`),
+    and Ctrl-C ignored (the driver, which got it too, stops the workers)."""
+    with contextlib.suppress(ValueError):  # the main thread only
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
+    if cpu is not None:
+        pin_to_cpus([cpu])
+    import jax
+
+    jax.config.update("jax_enable_x64", True)
+    enable_compilation_cache()
 
 
 @contextlib.contextmanager

@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from ovs_jax.cli import build_parser, main
+from ovs_jax.experiments.results import results_document
 
 
 def test_ovs_render_writes_view_and_depth(tmp_path):
@@ -92,8 +93,9 @@ def test_scene_and_output_errors_get_one_line(capsys, tmp_path):
     "content, match",
     [
         ('{"trials": [{"method": "ovs"', "not a readable results file"),
-        ('{"trials": [{"method": "ovs", "t_f": 3.0}]}', "trial 0 is incomplete"),
+        (json.dumps(results_document([{"method": "ovs", "t_f": 3.0}])), "trial 0 is incomplete"),
         ('{"rows": []}', "not a results file"),
+        ('{"trials": []}', "not a results file of this version"),
     ],
 )
 def test_resume_refuses_a_damaged_results_file_and_changes_nothing(
@@ -104,6 +106,13 @@ def test_resume_refuses_a_damaged_results_file_and_changes_nothing(
     assert "results.json" in line
     assert (tmp_path / "results.json").read_text() == content
     assert sorted(p.name for p in tmp_path.iterdir()) == ["results.json"]
+
+
+def test_a_sweep_refuses_to_replace_results_without_resume_or_overwrite(capsys, tmp_path):
+    content = json.dumps(results_document([]))
+    (tmp_path / "results.json").write_text(content)
+    _one_line_error(capsys, ["sweep", "--out", str(tmp_path)], "exists: resume")
+    assert (tmp_path / "results.json").read_text() == content
 
 
 def test_render_with_nothing_in_view(capsys, tmp_path):

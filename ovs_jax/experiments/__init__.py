@@ -1,20 +1,49 @@
 """Experiments: the speed sweep of the paper's Tables I–III (:mod:`.sweep`), its
-results on disk (:mod:`.results`), tables and figures (:mod:`.figures`), Rerun
-recordings (:mod:`.recording`) and the canonical image-free problems
-(:mod:`.problems`)."""
+results on disk (:mod:`.results`), its tasks on workers or a cluster
+(:mod:`.dispatch`), tables and figures (:mod:`.figures`), Rerun recordings
+(:mod:`.recording`) and the canonical image-free problems (:mod:`.problems`).
 
-from . import figures as figures
-from . import problems as problems
-from . import recording as recording
-from . import results as results
-from . import sweep as sweep
-from .recording import SweepRecorder as SweepRecorder
-from .sweep import SweepConfig as SweepConfig
-from .sweep import run_sweep as run_sweep
+The submodules load on first use (PEP 562), so that a sweep's worker process that
+only needs :mod:`.dispatch` or :mod:`.results` starts without importing JAX.
+"""
+
+import importlib
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:  # for type checkers and IDEs
+    from . import dispatch as dispatch
+    from . import figures as figures
+    from . import problems as problems
+    from . import recording as recording
+    from . import results as results
+    from . import sweep as sweep
+    from .recording import SweepRecorder as SweepRecorder
+    from .sweep import SweepConfig as SweepConfig
+    from .sweep import run_sweep as run_sweep
+
+_MODULES = frozenset(["dispatch", "figures", "problems", "recording", "results", "sweep"])
+_NAMES = {"SweepConfig": "sweep", "SweepRecorder": "recording", "run_sweep": "sweep"}
+
+
+def __getattr__(name: str):
+    if name in _MODULES:
+        value = importlib.import_module(f".{name}", __name__)
+    elif name in _NAMES:
+        value = getattr(importlib.import_module(f".{_NAMES[name]}", __name__), name)
+    else:
+        raise AttributeError(f"module 'ovs_jax.experiments' has no attribute {name!r}")
+    globals()[name] = value
+    return value
+
+
+def __dir__():
+    return sorted(set(globals()) | set(__all__))
+
 
 __all__ = [
     "SweepConfig",
     "SweepRecorder",
+    "dispatch",
     "figures",
     "problems",
     "recording",

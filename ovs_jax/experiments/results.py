@@ -1,8 +1,18 @@
-"""Sweep results on disk: ``results.json`` (one row per trial, written atomically) and
-``tracks/*.npz`` (each trial's tracks, for the figures)."""
+"""Sweep results on disk: ``results.json`` (one row per trial, written atomically by
+one writer, :class:`ResultStore`) and ``tracks/*.npz`` (each trial's tracks, for the
+figures).
+
+``results.json`` holds ``{"format", "settings", "trials", "errors", "checksum"}``:
+the sweep's settings (what a resumed sweep must share), one row per finished trial,
+one entry per trial that raised (with its traceback; a resumed sweep runs it again),
+and a SHA-256 checksum of the rest, so that a truncated, damaged or hand-edited file
+is refused rather than resumed and overwritten.
+"""
 
 from __future__ import annotations
 
+import dataclasses
+import hashlib
 import json
 import os
 from pathlib import Path
@@ -10,8 +20,13 @@ from pathlib import Path
 import numpy as np
 
 __all__ = [
+    "RESULTS_FORMAT",
     "RESULT_FIELDS",
+    "ResultStore",
+    "ResultsFile",
     "load_results",
+    "load_results_file",
+    "results_document",
     "load_track",
     "ordered_rows",
     "save_track",
@@ -37,6 +52,12 @@ RESULT_FIELDS = (
     "final_position_error",
 )
 """The documented per-trial fields of ``results.json`` (extra fields may follow)."""
+
+
+RESULTS_FORMAT = "ovs_jax.sweep-results/1"
+"""The ``"format"`` of the ``results.json`` files this version writes and resumes."""
+
+ERROR_FIELDS = ("method", "t_f", "seed", "fidelity", "mode", "error")
 
 
 def trial_key(method, t_f, seed, fidelity, mode) -> tuple:
@@ -99,13 +120,48 @@ def load_track(out_dir, method: str, t_f: float, seed: int) -> dict | None:
         return {k: data[k] for k in data.files}
 
 
-def load_results(path) -> dict[tuple, dict]:
-    """The trials of a ``results.json`` keyed by :func:`trial_key`.
+def _checksum(body: dict) -> str:
+    canonical = json.dumps(
+        {k: body[k] for k in ("format", "settings", "trials", "errors")},
+        sort_keys=True,
+        allow_nan=False,
+        separators=(",", ":"),
+    )
+    return "sha256:" + hashlib.sha256(canonical.encode()).hexdigest()
+
+
+def results_document(trials, errors=(), settings=None) -> dict:
+    """The JSON object of a ``results.json``: ``trials`` (rows), ``errors`` (entries
+    with :data:`ERROR_FIELDS`), ``settings`` (a JSON-able dict) and their checksum."""
+    body = {
+        "format": RESULTS_FORMAT,
+        "settings": {} if settings is None else settings,
+        "trials": list(trials),
+        "errors": list(errors),
+    }
+    body["checksum"] = _checksum(body)
+    return body
+
+
+@dataclasses.dataclass(frozen=True)
+class ResultsFile:
+    """A loaded ``results.json``: ``settings``, ``done`` (trial key → row) and
+    ``errors`` (trial key → error entry)."""
+
+    settings: dict
+    done: dict
+    errors: dict
+
+
+def load_results_file(path) -> ResultsFile:
+    """A ``results.json`` read and checked.
 
     Raises:
       ValueError: the file is not valid JSON (e.g. truncated), not an object with a
-        ``"trials"`` list, or a trial lacks a documented field or has one of the
-        wrong type; the message names the file (which is left as it is).
+        ``"trials"`` list, not of :data:`RESULTS_FORMAT`, its checksum does not match
+        (edited or damaged since it was written), or a trial lacks a documented field,
+        has one of the wrong type or repeats another; the message names the file
+        (which is left as it is).
     """
     path = Path(path)
     try:
@@ -114,16 +170,144 @@ def load_results(path) -> dict[tuple, dict]:
         raise ValueError(f"{path}: not a readable results file ({exc})") from exc
     if not isinstance(data, dict) or not isinstance(data.get("trials"), list):
         raise ValueError(f'{path}: not a results file (expected {{"trials": [...]}})')
+    if data.get("format") != RESULTS_FORMAT:
+        raise ValueError(
+            f"{path}: not a results file of this version (format {data.get('format')!r}, "
+            f"expected {RESULTS_FORMAT!r}); move it away to start the sweep over"
+        )
+    errors_list, settings = data.get("errors"), data.get("settings")
+    if not isinstance(errors_list, list) or not isinstance(settings, dict):
+        raise ValueError(f'{path}: not a results file ("errors" and "settings" missing)')
+    try:
+        intact = data.get("checksum") == _checksum(data)
+    except (TypeError, ValueError):  # e.g. a NaN edited in
+        intact = False
+    if not intact:
+        raise ValueError(
+            f"{path}: changed since the sweep wrote it (its checksum does not match): a "
+            "hand-edited or damaged results file is not resumed or overwritten; restore "
+            "it, or move it away to start the sweep over"
+        )
     done = {}
     for i, t in enumerate(data["trials"]):
         missing = [f for f in RESULT_FIELDS if not isinstance(t, dict) or f not in t]
         if missing:
             raise ValueError(f"{path}: trial {i} is incomplete: missing {missing}")
-        try:
-            key = trial_key(t["method"], t["t_f"], t["seed"], t["fidelity"], t.get("mode", "mpc"))
-        except (TypeError, ValueError) as exc:
-            raise ValueError(f"{path}: trial {i} has a field of the wrong type ({exc})") from exc
+        key = _key_of(t, path, f"trial {i}")
         if key in done:
             raise ValueError(f"{path}: trial {i} repeats {key[:3]}")
         done[key] = t
-    return done
+    errors = {}
+    for i, t in enumerate(errors_list):
+        missing = [f for f in ERROR_FIELDS if not isinstance(t, dict) or f not in t]
+        if missing:
+            raise ValueError(f"{path}: error entry {i} is incomplete: missing {missing}")
+        key = _key_of(t, path, f"error entry {i}")
+        if key in done or key in errors:
+            raise ValueError(f"{path}: error entry {i} repeats {key[:3]}")
+        errors[key] = t
+    return ResultsFile(settings, done, errors)
+
+
+def _key_of(entry: dict, path: Path, what: str) -> tuple:
+    try:
+        return trial_key(
+            entry["method"], entry["t_f"], entry["seed"], entry["fidelity"], entry["mode"]
+        )
+    except (KeyError, TypeError, ValueError) as exc:
+        raise ValueError(f"{path}: {what} has a field of the wrong type ({exc})") from exc
+
+
+def load_results(path) -> dict[tuple, dict]:
+    """The finished trials of a ``results.json`` keyed by :func:`trial_key`
+    (:func:`load_results_file`, which raises ``ValueError`` on a damaged file)."""
+    return load_results_file(path).done
+
+
+class ResultStore:
+    """The ``results.json`` of one sweep, written by one writer (the sweep's driver):
+    after every finished trial the whole file is written to a temporary name and
+    renamed over the old one, so a kill at any instant leaves either the file before
+    or the file after that trial, never a mix, a loss or a duplicate.
+
+    Args:
+      path: the ``results.json``.
+      trials: the sweep's ``(method, t_f, seed)`` in run order.
+      fidelity, mode: the sweep's (part of each trial's key).
+      settings: a JSON-able dict of what the trials' results depend on besides
+        ``(method, t_f, seed)``; a resumed file must hold the same.
+      resume: keep the file's finished trials (its errors are run again).
+      overwrite: replace an existing file (without ``resume``).
+
+    Raises:
+      ValueError: the file exists and neither ``resume`` nor ``overwrite`` is set; it
+        is damaged (:func:`load_results_file`); or its settings differ (named).
+    """
+
+    def __init__(self, path, trials, fidelity, mode, settings, *, resume, overwrite):
+        self.path = Path(path)
+        self.trials, self.fidelity, self.mode = list(trials), fidelity, mode
+        self.settings = json.loads(json.dumps(settings, allow_nan=False))
+        self.done: dict = {}
+        self.errors: dict = {}
+        if self.path.exists():
+            if resume:
+                old = load_results_file(self.path)
+                differ = sorted(
+                    k
+                    for k in set(old.settings) | set(self.settings)
+                    if old.settings.get(k) != self.settings.get(k)
+                )
+                if differ:
+                    raise ValueError(
+                        f"{self.path}: written by a sweep with other settings ({', '.join(differ)}"
+                        f": {[old.settings.get(k) for k in differ]} there, "
+                        f"{[self.settings.get(k) for k in differ]} here); resume it with the "
+                        "same settings or use another output folder"
+                    )
+                self.done.update(old.done)
+                self.errors.update(old.errors)
+            elif not overwrite:
+                raise ValueError(
+                    f"{self.path} exists: resume that sweep (--resume) or replace it "
+                    "(--overwrite), or choose another output folder"
+                )
+
+    def key(self, method, t_f, seed) -> tuple:
+        """A trial's :func:`trial_key` in this sweep."""
+        return trial_key(method, t_f, seed, self.fidelity, self.mode)
+
+    def todo(self) -> list[tuple]:
+        """The sweep's trials not finished yet (those that raised included)."""
+        return [tr for tr in self.trials if self.key(*tr) not in self.done]
+
+    def add(self, row: dict) -> None:
+        """Record a finished trial's row and write the file."""
+        key = self.key(row["method"], row["t_f"], row["seed"])
+        self.done[key] = row
+        self.errors.pop(key, None)
+        self.save()
+
+    def add_error(self, method, t_f, seed, error: str) -> None:
+        """Record that a trial raised (``error``: its traceback) and write the file."""
+        key = self.key(method, t_f, seed)
+        self.errors[key] = dict(
+            method=method,
+            t_f=float(t_f),
+            seed=int(seed),
+            fidelity=self.fidelity,
+            mode=self.mode,
+            error=error,
+        )
+        self.save()
+
+    def rows(self) -> list[dict]:
+        """The finished trials' rows in run order (:func:`ordered_rows`)."""
+        return ordered_rows(self.trials, self.done, self.fidelity, self.mode)
+
+    def save(self) -> None:
+        """Write the file (whole, atomically)."""
+        keys = [self.key(*tr) for tr in self.trials]
+        errors = [self.errors[k] for k in keys if k in self.errors]
+        errors += [v for k, v in self.errors.items() if k not in set(keys)]
+        write_json_atomic(self.path, results_document(self.rows(), errors, self.settings))

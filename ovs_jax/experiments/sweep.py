@@ -10,6 +10,7 @@ at the end writes ``table.md``, ``image_error.png`` and ``trajectories.png``.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 import sys
 import time
@@ -22,21 +23,16 @@ import numpy as np
 from ..geometry.rotations import yaw_rotation
 from ..perception.features import DETECTORS, check_max_features, describe_image
 from ..perception.landmarks import goal_landmarks
+from ..runtime import prepare_worker
 from ..simulation.ideal import records_from_ideal, run_ideal_trials
 from ..simulation.rendered import run_rendered_trial
 from ..simulation.tracking import run_tracking_trial
 from ..simulation.types import MPCOptions, Scenario, TrialRecord
 from ..world.render import Renderer
 from ..world.scene import load_scene
+from .dispatch import check_workers, run_tasks
 from .figures import write_figures, write_table
-from .results import (
-    load_results,
-    ordered_rows,
-    save_track,
-    track_file_name,
-    trial_key,
-    write_json_atomic,
-)
+from .results import ResultStore, save_track, track_file_name
 
 __all__ = [
     "FIDELITIES",
@@ -47,6 +43,8 @@ __all__ = [
     "TRACK_FINAL_TIMES",
     "SweepConfig",
     "run_sweep",
+    "run_sweep_task",
+    "sweep_settings",
 ]
 
 PAPER_FINAL_TIMES = (4.0, 3.8, 3.6, 3.4, 3.2, 3.0, 2.8)
@@ -79,6 +77,12 @@ class SweepConfig:
       num_landmarks: goal-image landmarks (ground-truth error; ideal features).
       allow_paths: folders the scene's ``"file"`` textures may also come from
         (:func:`ovs_jax.load_scene`).
+      workers: worker processes on this machine, each pinned to its own CPU (1: in
+        this process). A trial's result depends only on its own seed, so it is the
+        same whatever the number of workers.
+      cluster: None, ``"local"`` (a Dask cluster of ``workers`` processes started
+        here) or the address of a Dask scheduler (e.g. ``"tcp://10.0.0.5:8786"``);
+        needs the ``cluster`` extra (:mod:`ovs_jax.experiments.dispatch`).
     """
 
     fidelity: str = "rendered"
@@ -94,6 +98,8 @@ class SweepConfig:
     batch_size: int | None = None
     num_landmarks: int = 100
     allow_paths: tuple[str, ...] = ()
+    workers: int = 1
+    cluster: str | None = None
 
     def __post_init__(self):
         if self.fidelity not in FIDELITIES:
@@ -127,6 +133,8 @@ class SweepConfig:
         if int(self.num_landmarks) < 1:
             raise ValueError(f"num_landmarks must be >= 1, got {self.num_landmarks}")
         object.__setattr__(self, "allow_paths", tuple(str(p) for p in self.allow_paths))
+        _, cluster = check_workers(self.workers, self.cluster)
+        object.__setattr__(self, "cluster", cluster)
 
     def trials(self) -> list[tuple[str, float, int]]:
         """All (method, t_f, seed) of the sweep, in run order."""
@@ -142,10 +150,13 @@ trials of one or two final times and its loop stops soon after its last trial do
 
 
 class _Progress:
-    """A one-line progress bar on stderr (no dependency)."""
+    """One progress bar on stderr for the whole sweep, whatever runs the trials:
+    trials done / total, failed and raised trials so far, elapsed time and ETA."""
 
     def __init__(self, total: int, enabled: bool):
         self.total, self.done, self.enabled, self.start = total, 0, enabled, time.time()
+        self.failed = self.errors = 0
+        self.first = None  # when the first trial came back (after compilation)
 
     def note(self, text: str) -> None:
         """A line of its own (e.g. "compiling ..."), when enabled."""
@@ -153,60 +164,66 @@ class _Progress:
             sys.stderr.write(text + "\n")
             sys.stderr.flush()
 
-    def update(self, n: int, label: str) -> None:
+    def update(self, n: int, label: str, failed: bool = False, error: bool = False) -> None:
+        """``n`` more trials done (the last one ``label``; ``failed``: it lost the
+        features or crashed; ``error``: it raised)."""
+        now = time.time()
+        if self.first is None:
+            self.first = (now, self.done + n)
         self.done += n
+        self.failed += int(failed) * n
+        self.errors += int(error) * n
         if not self.enabled:
             return
-        width = 28
+        width = 24
         fill = int(width * self.done / max(self.total, 1))
-        elapsed = time.time() - self.start
+        elapsed = now - self.start
+        eta = "?"
+        t0, n0 = self.first
+        if self.done > n0 and now > t0:  # the rate after compilation
+            eta = f"{(self.total - self.done) * (now - t0) / (self.done - n0):.0f} s"
+        elif self.done >= self.total:
+            eta = "0 s"
+        flags = f" {self.failed} failed" + (f", {self.errors} raised" if self.errors else "")
         sys.stderr.write(
-            f"\r[{'#' * fill}{'-' * (width - fill)}] {self.done}/{self.total} "
-            f"{label:<34} {elapsed:6.0f} s"
+            f"\r[{'#' * fill}{'-' * (width - fill)}] {self.done}/{self.total}{flags} "
+            f"{label:<30} {elapsed:5.0f} s, ETA {eta:<7}"
         )
         if self.done >= self.total:
             sys.stderr.write("\n")
         sys.stderr.flush()
 
 
-def run_sweep(
-    config: SweepConfig,
-    out_dir,
-    *,
-    resume: bool = False,
-    progress: bool = True,
-    recorder=None,
-    on_trial: Callable[[dict], None] | None = None,
-) -> list[dict]:
-    """Run the sweep and write ``results.json``, ``table.md``, ``image_error.png``,
-    ``trajectories.png`` (and ``tracks/``) into ``out_dir``.
+@dataclasses.dataclass(frozen=True)
+class _Setting:
+    """What every trial of a sweep shares, built once per process (:func:`_setting`)."""
 
-    Args:
-      config: :class:`SweepConfig`.
-      out_dir: output folder (created).
-      resume: keep the trials already in ``out_dir/results.json`` and run the rest;
-        without it an existing ``results.json`` is replaced.
-      progress: print a progress bar on stderr.
-      recorder: optional Rerun recorder (:class:`ovs_jax.experiments.recording.SweepRecorder`).
-      on_trial: called with each trial's result dict after it is written.
+    scenario: Scenario
+    scene: object
+    renderer: Renderer
+    goal_view: object
+    landmarks: object
+    goal_features: object
+    weights: dict
 
-    Returns:
-      The list of trial dicts of ``results.json`` (sorted like :meth:`SweepConfig.trials`).
-    """
-    out = Path(out_dir)
-    if out.exists() and not out.is_dir():
-        raise ValueError(f"the output folder {out} is a file")
-    results_path = out / "results.json"
-    done: dict[tuple, dict] = {}
-    if resume and results_path.exists():
-        done.update(load_results(results_path))  # a damaged file raises, changing nothing
-    fid, mode = config.fidelity, config.mode
-    todo = [tr for tr in config.trials() if trial_key(*tr, fid, mode) not in done]
+
+def _setting(config: SweepConfig) -> _Setting:
+    """The scenario, scene, renderer, goal view and its landmarks and features, and the
+    methods' weights of ``config`` (cached: a worker builds them once)."""
+    rendered = config.fidelity == "rendered"
+    return _build_setting(
+        config.scene,
+        config.allow_paths,
+        config.num_landmarks,
+        config.detector if rendered else None,
+        config.max_features if rendered else None,
+    )
+
+
+@functools.lru_cache(maxsize=1)
+def _build_setting(scene_path, allow_paths, num_landmarks, detector, max_features) -> _Setting:
     scenario = Scenario.default()
-    scene = load_scene(config.scene, allow_paths=config.allow_paths)
-    (out / "tracks").mkdir(parents=True, exist_ok=True)
-    bar = _Progress(len(todo), progress)
-    bar.note("rendering the goal view and its landmarks (compiles the renderer) ...")
+    scene = load_scene(scene_path, allow_paths=allow_paths)
     renderer = Renderer(scene, scenario.camera)
     goal_rotation = np.asarray(yaw_rotation(float(scenario.goal.yaw)))
     goal_view = renderer(np.asarray(scenario.goal.position), goal_rotation)
@@ -215,77 +232,209 @@ def run_sweep(
         goal_view.depth,
         scenario.camera,
         scenario.goal,
-        max_landmarks=config.num_landmarks,
+        max_landmarks=num_landmarks,
     )
+    goal_features = None
+    if detector is not None:
+        goal_features = describe_image(goal_view.bgr, detector=detector, max_features=max_features)
     ovs_weights = scenario.vehicle.default_weights()
     weights = {"ovs": ovs_weights, "pbvs": dataclasses.replace(ovs_weights, image=0.0)}
+    return _Setting(scenario, scene, renderer, goal_view, landmarks, goal_features, weights)
+
+
+def run_sweep_task(config: SweepConfig, trials, observers=None) -> list[TrialRecord]:
+    """Run one task of a sweep, in whatever process: ``trials`` (``(method, t_f, seed)``
+    tuples) as one jitted batch (ideal fidelity with re-planning, padded to
+    ``batch_size`` so that every batch has one compiled shape) or one after the other.
+
+    Args:
+      config: the sweep's :class:`SweepConfig`.
+      trials: the task's trials.
+      observers: rendered MPC trials only, in the driver: ``(method, t_f, seed) →``
+        a :class:`~ovs_jax.simulation.ReplanEvent` callback (e.g. a Rerun logger).
+
+    Returns:
+      One :class:`~ovs_jax.simulation.TrialRecord` per trial, in order.
+    """
+    st = _setting(config)
+    opts, trials = config.options, [tuple(t) for t in trials]
+    if config.fidelity == "ideal" and config.mode == "mpc":
+        bs = max(config.batch_size or len(trials), len(trials))
+        padded = trials + [trials[-1]] * (bs - len(trials))  # fixed shapes: one compile
+        trace = run_ideal_trials(
+            st.scenario,
+            st.landmarks,
+            [t for _, t, _ in padded],
+            [st.weights[m] for m, _, _ in padded],
+            [s for _, _, s in padded],
+            options=opts,
+            devices=config.devices,
+            num_replans=opts.num_replans(max(config.final_times)),
+        )
+        return records_from_ideal(  # one record per real (unpadded) trial
+            trace,
+            [m for m, _, _ in trials],
+            [t for _, t, _ in trials],
+            [s for _, _, s in trials],
+            st.scenario,
+            opts,
+        )
+    front_end = dict(options=opts, detector=config.detector, max_features=config.max_features)
+    records = []
+    for method, t_f, seed in trials:
+        args = (
+            st.scenario,
+            st.renderer,
+            st.goal_features,
+            st.landmarks,
+            t_f,
+            st.weights[method],
+            seed,
+        )
+        if config.mode == "track":
+            rec = run_tracking_trial(*args, fidelity=config.fidelity, method=method, **front_end)
+        else:
+            observer = None if observers is None else observers(method, t_f, seed)
+            rec = run_rendered_trial(*args, method=method, observer=observer, **front_end)
+        records.append(rec)
+    return records
+
+
+def sweep_settings(config: SweepConfig) -> dict:
+    """What a sweep's per-trial results depend on besides ``(method, t_f, seed)``
+    (a resumed ``results.json`` must have been written with the same)."""
+    return {
+        "fidelity": config.fidelity,
+        "mode": config.mode,
+        "options": dataclasses.asdict(config.options),
+        "scene": config.scene,
+        "detector": config.detector if config.fidelity == "rendered" else None,
+        "max_features": config.max_features if config.fidelity == "rendered" else None,
+        "num_landmarks": config.num_landmarks,
+        "allow_paths": list(config.allow_paths),
+    }
+
+
+def run_sweep(
+    config: SweepConfig,
+    out_dir,
+    *,
+    resume: bool = False,
+    overwrite: bool = False,
+    progress: bool = True,
+    recorder=None,
+    on_trial: Callable[[dict], None] | None = None,
+) -> list[dict]:
+    """Run the sweep and write ``results.json``, ``table.md``, ``image_error.png``,
+    ``trajectories.png`` (and ``tracks/``) into ``out_dir``.
+
+    The trials run in this process or, with ``config.workers`` > 1 or
+    ``config.cluster``, on worker processes or a Dask cluster
+    (:mod:`ovs_jax.experiments.dispatch`); this process alone writes the files, each
+    trial's row as soon as it is back (:class:`~ovs_jax.experiments.results.ResultStore`).
+    A trial that raises is recorded with its traceback in ``results.json``'s
+    ``"errors"`` and the sweep goes on (resuming runs it again).
+
+    Args:
+      config: :class:`SweepConfig`.
+      out_dir: output folder (created).
+      resume: keep the trials already in ``out_dir/results.json`` and run the rest.
+      overwrite: replace an existing ``results.json`` (without ``resume``; without
+        either, an existing file is an error).
+      progress: print a progress bar on stderr.
+      recorder: optional Rerun recorder (:class:`ovs_jax.experiments.recording.SweepRecorder`);
+        the re-plans' camera views are recorded only when the trials run in this process.
+      on_trial: called with each trial's result dict after it is written.
+
+    Returns:
+      The list of trial dicts of ``results.json`` (sorted like :meth:`SweepConfig.trials`).
+
+    Raises:
+      ValueError: ``out_dir`` is a file; ``results.json`` exists without ``resume`` or
+        ``overwrite``, is damaged or hand-edited, or holds a sweep of other settings.
+    """
+    out = Path(out_dir)
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"the output folder {out} is a file")
+    fid, mode = config.fidelity, config.mode
+    store = ResultStore(
+        out / "results.json",
+        config.trials(),
+        fid,
+        mode,
+        sweep_settings(config),
+        resume=resume,
+        overwrite=overwrite,
+    )
+    todo = store.todo()
+    (out / "tracks").mkdir(parents=True, exist_ok=True)
+    bar = _Progress(len(todo), progress)
     if progress and len(todo) < len(config.trials()):
-        sys.stderr.write(f"resuming: {len(config.trials()) - len(todo)} trials already done\n")
+        bar.note(f"resuming: {len(config.trials()) - len(todo)} trials already done")
+    if store.errors:
+        bar.note(f"running again {len(store.errors)} trials that raised before")
+    bar.note("rendering the goal view and its landmarks (compiles the renderer) ...")
+    st = _setting(config)
+    remote = config.workers > 1 or config.cluster is not None
+    if recorder is not None and remote and fid == "rendered":
+        bar.note("recording without camera views: those are logged only with one worker")
 
     def finish(rec: TrialRecord):
         row = {**rec.metrics(), "mode": mode}
         save_track(out / "tracks" / track_file_name(rec.method, rec.t_f, rec.seed), rec)
-        done[trial_key(rec.method, rec.t_f, rec.seed, fid, mode)] = row
-        write_json_atomic(results_path, {"trials": ordered_rows(config.trials(), done, fid, mode)})
+        store.add(row)
         if recorder is not None:
-            recorder.log_trial(rec, scenario, landmarks, goal_view.bgr, scene=scene)
+            recorder.log_trial(rec, st.scenario, st.landmarks, st.goal_view.bgr, scene=st.scene)
         if on_trial is not None:
             on_trial(row)
+        bar.update(1, f"{rec.method} t_f={rec.t_f:g} seed {rec.seed}", failed=rec.failed)
 
-    if fid == "ideal" and mode == "mpc":
-        opts = config.options
-        num_replans = opts.num_replans(max(config.final_times))
+    batched = fid == "ideal" and mode == "mpc"
+    if batched:
         n_dev = jax.device_count() if config.devices == "all" else int(config.devices)
         bs = config.batch_size or min(len(todo), IDEAL_CHUNK * n_dev)
-        if todo:
-            bar.note(
-                f"compiling the ideal closed loop for batches of {bs} trials (once; "
-                "minutes on a busy machine) ..."
-            )
-        for lo in range(0, len(todo), max(bs, 1)):
-            chunk = todo[lo : lo + bs]
-            padded = chunk + [chunk[-1]] * (bs - len(chunk))  # fixed shapes: one compile
-            trace = run_ideal_trials(
-                scenario,
-                landmarks,
-                [t for _, t, _ in padded],
-                [weights[m] for m, _, _ in padded],
-                [s for _, _, s in padded],
-                options=opts,
-                devices=config.devices,
-                num_replans=num_replans,
-            )
-            recs = records_from_ideal(  # one record per real (unpadded) trial
-                trace,
-                [m for m, _, _ in chunk],
-                [t for _, t, _ in chunk],
-                [s for _, _, s in chunk],
-                scenario,
-                opts,
-            )
-            for rec in recs:
-                finish(rec)
-            bar.update(len(chunk), f"ideal batch of {len(chunk)}")
+        config = dataclasses.replace(config, batch_size=max(bs, 1))
+        tasks = [tuple(todo[lo : lo + bs]) for lo in range(0, len(todo), max(bs, 1))]
+        what = f"the ideal closed loop for batches of {bs} trials"
     else:
-        goal_features = describe_image(
-            goal_view.bgr, detector=config.detector, max_features=config.max_features
+        tasks = [(tr,) for tr in todo]
+        what = "the planner and the front end (during the first trial)"
+    if tasks:
+        where = (
+            f"on the Dask cluster {config.cluster!r}"
+            if config.cluster is not None
+            else f"in each of {config.workers} worker processes"
+            if config.workers > 1
+            else "once"
         )
-        front_end = dict(
-            options=config.options, detector=config.detector, max_features=config.max_features
-        )
-        if todo:
-            bar.note("compiling the planner and the front end (during the first trial) ...")
-        for method, t_f, seed in todo:
-            args = (scenario, renderer, goal_features, landmarks, t_f, weights[method], seed)
-            if mode == "track":
-                rec = run_tracking_trial(*args, fidelity=fid, method=method, **front_end)
-            else:
-                observer = None if recorder is None else recorder.observer(method, t_f, seed)
-                rec = run_rendered_trial(*args, method=method, observer=observer, **front_end)
-            finish(rec)
-            bar.update(1, f"{method} t_f={t_f:g} seed {seed}")
-    rows = ordered_rows(config.trials(), done, fid, mode)
-    write_json_atomic(results_path, {"trials": rows})
+        bar.note(f"compiling {what} {where} (minutes on a busy machine) ...")
+    observers = None if recorder is None or remote else recorder.observer
+    fn = functools.partial(run_sweep_task, config, observers=observers)
+    outcomes = run_tasks(
+        fn, tasks, workers=config.workers, cluster=config.cluster, setup=prepare_worker
+    )
+    try:
+        for outcome in outcomes:
+            if outcome.ok:
+                for rec in outcome.value:
+                    finish(rec)
+                continue
+            for method, t_f, seed in outcome.task:
+                store.add_error(method, t_f, seed, outcome.error)
+                bar.update(1, f"{method} t_f={t_f:g} seed {seed}: ERROR", error=True)
+            first_line = outcome.error.strip().splitlines()[-1]
+            bar.note(f"\na task of {len(outcome.task)} trials raised: {first_line}")
+    finally:
+        close = getattr(outcomes, "close", None)
+        if close is not None:
+            close()
+    rows = store.rows()
+    store.save()
     write_table(out / "table.md", rows, config)
-    write_figures(out, rows, scenario, landmarks)
+    write_figures(out, rows, st.scenario, st.landmarks)
+    if store.errors:
+        bar.note(
+            f'{len(store.errors)} trials raised (tracebacks in {store.path}, "errors"); '
+            "--resume runs them again"
+        )
     return rows

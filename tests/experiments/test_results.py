@@ -6,12 +6,18 @@ import json
 import numpy as np
 import pytest
 
-from ovs_jax.experiments.results import RESULT_FIELDS, load_results, save_track
+from ovs_jax.experiments.results import (
+    RESULT_FIELDS,
+    load_results,
+    results_document,
+    save_track,
+)
 
 
 def _row(**changes):
     row = {field: 0.0 for field in RESULT_FIELDS}
     row.update(method="ovs", t_f=3.0, seed=0, fidelity="ideal", failed=False, failure_time=None)
+    row.update(mode="mpc")
     row.update(changes)
     return row
 
@@ -22,10 +28,15 @@ def _row(**changes):
         ('{"trials": [', "not a readable results file"),
         ("[]", "not a results file"),
         ('{"trials": {}}', "not a results file"),
-        (json.dumps({"trials": [{"method": "ovs"}]}), "trial 0 is incomplete"),
-        (json.dumps({"trials": [_row(seed="zero")]}), "trial 0 has a field of the wrong type"),
-        (json.dumps({"trials": [_row(), _row()]}), "trial 1 repeats"),
-        (json.dumps({"trials": [_row(), 5]}), "trial 1 is incomplete"),
+        (json.dumps({"trials": []}), "not a results file of this version"),
+        (json.dumps(results_document([{"method": "ovs"}])), "trial 0 is incomplete"),
+        (json.dumps(results_document([_row(seed="zero")])), "trial 0 has a field of the wrong"),
+        (json.dumps(results_document([_row(), _row()])), "trial 1 repeats"),
+        (json.dumps(results_document([_row(), 5])), "trial 1 is incomplete"),
+        (
+            json.dumps({**results_document([_row()]), "checksum": "sha256:0"}),
+            "changed since the sweep wrote it",
+        ),
     ],
 )
 def test_damaged_results_are_refused_with_the_file_named(tmp_path, content, match):
@@ -39,7 +50,7 @@ def test_damaged_results_are_refused_with_the_file_named(tmp_path, content, matc
 
 def test_complete_results_load(tmp_path):
     path = tmp_path / "results.json"
-    path.write_text(json.dumps({"trials": [_row(), _row(seed=1)]}))
+    path.write_text(json.dumps(results_document([_row(), _row(seed=1)])))
     assert sorted(key[2] for key in load_results(path)) == [0, 1]
 
 

@@ -5,6 +5,7 @@ run once per module and shared; the resumed sweep reuses its compiled function
 (same batch size, scan length and options).
 """
 
+import dataclasses
 import json
 
 import numpy as np
@@ -92,6 +93,24 @@ def test_killed_then_resumed_sweep_matches_uninterrupted(tmp_path, sweep_rows):
                 assert a == b, field
 
 
+@pytest.mark.parametrize("where", ["workers", "cluster"])
+def test_trials_on_workers_or_a_local_dask_cluster_match_the_serial_sweep(
+    tmp_path, sweep_rows, where
+):
+    """The same trials on 2 local worker processes, or on a local Dask cluster of 2
+    workers, give the same rows as in one process (each trial depends on its seed only);
+    the workers load the module sweep's compiled program from the persistent cache."""
+    extra = dict(workers=2) if where == "workers" else dict(workers=2, cluster="local")
+    config = dataclasses.replace(_config(), **extra)
+    rows = run_sweep(config, tmp_path, progress=False)
+    key = lambda r: (r["method"], r["t_f"], r["seed"])  # noqa: E731
+    assert sorted(map(key, rows)) == sorted(map(key, sweep_rows))
+    ref = {key(r): r for r in sweep_rows}
+    for row in rows:
+        assert row == ref[key(row)], key(row)
+    assert not json.loads((tmp_path / "results.json").read_text())["errors"]
+
+
 def test_bad_sweep_configuration_is_rejected():
     with pytest.raises(ValueError, match="fidelity"):
         SweepConfig(fidelity="photoreal")
@@ -101,3 +120,7 @@ def test_bad_sweep_configuration_is_rejected():
         SweepConfig(max_features=-1)
     with pytest.raises(ValueError, match="devices"):
         SweepConfig(devices="2")
+    with pytest.raises(ValueError, match="workers"):
+        SweepConfig(workers=0)
+    with pytest.raises(ValueError, match="cluster"):
+        SweepConfig(cluster=" ")
