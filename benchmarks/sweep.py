@@ -27,6 +27,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import resource
 import subprocess
 import sys
 import tempfile
@@ -154,13 +155,18 @@ def ideal(sc, landmarks, seeds: int, devices, options):
     )
 
 
-def _sweep_process(out: Path, workers: int, env: dict, extra=()) -> float:
-    """One ``ovs sweep`` process (default rendered sweep); its wall time [s]."""
+def _sweep_process(out: Path, workers: int, env: dict, extra=()) -> tuple[float, float]:
+    """One ``ovs sweep`` process (default rendered sweep): its wall time and the CPU
+    time of it and its workers [s]."""
     cmd = [sys.executable, "-m", "ovs_jax.cli", "sweep", "--out", str(out), "--no-progress"]
     cmd += ["--workers", str(workers), "--overwrite", *extra]
+    before = resource.getrusage(resource.RUSAGE_CHILDREN)
     t0 = time.perf_counter()
     subprocess.run(cmd, env=env, check=True, stdout=subprocess.DEVNULL)
-    return time.perf_counter() - t0
+    wall = time.perf_counter() - t0
+    after = resource.getrusage(resource.RUSAGE_CHILDREN)
+    cpu = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
+    return wall, cpu
 
 
 def _same_trials(a: Path, b: Path) -> tuple[int, int]:
@@ -194,15 +200,24 @@ def workers(num_workers: int, pairs: int):
         t0 = time.perf_counter()
         _sweep_process(tmp / "warm", num_workers, env, ["--tf", "3.0"])
         print(f"  warm-up (compiles once into a fresh cache): {time.perf_counter() - t0:.0f} s")
-        times = {1: [], num_workers: []}
+        times, cpu = {1: [], num_workers: []}, {1: [], num_workers: []}
         for i in range(pairs):
             order = (1, num_workers) if i % 2 == 0 else (num_workers, 1)
             for w in order:
-                times[w].append(_sweep_process(tmp / f"w{w}_{i}", w, env))
+                wall, used = _sweep_process(tmp / f"w{w}_{i}", w, env)
+                times[w].append(wall)
+                cpu[w].append(used)
+                print(f"    run {i}, --workers {w}: {wall:.1f} s, {used:.1f} CPU-s", flush=True)
         serial, parallel = (float(np.median(times[w])) for w in (1, num_workers))
+        busy = float(np.median(np.divide(cpu[1], times[1])))
         print(
             f"  --workers 1: {serial:.1f} s; --workers {num_workers}: {parallel:.1f} s "
             f"(medians of {pairs}) -> {serial / parallel:.2f}x (target >= 1.7x)"
+        )
+        print(
+            f"  the serial run keeps {busy:.2f} cores busy on average (CPU-s / wall s): "
+            f"with {cpus} cores no number of workers can beat it by more than "
+            f"{cpus / busy:.2f}x"
         )
         compared, differ = 0, 0
         for i in range(pairs):

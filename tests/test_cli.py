@@ -149,3 +149,25 @@ def test_ctrl_c_exits_130_at_once_while_loading_or_compiling(tmp_path, delay):
     assert time.monotonic() - sent < 5.0
     assert proc.returncode == 130, err[-2000:]
     assert "ovs: interrupted" in err and "Traceback" not in err
+
+
+@pytest.mark.parametrize(
+    "argv, trials, expected",
+    [
+        (["--workers", "3"], 14, 3),
+        ([], 1, 1),  # one trial: no worker process
+        (["--fidelity", "ideal"], 14, 1),
+        (["--rerun", "x.rrd"], 14, 1),
+        ([], 14, min(len(os.sched_getaffinity(0)), 14)),
+    ],
+)
+def test_workers_auto_is_one_per_core_for_rendered_trials(argv, trials, expected):
+    from ovs_jax.commands import _sweep_workers
+
+    assert _sweep_workers(build_parser().parse_args(["sweep", *argv]), trials) == expected
+
+
+def test_bad_workers_and_cluster_get_one_line(capsys, tmp_path):
+    _one_line_error(capsys, ["sweep", "--workers", "0", "--out", str(tmp_path)], "--workers")
+    _one_line_error(capsys, ["sweep", "--workers", "many", "--out", str(tmp_path)], "--workers")
+    _one_line_error(capsys, ["sweep", "--cluster", " ", "--out", str(tmp_path)], "cluster")

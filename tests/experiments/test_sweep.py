@@ -93,15 +93,13 @@ def test_killed_then_resumed_sweep_matches_uninterrupted(tmp_path, sweep_rows):
                 assert a == b, field
 
 
-@pytest.mark.parametrize("where", ["workers", "cluster"])
-def test_trials_on_workers_or_a_local_dask_cluster_match_the_serial_sweep(
-    tmp_path, sweep_rows, where
-):
-    """The same trials on 2 local worker processes, or on a local Dask cluster of 2
-    workers, give the same rows as in one process (each trial depends on its seed only);
-    the workers load the module sweep's compiled program from the persistent cache."""
-    extra = dict(workers=2) if where == "workers" else dict(workers=2, cluster="local")
-    config = dataclasses.replace(_config(), **extra)
+def test_trials_on_a_local_dask_cluster_match_the_serial_sweep(tmp_path, sweep_rows):
+    """The same trials on a local Dask cluster of 2 worker processes (one batch each)
+    give the same rows as in one process (each trial depends on its seed only); the
+    workers load the module sweep's compiled program from the persistent cache. (Local
+    worker processes, --workers, run the same task function: test_dispatch tests that
+    executor, benchmarks/sweep.py compares rendered sweeps trial by trial.)"""
+    config = dataclasses.replace(_config(), workers=2, cluster="local")
     rows = run_sweep(config, tmp_path, progress=False)
     key = lambda r: (r["method"], r["t_f"], r["seed"])  # noqa: E731
     assert sorted(map(key, rows)) == sorted(map(key, sweep_rows))
