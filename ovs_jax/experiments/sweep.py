@@ -366,6 +366,7 @@ def run_sweep(
         resume=resume,
         overwrite=overwrite,
     )
+    load_scene(config.scene, allow_paths=config.allow_paths)  # a bad scene fails first
     todo = store.todo()
     (out / "tracks").mkdir(parents=True, exist_ok=True)
     bar = _Progress(len(todo), progress)
