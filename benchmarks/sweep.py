@@ -210,14 +210,15 @@ def workers(num_workers: int, pairs: int):
                 print(f"    run {i}, --workers {w}: {wall:.1f} s, {used:.1f} CPU-s", flush=True)
         serial, parallel = (float(np.median(times[w])) for w in (1, num_workers))
         busy = float(np.median(np.divide(cpu[1], times[1])))
+        work = float(np.median(cpu[num_workers]))
         print(
             f"  --workers 1: {serial:.1f} s; --workers {num_workers}: {parallel:.1f} s "
             f"(medians of {pairs}) -> {serial / parallel:.2f}x (target >= 1.7x)"
         )
         print(
-            f"  the serial run keeps {busy:.2f} cores busy on average (CPU-s / wall s): "
-            f"with {cpus} cores no number of workers can beat it by more than "
-            f"{cpus / busy:.2f}x"
+            f"  CPU time: the serial run keeps {busy:.2f} of {cpus} cores busy; the workers' "
+            f"run needs {work:.0f} CPU-s, so on {cpus} cores it cannot take less than "
+            f"{work / cpus:.0f} s: at most {serial / (work / cpus):.2f}x faster than serial"
         )
         compared, differ = 0, 0
         for i in range(pairs):
