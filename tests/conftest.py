@@ -34,3 +34,29 @@ def camera():
 @pytest.fixture(scope="session")
 def quadrotor():
     return ov.Quadrotor()
+
+
+SLOW_FILES_FIRST = (
+    "planning/test_research.py",
+    "planning/test_implicit.py",
+    "simulation/test_ideal.py",
+    "experiments/test_sweep.py",
+    "simulation/test_mpc.py",
+    "planning/test_least_squares.py",
+    "planning/test_optimize.py",
+    "planning/test_cost.py",
+)
+"""Test files whose compilations take minutes, in decreasing order: they are handed to
+the two test workers first (``--dist loadfile`` takes files in collection order), so
+that the short files fill the end of the run instead of one long file running alone."""
+
+
+def pytest_collection_modifyitems(session, config, items):
+    tests = os.path.dirname(os.path.abspath(__file__))
+    rank = {name: i for i, name in enumerate(SLOW_FILES_FIRST)}
+
+    def slowness(item):
+        rel = os.path.relpath(str(item.path), tests).replace(os.sep, "/")
+        return rank.get(rel, len(rank))
+
+    items.sort(key=slowness)  # stable: the order within a file is kept
