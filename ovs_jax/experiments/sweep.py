@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import importlib.util
 import math
 import sys
 import time
@@ -134,6 +135,11 @@ class SweepConfig:
             raise ValueError(f"num_landmarks must be >= 1, got {self.num_landmarks}")
         object.__setattr__(self, "allow_paths", tuple(str(p) for p in self.allow_paths))
         _, cluster = check_workers(self.workers, self.cluster)
+        if cluster is not None and importlib.util.find_spec("distributed") is None:
+            raise ValueError(
+                "cluster needs Dask distributed, which is not installed: "
+                "pip install 'ovs_jax[cluster]'"
+            )
         object.__setattr__(self, "cluster", cluster)
 
     def trials(self) -> list[tuple[str, float, int]]:

@@ -122,3 +122,14 @@ def test_bad_sweep_configuration_is_rejected():
         SweepConfig(workers=0)
     with pytest.raises(ValueError, match="cluster"):
         SweepConfig(cluster=" ")
+
+
+def test_a_cluster_without_dask_installed_is_a_clear_error(monkeypatch):
+    import importlib.util
+
+    real = importlib.util.find_spec
+    monkeypatch.setattr(
+        importlib.util, "find_spec", lambda name, *a: None if name == "distributed" else real(name)
+    )
+    with pytest.raises(ValueError, match=r"pip install 'ovs_jax\[cluster\]'"):
+        SweepConfig(cluster="local")
