@@ -18,47 +18,32 @@ from .runtime import interrupt_exits
 __all__ = ["build_parser", "main"]
 
 
-def _devices(text: str):
-    """``--devices``: 'all' or a positive count."""
-    if text == "all":
-        return "all"
-    try:
-        n = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"must be 'all' or a count >= 1, got {text!r}") from None
-    if n < 1:
-        raise argparse.ArgumentTypeError(f"must be 'all' or a count >= 1, got {n}")
-    return n
+def _word_or_count(word: str, count: str = "a count"):
+    """An argument type: the keyword ``word`` (returned as is) or an integer ≥ 1."""
+
+    def parse(text: str):
+        if text == word:
+            return text
+        try:
+            n = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(
+                f"must be {word!r} or {count} >= 1, got {text!r}"
+            ) from None
+        if n < 1:
+            raise argparse.ArgumentTypeError(f"must be {word!r} or {count} >= 1, got {n}")
+        return n
+
+    parse.__name__ = f"{word!r} or {count} >= 1"
+    return parse
 
 
-def _workers(text: str):
-    """``--workers``: 'auto' or a count ≥ 1."""
-    if text == "auto":
-        return text
-    try:
-        n = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"must be 'auto' or a count >= 1, got {text!r}") from None
-    if n < 1:
-        raise argparse.ArgumentTypeError(f"must be 'auto' or a count >= 1, got {n}")
-    return n
-
-
-def _iterations(text: str):
-    """``converge`` or a real-time iteration budget ≥ 1."""
-    if text == "converge":
-        return text
-    try:
-        n = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(
-            f"must be 'converge' or an integer >= 1, got {text!r}"
-        ) from None
-    if n < 1:
-        raise argparse.ArgumentTypeError(f"must be 'converge' or an integer >= 1, got {n}")
-    return n
-
-
+_devices = _word_or_count("all")
+"""``--devices``: 'all' or a positive count."""
+_workers = _word_or_count("auto")
+"""``--workers``: 'auto' or a count ≥ 1."""
+_iterations = _word_or_count("converge", "an integer")
+"""``--iterations``: 'converge' or a real-time iteration budget ≥ 1."""
 _iterations.__name__ = "'converge' or K >= 1"
 
 
