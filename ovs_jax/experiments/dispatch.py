@@ -11,7 +11,7 @@ Three ways to run (:func:`run_tasks`):
 
 * ``workers=1, cluster=None``: in this process, one task after the other.
 * ``workers=N``: N local processes (``spawn``-started, so no JAX state is forked),
-  each pinned to its own CPU and prepared once by ``setup(index)``; at most N tasks
+  each pinned to its own CPU and prepared once by ``setup(cpu)``; at most N tasks
   in flight. Where a worker dies, every task then in flight is suspect: each is run
   again alone, so that the one that kills its worker again is known, and reported.
 * ``cluster=ADDRESS``: a Dask distributed cluster (``"local"`` starts one of N

@@ -308,6 +308,7 @@ class ResultStore:
     def save(self) -> None:
         """Write the file (whole, atomically)."""
         keys = [self.key(*tr) for tr in self.trials]
+        own = set(keys)
         errors = [self.errors[k] for k in keys if k in self.errors]
-        errors += [v for k, v in self.errors.items() if k not in set(keys)]
+        errors += [v for k, v in self.errors.items() if k not in own]
         write_json_atomic(self.path, results_document(self.rows(), errors, self.settings))

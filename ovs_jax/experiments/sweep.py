@@ -227,9 +227,15 @@ def _setting(config: SweepConfig) -> _Setting:
 
 
 @functools.lru_cache(maxsize=1)
+def _scene(scene_path, allow_paths):
+    """The sweep's scene, loaded (and checked) once per process."""
+    return load_scene(scene_path, allow_paths=allow_paths)
+
+
+@functools.lru_cache(maxsize=1)
 def _build_setting(scene_path, allow_paths, num_landmarks, detector, max_features) -> _Setting:
     scenario = Scenario.default()
-    scene = load_scene(scene_path, allow_paths=allow_paths)
+    scene = _scene(scene_path, allow_paths)
     renderer = Renderer(scene, scenario.camera)
     goal_rotation = np.asarray(yaw_rotation(float(scenario.goal.yaw)))
     goal_view = renderer(np.asarray(scenario.goal.position), goal_rotation)
@@ -372,7 +378,7 @@ def run_sweep(
         resume=resume,
         overwrite=overwrite,
     )
-    load_scene(config.scene, allow_paths=config.allow_paths)  # a bad scene fails first
+    _scene(config.scene, config.allow_paths)  # a bad scene fails first (loaded once)
     todo = store.todo()
     (out / "tracks").mkdir(parents=True, exist_ok=True)
     bar = _Progress(len(todo), progress)
