@@ -35,6 +35,8 @@ if TYPE_CHECKING:  # for type checkers and IDEs; at run time the names load on f
     from .runtime import limit_cpu_cores as limit_cpu_cores
     from .simulation import MPCOptions as MPCOptions
     from .simulation import Scenario as Scenario
+    from .vehicles import Car as Car
+    from .vehicles import CarWeights as CarWeights
     from .vehicles import HoverGoal as HoverGoal
     from .vehicles import Quadrotor as Quadrotor
     from .vehicles import State as State
@@ -58,6 +60,8 @@ _NAMES = {
     "limit_cpu_cores": "runtime",
     "MPCOptions": "simulation",
     "Scenario": "simulation",
+    "Car": "vehicles",
+    "CarWeights": "vehicles",
     "HoverGoal": "vehicles",
     "Quadrotor": "vehicles",
     "State": "vehicles",
@@ -91,6 +95,8 @@ except PackageNotFoundError:  # pragma: no cover - running from a source tree
 
 __all__ = [
     "Camera",
+    "Car",
+    "CarWeights",
     "GoalPose",
     "HoverGoal",
     "MPCOptions",

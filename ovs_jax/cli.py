@@ -151,6 +151,13 @@ def build_parser() -> argparse.ArgumentParser:
         help="closed-loop OVS vs PBVS over speeds (paper Tables I–II; III with --mode track)",
     )
     sw.add_argument(
+        "--vehicle",
+        choices=("quadrotor", "car"),
+        default="quadrotor",
+        help="quadrotor: the paper's scenario; car: the kinematic car in the street scene "
+        "(its own speeds, 1.0-2.75 m/s) (default quadrotor)",
+    )
+    sw.add_argument(
         "--fidelity",
         choices=("rendered", "ideal"),
         default="rendered",
@@ -165,7 +172,8 @@ def build_parser() -> argparse.ArgumentParser:
         type=_positive_float,
         nargs="+",
         default=None,
-        help="final times [s] (default: 4.0 3.8 3.6 3.4 3.2 3.0 2.8; track: 6.0 5.0 4.0 3.5)",
+        help="final times [s] (default: 4.0 3.8 3.6 3.4 3.2 3.0 2.8; track: 6.0 5.0 4.0 3.5; "
+        "car: 8.0 7.0 6.0 5.0 4.0 3.5 3.0)",
     )
     sw.add_argument(
         "--methods",

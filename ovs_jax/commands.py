@@ -20,7 +20,13 @@ import numpy as np
 from .experiments.figures import format_table
 from .experiments.problems import facade_problem
 from .experiments.recording import SweepRecorder
-from .experiments.sweep import PAPER_FINAL_TIMES, TRACK_FINAL_TIMES, SweepConfig, run_sweep
+from .experiments.sweep import (
+    CAR_FINAL_TIMES,
+    PAPER_FINAL_TIMES,
+    TRACK_FINAL_TIMES,
+    SweepConfig,
+    run_sweep,
+)
 from .geometry.camera import Camera
 from .geometry.rotations import rotation_from_rpy
 from .planning.optimize import optimize_trajectory
@@ -163,9 +169,15 @@ def sweep(args: argparse.Namespace) -> int:
             limit_cpu_cores(args.cores)
         except (ValueError, OSError) as exc:
             raise ValueError(f"--cores: {exc}") from exc
-    tfs = args.tf or (TRACK_FINAL_TIMES if args.mode == "track" else PAPER_FINAL_TIMES)
+    if args.tf:
+        tfs = args.tf
+    elif args.vehicle == "car":
+        tfs = CAR_FINAL_TIMES
+    else:
+        tfs = TRACK_FINAL_TIMES if args.mode == "track" else PAPER_FINAL_TIMES
     enable_compilation_cache()  # workers and later runs load what this one compiles
     config = SweepConfig(
+        vehicle=args.vehicle,
         fidelity=args.fidelity,
         mode=args.mode,
         final_times=tuple(tfs),

@@ -27,6 +27,8 @@ __all__ = [
     "default_float",
     "is_concrete",
     "is_host_value",
+    "read_only",
+    "register_checked_dataclass",
 ]
 
 
@@ -202,3 +204,11 @@ def register_checked_dataclass(cls):
 
     jax.tree_util.register_pytree_with_keys(cls, flatten_with_keys, unflatten, flatten)
     return cls
+
+
+def read_only(tree):
+    """Mark the NumPy leaves of a pytree read-only (shared defaults); returns it."""
+    for leaf in jax.tree_util.tree_leaves(tree):
+        if isinstance(leaf, np.ndarray):
+            leaf.setflags(write=False)
+    return tree

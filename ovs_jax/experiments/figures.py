@@ -23,9 +23,14 @@ _COLUMNS_MPC = (
     ("Max pixel error (px)", "max_pixel_error", 1),
     ("Avg. GT pixel error (px)", "avg_gt_pixel_error", 1),
     ("Max GT pixel error (px)", "max_gt_pixel_error", 1),
+)
+_EFFORT_COLUMNS = (
     ("RMS torque (N·m)", "rms_torque", 4),
     ("RMS thrust (N)", "rms_thrust", 2),
+    ("RMS speed (m/s)", "rms_speed", 2),
+    ("RMS steering (rad)", "rms_steering", 3),
 )
+"""The effort columns, shown for the fields the rows have (the vehicle's ``effort_metrics``)."""
 _COLUMNS_TRACK = (
     ("Avg. pixel error (px)", "avg_pixel_error", 1),
     ("Avg. GT pixel error (px)", "avg_gt_pixel_error", 1),
@@ -53,7 +58,8 @@ def _cell(rows: list[dict], field: str, digits: int) -> str:
 
 def format_table(rows: list[dict], mode: str = "mpc") -> str:
     """Markdown tables of a sweep's trial dicts (see module doc)."""
-    columns = _COLUMNS_TRACK if mode == "track" else _COLUMNS_MPC
+    effort = tuple(c for c in _EFFORT_COLUMNS if rows and c[1] in rows[0])
+    columns = _COLUMNS_TRACK if mode == "track" else _COLUMNS_MPC + effort
     methods = [m for m in ("ovs", "pbvs") if any(r["method"] == m for r in rows)]
     tfs = sorted({r["t_f"] for r in rows}, reverse=True)
     lines = []

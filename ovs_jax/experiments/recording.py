@@ -15,9 +15,10 @@ Entity layout (``<trial>`` = ``ovs_tf3.00_s0`` etc.):
   joined by ``.../camera/image/errors`` segments.
 * ``goal_image``: the goal view (static) with its landmarks.
 * ``plots/pixel_error/<trial>``, ``plots/gt_pixel_error/<trial>``,
-  ``plots/inliers/<trial>``, ``plots/matches/<trial>``, ``plots/visible/<trial>``,
-  ``plots/thrust/<trial>``,
-  ``plots/torque_norm/<trial>``: time series.
+  ``plots/inliers/<trial>``, ``plots/matches/<trial>``, ``plots/visible/<trial>``
+  and the vehicle's control series ``plots/<series>/<trial>`` (its ``control_series``:
+  the quadrotor's ``thrust`` and ``torque_norm``, the car's ``speed`` and
+  ``steering``): time series.
 
 Nothing is logged from jitted code: the recorder consumes the host-side
 :class:`~ovs_jax.simulation.TrialRecord` and
@@ -71,6 +72,7 @@ class SweepRecorder:
         self._static_done = False
         self.trials: list[str] = []
         self._rendered: set[str] = set()
+        self._series: list[str] = []  # the vehicle's control series, in first-logged order
 
     # -- static content -------------------------------------------------------------------
 
@@ -199,6 +201,7 @@ class SweepRecorder:
             rec.set_time(TIMELINE, duration=float(record.times[j]))
             for key, values in series.items():
                 rec.log(f"plots/{key}/{name}", rr.Scalars([float(values[j])]))
+        self._series += [key for key in series if key not in self._series]
         if record.failed:
             rec.set_time(TIMELINE, duration=float(record.failure_time))
             rec.log(
@@ -229,8 +232,10 @@ class SweepRecorder:
                         rrb.TimeSeriesView(origin="plots/visible", name="landmarks in view"),
                     ),
                     rrb.Tabs(
-                        rrb.TimeSeriesView(origin="plots/thrust", name="thrust (N)"),
-                        rrb.TimeSeriesView(origin="plots/torque_norm", name="|torque| (N·m)"),
+                        *(
+                            rrb.TimeSeriesView(origin=f"plots/{key}", name=key.replace("_", " "))
+                            for key in self._series or ["thrust", "torque_norm"]
+                        )
                     ),
                 ),
                 column_shares=[2, 2, 1.5],

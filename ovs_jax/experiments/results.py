@@ -47,11 +47,11 @@ RESULT_FIELDS = (
     "max_pixel_error",
     "avg_gt_pixel_error",
     "max_gt_pixel_error",
-    "rms_thrust",
-    "rms_torque",
     "final_position_error",
 )
-"""The documented per-trial fields of ``results.json`` (extra fields may follow)."""
+"""The per-trial fields of ``results.json`` every vehicle writes. The vehicle's
+control-effort figures follow (its ``effort_metrics``: the quadrotor's ``rms_thrust``
+and ``rms_torque``, the car's ``rms_speed`` and ``rms_steering``), then extra fields."""
 
 
 RESULTS_FORMAT = "ovs_jax.sweep-results/1"

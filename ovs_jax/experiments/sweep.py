@@ -28,9 +28,9 @@ from ..runtime import prepare_worker
 from ..simulation.ideal import records_from_ideal, run_ideal_trials
 from ..simulation.rendered import run_rendered_trial
 from ..simulation.tracking import run_tracking_trial
-from ..simulation.types import MPCOptions, Scenario, TrialRecord
+from ..simulation.types import VEHICLES, MPCOptions, Scenario, TrialRecord
 from ..world.render import Renderer
-from ..world.scene import load_scene
+from ..world.scene import DEFAULT_SCENE, STREET_SCENE, load_scene, packaged_scene_path
 from .dispatch import check_workers, run_tasks
 from .figures import write_figures, write_table
 from .results import ResultStore, save_track, track_file_name
@@ -40,6 +40,7 @@ __all__ = [
     "IDEAL_CHUNK",
     "METHODS",
     "MODES",
+    "CAR_FINAL_TIMES",
     "PAPER_FINAL_TIMES",
     "TRACK_FINAL_TIMES",
     "SweepConfig",
@@ -52,6 +53,11 @@ PAPER_FINAL_TIMES = (4.0, 3.8, 3.6, 3.4, 3.2, 3.0, 2.8)
 """The seven t_f of the paper's Tables I–II [s]."""
 TRACK_FINAL_TIMES = (6.0, 5.0, 4.0, 3.5)
 """The four t_f of the paper's Table III (§IV, plan once and track) [s]."""
+CAR_FINAL_TIMES = (8.0, 7.0, 6.0, 5.0, 4.0, 3.5, 3.0)
+"""The car sweep's seven t_f [s]: 1.0-2.75 m/s over the 8.2 m of its scenario."""
+DEFAULT_FINAL_TIMES = {"quadrotor": PAPER_FINAL_TIMES, "car": CAR_FINAL_TIMES}
+VEHICLE_SCENES = {"quadrotor": DEFAULT_SCENE, "car": STREET_SCENE}
+"""The packaged scene of each vehicle's fixed scenario."""
 METHODS = ("ovs", "pbvs")
 FIDELITIES = ("rendered", "ideal")
 MODES = ("mpc", "track")
@@ -66,10 +72,13 @@ class SweepConfig:
         ground-truth landmark projections).
       mode: ``"mpc"`` (re-plan at 10 Hz, paper §III) or ``"track"`` (plan once,
         track with a velocity controller with position feedback, paper §IV).
-      final_times: t_f values [s]; ``s_nom = |Δp| / t_f``.
+      vehicle: ``"quadrotor"`` (the paper's scenario) or ``"car"`` (the car scenario
+        in the street scene, docs/design.md §10).
+      final_times: t_f values [s]; ``s_nom = |Δp| / t_f`` (None: the vehicle's
+        seven, :data:`PAPER_FINAL_TIMES` or :data:`CAR_FINAL_TIMES`).
       methods: subset of ``("ovs", "pbvs")``.
       seeds: number of force-noise seeds per (method, t_f) (seeds 0..n-1).
-      scene: scene JSON path (None: the default scene).
+      scene: scene JSON path (None: the vehicle's packaged scene).
       detector, max_features: feature front end (rendered fidelity).
       options: :class:`~ovs_jax.MPCOptions`.
       devices: ideal fidelity: 1, a count or ``"all"`` (shard trials over devices).
@@ -88,7 +97,7 @@ class SweepConfig:
 
     fidelity: str = "rendered"
     mode: str = "mpc"
-    final_times: tuple[float, ...] = PAPER_FINAL_TIMES
+    final_times: tuple[float, ...] | None = None
     methods: tuple[str, ...] = METHODS
     seeds: int = 1
     scene: str | None = None
@@ -101,8 +110,13 @@ class SweepConfig:
     allow_paths: tuple[str, ...] = ()
     workers: int = 1
     cluster: str | None = None
+    vehicle: str = "quadrotor"
 
     def __post_init__(self):
+        if self.vehicle not in VEHICLES:
+            raise ValueError(f"vehicle must be one of {VEHICLES}, got {self.vehicle!r}")
+        if self.final_times is None:
+            object.__setattr__(self, "final_times", DEFAULT_FINAL_TIMES[self.vehicle])
         if self.fidelity not in FIDELITIES:
             raise ValueError(f"fidelity must be one of {FIDELITIES}, got {self.fidelity!r}")
         if self.mode not in MODES:
@@ -218,12 +232,20 @@ def _setting(config: SweepConfig) -> _Setting:
     methods' weights of ``config`` (cached: a worker builds them once)."""
     rendered = config.fidelity == "rendered"
     return _build_setting(
-        config.scene,
+        config.vehicle,
+        _scene_path(config),
         config.allow_paths,
         config.num_landmarks,
         config.detector if rendered else None,
         config.max_features if rendered else None,
     )
+
+
+def _scene_path(config: SweepConfig):
+    """The scene file of ``config``: its own, else its vehicle's packaged scene."""
+    if config.scene is not None:
+        return config.scene
+    return str(packaged_scene_path(VEHICLE_SCENES[config.vehicle]))
 
 
 @functools.lru_cache(maxsize=1)
@@ -233,8 +255,10 @@ def _scene(scene_path, allow_paths):
 
 
 @functools.lru_cache(maxsize=1)
-def _build_setting(scene_path, allow_paths, num_landmarks, detector, max_features) -> _Setting:
-    scenario = Scenario.default()
+def _build_setting(
+    vehicle, scene_path, allow_paths, num_landmarks, detector, max_features
+) -> _Setting:
+    scenario = Scenario.for_vehicle(vehicle)
     scene = _scene(scene_path, allow_paths)
     renderer = Renderer(scene, scenario.camera)
     goal_rotation = np.asarray(yaw_rotation(float(scenario.goal.yaw)))
@@ -316,6 +340,7 @@ def sweep_settings(config: SweepConfig) -> dict:
     """What a sweep's per-trial results depend on besides ``(method, t_f, seed)``
     (a resumed ``results.json`` must have been written with the same)."""
     return {
+        "vehicle": config.vehicle,
         "fidelity": config.fidelity,
         "mode": config.mode,
         "options": dataclasses.asdict(config.options),
@@ -378,7 +403,7 @@ def run_sweep(
         resume=resume,
         overwrite=overwrite,
     )
-    _scene(config.scene, config.allow_paths)  # a bad scene fails first (loaded once)
+    _scene(_scene_path(config), config.allow_paths)  # a bad scene fails first (loaded once)
     todo = store.todo()
     (out / "tracks").mkdir(parents=True, exist_ok=True)
     bar = _Progress(len(todo), progress)

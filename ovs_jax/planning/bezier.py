@@ -34,6 +34,7 @@ __all__ = [
     "basis_matrix_np",
     "bernstein",
     "boundary_values",
+    "hermite_inverse",
     "checked_final_time",
     "control_points",
     "derivative_fit_operator",
@@ -174,6 +175,22 @@ def _boundary_constants(num_control_points: int, boundary_order: int):
     for a in (bmat, pinv, null):
         a.setflags(write=False)
     return bmat, pinv, null
+
+
+@functools.lru_cache(maxsize=8)
+def hermite_inverse(boundary_order: int) -> np.ndarray:
+    """The inverse of the square boundary matrix of 2(b+1) control points,
+    ``(2(b+1), 2(b+1))``: ``Φ_0(s) hermite_inverse(b) Y`` is the Hermite interpolant of
+    degree 2b + 1 of the normalized boundary values Y (:func:`boundary_values`)."""
+    nk = 2 * (boundary_order + 1)
+    rows = [
+        basis_matrix_np(np.array([s]), nk, d)[0]
+        for s in (0.0, 1.0)
+        for d in range(boundary_order + 1)
+    ]
+    out = np.linalg.inv(np.stack(rows))
+    out.setflags(write=False)
+    return out
 
 
 def boundary_values(derivatives_start, derivatives_end, t_f):

@@ -6,7 +6,8 @@ Boundary conditions: the start's flat derivatives 0..b (from the vehicle's
 particular solution ``K_R = pinv(B) Y`` and the nullspace basis ``B_N`` give every
 ``K = B_N S + K_R`` that meets them exactly. At the samples t_k = k t_f / N the flat
 derivatives are affine in S, ``F[k] = F_R[k] + G[:, k] S`` with
-``G = t_f^{-d} Φ_d B_N``. The initial S fits a smooth straight line (cold) or the
+``G = t_f^{-d} Φ_d B_N``. The initial S fits the Hermite interpolant of the boundary conditions (cold; from
+rest to rest a straight line under a smooth timing law) or the
 previous plan (warm: its derivatives when it has the same layout, its positions
 when it has another number of control points; with ``compare_cold_start`` whichever
 of the warm fit and the cold start costs less).
@@ -94,11 +95,19 @@ def _unit_basis(num_control_points, num_samples, order, spec) -> np.ndarray:
     return out
 
 
-def cold_start(spec, config: PlannerConfig, k_r, s_samples, start_flat, goal_flat, t_f):
-    """The cold-start weights S (paper eq. 2): the fit of a straight line from
-    ``start_flat (m,)`` to ``goal_flat (m,)`` under the septic :func:`smooth_ramp`."""
-    ramp = smooth_ramp(s_samples)[:, None]
-    y_init = start_flat[None] + ramp * (goal_flat - start_flat)[None]
+def cold_start(spec, config: PlannerConfig, k_r, s_samples, y_boundary, t_f):
+    """The cold-start weights S (paper eq. 2): the fit of the Hermite interpolant of the
+    boundary conditions ``y_boundary (2(b+1), m)`` (normalized-time derivatives 0..b
+    at s = 0, then at s = 1, as :func:`~ovs_jax.planning.bezier.boundary_values`):
+    the polynomial of degree 2b + 1 that meets them all. From rest to rest (every
+    derivative above the 0th zero) with b = 3 it is the straight line under the septic
+    :func:`smooth_ramp`; where the vehicle moves at an end it leaves along its velocity
+    there instead of bending back to a standstill."""
+    b = spec.boundary_order
+    hermite = bz.basis_matrix(s_samples, 2 * (b + 1), 0) @ jnp.asarray(
+        bz.hermite_inverse(b), y_boundary.dtype
+    )
+    y_init = hermite @ y_boundary
     return bz.fit_weights(spec, k_r, s_samples, y_init, t_f, smooth_weight=config.smooth_weight)
 
 
@@ -112,7 +121,8 @@ def discretize(problem: PlanningProblem, config: PlannerConfig) -> Discretizatio
     y0 = vehicle.start_boundary(problem.start, problem.start_derivatives)
     goal = vehicle.goal_boundary(problem.goal.position, problem.goal.yaw, y0[0])
     y1 = goal.flat
-    k_r = bz.particular_solution(spec, bz.boundary_values(y0[: b + 1], y1, t_f))
+    y_boundary = bz.boundary_values(y0[: b + 1], y1, t_f)
+    k_r = bz.particular_solution(spec, y_boundary)
 
     s_samples = jnp.linspace(0.0, 1.0, num_segments + 1, dtype=dtype)
     times = s_samples * t_f
@@ -135,7 +145,7 @@ def discretize(problem: PlanningProblem, config: PlannerConfig) -> Discretizatio
         targets = d_init * scale[:, None, None]  # normalized-time derivatives
         s_init = bz.fit_derivatives(spec, k_r, targets)
     else:
-        s_init = cold_start(spec, config, k_r, s_samples, y0[0], y1[0], t_f)
+        s_init = cold_start(spec, config, k_r, s_samples, y_boundary, t_f)
 
     nk = spec.num_control_points
     b_null = jnp.asarray(spec.nullspace, dtype)
@@ -167,7 +177,7 @@ def discretize(problem: PlanningProblem, config: PlannerConfig) -> Discretizatio
     if warm is not None and config.compare_cold_start:
         # Start from the better of the warm fit and the cold start (a NaN warm cost
         # picks the cold start).
-        s_cold = cold_start(spec, config, k_r, s_samples, y0[0], y1[0], t_f)
+        s_cold = cold_start(spec, config, k_r, s_samples, y_boundary, t_f)
         better = disc.cost(s_init) <= disc.cost(s_cold)
         disc = disc._replace(s_init=jnp.where(better, s_init, s_cold))
     return disc

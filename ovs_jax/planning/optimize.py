@@ -75,6 +75,13 @@ def solve(problem: PlanningProblem, config: PlannerConfig) -> Trajectory:
         )
     else:
         img = jnp.zeros_like(disc.times)
+    feasible = getattr(problem.vehicle, "plan_feasible", None)
+    if feasible is not None:
+        status = jnp.where(
+            (status != SolverStatus.NONFINITE) & ~feasible(disc.flats(s_opt)),
+            SolverStatus.CONTROL_LIMITS,
+            status,
+        )
     info = dataclasses.replace(info, status=status.astype(info.status.dtype))
     return Trajectory(
         times=disc.times,
@@ -315,12 +322,15 @@ def optimize_trajectory(
     Returns:
       :class:`Trajectory` (check ``traj.info.status``, a :class:`SolverStatus`: an OVS
       plan whose features are all behind the camera at the goal pose, where their
-      goal pixels were seen from, is ``FEATURES_BEHIND_CAMERA``; never raises inside
+      goal pixels were seen from, is ``FEATURES_BEHIND_CAMERA``; one that breaks the
+      vehicle's control limits (its optional ``plan_feasible``) is ``CONTROL_LIMITS``;
+      never raises inside
       jit).
 
     Raises:
       ValueError: malformed input (shapes, NaN/inf, t_f ≤ 0, H > 0 with no
-        features, goal equal to start).
+        features, goal equal to start; what the vehicle's optional ``check_problem``
+        refuses, e.g. a goal behind the car).
       TypeError: an argument of the wrong type.
     """
     problem, config, axes = prepare(
@@ -474,6 +484,9 @@ def prepare(
         dist = float(np.linalg.norm(np.asarray(gp) - np.asarray(sp)))
         if dist < 1e-9:
             raise ValueError("goal.position equals start.position: nothing to plan")
+    check_problem = getattr(vehicle, "check_problem", None)
+    if check_problem is not None:
+        check_problem(state, HoverGoal(gp, gy))
     start_derivatives = _check_start_derivatives(
         vehicle.default_start() if start_derivatives is None else start_derivatives
     )

@@ -52,12 +52,16 @@ class SolverStatus(enum.IntEnum):
     (H > 0) with no (unmasked) feature in front of the camera at the goal pose: the
     goal pixels cannot be the features' projections there, so the image term is
     meaningless whatever the iterations did.
+    CONTROL_LIMITS is set by :func:`ovs_jax.planning.solve` on a plan that a vehicle
+    with a ``plan_feasible`` check refuses (e.g. the car's steering limit exceeded:
+    the boundary conditions ask for a turn tighter than the car can make).
     """
 
     CONVERGED = 0
     MAX_ITERATIONS = 1
     NONFINITE = 2
     FEATURES_BEHIND_CAMERA = 3
+    CONTROL_LIMITS = 4
 
 
 @dataclasses.dataclass(frozen=True)

@@ -17,11 +17,22 @@ from ..planning.problem import PlannerConfig
 from ..planning.solver import SolverOptions
 from ..planning.trajectory import Trajectory
 from ..validation import as_float_array, check_int, check_positive
+from ..vehicles.car import Car
 from ..vehicles.defaults import default_vehicle
 from ..vehicles.protocol import FlatVehicle
 from ..vehicles.state import HoverGoal, State
 
-__all__ = ["MPCOptions", "ReplanEvent", "Scenario", "TrialRecord", "check_trial_inputs"]
+__all__ = [
+    "VEHICLES",
+    "MPCOptions",
+    "ReplanEvent",
+    "Scenario",
+    "TrialRecord",
+    "check_trial_inputs",
+]
+
+VEHICLES = ("quadrotor", "car")
+"""The vehicles with a fixed scenario (:meth:`Scenario.for_vehicle`)."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -151,6 +162,28 @@ class Scenario:
             Camera.default(),
             default_vehicle(),
         )
+
+    @classmethod
+    def car(cls) -> Scenario:
+        """The car scenario of docs/design.md §10: the default :class:`~ovs_jax.Car`
+        (camera 0.5 m above the ground) at rest at (0, 0) heading 0, goal (8, 2)
+        heading 0, the default camera (the packaged street scene)."""
+        car = Car()
+        h = float(car.camera_height)
+        return cls(
+            State.at_rest([0.0, 0.0, h], 0.0),
+            HoverGoal(np.array([8.0, 2.0, h]), 0.0),
+            Camera.default(),
+            car,
+        )
+
+    @classmethod
+    def for_vehicle(cls, name: str) -> Scenario:
+        """The fixed scenario of a vehicle by name: ``"quadrotor"`` (:meth:`default`) or
+        ``"car"`` (:meth:`car`)."""
+        if name not in VEHICLES:
+            raise ValueError(f"vehicle must be one of {VEHICLES}, got {name!r}")
+        return cls.default() if name == "quadrotor" else cls.car()
 
     @property
     def distance(self) -> float:

@@ -1,7 +1,11 @@
 """Vehicles: the flat-vehicle protocol the planner and the closed loop use, the
-rigid-body state and goal types, and the quadrotor that implements the protocol."""
+rigid-body state and goal types, and the two vehicles that implement the protocol:
+the quadrotor and the kinematic car."""
 
+from . import car as car
 from . import quadrotor as quadrotor
+from .car import Car as Car
+from .car import CarWeights as CarWeights
 from .defaults import default_vehicle as default_vehicle
 from .protocol import CostRowStructure as CostRowStructure
 from .protocol import FlatVehicle as FlatVehicle
@@ -13,6 +17,8 @@ from .state import HoverGoal as HoverGoal
 from .state import State as State
 
 __all__ = [
+    "Car",
+    "CarWeights",
     "CostRowStructure",
     "FlatVehicle",
     "GoalBoundary",
@@ -21,6 +27,7 @@ __all__ = [
     "State",
     "StartDerivatives",
     "Weights",
+    "car",
     "default_vehicle",
     "quadrotor",
 ]

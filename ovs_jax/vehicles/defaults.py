@@ -4,7 +4,8 @@ from __future__ import annotations
 
 import functools
 
-from .quadrotor.vehicle import Quadrotor, read_only
+from ..validation import read_only
+from .quadrotor.vehicle import Quadrotor
 
 __all__ = ["default_vehicle"]
 

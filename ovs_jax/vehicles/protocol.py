@@ -27,6 +27,7 @@ __all__ = [
     "CostRowStructure",
     "FlatVehicle",
     "GoalBoundary",
+    "OPTIONAL_MEMBERS",
     "body_pose_jacobian",
     "is_flat_vehicle",
 ]
@@ -141,6 +142,14 @@ class FlatVehicle(Protocol):
     def step(self, state: State, stage_controls, dt, force) -> State:
         """One integration step of ``dt`` [s] with controls ``(3, n_u)`` at t, t + dt/2,
         t + dt and an external force ``(3,)`` [N] in W."""
+
+
+OPTIONAL_MEMBERS = ("check_problem", "plan_feasible", "tracking_control")
+"""Members a vehicle may add: ``check_problem(start, goal)`` (raise ``ValueError`` for a
+start and goal it cannot plan between; called with host values before a solve),
+``plan_feasible(flat (K, d+1, m)) -> () bool`` (False: the solve's status becomes
+``CONTROL_LIMITS``) and ``tracking_control(state, ref_flat, gains)`` (the controller of
+the plan-once-and-track mode)."""
 
 
 def body_pose_jacobian(vehicle, pose):

@@ -10,6 +10,7 @@ from .render import scene_arrays as scene_arrays
 from .scene import Scene as Scene
 from .scene import SceneError as SceneError
 from .scene import load_scene as load_scene
+from .scene import packaged_scene_path as packaged_scene_path
 
 __all__ = [
     "Render",
@@ -18,6 +19,7 @@ __all__ = [
     "SceneArrays",
     "SceneError",
     "load_scene",
+    "packaged_scene_path",
     "render",
     "scene",
     "scene_arrays",

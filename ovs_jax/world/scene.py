@@ -40,15 +40,30 @@ import numpy as np
 __all__ = [
     "DEFAULT_SCENE",
     "LIMITS",
+    "PACKAGED_SCENES",
+    "STREET_SCENE",
     "Scene",
     "SceneError",
     "load_scene",
+    "packaged_scene_path",
 ]
 
 TEXTURE_SIZE = 512
 """Textures are resized to this square size (a power of two, for the mip pyramid)."""
 
 DEFAULT_SCENE = "default.json"
+"""The quadrotor's packaged scene (docs/design.md §6)."""
+STREET_SCENE = "street.json"
+"""The car's packaged scene: a street at ground level (docs/design.md §10)."""
+PACKAGED_SCENES = (DEFAULT_SCENE, STREET_SCENE)
+
+
+def packaged_scene_path(name: str = DEFAULT_SCENE) -> Path:
+    """The path of a scene file shipped with the package (one of :data:`PACKAGED_SCENES`)."""
+    if name not in PACKAGED_SCENES:
+        raise ValueError(f"packaged scenes are {PACKAGED_SCENES}, got {name!r}")
+    return Path(str(importlib.resources.files("ovs_jax").joinpath("scenes", name)))
+
 
 LIMITS = dict(
     coordinate=1e5,  # |origin|, |u|, |v|, box corners [m]
@@ -294,7 +309,7 @@ def load_scene(path: str | Path | None = None, *, allow_paths=()) -> Scene:
         message names the file and the field.
     """
     if path is None:
-        path = Path(str(importlib.resources.files("ovs_jax").joinpath("scenes", DEFAULT_SCENE)))
+        path = packaged_scene_path(DEFAULT_SCENE)
     if not isinstance(path, str | Path):
         raise TypeError(f"path must be a str or Path, got {type(path).__name__}")
     allowed = []

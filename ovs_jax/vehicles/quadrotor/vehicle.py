@@ -19,21 +19,13 @@ import jax.numpy as jnp
 import numpy as np
 
 from ...geometry.rotations import vee, wrap_angle, yaw_rotation
-from ...validation import check_positive, is_host_value, register_checked_dataclass
+from ...validation import check_positive, is_host_value, read_only, register_checked_dataclass
 from ..protocol import CostRowStructure, GoalBoundary
 from ..state import State
 from . import cost_rows, dynamics, flatness, tracking
 from .weights import Weights
 
-__all__ = ["Quadrotor", "QuadrotorControls", "StartDerivatives", "read_only"]
-
-
-def read_only(tree):
-    """Mark the NumPy leaves of a pytree read-only (shared defaults); returns it."""
-    for leaf in jax.tree_util.tree_leaves(tree):
-        if isinstance(leaf, np.ndarray):
-            leaf.setflags(write=False)
-    return tree
+__all__ = ["Quadrotor", "QuadrotorControls", "StartDerivatives"]
 
 
 @functools.lru_cache(maxsize=1)
