@@ -6,8 +6,8 @@ Boundary conditions: the start's flat derivatives 0..b (from the vehicle's
 particular solution ``K_R = pinv(B) Y`` and the nullspace basis ``B_N`` give every
 ``K = B_N S + K_R`` that meets them exactly. At the samples t_k = k t_f / N the flat
 derivatives are affine in S, ``F[k] = F_R[k] + G[:, k] S`` with
-``G = t_f^{-d} Φ_d B_N``. The initial S fits the Hermite interpolant of the boundary conditions (cold; from
-rest to rest a straight line under a smooth timing law) or the
+``G = t_f^{-d} Φ_d B_N``. The initial S fits the Hermite interpolant of the boundary
+conditions (cold; from rest to rest a straight line under a smooth timing law) or the
 previous plan (warm: its derivatives when it has the same layout, its positions
 when it has another number of control points; with ``compare_cold_start`` whichever
 of the warm fit and the cold start costs less).
