@@ -7,6 +7,7 @@ strict: true
 nav:
   - Home: index.md
   - Design notes: design.md
+  - Adding a vehicle: vehicles.md
   - Sweeps on many cores and clusters: parallel.md
   - Benchmarks: benchmarks.md
   - API reference:
@@ -21,6 +22,8 @@ nav:
 exclude_docs: |
   sweep/
   sweep_track/
+  sweep_car/
+  sweep_car_rendered/
 plugins:
   - search
   - mkdocstrings:

@@ -18,6 +18,3 @@ T_F = _CANONICAL.t_f
 
 SMALL_DIFFERENTIABLE = dict(num_control_points=12, num_segments=16)
 """A small layout for gradient tests (default solver settings)."""
-TIGHT = dict(max_iterations=100, rtol=1e-10, polish_iterations=3)
-"""Solver settings that converge to machine precision: the reference of finite
-differences of the whole solve."""

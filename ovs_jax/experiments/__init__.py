@@ -1,7 +1,8 @@
 """Experiments: the speed sweep of the paper's Tables I–III (:mod:`.sweep`), its
 results on disk (:mod:`.results`), its tasks on workers or a cluster
 (:mod:`.dispatch`), tables and figures (:mod:`.figures`), Rerun recordings
-(:mod:`.recording`) and the canonical image-free problems (:mod:`.problems`).
+(:mod:`.recording`), the canonical image-free problems (:mod:`.problems`) and the
+lane change shared with python-control (:mod:`.parity`).
 
 The submodules load on first use (PEP 562), so that a sweep's worker process that
 only needs :mod:`.dispatch` or :mod:`.results` starts without importing JAX.
@@ -13,6 +14,7 @@ from typing import TYPE_CHECKING
 if TYPE_CHECKING:  # for type checkers and IDEs
     from . import dispatch as dispatch
     from . import figures as figures
+    from . import parity as parity
     from . import problems as problems
     from . import recording as recording
     from . import results as results
@@ -21,7 +23,7 @@ if TYPE_CHECKING:  # for type checkers and IDEs
     from .sweep import SweepConfig as SweepConfig
     from .sweep import run_sweep as run_sweep
 
-_MODULES = frozenset(["dispatch", "figures", "problems", "recording", "results", "sweep"])
+_MODULES = frozenset(["dispatch", "figures", "parity", "problems", "recording", "results", "sweep"])
 _NAMES = {"SweepConfig": "sweep", "SweepRecorder": "recording", "run_sweep": "sweep"}
 
 
@@ -45,6 +47,7 @@ __all__ = [
     "SweepRecorder",
     "dispatch",
     "figures",
+    "parity",
     "problems",
     "recording",
     "results",

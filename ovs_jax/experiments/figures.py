@@ -4,8 +4,8 @@
 mode): one row per t_f, OVS and PBVS side by side, ``mean ± std`` over seeds,
 "Failure" where every seed failed and "k/n failed" where some did (their
 statistics then cover the trials that did not fail). ``image_error.png`` shows
-the error tracks (the paper's Figs. 5/6b), ``trajectories.png`` the flown 3D
-paths (Fig. 6a).
+the error tracks (the paper's Figs. 5/6b), ``trajectories.png`` the flown paths
+(Fig. 6a; in 3D, or from above for a ground vehicle).
 """
 
 from __future__ import annotations
@@ -109,7 +109,8 @@ def write_table(path, rows: list[dict], config) -> None:
 
 def write_figures(out_dir, rows: list[dict], scenario, landmarks) -> None:
     """``image_error.png`` (error tracks, seed 0, failures as red ×) and
-    ``trajectories.png`` (3D flown paths, seed 0, start/goal marked)."""
+    ``trajectories.png`` (flown paths, seed 0, start/goal marked: in 3D, or from
+    above for a ground vehicle)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -156,26 +157,32 @@ def write_figures(out_dir, rows: list[dict], scenario, landmarks) -> None:
     fig.savefig(out / "image_error.png", dpi=110)
     plt.close(fig)
 
+    # A ground vehicle (every path at one height) is drawn from above, in x and y.
+    heights = [tr["positions"][:, 2] for _, tr in shown_tracks]
+    planar = bool(heights) and max(np.ptp(z) for z in heights) < 1e-6
+    dims = 2 if planar else 3
     fig = plt.figure(figsize=(8, 6))
-    ax = fig.add_subplot(projection="3d")
+    ax = fig.add_subplot() if planar else fig.add_subplot(projection="3d")
     for r, tr in shown_tracks:
         p = tr["positions"]
         ax.plot(
-            p[:, 0],
-            p[:, 1],
-            p[:, 2],
+            *p[:, :dims].T,
             style[r["method"]],
             color=colors[r["t_f"]],
             label=f"{r['method'].upper()} {r['s_nom']:.2f} m/s",
         )
         if r["failed"]:
-            ax.scatter(*p[-1], marker="x", color="red", s=80)
+            ax.scatter(*p[-1, :dims], marker="x", color="red", s=80)
     s, g = np.asarray(scenario.start.position), np.asarray(scenario.goal.position)
-    ax.scatter(*s, color="black", s=40, label="start")
-    ax.scatter(*g, color="green", marker="*", s=120, label="goal")
+    ax.scatter(*s[:dims], color="black", s=40, label="start")
+    ax.scatter(*g[:dims], color="green", marker="*", s=120, label="goal")
     ax.set_xlabel("x (m)")
     ax.set_ylabel("y (m)")
-    ax.set_zlabel("z (m)")
+    if planar:
+        ax.set_aspect("equal")
+        ax.grid(alpha=0.3)
+    else:
+        ax.set_zlabel("z (m)")
     ax.legend(fontsize=7)
     ax.set_title("flown paths (seed 0): OVS solid, PBVS dashed")
     fig.tight_layout()

@@ -22,7 +22,7 @@ import numpy as np
 from ..geometry.camera import DEFAULT_NEAR, Camera, world_to_camera
 from ..validation import as_float_array, check_int, check_positive, default_float, is_concrete
 from ..vehicles.defaults import default_vehicle
-from ..vehicles.protocol import FlatVehicle, is_flat_vehicle
+from ..vehicles.protocol import FlatVehicle, check_vehicle_shapes, is_flat_vehicle
 from ..vehicles.state import HoverGoal, State
 from . import bezier as bz
 from .cost import mean_pixel_error
@@ -490,6 +490,8 @@ def prepare(
     start_derivatives = _check_start_derivatives(
         vehicle.default_start() if start_derivatives is None else start_derivatives
     )
+    one_start = jax.tree_util.tree_map(lambda a: a[(0,) * np.ndim(a)], start_derivatives)
+    check_vehicle_shapes(vehicle, vehicle.default_weights(), one_start)
     warm_start = None
     if init is not None:
         if not isinstance(init, Trajectory):

@@ -29,6 +29,7 @@ __all__ = [
     "GoalBoundary",
     "OPTIONAL_MEMBERS",
     "body_pose_jacobian",
+    "check_vehicle_shapes",
     "is_flat_vehicle",
 ]
 
@@ -159,6 +160,64 @@ def body_pose_jacobian(vehicle, pose):
     r_wb = vehicle.body_pose(pose)[1]
     dp, dr = jax.jacfwd(vehicle.body_pose)(pose)  # (3, k), (3, 3, k)
     return dp, vee(jnp.einsum("ji,jkc->cik", r_wb, dr)).T
+
+
+def check_vehicle_shapes(vehicle, weights, start) -> None:
+    """Raise ``ValueError`` naming the member when a vehicle's maps return arrays of the
+    wrong shapes, found by abstract evaluation (``jax.eval_shape``: traced, never
+    compiled or run) on a flat sample ``(d+1, m)`` of zeros, a state at rest and
+    ``start`` (its start argument): ``start_boundary`` and ``goal_boundary(...).flat``
+    must be ``(b+1, m)``, the goal rotation ``(3, 3)``; ``flat_to_state_and_controls``
+    a State of ``(3,), (3,), (3, 3), (3,)`` and controls ``(n_u,)``; ``body_pose`` of
+    ``pose_index`` entries ``(3,)`` and ``(3, 3)``; ``cost_rows`` scalars; the indices of
+    ``pose_index`` and ``cost_structure`` inside the ``(d+1) m`` entries. Checked
+    once per vehicle type and layout."""
+    m, b, d = vehicle.flat_dim, vehicle.boundary_order, vehicle.flat_order
+    key = (type(vehicle), m, b, d, vehicle.num_controls)
+    if key in _SHAPES_CHECKED:
+        return
+    name = type(vehicle).__name__
+    n = (d + 1) * m
+    indices = {
+        "pose_index": vehicle.pose_index,
+        **{f"cost_structure.{k}": v for k, v in vehicle.cost_structure._asdict().items()},
+    }
+    for what, idx in indices.items():
+        idx = np.asarray(idx)
+        outside = idx.size and (idx.min() < 0 or idx.max() >= n)
+        if what != "cost_structure.diagonal_rows" and outside:
+            raise ValueError(f"{name}.{what} indexes outside the {n} entries of a flat sample")
+    flat = jax.ShapeDtypeStruct((d + 1, m), jnp.result_type(float))
+    state = State(np.zeros(3), np.zeros(3), np.eye(3), np.zeros(3))
+
+    def shapes(fn, *args):
+        try:
+            return jax.tree_util.tree_map(lambda a: tuple(a.shape), jax.eval_shape(fn, *args))
+        except Exception as exc:  # noqa: BLE001 - any failure is the vehicle's, named
+            raise ValueError(
+                f"{name}'s flat-vehicle maps fail on a flat sample of shape {flat.shape}: "
+                f"{type(exc).__name__}: {exc}"
+            ) from exc
+
+    def expect(what, got, want):
+        if got != want:
+            raise ValueError(f"{name}.{what} returns shapes {got}, expected {want}")
+
+    expect("start_boundary", shapes(lambda: vehicle.start_boundary(state, start)), (b + 1, m))
+    goal = shapes(lambda f: vehicle.goal_boundary(jnp.zeros(3), 0.0, f[0]), flat)
+    expect("goal_boundary", (goal.flat, goal.rotation), ((b + 1, m), (3, 3)))
+    st, u = shapes(vehicle.flat_to_state_and_controls, flat)
+    got = (st.position, st.velocity, st.rotation, st.angular_velocity, u)
+    expect("flat_to_state_and_controls", got, ((3,), (3,), (3, 3), (3,), (vehicle.num_controls,)))
+    pose = jax.ShapeDtypeStruct((len(vehicle.pose_index),), flat.dtype)
+    expect("body_pose", tuple(shapes(vehicle.body_pose, pose)), ((3,), (3, 3)))
+    rows = shapes(lambda f: vehicle.cost_rows(f, weights, jnp.zeros(3), jnp.eye(3)), flat)
+    if not isinstance(rows, tuple) or any(r != () for r in rows):
+        raise ValueError(f"{name}.cost_rows must return a tuple of scalars, got shapes {rows}")
+    _SHAPES_CHECKED.add(key)
+
+
+_SHAPES_CHECKED: set = set()
 
 
 @functools.lru_cache(maxsize=64)

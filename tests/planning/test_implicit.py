@@ -3,7 +3,7 @@
 import jax
 import jax.numpy as jnp
 import pytest
-from problems import SMALL_DIFFERENTIABLE, START, TIGHT, facade_features
+from problems import SMALL_DIFFERENTIABLE, START, facade_features
 
 import ovs_jax as ov
 
@@ -17,13 +17,14 @@ def small_features():
 
 @pytest.fixture(scope="module")
 def loss_and_grad(small_features, camera):
-    """The loss of a plan in (H, t_f, goal x), solved to machine precision (the
-    finite-difference reference), and its implicit gradient with the default solver
-    settings, each jitted: two compilations for the module (gradients under ``vmap``
-    are exercised by the batched tuning of ``test_research``)."""
+    """The loss of a plan in (H, t_f, goal x) and its implicit gradient, with the default
+    solver settings, jitted together: one compilation for the module (gradients under
+    ``vmap`` are exercised by the batched tuning of ``test_research``). A differentiated
+    solve is polished by exact-Newton steps, which converge it to machine precision, so
+    the loss values are the reference for central differences too."""
     pts, pix = small_features
 
-    def loss(h, t_f, goal_x, **settings):
+    def loss(h, t_f, goal_x):
         goal = ov.HoverGoal(jnp.stack([goal_x, 2.0, 2.0]), 0.0)
         t = ov.optimize_trajectory(
             START,
@@ -34,12 +35,10 @@ def loss_and_grad(small_features, camera):
             t_f,
             weights=ov.Weights().replace(image=h),
             **SMALL,
-            **settings,
         )
         return 1e-4 * jnp.mean(t.image_error**2) + jnp.mean(t.thrust**2)
 
-    tight = jax.jit(lambda *x: loss(*x, **TIGHT))
-    return tight, jax.jit(jax.grad(loss, argnums=(0, 1, 2)))
+    return jax.jit(jax.value_and_grad(loss, argnums=(0, 1, 2)))
 
 
 H, GOAL_X = 0.01, 8.0
@@ -49,18 +48,21 @@ STEPS = (1e-5, 1e-4, 1e-4)
 
 def test_implicit_gradients_match_central_differences(loss_and_grad):
     """The gradients with default solver settings (the solve polished because it is
-    differentiated) at two speeds, each against central differences of the whole
-    solve converged to machine precision: within 1e-4 relative."""
-    loss, grad = loss_and_grad
+    differentiated) at two speeds, each against central differences of the polished
+    solves: within 1e-4 relative."""
     slopes = []
+
+    def loss(*x):
+        return float(loss_and_grad(*map(jnp.asarray, x))[0])
+
     for t_f in FINAL_TIMES:
         x0 = (H, t_f, GOAL_X)
-        grads = grad(*map(jnp.asarray, x0))
+        grads = loss_and_grad(*map(jnp.asarray, x0))[1]
         slopes.append(float(grads[1]))
         for i, step in enumerate(STEPS):
             up, down = list(x0), list(x0)
             up[i] += step
             down[i] -= step
-            fd = (loss(*map(jnp.asarray, up)) - loss(*map(jnp.asarray, down))) / (2 * step)
-            assert float(grads[i]) == pytest.approx(float(fd), rel=1e-4), (t_f, i)
+            fd = (loss(*up) - loss(*down)) / (2 * step)
+            assert float(grads[i]) == pytest.approx(fd, rel=1e-4), (t_f, i)
     assert max(slopes) < 0  # more time, less thrust

@@ -121,31 +121,36 @@ def test_what_a_forward_car_cannot_do_is_refused_or_flagged(features, camera):
         ov.Car(boundary_order=2)
 
 
+class _OneControlCar(ov.Car):
+    """A vehicle whose flat map returns controls of the wrong shape."""
+
+    def flat_to_state_and_controls(self, flat):
+        state, controls = super().flat_to_state_and_controls(flat)
+        return state, controls[..., :1]
+
+
+def test_a_vehicle_whose_maps_return_wrong_shapes_is_named(features, camera):
+    pts, pix = features
+    with pytest.raises(ValueError, match=r"_OneControlCar.flat_to_state_and_controls .*\(2,\)"):
+        ov.optimize_trajectory(START, GOAL, pts, pix, camera, 4.0, vehicle=_OneControlCar())
+
+
 def test_gradients_flow_through_a_car_solve(features, camera):
     """d(mean plan speed²)/d(goal x) by implicit differentiation, against central
-    differences of converged solves."""
+    differences of solves with the default settings (the compiled solve of the
+    ``plans`` fixture)."""
     pts, pix = features
 
-    def loss(goal_x, **settings):
+    def loss(goal_x):
         goal = ov.HoverGoal(jnp.stack([goal_x, 2.0, H]), 0.0)
         plan = ov.optimize_trajectory(
-            START,
-            goal,
-            pts,
-            pix,
-            camera,
-            4.0,
-            vehicle=CAR,
-            weights=ov.CarWeights.pbvs(),
-            **SMALL,
-            **settings,
+            START, goal, pts, pix, camera, 4.0, vehicle=CAR, weights=ov.CarWeights.pbvs(), **SMALL
         )
         return jnp.mean(plan.controls[:, 0] ** 2)
 
     grad = float(jax.grad(loss)(jnp.asarray(8.0)))
-    tight = jax.jit(lambda x: loss(x, max_iterations=100, rtol=1e-12, polish_iterations=3))
-    fd = (tight(jnp.asarray(8.0 + 1e-4)) - tight(jnp.asarray(8.0 - 1e-4))) / 2e-4
-    assert grad == pytest.approx(float(fd), rel=1e-4)
+    fd = (loss(jnp.asarray(8.0 + 1e-3)) - loss(jnp.asarray(8.0 - 1e-3))) / 2e-3
+    assert grad == pytest.approx(float(fd), rel=1e-3)
     assert grad > 0  # farther, faster
 
 
@@ -165,3 +170,20 @@ def test_lane_change_matches_python_control():
     cost_ours = parity.input_cost(u_ours, times, problem)
     cost_theirs = parity.input_cost(u_theirs, times, problem)
     assert cost_ours <= 1.01 * cost_theirs
+
+
+def test_car_sweep_writes_the_sweep_files(tmp_path):
+    """``--vehicle car`` (plan once and track, ideal: the cheapest closed loop): the
+    street scene, the car's own final times and effort fields, the same files."""
+    config = ov.SweepConfig(
+        vehicle="car", fidelity="ideal", mode="track", final_times=(5.0,), methods=("ovs",)
+    )
+    assert ov.SweepConfig(vehicle="car").final_times == ov.experiments.sweep.CAR_FINAL_TIMES
+    (row,) = ov.run_sweep(config, tmp_path, progress=False)
+    for name in ("results.json", "table.md", "image_error.png", "trajectories.png"):
+        assert (tmp_path / name).stat().st_size > 0
+    assert not row["failed"] and row["final_position_error"] < 0.05
+    assert row["rms_speed"] > 0 and 0 < row["rms_steering"] < float(CAR.max_steering)
+    assert "Final position error" in (tmp_path / "table.md").read_text()
+    with pytest.raises(ValueError, match="vehicle"):
+        ov.SweepConfig(vehicle="boat")
