@@ -42,6 +42,7 @@ SLOW_FILES_FIRST = (
     "simulation/test_ideal.py",
     "experiments/test_sweep.py",
     "simulation/test_mpc.py",
+    "vehicles/test_car.py",
     "planning/test_least_squares.py",
     "planning/test_optimize.py",
     "planning/test_cost.py",
