@@ -37,10 +37,11 @@ def quadrotor():
 
 
 SLOW_FILES_FIRST = (
+    "planning/test_research_tuning.py",
     "planning/test_research.py",
+    "experiments/test_sweep.py",
     "planning/test_implicit.py",
     "simulation/test_ideal.py",
-    "experiments/test_sweep.py",
     "simulation/test_mpc.py",
     "vehicles/test_car.py",
     "planning/test_least_squares.py",
@@ -48,7 +49,8 @@ SLOW_FILES_FIRST = (
     "planning/test_cost.py",
 )
 """Test files whose compilations take minutes, in decreasing order: they are handed to
-the two test workers first (``--dist loadfile`` takes files in collection order), so
+the two test workers first (``--dist loadfile --no-loadscope-reorder`` takes files in
+collection order; xdist's default would order them by their number of tests), so
 that the short files fill the end of the run instead of one long file running alone."""
 
 

@@ -1,5 +1,6 @@
 """The research API on the implicit gradients (ovs_jax.planning.research): free final
-time and optax weight tuning, on small problems."""
+time, on a small problem (weight tuning: test_research_tuning.py; two files, so that
+the two long compilations run on two test workers at once)."""
 
 import numpy as np
 import pytest
@@ -35,24 +36,3 @@ def test_free_final_time_lowers_the_combined_cost(small_features, camera):
     assert float(res.trajectory.t_f) == pytest.approx(res.t_f)
     with pytest.raises(ValueError, match="time_weight"):
         ov.planning.optimize_final_time(START, goal, pts, pix, camera, 3.0, time_weight=-1.0)
-
-
-def test_tuning_reduces_the_objective(small_features, camera):
-    pts, pix = small_features
-    goal = ov.HoverGoal(np.array([8.0, 2.0, 2.0]), 0.0)
-    res = ov.planning.tune_weights(
-        START,
-        goal,
-        pts,
-        pix,
-        camera,
-        [3.4, 2.8],
-        thrust_budget=8.0,
-        steps=3,
-        learning_rate=0.5,
-        num_control_points=12,
-        num_segments=16,
-    )
-    objectives = [h["objective"] for h in res.history]
-    assert min(objectives[1:]) < objectives[0]
-    assert float(res.weights.image) != pytest.approx(0.01)
