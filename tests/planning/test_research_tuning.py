@@ -15,6 +15,7 @@ def small_features():
     return facade_features(20)
 
 
+@pytest.mark.slow
 def test_tuning_reduces_the_objective(small_features, camera):
     pts, pix = small_features
     goal = ov.HoverGoal(np.array([8.0, 2.0, 2.0]), 0.0)

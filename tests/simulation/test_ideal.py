@@ -79,6 +79,7 @@ np.savez(sys.argv[2], **{f"{f}{i}": getattr(r, f) for i, r in enumerate(recs)
 """
 
 
+@pytest.mark.slow
 def test_sharded_sweep_equals_single_device(tmp_path):
     """3 host devices (XLA_FLAGS; 4 trials padded to 6) give the same trials as one
     device, to 1e-6: the per-device batch differs (2 vs 4), which changes XLA's
