@@ -24,6 +24,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..geometry.camera import Camera
+from ..geometry.rotations import yaw_rotation
 from ..planning import bezier as bz
 from ..planning.optimize import optimize_trajectory
 from ..vehicles.car import Car, CarStart, CarWeights
@@ -75,7 +76,7 @@ def lane_change_arguments(problem: LaneChange = LANE_CHANGE):
     start = State(
         np.array([problem.x0[0], problem.x0[1], 1.0]),
         problem.u0[0] * np.array([np.cos(th0), np.sin(th0), 0.0]),
-        np.asarray(_yaw(th0)),
+        np.asarray(yaw_rotation(th0)),
         np.zeros(3),
     )
     goal = HoverGoal(np.array([problem.xf[0], problem.xf[1], 1.0]), problem.xf[2])
@@ -99,11 +100,6 @@ def lane_change_arguments(problem: LaneChange = LANE_CHANGE):
     return args, kwargs
 
 
-def _yaw(theta):
-    c, s = np.cos(theta), np.sin(theta)
-    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-
-
 def solve_with_ovs_jax(problem: LaneChange = LANE_CHANGE):
     """The lane change through :func:`~ovs_jax.optimize_trajectory`; returns the
     :class:`~ovs_jax.planning.Trajectory`."""
@@ -122,7 +118,6 @@ def ovs_jax_inputs(trajectory, times):
 def solve_with_python_control(problem: LaneChange = LANE_CHANGE):
     """The lane change through ``control.flatsys.point_to_point`` (same basis, time
     points and cost); returns its ``SystemTrajectory``."""
-    import control as ct
     import control.flatsys as fs
     import control.optimal as opt
 
@@ -157,7 +152,6 @@ def solve_with_python_control(problem: LaneChange = LANE_CHANGE):
     cost = opt.quadratic_cost(sys, None, np.diag(problem.input_weights), u0=np.asarray(problem.uf))
     timepts = np.linspace(0.0, problem.t_f, problem.num_segments + 1)
     basis = fs.BezierFamily(problem.num_control_points, problem.t_f)
-    del ct
     return fs.point_to_point(
         sys,
         timepts,
