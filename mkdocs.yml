@@ -9,6 +9,7 @@ nav:
   - Design notes: design.md
   - Adding a vehicle: vehicles.md
   - Sweeps on many cores and clusters: parallel.md
+  - Studies (noise, calibration, IBVS, trade-off): studies.md
   - Benchmarks: benchmarks.md
   - API reference:
       - Top level: api/index.md
@@ -17,6 +18,7 @@ nav:
       - planning: api/planning.md
       - perception: api/perception.md
       - world: api/world.md
+      - servoing: api/servoing.md
       - simulation: api/simulation.md
       - experiments: api/experiments.md
 exclude_docs: |
@@ -24,6 +26,7 @@ exclude_docs: |
   sweep_track/
   sweep_car/
   sweep_car_rendered/
+  studies/
 plugins:
   - search
   - mkdocstrings:

@@ -6,7 +6,8 @@ Differentially Flat Underactuated Systems", IROS 2016.
 The main jobs are at the top level; the pipeline stages are namespaces, each
 depending only on the ones before it:
 :mod:`~ovs_jax.geometry` → :mod:`~ovs_jax.vehicles` → :mod:`~ovs_jax.planning`,
-:mod:`~ovs_jax.perception`, :mod:`~ovs_jax.world` → :mod:`~ovs_jax.simulation` →
+:mod:`~ovs_jax.perception`, :mod:`~ovs_jax.world`, :mod:`~ovs_jax.servoing` →
+:mod:`~ovs_jax.simulation` →
 :mod:`~ovs_jax.experiments`.
 """
 
@@ -20,10 +21,12 @@ if TYPE_CHECKING:  # for type checkers and IDEs; at run time the names load on f
     from . import geometry as geometry
     from . import perception as perception
     from . import planning as planning
+    from . import servoing as servoing
     from . import simulation as simulation
     from . import vehicles as vehicles
     from . import world as world
     from .experiments import SweepConfig as SweepConfig
+    from .experiments import run_study as run_study
     from .experiments import run_sweep as run_sweep
     from .geometry import Camera as Camera
     from .perception import GoalPose as GoalPose
@@ -35,6 +38,7 @@ if TYPE_CHECKING:  # for type checkers and IDEs; at run time the names load on f
     from .runtime import limit_cpu_cores as limit_cpu_cores
     from .simulation import MPCOptions as MPCOptions
     from .simulation import Scenario as Scenario
+    from .simulation import SensorErrors as SensorErrors
     from .vehicles import Car as Car
     from .vehicles import CarWeights as CarWeights
     from .vehicles import HoverGoal as HoverGoal
@@ -45,10 +49,20 @@ if TYPE_CHECKING:  # for type checkers and IDEs; at run time the names load on f
     from .world import load_scene as load_scene
 
 _STAGES = frozenset(
-    ["experiments", "geometry", "perception", "planning", "simulation", "vehicles", "world"]
+    [
+        "experiments",
+        "geometry",
+        "perception",
+        "planning",
+        "servoing",
+        "simulation",
+        "vehicles",
+        "world",
+    ]
 )
 _NAMES = {
     "SweepConfig": "experiments",
+    "run_study": "experiments",
     "run_sweep": "experiments",
     "Camera": "geometry",
     "GoalPose": "perception",
@@ -60,6 +74,7 @@ _NAMES = {
     "limit_cpu_cores": "runtime",
     "MPCOptions": "simulation",
     "Scenario": "simulation",
+    "SensorErrors": "simulation",
     "Car": "vehicles",
     "CarWeights": "vehicles",
     "HoverGoal": "vehicles",
@@ -104,6 +119,7 @@ __all__ = [
     "Quadrotor",
     "Scenario",
     "SceneError",
+    "SensorErrors",
     "SolverStatus",
     "State",
     "SweepConfig",
@@ -118,7 +134,9 @@ __all__ = [
     "optimize_trajectory",
     "perception",
     "planning",
+    "run_study",
     "run_sweep",
+    "servoing",
     "simulation",
     "vehicles",
     "world",

@@ -178,9 +178,10 @@ def build_parser() -> argparse.ArgumentParser:
     sw.add_argument(
         "--methods",
         nargs="+",
-        choices=("ovs", "pbvs"),
+        choices=("ovs", "pbvs", "ibvs"),
         default=["ovs", "pbvs"],
-        help="which planners to fly (default both)",
+        help="which methods to fly (default ovs pbvs; ibvs: the image-based baseline, "
+        "quadrotor and mpc mode only)",
     )
     sw.add_argument("--seeds", type=positive, default=1, help="force-noise seeds per cell")
     sw.add_argument("--out", default="sweep", help="output folder (default ./sweep)")
@@ -245,6 +246,85 @@ def build_parser() -> argparse.ArgumentParser:
         default=0,
         help="pin the process to this many CPU cores (0: all; 1 is faster for the "
         "rendered loop's small per-frame programs on 2-core machines)",
+    )
+    st = sub.add_parser(
+        "study",
+        help="Monte Carlo studies: pixel noise, depth noise, calibration error, the "
+        "effort-visibility trade-off (OVS, PBVS and IBVS over speeds)",
+    )
+    st.add_argument(
+        "name",
+        choices=("noise", "depth", "calibration", "tradeoff"),
+        help="noise: pixel noise σ (px); depth: relative depth noise (%%); calibration: "
+        "focal length (%%) and principal point (px) errors; tradeoff: OVS's image weight H",
+    )
+    st.add_argument(
+        "--levels",
+        type=float,
+        nargs="+",
+        default=None,
+        help="the swept values (noise: σ px, default 0 0.5 1 2 4; depth: %%, default 0 2 5 "
+        "10; tradeoff: H, default 0 1e-4 3e-4 1e-3 3e-3 1e-2 3e-2 1e-1)",
+    )
+    st.add_argument(
+        "--focal-errors",
+        type=float,
+        nargs="+",
+        default=None,
+        help="calibration: focal-length errors %%, each with both signs (default 0 2 5 10)",
+    )
+    st.add_argument(
+        "--principal-errors",
+        type=float,
+        nargs="+",
+        default=None,
+        help="calibration: principal-point errors px, each with both signs (default 0 5 10)",
+    )
+    st.add_argument("--seeds", type=positive, default=32, help="seeds per cell (default 32)")
+    st.add_argument(
+        "--tf",
+        type=_positive_float,
+        nargs="+",
+        default=None,
+        help="final times [s] (default the paper's 4.0 3.8 3.6 3.4 3.2 3.0 2.8)",
+    )
+    st.add_argument(
+        "--methods",
+        nargs="+",
+        choices=("ovs", "pbvs", "ibvs"),
+        default=None,
+        help="default ovs pbvs ibvs (tradeoff: ovs)",
+    )
+    st.add_argument(
+        "--fidelity",
+        choices=("rendered", "ideal"),
+        default="ideal",
+        help="ideal (default): jitted batches; rendered: images and OpenCV (spot checks)",
+    )
+    st.add_argument("--out", default=None, help="output folder (default ./study_NAME)")
+    st.add_argument("--resume", action="store_true", help="continue the study in --out")
+    st.add_argument("--overwrite", action="store_true", help="run the study in --out again")
+    st.add_argument(
+        "--batch-size",
+        type=positive,
+        default=None,
+        help="ideal fidelity: trials per jitted call (default 32 per device)",
+    )
+    st.add_argument(
+        "--workers",
+        type=_workers,
+        default="auto",
+        help="worker processes (default: one per core for rendered trials, 1 for ideal)",
+    )
+    st.add_argument(
+        "--devices", type=_devices, default=1, help="ideal fidelity: 1, N or 'all' JAX devices"
+    )
+    st.add_argument("--no-progress", action="store_true", help="no progress bar")
+    st.add_argument(
+        "--cores",
+        type=_at_least(0),
+        default=0,
+        help="pin the process to this many CPU cores (0: all)",
     )
     return parser
 

@@ -20,6 +20,7 @@ import numpy as np
 from .experiments.figures import format_table
 from .experiments.problems import facade_problem
 from .experiments.recording import SweepRecorder
+from .experiments.studies import run_study
 from .experiments.sweep import (
     CAR_FINAL_TIMES,
     PAPER_FINAL_TIMES,
@@ -37,7 +38,7 @@ from .simulation.types import MPCOptions
 from .world.render import render, scene_arrays
 from .world.scene import load_scene
 
-__all__ = ["COMMANDS", "USER_ERRORS", "demo", "render_view", "sweep", "tune"]
+__all__ = ["COMMANDS", "USER_ERRORS", "demo", "render_view", "study", "sweep", "tune"]
 
 USER_ERRORS = (ValueError, TypeError, OSError, cv2.error)
 """What a command may raise on bad input (SceneError is a ValueError): reported by
@@ -164,11 +165,7 @@ def tune(args: argparse.Namespace) -> int:
 
 def sweep(args: argparse.Namespace) -> int:
     """``ovs sweep``: the closed-loop speed sweep (:func:`ovs_jax.run_sweep`)."""
-    if args.cores > 0:
-        try:
-            limit_cpu_cores(args.cores)
-        except (ValueError, OSError) as exc:
-            raise ValueError(f"--cores: {exc}") from exc
+    _pin_cores(args)
     if args.tf:
         tfs = args.tf
     elif args.vehicle == "car":
@@ -221,7 +218,7 @@ def _sweep_workers(args, num_trials: int) -> int:
     views are logged live, in this process)."""
     if args.workers != "auto":
         return args.workers
-    if args.fidelity == "ideal" or args.rerun:
+    if args.fidelity == "ideal" or getattr(args, "rerun", None):
         return 1
     try:
         cores = len(available_cpus())  # after --cores, which pins this process
@@ -238,5 +235,47 @@ def _loop_options(args) -> MPCOptions:
     return MPCOptions(force_noise_std=args.noise, realtime_iterations=rti)
 
 
-COMMANDS = {"demo": demo, "render": render_view, "tune": tune, "sweep": sweep}
+def study(args: argparse.Namespace) -> int:
+    """``ovs study NAME``: a Monte Carlo study (:func:`ovs_jax.experiments.run_study`)."""
+    _pin_cores(args)
+    enable_compilation_cache()
+    tfs = tuple(args.tf) if args.tf else PAPER_FINAL_TIMES
+    methods = None if args.methods is None else tuple(args.methods)
+    n_methods = len(methods or (1, 2, 3))
+    out = args.out or f"study_{args.name}"
+    rows = run_study(
+        args.name,
+        out,
+        seeds=args.seeds,
+        final_times=tfs,
+        fidelity=args.fidelity,
+        methods=methods,
+        values=args.levels,
+        focal_errors=args.focal_errors,
+        principal_errors=args.principal_errors,
+        resume=args.resume,
+        overwrite=args.overwrite,
+        progress=not args.no_progress,
+        batch_size=args.batch_size,
+        devices=args.devices,
+        workers=_sweep_workers(args, len(tfs) * n_methods * args.seeds),
+    )
+    print(
+        f"{len(rows)} trials; wrote {out}/results.json, table.md, success_rate.png, "
+        "image_error.png"
+        + (", pareto_thrust.png, pareto_torque.png" if args.name == "tradeoff" else "")
+    )
+    return 0
+
+
+def _pin_cores(args) -> None:
+    """``--cores N``: pin this process to N CPU cores."""
+    if args.cores > 0:
+        try:
+            limit_cpu_cores(args.cores)
+        except (ValueError, OSError) as exc:
+            raise ValueError(f"--cores: {exc}") from exc
+
+
+COMMANDS = {"demo": demo, "render": render_view, "tune": tune, "sweep": sweep, "study": study}
 """The function of each ``ovs`` command."""

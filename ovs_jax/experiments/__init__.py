@@ -1,8 +1,9 @@
 """Experiments: the speed sweep of the paper's Tables I–III (:mod:`.sweep`), its
 results on disk (:mod:`.results`), its tasks on workers or a cluster
 (:mod:`.dispatch`), tables and figures (:mod:`.figures`), Rerun recordings
-(:mod:`.recording`), the canonical image-free problems (:mod:`.problems`) and the
-lane change shared with python-control (:mod:`.parity`).
+(:mod:`.recording`), the Monte Carlo studies of noise, calibration and the
+effort–visibility trade-off (:mod:`.studies`), the canonical image-free problems
+(:mod:`.problems`) and the lane change shared with python-control (:mod:`.parity`).
 
 The submodules load on first use (PEP 562), so that a sweep's worker process that
 only needs :mod:`.dispatch` or :mod:`.results` starts without importing JAX.
@@ -18,13 +19,22 @@ if TYPE_CHECKING:  # for type checkers and IDEs
     from . import problems as problems
     from . import recording as recording
     from . import results as results
+    from . import studies as studies
     from . import sweep as sweep
     from .recording import SweepRecorder as SweepRecorder
+    from .studies import run_study as run_study
     from .sweep import SweepConfig as SweepConfig
     from .sweep import run_sweep as run_sweep
 
-_MODULES = frozenset(["dispatch", "figures", "parity", "problems", "recording", "results", "sweep"])
-_NAMES = {"SweepConfig": "sweep", "SweepRecorder": "recording", "run_sweep": "sweep"}
+_MODULES = frozenset(
+    ["dispatch", "figures", "parity", "problems", "recording", "results", "studies", "sweep"]
+)
+_NAMES = {
+    "SweepConfig": "sweep",
+    "SweepRecorder": "recording",
+    "run_study": "studies",
+    "run_sweep": "sweep",
+}
 
 
 def __getattr__(name: str):
@@ -51,6 +61,8 @@ __all__ = [
     "problems",
     "recording",
     "results",
+    "run_study",
     "run_sweep",
+    "studies",
     "sweep",
 ]

@@ -1,7 +1,7 @@
 """Tables and figures of a sweep (an edge module: matplotlib and file output).
 
 ``table.md`` is laid out like the paper's Tables I–II (and III for the tracking
-mode): one row per t_f, OVS and PBVS side by side, ``mean ± std`` over seeds,
+mode): one row per t_f, OVS, PBVS (and IBVS) side by side, ``mean ± std`` over seeds,
 "Failure" where every seed failed and "k/n failed" where some did (their
 statistics then cover the trials that did not fail). ``image_error.png`` shows
 the error tracks (the paper's Figs. 5/6b), ``trajectories.png`` the flown paths
@@ -16,7 +16,10 @@ import numpy as np
 
 from .results import load_track
 
-__all__ = ["format_table", "write_figures", "write_table"]
+__all__ = ["METHOD_STYLES", "format_table", "write_figures", "write_table"]
+
+METHOD_STYLES = {"ovs": "-", "pbvs": "--", "ibvs": ":"}
+"""The line style of each method in every figure."""
 
 _COLUMNS_MPC = (
     ("Avg. pixel error (px)", "avg_pixel_error", 1),
@@ -60,7 +63,7 @@ def format_table(rows: list[dict], mode: str = "mpc") -> str:
     """Markdown tables of a sweep's trial dicts (see module doc)."""
     effort = tuple(c for c in _EFFORT_COLUMNS if rows and c[1] in rows[0])
     columns = _COLUMNS_TRACK if mode == "track" else _COLUMNS_MPC + effort
-    methods = [m for m in ("ovs", "pbvs") if any(r["method"] == m for r in rows)]
+    methods = [m for m in ("ovs", "pbvs", "ibvs") if any(r["method"] == m for r in rows)]
     tfs = sorted({r["t_f"] for r in rows}, reverse=True)
     lines = []
     groups = [columns[:2], columns[2:4], columns[4:]] if mode != "track" else [columns]
@@ -121,7 +124,7 @@ def write_figures(out_dir, rows: list[dict], scenario, landmarks) -> None:
     shown = tfs if len(tfs) <= 4 else [tfs[0], tfs[len(tfs) // 3], tfs[2 * len(tfs) // 3], tfs[-1]]
     cmap = plt.get_cmap("viridis")
     colors = {tf: cmap(i / max(len(shown) - 1, 1)) for i, tf in enumerate(shown)}
-    style = {"ovs": "-", "pbvs": "--"}
+    style = METHOD_STYLES
     shown_tracks = [
         (r, tr)
         for r in rows
@@ -152,7 +155,7 @@ def write_figures(out_dir, rows: list[dict], scenario, landmarks) -> None:
         ax.grid(alpha=0.3)
     axes[0].set_ylabel("mean pixel error (px)")
     axes[0].legend(fontsize=7, ncol=2)
-    fig.suptitle("OVS (solid) vs PBVS (dashed); red × = failure")
+    fig.suptitle("OVS (solid), PBVS (dashed), IBVS (dotted); red × = failure")
     fig.tight_layout()
     fig.savefig(out / "image_error.png", dpi=110)
     plt.close(fig)
@@ -184,7 +187,7 @@ def write_figures(out_dir, rows: list[dict], scenario, landmarks) -> None:
     else:
         ax.set_zlabel("z (m)")
     ax.legend(fontsize=7)
-    ax.set_title("flown paths (seed 0): OVS solid, PBVS dashed")
+    ax.set_title("flown paths (seed 0): OVS solid, PBVS dashed, IBVS dotted")
     fig.tight_layout()
     fig.savefig(out / "trajectories.png", dpi=110)
     plt.close(fig)

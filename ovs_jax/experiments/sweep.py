@@ -27,6 +27,7 @@ from ..perception.landmarks import goal_landmarks
 from ..runtime import prepare_worker
 from ..simulation.ideal import records_from_ideal, run_ideal_trials
 from ..simulation.rendered import run_rendered_trial
+from ..simulation.sensing import SensorErrors
 from ..simulation.tracking import run_tracking_trial
 from ..simulation.types import VEHICLES, MPCOptions, Scenario, TrialRecord
 from ..world.render import Renderer
@@ -58,7 +59,10 @@ CAR_FINAL_TIMES = (8.0, 7.0, 6.0, 5.0, 4.0, 3.5, 3.0)
 DEFAULT_FINAL_TIMES = {"quadrotor": PAPER_FINAL_TIMES, "car": CAR_FINAL_TIMES}
 VEHICLE_SCENES = {"quadrotor": DEFAULT_SCENE, "car": STREET_SCENE}
 """The packaged scene of each vehicle's fixed scenario."""
-METHODS = ("ovs", "pbvs")
+METHODS = ("ovs", "pbvs", "ibvs")
+"""OVS and PBVS (the planner with and without its image term) and the IBVS baseline
+(quadrotor, MPC mode)."""
+DEFAULT_METHODS = ("ovs", "pbvs")
 FIDELITIES = ("rendered", "ideal")
 MODES = ("mpc", "track")
 
@@ -74,9 +78,14 @@ class SweepConfig:
         track with a velocity controller with position feedback, paper §IV).
       vehicle: ``"quadrotor"`` (the paper's scenario) or ``"car"`` (the car scenario
         in the street scene, docs/design.md §10).
+      errors: the measurement errors of every trial
+        (:class:`~ovs_jax.simulation.SensorErrors`: pixel and depth noise, a wrong
+        camera calibration; default none).
+      image_weight: OVS's image weight H (None: the vehicle's default).
       final_times: t_f values [s]; ``s_nom = |Δp| / t_f`` (None: the vehicle's
         seven, :data:`PAPER_FINAL_TIMES` or :data:`CAR_FINAL_TIMES`).
-      methods: subset of ``("ovs", "pbvs")``.
+      methods: subset of ``("ovs", "pbvs", "ibvs")`` (IBVS: quadrotor, mpc mode;
+        :mod:`ovs_jax.servoing.ibvs`).
       seeds: number of force-noise seeds per (method, t_f) (seeds 0..n-1).
       scene: scene JSON path (None: the vehicle's packaged scene).
       detector, max_features: feature front end (rendered fidelity).
@@ -98,7 +107,7 @@ class SweepConfig:
     fidelity: str = "rendered"
     mode: str = "mpc"
     final_times: tuple[float, ...] | None = None
-    methods: tuple[str, ...] = METHODS
+    methods: tuple[str, ...] = DEFAULT_METHODS
     seeds: int = 1
     scene: str | None = None
     detector: str = "sift"
@@ -111,6 +120,8 @@ class SweepConfig:
     workers: int = 1
     cluster: str | None = None
     vehicle: str = "quadrotor"
+    errors: SensorErrors = dataclasses.field(default_factory=SensorErrors)
+    image_weight: float | None = None
 
     def __post_init__(self):
         if self.vehicle not in VEHICLES:
@@ -124,6 +135,21 @@ class SweepConfig:
         bad = [m for m in self.methods if m not in METHODS]
         if bad or not self.methods:
             raise ValueError(f"methods must be a non-empty subset of {METHODS}, got {self.methods}")
+        if "ibvs" in self.methods and (self.vehicle != "quadrotor" or self.mode != "mpc"):
+            raise ValueError(
+                "ibvs runs for the quadrotor in mpc mode (a velocity command at every "
+                f"frame), not for vehicle={self.vehicle!r}, mode={self.mode!r}"
+            )
+        if not isinstance(self.errors, SensorErrors):
+            raise TypeError(
+                f"errors must be an ovs_jax.SensorErrors, got {type(self.errors).__name__}"
+            )
+        if self.mode == "track" and self.errors != SensorErrors():
+            raise ValueError("measurement errors are modelled in mpc mode, not in track mode")
+        if self.image_weight is not None and not (
+            math.isfinite(float(self.image_weight)) and float(self.image_weight) >= 0
+        ):
+            raise ValueError(f"image_weight must be finite and >= 0, got {self.image_weight}")
         tfs = tuple(float(t) for t in self.final_times)
         if not tfs or not all(math.isfinite(t) and t > 0 for t in tfs):
             raise ValueError(f"final_times must be finite and > 0, got {self.final_times}")
@@ -275,6 +301,7 @@ def _build_setting(
         goal_features = describe_image(goal_view.bgr, detector=detector, max_features=max_features)
     ovs_weights = scenario.vehicle.default_weights()
     weights = {"ovs": ovs_weights, "pbvs": dataclasses.replace(ovs_weights, image=0.0)}
+    weights["ibvs"] = None
     return _Setting(scenario, scene, renderer, goal_view, landmarks, goal_features, weights)
 
 
@@ -294,27 +321,17 @@ def run_sweep_task(config: SweepConfig, trials, observers=None) -> list[TrialRec
     """
     st = _setting(config)
     opts, trials = config.options, [tuple(t) for t in trials]
+    weights = _weights(st, config)
     if config.fidelity == "ideal" and config.mode == "mpc":
-        bs = max(config.batch_size or len(trials), len(trials))
-        padded = trials + [trials[-1]] * (bs - len(trials))  # fixed shapes: one compile
-        trace = run_ideal_trials(
-            st.scenario,
-            st.landmarks,
-            [t for _, t, _ in padded],
-            [st.weights[m] for m, _, _ in padded],
-            [s for _, _, s in padded],
-            options=opts,
-            devices=config.devices,
-            num_replans=opts.num_replans(max(config.final_times)),
-        )
-        return records_from_ideal(  # one record per real (unpadded) trial
-            trace,
-            [m for m, _, _ in trials],
-            [t for _, t, _ in trials],
-            [s for _, _, s in trials],
-            st.scenario,
-            opts,
-        )
+        out = {}
+        for controller, group in (
+            ("mpc", [t for t in trials if t[0] != "ibvs"]),
+            ("ibvs", [t for t in trials if t[0] == "ibvs"]),
+        ):
+            if group:
+                recs = _ideal_batch(st, config, group, weights, controller)
+                out.update(zip(group, recs, strict=True))
+        return [out[t] for t in trials]
     front_end = dict(options=opts, detector=config.detector, max_features=config.max_features)
     records = []
     for method, t_f, seed in trials:
@@ -324,16 +341,53 @@ def run_sweep_task(config: SweepConfig, trials, observers=None) -> list[TrialRec
             st.goal_features,
             st.landmarks,
             t_f,
-            st.weights[method],
+            weights[method],
             seed,
         )
         if config.mode == "track":
             rec = run_tracking_trial(*args, fidelity=config.fidelity, method=method, **front_end)
         else:
             observer = None if observers is None else observers(method, t_f, seed)
-            rec = run_rendered_trial(*args, method=method, observer=observer, **front_end)
+            rec = run_rendered_trial(
+                *args, method=method, observer=observer, errors=config.errors, **front_end
+            )
         records.append(rec)
     return records
+
+
+def _weights(st: _Setting, config: SweepConfig) -> dict:
+    """Each method's cost weights (OVS with the sweep's image weight, if it sets one)."""
+    if config.image_weight is None:
+        return st.weights
+    return {**st.weights, "ovs": dataclasses.replace(st.weights["ovs"], image=config.image_weight)}
+
+
+def _ideal_batch(st: _Setting, config: SweepConfig, trials, weights, controller):
+    """Ideal MPC-mode trials of one controller as one jitted batch, padded to
+    ``batch_size`` so that every batch has one compiled shape."""
+    opts = config.options
+    bs = max(config.batch_size or len(trials), len(trials))
+    padded = trials + [trials[-1]] * (bs - len(trials))  # fixed shapes: one compile
+    trace = run_ideal_trials(
+        st.scenario,
+        st.landmarks,
+        [t for _, t, _ in padded],
+        [weights[m] for m, _, _ in padded] if controller == "mpc" else None,
+        [s for _, _, s in padded],
+        errors=config.errors,
+        controller=controller,
+        options=opts,
+        devices=config.devices,
+        num_replans=opts.num_replans(max(config.final_times)),
+    )
+    return records_from_ideal(  # one record per real (unpadded) trial
+        trace,
+        [m for m, _, _ in trials],
+        [t for _, t, _ in trials],
+        [s for _, _, s in trials],
+        st.scenario,
+        opts,
+    )
 
 
 def sweep_settings(config: SweepConfig) -> dict:
@@ -349,6 +403,8 @@ def sweep_settings(config: SweepConfig) -> dict:
         "max_features": config.max_features if config.fidelity == "rendered" else None,
         "num_landmarks": config.num_landmarks,
         "allow_paths": list(config.allow_paths),
+        "errors": config.errors.as_dict(),
+        "image_weight": config.image_weight,
     }
 
 

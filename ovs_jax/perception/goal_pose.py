@@ -8,7 +8,7 @@ import enum
 import numpy as np
 
 from ..geometry.camera import Camera
-from ..validation import check_int
+from ..validation import check_int, check_positive
 from .features import ImageFeatures, backproject_depth, match_features, to_gray_uint8
 from .pnp import MIN_POINTS, PnPStatus, gravity_from_body, solve_pnp_4dof
 
@@ -104,6 +104,7 @@ def estimate_goal_pose(
     iterations: int = 200,
     min_inliers: int = 8,
     seed: int = 0,
+    pixel_noise: float = 0.0,
 ) -> GoalPose:
     """Estimate the upright goal pose from the current image + depth and a goal image.
 
@@ -127,7 +128,9 @@ def estimate_goal_pose(
       iterations: RANSAC samples.
       min_inliers: consensus needed for status OK (docs/design.md §6 failure rule: 8;
         at least 3).
-      seed: RANSAC seed.
+      seed: RANSAC seed (and of the pixel noise).
+      pixel_noise: σ [px] of Gaussian noise added to the matched current-image pixels
+        before back-projection and PnP (a study of detector noise; default 0).
 
     Returns:
       :class:`GoalPose` whose ``status`` says why when there is no pose.
@@ -138,6 +141,7 @@ def estimate_goal_pose(
     if not isinstance(camera, Camera):
         raise TypeError(f"camera must be an ovs_jax.Camera, got {type(camera).__name__}")
     min_inliers = check_int(min_inliers, "min_inliers", minimum=MIN_POINTS)
+    check_positive(pixel_noise, "pixel_noise", allow_zero=True)
     expect = (camera.height, camera.width)
     for name, img in (("image", image), ("goal_image", goal_image)):
         shape = img.shape if isinstance(img, ImageFeatures) else to_gray_uint8(img, name).shape
@@ -156,11 +160,15 @@ def estimate_goal_pose(
     m = len(matches.pixels)
     if m == 0:
         return GoalPose.failure(GoalPoseStatus.NO_MATCHES)
-    pts_c, valid = backproject_depth(camera, matches.pixels, depth)
+    measured = matches.pixels
+    if pixel_noise > 0:
+        rng = np.random.default_rng([int(seed), 0x5EED])
+        measured = measured + pixel_noise * rng.standard_normal(measured.shape)
+    pts_c, valid = backproject_depth(camera, measured, depth)
     nv = int(valid.sum())
     if nv < MIN_POINTS:
         return GoalPose.failure(GoalPoseStatus.TOO_FEW_CORRESPONDENCES, m, nv)
-    pts_c, pix, gpix = pts_c[valid], matches.pixels[valid], matches.goal_pixels[valid]
+    pts_c, pix, gpix = pts_c[valid], measured[valid], matches.goal_pixels[valid]
     res = solve_pnp_4dof(
         pts_c,
         gpix,

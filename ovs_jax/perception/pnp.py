@@ -44,6 +44,7 @@ __all__ = [
     "MIN_POINTS",
     "PnPResult",
     "PnPStatus",
+    "gauss_newton_4dof",
     "gravity_from_body",
     "jacobian_rows",
     "linear_rows",
@@ -295,9 +296,10 @@ def minimal_poses(system):
     return jnp.where(ok[:, None], poses, 0.0), ok
 
 
-def _gauss_newton(params, errors, mask, points_g, pixels, camera, r_bc, iterations: int):
-    """Fixed-count Gauss–Newton on ``Σ_mask ‖proj_i - p_i‖²`` over (t, ψ) from params
-    (whose :func:`_errors` are given), with the exact Jacobian of
+def gauss_newton_4dof(params, errors, mask, points_g, pixels, camera, r_bc, iterations: int):
+    """Fixed-count Gauss–Newton on ``Σ_mask ‖proj_i - p_i‖²`` over (t, ψ) ``(4,)`` from
+    params (G-frame points ``(N, 3)``, goal pixels ``(N, 2)``, ``mask (N,)``; ``errors
+    (N,)`` the error norms at params, returned if no step improves), with the exact Jacobian of
     :func:`jacobian_rows` (one ``AᵀA`` per iteration gives the normal equations and
     the cost at the trial pose). A trial whose cost is not above the best so far
     becomes the best, and its (slightly damped) GN step the next trial; otherwise the
@@ -425,7 +427,7 @@ def _pnp_core(
     best = poses[jnp.argmin(msac)]
 
     def refine(p, e, inliers):
-        return _gauss_newton(p, e, inliers, points_g, pixels, camera, r_bc, refine_iterations)
+        return gauss_newton_4dof(p, e, inliers, points_g, pixels, camera, r_bc, refine_iterations)
 
     e = _errors(best, points_g, pixels, camera, r_bc)
     pose, e = refine(best, e, valid & (e < threshold))

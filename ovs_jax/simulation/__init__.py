@@ -3,20 +3,25 @@
 :mod:`.types` (options, scenario, records), :mod:`.mpc` (one re-plan and one flown
 interval, pure and jittable), :mod:`.ideal` (ground-truth features, whole batches
 jitted), :mod:`.rendered` (images, OpenCV, RANSAC), :mod:`.tracking` (plan once,
-then track), :mod:`.replanner` (the prepared re-planner those two call).
+then track), :mod:`.replanner` (the prepared re-planner those two call), :mod:`.sensing` (the
+measurement errors of the ideal loop), :mod:`.velocity` (flying the IBVS baseline's
+velocity commands).
 """
 
 from . import ideal as ideal
 from . import mpc as mpc
 from . import rendered as rendered
 from . import replanner as replanner
+from . import sensing as sensing
 from . import tracking as tracking
 from . import types as types
+from . import velocity as velocity
 from .ideal import records_from_ideal as records_from_ideal
 from .ideal import run_ideal_trials as run_ideal_trials
 from .mpc import ReplanInputs as ReplanInputs
 from .rendered import run_rendered_trial as run_rendered_trial
 from .replanner import Replanner as Replanner
+from .sensing import SensorErrors as SensorErrors
 from .tracking import run_tracking_trial as run_tracking_trial
 from .types import MPCOptions as MPCOptions
 from .types import ReplanEvent as ReplanEvent
@@ -29,6 +34,7 @@ __all__ = [
     "ReplanInputs",
     "Replanner",
     "Scenario",
+    "SensorErrors",
     "TrialRecord",
     "ideal",
     "mpc",
@@ -38,6 +44,8 @@ __all__ = [
     "run_ideal_trials",
     "run_rendered_trial",
     "run_tracking_trial",
+    "sensing",
     "tracking",
     "types",
+    "velocity",
 ]

@@ -1,9 +1,13 @@
-"""The ideal fidelity of the closed loop: no images, ground-truth features, fully jitted.
+"""The ideal fidelity of the closed loop: no images, landmark projections, fully jitted.
 
 The features of a re-plan are the goal-image landmarks in the true camera's field of
-view (their ground-truth projections), the goal pose is the true one. One trial is a
-``lax.scan`` over re-plans (:mod:`.mpc`); a batch of trials (speeds × methods ×
-seeds) is one ``vmap``-ped, compiled call, optionally sharded over JAX devices.
+view, measured from the true pose with the trial's errors (pixel and depth noise, a
+wrong camera calibration; none by default, then they are the ground truth), and the
+goal pose is estimated from them (:mod:`.sensing`). The controller is the MPC
+re-planner (OVS, PBVS; :mod:`.mpc`) or the IBVS baseline (:mod:`ovs_jax.servoing.ibvs`,
+flown by :mod:`.velocity`). One trial is a ``while_loop`` over frames; a batch of
+trials (speeds × methods × seeds × error levels) is one ``vmap``-ped, compiled call,
+optionally sharded over JAX devices.
 """
 
 from __future__ import annotations
@@ -18,19 +22,13 @@ from jax.sharding import Mesh, PartitionSpec
 
 from ..geometry.camera import Camera
 from ..perception.landmarks import Landmarks
-from ..planning.problem import Features
+from ..servoing.ibvs import IBVSGains
 from ..validation import as_float_array, check_int, check_positive
 from ..vehicles.state import HoverGoal, State
-from .mpc import (
-    ReplanInputs,
-    execute_plan,
-    landmark_view,
-    plan_ok,
-    replan,
-    stop_flags,
-    tree_where,
-)
+from .mpc import ReplanInputs, execute_plan, plan_ok, replan, stop_flags, tree_where
+from .sensing import SensorErrors, measure_landmarks, planner_camera
 from .types import MPCOptions, Scenario, TrialRecord, check_trial_inputs
+from .velocity import ibvs_step
 
 __all__ = [
     "IdealScene",
@@ -84,38 +82,109 @@ def _flown(plan) -> _FlownPlan:
     return _FlownPlan(plan.control_points, plan.t_f, plan.vehicle, plan.position)
 
 
-def _ideal_trial(t_f, weights, key, fixed: IdealScene, *, options: MPCOptions, num_replans: int):
-    """One ideal-fidelity trial (no batch dims): a ``while_loop`` over re-plans that
-    ends when the trial stops (converged, timed out or failed) or after
-    ``num_replans``; entries of the trace past the stop keep their fill values (NaN
-    error, inactive). Under ``vmap`` a batch loops until its last trial stops, so
-    batches of similar final times waste little work."""
-    start, goal, pts, gpix, camera = (
-        fixed.start,
-        fixed.goal,
-        fixed.points,
-        fixed.goal_pixels,
-        fixed.camera,
-    )
-    goal_p = goal.position
-    dtype = pts.dtype
+class _MPCController(NamedTuple):
+    """OVS/PBVS in the loop: re-plan (warm) at every frame, fly the plan."""
 
-    def replan_from(state, visible, horizon, previous, age):
+    weights: object
+    options: MPCOptions
+
+    @property
+    def row_shape(self):
+        """The recorded plan of a frame: ``(N+1, 3)`` positions."""
+        return (self.options.num_segments + 1, 3)
+
+    def start(self, t_f, measured, fixed: IdealScene, camera):
+        plan = _flown(self._replan(fixed, measured, camera, fixed.start, t_f, None, 0.0))
+        return (plan, jnp.zeros((), fixed.points.dtype))
+
+    def _replan(self, fixed, measured, camera, state, horizon, previous, age):
         inputs = ReplanInputs(
             state=state,
-            goal=goal,
-            features=Features(pts, gpix, visible.astype(dtype)),
+            goal=measured.goal,
+            features=measured.features,
             camera=camera,
             horizon=horizon,
-            weights=weights,
+            weights=self.weights,
             vehicle=fixed.vehicle,
             previous=previous,
             age=age,
         )
-        return replan(inputs, options)
+        return replan(inputs, self.options)
 
-    sensed0 = landmark_view(camera, pts, gpix, start.position, start.rotation)
-    plan0 = _flown(replan_from(start, sensed0.visible, t_f, None, 0.0))
+    def act(self, carry, state, measured, t, t_f, key, fixed, camera):
+        plan, age = carry
+        horizon = jnp.maximum(t_f - t, self.options.min_horizon)
+        new = self._replan(fixed, measured, camera, state, horizon, plan, age)
+        ok = plan_ok(new)
+        plan = tree_where(ok, _flown(new), plan)
+        age = jnp.where(ok, 0.0, age)
+        flight = execute_plan(state, plan, age, key, self.options)
+        return (plan, age + self.options.replan_period), flight, plan.position, ok
+
+
+class _IBVSController(NamedTuple):
+    """IBVS in the loop: a velocity command at every frame (:mod:`ovs_jax.servoing.ibvs`)."""
+
+    gains: IBVSGains
+    options: MPCOptions
+
+    row_shape = (1, 3)  # no plan: one placeholder row per frame (not recorded)
+
+    def start(self, t_f, measured, fixed: IdealScene, camera):
+        zero = jnp.zeros(3, fixed.points.dtype)
+        return (zero, zero)  # the command filter's reference velocity and acceleration
+
+    def act(self, carry, state, measured, t, t_f, key, fixed, camera):
+        d = jnp.linalg.norm(fixed.goal.position - fixed.start.position)
+        limits = self.gains.limits(t_f, d, self.options.goal_tolerance)
+        flight, reference = ibvs_step(
+            camera,
+            measured.pixels,
+            measured.depth,
+            fixed.goal_pixels,
+            measured.truth.visible,
+            state,
+            carry,
+            limits,
+            key,
+            fixed.vehicle,
+            self.options,
+            self.gains,
+        )
+        row = jnp.zeros((1, 3), state.position.dtype)
+        return reference, flight, row, jnp.asarray(True)
+
+
+def _closed_loop_trial(
+    t_f, controller, key, errors, fixed: IdealScene, *, options: MPCOptions, num_replans: int
+):
+    """One ideal-fidelity trial (no batch dims) of ``controller`` (the MPC re-planner or
+    IBVS): a ``while_loop`` over frames that ends when the trial stops (converged,
+    timed out or failed) or after ``num_replans``; entries of the trace past the stop
+    keep their fill values (NaN error, inactive). Every frame measures the landmarks
+    with ``errors`` (:func:`~ovs_jax.simulation.sensing.measure_landmarks`). Under
+    ``vmap`` a batch loops until its last trial stops, so batches of similar final
+    times waste little work."""
+    start, goal, pts, gpix = fixed.start, fixed.goal, fixed.points, fixed.goal_pixels
+    true_camera = fixed.camera
+    camera = planner_camera(true_camera, errors)
+    goal_p = goal.position
+    dtype = pts.dtype
+    sense_key = jax.random.fold_in(key, SENSE_STREAM)
+
+    def measure(state, i):
+        return measure_landmarks(
+            true_camera,
+            errors,
+            pts,
+            gpix,
+            goal,
+            state.position,
+            state.rotation,
+            jax.random.fold_in(sense_key, i),
+        )
+
+    carry0 = controller.start(t_f, measure(start, 0), fixed, camera)
     nan = jnp.full((), jnp.nan, dtype)
     steps = options.steps_per_replan
     n_u = fixed.vehicle.num_controls
@@ -127,24 +196,22 @@ def _ideal_trial(t_f, weights, key, fixed: IdealScene, *, options: MPCOptions, n
         jnp.zeros(r, jnp.int32),  # count
         jnp.zeros((r, steps, 3), dtype),  # positions
         jnp.zeros((r, steps, n_u), dtype),  # controls
-        jnp.zeros((r, *plan0.position.shape), dtype),  # plan positions
+        jnp.zeros((r, *controller.row_shape), dtype),  # plan positions
         jnp.zeros(r, bool),  # replan ok
         jnp.zeros((r, 3, 3), dtype),  # rotation
     )
 
     def body(carry):
-        i, state, plan, age, active, failed, fail_t, trace = carry
+        i, state, ctrl, active, failed, fail_t, trace = carry
         t = i * options.replan_period
-        seen = landmark_view(camera, pts, gpix, state.position, state.rotation)
+        measured = measure(state, i)
+        seen = measured.truth
         near, timeout, crashed = stop_flags(state, goal_p, t, t_f, options)
         fail_now = active & ((seen.count < options.min_features) | crashed)
         flying = active & ~(fail_now | near | timeout)
-        horizon = jnp.maximum(t_f - t, options.min_horizon)
-        new = replan_from(state, seen.visible, horizon, plan, age)
-        ok = plan_ok(new)
-        plan = tree_where(ok, _flown(new), plan)
-        age = jnp.where(ok, 0.0, age)
-        flight = execute_plan(state, plan, age, jax.random.fold_in(key, i), options)
+        ctrl, flight, plan_row, ok = controller.act(
+            ctrl, state, measured, t, t_f, jax.random.fold_in(key, i), fixed, camera
+        )
         row = (
             t,
             flying,
@@ -152,7 +219,7 @@ def _ideal_trial(t_f, weights, key, fixed: IdealScene, *, options: MPCOptions, n
             seen.count.astype(jnp.int32),
             flight.positions,
             flight.controls,
-            plan.position,
+            plan_row,
             ok,
             state.rotation,
         )
@@ -161,8 +228,7 @@ def _ideal_trial(t_f, weights, key, fixed: IdealScene, *, options: MPCOptions, n
         return (
             i + 1,
             state,
-            plan,
-            age + options.replan_period,
+            ctrl,
             flying,
             failed | fail_now,
             jnp.where(fail_now, t, fail_t),
@@ -172,23 +238,40 @@ def _ideal_trial(t_f, weights, key, fixed: IdealScene, *, options: MPCOptions, n
     init = (
         jnp.asarray(0, jnp.int32),
         start,
-        plan0,
-        jnp.zeros((), dtype),
+        carry0,
         jnp.asarray(True),
         jnp.asarray(False),
         nan,
         trace0,
     )
-    _, state, _, _, _, failed, fail_t, trace = jax.lax.while_loop(
-        lambda c: c[4] & (c[0] < r), body, init
+    _, state, _, _, failed, fail_t, trace = jax.lax.while_loop(
+        lambda c: c[3] & (c[0] < r), body, init
     )
     return IdealTrace(*trace, failed, fail_t, state.position, start.position)
 
 
-def _ideal_fn(options: MPCOptions, num_replans: int, num_devices: int):
+SENSE_STREAM = 1_000_003
+"""The measurement noise of a trial draws from ``fold_in(key, SENSE_STREAM)`` (the
+force noise from ``key``), so that adding measurement errors leaves the force noise
+of every seed as it was."""
+
+
+def _trial(t_f, weights, key, errors, fixed, *, options, num_replans, method):
+    """One trial of ``method`` (static: ``"mpc"`` for OVS and PBVS, ``"ibvs"``; the
+    weights of an IBVS trial are ignored)."""
+    if method == "ibvs":
+        controller = _IBVSController(IBVSGains(), options)
+    else:
+        controller = _MPCController(weights, options)
+    return _closed_loop_trial(
+        t_f, controller, key, errors, fixed, options=options, num_replans=num_replans
+    )
+
+
+def _ideal_fn(options: MPCOptions, num_replans: int, num_devices: int, method: str):
     fn = jax.vmap(
-        functools.partial(_ideal_trial, options=options, num_replans=num_replans),
-        in_axes=(0, 0, 0, None),
+        functools.partial(_trial, options=options, num_replans=num_replans, method=method),
+        in_axes=(0, 0, 0, 0, None),
     )
     if num_devices > 1:
         mesh = Mesh(np.array(jax.devices()[:num_devices]), ("trials",))
@@ -196,17 +279,18 @@ def _ideal_fn(options: MPCOptions, num_replans: int, num_devices: int):
         fn = jax.shard_map(
             fn,
             mesh=mesh,
-            in_specs=(spec, spec, spec, PartitionSpec()),
+            in_specs=(spec, spec, spec, spec, PartitionSpec()),
             out_specs=spec,
             check_vma=False,  # the cold solve's lax.cond branches mix shard and replicated values
         )
     return jax.jit(fn)
 
 
-def _stack_weights(weights: list):
+def _stack_weights(weights: list, dtype=None):
+    """Stack B pytrees of the same structure leafwise (a leading batch dim)."""
     leaves = [jax.tree_util.tree_leaves(w) for w in weights]
     treedef = jax.tree_util.tree_structure(weights[0])
-    stacked = [jnp.stack([jnp.asarray(x[i]) for x in leaves]) for i in range(len(leaves[0]))]
+    stacked = [jnp.stack([jnp.asarray(x[i], dtype) for x in leaves]) for i in range(len(leaves[0]))]
     return jax.tree_util.tree_unflatten(treedef, stacked)
 
 
@@ -214,9 +298,11 @@ def run_ideal_trials(
     scenario: Scenario,
     landmarks: Landmarks,
     t_f,
-    weights: list,
+    weights,
     seeds,
     *,
+    errors=None,
+    controller: str = "mpc",
     options: MPCOptions | None = None,
     devices: int | str = 1,
     num_replans: int | None = None,
@@ -227,8 +313,15 @@ def run_ideal_trials(
       scenario: :class:`Scenario`.
       landmarks: :class:`Landmarks` (the features; ground-truth projections).
       t_f: ``(B,)`` final times [s] (> 0).
-      weights: B cost weights of the vehicle (OVS or ``Weights.pbvs()`` per trial).
-      seeds: ``(B,)`` ints, the force-noise seeds.
+      weights: B cost weights of the vehicle (OVS or ``Weights.pbvs()`` per trial);
+        None for IBVS.
+      seeds: ``(B,)`` ints, the noise seeds (force noise; measurement noise from a
+        separate stream of the same seed).
+      errors: the measurement errors (:class:`~ovs_jax.simulation.sensing.SensorErrors`):
+        None (none), one for all trials, or B of them (one compiled call whatever
+        their values).
+      controller: ``"mpc"`` (OVS/PBVS re-planning) or ``"ibvs"`` (the IBVS baseline,
+        :mod:`ovs_jax.servoing.ibvs`; quadrotor only).
       options: :class:`MPCOptions`.
       devices: 1, a device count, or ``"all"``: shard the trials over that many
         JAX devices (``jax.shard_map``; the batch is padded to a multiple).
@@ -237,29 +330,65 @@ def run_ideal_trials(
 
     Returns:
       :class:`IdealTrace` with leading dim B (NumPy arrays).
+
+    Raises:
+      TypeError, ValueError: inputs of the wrong type, length or value.
     """
     executable, args, b = _ideal_call(
-        scenario, landmarks, t_f, weights, seeds, options, devices, num_replans
+        scenario, landmarks, t_f, weights, seeds, errors, controller, options, devices, num_replans
     )
     out = executable(*args)
     return jax.tree_util.tree_map(lambda a: np.asarray(a)[:b], out)
 
 
-def _ideal_call(scenario, landmarks, t_f, weights, seeds, options, devices, num_replans):
+CONTROLLERS = ("mpc", "ibvs")
+"""What flies an ideal trial: the re-planning MPC (OVS, PBVS) or IBVS."""
+
+
+def _check_errors(errors, b: int) -> list[SensorErrors]:
+    if errors is None:
+        return [SensorErrors()] * b
+    if isinstance(errors, SensorErrors):
+        return [errors] * b
+    errors = list(errors)
+    if len(errors) != b or not all(isinstance(e, SensorErrors) for e in errors):
+        raise ValueError(
+            f"errors must be None, one SensorErrors or {b} of them (one per trial), "
+            f"got {len(errors)} items"
+        )
+    return errors
+
+
+def _ideal_call(
+    scenario, landmarks, t_f, weights, seeds, errors, controller, options, devices, num_replans
+):
     """Validate and lay out the arguments of :func:`run_ideal_trials`; returns the
     compiled executable, its arguments and the number of real (unpadded) trials."""
     options = MPCOptions() if options is None else options
-    pts, gpix = check_trial_inputs(scenario, landmarks, list(weights))
+    if controller not in CONTROLLERS:
+        raise ValueError(f"controller must be one of {CONTROLLERS}, got {controller!r}")
     t_f = as_float_array(t_f, "t_f", (None,))
     b = t_f.shape[0]
     if b == 0:
         raise ValueError("no trials: t_f is empty")
     check_positive(t_f, "t_f")
+    if controller == "ibvs":
+        if scenario.vehicle.flat_dim != 4 or getattr(scenario.vehicle, "flat_order", 0) < 4:
+            raise ValueError(
+                "IBVS flies (x, y, z, yaw) velocity commands: it needs the quadrotor, got "
+                f"{type(scenario.vehicle).__name__}"
+            )
+        pts, gpix = check_trial_inputs(scenario, landmarks, [])
+        weights = [None] * b
+    else:
+        weights = list(weights)
+        pts, gpix = check_trial_inputs(scenario, landmarks, weights)
     if len(weights) != b or len(seeds) != b:
         raise ValueError(
             f"t_f, weights and seeds must have the same length, got {b}, "
             f"{len(weights)}, {len(seeds)}"
         )
+    errors = _check_errors(errors, b)
     n_dev = jax.device_count() if devices == "all" else check_int(devices, "devices", minimum=1)
     if n_dev > jax.device_count():
         raise ValueError(f"devices={n_dev} but JAX sees {jax.device_count()} device(s)")
@@ -268,7 +397,8 @@ def _ideal_call(scenario, landmarks, t_f, weights, seeds, options, devices, num_
     pad = (-b) % n_dev
     idx = np.concatenate([np.arange(b), np.zeros(pad, int)])
     keys = jnp.stack([jax.random.PRNGKey(int(seeds[i])) for i in idx])
-    w = _stack_weights([weights[i] for i in idx])
+    w = None if controller == "ibvs" else _stack_weights([weights[i] for i in idx])
+    err = _stack_weights([errors[i] for i in idx], pts.dtype)
     fixed = IdealScene(
         jax.tree_util.tree_map(jnp.asarray, scenario.start),
         HoverGoal(
@@ -280,21 +410,22 @@ def _ideal_call(scenario, landmarks, t_f, weights, seeds, options, devices, num_
         scenario.camera,
         scenario.vehicle,
     )
-    args = (t_f[idx], w, keys, fixed)
-    return _ideal_executable(options, int(num_replans), n_dev, args), args, b
+    args = (t_f[idx], w, keys, err, fixed)
+    return _ideal_executable(options, int(num_replans), n_dev, controller, args), args, b
 
 
 _EXECUTABLES: dict = {}
 
 
-def _ideal_executable(options: MPCOptions, num_replans: int, n_dev: int, args):
+def _ideal_executable(options: MPCOptions, num_replans: int, n_dev: int, controller: str, args):
     """The compiled ideal sweep for this configuration and these argument shapes
     (ahead-of-time compiled once and cached, so that compilation can be timed apart)."""
     leaves, tree = jax.tree_util.tree_flatten(args)
     avals = tuple((np.shape(a), str(getattr(a, "dtype", type(a)))) for a in leaves)
-    key = (options, num_replans, n_dev, tree, avals)
+    key = (options, num_replans, n_dev, controller, tree, avals)
     if key not in _EXECUTABLES:
-        _EXECUTABLES[key] = _ideal_fn(options, num_replans, n_dev).lower(*args).compile()
+        fn = _ideal_fn(options, num_replans, n_dev, controller)
+        _EXECUTABLES[key] = fn.lower(*args).compile()
     return _EXECUTABLES[key]
 
 
@@ -303,6 +434,7 @@ def compile_ideal_trials(
     landmarks: Landmarks,
     num_trials: int,
     *,
+    controller: str = "mpc",
     options: MPCOptions | None = None,
     devices: int | str = 1,
     num_replans: int,
@@ -316,6 +448,8 @@ def compile_ideal_trials(
         [1.0] * n,
         [scenario.vehicle.default_weights()] * n,
         [0] * n,
+        None,
+        controller,
         options,
         devices,
         num_replans,
@@ -355,7 +489,11 @@ def records_from_ideal(
                 num_matches=count,
                 num_inliers=count.copy(),
                 num_visible=count.copy(),
-                plan_positions=np.asarray(trace.plan_positions[b][:n_fly]),
+                plan_positions=(
+                    np.zeros((0, options.num_segments + 1, 3))
+                    if methods[b] == "ibvs"  # no plan
+                    else np.asarray(trace.plan_positions[b][:n_fly])
+                ),
                 times=options.control_period * np.arange(n_fly * s + 1),
                 positions=pos,
                 controls=controls,

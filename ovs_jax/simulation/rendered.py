@@ -21,12 +21,16 @@ from ..geometry.rotations import yaw_rotation
 from ..perception.features import ImageFeatures, describe_image
 from ..perception.goal_pose import GoalPose, GoalPoseStatus, estimate_goal_pose
 from ..perception.landmarks import Landmarks
+from ..perception.pnp import gravity_from_body
+from ..servoing.ibvs import IBVSGains
 from ..validation import check_positive
 from ..vehicles.state import HoverGoal, State
 from ..world.render import Render, Renderer
 from .mpc import execute_plan_jit, landmark_view_jit, plan_ok, stop_flags
 from .replanner import Replanner
+from .sensing import SensorErrors, planner_camera
 from .types import MPCOptions, ReplanEvent, Scenario, TrialRecord, check_trial_inputs
+from .velocity import ibvs_step_jit
 
 __all__ = ["pose_in_world", "run_rendered_trial", "sense_rendered", "yaw_roll_pitch"]
 
@@ -51,10 +55,15 @@ def sense_rendered(
     max_features,
     min_inliers: int,
     seed: int,
+    errors: SensorErrors | None = None,
 ):
     """Render the true view of the pose (``position`` ``(3,)``, ``rotation`` ``(3, 3)``)
     and estimate the goal pose from it (roll and pitch from the true attitude, as from
-    an IMU). Returns ``(view, pose, error)`` with
+    an IMU) with ``camera`` (the one the controller believes in). ``errors``: the
+    pixel noise goes to the matched pixels
+    (:func:`~ovs_jax.perception.estimate_goal_pose`), the relative depth noise
+    multiplies every pixel of the depth map (calibration errors are in ``camera``).
+    Returns ``(view, pose, error)`` with
     ``error`` the authors' image error: the mean pixel distance of the inlier pairs
     (NaN without inliers). A non-finite pose (a diverged flight) gives a blank view and
     a NONFINITE :class:`~ovs_jax.perception.GoalPose`."""
@@ -70,9 +79,14 @@ def sense_rendered(
         return blank, GoalPose.failure(GoalPoseStatus.NONFINITE), float("nan")
     view = renderer(position, r)
     _, roll, pitch = yaw_roll_pitch(r)
+    errors = SensorErrors() if errors is None else errors
+    depth = view.depth
+    if float(errors.depth_noise) > 0:
+        rng = np.random.default_rng([int(seed), 0xDE97])
+        depth = depth * (1.0 + float(errors.depth_noise) * rng.standard_normal(depth.shape))
     pose = estimate_goal_pose(
         view.bgr,
-        view.depth,
+        depth,
         goal_image,
         camera,
         roll=roll,
@@ -81,6 +95,7 @@ def sense_rendered(
         max_features=max_features,
         min_inliers=min_inliers,
         seed=seed,
+        pixel_noise=float(errors.pixel_noise),
     )
     error = (
         float(np.mean(np.linalg.norm(pose.pixels - pose.goal_pixels, axis=-1)))
@@ -105,6 +120,32 @@ def pose_in_world(pose, state: State):
     )
 
 
+def _ibvs_measurement(pose, camera: Camera, capacity: int, rng, rotation):
+    """The inliers of ``pose`` as IBVS reads them, padded to ``capacity``: current
+    pixels ``(M, 2)``, their depths along the optical axis ``(M,)`` (from the inlier
+    points in G of the body attitude ``rotation``), goal pixels ``(M, 2)`` and the
+    mask ``(M,)``."""
+    pix, gpix, pts_g = pose.pixels, pose.goal_pixels, pose.points_world
+    if pix.shape[0] > capacity:
+        pick = np.sort(rng.choice(pix.shape[0], capacity, replace=False))
+        pix, gpix, pts_g = pix[pick], gpix[pick], pts_g[pick]
+    n = pix.shape[0]
+    if n and pose.ok:
+        _, roll, pitch = yaw_roll_pitch(np.asarray(rotation))
+        r_gb = np.asarray(gravity_from_body(roll, pitch))
+        depth = (pts_g @ (r_gb @ np.asarray(camera.body_to_camera)))[:, 2]
+    else:
+        n, depth = 0, np.zeros(0)
+        pix, gpix = np.zeros((0, 2)), np.zeros((0, 2))
+    pad = capacity - n
+    return (
+        np.concatenate([pix, np.zeros((pad, 2))]),
+        np.concatenate([depth, np.ones(pad)]),
+        np.concatenate([gpix, np.zeros((pad, 2))]),
+        np.concatenate([np.ones(n, bool), np.zeros(pad, bool)]),
+    )
+
+
 def run_rendered_trial(
     scenario: Scenario,
     renderer: Renderer,
@@ -119,6 +160,7 @@ def run_rendered_trial(
     detector: str = "sift",
     max_features: int | None = 1000,
     observer=None,
+    errors: SensorErrors | None = None,
 ) -> TrialRecord:
     """One rendered-fidelity closed-loop trial (the paper's setup).
 
@@ -129,28 +171,44 @@ def run_rendered_trial(
     (e.g. a Rerun logger); it sees host data only. ``goal_image`` may be its
     :class:`~ovs_jax.perception.ImageFeatures` (described once); ``detector`` and
     ``max_features`` (keypoints per image, default 1000 to bound the matching
-    time) go to :func:`ovs_jax.estimate_goal_pose`.
+    time) go to :func:`ovs_jax.estimate_goal_pose`. ``method="ibvs"`` flies the IBVS
+    baseline on the same inliers instead of re-planning (``weights`` ignored;
+    :mod:`ovs_jax.servoing.ibvs`). ``errors``
+    (:class:`~ovs_jax.simulation.SensorErrors`): noise on the matched pixels and the
+    depth map, and the camera the controller believes in (the renderer keeps the true
+    one).
 
     Returns:
       :class:`TrialRecord` (a lost trial is recorded as failed, never raised).
     """
     options = MPCOptions() if options is None else options
     check_positive(t_f, "t_f")
-    lm_pts, lm_pix = check_trial_inputs(scenario, landmarks, weights)
+    ibvs = method == "ibvs"
+    lm_pts, lm_pix = check_trial_inputs(scenario, landmarks, [] if ibvs else weights)
+    errors = SensorErrors() if errors is None else errors
+    if not isinstance(errors, SensorErrors):
+        raise TypeError(f"errors must be an ovs_jax.SensorErrors, got {type(errors).__name__}")
     if not isinstance(renderer, Renderer):
         raise TypeError(
             f"renderer must be an ovs_jax.world.Renderer, got {type(renderer).__name__}"
         )
     if not isinstance(goal_image, ImageFeatures):
         goal_image = describe_image(goal_image, detector=detector, max_features=max_features)
-    camera, vehicle = scenario.camera, scenario.vehicle
+    true_camera, vehicle = scenario.camera, scenario.vehicle
+    camera = planner_camera(true_camera, errors)
     dtype = jnp.result_type(float)
     state = jax.tree_util.tree_map(lambda a: jnp.asarray(a, dtype), scenario.start)
     goal_true = np.asarray(scenario.goal.position, float)
     key = jax.random.PRNGKey(int(seed))
     rng = np.random.default_rng(int(seed))
     m_max = options.max_features
-    replanner = Replanner(vehicle, camera, weights, options, max_features=m_max)
+    if ibvs:
+        gains = IBVSGains()
+        limits = gains.limits(float(t_f), scenario.distance, options.goal_tolerance)
+        reference = (jnp.zeros(3, dtype), jnp.zeros(3, dtype))
+        replanner = None
+    else:
+        replanner = Replanner(vehicle, camera, weights, options, max_features=m_max)
     plan, age = None, 0.0
     rec = dict(t=[], err=[], gt=[], matches=[], inliers=[], visible=[], plans=[], rot=[])
     positions = [np.asarray(state.position)[None]]
@@ -168,8 +226,9 @@ def run_rendered_trial(
             max_features=max_features,
             min_inliers=options.min_features,
             seed=int(seed) * 100_003 + i,
+            errors=errors,
         )
-        seen = landmark_view_jit(camera, lm_pts, lm_pix, state.position, state.rotation)
+        seen = landmark_view_jit(true_camera, lm_pts, lm_pix, state.position, state.rotation)
         rec["t"].append(t)
         rec["rot"].append(np.asarray(state.rotation))
         rec["err"].append(err)
@@ -187,7 +246,26 @@ def run_rendered_trial(
             stopped = "converged"
         elif timeout:
             stopped = "timeout"
-        if stopped is None and pose.ok:
+        if ibvs:
+            if stopped is None:
+                if not pose.ok:
+                    replan_failures += 1
+                pix, depth, gpix, mask = _ibvs_measurement(pose, camera, m_max, rng, state.rotation)
+                flight, reference = ibvs_step_jit(
+                    camera,
+                    pix,
+                    depth,
+                    gpix,
+                    mask,
+                    state,
+                    reference,
+                    limits,
+                    jax.random.fold_in(key, i),
+                    vehicle,
+                    options=options,
+                    gains=gains,
+                )
+        elif stopped is None and pose.ok:
             goal_p, goal_yaw, pts, gpix = pose_in_world(pose, state)
             if pts.shape[0] > m_max:
                 pick = np.sort(rng.choice(pts.shape[0], m_max, replace=False))
@@ -205,7 +283,7 @@ def run_rendered_trial(
                 replan_failures += 1
         elif stopped is None:
             replan_failures += 1
-        if stopped is None and plan is None:
+        if stopped is None and plan is None and not ibvs:
             failed, failure_time, stopped = True, t, "failed"  # no plan to fly at all
         if observer is not None:
             observer(
@@ -222,10 +300,11 @@ def run_rendered_trial(
             )
         if stopped is not None:
             break
-        rec["plans"].append(np.asarray(plan.position))
-        flight = execute_plan_jit(
-            state, plan, jnp.asarray(age, dtype), jax.random.fold_in(key, i), options=options
-        )
+        if not ibvs:
+            rec["plans"].append(np.asarray(plan.position))
+            flight = execute_plan_jit(
+                state, plan, jnp.asarray(age, dtype), jax.random.fold_in(key, i), options=options
+            )
         state = flight.state
         age += options.replan_period
         positions.append(np.asarray(flight.positions))

@@ -36,3 +36,33 @@ def test_a_diverged_pose_is_sensed_as_nothing_instead_of_raising(camera):
     )
     assert pose.status == ov.perception.GoalPoseStatus.NONFINITE and pose.num_inliers == 0
     assert np.isnan(error) and np.isinf(view.depth).all()
+
+
+def test_rendered_ibvs_trial_with_measurement_errors_flies_toward_the_goal():
+    """IBVS in the rendered loop, with pixel and depth noise and a wrong focal length:
+    it flies (no plans are recorded) and ends nearer the goal than it started."""
+    sc = ov.Scenario.default()
+    renderer = ov.world.Renderer(ov.load_scene(), sc.camera)
+    goal = renderer(np.asarray(sc.goal.position), np.eye(3))
+    lm = ov.perception.goal_landmarks(goal.bgr, goal.depth, sc.camera, sc.goal)
+    errors = ov.SensorErrors(pixel_noise=1.0, depth_noise=0.02, focal_error=0.02)
+    options = ov.MPCOptions(margin=0.0)
+    rec = ov.simulation.run_rendered_trial(
+        sc,
+        renderer,
+        goal.bgr,
+        lm,
+        1.0,
+        None,
+        0,
+        method="ibvs",
+        options=options,
+        detector="orb",
+        max_features=500,
+        errors=errors,
+    )
+    assert rec.method == "ibvs" and rec.plan_positions.shape[0] == 0
+    assert rec.controls.shape[1] == 4 and rec.controls.shape[0] > 0
+    start, end = rec.positions[0], rec.positions[-1]
+    goal_p = np.asarray(sc.goal.position)
+    assert np.linalg.norm(end - goal_p) < np.linalg.norm(start - goal_p) - 0.5

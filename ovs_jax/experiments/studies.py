@@ -1,0 +1,449 @@
+"""Monte Carlo studies beyond the paper (an edge module: file I/O, progress, figures).
+
+A study runs the speed sweep (:func:`~ovs_jax.experiments.sweep.run_sweep`) once per
+*level* of one error source, for OVS, PBVS and IBVS at the paper's seven speeds:
+
+* ``noise``: pixel noise on the measured features, σ ∈ {0, 0.5, 1, 2, 4} px;
+* ``depth``: relative depth noise on the back-projected points, {0, 2, 5, 10} %;
+* ``calibration``: the controller's camera wrong against the true one — focal lengths
+  by ±{2, 5, 10} % and the principal point by ±{5, 10} px (one at a time, with the
+  exact camera as the common zero level);
+* ``tradeoff``: OVS's image weight H over three decades (H = 0 is PBVS), for the
+  effort–visibility trade-off.
+
+The error model is :mod:`ovs_jax.simulation.sensing` (ideal fidelity) or the noise
+applied to the rendered front end (rendered fidelity). Each level is a sweep of its
+own under ``levels/<key>/`` (so a study is resumable level by level and trial by
+trial); the study's ``results.json`` (``format``, ``settings``, ``seconds``: each
+level's wall time in the last run, ``trials``: every trial with its level; derived
+from the levels' files and rewritten at the end), ``table.md`` and
+figures are written from them at the end: ``success_rate.png`` (success rate against
+speed per method, one curve per level), ``image_error.png`` (mean ± std of the
+average and maximum ground-truth image error) and, for ``tradeoff``,
+``pareto_thrust.png`` and ``pareto_torque.png`` (image error against effort per
+speed, the paper's H marked).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from ..simulation.sensing import SensorErrors
+from .figures import METHOD_STYLES, format_table
+from .results import write_json_atomic
+from .sweep import PAPER_FINAL_TIMES, SweepConfig, run_sweep
+
+__all__ = [
+    "STUDIES",
+    "STUDY_FORMAT",
+    "StudyLevel",
+    "run_study",
+    "study_levels",
+]
+
+STUDIES = {
+    "noise": "pixel noise on the measured features (σ, px)",
+    "depth": "relative depth noise on the back-projected points (%)",
+    "calibration": "camera calibration error: focal length (%) or principal point (px)",
+    "tradeoff": "OVS's image weight H (effort against visibility)",
+}
+"""The studies :func:`run_study` knows, with what each varies."""
+STUDY_FORMAT = "ovs_jax.study-results/1"
+"""The ``"format"`` of a study's ``results.json``."""
+DEFAULT_VALUES = {
+    "noise": (0.0, 0.5, 1.0, 2.0, 4.0),
+    "depth": (0.0, 2.0, 5.0, 10.0),
+    "tradeoff": (0.0, 1e-4, 3e-4, 1e-3, 3e-3, 1e-2, 3e-2, 1e-1),
+}
+DEFAULT_FOCAL_ERRORS = (0.0, 2.0, 5.0, 10.0)
+"""Calibration study: focal-length errors [%], each applied with both signs."""
+DEFAULT_PRINCIPAL_ERRORS = (0.0, 5.0, 10.0)
+"""Calibration study: principal-point errors [px], each applied with both signs."""
+PAPER_IMAGE_WEIGHT = 0.01
+"""The authors' H (docs/design.md §4), marked in the trade-off figures."""
+
+
+@dataclasses.dataclass(frozen=True)
+class StudyLevel:
+    """One level of a study: what its trials change.
+
+    Attributes:
+      key: its folder name under ``levels/`` (and its id in ``results.json``).
+      label: how tables and figures name it.
+      value: the swept number (σ px, %, %, px or H).
+      errors: the trials' :class:`~ovs_jax.simulation.SensorErrors`.
+      image_weight: OVS's H (None: the vehicle's default).
+    """
+
+    key: str
+    label: str
+    value: float
+    errors: SensorErrors
+    image_weight: float | None = None
+
+
+def _number(value, what: str) -> float:
+    try:
+        x = float(value)
+    except (TypeError, ValueError):
+        raise ValueError(f"{what} must be a number, got {value!r}") from None
+    if not math.isfinite(x):
+        raise ValueError(f"{what} must be finite, got {x}")
+    return x
+
+
+def _signed(values, what: str) -> list[float]:
+    """Each non-zero value with both signs (sorted by magnitude), after one zero."""
+    out = []
+    for v in values:
+        x = abs(_number(v, what))
+        out += [x, -x] if x > 0 else []
+    return sorted(set(out), key=lambda x: (abs(x), x < 0))
+
+
+def study_levels(
+    name: str, values=None, *, focal_errors=None, principal_errors=None
+) -> list[StudyLevel]:
+    """The levels of study ``name`` (module doc), all checked before any trial runs.
+
+    Args:
+      name: one of :data:`STUDIES`.
+      values: the swept values (None: the study's defaults): σ [px] for ``noise``,
+        percent for ``depth``, H for ``tradeoff``; not used by ``calibration``.
+      focal_errors: ``calibration``: focal-length errors [%] (each with both signs).
+      principal_errors: ``calibration``: principal-point errors [px] (both signs).
+
+    Raises:
+      ValueError: an unknown study; a negative, NaN or infinite noise level or
+        weight; a focal error that makes the believed focal length ≤ 0.
+    """
+    if name not in STUDIES:
+        raise ValueError(f"unknown study {name!r}; the studies are {sorted(STUDIES)}")
+    if name == "calibration":
+        if values is not None:
+            raise ValueError("calibration takes --focal-errors and --principal-errors")
+        focal = _signed(DEFAULT_FOCAL_ERRORS if focal_errors is None else focal_errors, "focal")
+        principal = _signed(
+            DEFAULT_PRINCIPAL_ERRORS if principal_errors is None else principal_errors,
+            "principal-point error",
+        )
+        levels = [StudyLevel("exact", "exact camera", 0.0, SensorErrors())]
+        for f in focal:
+            if f <= -100.0:
+                raise ValueError(
+                    f"a focal-length error of {f:g} % makes the believed focal length "
+                    "<= 0: the camera would be invalid"
+                )
+            levels.append(
+                StudyLevel(f"focal_{f:+g}", f"f {f:+g} %", f, SensorErrors(focal_error=f / 100))
+            )
+        for c in principal:
+            levels.append(
+                StudyLevel(f"principal_{c:+g}", f"c {c:+g} px", c, SensorErrors(principal_error=c))
+            )
+        return levels
+    if focal_errors is not None or principal_errors is not None:
+        raise ValueError("--focal-errors and --principal-errors belong to the calibration study")
+    raw = DEFAULT_VALUES[name] if values is None else values
+    if len(raw) == 0:
+        raise ValueError(f"the {name} study needs at least one level")
+    levels = []
+    for v in raw:
+        x = _number(v, f"a {name} level")
+        if x < 0:
+            raise ValueError(f"a {name} level must be >= 0, got {x:g}")
+        if name == "noise":
+            levels.append(
+                StudyLevel(f"sigma_{x:g}", f"σ = {x:g} px", x, SensorErrors(pixel_noise=x))
+            )
+        elif name == "depth":
+            levels.append(
+                StudyLevel(f"depth_{x:g}", f"σ_Z = {x:g} %", x, SensorErrors(depth_noise=x / 100))
+            )
+        else:
+            levels.append(StudyLevel(f"H_{x:g}", f"H = {x:g}", x, SensorErrors(), image_weight=x))
+    keys = [lv.key for lv in levels]
+    if len(set(keys)) != len(keys):
+        raise ValueError(f"the {name} levels repeat a value: {list(raw)}")
+    return levels
+
+
+def _study_methods(name: str, methods) -> tuple[str, ...]:
+    if methods is None:
+        return ("ovs",) if name == "tradeoff" else ("ovs", "pbvs", "ibvs")
+    methods = tuple(methods)
+    if name == "tradeoff" and methods != ("ovs",):
+        raise ValueError("the tradeoff study flies OVS only (its H = 0 level is PBVS)")
+    return methods
+
+
+def run_study(
+    name: str,
+    out_dir,
+    *,
+    seeds: int = 32,
+    final_times=PAPER_FINAL_TIMES,
+    fidelity: str = "ideal",
+    methods=None,
+    values=None,
+    focal_errors=None,
+    principal_errors=None,
+    resume: bool = False,
+    overwrite: bool = False,
+    progress: bool = True,
+    **sweep_options,
+) -> list[dict]:
+    """Run study ``name`` into ``out_dir`` (module doc).
+
+    Args:
+      name: ``"noise"``, ``"depth"``, ``"calibration"`` or ``"tradeoff"``.
+      out_dir: output folder (``results.json``, ``table.md``, figures, ``levels/``).
+      seeds: seeds per cell (the issue of a Monte Carlo: ≥ 32 for the documented runs).
+      final_times: t_f [s] (default the paper's seven).
+      fidelity: ``"ideal"`` (default) or ``"rendered"`` (for spot checks).
+      methods: subset of ``("ovs", "pbvs", "ibvs")`` (default all three; ``tradeoff``:
+        OVS only).
+      values, focal_errors, principal_errors: the levels (:func:`study_levels`).
+      resume: continue an interrupted study (each level's sweep resumes).
+      overwrite: run it again from scratch.
+      progress: a progress bar per level on stderr.
+      **sweep_options: further :class:`~ovs_jax.experiments.sweep.SweepConfig` fields
+        (``options``, ``batch_size``, ``workers``, ``devices``, ``num_landmarks``, ...).
+
+    Returns:
+      The study's trial dicts (each with its ``level``, ``level_value`` and the
+      sweep's fields).
+
+    Raises:
+      ValueError: bad levels or options (before any trial runs); ``results.json``
+        exists without ``resume`` or ``overwrite``.
+    """
+    levels = study_levels(
+        name, values, focal_errors=focal_errors, principal_errors=principal_errors
+    )
+    methods = _study_methods(name, methods)
+    configs = [
+        SweepConfig(
+            fidelity=fidelity,
+            final_times=tuple(final_times),
+            methods=methods,
+            seeds=seeds,
+            errors=lv.errors,
+            image_weight=lv.image_weight,
+            **sweep_options,
+        )
+        for lv in levels
+    ]
+    out = Path(out_dir)
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"the output folder {out} is a file")
+    if (out / "results.json").exists() and not (resume or overwrite):
+        raise ValueError(
+            f"{out / 'results.json'} exists: pass resume=True (--resume) to continue the "
+            "study or overwrite=True (--overwrite) to run it again"
+        )
+    rows, seconds = [], {}
+    for i, (lv, config) in enumerate(zip(levels, configs, strict=True)):
+        started = time.perf_counter()
+        if progress:
+            sys.stderr.write(f"{name} study, level {i + 1}/{len(levels)}: {lv.label}\n")
+        level_dir = out / "levels" / lv.key
+        again = resume and (level_dir / "results.json").exists()
+        level_rows = run_sweep(
+            config, level_dir, resume=again, overwrite=overwrite, progress=progress
+        )
+        seconds[lv.key] = round(time.perf_counter() - started, 1)
+        for row in level_rows:
+            rows.append(
+                {
+                    **row,
+                    "level": lv.key,
+                    "level_label": lv.label,
+                    "level_value": lv.value,
+                    **lv.errors.as_dict(),
+                    "image_weight": lv.image_weight,
+                }
+            )
+    settings = {
+        "study": name,
+        "fidelity": fidelity,
+        "seeds": int(seeds),
+        "final_times": [float(t) for t in final_times],
+        "methods": list(methods),
+        "levels": [
+            {"key": lv.key, "label": lv.label, "value": lv.value, **lv.errors.as_dict()}
+            for lv in levels
+        ],
+    }
+    doc = {
+        "format": STUDY_FORMAT,
+        "settings": settings,
+        "seconds": seconds,  # wall time of each level in this run (the first compiles)
+        "trials": rows,
+    }
+    write_json_atomic(out / "results.json", doc)
+    (out / "table.md").write_text(format_study_table(name, rows, levels, methods, configs[0]))
+    write_study_figures(out, name, rows, levels, methods)
+    return rows
+
+
+def _success(rows) -> float:
+    return float(np.mean([not r["failed"] for r in rows])) if rows else float("nan")
+
+
+def format_study_table(name, rows, levels, methods, config) -> str:
+    """``table.md`` of a study: success rates (level × speed, per method), then each
+    level's sweep table (mean ± std over the seeds that did not fail)."""
+    tfs = sorted({r["t_f"] for r in rows}, reverse=True)
+    lines = [
+        f"# {name} study: {STUDIES[name]}",
+        "",
+        f"{config.fidelity} fidelity, {config.seeds} seed(s) per cell, methods "
+        + ", ".join(m.upper() for m in methods)
+        + ". GT pixel error: goal-image landmarks projected into the true camera; "
+        f"failure: fewer than {config.options.min_features} features in view, or a "
+        "ground hit.",
+        "",
+    ]
+    for m in methods:
+        lines.append(f"## Success rate, {m.upper()}")
+        lines.append("")
+        head = ["level"] + [
+            f"{t:g} s ({next(r['s_nom'] for r in rows if r['t_f'] == t):.2f} m/s)" for t in tfs
+        ]
+        lines.append("| " + " | ".join(head) + " |")
+        lines.append("|" + "---|" * len(head))
+        for lv in levels:
+            cells = [lv.label]
+            for t in tfs:
+                sel = [
+                    r for r in rows if r["level"] == lv.key and r["method"] == m and r["t_f"] == t
+                ]
+                cells.append(f"{100 * _success(sel):.0f} %" if sel else "–")
+            lines.append("| " + " | ".join(cells) + " |")
+        lines.append("")
+    for lv in levels:
+        sel = [r for r in rows if r["level"] == lv.key]
+        lines += [f"## {lv.label}", "", format_table(sel, "mpc")]
+    return "\n".join(lines)
+
+
+def _stats(rows, field):
+    vals = np.asarray([r[field] for r in rows if not r["failed"] and r[field] is not None], float)
+    if vals.size == 0:
+        return float("nan"), float("nan")
+    return float(vals.mean()), float(vals.std(ddof=1)) if vals.size > 1 else 0.0
+
+
+def write_study_figures(out_dir, name, rows, levels, methods) -> None:
+    """The study's figures (module doc)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    out = Path(out_dir)
+    speeds = sorted({r["s_nom"] for r in rows})
+    cmap = plt.get_cmap("viridis")
+    color = {lv.key: cmap(i / max(len(levels) - 1, 1)) for i, lv in enumerate(levels)}
+
+    def cells(m, lv):
+        return [
+            [r for r in rows if r["method"] == m and r["level"] == lv.key and r["s_nom"] == s]
+            for s in speeds
+        ]
+
+    fig, axes = plt.subplots(1, len(methods), figsize=(4.5 * len(methods), 3.8), squeeze=False)
+    for ax, m in zip(axes[0], methods, strict=True):
+        for lv in levels:
+            ax.plot(
+                speeds,
+                [100 * _success(c) for c in cells(m, lv)],
+                METHOD_STYLES[m],
+                marker="o",
+                color=color[lv.key],
+                label=lv.label,
+            )
+        ax.set_title(m.upper())
+        ax.set_xlabel("nominal speed (m/s)")
+        ax.set_ylim(-5, 105)
+        ax.grid(alpha=0.3)
+    axes[0][0].set_ylabel("success rate (%)")
+    axes[0][-1].legend(fontsize=7)
+    fig.suptitle(f"{name} study: trials that kept the features and reached the end")
+    fig.tight_layout()
+    fig.savefig(out / "success_rate.png", dpi=110)
+    plt.close(fig)
+
+    fig, axes = plt.subplots(
+        2, len(methods), figsize=(4.5 * len(methods), 7), squeeze=False, sharey="row"
+    )
+    for j, m in enumerate(methods):
+        for i, field in enumerate(("avg_gt_pixel_error", "max_gt_pixel_error")):
+            ax = axes[i][j]
+            for lv in levels:
+                st = np.asarray([_stats(c, field) for c in cells(m, lv)])
+                ax.errorbar(
+                    speeds,
+                    st[:, 0],
+                    yerr=st[:, 1],
+                    fmt=METHOD_STYLES[m],
+                    marker="o",
+                    ms=3,
+                    capsize=2,
+                    color=color[lv.key],
+                    label=lv.label,
+                )
+            ax.set_title(f"{m.upper()}: {'average' if i == 0 else 'maximum'} GT image error")
+            ax.set_xlabel("nominal speed (m/s)")
+            ax.grid(alpha=0.3)
+        axes[0][j].set_ylabel("px (mean ± std, trials that did not fail)")
+    axes[0][-1].legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(out / "image_error.png", dpi=110)
+    plt.close(fig)
+    if name == "tradeoff":
+        for effort, title in (("rms_thrust", "RMS thrust (N)"), ("rms_torque", "RMS torque (N·m)")):
+            _pareto(plt, out / f"pareto_{effort.split('_')[1]}.png", rows, levels, effort, title)
+
+
+def _pareto(plt, path, rows, levels, effort, title) -> None:
+    """Average and maximum image error against ``effort``, one panel per speed, one
+    point per H (the paper's H starred)."""
+    tfs = sorted({r["t_f"] for r in rows}, reverse=True)
+    cols = min(4, len(tfs))
+    nrow = math.ceil(len(tfs) / cols)
+    fig, axes = plt.subplots(nrow, cols, figsize=(4 * cols, 3.4 * nrow), squeeze=False)
+    for ax, t in zip(axes.flat, tfs, strict=False):
+        for field, marker, label in (
+            ("avg_gt_pixel_error", "o", "average"),
+            ("max_gt_pixel_error", "^", "maximum"),
+        ):
+            pts = []
+            for lv in levels:
+                sel = [r for r in rows if r["t_f"] == t and r["level"] == lv.key]
+                pts.append((_stats(sel, effort)[0], _stats(sel, field)[0], lv.value))
+            pts = np.asarray(pts)
+            ax.plot(pts[:, 0], pts[:, 1], "-", marker=marker, ms=4, label=f"{label} error")
+            for x, y, h in pts:
+                ax.annotate(f"{h:g}", (x, y), fontsize=6, xytext=(2, 2), textcoords="offset points")
+                if np.isclose(h, PAPER_IMAGE_WEIGHT):
+                    ax.plot([x], [y], "*", color="red", ms=12)
+        s_nom = next(r["s_nom"] for r in rows if r["t_f"] == t)
+        ax.set_title(f"t_f = {t:g} s ({s_nom:.2f} m/s)")
+        ax.set_xlabel(title)
+        ax.grid(alpha=0.3)
+    for ax in axes.flat[len(tfs) :]:
+        ax.axis("off")
+    axes[0][0].set_ylabel("GT image error (px)")
+    axes[0][0].legend(fontsize=7)
+    fig.suptitle("OVS effort against visibility; labels: H; red star: the paper's H = 0.01")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
