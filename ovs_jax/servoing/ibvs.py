@@ -22,17 +22,18 @@ velocity ``R_BCᵀ v_G`` and angular velocity ``r a``, ``a = R_BCᵀ e_z``, both
 
 The command is ``(v_G, r) = -λ (Σ L_iᵀL_i + εI)⁻¹ Σ L_iᵀ (s_i - s*_i)`` over the
 features in view, ``s*`` the goal image's features (the goal camera is upright, so it
-is its own virtual camera), scaled down as a whole so that ``‖v_G‖ ≤ v_max`` and
-``|r| ≤ r_max``. The vehicle follows it through a critically damped command filter
-(acceleration from zero, ``‖a_ref‖ ≤ a_max``; :mod:`ovs_jax.simulation.velocity`) and
-its tracking controller (:mod:`ovs_jax.vehicles.quadrotor.tracking`: velocity
-loop, geometric attitude control underneath).
+is its own virtual camera), scaled down as a whole so that ``‖v_G‖`` stays within the
+speed envelope and ``|r| ≤ r_max``. The vehicle follows it through a rate limiter
+(``‖v̇_ref‖ ≤ a_max``; :mod:`ovs_jax.simulation.velocity`) and its tracking
+controller (:mod:`ovs_jax.vehicles.quadrotor.tracking`: velocity loop, geometric
+attitude control underneath).
 
 Matching the sweep's nominal speeds (docs/design.md §11): IBVS has no final time, so
 a trial of final time t_f and distance d = ‖Δp‖ gets the envelope of a rest-to-rest
-septic (minimum-snap) profile of the same duration — ``v_max = 2.1875 d/t_f``,
-``a_max = 7.513 d/t_f²`` — and the exponential rate ``λ = ln(d / goal tolerance) / t_f``,
-at which the unsaturated law would close the distance to the goal tolerance at t_f.
+septic (minimum-snap) profile of the same duration — its speed on the way up to its
+peak ``v_max = 2.1875 d/t_f``, then that peak, and ``a_max = 7.513 d/t_f²`` — and the
+exponential rate ``λ = ln(d / goal tolerance) / t_f``, at which the unsaturated law
+would close the distance to the goal tolerance at t_f.
 """
 
 from __future__ import annotations
@@ -54,15 +55,14 @@ __all__ = [
     "ibvs_command",
     "interaction_matrix",
     "normalized_goal_features",
+    "speed_envelope",
     "virtual_features",
 ]
 
 SEPTIC_PEAK_SPEED = 2.1875
 """Peak of ṡ for the rest-to-rest septic s(τ) = 35τ⁴ - 84τ⁵ + 70τ⁶ - 20τ⁷ (times d/t_f)."""
 SEPTIC_PEAK_ACCELERATION = 7.513188
-"""Peak of |s̈| of the same profile (times d/t_f²) ..."""
-SEPTIC_PEAK_ACCELERATION_TIME = (3.0 - math.sqrt(3.0)) / 6.0
-"""... reached at τ = (3 - √3)/6 ≈ 0.211 of the way."""
+"""Peak of |s̈| of the same profile (times d/t_f²)."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -74,17 +74,15 @@ class IBVSGains:
       acceleration_ratio: a_max = acceleration_ratio · d / t_f² (same).
       max_yaw_rate: r_max [rad/s].
       damping: ε of the least-squares solve, relative to the trace of ΣLᵀL.
-      filter_ratio: the command filter's bandwidth ω in units of the gain λ.
     """
 
     speed_ratio: float = SEPTIC_PEAK_SPEED
     acceleration_ratio: float = SEPTIC_PEAK_ACCELERATION
     max_yaw_rate: float = 1.0
     damping: float = 1e-6
-    filter_ratio: float = 1.5
 
     def __post_init__(self):
-        for name in ("speed_ratio", "acceleration_ratio", "max_yaw_rate", "filter_ratio"):
+        for name in ("speed_ratio", "acceleration_ratio", "max_yaw_rate"):
             check_positive(getattr(self, name), f"IBVSGains.{name}")
         check_positive(self.damping, "IBVSGains.damping", allow_zero=True)
 
@@ -98,21 +96,27 @@ class IBVSGains:
             max_speed=self.speed_ratio * distance / t_f,
             max_acceleration=self.acceleration_ratio * distance / t_f**2,
             max_yaw_rate=jnp.full_like(t_f, self.max_yaw_rate),
-            bandwidth=self.filter_ratio * rate / t_f,
+            final_time=t_f,
         )
 
 
 class IBVSLimits(NamedTuple):
-    """The law's per-trial values: gain λ [1/s], v_max [m/s], a_max [m/s²], r_max [rad/s]
-    and the command filter's bandwidth ω = 1 / (0.211 t_f) [1/s] (its step response
-    accelerates hardest when the septic profile does;
-    :mod:`ovs_jax.simulation.velocity`)."""
+    """The law's per-trial values: gain λ [1/s], v_max [m/s], a_max [m/s²], r_max
+    [rad/s] and the final time t_f [s] of the speed envelope (:func:`speed_envelope`)."""
 
     gain: jax.Array
     max_speed: jax.Array
     max_acceleration: jax.Array
     max_yaw_rate: jax.Array
-    bandwidth: jax.Array
+    final_time: jax.Array
+
+
+def speed_envelope(limits: IBVSLimits, t):
+    """The speed limit at time t [s]: the septic profile's speed on its way up, then its
+    peak, ``v_max · min(1, 64 τ³ (1 - τ)³ for τ = t/t_f < ½)``: the command starts from
+    rest as gently as a planned trajectory does."""
+    tau = jnp.clip(t / limits.final_time, 0.0, 0.5)
+    return limits.max_speed * 64.0 * tau**3 * (1.0 - tau) ** 3
 
 
 def virtual_features(camera: Camera, pixels, depth, rotation):
@@ -158,11 +162,11 @@ def interaction_matrix(s, z, r_bc):
     return jnp.concatenate([l_v @ r_bc.T, (l_w @ a)[..., None]], -1)
 
 
-def ibvs_command(s, z, s_goal, mask, r_bc, limits: IBVSLimits, gains: IBVSGains):
+def ibvs_command(s, z, s_goal, mask, r_bc, limits: IBVSLimits, gains: IBVSGains, t=None):
     """The IBVS velocity command (module doc): ``(v_G (3,), r ())`` from the features
     ``s (M, 2)``, depths ``z (M,)``, goal features ``s_goal (M, 2)`` and the in-view
-    ``mask (M,)``, saturated to the limits. Zero when nothing is in view. Pure and
-    jittable."""
+    ``mask (M,)``, saturated to the limits (the speed to :func:`speed_envelope` at time
+    ``t`` [s]; None: to v_max). Zero when nothing is in view. Pure and jittable."""
     w = mask.astype(s.dtype)
     z = jnp.where(mask, z, 1.0)
     lmat = interaction_matrix(s, z, r_bc) * w[:, None, None]
@@ -172,10 +176,11 @@ def ibvs_command(s, z, s_goal, mask, r_bc, limits: IBVSLimits, gains: IBVSGains)
     reg = gains.damping * (jnp.trace(a) + 1e-12) * jnp.eye(4, dtype=s.dtype)
     u = -limits.gain * jnp.linalg.solve(a + reg, b)
     speed = jnp.linalg.norm(u[:3])
+    max_speed = limits.max_speed if t is None else speed_envelope(limits, t)
     scale = jnp.minimum(
         1.0,
         jnp.minimum(
-            limits.max_speed / jnp.maximum(speed, 1e-12),
+            max_speed / jnp.maximum(speed, 1e-12),
             limits.max_yaw_rate / jnp.maximum(jnp.abs(u[3]), 1e-12),
         ),
     )

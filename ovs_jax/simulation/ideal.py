@@ -131,8 +131,7 @@ class _IBVSController(NamedTuple):
     row_shape = (1, 3)  # no plan: one placeholder row per frame (not recorded)
 
     def start(self, t_f, measured, fixed: IdealScene, camera):
-        zero = jnp.zeros(3, fixed.points.dtype)
-        return (zero, zero)  # the command filter's reference velocity and acceleration
+        return jnp.zeros(3, fixed.points.dtype)  # the reference velocity
 
     def act(self, carry, state, measured, t, t_f, key, fixed, camera):
         d = jnp.linalg.norm(fixed.goal.position - fixed.start.position)
@@ -146,6 +145,7 @@ class _IBVSController(NamedTuple):
             state,
             carry,
             limits,
+            t,
             key,
             fixed.vehicle,
             self.options,

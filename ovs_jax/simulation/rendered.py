@@ -205,7 +205,7 @@ def run_rendered_trial(
     if ibvs:
         gains = IBVSGains()
         limits = gains.limits(float(t_f), scenario.distance, options.goal_tolerance)
-        reference = (jnp.zeros(3, dtype), jnp.zeros(3, dtype))
+        reference = jnp.zeros(3, dtype)
         replanner = None
     else:
         replanner = Replanner(vehicle, camera, weights, options, max_features=m_max)
@@ -260,6 +260,7 @@ def run_rendered_trial(
                     state,
                     reference,
                     limits,
+                    t,
                     jax.random.fold_in(key, i),
                     vehicle,
                     options=options,

@@ -53,6 +53,14 @@ def test_bad_trial_configuration_is_rejected():
         )
     with pytest.raises(ValueError, match="t_f"):
         ov.simulation.run_ideal_trials(ov.Scenario.default(), lm, [np.nan], [ov.Weights()], [0])
+    with pytest.raises(ValueError, match="one per trial"):
+        ov.simulation.run_ideal_trials(
+            ov.Scenario.default(), lm, [3.0], [ov.Weights()], [0], errors=[ov.SensorErrors()] * 2
+        )
+    with pytest.raises(ValueError, match="controller"):
+        ov.simulation.run_ideal_trials(
+            ov.Scenario.default(), lm, [3.0], [ov.Weights()], [0], controller="lqr"
+        )
 
 
 # The sharded test reuses the program compiled by the first test (same shapes: 4 trials,
