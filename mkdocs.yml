@@ -26,7 +26,6 @@ exclude_docs: |
   sweep_track/
   sweep_car/
   sweep_car_rendered/
-  studies/
 plugins:
   - search
   - mkdocstrings:

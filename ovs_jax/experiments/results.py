@@ -233,7 +233,8 @@ class ResultStore:
     Args:
       path: the ``results.json``.
       trials: the sweep's ``(method, t_f, seed)`` in run order.
-      fidelity, mode: the sweep's (part of each trial's key).
+      fidelity: the sweep's fidelity (part of each trial's key).
+      mode: the sweep's mode (part of each trial's key).
       settings: a JSON-able dict of what the trials' results depend on besides
         ``(method, t_f, seed)``; a resumed file must hold the same.
       resume: keep the file's finished trials (its errors are run again).

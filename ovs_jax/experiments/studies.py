@@ -209,7 +209,10 @@ def run_study(
       fidelity: ``"ideal"`` (default) or ``"rendered"`` (for spot checks).
       methods: subset of ``("ovs", "pbvs", "ibvs")`` (default all three; ``tradeoff``:
         OVS only).
-      values, focal_errors, principal_errors: the levels (:func:`study_levels`).
+      values: the swept values of ``noise``, ``depth`` or ``tradeoff``
+        (:func:`study_levels`; None: the defaults).
+      focal_errors: ``calibration``'s focal-length errors [%] (None: the defaults).
+      principal_errors: ``calibration``'s principal-point errors [px] (None: the defaults).
       resume: continue an interrupted study (each level's sweep resumes).
       overwrite: run it again from scratch.
       progress: a progress bar per level on stderr.
@@ -359,7 +362,9 @@ def write_study_figures(out_dir, name, rows, levels, methods) -> None:
             for s in speeds
         ]
 
-    fig, axes = plt.subplots(1, len(methods), figsize=(4.5 * len(methods), 3.8), squeeze=False)
+    fig, axes = plt.subplots(
+        1, len(methods), figsize=(4.5 * len(methods), 3.8), squeeze=False, sharex=True
+    )
     for ax, m in zip(axes[0], methods, strict=True):
         for lv in levels:
             ax.plot(
@@ -382,7 +387,7 @@ def write_study_figures(out_dir, name, rows, levels, methods) -> None:
     plt.close(fig)
 
     fig, axes = plt.subplots(
-        2, len(methods), figsize=(4.5 * len(methods), 7), squeeze=False, sharey="row"
+        2, len(methods), figsize=(4.5 * len(methods), 7), squeeze=False, sharex=True, sharey="row"
     )
     for j, m in enumerate(methods):
         for i, field in enumerate(("avg_gt_pixel_error", "max_gt_pixel_error")):

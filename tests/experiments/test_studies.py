@@ -1,6 +1,6 @@
 """The Monte Carlo studies and `ovs study` (ovs_jax.experiments.studies).
 
-Each study runs once at a tiny size (2 speeds, 2 seeds, two or three levels) in
+Each study runs once at a tiny size (2 speeds, 2 seeds, one to three levels) in
 batches of 4 trials with the options of the sweep tests, so that the compiled ideal
 loop is shared with them (persistent compilation cache)."""
 
@@ -12,14 +12,22 @@ import pytest
 from ovs_jax.cli import main
 from ovs_jax.experiments.results import RESULT_FIELDS
 from ovs_jax.experiments.studies import run_study, study_levels
+from ovs_jax.experiments.sweep import SweepConfig
+from ovs_jax.simulation.sensing import SensorErrors
 
 STUDY_ARGS = ["--seeds", "2", "--tf", "3.0", "2.8", "--batch-size", "4", "--no-progress"]
 STUDIES = {
     "noise": (["--levels", "0", "2"], 2, ("ovs", "pbvs", "ibvs")),
-    "depth": (["--levels", "0", "10"], 2, ("ovs", "pbvs", "ibvs")),
-    "calibration": (["--focal-errors", "5", "--principal-errors", "0"], 3, ("ovs", "pbvs", "ibvs")),
+    "depth": (["--levels", "10"], 1, ("ovs", "pbvs", "ibvs")),
+    "calibration": (
+        ["--focal-errors", "5", "--principal-errors", "0", "--methods", "ovs", "ibvs"],
+        3,
+        ("ovs", "ibvs"),
+    ),
     "tradeoff": (["--levels", "0", "0.01"], 2, ("ovs",)),
 }
+"""Per study: its extra arguments, number of levels and methods (small: every OVS or
+PBVS batch of 4 trials runs ~40 re-plans)."""
 
 
 @pytest.fixture(scope="module")
@@ -128,3 +136,14 @@ def test_default_levels_are_the_documented_ones():
     nonzero = [h for h in tradeoff if h > 0]
     assert len(tradeoff) >= 6 and max(nonzero) / min(nonzero) >= 1000
     assert np.isclose(tradeoff, 0.01).any()  # the paper's H
+
+
+def test_ibvs_runs_for_the_quadrotor_in_mpc_mode_only():
+    SweepConfig(fidelity="ideal", methods=("ovs", "pbvs", "ibvs"))
+    for bad in ({"vehicle": "car"}, {"mode": "track"}):
+        with pytest.raises(ValueError, match="ibvs runs for the quadrotor in mpc mode"):
+            SweepConfig(methods=("ibvs",), **bad)
+    with pytest.raises(ValueError, match="mpc mode"):
+        SweepConfig(mode="track", errors=SensorErrors(pixel_noise=1.0))
+    with pytest.raises(ValueError, match="image_weight"):
+        SweepConfig(image_weight=-1.0)

@@ -38,31 +38,32 @@ def test_a_diverged_pose_is_sensed_as_nothing_instead_of_raising(camera):
     assert np.isnan(error) and np.isinf(view.depth).all()
 
 
-def test_rendered_ibvs_trial_with_measurement_errors_flies_toward_the_goal():
+def test_rendered_ibvs_trial_with_measurement_errors():
     """IBVS in the rendered loop, with pixel and depth noise and a wrong focal length:
-    it flies (no plans are recorded) and ends nearer the goal than it started."""
+    it flies toward the goal on the PnP's inliers (no plans are recorded) until, at
+    2.75 m/s, the acceleration's pitch takes the features out of view (as in the ideal
+    studies, where IBVS fails at this speed): the loop's failure rule applies."""
     sc = ov.Scenario.default()
     renderer = ov.world.Renderer(ov.load_scene(), sc.camera)
     goal = renderer(np.asarray(sc.goal.position), np.eye(3))
     lm = ov.perception.goal_landmarks(goal.bgr, goal.depth, sc.camera, sc.goal)
     errors = ov.SensorErrors(pixel_noise=1.0, depth_noise=0.02, focal_error=0.02)
-    options = ov.MPCOptions(margin=0.0)
     rec = ov.simulation.run_rendered_trial(
         sc,
         renderer,
         goal.bgr,
         lm,
-        1.0,
+        3.0,
         None,
         0,
         method="ibvs",
-        options=options,
+        options=ov.MPCOptions(margin=0.0),
         detector="orb",
-        max_features=500,
+        max_features=1000,
         errors=errors,
     )
     assert rec.method == "ibvs" and rec.plan_positions.shape[0] == 0
     assert rec.controls.shape[1] == 4 and rec.controls.shape[0] > 0
-    start, end = rec.positions[0], rec.positions[-1]
-    goal_p = np.asarray(sc.goal.position)
-    assert np.linalg.norm(end - goal_p) < np.linalg.norm(start - goal_p) - 0.5
+    assert rec.positions[-1, 0] > rec.positions[0, 0] + 0.1  # toward the goal (8, 2, 2)
+    assert rec.num_inliers[0] > 100
+    assert rec.failed and rec.num_inliers[-1] < ov.MPCOptions().min_features
