@@ -40,6 +40,7 @@ SLOW_FILES_FIRST = (
     "planning/test_research_tuning.py",
     "planning/test_research.py",
     "experiments/test_sweep.py",
+    "experiments/test_studies.py",
     "planning/test_implicit.py",
     "simulation/test_ideal.py",
     "simulation/test_mpc.py",
@@ -47,14 +48,13 @@ SLOW_FILES_FIRST = (
     "planning/test_least_squares.py",
     "planning/test_optimize.py",
     "planning/test_cost.py",
-    "experiments/test_studies.py",
 )
 """Test files whose compilations take minutes, in decreasing order: they are handed to
 the two test workers first (``--dist loadfile --no-loadscope-reorder`` takes files in
 collection order; xdist's default would order them by their number of tests), so
 that the short files fill the end of the run instead of one long file running alone.
-The studies come after the sweep, whose compiled ideal loop (in the persistent cache)
-they share."""
+The studies come right after the sweep (their ideal loop is the sweep's program: on
+the other worker, or from the persistent cache)."""
 
 
 def pytest_collection_modifyitems(session, config, items):

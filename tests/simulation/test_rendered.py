@@ -1,6 +1,7 @@
 """The rendered fidelity of the closed loop (ovs_jax.simulation.rendered)."""
 
 import numpy as np
+import pytest
 
 import ovs_jax as ov
 
@@ -38,6 +39,7 @@ def test_a_diverged_pose_is_sensed_as_nothing_instead_of_raising(camera):
     assert np.isnan(error) and np.isinf(view.depth).all()
 
 
+@pytest.mark.slow
 def test_rendered_ibvs_trial_with_measurement_errors():
     """IBVS in the rendered loop, with pixel and depth noise and a wrong focal length:
     it flies toward the goal on the PnP's inliers (no plans are recorded) until, at
