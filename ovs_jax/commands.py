@@ -20,7 +20,7 @@ import numpy as np
 from .experiments.figures import format_table
 from .experiments.problems import facade_problem
 from .experiments.recording import SweepRecorder
-from .experiments.studies import run_study
+from .experiments.studies import run_study, study_methods
 from .experiments.sweep import (
     CAR_FINAL_TIMES,
     PAPER_FINAL_TIMES,
@@ -241,7 +241,7 @@ def study(args: argparse.Namespace) -> int:
     enable_compilation_cache()
     tfs = tuple(args.tf) if args.tf else PAPER_FINAL_TIMES
     methods = None if args.methods is None else tuple(args.methods)
-    n_methods = len(methods or (1, 2, 3))
+    num_trials = len(tfs) * len(study_methods(args.name, methods)) * args.seeds
     out = args.out or f"study_{args.name}"
     rows = run_study(
         args.name,
@@ -258,7 +258,7 @@ def study(args: argparse.Namespace) -> int:
         progress=not args.no_progress,
         batch_size=args.batch_size,
         devices=args.devices,
-        workers=_sweep_workers(args, len(tfs) * n_methods * args.seeds),
+        workers=_sweep_workers(args, num_trials),
     )
     print(
         f"{len(rows)} trials; wrote {out}/results.json, table.md, success_rate.png, "

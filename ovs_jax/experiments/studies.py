@@ -45,6 +45,7 @@ __all__ = [
     "StudyLevel",
     "run_study",
     "study_levels",
+    "study_methods",
 ]
 
 STUDIES = {
@@ -174,7 +175,9 @@ def study_levels(
     return levels
 
 
-def _study_methods(name: str, methods) -> tuple[str, ...]:
+def study_methods(name: str, methods=None) -> tuple[str, ...]:
+    """The methods study ``name`` flies: ``methods`` checked, or by default OVS, PBVS
+    and IBVS (``tradeoff``: OVS only, its H = 0 level being PBVS)."""
     if methods is None:
         return ("ovs",) if name == "tradeoff" else ("ovs", "pbvs", "ibvs")
     methods = tuple(methods)
@@ -230,7 +233,7 @@ def run_study(
     levels = study_levels(
         name, values, focal_errors=focal_errors, principal_errors=principal_errors
     )
-    methods = _study_methods(name, methods)
+    methods = study_methods(name, methods)
     configs = [
         SweepConfig(
             fidelity=fidelity,

@@ -120,15 +120,21 @@ def pose_in_world(pose, state: State):
     )
 
 
+def _at_most(rng, capacity: int, *arrays):
+    """The same random subset of ``capacity`` rows (in their order) of equally long
+    ``arrays``, or the arrays themselves when they are no longer."""
+    if arrays[0].shape[0] <= capacity:
+        return arrays
+    pick = np.sort(rng.choice(arrays[0].shape[0], capacity, replace=False))
+    return tuple(a[pick] for a in arrays)
+
+
 def _ibvs_measurement(pose, camera: Camera, capacity: int, rng, rotation):
     """The inliers of ``pose`` as IBVS reads them, padded to ``capacity``: current
     pixels ``(M, 2)``, their depths along the optical axis ``(M,)`` (from the inlier
     points in G of the body attitude ``rotation``), goal pixels ``(M, 2)`` and the
     mask ``(M,)``."""
-    pix, gpix, pts_g = pose.pixels, pose.goal_pixels, pose.points_world
-    if pix.shape[0] > capacity:
-        pick = np.sort(rng.choice(pix.shape[0], capacity, replace=False))
-        pix, gpix, pts_g = pix[pick], gpix[pick], pts_g[pick]
+    pix, gpix, pts_g = _at_most(rng, capacity, pose.pixels, pose.goal_pixels, pose.points_world)
     n = pix.shape[0]
     if n and pose.ok:
         _, roll, pitch = yaw_roll_pitch(np.asarray(rotation))
@@ -268,9 +274,7 @@ def run_rendered_trial(
                 )
         elif stopped is None and pose.ok:
             goal_p, goal_yaw, pts, gpix = pose_in_world(pose, state)
-            if pts.shape[0] > m_max:
-                pick = np.sort(rng.choice(pts.shape[0], m_max, replace=False))
-                pts, gpix = pts[pick], gpix[pick]
+            pts, gpix = _at_most(rng, m_max, pts, gpix)
             features = replanner.features(pts, gpix)
             horizon = max(t_f - t, options.min_horizon)
             goal = HoverGoal(goal_p, goal_yaw)
