@@ -36,14 +36,8 @@ def cost_gradient(s, problem: PlanningProblem, config: PlannerConfig):
     return jax.grad(discretize(problem, config).cost)(s)
 
 
-@functools.partial(jax.custom_vjp, nondiff_argnums=(0,))
-def optimal_weights(config: PlannerConfig, problem: PlanningProblem):
-    """``S*(θ) = argmin_S J(S; θ)`` by the structured Gauss–Newton solver, with a
-    reverse-mode rule from the implicit function theorem (see :func:`_optimal_weights_bwd`).
-
-    θ = ``problem``: every input of the solve (start, goal, features, camera, t_f,
-    weights, vehicle parameters). Returns ``(S* (n_free, m), SolverInfo)``.
-    """
+def _gauss_newton(config: PlannerConfig, problem: PlanningProblem):
+    """The discretization and the structured Gauss–Newton solve of ``problem``."""
     disc = discretize(problem, config)
     s, info = solve_structured(
         disc.residual,
@@ -55,59 +49,80 @@ def optimal_weights(config: PlannerConfig, problem: PlanningProblem):
         disc.sample_cost,
         disc.basis_scale,
     )
+    return disc, s, info
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(0,))
+def optimal_weights(config: PlannerConfig, problem: PlanningProblem):
+    """``S*(θ) = argmin_S J(S; θ)`` by the structured Gauss–Newton solver, with a
+    reverse-mode rule from the implicit function theorem (see :func:`_optimal_weights_bwd`).
+
+    θ = ``problem``: every input of the solve (start, goal, features, camera, t_f,
+    weights, vehicle parameters). Returns ``(S* (n_free, m), SolverInfo)``.
+    """
+    disc, s, info = _gauss_newton(config, problem)
     if config.polish_iterations > 0:
-        s, info = _newton_polish(s, info, disc, problem, config, config.polish_iterations)
+        s, info, _ = _newton_polish(s, info, disc, config.polish_iterations)
     return s, info
 
 
-def _newton_polish(
-    s, info: SolverInfo, disc: Discretization, problem, config: PlannerConfig, iterations: int
-):
-    """Exact Newton steps ``S ← S - H⁻¹ ∂J/∂S`` (exact Hessian) after Gauss–Newton, each
-    kept only if it does not raise the cost: quadratic convergence to the stationary
-    point that implicit differentiation assumes."""
+def _cost_hessian(disc: Discretization, s):
+    """The exact Hessian ``∂²J/∂S²`` ``(n, n)`` (n = S.size) of the cost of one
+    discretized problem, forward over reverse mode, with the discretization built
+    once outside the differentiation. (``jax.jacfwd`` of :func:`cost_gradient`, which
+    discretizes inside, gives the same matrix but ran ~100× slower on CPU: 0.97 s
+    against 10 ms for n_k = 12, N = 16, M = 20.)"""
+    return jax.hessian(disc.cost)(s).reshape(s.size, s.size)
+
+
+def _newton_polish(s, info: SolverInfo, disc: Discretization, iterations: int):
+    """Exact Newton steps ``S ← S - H⁻¹ ∂J/∂S`` (exact, symmetrized Hessian) after
+    Gauss–Newton, each kept only if it does not raise the cost: quadratic convergence
+    to the stationary point that implicit differentiation assumes.
+
+    One ``fori_loop`` of ``iterations + 1`` passes, each evaluating ∂J/∂S and H at the
+    current S (the last pass takes no step), so that the program holds one copy of
+    the Hessian. Returns ``(S, info, H at S (n, n))``: the implicit rule reuses H."""
     n = s.size
 
-    def step(_, carry):
-        w, c = carry
-        g = cost_gradient(w, problem, config)
-        h = jax.jacfwd(cost_gradient, argnums=0)(w, problem, config).reshape(n, n)
-        new = w - jnp.linalg.solve(0.5 * (h + h.T), g.reshape(n)).reshape(w.shape)
-        c_new = disc.cost(new)
-        ok = jnp.isfinite(c_new) & (c_new <= c)
-        return jnp.where(ok, new, w), jnp.where(ok, c_new, c)
+    def derivatives(w):
+        h = _cost_hessian(disc, w)
+        return jax.grad(disc.cost)(w), 0.5 * (h + h.T)
 
-    s, c = jax.lax.fori_loop(0, iterations, step, (s, info.cost))
-    g = cost_gradient(s, problem, config)
-    return s, dataclasses.replace(info, cost=c, gradient_norm=jnp.linalg.norm(g))
+    def step(i, carry):
+        w, c, _, _ = carry
+        g, h = derivatives(w)
+        new = w - jnp.linalg.solve(h, g.reshape(n)).reshape(w.shape)
+        c_new = disc.cost(new)
+        ok = (i < iterations) & jnp.isfinite(c_new) & (c_new <= c)
+        return jnp.where(ok, new, w), jnp.where(ok, c_new, c), g, h
+
+    init = (s, info.cost, jnp.zeros_like(s), jnp.zeros((n, n), s.dtype))
+    s, c, g, h = jax.lax.fori_loop(0, iterations + 1, step, init)
+    return s, dataclasses.replace(info, cost=c, gradient_norm=jnp.linalg.norm(g)), h
 
 
 def _optimal_weights_fwd(config, problem):
-    """The solve, then (when the configuration polishes less) the
-    :data:`DIFFERENTIATION_POLISH` Newton steps that make S* stationary enough for
-    the implicit rule: a differentiated solve returns the polished optimum."""
-    s, info = optimal_weights(config, problem)
-    extra = DIFFERENTIATION_POLISH - config.polish_iterations
-    if extra > 0:
-        disc = discretize(problem, config)
-        s, info = _newton_polish(s, info, disc, problem, config, extra)
-    return (s, info), (s, problem)
+    """The solve, then max(``polish_iterations``, :data:`DIFFERENTIATION_POLISH`)
+    Newton steps that make S* stationary enough for the implicit rule: a
+    differentiated solve returns the polished optimum. Keeps S* and its Hessian."""
+    disc, s, info = _gauss_newton(config, problem)
+    iterations = max(config.polish_iterations, DIFFERENTIATION_POLISH)
+    s, info, hess = _newton_polish(s, info, disc, iterations)
+    return (s, info), (s, hess, problem)
 
 
 def _optimal_weights_bwd(config, residuals, cotangents):
     """Implicit differentiation at the optimum.
 
     Stationarity ``g(S*, θ) = ∂J/∂S (S*, θ) = 0`` gives ``dS*/dθ = -H⁻¹ ∂g/∂θ`` with
-    the exact Hessian ``H = ∂g/∂S`` (not the Gauss–Newton one). For a cotangent S̄:
-    solve ``H λ = S̄`` and return ``θ̄ = -(∂g/∂θ)ᵀ λ`` (one VJP). No iteration is
-    differentiated; the cost is one 4(n_k - 8)-square Hessian and one solve.
+    the exact Hessian ``H = ∂g/∂S`` (not the Gauss–Newton one; the forward pass's
+    polishing evaluated it at S*). For a cotangent S̄: solve ``H λ = S̄`` and return
+    ``θ̄ = -(∂g/∂θ)ᵀ λ`` (one VJP). No iteration is differentiated.
     """
-    s, problem = residuals
+    s, hess, problem = residuals
     s_bar = cotangents[0]
-    n = s.size
-    hess = jax.jacfwd(cost_gradient, argnums=0)(s, problem, config).reshape(n, n)
-    hess = 0.5 * (hess + hess.T)
-    lam = jnp.linalg.solve(hess, s_bar.reshape(n)).reshape(s.shape)
+    lam = jnp.linalg.solve(hess, s_bar.reshape(s.size)).reshape(s.shape)
     _, vjp = jax.vjp(lambda p: cost_gradient(s, p, config), problem)
     (problem_bar,) = vjp(-lam)
     return (problem_bar,)
