@@ -14,9 +14,11 @@ from ``jax.jacfwd`` — as
 
 with ``L_k = ∂F[k]/∂S`` the constant map above, never forming the dense
 ``(Σ_k r, n_free m)`` Jacobian. A step solves ``(JᵀJ + λ D) δ = -Jᵀh``
-(D = diag(JᵀJ) + tiny·I, Levenberg–Marquardt), then a vectorized backtracking line
-search tries α ∈ {1, ½, ¼, ⅛} in one batched evaluation and keeps the largest with
-Armijo decrease. λ shrinks after full steps and grows after rejected ones.
+(D = diag(JᵀJ) + tiny·I, Levenberg–Marquardt), then a backtracking line search
+tries α = 1, ½, ¼, ⅛ in turn and keeps the first with Armijo decrease. λ shrinks
+after full steps and grows after rejected ones. The normal equations are evaluated
+at the top of an iteration (kept from the last one after a rejected step), so the
+compiled loop holds one copy of them and one of the cost.
 
 Stops (inside jit, never raising) with a :class:`SolverStatus`: CONVERGED when the
 relative cost decrease of an accepted step falls below ``rtol`` or the step below
@@ -88,7 +90,9 @@ class SolverOptions:
         branches of its line search). ``num_iterations`` still counts the iterations
         up to convergence; a status of MAX_ITERATIONS means the tolerance was not met.
       unroll_limit: in the fixed mode, budgets up to this many iterations are
-        unrolled into straight-line code (no loop overhead; larger programs).
+        unrolled into straight-line code (one copy of the iteration per step: at
+        paper size k = 2 unrolled compiled 10 s longer than the rolled loop and
+        ran no faster on CPU, hence 1).
     """
 
     max_iterations: int = 50
@@ -98,7 +102,7 @@ class SolverOptions:
     jacobian: str = "exact"
     fd_step: float = 1e-6
     fixed_iterations: bool = False
-    unroll_limit: int = 3
+    unroll_limit: int = 1
 
     def __post_init__(self):
         if self.jacobian not in ("exact", "forward_difference"):
@@ -147,6 +151,7 @@ class _Carry(NamedTuple):
     status: jax.Array  # -1 while running
     history: jax.Array
     grad_norm: jax.Array
+    fresh: jax.Array  # cost, grad and hess hold the normal equations at s
 
 
 _STEPS = (1.0, 0.5, 0.25, 0.125)
@@ -272,21 +277,23 @@ def solve_structured(
             any_ok, alpha, new_cost = full_ok, 1.0, full
             damping = jnp.where(full_ok, c.damping / 3.0, c.damping * 10.0)
         else:
-            # Full step first; the shorter ones are only evaluated if it fails Armijo.
-            def backtrack(_):
-                return jax.vmap(lambda a: cost_of(c.s + a * delta))(steps[1:])
+            # Backtracking: the full step first, then α = ½, ¼, ⅛ one after another
+            # until one passes Armijo (a while_loop with one copy of the cost: a
+            # single evaluation when the full step passes, as it mostly does).
+            def untried(carry):
+                j, ok, _ = carry
+                return ~ok & (j < steps.shape[0] - 1)
 
-            rest = jax.lax.cond(
-                full_ok,
-                lambda _: jnp.full(steps.shape[0] - 1, jnp.inf, full.dtype),
-                backtrack,
-                None,
+            def shorter(carry):
+                j, _, _ = carry
+                trial = cost_of(c.s + steps[j + 1] * delta)
+                ok = (trial <= cost + 1e-4 * steps[j + 1] * slope) & jnp.isfinite(trial)
+                return j + 1, ok, trial
+
+            idx, any_ok, new_cost = jax.lax.while_loop(
+                untried, shorter, (jnp.asarray(0, jnp.int32), full_ok, full)
             )
-            trial_costs = jnp.concatenate([full[None], rest])
-            armijo = (trial_costs <= cost + 1e-4 * steps * slope) & jnp.isfinite(trial_costs)
-            any_ok = jnp.any(armijo)
-            idx = jnp.argmax(armijo)  # first (largest) step that passes
-            alpha, new_cost = steps[idx], trial_costs[idx]
+            alpha = steps[idx]
             damping = jnp.where(
                 any_ok, jnp.where(idx == 0, c.damping / 3.0, c.damping * 2.0), c.damping * 10.0
             )
@@ -321,31 +328,32 @@ def solve_structured(
         return _solve_fixed(s0, cost_of, normal, iterate, status_after, with_history, options)
 
     def body(c: _Carry) -> _Carry:
-        cost, grad, hess = c.cost, c.grad, c.hess
+        # The normal equations at c.s: from the carry after a rejected step (the point
+        # did not move), else evaluated here: one copy of them in the program (the
+        # first iteration evaluates them at s0).
+        cost, grad, hess = jax.lax.cond(
+            c.fresh, lambda: (c.cost, c.grad, c.hess), lambda: normal(c.s)
+        )
         new_s, new_cost, damping, any_ok, done = iterate(c, cost, grad, hess, False)
         it = c.iteration + 1
         status = status_after(cost, grad, done, it)
-        # The next iteration's normal equations, only if there is one and the point
-        # moved (a rejected step keeps them; the last iteration needs none).
-        next_cost, next_grad, next_hess = jax.lax.cond(
-            (status < 0) & any_ok,
-            lambda: normal(new_s),
-            lambda: (new_cost, grad, hess),
-        )
+        history = jnp.where(c.iteration == 0, jnp.full_like(c.history, cost), c.history)
         return _Carry(
             new_s,
-            next_cost,
-            next_grad,
-            next_hess,
+            new_cost,
+            grad,
+            hess,
             damping,
             it,
             status,
-            with_history(c.history, it, new_cost),
+            with_history(history, it, new_cost),
             jnp.linalg.norm(grad),
+            ~any_ok,
         )
 
-    cost0, grad0, hess0 = normal(s0)
-    history0 = jnp.full((options.max_iterations + 1,), cost0)
+    # The start needs its cost only (for a status); the loop's first iteration
+    # evaluates the normal equations there.
+    cost0 = cost_of(s0)
     status0 = jnp.where(
         jnp.isfinite(cost0),
         jnp.where(options.max_iterations == 0, SolverStatus.MAX_ITERATIONS, -1),
@@ -354,16 +362,19 @@ def solve_structured(
     carry0 = _Carry(
         s0,
         cost0,
-        grad0,
-        hess0,
+        jnp.zeros(n, s0.dtype),
+        jnp.zeros((n, n), s0.dtype),
         jnp.asarray(options.initial_damping, s0.dtype),
         jnp.asarray(0, jnp.int32),
         status0,
-        history0,
+        jnp.full((options.max_iterations + 1,), cost0),
         jnp.asarray(jnp.inf, s0.dtype),
+        jnp.asarray(False),
     )
     out = jax.lax.while_loop(lambda c: c.status < 0, body, carry0)
-    info = SolverInfo(out.status, out.iteration, out.cost, cost0, out.history, out.grad_norm)
+    info = SolverInfo(
+        out.status, out.iteration, out.cost, out.history[0], out.history, out.grad_norm
+    )
     return out.s, info
 
 
@@ -412,6 +423,7 @@ def _solve_fixed(s0, cost_of, normal, iterate, status_after, with_history, optio
             jnp.where(running, status, c.status),
             history,
             jnp.where(running, jnp.linalg.norm(grad), c.grad_norm),
+            c.fresh,
         )
 
     n = s0.size
@@ -425,6 +437,7 @@ def _solve_fixed(s0, cost_of, normal, iterate, status_after, with_history, optio
         jnp.asarray(-1, jnp.int32),
         jnp.zeros((k + 1,), dtype),
         jnp.asarray(jnp.inf, dtype),
+        jnp.asarray(False),
     )
     out = jax.lax.fori_loop(0, k, body, carry0, unroll=k <= options.unroll_limit)
     info = SolverInfo(
