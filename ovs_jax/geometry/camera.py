@@ -151,7 +151,8 @@ class Camera:
 
 def body_to_camera_rotation(pitch=0.0) -> jax.Array:
     """``R_BC(θ) = Ry(θ) R_BC(0)``; θ = 0 front-facing, θ = +π/2 looking down.  ``() -> (3, 3)``."""
-    return pitch_rotation(pitch) @ jnp.asarray(FRONT_CAMERA_ROTATION)
+    r_y = pitch_rotation(pitch)
+    return r_y @ jnp.asarray(FRONT_CAMERA_ROTATION, r_y.dtype)
 
 
 class Projection(NamedTuple):

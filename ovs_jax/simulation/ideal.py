@@ -12,6 +12,7 @@ optionally sharded over JAX devices.
 
 from __future__ import annotations
 
+import contextlib
 import functools
 from typing import NamedTuple
 
@@ -25,10 +26,10 @@ from ..perception.landmarks import Landmarks
 from ..servoing.ibvs import IBVSGains
 from ..validation import as_float_array, check_int, check_positive
 from ..vehicles.state import HoverGoal, State
-from .mpc import ReplanInputs, execute_plan, plan_ok, replan, stop_flags, tree_where
+from .ideal_controllers import IBVSController, MPCController
+from .mpc import stop_flags, tree_where
 from .sensing import SensorErrors, measure_landmarks, planner_camera
 from .types import MPCOptions, Scenario, TrialRecord, check_trial_inputs
-from .velocity import ibvs_step
 
 __all__ = [
     "IdealScene",
@@ -66,93 +67,6 @@ class IdealScene(NamedTuple):
     goal_pixels: jax.Array  # (M, 2) their goal-image pixels
     camera: Camera
     vehicle: object
-
-
-class _FlownPlan(NamedTuple):
-    """What the ideal loop keeps of the plan being flown (the rest of a
-    :class:`~ovs_jax.planning.Trajectory` is never read, so XLA drops its work)."""
-
-    control_points: jax.Array  # (n_k, m)
-    t_f: jax.Array  # ()
-    vehicle: object
-    position: jax.Array  # (N+1, 3) the planned path, recorded
-
-
-def _flown(plan) -> _FlownPlan:
-    return _FlownPlan(plan.control_points, plan.t_f, plan.vehicle, plan.position)
-
-
-class _MPCController(NamedTuple):
-    """OVS/PBVS in the loop: re-plan (warm) at every frame, fly the plan."""
-
-    weights: object
-    options: MPCOptions
-
-    @property
-    def row_shape(self):
-        """The recorded plan of a frame: ``(N+1, 3)`` positions."""
-        return (self.options.num_segments + 1, 3)
-
-    def start(self, t_f, measured, fixed: IdealScene, camera):
-        plan = _flown(self._replan(fixed, measured, camera, fixed.start, t_f, None, 0.0))
-        return (plan, jnp.zeros((), fixed.points.dtype))
-
-    def _replan(self, fixed, measured, camera, state, horizon, previous, age):
-        inputs = ReplanInputs(
-            state=state,
-            goal=measured.goal,
-            features=measured.features,
-            camera=camera,
-            horizon=horizon,
-            weights=self.weights,
-            vehicle=fixed.vehicle,
-            previous=previous,
-            age=age,
-        )
-        return replan(inputs, self.options)
-
-    def act(self, carry, state, measured, t, t_f, key, fixed, camera):
-        plan, age = carry
-        horizon = jnp.maximum(t_f - t, self.options.min_horizon)
-        new = self._replan(fixed, measured, camera, state, horizon, plan, age)
-        ok = plan_ok(new)
-        plan = tree_where(ok, _flown(new), plan)
-        age = jnp.where(ok, 0.0, age)
-        flight = execute_plan(state, plan, age, key, self.options)
-        return (plan, age + self.options.replan_period), flight, plan.position, ok
-
-
-class _IBVSController(NamedTuple):
-    """IBVS in the loop: a velocity command at every frame (:mod:`ovs_jax.servoing.ibvs`)."""
-
-    gains: IBVSGains
-    options: MPCOptions
-
-    row_shape = (1, 3)  # no plan: one placeholder row per frame (not recorded)
-
-    def start(self, t_f, measured, fixed: IdealScene, camera):
-        return jnp.zeros(3, fixed.points.dtype)  # the reference velocity
-
-    def act(self, carry, state, measured, t, t_f, key, fixed, camera):
-        d = jnp.linalg.norm(fixed.goal.position - fixed.start.position)
-        limits = self.gains.limits(t_f, d, self.options.goal_tolerance)
-        flight, reference = ibvs_step(
-            camera,
-            measured.pixels,
-            measured.depth,
-            fixed.goal_pixels,
-            measured.truth.visible,
-            state,
-            carry,
-            limits,
-            t,
-            key,
-            fixed.vehicle,
-            self.options,
-            self.gains,
-        )
-        row = jnp.zeros((1, 3), state.position.dtype)
-        return reference, flight, row, jnp.asarray(True)
 
 
 def _closed_loop_trial(
@@ -260,9 +174,9 @@ def _trial(t_f, weights, key, errors, fixed, *, options, num_replans, method):
     """One trial of ``method`` (static: ``"mpc"`` for OVS and PBVS, ``"ibvs"``; the
     weights of an IBVS trial are ignored)."""
     if method == "ibvs":
-        controller = _IBVSController(IBVSGains(), options)
+        controller = IBVSController(IBVSGains(), options)
     else:
-        controller = _MPCController(weights, options)
+        controller = MPCController(weights, options)
     return _closed_loop_trial(
         t_f, controller, key, errors, fixed, options=options, num_replans=num_replans
     )
@@ -306,6 +220,7 @@ def run_ideal_trials(
     options: MPCOptions | None = None,
     devices: int | str = 1,
     num_replans: int | None = None,
+    single_precision: bool = False,
 ) -> IdealTrace:
     """Run B ideal-fidelity trials in one jitted, vmapped call.
 
@@ -327,18 +242,44 @@ def run_ideal_trials(
         JAX devices (``jax.shard_map``; the batch is padded to a multiple).
       num_replans: scan length (default: enough for the largest t_f + margin);
         fixing it across calls avoids recompiles.
+      single_precision: trace, compile and run the batch in float32 (as JAX does
+        without x64), the inputs cast to it. About 1.35× faster per trial on this
+        project's CPU, but it does **not** hold the default scenario's accuracy:
+        in the 32-seed ideal sweep OVS failed 33 of 224 trials in float32 and none
+        in float64, cell means moved by up to 35 px (docs/benchmarks.md), so the
+        sweeps run in float64. For exploration (e.g. on a GPU, where float64 is slow).
 
     Returns:
-      :class:`IdealTrace` with leading dim B (NumPy arrays).
+      :class:`IdealTrace` with leading dim B (NumPy arrays; float32 ones with
+      ``single_precision``).
 
     Raises:
       TypeError, ValueError: inputs of the wrong type, length or value.
     """
-    executable, args, b = _ideal_call(
-        scenario, landmarks, t_f, weights, seeds, errors, controller, options, devices, num_replans
-    )
-    out = executable(*args)
+    if not isinstance(single_precision, bool):
+        raise TypeError(f"single_precision must be a bool, got {type(single_precision).__name__}")
+    with _precision(single_precision):
+        executable, args, b = _ideal_call(
+            scenario,
+            landmarks,
+            t_f,
+            weights,
+            seeds,
+            errors,
+            controller,
+            options,
+            devices,
+            num_replans,
+            single_precision,
+        )
+        out = executable(*args)
     return jax.tree_util.tree_map(lambda a: np.asarray(a)[:b], out)
+
+
+def _precision(single: bool):
+    """The context a batch is traced, compiled and run in: JAX's default precision,
+    or float32 (x64 off) for ``single``."""
+    return jax.enable_x64(False) if single else contextlib.nullcontext()
 
 
 CONTROLLERS = ("mpc", "ibvs")
@@ -360,7 +301,17 @@ def _check_errors(errors, b: int) -> list[SensorErrors]:
 
 
 def _ideal_call(
-    scenario, landmarks, t_f, weights, seeds, errors, controller, options, devices, num_replans
+    scenario,
+    landmarks,
+    t_f,
+    weights,
+    seeds,
+    errors,
+    controller,
+    options,
+    devices,
+    num_replans,
+    single_precision=False,
 ):
     """Validate and lay out the arguments of :func:`run_ideal_trials`; returns the
     compiled executable, its arguments and the number of real (unpadded) trials."""
@@ -411,7 +362,19 @@ def _ideal_call(
         scenario.vehicle,
     )
     args = (t_f[idx], w, keys, err, fixed)
+    if single_precision:
+        args = _cast_floats(args, jnp.float32)
     return _ideal_executable(options, int(num_replans), n_dev, controller, args), args, b
+
+
+def _cast_floats(tree, dtype):
+    """Every floating leaf of ``tree`` as ``dtype`` (keys and integers kept)."""
+
+    def cast(a):
+        a = jnp.asarray(a)
+        return a.astype(dtype) if jnp.issubdtype(a.dtype, jnp.floating) else a
+
+    return jax.tree_util.tree_map(cast, tree)
 
 
 _EXECUTABLES: dict = {}
@@ -438,22 +401,25 @@ def compile_ideal_trials(
     options: MPCOptions | None = None,
     devices: int | str = 1,
     num_replans: int,
+    single_precision: bool = False,
 ) -> None:
     """Compile :func:`run_ideal_trials` for ``num_trials`` trials ahead of time (for
     timing compilation separately); later calls with these shapes reuse it."""
     n = check_int(num_trials, "num_trials", minimum=1)
-    _ideal_call(
-        scenario,
-        landmarks,
-        [1.0] * n,
-        [scenario.vehicle.default_weights()] * n,
-        [0] * n,
-        None,
-        controller,
-        options,
-        devices,
-        num_replans,
-    )
+    with _precision(bool(single_precision)):
+        _ideal_call(
+            scenario,
+            landmarks,
+            [1.0] * n,
+            [scenario.vehicle.default_weights()] * n,
+            [0] * n,
+            None,
+            controller,
+            options,
+            devices,
+            num_replans,
+            bool(single_precision),
+        )
 
 
 def records_from_ideal(

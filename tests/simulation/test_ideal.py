@@ -61,6 +61,10 @@ def test_bad_trial_configuration_is_rejected():
         ov.simulation.run_ideal_trials(
             ov.Scenario.default(), lm, [3.0], [ov.Weights()], [0], controller="lqr"
         )
+    with pytest.raises(TypeError, match="single_precision"):
+        ov.simulation.run_ideal_trials(
+            ov.Scenario.default(), lm, [3.0], [ov.Weights()], [0], single_precision="yes"
+        )
 
 
 # The sharded test reuses the program compiled by the first test (same shapes: 4 trials,
