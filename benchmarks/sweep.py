@@ -7,7 +7,9 @@
     batches of ``IDEAL_CHUNK`` trials per device in order of final time, as
     ``ovs sweep --fidelity ideal`` runs them: compile time, trials per second after
     compilation, against the same trials one jitted call per trial (batch 1; a
-    sample of them, extrapolated), in the same run.
+    sample of them, extrapolated), in the same run. ``--float32`` runs the same
+    trials again in single precision (b'): time ratio, failures and the sweep
+    table's cell means against float64.
 
 (c) Trials on worker processes: the default rendered sweep (``ovs sweep``: 7 speeds
     × 2 methods, 14 trials) as a user runs it, one fresh ``ovs sweep`` process per
@@ -18,7 +20,7 @@
     identical between the two.
 
     python benchmarks/sweep.py [--seeds 32] [--skip-rendered] [--skip-ideal]
-                               [--skip-workers] [--workers W] [--pairs P]
+                               [--skip-workers] [--workers W] [--pairs P] [--float32]
                                [--devices all] [--iterations K|converge]
 """
 
@@ -91,7 +93,10 @@ def rendered(sc, renderer, goal, landmarks):
     )
 
 
-def ideal(sc, landmarks, seeds: int, devices, options):
+def ideal(sc, landmarks, seeds: int, devices, options, single_precision=False):
+    """Run the 448-trial ideal sweep in batches; print its figures. Returns the trials'
+    (final times, methods, failed, mean and max ground-truth error) and the wall time
+    of the batches after compilation."""
     tfs, methods, seed_ids = [], [], []
     for tf in PAPER_FINAL_TIMES:  # the sweep's order: one final time after another
         for m in ("ovs", "pbvs"):
@@ -104,15 +109,25 @@ def ideal(sc, landmarks, seeds: int, devices, options):
     b = len(tfs)
     n_dev = jax.device_count() if devices == "all" else devices
     chunk = min(b, IDEAL_CHUNK * n_dev)
+    precision = "float32" if single_precision else "float64"
     print(
-        f"(b) ideal fidelity: {b} trials (7 speeds x 2 methods x {seeds} seeds), "
+        f"(b) ideal fidelity, {precision}: {b} trials (7 speeds x 2 methods x {seeds} seeds), "
         f"devices={devices}, batches of {chunk} (in order of t_f), "
         f"realtime_iterations={options.realtime_iterations}"
     )
     t0 = time.perf_counter()
-    compile_ideal_trials(sc, landmarks, chunk, options=options, devices=devices, num_replans=nr)
+    compile_ideal_trials(
+        sc,
+        landmarks,
+        chunk,
+        options=options,
+        devices=devices,
+        num_replans=nr,
+        single_precision=single_precision,
+    )
     first = time.perf_counter() - t0
     failed = np.zeros(b, bool)
+    avg, worst = np.full(b, np.nan), np.full(b, np.nan)
     t0 = time.perf_counter()
     for lo in range(0, b, chunk):
         idx = list(range(lo, min(lo + chunk, b)))
@@ -126,32 +141,73 @@ def ideal(sc, landmarks, seeds: int, devices, options):
             options=options,
             devices=devices,
             num_replans=nr,
+            single_precision=single_precision,
         )
         n = min(chunk, b - lo)
         failed[lo : lo + n] = np.asarray(trace.failed)[:n]
+        err = np.asarray(trace.error, float)[:n]
+        avg[lo : lo + n] = np.nanmean(err, axis=1)
+        worst[lo : lo + n] = np.nanmax(err, axis=1)
     batched = time.perf_counter() - t0
-    # one trial per call (batch 1), a sample of 6, extrapolated
-    pick = np.linspace(0, b - 1, 6).round().astype(int)
-    compile_ideal_trials(sc, landmarks, 1, options=options, num_replans=nr)
-    t0 = time.perf_counter()
-    for i in pick:
-        simulation.run_ideal_trials(
-            sc, landmarks, [tfs[i]], [weights[i]], [seed_ids[i]], options=options, num_replans=nr
-        )
-    single = (time.perf_counter() - t0) / len(pick)
     methods = np.array(methods)
     print(f"  compilation (batch of {chunk}): {first:.1f} s (target <= 25 s)")
     print(
         f"  batched: {batched:.1f} s for {b} trials -> {b / batched:.2f} trials/s "
         "(target: 448 in <= 60 s)"
     )
-    print(
-        f"  one trial per call: {single:.2f} s/trial -> {1 / single:.2f} trials/s; "
-        f"batched / single throughput = {single * b / batched:.2f}x (target >= 4x)"
-    )
+    if not single_precision:
+        # one trial per call (batch 1), a sample of 6, extrapolated
+        pick = np.linspace(0, b - 1, 6).round().astype(int)
+        compile_ideal_trials(sc, landmarks, 1, options=options, num_replans=nr)
+        t0 = time.perf_counter()
+        for i in pick:
+            simulation.run_ideal_trials(
+                sc,
+                landmarks,
+                [tfs[i]],
+                [weights[i]],
+                [seed_ids[i]],
+                options=options,
+                num_replans=nr,
+            )
+        single = (time.perf_counter() - t0) / len(pick)
+        print(
+            f"  one trial per call: {single:.2f} s/trial -> {1 / single:.2f} trials/s; "
+            f"batched / single throughput = {single * b / batched:.2f}x (target >= 4x)"
+        )
     print(
         f"  failures: OVS {failed[methods == 'ovs'].sum()}/{b // 2}, "
         f"PBVS {failed[methods == 'pbvs'].sum()}/{b // 2}"
+    )
+    return (np.array(tfs), methods, failed, avg, worst), batched
+
+
+def precision_check(runs):
+    """float32 against float64 on the same trials: failures and the sweep table's cell
+    means (successful trials) of the average and maximum ground-truth error."""
+    (tfs, methods, f64_failed, f64_avg, f64_max), t64 = runs["float64"]
+    (_, _, f32_failed, f32_avg, f32_max), t32 = runs["float32"]
+    print(f"(b') float32 vs float64, same trials: batches {t64 / t32:.2f}x faster in float32")
+    worst = 0.0
+    for tf in PAPER_FINAL_TIMES:
+        for m in ("ovs", "pbvs"):
+            sel = (tfs == tf) & (methods == m)
+            n32, n64 = f32_failed[sel].sum(), f64_failed[sel].sum()
+            line = f"  {m:4s} t_f {tf:.2f}: failed {n32:2d} / {n64:2d}"
+            for name, a32, a64 in (("avg", f32_avg, f64_avg), ("max", f32_max, f64_max)):
+                ok32, ok64 = sel & ~f32_failed, sel & ~f64_failed
+                if ok32.any() and ok64.any():
+                    d = a32[ok32].mean() - a64[ok64].mean()
+                    worst = max(worst, abs(d))
+                    line += (
+                        f" | {name} {a32[ok32].mean():6.1f} / {a64[ok64].mean():6.1f} px ({d:+.1f})"
+                    )
+            print(line)
+    same = bool(np.all(f32_failed == f64_failed))
+    print(
+        f"  worst cell difference {worst:.2f} px, same failures: {same} "
+        f"-> float32 {'holds' if worst <= 0.5 and same else 'does not hold'} the accuracy "
+        "criterion (within 0.5 px, same failures)"
     )
 
 
@@ -237,6 +293,9 @@ def main():
     ap.add_argument("--skip-rendered", action="store_true")
     ap.add_argument("--skip-ideal", action="store_true")
     ap.add_argument("--skip-workers", action="store_true")
+    ap.add_argument(
+        "--float32", action="store_true", help="(b'): the ideal sweep again in float32, compared"
+    )
     ap.add_argument("--workers", type=int, default=2, help="(c): workers against 1")
     ap.add_argument("--pairs", type=int, default=1, help="(c): runs of each, alternating")
     ap.add_argument(
@@ -258,7 +317,10 @@ def main():
     if not args.skip_rendered:
         rendered(sc, renderer, goal, landmarks)
     if not args.skip_ideal:
-        ideal(sc, landmarks, args.seeds, devices, options)
+        runs = {"float64": ideal(sc, landmarks, args.seeds, devices, options)}
+        if args.float32:
+            runs["float32"] = ideal(sc, landmarks, args.seeds, devices, options, True)
+            precision_check(runs)
     if not args.skip_workers:
         workers(args.workers, args.pairs)
 

@@ -129,17 +129,19 @@ def test_warm_start_from_previous_plan_converges_fast(plans, features, camera):
         start_derivatives=ov.vehicles.StartDerivatives(thrust=u[0, 3], thrust_rate=tdot),
         max_iterations=5,
     )
-    cold = ov.optimize_trajectory(
+    # The cold start's cost, from the same problem's least-squares form (no solve to
+    # compile: the structured solver starts a cold solve from exactly this cost).
+    cold = ov.planning.least_squares.least_squares_problem(
         s1,
         GOAL,
         pts,
         pix,
         camera,
         T_F - off,
-        max_iterations=0,
         start_derivatives=ov.vehicles.StartDerivatives(thrust=u[0, 3], thrust_rate=tdot),
     )
-    assert float(warm.info.initial_cost) < float(cold.info.initial_cost)
+    cold_cost = ov.planning.least_squares.cost(cold.y0, cold.args)
+    assert float(warm.info.initial_cost) < float(cold_cost)
     assert float(warm.info.cost) <= float(warm.info.initial_cost)
     np.testing.assert_allclose(warm.position[0], s1.position, atol=1e-9)
 
