@@ -243,7 +243,7 @@ def run_ideal_trials(
       num_replans: scan length (default: enough for the largest t_f + margin);
         fixing it across calls avoids recompiles.
       single_precision: trace, compile and run the batch in float32 (as JAX does
-        without x64), the inputs cast to it. About 1.35× faster per trial on this
+        without x64), the inputs cast to it. 1.27–1.35× faster per trial on this
         project's CPU, but it does **not** hold the default scenario's accuracy:
         in the 32-seed ideal sweep OVS failed 33 of 224 trials in float32 and none
         in float64, cell means moved by up to 35 px (docs/benchmarks.md), so the
