@@ -3,9 +3,9 @@
 The features of a re-plan are the goal-image landmarks in the true camera's field of
 view, measured from the true pose with the trial's errors (pixel and depth noise, a
 wrong camera calibration; none by default, then they are the ground truth), and the
-goal pose is estimated from them (:mod:`.sensing`). The controller is the MPC
-re-planner (OVS, PBVS; :mod:`.mpc`) or the IBVS baseline (:mod:`ovs_jax.servoing.ibvs`,
-flown by :mod:`.velocity`). One trial is a ``while_loop`` over frames; a batch of
+goal pose is estimated from them (:mod:`.sensing`). The controller
+(:mod:`.ideal_controllers`) is the MPC re-planner (OVS, PBVS; :mod:`.mpc`) or the IBVS
+baseline (:mod:`ovs_jax.servoing.ibvs`, flown by :mod:`.velocity`). One trial is a ``while_loop`` over frames; a batch of
 trials (speeds × methods × seeds × error levels) is one ``vmap``-ped, compiled call,
 optionally sharded over JAX devices.
 """
