@@ -5,9 +5,9 @@ view, measured from the true pose with the trial's errors (pixel and depth noise
 wrong camera calibration; none by default, then they are the ground truth), and the
 goal pose is estimated from them (:mod:`.sensing`). The controller
 (:mod:`.ideal_controllers`) is the MPC re-planner (OVS, PBVS; :mod:`.mpc`) or the IBVS
-baseline (:mod:`ovs_jax.servoing.ibvs`, flown by :mod:`.velocity`). One trial is a ``while_loop`` over frames; a batch of
-trials (speeds × methods × seeds × error levels) is one ``vmap``-ped, compiled call,
-optionally sharded over JAX devices.
+baseline (:mod:`ovs_jax.servoing.ibvs`, flown by :mod:`.velocity`). One trial is a
+``while_loop`` over frames; a batch of trials (speeds × methods × seeds × error
+levels) is one ``vmap``-ped, compiled call, optionally sharded over JAX devices.
 """
 
 from __future__ import annotations
