@@ -335,9 +335,14 @@ def solve_structured(
             c.fresh, lambda: (c.cost, c.grad, c.hess), lambda: normal(c.s)
         )
         new_s, new_cost, damping, any_ok, done = iterate(c, cost, grad, hess, False)
-        it = c.iteration + 1
+        first = c.iteration == 0
+        # A non-finite cost at s0 stops before the first iteration, at s0.
+        bad_start = first & ~jnp.isfinite(cost)
+        new_s = jnp.where(bad_start, c.s, new_s)
+        new_cost = jnp.where(bad_start, cost, new_cost)
+        it = jnp.where(bad_start, 0, c.iteration + 1)
         status = status_after(cost, grad, done, it)
-        history = jnp.where(c.iteration == 0, jnp.full_like(c.history, cost), c.history)
+        history = jnp.where(first, jnp.full_like(c.history, cost), c.history)
         return _Carry(
             new_s,
             new_cost,
@@ -347,18 +352,20 @@ def solve_structured(
             it,
             status,
             with_history(history, it, new_cost),
-            jnp.linalg.norm(grad),
+            jnp.where(bad_start, jnp.inf, jnp.linalg.norm(grad)),
             ~any_ok,
         )
 
-    # The start needs its cost only (for a status); the loop's first iteration
-    # evaluates the normal equations there.
-    cost0 = cost_of(s0)
-    status0 = jnp.where(
-        jnp.isfinite(cost0),
-        jnp.where(options.max_iterations == 0, SolverStatus.MAX_ITERATIONS, -1),
-        SolverStatus.NONFINITE,
-    ).astype(jnp.int32)
+    if options.max_iterations == 0:
+        cost0 = cost_of(s0)
+        status0 = jnp.where(
+            jnp.isfinite(cost0), SolverStatus.MAX_ITERATIONS, SolverStatus.NONFINITE
+        ).astype(jnp.int32)
+    else:
+        # The first iteration evaluates the normal equations, and with them the cost,
+        # at s0 (no separate cost evaluation of the start).
+        cost0 = jnp.asarray(jnp.nan, s0.dtype)
+        status0 = jnp.asarray(-1, jnp.int32)
     carry0 = _Carry(
         s0,
         cost0,
