@@ -256,8 +256,6 @@ def run_ideal_trials(
     Raises:
       TypeError, ValueError: inputs of the wrong type, length or value.
     """
-    if not isinstance(single_precision, bool):
-        raise TypeError(f"single_precision must be a bool, got {type(single_precision).__name__}")
     with _precision(single_precision):
         executable, args, b = _ideal_call(
             scenario,
@@ -278,7 +276,9 @@ def run_ideal_trials(
 
 def _precision(single: bool):
     """The context a batch is traced, compiled and run in: JAX's default precision,
-    or float32 (x64 off) for ``single``."""
+    or float32 (x64 off) for ``single`` (a bool, else TypeError)."""
+    if not isinstance(single, bool):
+        raise TypeError(f"single_precision must be a bool, got {type(single).__name__}")
     return jax.enable_x64(False) if single else contextlib.nullcontext()
 
 
@@ -406,7 +406,7 @@ def compile_ideal_trials(
     """Compile :func:`run_ideal_trials` for ``num_trials`` trials ahead of time (for
     timing compilation separately); later calls with these shapes reuse it."""
     n = check_int(num_trials, "num_trials", minimum=1)
-    with _precision(bool(single_precision)):
+    with _precision(single_precision):
         _ideal_call(
             scenario,
             landmarks,
@@ -418,7 +418,7 @@ def compile_ideal_trials(
             options,
             devices,
             num_replans,
-            bool(single_precision),
+            single_precision,
         )
 
 
