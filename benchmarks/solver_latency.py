@@ -6,8 +6,11 @@ machine phases (this machine's speed drifts by up to 2x within minutes):
 
   (a) the prepared re-planner (``ovs_jax.simulation.Replanner``), warm MPC re-plan
       (previous plan shifted by 0.1 s, the state perturbed as by force noise),
-      converged mode (to rtol 1e-3, at most 10 iterations), and the same re-plan
-      through the one-shot ``optimize_trajectory`` (input checks, packing);
+      converged mode (to rtol 1e-3, at most 10 iterations), returning lean plans as
+      the closed loops use it (``lean=True``: curves, positions, status); the same
+      with full plans (every sampled state, control and the image error); and the
+      same re-plan through the one-shot ``optimize_trajectory`` (input checks,
+      packing, full plan);
   (b) the prepared re-planner with k = 1 and k = 2 real-time iterations, and k = 0
       (the fixed cost: boundary conditions, warm-start fit, outputs);
   (c) per-iteration cost, exact structured normal equations vs a forward-difference
@@ -107,11 +110,13 @@ def main():
     features = ov.planning.Features(pts, pix, np.ones(m))
     weights = ov.Weights()
 
-    def replanner(iterations):
+    def replanner(iterations, lean=True):
         rti = None if iterations == "converge" else iterations
-        return Replanner(vehicle, cam, weights, ov.MPCOptions(realtime_iterations=rti))
+        options = ov.MPCOptions(realtime_iterations=rti)
+        return Replanner(vehicle, cam, weights, options, lean=lean)
 
     planners = {k: replanner(k) for k in ("converge", 0, 1, 2)}
+    planners["full"] = replanner("converge", lean=False)
 
     def prepared(k):
         return lambda: planners[k].replan(s1, goal, features, horizon, plan, off)
@@ -145,6 +150,7 @@ def main():
     res = timed_interleaved(
         {
             "prepared": prepared("converge"),
+            "full": prepared("full"),
             "one_shot": one_shot,
             "k0": prepared(0),
             "k1": prepared(1),
@@ -154,6 +160,7 @@ def main():
     )
     ta, ra = res["prepared"]
     t_one, _ = res["one_shot"]
+    t_full, _ = res["full"]
     tk0, tk1, tk2 = res["k0"][0], res["k1"][0], res["k2"][0]
 
     per_iter = timed_interleaved(
@@ -209,6 +216,7 @@ def main():
         f"{int(ra.info.num_iterations)} iterations (converged mode)"
     )
     print(f"(a) prepared re-planner, converged mode:   {ta * 1e3:7.2f} ms median  (target <= 1.0)")
+    print(f"    the same, full plans:                   {t_full * 1e3:7.2f} ms")
     print(
         f"    one-shot optimize_trajectory, same:     {t_one * 1e3:7.2f} ms  -> prepared "
         f"{t_one / ta:.2f}x faster"

@@ -22,6 +22,7 @@ PACKAGE_DIR = Path(ovs_jax.__file__).parent
 STAGE_RANK = {
     "validation": 0,
     "runtime": 1,
+    "compilation": 1,
     "geometry": 1,
     "vehicles": 2,
     "planning": 3,

@@ -19,6 +19,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ..compilation import jit
 from ..geometry.camera import DEFAULT_NEAR, Camera, world_to_camera
 from ..validation import as_float_array, check_int, check_positive, default_float, is_concrete
 from ..vehicles.defaults import default_vehicle
@@ -226,7 +227,7 @@ def compiled_solve(axes: tuple, config: PlannerConfig, layout: PackedLayout | No
         def from_leaves(treedef, leaves):
             return solve(jax.tree_util.tree_unflatten(treedef, leaves), config)
 
-        @functools.partial(jax.jit, static_argnums=0)
+        @jit(static_argnums=0)
         def leaves_fn(treedef, leaves):
             if batched:
                 return jax.vmap(lambda ls: from_leaves(treedef, ls), in_axes=(list(axes),))(leaves)
@@ -239,7 +240,7 @@ def compiled_solve(axes: tuple, config: PlannerConfig, layout: PackedLayout | No
             return jax.vmap(lambda b: solve(unpack_problem(layout, flat, b), config))(flat_batched)
         return solve(unpack_problem(layout, flat, flat_batched), config)
 
-    return jax.jit(packed_fn)
+    return jit(packed_fn)
 
 
 def optimize_trajectory(

@@ -21,6 +21,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, PartitionSpec
 
+from ..compilation import compile_lowered
 from ..geometry.camera import Camera
 from ..perception.landmarks import Landmarks
 from ..servoing.ibvs import IBVSGains
@@ -388,7 +389,7 @@ def _ideal_executable(options: MPCOptions, num_replans: int, n_dev: int, control
     key = (options, num_replans, n_dev, controller, tree, avals)
     if key not in _EXECUTABLES:
         fn = _ideal_fn(options, num_replans, n_dev, controller)
-        _EXECUTABLES[key] = fn.lower(*args).compile()
+        _EXECUTABLES[key] = compile_lowered(fn.lower(*args))
     return _EXECUTABLES[key]
 
 

@@ -44,6 +44,7 @@ from typing import Any, NamedTuple
 import jax
 import jax.numpy as jnp
 
+from ..compilation import jit
 from ..geometry.camera import Camera, in_view, project_points
 from ..planning import bezier as bz
 from ..planning.optimize import solve
@@ -60,6 +61,7 @@ __all__ = [
     "execute_plan_jit",
     "landmark_view",
     "landmark_view_jit",
+    "lean_plan",
     "mpc_problem",
     "plan_ok",
     "plan_step",
@@ -168,13 +170,33 @@ def plan_step(problem: PlanningProblem, options: MPCOptions) -> Trajectory:
     return dataclasses.replace(plan, info=dataclasses.replace(plan.info, cost_history=hist))
 
 
-def replan(inputs: ReplanInputs, options: MPCOptions) -> Trajectory:
-    """One MPC re-plan: :func:`plan_step` of :func:`mpc_problem` (pure, jittable)."""
-    return plan_step(mpc_problem(inputs), options)
+def lean_plan(plan: Trajectory) -> Trajectory:
+    """``plan`` with only what a closed loop reads: its ``times``, ``position``,
+    ``control_points``, ``t_f``, ``info`` and ``vehicle``; the other sampled fields
+    (velocity, rotation, angular velocity, controls, image error) are None
+    (``plan.at(t)`` evaluates states and controls from the curves). Returned from a
+    jitted function, it lets XLA drop the work of the fields left out: for the
+    paper-size warm re-plan, the image error of 65 samples × M features and the
+    flatness map's rates and controls."""
+    return dataclasses.replace(
+        plan,
+        velocity=None,
+        rotation=None,
+        angular_velocity=None,
+        controls=None,
+        image_error=None,
+    )
 
 
-replan_jit = jax.jit(replan, static_argnames=("options",))
-""":func:`replan`, jitted (``options`` static)."""
+def replan(inputs: ReplanInputs, options: MPCOptions, lean: bool = False) -> Trajectory:
+    """One MPC re-plan: :func:`plan_step` of :func:`mpc_problem` (pure, jittable);
+    with ``lean``, its :func:`lean_plan`."""
+    plan = plan_step(mpc_problem(inputs), options)
+    return lean_plan(plan) if lean else plan
+
+
+replan_jit = jit(replan, static_argnames=("options", "lean"))
+""":func:`replan`, jitted (``options`` and ``lean`` static)."""
 
 
 def replan_on_host(inputs: ReplanInputs, options: MPCOptions) -> Trajectory:
@@ -216,7 +238,7 @@ def execute_plan(state: State, plan: Trajectory, age, key, options: MPCOptions) 
     return Flight(final, positions, stages[:, 0])
 
 
-execute_plan_jit = jax.jit(execute_plan, static_argnames=("options",))
+execute_plan_jit = jit(execute_plan, static_argnames=("options",))
 """:func:`execute_plan`, jitted (``options`` static)."""
 landmark_view_jit = jax.jit(landmark_view)
 """:func:`landmark_view`, jitted."""

@@ -214,7 +214,11 @@ def run_rendered_trial(
         reference = jnp.zeros(3, dtype)
         replanner = None
     else:
-        replanner = Replanner(vehicle, camera, weights, options, max_features=m_max)
+        # The loop reads a plan's curves, status and positions; an observer may read
+        # the rest (states, controls, image error along the plan).
+        replanner = Replanner(
+            vehicle, camera, weights, options, max_features=m_max, lean=observer is None
+        )
     plan, age = None, 0.0
     rec = dict(t=[], err=[], gt=[], matches=[], inliers=[], visible=[], plans=[], rot=[])
     positions = [np.asarray(state.position)[None]]

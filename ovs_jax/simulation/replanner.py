@@ -23,7 +23,7 @@ from ..planning.problem import Features
 from ..planning.trajectory import Trajectory
 from ..validation import check_int, default_float
 from ..vehicles.state import HoverGoal, State
-from .mpc import ReplanInputs, replan_jit
+from .mpc import ReplanInputs, lean_plan, replan_jit
 from .types import MPCOptions
 
 __all__ = ["Replanner"]
@@ -41,6 +41,10 @@ class Replanner:
         iterations, n_k, N).
       max_features: the feature capacity M: every call passes ``(M, 3)`` points,
         ``(M, 2)`` pixels and an ``(M,)`` mask (default ``options.max_features``).
+      lean: return lean plans (:func:`ovs_jax.simulation.mpc.lean_plan`: times,
+        positions, control points, t_f, info; the other sampled fields None), the
+        work of the rest left out of the compiled call. What a closed loop needs
+        (it flies the curves and checks the status); default False.
 
     Raises:
       TypeError, ValueError: a constant input of the wrong type or value.
@@ -61,6 +65,7 @@ class Replanner:
         options: MPCOptions,
         *,
         max_features: int | None = None,
+        lean: bool = False,
     ):
         weights = check_planner_constants(camera, vehicle, weights)
         if not isinstance(options, MPCOptions):
@@ -73,7 +78,10 @@ class Replanner:
             "max_features",
             minimum=1,
         )
+        if not isinstance(lean, bool):
+            raise TypeError(f"lean must be a bool, got {type(lean).__name__}")
         self.options = options
+        self.lean = lean
         self.vehicle = vehicle
         dtype = default_float()
         self._dtype = dtype
@@ -110,10 +118,21 @@ class Replanner:
 
     def _call(self, state, goal, features, horizon, previous, age):
         dtype = self._dtype
-        args = jax.tree_util.tree_map(
-            lambda a: jnp.asarray(a, dtype), (state, goal, features, horizon, age)
+
+        def leaf(a):
+            # JAX arrays (and tracers) of the working dtype pass as they are, others
+            # are cast; Python and NumPy values become host arrays of that dtype (the
+            # jitted call moves them in one batch: no per-leaf device transfer, and
+            # no weak types, so one compiled program whatever mix the caller passes).
+            if isinstance(a, jax.Array):
+                return a if a.dtype == dtype else a.astype(dtype)
+            return np.asarray(a, dtype)
+
+        state, goal, features, horizon, age = jax.tree_util.tree_map(
+            leaf, (state, goal, features, horizon, age)
         )
-        state, goal, features, horizon, age = args
+        if previous is not None:  # a re-plan reads only its curves: one program for all
+            previous = lean_plan(previous)
         camera, weights, vehicle = self._constant
         inputs = ReplanInputs(
             state=state,
@@ -126,4 +145,4 @@ class Replanner:
             previous=previous,
             age=age,
         )
-        return replan_jit(inputs, options=self.options)
+        return replan_jit(inputs, options=self.options, lean=self.lean)

@@ -12,12 +12,11 @@ stop the vehicle here (nothing is re-planned), only hitting the ground does.
 
 from __future__ import annotations
 
-import functools
-
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ..compilation import jit
 from ..perception.landmarks import Landmarks
 from ..planning import bezier as bz
 from ..planning.problem import Features
@@ -33,7 +32,7 @@ from .types import MPCOptions, Scenario, TrialRecord, check_trial_inputs
 __all__ = ["run_tracking_trial"]
 
 
-@functools.partial(jax.jit, static_argnames=("num_steps", "dt", "noise", "gains"))
+@jit(static_argnames=("num_steps", "dt", "noise", "gains"))
 def _track(state, plan: Trajectory, key, *, num_steps: int, dt: float, noise: float, gains):
     vehicle = plan.vehicle
     times = dt * jnp.arange(num_steps, dtype=state.position.dtype)
@@ -139,7 +138,7 @@ def run_tracking_trial(
             replan_rotations=r0[None],
             effort=vehicle.effort_metrics(np.zeros((0, vehicle.num_controls))),
         )
-    replanner = Replanner(vehicle, camera, weights, options, max_features=mask.shape[0])
+    replanner = Replanner(vehicle, camera, weights, options, max_features=mask.shape[0], lean=True)
     plan = replanner.plan(state, HoverGoal(goal_p, goal_yaw), Features(pts, gpix, mask), t_f)
     s = options.steps_per_replan
     n_rep = options.num_replans(t_f)

@@ -18,6 +18,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
+from ..compilation import jit
 from ..geometry.camera import Camera
 from ..geometry.rotations import yaw_rotation
 from ..servoing.ibvs import (
@@ -99,5 +100,5 @@ def ibvs_step(
     )
 
 
-ibvs_step_jit = jax.jit(ibvs_step, static_argnames=("options", "gains"))
+ibvs_step_jit = jit(ibvs_step, static_argnames=("options", "gains"))
 """:func:`ibvs_step`, jitted (``options`` and ``gains`` static)."""

@@ -24,9 +24,19 @@ def test_warm_started_replans_continue_the_flown_plan():
     replanner = Replanner(sc.vehicle, sc.camera, ov.Weights(), opts)
     features = replanner.features(pts, pix)
     plan = replanner.plan(state, goal, features, 3.0)
+    lean = Replanner(sc.vehicle, sc.camera, ov.Weights(), opts, lean=True)
     for i in range(4):
         state = mpc.execute_plan(state, plan, 0.0, jax.random.PRNGKey(0), opts).state
         new = replanner.replan(state, goal, features, 3.0 - 0.1 * (i + 1), plan, 0.1)
+        if i == 0:
+            # The lean plan of the same re-plan, from host (NumPy, Python float)
+            # inputs: the same curves and positions, the other samples left out.
+            host = jax.tree_util.tree_map(np.asarray, (state, goal, features))
+            slim = lean.replan(*host, 3.0 - 0.1, plan, np.asarray(0.1))
+            np.testing.assert_allclose(slim.control_points, new.control_points, atol=1e-10)
+            np.testing.assert_allclose(slim.position, new.position, atol=1e-10)
+            assert slim.rotation is None and slim.controls is None
+            assert int(slim.info.status) == int(new.info.status)
         assert float(new.info.initial_cost) < float(plan.info.cost), i
         assert int(new.info.status) != ov.SolverStatus.NONFINITE
         k = int(new.info.num_iterations)
@@ -48,6 +58,8 @@ def test_the_replanner_checks_its_constant_inputs_once():
         Replanner(sc.vehicle, sc.camera, w.replace(image=float("nan")), opts)
     with pytest.raises(ValueError, match="max_features"):
         Replanner(sc.vehicle, sc.camera, w, opts, max_features=0)
+    with pytest.raises(TypeError, match="lean"):
+        Replanner(sc.vehicle, sc.camera, w, opts, lean=1)
     replanner = Replanner(sc.vehicle, sc.camera, w, opts, max_features=4)
     feats = replanner.features(np.ones((3, 3)), np.ones((3, 2)))
     assert np.asarray(feats.mask).tolist() == [1.0, 1.0, 1.0, 0.0]

@@ -1,0 +1,99 @@
+"""How this package compiles its solver programs: :func:`jit`, a drop-in for
+``jax.jit`` that passes :data:`COMPILER_OPTIONS` to XLA, and
+:func:`compile_lowered` for ahead-of-time compilation with the same options.
+
+XLA's CPU backend compiles fusions with its newer MLIR "fusion emitters" by
+default. The planning and closed-loop programs of this package are hundreds of
+small fusions (Bézier contractions, per-sample image terms, Cholesky solves), and
+for them the older emitters take about half the compile time at the same run
+time: measured on a 2-core x86-64 CPU (JAX 0.10.2, paper-size warm re-plan, one
+pinned core, the two programs jitted side by side in one process and timed
+interleaved), compile 8.6 s instead of 15.6 s (converged mode), 6.9 s instead of
+14.7 s (one real-time iteration), run time within ±6 % (5.99 vs 5.62 ms, 3.92 vs
+3.79 ms), plans equal to 3e-13. The option is a field of XLA's debug options, which
+every backend accepts and a GPU compile ignores. A jaxlib that does not know it
+(older or newer than this package was measured with) answers ``No such compile
+option``; the program is then compiled once more without it, and so are the later
+ones (one warning).
+"""
+
+from __future__ import annotations
+
+import functools
+import warnings
+
+import jax
+
+__all__ = ["COMPILER_OPTIONS", "compile_lowered", "jit"]
+
+COMPILER_OPTIONS: dict = {"xla_cpu_use_fusion_emitters": False}
+"""XLA options of the package's jitted programs (see the module docstring)."""
+
+_supported = [True]
+
+
+def _unsupported(err: Exception) -> bool:
+    if "No such compile option" not in str(err):
+        return False
+    if _supported[0]:
+        warnings.warn(
+            f"this jaxlib does not know the compile options {sorted(COMPILER_OPTIONS)}; "
+            "compiling without them (longer compile times on the CPU)",
+            RuntimeWarning,
+            stacklevel=4,
+        )
+    _supported[0] = False
+    return True
+
+
+def _nested(err: Exception) -> bool:
+    return "can only be passed to top-level" in str(err)
+
+
+class _Jitted:
+    """A jitted function compiled with :data:`COMPILER_OPTIONS` where it is called at
+    the top level; inside another trace (jit, grad, vmap of a caller), where JAX
+    accepts compile options only on the outermost jit, the plain ``jax.jit`` of the
+    same function is traced instead. Attributes (``lower``, ``trace``, ...) are
+    those of the tuned ``jax.jit``."""
+
+    def __init__(self, fn, jit_kwargs):
+        self._plain = jax.jit(fn, **jit_kwargs)
+        self._tuned = jax.jit(fn, compiler_options=COMPILER_OPTIONS, **jit_kwargs)
+        functools.update_wrapper(self, fn)
+
+    def __call__(self, *args, **kwargs):
+        if _supported[0]:
+            try:
+                return self._tuned(*args, **kwargs)
+            except ValueError as err:
+                if not _nested(err):
+                    raise
+            except jax.errors.JaxRuntimeError as err:
+                if not _unsupported(err):
+                    raise
+        return self._plain(*args, **kwargs)
+
+    def __getattr__(self, name):
+        return getattr(self.__dict__["_tuned"], name)
+
+
+def jit(fn=None, **jit_kwargs):
+    """``jax.jit(fn, **jit_kwargs)`` compiled with :data:`COMPILER_OPTIONS` (usable
+    as a decorator, with or without keyword arguments): the same semantics and
+    signature as ``jax.jit``'s; inside another trace it is inlined as ``jax.jit``
+    would be."""
+    if fn is None:
+        return functools.partial(jit, **jit_kwargs)
+    return _Jitted(fn, jit_kwargs)
+
+
+def compile_lowered(lowered):
+    """``lowered.compile()`` (a ``jax.stages.Lowered``) with :data:`COMPILER_OPTIONS`."""
+    if _supported[0]:
+        try:
+            return lowered.compile(compiler_options=COMPILER_OPTIONS)
+        except jax.errors.JaxRuntimeError as err:
+            if not _unsupported(err):
+                raise
+    return lowered.compile()

@@ -1,0 +1,42 @@
+"""The package's jit with its XLA compile options (ovs_jax.compilation)."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from ovs_jax import compilation
+
+
+def test_jit_compiles_with_the_options_and_matches_jax_jit():
+    f = compilation.jit(lambda x, n: jnp.cumsum(x**2) * n, static_argnames=("n",))
+    x = jnp.linspace(0.0, 1.0, 7)
+    np.testing.assert_array_equal(f(x, n=3), jax.jit(lambda x: jnp.cumsum(x**2) * 3)(x))
+    # the ahead-of-time path compiles with the same options
+    run = compilation.compile_lowered(jax.jit(jnp.sin).lower(x))
+    np.testing.assert_array_equal(run(x), jnp.sin(x))
+
+
+def test_an_unknown_compile_option_falls_back_with_one_warning(monkeypatch):
+    """A jaxlib that does not know an option: compiled without it, warned once."""
+    monkeypatch.setattr(compilation, "COMPILER_OPTIONS", {"xla_cpu_no_such_option": True})
+    monkeypatch.setattr(compilation, "_supported", [True])
+    f = compilation.jit(lambda x: 2.0 * x)
+    with pytest.warns(RuntimeWarning, match="does not know the compile options"):
+        np.testing.assert_array_equal(f(jnp.ones(3)), 2.0 * np.ones(3))
+    assert compilation._supported == [False]
+    g = compilation.jit(lambda x: x + 1.0)  # later programs: straight to the fallback
+    np.testing.assert_array_equal(g(jnp.ones(2)), 2.0 * np.ones(2))
+    low = jax.jit(jnp.cos).lower(jnp.zeros(2))
+    np.testing.assert_array_equal(compilation.compile_lowered(low)(jnp.zeros(2)), np.ones(2))
+
+
+def test_inside_another_trace_the_plain_jit_is_inlined():
+    """JAX refuses compile options on a nested jit; the wrapper traces the plain one."""
+    f = compilation.jit(lambda x: jnp.sum(jnp.sin(x)))
+    x = jnp.linspace(0.0, 1.0, 5)
+    np.testing.assert_allclose(jax.jit(jax.grad(f))(x), jnp.cos(x), rtol=1e-14)
+    np.testing.assert_allclose(jax.vmap(f)(x[:, None]), jnp.sin(x), rtol=1e-14)
+    assert f._cache_size() == 0  # never compiled at the top level
+    f(x)
+    assert f._cache_size() == 1
