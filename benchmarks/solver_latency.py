@@ -15,7 +15,9 @@ machine phases (this machine's speed drifts by up to 2x within minutes):
       (the fixed cost: boundary conditions, warm-start fit, outputs);
   (c) per-iteration cost, exact structured normal equations vs a forward-difference
       Jacobian (the paper's method): (t(k = 2) - t(k = 0)) / 2 of real-time
-      iterations, fixed cost excluded;
+      iterations, fixed cost excluded; each compiled as ``optimize_trajectory``
+      compiles it (the forward-difference solve with XLA's default options, under
+      which it runs faster; ``ovs_jax.compilation``);
   (d) optimistix.LevenbergMarquardt on the public residual
       (``ovs_jax.planning.least_squares.residual``) of the same re-plan, from the
       same warm start, to the cost (a) reaches: the fewest max_steps that get there;

@@ -10,7 +10,10 @@ time: measured on a 2-core x86-64 CPU (JAX 0.10.2, paper-size warm re-plan, one
 pinned core, the two programs jitted side by side in one process and timed
 interleaved), compile 8.6 s instead of 15.6 s (converged mode), 6.9 s instead of
 14.7 s (one real-time iteration), run time within ±6 % (5.99 vs 5.62 ms, 3.92 vs
-3.79 ms), plans equal to 3e-13. The option is a field of XLA's debug options, which
+3.79 ms), plans equal to 3e-13. Not every program gains: a solve with the paper's
+forward-difference Jacobian (49 residual passes an iteration) ran 1.7× slower per
+iteration with the option (42.9 against 25.2 ms), so ``optimize_trajectory`` compiles
+that one with XLA's defaults; :func:`xla_defaults` does the same for any block. The option is a field of XLA's debug options, which
 every backend accepts and a GPU compile ignores. A jaxlib that does not know it
 (older or newer than this package was measured with) answers ``No such compile
 option``; the program is then compiled once more without it, and so are the later
@@ -19,17 +22,37 @@ ones (one warning).
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import warnings
 
 import jax
 
-__all__ = ["COMPILER_OPTIONS", "compile_lowered", "jit"]
+__all__ = ["COMPILER_OPTIONS", "compile_lowered", "jit", "xla_defaults"]
 
 COMPILER_OPTIONS: dict = {"xla_cpu_use_fusion_emitters": False}
 """XLA options of the package's jitted programs (see the module docstring)."""
 
 _supported = [True]
+_disabled = [0]
+
+
+@contextlib.contextmanager
+def xla_defaults():
+    """Inside this block the package's programs are compiled (and called) without
+    :data:`COMPILER_OPTIONS`, with XLA's defaults: for A/B measurements, and for
+    programs the options do not suit (a forward-difference Jacobian's solve, 49
+    residual passes per iteration, ran 1.7× slower per iteration with them). A
+    program compiled both ways keeps both executables."""
+    _disabled[0] += 1
+    try:
+        yield
+    finally:
+        _disabled[0] -= 1
+
+
+def _enabled() -> bool:
+    return _supported[0] and not _disabled[0]
 
 
 def _unsupported(err: Exception) -> bool:
@@ -63,7 +86,7 @@ class _Jitted:
         functools.update_wrapper(self, fn)
 
     def __call__(self, *args, **kwargs):
-        if _supported[0]:
+        if _enabled():
             try:
                 return self._tuned(*args, **kwargs)
             except ValueError as err:
@@ -89,8 +112,9 @@ def jit(fn=None, **jit_kwargs):
 
 
 def compile_lowered(lowered):
-    """``lowered.compile()`` (a ``jax.stages.Lowered``) with :data:`COMPILER_OPTIONS`."""
-    if _supported[0]:
+    """``lowered.compile()`` (a ``jax.stages.Lowered``) with :data:`COMPILER_OPTIONS`
+    (outside :func:`xla_defaults`)."""
+    if _enabled():
         try:
             return lowered.compile(compiler_options=COMPILER_OPTIONS)
         except jax.errors.JaxRuntimeError as err:

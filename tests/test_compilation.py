@@ -40,3 +40,12 @@ def test_inside_another_trace_the_plain_jit_is_inlined():
     assert f._cache_size() == 0  # never compiled at the top level
     f(x)
     assert f._cache_size() == 1
+
+
+def test_xla_defaults_compiles_a_second_program_without_the_options():
+    f = compilation.jit(lambda x: jnp.tanh(x) * 3.0)
+    x = jnp.linspace(-1.0, 1.0, 4)
+    y = f(x)
+    with compilation.xla_defaults():
+        np.testing.assert_allclose(f(x), y, rtol=1e-15)
+    assert f._plain._cache_size() == 1 and f._cache_size() == 1

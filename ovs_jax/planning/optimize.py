@@ -19,7 +19,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ..compilation import jit
+from ..compilation import jit as _jit
 from ..geometry.camera import DEFAULT_NEAR, Camera, world_to_camera
 from ..validation import as_float_array, check_int, check_positive, default_float, is_concrete
 from ..vehicles.defaults import default_vehicle
@@ -222,12 +222,16 @@ def compiled_solve(axes: tuple, config: PlannerConfig, layout: PackedLayout | No
     ``layout`` (see :func:`pack_problem`) it takes the packed arrays ``(unbatched (n,),
     batched (B, m))``; without, the problem's leaves as a list."""
     batched = any(a is not None for a in axes)
+    # The package's compile options suit the exact normal equations; the paper's
+    # forward-difference Jacobian (49 residual passes an iteration) ran 1.7x slower
+    # per iteration with them, so it gets XLA's defaults (ovs_jax.compilation).
+    jit = _jit if config.options.jacobian == "exact" else jax.jit
     if layout is None:
 
         def from_leaves(treedef, leaves):
             return solve(jax.tree_util.tree_unflatten(treedef, leaves), config)
 
-        @jit(static_argnums=0)
+        @functools.partial(jit, static_argnums=0)
         def leaves_fn(treedef, leaves):
             if batched:
                 return jax.vmap(lambda ls: from_leaves(treedef, ls), in_axes=(list(axes),))(leaves)
