@@ -13,8 +13,10 @@ interleaved), compile 8.6 s instead of 15.6 s (converged mode), 6.9 s instead of
 3.79 ms), plans equal to 3e-13. Not every program gains: a solve with the paper's
 forward-difference Jacobian (49 residual passes an iteration) ran 1.7× slower per
 iteration with the option (42.9 against 25.2 ms), so ``optimize_trajectory`` compiles
-that one with XLA's defaults; :func:`xla_defaults` does the same for any block. The option is a field of XLA's debug options, which
-every backend accepts and a GPU compile ignores. A jaxlib that does not know it
+that one with XLA's defaults; :func:`xla_defaults` does the same for any block.
+
+The option is a field of XLA's debug options, which every backend accepts and a GPU
+compile ignores. A jaxlib that does not know it
 (older or newer than this package was measured with) answers ``No such compile
 option``; the program is then compiled once more without it, and so are the later
 ones (one warning).
