@@ -16,10 +16,9 @@ iteration with the option (42.9 against 25.2 ms), so ``optimize_trajectory`` com
 that one with XLA's defaults; :func:`xla_defaults` does the same for any block.
 
 The option is a field of XLA's debug options, which every backend accepts and a GPU
-compile ignores. A jaxlib that does not know it
-(older or newer than this package was measured with) answers ``No such compile
-option``; the program is then compiled once more without it, and so are the later
-ones (one warning).
+compile ignores. A jaxlib that does not know it (older or newer than this package
+was measured with) answers ``No such compile option``; the program is then compiled
+once more without it, and so are the later ones (one warning).
 """
 
 from __future__ import annotations

@@ -19,7 +19,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ..compilation import jit as _jit
+from .. import compilation
 from ..geometry.camera import DEFAULT_NEAR, Camera, world_to_camera
 from ..validation import as_float_array, check_int, check_positive, default_float, is_concrete
 from ..vehicles.defaults import default_vehicle
@@ -225,7 +225,7 @@ def compiled_solve(axes: tuple, config: PlannerConfig, layout: PackedLayout | No
     # The package's compile options suit the exact normal equations; the paper's
     # forward-difference Jacobian (49 residual passes an iteration) ran 1.7x slower
     # per iteration with them, so it gets XLA's defaults (ovs_jax.compilation).
-    jit = _jit if config.options.jacobian == "exact" else jax.jit
+    jit = compilation.jit if config.options.jacobian == "exact" else jax.jit
     if layout is None:
 
         def from_leaves(treedef, leaves):

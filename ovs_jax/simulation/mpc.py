@@ -43,6 +43,7 @@ from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from ..compilation import jit
 from ..geometry.camera import Camera, in_view, project_points
@@ -57,6 +58,7 @@ from .types import MPCOptions
 __all__ = [
     "Flight",
     "Sensed",
+    "cast_leaves",
     "execute_plan",
     "execute_plan_jit",
     "landmark_view",
@@ -199,12 +201,24 @@ replan_jit = jit(replan, static_argnames=("options", "lean"))
 """:func:`replan`, jitted (``options`` and ``lean`` static)."""
 
 
+def cast_leaves(tree, dtype):
+    """Every leaf of ``tree`` as an array of ``dtype`` for a jitted call: JAX arrays
+    (and tracers) of that dtype as they are, others cast; Python and NumPy values as
+    host arrays (the jitted call moves them in one batch: no per-leaf device transfer,
+    and no weak types, so one compiled program whatever mix the caller passes)."""
+
+    def leaf(a):
+        if isinstance(a, jax.Array):
+            return a if a.dtype == dtype else a.astype(dtype)
+        return np.asarray(a, dtype)
+
+    return jax.tree_util.tree_map(leaf, tree)
+
+
 def replan_on_host(inputs: ReplanInputs, options: MPCOptions) -> Trajectory:
     """:func:`replan` (jitted) on inputs of host values, their arrays converted to JAX's
-    default float."""
-    dtype = jnp.result_type(float)
-    inputs = jax.tree_util.tree_map(lambda a: jnp.asarray(a, dtype), inputs)
-    return replan_jit(inputs, options=options)
+    default float (:func:`cast_leaves`)."""
+    return replan_jit(cast_leaves(inputs, jnp.result_type(float)), options=options)
 
 
 class Flight(NamedTuple):

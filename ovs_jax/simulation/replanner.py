@@ -23,7 +23,7 @@ from ..planning.problem import Features
 from ..planning.trajectory import Trajectory
 from ..validation import check_int, default_float
 from ..vehicles.state import HoverGoal, State
-from .mpc import ReplanInputs, lean_plan, replan_jit
+from .mpc import ReplanInputs, cast_leaves, lean_plan, replan_jit
 from .types import MPCOptions
 
 __all__ = ["Replanner"]
@@ -117,19 +117,8 @@ class Replanner:
         return self._call(state, goal, features, horizon, previous, age)
 
     def _call(self, state, goal, features, horizon, previous, age):
-        dtype = self._dtype
-
-        def leaf(a):
-            # JAX arrays (and tracers) of the working dtype pass as they are, others
-            # are cast; Python and NumPy values become host arrays of that dtype (the
-            # jitted call moves them in one batch: no per-leaf device transfer, and
-            # no weak types, so one compiled program whatever mix the caller passes).
-            if isinstance(a, jax.Array):
-                return a if a.dtype == dtype else a.astype(dtype)
-            return np.asarray(a, dtype)
-
-        state, goal, features, horizon, age = jax.tree_util.tree_map(
-            leaf, (state, goal, features, horizon, age)
+        state, goal, features, horizon, age = cast_leaves(
+            (state, goal, features, horizon, age), self._dtype
         )
         if previous is not None:  # a re-plan reads only its curves: one program for all
             previous = lean_plan(previous)
