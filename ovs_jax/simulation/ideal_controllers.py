@@ -16,7 +16,6 @@ from __future__ import annotations
 
 from typing import NamedTuple
 
-import jax
 import jax.numpy as jnp
 
 from ..servoing.ibvs import IBVSGains
@@ -24,26 +23,13 @@ from .mpc import ReplanInputs, execute_plan, plan_ok, replan, tree_where
 from .types import MPCOptions
 from .velocity import ibvs_step
 
-__all__ = ["FlownPlan", "IBVSController", "MPCController", "flown"]
-
-
-class FlownPlan(NamedTuple):
-    """What the ideal loop keeps of the plan being flown (the rest of a
-    :class:`~ovs_jax.planning.Trajectory` is never read, so XLA drops its work)."""
-
-    control_points: jax.Array  # (n_k, m)
-    t_f: jax.Array  # ()
-    vehicle: object
-    position: jax.Array  # (N+1, 3) the planned path, recorded
-
-
-def flown(plan) -> FlownPlan:
-    """The :class:`FlownPlan` of a :class:`~ovs_jax.planning.Trajectory`."""
-    return FlownPlan(plan.control_points, plan.t_f, plan.vehicle, plan.position)
+__all__ = ["IBVSController", "MPCController"]
 
 
 class MPCController(NamedTuple):
-    """OVS/PBVS in the loop: re-plan (warm) at every frame, fly the plan."""
+    """OVS/PBVS in the loop: re-plan (warm) at every frame, fly the plan. The plans
+    are lean (:func:`ovs_jax.simulation.mpc.lean_plan`: the loop reads their curves,
+    status and positions, so XLA drops the rest of their work)."""
 
     weights: object
     options: MPCOptions
@@ -56,7 +42,7 @@ class MPCController(NamedTuple):
     def start(self, t_f, measured, fixed, camera):
         """The carry of the first frame: the cold plan over ``t_f`` from the start of
         ``fixed`` (an :class:`~ovs_jax.simulation.ideal.IdealScene`) and its age 0."""
-        plan = flown(self._replan(fixed, measured, camera, fixed.start, t_f, None, 0.0))
+        plan = self._replan(fixed, measured, camera, fixed.start, t_f, None, 0.0)
         return (plan, jnp.zeros((), fixed.points.dtype))
 
     def _replan(self, fixed, measured, camera, state, horizon, previous, age):
@@ -71,7 +57,7 @@ class MPCController(NamedTuple):
             previous=previous,
             age=age,
         )
-        return replan(inputs, self.options)
+        return replan(inputs, self.options, lean=True)
 
     def act(self, carry, state, measured, t, t_f, key, fixed, camera):
         """One frame at time ``t``: re-plan (warm, over ``max(t_f - t, min_horizon)``)
@@ -83,7 +69,7 @@ class MPCController(NamedTuple):
         horizon = jnp.maximum(t_f - t, self.options.min_horizon)
         new = self._replan(fixed, measured, camera, state, horizon, plan, age)
         ok = plan_ok(new)
-        plan = tree_where(ok, flown(new), plan)
+        plan = tree_where(ok, new, plan)
         age = jnp.where(ok, 0.0, age)
         flight = execute_plan(state, plan, age, key, self.options)
         return (plan, age + self.options.replan_period), flight, plan.position, ok
