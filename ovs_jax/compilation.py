@@ -15,6 +15,16 @@ forward-difference Jacobian (49 residual passes an iteration) ran 1.7× slower p
 iteration with the option (42.9 against 25.2 ms), so ``optimize_trajectory`` compiles
 that one with XLA's defaults; :func:`xla_defaults` does the same for any block.
 
+Tracing is part of the cost too. :func:`batched_like` builds the initial carry of a
+``while_loop`` so that, under ``vmap``, JAX's batching rule for the loop traces its
+body once: the rule iterates to a fixed point over which carry entries are batched,
+and a carry that starts partly unbatched (zeros, counters, a shared start state) but
+becomes batched after one iteration costs a second trace of the whole body. For the
+ideal closed loop (a batch of 32 trials; its trial loop, the solver's loops and the
+line search inside) the second passes took 8–9 s of ~21.5 s of tracing and
+lowering (fresh processes on the 2-core CPU, alternating: 21.4 / 21.6 s without,
+13.5 / 12.7 s with; the same results to the last bit).
+
 The option is a field of XLA's debug options, which every backend accepts and a GPU
 compile ignores. A jaxlib that does not know it (older or newer than this package
 was measured with) answers ``No such compile option``; the program is then compiled
@@ -28,8 +38,9 @@ import functools
 import warnings
 
 import jax
+import jax.numpy as jnp
 
-__all__ = ["COMPILER_OPTIONS", "compile_lowered", "jit", "xla_defaults"]
+__all__ = ["COMPILER_OPTIONS", "batched_like", "compile_lowered", "jit", "xla_defaults"]
 
 COMPILER_OPTIONS: dict = {"xla_cpu_use_fusion_emitters": False}
 """XLA options of the package's jitted programs (see the module docstring)."""
@@ -122,3 +133,18 @@ def compile_lowered(lowered):
             if not _unsupported(err):
                 raise
     return lowered.compile()
+
+
+def batched_like(tree, ref):
+    """``tree`` with the same values, each leaf made a function of the scalar ``ref``:
+    ``select(False, ref, leaf)`` (XLA folds it away; ``ref``'s value, even NaN, never
+    reaches the result). Under ``vmap`` every leaf is then batched wherever ``ref``
+    is, so a ``while_loop`` started from it has its carry batched from the first
+    iteration and the loop's body is traced once, not twice (see the module
+    docstring). Leaves: arrays of any shape and dtype; ``ref``: a ``()`` array."""
+
+    def tie(leaf):
+        leaf = jnp.asarray(leaf)
+        return jnp.where(False, jnp.asarray(ref).astype(leaf.dtype), leaf)
+
+    return jax.tree_util.tree_map(tie, tree)

@@ -49,3 +49,23 @@ def test_xla_defaults_compiles_a_second_program_without_the_options():
     with compilation.xla_defaults():
         np.testing.assert_allclose(f(x), y, rtol=1e-15)
     assert f._plain._cache_size() == 1 and f._cache_size() == 1
+
+
+def test_batched_like_keeps_values_and_follows_the_batch_of_its_reference():
+    tree = (jnp.asarray(3, jnp.int32), jnp.asarray(True), jnp.arange(4.0), jnp.zeros((2, 2)))
+    for ref in (jnp.asarray(7.0), jnp.asarray(jnp.nan), jnp.asarray(-jnp.inf)):
+        out = compilation.batched_like(tree, ref)  # the reference's value never leaks
+        for a, b in zip(out, tree, strict=True):
+            assert a.dtype == b.dtype and a.shape == b.shape
+            np.testing.assert_array_equal(a, b)
+    # under vmap every leaf carries the reference's batch dimension
+    out = jax.vmap(lambda r: compilation.batched_like(tree, r))(jnp.arange(5.0))
+    assert [a.shape for a in out] == [(5,), (5,), (5, 4), (5, 2, 2)]
+
+    def count_down(n):  # a while_loop started from a carry tied to its batched input
+        init = compilation.batched_like((jnp.asarray(0, jnp.int32), jnp.zeros(())), n)
+        return jax.lax.while_loop(lambda c: c[0] < n, lambda c: (c[0] + 1, c[1] + 0.5), init)
+
+    steps, total = jax.jit(jax.vmap(count_down))(jnp.array([0, 3, 5], jnp.int32))
+    np.testing.assert_array_equal(steps, [0, 3, 5])
+    np.testing.assert_array_equal(total, [0.0, 1.5, 2.5])

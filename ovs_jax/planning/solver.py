@@ -37,6 +37,8 @@ import jax
 import jax.numpy as jnp
 import jax.scipy.linalg  # noqa: F401  (jax.scipy.linalg.cho_solve)
 
+from ..compilation import batched_like
+
 __all__ = [
     "SolverInfo",
     "SolverOptions",
@@ -291,7 +293,7 @@ def solve_structured(
                 return j + 1, ok, trial
 
             idx, any_ok, new_cost = jax.lax.while_loop(
-                untried, shorter, (jnp.asarray(0, jnp.int32), full_ok, full)
+                untried, shorter, (batched_like(jnp.asarray(0, jnp.int32), full), full_ok, full)
             )
             alpha = steps[idx]
             damping = jnp.where(
@@ -378,6 +380,8 @@ def solve_structured(
         jnp.asarray(jnp.inf, s0.dtype),
         jnp.asarray(False),
     )
+    # under vmap: every carry entry per problem from the start, the body traced once
+    carry0 = batched_like(carry0, s0.reshape(-1)[0])
     out = jax.lax.while_loop(lambda c: c.status < 0, body, carry0)
     info = SolverInfo(
         out.status, out.iteration, out.cost, out.history[0], out.history, out.grad_norm
@@ -446,6 +450,7 @@ def _solve_fixed(s0, cost_of, normal, iterate, status_after, with_history, optio
         jnp.asarray(jnp.inf, dtype),
         jnp.asarray(False),
     )
+    carry0 = batched_like(carry0, s0.reshape(-1)[0])  # under vmap: the body traced once
     out = jax.lax.fori_loop(0, k, body, carry0, unroll=k <= options.unroll_limit)
     info = SolverInfo(
         out.status, out.iteration, out.cost, out.history[0], out.history, out.grad_norm

@@ -21,7 +21,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, PartitionSpec
 
-from ..compilation import compile_lowered
+from ..compilation import batched_like, compile_lowered
 from ..geometry.camera import Camera
 from ..perception.landmarks import Landmarks
 from ..servoing.ibvs import IBVSGains
@@ -159,6 +159,9 @@ def _closed_loop_trial(
         nan,
         trace0,
     )
+    # every carry entry but the frame counter per trial from the start: under vmap the
+    # loop's body is then traced once (ovs_jax.compilation.batched_like)
+    init = (init[0], *batched_like(init[1:], t_f))
     _, state, _, _, failed, fail_t, trace = jax.lax.while_loop(
         lambda c: c[3] & (c[0] < r), body, init
     )

@@ -153,6 +153,7 @@ def measure_landmarks(
         believed,
         camera.body_to_camera,
         POSE_ITERATIONS,
+        unroll=False,  # one copy of the step in the trial program (same arithmetic)
     )
     goal = HoverGoal(position + r_wg @ pose[:3], yaw + pose[3])
     world = position + points_g @ r_wg.T

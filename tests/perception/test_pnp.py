@@ -100,6 +100,33 @@ def test_hand_jacobian_matches_autodiff():
     np.testing.assert_allclose(res, (np.asarray(proj) - pix) * sqrt_w[:, None], atol=1e-9)
 
 
+def test_rolled_gauss_newton_equals_the_unrolled_one():
+    """``unroll=False`` (the ideal loop's one copy of the step) is the same arithmetic."""
+    import jax
+
+    cam = ov.Camera.default()
+    rng = np.random.default_rng(1)
+    pts = rng.uniform([3, -2, -1], [7, 2, 1], (30, 3))
+    truth = np.array([0.2, -0.1, 0.05, 0.1])
+    pix = np.asarray(pnp.project_goal_camera(truth, pts, cam, cam.body_to_camera)[0])
+    pix = pix + rng.normal(0, 0.5, pix.shape)
+    mask = np.ones(30, bool)
+    start = np.zeros(4)
+
+    def run(unroll):
+        fn = jax.jit(
+            lambda p: pnp.gauss_newton_4dof(
+                p, np.zeros(30), mask, pts, pix, cam, cam.body_to_camera, 4, unroll=unroll
+            )
+        )
+        return fn(start)
+
+    (pose_a, err_a), (pose_b, err_b) = run(True), run(False)
+    np.testing.assert_allclose(pose_b, pose_a, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(err_b, err_a, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(pose_a, truth, atol=0.05)  # and it did converge
+
+
 def test_preemptive_ransac_survives_a_second_structure():
     """Correspondences from a rendered closed-loop frame (tests/data/pnp_two_modes.npz:
     235 matches, 151 consistent with the true goal, 59 with a pose 5 m away along a
