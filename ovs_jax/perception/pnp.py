@@ -306,13 +306,8 @@ def gauss_newton_4dof(
     the cost at the trial pose). A trial whose cost is not above the best so far
     becomes the best, and its (slightly damped) GN step the next trial; otherwise the
     next trial is halfway back to the best. The errors at the last trial decide on it.
-    Returns the pose and its errors ``(N,)``.
-
-    ``unroll``: the iterations as straight-line code (default, as the image front
-    end's goal pose runs them) or as a rolled loop: the same arithmetic with one copy
-    of the step in the program, less to trace and compile where the call sits in a
-    large program (every frame of the ideal closed loop: for a batch of 32 trials,
-    1.7 s less tracing and 4.4 s less XLA compilation, results identical)."""
+    Returns the pose and its errors ``(N,)``. ``unroll=False``: a rolled loop (the
+    same arithmetic, one copy of the step in the program: less to compile)."""
     if iterations == 0:
         return params, errors
     w = mask.astype(params.dtype)  # 0/1 weights: their square roots are themselves
@@ -325,11 +320,8 @@ def gauss_newton_4dof(
         delta = -jnp.linalg.solve(h + 1e-9 * (jnp.trace(h) + 1.0) * jnp.eye(4), g)
         ok = c <= c_best  # False for a NaN cost
         back = jnp.where(jnp.all(jnp.isfinite(trial)), 0.5 * (best + trial), best)
-        return (
-            jnp.where(ok, trial, best),
-            jnp.where(ok, c, c_best),
-            jnp.where(ok, trial + delta, back),
-        )
+        next_trial = jnp.where(ok, trial + delta, back)
+        return jnp.where(ok, trial, best), jnp.where(ok, c, c_best), next_trial
 
     init = (params, jnp.asarray(jnp.inf, params.dtype), params)
     best, c_best, trial = jax.lax.fori_loop(0, iterations, step, init, unroll=unroll)
