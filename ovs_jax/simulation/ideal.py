@@ -6,30 +6,26 @@ wrong camera calibration; none by default, then they are the ground truth), and 
 goal pose is estimated from them (:mod:`.sensing`). The controller
 (:mod:`.ideal_controllers`) is the MPC re-planner (OVS, PBVS; :mod:`.mpc`) or the IBVS
 baseline (:mod:`ovs_jax.servoing.ibvs`, flown by :mod:`.velocity`). One trial is a
-``while_loop`` over frames; a batch of trials (speeds × methods × seeds × error
-levels) is one ``vmap``-ped, compiled call, optionally sharded over JAX devices.
+``while_loop`` over frames (:mod:`.ideal_loop`); a batch of trials (speeds × methods ×
+seeds × error levels) is one ``vmap``-ped, compiled call, optionally sharded over JAX
+devices. This module is the host side: argument checks, the batch's layout, its
+compilation, and per-trial records.
 """
 
 from __future__ import annotations
 
 import contextlib
-import functools
-from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jax.sharding import Mesh, PartitionSpec
 
-from ..compilation import batched_like, compile_lowered
-from ..geometry.camera import Camera
+from ..compilation import compile_lowered
 from ..perception.landmarks import Landmarks
-from ..servoing.ibvs import IBVSGains
 from ..validation import as_float_array, check_int, check_positive
-from ..vehicles.state import HoverGoal, State
-from .ideal_controllers import IBVSController, MPCController
-from .mpc import stop_flags, tree_where
-from .sensing import SensorErrors, measure_landmarks, planner_camera
+from ..vehicles.state import HoverGoal
+from .ideal_loop import IdealScene, IdealTrace, trials_fn
+from .sensing import SensorErrors
 from .types import MPCOptions, Scenario, TrialRecord, check_trial_inputs
 
 __all__ = [
@@ -38,170 +34,38 @@ __all__ = [
     "compile_ideal_trials",
     "records_from_ideal",
     "run_ideal_trials",
+    "shared_start",
 ]
 
 
-class IdealTrace(NamedTuple):
-    """Per-trial arrays of the jitted ideal loop (leading dims: trials, re-plans)."""
+def shared_start(t_f, weights, seeds, errors) -> bool:
+    """Whether B trials start from one frame-0 carry (then the batch plans its cold
+    start once): the same final time, weights and measurement errors, and a frame-0
+    measurement that does not depend on the seed (no pixel or depth noise, or one seed
+    for all).
 
-    time: jax.Array  # (R,) re-plan times
-    active: jax.Array  # (R,) the vehicle was flying the interval after this re-plan
-    error: jax.Array  # (R,) ground-truth image error at the re-plan (NaN if none)
-    count: jax.Array  # (R,) landmarks in view
-    positions: jax.Array  # (R, S, 3) flown positions
-    controls: jax.Array  # (R, S, n_u) applied controls
-    plan_positions: jax.Array  # (R, N+1, 3) each re-plan's planned path
-    replan_ok: jax.Array  # (R,)
-    rotation: jax.Array  # (R, 3, 3) attitude at each re-plan
-    failed: jax.Array  # ()
-    failure_time: jax.Array  # () (NaN when not failed)
-    final_position: jax.Array  # (3,)
-    start_position: jax.Array  # (3,)
+    Args:
+      t_f: (B,) final times. weights: B weight pytrees (or Nones, IBVS).
+      seeds: B ints. errors: B :class:`~ovs_jax.simulation.sensing.SensorErrors`.
+    """
 
-
-class IdealScene(NamedTuple):
-    """What every trial of an ideal batch shares: start, goal, landmarks, camera, vehicle."""
-
-    start: State
-    goal: HoverGoal
-    points: jax.Array  # (M, 3) landmark positions
-    goal_pixels: jax.Array  # (M, 2) their goal-image pixels
-    camera: Camera
-    vehicle: object
-
-
-def _closed_loop_trial(
-    t_f, controller, key, errors, fixed: IdealScene, *, options: MPCOptions, num_replans: int
-):
-    """One ideal-fidelity trial (no batch dims) of ``controller`` (the MPC re-planner or
-    IBVS): a ``while_loop`` over frames that ends when the trial stops (converged,
-    timed out or failed) or after ``num_replans``; entries of the trace past the stop
-    keep their fill values (NaN error, inactive). Every frame measures the landmarks
-    with ``errors`` (:func:`~ovs_jax.simulation.sensing.measure_landmarks`). Under
-    ``vmap`` a batch loops until its last trial stops, so batches of similar final
-    times waste little work."""
-    start, goal, pts, gpix = fixed.start, fixed.goal, fixed.points, fixed.goal_pixels
-    true_camera = fixed.camera
-    camera = planner_camera(true_camera, errors)
-    goal_p = goal.position
-    dtype = pts.dtype
-    sense_key = jax.random.fold_in(key, SENSE_STREAM)
-
-    def measure(state, i):
-        return measure_landmarks(
-            true_camera,
-            errors,
-            pts,
-            gpix,
-            goal,
-            state.position,
-            state.rotation,
-            jax.random.fold_in(sense_key, i),
+    def same(items):
+        first = [np.asarray(x) for x in jax.tree_util.tree_leaves(items[0])]
+        return all(
+            all(
+                np.array_equal(u, np.asarray(v))
+                for u, v in zip(first, jax.tree_util.tree_leaves(x), strict=True)
+            )
+            for x in items[1:]
         )
 
-    carry0 = controller.start(t_f, measure(start, 0), fixed, camera)
-    nan = jnp.full((), jnp.nan, dtype)
-    steps = options.steps_per_replan
-    n_u = fixed.vehicle.num_controls
-    r = num_replans
-    trace0 = (
-        options.replan_period * jnp.arange(r, dtype=dtype),  # time
-        jnp.zeros(r, bool),  # active
-        jnp.full(r, jnp.nan, dtype),  # error
-        jnp.zeros(r, jnp.int32),  # count
-        jnp.zeros((r, steps, 3), dtype),  # positions
-        jnp.zeros((r, steps, n_u), dtype),  # controls
-        jnp.zeros((r, *controller.row_shape), dtype),  # plan positions
-        jnp.zeros(r, bool),  # replan ok
-        jnp.zeros((r, 3, 3), dtype),  # rotation
+    noiseless = all(float(e.pixel_noise) == 0.0 and float(e.depth_noise) == 0.0 for e in errors)
+    return (
+        bool(np.all(np.asarray(t_f) == np.asarray(t_f)[0]))
+        and same(list(weights))
+        and same(list(errors))
+        and (noiseless or len(set(int(s) for s in seeds)) == 1)
     )
-
-    def body(carry):
-        i, state, ctrl, active, failed, fail_t, trace = carry
-        t = i * options.replan_period
-        measured = measure(state, i)
-        seen = measured.truth
-        near, timeout, crashed = stop_flags(state, goal_p, t, t_f, options)
-        fail_now = active & ((seen.count < options.min_features) | crashed)
-        flying = active & ~(fail_now | near | timeout)
-        ctrl, flight, plan_row, ok = controller.act(
-            ctrl, state, measured, t, t_f, jax.random.fold_in(key, i), fixed, camera
-        )
-        row = (
-            t,
-            flying,
-            jnp.where(active, seen.error, nan),
-            seen.count.astype(jnp.int32),
-            flight.positions,
-            flight.controls,
-            plan_row,
-            ok,
-            state.rotation,
-        )
-        trace = tuple(buf.at[i].set(v) for buf, v in zip(trace, row, strict=True))
-        state = tree_where(flying, flight.state, state)
-        return (
-            i + 1,
-            state,
-            ctrl,
-            flying,
-            failed | fail_now,
-            jnp.where(fail_now, t, fail_t),
-            trace,
-        )
-
-    init = (
-        jnp.asarray(0, jnp.int32),
-        start,
-        carry0,
-        jnp.asarray(True),
-        jnp.asarray(False),
-        nan,
-        trace0,
-    )
-    # every carry entry but the frame counter per trial from the start: under vmap the
-    # loop's body is then traced once (ovs_jax.compilation.batched_like)
-    init = (init[0], *batched_like(init[1:], t_f))
-    _, state, _, _, failed, fail_t, trace = jax.lax.while_loop(
-        lambda c: c[3] & (c[0] < r), body, init
-    )
-    return IdealTrace(*trace, failed, fail_t, state.position, start.position)
-
-
-SENSE_STREAM = 1_000_003
-"""The measurement noise of a trial draws from ``fold_in(key, SENSE_STREAM)`` (the
-force noise from ``key``), so that adding measurement errors leaves the force noise
-of every seed as it was."""
-
-
-def _trial(t_f, weights, key, errors, fixed, *, options, num_replans, method):
-    """One trial of ``method`` (static: ``"mpc"`` for OVS and PBVS, ``"ibvs"``; the
-    weights of an IBVS trial are ignored)."""
-    if method == "ibvs":
-        controller = IBVSController(IBVSGains(), options)
-    else:
-        controller = MPCController(weights, options)
-    return _closed_loop_trial(
-        t_f, controller, key, errors, fixed, options=options, num_replans=num_replans
-    )
-
-
-def _ideal_fn(options: MPCOptions, num_replans: int, num_devices: int, method: str):
-    fn = jax.vmap(
-        functools.partial(_trial, options=options, num_replans=num_replans, method=method),
-        in_axes=(0, 0, 0, 0, None),
-    )
-    if num_devices > 1:
-        mesh = Mesh(np.array(jax.devices()[:num_devices]), ("trials",))
-        spec = PartitionSpec("trials")
-        fn = jax.shard_map(
-            fn,
-            mesh=mesh,
-            in_specs=(spec, spec, spec, spec, PartitionSpec()),
-            out_specs=spec,
-            check_vma=False,  # the cold solve's lax.cond branches mix shard and replicated values
-        )
-    return jax.jit(fn)
 
 
 def _stack_weights(weights: list, dtype=None):
@@ -227,6 +91,12 @@ def run_ideal_trials(
     single_precision: bool = False,
 ) -> IdealTrace:
     """Run B ideal-fidelity trials in one jitted, vmapped call.
+
+    A batch whose trials share their first frame (one final time, one set of weights
+    and of errors, and no pixel or depth noise or one seed: a sweep's batches of one
+    speed and method) plans the MPC's cold start once and broadcasts it (~20 % of a
+    batch of 32's time); any other batch plans it per trial (a second compiled
+    program for the same shapes).
 
     Args:
       scenario: :class:`Scenario`.
@@ -365,10 +235,12 @@ def _ideal_call(
         scenario.camera,
         scenario.vehicle,
     )
+    shared = shared_start(t_f, weights, seeds, errors)
     args = (t_f[idx], w, keys, err, fixed)
     if single_precision:
         args = _cast_floats(args, jnp.float32)
-    return _ideal_executable(options, int(num_replans), n_dev, controller, args), args, b
+    executable = _ideal_executable(options, int(num_replans), n_dev, controller, shared, args)
+    return executable, args, b
 
 
 def _cast_floats(tree, dtype):
@@ -384,14 +256,16 @@ def _cast_floats(tree, dtype):
 _EXECUTABLES: dict = {}
 
 
-def _ideal_executable(options: MPCOptions, num_replans: int, n_dev: int, controller: str, args):
+def _ideal_executable(
+    options: MPCOptions, num_replans: int, n_dev: int, controller: str, shared: bool, args
+):
     """The compiled ideal sweep for this configuration and these argument shapes
     (ahead-of-time compiled once and cached, so that compilation can be timed apart)."""
     leaves, tree = jax.tree_util.tree_flatten(args)
     avals = tuple((np.shape(a), str(getattr(a, "dtype", type(a)))) for a in leaves)
-    key = (options, num_replans, n_dev, controller, tree, avals)
+    key = (options, num_replans, n_dev, controller, shared, tree, avals)
     if key not in _EXECUTABLES:
-        fn = _ideal_fn(options, num_replans, n_dev, controller)
+        fn = trials_fn(options, num_replans, n_dev, controller, shared)
         _EXECUTABLES[key] = compile_lowered(fn.lower(*args))
     return _EXECUTABLES[key]
 
@@ -406,15 +280,23 @@ def compile_ideal_trials(
     devices: int | str = 1,
     num_replans: int,
     single_precision: bool = False,
+    shared_start: bool = True,
 ) -> None:
     """Compile :func:`run_ideal_trials` for ``num_trials`` trials ahead of time (for
-    timing compilation separately); later calls with these shapes reuse it."""
+    timing compilation separately); later calls with these shapes reuse it.
+
+    ``shared_start``: compile the program for batches whose trials share their first
+    frame (one final time, one set of weights and of errors, no measurement noise; as
+    a sweep's batches of one speed and method are), which plans the cold start once;
+    False: the program for other batches, which plans it per trial."""
     n = check_int(num_trials, "num_trials", minimum=1)
+    if not isinstance(shared_start, bool):
+        raise TypeError(f"shared_start must be a bool, got {type(shared_start).__name__}")
     with _precision(single_precision):
         _ideal_call(
             scenario,
             landmarks,
-            [1.0] * n,
+            [1.0] * n if shared_start or n == 1 else [1.0 + i for i in range(n)],
             [scenario.vehicle.default_weights()] * n,
             [0] * n,
             None,

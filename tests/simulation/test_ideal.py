@@ -67,9 +67,52 @@ def test_bad_trial_configuration_is_rejected():
         )
 
 
-# The sharded test reuses the program compiled by the first test (same shapes: 4 trials,
-# 100 landmarks, default options, the re-plans of t_f = 3 s), so that only the sharded
-# program compiles in its subprocess.
+def _facade_landmarks(sc):
+    rng = np.random.default_rng(0)
+    pts = np.stack([np.full(100, 18.0), rng.uniform(-2, 6, 100), rng.uniform(0.2, 5, 100)], 1)
+    pix = np.asarray(ov.geometry.project_points(sc.camera, pts, sc.goal.position, np.eye(3)).pixels)
+    return pts, pix
+
+
+def test_batch_with_one_start_plans_it_once_and_flies_the_same_trials():
+    """A batch of one speed and method (one frame-0 carry) plans its cold start once;
+    its trials equal those of a batch that plans it per trial (a different last trial),
+    to 1e-6 (the cold plan computed without a batch dim changes XLA's floating-point
+    order)."""
+    sc, opts = ov.Scenario.default(), ov.MPCOptions()
+    lm = ov.perception.Landmarks(*_facade_landmarks(sc))
+    w, nr = [ov.Weights()] * 4, opts.num_replans(3.0)
+    shared = ov.simulation.run_ideal_trials(sc, lm, [3.0] * 4, w, [0, 1, 2, 3], num_replans=nr)
+    mixed = ov.simulation.run_ideal_trials(
+        sc, lm, [3.0, 3.0, 3.0, 2.8], w, [0, 1, 2, 3], num_replans=nr
+    )
+    assert not np.any(shared.failed[:3]) and np.all(shared.active[:3, 5])  # real flights
+    np.testing.assert_array_equal(shared.failed[:3], mixed.failed[:3])
+    for f in ("positions", "controls", "error"):
+        np.testing.assert_allclose(
+            getattr(shared, f)[:3], getattr(mixed, f)[:3], rtol=1e-6, atol=1e-6
+        )
+    assert not np.allclose(shared.positions[0], shared.positions[1])  # seeds differ
+
+
+def test_which_batches_share_their_start():
+    from ovs_jax.simulation.ideal import shared_start
+
+    w, e = [ov.Weights()] * 3, [ov.SensorErrors()] * 3
+    assert shared_start([3.0] * 3, w, [0, 1, 2], e)
+    assert not shared_start([3.0, 3.0, 2.8], w, [0, 1, 2], e)
+    assert not shared_start([3.0] * 3, [ov.Weights(), ov.Weights.pbvs(), ov.Weights()], [0] * 3, e)
+    calibrated = [ov.SensorErrors(focal_error=0.05)] * 3  # no noise: the seed does not matter
+    assert shared_start([3.0] * 3, w, [0, 1, 2], calibrated)
+    noisy = [ov.SensorErrors(pixel_noise=1.0)] * 3  # frame 0 measured with each seed's noise
+    assert not shared_start([3.0] * 3, w, [0, 1, 2], noisy)
+    assert shared_start([3.0] * 3, w, [7, 7, 7], noisy)
+    assert not shared_start([3.0] * 2, w[:2], [0, 0], [ov.SensorErrors(), noisy[0]])
+
+
+# The sharded test reuses the program compiled for the mixed batch above (same shapes:
+# 4 trials, 100 landmarks, default options, the re-plans of t_f = 3 s, a cold plan per
+# trial), so that only the sharded program compiles in its subprocess.
 SHARDED_TRIALS = dict(t_f=[3.0, 3.0, 2.8, 2.8], seeds=[0, 0, 1, 1], methods=["ovs", "pbvs"] * 2)
 SHARDED_CALL = """
 import sys, jax
@@ -97,9 +140,7 @@ def test_sharded_sweep_equals_single_device(tmp_path):
     device, to 1e-6: the per-device batch differs (2 vs 4), which changes XLA's
     floating-point order."""
     sc, opts = ov.Scenario.default(), ov.MPCOptions()
-    rng = np.random.default_rng(0)
-    pts = np.stack([np.full(100, 18.0), rng.uniform(-2, 6, 100), rng.uniform(0.2, 5, 100)], 1)
-    pix = np.asarray(ov.geometry.project_points(sc.camera, pts, sc.goal.position, np.eye(3)).pixels)
+    pts, pix = _facade_landmarks(sc)
     np.savez(tmp_path / "landmarks.npz", points=pts, pixels=pix)
     t_f, seeds, methods = (SHARDED_TRIALS[k] for k in ("t_f", "seeds", "methods"))
     weights = [ov.Weights() if m == "ovs" else ov.Weights.pbvs() for m in methods]
