@@ -7,9 +7,13 @@
     batches of ``IDEAL_CHUNK`` trials per device in order of final time, as
     ``ovs sweep --fidelity ideal`` runs them: compile time, trials per second after
     compilation, against the same trials one jitted call per trial (batch 1; a
-    sample of them, extrapolated), in the same run. ``--float32`` runs the same
+    sample of them, extrapolated), in the same run. Variants (below) run the same
+    batches interleaved with the float64 ones, batch by batch. ``--float32`` runs the same
     trials again in single precision (b'): time ratio, failures and the sweep
-    table's cell means against float64.
+    table's cell means against float64. ``--image-float64`` runs them again with
+    the warm re-plans' image sums in float64 (b'', ``MPCOptions(
+    warm_image_precision="float64")``; the default sums them in float32), and
+    compares the default against it the same way.
 
 (c) Trials on worker processes: the default rendered sweep (``ovs sweep``: 7 speeds
     × 2 methods, 14 trials) as a user runs it, one fresh ``ovs sweep`` process per
@@ -21,12 +25,14 @@
 
     python benchmarks/sweep.py [--seeds 32] [--skip-rendered] [--skip-ideal]
                                [--skip-workers] [--workers W] [--pairs P] [--float32]
+                               [--image-float64]
                                [--devices all] [--iterations K|converge]
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import resource
@@ -93,10 +99,12 @@ def rendered(sc, renderer, goal, landmarks):
     )
 
 
-def ideal(sc, landmarks, seeds: int, devices, options, single_precision=False):
-    """Run the 448-trial ideal sweep in batches; print its figures. Returns the trials'
-    (final times, methods, failed, mean and max ground-truth error) and the wall time
-    of the batches after compilation."""
+def ideal(sc, landmarks, seeds: int, devices, variants: dict):
+    """Run the 448-trial ideal sweep in batches, once per variant (``name -> (MPCOptions,
+    single_precision)``), the variants' batches interleaved batch by batch (their order
+    alternating), so that the machine's drift falls on all alike; print each one's
+    figures. Returns ``name -> ((final times, methods, failed, mean and max
+    ground-truth error), wall time of its batches after compilation)``."""
     tfs, methods, seed_ids = [], [], []
     for tf in PAPER_FINAL_TIMES:  # the sweep's order: one final time after another
         for m in ("ovs", "pbvs"):
@@ -105,89 +113,109 @@ def ideal(sc, landmarks, seeds: int, devices, options, single_precision=False):
                 methods.append(m)
                 seed_ids.append(s)
     weights = [ov.Weights() if m == "ovs" else ov.Weights.pbvs() for m in methods]
-    nr = options.num_replans(max(tfs))
     b = len(tfs)
     n_dev = jax.device_count() if devices == "all" else devices
     chunk = min(b, IDEAL_CHUNK * n_dev)
-    precision = "float32" if single_precision else "float64"
-    print(
-        f"(b) ideal fidelity, {precision}: {b} trials (7 speeds x 2 methods x {seeds} seeds), "
-        f"devices={devices}, batches of {chunk} (in order of t_f), "
-        f"realtime_iterations={options.realtime_iterations}"
-    )
-    t0 = time.perf_counter()
-    compile_ideal_trials(
-        sc,
-        landmarks,
-        chunk,
-        options=options,
-        devices=devices,
-        num_replans=nr,
-        single_precision=single_precision,
-    )
-    first = time.perf_counter() - t0
-    failed = np.zeros(b, bool)
-    avg, worst = np.full(b, np.nan), np.full(b, np.nan)
-    t0 = time.perf_counter()
-    for lo in range(0, b, chunk):
-        idx = list(range(lo, min(lo + chunk, b)))
-        idx += [idx[-1]] * (chunk - len(idx))  # fixed shapes: one compile
-        trace = simulation.run_ideal_trials(
+    names = list(variants)
+    compiled, nrs = {}, {}
+    for name, (options, single_precision) in variants.items():
+        nrs[name] = options.num_replans(max(tfs))
+        t0 = time.perf_counter()
+        compile_ideal_trials(
             sc,
             landmarks,
-            [tfs[i] for i in idx],
-            [weights[i] for i in idx],
-            [seed_ids[i] for i in idx],
+            chunk,
             options=options,
             devices=devices,
-            num_replans=nr,
+            num_replans=nrs[name],
             single_precision=single_precision,
         )
-        n = min(chunk, b - lo)
-        failed[lo : lo + n] = np.asarray(trace.failed)[:n]
-        err = np.asarray(trace.error, float)[:n]
-        avg[lo : lo + n] = np.nanmean(err, axis=1)
-        worst[lo : lo + n] = np.nanmax(err, axis=1)
-    batched = time.perf_counter() - t0
-    methods = np.array(methods)
-    print(f"  compilation (batch of {chunk}): {first:.1f} s (target <= 25 s)")
-    print(
-        f"  batched: {batched:.1f} s for {b} trials -> {b / batched:.2f} trials/s "
-        "(target: 448 in <= 60 s)"
-    )
-    if not single_precision:
-        # one trial per call (batch 1), a sample of 6, extrapolated
-        pick = np.linspace(0, b - 1, 6).round().astype(int)
-        compile_ideal_trials(sc, landmarks, 1, options=options, num_replans=nr)
-        t0 = time.perf_counter()
-        for i in pick:
+        compiled[name] = time.perf_counter() - t0
+    failed = {n: np.zeros(b, bool) for n in names}
+    avg = {n: np.full(b, np.nan) for n in names}
+    worst = {n: np.full(b, np.nan) for n in names}
+    batched = dict.fromkeys(names, 0.0)
+    for j, lo in enumerate(range(0, b, chunk)):
+        idx = list(range(lo, min(lo + chunk, b)))
+        idx += [idx[-1]] * (chunk - len(idx))  # fixed shapes: one compile
+        for name in names if j % 2 == 0 else names[::-1]:
+            options, single_precision = variants[name]
+            t0 = time.perf_counter()
+            trace = simulation.run_ideal_trials(
+                sc,
+                landmarks,
+                [tfs[i] for i in idx],
+                [weights[i] for i in idx],
+                [seed_ids[i] for i in idx],
+                options=options,
+                devices=devices,
+                num_replans=nrs[name],
+                single_precision=single_precision,
+            )
+            batched[name] += time.perf_counter() - t0
+            n = min(chunk, b - lo)
+            failed[name][lo : lo + n] = np.asarray(trace.failed)[:n]
+            err = np.asarray(trace.error, float)[:n]
+            avg[name][lo : lo + n] = np.nanmean(err, axis=1)
+            worst[name][lo : lo + n] = np.nanmax(err, axis=1)
+    # one trial per call (batch 1), a sample of 6, extrapolated; float64 variants only
+    pick = np.linspace(0, b - 1, 6).round().astype(int)
+    single = {}
+    for name in names:
+        if not variants[name][1]:
+            compile_ideal_trials(sc, landmarks, 1, options=variants[name][0], num_replans=nrs[name])
+            single[name] = 0.0
+    for j, i in enumerate(pick):
+        for name in list(single) if j % 2 == 0 else list(single)[::-1]:
+            t0 = time.perf_counter()
             simulation.run_ideal_trials(
                 sc,
                 landmarks,
                 [tfs[i]],
                 [weights[i]],
                 [seed_ids[i]],
-                options=options,
-                num_replans=nr,
+                options=variants[name][0],
+                num_replans=nrs[name],
             )
-        single = (time.perf_counter() - t0) / len(pick)
+            single[name] += (time.perf_counter() - t0) / len(pick)
+    methods = np.array(methods)
+    out = {}
+    for name in names:
+        options, single_precision = variants[name]
         print(
-            f"  one trial per call: {single:.2f} s/trial -> {1 / single:.2f} trials/s; "
-            f"batched / single throughput = {single * b / batched:.2f}x (target >= 4x)"
+            f"(b) ideal fidelity, {name}: {b} trials (7 speeds x 2 methods x {seeds} seeds), "
+            f"devices={devices}, batches of {chunk} (in order of t_f), "
+            f"realtime_iterations={options.realtime_iterations}, "
+            f"warm_image_precision={options.warm_image_precision}, "
+            f"{'float32' if single_precision else 'float64'}"
         )
-    print(
-        f"  failures: OVS {failed[methods == 'ovs'].sum()}/{b // 2}, "
-        f"PBVS {failed[methods == 'pbvs'].sum()}/{b // 2}"
-    )
-    return (np.array(tfs), methods, failed, avg, worst), batched
+        print(f"  compilation (batch of {chunk}): {compiled[name]:.1f} s (target <= 25 s)")
+        print(
+            f"  batched: {batched[name]:.1f} s for {b} trials -> {b / batched[name]:.2f} "
+            "trials/s (target: 448 in <= 60 s)"
+        )
+        if name in single:
+            t1 = single[name]
+            print(
+                f"  one trial per call: {t1:.2f} s/trial -> {1 / t1:.2f} trials/s; "
+                f"batched / single throughput = {t1 * b / batched[name]:.2f}x (target >= 4x)"
+            )
+        f = failed[name]
+        print(
+            f"  failures: OVS {f[methods == 'ovs'].sum()}/{b // 2}, "
+            f"PBVS {f[methods == 'pbvs'].sum()}/{b // 2}"
+        )
+        out[name] = (np.array(tfs), methods, f, avg[name], worst[name]), batched[name]
+    return out
 
 
-def precision_check(runs):
-    """float32 against float64 on the same trials: failures and the sweep table's cell
-    means (successful trials) of the average and maximum ground-truth error."""
-    (tfs, methods, f64_failed, f64_avg, f64_max), t64 = runs["float64"]
-    (_, _, f32_failed, f32_avg, f32_max), t32 = runs["float32"]
-    print(f"(b') float32 vs float64, same trials: batches {t64 / t32:.2f}x faster in float32")
+def precision_check(runs, variant="float32", reference="float64", label="(b')"):
+    """``variant`` against ``reference`` on the same trials: failures and the sweep
+    table's cell means (successful trials) of the average and maximum ground-truth
+    error (the accuracy criterion: within 0.5 px, the same failures)."""
+    (tfs, methods, f64_failed, f64_avg, f64_max), t64 = runs[reference]
+    (_, _, f32_failed, f32_avg, f32_max), t32 = runs[variant]
+    print(f"{label} {variant} vs {reference}, same trials: batches {t64 / t32:.2f}x faster")
     worst = 0.0
     for tf in PAPER_FINAL_TIMES:
         for m in ("ovs", "pbvs"):
@@ -206,7 +234,7 @@ def precision_check(runs):
     same = bool(np.all(f32_failed == f64_failed))
     print(
         f"  worst cell difference {worst:.2f} px, same failures: {same} "
-        f"-> float32 {'holds' if worst <= 0.5 and same else 'does not hold'} the accuracy "
+        f"-> {variant} {'holds' if worst <= 0.5 and same else 'does not hold'} the accuracy "
         "criterion (within 0.5 px, same failures)"
     )
 
@@ -296,6 +324,11 @@ def main():
     ap.add_argument(
         "--float32", action="store_true", help="(b'): the ideal sweep again in float32, compared"
     )
+    ap.add_argument(
+        "--image-float64",
+        action="store_true",
+        help="(b''): the ideal sweep again with the warm re-plans' image sums in float64",
+    )
     ap.add_argument("--workers", type=int, default=2, help="(c): workers against 1")
     ap.add_argument("--pairs", type=int, default=1, help="(c): runs of each, alternating")
     ap.add_argument(
@@ -317,10 +350,17 @@ def main():
     if not args.skip_rendered:
         rendered(sc, renderer, goal, landmarks)
     if not args.skip_ideal:
-        runs = {"float64": ideal(sc, landmarks, args.seeds, devices, options)}
+        variants = {"float64": (options, False)}
         if args.float32:
-            runs["float32"] = ideal(sc, landmarks, args.seeds, devices, options, True)
+            variants["float32"] = (options, True)
+        if args.image_float64:
+            exact = dataclasses.replace(options, warm_image_precision="float64")
+            variants["image-float64"] = (exact, False)
+        runs = ideal(sc, landmarks, args.seeds, devices, variants)
+        if args.float32:
             precision_check(runs)
+        if args.image_float64:
+            precision_check(runs, "float64", "image-float64", "(b'')")
     if not args.skip_workers:
         workers(args.workers, args.pairs)
 

@@ -40,7 +40,14 @@ import warnings
 import jax
 import jax.numpy as jnp
 
-__all__ = ["COMPILER_OPTIONS", "batched_like", "compile_lowered", "jit", "xla_defaults"]
+__all__ = [
+    "COMPILER_OPTIONS",
+    "batched_like",
+    "cast_floats",
+    "compile_lowered",
+    "jit",
+    "xla_defaults",
+]
 
 COMPILER_OPTIONS: dict = {"xla_cpu_use_fusion_emitters": False}
 """XLA options of the package's jitted programs (see the module docstring)."""
@@ -148,3 +155,15 @@ def batched_like(tree, ref):
         return jnp.where(False, jnp.asarray(ref).astype(leaf.dtype), leaf)
 
     return jax.tree_util.tree_map(tie, tree)
+
+
+def cast_floats(tree, dtype):
+    """Every floating leaf of ``tree`` (arrays, tracers, Python or NumPy values) as a
+    JAX array of ``dtype``; integer, boolean and key leaves as they are. For a block
+    of a program run in another precision (float32 batches, float32 per-point sums)."""
+
+    def cast(a):
+        a = jnp.asarray(a)
+        return a.astype(dtype) if jnp.issubdtype(a.dtype, jnp.floating) else a
+
+    return jax.tree_util.tree_map(cast, tree)

@@ -21,6 +21,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ..compilation import cast_floats
 from ..geometry.camera import DEFAULT_NEAR, Camera, project_points_smooth, smooth_depth
 
 __all__ = [
@@ -89,11 +90,23 @@ def _pixel_errors(pose, vehicle, camera: Camera, points_world, goal_pixels):
 
 
 def image_normal(
-    pose, vehicle, camera: Camera, points_world, goal_pixels, feature_weights, image_weight
+    pose,
+    vehicle,
+    camera: Camera,
+    points_world,
+    goal_pixels,
+    feature_weights,
+    image_weight,
+    gram_dtype=None,
 ):
     """Gauss–Newton terms of the image block of one sample, exact and by hand:
     ``(‖r‖² (), J_kᵀ r (k,), J_kᵀ J_k (k, k))`` with r = :func:`image_residual` of
     ``pose (k,)`` and ``J_k = ∂r/∂pose`` (unscaled by h).
+
+    ``gram_dtype`` (e.g. ``jnp.float32``; None: the pose's dtype): the dtype of the
+    per-point work (the camera-frame points, their projections and the 28 sums over
+    the points); the body pose, its Jacobian M and the products with M stay in the
+    pose's dtype, and the results are returned in it.
 
     In the camera frame, with ``(X, Y, Z) = P_C``, ``Ẑ = smooth_depth(Z)``,
     ``σ = dẐ/dZ`` and ``a = fx/Ẑ``, ``b = -fx X σ/Ẑ²``, ``c = fy/Ẑ``,
@@ -117,6 +130,14 @@ def image_normal(
     dp, dtheta = vehicle.body_pose_jacobian(pose)  # (3, k) each: ∂p/∂pose, ∂θ_B/∂pose
     r_bc = camera.body_to_camera
     r_wc = r_wb @ r_bc
+    out_dtype = pose.dtype
+    if gram_dtype is not None:
+        position, r_wc, points_world, goal_pixels, feature_weights, image_weight, camera = (
+            cast_floats(
+                (position, r_wc, points_world, goal_pixels, feature_weights, image_weight, camera),
+                gram_dtype,
+            )
+        )
     x, y, z = _camera_points(points_world, position, r_wc)
     u, v, zs = _guarded_pixels(camera, x, y, z)
     dzs = jax.nn.sigmoid((z - DEFAULT_NEAR) / 0.05)  # dẐ/dZ
@@ -127,7 +148,7 @@ def image_normal(
     b, d = -a * x * dzs / zs, -c * y * dzs / zs
     ju = (-a, None, -b, -b * y, b * x - a * z, a * y, ru)
     jv = (None, -c, -d, c * z - d * y, d * x, -c * x, rv)
-    gram = _symmetric_gram(ju, jv, ru)  # [[G_C, g_C], [g_Cᵀ, ‖r‖²]]
+    gram = _symmetric_gram(ju, jv, ru).astype(out_dtype)  # [[G_C, g_C], [g_Cᵀ, ‖r‖²]]
     lift = jnp.concatenate([r_wc.T @ dp, r_bc.T @ dtheta], axis=0)  # M (6, k)
     # Mᵀ g_C and Mᵀ G_C M as broadcast sums: under vmap, batched dots of 6 × 7
     # matrices run as loops of tiny products.
@@ -180,9 +201,10 @@ def _symmetric_gram(ju, jv, like):
     return jnp.stack(entries)[_PAIR_INDEX]
 
 
-def _image_block(fn, flat, data: SampleData):
-    """``fn`` (:func:`image_residual` or :func:`image_normal`) of one sample's pose
-    entries, with the sample data's vehicle, camera, features and image weight."""
+def _image_block(fn, flat, data: SampleData, **kwargs):
+    """``fn`` (:func:`image_residual` or :func:`image_normal`, with ``kwargs``) of one
+    sample's pose entries, with the sample data's vehicle, camera, features and image
+    weight."""
     return fn(
         flat.reshape(-1)[data.vehicle.pose_index],
         vehicle=data.vehicle,
@@ -191,6 +213,7 @@ def _image_block(fn, flat, data: SampleData):
         goal_pixels=data.goal_pixels,
         feature_weights=data.feature_weights,
         image_weight=data.weights.image,
+        **kwargs,
     )
 
 
@@ -264,9 +287,10 @@ def _normal_layout(vehicle, n: int) -> _NormalLayout:
     return _LAYOUTS[key]
 
 
-def sample_normal(flat, data: SampleData):
+def sample_normal(flat, data: SampleData, gram_dtype=None):
     """Per-sample Gauss–Newton terms ``(½‖r‖², Aᵀr (n,), AᵀA (n, n))`` of
-    :func:`sample_residual`, n = (d+1) m, with ``A = ∂r/∂flat`` exact.
+    :func:`sample_residual`, n = (d+1) m, with ``A = ∂r/∂flat`` exact (the image
+    block's per-point work in ``gram_dtype``, see :func:`image_normal`).
 
     Structure (the vehicle's ``cost_structure``): the nonlinear control and state rows
     depend on the entries ``dynamic_index`` only (forward mode along those; for the
@@ -301,7 +325,7 @@ def sample_normal(flat, data: SampleData):
     grad = jnp.concatenate([a1t @ r1, s_diag * r1[diag_rows], zero])[layout.grad_index]
     gram = jnp.concatenate([gram_dyn, s_diag * s_diag, zero])[layout.gram_index]
     if data.points_world.shape[0] > 0:
-        sq2, g2, gram2 = _image_block(image_normal, flat, data)
+        sq2, g2, gram2 = _image_block(image_normal, flat, data, gram_dtype=gram_dtype)
         h = data.time_step
         cost = cost + 0.5 * h * sq2
         grad = grad + jnp.concatenate([h * g2, zero])[layout.grad_image_index]

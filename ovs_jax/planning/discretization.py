@@ -62,10 +62,11 @@ class Discretization(NamedTuple):
         del k
         return sample_residual(flat, self.data)
 
-    def normal(self, flat, k):
-        """Sample normal equations ``(flat, k) -> (½‖r‖², Aᵀr, AᵀA)`` (:func:`sample_normal`)."""
+    def normal(self, flat, k, gram_dtype=None):
+        """Sample normal equations ``(flat, k) -> (½‖r‖², Aᵀr, AᵀA)`` (:func:`sample_normal`;
+        the image block's per-point sums in ``gram_dtype``, None: the problem's)."""
         del k
-        return sample_normal(flat, self.data)
+        return sample_normal(flat, self.data, gram_dtype)
 
     def sample_cost(self, flat, k):
         """Sample cost ``(flat, k) -> ½‖r‖²`` (:func:`sample_cost`)."""

@@ -45,7 +45,7 @@ def _gauss_newton(config: PlannerConfig, problem: PlanningProblem):
         disc.offset,
         disc.s_init,
         config.options,
-        disc.normal,
+        functools.partial(disc.normal, gram_dtype=config.gram_dtype),
         disc.sample_cost,
         disc.basis_scale,
     )

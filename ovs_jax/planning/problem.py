@@ -13,6 +13,7 @@ import dataclasses
 from typing import Any
 
 import jax
+import jax.numpy as jnp
 
 from ..geometry.camera import Camera
 from ..vehicles.state import HoverGoal, State
@@ -100,6 +101,13 @@ class PlannerConfig:
         the cold start (eq. 2) costs less (the one-shot
         :func:`ovs_jax.optimize_trajectory` does; the MPC loop, whose warm starts are
         its own previous plans, does not pay for the extra evaluations).
+      image_precision: ``"float64"`` or ``"float32"``: the precision of the image
+        term's per-point work in the Gauss–Newton normal equations (projections, the
+        28 Gram and gradient sums over the features; :func:`~ovs_jax.planning.cost.
+        image_normal`). "float32" runs batches of ideal trials faster on a CPU; the
+        cost that accepts steps and the reported cost stay in the problem's
+        precision, the steps are those of a Gram matrix and gradient good to ~1e-7
+        relative. Without x64 everything is float32 anyway.
     """
 
     spec: BezierSpec
@@ -108,3 +116,19 @@ class PlannerConfig:
     smooth_weight: float = 1e-3
     polish_iterations: int = 0
     compare_cold_start: bool = False
+    image_precision: str = "float64"
+
+    def __post_init__(self):
+        if self.image_precision not in IMAGE_PRECISIONS:
+            raise ValueError(
+                f"image_precision must be one of {IMAGE_PRECISIONS}, got {self.image_precision!r}"
+            )
+
+    @property
+    def gram_dtype(self):
+        """The dtype of the image term's per-point sums: None (the problem's) or float32."""
+        return None if self.image_precision == "float64" else jnp.float32
+
+
+IMAGE_PRECISIONS = ("float64", "float32")
+"""The values of :attr:`PlannerConfig.image_precision`."""

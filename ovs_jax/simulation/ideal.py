@@ -20,7 +20,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ..compilation import compile_lowered
+from ..compilation import cast_floats, compile_lowered
 from ..perception.landmarks import Landmarks
 from ..validation import as_float_array, check_int, check_positive
 from ..vehicles.state import HoverGoal
@@ -238,19 +238,9 @@ def _ideal_call(
     shared = shared_start(t_f, weights, seeds, errors)
     args = (t_f[idx], w, keys, err, fixed)
     if single_precision:
-        args = _cast_floats(args, jnp.float32)
+        args = cast_floats(args, jnp.float32)
     executable = _ideal_executable(options, int(num_replans), n_dev, controller, shared, args)
     return executable, args, b
-
-
-def _cast_floats(tree, dtype):
-    """Every floating leaf of ``tree`` as ``dtype`` (keys and integers kept)."""
-
-    def cast(a):
-        a = jnp.asarray(a)
-        return a.astype(dtype) if jnp.issubdtype(a.dtype, jnp.floating) else a
-
-    return jax.tree_util.tree_map(cast, tree)
 
 
 _EXECUTABLES: dict = {}

@@ -13,7 +13,7 @@ import numpy as np
 from ..geometry.camera import Camera
 from ..perception.landmarks import Landmarks
 from ..planning.bezier import BezierSpec
-from ..planning.problem import PlannerConfig
+from ..planning.problem import IMAGE_PRECISIONS, PlannerConfig
 from ..planning.solver import SolverOptions
 from ..planning.trajectory import Trajectory
 from ..validation import as_float_array, check_int, check_positive
@@ -63,6 +63,12 @@ class MPCOptions:
         Default 2: in the ideal sweep with 32 seeds, k = 2 had the same failures
         as converged re-plans and OVS mean image errors 0.1–4.1 px above them, at
         a fraction of the time (docs/benchmarks.md).
+      warm_image_precision: ``PlannerConfig.image_precision`` of the warm re-plans
+        (the cold plan stays in float64): the image term's per-point sums of their
+        normal equations. Default "float32": in the ideal sweep with 32 seeds it
+        gave the same failures and cell means as "float64" (to 0.05 px; trial
+        errors within 1e-5 px), batches ran 1.17–1.21× and a paper-size re-plan
+        3–13 % faster (docs/benchmarks.md). "float64" for the exact arithmetic.
     """
 
     replan_period: float = 0.1
@@ -81,6 +87,7 @@ class MPCOptions:
     num_control_points: int = 20
     num_segments: int = 64
     realtime_iterations: int | None = 2
+    warm_image_precision: str = "float32"
 
     def __post_init__(self):
         for name in (
@@ -105,6 +112,11 @@ class MPCOptions:
         check_int(self.warm_iterations, "MPCOptions.warm_iterations", minimum=1)
         if self.realtime_iterations is not None:
             check_int(self.realtime_iterations, "MPCOptions.realtime_iterations", minimum=0)
+        if self.warm_image_precision not in IMAGE_PRECISIONS:
+            raise ValueError(
+                f"MPCOptions.warm_image_precision must be one of {IMAGE_PRECISIONS}, "
+                f"got {self.warm_image_precision!r}"
+            )
 
     @property
     def steps_per_replan(self) -> int:
@@ -129,7 +141,8 @@ class MPCOptions:
             iterations = self.warm_iterations if warm else self.cold_iterations
         opts = SolverOptions(max_iterations=iterations, rtol=self.rtol, fixed_iterations=realtime)
         spec = BezierSpec(self.num_control_points, vehicle.boundary_order, vehicle.flat_dim)
-        return PlannerConfig(spec, self.num_segments, opts, 1e-3)
+        precision = self.warm_image_precision if warm else "float64"
+        return PlannerConfig(spec, self.num_segments, opts, 1e-3, image_precision=precision)
 
 
 @dataclasses.dataclass(frozen=True)
