@@ -195,7 +195,9 @@ def main():
     )
     y0 = disc.s_init.reshape(-1)
     target = float(ra.info.cost)
-    assert abs(float(ls_cost(y0, disc)) - float(ra.info.initial_cost)) <= 1e-9 * target
+    # the same start: the public cost at y0 is the re-planner's initial cost (which its
+    # float32 image sums, MPCOptions.warm_image_precision, give to ~1e-7 relative)
+    assert abs(float(ls_cost(y0, disc)) - float(ra.info.initial_cost)) <= 1e-6 * target
     optx_row, scipy_row = _optimistix(disc, y0, target, rounds), _scipy(disc, y0, target)
 
     tb, rb = timed(

@@ -187,7 +187,7 @@ def ideal(sc, landmarks, seeds: int, devices, variants: dict):
             f"devices={devices}, batches of {chunk} (in order of t_f), "
             f"realtime_iterations={options.realtime_iterations}, "
             f"warm_image_precision={options.warm_image_precision}, "
-            f"{'float32' if single_precision else 'float64'}"
+            f"{'float32 batch' if single_precision else 'x64'}"
         )
         print(f"  compilation (batch of {chunk}): {compiled[name]:.1f} s (target <= 25 s)")
         print(
@@ -209,7 +209,7 @@ def ideal(sc, landmarks, seeds: int, devices, variants: dict):
     return out
 
 
-def precision_check(runs, variant="float32", reference="float64", label="(b')"):
+def precision_check(runs, variant: str, reference: str, label: str):
     """``variant`` against ``reference`` on the same trials: failures and the sweep
     table's cell means (successful trials) of the average and maximum ground-truth
     error (the accuracy criterion: within 0.5 px, the same failures)."""
@@ -350,7 +350,7 @@ def main():
     if not args.skip_rendered:
         rendered(sc, renderer, goal, landmarks)
     if not args.skip_ideal:
-        variants = {"float64": (options, False)}
+        variants = {"default": (options, False)}  # x64, MPCOptions' image sums
         if args.float32:
             variants["float32"] = (options, True)
         if args.image_float64:
@@ -358,9 +358,9 @@ def main():
             variants["image-float64"] = (exact, False)
         runs = ideal(sc, landmarks, args.seeds, devices, variants)
         if args.float32:
-            precision_check(runs)
+            precision_check(runs, "float32", "default", "(b')")
         if args.image_float64:
-            precision_check(runs, "float64", "image-float64", "(b'')")
+            precision_check(runs, "default", "image-float64", "(b'')")
     if not args.skip_workers:
         workers(args.workers, args.pairs)
 
