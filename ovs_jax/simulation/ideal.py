@@ -278,7 +278,8 @@ def compile_ideal_trials(
     ``shared_start``: compile the program for batches whose trials share their first
     frame (one final time, one set of weights and of errors, no measurement noise; as
     a sweep's batches of one speed and method are), which plans the cold start once;
-    False: the program for other batches, which plans it per trial."""
+    False: the program for other batches, which plans it per trial (a batch of one
+    trial always shares its start: then the flag makes no difference)."""
     n = check_int(num_trials, "num_trials", minimum=1)
     if not isinstance(shared_start, bool):
         raise TypeError(f"shared_start must be a bool, got {type(shared_start).__name__}")
