@@ -99,6 +99,11 @@ def rendered(sc, renderer, goal, landmarks):
     )
 
 
+def _in_turn(names: list, j: int) -> list:
+    """``names`` in the order of round ``j``: forwards on even rounds, backwards on odd."""
+    return names if j % 2 == 0 else names[::-1]
+
+
 def ideal(sc, landmarks, seeds: int, devices, variants: dict):
     """Run the 448-trial ideal sweep in batches, once per variant (``name -> (MPCOptions,
     single_precision)``), the variants' batches interleaved batch by batch (their order
@@ -138,7 +143,7 @@ def ideal(sc, landmarks, seeds: int, devices, variants: dict):
     for j, lo in enumerate(range(0, b, chunk)):
         idx = list(range(lo, min(lo + chunk, b)))
         idx += [idx[-1]] * (chunk - len(idx))  # fixed shapes: one compile
-        for name in names if j % 2 == 0 else names[::-1]:
+        for name in _in_turn(names, j):
             options, single_precision = variants[name]
             t0 = time.perf_counter()
             trace = simulation.run_ideal_trials(
@@ -166,7 +171,7 @@ def ideal(sc, landmarks, seeds: int, devices, variants: dict):
             compile_ideal_trials(sc, landmarks, 1, options=variants[name][0], num_replans=nrs[name])
             single[name] = 0.0
     for j, i in enumerate(pick):
-        for name in list(single) if j % 2 == 0 else list(single)[::-1]:
+        for name in _in_turn(list(single), j):
             t0 = time.perf_counter()
             simulation.run_ideal_trials(
                 sc,
@@ -213,25 +218,24 @@ def precision_check(runs, variant: str, reference: str, label: str):
     """``variant`` against ``reference`` on the same trials: failures and the sweep
     table's cell means (successful trials) of the average and maximum ground-truth
     error (the accuracy criterion: within 0.5 px, the same failures)."""
-    (tfs, methods, f64_failed, f64_avg, f64_max), t64 = runs[reference]
-    (_, _, f32_failed, f32_avg, f32_max), t32 = runs[variant]
-    print(f"{label} {variant} vs {reference}, same trials: batches {t64 / t32:.2f}x faster")
+    (tfs, methods, ref_failed, ref_avg, ref_max), t_ref = runs[reference]
+    (_, _, var_failed, var_avg, var_max), t_var = runs[variant]
+    print(f"{label} {variant} vs {reference}, same trials: batches {t_ref / t_var:.2f}x faster")
     worst = 0.0
     for tf in PAPER_FINAL_TIMES:
         for m in ("ovs", "pbvs"):
             sel = (tfs == tf) & (methods == m)
-            n32, n64 = f32_failed[sel].sum(), f64_failed[sel].sum()
-            line = f"  {m:4s} t_f {tf:.2f}: failed {n32:2d} / {n64:2d}"
-            for name, a32, a64 in (("avg", f32_avg, f64_avg), ("max", f32_max, f64_max)):
-                ok32, ok64 = sel & ~f32_failed, sel & ~f64_failed
-                if ok32.any() and ok64.any():
-                    d = a32[ok32].mean() - a64[ok64].mean()
+            n_var, n_ref = var_failed[sel].sum(), ref_failed[sel].sum()
+            line = f"  {m:4s} t_f {tf:.2f}: failed {n_var:2d} / {n_ref:2d}"
+            for name, a_var, a_ref in (("avg", var_avg, ref_avg), ("max", var_max, ref_max)):
+                ok_var, ok_ref = sel & ~var_failed, sel & ~ref_failed
+                if ok_var.any() and ok_ref.any():
+                    m_var, m_ref = a_var[ok_var].mean(), a_ref[ok_ref].mean()
+                    d = m_var - m_ref
                     worst = max(worst, abs(d))
-                    line += (
-                        f" | {name} {a32[ok32].mean():6.1f} / {a64[ok64].mean():6.1f} px ({d:+.1f})"
-                    )
+                    line += f" | {name} {m_var:6.1f} / {m_ref:6.1f} px ({d:+.1f})"
             print(line)
-    same = bool(np.all(f32_failed == f64_failed))
+    same = bool(np.all(var_failed == ref_failed))
     print(
         f"  worst cell difference {worst:.2f} px, same failures: {same} "
         f"-> {variant} {'holds' if worst <= 0.5 and same else 'does not hold'} the accuracy "

@@ -104,10 +104,11 @@ class PlannerConfig:
       image_precision: ``"float64"`` or ``"float32"``: the precision of the image
         term's per-point work in the Gauss–Newton normal equations (projections, the
         28 Gram and gradient sums over the features; :func:`~ovs_jax.planning.cost.
-        image_normal`). "float32" runs batches of ideal trials faster on a CPU; the
-        cost that accepts steps and the reported cost stay in the problem's
-        precision, the steps are those of a Gram matrix and gradient good to ~1e-7
-        relative. Without x64 everything is float32 anyway.
+        image_normal`). "float32" runs batches of ideal trials faster on a CPU. Every
+        trial point's cost (and so the final cost) stays in the problem's
+        precision; the Gram matrix, the gradient and the cost at the top of an
+        iteration (the Armijo reference, the reported initial cost) are good to
+        ~1e-7 relative. Without x64 everything is float32 anyway.
     """
 
     spec: BezierSpec

@@ -287,7 +287,7 @@ def compile_ideal_trials(
         _ideal_call(
             scenario,
             landmarks,
-            [1.0] * n if shared_start or n == 1 else [1.0 + i for i in range(n)],
+            [1.0] * n if shared_start else [1.0 + i for i in range(n)],
             [scenario.vehicle.default_weights()] * n,
             [0] * n,
             None,

@@ -121,9 +121,6 @@ def closed_loop_trial(
     goal_p = goal.position
     dtype = pts.dtype
 
-    def measure(state, i):
-        return measure_frame(fixed, errors, key, state, i)
-
     nan = jnp.full((), jnp.nan, dtype)
     steps = options.steps_per_replan
     n_u = fixed.vehicle.num_controls
@@ -143,7 +140,7 @@ def closed_loop_trial(
     def body(carry):
         i, state, ctrl, active, failed, fail_t, trace = carry
         t = i * options.replan_period
-        measured = measure(state, i)
+        measured = measure_frame(fixed, errors, key, state, i)
         seen = measured.truth
         near, timeout, crashed = stop_flags(state, goal_p, t, t_f, options)
         fail_now = active & ((seen.count < options.min_features) | crashed)
