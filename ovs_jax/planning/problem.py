@@ -104,11 +104,13 @@ class PlannerConfig:
       image_precision: ``"float64"`` or ``"float32"``: the precision of the image
         term's per-point work in the Gauss–Newton normal equations (projections, the
         28 Gram and gradient sums over the features; :func:`~ovs_jax.planning.cost.
-        image_normal`). "float32" runs batches of ideal trials faster on a CPU. Every
-        trial point's cost (and so the final cost) stays in the problem's
-        precision; the Gram matrix, the gradient and the cost at the top of an
-        iteration (the Armijo reference, the reported initial cost) are good to
-        ~1e-7 relative. Without x64 everything is float32 anyway.
+        image_normal`). "float32" runs batches of ideal trials faster on a CPU. The
+        line search's trial costs (and so the convergence mode's final cost) stay
+        in the problem's precision; the Gram matrix, the gradient and the cost
+        that comes with them (the Armijo reference, the reported initial cost, and
+        in real-time iterations the cost of every trial point but the last, which
+        are judged by the normal equations evaluated there) are good to ~1e-7
+        relative. Without x64 everything is float32 anyway.
     """
 
     spec: BezierSpec

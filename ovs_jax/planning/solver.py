@@ -18,7 +18,10 @@ with ``L_k = ∂F[k]/∂S`` the constant map above, never forming the dense
 tries α = 1, ½, ¼, ⅛ in turn and keeps the first with Armijo decrease. λ shrinks
 after full steps and grows after rejected ones. The normal equations are evaluated
 at the top of an iteration (kept from the last one after a rejected step), so the
-compiled loop holds one copy of them and one of the cost.
+compiled loop holds one copy of them and one of the cost. Real-time iterations
+(``fixed_iterations``: exactly k iterations, one trial point each, no branch)
+evaluate them at the trial points instead, whose cost comes with them: k
+iterations cost k evaluations of the normal equations and one of the cost.
 
 Stops (inside jit, never raising) with a :class:`SolverStatus`: CONVERGED when the
 relative cost decrease of an accepted step falls below ``rtol`` or the step below
@@ -86,7 +89,9 @@ class SolverOptions:
       fixed_iterations: real-time iterations: run exactly ``max_iterations``
         iterations (an iterate that met the tolerance stays where it is), each with
         one trial point (no line search: a rejected step only raises the
-        Levenberg–Marquardt damping) and no data-dependent branch, so that a
+        Levenberg–Marquardt damping; the normal equations are evaluated at the
+        trial points, so k iterations cost k of them and one cost evaluation) and
+        no data-dependent branch, so that a
         ``vmap``-ped batch costs the work of its iterations (the convergence mode's
         ``while_loop`` runs every element until the slowest stops and evaluates both
         branches of its line search). ``num_iterations`` still counts the iterations
@@ -256,49 +261,49 @@ def solve_structured(
     normal = normal_exact if options.jacobian == "exact" else normal_fd
     steps = jnp.asarray(_STEPS, s0.dtype)
 
-    def iterate(c: _Carry, cost, grad, hess, one_trial: bool):
-        """One damped Gauss–Newton step from ``c.s`` with the normal equations
-        (cost, grad, hess) there: (new S, new cost, damping, accepted, done)."""
+    def lm_step(s, grad, hess, damping):
+        """The Levenberg–Marquardt step ``δ = -(JᵀJ + λ D)⁻¹ Jᵀh`` from S with the
+        normal equations (grad, hess) there, and its slope ``Jᵀh · δ``."""
         # (jnp.diag lowers through a platform-dependent cond; an explicit gather and
         # mask keep the loop body free of any cond)
         eye = jnp.eye(n, dtype=hess.dtype)
         diag = jnp.sum(hess * eye, axis=1)
         scale = diag + 1e-9 * (jnp.max(diag) + 1.0)
-        lhs = hess + c.damping * scale[:, None] * eye
+        lhs = hess + damping * scale[:, None] * eye
         # lhs is symmetric positive definite: Cholesky (a NaN from a numerically
         # indefinite one fails the step, which raises the damping).
         delta = -jax.scipy.linalg.cho_solve(jax.scipy.linalg.cho_factor(lhs), grad)
-        delta = delta.reshape(c.s.shape)
-        slope = jnp.dot(grad, delta.reshape(-1))  # < 0 for a descent direction
+        delta = delta.reshape(s.shape)
+        return delta, jnp.dot(grad, delta.reshape(-1))  # slope < 0: a descent direction
+
+    def iterate(c: _Carry, cost, grad, hess):
+        """One damped Gauss–Newton step from ``c.s`` with the normal equations
+        (cost, grad, hess) there and a backtracking line search: (new S, new cost,
+        damping, accepted, done)."""
+        delta, slope = lm_step(c.s, grad, hess, c.damping)
         full = cost_of(c.s + delta)
         full_ok = (full <= cost + 1e-4 * slope) & jnp.isfinite(full)
-        if one_trial:
-            # Real-time iterations: one trial point, no branch. The full step is kept
-            # if it passes Armijo; else the next iteration retries from here with
-            # more damping (Levenberg–Marquardt).
-            any_ok, alpha, new_cost = full_ok, 1.0, full
-            damping = jnp.where(full_ok, c.damping / 3.0, c.damping * 10.0)
-        else:
-            # Backtracking: the full step first, then α = ½, ¼, ⅛ one after another
-            # until one passes Armijo (a while_loop with one copy of the cost: a
-            # single evaluation when the full step passes, as it mostly does).
-            def untried(carry):
-                j, ok, _ = carry
-                return ~ok & (j < steps.shape[0] - 1)
 
-            def shorter(carry):
-                j, _, _ = carry
-                trial = cost_of(c.s + steps[j + 1] * delta)
-                ok = (trial <= cost + 1e-4 * steps[j + 1] * slope) & jnp.isfinite(trial)
-                return j + 1, ok, trial
+        # The full step first, then α = ½, ¼, ⅛ one after another until one passes
+        # Armijo (a while_loop with one copy of the cost: a single evaluation when the
+        # full step passes, as it mostly does).
+        def untried(carry):
+            j, ok, _ = carry
+            return ~ok & (j < steps.shape[0] - 1)
 
-            idx, any_ok, new_cost = jax.lax.while_loop(
-                untried, shorter, (batched_like(jnp.asarray(0, jnp.int32), full), full_ok, full)
-            )
-            alpha = steps[idx]
-            damping = jnp.where(
-                any_ok, jnp.where(idx == 0, c.damping / 3.0, c.damping * 2.0), c.damping * 10.0
-            )
+        def shorter(carry):
+            j, _, _ = carry
+            trial = cost_of(c.s + steps[j + 1] * delta)
+            ok = (trial <= cost + 1e-4 * steps[j + 1] * slope) & jnp.isfinite(trial)
+            return j + 1, ok, trial
+
+        idx, any_ok, new_cost = jax.lax.while_loop(
+            untried, shorter, (batched_like(jnp.asarray(0, jnp.int32), full), full_ok, full)
+        )
+        alpha = steps[idx]
+        damping = jnp.where(
+            any_ok, jnp.where(idx == 0, c.damping / 3.0, c.damping * 2.0), c.damping * 10.0
+        )
         new_cost = jnp.where(any_ok, new_cost, cost)
         new_s = jnp.where(any_ok, c.s + alpha * delta, c.s)
         damping = jnp.clip(damping, 1e-12, 1e16)
@@ -327,7 +332,7 @@ def solve_structured(
         return jnp.where(jnp.arange(history.shape[0]) > it, new_cost, history)
 
     if options.fixed_iterations:
-        return _solve_fixed(s0, cost_of, normal, iterate, status_after, with_history, options)
+        return _solve_fixed(s0, cost_of, normal, lm_step, status_after, with_history, options)
 
     def body(c: _Carry) -> _Carry:
         # The normal equations at c.s: from the carry after a rejected step (the point
@@ -336,7 +341,7 @@ def solve_structured(
         cost, grad, hess = jax.lax.cond(
             c.fresh, lambda: (c.cost, c.grad, c.hess), lambda: normal(c.s)
         )
-        new_s, new_cost, damping, any_ok, done = iterate(c, cost, grad, hess, False)
+        new_s, new_cost, damping, any_ok, done = iterate(c, cost, grad, hess)
         first = c.iteration == 0
         # A non-finite cost at s0 stops before the first iteration, at s0.
         bad_start = first & ~jnp.isfinite(cost)
@@ -389,14 +394,36 @@ def solve_structured(
     return out.s, info
 
 
-def _solve_fixed(s0, cost_of, normal, iterate, status_after, with_history, options):
-    """Exactly ``options.max_iterations`` iterations (real-time iterations): each
-    evaluates the normal equations at the current S and the cost at one trial point
-    (a rejected step raises the damping for the next); an iterate that met the
-    tolerance (or failed) is frozen by ``jnp.where``. No
-    data-dependent branch, so under ``vmap`` a batch costs its iterations' work.
-    ``num_iterations`` counts the iterations that moved or tried to (up to
-    convergence)."""
+class _FixedCarry(NamedTuple):
+    s: jax.Array  # the current iterate
+    cost: jax.Array  # with grad and hess, the normal equations at s
+    grad: jax.Array
+    hess: jax.Array
+    damping: jax.Array
+    trial: jax.Array  # s + δ, the current iteration's trial point
+    delta: jax.Array
+    slope: jax.Array  # Jᵀh · δ
+    iteration: jax.Array
+    status: jax.Array  # -1 while running
+    history: jax.Array
+    grad_norm: jax.Array
+
+
+def _solve_fixed(s0, cost_of, normal, lm_step, status_after, with_history, options):
+    """Exactly ``k = options.max_iterations`` iterations (real-time iterations): each
+    takes the Levenberg–Marquardt step from the current S and judges one trial point
+    S + δ by Armijo (a rejected step raises the damping for the next); an iterate
+    that met the tolerance (or failed) is frozen by ``jnp.where``. No data-dependent
+    branch, so under ``vmap`` a batch costs its iterations' work.
+
+    The normal equations are evaluated at the trial points, not at the accepted
+    iterates: iteration i's trial point is judged by the cost that comes with the
+    normal equations there, which are the next iteration's when it is accepted and
+    are dropped (the carried ones kept) when it is not. So k iterations cost k
+    evaluations of the normal equations (the first at s0) and one of the cost (the
+    last trial point), where evaluating them at the top of each iteration costs k of
+    each; the iterates are the same. ``num_iterations`` counts the iterations that
+    moved or tried to (up to convergence)."""
     k = options.max_iterations
     dtype = s0.dtype
     if k == 0:
@@ -414,44 +441,67 @@ def _solve_fixed(s0, cost_of, normal, iterate, status_after, with_history, optio
         )
         return s0, info
 
-    def body(i, c: _Carry) -> _Carry:
-        cost, grad, hess = normal(c.s)
-        # the cost at S from the normal equations: the initial cost on iteration 0
-        history = jnp.where(i == 0, jnp.full_like(c.history, cost), c.history)
+    def judged(c: _FixedCarry, trial_cost, trial_grad=None, trial_hess=None) -> _FixedCarry:
+        """The carry after the current iteration's trial point was evaluated: accepted
+        (Armijo) or not, the damping, the status and the cost history updated."""
         running = c.status < 0
-        new_s, new_cost, damping, _, done = iterate(c, cost, grad, hess, True)
+        ok = (trial_cost <= c.cost + 1e-4 * c.slope) & jnp.isfinite(trial_cost)
+        damping = jnp.clip(jnp.where(ok, c.damping / 3.0, c.damping * 10.0), 1e-12, 1e16)
+        new_cost = jnp.where(ok, trial_cost, c.cost)
+        rel_drop = (c.cost - new_cost) / jnp.maximum(c.cost, 1e-300)
+        small = ok & (
+            (rel_drop <= options.rtol)
+            | (jnp.linalg.norm(c.delta) <= options.xtol * (jnp.linalg.norm(c.s) + options.xtol))
+        )
+        stuck = (~ok) & (damping >= 1e15)
         it = c.iteration + running.astype(jnp.int32)
-        status = status_after(cost, grad, done, it)
-        keep = ~running | (status == SolverStatus.NONFINITE)
-        history = jnp.where(running, with_history(history, it, new_cost), history)
-        return _Carry(
-            jnp.where(keep, c.s, new_s),
-            jnp.where(keep, c.cost, new_cost),
+        # the status from the normal equations at the top of the iteration (at c.s)
+        status = status_after(c.cost, c.grad, small | stuck, it)
+        move = running & (status != SolverStatus.NONFINITE) & ok
+        grad = c.grad if trial_grad is None else jnp.where(move, trial_grad, c.grad)
+        hess = c.hess if trial_hess is None else jnp.where(move, trial_hess, c.hess)
+        return _FixedCarry(
+            jnp.where(move, c.trial, c.s),
+            jnp.where(move, trial_cost, c.cost),
             grad,
             hess,
             jnp.where(running, damping, c.damping),
+            c.trial,
+            c.delta,
+            c.slope,
             it,
             jnp.where(running, status, c.status),
-            history,
-            jnp.where(running, jnp.linalg.norm(grad), c.grad_norm),
-            c.fresh,
+            jnp.where(running, with_history(c.history, it, new_cost), c.history),
+            jnp.where(running, jnp.linalg.norm(c.grad), c.grad_norm),
         )
 
+    def body(i, c: _FixedCarry) -> _FixedCarry:
+        cost, grad, hess = normal(c.trial)  # at s0 on iteration 0
+        start = c._replace(cost=cost, grad=grad, hess=hess, history=jnp.full_like(c.history, cost))
+        c = jax.tree_util.tree_map(
+            lambda a, b: jnp.where(i == 0, a, b), start, judged(c, cost, grad, hess)
+        )
+        delta, slope = lm_step(c.s, c.grad, c.hess, c.damping)
+        return c._replace(trial=c.s + delta, delta=delta, slope=slope)
+
     n = s0.size
-    carry0 = _Carry(
+    carry0 = _FixedCarry(
         s0,
         jnp.asarray(jnp.nan, dtype),
         jnp.zeros(n, dtype),
         jnp.zeros((n, n), dtype),
         jnp.asarray(options.initial_damping, dtype),
+        s0,
+        jnp.zeros_like(s0),
+        jnp.asarray(0.0, dtype),
         jnp.asarray(0, jnp.int32),
         jnp.asarray(-1, jnp.int32),
         jnp.zeros((k + 1,), dtype),
         jnp.asarray(jnp.inf, dtype),
-        jnp.asarray(False),
     )
     carry0 = batched_like(carry0, s0.reshape(-1)[0])  # under vmap: the body traced once
     out = jax.lax.fori_loop(0, k, body, carry0, unroll=k <= options.unroll_limit)
+    out = judged(out, cost_of(out.trial))  # the last iteration's trial point: its cost
     info = SolverInfo(
         out.status, out.iteration, out.cost, out.history[0], out.history, out.grad_norm
     )

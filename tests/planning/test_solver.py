@@ -61,37 +61,85 @@ def test_exact_and_forward_difference_jacobians_reach_the_same_optimum(name):
     assert int(exact.info.num_iterations) <= int(fd.info.num_iterations) + 5
 
 
+class _CountedSolve:
+    """``solve_structured`` on a problem's discretization with its per-sample normal
+    equations and cost wrapped to count how often they are traced and how often they
+    run (a ``jax.debug.callback`` in each: under the solver's ``vmap`` over the
+    samples, once per evaluation of the whole problem)."""
+
+    def __init__(self, disc):
+        self.disc = disc
+        self.traced = {"normal": 0, "cost": 0}
+        self.ran = {"normal": 0, "cost": 0}
+
+    def _counted(self, name, fn):
+        import jax
+
+        def wrapped(*a):
+            self.traced[name] += 1
+            jax.debug.callback(lambda: self.ran.__setitem__(name, self.ran[name] + 1))
+            return fn(*a)
+
+        return wrapped
+
+    def solver(self, options):
+        """A new function per options (``jax.make_jaxpr`` caches traces per function)."""
+        from ovs_jax.planning.solver import solve_structured
+
+        def solve(d):
+            return solve_structured(
+                d.residual,
+                d.unit_basis,
+                d.offset,
+                d.s_init,
+                options,
+                self._counted("normal", d.normal),
+                self._counted("cost", d.sample_cost),
+                d.basis_scale,
+            )
+
+        return solve
+
+    def run(self, options):
+        """Solve, returning ``(S, info)`` and the evaluations of the normal equations and
+        of the cost."""
+        import jax
+
+        self.ran.update(normal=0, cost=0)
+        out = jax.block_until_ready(jax.jit(self.solver(options))(self.disc))
+        return out, self.ran["normal"], self.ran["cost"]
+
+
+def _disc(name):
+    p = PROBLEMS[name]
+    args = (p.start, p.goal, p.points_world, p.goal_pixels, p.camera, p.t_f)
+    return ov.planning.least_squares_problem(*args, **SMALL, weights=p.weights).args
+
+
 def test_real_time_iterations_run_exactly_k_branch_free_iterations():
     """The fixed-iteration mode: no data-dependent branch in the solver's program (no
-    ``cond``, no ``while`` whose trip count depends on the data), costs that never
-    rise, and with enough iterations the optimum of the convergence mode."""
+    ``cond``, no ``while`` whose trip count depends on the data), k evaluations of the
+    normal equations and one of the cost, costs that never rise, and with enough
+    iterations the optimum of the convergence mode."""
     import jax
 
-    from ovs_jax.planning.solver import SolverOptions, solve_structured
+    from ovs_jax.planning.solver import SolverOptions
 
     p = PROBLEMS["turning_goal"]
     kw = dict(SMALL, weights=p.weights, fixed_iterations=True)
     args = (p.start, p.goal, p.points_world, p.goal_pixels, p.camera, p.t_f)
-    disc = ov.planning.least_squares_problem(*args, **{**kw, "fixed_iterations": False}).args
-    options = SolverOptions(max_iterations=5, fixed_iterations=True, unroll_limit=0)
-
-    def solve(d):
-        return solve_structured(
-            d.residual,
-            d.unit_basis,
-            d.offset,
-            d.s_init,
-            options,
-            d.normal,
-            d.sample_cost,
-            d.basis_scale,
-        )
-
+    counted = _CountedSolve(_disc("turning_goal"))
     for unroll in (0, 5):
         options = SolverOptions(max_iterations=5, fixed_iterations=True, unroll_limit=unroll)
-        jaxpr = str(jax.make_jaxpr(solve)(disc))
+        counted.traced.update(normal=0, cost=0)
+        jaxpr = str(jax.make_jaxpr(counted.solver(options))(counted.disc))
         assert " cond[" not in jaxpr
         assert "while[" not in jaxpr or unroll == 0  # a fori_loop of static length
+        # one copy of the normal equations and one of the cost in the program
+        assert counted.traced == {"normal": 1, "cost": 1}
+    # k = 5 iterations evaluate the normal equations 5 times (at the start and at 4
+    # trial points) and the cost once (at the last trial point)
+    assert counted.run(options)[1:] == (5, 1)
     t = ov.optimize_trajectory(*args, **kw)
     history = np.asarray(t.info.cost_history)
     assert history.shape == (SMALL["max_iterations"] + 1,)
