@@ -15,7 +15,9 @@ machine phases (this machine's speed drifts by up to 2x within minutes):
       (the fixed cost: boundary conditions, warm-start fit, outputs);
   (c) per-iteration cost, exact structured normal equations vs a forward-difference
       Jacobian (the paper's method): (t(k = 2) - t(k = 0)) / 2 of real-time
-      iterations, fixed cost excluded; each compiled as ``optimize_trajectory``
+      iterations, fixed cost excluded (k = 2 evaluates the normal equations twice and
+      the cost once, k = 0 the cost once: the difference is two iterations' normal
+      equations and steps); each compiled as ``optimize_trajectory``
       compiles it (the forward-difference solve with XLA's default options, under
       which it runs faster; ``ovs_jax.compilation``);
   (d) optimistix.LevenbergMarquardt on the public residual
@@ -23,7 +25,13 @@ machine phases (this machine's speed drifts by up to 2x within minutes):
       same warm start, to the cost (a) reaches: the fewest max_steps that get there;
       scipy.optimize.least_squares likewise;
   (e) a cold solve to convergence;
-  (f) 7 speeds in one batched (vmapped) one-shot call vs 7 sequential calls.
+  (f) 7 speeds in one batched (vmapped) one-shot call vs 7 sequential calls;
+  (g) the bounds of this design on (a) and (b), from (b): a real-time iteration
+      (k = 1: the fixed cost, the normal equations at the start, a step, the cost of
+      the trial point) does all that k = 0 does (the fixed cost and a cost
+      evaluation) and more; the converged re-plan (2 iterations: normal equations
+      and a trial cost each) all that k = 2 does (normal equations twice, one trial
+      cost) and more.
 
 By default the process is pinned to one core (``--cores 1``, see
 ``ovs_jax.limit_cpu_cores``): XLA's 2-thread CPU runtime is slower on programs this
@@ -164,6 +172,7 @@ def main():
     t_one, _ = res["one_shot"]
     t_full, _ = res["full"]
     tk0, tk1, tk2 = res["k0"][0], res["k1"][0], res["k2"][0]
+    it_k = (tk2 - tk0) / 2
 
     per_iter = timed_interleaved(
         {
@@ -231,6 +240,12 @@ def main():
     print(
         f"(c) per iteration, fixed cost excluded: exact {it_exact * 1e3:.2f} ms, "
         f"forward differences {it_fd * 1e3:.2f} ms -> {it_fd / it_exact:.1f}x (target >= 20x)"
+    )
+    print(
+        f"(g) bounds: k = 1 does what k = 0 does and one iteration: >= {tk0 * 1e3:.2f} ms "
+        f"(target 0.6); converged (2 iterations) does what k = 2 does and one cost "
+        f"evaluation: >= {tk2 * 1e3:.2f} ms (target 1.0); one iteration "
+        f"(t(k = 2) - t(k = 0)) / 2 = {it_k * 1e3:.2f} ms"
     )
     print(f"(d) optimistix LM to cost <= {target:.3f}: {optx_row}")
     print(f"    -> vs (a): {optx_row.time / ta:.0f}x (target >= 100x)")
