@@ -122,10 +122,7 @@ class PlannerConfig:
     image_precision: str = "float64"
 
     def __post_init__(self):
-        if self.image_precision not in IMAGE_PRECISIONS:
-            raise ValueError(
-                f"image_precision must be one of {IMAGE_PRECISIONS}, got {self.image_precision!r}"
-            )
+        check_image_precision(self.image_precision, "image_precision")
 
     @property
     def gram_dtype(self):
@@ -135,3 +132,9 @@ class PlannerConfig:
 
 IMAGE_PRECISIONS = ("float64", "float32")
 """The values of :attr:`PlannerConfig.image_precision`."""
+
+
+def check_image_precision(value, name: str) -> None:
+    """Raise ValueError naming ``name`` unless ``value`` is one of :data:`IMAGE_PRECISIONS`."""
+    if value not in IMAGE_PRECISIONS:
+        raise ValueError(f"{name} must be one of {IMAGE_PRECISIONS}, got {value!r}")

@@ -276,13 +276,30 @@ def solve_structured(
         delta = delta.reshape(s.shape)
         return delta, jnp.dot(grad, delta.reshape(-1))  # slope < 0: a descent direction
 
+    def armijo(trial, cost, alpha, slope):
+        """Whether the cost ``trial`` at S + α δ is finite and decreases ``cost`` (at S)
+        by Armijo's rule for the step's slope ``Jᵀh · δ``."""
+        return (trial <= cost + 1e-4 * alpha * slope) & jnp.isfinite(trial)
+
+    def finished(ok, cost, new_cost, step_norm, s, damping):
+        """Whether an iteration ends the solve: an accepted step (``ok``) that lowered
+        the cost by less than rtol (relative) or was shorter than xtol, or a rejected
+        one at damping so large that no step descends."""
+        rel_drop = (cost - new_cost) / jnp.maximum(cost, 1e-300)
+        small = ok & (
+            (rel_drop <= options.rtol)
+            | (step_norm <= options.xtol * (jnp.linalg.norm(s) + options.xtol))
+        )
+        stuck = (~ok) & (damping >= 1e15)
+        return small | stuck
+
     def iterate(c: _Carry, cost, grad, hess):
         """One damped Gauss–Newton step from ``c.s`` with the normal equations
         (cost, grad, hess) there and a backtracking line search: (new S, new cost,
         damping, accepted, done)."""
         delta, slope = lm_step(c.s, grad, hess, c.damping)
         full = cost_of(c.s + delta)
-        full_ok = (full <= cost + 1e-4 * slope) & jnp.isfinite(full)
+        full_ok = armijo(full, cost, 1.0, slope)
 
         # The full step first, then α = ½, ¼, ⅛ one after another until one passes
         # Armijo (a while_loop with one copy of the cost: a single evaluation when the
@@ -294,8 +311,7 @@ def solve_structured(
         def shorter(carry):
             j, _, _ = carry
             trial = cost_of(c.s + steps[j + 1] * delta)
-            ok = (trial <= cost + 1e-4 * steps[j + 1] * slope) & jnp.isfinite(trial)
-            return j + 1, ok, trial
+            return j + 1, armijo(trial, cost, steps[j + 1], slope), trial
 
         idx, any_ok, new_cost = jax.lax.while_loop(
             untried, shorter, (batched_like(jnp.asarray(0, jnp.int32), full), full_ok, full)
@@ -307,14 +323,8 @@ def solve_structured(
         new_cost = jnp.where(any_ok, new_cost, cost)
         new_s = jnp.where(any_ok, c.s + alpha * delta, c.s)
         damping = jnp.clip(damping, 1e-12, 1e16)
-        rel_drop = (cost - new_cost) / jnp.maximum(cost, 1e-300)
-        step_norm = alpha * jnp.linalg.norm(delta)
-        small = any_ok & (
-            (rel_drop <= options.rtol)
-            | (step_norm <= options.xtol * (jnp.linalg.norm(c.s) + options.xtol))
-        )
-        stuck = (~any_ok) & (damping >= 1e15)
-        return new_s, new_cost, damping, any_ok, small | stuck
+        done = finished(any_ok, cost, new_cost, alpha * jnp.linalg.norm(delta), c.s, damping)
+        return new_s, new_cost, damping, any_ok, done
 
     def status_after(cost, grad, done, it):
         return jnp.where(
@@ -332,7 +342,9 @@ def solve_structured(
         return jnp.where(jnp.arange(history.shape[0]) > it, new_cost, history)
 
     if options.fixed_iterations:
-        return _solve_fixed(s0, cost_of, normal, lm_step, status_after, with_history, options)
+        return _solve_fixed(
+            s0, cost_of, normal, lm_step, armijo, finished, status_after, with_history, options
+        )
 
     def body(c: _Carry) -> _Carry:
         # The normal equations at c.s: from the carry after a rejected step (the point
@@ -409,7 +421,9 @@ class _FixedCarry(NamedTuple):
     grad_norm: jax.Array
 
 
-def _solve_fixed(s0, cost_of, normal, lm_step, status_after, with_history, options):
+def _solve_fixed(
+    s0, cost_of, normal, lm_step, armijo, finished, status_after, with_history, options
+):
     """Exactly ``k = options.max_iterations`` iterations (real-time iterations): each
     takes the Levenberg–Marquardt step from the current S and judges one trial point
     S + δ by Armijo (a rejected step raises the damping for the next); an iterate
@@ -445,18 +459,13 @@ def _solve_fixed(s0, cost_of, normal, lm_step, status_after, with_history, optio
         """The carry after the current iteration's trial point was evaluated: accepted
         (Armijo) or not, the damping, the status and the cost history updated."""
         running = c.status < 0
-        ok = (trial_cost <= c.cost + 1e-4 * c.slope) & jnp.isfinite(trial_cost)
+        ok = armijo(trial_cost, c.cost, 1.0, c.slope)
         damping = jnp.clip(jnp.where(ok, c.damping / 3.0, c.damping * 10.0), 1e-12, 1e16)
         new_cost = jnp.where(ok, trial_cost, c.cost)
-        rel_drop = (c.cost - new_cost) / jnp.maximum(c.cost, 1e-300)
-        small = ok & (
-            (rel_drop <= options.rtol)
-            | (jnp.linalg.norm(c.delta) <= options.xtol * (jnp.linalg.norm(c.s) + options.xtol))
-        )
-        stuck = (~ok) & (damping >= 1e15)
+        done = finished(ok, c.cost, new_cost, jnp.linalg.norm(c.delta), c.s, damping)
         it = c.iteration + running.astype(jnp.int32)
         # the status from the normal equations at the top of the iteration (at c.s)
-        status = status_after(c.cost, c.grad, small | stuck, it)
+        status = status_after(c.cost, c.grad, done, it)
         move = running & (status != SolverStatus.NONFINITE) & ok
         grad = c.grad if trial_grad is None else jnp.where(move, trial_grad, c.grad)
         hess = c.hess if trial_hess is None else jnp.where(move, trial_hess, c.hess)

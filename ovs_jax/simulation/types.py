@@ -13,7 +13,7 @@ import numpy as np
 from ..geometry.camera import Camera
 from ..perception.landmarks import Landmarks
 from ..planning.bezier import BezierSpec
-from ..planning.problem import IMAGE_PRECISIONS, PlannerConfig
+from ..planning.problem import PlannerConfig, check_image_precision
 from ..planning.solver import SolverOptions
 from ..planning.trajectory import Trajectory
 from ..validation import as_float_array, check_int, check_positive
@@ -112,11 +112,7 @@ class MPCOptions:
         check_int(self.warm_iterations, "MPCOptions.warm_iterations", minimum=1)
         if self.realtime_iterations is not None:
             check_int(self.realtime_iterations, "MPCOptions.realtime_iterations", minimum=0)
-        if self.warm_image_precision not in IMAGE_PRECISIONS:
-            raise ValueError(
-                f"MPCOptions.warm_image_precision must be one of {IMAGE_PRECISIONS}, "
-                f"got {self.warm_image_precision!r}"
-            )
+        check_image_precision(self.warm_image_precision, "MPCOptions.warm_image_precision")
 
     @property
     def steps_per_replan(self) -> int:
