@@ -8,6 +8,7 @@ import sys
 
 import numpy as np
 import pytest
+from problems import facade_features
 
 import ovs_jax as ov
 
@@ -67,20 +68,13 @@ def test_bad_trial_configuration_is_rejected():
         )
 
 
-def _facade_landmarks(sc):
-    rng = np.random.default_rng(0)
-    pts = np.stack([np.full(100, 18.0), rng.uniform(-2, 6, 100), rng.uniform(0.2, 5, 100)], 1)
-    pix = np.asarray(ov.geometry.project_points(sc.camera, pts, sc.goal.position, np.eye(3)).pixels)
-    return pts, pix
-
-
 def test_batch_with_one_start_plans_it_once_and_flies_the_same_trials():
     """A batch of one speed and method (one frame-0 carry) plans its cold start once;
     its trials equal those of a batch that plans it per trial (a different last trial),
     to 1e-6 (the cold plan computed without a batch dim changes XLA's floating-point
     order)."""
     sc, opts = ov.Scenario.default(), ov.MPCOptions()
-    lm = ov.perception.Landmarks(*_facade_landmarks(sc))
+    lm = ov.perception.Landmarks(*facade_features(100))  # in the default goal view
     w, nr = [ov.Weights()] * 4, opts.num_replans(3.0)
     shared = ov.simulation.run_ideal_trials(sc, lm, [3.0] * 4, w, [0, 1, 2, 3], num_replans=nr)
     mixed = ov.simulation.run_ideal_trials(
@@ -140,7 +134,7 @@ def test_sharded_sweep_equals_single_device(tmp_path):
     device, to 1e-6: the per-device batch differs (2 vs 4), which changes XLA's
     floating-point order."""
     sc, opts = ov.Scenario.default(), ov.MPCOptions()
-    pts, pix = _facade_landmarks(sc)
+    pts, pix = facade_features(100)  # in the default goal view
     np.savez(tmp_path / "landmarks.npz", points=pts, pixels=pix)
     t_f, seeds, methods = (SHARDED_TRIALS[k] for k in ("t_f", "seeds", "methods"))
     weights = [ov.Weights() if m == "ovs" else ov.Weights.pbvs() for m in methods]
