@@ -160,7 +160,7 @@ def ideal(sc, landmarks, seeds: int, devices, variants: dict):
             batched[name] += time.perf_counter() - t0
             n = min(chunk, b - lo)
             failed[name][lo : lo + n] = np.asarray(trace.failed)[:n]
-            err = np.asarray(trace.error, float)[:n]
+            err = np.asarray(trace.rows.gt_error, float)[:n]
             avg[name][lo : lo + n] = np.nanmean(err, axis=1)
             worst[name][lo : lo + n] = np.nanmax(err, axis=1)
     # one trial per call (batch 1), a sample of 6, extrapolated; float64 variants only

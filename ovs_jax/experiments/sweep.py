@@ -307,7 +307,7 @@ def _build_setting(
 
 def run_sweep_task(config: SweepConfig, trials, observers=None) -> list[TrialRecord]:
     """Run one task of a sweep, in whatever process: ``trials`` (``(method, t_f, seed)``
-    tuples) as one jitted batch (ideal fidelity with re-planning, padded to
+    tuples) as one jitted batch (ideal fidelity, padded to
     ``batch_size`` so that every batch has one compiled shape) or one after the other.
 
     Args:
@@ -322,10 +322,11 @@ def run_sweep_task(config: SweepConfig, trials, observers=None) -> list[TrialRec
     st = _setting(config)
     opts, trials = config.options, [tuple(t) for t in trials]
     weights = _weights(st, config)
-    if config.fidelity == "ideal" and config.mode == "mpc":
+    if config.fidelity == "ideal":
         out = {}
+        planned = "track" if config.mode == "track" else "mpc"
         for controller, group in (
-            ("mpc", [t for t in trials if t[0] != "ibvs"]),
+            (planned, [t for t in trials if t[0] != "ibvs"]),
             ("ibvs", [t for t in trials if t[0] == "ibvs"]),
         ):
             if group:
@@ -363,8 +364,8 @@ def _weights(st: _Setting, config: SweepConfig) -> dict:
 
 
 def _ideal_batch(st: _Setting, config: SweepConfig, trials, weights, controller):
-    """Ideal MPC-mode trials of one controller as one jitted batch, padded to
-    ``batch_size`` so that every batch has one compiled shape."""
+    """Ideal trials of one controller (``"mpc"``, ``"ibvs"`` or ``"track"``) as one
+    jitted batch, padded to ``batch_size`` so that every batch has one compiled shape."""
     opts = config.options
     bs = max(config.batch_size or len(trials), len(trials))
     padded = trials + [trials[-1]] * (bs - len(trials))  # fixed shapes: one compile
@@ -372,7 +373,7 @@ def _ideal_batch(st: _Setting, config: SweepConfig, trials, weights, controller)
         st.scenario,
         st.landmarks,
         [t for _, t, _ in padded],
-        [weights[m] for m, _, _ in padded] if controller == "mpc" else None,
+        None if controller == "ibvs" else [weights[m] for m, _, _ in padded],
         [s for _, _, s in padded],
         errors=config.errors,
         controller=controller,
@@ -387,6 +388,7 @@ def _ideal_batch(st: _Setting, config: SweepConfig, trials, weights, controller)
         [s for _, _, s in trials],
         st.scenario,
         opts,
+        controller=controller,
     )
 
 
@@ -483,7 +485,7 @@ def run_sweep(
             on_trial(row)
         bar.update(1, f"{rec.method} t_f={rec.t_f:g} seed {rec.seed}", failed=rec.failed)
 
-    batched = fid == "ideal" and mode == "mpc"
+    batched = fid == "ideal"
     if batched:
         n_dev = jax.device_count() if config.devices == "all" else int(config.devices)
         bs = config.batch_size or min(len(todo), IDEAL_CHUNK * n_dev)

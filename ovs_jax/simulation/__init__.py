@@ -1,14 +1,18 @@
 """The closed loop: MPC visual servoing in simulation (paper §III–IV).
 
-:mod:`.types` (options, scenario, records), :mod:`.mpc` (one re-plan and one flown
-interval, pure and jittable), :mod:`.ideal` (ground-truth features, whole batches
-jitted), :mod:`.rendered` (images, OpenCV, RANSAC), :mod:`.tracking` (plan once,
-then track), :mod:`.replanner` (the prepared re-planner those two call), :mod:`.sensing` (the
-measurement errors of the ideal loop), :mod:`.velocity` (flying the IBVS baseline's
-velocity commands).
+:mod:`.loop` (the one closed-loop step every fidelity and controller runs, and the
+trial record built from its rows), :mod:`.controllers` (MPC for OVS and PBVS, IBVS,
+plan once and track), :mod:`.types` (options, scenario, records), :mod:`.mpc` (one
+re-plan and one flown interval, pure and jittable), :mod:`.ideal` (ground-truth
+features, whole batches jitted), :mod:`.rendered` (images, OpenCV, RANSAC),
+:mod:`.tracking` (plan once, then track), :mod:`.replanner` (the prepared re-planner
+for a caller's own loop), :mod:`.sensing` (the measurement errors of the ideal loop),
+:mod:`.velocity` (flying the IBVS baseline's velocity commands).
 """
 
+from . import controllers as controllers
 from . import ideal as ideal
+from . import loop as loop
 from . import mpc as mpc
 from . import rendered as rendered
 from . import replanner as replanner
@@ -36,7 +40,9 @@ __all__ = [
     "Scenario",
     "SensorErrors",
     "TrialRecord",
+    "controllers",
     "ideal",
+    "loop",
     "mpc",
     "records_from_ideal",
     "rendered",

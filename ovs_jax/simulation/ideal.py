@@ -4,7 +4,7 @@ The features of a re-plan are the goal-image landmarks in the true camera's fiel
 view, measured from the true pose with the trial's errors (pixel and depth noise, a
 wrong camera calibration; none by default, then they are the ground truth), and the
 goal pose is estimated from them (:mod:`.sensing`). The controller
-(:mod:`.ideal_controllers`) is the MPC re-planner (OVS, PBVS; :mod:`.mpc`) or the IBVS
+(:mod:`.controllers`) is the MPC re-planner (OVS, PBVS; :mod:`.mpc`) or the IBVS
 baseline (:mod:`ovs_jax.servoing.ibvs`, flown by :mod:`.velocity`). One trial is a
 ``while_loop`` over frames (:mod:`.ideal_loop`); a batch of trials (speeds × methods ×
 seeds × error levels) is one ``vmap``-ped, compiled call, optionally sharded over JAX
@@ -24,7 +24,9 @@ from ..compilation import cast_floats, compile_lowered
 from ..perception.landmarks import Landmarks
 from ..validation import as_float_array, check_int, check_positive
 from ..vehicles.state import HoverGoal
+from .controllers import CONTROLLERS, controller_for
 from .ideal_loop import IdealScene, IdealTrace, trials_fn
+from .loop import trial_record
 from .sensing import SensorErrors
 from .types import MPCOptions, Scenario, TrialRecord, check_trial_inputs
 
@@ -109,8 +111,9 @@ def run_ideal_trials(
       errors: the measurement errors (:class:`~ovs_jax.simulation.sensing.SensorErrors`):
         None (none), one for all trials, or B of them (one compiled call whatever
         their values).
-      controller: ``"mpc"`` (OVS/PBVS re-planning) or ``"ibvs"`` (the IBVS baseline,
-        :mod:`ovs_jax.servoing.ibvs`; quadrotor only).
+      controller: ``"mpc"`` (OVS/PBVS re-planning), ``"ibvs"`` (the IBVS baseline,
+        :mod:`ovs_jax.servoing.ibvs`; quadrotor only) or ``"track"`` (plan once with
+        ``weights`` and track, paper §IV; :mod:`ovs_jax.simulation.controllers`).
       options: :class:`MPCOptions`.
       devices: 1, a device count, or ``"all"``: shard the trials over that many
         JAX devices (``jax.shard_map``; the batch is padded to a multiple).
@@ -154,10 +157,6 @@ def _precision(single: bool):
     if not isinstance(single, bool):
         raise TypeError(f"single_precision must be a bool, got {type(single).__name__}")
     return jax.enable_x64(False) if single else contextlib.nullcontext()
-
-
-CONTROLLERS = ("mpc", "ibvs")
-"""What flies an ideal trial: the re-planning MPC (OVS, PBVS) or IBVS."""
 
 
 def _check_errors(errors, b: int) -> list[SensorErrors]:
@@ -236,6 +235,8 @@ def _ideal_call(
         scenario.vehicle,
     )
     shared = shared_start(t_f, weights, seeds, errors)
+    if controller == "track":  # its first carry holds the seed's force noise
+        shared = shared and len({int(x) for x in seeds}) == 1
     args = (t_f[idx], w, keys, err, fixed)
     if single_precision:
         args = cast_floats(args, jnp.float32)
@@ -300,52 +301,36 @@ def compile_ideal_trials(
 
 
 def records_from_ideal(
-    trace: IdealTrace, methods, t_f, seeds, scenario: Scenario, options: MPCOptions
+    trace: IdealTrace,
+    methods,
+    t_f,
+    seeds,
+    scenario: Scenario,
+    options: MPCOptions,
+    controller: str = "mpc",
 ) -> list[TrialRecord]:
-    """Split a batched :class:`IdealTrace` into per-trial :class:`TrialRecord` s (the
-    intervals after the trial stopped are dropped)."""
+    """Split a batched :class:`IdealTrace` of ``controller``'s trials (as in
+    :func:`run_ideal_trials`) into per-trial :class:`TrialRecord` s
+    (:func:`~ovs_jax.simulation.loop.trial_record`; the frames after a trial stopped are
+    dropped). ``methods``, ``t_f``, ``seeds``: each trial's method name, final time and
+    seed."""
+    plans = controller_for(controller, None, options).records_plans
     out = []
-    s = options.steps_per_replan
-    for b in range(len(methods)):
-        active = np.asarray(trace.active[b], bool)
-        n_fly = int(active.sum())  # flying intervals are a prefix
-        # re-plans that happened: the flying ones plus the one at which it stopped
-        n_rep = min(n_fly + 1, active.size)
-        err = np.asarray(trace.error[b][:n_rep], float)
-        count = np.asarray(trace.count[b][:n_rep], int)
-        pos = np.concatenate(
-            [trace.start_position[b][None], trace.positions[b][:n_fly].reshape(-1, 3)]
-        )
-        failed = bool(trace.failed[b])
-        controls = np.asarray(trace.controls[b][:n_fly])
-        controls = controls.reshape(-1, controls.shape[-1])
+    for b, method in enumerate(methods):
+        rows = jax.tree_util.tree_map(lambda a, b=b: np.asarray(a[b]), trace.rows)
         out.append(
-            TrialRecord(
-                method=methods[b],
+            trial_record(
+                rows,
+                bool(trace.failed[b]),
+                trace.failure_time[b],
+                trace.start_position[b],
+                method=method,
                 fidelity="ideal",
-                t_f=float(t_f[b]),
-                s_nom=scenario.distance / float(t_f[b]),
-                seed=int(seeds[b]),
-                replan_times=np.asarray(trace.time[b][:n_rep], float),
-                pixel_error=err,
-                gt_pixel_error=err.copy(),
-                num_matches=count,
-                num_inliers=count.copy(),
-                num_visible=count.copy(),
-                plan_positions=(
-                    np.zeros((0, options.num_segments + 1, 3))
-                    if methods[b] == "ibvs"  # no plan
-                    else np.asarray(trace.plan_positions[b][:n_fly])
-                ),
-                times=options.control_period * np.arange(n_fly * s + 1),
-                positions=pos,
-                controls=controls,
-                failed=failed,
-                failure_time=float(trace.failure_time[b]) if failed else None,
-                replan_failures=int((~np.asarray(trace.replan_ok[b][:n_fly], bool)).sum()),
-                goal_position=np.asarray(scenario.goal.position, float),
-                replan_rotations=np.asarray(trace.rotation[b][:n_rep]),
-                effort=scenario.vehicle.effort_metrics(controls),
+                t_f=t_f[b],
+                seed=seeds[b],
+                scenario=scenario,
+                options=options,
+                plans=plans,
             )
         )
     return out

@@ -2,16 +2,16 @@
 
 A trial (no batch dims) is a ``while_loop`` over frames (:func:`closed_loop_trial`):
 at frame ``i`` the landmarks are measured from the true pose with the trial's errors
-(:func:`measure_frame`), the stop rules are checked, and the controller
-(:mod:`.ideal_controllers`: the MPC re-planner or IBVS) acts for one re-plan period.
-Its carry at frame 0 (:func:`first_frame`; the MPC's cold plan) is computed apart, so
-that a batch whose trials share it computes it once (:func:`trials_fn`). The host
-side (argument checks, layout, compilation, records) is :mod:`.ideal`.
+(:func:`measure_frame`) and the loop's one step (:func:`ovs_jax.simulation.loop.loop_step`:
+the stop, failure and keep-the-last-plan rules) lets the controller
+(:mod:`.controllers`: the MPC re-planner, IBVS, or plan once and track) act for one
+re-plan period. Its carry at frame 0 (:func:`first_frame`; the MPC's cold plan) is
+computed apart, so that a batch whose trials share it computes it once
+(:func:`trials_fn`). The host side (argument checks, layout, compilation, records) is
+:mod:`.ideal`.
 """
 
 from __future__ import annotations
-
-from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -19,12 +19,9 @@ import numpy as np
 from jax.sharding import Mesh, PartitionSpec
 
 from ..compilation import batched_like
-from ..geometry.camera import Camera
-from ..servoing.ibvs import IBVSGains
-from ..vehicles.state import HoverGoal, State
-from .ideal_controllers import IBVSController, MPCController
-from .mpc import stop_flags, tree_where
-from .sensing import measure_landmarks, planner_camera
+from .controllers import controller_for
+from .loop import Frame, FrameRow, TrialScene, TrialTrace, loop_step, start_loop
+from .sensing import image_error, measure_landmarks, measured_pixels, planner_camera
 from .types import MPCOptions
 
 __all__ = [
@@ -32,51 +29,31 @@ __all__ = [
     "IdealScene",
     "IdealTrace",
     "closed_loop_trial",
-    "controller_for",
     "first_frame",
     "measure_frame",
+    "measured_errors",
     "trials_fn",
 ]
 
 
-class IdealTrace(NamedTuple):
-    """Per-trial arrays of the jitted ideal loop (leading dims: trials, re-plans)."""
-
-    time: jax.Array  # (R,) re-plan times
-    active: jax.Array  # (R,) the vehicle was flying the interval after this re-plan
-    error: jax.Array  # (R,) ground-truth image error at the re-plan (NaN if none)
-    count: jax.Array  # (R,) landmarks in view
-    positions: jax.Array  # (R, S, 3) flown positions
-    controls: jax.Array  # (R, S, n_u) applied controls
-    plan_positions: jax.Array  # (R, N+1, 3) each re-plan's planned path
-    replan_ok: jax.Array  # (R,)
-    rotation: jax.Array  # (R, 3, 3) attitude at each re-plan
-    failed: jax.Array  # ()
-    failure_time: jax.Array  # () (NaN when not failed)
-    final_position: jax.Array  # (3,)
-    start_position: jax.Array  # (3,)
+IdealTrace = TrialTrace
+"""The ideal loop's output: :class:`~ovs_jax.simulation.loop.TrialTrace` (leading dims:
+trials, frames)."""
+IdealScene = TrialScene
+"""What every trial of an ideal batch shares: :class:`~ovs_jax.simulation.loop.TrialScene`."""
 
 
-class IdealScene(NamedTuple):
-    """What every trial of an ideal batch shares: start, goal, landmarks, camera, vehicle."""
-
-    start: State
-    goal: HoverGoal
-    points: jax.Array  # (M, 3) landmark positions
-    goal_pixels: jax.Array  # (M, 2) their goal-image pixels
-    camera: Camera
-    vehicle: object
-
-
-def measure_frame(fixed: IdealScene, errors, key, state, i):
+def measure_frame(fixed: TrialScene, errors, key, state, i) -> Frame:
     """The landmarks of ``fixed`` measured at frame ``i`` from the true pose of
     ``state`` (position (3,), rotation (3, 3)) with ``errors``
     (:func:`~ovs_jax.simulation.sensing.measure_landmarks`: pixels ``π_K(P_i; p, R)``
-    plus noise, depths, the goal pose estimated from them); the noise of frame ``i``
-    draws from ``fold_in(fold_in(key, SENSE_STREAM), i)``. Returns the measurement
-    (M landmarks, padded)."""
+    plus noise, depths, the goal pose estimated from them), as the loop's
+    :class:`~ovs_jax.simulation.loop.Frame` (M slots, those in view unmasked; the
+    failure rule counts the landmarks in view; its ``error`` is the ground truth's,
+    the loop's rows get the measured one from :func:`measured_errors`); the noise of
+    frame ``i`` draws from ``fold_in(fold_in(key, SENSE_STREAM), i)``."""
     sense_key = jax.random.fold_in(jax.random.fold_in(key, SENSE_STREAM), i)
-    return measure_landmarks(
+    m = measure_landmarks(
         fixed.camera,
         errors,
         fixed.points,
@@ -86,15 +63,53 @@ def measure_frame(fixed: IdealScene, errors, key, state, i):
         state.rotation,
         sense_key,
     )
+    seen = m.truth
+    return Frame(
+        goal=m.goal,
+        features=m.features,
+        pixels=m.pixels,
+        depth=m.depth,
+        goal_pixels=fixed.goal_pixels,
+        mask=seen.visible,
+        pose_ok=jnp.asarray(True),
+        count=seen.count,
+        error=seen.error,  # the measured error is computed after the loop: measured_errors
+        matches=seen.count,
+        truth=seen,
+    )
 
 
-def first_frame(t_f, controller, key, errors, fixed: IdealScene):
+def measured_errors(rows: FrameRow, fixed: TrialScene, errors, key):
+    """The measured image error ``mean_{i in view} |ũ_i - p*_i|`` (noisy pixels,
+    :func:`~ovs_jax.simulation.sensing.measured_pixels`, the same noise as the frame's
+    measurement) of every frame of a trial's ``rows`` (frames, no batch dims), from the
+    pose at each frame (the start, then the end of the previous frame's flight); NaN
+    where the ground-truth error is (past the stop). Computed after the loop, from its
+    rows, so that the loop's program is the same with or without it (an extra reader
+    of the measured pixels inside it changes XLA's fusion, and the trials' last digits)."""
+    r = rows.time.shape[0]
+    position = jnp.concatenate([fixed.start.position[None], rows.positions[:-1, -1]])
+
+    def one(p, rotation, i):
+        sense_key = jax.random.fold_in(jax.random.fold_in(key, SENSE_STREAM), i)
+        truth, pix = measured_pixels(
+            fixed.camera, errors, fixed.points, fixed.goal_pixels, p, rotation, sense_key
+        )
+        return image_error(pix, fixed.goal_pixels, truth.visible)
+
+    err = jax.vmap(one)(position, rows.rotation, jnp.arange(r))
+    return jnp.where(jnp.isnan(rows.gt_error), jnp.nan, err)
+
+
+def first_frame(t_f, controller, key, errors, fixed: TrialScene):
     """The carry of ``controller`` at frame 0, from the frame-0 measurement
     (:func:`measure_frame` at the scene's start) and the planner's camera: for the MPC
     the cold plan over ``t_f`` (a scalar) and its age 0, for IBVS a zero reference
-    velocity (3,). It depends on the seed ``key`` only through the measurement noise."""
+    velocity (3,). It depends on the seed ``key`` only through the measurement noise
+    (and, for plan-once-and-track, the force noise it draws for the whole trial)."""
     camera = planner_camera(fixed.camera, errors)
-    return controller.start(t_f, measure_frame(fixed, errors, key, fixed.start, 0), fixed, camera)
+    frame = measure_frame(fixed, errors, key, fixed.start, 0)
+    return controller.start(t_f, frame, fixed, camera, key)
 
 
 def closed_loop_trial(
@@ -103,90 +118,57 @@ def closed_loop_trial(
     key,
     errors,
     carry0,
-    fixed: IdealScene,
+    fixed: TrialScene,
     *,
     options: MPCOptions,
     num_replans: int,
-):
-    """One ideal-fidelity trial (no batch dims) of ``controller`` (the MPC re-planner or
-    IBVS) from its frame-0 carry ``carry0`` (:func:`first_frame`): a ``while_loop``
-    over frames that ends when the trial stops (converged, timed out or failed) or
-    after ``num_replans``; entries of the trace past the stop keep their fill values
-    (NaN error, inactive). Every frame measures the landmarks with ``errors``
-    (:func:`~ovs_jax.simulation.sensing.measure_landmarks`). Under ``vmap`` a batch
-    loops until its last trial stops, so batches of similar final times waste little
-    work."""
-    start, goal, pts = fixed.start, fixed.goal, fixed.points
+) -> TrialTrace:
+    """One ideal-fidelity trial (no batch dims) of ``controller`` from its frame-0
+    carry ``carry0`` (:func:`first_frame`): a ``while_loop`` of
+    :func:`~ovs_jax.simulation.loop.loop_step` over frames measured by
+    :func:`measure_frame`, until the trial stops (converged, timed out or failed) or
+    after ``num_replans``; rows past the stop keep their fill values (NaN errors, not
+    flying). Under ``vmap`` a batch loops until its last trial stops, so batches of
+    similar final times waste little work."""
     camera = planner_camera(fixed.camera, errors)
-    goal_p = goal.position
-    dtype = pts.dtype
-
-    nan = jnp.full((), jnp.nan, dtype)
-    steps = options.steps_per_replan
-    n_u = fixed.vehicle.num_controls
+    dtype = fixed.points.dtype
     r = num_replans
-    trace0 = (
+    s, n_u = options.steps_per_replan, fixed.vehicle.num_controls
+    rows0 = FrameRow(
         options.replan_period * jnp.arange(r, dtype=dtype),  # time
-        jnp.zeros(r, bool),  # active
+        jnp.zeros(r, bool),  # flying
         jnp.full(r, jnp.nan, dtype),  # error
+        jnp.full(r, jnp.nan, dtype),  # gt error
         jnp.zeros(r, jnp.int32),  # count
-        jnp.zeros((r, steps, 3), dtype),  # positions
-        jnp.zeros((r, steps, n_u), dtype),  # controls
-        jnp.zeros((r, *controller.row_shape), dtype),  # plan positions
-        jnp.zeros(r, bool),  # replan ok
+        jnp.zeros(r, jnp.int32),  # matches
+        jnp.zeros(r, jnp.int32),  # visible
+        jnp.zeros((r, s, 3), dtype),  # positions
+        jnp.zeros((r, s, n_u), dtype),  # controls
+        jnp.zeros((r, *controller.row_shape), dtype),  # plan
+        jnp.zeros(r, bool),  # ok
         jnp.zeros((r, 3, 3), dtype),  # rotation
+        jnp.zeros(r, jnp.int32),  # stop
     )
 
     def body(carry):
-        i, state, ctrl, active, failed, fail_t, trace = carry
-        t = i * options.replan_period
-        measured = measure_frame(fixed, errors, key, state, i)
-        seen = measured.truth
-        near, timeout, crashed = stop_flags(state, goal_p, t, t_f, options)
-        fail_now = active & ((seen.count < options.min_features) | crashed)
-        flying = active & ~(fail_now | near | timeout)
-        ctrl, flight, plan_row, ok = controller.act(
-            ctrl, state, measured, t, t_f, jax.random.fold_in(key, i), fixed, camera
-        )
-        row = (
-            t,
-            flying,
-            jnp.where(active, seen.error, nan),
-            seen.count.astype(jnp.int32),
-            flight.positions,
-            flight.controls,
-            plan_row,
-            ok,
-            state.rotation,
-        )
-        trace = tuple(buf.at[i].set(v) for buf, v in zip(trace, row, strict=True))
-        state = tree_where(flying, flight.state, state)
-        return (
-            i + 1,
-            state,
-            ctrl,
-            flying,
-            failed | fail_now,
-            jnp.where(fail_now, t, fail_t),
-            trace,
-        )
+        loop, rows = carry
+        frame = measure_frame(fixed, errors, key, loop.state, loop.index)
+        i = loop.index
+        loop, row = loop_step(loop, frame, controller, t_f, key, fixed, camera, options)
+        rows = jax.tree_util.tree_map(lambda buf, v: buf.at[i].set(v), rows, row)
+        return loop, rows
 
-    init = (
-        jnp.asarray(0, jnp.int32),
-        start,
-        carry0,
-        jnp.asarray(True),
-        jnp.asarray(False),
-        nan,
-        trace0,
-    )
+    loop0 = start_loop(carry0, fixed)
     # every carry entry but the frame counter per trial from the start: under vmap the
     # loop's body is then traced once (ovs_jax.compilation.batched_like)
-    init = (init[0], *batched_like(init[1:], t_f))
-    _, state, _, _, failed, fail_t, trace = jax.lax.while_loop(
-        lambda c: c[3] & (c[0] < r), body, init
+    loop0 = batched_like(loop0, t_f)._replace(index=loop0.index)
+    loop, rows = jax.lax.while_loop(
+        lambda c: c[0].active & (c[0].index < r), body, (loop0, batched_like(rows0, t_f))
     )
-    return IdealTrace(*trace, failed, fail_t, state.position, start.position)
+    rows = rows._replace(error=measured_errors(rows, fixed, errors, key))
+    return TrialTrace(
+        rows, loop.failed, loop.failure_time, loop.state.position, fixed.start.position
+    )
 
 
 SENSE_STREAM = 1_000_003
@@ -195,18 +177,11 @@ force noise from ``key``), so that adding measurement errors leaves the force no
 of every seed as it was."""
 
 
-def controller_for(weights, options: MPCOptions, method: str):
-    """What flies a trial of ``method`` (static: ``"mpc"`` for OVS and PBVS with these
-    weights, ``"ibvs"``; the weights of an IBVS trial are ignored)."""
-    if method == "ibvs":
-        return IBVSController(IBVSGains(), options)
-    return MPCController(weights, options)
-
-
 def trials_fn(
     options: MPCOptions, num_replans: int, num_devices: int, method: str, shared_start: bool
 ):
-    """The jitted batch of B trials of ``method`` (``"mpc"`` or ``"ibvs"``), ``(t_f (B,),
+    """The jitted batch of B trials of ``method`` (``"mpc"``, ``"ibvs"`` or ``"track"``;
+    :func:`~ovs_jax.simulation.controllers.controller_for`), ``(t_f (B,),
     weights (B-stacked), keys (B, 2), errors (B-stacked), fixed) -> IdealTrace``
     (leading dim B; sharded over ``num_devices`` JAX devices when > 1).
 
@@ -216,12 +191,14 @@ def trials_fn(
     otherwise per trial under ``vmap``."""
 
     def first(t_f, weights, key, errors, fixed):
-        return first_frame(t_f, controller_for(weights, options, method), key, errors, fixed)
+        return first_frame(
+            t_f, controller_for(method, weights, options, num_replans), key, errors, fixed
+        )
 
     def trial(t_f, weights, key, errors, carry0, fixed):
         return closed_loop_trial(
             t_f,
-            controller_for(weights, options, method),
+            controller_for(method, weights, options, num_replans),
             key,
             errors,
             carry0,

@@ -4,35 +4,44 @@ Every re-plan: render the true view + depth (:mod:`ovs_jax.world.render`), estim
 the goal pose from OpenCV features and the 4-DoF RANSAC PnP against the goal image
 (:func:`ovs_jax.perception.estimate_goal_pose`, roll and pitch from the true
 attitude, as from an IMU), move the goal and the inlier points into the world with
-the true pose, re-plan (warm) and fly one period (:mod:`.mpc`). A Python loop around
-jitted pieces.
+the true pose, and run the closed loop's one step (:mod:`.loop`, compiled): the stop
+and failure rules, then the controller (:mod:`.controllers`) re-plans (warm) and flies
+one period. A Python loop over frames: sensing on the host, the step compiled.
 """
 
 from __future__ import annotations
 
+import functools
 import math
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ..compilation import jit
 from ..geometry.camera import Camera
 from ..geometry.rotations import yaw_rotation
 from ..perception.features import ImageFeatures, describe_image
 from ..perception.goal_pose import GoalPose, GoalPoseStatus, estimate_goal_pose
 from ..perception.landmarks import Landmarks
 from ..perception.pnp import gravity_from_body
-from ..servoing.ibvs import IBVSGains
+from ..planning.problem import Features
 from ..validation import check_positive
 from ..vehicles.state import HoverGoal, State
 from ..world.render import Render, Renderer
-from .mpc import execute_plan_jit, landmark_view_jit, plan_ok, stop_flags
-from .replanner import Replanner
+from .controllers import CONTROLLERS, controller_for
+from .loop import STOP_REASONS, Frame, TrialScene, loop_step, start_loop, trial_record
+from .mpc import cast_leaves, landmark_view_jit
 from .sensing import SensorErrors, planner_camera
 from .types import MPCOptions, ReplanEvent, Scenario, TrialRecord, check_trial_inputs
-from .velocity import ibvs_step_jit
 
-__all__ = ["pose_in_world", "run_rendered_trial", "sense_rendered", "yaw_roll_pitch"]
+__all__ = [
+    "pack_frame",
+    "pose_in_world",
+    "run_rendered_trial",
+    "sense_rendered",
+    "yaw_roll_pitch",
+]
 
 
 def yaw_roll_pitch(r: np.ndarray):
@@ -129,27 +138,68 @@ def _at_most(rng, capacity: int, *arrays):
     return tuple(a[pick] for a in arrays)
 
 
-def _ibvs_measurement(pose, camera: Camera, capacity: int, rng, rotation):
-    """The inliers of ``pose`` as IBVS reads them, padded to ``capacity``: current
-    pixels ``(M, 2)``, their depths along the optical axis ``(M,)`` (from the inlier
-    points in G of the body attitude ``rotation``), goal pixels ``(M, 2)`` and the
-    mask ``(M,)``."""
-    pix, gpix, pts_g = _at_most(rng, capacity, pose.pixels, pose.goal_pixels, pose.points_world)
-    n = pix.shape[0]
-    if n and pose.ok:
-        _, roll, pitch = yaw_roll_pitch(np.asarray(rotation))
-        r_gb = np.asarray(gravity_from_body(roll, pitch))
-        depth = (pts_g @ (r_gb @ np.asarray(camera.body_to_camera)))[:, 2]
-    else:
-        n, depth = 0, np.zeros(0)
-        pix, gpix = np.zeros((0, 2)), np.zeros((0, 2))
-    pad = capacity - n
-    return (
-        np.concatenate([pix, np.zeros((pad, 2))]),
-        np.concatenate([depth, np.ones(pad)]),
-        np.concatenate([gpix, np.zeros((pad, 2))]),
-        np.concatenate([np.ones(n, bool), np.zeros(pad, bool)]),
+def _padded(a, capacity: int, fill=0.0):
+    """``a (n, ...)`` padded with ``fill`` rows to ``capacity`` rows."""
+    pad = np.full((capacity - a.shape[0], *a.shape[1:]), fill)
+    return np.concatenate([np.asarray(a, float).reshape(-1, *a.shape[1:]), pad])
+
+
+def pack_frame(pose, error, seen, state: State, camera: Camera, capacity: int, rng) -> Frame:
+    """The loop's :class:`~ovs_jax.simulation.loop.Frame` of a rendered measurement
+    (host arrays): the inliers of ``pose`` (a random subset of ``capacity`` when there
+    are more, drawn from ``rng``), their points moved into W with the state's position
+    and heading (the planner's features) and their depths along the optical axis of the
+    body attitude (IBVS), padded to ``capacity`` masked slots; the failure rule counts
+    the RANSAC inliers; ``error`` is the authors' image error, ``seen`` the landmarks'
+    true view."""
+    dtype = np.dtype(jnp.result_type(float))
+    n = pose.num_inliers if pose.ok else 0
+    if n:
+        goal_p, goal_yaw, pts_w, _ = pose_in_world(pose, state)
+        pix, gpix, pts_g, pts_w = _at_most(
+            rng, capacity, pose.pixels, pose.goal_pixels, pose.points_world, pts_w
+        )
+        n = pix.shape[0]
+        _, roll, pitch = yaw_roll_pitch(np.asarray(state.rotation))
+        r_gc = np.asarray(gravity_from_body(roll, pitch)) @ np.asarray(camera.body_to_camera)
+        depth = (pts_g @ r_gc)[:, 2]
+    else:  # no goal pose: the controller keeps its plan (every slot masked)
+        goal_p, goal_yaw = np.asarray(state.position, float), 0.0
+        pix = gpix = np.zeros((0, 2))
+        pts_w, depth = np.zeros((0, 3)), np.zeros(0)
+    mask = np.arange(capacity) < n
+    features = Features(_padded(pts_w, capacity), _padded(gpix, capacity), mask.astype(dtype))
+    frame = Frame(
+        goal=HoverGoal(np.asarray(goal_p, dtype), np.asarray(goal_yaw, dtype)),
+        features=features,
+        pixels=_padded(pix, capacity),
+        depth=_padded(depth, capacity, 1.0),
+        goal_pixels=_padded(gpix, capacity),
+        mask=mask,
+        pose_ok=np.asarray(bool(pose.ok)),
+        count=np.asarray(pose.num_inliers, np.int32),
+        error=np.asarray(error, dtype),
+        matches=np.asarray(pose.num_matches, np.int32),
+        truth=seen,
     )
+    return jax.tree_util.tree_map(
+        lambda a: a.astype(dtype) if isinstance(a, np.ndarray) and a.dtype.kind == "f" else a,
+        frame,
+    )
+
+
+@functools.partial(jit, static_argnames=("controller", "options", "num_replans"))
+def _start(t_f, frame, key, fixed, camera, weights, *, controller, options, num_replans):
+    """The loop at frame 0 (compiled): the controller's first carry from ``frame``."""
+    ctrl = controller_for(controller, weights, options, num_replans)
+    return start_loop(ctrl.start(t_f, frame, fixed, camera, key), fixed)
+
+
+@functools.partial(jit, static_argnames=("controller", "options", "num_replans"))
+def _step(loop, frame, t_f, key, fixed, camera, weights, *, controller, options, num_replans):
+    """:func:`~ovs_jax.simulation.loop.loop_step` of the rendered loop (compiled)."""
+    ctrl = controller_for(controller, weights, options, num_replans)
+    return loop_step(loop, frame, ctrl, t_f, key, fixed, camera, options)
 
 
 def run_rendered_trial(
@@ -167,30 +217,85 @@ def run_rendered_trial(
     max_features: int | None = 1000,
     observer=None,
     errors: SensorErrors | None = None,
+    controller: str | None = None,
 ) -> TrialRecord:
     """One rendered-fidelity closed-loop trial (the paper's setup).
 
-    Every re-plan: render the true view + depth, :func:`ovs_jax.estimate_goal_pose`
-    against ``goal_image`` (roll/pitch from the true attitude, as from an IMU),
-    move the goal and inlier points into the world with the true pose, re-plan
-    (warm), fly one period. ``observer(ReplanEvent)`` is called at every re-plan
-    (e.g. a Rerun logger); it sees host data only. ``goal_image`` may be its
-    :class:`~ovs_jax.perception.ImageFeatures` (described once); ``detector`` and
-    ``max_features`` (keypoints per image, default 1000 to bound the matching
-    time) go to :func:`ovs_jax.estimate_goal_pose`. ``method="ibvs"`` flies the IBVS
-    baseline on the same inliers instead of re-planning (``weights`` ignored;
-    :mod:`ovs_jax.servoing.ibvs`). ``errors``
-    (:class:`~ovs_jax.simulation.SensorErrors`): noise on the matched pixels and the
-    depth map, and the camera the controller believes in (the renderer keeps the true
-    one).
+    Every frame (10 Hz): render the true view + depth, :func:`ovs_jax.estimate_goal_pose`
+    against ``goal_image`` (roll/pitch from the true attitude, as from an IMU), pack the
+    inliers as the loop's frame (:func:`pack_frame`) and run the loop's one step
+    (:func:`ovs_jax.simulation.loop.loop_step`, compiled): the stop and failure rules,
+    then the controller re-plans (warm) and flies one period. ``observer(ReplanEvent)``
+    is called at every frame (e.g. a Rerun logger); it sees host data only.
+    ``goal_image`` may be its :class:`~ovs_jax.perception.ImageFeatures` (described
+    once); ``detector`` and ``max_features`` (keypoints per image, default 1000 to bound
+    the matching time) go to :func:`ovs_jax.estimate_goal_pose`. ``controller``:
+    ``"mpc"`` (default; OVS or PBVS by the ``weights``), ``"ibvs"`` (the default when
+    ``method="ibvs"``: the IBVS baseline on the same inliers, ``weights`` ignored;
+    :mod:`ovs_jax.servoing.ibvs`) or ``"track"`` (plan once on every inlier of the first
+    frame and track it, paper §IV). ``errors`` (:class:`~ovs_jax.simulation.SensorErrors`):
+    noise on the matched pixels and the depth map, and the camera the controller
+    believes in (the renderer keeps the true one).
 
     Returns:
       :class:`TrialRecord` (a lost trial is recorded as failed, never raised).
     """
     options = MPCOptions() if options is None else options
+    controller = controller or ("ibvs" if method == "ibvs" else "mpc")
+    errors, goal_image, fixed = _rendered_inputs(
+        scenario, renderer, goal_image, landmarks, t_f, weights, errors, controller,
+        detector, max_features,
+    )  # fmt: skip
+    camera = planner_camera(scenario.camera, errors)
+    static = dict(controller=controller, options=options, num_replans=options.num_replans(t_f))
+    plans = controller_for(controller, None, options).records_plans
+    weights = None if controller == "ibvs" else cast_leaves(weights, jnp.result_type(float))
+    capacity = options.max_features if controller != "track" else max(max_features or 0, 1000)
+    key, rng = jax.random.PRNGKey(int(seed)), np.random.default_rng(int(seed))
+    t_f_arr = np.asarray(t_f, jnp.result_type(float))
+    rows, loop = [], None
+    for i in range(options.num_replans(t_f)):
+        state = fixed.start if loop is None else loop.state
+        view, pose, err = sense_rendered(
+            renderer, state.position, state.rotation, goal_image, camera,
+            detector=detector, max_features=max_features, min_inliers=options.min_features,
+            seed=int(seed) * 100_003 + i, errors=errors,
+        )  # fmt: skip
+        seen = landmark_view_jit(scenario.camera, fixed.points, fixed.goal_pixels,
+                                 state.position, state.rotation)  # fmt: skip
+        frame = pack_frame(pose, err, seen, state, camera, capacity, rng)
+        if loop is None:
+            loop = _start(t_f_arr, frame, key, fixed, camera, weights, **static)
+        loop, row = _step(loop, frame, t_f_arr, key, fixed, camera, weights, **static)
+        row = jax.tree_util.tree_map(np.asarray, row)
+        rows.append(row)
+        stopped = STOP_REASONS[int(row.stop)]
+        if observer is not None:
+            plan = loop.control[0] if plans != "none" and not stopped else None
+            observer(ReplanEvent(i, float(row.time), state, view.bgr, pose, plan,
+                                 float(row.gt_error), stopped))  # fmt: skip
+        if stopped is not None:
+            break
+    rows = jax.tree_util.tree_map(lambda *a: np.stack(a), *rows)
+    return trial_record(
+        rows, bool(loop.failed), loop.failure_time, np.asarray(fixed.start.position),
+        method=method, fidelity="rendered", t_f=t_f, seed=seed, scenario=scenario,
+        options=options, plans=plans,
+    )  # fmt: skip
+
+
+def _rendered_inputs(
+    scenario, renderer, goal_image, landmarks, t_f, weights, errors, controller, detector,
+    max_features,
+):  # fmt: skip
+    """The checked inputs of :func:`run_rendered_trial`: its errors, the goal image's
+    features and the trial's :class:`~ovs_jax.simulation.loop.TrialScene`."""
     check_positive(t_f, "t_f")
-    ibvs = method == "ibvs"
-    lm_pts, lm_pix = check_trial_inputs(scenario, landmarks, [] if ibvs else weights)
+    if controller not in CONTROLLERS:
+        raise ValueError(f"controller must be one of {CONTROLLERS}, got {controller!r}")
+    lm_pts, lm_pix = check_trial_inputs(
+        scenario, landmarks, [] if controller == "ibvs" else weights
+    )
     errors = SensorErrors() if errors is None else errors
     if not isinstance(errors, SensorErrors):
         raise TypeError(f"errors must be an ovs_jax.SensorErrors, got {type(errors).__name__}")
@@ -200,145 +305,15 @@ def run_rendered_trial(
         )
     if not isinstance(goal_image, ImageFeatures):
         goal_image = describe_image(goal_image, detector=detector, max_features=max_features)
-    true_camera, vehicle = scenario.camera, scenario.vehicle
-    camera = planner_camera(true_camera, errors)
     dtype = jnp.result_type(float)
-    state = jax.tree_util.tree_map(lambda a: jnp.asarray(a, dtype), scenario.start)
-    goal_true = np.asarray(scenario.goal.position, float)
-    key = jax.random.PRNGKey(int(seed))
-    rng = np.random.default_rng(int(seed))
-    m_max = options.max_features
-    if ibvs:
-        gains = IBVSGains()
-        limits = gains.limits(float(t_f), scenario.distance, options.goal_tolerance)
-        reference = jnp.zeros(3, dtype)
-        replanner = None
-    else:
-        # The loop reads a plan's curves, status and positions; an observer may read
-        # the rest (states, controls, image error along the plan).
-        replanner = Replanner(
-            vehicle, camera, weights, options, max_features=m_max, lean=observer is None
-        )
-    plan, age = None, 0.0
-    rec = dict(t=[], err=[], gt=[], matches=[], inliers=[], visible=[], plans=[], rot=[])
-    positions = [np.asarray(state.position)[None]]
-    controls = []
-    failed, failure_time, replan_failures = False, None, 0
-    for i in range(options.num_replans(t_f)):
-        t = i * options.replan_period
-        view, pose, err = sense_rendered(
-            renderer,
-            state.position,
-            state.rotation,
-            goal_image,
-            camera,
-            detector=detector,
-            max_features=max_features,
-            min_inliers=options.min_features,
-            seed=int(seed) * 100_003 + i,
-            errors=errors,
-        )
-        seen = landmark_view_jit(true_camera, lm_pts, lm_pix, state.position, state.rotation)
-        rec["t"].append(t)
-        rec["rot"].append(np.asarray(state.rotation))
-        rec["err"].append(err)
-        rec["gt"].append(float(seen.error))
-        rec["matches"].append(pose.num_matches)
-        rec["inliers"].append(pose.num_inliers)
-        rec["visible"].append(int(seen.count))
-        near, timeout, crashed = (
-            bool(f) for f in stop_flags(state, jnp.asarray(goal_true, dtype), t, t_f, options)
-        )
-        stopped = None
-        if pose.num_inliers < options.min_features or crashed:
-            failed, failure_time, stopped = True, t, "failed"
-        elif near:
-            stopped = "converged"
-        elif timeout:
-            stopped = "timeout"
-        if ibvs:
-            if stopped is None:
-                if not pose.ok:
-                    replan_failures += 1
-                pix, depth, gpix, mask = _ibvs_measurement(pose, camera, m_max, rng, state.rotation)
-                flight, reference = ibvs_step_jit(
-                    camera,
-                    pix,
-                    depth,
-                    gpix,
-                    mask,
-                    state,
-                    reference,
-                    limits,
-                    t,
-                    jax.random.fold_in(key, i),
-                    vehicle,
-                    options=options,
-                    gains=gains,
-                )
-        elif stopped is None and pose.ok:
-            goal_p, goal_yaw, pts, gpix = pose_in_world(pose, state)
-            pts, gpix = _at_most(rng, m_max, pts, gpix)
-            features = replanner.features(pts, gpix)
-            horizon = max(t_f - t, options.min_horizon)
-            goal = HoverGoal(goal_p, goal_yaw)
-            if plan is None:
-                new = replanner.plan(state, goal, features, horizon)
-            else:
-                new = replanner.replan(state, goal, features, horizon, plan, age)
-            if bool(plan_ok(new)):
-                plan, age = new, 0.0
-            else:
-                replan_failures += 1
-        elif stopped is None:
-            replan_failures += 1
-        if stopped is None and plan is None and not ibvs:
-            failed, failure_time, stopped = True, t, "failed"  # no plan to fly at all
-        if observer is not None:
-            observer(
-                ReplanEvent(
-                    i,
-                    t,
-                    state,
-                    view.bgr,
-                    pose,
-                    None if stopped else plan,
-                    float(seen.error),
-                    stopped,
-                )
-            )
-        if stopped is not None:
-            break
-        if not ibvs:
-            rec["plans"].append(np.asarray(plan.position))
-            flight = execute_plan_jit(
-                state, plan, jnp.asarray(age, dtype), jax.random.fold_in(key, i), options=options
-            )
-        state = flight.state
-        age += options.replan_period
-        positions.append(np.asarray(flight.positions))
-        controls.append(np.asarray(flight.controls))
-    controls = np.concatenate(controls) if controls else np.zeros((0, vehicle.num_controls))
-    return TrialRecord(
-        method=method,
-        fidelity="rendered",
-        t_f=float(t_f),
-        s_nom=scenario.distance / float(t_f),
-        seed=int(seed),
-        replan_times=np.asarray(rec["t"]),
-        pixel_error=np.asarray(rec["err"]),
-        gt_pixel_error=np.asarray(rec["gt"]),
-        num_matches=np.asarray(rec["matches"], int),
-        num_inliers=np.asarray(rec["inliers"], int),
-        num_visible=np.asarray(rec["visible"], int),
-        plan_positions=np.asarray(rec["plans"]).reshape(-1, options.num_segments + 1, 3),
-        times=options.control_period * np.arange(controls.shape[0] + 1),
-        positions=np.concatenate(positions),
-        controls=controls,
-        failed=failed,
-        failure_time=failure_time,
-        replan_failures=replan_failures,
-        goal_position=goal_true,
-        replan_rotations=np.asarray(rec["rot"]),
-        effort=vehicle.effort_metrics(controls),
+    fixed = TrialScene(
+        jax.tree_util.tree_map(lambda a: jnp.asarray(a, dtype), scenario.start),
+        HoverGoal(
+            jnp.asarray(scenario.goal.position, dtype), jnp.asarray(scenario.goal.yaw, dtype)
+        ),
+        lm_pts,
+        lm_pix,
+        scenario.camera,
+        scenario.vehicle,
     )
+    return errors, goal_image, fixed

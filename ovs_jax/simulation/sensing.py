@@ -38,7 +38,14 @@ from ..validation import is_host_value, register_checked_dataclass
 from ..vehicles.state import HoverGoal
 from .mpc import Sensed, landmark_view
 
-__all__ = ["Measurement", "SensorErrors", "measure_landmarks", "planner_camera"]
+__all__ = [
+    "Measurement",
+    "SensorErrors",
+    "image_error",
+    "measure_landmarks",
+    "measured_pixels",
+    "planner_camera",
+]
 
 POSE_ITERATIONS = 5
 """Gauss–Newton iterations of the goal-pose estimate at every re-plan."""
@@ -112,6 +119,29 @@ class Measurement(NamedTuple):
     depth: jax.Array  # (M,) the measured depths Z̃
 
 
+def measured_pixels(
+    camera: Camera, errors: SensorErrors, points, goal_pixels, position, rotation, key
+):
+    """The true view of the landmarks (:func:`~ovs_jax.simulation.mpc.landmark_view`)
+    and their measured pixels ``ũ_i = u_i + σ_px n_i`` ``(M, 2)`` (the principal point
+    for those out of view), the noise drawn from the first half of ``split(key)``
+    (:func:`measure_landmarks` draws the depth noise from the second). Pure, jittable."""
+    truth = landmark_view(camera, points, goal_pixels, position, rotation)
+    k_pix, _ = jax.random.split(key)
+    pix = jnp.where(truth.visible[:, None], jnp.nan_to_num(truth.pixels), camera.cx)
+    pix = pix + errors.pixel_noise * jax.random.normal(k_pix, pix.shape, points.dtype)
+    return truth, pix
+
+
+def image_error(pixels, goal_pixels, mask):
+    """The image error ``mean_{i: mask_i} |u_i - p*_i|`` of pixels ``(M, 2)`` against
+    their goal pixels ``(M, 2)`` over the ``(M,)`` mask: ``()``, NaN when the mask is
+    empty. Pure, jittable."""
+    count = jnp.sum(mask)
+    dist = jnp.where(mask, jnp.linalg.norm(pixels - goal_pixels, axis=-1), 0.0)
+    return jnp.where(count > 0, jnp.sum(dist) / jnp.maximum(count, 1), jnp.nan)
+
+
 def measure_landmarks(
     camera: Camera,
     errors: SensorErrors,
@@ -127,14 +157,12 @@ def measure_landmarks(
     position and heading (as the rendered loop does), and the goal pose estimated from
     them. ``points (M, 3)``, ``goal_pixels (M, 2)``, ``position (3,)``,
     ``rotation (3, 3)``, ``key`` a PRNG key. Pure and jittable."""
-    truth = landmark_view(camera, points, goal_pixels, position, rotation)
+    truth, pix = measured_pixels(camera, errors, points, goal_pixels, position, rotation, key)
     dtype = points.dtype
-    k_pix, k_depth = jax.random.split(key)
+    _, k_depth = jax.random.split(key)
     r_wc = rotation @ camera.body_to_camera
     depth = (points - position) @ r_wc[:, 2]
     visible = truth.visible
-    pix = jnp.where(visible[:, None], jnp.nan_to_num(truth.pixels), camera.cx)
-    pix = pix + errors.pixel_noise * jax.random.normal(k_pix, pix.shape, dtype)
     depth = jnp.where(visible, depth, 1.0)
     depth = depth * (1.0 + errors.depth_noise * jax.random.normal(k_depth, depth.shape, dtype))
     believed = planner_camera(camera, errors)

@@ -80,13 +80,13 @@ def test_batch_with_one_start_plans_it_once_and_flies_the_same_trials():
     mixed = ov.simulation.run_ideal_trials(
         sc, lm, [3.0, 3.0, 3.0, 2.8], w, [0, 1, 2, 3], num_replans=nr
     )
-    assert not np.any(shared.failed[:3]) and np.all(shared.active[:3, 5])  # real flights
+    assert not np.any(shared.failed[:3]) and np.all(shared.rows.flying[:3, 5])  # real flights
     np.testing.assert_array_equal(shared.failed[:3], mixed.failed[:3])
-    for f in ("positions", "controls", "error"):
+    for f in ("positions", "controls", "error", "gt_error"):
         np.testing.assert_allclose(
-            getattr(shared, f)[:3], getattr(mixed, f)[:3], rtol=1e-6, atol=1e-6
+            getattr(shared.rows, f)[:3], getattr(mixed.rows, f)[:3], rtol=1e-6, atol=1e-6
         )
-    assert not np.allclose(shared.positions[0], shared.positions[1])  # seeds differ
+    assert not np.allclose(shared.rows.positions[0], shared.rows.positions[1])  # seeds differ
 
 
 def test_which_batches_share_their_start():

@@ -1,0 +1,232 @@
+"""The controllers of the closed loop (:mod:`.loop`): what acts at every frame of a
+trial, given the frame's measurement, in either fidelity.
+
+* :class:`MPCController` — OVS or PBVS (by its weights): a warm re-plan
+  (:func:`ovs_jax.simulation.mpc.replan`) at every frame, the plan flown for one
+  re-plan period (:func:`ovs_jax.simulation.mpc.execute_plan`); a re-plan that is not
+  ok (:func:`~ovs_jax.simulation.mpc.plan_ok`, or no goal pose measured) keeps the
+  last good plan.
+* :class:`IBVSController` — the IBVS baseline (:mod:`ovs_jax.servoing.ibvs`), flown
+  by :func:`ovs_jax.simulation.velocity.ibvs_step`.
+* :class:`TrackController` — plan once at frame 0 (paper §IV), then track that plan
+  with the vehicle's tracking controller; feature loss does not stop it.
+
+Each has ``start(t_f, frame, fixed, camera, key) -> carry``, ``act(carry, state,
+frame, i, t, t_f, key, fixed, camera) -> (carry, Flight, row, ok)`` and
+``can_fly(carry) -> ()`` bool, and the static attributes ``stops_at_goal``,
+``fails_without_features``, ``records_plans`` (what its rows hold, for
+:func:`~ovs_jax.simulation.loop.trial_record`) and ``row_shape``. They are pure and
+jittable; the ideal loop ``vmap``s them over trials.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from ..planning import bezier as bz
+from ..servoing.ibvs import IBVSGains
+from .mpc import Flight, ReplanInputs, execute_plan, plan_ok, replan, tree_where
+from .types import MPCOptions
+from .velocity import ibvs_step
+
+__all__ = [
+    "CONTROLLERS",
+    "IBVSController",
+    "MPCController",
+    "TrackController",
+    "controller_for",
+]
+
+
+def _plan(weights, options, fixed, frame, camera, state, horizon, previous, age):
+    """One (re-)plan of the loop (lean: the loop reads curves, status and positions)."""
+    inputs = ReplanInputs(
+        state=state,
+        goal=frame.goal,
+        features=frame.features,
+        camera=camera,
+        horizon=horizon,
+        weights=weights,
+        vehicle=fixed.vehicle,
+        previous=previous,
+        age=age,
+    )
+    return replan(inputs, options, lean=True)
+
+
+def _unless(ok, plan):
+    """``plan``, or where ``ok`` is False the plan with NaN control points (not
+    :func:`~ovs_jax.simulation.mpc.plan_ok`: it is never flown)."""
+    cp = jnp.where(ok, plan.control_points, jnp.nan)
+    return dataclasses.replace(plan, control_points=cp)
+
+
+class MPCController(NamedTuple):
+    """OVS/PBVS in the loop: re-plan (warm) at every frame, fly the plan. The plans
+    are lean (:func:`ovs_jax.simulation.mpc.lean_plan`: the loop reads their curves,
+    status and positions, so XLA drops the rest of their work)."""
+
+    weights: object
+    options: MPCOptions
+
+    stops_at_goal = True
+    fails_without_features = True
+    records_plans = "each"
+
+    @property
+    def row_shape(self):
+        """The recorded plan of a frame: ``(N+1, 3)`` positions."""
+        return (self.options.num_segments + 1, 3)
+
+    def start(self, t_f, frame, fixed, camera, key):
+        """The carry of the first frame: the cold plan over ``t_f`` from the start of
+        ``fixed`` (a :class:`~ovs_jax.simulation.loop.TrialScene`) and its age 0; a plan
+        that cannot be flown (not ok, or no goal pose was measured: its control points
+        NaN) when there is none."""
+        plan = _plan(self.weights, self.options, fixed, frame, camera, fixed.start, t_f, None, 0.0)
+        return (_unless(frame.pose_ok, plan), jnp.zeros((), fixed.points.dtype))
+
+    def can_fly(self, carry):
+        """A good plan exists (the first one or a later re-plan: only good ones replace
+        the plan flown)."""
+        return plan_ok(carry[0])
+
+    def act(self, carry, state, frame, i, t, t_f, key, fixed, camera):
+        """One frame at time ``t``: re-plan (warm, over ``max(t_f - t, min_horizon)``)
+        from ``state`` with the ``frame``'s goal and features and the planner's
+        ``camera``; fly the new plan (the last one if the new one is not ok) for a
+        re-plan period with the force noise of ``fold_in(key, i)``. Returns ``(carry,
+        Flight, planned positions (N+1, 3), ok)``."""
+        plan, age = carry
+        horizon = jnp.maximum(t_f - t, self.options.min_horizon)
+        new = _plan(self.weights, self.options, fixed, frame, camera, state, horizon, plan, age)
+        ok = plan_ok(new) & frame.pose_ok
+        plan = tree_where(ok, new, plan)
+        age = jnp.where(ok, 0.0, age)
+        flight = execute_plan(state, plan, age, jax.random.fold_in(key, i), self.options)
+        return (plan, age + self.options.replan_period), flight, plan.position, ok
+
+
+class IBVSController(NamedTuple):
+    """IBVS in the loop: a velocity command at every frame (:mod:`ovs_jax.servoing.ibvs`)."""
+
+    gains: IBVSGains
+    options: MPCOptions
+
+    row_shape = (1, 3)  # no plan: one placeholder row per frame (not recorded)
+    stops_at_goal = True
+    fails_without_features = True
+    records_plans = "none"
+
+    def start(self, t_f, frame, fixed, camera, key):
+        """The carry of the first frame: a zero reference velocity."""
+        return jnp.zeros(3, fixed.points.dtype)  # the reference velocity
+
+    def can_fly(self, carry):
+        """IBVS always has a command."""
+        return jnp.asarray(True)
+
+    def act(self, carry, state, frame, i, t, t_f, key, fixed, camera):
+        """One frame: the IBVS command from the frame's pixels, depths and goal pixels
+        under the limits of ``t_f`` (:meth:`~ovs_jax.servoing.ibvs.IBVSGains.limits`),
+        flown for a re-plan period (:func:`~ovs_jax.simulation.velocity.ibvs_step`).
+        Returns ``(reference velocity, Flight, a placeholder row (1, 3), a goal pose
+        was measured)``."""
+        d = jnp.linalg.norm(fixed.goal.position - fixed.start.position)
+        limits = self.gains.limits(t_f, d, self.options.goal_tolerance)
+        flight, reference = ibvs_step(
+            camera,
+            frame.pixels,
+            frame.depth,
+            frame.goal_pixels,
+            frame.mask,
+            state,
+            carry,
+            limits,
+            t,
+            jax.random.fold_in(key, i),
+            fixed.vehicle,
+            self.options,
+            self.gains,
+        )
+        row = jnp.zeros((1, 3), state.position.dtype)
+        return reference, flight, row, jnp.asarray(frame.pose_ok)
+
+
+class TrackController(NamedTuple):
+    """Plan once, then track (paper §IV): the cold plan of frame 0 over ``t_f``, tracked
+    at the control rate by the vehicle's tracking controller (``vehicle.tracking_control``
+    with ``gains``; for the quadrotor a velocity controller with position feedback around
+    the plan and a geometric attitude controller) under the force noise of the trial's
+    seed, drawn for all ``num_steps`` control steps of the trial at once. Nothing is
+    re-planned: losing the features does not stop it, nor does reaching the goal."""
+
+    weights: object
+    options: MPCOptions
+    num_steps: int
+    gains: object = None
+
+    stops_at_goal = False
+    fails_without_features = False
+    records_plans = "first"
+
+    @property
+    def row_shape(self):
+        """The plan tracked: ``(N+1, 3)`` positions (the same every frame)."""
+        return (self.options.num_segments + 1, 3)
+
+    def start(self, t_f, frame, fixed, camera, key):
+        """The plan, the force noise of every control step ``(num_steps, 3)`` and whether
+        the plan can be flown (a goal pose was measured at frame 0)."""
+        plan = _plan(self.weights, self.options, fixed, frame, camera, fixed.start, t_f, None, 0.0)
+        dtype = fixed.points.dtype
+        forces = self.options.force_noise_std * jax.random.normal(key, (self.num_steps, 3), dtype)
+        return (plan, forces, jnp.asarray(frame.pose_ok))
+
+    def can_fly(self, carry):
+        """A goal pose was measured at frame 0."""
+        return carry[2]
+
+    def act(self, carry, state, frame, i, t, t_f, key, fixed, camera):
+        """Track the plan over frame ``i``'s period: control steps ``i S .. i S + S - 1``
+        at ``t_k = k Δt_c``, the reference held past the plan's end. Returns ``(carry,
+        Flight, the plan's positions (N+1, 3), True)``."""
+        plan, forces, _ = carry
+        vehicle, s, dt = fixed.vehicle, self.options.steps_per_replan, self.options.control_period
+        dtype = state.position.dtype
+        k0 = i * s
+        times = dt * (k0 + jnp.arange(s)).astype(dtype)
+        refs = bz.evaluate_held(plan.control_points, times, plan.t_f, vehicle.flat_order)
+        refs = jnp.moveaxis(refs, 0, 1)
+        fk = jax.lax.dynamic_slice_in_dim(forces, jnp.minimum(k0, self.num_steps - s), s)
+
+        def step(x, inputs):
+            ref, f = inputs
+            u = vehicle.tracking_control(x, ref, self.gains)
+            x1 = vehicle.step(x, jnp.stack([u, u, u]), dt, f)
+            return x1, (x1.position, u)
+
+        final, (positions, controls) = jax.lax.scan(step, state, (refs, fk))
+        return carry, Flight(final, positions, controls), plan.position, jnp.asarray(True)
+
+
+CONTROLLERS = ("mpc", "ibvs", "track")
+"""What flies a trial: the re-planning MPC (OVS, PBVS), IBVS, or plan once and track."""
+
+
+def controller_for(controller: str, weights, options: MPCOptions, num_replans: int = 0):
+    """What flies a trial (static: ``"mpc"`` for OVS and PBVS with these weights,
+    ``"ibvs"`` (weights ignored), ``"track"`` (plan once with these weights, tracked for
+    ``num_replans - 1`` periods))."""
+    if controller == "ibvs":
+        return IBVSController(IBVSGains(), options)
+    if controller == "track":
+        steps = options.steps_per_replan * max(int(num_replans) - 1, 1)
+        return TrackController(weights, options, steps)
+    if controller == "mpc":
+        return MPCController(weights, options)
+    raise ValueError(f"controller must be one of {CONTROLLERS}, got {controller!r}")
