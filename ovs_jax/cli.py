@@ -13,6 +13,7 @@ import importlib.metadata
 import math
 import sys
 
+from .experiments.committed import RESULT_SETS
 from .runtime import interrupt_exits
 
 __all__ = ["build_parser", "main"]
@@ -326,6 +327,23 @@ def build_parser() -> argparse.ArgumentParser:
         default=0,
         help="pin the process to this many CPU cores (0: all)",
     )
+    reg = sub.add_parser(
+        "regenerate",
+        help="run again the commands of the result folders the repository commits "
+        "(docs/sweep, docs/sweep_track, docs/sweep_car*, docs/studies/*) and rewrite the "
+        "README's headline table from docs/sweep",
+    )
+    reg.add_argument(
+        "sets",
+        nargs="*",
+        metavar="SET",
+        help=f"which result sets (default all: {', '.join(RESULT_SETS)})",
+    )
+    reg.add_argument("--root", default="docs", help="the folder of the result sets (default docs)")
+    reg.add_argument(
+        "--readme", default="README.md", help="the README whose headline table is rewritten"
+    )
+    reg.add_argument("--list", action="store_true", help="print each set's command and run nothing")
     return parser
 
 

@@ -17,6 +17,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from .experiments.committed import HEADLINE, RESULT_SETS, readme_with_headline
+from .experiments.committed import command as committed_command
 from .experiments.figures import format_table
 from .experiments.problems import facade_problem
 from .experiments.recording import SweepRecorder
@@ -38,7 +40,16 @@ from .simulation.types import MPCOptions
 from .world.render import render, scene_arrays
 from .world.scene import load_scene
 
-__all__ = ["COMMANDS", "USER_ERRORS", "demo", "render_view", "study", "sweep", "tune"]
+__all__ = [
+    "COMMANDS",
+    "USER_ERRORS",
+    "demo",
+    "regenerate",
+    "render_view",
+    "study",
+    "sweep",
+    "tune",
+]
 
 USER_ERRORS = (ValueError, TypeError, OSError, cv2.error)
 """What a command may raise on bad input (SceneError is a ValueError): reported by
@@ -277,5 +288,41 @@ def _pin_cores(args) -> None:
             raise ValueError(f"--cores: {exc}") from exc
 
 
-COMMANDS = {"demo": demo, "render": render_view, "tune": tune, "sweep": sweep, "study": study}
+def regenerate(args: argparse.Namespace) -> int:
+    """``ovs regenerate``: run the command of each committed result set
+    (:data:`ovs_jax.experiments.committed.RESULT_SETS`) into its folder under
+    ``--root``, then rewrite the README's headline table from the sweep's results."""
+    from .cli import build_parser
+
+    names = list(args.sets) or list(RESULT_SETS)
+    unknown = [n for n in names if n not in RESULT_SETS]
+    if unknown:
+        raise ValueError(f"unknown result sets {unknown}; the sets: {', '.join(RESULT_SETS)}")
+    argvs = {name: committed_command(name, args.root) for name in names}
+    for name, argv in argvs.items():
+        print(f"{name}: ovs {' '.join(argv)}", flush=True)
+    if args.list:
+        return 0
+    parser = build_parser()
+    for name, argv in argvs.items():
+        print(f"\n== {name} ==", flush=True)
+        status = COMMANDS[argv[0]](parser.parse_args(argv))
+        if status:
+            return status
+    readme = Path(args.readme)
+    results = Path(args.root) / HEADLINE / "results.json"
+    if readme.exists() and results.exists():
+        readme.write_text(readme_with_headline(readme.read_text(encoding="utf-8"), results))
+        print(f"rewrote the headline table of {readme} from {results}")
+    return 0
+
+
+COMMANDS = {
+    "demo": demo,
+    "render": render_view,
+    "tune": tune,
+    "sweep": sweep,
+    "study": study,
+    "regenerate": regenerate,
+}
 """The function of each ``ovs`` command."""

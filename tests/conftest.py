@@ -37,6 +37,7 @@ def quadrotor():
 
 
 SLOW_FILES_FIRST = (
+    "test_committed_results.py",
     "planning/test_research_tuning.py",
     "planning/test_research.py",
     "experiments/test_sweep.py",

@@ -2,8 +2,10 @@
 results on disk (:mod:`.results`), its tasks on workers or a cluster
 (:mod:`.dispatch`), tables and figures (:mod:`.figures`), Rerun recordings
 (:mod:`.recording`), the Monte Carlo studies of noise, calibration and the
-effort–visibility trade-off (:mod:`.studies`), the canonical image-free problems
-(:mod:`.problems`) and the lane change shared with python-control (:mod:`.parity`).
+effort–visibility trade-off (:mod:`.studies`), the committed result folders and the
+command that regenerates them (:mod:`.committed`, :mod:`.provenance`), the canonical
+image-free problems (:mod:`.problems`) and the lane change shared with python-control
+(:mod:`.parity`).
 
 The submodules load on first use (PEP 562), so that a sweep's worker process that
 only needs :mod:`.dispatch` or :mod:`.results` starts without importing JAX.
@@ -13,10 +15,12 @@ import importlib
 from typing import TYPE_CHECKING
 
 if TYPE_CHECKING:  # for type checkers and IDEs
+    from . import committed as committed
     from . import dispatch as dispatch
     from . import figures as figures
     from . import parity as parity
     from . import problems as problems
+    from . import provenance as provenance
     from . import recording as recording
     from . import results as results
     from . import studies as studies
@@ -27,7 +31,18 @@ if TYPE_CHECKING:  # for type checkers and IDEs
     from .sweep import run_sweep as run_sweep
 
 _MODULES = frozenset(
-    ["dispatch", "figures", "parity", "problems", "recording", "results", "studies", "sweep"]
+    [
+        "committed",
+        "dispatch",
+        "figures",
+        "parity",
+        "problems",
+        "provenance",
+        "recording",
+        "results",
+        "studies",
+        "sweep",
+    ]
 )
 _NAMES = {
     "SweepConfig": "sweep",

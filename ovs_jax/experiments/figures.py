@@ -14,9 +14,16 @@ from pathlib import Path
 
 import numpy as np
 
+from .provenance import provenance_line
 from .results import load_track
 
-__all__ = ["METHOD_STYLES", "format_table", "write_figures", "write_table"]
+__all__ = [
+    "METHOD_STYLES",
+    "format_table",
+    "pixel_error_definition",
+    "write_figures",
+    "write_table",
+]
 
 METHOD_STYLES = {"ovs": "-", "pbvs": "--", "ibvs": ":"}
 """The line style of each method in every figure."""
@@ -84,20 +91,34 @@ def format_table(rows: list[dict], mode: str = "mpc") -> str:
     return "\n".join(lines)
 
 
+def pixel_error_definition(fidelity: str) -> str:
+    """What the measured ("pixel error") columns of a table of ``fidelity`` are."""
+    if fidelity == "rendered":
+        return (
+            "the authors' definition, the mean pixel distance of the matched feature "
+            "pairs the RANSAC kept for the pose"
+        )
+    return (
+        "the measured error, the mean distance of the measured pixels of the landmarks "
+        "in view (with the trial's pixel noise) to their goal pixels"
+    )
+
+
 def write_table(path, rows: list[dict], config) -> None:
     """Write ``table.md`` for a sweep (header states fidelity, mode and seeds)."""
     fails = [r for r in rows if r["failed"]]
+    counted = "RANSAC inliers" if config.fidelity == "rendered" else "landmarks in view"
     head = (
         f"# Sweep results ({config.fidelity} fidelity, {config.mode} mode, "
         f"{config.seeds} seed(s) per cell)\n\n"
-        "Pixel error: the authors' definition (mean pixel distance of the matched "
-        "feature pairs used for the pose); GT: goal-image landmarks projected into the "
-        "true camera. Mean ± std over seeds; *Failure*: every seed failed "
+        f"Pixel error: {pixel_error_definition(config.fidelity)}; GT: goal-image landmarks "
+        "projected into the true camera. Mean ± std over seeds; *Failure*: every seed "
+        "failed "
         + (
             "(ground hit; in track mode nothing is re-planned, so losing the features "
             "does not stop the vehicle).\n\n"
             if config.mode == "track"
-            else f"(fewer than {config.options.min_features} RANSAC inliers, or ground hit).\n\n"
+            else f"(fewer than {config.options.min_features} {counted}, or ground hit).\n\n"
         )
     )
     if fails:
@@ -107,6 +128,7 @@ def write_table(path, rows: list[dict], config) -> None:
             for r in fails
         )
         head += f"Failures: {times}.\n\n"
+    head += provenance_line() + "\n\n"
     Path(path).write_text(head + format_table(rows, config.mode))
 
 

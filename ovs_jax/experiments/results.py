@@ -2,8 +2,9 @@
 one writer, :class:`ResultStore`) and ``tracks/*.npz`` (each trial's tracks, for the
 figures).
 
-``results.json`` holds ``{"format", "settings", "trials", "errors", "checksum"}``:
-the sweep's settings (what a resumed sweep must share), one row per finished trial,
+``results.json`` holds ``{"format", "settings", "provenance", "trials", "errors",
+"checksum"}``: the sweep's settings (what a resumed sweep must share), the package
+version and git commit that wrote it (:mod:`.provenance`), one row per finished trial,
 one entry per trial that raised (with its traceback; a resumed sweep runs it again),
 and a SHA-256 checksum of the rest, so that a truncated, damaged or hand-edited file
 is refused rather than resumed and overwritten.
@@ -18,6 +19,8 @@ import os
 from pathlib import Path
 
 import numpy as np
+
+from .provenance import provenance
 
 __all__ = [
     "RESULTS_FORMAT",
@@ -121,8 +124,9 @@ def load_track(out_dir, method: str, t_f: float, seed: int) -> dict | None:
 
 
 def _checksum(body: dict) -> str:
+    fields = ("format", "settings", "provenance", "trials", "errors")
     canonical = json.dumps(
-        {k: body[k] for k in ("format", "settings", "trials", "errors")},
+        {k: body[k] for k in fields if k in body},
         sort_keys=True,
         allow_nan=False,
         separators=(",", ":"),
@@ -132,10 +136,13 @@ def _checksum(body: dict) -> str:
 
 def results_document(trials, errors=(), settings=None) -> dict:
     """The JSON object of a ``results.json``: ``trials`` (rows), ``errors`` (entries
-    with :data:`ERROR_FIELDS`), ``settings`` (a JSON-able dict) and their checksum."""
+    with :data:`ERROR_FIELDS`), ``settings`` (a JSON-able dict), the
+    :func:`~ovs_jax.experiments.provenance.provenance` of this process and their
+    checksum."""
     body = {
         "format": RESULTS_FORMAT,
         "settings": {} if settings is None else settings,
+        "provenance": provenance(),
         "trials": list(trials),
         "errors": list(errors),
     }

@@ -35,7 +35,8 @@ from pathlib import Path
 import numpy as np
 
 from ..simulation.sensing import SensorErrors
-from .figures import METHOD_STYLES, format_table
+from .figures import METHOD_STYLES, format_table, pixel_error_definition
+from .provenance import provenance, provenance_line
 from .results import write_json_atomic
 from .sweep import PAPER_FINAL_TIMES, SweepConfig, run_sweep
 
@@ -290,6 +291,7 @@ def run_study(
     doc = {
         "format": STUDY_FORMAT,
         "settings": settings,
+        "provenance": provenance(),
         "seconds": seconds,  # wall time of each level in this run (the first compiles)
         "trials": rows,
     }
@@ -312,9 +314,13 @@ def format_study_table(name, rows, levels, methods, config) -> str:
         "",
         f"{config.fidelity} fidelity, {config.seeds} seed(s) per cell, methods "
         + ", ".join(m.upper() for m in methods)
-        + ". GT pixel error: goal-image landmarks projected into the true camera; "
-        f"failure: fewer than {config.options.min_features} features in view, or a "
-        "ground hit.",
+        + f". Pixel error: {pixel_error_definition(config.fidelity)}; GT pixel error: "
+        "goal-image landmarks projected into the true camera; failure: fewer than "
+        f"{config.options.min_features} "
+        + ("RANSAC inliers" if config.fidelity == "rendered" else "landmarks in view")
+        + ", or a ground hit.",
+        "",
+        provenance_line(),
         "",
     ]
     for m in methods:

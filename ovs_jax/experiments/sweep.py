@@ -45,6 +45,7 @@ __all__ = [
     "PAPER_FINAL_TIMES",
     "TRACK_FINAL_TIMES",
     "SweepConfig",
+    "config_from_settings",
     "run_sweep",
     "run_sweep_task",
     "sweep_settings",
@@ -408,6 +409,27 @@ def sweep_settings(config: SweepConfig) -> dict:
         "errors": config.errors.as_dict(),
         "image_weight": config.image_weight,
     }
+
+
+def config_from_settings(settings: dict, **overrides) -> SweepConfig:
+    """The :class:`SweepConfig` whose :func:`sweep_settings` are ``settings`` (a
+    ``results.json``'s ``"settings"``), with ``overrides`` (e.g. ``final_times``,
+    ``methods``, ``seeds``, ``workers``): to run again trials of a stored sweep."""
+    s = dict(settings)
+    fields = dict(
+        vehicle=s["vehicle"],
+        fidelity=s["fidelity"],
+        mode=s["mode"],
+        options=MPCOptions(**s["options"]),
+        scene=s["scene"],
+        num_landmarks=s["num_landmarks"],
+        allow_paths=tuple(s["allow_paths"]),
+        errors=SensorErrors(**s["errors"]),
+        image_weight=s["image_weight"],
+    )
+    if s["fidelity"] == "rendered":
+        fields.update(detector=s["detector"], max_features=s["max_features"])
+    return SweepConfig(**{**fields, **overrides})
 
 
 def run_sweep(

@@ -11,6 +11,7 @@ one period. A Python loop over frames: sensing on the host, the step compiled.
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import math
 
@@ -36,6 +37,7 @@ from .sensing import SensorErrors, planner_camera
 from .types import MPCOptions, ReplanEvent, Scenario, TrialRecord, check_trial_inputs
 
 __all__ = [
+    "RenderedSensor",
     "pack_frame",
     "pose_in_world",
     "run_rendered_trial",
@@ -219,101 +221,173 @@ def run_rendered_trial(
     errors: SensorErrors | None = None,
     controller: str | None = None,
 ) -> TrialRecord:
-    """One rendered-fidelity closed-loop trial (the paper's setup).
-
-    Every frame (10 Hz): render the true view + depth, :func:`ovs_jax.estimate_goal_pose`
-    against ``goal_image`` (roll/pitch from the true attitude, as from an IMU), pack the
-    inliers as the loop's frame (:func:`pack_frame`) and run the loop's one step
-    (:func:`ovs_jax.simulation.loop.loop_step`, compiled): the stop and failure rules,
-    then the controller re-plans (warm) and flies one period. ``observer(ReplanEvent)``
-    is called at every frame (e.g. a Rerun logger); it sees host data only.
-    ``goal_image`` may be its :class:`~ovs_jax.perception.ImageFeatures` (described
-    once); ``detector`` and ``max_features`` (keypoints per image, default 1000 to bound
-    the matching time) go to :func:`ovs_jax.estimate_goal_pose`. ``controller``:
-    ``"mpc"`` (default; OVS or PBVS by the ``weights``), ``"ibvs"`` (the default when
-    ``method="ibvs"``: the IBVS baseline on the same inliers, ``weights`` ignored;
-    :mod:`ovs_jax.servoing.ibvs`) or ``"track"`` (plan once on every inlier of the first
-    frame and track it, paper §IV). ``errors`` (:class:`~ovs_jax.simulation.SensorErrors`):
-    noise on the matched pixels and the depth map, and the camera the controller
-    believes in (the renderer keeps the true one).
-
-    Returns:
-      :class:`TrialRecord` (a lost trial is recorded as failed, never raised).
-    """
+    """One rendered-fidelity closed-loop trial (the paper's setup): every frame (10 Hz)
+    senses on the host (:class:`RenderedSensor`), then runs the loop's compiled step
+    (:func:`ovs_jax.simulation.loop.loop_step`). ``controller``: ``"mpc"`` (OVS or PBVS
+    by the ``weights``; the default), ``"ibvs"`` (the default for ``method="ibvs"``) or
+    ``"track"`` (plan once, paper §IV). ``observer(ReplanEvent)`` is called every frame
+    (e.g. a Rerun logger) with host data. Returns the :class:`TrialRecord` (a lost trial
+    is recorded as failed, never raised)."""
     options = MPCOptions() if options is None else options
     controller = controller or ("ibvs" if method == "ibvs" else "mpc")
-    errors, goal_image, fixed = _rendered_inputs(
-        scenario, renderer, goal_image, landmarks, t_f, weights, errors, controller,
-        detector, max_features,
-    )  # fmt: skip
-    camera = planner_camera(scenario.camera, errors)
+    sensor = RenderedSensor.prepare(
+        scenario,
+        renderer,
+        goal_image,
+        landmarks,
+        t_f,
+        weights,
+        seed,
+        errors=errors,
+        controller=controller,
+        options=options,
+        detector=detector,
+        max_features=max_features,
+    )
+    fixed, camera = sensor.fixed, sensor.camera
     static = dict(controller=controller, options=options, num_replans=options.num_replans(t_f))
-    plans = controller_for(controller, None, options).records_plans
     weights = None if controller == "ibvs" else cast_leaves(weights, jnp.result_type(float))
-    capacity = options.max_features if controller != "track" else max(max_features or 0, 1000)
-    key, rng = jax.random.PRNGKey(int(seed)), np.random.default_rng(int(seed))
-    t_f_arr = np.asarray(t_f, jnp.result_type(float))
+    key, t_f_arr = jax.random.PRNGKey(int(seed)), np.asarray(t_f, jnp.result_type(float))
     rows, loop = [], None
     for i in range(options.num_replans(t_f)):
         state = fixed.start if loop is None else loop.state
-        view, pose, err = sense_rendered(
-            renderer, state.position, state.rotation, goal_image, camera,
-            detector=detector, max_features=max_features, min_inliers=options.min_features,
-            seed=int(seed) * 100_003 + i, errors=errors,
-        )  # fmt: skip
-        seen = landmark_view_jit(scenario.camera, fixed.points, fixed.goal_pixels,
-                                 state.position, state.rotation)  # fmt: skip
-        frame = pack_frame(pose, err, seen, state, camera, capacity, rng)
+        view, pose, frame = sensor(state, i)
         if loop is None:
             loop = _start(t_f_arr, frame, key, fixed, camera, weights, **static)
         loop, row = _step(loop, frame, t_f_arr, key, fixed, camera, weights, **static)
-        row = jax.tree_util.tree_map(np.asarray, row)
-        rows.append(row)
-        stopped = STOP_REASONS[int(row.stop)]
+        rows.append(jax.tree_util.tree_map(np.asarray, row))
         if observer is not None:
-            plan = loop.control[0] if plans != "none" and not stopped else None
-            observer(ReplanEvent(i, float(row.time), state, view.bgr, pose, plan,
-                                 float(row.gt_error), stopped))  # fmt: skip
-        if stopped is not None:
+            observer(sensor.event(i, state, view, pose, loop, rows[-1], options))
+        if rows[-1].stop:
             break
-    rows = jax.tree_util.tree_map(lambda *a: np.stack(a), *rows)
-    return trial_record(
-        rows, bool(loop.failed), loop.failure_time, np.asarray(fixed.start.position),
-        method=method, fidelity="rendered", t_f=t_f, seed=seed, scenario=scenario,
-        options=options, plans=plans,
-    )  # fmt: skip
+    return sensor.record(rows, loop, scenario, options, method=method, t_f=t_f)
 
 
-def _rendered_inputs(
-    scenario, renderer, goal_image, landmarks, t_f, weights, errors, controller, detector,
-    max_features,
-):  # fmt: skip
-    """The checked inputs of :func:`run_rendered_trial`: its errors, the goal image's
-    features and the trial's :class:`~ovs_jax.simulation.loop.TrialScene`."""
-    check_positive(t_f, "t_f")
-    if controller not in CONTROLLERS:
-        raise ValueError(f"controller must be one of {CONTROLLERS}, got {controller!r}")
-    lm_pts, lm_pix = check_trial_inputs(
-        scenario, landmarks, [] if controller == "ibvs" else weights
-    )
-    errors = SensorErrors() if errors is None else errors
-    if not isinstance(errors, SensorErrors):
-        raise TypeError(f"errors must be an ovs_jax.SensorErrors, got {type(errors).__name__}")
-    if not isinstance(renderer, Renderer):
-        raise TypeError(
-            f"renderer must be an ovs_jax.world.Renderer, got {type(renderer).__name__}"
+@dataclasses.dataclass
+class RenderedSensor:
+    """The host side of a rendered trial: at frame ``i`` from ``state``, render the
+    true view + depth, estimate the goal pose (:func:`sense_rendered`: the front end's
+    ``errors``, the believed ``camera``), project the landmarks into the true camera
+    (ground truth) and pack it all as the loop's frame (:func:`pack_frame`, up to
+    ``capacity`` inliers, a random subset drawn from ``rng`` when there are more).
+    ``sensor(state, i) -> (view, pose, frame)``."""
+
+    renderer: Renderer
+    goal_image: ImageFeatures
+    fixed: TrialScene
+    camera: Camera
+    errors: SensorErrors
+    detector: str
+    max_features: int | None
+    min_inliers: int
+    capacity: int
+    seed: int
+    rng: np.random.Generator
+    plans: str
+
+    def __call__(self, state: State, i: int):
+        """The view, goal pose and :class:`~ovs_jax.simulation.loop.Frame` of frame ``i``."""
+        view, pose, err = sense_rendered(
+            self.renderer,
+            state.position,
+            state.rotation,
+            self.goal_image,
+            self.camera,
+            detector=self.detector,
+            max_features=self.max_features,
+            min_inliers=self.min_inliers,
+            seed=self.seed * 100_003 + i,
+            errors=self.errors,
         )
-    if not isinstance(goal_image, ImageFeatures):
-        goal_image = describe_image(goal_image, detector=detector, max_features=max_features)
-    dtype = jnp.result_type(float)
-    fixed = TrialScene(
-        jax.tree_util.tree_map(lambda a: jnp.asarray(a, dtype), scenario.start),
-        HoverGoal(
-            jnp.asarray(scenario.goal.position, dtype), jnp.asarray(scenario.goal.yaw, dtype)
-        ),
-        lm_pts,
-        lm_pix,
-        scenario.camera,
-        scenario.vehicle,
-    )
-    return errors, goal_image, fixed
+        fixed = self.fixed
+        seen = landmark_view_jit(
+            fixed.camera, fixed.points, fixed.goal_pixels, state.position, state.rotation
+        )
+        return view, pose, pack_frame(pose, err, seen, state, self.camera, self.capacity, self.rng)
+
+    def event(self, i, state, view, pose, loop, row, options) -> ReplanEvent:
+        """The :class:`~ovs_jax.simulation.ReplanEvent` of frame ``i`` (``row``: its
+        :class:`~ovs_jax.simulation.loop.FrameRow`; ``loop``: the loop after it)."""
+        stopped = STOP_REASONS[int(row.stop)]
+        plan = None if stopped or self.plans == "none" else loop.control[0]
+        gt = float(row.gt_error)
+        return ReplanEvent(i, i * options.replan_period, state, view.bgr, pose, plan, gt, stopped)
+
+    def record(self, rows, loop, scenario, options, *, method, t_f) -> TrialRecord:
+        """The trial's :class:`TrialRecord` from its frames' rows (host arrays)."""
+        return trial_record(
+            jax.tree_util.tree_map(lambda *a: np.stack(a), *rows),
+            bool(loop.failed),
+            loop.failure_time,
+            np.asarray(self.fixed.start.position),
+            method=method,
+            fidelity="rendered",
+            t_f=t_f,
+            seed=self.seed,
+            scenario=scenario,
+            options=options,
+            plans=self.plans,
+        )
+
+    @classmethod
+    def prepare(
+        cls,
+        scenario,
+        renderer,
+        goal_image,
+        landmarks,
+        t_f,
+        weights,
+        seed,
+        *,
+        errors,
+        controller,
+        options,
+        detector,
+        max_features,
+    ) -> RenderedSensor:
+        """The checked inputs of :func:`run_rendered_trial` as its sensor (TypeError or
+        ValueError naming a bad one). The MPC and IBVS read up to
+        ``options.max_features`` inliers per frame, plan-once-and-track every inlier of
+        the first frame (up to ``max_features`` keypoints, at least 1000 slots)."""
+        check_positive(t_f, "t_f")
+        if controller not in CONTROLLERS:
+            raise ValueError(f"controller must be one of {CONTROLLERS}, got {controller!r}")
+        lm_pts, lm_pix = check_trial_inputs(
+            scenario, landmarks, [] if controller == "ibvs" else weights
+        )
+        errors = SensorErrors() if errors is None else errors
+        if not isinstance(errors, SensorErrors):
+            raise TypeError(f"errors must be an ovs_jax.SensorErrors, got {type(errors).__name__}")
+        if not isinstance(renderer, Renderer):
+            raise TypeError(
+                f"renderer must be an ovs_jax.world.Renderer, got {type(renderer).__name__}"
+            )
+        if not isinstance(goal_image, ImageFeatures):
+            goal_image = describe_image(goal_image, detector=detector, max_features=max_features)
+        dtype = jnp.result_type(float)
+        fixed = TrialScene(
+            jax.tree_util.tree_map(lambda a: jnp.asarray(a, dtype), scenario.start),
+            HoverGoal(
+                jnp.asarray(scenario.goal.position, dtype), jnp.asarray(scenario.goal.yaw, dtype)
+            ),
+            lm_pts,
+            lm_pix,
+            scenario.camera,
+            scenario.vehicle,
+        )
+        track = controller == "track"
+        return cls(
+            renderer=renderer,
+            goal_image=goal_image,
+            fixed=fixed,
+            camera=planner_camera(scenario.camera, errors),
+            errors=errors,
+            detector=detector,
+            max_features=max_features,
+            min_inliers=options.min_features,
+            capacity=max(max_features or 0, 1000) if track else options.max_features,
+            seed=int(seed),
+            rng=np.random.default_rng(int(seed)),
+            plans=controller_for(controller, None, options).records_plans,
+        )

@@ -1,0 +1,119 @@
+"""The committed results stay true: the README's main job (rendered OVS and PBVS MPC
+trials: render, features, RANSAC, goal pose, the compiled loop step, flight) does what
+the README says of it, every committed rendered result reproduces one of its trials,
+and the README's headline table is the committed sweep's.
+
+A re-run trial is compared with its stored row to 1e-6 relative: the loop is
+deterministic on one machine (the same digits serial, with workers, in any process),
+and the margin leaves room for another CPU's floating-point code generation over the
+few frames these trials fly. A change that moves the results fails here until
+``ovs regenerate`` has written them again.
+"""
+
+import json
+import math
+import re
+from pathlib import Path
+
+import pytest
+
+from ovs_jax.experiments.committed import HEADLINE, README_MARKERS, headline_table
+from ovs_jax.experiments.sweep import SweepConfig, config_from_settings, run_sweep_task
+from ovs_jax.simulation import SensorErrors
+
+ROOT = Path(__file__).resolve().parents[1]
+DOCS = ROOT / "docs"
+RENDERED_SETS = ("sweep", "sweep_track", "sweep_car_rendered", "studies/noise_rendered")
+COMPARED = (
+    "avg_pixel_error",
+    "max_pixel_error",
+    "avg_gt_pixel_error",
+    "max_gt_pixel_error",
+    "final_position_error",
+    "duration",
+    "failure_time",
+)
+RTOL = 1e-6
+
+
+def _load(name):
+    return json.loads((DOCS / name / "results.json").read_text(encoding="utf-8"))
+
+
+def _same_trial(row, stored):
+    """``row`` (a re-run) agrees with ``stored`` (its committed row)."""
+    assert row["failed"] == stored["failed"], (row, stored)
+    for field in (*COMPARED, *(k for k in stored if k.startswith("rms_"))):
+        a, b = row[field], stored[field]
+        assert (a is None) == (b is None), field
+        if a is not None:
+            assert math.isclose(a, b, rel_tol=RTOL, abs_tol=1e-9), (field, a, b)
+
+
+def _cheapest(rows):
+    """The trial that flies the fewest frames (an early failure, or the shortest)."""
+    return min(rows, key=lambda r: (r["duration"], r["method"], r["t_f"], r["seed"]))
+
+
+def _config(name, doc, row):
+    """The sweep configuration of one committed trial (a sweep's or a study's)."""
+    trial = dict(final_times=(row["t_f"],), methods=(row["method"],), seeds=row["seed"] + 1)
+    if name.startswith("studies/"):
+        errors = SensorErrors(
+            **{k: row[k] for k in ("pixel_noise", "depth_noise", "focal_error", "principal_error")}
+        )
+        return SweepConfig(
+            fidelity=doc["settings"]["fidelity"],
+            errors=errors,
+            image_weight=row["image_weight"],
+            **trial,
+        )
+    return config_from_settings(doc["settings"], **trial)
+
+
+def test_the_readme_headline_table_is_the_committed_sweep():
+    text = (ROOT / "README.md").read_text(encoding="utf-8")
+    start, end = README_MARKERS
+    block = text[text.index(start) + len(start) : text.index(end)].strip()
+    assert block == headline_table(DOCS / HEADLINE / "results.json").strip()
+
+
+@pytest.mark.parametrize("name", ("sweep", "sweep_track", "sweep_car", "sweep_car_rendered"))
+def test_committed_results_name_the_code_that_wrote_them(name):
+    info = _load(name)["provenance"]
+    assert info["package"] == "ovs_jax" and info["version"]
+    assert re.fullmatch(r"[0-9a-f]{40}", info["commit"]) and info["dirty"] is False
+    assert f"at commit {info['commit'][:7]}." in (DOCS / name / "table.md").read_text()
+
+
+def test_the_main_run_flies_as_the_readme_says():
+    """Rendered MPC trials of the default sweep (the README's main job): at 2.06 m/s
+    both methods reach the goal and OVS's image error is below PBVS's; at 2.95 m/s PBVS
+    loses its features and fails while OVS arrives. Each trial is the committed one."""
+    doc = _load("sweep")
+    stored = {(r["method"], r["t_f"]): r for r in doc["trials"] if r["seed"] == 0}
+    config = config_from_settings(doc["settings"], final_times=(4.0, 2.8), seeds=1)
+    trials = [("ovs", 4.0, 0), ("pbvs", 4.0, 0), ("pbvs", 2.8, 0), ("ovs", 2.8, 0)]
+    rows = {}
+    for trial in trials:
+        rec = run_sweep_task(config, [trial])[0]
+        rows[trial[:2]] = rec.metrics()
+        assert rec.controls.shape[0] > 0 and rec.plan_positions.shape[0] > 0
+    for key in (("ovs", 4.0), ("pbvs", 4.0), ("ovs", 2.8)):
+        assert not rows[key]["failed"]
+        assert rows[key]["final_position_error"] < config.options.goal_tolerance + 0.05
+    assert rows["ovs", 4.0]["avg_pixel_error"] < rows["pbvs", 4.0]["avg_pixel_error"]
+    assert rows["ovs", 4.0]["max_pixel_error"] < rows["pbvs", 4.0]["max_pixel_error"]
+    assert rows["pbvs", 2.8]["failed"] and rows["pbvs", 2.8]["failure_time"] < 1.0
+    for key, row in rows.items():
+        _same_trial(row, stored[key])
+
+
+@pytest.mark.parametrize("name", [n for n in RENDERED_SETS if n != "sweep"])
+def test_a_committed_rendered_trial_reproduces(name):
+    doc = _load(name)
+    stored = _cheapest(doc["trials"])
+    config = _config(name, doc, stored)
+    assert config.fidelity == "rendered"
+    rec = run_sweep_task(config, [(stored["method"], stored["t_f"], stored["seed"])])[0]
+    _same_trial(rec.metrics(), stored)
