@@ -62,6 +62,19 @@ def _at_least(minimum: int):
     return parse
 
 
+def _vehicle(text: str) -> str:
+    """``--vehicle``: 'quadrotor', 'car' or 'package.module:ClassName' (checked here for
+    its form; the module is imported when the command runs)."""
+    if text in ("quadrotor", "car"):
+        return text
+    module, sep, name = text.partition(":")
+    if not sep or not module or not name.isidentifier():
+        raise argparse.ArgumentTypeError(
+            f"must be 'quadrotor', 'car' or 'package.module:ClassName', got {text!r}"
+        )
+    return text
+
+
 def _positive_float(text: str) -> float:
     try:
         x = float(text)
@@ -153,10 +166,11 @@ def build_parser() -> argparse.ArgumentParser:
     )
     sw.add_argument(
         "--vehicle",
-        choices=("quadrotor", "car"),
+        type=_vehicle,
         default="quadrotor",
         help="quadrotor: the paper's scenario; car: the kinematic car in the street scene "
-        "(its own speeds, 1.0-2.75 m/s) (default quadrotor)",
+        "(its own speeds, 1.0-2.75 m/s); package.module:ClassName: your own flat vehicle "
+        "and its sweep_scenario() (docs/vehicles.md) (default quadrotor)",
     )
     sw.add_argument(
         "--fidelity",
@@ -301,6 +315,13 @@ def build_parser() -> argparse.ArgumentParser:
         choices=("rendered", "ideal"),
         default="ideal",
         help="ideal (default): jitted batches; rendered: images and OpenCV (spot checks)",
+    )
+    st.add_argument(
+        "--vehicle",
+        type=_vehicle,
+        default="quadrotor",
+        help="quadrotor (default), car or package.module:ClassName (as for ovs sweep; IBVS "
+        "flies the quadrotor only)",
     )
     st.add_argument("--out", default=None, help="output folder (default ./study_NAME)")
     st.add_argument("--resume", action="store_true", help="continue the study in --out")

@@ -8,7 +8,6 @@ An edge module: it calls the library and prints; every command runs in float64
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import math
 import os
 import sys
@@ -24,11 +23,11 @@ from .experiments.problems import facade_problem
 from .experiments.recording import SweepRecorder
 from .experiments.studies import run_study, study_methods
 from .experiments.sweep import (
-    CAR_FINAL_TIMES,
-    PAPER_FINAL_TIMES,
     TRACK_FINAL_TIMES,
     SweepConfig,
+    default_final_times,
     run_sweep,
+    with_image_weight,
 )
 from .geometry.camera import Camera
 from .geometry.rotations import rotation_from_rpy
@@ -70,7 +69,7 @@ def demo(args: argparse.Namespace) -> int:
     ovs_weights = problem.weights
     for name, weights in (
         ("OVS", ovs_weights),
-        ("PBVS", dataclasses.replace(ovs_weights, image=0.0)),
+        ("PBVS", with_image_weight(ovs_weights, 0.0)),
     ):
         traj = optimize_trajectory(*problem.arguments(), weights=weights)
         info = traj.info
@@ -179,10 +178,10 @@ def sweep(args: argparse.Namespace) -> int:
     _pin_cores(args)
     if args.tf:
         tfs = args.tf
-    elif args.vehicle == "car":
-        tfs = CAR_FINAL_TIMES
+    elif args.vehicle == "quadrotor" and args.mode == "track":
+        tfs = TRACK_FINAL_TIMES
     else:
-        tfs = TRACK_FINAL_TIMES if args.mode == "track" else PAPER_FINAL_TIMES
+        tfs = default_final_times(args.vehicle)
     enable_compilation_cache()  # workers and later runs load what this one compiles
     config = SweepConfig(
         vehicle=args.vehicle,
@@ -250,15 +249,16 @@ def study(args: argparse.Namespace) -> int:
     """``ovs study NAME``: a Monte Carlo study (:func:`ovs_jax.experiments.run_study`)."""
     _pin_cores(args)
     enable_compilation_cache()
-    tfs = tuple(args.tf) if args.tf else PAPER_FINAL_TIMES
+    tfs = tuple(args.tf) if args.tf else default_final_times(args.vehicle)
     methods = None if args.methods is None else tuple(args.methods)
-    num_trials = len(tfs) * len(study_methods(args.name, methods)) * args.seeds
+    num_trials = len(tfs) * len(study_methods(args.name, methods, args.vehicle)) * args.seeds
     out = args.out or f"study_{args.name}"
     rows = run_study(
         args.name,
         out,
         seeds=args.seeds,
         final_times=tfs,
+        vehicle=args.vehicle,
         fidelity=args.fidelity,
         methods=methods,
         values=args.levels,

@@ -17,3 +17,57 @@ def test_the_unicycle_of_the_docs_is_under_100_lines_and_plans():
     exec(compile(usage, f"{DOC}:usage", "exec"), namespace)  # noqa: S102
     # The usage block asserts convergence, the goal reached and OVS's lower image error.
     assert namespace["ovs_error"].shape == (2,)
+
+
+def _unicycle_module(tmp_path, monkeypatch, name="docs_unicycle"):
+    """The docs' vehicle block as a module of its own, importable as ``name``."""
+    definition = re.findall(r"```python\n(.*?)```", DOC.read_text(), re.S)[0]
+    (tmp_path / f"{name}.py").write_text(definition)
+    monkeypatch.syspath_prepend(str(tmp_path))
+    return f"{name}:Unicycle"
+
+
+def test_the_docs_unicycle_runs_through_ovs_sweep_and_ovs_study(tmp_path, monkeypatch):
+    """A user's vehicle, from its own module, through the command line: the ideal
+    closed loop (OVS and PBVS re-planning at 10 Hz) reaches the goal with both methods,
+    and a study runs it too."""
+    import json
+
+    from ovs_jax import cli
+
+    spec = _unicycle_module(tmp_path, monkeypatch)
+    out = tmp_path / "sweep"
+    argv = ["sweep", "--vehicle", spec, "--fidelity", "ideal", "--tf", "6", "4"]
+    assert cli.main([*argv, "--out", str(out), "--no-progress"]) == 0
+    rows = json.loads((out / "results.json").read_text())["trials"]
+    assert {(r["method"], r["t_f"]) for r in rows} == {
+        (m, t) for m in ("ovs", "pbvs") for t in (6.0, 4.0)
+    }
+    for r in rows:
+        assert not r["failed"], r
+        assert r["final_position_error"] < (0.1 if r["method"] == "ovs" else 0.2), r
+        assert r["rms_speed"] > 0 and r["rms_turn_rate"] is not None
+    study = tmp_path / "study"
+    argv = ["study", "noise", "--vehicle", spec, "--tf", "6", "--seeds", "1", "--levels", "0", "1"]
+    assert cli.main([*argv, "--out", str(study), "--no-progress"]) == 0
+    trials = json.loads((study / "results.json").read_text())["trials"]
+    assert len(trials) == 4 and {t["method"] for t in trials} == {"ovs", "pbvs"}
+    assert not any(t["failed"] for t in trials)
+
+
+def test_a_vehicle_whose_tables_disagree_with_its_maps_is_refused(tmp_path, monkeypatch, capsys):
+    """A wrong cost_structure entry is a one-line error naming it, before any solve."""
+    from ovs_jax import cli
+
+    spec = _unicycle_module(tmp_path, monkeypatch, "docs_unicycle_bad")
+    source = (tmp_path / "docs_unicycle_bad.py").read_text()
+    bad = source.replace(
+        "dynamic_index=np.array([2, 3, 4, 5])", "dynamic_index=np.array([2, 3, 5])"
+    )
+    assert bad != source
+    (tmp_path / "docs_unicycle_bad.py").write_text(bad)
+    argv = ["sweep", "--vehicle", spec, "--fidelity", "ideal", "--tf", "4", "--no-progress"]
+    assert cli.main([*argv, "--out", str(tmp_path / "out")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1
+    assert "Unicycle.cost_structure disagrees with jax.jacfwd" in err and "entry 4" in err

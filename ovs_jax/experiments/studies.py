@@ -38,7 +38,7 @@ from ..simulation.sensing import SensorErrors
 from .figures import METHOD_STYLES, format_table, pixel_error_definition
 from .provenance import provenance, provenance_line
 from .results import write_json_atomic
-from .sweep import PAPER_FINAL_TIMES, SweepConfig, run_sweep
+from .sweep import SweepConfig, default_final_times, run_sweep
 
 __all__ = [
     "STUDIES",
@@ -176,11 +176,14 @@ def study_levels(
     return levels
 
 
-def study_methods(name: str, methods=None) -> tuple[str, ...]:
+def study_methods(name: str, methods=None, vehicle: str = "quadrotor") -> tuple[str, ...]:
     """The methods study ``name`` flies: ``methods`` checked, or by default OVS, PBVS
-    and IBVS (``tradeoff``: OVS only, its H = 0 level being PBVS)."""
+    and IBVS (IBVS for the quadrotor only; ``tradeoff``: OVS only, its H = 0 level
+    being PBVS)."""
     if methods is None:
-        return ("ovs",) if name == "tradeoff" else ("ovs", "pbvs", "ibvs")
+        if name == "tradeoff":
+            return ("ovs",)
+        return ("ovs", "pbvs", "ibvs") if vehicle == "quadrotor" else ("ovs", "pbvs")
     methods = tuple(methods)
     if name == "tradeoff" and methods != ("ovs",):
         raise ValueError("the tradeoff study flies OVS only (its H = 0 level is PBVS)")
@@ -192,9 +195,10 @@ def run_study(
     out_dir,
     *,
     seeds: int = 32,
-    final_times=PAPER_FINAL_TIMES,
+    final_times=None,
     fidelity: str = "ideal",
     methods=None,
+    vehicle: str = "quadrotor",
     values=None,
     focal_errors=None,
     principal_errors=None,
@@ -209,10 +213,12 @@ def run_study(
       name: ``"noise"``, ``"depth"``, ``"calibration"`` or ``"tradeoff"``.
       out_dir: output folder (``results.json``, ``table.md``, figures, ``levels/``).
       seeds: seeds per cell (the issue of a Monte Carlo: ≥ 32 for the documented runs).
-      final_times: t_f [s] (default the paper's seven).
+      final_times: t_f [s] (default the vehicle's: the paper's seven for the quadrotor).
       fidelity: ``"ideal"`` (default) or ``"rendered"`` (for spot checks).
-      methods: subset of ``("ovs", "pbvs", "ibvs")`` (default all three; ``tradeoff``:
-        OVS only).
+      methods: subset of ``("ovs", "pbvs", "ibvs")`` (default all three for the
+        quadrotor, OVS and PBVS for other vehicles; ``tradeoff``: OVS only).
+      vehicle: ``"quadrotor"``, ``"car"`` or ``"package.module:ClassName"``
+        (:class:`~ovs_jax.experiments.sweep.SweepConfig`).
       values: the swept values of ``noise``, ``depth`` or ``tradeoff``
         (:func:`study_levels`; None: the defaults).
       focal_errors: ``calibration``'s focal-length errors [%] (None: the defaults).
@@ -234,9 +240,11 @@ def run_study(
     levels = study_levels(
         name, values, focal_errors=focal_errors, principal_errors=principal_errors
     )
-    methods = study_methods(name, methods)
+    methods = study_methods(name, methods, vehicle)
+    final_times = default_final_times(vehicle) if final_times is None else final_times
     configs = [
         SweepConfig(
+            vehicle=vehicle,
             fidelity=fidelity,
             final_times=tuple(final_times),
             methods=methods,
@@ -279,6 +287,7 @@ def run_study(
             )
     settings = {
         "study": name,
+        "vehicle": vehicle,
         "fidelity": fidelity,
         "seeds": int(seeds),
         "final_times": [float(t) for t in final_times],

@@ -30,8 +30,17 @@ from ..simulation.rendered import run_rendered_trial
 from ..simulation.sensing import SensorErrors
 from ..simulation.tracking import run_tracking_trial
 from ..simulation.types import VEHICLES, MPCOptions, Scenario, TrialRecord
+from ..vehicles.base import SweepScenario
+from ..vehicles.loading import load_vehicle
+from ..vehicles.protocol import check_vehicle_shapes
 from ..world.render import Renderer
-from ..world.scene import DEFAULT_SCENE, STREET_SCENE, load_scene, packaged_scene_path
+from ..world.scene import (
+    DEFAULT_SCENE,
+    PACKAGED_SCENES,
+    STREET_SCENE,
+    load_scene,
+    packaged_scene_path,
+)
 from .dispatch import check_workers, run_tasks
 from .figures import write_figures, write_table
 from .results import ResultStore, save_track, track_file_name
@@ -48,7 +57,10 @@ __all__ = [
     "config_from_settings",
     "run_sweep",
     "run_sweep_task",
+    "default_final_times",
+    "sweep_scenario",
     "sweep_settings",
+    "with_image_weight",
 ]
 
 PAPER_FINAL_TIMES = (4.0, 3.8, 3.6, 3.4, 3.2, 3.0, 2.8)
@@ -77,8 +89,10 @@ class SweepConfig:
         ground-truth landmark projections).
       mode: ``"mpc"`` (re-plan at 10 Hz, paper §III) or ``"track"`` (plan once,
         track with a velocity controller with position feedback, paper §IV).
-      vehicle: ``"quadrotor"`` (the paper's scenario) or ``"car"`` (the car scenario
-        in the street scene, docs/design.md §10).
+      vehicle: ``"quadrotor"`` (the paper's scenario), ``"car"`` (the car scenario
+        in the street scene, docs/design.md §10) or a user's vehicle
+        ``"package.module:ClassName"`` (its ``sweep_scenario()``: start, goal, final
+        times, scene; docs/vehicles.md).
       errors: the measurement errors of every trial
         (:class:`~ovs_jax.simulation.SensorErrors`: pixel and depth noise, a wrong
         camera calibration; default none).
@@ -125,10 +139,14 @@ class SweepConfig:
     image_weight: float | None = None
 
     def __post_init__(self):
-        if self.vehicle not in VEHICLES:
-            raise ValueError(f"vehicle must be one of {VEHICLES}, got {self.vehicle!r}")
+        if self.vehicle not in VEHICLES:  # a bad --vehicle is a one-line error, here
+            scenario = Scenario.for_vehicle(self.vehicle)
+            vehicle = scenario.vehicle
+            check_vehicle_shapes(
+                vehicle, vehicle.default_weights(), vehicle.hover_start(scenario.start)
+            )
         if self.final_times is None:
-            object.__setattr__(self, "final_times", DEFAULT_FINAL_TIMES[self.vehicle])
+            object.__setattr__(self, "final_times", default_final_times(self.vehicle))
         if self.fidelity not in FIDELITIES:
             raise ValueError(f"fidelity must be one of {FIDELITIES}, got {self.fidelity!r}")
         if self.mode not in MODES:
@@ -269,10 +287,41 @@ def _setting(config: SweepConfig) -> _Setting:
 
 
 def _scene_path(config: SweepConfig):
-    """The scene file of ``config``: its own, else its vehicle's packaged scene."""
+    """The scene file of ``config``: its own, else its vehicle's (a packaged scene, or
+    the one of a user's vehicle's ``sweep_scenario``)."""
     if config.scene is not None:
         return config.scene
-    return str(packaged_scene_path(VEHICLE_SCENES[config.vehicle]))
+    if config.vehicle in VEHICLE_SCENES:
+        return str(packaged_scene_path(VEHICLE_SCENES[config.vehicle]))
+    scene = sweep_scenario(config.vehicle).scene
+    return str(packaged_scene_path(scene)) if scene in PACKAGED_SCENES else str(scene)
+
+
+def sweep_scenario(vehicle: str) -> SweepScenario:
+    """The :class:`~ovs_jax.vehicles.SweepScenario` of a user's vehicle
+    ``"package.module:ClassName"`` (:func:`~ovs_jax.vehicles.loading.load_vehicle`)."""
+    spec = load_vehicle(vehicle).sweep_scenario()
+    if not isinstance(spec, SweepScenario):
+        raise ValueError(
+            f"{vehicle}.sweep_scenario() must return an ovs_jax.vehicles.SweepScenario, got "
+            f"{type(spec).__name__}"
+        )
+    return spec
+
+
+def default_final_times(vehicle: str) -> tuple[float, ...]:
+    """A vehicle's default final times: :data:`PAPER_FINAL_TIMES` (quadrotor),
+    :data:`CAR_FINAL_TIMES` (car), or its ``sweep_scenario().final_times``."""
+    if vehicle in DEFAULT_FINAL_TIMES:
+        return DEFAULT_FINAL_TIMES[vehicle]
+    return tuple(float(t) for t in sweep_scenario(vehicle).final_times)
+
+
+def with_image_weight(weights, image: float):
+    """``weights`` (a dataclass or NamedTuple with an ``image`` field) with H = ``image``."""
+    if hasattr(weights, "_replace"):
+        return weights._replace(image=image)
+    return dataclasses.replace(weights, image=image)
 
 
 @functools.lru_cache(maxsize=1)
@@ -301,7 +350,7 @@ def _build_setting(
     if detector is not None:
         goal_features = describe_image(goal_view.bgr, detector=detector, max_features=max_features)
     ovs_weights = scenario.vehicle.default_weights()
-    weights = {"ovs": ovs_weights, "pbvs": dataclasses.replace(ovs_weights, image=0.0)}
+    weights = {"ovs": ovs_weights, "pbvs": with_image_weight(ovs_weights, 0.0)}
     weights["ibvs"] = None
     return _Setting(scenario, scene, renderer, goal_view, landmarks, goal_features, weights)
 
@@ -361,7 +410,7 @@ def _weights(st: _Setting, config: SweepConfig) -> dict:
     """Each method's cost weights (OVS with the sweep's image weight, if it sets one)."""
     if config.image_weight is None:
         return st.weights
-    return {**st.weights, "ovs": dataclasses.replace(st.weights["ovs"], image=config.image_weight)}
+    return {**st.weights, "ovs": with_image_weight(st.weights["ovs"], config.image_weight)}
 
 
 def _ideal_batch(st: _Setting, config: SweepConfig, trials, weights, controller):

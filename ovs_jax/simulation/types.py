@@ -19,7 +19,8 @@ from ..planning.trajectory import Trajectory
 from ..validation import as_float_array, check_int, check_positive
 from ..vehicles.car import Car
 from ..vehicles.defaults import default_vehicle
-from ..vehicles.protocol import FlatVehicle
+from ..vehicles.loading import load_vehicle
+from ..vehicles.protocol import FlatVehicle, check_vehicle_shapes, is_flat_vehicle
 from ..vehicles.state import HoverGoal, State
 
 __all__ = [
@@ -188,11 +189,15 @@ class Scenario:
 
     @classmethod
     def for_vehicle(cls, name: str) -> Scenario:
-        """The fixed scenario of a vehicle by name: ``"quadrotor"`` (:meth:`default`) or
-        ``"car"`` (:meth:`car`)."""
-        if name not in VEHICLES:
-            raise ValueError(f"vehicle must be one of {VEHICLES}, got {name!r}")
-        return cls.default() if name == "quadrotor" else cls.car()
+        """The fixed scenario of a vehicle by name: ``"quadrotor"`` (:meth:`default`),
+        ``"car"`` (:meth:`car`), or a user's ``"package.module:ClassName"`` (its
+        ``sweep_scenario()``'s start and goal, with its camera or the default one)."""
+        if name in VEHICLES:
+            return cls.default() if name == "quadrotor" else cls.car()
+        vehicle = load_vehicle(name)
+        spec = vehicle.sweep_scenario()
+        camera = Camera.default() if spec.camera is None else spec.camera
+        return cls(spec.start, spec.goal, camera, vehicle)
 
     @property
     def distance(self) -> float:
@@ -283,11 +288,19 @@ class TrialRecord:
 
 
 def check_trial_inputs(scenario, landmarks, weights):
-    """Type and shape checks shared by the trial runners (clear errors at the boundary).
-    Returns the landmark points ``(M, 3)`` and goal pixels ``(M, 2)`` in JAX's default
-    float."""
+    """Type and shape checks shared by the trial runners (clear errors at the boundary;
+    the vehicle's maps and index tables checked once per vehicle type,
+    :func:`~ovs_jax.vehicles.protocol.check_vehicle_shapes`). Returns the landmark
+    points ``(M, 3)`` and goal pixels ``(M, 2)`` in JAX's default float."""
     if not isinstance(scenario, Scenario):
         raise TypeError(f"scenario must be an ovs_jax.Scenario, got {type(scenario).__name__}")
+    vehicle = scenario.vehicle
+    if not is_flat_vehicle(vehicle):
+        raise TypeError(
+            f"scenario.vehicle must be a flat vehicle (ovs_jax.vehicles.FlatVehicle), got "
+            f"{type(vehicle).__name__}"
+        )
+    check_vehicle_shapes(vehicle, vehicle.default_weights(), vehicle.hover_start(scenario.start))
     if not isinstance(landmarks, Landmarks):
         raise TypeError(
             f"landmarks must be ovs_jax.perception.Landmarks, got {type(landmarks).__name__}"

@@ -1,9 +1,12 @@
-"""Vehicles: the flat-vehicle protocol the planner and the closed loop use, the
-rigid-body state and goal types, and the two vehicles that implement the protocol:
-the quadrotor and the kinematic car."""
+"""Vehicles: the flat-vehicle protocol the planner and the closed loop use, a base
+class with its defaults for a new vehicle, the rigid-body state and goal types, and
+the two vehicles that implement the protocol: the quadrotor and the kinematic car."""
 
+from . import base as base
 from . import car as car
 from . import quadrotor as quadrotor
+from .base import FlatVehicleBase as FlatVehicleBase
+from .base import SweepScenario as SweepScenario
 from .car import Car as Car
 from .car import CarWeights as CarWeights
 from .defaults import default_vehicle as default_vehicle
@@ -21,12 +24,15 @@ __all__ = [
     "CarWeights",
     "CostRowStructure",
     "FlatVehicle",
+    "FlatVehicleBase",
     "GoalBoundary",
     "HoverGoal",
     "Quadrotor",
     "State",
     "StartDerivatives",
+    "SweepScenario",
     "Weights",
+    "base",
     "car",
     "default_vehicle",
     "quadrotor",

@@ -21,6 +21,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..geometry.rotations import vee
+from ..geometry.rotations import yaw_rotation as _yaw
 from .state import State
 
 __all__ = [
@@ -29,6 +30,7 @@ __all__ = [
     "GoalBoundary",
     "OPTIONAL_MEMBERS",
     "body_pose_jacobian",
+    "check_cost_structure",
     "check_vehicle_shapes",
     "is_flat_vehicle",
 ]
@@ -214,7 +216,126 @@ def check_vehicle_shapes(vehicle, weights, start) -> None:
     rows = shapes(lambda f: vehicle.cost_rows(f, weights, jnp.zeros(3), jnp.eye(3)), flat)
     if not isinstance(rows, tuple) or any(r != () for r in rows):
         raise ValueError(f"{name}.cost_rows must return a tuple of scalars, got shapes {rows}")
+    check_cost_structure(vehicle, weights)
     _SHAPES_CHECKED.add(key)
+
+
+def _entry(vehicle, e: int) -> str:
+    """Entry ``e`` of a flattened flat sample, in words."""
+    j, c = divmod(int(e), vehicle.flat_dim)
+    return f"entry {int(e)} (derivative {j} of flat output {c})"
+
+
+def check_cost_structure(vehicle, weights, *, samples: int = 3, seed: int = 0) -> None:
+    """Raise ``ValueError`` naming the entry when a vehicle's hand-written index tables
+    disagree with ``jax.jacfwd`` of its maps, at ``samples`` random flat samples
+    ``(d+1, m)`` (standard normal, a random goal; fixed ``seed``).
+
+    The planner's Jacobian of the control/state rows r (:func:`ovs_jax.planning.cost.
+    sample_normal`) is exact when (``cost_structure``): every entry some row depends on
+    is in ``dynamic_index`` or ``diagonal_index`` (not both); a diagonal entry enters
+    only its row ``diagonal_rows[k]``, with the constant derivative
+    ``diagonal_scales(weights)[k]``, that row depends on no other entry, and no two
+    diagonal entries share a row. The image term's inputs must be ``pose_index``:
+    ``body_pose`` of a flat sample depends on no other entry. Each is checked here."""
+    m, d = vehicle.flat_dim, vehicle.flat_order
+    n, name = (d + 1) * m, type(vehicle).__name__
+    structure = vehicle.cost_structure
+    dyn = np.asarray(structure.dynamic_index, int)
+    diag = np.asarray(structure.diagonal_index, int)
+    rows_of = np.asarray(structure.diagonal_rows, int)
+    pose_index = np.asarray(vehicle.pose_index, int)
+    if diag.shape != rows_of.shape:
+        raise ValueError(
+            f"{name}.cost_structure: diagonal_index and diagonal_rows differ in length"
+        )
+    both = sorted(set(dyn.tolist()) & set(diag.tolist()))
+    if both:
+        raise ValueError(
+            f"{name}.cost_structure: {_entry(vehicle, both[0])} is in both dynamic_index and "
+            "diagonal_index"
+        )
+    if len(set(rows_of.tolist())) != rows_of.size:
+        raise ValueError(f"{name}.cost_structure: two diagonal entries share a row")
+    dtype = jnp.result_type(float)
+    rng = np.random.default_rng(seed)
+    scales = np.asarray(vehicle.diagonal_scales(weights), float).reshape(-1)
+    if scales.size != diag.size:
+        raise ValueError(
+            f"{name}.diagonal_scales returns {scales.size} values for {diag.size} diagonal entries"
+        )
+
+    def rows(f, goal, goal_r):
+        return jnp.stack(vehicle.cost_rows(f.reshape(d + 1, m), weights, goal, goal_r))
+
+    def state_pose(f):
+        st = vehicle.flat_to_state_and_controls(f.reshape(d + 1, m))[0]
+        return jnp.concatenate([st.position, st.rotation.reshape(-1)])
+
+    def body_pose(f):
+        p, rot = vehicle.body_pose(f[pose_index])
+        return jnp.concatenate([p, rot.reshape(-1)])
+
+    @jax.jit
+    def derivatives(f, goal, goal_r):  # one compiled program for every sample
+        return (
+            jax.jacfwd(rows)(f, goal, goal_r),
+            state_pose(f),
+            body_pose(f),
+            jax.jacfwd(state_pose)(f),
+        )
+
+    for _ in range(samples):
+        flat = jnp.asarray(rng.standard_normal(n), dtype)
+        goal = jnp.asarray(rng.standard_normal(3), dtype)
+        goal_r = jnp.asarray(_yaw(rng.uniform(-np.pi, np.pi)), dtype)
+        jac, want, got, jp = (np.asarray(a) for a in derivatives(flat, goal, goal_r))
+        if not np.all(np.isfinite(jac)):
+            continue  # a singular random sample (e.g. zero speed): says nothing
+        tol = 1e-7 * max(1.0, float(np.max(np.abs(jac))))
+        model = np.zeros_like(jac)
+        model[:, dyn] = jac[:, dyn]
+        for k, (e, r) in enumerate(zip(diag, rows_of, strict=True)):
+            if r < 0 or r >= jac.shape[0]:
+                raise ValueError(
+                    f"{name}.cost_structure.diagonal_rows[{k}] = {r}: cost_rows has "
+                    f"{jac.shape[0]} rows"
+                )
+            model[r, e] = scales[k]
+            if np.any(np.abs(jac[r, dyn]) > tol):
+                raise ValueError(
+                    f"{name}.cost_structure: diagonal row {r} (of {_entry(vehicle, e)}) also "
+                    "depends on dynamic_index entries; a diagonal row may depend on its "
+                    "entry only"
+                )
+        bad = np.argwhere(np.abs(jac - model) > tol)
+        if bad.size:
+            r, e = (int(v) for v in bad[0])
+            where = (
+                "is in diagonal_index but its derivative differs from diagonal_scales"
+                if e in diag
+                else "is in neither dynamic_index nor diagonal_index"
+            )
+            raise ValueError(
+                f"{name}.cost_structure disagrees with jax.jacfwd of cost_rows: row {r} "
+                f"depends on {_entry(vehicle, e)}, which {where} (∂r/∂flat = "
+                f"{jac[r, e]:.6g}, the table says {model[r, e]:.6g})"
+            )
+
+        if np.all(np.isfinite(want)) and not np.allclose(got, want, rtol=1e-9, atol=1e-9):
+            raise ValueError(
+                f"{name}.body_pose of the pose_index entries is not the pose that "
+                "flat_to_state_and_controls gives the same flat sample: pose_index or "
+                "body_pose is wrong"
+            )
+        outside = np.setdiff1d(np.arange(n), pose_index)
+        if np.all(np.isfinite(jp)) and outside.size:
+            big = np.max(np.abs(jp[:, outside]), axis=0)
+            if np.max(big) > 1e-9 * max(1.0, float(np.max(np.abs(jp)))):
+                e = outside[int(np.argmax(big))]
+                raise ValueError(
+                    f"{name}.pose_index misses {_entry(vehicle, e)}: the body pose depends on it"
+                )
 
 
 _SHAPES_CHECKED: set = set()
