@@ -226,7 +226,8 @@ def build_parser() -> argparse.ArgumentParser:
         type=_iterations,
         default=None,
         help="warm re-plans: K real-time iterations (exactly K, branch-free) or 'converge' "
-        "(to the tolerance, at most 10); default: the MPCOptions default",
+        "(to the tolerance, at most 10); default: the fidelity's (rendered: converge; "
+        "ideal: 2)",
     )
     sw.add_argument(
         "--detector",

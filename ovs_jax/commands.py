@@ -238,11 +238,12 @@ def _sweep_workers(args, num_trials: int) -> int:
 
 
 def _loop_options(args) -> MPCOptions:
-    """The sweep's :class:`MPCOptions` from ``--noise`` and ``--iterations``."""
-    if args.iterations is None:
-        return MPCOptions(force_noise_std=args.noise)
-    rti = None if args.iterations == "converge" else args.iterations
-    return MPCOptions(force_noise_std=args.noise, realtime_iterations=rti)
+    """The sweep's :class:`MPCOptions` from ``--fidelity``, ``--noise`` and
+    ``--iterations`` (default: the fidelity's, :meth:`MPCOptions.for_fidelity`)."""
+    changes = {"force_noise_std": args.noise}
+    if args.iterations is not None:
+        changes["realtime_iterations"] = None if args.iterations == "converge" else args.iterations
+    return MPCOptions.for_fidelity(args.fidelity, **changes)
 
 
 def study(args: argparse.Namespace) -> int:

@@ -34,6 +34,10 @@ RESULT_SETS: dict[str, tuple[str, ...]] = {
     "sweep_track": ("sweep", "--mode", "track"),
     "sweep_car": ("sweep", "--vehicle", "car", "--fidelity", "ideal", "--seeds", "8"),
     "sweep_car_rendered": ("sweep", "--vehicle", "car", "--tf", "5", "3"),
+    "iterations/k1": ("sweep", "--seeds", "4", "--iterations", "1"),
+    "iterations/k2": ("sweep", "--seeds", "4", "--iterations", "2"),
+    "iterations/k3": ("sweep", "--seeds", "4", "--iterations", "3"),
+    "iterations/converge": ("sweep", "--seeds", "4", "--iterations", "converge"),
     "studies/noise": ("study", "noise"),
     "studies/depth": ("study", "depth"),
     "studies/calibration": ("study", "calibration"),
@@ -54,7 +58,9 @@ RESULT_SETS: dict[str, tuple[str, ...]] = {
     ),  # fmt: skip
 }
 """Each committed folder (under ``docs/``) and the ``ovs`` arguments that produce it
-(without ``--out``)."""
+(without ``--out``). ``iterations/*``: the rendered sweep with 4 seeds for each
+warm re-plan budget, the evidence for the rendered loop's default
+(``benchmarks/replan_iterations.py`` tabulates them)."""
 
 HEADLINE = "sweep"
 """The result set whose table the README shows."""

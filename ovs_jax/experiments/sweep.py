@@ -104,7 +104,9 @@ class SweepConfig:
       seeds: number of force-noise seeds per (method, t_f) (seeds 0..n-1).
       scene: scene JSON path (None: the vehicle's packaged scene).
       detector, max_features: feature front end (rendered fidelity).
-      options: :class:`~ovs_jax.MPCOptions`.
+      options: :class:`~ovs_jax.MPCOptions` (None: the fidelity's defaults,
+        :meth:`~ovs_jax.MPCOptions.for_fidelity`: the rendered loop re-plans to
+        convergence, the ideal one with 2 real-time iterations).
       devices: ideal fidelity: 1, a count or ``"all"`` (shard trials over devices).
       batch_size: ideal fidelity: trials per jitted call (None: :data:`IDEAL_CHUNK`
         per device); results are written after each call.
@@ -127,7 +129,7 @@ class SweepConfig:
     scene: str | None = None
     detector: str = "sift"
     max_features: int | None = 1000
-    options: MPCOptions = dataclasses.field(default_factory=MPCOptions)
+    options: MPCOptions | None = None
     devices: int | str = 1
     batch_size: int | None = None
     num_landmarks: int = 100
@@ -139,6 +141,10 @@ class SweepConfig:
     image_weight: float | None = None
 
     def __post_init__(self):
+        if self.fidelity not in FIDELITIES:
+            raise ValueError(f"fidelity must be one of {FIDELITIES}, got {self.fidelity!r}")
+        if self.options is None:
+            object.__setattr__(self, "options", MPCOptions.for_fidelity(self.fidelity))
         if self.vehicle not in VEHICLES:  # a bad --vehicle is a one-line error, here
             scenario = Scenario.for_vehicle(self.vehicle)
             vehicle = scenario.vehicle
@@ -147,8 +153,6 @@ class SweepConfig:
             )
         if self.final_times is None:
             object.__setattr__(self, "final_times", default_final_times(self.vehicle))
-        if self.fidelity not in FIDELITIES:
-            raise ValueError(f"fidelity must be one of {FIDELITIES}, got {self.fidelity!r}")
         if self.mode not in MODES:
             raise ValueError(f"mode must be one of {MODES}, got {self.mode!r}")
         bad = [m for m in self.methods if m not in METHODS]

@@ -58,10 +58,15 @@ def _plan(weights, options, fixed, frame, camera, state, horizon, previous, age)
     return replan(inputs, options, lean=True)
 
 
-def _unless(ok, plan):
-    """``plan``, or where ``ok`` is False the plan with NaN control points (not
-    :func:`~ovs_jax.simulation.mpc.plan_ok`: it is never flown)."""
-    cp = jnp.where(ok, plan.control_points, jnp.nan)
+def _cold_plan(controller, t_f, frame, fixed, camera):
+    """The first plan of a trial: cold, over ``t_f``, from the start of ``fixed`` (a
+    :class:`~ovs_jax.simulation.loop.TrialScene`) with the frame-0 goal and features;
+    where no goal pose was measured its control points are NaN, so that it is not
+    :func:`~ovs_jax.simulation.mpc.plan_ok` and never flown."""
+    plan = _plan(
+        controller.weights, controller.options, fixed, frame, camera, fixed.start, t_f, None, 0.0
+    )
+    cp = jnp.where(frame.pose_ok, plan.control_points, jnp.nan)
     return dataclasses.replace(plan, control_points=cp)
 
 
@@ -83,12 +88,9 @@ class MPCController(NamedTuple):
         return (self.options.num_segments + 1, 3)
 
     def start(self, t_f, frame, fixed, camera, key):
-        """The carry of the first frame: the cold plan over ``t_f`` from the start of
-        ``fixed`` (a :class:`~ovs_jax.simulation.loop.TrialScene`) and its age 0; a plan
-        that cannot be flown (not ok, or no goal pose was measured: its control points
-        NaN) when there is none."""
-        plan = _plan(self.weights, self.options, fixed, frame, camera, fixed.start, t_f, None, 0.0)
-        return (_unless(frame.pose_ok, plan), jnp.zeros((), fixed.points.dtype))
+        """The carry of the first frame: the cold plan over ``t_f`` (:func:`_cold_plan`)
+        and its age 0."""
+        return (_cold_plan(self, t_f, frame, fixed, camera), jnp.zeros((), fixed.points.dtype))
 
     def can_fly(self, carry):
         """A good plan exists (the first one or a later re-plan: only good ones replace
@@ -173,29 +175,21 @@ class TrackController(NamedTuple):
     stops_at_goal = False
     fails_without_features = False
     records_plans = "first"
-
-    @property
-    def row_shape(self):
-        """The plan tracked: ``(N+1, 3)`` positions (the same every frame)."""
-        return (self.options.num_segments + 1, 3)
+    row_shape = MPCController.row_shape
+    can_fly = MPCController.can_fly
 
     def start(self, t_f, frame, fixed, camera, key):
-        """The plan, the force noise of every control step ``(num_steps, 3)`` and whether
-        the plan can be flown (a goal pose was measured at frame 0)."""
-        plan = _plan(self.weights, self.options, fixed, frame, camera, fixed.start, t_f, None, 0.0)
+        """The plan (:func:`_cold_plan`) and the force noise of every control step
+        ``(num_steps, 3)``."""
         dtype = fixed.points.dtype
         forces = self.options.force_noise_std * jax.random.normal(key, (self.num_steps, 3), dtype)
-        return (plan, forces, jnp.asarray(frame.pose_ok))
-
-    def can_fly(self, carry):
-        """A goal pose was measured at frame 0."""
-        return carry[2]
+        return (_cold_plan(self, t_f, frame, fixed, camera), forces)
 
     def act(self, carry, state, frame, i, t, t_f, key, fixed, camera):
         """Track the plan over frame ``i``'s period: control steps ``i S .. i S + S - 1``
         at ``t_k = k Δt_c``, the reference held past the plan's end. Returns ``(carry,
         Flight, the plan's positions (N+1, 3), True)``."""
-        plan, forces, _ = carry
+        plan, forces = carry
         vehicle, s, dt = fixed.vehicle, self.options.steps_per_replan, self.options.control_period
         dtype = state.position.dtype
         k0 = i * s

@@ -226,9 +226,10 @@ def run_rendered_trial(
     (:func:`ovs_jax.simulation.loop.loop_step`). ``controller``: ``"mpc"`` (OVS or PBVS
     by the ``weights``; the default), ``"ibvs"`` (the default for ``method="ibvs"``) or
     ``"track"`` (plan once, paper §IV). ``observer(ReplanEvent)`` is called every frame
-    (e.g. a Rerun logger) with host data. Returns the :class:`TrialRecord` (a lost trial
-    is recorded as failed, never raised)."""
-    options = MPCOptions() if options is None else options
+    (e.g. a Rerun logger) with host data; ``options`` default to the rendered loop's
+    (:meth:`MPCOptions.for_fidelity`). Returns the :class:`TrialRecord` (a lost trial is
+    recorded as failed, never raised)."""
+    options = MPCOptions.for_fidelity("rendered") if options is None else options
     controller = controller or ("ibvs" if method == "ibvs" else "mpc")
     sensor = RenderedSensor.prepare(
         scenario,

@@ -45,7 +45,7 @@ def run_tracking_trial(
     Returns:
       :class:`~ovs_jax.simulation.TrialRecord` (``plan_positions`` holds the one plan).
     """
-    options = MPCOptions() if options is None else options
+    options = MPCOptions.for_fidelity(fidelity) if options is None else options
     check_positive(t_f, "t_f")
     if fidelity == "rendered":
         return run_rendered_trial(

@@ -61,9 +61,13 @@ class MPCOptions:
         Gauss–Newton/LM iterations from the warm start, branch-free
         (``SolverOptions.fixed_iterations``); None iterates to ``rtol`` with at most
         ``warm_iterations``. The first (cold) plan always iterates to convergence.
-        Default 2: in the ideal sweep with 32 seeds, k = 2 had the same failures
-        as converged re-plans and OVS mean image errors 0.1–4.1 px above them, at
-        a fraction of the time (docs/benchmarks.md).
+        Default 2, the ideal fidelity's: in the ideal sweep with 32 seeds, k = 2 had
+        the same failures as converged re-plans and OVS mean image errors 0.1–4.1 px
+        above them, at a fraction of the time. The rendered and tracking loops
+        default to None (:meth:`for_fidelity`): there a re-plan is a small part of a
+        frame's time (rendering and features are most of it), and in the rendered
+        sweep with 4 seeds converged re-plans gave OVS lower mean image errors than
+        k = 1, 2 or 3 at every speed, with the same failures (docs/benchmarks.md).
       warm_image_precision: ``PlannerConfig.image_precision`` of the warm re-plans
         (the cold plan stays in float64): the image term's per-point sums of their
         normal equations. Default "float32": in the ideal sweep with 32 seeds it
@@ -114,6 +118,17 @@ class MPCOptions:
         if self.realtime_iterations is not None:
             check_int(self.realtime_iterations, "MPCOptions.realtime_iterations", minimum=0)
         check_image_precision(self.warm_image_precision, "MPCOptions.warm_image_precision")
+
+    @classmethod
+    def for_fidelity(cls, fidelity: str, **changes) -> MPCOptions:
+        """The default options of a fidelity's loop, with ``changes``: ``"ideal"``
+        re-plans with 2 real-time iterations, ``"rendered"`` (and the tracking loop)
+        to convergence (``realtime_iterations=None``; see the attribute)."""
+        if fidelity not in ("ideal", "rendered"):
+            raise ValueError(f"fidelity must be 'ideal' or 'rendered', got {fidelity!r}")
+        if fidelity == "rendered":
+            changes = {"realtime_iterations": None, **changes}
+        return cls(**changes)
 
     @property
     def steps_per_replan(self) -> int:
