@@ -366,6 +366,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--readme", default="README.md", help="the README whose headline table is rewritten"
     )
     reg.add_argument("--list", action="store_true", help="print each set's command and run nothing")
+    reg.set_defaults(parser=parser)  # each set's command is parsed by this parser
     return parser
 
 

@@ -292,9 +292,8 @@ def _pin_cores(args) -> None:
 def regenerate(args: argparse.Namespace) -> int:
     """``ovs regenerate``: run the command of each committed result set
     (:data:`ovs_jax.experiments.committed.RESULT_SETS`) into its folder under
-    ``--root``, then rewrite the README's headline table from the sweep's results."""
-    from .cli import build_parser
-
+    ``--root`` (each parsed by ``args.parser``, the ``ovs`` parser), then rewrite the
+    README's headline table from the sweep's results."""
     names = list(args.sets) or list(RESULT_SETS)
     unknown = [n for n in names if n not in RESULT_SETS]
     if unknown:
@@ -304,10 +303,9 @@ def regenerate(args: argparse.Namespace) -> int:
         print(f"{name}: ovs {' '.join(argv)}", flush=True)
     if args.list:
         return 0
-    parser = build_parser()
     for name, argv in argvs.items():
         print(f"\n== {name} ==", flush=True)
-        status = COMMANDS[argv[0]](parser.parse_args(argv))
+        status = COMMANDS[argv[0]](args.parser.parse_args(argv))
         if status:
             return status
     readme = Path(args.readme)

@@ -20,9 +20,11 @@ if TYPE_CHECKING:  # for type checkers and IDEs
     from . import figures as figures
     from . import parity as parity
     from . import problems as problems
+    from . import progress as progress
     from . import provenance as provenance
     from . import recording as recording
     from . import results as results
+    from . import scenarios as scenarios
     from . import studies as studies
     from . import sweep as sweep
     from .recording import SweepRecorder as SweepRecorder
@@ -37,9 +39,11 @@ _MODULES = frozenset(
         "figures",
         "parity",
         "problems",
+        "progress",
         "provenance",
         "recording",
         "results",
+        "scenarios",
         "studies",
         "sweep",
     ]

@@ -13,8 +13,6 @@ import dataclasses
 import functools
 import importlib.util
 import math
-import sys
-import time
 from collections.abc import Callable
 from pathlib import Path
 
@@ -30,20 +28,23 @@ from ..simulation.rendered import run_rendered_trial
 from ..simulation.sensing import SensorErrors
 from ..simulation.tracking import run_tracking_trial
 from ..simulation.types import VEHICLES, MPCOptions, Scenario, TrialRecord
-from ..vehicles.base import SweepScenario
-from ..vehicles.loading import load_vehicle
 from ..vehicles.protocol import check_vehicle_shapes
 from ..world.render import Renderer
 from ..world.scene import (
-    DEFAULT_SCENE,
-    PACKAGED_SCENES,
-    STREET_SCENE,
     load_scene,
-    packaged_scene_path,
 )
 from .dispatch import check_workers, run_tasks
 from .figures import write_figures, write_table
+from .progress import SweepProgress
 from .results import ResultStore, save_track, track_file_name
+from .scenarios import (
+    CAR_FINAL_TIMES,
+    PAPER_FINAL_TIMES,
+    TRACK_FINAL_TIMES,
+    default_final_times,
+    vehicle_scene_path,
+    with_image_weight,
+)
 
 __all__ = [
     "FIDELITIES",
@@ -57,21 +58,9 @@ __all__ = [
     "config_from_settings",
     "run_sweep",
     "run_sweep_task",
-    "default_final_times",
-    "sweep_scenario",
     "sweep_settings",
-    "with_image_weight",
 ]
 
-PAPER_FINAL_TIMES = (4.0, 3.8, 3.6, 3.4, 3.2, 3.0, 2.8)
-"""The seven t_f of the paper's Tables I–II [s]."""
-TRACK_FINAL_TIMES = (6.0, 5.0, 4.0, 3.5)
-"""The four t_f of the paper's Table III (§IV, plan once and track) [s]."""
-CAR_FINAL_TIMES = (8.0, 7.0, 6.0, 5.0, 4.0, 3.5, 3.0)
-"""The car sweep's seven t_f [s]: 1.0-2.75 m/s over the 8.2 m of its scenario."""
-DEFAULT_FINAL_TIMES = {"quadrotor": PAPER_FINAL_TIMES, "car": CAR_FINAL_TIMES}
-VEHICLE_SCENES = {"quadrotor": DEFAULT_SCENE, "car": STREET_SCENE}
-"""The packaged scene of each vehicle's fixed scenario."""
 METHODS = ("ovs", "pbvs", "ibvs")
 """OVS and PBVS (the planner with and without its image term) and the IBVS baseline
 (quadrotor, MPC mode)."""
@@ -218,51 +207,6 @@ written after each call). The trials run in order of final time, so a chunk hold
 trials of one or two final times and its loop stops soon after its last trial does."""
 
 
-class _Progress:
-    """One progress bar on stderr for the whole sweep, whatever runs the trials:
-    trials done / total, failed and raised trials so far, elapsed time and ETA."""
-
-    def __init__(self, total: int, enabled: bool):
-        self.total, self.done, self.enabled, self.start = total, 0, enabled, time.time()
-        self.failed = self.errors = 0
-        self.first = None  # when the first trial came back (after compilation)
-
-    def note(self, text: str) -> None:
-        """A line of its own (e.g. "compiling ..."), when enabled."""
-        if self.enabled:
-            sys.stderr.write(text + "\n")
-            sys.stderr.flush()
-
-    def update(self, n: int, label: str, failed: bool = False, error: bool = False) -> None:
-        """``n`` more trials done (the last one ``label``; ``failed``: it lost the
-        features or crashed; ``error``: it raised)."""
-        now = time.time()
-        if self.first is None:
-            self.first = (now, self.done + n)
-        self.done += n
-        self.failed += int(failed) * n
-        self.errors += int(error) * n
-        if not self.enabled:
-            return
-        width = 24
-        fill = int(width * self.done / max(self.total, 1))
-        elapsed = now - self.start
-        eta = "?"
-        t0, n0 = self.first
-        if self.done > n0 and now > t0:  # the rate after compilation
-            eta = f"{(self.total - self.done) * (now - t0) / (self.done - n0):.0f} s"
-        elif self.done >= self.total:
-            eta = "0 s"
-        flags = f" {self.failed} failed" + (f", {self.errors} raised" if self.errors else "")
-        sys.stderr.write(
-            f"\r[{'#' * fill}{'-' * (width - fill)}] {self.done}/{self.total}{flags} "
-            f"{label:<30} {elapsed:5.0f} s, ETA {eta:<7}"
-        )
-        if self.done >= self.total:
-            sys.stderr.write("\n")
-        sys.stderr.flush()
-
-
 @dataclasses.dataclass(frozen=True)
 class _Setting:
     """What every trial of a sweep shares, built once per process (:func:`_setting`)."""
@@ -295,37 +239,7 @@ def _scene_path(config: SweepConfig):
     the one of a user's vehicle's ``sweep_scenario``)."""
     if config.scene is not None:
         return config.scene
-    if config.vehicle in VEHICLE_SCENES:
-        return str(packaged_scene_path(VEHICLE_SCENES[config.vehicle]))
-    scene = sweep_scenario(config.vehicle).scene
-    return str(packaged_scene_path(scene)) if scene in PACKAGED_SCENES else str(scene)
-
-
-def sweep_scenario(vehicle: str) -> SweepScenario:
-    """The :class:`~ovs_jax.vehicles.SweepScenario` of a user's vehicle
-    ``"package.module:ClassName"`` (:func:`~ovs_jax.vehicles.loading.load_vehicle`)."""
-    spec = load_vehicle(vehicle).sweep_scenario()
-    if not isinstance(spec, SweepScenario):
-        raise ValueError(
-            f"{vehicle}.sweep_scenario() must return an ovs_jax.vehicles.SweepScenario, got "
-            f"{type(spec).__name__}"
-        )
-    return spec
-
-
-def default_final_times(vehicle: str) -> tuple[float, ...]:
-    """A vehicle's default final times: :data:`PAPER_FINAL_TIMES` (quadrotor),
-    :data:`CAR_FINAL_TIMES` (car), or its ``sweep_scenario().final_times``."""
-    if vehicle in DEFAULT_FINAL_TIMES:
-        return DEFAULT_FINAL_TIMES[vehicle]
-    return tuple(float(t) for t in sweep_scenario(vehicle).final_times)
-
-
-def with_image_weight(weights, image: float):
-    """``weights`` (a dataclass or NamedTuple with an ``image`` field) with H = ``image``."""
-    if hasattr(weights, "_replace"):
-        return weights._replace(image=image)
-    return dataclasses.replace(weights, image=image)
+    return vehicle_scene_path(config.vehicle)
 
 
 @functools.lru_cache(maxsize=1)
@@ -539,7 +453,7 @@ def run_sweep(
     _scene(_scene_path(config), config.allow_paths)  # a bad scene fails first (loaded once)
     todo = store.todo()
     (out / "tracks").mkdir(parents=True, exist_ok=True)
-    bar = _Progress(len(todo), progress)
+    bar = SweepProgress(len(todo), progress)
     if progress and len(todo) < len(config.trials()):
         bar.note(f"resuming: {len(config.trials()) - len(todo)} trials already done")
     if store.errors:

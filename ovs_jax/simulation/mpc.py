@@ -5,19 +5,13 @@ true state (attitude, velocity and rates known, as in the paper) with a warm
 start, and the plan's controls are executed at 500 Hz (``control_period``) with a
 force noise ``w ~ N(0, σ² I)`` (σ = 1 N) through the RK4 dynamics.
 
-This module holds the pure, jittable pieces of one MPC step, which both fidelities
-share:
-
-* ``rendered`` (:func:`ovs_jax.simulation.rendered.run_rendered_trial`): the camera
-  view and depth are rendered (:mod:`ovs_jax.world.render`), the goal pose and the feature
-  correspondences come from OpenCV features + the 4-DoF RANSAC PnP
-  (:func:`ovs_jax.perception.estimate_goal_pose`) — the paper's setup. A Python loop around
-  jitted pieces.
-* ``ideal`` (:func:`ovs_jax.simulation.ideal.run_ideal_trials`): no images; the features are the
-  ground-truth projections of the goal-image landmarks that are in the field of
-  view, the goal pose is the true one. Fully jitted: a ``lax.scan`` over
-  re-plans, ``vmap``-ped over trials (speeds × methods × seeds), optionally
-  sharded over all JAX devices.
+This module holds the pure, jittable pieces of one MPC step (a re-plan and one flown
+period), which the MPC controller (:mod:`.controllers`) of the one closed loop
+(:mod:`.loop`) uses in both fidelities: ``ideal``
+(:func:`ovs_jax.simulation.ideal.run_ideal_trials`: ground-truth landmark
+projections, the loop jitted and ``vmap``-ped over trials) and ``rendered``
+(:func:`ovs_jax.simulation.rendered.run_rendered_trial`: rendered views, OpenCV
+features and the 4-DoF RANSAC PnP on the host, the loop's step compiled).
 
 Planning frame. The goal pose and feature points estimated in the current body's
 gravity-aligned frame G are moved into the world frame with the true current
@@ -28,12 +22,9 @@ lets consecutive plans share a frame for warm starts.
 Horizon. A re-plan at time t plans over ``max(t_f - t, min_horizon)`` seconds:
 the original deadline while it lasts, then a receding floor (1 s) to settle.
 
-Stopping and failure (docs/design.md §6). A trial stops when the vehicle is within
-``goal_tolerance`` of the goal and slower than ``speed_tolerance``, or at
-``t_f + margin``. It fails when a re-plan has fewer than ``min_features``
-features (RANSAC inliers when rendered; landmarks in view when ideal) or the
-vehicle's altitude drops below ``ground_clearance``. A re-plan whose solve is
-non-finite keeps flying the last good plan (counted in ``replan_failures``).
+Stopping and failure (docs/design.md §6) are the loop's rules
+(:func:`ovs_jax.simulation.loop.loop_step`); :func:`stop_flags` and :func:`plan_ok`
+are its pieces here.
 """
 
 from __future__ import annotations

@@ -7,7 +7,7 @@ import importlib
 import os
 import sys
 
-from .protocol import _PROTOCOL_MEMBERS, is_flat_vehicle
+from .protocol import is_flat_vehicle, missing_members
 
 __all__ = ["load_vehicle", "vehicle_spec_error"]
 
@@ -53,10 +53,9 @@ def load_vehicle(spec: str):
             "must build with its defaults"
         ) from exc
     if not is_flat_vehicle(vehicle):
-        missing = [m for m in _PROTOCOL_MEMBERS if not hasattr(vehicle, m)]
         raise ValueError(
             f"vehicle {spec!r} is not a flat vehicle (ovs_jax.vehicles.FlatVehicle): it "
-            f"lacks {', '.join(sorted(set(missing)))}; subclass "
+            f"lacks {', '.join(missing_members(vehicle))}; subclass "
             "ovs_jax.vehicles.FlatVehicleBase for the defaults"
         )
     return vehicle

@@ -33,6 +33,7 @@ __all__ = [
     "check_cost_structure",
     "check_vehicle_shapes",
     "is_flat_vehicle",
+    "missing_members",
 ]
 
 
@@ -349,6 +350,12 @@ def _implements(cls: type) -> bool:
 _PROTOCOL_MEMBERS = tuple(
     name for name in dir(FlatVehicle) if not name.startswith("_") and name not in dir(Protocol)
 ) + tuple(FlatVehicle.__annotations__)
+
+
+def missing_members(vehicle) -> list[str]:
+    """The :class:`FlatVehicle` members ``vehicle`` lacks (sorted; empty for a flat
+    vehicle)."""
+    return sorted({name for name in _PROTOCOL_MEMBERS if not hasattr(vehicle, name)})
 
 
 def is_flat_vehicle(vehicle) -> bool:
