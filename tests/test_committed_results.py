@@ -3,13 +3,16 @@ trials: render, features, RANSAC, goal pose, the compiled loop step, flight) doe
 the README says of it, every committed rendered result reproduces one of its trials,
 and the README's headline table is the committed sweep's.
 
-A re-run trial is compared with its stored row to 1e-6 relative: the loop is
-deterministic on one machine (the same digits serial, with workers, in any process),
-and the margin leaves room for another CPU's floating-point code generation over the
-few frames these trials fly. A change that moves the results fails here until
-``ovs regenerate`` has written them again.
+The trials run as ``ovs sweep`` runs them, in worker processes each pinned to one
+core before its first JAX computation: a rendered trial's last digits depend on the
+size of XLA's thread pool (its partitioned reductions), and the closed loop amplifies
+them over a flight, so a trial reproduces under the conditions its file was written
+in. A re-run trial is compared with its stored row to 1e-6 relative (room for another
+CPU's floating-point code generation over the frames these trials fly). A change that
+moves the results fails here until ``ovs regenerate`` has written them again.
 """
 
+import dataclasses
 import json
 import math
 import re
@@ -18,7 +21,8 @@ from pathlib import Path
 import pytest
 
 from ovs_jax.experiments.committed import HEADLINE, README_MARKERS, headline_table
-from ovs_jax.experiments.sweep import SweepConfig, config_from_settings, run_sweep_task
+from ovs_jax.experiments.sweep import SweepConfig, config_from_settings, run_sweep
+from ovs_jax.runtime import available_cpus
 from ovs_jax.simulation import SensorErrors
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -48,6 +52,15 @@ def _same_trial(row, stored):
         assert (a is None) == (b is None), field
         if a is not None:
             assert math.isclose(a, b, rel_tol=RTOL, abs_tol=1e-9), (field, a, b)
+
+
+def _run(config, out):
+    """The trials of ``config`` as ``ovs sweep`` runs them (two worker processes, each
+    pinned to a core; in this process on a one-core machine): their result rows by
+    ``(method, t_f, seed)``."""
+    config = dataclasses.replace(config, workers=min(2, len(available_cpus())))
+    rows = run_sweep(config, out, progress=False)
+    return {(r["method"], r["t_f"], r["seed"]): r for r in rows}
 
 
 def _cheapest(rows):
@@ -86,19 +99,15 @@ def test_committed_results_name_the_code_that_wrote_them(name):
     assert f"at commit {info['commit'][:7]}." in (DOCS / name / "table.md").read_text()
 
 
-def test_the_main_run_flies_as_the_readme_says():
+def test_the_main_run_flies_as_the_readme_says(tmp_path):
     """Rendered MPC trials of the default sweep (the README's main job): at 2.06 m/s
     both methods reach the goal and OVS's image error is below PBVS's; at 2.95 m/s PBVS
     loses its features and fails while OVS arrives. Each trial is the committed one."""
     doc = _load("sweep")
     stored = {(r["method"], r["t_f"]): r for r in doc["trials"] if r["seed"] == 0}
     config = config_from_settings(doc["settings"], final_times=(4.0, 2.8), seeds=1)
-    trials = [("ovs", 4.0, 0), ("pbvs", 4.0, 0), ("pbvs", 2.8, 0), ("ovs", 2.8, 0)]
-    rows = {}
-    for trial in trials:
-        rec = run_sweep_task(config, [trial])[0]
-        rows[trial[:2]] = rec.metrics()
-        assert rec.controls.shape[0] > 0 and rec.plan_positions.shape[0] > 0
+    rows = {key[:2]: row for key, row in _run(config, tmp_path / "sweep").items()}
+    assert set(rows) == {(m, t) for m in ("ovs", "pbvs") for t in (4.0, 2.8)}
     for key in (("ovs", 4.0), ("pbvs", 4.0), ("ovs", 2.8)):
         assert not rows[key]["failed"]
         assert rows[key]["final_position_error"] < config.options.goal_tolerance + 0.05
@@ -110,10 +119,10 @@ def test_the_main_run_flies_as_the_readme_says():
 
 
 @pytest.mark.parametrize("name", [n for n in RENDERED_SETS if n != "sweep"])
-def test_a_committed_rendered_trial_reproduces(name):
+def test_a_committed_rendered_trial_reproduces(name, tmp_path):
     doc = _load(name)
     stored = _cheapest(doc["trials"])
     config = _config(name, doc, stored)
     assert config.fidelity == "rendered"
-    rec = run_sweep_task(config, [(stored["method"], stored["t_f"], stored["seed"])])[0]
-    _same_trial(rec.metrics(), stored)
+    rows = _run(config, tmp_path / "trial")
+    _same_trial(rows[stored["method"], stored["t_f"], stored["seed"]], stored)
