@@ -16,9 +16,9 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from .experiments.committed import HEADLINE, RESULT_SETS, readme_with_headline
+from .experiments.committed import HEADLINE, RESULT_SETS
 from .experiments.committed import command as committed_command
-from .experiments.figures import format_table
+from .experiments.figures import format_table, readme_with_headline
 from .experiments.problems import facade_problem
 from .experiments.recording import SweepRecorder
 from .experiments.studies import run_study, study_methods

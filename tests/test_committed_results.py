@@ -20,7 +20,8 @@ from pathlib import Path
 
 import pytest
 
-from ovs_jax.experiments.committed import HEADLINE, README_MARKERS, headline_table
+from ovs_jax.experiments.committed import HEADLINE, README_MARKERS
+from ovs_jax.experiments.figures import headline_table
 from ovs_jax.experiments.sweep import SweepConfig, config_from_settings, run_sweep
 from ovs_jax.runtime import available_cpus
 from ovs_jax.simulation import SensorErrors

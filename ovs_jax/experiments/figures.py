@@ -10,17 +10,22 @@ the error tracks (the paper's Figs. 5/6b), ``trajectories.png`` the flown paths
 
 from __future__ import annotations
 
+import json
+import math
 from pathlib import Path
 
 import numpy as np
 
+from .committed import HEADLINE, README_MARKERS
 from .provenance import provenance_line
 from .results import load_track
 
 __all__ = [
     "METHOD_STYLES",
     "format_table",
+    "headline_table",
     "pixel_error_definition",
+    "readme_with_headline",
     "write_figures",
     "write_table",
 ]
@@ -213,3 +218,55 @@ def write_figures(out_dir, rows: list[dict], scenario, landmarks) -> None:
     fig.tight_layout()
     fig.savefig(out / "trajectories.png", dpi=110)
     plt.close(fig)
+
+
+_HEADLINE_COLUMNS = (
+    ("avg px", "avg_pixel_error", 1, ""),
+    ("max px", "max_pixel_error", 1, ""),
+    ("RMS τ", "rms_torque", 4, " (N·m)"),
+    ("RMS T", "rms_thrust", 2, " (N)"),
+)
+
+
+def headline_table(results_json) -> str:
+    """The README's headline table (Markdown) from a quadrotor sweep's
+    ``results.json``: per final time, OVS and PBVS average and maximum image error (the
+    authors' definition), RMS torque and thrust, mean ± std over seeds; *Failure* where
+    every seed failed."""
+    doc = json.loads(Path(results_json).read_text(encoding="utf-8"))
+    rows = doc["trials"]
+    methods = [m for m in ("ovs", "pbvs", "ibvs") if any(r["method"] == m for r in rows)]
+    head = ["t_f (s)", "s_nom (m/s)"]
+    for title, _, _, unit in _HEADLINE_COLUMNS:
+        head += [f"{title} {m.upper()}{unit if i == 0 else ''}" for i, m in enumerate(methods)]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for t_f in sorted({r["t_f"] for r in rows}, reverse=True):
+        sel = [r for r in rows if math.isclose(r["t_f"], t_f)]
+        cells = [f"{t_f:.1f}", f"{sel[0]['s_nom']:.2f}"]
+        for _, field, digits, _ in _HEADLINE_COLUMNS:
+            cells += [_cell([r for r in sel if r["method"] == m], field, digits) for m in methods]
+        lines.append("| " + " | ".join(cells) + " |")
+    info = doc.get("provenance") or {}
+    commit = (info.get("commit") or "")[:7]
+    lines.append("")
+    lines.append(
+        f"<sub>From `docs/{HEADLINE}/results.json` (ovs_jax {info.get('version')}"
+        + (f", commit {commit}" if commit else "")
+        + "), written by `ovs regenerate`.</sub>"
+    )
+    return "\n".join(lines)
+
+
+def readme_with_headline(readme_text: str, results_json) -> str:
+    """``readme_text`` with the lines between :data:`README_MARKERS` replaced by
+    :func:`headline_table` of ``results_json``.
+
+    Raises:
+      ValueError: the README lacks the markers (or has them out of order).
+    """
+    start, end = README_MARKERS
+    i, j = readme_text.find(start), readme_text.find(end)
+    if i < 0 or j < i:
+        raise ValueError(f"the README has no {start} ... {end} block for the headline table")
+    table = headline_table(results_json)
+    return readme_text[: i + len(start)] + "\n" + table + "\n" + readme_text[j:]
