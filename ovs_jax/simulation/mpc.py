@@ -51,7 +51,6 @@ __all__ = [
     "Sensed",
     "cast_leaves",
     "execute_plan",
-    "execute_plan_jit",
     "landmark_view",
     "landmark_view_jit",
     "lean_plan",
@@ -243,8 +242,6 @@ def execute_plan(state: State, plan: Trajectory, age, key, options: MPCOptions) 
     return Flight(final, positions, stages[:, 0])
 
 
-execute_plan_jit = jit(execute_plan, static_argnames=("options",))
-""":func:`execute_plan`, jitted (``options`` static)."""
 landmark_view_jit = jax.jit(landmark_view)
 """:func:`landmark_view`, jitted."""
 

@@ -18,7 +18,6 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from ..compilation import jit
 from ..geometry.camera import Camera
 from ..geometry.rotations import yaw_rotation
 from ..servoing.ibvs import (
@@ -32,7 +31,7 @@ from ..vehicles.state import State
 from .mpc import Flight
 from .types import MPCOptions
 
-__all__ = ["fly_velocity", "ibvs_step", "ibvs_step_jit"]
+__all__ = ["fly_velocity", "ibvs_step"]
 
 
 def fly_velocity(
@@ -98,7 +97,3 @@ def ibvs_step(
     return fly_velocity(
         state, v_ref, yaw_rotation(yaw) @ v_g, rate, limits.max_acceleration, key, vehicle, options
     )
-
-
-ibvs_step_jit = jit(ibvs_step, static_argnames=("options", "gains"))
-""":func:`ibvs_step`, jitted (``options`` and ``gains`` static)."""
