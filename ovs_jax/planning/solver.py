@@ -43,11 +43,15 @@ import jax.scipy.linalg  # noqa: F401  (jax.scipy.linalg.cho_solve)
 from ..compilation import batched_like
 
 __all__ = [
+    "GaussNewton",
     "SolverInfo",
     "SolverOptions",
+    "SolverState",
     "SolverStatus",
+    "StructuredProblem",
     "normal_from_residual",
     "solve_structured",
+    "structured_problem",
 ]
 
 
@@ -148,17 +152,39 @@ class SolverInfo:
         return self.status == SolverStatus.CONVERGED
 
 
-class _Carry(NamedTuple):
+class SolverState(NamedTuple):
+    """The one typed state of :class:`GaussNewton` (both modes).
+
+    Attributes:
+      s: ``(n_free, m)`` the current iterate.
+      cost, grad ``(n,)``, hess ``(n, n)``: the normal equations at ``s`` when
+        ``fresh`` (convergence mode) / always (real-time mode, after the first pass).
+      damping: ``()`` λ of Levenberg–Marquardt.
+      iteration: ``()`` iterations taken.
+      status: ``()`` a :class:`SolverStatus`, -1 while running.
+      history: ``(max_iterations + 1,)`` cost after each iteration.
+      grad_norm: ``()`` ‖Jᵀh‖ at the last evaluated normal equations.
+      fresh: ``()`` bool, the convergence mode's "cost, grad, hess are at s" flag.
+      trial, delta ``(n_free, m)``, slope ``()``: the real-time mode's pending trial
+        point ``s + δ`` and the step's slope ``Jᵀh·δ`` (None in convergence mode).
+      started: ``()`` bool, the real-time mode's "normal equations at s0 evaluated"
+        (None in convergence mode).
+    """
+
     s: jax.Array
-    cost: jax.Array  # at s; with grad and hess, the normal equations at s
+    cost: jax.Array
     grad: jax.Array
     hess: jax.Array
     damping: jax.Array
     iteration: jax.Array
-    status: jax.Array  # -1 while running
+    status: jax.Array
     history: jax.Array
     grad_norm: jax.Array
-    fresh: jax.Array  # cost, grad and hess hold the normal equations at s
+    fresh: jax.Array
+    trial: jax.Array | None = None
+    delta: jax.Array | None = None
+    slope: jax.Array | None = None
+    started: jax.Array | None = None
 
 
 _STEPS = (1.0, 0.5, 0.25, 0.125)
@@ -178,6 +204,369 @@ def normal_from_residual(sample_residual: Callable) -> Callable:
     return fn
 
 
+class StructuredProblem(NamedTuple):
+    """The least-squares problem ``min_S ½ Σ_k ‖r_k(F_R[k] + G[:, k] S)‖² + c(S)``
+    the solver iterates on, as its three evaluations.
+
+    Attributes:
+      cost: ``S (n_free, m) -> ()`` the cost J(S).
+      normal: ``S -> (J, Jᵀh (n,), JᵀJ (n, n))`` the Gauss–Newton normal equations.
+      residuals: ``S -> (K, r)`` the stacked sample residuals (forward differences).
+    """
+
+    cost: Callable
+    normal: Callable
+    residuals: Callable
+
+
+def structured_problem(
+    sample_residual: Callable,
+    basis,
+    offset,
+    sample_normal: Callable | None = None,
+    sample_cost: Callable | None = None,
+    basis_scale=None,
+    extra: Callable | None = None,
+    jacobian: str = "exact",
+    fd_step: float = 1e-6,
+) -> StructuredProblem:
+    """The :class:`StructuredProblem` of the sampled residual (arguments as in
+    :func:`solve_structured`). ``extra``: optional ``S -> (c, ∂c/∂S (n,), Gram (n, n))``,
+    a term of the cost that is not a sum over samples (the constraints on the Bézier
+    control points, :mod:`ovs_jax.planning.constraints`), added to both evaluations."""
+    num_samples = offset.shape[0]
+    ks = jnp.arange(num_samples)
+    d1, m = offset.shape[1:]
+    n = basis.shape[2] * m
+    if sample_normal is None:
+        jac_fn = normal_from_residual(sample_residual)
+
+        def sample_normal(flat, k):
+            r, a = jac_fn(flat, k)
+            return 0.5 * jnp.sum(r * r), a.T @ r, a.T @ a
+
+    scale = jnp.ones(basis.shape[0], offset.dtype) if basis_scale is None else basis_scale
+
+    def flats(s):
+        return offset + jnp.einsum("dkl,lj->kdj", basis, s) * scale[:, None]
+
+    def residuals(s):
+        return jax.vmap(sample_residual)(flats(s), ks)
+
+    def cost_of(s):
+        if sample_cost is not None:
+            value = jnp.sum(jax.vmap(sample_cost)(flats(s), ks))
+        else:
+            r = residuals(s)
+            value = 0.5 * jnp.sum(r * r)
+        return value if extra is None else value + extra(s)[0]
+
+    def normal_exact(s):
+        f = flats(s)
+        costs, g, gram = jax.vmap(sample_normal)(f, ks)
+        gram = gram.reshape(num_samples, d1, m, d1, m)
+        gram = gram * (scale[:, None, None, None] * scale[None, None, :, None])
+        g = g.reshape(f.shape) * scale[:, None]
+        tmp = jnp.einsum("dkl,kdjei->kljei", basis, gram)
+        hess = jnp.einsum("kljei,ekq->ljqi", tmp, basis).reshape(n, n)
+        grad = jnp.einsum("dkl,kdj->lj", basis, g).reshape(n)
+        return jnp.sum(costs), grad, hess
+
+    def normal_fd(s):
+        r0 = residuals(s).reshape(-1)
+        x0 = s.reshape(-1)
+        eps = fd_step * (1.0 + jnp.abs(x0))
+
+        def column(i):
+            e = jnp.zeros(n, x0.dtype).at[i].set(eps[i])
+            return (residuals((x0 + e).reshape(s.shape)).reshape(-1) - r0) / eps[i]
+
+        jac = jax.lax.map(column, jnp.arange(n)).T  # (R, n), one residual pass per column
+        return 0.5 * jnp.sum(r0 * r0), jac.T @ r0, jac.T @ jac
+
+    base = normal_exact if jacobian == "exact" else normal_fd
+    if extra is None:
+        normal = base
+    else:
+
+        def normal(s):
+            c, g, h = base(s)
+            ce, ge, he = extra(s)
+            return c + ce, g + ge, h + he
+
+    return StructuredProblem(cost_of, normal, residuals)
+
+
+@dataclasses.dataclass(frozen=True)
+class GaussNewton:
+    """The damped Gauss–Newton iteration as ``init`` / ``step`` / ``terminate`` over one
+    :class:`SolverState` (see the module docstring for the method).
+
+    Convergence mode: ``while not terminate(state): state = step(state)``, then
+    :meth:`result`. Real-time mode (``options.fixed_iterations``): exactly
+    ``max_iterations`` steps, then :meth:`result` (which judges the last trial point).
+    :meth:`run` does either.
+
+    Attributes:
+      problem: the :class:`StructuredProblem`.
+      options: :class:`SolverOptions`.
+    """
+
+    problem: StructuredProblem
+    options: SolverOptions
+
+    # -- the pieces of an iteration ------------------------------------------------
+    def lm_step(self, s, grad, hess, damping):
+        """The Levenberg–Marquardt step ``δ = -(JᵀJ + λ D)⁻¹ Jᵀh`` from S with the
+        normal equations (grad, hess) there, and its slope ``Jᵀh · δ``."""
+        n = grad.shape[0]
+        # (jnp.diag lowers through a platform-dependent cond; an explicit gather and
+        # mask keep the loop body free of any cond)
+        eye = jnp.eye(n, dtype=hess.dtype)
+        diag = jnp.sum(hess * eye, axis=1)
+        scale = diag + 1e-9 * (jnp.max(diag) + 1.0)
+        lhs = hess + damping * scale[:, None] * eye
+        # lhs is symmetric positive definite: Cholesky (a NaN from a numerically
+        # indefinite one fails the step, which raises the damping).
+        delta = -jax.scipy.linalg.cho_solve(jax.scipy.linalg.cho_factor(lhs), grad)
+        delta = delta.reshape(s.shape)
+        return delta, jnp.dot(grad, delta.reshape(-1))  # slope < 0: a descent direction
+
+    @staticmethod
+    def armijo(trial, cost, alpha, slope):
+        """Whether the cost ``trial`` at S + α δ is finite and decreases ``cost`` (at S)
+        by Armijo's rule for the step's slope ``Jᵀh · δ``."""
+        return (trial <= cost + 1e-4 * alpha * slope) & jnp.isfinite(trial)
+
+    def finished(self, ok, cost, new_cost, step_norm, s, damping):
+        """Whether an iteration ends the solve: an accepted step (``ok``) that lowered
+        the cost by less than rtol (relative) or was shorter than xtol, or a rejected
+        one at damping so large that no step descends."""
+        options = self.options
+        rel_drop = (cost - new_cost) / jnp.maximum(cost, 1e-300)
+        small = ok & (
+            (rel_drop <= options.rtol)
+            | (step_norm <= options.xtol * (jnp.linalg.norm(s) + options.xtol))
+        )
+        stuck = (~ok) & (damping >= 1e15)
+        return small | stuck
+
+    def status_after(self, cost, grad, done, it):
+        """The status after an iteration: NONFINITE, CONVERGED, MAX_ITERATIONS or -1."""
+        return jnp.where(
+            ~jnp.isfinite(cost) | ~jnp.all(jnp.isfinite(grad)),
+            SolverStatus.NONFINITE,
+            jnp.where(
+                done,
+                SolverStatus.CONVERGED,
+                jnp.where(it >= self.options.max_iterations, SolverStatus.MAX_ITERATIONS, -1),
+            ),
+        ).astype(jnp.int32)
+
+    @staticmethod
+    def with_history(history, it, new_cost):
+        """The cost history with entry ``it`` (and every later one) set to ``new_cost``."""
+        history = history.at[it].set(new_cost)
+        return jnp.where(jnp.arange(history.shape[0]) > it, new_cost, history)
+
+    def line_search(self, s, damping, cost, grad, hess):
+        """One damped Gauss–Newton step from ``s`` with the normal equations (cost,
+        grad, hess) there and a backtracking line search: (new S, new cost, damping,
+        accepted, done)."""
+        steps = jnp.asarray(_STEPS, s.dtype)
+        cost_of = self.problem.cost
+        delta, slope = self.lm_step(s, grad, hess, damping)
+        full = cost_of(s + delta)
+        full_ok = self.armijo(full, cost, 1.0, slope)
+
+        # The full step first, then α = ½, ¼, ⅛ one after another until one passes
+        # Armijo (a while_loop with one copy of the cost: a single evaluation when the
+        # full step passes, as it mostly does).
+        def untried(carry):
+            j, ok, _ = carry
+            return ~ok & (j < steps.shape[0] - 1)
+
+        def shorter(carry):
+            j, _, _ = carry
+            trial = cost_of(s + steps[j + 1] * delta)
+            return j + 1, self.armijo(trial, cost, steps[j + 1], slope), trial
+
+        idx, any_ok, new_cost = jax.lax.while_loop(
+            untried, shorter, (batched_like(jnp.asarray(0, jnp.int32), full), full_ok, full)
+        )
+        alpha = steps[idx]
+        new_damping = jnp.where(
+            any_ok, jnp.where(idx == 0, damping / 3.0, damping * 2.0), damping * 10.0
+        )
+        new_cost = jnp.where(any_ok, new_cost, cost)
+        new_s = jnp.where(any_ok, s + alpha * delta, s)
+        new_damping = jnp.clip(new_damping, 1e-12, 1e16)
+        done = self.finished(any_ok, cost, new_cost, alpha * jnp.linalg.norm(delta), s, new_damping)
+        return new_s, new_cost, new_damping, any_ok, done
+
+    # -- init / step / terminate ---------------------------------------------------
+    def init(self, s0) -> SolverState:
+        """The state before the first iteration at ``s0`` ``(n_free, m)`` (under
+        ``vmap`` every entry per problem from the start, so the step is traced once)."""
+        options = self.options
+        dtype = s0.dtype
+        n = s0.size
+        k = options.max_iterations
+        if k == 0:
+            cost0 = self.problem.cost(s0)
+            status0 = jnp.where(
+                jnp.isfinite(cost0), SolverStatus.MAX_ITERATIONS, SolverStatus.NONFINITE
+            ).astype(jnp.int32)
+        else:
+            # The first iteration evaluates the normal equations, and with them the
+            # cost, at s0 (no separate cost evaluation of the start).
+            cost0 = jnp.asarray(jnp.nan, dtype)
+            status0 = jnp.asarray(-1, jnp.int32)
+        grad0, hess0 = jnp.zeros(n, dtype), jnp.zeros((n, n), dtype)
+        history = (
+            jnp.zeros((k + 1,), dtype)
+            if options.fixed_iterations and k > 0
+            else jnp.full((k + 1,), cost0)
+        )
+        state = SolverState(
+            s0,
+            cost0,
+            grad0,
+            hess0,
+            jnp.asarray(options.initial_damping, dtype),
+            jnp.asarray(0, jnp.int32),
+            status0,
+            history,
+            jnp.asarray(jnp.inf, dtype),
+            jnp.asarray(False),
+        )
+        if options.fixed_iterations:
+            state = state._replace(
+                trial=s0,
+                delta=jnp.zeros_like(s0),
+                slope=jnp.asarray(0.0, dtype),
+                started=jnp.asarray(False),
+            )
+            if k == 0:
+                return state
+        return batched_like(state, s0.reshape(-1)[0])
+
+    @staticmethod
+    def running(state: SolverState):
+        """``()`` bool: the solve goes on (no status yet)."""
+        return state.status < 0
+
+    def terminate(self, state: SolverState):
+        """``()`` bool: the solve has ended (its status is set)."""
+        return ~self.running(state)
+
+    def step(self, state: SolverState) -> SolverState:
+        """One iteration (real-time mode: one pass of the fixed loop)."""
+        if self.options.fixed_iterations:
+            return self._fixed_step(state)
+        c = state
+        # The normal equations at c.s: from the state after a rejected step (the point
+        # did not move), else evaluated here: one copy of them in the program (the
+        # first iteration evaluates them at s0).
+        cost, grad, hess = jax.lax.cond(
+            c.fresh, lambda: (c.cost, c.grad, c.hess), lambda: self.problem.normal(c.s)
+        )
+        new_s, new_cost, damping, any_ok, done = self.line_search(c.s, c.damping, cost, grad, hess)
+        first = c.iteration == 0
+        # A non-finite cost at s0 stops before the first iteration, at s0.
+        bad_start = first & ~jnp.isfinite(cost)
+        new_s = jnp.where(bad_start, c.s, new_s)
+        new_cost = jnp.where(bad_start, cost, new_cost)
+        it = jnp.where(bad_start, 0, c.iteration + 1)
+        status = self.status_after(cost, grad, done, it)
+        history = jnp.where(first, jnp.full_like(c.history, cost), c.history)
+        return c._replace(
+            s=new_s,
+            cost=new_cost,
+            grad=grad,
+            hess=hess,
+            damping=damping,
+            iteration=it,
+            status=status,
+            history=self.with_history(history, it, new_cost),
+            grad_norm=jnp.where(bad_start, jnp.inf, jnp.linalg.norm(grad)),
+            fresh=~any_ok,
+        )
+
+    def _judged(self, c: SolverState, trial_cost, trial_grad=None, trial_hess=None):
+        """Real-time mode: the state after the pending trial point was evaluated:
+        accepted (Armijo) or not, the damping, the status and the cost history."""
+        running = c.status < 0
+        ok = self.armijo(trial_cost, c.cost, 1.0, c.slope)
+        damping = jnp.clip(jnp.where(ok, c.damping / 3.0, c.damping * 10.0), 1e-12, 1e16)
+        new_cost = jnp.where(ok, trial_cost, c.cost)
+        done = self.finished(ok, c.cost, new_cost, jnp.linalg.norm(c.delta), c.s, damping)
+        it = c.iteration + running.astype(jnp.int32)
+        # the status from the normal equations at the top of the iteration (at c.s)
+        status = self.status_after(c.cost, c.grad, done, it)
+        move = running & (status != SolverStatus.NONFINITE) & ok
+        grad = c.grad if trial_grad is None else jnp.where(move, trial_grad, c.grad)
+        hess = c.hess if trial_hess is None else jnp.where(move, trial_hess, c.hess)
+        return c._replace(
+            s=jnp.where(move, c.trial, c.s),
+            cost=jnp.where(move, trial_cost, c.cost),
+            grad=grad,
+            hess=hess,
+            damping=jnp.where(running, damping, c.damping),
+            iteration=it,
+            status=jnp.where(running, status, c.status),
+            history=jnp.where(running, self.with_history(c.history, it, new_cost), c.history),
+            grad_norm=jnp.where(running, jnp.linalg.norm(c.grad), c.grad_norm),
+        )
+
+    def _fixed_step(self, c: SolverState) -> SolverState:
+        """Real-time mode: evaluate the normal equations at the pending trial point
+        (at s0 on the first pass), judge it, and set the next trial point. The
+        normal equations are evaluated at the trial points, not at the accepted
+        iterates: accepted, they are the next iteration's; rejected, the carried ones
+        stay. So k iterations cost k evaluations of them and one of the cost (the
+        last trial point, in :meth:`result`)."""
+        cost, grad, hess = self.problem.normal(c.trial)  # at s0 on the first pass
+        start = c._replace(cost=cost, grad=grad, hess=hess, history=jnp.full_like(c.history, cost))
+        c = jax.tree_util.tree_map(
+            lambda a, b: jnp.where(c.started, b, a), start, self._judged(c, cost, grad, hess)
+        )
+        delta, slope = self.lm_step(c.s, c.grad, c.hess, c.damping)
+        return c._replace(
+            trial=c.s + delta, delta=delta, slope=slope, started=jnp.ones_like(c.started)
+        )
+
+    def result(self, state: SolverState):
+        """``(S, SolverInfo)`` of a finished run (real-time mode: after judging the
+        last trial point by its cost)."""
+        if self.options.fixed_iterations and self.options.max_iterations > 0:
+            state = self._judged(state, self.problem.cost(state.trial))
+        info = SolverInfo(
+            state.status,
+            state.iteration,
+            state.cost,
+            state.history[0],
+            state.history,
+            state.grad_norm,
+        )
+        return state.s, info
+
+    def run(self, s0):
+        """``(S, SolverInfo)`` from ``s0``: the convergence mode's ``while_loop`` or the
+        real-time mode's exactly-k ``fori_loop``."""
+        options = self.options
+        state = self.init(s0)
+        k = options.max_iterations
+        if options.fixed_iterations:
+            if k > 0:
+                state = jax.lax.fori_loop(
+                    0, k, lambda i, c: self.step(c), state, unroll=k <= options.unroll_limit
+                )
+            return self.result(state)
+        state = jax.lax.while_loop(self.running, self.step, state)
+        return self.result(state)
+
+
 def solve_structured(
     sample_residual: Callable,
     basis,
@@ -187,6 +576,7 @@ def solve_structured(
     sample_normal: Callable | None = None,
     sample_cost: Callable | None = None,
     basis_scale=None,
+    extra: Callable | None = None,
 ):
     """Minimize ``½ Σ_k ‖r_k(F_R[k] + G[:, k] S)‖²`` over S.
 
@@ -205,313 +595,21 @@ def solve_structured(
         planner c_d = t_f^{-d} and ``basis`` the constant Φ_d B_N, so that under
         ``vmap`` over final times the products with the basis stay products with a
         constant, which batch into large matrix products).
+      extra: optional ``S -> (c, ∂c/∂S, Gram)``, a cost term outside the sample sum
+        (see :func:`structured_problem`).
 
     Returns:
       ``(S (n_free, m), SolverInfo)``.
     """
-    num_samples = offset.shape[0]
-    ks = jnp.arange(num_samples)
-    n_free, m = s0.shape
-    n = n_free * m
-    if sample_normal is None:
-        jac_fn = normal_from_residual(sample_residual)
-
-        def sample_normal(flat, k):
-            r, a = jac_fn(flat, k)
-            return 0.5 * jnp.sum(r * r), a.T @ r, a.T @ a
-
-    scale = jnp.ones(basis.shape[0], s0.dtype) if basis_scale is None else basis_scale
-
-    def flats(s):
-        return offset + jnp.einsum("dkl,lj->kdj", basis, s) * scale[:, None]
-
-    def residuals(s):
-        return jax.vmap(sample_residual)(flats(s), ks)
-
-    def cost_of(s):
-        if sample_cost is not None:
-            return jnp.sum(jax.vmap(sample_cost)(flats(s), ks))
-        r = residuals(s)
-        return 0.5 * jnp.sum(r * r)
-
-    def normal_exact(s):
-        f = flats(s)
-        costs, g, gram = jax.vmap(sample_normal)(f, ks)
-        d1, m_ = f.shape[1:]
-        gram = gram.reshape(num_samples, d1, m_, d1, m_)
-        gram = gram * (scale[:, None, None, None] * scale[None, None, :, None])
-        g = g.reshape(f.shape) * scale[:, None]
-        tmp = jnp.einsum("dkl,kdjei->kljei", basis, gram)
-        hess = jnp.einsum("kljei,ekq->ljqi", tmp, basis).reshape(n, n)
-        grad = jnp.einsum("dkl,kdj->lj", basis, g).reshape(n)
-        return jnp.sum(costs), grad, hess
-
-    def normal_fd(s):
-        r0 = residuals(s).reshape(-1)
-        x0 = s.reshape(-1)
-        eps = options.fd_step * (1.0 + jnp.abs(x0))
-
-        def column(i):
-            e = jnp.zeros(n, x0.dtype).at[i].set(eps[i])
-            return (residuals((x0 + e).reshape(s.shape)).reshape(-1) - r0) / eps[i]
-
-        jac = jax.lax.map(column, jnp.arange(n)).T  # (R, n), one residual pass per column
-        return 0.5 * jnp.sum(r0 * r0), jac.T @ r0, jac.T @ jac
-
-    normal = normal_exact if options.jacobian == "exact" else normal_fd
-    steps = jnp.asarray(_STEPS, s0.dtype)
-
-    def lm_step(s, grad, hess, damping):
-        """The Levenberg–Marquardt step ``δ = -(JᵀJ + λ D)⁻¹ Jᵀh`` from S with the
-        normal equations (grad, hess) there, and its slope ``Jᵀh · δ``."""
-        # (jnp.diag lowers through a platform-dependent cond; an explicit gather and
-        # mask keep the loop body free of any cond)
-        eye = jnp.eye(n, dtype=hess.dtype)
-        diag = jnp.sum(hess * eye, axis=1)
-        scale = diag + 1e-9 * (jnp.max(diag) + 1.0)
-        lhs = hess + damping * scale[:, None] * eye
-        # lhs is symmetric positive definite: Cholesky (a NaN from a numerically
-        # indefinite one fails the step, which raises the damping).
-        delta = -jax.scipy.linalg.cho_solve(jax.scipy.linalg.cho_factor(lhs), grad)
-        delta = delta.reshape(s.shape)
-        return delta, jnp.dot(grad, delta.reshape(-1))  # slope < 0: a descent direction
-
-    def armijo(trial, cost, alpha, slope):
-        """Whether the cost ``trial`` at S + α δ is finite and decreases ``cost`` (at S)
-        by Armijo's rule for the step's slope ``Jᵀh · δ``."""
-        return (trial <= cost + 1e-4 * alpha * slope) & jnp.isfinite(trial)
-
-    def finished(ok, cost, new_cost, step_norm, s, damping):
-        """Whether an iteration ends the solve: an accepted step (``ok``) that lowered
-        the cost by less than rtol (relative) or was shorter than xtol, or a rejected
-        one at damping so large that no step descends."""
-        rel_drop = (cost - new_cost) / jnp.maximum(cost, 1e-300)
-        small = ok & (
-            (rel_drop <= options.rtol)
-            | (step_norm <= options.xtol * (jnp.linalg.norm(s) + options.xtol))
-        )
-        stuck = (~ok) & (damping >= 1e15)
-        return small | stuck
-
-    def iterate(c: _Carry, cost, grad, hess):
-        """One damped Gauss–Newton step from ``c.s`` with the normal equations
-        (cost, grad, hess) there and a backtracking line search: (new S, new cost,
-        damping, accepted, done)."""
-        delta, slope = lm_step(c.s, grad, hess, c.damping)
-        full = cost_of(c.s + delta)
-        full_ok = armijo(full, cost, 1.0, slope)
-
-        # The full step first, then α = ½, ¼, ⅛ one after another until one passes
-        # Armijo (a while_loop with one copy of the cost: a single evaluation when the
-        # full step passes, as it mostly does).
-        def untried(carry):
-            j, ok, _ = carry
-            return ~ok & (j < steps.shape[0] - 1)
-
-        def shorter(carry):
-            j, _, _ = carry
-            trial = cost_of(c.s + steps[j + 1] * delta)
-            return j + 1, armijo(trial, cost, steps[j + 1], slope), trial
-
-        idx, any_ok, new_cost = jax.lax.while_loop(
-            untried, shorter, (batched_like(jnp.asarray(0, jnp.int32), full), full_ok, full)
-        )
-        alpha = steps[idx]
-        damping = jnp.where(
-            any_ok, jnp.where(idx == 0, c.damping / 3.0, c.damping * 2.0), c.damping * 10.0
-        )
-        new_cost = jnp.where(any_ok, new_cost, cost)
-        new_s = jnp.where(any_ok, c.s + alpha * delta, c.s)
-        damping = jnp.clip(damping, 1e-12, 1e16)
-        done = finished(any_ok, cost, new_cost, alpha * jnp.linalg.norm(delta), c.s, damping)
-        return new_s, new_cost, damping, any_ok, done
-
-    def status_after(cost, grad, done, it):
-        return jnp.where(
-            ~jnp.isfinite(cost) | ~jnp.all(jnp.isfinite(grad)),
-            SolverStatus.NONFINITE,
-            jnp.where(
-                done,
-                SolverStatus.CONVERGED,
-                jnp.where(it >= options.max_iterations, SolverStatus.MAX_ITERATIONS, -1),
-            ),
-        ).astype(jnp.int32)
-
-    def with_history(history, it, new_cost):
-        history = history.at[it].set(new_cost)
-        return jnp.where(jnp.arange(history.shape[0]) > it, new_cost, history)
-
-    if options.fixed_iterations:
-        return _solve_fixed(
-            s0, cost_of, normal, lm_step, armijo, finished, status_after, with_history, options
-        )
-
-    def body(c: _Carry) -> _Carry:
-        # The normal equations at c.s: from the carry after a rejected step (the point
-        # did not move), else evaluated here: one copy of them in the program (the
-        # first iteration evaluates them at s0).
-        cost, grad, hess = jax.lax.cond(
-            c.fresh, lambda: (c.cost, c.grad, c.hess), lambda: normal(c.s)
-        )
-        new_s, new_cost, damping, any_ok, done = iterate(c, cost, grad, hess)
-        first = c.iteration == 0
-        # A non-finite cost at s0 stops before the first iteration, at s0.
-        bad_start = first & ~jnp.isfinite(cost)
-        new_s = jnp.where(bad_start, c.s, new_s)
-        new_cost = jnp.where(bad_start, cost, new_cost)
-        it = jnp.where(bad_start, 0, c.iteration + 1)
-        status = status_after(cost, grad, done, it)
-        history = jnp.where(first, jnp.full_like(c.history, cost), c.history)
-        return _Carry(
-            new_s,
-            new_cost,
-            grad,
-            hess,
-            damping,
-            it,
-            status,
-            with_history(history, it, new_cost),
-            jnp.where(bad_start, jnp.inf, jnp.linalg.norm(grad)),
-            ~any_ok,
-        )
-
-    if options.max_iterations == 0:
-        cost0 = cost_of(s0)
-        status0 = jnp.where(
-            jnp.isfinite(cost0), SolverStatus.MAX_ITERATIONS, SolverStatus.NONFINITE
-        ).astype(jnp.int32)
-    else:
-        # The first iteration evaluates the normal equations, and with them the cost,
-        # at s0 (no separate cost evaluation of the start).
-        cost0 = jnp.asarray(jnp.nan, s0.dtype)
-        status0 = jnp.asarray(-1, jnp.int32)
-    carry0 = _Carry(
-        s0,
-        cost0,
-        jnp.zeros(n, s0.dtype),
-        jnp.zeros((n, n), s0.dtype),
-        jnp.asarray(options.initial_damping, s0.dtype),
-        jnp.asarray(0, jnp.int32),
-        status0,
-        jnp.full((options.max_iterations + 1,), cost0),
-        jnp.asarray(jnp.inf, s0.dtype),
-        jnp.asarray(False),
+    problem = structured_problem(
+        sample_residual,
+        basis,
+        offset,
+        sample_normal,
+        sample_cost,
+        basis_scale,
+        extra,
+        options.jacobian,
+        options.fd_step,
     )
-    # under vmap: every carry entry per problem from the start, the body traced once
-    carry0 = batched_like(carry0, s0.reshape(-1)[0])
-    out = jax.lax.while_loop(lambda c: c.status < 0, body, carry0)
-    info = SolverInfo(
-        out.status, out.iteration, out.cost, out.history[0], out.history, out.grad_norm
-    )
-    return out.s, info
-
-
-class _FixedCarry(NamedTuple):
-    s: jax.Array  # the current iterate
-    cost: jax.Array  # with grad and hess, the normal equations at s
-    grad: jax.Array
-    hess: jax.Array
-    damping: jax.Array
-    trial: jax.Array  # s + δ, the current iteration's trial point
-    delta: jax.Array
-    slope: jax.Array  # Jᵀh · δ
-    iteration: jax.Array
-    status: jax.Array  # -1 while running
-    history: jax.Array
-    grad_norm: jax.Array
-
-
-def _solve_fixed(
-    s0, cost_of, normal, lm_step, armijo, finished, status_after, with_history, options
-):
-    """Exactly ``k = options.max_iterations`` iterations (real-time iterations): each
-    takes the Levenberg–Marquardt step from the current S and judges one trial point
-    S + δ by Armijo (a rejected step raises the damping for the next); an iterate
-    that met the tolerance (or failed) is frozen by ``jnp.where``. No data-dependent
-    branch, so under ``vmap`` a batch costs its iterations' work.
-
-    The normal equations are evaluated at the trial points, not at the accepted
-    iterates: iteration i's trial point is judged by the cost that comes with the
-    normal equations there, which are the next iteration's when it is accepted and
-    are dropped (the carried ones kept) when it is not. So k iterations cost k
-    evaluations of the normal equations (the first at s0) and one of the cost (the
-    last trial point), where evaluating them at the top of each iteration costs k of
-    each; the iterates are the same. ``num_iterations`` counts the iterations that
-    moved or tried to (up to convergence)."""
-    k = options.max_iterations
-    dtype = s0.dtype
-    if k == 0:
-        cost0 = cost_of(s0)
-        status = jnp.where(
-            jnp.isfinite(cost0), SolverStatus.MAX_ITERATIONS, SolverStatus.NONFINITE
-        ).astype(jnp.int32)
-        info = SolverInfo(
-            status,
-            jnp.asarray(0, jnp.int32),
-            cost0,
-            cost0,
-            cost0[None],
-            jnp.asarray(jnp.inf, dtype),
-        )
-        return s0, info
-
-    def judged(c: _FixedCarry, trial_cost, trial_grad=None, trial_hess=None) -> _FixedCarry:
-        """The carry after the current iteration's trial point was evaluated: accepted
-        (Armijo) or not, the damping, the status and the cost history updated."""
-        running = c.status < 0
-        ok = armijo(trial_cost, c.cost, 1.0, c.slope)
-        damping = jnp.clip(jnp.where(ok, c.damping / 3.0, c.damping * 10.0), 1e-12, 1e16)
-        new_cost = jnp.where(ok, trial_cost, c.cost)
-        done = finished(ok, c.cost, new_cost, jnp.linalg.norm(c.delta), c.s, damping)
-        it = c.iteration + running.astype(jnp.int32)
-        # the status from the normal equations at the top of the iteration (at c.s)
-        status = status_after(c.cost, c.grad, done, it)
-        move = running & (status != SolverStatus.NONFINITE) & ok
-        grad = c.grad if trial_grad is None else jnp.where(move, trial_grad, c.grad)
-        hess = c.hess if trial_hess is None else jnp.where(move, trial_hess, c.hess)
-        return _FixedCarry(
-            jnp.where(move, c.trial, c.s),
-            jnp.where(move, trial_cost, c.cost),
-            grad,
-            hess,
-            jnp.where(running, damping, c.damping),
-            c.trial,
-            c.delta,
-            c.slope,
-            it,
-            jnp.where(running, status, c.status),
-            jnp.where(running, with_history(c.history, it, new_cost), c.history),
-            jnp.where(running, jnp.linalg.norm(c.grad), c.grad_norm),
-        )
-
-    def body(i, c: _FixedCarry) -> _FixedCarry:
-        cost, grad, hess = normal(c.trial)  # at s0 on iteration 0
-        start = c._replace(cost=cost, grad=grad, hess=hess, history=jnp.full_like(c.history, cost))
-        c = jax.tree_util.tree_map(
-            lambda a, b: jnp.where(i == 0, a, b), start, judged(c, cost, grad, hess)
-        )
-        delta, slope = lm_step(c.s, c.grad, c.hess, c.damping)
-        return c._replace(trial=c.s + delta, delta=delta, slope=slope)
-
-    n = s0.size
-    carry0 = _FixedCarry(
-        s0,
-        jnp.asarray(jnp.nan, dtype),
-        jnp.zeros(n, dtype),
-        jnp.zeros((n, n), dtype),
-        jnp.asarray(options.initial_damping, dtype),
-        s0,
-        jnp.zeros_like(s0),
-        jnp.asarray(0.0, dtype),
-        jnp.asarray(0, jnp.int32),
-        jnp.asarray(-1, jnp.int32),
-        jnp.zeros((k + 1,), dtype),
-        jnp.asarray(jnp.inf, dtype),
-    )
-    carry0 = batched_like(carry0, s0.reshape(-1)[0])  # under vmap: the body traced once
-    out = jax.lax.fori_loop(0, k, body, carry0, unroll=k <= options.unroll_limit)
-    out = judged(out, cost_of(out.trial))  # the last iteration's trial point: its cost
-    info = SolverInfo(
-        out.status, out.iteration, out.cost, out.history[0], out.history, out.grad_norm
-    )
-    return out.s, info
+    return GaussNewton(problem, options).run(s0)
