@@ -348,3 +348,32 @@ def checked_final_time(t_f, name: str = "t_f"):
     t_f = as_float_array(t_f, name)
     check_positive(t_f, name)
     return t_f
+
+
+def _split(points: np.ndarray, t: float):
+    """de Casteljau split of control points ``(n_k, …)`` at parameter t: (left, right)."""
+    levels = [points]
+    while levels[-1].shape[0] > 1:
+        p = levels[-1]
+        levels.append((1.0 - t) * p[:-1] + t * p[1:])
+    left = np.stack([lv[0] for lv in levels])
+    right = np.stack([lv[-1] for lv in levels[::-1]])
+    return left, right
+
+
+@functools.lru_cache(maxsize=32)
+def subdivision_matrix(num_control_points: int, pieces: int) -> np.ndarray:
+    """``(pieces · n_k, n_k)`` D: ``D K`` stacks the control points of the curve's
+    restrictions to ``[j/P, (j+1)/P]``, j = 0..P−1 (de Casteljau). Each piece lies in
+    the convex hull of its points, which hugs the curve ~P² times closer than the
+    whole curve's hull, so hull constraints on ``D K`` are less conservative."""
+    eye = np.eye(num_control_points)
+    out = []
+    for j in range(pieces):
+        a, b = j / pieces, (j + 1) / pieces
+        left, _ = _split(eye, b)
+        _, piece = _split(left, a / b) if a > 0 else (None, left)
+        out.append(piece)
+    d = np.concatenate(out)
+    d.setflags(write=False)
+    return d

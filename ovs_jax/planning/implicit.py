@@ -17,11 +17,18 @@ import functools
 import jax
 import jax.numpy as jnp
 
+from .augmented import Multipliers, constraint_rows, initial_multipliers, solve_augmented
 from .discretization import Discretization, discretize
 from .problem import PlannerConfig, PlanningProblem
 from .solver import SolverInfo, solve_structured
 
-__all__ = ["DIFFERENTIATION_POLISH", "cost_gradient", "optimal_cost", "optimal_weights"]
+__all__ = [
+    "DIFFERENTIATION_POLISH",
+    "cost_gradient",
+    "optimal_constrained_weights",
+    "optimal_cost",
+    "optimal_weights",
+]
 
 DIFFERENTIATION_POLISH = 2
 """Exact-Newton polishing steps that run whenever the solve is differentiated in
@@ -148,3 +155,143 @@ def _optimal_cost_jvp(config, primals, tangents):
         return discretize(p, config).cost(w)
 
     return value, jax.jvp(cost, (s, problem), (ds, dproblem))[1]
+
+
+# --------------------------------------------------------------------- constrained
+
+
+def _augmented(config: PlannerConfig, problem: PlanningProblem):
+    """The discretization, constraint rows and augmented-Lagrangian solve of ``problem``."""
+    disc = discretize(problem, config)
+    rows = constraint_rows(problem, disc, config.spec)
+    mult0 = problem.multipliers
+    if mult0 is None:
+        mult0 = initial_multipliers(
+            rows, disc.offset.shape[0], disc.offset.dtype, config.constraint_options
+        )
+    s, info, mult = solve_augmented(disc, rows, config, mult0, problem)
+    return disc, rows, s, info, mult
+
+
+def _lagrangian_terms(s, problem: PlanningProblem, config: PlannerConfig):
+    """``(J, g_sample (K, c), g_hull (h,))`` at S for ``problem`` (discretized inside,
+    so that their derivatives in θ include the boundary conditions')."""
+    disc = discretize(problem, config)
+    rows = constraint_rows(problem, disc, config.spec)
+    g_s = jax.vmap(rows.sample)(disc.flats(s))
+    return disc.cost(s), g_s, rows.hull(s)
+
+
+def _active(mult: Multipliers):
+    """The active rows: positive multipliers (the exempt rows at t = 0 have none)."""
+    return mult.sample > 0, mult.hull > 0
+
+
+def _kkt_solve(hess, jac, rhs_s, rhs_g):
+    """Solve ``[[H, Aᵀ], [A, 0]] [v; w] = [rhs_s; rhs_g]`` for the active rows' Jacobian
+    A ``(R, n)`` (inactive rows zeroed), through the eigendecomposition of ``AᵀA``
+    (n × n, branch-free): ``v = v_r + v_n`` with ``v_r = A⁺ rhs_g`` in A's row space and
+    ``v_n`` in its nullspace solving ``P H P v_n = P (rhs_s − H v_r)``; then the
+    minimum-norm ``w = A (AᵀA)⁺ (rhs_s − H v)``."""
+    n = hess.shape[0]
+    gram = jac.T @ jac
+    e, vecs = jnp.linalg.eigh(gram)
+    in_range = e > 1e-10 * jnp.maximum(jnp.max(e), 1e-300)
+    inv = jnp.where(in_range, 1.0 / jnp.where(in_range, e, 1.0), 0.0)
+    pinv = (vecs * inv) @ vecs.T  # (AᵀA)⁺
+    proj_range = (vecs * in_range) @ vecs.T
+    proj_null = jnp.eye(n, dtype=hess.dtype) - proj_range
+    v_r = pinv @ (jac.T @ rhs_g)
+    lhs = proj_null @ hess @ proj_null + proj_range
+    v_n = jnp.linalg.solve(lhs, proj_null @ (rhs_s - hess @ v_r))
+    v = v_r + v_n
+    w = jac @ (pinv @ (rhs_s - hess @ v))
+    return v, w
+
+
+def _constrained_hessian_and_jacobian(s, problem, config, mult):
+    """The Lagrangian's exact Hessian ``(n, n)`` at S and the active rows' Jacobian
+    ``(R, n)`` (sample rows then hull rows; inactive rows zero)."""
+    disc = discretize(problem, config)
+    rows = constraint_rows(problem, disc, config.spec)
+    on_s, on_h = _active(mult)
+
+    def lagrangian(w):
+        g_s = jax.vmap(rows.sample)(disc.flats(w))
+        return (
+            disc.cost(w)
+            + jnp.sum(jnp.where(on_s, mult.sample, 0.0) * g_s)
+            + jnp.sum(jnp.where(on_h, mult.hull, 0.0) * rows.hull(w))
+        )
+
+    def active_rows(w):
+        g_s = jax.vmap(rows.sample)(disc.flats(w))
+        return jnp.concatenate(
+            [jnp.where(on_s, g_s, 0.0).reshape(-1), jnp.where(on_h, rows.hull(w), 0.0)]
+        )
+
+    n = s.size
+    hess = jax.hessian(lagrangian)(s).reshape(n, n)
+    jac = jax.jacfwd(active_rows)(s).reshape(-1, n)
+    return 0.5 * (hess + hess.T), jac
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(0,))
+def optimal_constrained_weights(config: PlannerConfig, problem: PlanningProblem):
+    """``S*(θ)`` of the constrained problem by the augmented Lagrangian
+    (:mod:`.augmented`), with a reverse-mode rule from the KKT conditions at the
+    optimum, active constraints included (see :func:`_constrained_bwd`).
+
+    Returns ``(S* (n_free, m), SolverInfo, Multipliers)``.
+    """
+    _, _, s, info, mult = _augmented(config, problem)
+    return s, info, mult
+
+
+def _constrained_fwd(config, problem):
+    _, _, s, info, mult = _augmented(config, problem)
+    return (s, info, mult), (s, mult, problem)
+
+
+def _constrained_bwd(config, residuals, cotangents):
+    """KKT sensitivity. With the active rows A (ν > 0) at S* the optimum satisfies
+    ``∇_S L(S*, θ) = ∇J + Σ_A ν_i ∇g_i = 0`` and ``g_A(S*, θ) = 0``; differentiating,
+
+        [[H, Aᵀ], [A, 0]] [dS; dν] = −[∂_θ ∇_S L; ∂_θ g_A] dθ,
+
+    with H the Lagrangian's exact Hessian. For a cotangent S̄, solve the (symmetric)
+    system ``[[H, Aᵀ], [A, 0]] [v; w] = [S̄; 0]`` (:func:`_kkt_solve`) and return
+    ``θ̄ = −(∂_θ ∇_S L)ᵀ v − (∂_θ g_A)ᵀ w`` (one VJP). Rows inactive at S* do not
+    move the optimum for a small dθ (strict complementarity assumed)."""
+    s, mult, problem = residuals
+    s_bar = cotangents[0]
+    hess, jac = _constrained_hessian_and_jacobian(s, problem, config, mult)
+    v, w = _kkt_solve(hess, jac, s_bar.reshape(s.size), jnp.zeros(jac.shape[0], s.dtype))
+    on_s, on_h = _active(mult)
+    k_s = mult.sample.size
+
+    def stationarity_and_rows(p):
+        grad_l = jax.grad(
+            lambda x: _lagrangian_value(x, p, config, mult, on_s, on_h)
+        )(s)
+        _, g_s, g_h = _lagrangian_terms(s, p, config)
+        rows = jnp.concatenate([jnp.where(on_s, g_s, 0.0).reshape(-1), jnp.where(on_h, g_h, 0.0)])
+        return grad_l, rows
+
+    _, vjp = jax.vjp(stationarity_and_rows, problem)
+    (problem_bar,) = vjp((-v.reshape(s.shape), -w))
+    del k_s
+    return (problem_bar,)
+
+
+def _lagrangian_value(s, problem, config, mult, on_s, on_h):
+    """``L = J + Σ_A ν g`` at S for ``problem``."""
+    cost, g_s, g_h = _lagrangian_terms(s, problem, config)
+    return (
+        cost
+        + jnp.sum(jnp.where(on_s, mult.sample, 0.0) * g_s)
+        + jnp.sum(jnp.where(on_h, mult.hull, 0.0) * g_h)
+    )
+
+
+optimal_constrained_weights.defvjp(_constrained_fwd, _constrained_bwd)

@@ -28,7 +28,14 @@ from ..vehicles.state import HoverGoal, State
 from . import bezier as bz
 from .cost import mean_pixel_error
 from .discretization import discretize
-from .implicit import optimal_cost, optimal_weights
+from .augmented import (
+    check_boundary_constraints,
+    constraint_rows,
+    dense_violation,
+    shift_multipliers,
+)
+from .constraints import ConstraintOptions, check_constraints
+from .implicit import optimal_constrained_weights, optimal_cost, optimal_weights
 from .problem import Features, PlannerConfig, PlanningProblem, WarmStart
 from .solver import SolverOptions, SolverStatus
 from .trajectory import Trajectory
@@ -52,7 +59,11 @@ __all__ = [
 def solve(problem: PlanningProblem, config: PlannerConfig) -> Trajectory:
     """One solve (no batch dims; pure and jittable). See :func:`optimize_trajectory`."""
     disc = discretize(problem, config)
-    s_opt, info = optimal_weights(config, problem)
+    multipliers = None
+    if problem.constraints:
+        s_opt, info, multipliers = optimal_constrained_weights(config, problem)
+    else:
+        s_opt, info = optimal_weights(config, problem)
     # The optimal cost, differentiable in θ (∂J/∂S = 0 at S*, so dJ*/dθ = ∂J/∂θ: the
     # envelope theorem) without a second evaluation when nothing is differentiated.
     info = dataclasses.replace(info, cost=optimal_cost(config, info.cost, s_opt, problem))
@@ -83,6 +94,14 @@ def solve(problem: PlanningProblem, config: PlannerConfig) -> Trajectory:
             SolverStatus.CONTROL_LIMITS,
             status,
         )
+    if problem.constraints:
+        rows = constraint_rows(problem, disc, config.spec)
+        per, worst = dense_violation(problem, config, rows, k_opt, s_opt)
+        infeasible = worst > config.constraint_options.tolerance
+        status = jnp.where(
+            (status != SolverStatus.NONFINITE) & infeasible, SolverStatus.INFEASIBLE, status
+        )
+        info = dataclasses.replace(info, max_violation=worst, constraint_violation=per)
     info = dataclasses.replace(info, status=status.astype(info.status.dtype))
     return Trajectory(
         times=disc.times,
@@ -96,6 +115,7 @@ def solve(problem: PlanningProblem, config: PlannerConfig) -> Trajectory:
         t_f=problem.t_f,
         info=info,
         vehicle=problem.vehicle,
+        multipliers=multipliers,
     )
 
 
@@ -110,6 +130,8 @@ _CORE_NDIMS = dict(
     weights=_UNBATCHED,
     vehicle=_UNBATCHED,
     warm_start=(2, 0, 0),
+    constraints=_UNBATCHED,
+    multipliers=(2, 2, 1, 1, 1),
 )
 
 
@@ -269,6 +291,8 @@ def optimize_trajectory(
     smooth_weight: float = 1e-3,
     polish_iterations: int = 0,
     fixed_iterations: bool = False,
+    constraints=(),
+    constraint_options: ConstraintOptions | None = None,
 ) -> Trajectory:
     """Optimize a dynamically feasible trajectory from ``start`` to the hover ``goal``.
 
@@ -359,6 +383,8 @@ def optimize_trajectory(
         smooth_weight=smooth_weight,
         polish_iterations=polish_iterations,
         fixed_iterations=fixed_iterations,
+        constraints=constraints,
+        constraint_options=constraint_options,
     )
     packed = pack_problem(problem, axes)
     if packed is None:
@@ -424,6 +450,8 @@ def prepare(
     smooth_weight: float = 1e-3,
     polish_iterations: int = 0,
     fixed_iterations: bool = False,
+    constraints=(),
+    constraint_options: ConstraintOptions | None = None,
 ) -> PreparedProblem:
     """Check the arguments of :func:`optimize_trajectory` (same meaning) and build the
     :class:`~ovs_jax.planning.PlanningProblem`, its :class:`~ovs_jax.planning.PlannerConfig`
@@ -522,9 +550,35 @@ def prepare(
         warm_start=warm_start,
     )
     polish_iterations = check_int(polish_iterations, "polish_iterations", minimum=0)
+    if constraint_options is None:
+        constraint_options = ConstraintOptions()
+    if not isinstance(constraint_options, ConstraintOptions):
+        raise TypeError(
+            "constraint_options must be an ovs_jax.planning.ConstraintOptions, got "
+            f"{type(constraint_options).__name__}"
+        )
+    constraints = check_constraints(constraints, vehicle)
+    if constraints:
+        problem = dataclasses.replace(problem, constraints=constraints)
+        multipliers = getattr(init, "multipliers", None)
+        if multipliers is not None and multipliers.sample.shape[-2] == num_segments + 1:
+            problem = dataclasses.replace(
+                problem,
+                multipliers=shift_multipliers(
+                    multipliers, init.t_f, warm_start.offset, tf, constraint_options
+                ),
+            )
     config = PlannerConfig(
-        spec, num_segments, options, float(smooth_weight), polish_iterations, init is not None
+        spec,
+        num_segments,
+        options,
+        float(smooth_weight),
+        polish_iterations,
+        init is not None,
+        constraint_options=constraint_options,
     )
+    if constraints:
+        check_boundary_constraints(problem, config)
     return PreparedProblem(problem, config, batch_axes(problem))
 
 

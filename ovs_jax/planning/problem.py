@@ -18,6 +18,7 @@ import jax.numpy as jnp
 from ..geometry.camera import Camera
 from ..vehicles.state import HoverGoal, State
 from .bezier import BezierSpec
+from .constraints import ConstraintOptions
 from .solver import SolverOptions
 
 __all__ = ["Features", "PlannerConfig", "PlanningProblem", "WarmStart"]
@@ -74,6 +75,11 @@ class PlanningProblem:
       weights: the vehicle's cost weights (``weights.image`` is H; 0 gives PBVS).
       vehicle: the :class:`~ovs_jax.vehicles.FlatVehicle`.
       warm_start: a :class:`WarmStart`, or None for a cold start (paper eq. 2).
+      constraints: a tuple of hard constraints (:mod:`ovs_jax.planning.constraints`);
+        ``()`` for the unconstrained problem of the paper.
+      multipliers: the augmented Lagrangian's starting
+        :class:`~ovs_jax.planning.augmented.Multipliers` (a previous plan's, shifted:
+        MPC), or None for λ = 0, μ = μ₀.
     """
 
     start: State
@@ -85,6 +91,8 @@ class PlanningProblem:
     weights: Any
     vehicle: Any
     warm_start: WarmStart | None = None
+    constraints: tuple = ()
+    multipliers: Any = None
 
 
 @dataclasses.dataclass(frozen=True)
@@ -111,6 +119,8 @@ class PlannerConfig:
         in real-time iterations the cost of every trial point but the last, which
         are judged by the normal equations evaluated there) are good to ~1e-7
         relative. Without x64 everything is float32 anyway.
+      constraint_options: :class:`~ovs_jax.planning.constraints.ConstraintOptions`
+        of the constrained solve (read only when the problem has constraints).
     """
 
     spec: BezierSpec
@@ -120,6 +130,7 @@ class PlannerConfig:
     polish_iterations: int = 0
     compare_cold_start: bool = False
     image_precision: str = "float64"
+    constraint_options: ConstraintOptions = ConstraintOptions()
 
     def __post_init__(self):
         check_image_precision(self.image_precision, "image_precision")

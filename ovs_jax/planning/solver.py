@@ -66,6 +66,10 @@ class SolverStatus(enum.IntEnum):
     CONTROL_LIMITS is set by :func:`ovs_jax.planning.solve` on a plan that a vehicle
     with a ``plan_feasible`` check refuses (e.g. the car's steering limit exceeded:
     the boundary conditions ask for a turn tighter than the car can make).
+    INFEASIBLE is set on a constrained plan (:mod:`ovs_jax.planning.constraints`)
+    whose worst violation on the dense grid or its control points exceeds
+    ``ConstraintOptions.tolerance`` after the solver's budget
+    (``SolverInfo.constraint_violation`` says which constraint).
     """
 
     CONVERGED = 0
@@ -73,6 +77,7 @@ class SolverStatus(enum.IntEnum):
     NONFINITE = 2
     FEATURES_BEHIND_CAMERA = 3
     CONTROL_LIMITS = 4
+    INFEASIBLE = 5
 
 
 @dataclasses.dataclass(frozen=True)
@@ -137,6 +142,10 @@ class SolverInfo:
       cost_history: ``(max_iterations + 1,)`` cost after each iteration
         (entry 0 = initial); entries past ``num_iterations`` repeat the final cost.
       gradient_norm: ``()`` ‖Jᵀh‖ at the solution.
+      max_violation: ``()`` the worst violation of the plan's constraints found (on a
+        dense grid and on the control points; 0 without constraints).
+      constraint_violation: ``(n_c,)`` the worst violation of each constraint, in the
+        order they were given (``(0,)`` without constraints).
     """
 
     status: jax.Array
@@ -145,6 +154,8 @@ class SolverInfo:
     initial_cost: jax.Array
     cost_history: jax.Array
     gradient_norm: jax.Array
+    max_violation: jax.Array | None = None
+    constraint_violation: jax.Array | None = None
 
     @property
     def converged(self):
@@ -548,6 +559,8 @@ class GaussNewton:
             state.history[0],
             state.history,
             state.grad_norm,
+            jnp.zeros((), state.cost.dtype),
+            jnp.zeros((0,), state.cost.dtype),
         )
         return state.s, info
 

@@ -31,6 +31,9 @@ class Trajectory:
       t_f: ``()`` final time [s].
       info: :class:`~ovs_jax.planning.SolverInfo`.
       vehicle: the :class:`~ovs_jax.vehicles.FlatVehicle` it was planned for.
+      multipliers: a constrained plan's augmented-Lagrangian
+        :class:`~ovs_jax.planning.augmented.Multipliers` (warm-start the next
+        re-plan with them); None without constraints.
     """
 
     times: jax.Array
@@ -44,6 +47,7 @@ class Trajectory:
     t_f: jax.Array
     info: SolverInfo
     vehicle: Any
+    multipliers: Any = None
 
     @property
     def named_controls(self):

@@ -1,0 +1,426 @@
+"""The constrained solve: an augmented Lagrangian on the structured Gauss–Newton.
+
+For rows ``g(S) ≤ 0`` (:mod:`.constraints`: sample rows ``g_k`` at the samples
+t_k, k = 1..N, and hull rows on the free control points) with multipliers λ ≥ 0 and
+per-row penalties μ > 0, the inner problem at fixed (λ, μ) is
+
+    min_S  J(S) + Σ_rows ½ μ max(0, g + λ/μ)²,
+
+a least-squares problem again: each row adds the residual ``√μ max(0, g + λ/μ)`` —
+to sample k's residual (so the structured normal equations of :mod:`.solver` keep
+their per-sample form; the row's Jacobian ``∂g_k/∂F[k]`` comes from ``jax.jacfwd``)
+or, for the hull rows, as a term outside the sample sum (linear in S). After each
+inner solve ALTRO's per-constraint update
+
+    λ ← max(0, λ + μ g),   μ ← min(φ μ, μ_max) where g > tolerance
+
+runs, until every row is within the tolerance or the outer budget is spent
+(:class:`~ovs_jax.planning.constraints.ConstraintOptions`). The real-time mode
+(``fixed_iterations``) makes one inner solve of exactly k iterations and one update,
+branch-free: the MPC loop warm-starts (λ, μ) from the previous plan, so the updates
+accumulate across re-plans. The rows at t = 0 and on the control points the start
+fixes are data, not decisions: they are left out (a start that violates is refused by
+:func:`ovs_jax.optimize_trajectory` before the solve).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from . import bezier as bz
+from .constraints import ConstraintOptions, ConstraintSample, hull_rows, sample_rows
+from .solver import GaussNewton, SolverInfo, SolverStatus, structured_problem
+
+__all__ = [
+    "Multipliers",
+    "constraint_rows",
+    "dense_violation",
+    "initial_multipliers",
+    "shift_multipliers",
+    "solve_augmented",
+]
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class Multipliers:
+    """Augmented-Lagrangian multipliers and penalties of one constrained plan.
+
+    Attributes:
+      sample: ``(K, c)`` λ of the sample rows (K = N + 1 samples, c rows each).
+      sample_penalty: ``(K, c)`` μ of the sample rows.
+      hull: ``(h,)`` λ of the hull rows.
+      hull_penalty: ``(h,)`` μ of the hull rows.
+      tightening: ``(n_c,)`` per constraint, how much its sample rows are tightened
+        (``g + tightening ≤ 0`` is what the solver enforces): the excess the dense
+        check found between the samples, accumulated over the outer passes (and
+        over MPC re-plans), so that the constraint holds between the samples too.
+    """
+
+    sample: jax.Array
+    sample_penalty: jax.Array
+    hull: jax.Array
+    hull_penalty: jax.Array
+    tightening: jax.Array
+
+
+def constraint_sample(problem, flat) -> ConstraintSample:
+    """The :class:`ConstraintSample` of one flat sample ``(d+1, m)`` of ``problem``."""
+    vehicle = problem.vehicle
+    state, controls = vehicle.flat_to_state_and_controls(flat)
+    return ConstraintSample(
+        flat,
+        state,
+        controls,
+        vehicle,
+        problem.camera,
+        problem.features.points,
+        problem.features.mask,
+    )
+
+
+class ConstraintRows(NamedTuple):
+    """The rows of a problem's constraints as functions of the solver's variables.
+
+    Attributes:
+      sample: ``flat (d+1, m) -> (c,)`` the sample rows.
+      dense: ``flat -> (c',)`` the rows the dense check evaluates.
+      hull: ``S (n_free, m) -> (h,)`` the hull rows on the control points the start
+        does not fix.
+      sample_sizes, dense_sizes, hull_sizes: per constraint, its number of rows.
+    """
+
+    sample: callable
+    dense: callable
+    hull: callable
+    sample_sizes: tuple
+    dense_sizes: tuple
+    hull_sizes: tuple
+
+
+def constraint_rows(problem, disc, spec) -> ConstraintRows:
+    """:class:`ConstraintRows` of ``problem.constraints`` on its discretization."""
+    constraints = problem.constraints
+    fixed = spec.boundary_order + 1
+
+    def sample(flat):
+        return sample_rows(constraints, constraint_sample(problem, flat))
+
+    def dense(flat):
+        return sample_rows(constraints, constraint_sample(problem, flat), dense=True)
+
+    def hull(s):
+        return hull_rows(constraints, bz.control_points(spec, s, disc.k_r), fixed)
+
+    flat0 = disc.offset[0]
+    cp0 = disc.k_r
+
+    def sizes(fn_of_one, arg):
+        return tuple(int(jax.eval_shape(fn_of_one(c), arg).shape[0]) for c in constraints)
+
+    sample_sizes = sizes(
+        lambda c: lambda f: sample_rows((c,), constraint_sample(problem, f)), flat0
+    )
+    dense_sizes = sizes(
+        lambda c: lambda f: sample_rows((c,), constraint_sample(problem, f), dense=True), flat0
+    )
+    hull_sizes = sizes(lambda c: lambda k: hull_rows((c,), k, fixed), cp0)
+    return ConstraintRows(sample, dense, hull, sample_sizes, dense_sizes, hull_sizes)
+
+
+def initial_multipliers(rows: ConstraintRows, num_samples: int, dtype, options) -> Multipliers:
+    """λ = 0 and μ = μ₀ for every row."""
+    c, h = sum(rows.sample_sizes), sum(rows.hull_sizes)
+    mu = options.initial_penalty
+    return Multipliers(
+        jnp.zeros((num_samples, c), dtype),
+        jnp.full((num_samples, c), mu, dtype),
+        jnp.zeros((h,), dtype),
+        jnp.full((h,), mu, dtype),
+        jnp.zeros((len(rows.sample_sizes),), dtype),
+    )
+
+
+def shift_multipliers(mult: Multipliers, old_t_f, offset, new_t_f, options) -> Multipliers:
+    """A previous plan's multipliers carried to a new plan that starts ``offset`` [s]
+    into it: the sample rows' (λ, μ) linearly interpolated at the new samples'
+    times ``offset + k t'_f / N`` on the old samples (past its end: its last), the hull
+    rows' by their control points' Greville-like times ``i/(h-1)`` the same way;
+    penalties never below μ₀."""
+    num = mult.sample.shape[0]
+    old = jnp.linspace(0.0, 1.0, num) * old_t_f
+    new = offset + jnp.linspace(0.0, 1.0, num) * new_t_f
+
+    def interp(values, t_new, t_old):
+        return jax.vmap(lambda col: jnp.interp(t_new, t_old, col), 1, 1)(values)
+
+    h = mult.hull.shape[0]
+    if h > 0:
+        old_h = jnp.linspace(0.0, 1.0, h) * old_t_f
+        new_h = offset + jnp.linspace(0.0, 1.0, h) * new_t_f
+        hull = jnp.interp(new_h, old_h, mult.hull)
+        hull_pen = jnp.interp(new_h, old_h, mult.hull_penalty)
+    else:
+        hull, hull_pen = mult.hull, mult.hull_penalty
+    mu0 = options.initial_penalty
+    return Multipliers(
+        interp(mult.sample, new, old),
+        jnp.maximum(interp(mult.sample_penalty, new, old), mu0),
+        hull,
+        jnp.maximum(hull_pen, mu0),
+        mult.tightening,
+    )
+
+
+def _al_rows(g, lam, mu, active_mask=None):
+    """``(√μ max(0, g + λ/μ), √μ · 1[g + λ/μ > 0])`` of rows g."""
+    shifted = g + lam / mu
+    on = shifted > 0
+    if active_mask is not None:
+        on = on & active_mask
+    root = jnp.sqrt(mu)
+    return jnp.where(on, root * shifted, 0.0), jnp.where(on, root, 0.0)
+
+
+def augmented_problem(disc, rows: ConstraintRows, mult: Multipliers, config, backoff):
+    """The :class:`~ovs_jax.planning.solver.StructuredProblem` of the inner solve at
+    fixed multipliers (see the module docstring)."""
+    gram_dtype = config.gram_dtype
+    num_samples = disc.offset.shape[0]
+
+    row_backoff = backoff + per_row(rows.sample_sizes, mult.tightening)
+
+    def al_sample(flat, k):
+        g = rows.sample(flat) + row_backoff
+        r, w = _al_rows(g, mult.sample[k], mult.sample_penalty[k], jnp.full(g.shape, k > 0))
+        return g, r, w
+
+    def sample_normal(flat, k):
+        cost, grad, hess = disc.normal(flat, k, gram_dtype=gram_dtype)
+        if rows.sample_sizes and sum(rows.sample_sizes) > 0:
+            _, r, w = al_sample(flat, k)
+            jac = jax.jacfwd(rows.sample)(flat).reshape(r.shape[0], -1) * w[:, None]
+            cost = cost + 0.5 * jnp.sum(r * r)
+            grad = grad + jac.T @ r
+            hess = hess + jac.T @ jac
+        return cost, grad, hess
+
+    def sample_cost(flat, k):
+        cost = disc.sample_cost(flat, k)
+        if sum(rows.sample_sizes) > 0:
+            _, r, _ = al_sample(flat, k)
+            cost = cost + 0.5 * jnp.sum(r * r)
+        return cost
+
+    def sample_residual(flat, k):
+        base = disc.residual(flat, k)
+        if sum(rows.sample_sizes) == 0:
+            return base
+        return jnp.concatenate([base, al_sample(flat, k)[1]])
+
+    extra = None
+    if sum(rows.hull_sizes) > 0:
+
+        def extra(s):
+            g = rows.hull(s) + backoff
+            r, w = _al_rows(g, mult.hull, mult.hull_penalty)
+            jac = jax.jacfwd(rows.hull)(s).reshape(g.shape[0], -1) * w[:, None]
+            return 0.5 * jnp.sum(r * r), jac.T @ r, jac.T @ jac
+
+    del num_samples
+    return structured_problem(
+        sample_residual,
+        disc.unit_basis,
+        disc.offset,
+        sample_normal,
+        sample_cost,
+        disc.basis_scale,
+        extra,
+        config.options.jacobian,
+        config.options.fd_step,
+    )
+
+
+def per_row(sizes: tuple, values):
+    """Per-constraint ``values (n_c,)`` repeated over each constraint's rows: ``(c,)``."""
+    if not sizes:
+        return jnp.zeros((0,), values.dtype)
+    return jnp.concatenate([jnp.full((n,), values[i]) for i, n in enumerate(sizes)])
+
+
+def per_constraint_max(sizes: tuple, g):
+    """``(n_c,)`` the largest of each constraint's rows in ``g (..., c)`` (−inf for a
+    constraint without rows)."""
+    out, i = [], 0
+    for n in sizes:
+        out.append(jnp.max(g[..., i : i + n], initial=-jnp.inf))
+        i += n
+    return jnp.stack(out) if out else jnp.zeros((0,), g.dtype)
+
+
+def row_values(disc, rows: ConstraintRows, s, backoff=0.0, sample_backoff=0.0):
+    """``(g_sample (K, c), g_hull (h,))`` at S plus ``backoff`` (and on the sample rows
+    ``sample_backoff``, a scalar or ``(c,)``; the rows at t = 0 set to −inf: exempt)."""
+    g_s = jax.vmap(rows.sample)(disc.flats(s)) + backoff + sample_backoff
+    g_s = g_s.at[0].set(-jnp.inf)
+    g_h = rows.hull(s) + backoff
+    return g_s, g_h
+
+
+def update_multipliers(mult: Multipliers, g_s, g_h, options: ConstraintOptions) -> Multipliers:
+    """ALTRO's per-constraint update (module docstring); exempt rows (g = −inf) keep
+    λ = 0 and their μ."""
+    def one(lam, mu, g):
+        g = jnp.where(jnp.isfinite(g), g, -1e300)
+        new_lam = jnp.maximum(0.0, lam + mu * g)
+        new_mu = jnp.where(g > options.tolerance, jnp.minimum(mu * options.penalty_growth, options.max_penalty), mu)
+        return new_lam, new_mu
+
+    ls, ms = one(mult.sample, mult.sample_penalty, g_s)
+    lh, mh = one(mult.hull, mult.hull_penalty, g_h)
+    return Multipliers(ls, ms, lh, mh, mult.tightening)
+
+
+def _max_violation(g_s, g_h):
+    parts = [jnp.max(jnp.maximum(g, 0.0), initial=0.0) for g in (g_s, g_h) if g.size]
+    return jnp.max(jnp.stack(parts)) if parts else jnp.zeros(())
+
+
+class _Outer(NamedTuple):
+    s: jax.Array
+    mult: Multipliers
+    outer: jax.Array
+    iterations: jax.Array
+    status: jax.Array  # the last inner status
+    violation: jax.Array
+    info: SolverInfo
+
+
+def solve_augmented(disc, rows: ConstraintRows, config, mult0: Multipliers, problem):
+    """``(S, SolverInfo, Multipliers)``: the augmented-Lagrangian solve from
+    ``disc.s_init`` and multipliers ``mult0`` (module docstring). ``info.cost`` is the
+    plan's cost J(S) without the penalty terms; ``info.num_iterations`` counts the
+    inner iterations of every outer pass; the status is the last inner solve's (the
+    caller turns a violated plan INFEASIBLE)."""
+    copts = config.constraint_options
+    options = config.options
+    backoff = copts.backoff
+
+    def inner(s, mult):
+        gn = GaussNewton(augmented_problem(disc, rows, mult, config, backoff), options)
+        return gn.run(s)
+
+    def outer_pass(s, mult):
+        s_new, info = inner(s, mult)
+        tight = per_row(rows.sample_sizes, mult.tightening)
+        g_s, g_h = row_values(disc, rows, s_new, backoff, tight)
+        mult_new = update_multipliers(mult, g_s, g_h, copts)
+        # the dense check: between the samples a row may exceed what the samples show;
+        # tighten that constraint's sample rows by the excess for the next pass
+        k_new = bz.control_points(config.spec, s_new, disc.k_r)
+        per, _ = dense_violation(problem, config, rows, k_new, s_new, hull=False)
+        g_plain = g_s - tight - backoff
+        at_samples = per_constraint_max(rows.sample_sizes, g_plain)
+        # only what lies between the samples: the samples' own violation is the
+        # multipliers' to remove
+        gap = jnp.maximum(per - jnp.maximum(at_samples, 0.0), 0.0)
+        mult_new = dataclasses.replace(
+            mult_new,
+            tightening=mult.tightening + jnp.where(gap > copts.tolerance, gap, 0.0),
+        )
+        viol = jnp.maximum(_max_violation(g_plain, g_h - backoff), jnp.max(per, initial=0.0))
+        return s_new, info, mult_new, viol
+
+    if options.fixed_iterations:
+        s, info, mult, _ = outer_pass(disc.s_init, mult0)
+        return s, dataclasses.replace(info, cost=disc.cost(s)), mult
+
+    s1, info1, mult1, viol1 = outer_pass(disc.s_init, mult0)
+    state0 = _Outer(
+        s1, mult1, jnp.asarray(1, jnp.int32), info1.num_iterations, info1.status, viol1, info1
+    )
+
+    def cond(c: _Outer):
+        return (
+            (c.outer < copts.outer_iterations)
+            & (c.violation > copts.tolerance)
+            & (c.status != SolverStatus.NONFINITE)
+        )
+
+    def body(c: _Outer) -> _Outer:
+        s, info, mult, viol = outer_pass(c.s, c.mult)
+        return _Outer(s, mult, c.outer + 1, c.iterations + info.num_iterations, info.status, viol, info)
+
+    out = jax.lax.while_loop(cond, body, state0)
+    info = dataclasses.replace(
+        out.info,
+        cost=disc.cost(out.s),
+        num_iterations=out.iterations,
+        initial_cost=disc.cost(disc.s_init),
+    )
+    return out.s, info, out.mult
+
+
+def dense_violation(problem, config, rows: ConstraintRows, control_points, s, hull=True):
+    """``(per-constraint worst violation (n_c,), worst ())`` of a plan: its dense rows
+    at ``dense_factor · N + 1`` times in (0, t_f] and (``hull``) its hull rows (the
+    exempt start rows left out)."""
+    copts = config.constraint_options
+    order = problem.vehicle.flat_order
+    num = copts.dense_factor * config.num_segments + 1
+    t = jnp.linspace(0.0, 1.0, num)[1:] * problem.t_f
+    flats = jnp.moveaxis(bz.evaluate(control_points, t, problem.t_f, order), 0, 1)
+    g = jax.vmap(rows.dense)(flats)  # (T, c')
+    per = []
+    i = j = 0
+    g_h = rows.hull(s) if hull and sum(rows.hull_sizes) else None
+    for nd, nh in zip(rows.dense_sizes, rows.hull_sizes, strict=True):
+        worst = jnp.max(jnp.maximum(g[:, i : i + nd], 0.0), initial=0.0)
+        if nh and g_h is not None:
+            worst = jnp.maximum(worst, jnp.max(jnp.maximum(g_h[j : j + nh], 0.0)))
+        per.append(worst)
+        i += nd
+        j += nh
+    per = jnp.stack(per) if per else jnp.zeros((0,), control_points.dtype)
+    return per, jnp.max(per, initial=0.0)
+
+
+def check_boundary_constraints(problem, config) -> None:
+    """Refuse a constrained problem whose start or goal violates a constraint (by more
+    than the tolerance): no plan can meet it, the boundary conditions fix those
+    points. ``ValueError`` naming the constraint, the end and the violation. Runs on
+    concrete, unbatched problems only (a batch, or a problem being traced, is checked
+    by the solve's status instead)."""
+    from ..validation import is_concrete
+
+    leaves = jax.tree_util.tree_leaves((problem.start, problem.goal, problem.start_derivatives))
+    if not all(is_concrete(leaf) for leaf in leaves) or problem.start.position.ndim != 1:
+        return
+    if problem.goal.position.ndim != 1 or jnp.ndim(problem.t_f) != 0:
+        return
+    vehicle = problem.vehicle
+    order = vehicle.flat_order
+    y0 = jnp.asarray(vehicle.start_boundary(problem.start, problem.start_derivatives))
+    goal = vehicle.goal_boundary(problem.goal.position, problem.goal.yaw, y0[0])
+    tol = config.constraint_options.tolerance
+
+    def padded(y):
+        y = jnp.asarray(y)
+        return jnp.concatenate([y, jnp.zeros((order + 1 - y.shape[0], y.shape[1]), y.dtype)])
+
+    for end, flat in (("start", padded(y0)), ("goal", padded(goal.flat))):
+        sample = constraint_sample(problem, flat)
+        for c in problem.constraints:
+            fn = getattr(c, "dense_rows", None) or c.rows
+            g = jnp.asarray(fn(sample))
+            if g.size and float(jnp.max(g)) > tol:
+                from .constraints import constraint_name
+
+                raise ValueError(
+                    f"{constraint_name(c)} is violated at the {end} by {float(jnp.max(g)):.4g} "
+                    f"(rows g <= 0): no plan can meet it, the {end} is fixed"
+                )
