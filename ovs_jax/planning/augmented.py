@@ -397,7 +397,9 @@ def check_boundary_constraints(problem, config) -> None:
     by the solve's status instead)."""
     from ..validation import is_concrete
 
-    leaves = jax.tree_util.tree_leaves((problem.start, problem.goal, problem.start_derivatives))
+    leaves = jax.tree_util.tree_leaves(
+        (problem.start, problem.goal, problem.start_derivatives, problem.constraints)
+    )
     if not all(is_concrete(leaf) for leaf in leaves) or problem.start.position.ndim != 1:
         return
     if problem.goal.position.ndim != 1 or jnp.ndim(problem.t_f) != 0:

@@ -43,6 +43,7 @@ __all__ = [
     "ConstraintOptions",
     "ConstraintSample",
     "ControlBounds",
+    "HashableConstraint",
     "Cylinder",
     "FieldOfView",
     "MinAltitude",
@@ -145,14 +146,38 @@ def _nonnegative(name: str, value, shape: tuple = ()):
     return arr
 
 
+class HashableConstraint:
+    """Mixin: equality and hash by type, static fields and parameter values, so that a
+    constraint can sit in a static (hashable) configuration such as
+    :class:`~ovs_jax.simulation.MPCOptions` (its parameters become constants of the
+    compiled loop). Built-in constraints use it; a user's own may subclass it (declare
+    the dataclass with ``eq=False`` so that this ``__eq__``/``__hash__`` stay)."""
+
+    def _key(self):
+        leaves, treedef = jax.tree_util.tree_flatten(self)
+        if not all(isinstance(leaf, np.ndarray | float | int) for leaf in leaves):
+            return None  # traced parameters: identity
+        return (type(self), treedef, tuple(np.asarray(leaf, float).tobytes() for leaf in leaves))
+
+    def __eq__(self, other):
+        key = self._key()
+        return self is other if key is None else (
+            isinstance(other, HashableConstraint) and key == other._key()
+        )
+
+    def __hash__(self):
+        key = self._key()
+        return id(self) if key is None else hash(key)
+
+
 def _smooth_norm(v):
     """``sqrt(‖v‖² + ε²)`` (ε = 1e-9): differentiable at 0."""
     return jnp.sqrt(jnp.sum(v * v) + 1e-18)
 
 
 @register_checked_dataclass
-@dataclasses.dataclass(frozen=True)
-class MinAltitude:
+@dataclasses.dataclass(frozen=True, eq=False)
+class MinAltitude(HashableConstraint):
     """The ground: ``z(t) ≥ height`` for every t ∈ [0, t_f], through the convex hull.
 
     The altitude's Bézier curve is split into ``subdivisions`` pieces (de Casteljau,
@@ -206,8 +231,8 @@ class MinAltitude:
 
 
 @register_checked_dataclass
-@dataclasses.dataclass(frozen=True)
-class Cylinder:
+@dataclasses.dataclass(frozen=True, eq=False)
+class Cylinder(HashableConstraint):
     """A vertical cylinder (a pole, a tree trunk) to stay out of:
     ``radius + clearance − ‖p_xy − center_xy‖ ≤ 0``.
 
@@ -247,8 +272,8 @@ class Cylinder:
 
 
 @register_checked_dataclass
-@dataclasses.dataclass(frozen=True)
-class Box:
+@dataclasses.dataclass(frozen=True, eq=False)
+class Box(HashableConstraint):
     """An axis-aligned box (a building, a facade) to stay out of: the signed distance
     ``sd(p) = ‖max(q, 0)‖ + min(max_i q_i, 0)``, ``q = |p − center| − half_extents``,
     must be at least the clearance: ``clearance − sd(p) ≤ 0``.
@@ -289,8 +314,8 @@ class Box:
 
 
 @register_checked_dataclass
-@dataclasses.dataclass(frozen=True)
-class FieldOfView:
+@dataclasses.dataclass(frozen=True, eq=False)
+class FieldOfView(HashableConstraint):
     """Keep the features in view: at every time of the plan, the features (all of
     them, or at least ``min_features``) project inside the image shrunk by
     ``margin_px`` and lie in front of the camera.
@@ -353,8 +378,8 @@ class FieldOfView:
 
 
 @register_checked_dataclass
-@dataclasses.dataclass(frozen=True)
-class ControlBounds:
+@dataclasses.dataclass(frozen=True, eq=False)
+class ControlBounds(HashableConstraint):
     """The vehicle's own limits as hard bounds (None: that bound off).
 
     Quadrotor: ``thrust = (T_min, T_max)`` [N] and ``tilt`` [rad], the largest angle
@@ -502,3 +527,32 @@ def row_names(constraints: tuple, sample: ConstraintSample) -> tuple:
     for c in constraints:
         names += [constraint_name(c)] * int(np.size(jax.eval_shape(c.rows, sample)))
     return tuple(names)
+
+
+def constraint_to_dict(constraint) -> dict:
+    """A JSON-able description of a constraint: ``{"type": "MinAltitude", "height":
+    0.5, ...}`` (built-in types by name, others as ``"package.module:ClassName"``)."""
+    cls = type(constraint)
+    name = cls.__name__ if cls in BUILT_IN else f"{cls.__module__}:{cls.__qualname__}"
+    out = {"type": name}
+    for f in dataclasses.fields(constraint):
+        value = getattr(constraint, f.name)
+        out[f.name] = None if value is None else np.asarray(value).tolist()
+    return out
+
+
+def constraint_from_dict(spec: dict):
+    """Inverse of :func:`constraint_to_dict`."""
+    spec = dict(spec)
+    name = spec.pop("type")
+    by_name = {c.__name__: c for c in BUILT_IN}
+    if name in by_name:
+        cls = by_name[name]
+    else:
+        import importlib
+
+        module, _, qualname = name.partition(":")
+        cls = getattr(importlib.import_module(module), qualname, None)
+        if not isinstance(cls, type):
+            raise ValueError(f"constraint type {name!r} not found")
+    return cls(**spec)

@@ -39,6 +39,8 @@ import numpy as np
 from ..compilation import jit
 from ..geometry.camera import Camera, in_view, project_points
 from ..planning import bezier as bz
+from ..planning.augmented import shift_multipliers
+from ..planning.constraints import check_constraints
 from ..planning.optimize import solve
 from ..planning.problem import Features, PlanningProblem, WarmStart
 from ..planning.solver import SolverStatus
@@ -146,7 +148,23 @@ def mpc_problem(inputs: ReplanInputs) -> PlanningProblem:
         weights=inputs.weights,
         vehicle=vehicle,
         warm_start=warm,
+        multipliers=None if previous is None else previous.multipliers,
     )
+
+
+def constrained_problem(problem: PlanningProblem, options: MPCOptions) -> PlanningProblem:
+    """``problem`` with the constraints of ``options`` and, when it is warm-started from
+    a constrained plan, that plan's multipliers shifted to the new samples
+    (:func:`~ovs_jax.planning.augmented.shift_multipliers`)."""
+    constraints = check_constraints(options.constraints, problem.vehicle)
+    problem = dataclasses.replace(problem, constraints=constraints)
+    warm, previous = problem.warm_start, problem.multipliers
+    if warm is not None and previous is not None:
+        shifted = shift_multipliers(
+            previous, warm.t_f, warm.offset, problem.t_f, options.constraint_options
+        )
+        problem = dataclasses.replace(problem, multipliers=shifted)
+    return problem
 
 
 def plan_step(problem: PlanningProblem, options: MPCOptions) -> Trajectory:
@@ -155,6 +173,8 @@ def plan_step(problem: PlanningProblem, options: MPCOptions) -> Trajectory:
     ``max(cold, warm iterations) + 1`` entries so that cold and warm plans have the
     same pytree shapes (the MPC loop carries either)."""
     warm = problem.warm_start is not None
+    if options.constraints:
+        problem = constrained_problem(problem, options)
     plan = solve(problem, options.planner_config(problem.vehicle, warm))
     hist = plan.info.cost_history
     pad = options.max_history - hist.shape[0]

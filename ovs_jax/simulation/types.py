@@ -13,6 +13,7 @@ import numpy as np
 from ..geometry.camera import Camera
 from ..perception.landmarks import Landmarks
 from ..planning.bezier import BezierSpec
+from ..planning.constraints import ConstraintOptions, constraint_from_dict, constraint_to_dict
 from ..planning.problem import PlannerConfig, check_image_precision
 from ..planning.solver import SolverOptions
 from ..planning.trajectory import Trajectory
@@ -74,6 +75,13 @@ class MPCOptions:
         gave the same failures and cell means as "float64" (to 0.05 px; trial
         errors within 1e-5 px), batches ran 1.17–1.21× and a paper-size re-plan
         3–13 % faster (docs/benchmarks.md). "float64" for the exact arithmetic.
+      constraints: hard constraints of every plan (:mod:`ovs_jax.planning.constraints`,
+        hashable: e.g. ``(MinAltitude(0.5),)``, a planned ground clearance); ``()``:
+        the paper's unconstrained plans. Each re-plan starts from the previous
+        plan's multipliers, shifted in time; a real-time re-plan makes one
+        augmented-Lagrangian update. A plan that ends INFEASIBLE is not flown (the
+        loop keeps the last plan, as for any re-plan that is not ok).
+      constraint_options: their :class:`~ovs_jax.planning.ConstraintOptions`.
     """
 
     replan_period: float = 0.1
@@ -93,6 +101,8 @@ class MPCOptions:
     num_segments: int = 64
     realtime_iterations: int | None = 2
     warm_image_precision: str = "float32"
+    constraints: tuple = ()
+    constraint_options: ConstraintOptions = ConstraintOptions()
 
     def __post_init__(self):
         for name in (
@@ -118,6 +128,41 @@ class MPCOptions:
         if self.realtime_iterations is not None:
             check_int(self.realtime_iterations, "MPCOptions.realtime_iterations", minimum=0)
         check_image_precision(self.warm_image_precision, "MPCOptions.warm_image_precision")
+        if not isinstance(self.constraints, tuple):
+            object.__setattr__(self, "constraints", tuple(self.constraints))
+        for c in self.constraints:
+            try:
+                hash(c)
+            except TypeError:
+                raise TypeError(
+                    f"MPCOptions.constraints must be hashable (a static loop setting): "
+                    f"{type(c).__name__} is not; subclass "
+                    "ovs_jax.planning.constraints.HashableConstraint"
+                ) from None
+
+    def to_dict(self) -> dict:
+        """The options as JSON-able values (``results.json``'s settings); the
+        constraint fields only when there are constraints (so an unconstrained
+        configuration reads as before)."""
+        out = {
+            f.name: getattr(self, f.name)
+            for f in dataclasses.fields(self)
+            if f.name not in ("constraints", "constraint_options")
+        }
+        if self.constraints:
+            out["constraints"] = [constraint_to_dict(c) for c in self.constraints]
+            out["constraint_options"] = dataclasses.asdict(self.constraint_options)
+        return out
+
+    @classmethod
+    def from_dict(cls, values: dict) -> MPCOptions:
+        """Inverse of :meth:`to_dict`."""
+        values = dict(values)
+        if "constraints" in values:
+            values["constraints"] = tuple(constraint_from_dict(c) for c in values["constraints"])
+        if "constraint_options" in values:
+            values["constraint_options"] = ConstraintOptions(**values["constraint_options"])
+        return cls(**values)
 
     @classmethod
     def for_fidelity(cls, fidelity: str, **changes) -> MPCOptions:
@@ -154,7 +199,14 @@ class MPCOptions:
         opts = SolverOptions(max_iterations=iterations, rtol=self.rtol, fixed_iterations=realtime)
         spec = BezierSpec(self.num_control_points, vehicle.boundary_order, vehicle.flat_dim)
         precision = self.warm_image_precision if warm else "float64"
-        return PlannerConfig(spec, self.num_segments, opts, 1e-3, image_precision=precision)
+        return PlannerConfig(
+            spec,
+            self.num_segments,
+            opts,
+            1e-3,
+            image_precision=precision,
+            constraint_options=self.constraint_options,
+        )
 
 
 @dataclasses.dataclass(frozen=True)
@@ -299,6 +351,7 @@ class TrialRecord:
             "final_position_error": float(np.linalg.norm(self.positions[-1] - self.goal_position)),
             "duration": float(self.times[-1]),
             "replan_failures": int(self.replan_failures),
+            "min_altitude": float(np.min(self.positions[:, 2])),
         }
 
 
