@@ -92,6 +92,17 @@ class _Parser(argparse.ArgumentParser):
         self.exit(2, f"ovs: error: {message} (see '{self.prog} --help')\n")
 
 
+def _clearance_argument(parser) -> None:
+    parser.add_argument(
+        "--clearance",
+        type=_positive_float,
+        default=None,
+        metavar="METRES",
+        help="plan with a hard ground clearance: every plan keeps z(t) >= METRES for all "
+        "t (ovs_jax.planning.MinAltitude; default: none, the paper's unconstrained plans)",
+    )
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of ``ovs``."""
     parser = _Parser(
@@ -221,6 +232,7 @@ def build_parser() -> argparse.ArgumentParser:
         "'ovs_jax[cluster]')",
     )
     sw.add_argument("--noise", type=float, default=1.0, help="force noise σ [N] (default 1)")
+    _clearance_argument(sw)
     sw.add_argument(
         "--iterations",
         type=_iterations,
@@ -297,6 +309,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="calibration: principal-point errors px, each with both signs (default 0 5 10)",
     )
     st.add_argument("--seeds", type=positive, default=32, help="seeds per cell (default 32)")
+    _clearance_argument(st)
     st.add_argument(
         "--tf",
         type=_positive_float,

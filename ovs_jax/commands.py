@@ -31,6 +31,7 @@ from .experiments.sweep import (
 )
 from .geometry.camera import Camera
 from .geometry.rotations import rotation_from_rpy
+from .planning.constraints import MinAltitude
 from .planning.optimize import optimize_trajectory
 from .planning.research import tune_weights
 from .planning.solver import SolverStatus
@@ -240,10 +241,17 @@ def _sweep_workers(args, num_trials: int) -> int:
 def _loop_options(args) -> MPCOptions:
     """The sweep's :class:`MPCOptions` from ``--fidelity``, ``--noise`` and
     ``--iterations`` (default: the fidelity's, :meth:`MPCOptions.for_fidelity`)."""
-    changes = {"force_noise_std": args.noise}
+    changes = {"force_noise_std": args.noise, **_constraint_changes(args)}
     if args.iterations is not None:
         changes["realtime_iterations"] = None if args.iterations == "converge" else args.iterations
     return MPCOptions.for_fidelity(args.fidelity, **changes)
+
+
+def _constraint_changes(args) -> dict:
+    """``MPCOptions`` changes for ``--clearance`` (none without it)."""
+    if getattr(args, "clearance", None) is None:
+        return {}
+    return {"constraints": (MinAltitude(args.clearance),)}
 
 
 def study(args: argparse.Namespace) -> int:
@@ -271,6 +279,11 @@ def study(args: argparse.Namespace) -> int:
         batch_size=args.batch_size,
         devices=args.devices,
         workers=_sweep_workers(args, num_trials),
+        **(
+            {"options": MPCOptions.for_fidelity(args.fidelity, **_constraint_changes(args))}
+            if args.clearance is not None
+            else {}
+        ),
     )
     print(
         f"{len(rows)} trials; wrote {out}/results.json, table.md, success_rate.png, "

@@ -22,6 +22,7 @@ __all__ = ["HEADLINE", "README_MARKERS", "RESULT_SETS", "command"]
 
 RESULT_SETS: dict[str, tuple[str, ...]] = {
     "sweep": ("sweep",),
+    "sweep_clearance": ("sweep", "--clearance", "0.5"),
     "sweep_track": ("sweep", "--mode", "track"),
     "sweep_car": ("sweep", "--vehicle", "car", "--fidelity", "ideal", "--seeds", "8"),
     "sweep_car_rendered": ("sweep", "--vehicle", "car", "--tf", "5", "3"),
@@ -33,6 +34,7 @@ RESULT_SETS: dict[str, tuple[str, ...]] = {
     "studies/depth": ("study", "depth"),
     "studies/calibration": ("study", "calibration"),
     "studies/tradeoff": ("study", "tradeoff"),
+    "studies/tradeoff_clearance": ("study", "tradeoff", "--clearance", "0.5"),
     "studies/noise_rendered": (
         "study",
         "noise",
@@ -51,7 +53,9 @@ RESULT_SETS: dict[str, tuple[str, ...]] = {
 """Each committed folder (under ``docs/``) and the ``ovs`` arguments that produce it
 (without ``--out``). ``iterations/*``: the rendered sweep with 4 seeds for each
 warm re-plan budget, the evidence for the rendered loop's default
-(``benchmarks/replan_iterations.py`` tabulates them)."""
+(``benchmarks/replan_iterations.py`` tabulates them). ``sweep_clearance`` and
+``studies/tradeoff_clearance``: the default sweep and the trade-off study with a hard
+0.5 m ground clearance in every plan, beside the paper's unconstrained ones."""
 
 HEADLINE = "sweep"
 """The result set whose table the README shows."""

@@ -274,10 +274,13 @@ def row_values(disc, rows: ConstraintRows, s, backoff=0.0, sample_backoff=0.0):
 def update_multipliers(mult: Multipliers, g_s, g_h, options: ConstraintOptions) -> Multipliers:
     """ALTRO's per-constraint update (module docstring); exempt rows (g = −inf) keep
     λ = 0 and their μ."""
+
     def one(lam, mu, g):
         g = jnp.where(jnp.isfinite(g), g, -1e300)
         new_lam = jnp.maximum(0.0, lam + mu * g)
-        new_mu = jnp.where(g > options.tolerance, jnp.minimum(mu * options.penalty_growth, options.max_penalty), mu)
+        new_mu = jnp.where(
+            g > options.tolerance, jnp.minimum(mu * options.penalty_growth, options.max_penalty), mu
+        )
         return new_lam, new_mu
 
     ls, ms = one(mult.sample, mult.sample_penalty, g_s)
@@ -353,7 +356,9 @@ def solve_augmented(disc, rows: ConstraintRows, config, mult0: Multipliers, prob
 
     def body(c: _Outer) -> _Outer:
         s, info, mult, viol = outer_pass(c.s, c.mult)
-        return _Outer(s, mult, c.outer + 1, c.iterations + info.num_iterations, info.status, viol, info)
+        return _Outer(
+            s, mult, c.outer + 1, c.iterations + info.num_iterations, info.status, viol, info
+        )
 
     out = jax.lax.while_loop(cond, body, state0)
     info = dataclasses.replace(

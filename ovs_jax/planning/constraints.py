@@ -34,9 +34,9 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..geometry.camera import DEFAULT_NEAR, Camera, smooth_depth
-from .bezier import subdivision_matrix
 from ..validation import register_checked_dataclass
 from ..vehicles.state import State
+from .bezier import subdivision_matrix
 
 __all__ = [
     "Box",
@@ -161,8 +161,10 @@ class HashableConstraint:
 
     def __eq__(self, other):
         key = self._key()
-        return self is other if key is None else (
-            isinstance(other, HashableConstraint) and key == other._key()
+        return (
+            self is other
+            if key is None
+            else (isinstance(other, HashableConstraint) and key == other._key())
         )
 
     def __hash__(self):
@@ -252,9 +254,7 @@ class Cylinder(HashableConstraint):
         if isinstance(radius, np.ndarray) and radius <= 0:
             raise ValueError(f"Cylinder.radius must be > 0, got {float(radius)}")
         object.__setattr__(self, "radius", radius)
-        object.__setattr__(
-            self, "clearance", _nonnegative("Cylinder.clearance", self.clearance)
-        )
+        object.__setattr__(self, "clearance", _nonnegative("Cylinder.clearance", self.clearance))
 
     @property
     def name(self) -> str:
@@ -335,9 +335,7 @@ class FieldOfView(HashableConstraint):
     min_features: int | None = dataclasses.field(default=None, metadata=dict(static=True))
 
     def __post_init__(self):
-        object.__setattr__(
-            self, "margin_px", _nonnegative("FieldOfView.margin_px", self.margin_px)
-        )
+        object.__setattr__(self, "margin_px", _nonnegative("FieldOfView.margin_px", self.margin_px))
         k = self.min_features
         if k is not None and (isinstance(k, bool) or not isinstance(k, int) or k < 1):
             raise ValueError(f"FieldOfView.min_features must be an int >= 1 or None, got {k!r}")
@@ -361,7 +359,9 @@ class FieldOfView(HashableConstraint):
         v = cam.fy * pc[:, 1] / zs + cam.cy
         m = self.margin_px
         s = jnp.minimum(
-            jnp.minimum(jnp.minimum(u - m, cam.width - m - u), jnp.minimum(v - m, cam.height - m - v)),
+            jnp.minimum(
+                jnp.minimum(u - m, cam.width - m - u), jnp.minimum(v - m, cam.height - m - v)
+            ),
             cam.fx * (pc[:, 2] - DEFAULT_NEAR),
         )
         return jnp.where(sample.feature_mask > 0, s, 1e3)
@@ -421,7 +421,9 @@ class ControlBounds(HashableConstraint):
                 raise ValueError(f"ControlBounds.{name} must be in (0, π/2] rad, got {float(arr)}")
             object.__setattr__(self, name, arr)
         if all(getattr(self, n) is None for n in ("thrust", "tilt", "speed", "steering")):
-            raise ValueError("ControlBounds needs at least one bound (thrust, tilt, speed, steering)")
+            raise ValueError(
+                "ControlBounds needs at least one bound (thrust, tilt, speed, steering)"
+            )
 
     @property
     def name(self) -> str:
@@ -430,8 +432,12 @@ class ControlBounds(HashableConstraint):
     def check(self, vehicle) -> None:
         """Each bound set must be one the vehicle's controls have."""
         named = vehicle.named_controls(jnp.zeros((1, vehicle.num_controls)))
-        for bound, part in (("thrust", "thrust"), ("tilt", "thrust"), ("speed", "speed"),
-                            ("steering", "steering")):
+        for bound, part in (
+            ("thrust", "thrust"),
+            ("tilt", "thrust"),
+            ("speed", "speed"),
+            ("steering", "steering"),
+        ):
             if getattr(self, bound) is not None and not hasattr(named, part):
                 raise ValueError(
                     f"ControlBounds.{bound} does not apply to {type(vehicle).__name__}: its "
@@ -481,13 +487,18 @@ def check_constraints(constraints, vehicle) -> tuple:
                 "(see ovs_jax.planning.constraints)"
             )
         for leaf in jax.tree_util.tree_leaves(c):
-            if not (isinstance(leaf, jax.core.Tracer) or np.issubdtype(np.asarray(leaf).dtype, np.number)):
+            if not (
+                isinstance(leaf, jax.core.Tracer)
+                or np.issubdtype(np.asarray(leaf).dtype, np.number)
+            ):
                 raise TypeError(
                     f"{label} is not a pytree of numbers: register it with "
                     "jax.tree_util.register_dataclass (parameters as data fields), got a "
                     f"leaf of type {type(leaf).__name__}"
                 )
-            if not isinstance(leaf, jax.core.Tracer) and not np.all(np.isfinite(np.asarray(leaf, float))):
+            if not isinstance(leaf, jax.core.Tracer) and not np.all(
+                np.isfinite(np.asarray(leaf, float))
+            ):
                 raise ValueError(f"{label} has a non-finite parameter: {np.asarray(leaf).tolist()}")
         check = getattr(c, "check", None)
         if check is not None:

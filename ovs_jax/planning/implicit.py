@@ -271,9 +271,7 @@ def _constrained_bwd(config, residuals, cotangents):
     k_s = mult.sample.size
 
     def stationarity_and_rows(p):
-        grad_l = jax.grad(
-            lambda x: _lagrangian_value(x, p, config, mult, on_s, on_h)
-        )(s)
+        grad_l = jax.grad(lambda x: _lagrangian_value(x, p, config, mult, on_s, on_h))(s)
         _, g_s, g_h = _lagrangian_terms(s, p, config)
         rows = jnp.concatenate([jnp.where(on_s, g_s, 0.0).reshape(-1), jnp.where(on_h, g_h, 0.0)])
         return grad_l, rows

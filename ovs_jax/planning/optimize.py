@@ -26,8 +26,6 @@ from ..vehicles.defaults import default_vehicle
 from ..vehicles.protocol import FlatVehicle, check_vehicle_shapes, is_flat_vehicle
 from ..vehicles.state import HoverGoal, State
 from . import bezier as bz
-from .cost import mean_pixel_error
-from .discretization import discretize
 from .augmented import (
     check_boundary_constraints,
     constraint_rows,
@@ -35,6 +33,8 @@ from .augmented import (
     shift_multipliers,
 )
 from .constraints import ConstraintOptions, check_constraints
+from .cost import mean_pixel_error
+from .discretization import discretize
 from .implicit import optimal_constrained_weights, optimal_cost, optimal_weights
 from .problem import Features, PlannerConfig, PlanningProblem, WarmStart
 from .solver import SolverOptions, SolverStatus

@@ -208,6 +208,21 @@ class Quadrotor:
         zero = jnp.zeros((), state.position.dtype)
         return StartDerivatives(self.hover_thrust / state.rotation[2, 2], zero, zero, zero)
 
+    max_thrust_to_weight: ClassVar[float] = 20.0
+    """:meth:`plan_feasible`'s thrust ceiling over ``m|g|``: far above what the paper's
+    plans ask for (their largest thrust is below 3 m|g|), so that only plans no
+    quadrotor of this mass can fly (e.g. t_f = 1e-6 s: 3.1e13 N) are refused. Hard
+    limits of your own go in :class:`~ovs_jax.planning.ControlBounds`."""
+
+    def plan_feasible(self, flat):
+        """Whether flat samples ``(K, 5, 4)`` give a finite plan whose thrust stays
+        below ``max_thrust_to_weight · m|g|``: ``()`` (False: CONTROL_LIMITS)."""
+        _, controls = self.flat_to_state_and_controls(flat)
+        thrust = controls[..., 3]
+        return jnp.all(jnp.isfinite(controls)) & jnp.all(
+            thrust <= self.max_thrust_to_weight * self.hover_thrust
+        )
+
     def step(self, state: State, stage_controls, dt, force=None) -> State:
         """One RK4 step (:func:`.dynamics.rk4_step`)."""
         return dynamics.rk4_step(state, stage_controls, dt, self, force)
