@@ -2,7 +2,9 @@
 Gauss–Newton solver, implicit differentiation and the :func:`optimize_trajectory`
 entry point (paper §II-B–D)."""
 
+from . import augmented as augmented
 from . import bezier as bezier
+from . import constraints as constraints
 from . import cost as cost
 from . import discretization as discretization
 from . import implicit as implicit
@@ -10,6 +12,15 @@ from . import least_squares as least_squares
 from . import optimize as optimize
 from . import research as research
 from . import solver as solver
+from .augmented import Multipliers as Multipliers
+from .constraints import Box as Box
+from .constraints import ConstraintOptions as ConstraintOptions
+from .constraints import ConstraintSample as ConstraintSample
+from .constraints import ControlBounds as ControlBounds
+from .constraints import Cylinder as Cylinder
+from .constraints import FieldOfView as FieldOfView
+from .constraints import HashableConstraint as HashableConstraint
+from .constraints import MinAltitude as MinAltitude
 from .least_squares import LeastSquaresProblem as LeastSquaresProblem
 from .least_squares import least_squares_problem as least_squares_problem
 from .optimize import optimize_trajectory as optimize_trajectory
@@ -25,7 +36,16 @@ from .solver import SolverStatus as SolverStatus
 from .trajectory import Trajectory as Trajectory
 
 __all__ = [
+    "Box",
+    "ConstraintOptions",
+    "ConstraintSample",
+    "ControlBounds",
+    "Cylinder",
     "Features",
+    "FieldOfView",
+    "HashableConstraint",
+    "MinAltitude",
+    "Multipliers",
     "LeastSquaresProblem",
     "PlannerConfig",
     "PlanningProblem",
@@ -34,7 +54,9 @@ __all__ = [
     "SolverStatus",
     "Trajectory",
     "WarmStart",
+    "augmented",
     "bezier",
+    "constraints",
     "cost",
     "discretization",
     "implicit",

@@ -274,12 +274,14 @@ def tree_where(cond, a, b):
 def plan_ok(plan: Trajectory):
     """The plan can be flown: the solve did not fail (status not NONFINITE, control
     points finite) and the plan keeps the vehicle's control limits (status not
-    CONTROL_LIMITS, e.g. a car's steering limit): ``()`` bool. A plan that is not ok is
+    CONTROL_LIMITS, e.g. a car's steering limit) and its constraints (not INFEASIBLE):
+    ``()`` bool. A plan that is not ok is
     not flown; the previous one goes on."""
     status = plan.info.status
     return (
         (status != SolverStatus.NONFINITE)
         & (status != SolverStatus.CONTROL_LIMITS)
+        & (status != SolverStatus.INFEASIBLE)
         & jnp.all(jnp.isfinite(plan.control_points))
     )
 

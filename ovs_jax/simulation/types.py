@@ -348,11 +348,19 @@ class TrialRecord:
             "avg_gt_pixel_error": stat(np.mean, self.gt_pixel_error),
             "max_gt_pixel_error": stat(np.max, self.gt_pixel_error),
             **self.effort,
-            "final_position_error": float(np.linalg.norm(self.positions[-1] - self.goal_position)),
+            "final_position_error": _finite(
+                np.linalg.norm(self.positions[-1] - self.goal_position)
+            ),
             "duration": float(self.times[-1]),
             "replan_failures": int(self.replan_failures),
-            "min_altitude": float(np.min(self.positions[:, 2])),
+            "min_altitude": stat(np.min, self.positions[:, 2]),
         }
+
+
+def _finite(value) -> float | None:
+    """``float(value)``, or None when it is not finite (a trial whose state diverged)."""
+    value = float(value)
+    return value if math.isfinite(value) else None
 
 
 def check_trial_inputs(scenario, landmarks, weights):

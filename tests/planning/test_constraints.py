@@ -1,0 +1,227 @@
+"""Hard constraints: guarantees on a dense grid, infeasible requests, batches, the
+KKT gradient, the constraint protocol (small sizes: n_k = 12, N = 16, M = 20)."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import ovs_jax
+from ovs_jax import Weights
+from ovs_jax.experiments.problems import facade_problem
+from ovs_jax.planning import (
+    Box,
+    ConstraintOptions,
+    ControlBounds,
+    Cylinder,
+    FieldOfView,
+    MinAltitude,
+    SolverStatus,
+)
+from ovs_jax.simulation import MPCOptions
+
+SIZE = dict(num_control_points=12, num_segments=16)
+PROBLEM = facade_problem(20, t_f=4.0)
+
+
+def plan(constraints=(), image=0.1, t_f=None, **kw):
+    args = list(PROBLEM.arguments())
+    if t_f is not None:
+        args[5] = t_f
+    return ovs_jax.optimize_trajectory(
+        *args, weights=Weights(image=image), constraints=constraints, **SIZE, **kw
+    )
+
+
+def dense_states(traj, num=2001):
+    return traj.at(np.linspace(0.0, float(traj.t_f), num))
+
+
+@pytest.fixture(scope="module")
+def floor_plans():
+    return plan(), plan((MinAltitude(0.5),))
+
+
+def test_the_ground_holds_between_the_samples(floor_plans):
+    free, floor = floor_plans
+    assert float(dense_states(free)[0].position[:, 2].min()) < 0.5  # it dips without
+    z = np.asarray(dense_states(floor)[0].position[:, 2])
+    assert z.min() >= 0.5 - 1e-9
+    assert int(floor.info.status) == SolverStatus.CONVERGED
+    assert float(floor.info.max_violation) == 0.0  # the hull rows hold exactly
+    assert float(floor.info.cost) > float(free.info.cost)  # the floor costs something
+
+
+def test_unconstrained_plans_report_no_violation(floor_plans):
+    free, _ = floor_plans
+    assert free.multipliers is None
+    assert free.info.constraint_violation.shape == (0,)
+    assert float(free.info.max_violation) == 0.0
+
+
+def test_obstacles_and_control_bounds_hold_on_the_dense_grid():
+    cons = (
+        Cylinder((4.0, 1.0), 0.5, clearance=0.3),
+        ControlBounds(thrust=(3.0, 7.0)),
+    )
+    traj = plan(cons, image=0.01)
+    assert int(traj.info.status) == SolverStatus.CONVERGED
+    st, u = dense_states(traj)
+    dist = np.linalg.norm(np.asarray(st.position[:, :2]) - [4.0, 1.0], axis=1)
+    assert dist.min() >= 0.8 - 1e-6
+    thrust = np.asarray(u[:, 3])
+    assert thrust.min() >= 3.0 - 1e-6 and thrust.max() <= 7.0 + 1e-6
+    assert float(traj.info.max_violation) <= 1e-6
+
+
+def test_a_plan_no_vehicle_can_fly_is_never_converged():
+    traj = plan((ControlBounds(thrust=(1.2, 15.0)),), t_f=1e-6, max_iterations=5)
+    assert int(traj.info.status) == SolverStatus.INFEASIBLE
+    assert float(traj.info.max_violation) > 1e6
+    # 8.2 m in 4 s from rest to rest needs ~2 m/s² of horizontal acceleration: a
+    # 0.1 rad tilt gives ~1 m/s²
+    traj = plan((ControlBounds(tilt=0.1),), image=0.0, max_iterations=10)
+    assert int(traj.info.status) == SolverStatus.INFEASIBLE
+    assert float(traj.info.constraint_violation[0]) > 1e-6
+    # without constraints the quadrotor refuses a thrust no quadrotor can make
+    assert int(plan(t_f=1e-6, max_iterations=5).info.status) == SolverStatus.CONTROL_LIMITS
+
+
+@pytest.mark.parametrize(
+    ("constraint", "where"),
+    [
+        (MinAltitude(3.0), "MinAltitude is violated at the start"),
+        (Box((8.0, 2.0, 2.0), (0.5, 0.5, 0.5)), "Box is violated at the goal"),
+        (Cylinder((8.0, 2.0), 0.3), "Cylinder is violated at the goal"),
+    ],
+)
+def test_an_impossible_request_is_refused_naming_the_constraint(constraint, where):
+    with pytest.raises(ValueError, match=where):
+        plan((constraint,))
+
+
+@pytest.mark.parametrize(
+    ("build", "field"),
+    [
+        (lambda: MinAltitude(float("nan")), "MinAltitude.height"),
+        (lambda: Cylinder((0.0, 0.0, 1.0), 1.0), "Cylinder.center_xy"),
+        (lambda: Cylinder((0.0, 0.0), -1.0), "Cylinder.radius"),
+        (lambda: Box((0.0, 0.0, 0.0), (1.0, 0.0, 1.0)), "Box.half_extents"),
+        (lambda: Box((0.0, np.inf, 0.0), (1.0, 1.0, 1.0)), "Box.center"),
+        (lambda: FieldOfView(-1.0), "FieldOfView.margin_px"),
+        (lambda: FieldOfView(0.0, min_features=0), "FieldOfView.min_features"),
+        (lambda: ControlBounds(thrust=(5.0, 3.0)), "ControlBounds.thrust"),
+        (lambda: ControlBounds(tilt=2.0), "ControlBounds.tilt"),
+        (lambda: ControlBounds(), "ControlBounds needs"),
+        (lambda: ConstraintOptions(tolerance=0.0), "ConstraintOptions.tolerance"),
+    ],
+)
+def test_bad_constraint_parameters_are_refused_at_construction(build, field):
+    with pytest.raises(ValueError, match=field):
+        build()
+
+
+def test_a_constraint_that_does_not_apply_to_the_vehicle_is_refused():
+    from ovs_jax.planning.constraints import check_constraints
+    from ovs_jax.vehicles.car import Car
+
+    with pytest.raises(ValueError, match="MinAltitude needs a vehicle with an altitude"):
+        check_constraints((MinAltitude(0.5),), Car())
+    with pytest.raises(ValueError, match="ControlBounds.thrust does not apply to Car"):
+        check_constraints((ControlBounds(thrust=(1.0, 2.0)),), Car())
+    with pytest.raises(TypeError, match="rows"):
+        check_constraints((object(),), Car())
+
+
+def test_a_batch_of_constrained_plans_equals_the_plans_one_at_a_time():
+    cons = (MinAltitude(0.5),)
+    for fixed in (False, True):
+        kw = dict(fixed_iterations=fixed, max_iterations=4 if fixed else 50)
+        batch = plan(cons, t_f=np.array([4.0, 3.4]), **kw)
+        for i, t_f in enumerate((4.0, 3.4)):
+            one = plan(cons, t_f=t_f, **kw)
+            np.testing.assert_allclose(
+                batch.control_points[i], one.control_points, rtol=1e-9, atol=1e-9
+            )
+            assert int(batch.info.status[i]) == int(one.info.status)
+
+
+def test_the_gradient_through_an_active_constraint_matches_central_differences():
+    opts = ConstraintOptions(tolerance=1e-10, backoff=0.0, outer_iterations=30)
+
+    def cost(height, t_f):
+        traj = plan(
+            (MinAltitude(height),),
+            image=0.03,
+            t_f=t_f,
+            rtol=1e-13,
+            max_iterations=100,
+            constraint_options=opts,
+        )
+        return traj.info.cost, traj
+
+    _, traj = cost(0.5, 4.0)
+    assert int(jnp.sum(traj.multipliers.hull > 0)) > 0  # the floor is active
+    grads = jax.grad(lambda h, t: cost(h, t)[0], argnums=(0, 1))(0.5, 4.0)
+    for i, eps in enumerate((1e-4, 1e-4)):
+        hi, lo = [0.5, 4.0], [0.5, 4.0]
+        hi[i] += eps
+        lo[i] -= eps
+        fd = (cost(*hi)[0] - cost(*lo)[0]) / (2 * eps)
+        assert abs(float(grads[i]) - float(fd)) <= 1e-4 * abs(float(fd)), (i, grads[i], fd)
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class MaxSpeed:
+    """A user's constraint: ``‖v‖ ≤ limit`` (the docs' example)."""
+
+    limit: float
+
+    def rows(self, sample):
+        v = sample.state.velocity
+        return jnp.reshape(jnp.sqrt(jnp.sum(v * v) + 1e-12) - self.limit, (1,))
+
+
+def test_a_users_own_constraint_is_kept():
+    free = plan(image=0.01)
+    st, _ = dense_states(free)
+    top = float(np.linalg.norm(np.asarray(st.velocity), axis=1).max())
+    traj = plan((MaxSpeed(0.9 * top),), image=0.01)
+    assert int(traj.info.status) == SolverStatus.CONVERGED
+    st, _ = dense_states(traj)
+    assert float(np.linalg.norm(np.asarray(st.velocity), axis=1).max()) <= 0.9 * top + 1e-6
+
+
+def test_a_constraint_that_is_not_a_pytree_of_numbers_is_refused():
+    class Opaque:
+        def rows(self, sample):
+            return jnp.zeros(1)
+
+        label = "x"
+
+    @jax.tree_util.register_dataclass
+    @dataclasses.dataclass(frozen=True)
+    class Named:
+        name: str
+
+        def rows(self, sample):
+            return jnp.zeros(1)
+
+    with pytest.raises(TypeError, match="not a pytree of numbers"):
+        plan((Named("a"),))
+    # an object JAX treats as one leaf is not a number either
+    with pytest.raises(TypeError, match="not a pytree of numbers"):
+        plan((Opaque(),))
+
+
+def test_loop_options_carry_constraints_through_json():
+    opts = MPCOptions(constraints=(MinAltitude(0.5), Cylinder((1.0, 2.0), 0.5)))
+    assert hash(opts) == hash(MPCOptions(constraints=(MinAltitude(0.5), Cylinder((1.0, 2.0), 0.5))))
+    again = MPCOptions.from_dict(opts.to_dict())
+    assert again == opts
+    assert "constraints" not in MPCOptions().to_dict()  # the paper's options read as before
