@@ -8,6 +8,7 @@ nav:
   - Home: index.md
   - Design notes: design.md
   - Adding a vehicle: vehicles.md
+  - Hard constraints: constraints.md
   - Sweeps on many cores and clusters: parallel.md
   - Studies (noise, calibration, IBVS, trade-off): studies.md
   - Benchmarks: benchmarks.md
@@ -26,6 +27,7 @@ exclude_docs: |
   sweep_track/
   sweep_car/
   sweep_car_rendered/
+  sweep_clearance/
 plugins:
   - search
   - mkdocstrings:

@@ -101,6 +101,12 @@ def _clearance_argument(parser) -> None:
         help="plan with a hard ground clearance: every plan keeps z(t) >= METRES for all "
         "t (ovs_jax.planning.MinAltitude; default: none, the paper's unconstrained plans)",
     )
+    parser.add_argument(
+        "--control-bounds",
+        action="store_true",
+        help="plan within the vehicle's own control limits as hard constraints (its "
+        "control_bounds(): the car's steering angle; the quadrotor's thrust range and tilt)",
+    )
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -36,7 +36,7 @@ from .planning.optimize import optimize_trajectory
 from .planning.research import tune_weights
 from .planning.solver import SolverStatus
 from .runtime import available_cpus, enable_compilation_cache, limit_cpu_cores
-from .simulation.types import MPCOptions
+from .simulation.types import MPCOptions, Scenario
 from .world.render import render, scene_arrays
 from .world.scene import load_scene
 
@@ -248,10 +248,20 @@ def _loop_options(args) -> MPCOptions:
 
 
 def _constraint_changes(args) -> dict:
-    """``MPCOptions`` changes for ``--clearance`` (none without it)."""
-    if getattr(args, "clearance", None) is None:
-        return {}
-    return {"constraints": (MinAltitude(args.clearance),)}
+    """``MPCOptions`` changes for ``--clearance`` and ``--control-bounds`` (none
+    without them)."""
+    constraints = []
+    if getattr(args, "clearance", None) is not None:
+        constraints.append(MinAltitude(args.clearance))
+    if getattr(args, "control_bounds", False):
+        vehicle = Scenario.for_vehicle(args.vehicle).vehicle
+        bounds = getattr(vehicle, "control_bounds", None)
+        if bounds is None:
+            raise ValueError(
+                f"--control-bounds: the vehicle {args.vehicle!r} has no control_bounds()"
+            )
+        constraints.append(bounds())
+    return {"constraints": tuple(constraints)} if constraints else {}
 
 
 def study(args: argparse.Namespace) -> int:
@@ -281,7 +291,7 @@ def study(args: argparse.Namespace) -> int:
         workers=_sweep_workers(args, num_trials),
         **(
             {"options": MPCOptions.for_fidelity(args.fidelity, **_constraint_changes(args))}
-            if args.clearance is not None
+            if _constraint_changes(args)
             else {}
         ),
     )

@@ -26,15 +26,19 @@ import numpy as np
 from ..geometry.camera import Camera
 from ..geometry.rotations import yaw_rotation
 from ..planning import bezier as bz
+from ..planning.constraints import Cylinder
 from ..planning.optimize import optimize_trajectory
 from ..vehicles.car import Car, CarStart, CarWeights
 from ..vehicles.state import HoverGoal, State
 
 __all__ = [
     "LANE_CHANGE",
+    "OBSTACLE",
     "LaneChange",
+    "Obstacle",
     "boundary_errors",
     "input_cost",
+    "obstacle_violation",
     "lane_change_arguments",
     "ovs_jax_inputs",
     "solve_with_ovs_jax",
@@ -57,6 +61,17 @@ class LaneChange(NamedTuple):
 
 
 LANE_CHANGE = LaneChange()
+
+
+class Obstacle(NamedTuple):
+    """A circular obstacle between the lanes (the lane change must pass around it): the
+    rear axle keeps ``‖p − center‖ ≥ radius``."""
+
+    center: tuple = (40.0, 0.0)
+    radius: float = 2.0
+
+
+OBSTACLE = Obstacle()
 
 
 def lane_change_arguments(problem: LaneChange = LANE_CHANGE):
@@ -100,11 +115,20 @@ def lane_change_arguments(problem: LaneChange = LANE_CHANGE):
     return args, kwargs
 
 
-def solve_with_ovs_jax(problem: LaneChange = LANE_CHANGE):
-    """The lane change through :func:`~ovs_jax.optimize_trajectory`; returns the
+def solve_with_ovs_jax(problem: LaneChange = LANE_CHANGE, obstacle: Obstacle | None = None):
+    """The lane change through :func:`~ovs_jax.optimize_trajectory` (with ``obstacle``:
+    a :class:`~ovs_jax.planning.Cylinder` constraint); returns the
     :class:`~ovs_jax.planning.Trajectory`."""
     args, kwargs = lane_change_arguments(problem)
+    if obstacle is not None:
+        kwargs["constraints"] = (Cylinder(obstacle.center, obstacle.radius),)
     return optimize_trajectory(*args, **kwargs)
+
+
+def obstacle_violation(positions, obstacle: Obstacle = OBSTACLE) -> float:
+    """The worst violation ``max(0, radius − ‖p − center‖)`` [m] over positions ``(T, 2)``."""
+    d = np.linalg.norm(np.asarray(positions)[:, :2] - np.asarray(obstacle.center), axis=1)
+    return float(max(0.0, np.max(obstacle.radius - d)))
 
 
 def ovs_jax_inputs(trajectory, times):
@@ -115,11 +139,14 @@ def ovs_jax_inputs(trajectory, times):
     return np.asarray(u), np.asarray(flat[:, :3])
 
 
-def solve_with_python_control(problem: LaneChange = LANE_CHANGE):
+def solve_with_python_control(problem: LaneChange = LANE_CHANGE, obstacle: Obstacle | None = None):
     """The lane change through ``control.flatsys.point_to_point`` (same basis, time
-    points and cost); returns its ``SystemTrajectory``."""
+    points and cost; with ``obstacle``, ``trajectory_constraints`` holding
+    ``‖p − center‖² ≥ radius²`` at its time points, solved by SciPy's SLSQP); returns
+    its ``SystemTrajectory``."""
     import control.flatsys as fs
     import control.optimal as opt
+    from scipy.optimize import NonlinearConstraint
 
     b = problem.wheelbase
 
@@ -152,6 +179,16 @@ def solve_with_python_control(problem: LaneChange = LANE_CHANGE):
     cost = opt.quadratic_cost(sys, None, np.diag(problem.input_weights), u0=np.asarray(problem.uf))
     timepts = np.linspace(0.0, problem.t_f, problem.num_segments + 1)
     basis = fs.BezierFamily(problem.num_control_points, problem.t_f)
+    extra = {}
+    if obstacle is not None:
+        cx, cy = obstacle.center
+
+        def away(x, u):
+            return np.array([(x[0] - cx) ** 2 + (x[1] - cy) ** 2])
+
+        extra["trajectory_constraints"] = [
+            (NonlinearConstraint, away, np.array([obstacle.radius**2]), np.array([np.inf]))
+        ]
     return fs.point_to_point(
         sys,
         timepts,
@@ -161,6 +198,7 @@ def solve_with_python_control(problem: LaneChange = LANE_CHANGE):
         list(problem.uf),
         cost=cost,
         basis=basis,
+        **extra,
     )
 
 
