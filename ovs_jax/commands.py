@@ -16,7 +16,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from .experiments.committed import HEADLINE, RESULT_SETS
+from .experiments.committed import CLEARANCE, HEADLINE, RESULT_SETS
 from .experiments.committed import command as committed_command
 from .experiments.figures import format_table, readme_with_headline
 from .experiments.problems import facade_problem
@@ -333,9 +333,15 @@ def regenerate(args: argparse.Namespace) -> int:
             return status
     readme = Path(args.readme)
     results = Path(args.root) / HEADLINE / "results.json"
+    clearance = Path(args.root) / CLEARANCE / "results.json"
     if readme.exists() and results.exists():
-        readme.write_text(readme_with_headline(readme.read_text(encoding="utf-8"), results))
-        print(f"rewrote the headline table of {readme} from {results}")
+        text = readme_with_headline(
+            readme.read_text(encoding="utf-8"),
+            results,
+            clearance if clearance.exists() else None,
+        )
+        readme.write_text(text)
+        print(f"rewrote the result tables of {readme} from {results} and {clearance}")
     return 0
 
 

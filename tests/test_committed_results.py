@@ -20,8 +20,13 @@ from pathlib import Path
 
 import pytest
 
-from ovs_jax.experiments.committed import HEADLINE, README_MARKERS
-from ovs_jax.experiments.figures import headline_table
+from ovs_jax.experiments.committed import (
+    CLEARANCE,
+    CLEARANCE_MARKERS,
+    HEADLINE,
+    README_MARKERS,
+)
+from ovs_jax.experiments.figures import clearance_table, headline_table
 from ovs_jax.experiments.sweep import SweepConfig, config_from_settings, run_sweep
 from ovs_jax.runtime import available_cpus
 from ovs_jax.simulation import SensorErrors
@@ -85,14 +90,42 @@ def _config(name, doc, row):
     return config_from_settings(doc["settings"], **trial)
 
 
-def test_the_readme_headline_table_is_the_committed_sweep():
+def _readme_block(markers) -> str:
     text = (ROOT / "README.md").read_text(encoding="utf-8")
-    start, end = README_MARKERS
-    block = text[text.index(start) + len(start) : text.index(end)].strip()
-    assert block == headline_table(DOCS / HEADLINE / "results.json").strip()
+    start, end = markers
+    return text[text.index(start) + len(start) : text.index(end)].strip()
 
 
-@pytest.mark.parametrize("name", ("sweep", "sweep_track", "sweep_car", "sweep_car_rendered"))
+def test_the_readme_headline_table_is_the_committed_sweep():
+    assert _readme_block(README_MARKERS) == headline_table(DOCS / HEADLINE / "results.json")
+
+
+def test_the_readme_clearance_table_is_the_committed_sweeps():
+    want = clearance_table(DOCS / HEADLINE / "results.json", DOCS / CLEARANCE / "results.json")
+    assert _readme_block(CLEARANCE_MARKERS) == want
+
+
+def test_the_committed_clearance_sweep_keeps_its_floor(tmp_path):
+    """Every flown path of the constrained sweep stays above the 0.5 m floor (less 1 cm
+    of tracking error under the force noise), and its slowest OVS trial, where the
+    floor is active, reproduces."""
+    doc = _load(CLEARANCE)
+    height = doc["settings"]["options"]["constraints"][0]["height"]
+    assert height >= 0.5
+    flown = [r for r in doc["trials"] if not r["failed"]]
+    assert flown and min(r["min_altitude"] for r in flown) >= height - 0.01
+    stored = {(r["method"], r["t_f"]): r for r in doc["trials"]}
+    free = {(r["method"], r["t_f"]): r for r in _load(HEADLINE)["trials"]}
+    assert free["ovs", 4.0]["min_altitude"] < height  # without it, OVS dips below
+    config = config_from_settings(doc["settings"], final_times=(4.0,), methods=("ovs",), seeds=1)
+    row = _run(config, tmp_path / "clearance")["ovs", 4.0, 0]
+    assert row["min_altitude"] >= height - 0.01
+    _same_trial(row, stored["ovs", 4.0])
+
+
+@pytest.mark.parametrize(
+    "name", ("sweep", "sweep_clearance", "sweep_track", "sweep_car", "sweep_car_rendered")
+)
 def test_committed_results_name_the_code_that_wrote_them(name):
     info = _load(name)["provenance"]
     assert info["package"] == "ovs_jax" and info["version"]

@@ -18,7 +18,14 @@ from __future__ import annotations
 
 from pathlib import Path
 
-__all__ = ["HEADLINE", "README_MARKERS", "RESULT_SETS", "command"]
+__all__ = [
+    "CLEARANCE",
+    "CLEARANCE_MARKERS",
+    "HEADLINE",
+    "README_MARKERS",
+    "RESULT_SETS",
+    "command",
+]
 
 RESULT_SETS: dict[str, tuple[str, ...]] = {
     "sweep": ("sweep",),
@@ -62,6 +69,12 @@ HEADLINE = "sweep"
 README_MARKERS = ("<!-- results:sweep -->", "<!-- /results:sweep -->")
 """The README lines between which the headline table is written
 (:func:`ovs_jax.experiments.figures.readme_with_headline`)."""
+
+
+CLEARANCE = "sweep_clearance"
+"""The result set beside :data:`HEADLINE` in the README's clearance table."""
+CLEARANCE_MARKERS = ("<!-- results:clearance -->", "<!-- /results:clearance -->")
+"""The README lines between which the side-by-side clearance table is written."""
 
 
 def command(name: str, root="docs") -> list[str]:

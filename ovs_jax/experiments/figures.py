@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .committed import HEADLINE, README_MARKERS
+from .committed import CLEARANCE, CLEARANCE_MARKERS, HEADLINE, README_MARKERS
 from .provenance import provenance_line
 from .results import load_track
 
@@ -257,16 +257,58 @@ def headline_table(results_json) -> str:
     return "\n".join(lines)
 
 
-def readme_with_headline(readme_text: str, results_json) -> str:
+def clearance_table(paper_json, clearance_json) -> str:
+    """The README's side-by-side table (Markdown): per final time, OVS in the paper's
+    configuration (``paper_json``, the default sweep) and with the hard ground
+    clearance (``clearance_json``): average image error, the lowest flown altitude and
+    the RMS thrust and torque (mean over seeds; *Failure* where every seed failed)."""
+    docs = [json.loads(Path(p).read_text(encoding="utf-8")) for p in (paper_json, clearance_json)]
+    height = docs[1]["settings"]["options"]["constraints"][0]["height"]
+    names = ("paper", f"{height:g} m floor")
+    columns = (
+        ("avg px", "avg_pixel_error", 1),
+        ("lowest z (m)", "min_altitude", 2),
+        ("RMS T (N)", "rms_thrust", 3),
+        ("RMS τ (N·m)", "rms_torque", 4),
+    )
+    head = ["t_f (s)", "s_nom (m/s)"] + [f"{t}, {n}" for t, _, _ in columns for n in names]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    ovs = [[r for r in d["trials"] if r["method"] == "ovs"] for d in docs]
+    for t_f in sorted({r["t_f"] for r in ovs[1]}, reverse=True):
+        sel = [[r for r in rows if math.isclose(r["t_f"], t_f)] for rows in ovs]
+        cells = [f"{t_f:.1f}", f"{sel[1][0]['s_nom']:.2f}"]
+        for _, field, digits in columns:
+            cells += [_cell(rows, field, digits) for rows in sel]
+        lines.append("| " + " | ".join(cells) + " |")
+    commits = [((d.get("provenance") or {}).get("commit") or "")[:7] for d in docs]
+    lines.append("")
+    lines.append(
+        f"<sub>OVS only. From `docs/{HEADLINE}/results.json` (commit {commits[0]}) and "
+        f"`docs/{CLEARANCE}/results.json` (commit {commits[1]}), written by "
+        "`ovs regenerate`.</sub>"
+    )
+    return "\n".join(lines)
+
+
+def _replace_block(text: str, markers, table: str) -> str:
+    start, end = markers
+    i, j = text.find(start), text.find(end)
+    if i < 0 or j < i:
+        raise ValueError(f"the README has no {start} ... {end} block for its table")
+    return text[: i + len(start)] + "\n" + table + "\n" + text[j:]
+
+
+def readme_with_headline(readme_text: str, results_json, clearance_json=None) -> str:
     """``readme_text`` with the lines between :data:`README_MARKERS` replaced by
-    :func:`headline_table` of ``results_json``.
+    :func:`headline_table` of ``results_json`` and, with ``clearance_json``, those
+    between :data:`CLEARANCE_MARKERS` by :func:`clearance_table`.
 
     Raises:
       ValueError: the README lacks the markers (or has them out of order).
     """
-    start, end = README_MARKERS
-    i, j = readme_text.find(start), readme_text.find(end)
-    if i < 0 or j < i:
-        raise ValueError(f"the README has no {start} ... {end} block for the headline table")
-    table = headline_table(results_json)
-    return readme_text[: i + len(start)] + "\n" + table + "\n" + readme_text[j:]
+    text = _replace_block(readme_text, README_MARKERS, headline_table(results_json))
+    if clearance_json is not None:
+        text = _replace_block(
+            text, CLEARANCE_MARKERS, clearance_table(results_json, clearance_json)
+        )
+    return text

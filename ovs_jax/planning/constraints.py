@@ -171,6 +171,16 @@ class HashableConstraint:
         key = self._key()
         return id(self) if key is None else hash(key)
 
+    @property
+    def name(self) -> str:
+        """The constraint's name in messages: its class name."""
+        return type(self).__name__
+
+    def check(self, vehicle) -> None:
+        """Raise ``ValueError`` if the constraint cannot apply to ``vehicle`` (default: it
+        applies to any)."""
+        del vehicle
+
 
 def _smooth_norm(v):
     """``sqrt(‖v‖² + ε²)`` (ε = 1e-9): differentiable at 0."""
@@ -202,10 +212,6 @@ class MinAltitude(HashableConstraint):
         p = self.subdivisions
         if isinstance(p, bool) or not isinstance(p, int) or p < 1:
             raise ValueError(f"MinAltitude.subdivisions must be an int >= 1, got {p!r}")
-
-    @property
-    def name(self) -> str:
-        return "MinAltitude"
 
     def check(self, vehicle) -> None:
         """The vehicle must fly: its flat outputs (x, y, z, …) carry an altitude."""
@@ -256,13 +262,6 @@ class Cylinder(HashableConstraint):
         object.__setattr__(self, "radius", radius)
         object.__setattr__(self, "clearance", _nonnegative("Cylinder.clearance", self.clearance))
 
-    @property
-    def name(self) -> str:
-        return "Cylinder"
-
-    def check(self, vehicle) -> None:
-        del vehicle
-
     def rows(self, sample: ConstraintSample):
         """``(1,)`` the inflated radius minus the horizontal distance to the axis."""
         d = sample.state.position[:2] - self.center_xy
@@ -295,13 +294,6 @@ class Box(HashableConstraint):
             raise ValueError(f"Box.half_extents must be > 0, got {half.tolist()}")
         object.__setattr__(self, "half_extents", half)
         object.__setattr__(self, "clearance", _nonnegative("Box.clearance", self.clearance))
-
-    @property
-    def name(self) -> str:
-        return "Box"
-
-    def check(self, vehicle) -> None:
-        del vehicle
 
     def rows(self, sample: ConstraintSample):
         """``(1,)`` clearance minus the signed distance to the box."""
@@ -339,13 +331,6 @@ class FieldOfView(HashableConstraint):
         k = self.min_features
         if k is not None and (isinstance(k, bool) or not isinstance(k, int) or k < 1):
             raise ValueError(f"FieldOfView.min_features must be an int >= 1 or None, got {k!r}")
-
-    @property
-    def name(self) -> str:
-        return "FieldOfView"
-
-    def check(self, vehicle) -> None:
-        del vehicle
 
     def slacks(self, sample: ConstraintSample):
         """``(M,)`` the slack s_i of every feature [px] (masked ones: +1e3)."""
@@ -424,10 +409,6 @@ class ControlBounds(HashableConstraint):
             raise ValueError(
                 "ControlBounds needs at least one bound (thrust, tilt, speed, steering)"
             )
-
-    @property
-    def name(self) -> str:
-        return "ControlBounds"
 
     def check(self, vehicle) -> None:
         """Each bound set must be one the vehicle's controls have."""

@@ -1,0 +1,173 @@
+"""Hard constraints: what they cost and how they compare, CPU, in one run.
+
+(a) The warm MPC re-plan at paper size (n_k = 20, N = 64, M = 100 facade features;
+    the previous plan shifted by 0.1 s, the state perturbed as by force noise) through
+    prepared re-planners (``ovs_jax.simulation.Replanner``), without constraints and
+    with the ground (``MinAltitude(0.5)``), the field of view (``FieldOfView`` with
+    50 of the features required) and the quadrotor's control bounds (thrust 1.2–15 N,
+    tilt ≤ 60°), each warm-started from a plan of its own kind (the constrained one
+    with its multipliers): k = 2 real-time iterations (one augmented-Lagrangian update)
+    and converged re-plans. Timed interleaved, call by call; medians and ratios.
+(b) The facade plans' lowest points (2,001 times) at H ∈ {0.01, 0.03, 0.1}, t_f = 4 s,
+    without and with ``MinAltitude(0.5)``.
+(c) python-control's kinematic-car lane change with one circular obstacle between
+    the lanes (``ovs_jax.experiments.parity``): this planner with a ``Cylinder``
+    constraint against ``control.flatsys.point_to_point(...,
+    trajectory_constraints=[...])`` on the same Bézier basis and time points: median
+    solve time (interleaved), the input cost of each on one yardstick (trapezoid on
+    2,001 points) and the worst obstacle violation on that grid.
+
+By default the process is pinned to one core (``--cores 1``).
+
+Run:  python benchmarks/constraints.py [--rounds 20] [--pc-rounds 3] [--cores 1]
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import os
+import statistics
+import time
+
+import jax
+
+jax.config.update("jax_enable_x64", True)
+import numpy as np  # noqa: E402
+
+import ovs_jax as ov  # noqa: E402
+from ovs_jax.experiments import parity  # noqa: E402
+from ovs_jax.experiments.problems import facade_problem  # noqa: E402
+from ovs_jax.planning import ControlBounds, FieldOfView, MinAltitude  # noqa: E402
+from ovs_jax.simulation import Replanner  # noqa: E402
+
+CONSTRAINTS = (
+    MinAltitude(0.5),
+    FieldOfView(0.0, min_features=50),
+    ControlBounds(thrust=(1.2, 15.0), tilt=math.pi / 3),
+)
+
+
+def interleaved(fns: dict, rounds: int) -> dict:
+    """Median seconds per call of each function, called in turn, round by round."""
+    for f in fns.values():
+        jax.block_until_ready(f())
+    times = {k: [] for k in fns}
+    for _ in range(rounds):
+        for k, f in fns.items():
+            t0 = time.perf_counter()
+            jax.block_until_ready(f())
+            times[k].append(time.perf_counter() - t0)
+    return {k: statistics.median(v) for k, v in times.items()}
+
+
+def replan_rows(rounds: int) -> None:
+    problem = facade_problem(100)
+    start, goal, pts, pix, cam, t_f = problem.arguments()
+    vehicle = ov.vehicles.default_vehicle()
+    weights = ov.Weights()
+    features = ov.planning.Features(pts, pix, np.ones(len(pts)))
+    off, horizon = 0.1, t_f - 0.1
+    fns, infos = {}, {}
+    for name, cons in (("free", ()), ("constrained", CONSTRAINTS)):
+        first = ov.optimize_trajectory(*problem.arguments(), constraints=cons)
+        infos[name] = first
+        st, _ = first.at(off)
+        s1 = jax.tree_util.tree_map(lambda a: a[0], st)
+        s1 = s1.replace(velocity=s1.velocity + np.array([0.05, -0.05, 0.03]))
+        for mode, rti in (("k2", 2), ("converge", None)):
+            options = ov.MPCOptions(realtime_iterations=rti, constraints=cons)
+            planner = Replanner(vehicle, cam, weights, options, lean=True)
+
+            def call(planner=planner, s1=s1, first=first):
+                return planner.replan(s1, goal, features, horizon, first, off)
+
+            fns[f"{name}/{mode}"] = call
+    first = infos["constrained"]
+    print(
+        f"constrained cold plan: status {int(first.info.status)}, worst violation "
+        f"{float(first.info.max_violation):.2e} ({', '.join(type(c).__name__ for c in CONSTRAINTS)})"
+    )
+    t0 = time.perf_counter()
+    res = interleaved(fns, rounds)
+    print(f"(compile + {rounds} rounds: {time.perf_counter() - t0:.0f} s)")
+    print("| warm re-plan | unconstrained | constrained | ratio |")
+    print("|---|---|---|---|")
+    for mode, label in (("k2", "k = 2 real-time"), ("converge", "converged")):
+        a, b = res[f"free/{mode}"], res[f"constrained/{mode}"]
+        print(f"| {label} | {a * 1e3:.2f} ms | {b * 1e3:.2f} ms | {b / a:.2f}× |")
+
+
+def floor_rows() -> None:
+    problem = facade_problem(100, t_f=4.0)
+    times = np.linspace(0.0, 4.0, 2001)
+    print("| H | lowest z, unconstrained | lowest z, MinAltitude(0.5) | status | cost ratio |")
+    print("|---|---|---|---|---|")
+    for h in (0.01, 0.03, 0.1):
+        out = []
+        for cons in ((), (MinAltitude(0.5),)):
+            traj = ov.optimize_trajectory(
+                *problem.arguments(), weights=ov.Weights(image=h), constraints=cons
+            )
+            z = float(np.asarray(traj.at(times)[0].position[:, 2]).min())
+            out.append((z, traj))
+        (z0, t0_), (z1, t1) = out
+        ratio = float(t1.info.cost) / float(t0_.info.cost)
+        status = ov.planning.SolverStatus(int(t1.info.status)).name
+        print(f"| {h} | {z0:.3f} m | {z1:.3f} m | {status} | {ratio:.3f} |")
+
+
+def lane_change_rows(rounds: int, pc_rounds: int) -> None:
+    import control
+
+    obstacle = parity.OBSTACLE
+    times = np.linspace(0.0, parity.LANE_CHANGE.t_f, 2001)
+    ours = parity.solve_with_ovs_jax(obstacle=obstacle)
+    u, flat = parity.ovs_jax_inputs(ours, times)
+    t_ours = interleaved({"ours": lambda: parity.solve_with_ovs_jax(obstacle=obstacle)}, rounds)
+    theirs, t_theirs = None, []
+    for _ in range(pc_rounds):
+        t0 = time.perf_counter()
+        theirs = parity.solve_with_python_control(obstacle=obstacle)
+        t_theirs.append(time.perf_counter() - t0)
+        jax.block_until_ready(parity.solve_with_ovs_jax(obstacle=obstacle))  # interleave
+    x, uu = theirs.eval(times)
+    a, b = t_ours["ours"], statistics.median(t_theirs)
+    print(
+        f"python-control {control.__version__}; obstacle at {obstacle.center}, radius "
+        f"{obstacle.radius} m; {parity.LANE_CHANGE.num_segments + 1} time points"
+    )
+    print("| planner | median time | input cost | worst violation (2,001 points) |")
+    print("|---|---|---|---|")
+    print(
+        f"| ovs_jax (Cylinder, augmented Lagrangian) | {a * 1e3:.1f} ms | "
+        f"{parity.input_cost(u, times):.3e} | {parity.obstacle_violation(flat[:, 0]):.2e} m |"
+    )
+    print(
+        f"| python-control point_to_point (SLSQP) | {b:.2f} s | "
+        f"{parity.input_cost(uu.T, times):.3e} | {parity.obstacle_violation(x[:2].T):.2e} m |"
+    )
+    print(f"speed-up: {b / a:.0f}×; ovs_jax status {int(ours.info.status)}")
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--rounds", type=int, default=20, help="timed calls of each re-plan")
+    parser.add_argument("--pc-rounds", type=int, default=3, help="python-control solves")
+    parser.add_argument("--cores", type=int, default=1, help="pin to this many cores (0: all)")
+    args = parser.parse_args()
+    if args.cores > 0:
+        print(f"pinned to CPUs {ov.limit_cpu_cores(args.cores)}")
+    else:
+        print(f"all CPUs: {sorted(os.sched_getaffinity(0))}")
+    print(f"JAX {jax.__version__}, {jax.devices()}")
+    print("\n(a) warm re-plans, paper size")
+    replan_rows(args.rounds)
+    print("\n(b) lowest point of the facade plans, t_f = 4 s")
+    floor_rows()
+    print("\n(c) lane change with an obstacle")
+    lane_change_rows(args.rounds, args.pc_rounds)
+
+
+if __name__ == "__main__":
+    main()
