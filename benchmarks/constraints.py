@@ -86,7 +86,8 @@ def replan_rows(rounds: int) -> None:
     first = infos["constrained"]
     print(
         f"constrained cold plan: status {int(first.info.status)}, worst violation "
-        f"{float(first.info.max_violation):.2e} ({', '.join(type(c).__name__ for c in CONSTRAINTS)})"
+        f"{float(first.info.max_violation):.2e} "
+        f"({', '.join(type(c).__name__ for c in CONSTRAINTS)})"
     )
     t0 = time.perf_counter()
     res = interleaved(fns, rounds)
