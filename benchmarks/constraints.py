@@ -3,9 +3,9 @@
 (a) The warm MPC re-plan at paper size (n_k = 20, N = 64, M = 100 facade features;
     the previous plan shifted by 0.1 s, the state perturbed as by force noise) through
     prepared re-planners (``ovs_jax.simulation.Replanner``), without constraints and
-    with the ground (``MinAltitude(0.5)``), the field of view (``FieldOfView`` with
-    50 of the features required) and the quadrotor's control bounds (thrust 1.2–15 N,
-    tilt ≤ 60°), each warm-started from a plan of its own kind (the constrained one
+    with the ground (``MinAltitude(0.5)``), the ground and the quadrotor's control
+    bounds (thrust 1.2–15 N, tilt ≤ 60°), and those and the field of view
+    (``FieldOfView`` with 50 of the features required), each warm-started from a plan of its own kind (the constrained one
     with its multipliers): k = 2 real-time iterations (one augmented-Lagrangian update)
     and converged re-plans. Timed interleaved, call by call; medians and ratios.
 (b) The facade plans' lowest points (2,001 times) at H ∈ {0.01, 0.03, 0.1}, t_f = 4 s,
@@ -69,7 +69,13 @@ def replan_rows(rounds: int) -> None:
     features = ov.planning.Features(pts, pix, np.ones(len(pts)))
     off, horizon = 0.1, t_f - 0.1
     fns, infos = {}, {}
-    for name, cons in (("free", ()), ("constrained", CONSTRAINTS)):
+    sets = (
+        ("free", ()),
+        ("ground", CONSTRAINTS[:1]),
+        ("ground+bounds", (CONSTRAINTS[0], CONSTRAINTS[2])),
+        ("constrained", CONSTRAINTS),
+    )
+    for name, cons in sets:
         first = ov.optimize_trajectory(*problem.arguments(), constraints=cons)
         infos[name] = first
         st, _ = first.at(off)
@@ -92,11 +98,19 @@ def replan_rows(rounds: int) -> None:
     t0 = time.perf_counter()
     res = interleaved(fns, rounds)
     print(f"(compile + {rounds} rounds: {time.perf_counter() - t0:.0f} s)")
-    print("| warm re-plan | unconstrained | constrained | ratio |")
+    print("| warm re-plan | constraints | time | ratio to unconstrained |")
     print("|---|---|---|---|")
+    labels = {
+        "free": "none",
+        "ground": "ground",
+        "ground+bounds": "ground + control bounds",
+        "constrained": "ground + FOV + control bounds",
+    }
     for mode, label in (("k2", "k = 2 real-time"), ("converge", "converged")):
-        a, b = res[f"free/{mode}"], res[f"constrained/{mode}"]
-        print(f"| {label} | {a * 1e3:.2f} ms | {b * 1e3:.2f} ms | {b / a:.2f}× |")
+        a = res[f"free/{mode}"]
+        for name, text in labels.items():
+            b = res[f"{name}/{mode}"]
+            print(f"| {label} | {text} | {b * 1e3:.2f} ms | {b / a:.2f}× |")
 
 
 def floor_rows() -> None:

@@ -31,8 +31,10 @@ RESULT_SETS: dict[str, tuple[str, ...]] = {
     "sweep": ("sweep",),
     "sweep_clearance": ("sweep", "--clearance", "0.5"),
     "sweep_track": ("sweep", "--mode", "track"),
-    "sweep_car": ("sweep", "--vehicle", "car", "--fidelity", "ideal", "--seeds", "8"),
-    "sweep_car_rendered": ("sweep", "--vehicle", "car", "--tf", "5", "3"),
+    "sweep_car": (
+        "sweep", "--vehicle", "car", "--fidelity", "ideal", "--seeds", "8", "--control-bounds"
+    ),
+    "sweep_car_rendered": ("sweep", "--vehicle", "car", "--tf", "5", "3", "--control-bounds"),
     "iterations/k1": ("sweep", "--seeds", "4", "--iterations", "1"),
     "iterations/k2": ("sweep", "--seeds", "4", "--iterations", "2"),
     "iterations/k3": ("sweep", "--seeds", "4", "--iterations", "3"),
@@ -62,7 +64,8 @@ RESULT_SETS: dict[str, tuple[str, ...]] = {
 warm re-plan budget, the evidence for the rendered loop's default
 (``benchmarks/replan_iterations.py`` tabulates them). ``sweep_clearance`` and
 ``studies/tradeoff_clearance``: the default sweep and the trade-off study with a hard
-0.5 m ground clearance in every plan, beside the paper's unconstrained ones."""
+0.5 m ground clearance in every plan, beside the paper's unconstrained ones. The car's
+sweeps plan within its steering limit (``--control-bounds``)."""
 
 HEADLINE = "sweep"
 """The result set whose table the README shows."""

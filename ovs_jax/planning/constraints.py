@@ -378,12 +378,16 @@ class ControlBounds(HashableConstraint):
       tilt: ``()`` in (0, π/2], or None.
       speed: ``(2,)`` or None.
       steering: ``()`` in (0, π/2), or None.
+      steering_min_speed: [m/s] the steering bound applies where the speed exceeds
+        it (static; at a standstill the path does not define the steering angle:
+        the car sets it before it moves).
     """
 
     thrust: jax.Array | None = None
     tilt: float | jax.Array | None = None
     speed: jax.Array | None = None
     steering: float | jax.Array | None = None
+    steering_min_speed: float = dataclasses.field(default=0.1, metadata=dict(static=True))
 
     def __post_init__(self):
         for name, shape in (("thrust", (2,)), ("speed", (2,))):
@@ -436,7 +440,13 @@ class ControlBounds(HashableConstraint):
         if self.speed is not None:
             rows += [self.speed[0] - named.speed, named.speed - self.speed[1]]
         if self.steering is not None:
-            rows += [named.steering - self.steering, -named.steering - self.steering]
+            # at a standstill the path does not define the steering angle (the car
+            # sets it before it moves): bounded only above steering_min_speed
+            moving = named.speed > self.steering_min_speed
+            rows += [
+                jnp.where(moving, named.steering - self.steering, -1.0),
+                jnp.where(moving, -named.steering - self.steering, -1.0),
+            ]
         return jnp.stack([jnp.asarray(r, sample.flat.dtype).reshape(()) for r in rows])
 
     dense_rows = rows
