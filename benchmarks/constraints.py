@@ -5,9 +5,10 @@
     prepared re-planners (``ovs_jax.simulation.Replanner``), without constraints and
     with the ground (``MinAltitude(0.5)``), the ground and the quadrotor's control
     bounds (thrust 1.2–15 N, tilt ≤ 60°), and those and the field of view
-    (``FieldOfView`` with 50 of the features required), each warm-started from a plan of its own kind (the constrained one
-    with its multipliers): k = 2 real-time iterations (one augmented-Lagrangian update)
-    and converged re-plans. Timed interleaved, call by call; medians and ratios.
+    (``FieldOfView`` with 50 of the features required), each warm-started from a plan
+    of its own kind (the constrained one with its multipliers): k = 2 real-time
+    iterations (one augmented-Lagrangian update) and converged re-plans. Timed
+    interleaved, call by call; medians and ratios.
 (b) The facade plans' lowest points (2,001 times) at H ∈ {0.01, 0.03, 0.1}, t_f = 4 s,
     without and with ``MinAltitude(0.5)``.
 (c) python-control's kinematic-car lane change with one circular obstacle between
