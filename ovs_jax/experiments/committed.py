@@ -32,7 +32,14 @@ RESULT_SETS: dict[str, tuple[str, ...]] = {
     "sweep_clearance": ("sweep", "--clearance", "0.5"),
     "sweep_track": ("sweep", "--mode", "track"),
     "sweep_car": (
-        "sweep", "--vehicle", "car", "--fidelity", "ideal", "--seeds", "8", "--control-bounds"
+        "sweep",
+        "--vehicle",
+        "car",
+        "--fidelity",
+        "ideal",
+        "--seeds",
+        "8",
+        "--control-bounds",
     ),
     "sweep_car_rendered": ("sweep", "--vehicle", "car", "--tf", "5", "3", "--control-bounds"),
     "iterations/k1": ("sweep", "--seeds", "4", "--iterations", "1"),
