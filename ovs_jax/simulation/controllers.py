@@ -95,7 +95,7 @@ class MPCController(NamedTuple):
     def can_fly(self, carry):
         """A good plan exists (the first one or a later re-plan: only good ones replace
         the plan flown)."""
-        return plan_ok(carry[0])
+        return plan_ok(carry[0], self.options.flight_tolerance)
 
     def act(self, carry, state, frame, i, t, t_f, key, fixed, camera):
         """One frame at time ``t``: re-plan (warm, over ``max(t_f - t, min_horizon)``)
@@ -106,7 +106,7 @@ class MPCController(NamedTuple):
         plan, age = carry
         horizon = jnp.maximum(t_f - t, self.options.min_horizon)
         new = _plan(self.weights, self.options, fixed, frame, camera, state, horizon, plan, age)
-        ok = plan_ok(new) & frame.pose_ok
+        ok = plan_ok(new, self.options.flight_tolerance) & frame.pose_ok
         plan = tree_where(ok, new, plan)
         age = jnp.where(ok, 0.0, age)
         flight = execute_plan(state, plan, age, jax.random.fold_in(key, i), self.options)

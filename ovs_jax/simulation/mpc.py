@@ -271,17 +271,21 @@ def tree_where(cond, a, b):
     return jax.tree_util.tree_map(lambda x, y: jnp.where(cond, x, y), a, b)
 
 
-def plan_ok(plan: Trajectory):
+def plan_ok(plan: Trajectory, flight_tolerance=0.0):
     """The plan can be flown: the solve did not fail (status not NONFINITE, control
-    points finite) and the plan keeps the vehicle's control limits (status not
-    CONTROL_LIMITS, e.g. a car's steering limit) and its constraints (not INFEASIBLE):
-    ``()`` bool. A plan that is not ok is
+    points finite), the plan keeps the vehicle's control limits (status not
+    CONTROL_LIMITS, e.g. a car's steering limit) and its constraints (not INFEASIBLE,
+    unless its worst violation is at most ``flight_tolerance``, in the rows' units:
+    a millimetre below a floor is less than the tracking error, and refusing such a
+    plan would fly the last one open loop): ``()`` bool. A plan that is not ok is
     not flown; the previous one goes on."""
     status = plan.info.status
+    violation = plan.info.max_violation
+    within = jnp.asarray(True) if violation is None else violation <= flight_tolerance
     return (
         (status != SolverStatus.NONFINITE)
         & (status != SolverStatus.CONTROL_LIMITS)
-        & (status != SolverStatus.INFEASIBLE)
+        & ((status != SolverStatus.INFEASIBLE) | within)
         & jnp.all(jnp.isfinite(plan.control_points))
     )
 

@@ -82,6 +82,13 @@ class MPCOptions:
         augmented-Lagrangian update. A plan that ends INFEASIBLE is not flown (the
         loop keeps the last plan, as for any re-plan that is not ok).
       constraint_options: their :class:`~ovs_jax.planning.ConstraintOptions`.
+      flight_tolerance: an INFEASIBLE re-plan whose worst violation is at most this
+        (in the rows' units: m, px, N, rad) is still flown. A real-time re-plan makes
+        one multiplier update and often ends a fraction of a millimetre outside; not
+        flying it would fly the previous plan open loop (its feedforward controls
+        under the force noise), which in the ideal trade-off study took the vehicle
+        from 0.5 m down to 0.12 m. Default 0.01 (a centimetre under the tracking
+        error of the force noise).
     """
 
     replan_period: float = 0.1
@@ -103,6 +110,7 @@ class MPCOptions:
     warm_image_precision: str = "float32"
     constraints: tuple = ()
     constraint_options: ConstraintOptions = ConstraintOptions()
+    flight_tolerance: float = 0.01
 
     def __post_init__(self):
         for name in (
@@ -128,6 +136,7 @@ class MPCOptions:
         if self.realtime_iterations is not None:
             check_int(self.realtime_iterations, "MPCOptions.realtime_iterations", minimum=0)
         check_image_precision(self.warm_image_precision, "MPCOptions.warm_image_precision")
+        check_positive(self.flight_tolerance, "MPCOptions.flight_tolerance", allow_zero=True)
         if not isinstance(self.constraints, tuple):
             object.__setattr__(self, "constraints", tuple(self.constraints))
         for c in self.constraints:
@@ -147,11 +156,12 @@ class MPCOptions:
         out = {
             f.name: getattr(self, f.name)
             for f in dataclasses.fields(self)
-            if f.name not in ("constraints", "constraint_options")
+            if f.name not in ("constraints", "constraint_options", "flight_tolerance")
         }
         if self.constraints:
             out["constraints"] = [constraint_to_dict(c) for c in self.constraints]
             out["constraint_options"] = dataclasses.asdict(self.constraint_options)
+            out["flight_tolerance"] = self.flight_tolerance
         return out
 
     @classmethod

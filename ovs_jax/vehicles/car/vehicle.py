@@ -348,9 +348,11 @@ class Car:
 
     def plan_feasible(self, flat):
         """Whether flat samples ``(K, 4, 2)`` respect the steering limit (0.01 rad slack:
-        the limit is a soft penalty in the cost): ``()``."""
-        steering = fl.flat_components(flat, self.wheelbase)[3]
-        return jnp.all(jnp.abs(steering) <= self.max_steering + 1e-2)
+        the limit is a soft penalty in the cost) wherever the car moves faster than
+        0.1 m/s (at a standstill the path does not define the steering angle: the car
+        sets it before it moves, as ``ControlBounds.steering_min_speed``): ``()``."""
+        speed, _, _, steering, _ = fl.flat_components(flat, self.wheelbase)
+        return jnp.all((jnp.abs(steering) <= self.max_steering + 1e-2) | (speed <= 0.1))
 
     def step(self, state: State, stage_controls, dt, force=None) -> State:
         """One RK4 step of the bicycle model with controls ``(3, 2)`` at t, t + dt/2,
