@@ -88,7 +88,10 @@ class MPCOptions:
         flying it would fly the previous plan open loop (its feedforward controls
         under the force noise), which in the ideal trade-off study took the vehicle
         from 0.5 m down to 0.12 m. Default 0.01 (a centimetre under the tracking
-        error of the force noise).
+        error of the force noise). The rendered loop (converged re-plans,
+        :meth:`for_fidelity`) uses 0: a converged re-plan that ends INFEASIBLE has
+        spent its outer passes at large penalties and can be wild elsewhere (one
+        flown at 0.01 diverged).
     """
 
     replan_period: float = 0.1
@@ -178,11 +181,12 @@ class MPCOptions:
     def for_fidelity(cls, fidelity: str, **changes) -> MPCOptions:
         """The default options of a fidelity's loop, with ``changes``: ``"ideal"``
         re-plans with 2 real-time iterations, ``"rendered"`` (and the tracking loop)
-        to convergence (``realtime_iterations=None``; see the attribute)."""
+        to convergence (``realtime_iterations=None``; see the attribute) and flies no
+        INFEASIBLE re-plan (``flight_tolerance=0``)."""
         if fidelity not in ("ideal", "rendered"):
             raise ValueError(f"fidelity must be 'ideal' or 'rendered', got {fidelity!r}")
         if fidelity == "rendered":
-            changes = {"realtime_iterations": None, **changes}
+            changes = {"realtime_iterations": None, "flight_tolerance": 0.0, **changes}
         return cls(**changes)
 
     @property
