@@ -225,3 +225,24 @@ def test_loop_options_carry_constraints_through_json():
     again = MPCOptions.from_dict(opts.to_dict())
     assert again == opts
     assert "constraints" not in MPCOptions().to_dict()  # the paper's options read as before
+
+
+def test_the_loop_flies_an_infeasible_plan_only_within_its_flight_tolerance(floor_plans):
+    from ovs_jax.simulation.mpc import plan_ok
+
+    _, floor = floor_plans
+
+    def infeasible(violation):
+        info = dataclasses.replace(
+            floor.info,
+            status=jnp.asarray(SolverStatus.INFEASIBLE, jnp.int32),
+            max_violation=jnp.asarray(violation),
+        )
+        return dataclasses.replace(floor, info=info)
+
+    assert bool(plan_ok(floor))
+    assert not bool(plan_ok(infeasible(1e-3)))
+    assert bool(plan_ok(infeasible(1e-3), 0.01))
+    assert not bool(plan_ok(infeasible(0.1), 0.01))
+    assert MPCOptions.for_fidelity("ideal").flight_tolerance == 0.01
+    assert MPCOptions.for_fidelity("rendered").flight_tolerance == 0.0
