@@ -104,8 +104,9 @@ def _clearance_argument(parser) -> None:
     parser.add_argument(
         "--control-bounds",
         action="store_true",
-        help="plan within the vehicle's own control limits as hard constraints (its "
-        "control_bounds(): the car's steering angle; the quadrotor's thrust range and tilt)",
+        help="plan within the vehicle's own control limits as hard constraints "
+        "(ovs_jax.planning.constraints.vehicle_control_bounds: the car's steering angle; "
+        "the quadrotor's thrust range and tilt)",
     )
 
 

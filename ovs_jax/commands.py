@@ -31,7 +31,7 @@ from .experiments.sweep import (
 )
 from .geometry.camera import Camera
 from .geometry.rotations import rotation_from_rpy
-from .planning.constraints import MinAltitude
+from .planning.constraints import MinAltitude, vehicle_control_bounds
 from .planning.optimize import optimize_trajectory
 from .planning.research import tune_weights
 from .planning.solver import SolverStatus
@@ -254,13 +254,7 @@ def _constraint_changes(args) -> dict:
     if getattr(args, "clearance", None) is not None:
         constraints.append(MinAltitude(args.clearance))
     if getattr(args, "control_bounds", False):
-        vehicle = Scenario.for_vehicle(args.vehicle).vehicle
-        bounds = getattr(vehicle, "control_bounds", None)
-        if bounds is None:
-            raise ValueError(
-                f"--control-bounds: the vehicle {args.vehicle!r} has no control_bounds()"
-            )
-        constraints.append(bounds())
+        constraints.append(vehicle_control_bounds(Scenario.for_vehicle(args.vehicle).vehicle))
     return {"constraints": tuple(constraints)} if constraints else {}
 
 

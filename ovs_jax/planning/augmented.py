@@ -31,8 +31,15 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
+from ..validation import is_concrete
 from . import bezier as bz
-from .constraints import ConstraintOptions, ConstraintSample, hull_rows, sample_rows
+from .constraints import (
+    ConstraintOptions,
+    ConstraintSample,
+    constraint_name,
+    hull_rows,
+    sample_rows,
+)
 from .solver import GaussNewton, SolverInfo, SolverStatus, structured_problem
 
 __all__ = [
@@ -400,8 +407,6 @@ def check_boundary_constraints(problem, config) -> None:
     points. ``ValueError`` naming the constraint, the end and the violation. Runs on
     concrete, unbatched problems only (a batch, or a problem being traced, is checked
     by the solve's status instead)."""
-    from ..validation import is_concrete
-
     leaves = jax.tree_util.tree_leaves(
         (problem.start, problem.goal, problem.start_derivatives, problem.constraints)
     )
@@ -425,8 +430,6 @@ def check_boundary_constraints(problem, config) -> None:
             fn = getattr(c, "dense_rows", None) or c.rows
             g = jnp.asarray(fn(sample))
             if g.size and float(jnp.max(g)) > tol:
-                from .constraints import constraint_name
-
                 raise ValueError(
                     f"{constraint_name(c)} is violated at the {end} by {float(jnp.max(g)):.4g} "
                     f"(rows g <= 0): no plan can meet it, the {end} is fixed"

@@ -50,6 +50,7 @@ __all__ = [
     "check_constraints",
     "hull_rows",
     "sample_rows",
+    "vehicle_control_bounds",
 ]
 
 
@@ -523,38 +524,22 @@ def hull_rows(constraints: tuple, control_points, num_fixed: int = 0):
     return jnp.concatenate(parts) if parts else jnp.zeros((0,), control_points.dtype)
 
 
-def row_names(constraints: tuple, sample: ConstraintSample) -> tuple:
-    """The constraint name of every sample row, then of every hull row (for messages)."""
-    names = []
-    for c in constraints:
-        names += [constraint_name(c)] * int(np.size(jax.eval_shape(c.rows, sample)))
-    return tuple(names)
-
-
-def constraint_to_dict(constraint) -> dict:
-    """A JSON-able description of a constraint: ``{"type": "MinAltitude", "height":
-    0.5, ...}`` (built-in types by name, others as ``"package.module:ClassName"``)."""
-    cls = type(constraint)
-    name = cls.__name__ if cls in BUILT_IN else f"{cls.__module__}:{cls.__qualname__}"
-    out = {"type": name}
-    for f in dataclasses.fields(constraint):
-        value = getattr(constraint, f.name)
-        out[f.name] = None if value is None else np.asarray(value).tolist()
-    return out
-
-
-def constraint_from_dict(spec: dict):
-    """Inverse of :func:`constraint_to_dict`."""
-    spec = dict(spec)
-    name = spec.pop("type")
-    by_name = {c.__name__: c for c in BUILT_IN}
-    if name in by_name:
-        cls = by_name[name]
-    else:
-        import importlib
-
-        module, _, qualname = name.partition(":")
-        cls = getattr(importlib.import_module(module), qualname, None)
-        if not isinstance(cls, type):
-            raise ValueError(f"constraint type {name!r} not found")
-    return cls(**spec)
+def vehicle_control_bounds(vehicle) -> ControlBounds:
+    """The vehicle's own limits as a :class:`ControlBounds` (``--control-bounds``): its
+    ``control_bounds()`` if it has one; a car (``max_steering``): its steering limit; a
+    vehicle with a thrust: its default weights' thrust range and a 60° tilt.
+    ``ValueError`` for a vehicle with none of these."""
+    own = getattr(vehicle, "control_bounds", None)
+    if callable(own):
+        return own()
+    if hasattr(vehicle, "max_steering"):
+        return ControlBounds(steering=float(vehicle.max_steering))
+    named = vehicle.named_controls(jnp.zeros((1, vehicle.num_controls)))
+    bounds = getattr(vehicle.default_weights(), "thrust_bounds", None)
+    if hasattr(named, "thrust") and bounds is not None:
+        low, high = np.asarray(bounds, float).tolist()
+        return ControlBounds(thrust=(low, high), tilt=math.pi / 3)
+    raise ValueError(
+        f"{type(vehicle).__name__} has no control limits to bound: give it a "
+        "control_bounds() -> ovs_jax.planning.ControlBounds"
+    )

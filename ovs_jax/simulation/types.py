@@ -13,7 +13,8 @@ import numpy as np
 from ..geometry.camera import Camera
 from ..perception.landmarks import Landmarks
 from ..planning.bezier import BezierSpec
-from ..planning.constraints import ConstraintOptions, constraint_from_dict, constraint_to_dict
+from ..planning.constraint_io import constraint_from_dict, constraint_to_dict
+from ..planning.constraints import ConstraintOptions
 from ..planning.problem import PlannerConfig, check_image_precision
 from ..planning.solver import SolverOptions
 from ..planning.trajectory import Trajectory

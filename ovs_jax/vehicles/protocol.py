@@ -217,7 +217,10 @@ def check_vehicle_shapes(vehicle, weights, start) -> None:
     rows = shapes(lambda f: vehicle.cost_rows(f, weights, jnp.zeros(3), jnp.eye(3)), flat)
     if not isinstance(rows, tuple) or any(r != () for r in rows):
         raise ValueError(f"{name}.cost_rows must return a tuple of scalars, got shapes {rows}")
-    check_cost_structure(vehicle, weights)
+    # concrete even when the first solve of this vehicle type is being traced (inside
+    # jax.jit or jax.grad the checks' jnp operations would otherwise be staged)
+    with jax.ensure_compile_time_eval():
+        check_cost_structure(vehicle, weights)
     _SHAPES_CHECKED.add(key)
 
 

@@ -338,14 +338,6 @@ class Car:
         if self.boundary_order == 2 and speed <= 1e-3:
             raise ValueError("Car.boundary_order = 2 cannot start at rest: use b = 3")
 
-    def control_bounds(self):
-        """The car's own limit as a hard constraint: ``ControlBounds(steering=φ_max)``
-        (``ovs sweep --control-bounds``; the loop then solves a re-plan within it
-        instead of refusing it as CONTROL_LIMITS)."""
-        from ...planning.constraints import ControlBounds
-
-        return ControlBounds(steering=float(self.max_steering))
-
     def plan_feasible(self, flat):
         """Whether flat samples ``(K, 4, 2)`` respect the steering limit (0.01 rad slack:
         the limit is a soft penalty in the cost) wherever the car moves faster than

@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import math
 from typing import ClassVar, NamedTuple
 
 import jax
@@ -214,15 +213,6 @@ class Quadrotor:
     plans ask for (their largest thrust is below 3 m|g|), so that only plans no
     quadrotor of this mass can fly (e.g. t_f = 1e-6 s: 3.1e13 N) are refused. Hard
     limits of your own go in :class:`~ovs_jax.planning.ControlBounds`."""
-
-    def control_bounds(self):
-        """The quadrotor's own limits as a hard constraint: the default weights' thrust
-        range (T_min, T_max) = (1.2, 15) N (which the cost also penalizes) and a tilt
-        of at most 60°: ``ControlBounds(thrust=(1.2, 15), tilt=π/3)``."""
-        from ...planning.constraints import ControlBounds
-
-        bounds = np.asarray(self.default_weights().thrust_bounds, float)
-        return ControlBounds(thrust=tuple(bounds.tolist()), tilt=math.pi / 3)
 
     def plan_feasible(self, flat):
         """Whether flat samples ``(K, 5, 4)`` give a finite plan whose thrust stays
