@@ -27,7 +27,6 @@ from __future__ import annotations
 
 import argparse
 import math
-import os
 import statistics
 import time
 
@@ -40,6 +39,7 @@ import ovs_jax as ov  # noqa: E402
 from ovs_jax.experiments import parity  # noqa: E402
 from ovs_jax.experiments.problems import facade_problem  # noqa: E402
 from ovs_jax.planning import ControlBounds, FieldOfView, MinAltitude  # noqa: E402
+from ovs_jax.runtime import pin_for_benchmark  # noqa: E402
 from ovs_jax.simulation import Replanner  # noqa: E402
 
 CONSTRAINTS = (
@@ -172,10 +172,7 @@ def main():
     parser.add_argument("--pc-rounds", type=int, default=3, help="python-control solves")
     parser.add_argument("--cores", type=int, default=1, help="pin to this many cores (0: all)")
     args = parser.parse_args()
-    if args.cores > 0:
-        print(f"pinned to CPUs {ov.limit_cpu_cores(args.cores)}")
-    else:
-        print(f"all CPUs: {sorted(os.sched_getaffinity(0))}")
+    print(pin_for_benchmark(args.cores))
     print(f"JAX {jax.__version__}, {jax.devices()}")
     print("\n(a) warm re-plans, paper size")
     replan_rows(args.rounds)

@@ -20,7 +20,6 @@ Run:  python benchmarks/flatsys_parity.py [--rounds 3] [--cores 1]
 from __future__ import annotations
 
 import argparse
-import os
 import statistics
 import time
 
@@ -31,6 +30,7 @@ import numpy as np  # noqa: E402
 
 import ovs_jax as ov  # noqa: E402
 from ovs_jax.experiments import parity  # noqa: E402
+from ovs_jax.runtime import pin_for_benchmark  # noqa: E402
 
 
 def main():
@@ -38,10 +38,7 @@ def main():
     parser.add_argument("--rounds", type=int, default=3, help="timed solves of each")
     parser.add_argument("--cores", type=int, default=1, help="pin to this many cores (0: all)")
     args = parser.parse_args()
-    if args.cores > 0:
-        print(f"pinned to CPUs {ov.limit_cpu_cores(args.cores)}")
-    else:
-        print(f"all CPUs: {sorted(os.sched_getaffinity(0))}")
+    print(pin_for_benchmark(args.cores))
     import control
 
     problem = parity.LANE_CHANGE

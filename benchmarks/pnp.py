@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import argparse
 import math
-import os
 import statistics
 import sys
 import time
@@ -34,6 +33,7 @@ import cv2  # noqa: E402
 import numpy as np  # noqa: E402
 
 import ovs_jax as ov  # noqa: E402
+from ovs_jax.runtime import pin_for_benchmark  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tests" / "perception"))
 from test_pnp import synthetic  # noqa: E402
@@ -73,10 +73,7 @@ def main():
     parser.add_argument("--trials", type=int, default=100)
     parser.add_argument("--cores", type=int, default=1, help="pin to this many cores (0: all)")
     args = parser.parse_args()
-    if args.cores > 0:
-        print(f"pinned to CPUs {ov.limit_cpu_cores(args.cores)}")
-    else:
-        print(f"all CPUs: {sorted(os.sched_getaffinity(0))}")
+    print(pin_for_benchmark(args.cores))
     print(f"{'N':>5} {'out%':>5} {'noise':>5} | {'ovs_jax 4-DoF':^34} | {'OpenCV 6-DoF':^34}")
     print(
         f"{'':>17} | {'pos cm':>8} {'yaw °':>7} {'succ':>5} {'ms':>7} | "

@@ -44,7 +44,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import os
 import statistics
 import time
 
@@ -59,6 +58,7 @@ from ovs_jax.experiments.problems import facade_problem  # noqa: E402
 from ovs_jax.planning.discretization import discretize  # noqa: E402
 from ovs_jax.planning.least_squares import cost as ls_cost  # noqa: E402
 from ovs_jax.planning.least_squares import residual  # noqa: E402
+from ovs_jax.runtime import pin_for_benchmark  # noqa: E402
 from ovs_jax.simulation import Replanner  # noqa: E402
 from ovs_jax.simulation.mpc import ReplanInputs, mpc_problem  # noqa: E402
 from ovs_jax.vehicles import StartDerivatives  # noqa: E402
@@ -94,10 +94,7 @@ def main():
     parser.add_argument("--repeats", type=int, default=30)
     parser.add_argument("--cores", type=int, default=1, help="pin to this many cores (0: all)")
     args = parser.parse_args()
-    if args.cores > 0:
-        print(f"pinned to CPUs {ov.limit_cpu_cores(args.cores)}")
-    else:
-        print(f"all CPUs: {sorted(os.sched_getaffinity(0))}")
+    print(pin_for_benchmark(args.cores))
     m = 100
     problem = facade_problem(m)  # the shared problem of the tests and `ovs demo`
     start, goal, pts, pix, cam, t_f = problem.arguments()

@@ -32,6 +32,7 @@ __all__ = [
     "interrupt_exits",
     "limit_cpu_cores",
     "pin_to_cpus",
+    "pin_for_benchmark",
     "prepare_worker",
 ]
 
@@ -43,6 +44,15 @@ def _jax_backends_started() -> bool:
         return False
     started = getattr(xla_bridge, "backends_are_initialized", None)
     return bool(started()) if started is not None else False
+
+
+def pin_for_benchmark(num_cores: int) -> str:
+    """A benchmark's ``--cores N``: pin this process to ``num_cores`` CPUs
+    (:func:`limit_cpu_cores`) when it is ≥ 1, keep them all when it is 0; returns the
+    line that reports which (``"pinned to CPUs [0]"``, ``"all CPUs: [0, 1]"``)."""
+    if num_cores > 0:
+        return f"pinned to CPUs {limit_cpu_cores(num_cores)}"
+    return f"all CPUs: {available_cpus()}"
 
 
 def limit_cpu_cores(num_cores: int) -> list[int]:
