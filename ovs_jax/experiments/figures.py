@@ -261,7 +261,8 @@ def clearance_table(paper_json, clearance_json) -> str:
     """The README's side-by-side table (Markdown): per final time, OVS in the paper's
     configuration (``paper_json``, the default sweep) and with the hard ground
     clearance (``clearance_json``): average image error, the lowest flown altitude and
-    the RMS thrust and torque (mean over seeds; *Failure* where every seed failed)."""
+    the RMS thrust (mean over seeds; *Failure* where every seed failed; the torques are
+    in the sets' ``table.md``)."""
     docs = [json.loads(Path(p).read_text(encoding="utf-8")) for p in (paper_json, clearance_json)]
     height = docs[1]["settings"]["options"]["constraints"][0]["height"]
     names = ("paper", f"{height:g} m floor")
@@ -269,7 +270,6 @@ def clearance_table(paper_json, clearance_json) -> str:
         ("avg px", "avg_pixel_error", 1),
         ("lowest z (m)", "min_altitude", 2),
         ("RMS T (N)", "rms_thrust", 3),
-        ("RMS τ (N·m)", "rms_torque", 4),
     )
     head = ["t_f (s)", "s_nom (m/s)"] + [f"{t}, {n}" for t, _, _ in columns for n in names]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
@@ -283,9 +283,8 @@ def clearance_table(paper_json, clearance_json) -> str:
     commits = [((d.get("provenance") or {}).get("commit") or "")[:7] for d in docs]
     lines.append("")
     lines.append(
-        f"<sub>OVS only. From `docs/{HEADLINE}/results.json` (commit {commits[0]}) and "
-        f"`docs/{CLEARANCE}/results.json` (commit {commits[1]}), written by "
-        "`ovs regenerate`.</sub>"
+        f"<sub>OVS. From `docs/{HEADLINE}` ({commits[0]}) and `docs/{CLEARANCE}` "
+        f"({commits[1]}), written by `ovs regenerate`.</sub>"
     )
     return "\n".join(lines)
 
