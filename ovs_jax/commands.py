@@ -266,6 +266,7 @@ def study(args: argparse.Namespace) -> int:
     methods = None if args.methods is None else tuple(args.methods)
     num_trials = len(tfs) * len(study_methods(args.name, methods, args.vehicle)) * args.seeds
     out = args.out or f"study_{args.name}"
+    changes = _constraint_changes(args)  # without them the study keeps its defaults
     rows = run_study(
         args.name,
         out,
@@ -283,11 +284,7 @@ def study(args: argparse.Namespace) -> int:
         batch_size=args.batch_size,
         devices=args.devices,
         workers=_sweep_workers(args, num_trials),
-        **(
-            {"options": MPCOptions.for_fidelity(args.fidelity, **_constraint_changes(args))}
-            if _constraint_changes(args)
-            else {}
-        ),
+        **({"options": MPCOptions.for_fidelity(args.fidelity, **changes)} if changes else {}),
     )
     print(
         f"{len(rows)} trials; wrote {out}/results.json, table.md, success_rate.png, "

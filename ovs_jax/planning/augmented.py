@@ -197,8 +197,7 @@ def augmented_problem(disc, rows: ConstraintRows, mult: Multipliers, config, bac
     """The :class:`~ovs_jax.planning.solver.StructuredProblem` of the inner solve at
     fixed multipliers (see the module docstring)."""
     gram_dtype = config.gram_dtype
-    num_samples = disc.offset.shape[0]
-
+    has_sample_rows = sum(rows.sample_sizes) > 0
     row_backoff = backoff + per_row(rows.sample_sizes, mult.tightening)
 
     def al_sample(flat, k):
@@ -208,7 +207,7 @@ def augmented_problem(disc, rows: ConstraintRows, mult: Multipliers, config, bac
 
     def sample_normal(flat, k):
         cost, grad, hess = disc.normal(flat, k, gram_dtype=gram_dtype)
-        if rows.sample_sizes and sum(rows.sample_sizes) > 0:
+        if has_sample_rows:
             _, r, w = al_sample(flat, k)
             jac = jax.jacfwd(rows.sample)(flat).reshape(r.shape[0], -1) * w[:, None]
             cost = cost + 0.5 * jnp.sum(r * r)
@@ -218,14 +217,14 @@ def augmented_problem(disc, rows: ConstraintRows, mult: Multipliers, config, bac
 
     def sample_cost(flat, k):
         cost = disc.sample_cost(flat, k)
-        if sum(rows.sample_sizes) > 0:
+        if has_sample_rows:
             _, r, _ = al_sample(flat, k)
             cost = cost + 0.5 * jnp.sum(r * r)
         return cost
 
     def sample_residual(flat, k):
         base = disc.residual(flat, k)
-        if sum(rows.sample_sizes) == 0:
+        if not has_sample_rows:
             return base
         return jnp.concatenate([base, al_sample(flat, k)[1]])
 
@@ -238,7 +237,6 @@ def augmented_problem(disc, rows: ConstraintRows, mult: Multipliers, config, bac
             jac = jax.jacfwd(rows.hull)(s).reshape(g.shape[0], -1) * w[:, None]
             return 0.5 * jnp.sum(r * r), jac.T @ r, jac.T @ jac
 
-    del num_samples
     return structured_problem(
         sample_residual,
         disc.unit_basis,
@@ -427,8 +425,7 @@ def check_boundary_constraints(problem, config) -> None:
     for end, flat in (("start", padded(y0)), ("goal", padded(goal.flat))):
         sample = constraint_sample(problem, flat)
         for c in problem.constraints:
-            fn = getattr(c, "dense_rows", None) or c.rows
-            g = jnp.asarray(fn(sample))
+            g = sample_rows((c,), sample, dense=True)
             if g.size and float(jnp.max(g)) > tol:
                 raise ValueError(
                     f"{constraint_name(c)} is violated at the {end} by {float(jnp.max(g)):.4g} "

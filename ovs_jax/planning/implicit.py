@@ -173,15 +173,6 @@ def _augmented(config: PlannerConfig, problem: PlanningProblem):
     return disc, rows, s, info, mult
 
 
-def _lagrangian_terms(s, problem: PlanningProblem, config: PlannerConfig):
-    """``(J, g_sample (K, c), g_hull (h,))`` at S for ``problem`` (discretized inside,
-    so that their derivatives in θ include the boundary conditions')."""
-    disc = discretize(problem, config)
-    rows = constraint_rows(problem, disc, config.spec)
-    g_s = jax.vmap(rows.sample)(disc.flats(s))
-    return disc.cost(s), g_s, rows.hull(s)
-
-
 def _active(mult: Multipliers):
     """The active rows: positive multipliers (the exempt rows at t = 0 have none)."""
     return mult.sample > 0, mult.hull > 0
@@ -209,31 +200,40 @@ def _kkt_solve(hess, jac, rhs_s, rhs_g):
     return v, w
 
 
-def _constrained_hessian_and_jacobian(s, problem, config, mult):
-    """The Lagrangian's exact Hessian ``(n, n)`` at S and the active rows' Jacobian
-    ``(R, n)`` (sample rows then hull rows; inactive rows zero)."""
-    disc = discretize(problem, config)
+def _cost_and_active_rows(w, problem, config, mult, disc=None):
+    """``(J(W), the active rows (R,), their multipliers (R,))`` at weights W: the sample
+    rows then the hull rows, the inactive ones (ν = 0) zeroed. ``problem`` is
+    discretized inside unless ``disc`` is given, so that derivatives in θ include the
+    boundary conditions'. The Lagrangian is ``J + ν · rows``."""
+    disc = discretize(problem, config) if disc is None else disc
     rows = constraint_rows(problem, disc, config.spec)
     on_s, on_h = _active(mult)
+    g_s = jax.vmap(rows.sample)(disc.flats(w))
+    active = jnp.concatenate(
+        [jnp.where(on_s, g_s, 0.0).reshape(-1), jnp.where(on_h, rows.hull(w), 0.0)]
+    )
+    nu = jnp.concatenate(
+        [jnp.where(on_s, mult.sample, 0.0).reshape(-1), jnp.where(on_h, mult.hull, 0.0)]
+    )
+    return disc.cost(w), active, nu
 
-    def lagrangian(w):
-        g_s = jax.vmap(rows.sample)(disc.flats(w))
-        return (
-            disc.cost(w)
-            + jnp.sum(jnp.where(on_s, mult.sample, 0.0) * g_s)
-            + jnp.sum(jnp.where(on_h, mult.hull, 0.0) * rows.hull(w))
-        )
 
-    def active_rows(w):
-        g_s = jax.vmap(rows.sample)(disc.flats(w))
-        return jnp.concatenate(
-            [jnp.where(on_s, g_s, 0.0).reshape(-1), jnp.where(on_h, rows.hull(w), 0.0)]
-        )
+def _lagrangian(w, problem, config, mult, disc=None):
+    """``L = J + Σ_A ν g`` at weights W (see :func:`_cost_and_active_rows`)."""
+    cost, active, nu = _cost_and_active_rows(w, problem, config, mult, disc)
+    return cost + jnp.dot(nu, active)
 
+
+def _constrained_hessian_and_jacobian(s, problem, config, mult):
+    """The Lagrangian's exact Hessian ``(n, n)`` at S and the active rows' Jacobian
+    ``(R, n)`` (sample rows then hull rows; inactive rows zero), with the
+    discretization built once outside the differentiation."""
+    disc = discretize(problem, config)
     n = s.size
-    hess = jax.hessian(lagrangian)(s).reshape(n, n)
-    jac = jax.jacfwd(active_rows)(s).reshape(-1, n)
-    return 0.5 * (hess + hess.T), jac
+    hess = jax.hessian(lambda w: _lagrangian(w, problem, config, mult, disc))(s)
+    jac = jax.jacfwd(lambda w: _cost_and_active_rows(w, problem, config, mult, disc)[1])(s)
+    hess = hess.reshape(n, n)
+    return 0.5 * (hess + hess.T), jac.reshape(-1, n)
 
 
 @functools.partial(jax.custom_vjp, nondiff_argnums=(0,))
@@ -267,29 +267,14 @@ def _constrained_bwd(config, residuals, cotangents):
     s_bar = cotangents[0]
     hess, jac = _constrained_hessian_and_jacobian(s, problem, config, mult)
     v, w = _kkt_solve(hess, jac, s_bar.reshape(s.size), jnp.zeros(jac.shape[0], s.dtype))
-    on_s, on_h = _active(mult)
-    k_s = mult.sample.size
 
     def stationarity_and_rows(p):
-        grad_l = jax.grad(lambda x: _lagrangian_value(x, p, config, mult, on_s, on_h))(s)
-        _, g_s, g_h = _lagrangian_terms(s, p, config)
-        rows = jnp.concatenate([jnp.where(on_s, g_s, 0.0).reshape(-1), jnp.where(on_h, g_h, 0.0)])
-        return grad_l, rows
+        grad_l = jax.grad(lambda x: _lagrangian(x, p, config, mult))(s)
+        return grad_l, _cost_and_active_rows(s, p, config, mult)[1]
 
     _, vjp = jax.vjp(stationarity_and_rows, problem)
     (problem_bar,) = vjp((-v.reshape(s.shape), -w))
-    del k_s
     return (problem_bar,)
-
-
-def _lagrangian_value(s, problem, config, mult, on_s, on_h):
-    """``L = J + Σ_A ν g`` at S for ``problem``."""
-    cost, g_s, g_h = _lagrangian_terms(s, problem, config)
-    return (
-        cost
-        + jnp.sum(jnp.where(on_s, mult.sample, 0.0) * g_s)
-        + jnp.sum(jnp.where(on_h, mult.hull, 0.0) * g_h)
-    )
 
 
 optimal_constrained_weights.defvjp(_constrained_fwd, _constrained_bwd)
