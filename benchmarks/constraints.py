@@ -4,11 +4,12 @@
     the previous plan shifted by 0.1 s, the state perturbed as by force noise) through
     prepared re-planners (``ovs_jax.simulation.Replanner``), without constraints and
     with the ground (``MinAltitude(0.5)``), the ground and the quadrotor's control
-    bounds (thrust 1.2–15 N, tilt ≤ 60°), and those and the field of view
-    (``FieldOfView`` with 50 of the features required), each warm-started from a plan
-    of its own kind (the constrained one with its multipliers): k = 2 real-time
-    iterations (one augmented-Lagrangian update) and converged re-plans. Timed
-    interleaved, call by call; medians and ratios.
+    bounds (thrust 1.2–15 N, tilt ≤ 60°), and those and the field of view, each
+    warm-started from a plan of its own kind (the constrained one with its
+    multipliers): k = 2 real-time iterations (one augmented-Lagrangian update) and
+    converged re-plans; at t_f = 4 s with every feature kept in view
+    (``FieldOfView()``), at t_f = 3 s with 50 of the 100 (no 3 s plan keeps them all).
+    Timed interleaved, call by call; medians and ratios.
 (b) The facade plans' lowest points (2,001 times) at H ∈ {0.01, 0.03, 0.1}, t_f = 4 s,
     without and with ``MinAltitude(0.5)``.
 (c) python-control's kinematic-car lane change with one circular obstacle between
@@ -42,11 +43,11 @@ from ovs_jax.planning import ControlBounds, FieldOfView, MinAltitude  # noqa: E4
 from ovs_jax.runtime import pin_for_benchmark  # noqa: E402
 from ovs_jax.simulation import Replanner  # noqa: E402
 
-CONSTRAINTS = (
-    MinAltitude(0.5),
-    FieldOfView(0.0, min_features=50),
-    ControlBounds(thrust=(1.2, 15.0), tilt=math.pi / 3),
-)
+GROUND = MinAltitude(0.5)
+BOUNDS = ControlBounds(thrust=(1.2, 15.0), tilt=math.pi / 3)
+FOV_ALL = FieldOfView(0.0)  # feasible at t_f = 4 s (at 3 s no plan keeps every feature)
+FOV_K = FieldOfView(0.0, min_features=50)
+OFFSET = 0.1  # [s] flown on the previous plan
 
 
 def interleaved(fns: dict, rounds: int) -> dict:
@@ -63,55 +64,54 @@ def interleaved(fns: dict, rounds: int) -> dict:
 
 
 def replan_rows(rounds: int) -> None:
-    problem = facade_problem(100)
-    start, goal, pts, pix, cam, t_f = problem.arguments()
-    vehicle = ov.vehicles.default_vehicle()
-    weights = ov.Weights()
-    features = ov.planning.Features(pts, pix, np.ones(len(pts)))
-    off, horizon = 0.1, t_f - 0.1
-    fns, infos = {}, {}
-    sets = (
-        ("free", ()),
-        ("ground", CONSTRAINTS[:1]),
-        ("ground+bounds", (CONSTRAINTS[0], CONSTRAINTS[2])),
-        ("constrained", CONSTRAINTS),
-    )
-    for name, cons in sets:
-        first = ov.optimize_trajectory(*problem.arguments(), constraints=cons)
-        infos[name] = first
-        st, _ = first.at(off)
-        s1 = jax.tree_util.tree_map(lambda a: a[0], st)
-        s1 = s1.replace(velocity=s1.velocity + np.array([0.05, -0.05, 0.03]))
-        for mode, rti in (("k2", 2), ("converge", None)):
-            options = ov.MPCOptions(realtime_iterations=rti, constraints=cons)
-            planner = Replanner(vehicle, cam, weights, options, lean=True)
+    fns, colds = {}, {}
+    for t_f, fov in ((4.0, FOV_ALL), (3.0, FOV_K)):
+        problem = facade_problem(100, t_f=t_f)
+        start, goal, pts, pix, cam, _ = problem.arguments()
+        vehicle = ov.vehicles.default_vehicle()
+        weights = ov.Weights()
+        features = ov.planning.Features(pts, pix, np.ones(len(pts)))
+        horizon = t_f - OFFSET
+        sets = (
+            ("none", ()),
+            ("ground", (GROUND,)),
+            ("ground + control bounds", (GROUND, BOUNDS)),
+            (f"ground + {fov_label(fov)} + control bounds", (GROUND, fov, BOUNDS)),
+        )
+        for name, cons in sets:
+            first = ov.optimize_trajectory(*problem.arguments(), constraints=cons)
+            colds[(t_f, name)] = first
+            st, _ = first.at(OFFSET)
+            s1 = jax.tree_util.tree_map(lambda a: a[0], st)
+            s1 = s1.replace(velocity=s1.velocity + np.array([0.05, -0.05, 0.03]))
+            for mode, rti in (("k = 2 real-time", 2), ("converged", None)):
+                options = ov.MPCOptions(realtime_iterations=rti, constraints=cons)
+                planner = Replanner(vehicle, cam, weights, options, lean=True)
 
-            def call(planner=planner, s1=s1, first=first):
-                return planner.replan(s1, goal, features, horizon, first, off)
+                def call(planner=planner, s1=s1, first=first, goal=goal, f=features, h=horizon):
+                    return planner.replan(s1, goal, f, h, first, OFFSET)
 
-            fns[f"{name}/{mode}"] = call
-    first = infos["constrained"]
-    print(
-        f"constrained cold plan: status {int(first.info.status)}, worst violation "
-        f"{float(first.info.max_violation):.2e} "
-        f"({', '.join(type(c).__name__ for c in CONSTRAINTS)})"
-    )
+                fns[(t_f, name, mode)] = call
+    for (t_f, name), first in colds.items():
+        if name != "none":
+            print(
+                f"t_f = {t_f} s, {name}: cold plan status {int(first.info.status)}, worst "
+                f"violation {float(first.info.max_violation):.2e}"
+            )
     t0 = time.perf_counter()
     res = interleaved(fns, rounds)
     print(f"(compile + {rounds} rounds: {time.perf_counter() - t0:.0f} s)")
-    print("| warm re-plan | constraints | time | ratio to unconstrained |")
-    print("|---|---|---|---|")
-    labels = {
-        "free": "none",
-        "ground": "ground",
-        "ground+bounds": "ground + control bounds",
-        "constrained": "ground + FOV + control bounds",
-    }
-    for mode, label in (("k2", "k = 2 real-time"), ("converge", "converged")):
-        a = res[f"free/{mode}"]
-        for name, text in labels.items():
-            b = res[f"{name}/{mode}"]
-            print(f"| {label} | {text} | {b * 1e3:.2f} ms | {b / a:.2f}× |")
+    print("| t_f | warm re-plan | constraints | time | ratio to unconstrained |")
+    print("|---|---|---|---|---|")
+    for t_f, name, mode in fns:
+        b, a = res[(t_f, name, mode)], res[(t_f, "none", mode)]
+        print(f"| {t_f} s | {mode} | {name} | {b * 1e3:.2f} ms | {b / a:.2f}× |")
+
+
+def fov_label(fov) -> str:
+    if fov.min_features is None:
+        return "FOV (every feature)"
+    return f"FOV ({fov.min_features} of the features)"
 
 
 def floor_rows() -> None:

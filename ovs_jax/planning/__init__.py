@@ -7,6 +7,7 @@ from . import bezier as bezier
 from . import constraints as constraints
 from . import cost as cost
 from . import discretization as discretization
+from . import field_of_view as field_of_view
 from . import implicit as implicit
 from . import least_squares as least_squares
 from . import optimize as optimize
@@ -18,9 +19,9 @@ from .constraints import ConstraintOptions as ConstraintOptions
 from .constraints import ConstraintSample as ConstraintSample
 from .constraints import ControlBounds as ControlBounds
 from .constraints import Cylinder as Cylinder
-from .constraints import FieldOfView as FieldOfView
 from .constraints import HashableConstraint as HashableConstraint
 from .constraints import MinAltitude as MinAltitude
+from .field_of_view import FieldOfView as FieldOfView
 from .least_squares import LeastSquaresProblem as LeastSquaresProblem
 from .least_squares import least_squares_problem as least_squares_problem
 from .optimize import optimize_trajectory as optimize_trajectory
@@ -59,6 +60,7 @@ __all__ = [
     "constraints",
     "cost",
     "discretization",
+    "field_of_view",
     "implicit",
     "least_squares",
     "least_squares_problem",

@@ -8,7 +8,8 @@ per-row penalties μ > 0, the inner problem at fixed (λ, μ) is
 
 a least-squares problem again: each row adds the residual ``√μ max(0, g + λ/μ)`` —
 to sample k's residual (so the structured normal equations of :mod:`.solver` keep
-their per-sample form; the row's Jacobian ``∂g_k/∂F[k]`` comes from ``jax.jacfwd``)
+their per-sample form; the row's Jacobian ``∂g_k/∂F[k]`` comes from the constraint's
+own ``linearize`` where it has one, else from ``jax.jacfwd``)
 or, for the hull rows, as a term outside the sample sum (linear in S). After each
 inner solve ALTRO's per-constraint update
 
@@ -26,10 +27,12 @@ fixes are data, not decisions: they are left out (a start that violates is refus
 from __future__ import annotations
 
 import dataclasses
+import functools
 from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from ..validation import is_concrete
 from . import bezier as bz
@@ -37,6 +40,7 @@ from .constraints import (
     ConstraintOptions,
     ConstraintSample,
     constraint_name,
+    has_hull_rows,
     hull_rows,
     sample_rows,
 )
@@ -46,7 +50,9 @@ __all__ = [
     "Multipliers",
     "constraint_rows",
     "dense_violation",
+    "dense_worst",
     "initial_multipliers",
+    "linearize_rows",
     "shift_multipliers",
     "solve_augmented",
 ]
@@ -95,18 +101,87 @@ class ConstraintRows(NamedTuple):
 
     Attributes:
       sample: ``flat (d+1, m) -> (c,)`` the sample rows.
-      dense: ``flat -> (c',)`` the rows the dense check evaluates.
+      dense: ``flats (T, d+1, m) -> (n_c,)`` per constraint its worst violation on the
+        grid (:func:`dense_worst`; 0 for the constraints with hull rows: those imply
+        theirs at every t).
       hull: ``S (n_free, m) -> (h,)`` the hull rows on the control points the start
         does not fix.
-      sample_sizes, dense_sizes, hull_sizes: per constraint, its number of rows.
+      linearized: ``flat -> ((start, g, jac, columns), ...)`` for each constraint with
+        sample rows: where its rows start in the sample rows, the rows ``g (c_j,)``
+        and their Jacobian ``jac (c_j, q)`` w.r.t. the entries ``columns (q,)`` of
+        ``flat.reshape(-1)`` (None: all of them); see :func:`linearize_rows`.
+      sample_sizes, hull_sizes: per constraint, its number of rows.
     """
 
     sample: callable
     dense: callable
     hull: callable
+    linearized: callable
     sample_sizes: tuple
-    dense_sizes: tuple
     hull_sizes: tuple
+
+
+def linearize_rows(constraint, sample_of, flat):
+    """``(g (c,), jac, columns)`` of one constraint's sample rows at ``flat``: its own
+    ``linearize(sample)`` when it has one (``columns``: the static indices of the flat
+    entries its rows depend on, None: all; ``jac`` ``(c, q)``, or the factors
+    ``(inner (c, p), lift (p, q))`` of ``jac = inner @ lift``), else forward mode over
+    every flat entry (``jax.jacfwd``, ``columns = None``). ``sample_of``: flat ->
+    ConstraintSample."""
+    own = getattr(constraint, "linearize", None)
+    if callable(own):
+        g, jac, columns = own(sample_of(flat))
+        g = jnp.reshape(g, (-1,)).astype(flat.dtype)
+        if isinstance(jac, tuple):  # the factors (inner (c, p), lift (p, q))
+            inner, lift = jac
+            jac = (jnp.reshape(inner, (g.shape[0], -1)).astype(flat.dtype), lift)
+        else:
+            jac = jnp.reshape(jac, (g.shape[0], -1)).astype(flat.dtype)
+        return g, jac, None if columns is None else np.asarray(columns)
+
+    def rows_of(f):
+        return sample_rows((constraint,), sample_of(f))
+
+    g = rows_of(flat)
+    return g, jax.jacfwd(rows_of)(flat).reshape(g.shape[0], -1), None
+
+
+def _weighted_normal(jac, r, w):
+    """``(J_wᵀ r (q,), J_wᵀ J_w (q, q))`` with ``J_w = diag(w) J`` for ``jac`` J
+    ``(c, q)`` or its factors ``(inner (c, p), lift (p, q))`` (then
+    ``J_wᵀ J_w = liftᵀ (Σ_i w_i² inner_iᵀ inner_i) lift``), all as broadcast sums: under
+    ``vmap`` over the samples a batched product of small matrices runs as a loop of
+    tiny ones on CPU."""
+    if isinstance(jac, tuple):
+        inner, lift = jac
+        wi = inner * w[:, None]
+        g_in = jnp.sum(wi * r[:, None], axis=0)  # (p,)
+        gram_in = jnp.sum(wi[:, :, None] * wi[:, None, :], axis=0)  # (p, p)
+        mid = jnp.sum(gram_in[:, :, None] * lift[None, :, :], axis=1)  # (p, q)
+        return (
+            jnp.sum(lift * g_in[:, None], axis=0),
+            jnp.sum(lift[:, :, None] * mid[:, None, :], axis=0),
+        )
+    wj = jac * w[:, None]
+    return jnp.sum(wj * r[:, None], axis=0), jnp.sum(wj[:, :, None] * wj[:, None, :], axis=0)
+
+
+def _placed(values, columns, n: int):
+    """``values`` ``(q,)`` or ``(q, q)`` on the flat entries ``columns`` placed into
+    ``(n,)`` / ``(n, n)`` zeros by one constant gather (``columns = None``: already
+    full size)."""
+    if columns is None:
+        return values
+    pos = np.full(n, len(columns))
+    pos[np.asarray(columns)] = np.arange(len(columns))
+    zero = jnp.zeros(1, values.dtype)
+    if values.ndim == 1:
+        return jnp.concatenate([values, zero])[pos]
+    q = len(columns)
+    index = np.where(
+        (pos[:, None] < q) & (pos[None, :] < q), pos[:, None] * q + pos[None, :], q * q
+    )
+    return jnp.concatenate([values.reshape(-1), zero])[index]
 
 
 def constraint_rows(problem, disc, spec) -> ConstraintRows:
@@ -114,11 +189,26 @@ def constraint_rows(problem, disc, spec) -> ConstraintRows:
     constraints = problem.constraints
     fixed = spec.boundary_order + 1
 
-    def sample(flat):
-        return sample_rows(constraints, constraint_sample(problem, flat))
+    def sample_of(flat):
+        return constraint_sample(problem, flat)
 
-    def dense(flat):
-        return sample_rows(constraints, constraint_sample(problem, flat), dense=True)
+    def sample(flat):
+        return sample_rows(constraints, sample_of(flat))
+
+    def dense(flats):
+        # a constraint with hull rows is guaranteed by them at every t: the grid
+        # checks the others
+        zero = jnp.zeros((), flats.dtype)
+        return (
+            jnp.stack(
+                [
+                    zero if has_hull_rows(c) else dense_worst(c, sample_of, flats)
+                    for c in constraints
+                ]
+            )
+            if constraints
+            else jnp.zeros((0,), flats.dtype)
+        )
 
     def hull(s):
         return hull_rows(constraints, bz.control_points(spec, s, disc.k_r), fixed)
@@ -129,14 +219,18 @@ def constraint_rows(problem, disc, spec) -> ConstraintRows:
     def sizes(fn_of_one, arg):
         return tuple(int(jax.eval_shape(fn_of_one(c), arg).shape[0]) for c in constraints)
 
-    sample_sizes = sizes(
-        lambda c: lambda f: sample_rows((c,), constraint_sample(problem, f)), flat0
-    )
-    dense_sizes = sizes(
-        lambda c: lambda f: sample_rows((c,), constraint_sample(problem, f), dense=True), flat0
-    )
+    sample_sizes = sizes(lambda c: lambda f: sample_rows((c,), sample_of(f)), flat0)
     hull_sizes = sizes(lambda c: lambda k: hull_rows((c,), k, fixed), cp0)
-    return ConstraintRows(sample, dense, hull, sample_sizes, dense_sizes, hull_sizes)
+    starts = np.cumsum((0,) + sample_sizes)[:-1]
+
+    def linearized(flat):
+        return tuple(
+            (int(start), *linearize_rows(c, sample_of, flat))
+            for c, start, size in zip(constraints, starts, sample_sizes, strict=True)
+            if size
+        )
+
+    return ConstraintRows(sample, dense, hull, linearized, sample_sizes, hull_sizes)
 
 
 def initial_multipliers(rows: ConstraintRows, num_samples: int, dtype, options) -> Multipliers:
@@ -159,11 +253,14 @@ def shift_multipliers(mult: Multipliers, old_t_f, offset, new_t_f, options) -> M
     rows' by their control points' Greville-like times ``i/(h-1)`` the same way;
     penalties never below μ₀."""
     num = mult.sample.shape[0]
-    old = jnp.linspace(0.0, 1.0, num) * old_t_f
-    new = offset + jnp.linspace(0.0, 1.0, num) * new_t_f
+    # the new samples' places on the old uniform grid, shared by every row
+    place = jnp.clip((offset + jnp.linspace(0.0, 1.0, num) * new_t_f) / old_t_f, 0.0, 1.0)
+    place = place * (num - 1)
+    left = jnp.clip(jnp.floor(place).astype(jnp.int32), 0, num - 2)
+    frac = (place - left)[:, None]
 
-    def interp(values, t_new, t_old):
-        return jax.vmap(lambda col: jnp.interp(t_new, t_old, col), 1, 1)(values)
+    def interp(values):
+        return values[left] * (1.0 - frac) + values[left + 1] * frac
 
     h = mult.hull.shape[0]
     if h > 0:
@@ -175,8 +272,8 @@ def shift_multipliers(mult: Multipliers, old_t_f, offset, new_t_f, options) -> M
         hull, hull_pen = mult.hull, mult.hull_penalty
     mu0 = options.initial_penalty
     return Multipliers(
-        interp(mult.sample, new, old),
-        jnp.maximum(interp(mult.sample_penalty, new, old), mu0),
+        interp(mult.sample),
+        jnp.maximum(interp(mult.sample_penalty), mu0),
         hull,
         jnp.maximum(hull_pen, mu0),
         mult.tightening,
@@ -207,12 +304,21 @@ def augmented_problem(disc, rows: ConstraintRows, mult: Multipliers, config, bac
 
     def sample_normal(flat, k):
         cost, grad, hess = disc.normal(flat, k, gram_dtype=gram_dtype)
-        if has_sample_rows:
-            _, r, w = al_sample(flat, k)
-            jac = jax.jacfwd(rows.sample)(flat).reshape(r.shape[0], -1) * w[:, None]
+        n = flat.size
+        # per constraint: its rows' AL residuals and their Jacobian on the flat
+        # entries the rows depend on, placed into the (n,) and (n, n) terms
+        for start, g, jac, columns in rows.linearized(flat):
+            part = slice(start, start + g.shape[0])
+            r, w = _al_rows(
+                g + row_backoff[part],
+                mult.sample[k, part],
+                mult.sample_penalty[k, part],
+                jnp.full(g.shape, k > 0),
+            )
+            row_grad, row_gram = _weighted_normal(jac, r, w)
             cost = cost + 0.5 * jnp.sum(r * r)
-            grad = grad + jac.T @ r
-            hess = hess + jac.T @ jac
+            grad = grad + _placed(row_grad, columns, n)
+            hess = hess + _placed(row_gram, columns, n)
         return cost, grad, hess
 
     def sample_cost(flat, k):
@@ -313,7 +419,8 @@ def solve_augmented(disc, rows: ConstraintRows, config, mult0: Multipliers, prob
     ``disc.s_init`` and multipliers ``mult0`` (module docstring). ``info.cost`` is the
     plan's cost J(S) without the penalty terms; ``info.num_iterations`` counts the
     inner iterations of every outer pass; the status is the last inner solve's (the
-    caller turns a violated plan INFEASIBLE)."""
+    caller turns a violated plan INFEASIBLE); ``info.constraint_violation`` and
+    ``info.max_violation`` are the returned plan's, from its pass's dense check."""
     copts = config.constraint_options
     options = config.options
     backoff = copts.backoff
@@ -330,17 +437,25 @@ def solve_augmented(disc, rows: ConstraintRows, config, mult0: Multipliers, prob
         # the dense check: between the samples a row may exceed what the samples show;
         # tighten that constraint's sample rows by the excess for the next pass
         k_new = bz.control_points(config.spec, s_new, disc.k_r)
-        per, _ = dense_violation(problem, config, rows, k_new, s_new, hull=False)
+        per = dense_violation(problem, config, rows, k_new)
         g_plain = g_s - tight - backoff
         at_samples = per_constraint_max(rows.sample_sizes, g_plain)
-        # only what lies between the samples: the samples' own violation is the
-        # multipliers' to remove
+        # only what lies between the samples, once the samples hold (their own
+        # violation is the multipliers' to remove)
         gap = jnp.maximum(per - jnp.maximum(at_samples, 0.0), 0.0)
+        between = (gap > copts.tolerance) & (at_samples <= copts.tolerance)
         mult_new = dataclasses.replace(
-            mult_new,
-            tightening=mult.tightening + jnp.where(gap > copts.tolerance, gap, 0.0),
+            mult_new, tightening=mult.tightening + jnp.where(between, gap, 0.0)
         )
         viol = jnp.maximum(_max_violation(g_plain, g_h - backoff), jnp.max(per, initial=0.0))
+        # what the plan reports: per constraint, the worst of the dense grid and of
+        # its hull rows (without the backoff: 0 exactly where they hold)
+        per = jnp.maximum(
+            per, jnp.maximum(per_constraint_max(rows.hull_sizes, rows.hull(s_new)), 0.0)
+        )
+        info = dataclasses.replace(
+            info, max_violation=jnp.max(per, initial=0.0), constraint_violation=per
+        )
         return s_new, info, mult_new, viol
 
     if options.fixed_iterations:
@@ -375,28 +490,39 @@ def solve_augmented(disc, rows: ConstraintRows, config, mult0: Multipliers, prob
     return out.s, info, out.mult
 
 
-def dense_violation(problem, config, rows: ConstraintRows, control_points, s, hull=True):
-    """``(per-constraint worst violation (n_c,), worst ())`` of a plan: its dense rows
-    at ``dense_factor · N + 1`` times in (0, t_f] and (``hull``) its hull rows (the
-    exempt start rows left out)."""
+@functools.lru_cache(maxsize=32)
+def _dense_basis(num_control_points: int, num_times: int, order: int) -> np.ndarray:
+    """``Φ_d(s) (d+1, T, n_k)`` at ``s = j/T``, j = 1..T: the dense grid's Bernstein
+    bases, a NumPy constant per layout."""
+    s = np.linspace(0.0, 1.0, num_times + 1)[1:]
+    out = np.stack([bz.basis_matrix_np(s, num_control_points, d) for d in range(order + 1)])
+    out.setflags(write=False)
+    return out
+
+
+def dense_worst(constraint, sample_of, flats):
+    """``()`` the worst violation ``max(0, g)`` of a constraint's dense rows over the
+    samples ``flats (T, d+1, m)``: its own ``dense_worst(sample_of, flats)`` when it has
+    one (e.g. a cheap test that proves 0 before an expensive exact value), else the
+    largest of its ``dense_rows`` (or ``rows``) at every sample."""
+    own = getattr(constraint, "dense_worst", None)
+    if callable(own):
+        return jnp.asarray(own(sample_of, flats), flats.dtype)
+    g = jax.vmap(lambda f: sample_rows((constraint,), sample_of(f), dense=True))(flats)
+    return jnp.max(jnp.maximum(g, 0.0), initial=0.0)
+
+
+def dense_violation(problem, config, rows: ConstraintRows, control_points):
+    """``(n_c,)`` per constraint the worst violation ``max(0, g)`` of its dense rows at
+    ``dense_factor · N`` times ``t_j = j t_f / (dense_factor · N)``, j = 1..dense_factor · N
+    (the start, fixed by the boundary conditions, left out); 0 for a constraint
+    with hull rows."""
     copts = config.constraint_options
     order = problem.vehicle.flat_order
-    num = copts.dense_factor * config.num_segments + 1
-    t = jnp.linspace(0.0, 1.0, num)[1:] * problem.t_f
-    flats = jnp.moveaxis(bz.evaluate(control_points, t, problem.t_f, order), 0, 1)
-    g = jax.vmap(rows.dense)(flats)  # (T, c')
-    per = []
-    i = j = 0
-    g_h = rows.hull(s) if hull and sum(rows.hull_sizes) else None
-    for nd, nh in zip(rows.dense_sizes, rows.hull_sizes, strict=True):
-        worst = jnp.max(jnp.maximum(g[:, i : i + nd], 0.0), initial=0.0)
-        if nh and g_h is not None:
-            worst = jnp.maximum(worst, jnp.max(jnp.maximum(g_h[j : j + nh], 0.0)))
-        per.append(worst)
-        i += nd
-        j += nh
-    per = jnp.stack(per) if per else jnp.zeros((0,), control_points.dtype)
-    return per, jnp.max(per, initial=0.0)
+    basis = _dense_basis(control_points.shape[0], copts.dense_factor * config.num_segments, order)
+    scale = problem.t_f ** -jnp.arange(order + 1, dtype=control_points.dtype)
+    flats = jnp.einsum("dtl,lj->tdj", jnp.asarray(basis, control_points.dtype), control_points)
+    return rows.dense(flats * scale[None, :, None])
 
 
 def check_boundary_constraints(problem, config) -> None:

@@ -8,9 +8,12 @@ import importlib
 
 import numpy as np
 
-from .constraints import BUILT_IN
+from .constraints import Box, ControlBounds, Cylinder, MinAltitude
+from .field_of_view import FieldOfView
 
-__all__ = ["constraint_from_dict", "constraint_to_dict"]
+__all__ = ["BUILT_IN", "constraint_from_dict", "constraint_to_dict"]
+
+BUILT_IN = (MinAltitude, Cylinder, Box, FieldOfView, ControlBounds)
 
 
 def constraint_to_dict(constraint) -> dict:

@@ -33,7 +33,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ..geometry.camera import DEFAULT_NEAR, Camera, smooth_depth
+from ..geometry.camera import Camera
 from ..validation import register_checked_dataclass
 from ..vehicles.state import State
 from .bezier import subdivision_matrix
@@ -45,9 +45,9 @@ __all__ = [
     "ControlBounds",
     "HashableConstraint",
     "Cylinder",
-    "FieldOfView",
     "MinAltitude",
     "check_constraints",
+    "has_hull_rows",
     "hull_rows",
     "sample_rows",
     "vehicle_control_bounds",
@@ -308,63 +308,6 @@ class Box(HashableConstraint):
 
 @register_checked_dataclass
 @dataclasses.dataclass(frozen=True, eq=False)
-class FieldOfView(HashableConstraint):
-    """Keep the features in view: at every time of the plan, the features (all of
-    them, or at least ``min_features``) project inside the image shrunk by
-    ``margin_px`` and lie in front of the camera.
-
-    For feature i with camera-frame point (X, Y, Z) and pixel (u, v) the slack is
-    ``s_i = min(u − m, W − m − u, v − m, H − m − v, f (Z − z_near))`` [px] (the depth
-    row scaled by the focal length f = fx); masked features are ignored. With every
-    feature required the rows are ``−s_i`` (M rows); with ``min_features = k`` the
-    one row is ``−s_(k)``, the k-th largest slack.
-
-    Attributes:
-      margin_px: [px] ≥ 0.
-      min_features: k ≥ 1, or None for every (unmasked) feature. Static.
-    """
-
-    margin_px: float | jax.Array = 0.0
-    min_features: int | None = dataclasses.field(default=None, metadata=dict(static=True))
-
-    def __post_init__(self):
-        object.__setattr__(self, "margin_px", _nonnegative("FieldOfView.margin_px", self.margin_px))
-        k = self.min_features
-        if k is not None and (isinstance(k, bool) or not isinstance(k, int) or k < 1):
-            raise ValueError(f"FieldOfView.min_features must be an int >= 1 or None, got {k!r}")
-
-    def slacks(self, sample: ConstraintSample):
-        """``(M,)`` the slack s_i of every feature [px] (masked ones: +1e3)."""
-        cam = sample.camera
-        vehicle = sample.vehicle
-        position, r_wb = vehicle.body_pose(sample.flat.reshape(-1)[vehicle.pose_index])
-        r_wc = r_wb @ cam.body_to_camera
-        pc = (sample.points_world - position) @ r_wc
-        zs = smooth_depth(pc[:, 2])
-        u = cam.fx * pc[:, 0] / zs + cam.cx
-        v = cam.fy * pc[:, 1] / zs + cam.cy
-        m = self.margin_px
-        s = jnp.minimum(
-            jnp.minimum(
-                jnp.minimum(u - m, cam.width - m - u), jnp.minimum(v - m, cam.height - m - v)
-            ),
-            cam.fx * (pc[:, 2] - DEFAULT_NEAR),
-        )
-        return jnp.where(sample.feature_mask > 0, s, 1e3)
-
-    def rows(self, sample: ConstraintSample):
-        """``(M,)`` −s_i, or ``(1,)`` −s_(k) with ``min_features = k``."""
-        s = self.slacks(sample)
-        if self.min_features is None:
-            return -s
-        k = min(self.min_features, s.shape[0])
-        return jnp.reshape(-jnp.sort(s)[s.shape[0] - k], (1,))
-
-    dense_rows = rows
-
-
-@register_checked_dataclass
-@dataclasses.dataclass(frozen=True, eq=False)
 class ControlBounds(HashableConstraint):
     """The vehicle's own limits as hard bounds (None: that bound off).
 
@@ -453,9 +396,6 @@ class ControlBounds(HashableConstraint):
     dense_rows = rows
 
 
-BUILT_IN = (MinAltitude, Cylinder, Box, FieldOfView, ControlBounds)
-
-
 def constraint_name(constraint) -> str:
     """The constraint's ``name`` (its class name by default)."""
     return getattr(constraint, "name", type(constraint).__name__)
@@ -512,6 +452,12 @@ def sample_rows(constraints: tuple, sample: ConstraintSample, dense: bool = Fals
     return jnp.concatenate(parts) if parts else jnp.zeros((0,), sample.flat.dtype)
 
 
+def has_hull_rows(constraint) -> bool:
+    """Whether the constraint has ``hull_rows`` (rows on the control points that imply
+    it at every t)."""
+    return callable(getattr(constraint, "hull_rows", None))
+
+
 def hull_rows(constraints: tuple, control_points, num_fixed: int = 0):
     """``(h,)`` the hull rows of the constraints that have them, concatenated (rows that
     only the first ``num_fixed`` control points, fixed by the start, determine are
@@ -519,7 +465,7 @@ def hull_rows(constraints: tuple, control_points, num_fixed: int = 0):
     parts = [
         jnp.reshape(c.hull_rows(control_points, num_fixed), (-1,))
         for c in constraints
-        if callable(getattr(c, "hull_rows", None))
+        if has_hull_rows(c)
     ]
     return jnp.concatenate(parts) if parts else jnp.zeros((0,), control_points.dtype)
 

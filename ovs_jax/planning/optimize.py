@@ -28,8 +28,6 @@ from ..vehicles.state import HoverGoal, State
 from . import bezier as bz
 from .augmented import (
     check_boundary_constraints,
-    constraint_rows,
-    dense_violation,
     shift_multipliers,
 )
 from .constraints import ConstraintOptions, check_constraints
@@ -96,13 +94,11 @@ def solve(problem: PlanningProblem, config: PlannerConfig) -> Trajectory:
             status,
         )
     if problem.constraints:
-        rows = constraint_rows(problem, disc, config.spec)
-        per, worst = dense_violation(problem, config, rows, k_opt, s_opt)
-        infeasible = worst > config.constraint_options.tolerance
+        # the worst violation the solve's last dense check found on this plan
+        infeasible = info.max_violation > config.constraint_options.tolerance
         status = jnp.where(
             (status != SolverStatus.NONFINITE) & infeasible, SolverStatus.INFEASIBLE, status
         )
-        info = dataclasses.replace(info, max_violation=worst, constraint_violation=per)
     info = dataclasses.replace(info, status=status.astype(info.status.dtype))
     return Trajectory(
         times=disc.times,

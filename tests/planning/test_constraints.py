@@ -13,6 +13,7 @@ import pytest
 import ovs_jax
 from ovs_jax import Weights
 from ovs_jax.experiments.problems import facade_problem
+from ovs_jax.geometry.camera import world_to_camera
 from ovs_jax.planning import (
     Box,
     ConstraintOptions,
@@ -21,7 +22,10 @@ from ovs_jax.planning import (
     FieldOfView,
     MinAltitude,
     SolverStatus,
+    bezier,
 )
+from ovs_jax.planning.augmented import constraint_sample
+from ovs_jax.planning.field_of_view import kth_largest, smallest
 from ovs_jax.simulation import MPCOptions
 
 SIZE = dict(num_control_points=12, num_segments=16)
@@ -246,3 +250,79 @@ def test_the_loop_flies_an_infeasible_plan_only_within_its_flight_tolerance(floo
     assert not bool(plan_ok(infeasible(0.1), 0.01))
     assert MPCOptions.for_fidelity("ideal").flight_tolerance == 0.01
     assert MPCOptions.for_fidelity("rendered").flight_tolerance == 0.0
+
+
+def test_order_statistics_are_exact():
+    rng = np.random.default_rng(0)
+    for m in (1, 7, 20):
+        top = jax.jit(kth_largest, static_argnums=1)
+        for trial in range(6):
+            x = rng.normal(size=m) * 10.0 ** rng.integers(-3, 4)
+            if trial % 2:
+                x = np.round(x)  # ties
+            for k in sorted({1, (m + 1) // 2, m}):
+                value, index = top(jnp.asarray(x), k)
+                assert float(value) == np.sort(x)[m - k] == x[int(index)]
+            r = min(4, m)
+            np.testing.assert_array_equal(
+                smallest(jnp.asarray(x), r)[: len(np.unique(x)[:r])], np.unique(x)[:r]
+            )
+    keys = jnp.array([-0.0, 0.0, -1e300, 1e300, -5e-324, 5e-324])
+    expected = [1e300, 5e-324, -5e-324, -1e300]
+    assert [float(kth_largest(keys, k)[0]) for k in (1, 2, 5, 6)] == expected
+
+
+@pytest.mark.parametrize(
+    "fov",
+    [FieldOfView(5.0), FieldOfView(5.0, binding=20), FieldOfView(40.0, min_features=7)],
+    ids=["smallest 4", "every row", "7 of 20"],
+)
+def test_the_field_of_view_jacobian_is_exact(floor_plans, fov):
+    free, _ = floor_plans
+    vehicle = free.vehicle
+    start, goal, pts, pix, cam, t_f = PROBLEM.arguments()
+    mask = np.ones(len(pts))
+    mask[3] = 0.0  # a padded slot
+    problem = ovs_jax.planning.PlanningProblem(
+        start, None, goal, ovs_jax.planning.Features(pts, pix, mask), cam, t_f, Weights(), vehicle
+    )
+    times = jnp.linspace(0.2, 3.8, 5)
+    flats = jnp.moveaxis(
+        bezier.evaluate(free.control_points, times, free.t_f, vehicle.flat_order), 0, 1
+    )
+    rng = np.random.default_rng(1)
+    for flat in flats:
+        flat = flat + 0.2 * rng.normal(size=flat.shape)  # some features out of view
+
+        def sample_of(f):
+            return constraint_sample(problem, f)
+
+        g, (inner, lift), columns = fov.linearize(sample_of(flat))
+        full = jax.jacfwd(lambda f: fov.rows(sample_of(f)))(flat).reshape(g.shape[0], -1)
+        np.testing.assert_allclose(g, fov.rows(sample_of(flat)), rtol=1e-12)
+        others = np.setdiff1d(np.arange(flat.size), columns)
+        np.testing.assert_array_equal(full[:, others], 0.0)
+        np.testing.assert_allclose(inner @ lift, full[:, columns], rtol=1e-9, atol=1e-9)
+
+
+def test_the_features_stay_in_view_between_the_samples():
+    _, _, pts, _, cam, _ = PROBLEM.arguments()
+
+    def worst_slack(traj):  # pinhole pixels on 2,001 times, the image's edges
+        st, _ = dense_states(traj)
+        worst = np.inf
+        for p, r in zip(np.asarray(st.position), np.asarray(st.rotation), strict=True):
+            pc = np.asarray(world_to_camera(pts, p, r, cam))
+            u = cam.fx * pc[:, 0] / pc[:, 2] + cam.cx
+            v = cam.fy * pc[:, 1] / pc[:, 2] + cam.cy
+            edge = np.minimum(np.minimum(u, cam.width - u), np.minimum(v, cam.height - v))
+            worst = min(worst, float(np.min(np.where(pc[:, 2] > 0.05, edge, -np.inf))))
+        return worst
+
+    free = plan(image=0.01)
+    assert worst_slack(free) < 0.0  # features leave the image without the constraint
+    traj = plan((FieldOfView(5.0),), image=0.01)
+    assert int(traj.info.status) == SolverStatus.CONVERGED
+    assert float(traj.info.max_violation) <= 1e-6
+    assert worst_slack(traj) >= 5.0 - 1e-6
+    assert float(traj.info.cost) <= 1.05 * float(free.info.cost)
