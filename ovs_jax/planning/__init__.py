@@ -6,6 +6,7 @@ from . import augmented as augmented
 from . import bezier as bezier
 from . import constraints as constraints
 from . import cost as cost
+from . import dense_check as dense_check
 from . import discretization as discretization
 from . import field_of_view as field_of_view
 from . import implicit as implicit
@@ -59,6 +60,7 @@ __all__ = [
     "bezier",
     "constraints",
     "cost",
+    "dense_check",
     "discretization",
     "field_of_view",
     "implicit",

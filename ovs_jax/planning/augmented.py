@@ -27,7 +27,6 @@ fixes are data, not decisions: they are left out (a start that violates is refus
 from __future__ import annotations
 
 import dataclasses
-import functools
 from typing import NamedTuple
 
 import jax
@@ -44,13 +43,12 @@ from .constraints import (
     hull_rows,
     sample_rows,
 )
+from .dense_check import dense_violation, dense_worst
 from .solver import GaussNewton, SolverInfo, SolverStatus, structured_problem
 
 __all__ = [
     "Multipliers",
     "constraint_rows",
-    "dense_violation",
-    "dense_worst",
     "initial_multipliers",
     "linearize_rows",
     "shift_multipliers",
@@ -488,41 +486,6 @@ def solve_augmented(disc, rows: ConstraintRows, config, mult0: Multipliers, prob
         initial_cost=disc.cost(disc.s_init),
     )
     return out.s, info, out.mult
-
-
-@functools.lru_cache(maxsize=32)
-def _dense_basis(num_control_points: int, num_times: int, order: int) -> np.ndarray:
-    """``Φ_d(s) (d+1, T, n_k)`` at ``s = j/T``, j = 1..T: the dense grid's Bernstein
-    bases, a NumPy constant per layout."""
-    s = np.linspace(0.0, 1.0, num_times + 1)[1:]
-    out = np.stack([bz.basis_matrix_np(s, num_control_points, d) for d in range(order + 1)])
-    out.setflags(write=False)
-    return out
-
-
-def dense_worst(constraint, sample_of, flats):
-    """``()`` the worst violation ``max(0, g)`` of a constraint's dense rows over the
-    samples ``flats (T, d+1, m)``: its own ``dense_worst(sample_of, flats)`` when it has
-    one (e.g. a cheap test that proves 0 before an expensive exact value), else the
-    largest of its ``dense_rows`` (or ``rows``) at every sample."""
-    own = getattr(constraint, "dense_worst", None)
-    if callable(own):
-        return jnp.asarray(own(sample_of, flats), flats.dtype)
-    g = jax.vmap(lambda f: sample_rows((constraint,), sample_of(f), dense=True))(flats)
-    return jnp.max(jnp.maximum(g, 0.0), initial=0.0)
-
-
-def dense_violation(problem, config, rows: ConstraintRows, control_points):
-    """``(n_c,)`` per constraint the worst violation ``max(0, g)`` of its dense rows at
-    ``dense_factor · N`` times ``t_j = j t_f / (dense_factor · N)``, j = 1..dense_factor · N
-    (the start, fixed by the boundary conditions, left out); 0 for a constraint
-    with hull rows."""
-    copts = config.constraint_options
-    order = problem.vehicle.flat_order
-    basis = _dense_basis(control_points.shape[0], copts.dense_factor * config.num_segments, order)
-    scale = problem.t_f ** -jnp.arange(order + 1, dtype=control_points.dtype)
-    flats = jnp.einsum("dtl,lj->tdj", jnp.asarray(basis, control_points.dtype), control_points)
-    return rows.dense(flats * scale[None, :, None])
 
 
 def check_boundary_constraints(problem, config) -> None:
