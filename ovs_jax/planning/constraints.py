@@ -140,7 +140,9 @@ def _field(name: str, value, shape: tuple) -> np.ndarray | jax.Array:
     return arr
 
 
-def _nonnegative(name: str, value, shape: tuple = ()):
+def nonnegative_parameter(name: str, value, shape: tuple = ()):
+    """A constraint parameter as a finite float array of ``shape`` with every entry
+    ≥ 0, or a ValueError naming the field (tracers pass unchecked)."""
     arr = _field(name, value, shape)
     if isinstance(arr, np.ndarray) and np.any(arr < 0):
         raise ValueError(f"{name} must be >= 0, got {arr.tolist()}")
@@ -257,11 +259,12 @@ class Cylinder(HashableConstraint):
 
     def __post_init__(self):
         object.__setattr__(self, "center_xy", _field("Cylinder.center_xy", self.center_xy, (2,)))
-        radius = _nonnegative("Cylinder.radius", self.radius)
+        radius = nonnegative_parameter("Cylinder.radius", self.radius)
         if isinstance(radius, np.ndarray) and radius <= 0:
             raise ValueError(f"Cylinder.radius must be > 0, got {float(radius)}")
         object.__setattr__(self, "radius", radius)
-        object.__setattr__(self, "clearance", _nonnegative("Cylinder.clearance", self.clearance))
+        clearance = nonnegative_parameter("Cylinder.clearance", self.clearance)
+        object.__setattr__(self, "clearance", clearance)
 
     def rows(self, sample: ConstraintSample):
         """``(1,)`` the inflated radius minus the horizontal distance to the axis."""
@@ -290,11 +293,12 @@ class Box(HashableConstraint):
 
     def __post_init__(self):
         object.__setattr__(self, "center", _field("Box.center", self.center, (3,)))
-        half = _nonnegative("Box.half_extents", self.half_extents, (3,))
+        half = nonnegative_parameter("Box.half_extents", self.half_extents, (3,))
         if isinstance(half, np.ndarray) and np.any(half <= 0):
             raise ValueError(f"Box.half_extents must be > 0, got {half.tolist()}")
         object.__setattr__(self, "half_extents", half)
-        object.__setattr__(self, "clearance", _nonnegative("Box.clearance", self.clearance))
+        clearance = nonnegative_parameter("Box.clearance", self.clearance)
+        object.__setattr__(self, "clearance", clearance)
 
     def rows(self, sample: ConstraintSample):
         """``(1,)`` clearance minus the signed distance to the box."""

@@ -22,7 +22,7 @@ import numpy as np
 
 from ..geometry.camera import DEFAULT_NEAR
 from ..validation import register_checked_dataclass
-from .constraints import ConstraintSample, HashableConstraint, _nonnegative
+from .constraints import ConstraintSample, HashableConstraint, nonnegative_parameter
 
 __all__ = ["FieldOfView", "kth_largest", "smallest"]
 
@@ -170,7 +170,8 @@ class FieldOfView(HashableConstraint):
     binding: int = dataclasses.field(default=4, metadata=dict(static=True))
 
     def __post_init__(self):
-        object.__setattr__(self, "margin_px", _nonnegative("FieldOfView.margin_px", self.margin_px))
+        margin = nonnegative_parameter("FieldOfView.margin_px", self.margin_px)
+        object.__setattr__(self, "margin_px", margin)
         for name, value, none_ok in (
             ("min_features", self.min_features, True),
             ("binding", self.binding, False),
