@@ -194,19 +194,15 @@ def constraint_rows(problem, disc, spec) -> ConstraintRows:
         return sample_rows(constraints, sample_of(flat))
 
     def dense(flats):
+        if not constraints:
+            return jnp.zeros((0,), flats.dtype)
         # a constraint with hull rows is guaranteed by them at every t: the grid
         # checks the others
         zero = jnp.zeros((), flats.dtype)
-        return (
-            jnp.stack(
-                [
-                    zero if has_hull_rows(c) else dense_worst(c, sample_of, flats)
-                    for c in constraints
-                ]
-            )
-            if constraints
-            else jnp.zeros((0,), flats.dtype)
-        )
+        worst = [
+            zero if has_hull_rows(c) else dense_worst(c, sample_of, flats) for c in constraints
+        ]
+        return jnp.stack(worst)
 
     def hull(s):
         return hull_rows(constraints, bz.control_points(spec, s, disc.k_r), fixed)

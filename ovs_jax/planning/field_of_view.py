@@ -220,7 +220,7 @@ class FieldOfView(HashableConstraint):
         s = self.slacks(sample)
         if self.min_features is None:
             return -jnp.min(s, keepdims=True)
-        return self.rows(sample)
+        return -self._selected(s)
 
     def dense_worst(self, sample_of, flats):
         """``()`` the worst violation over the samples ``flats (T, d+1, m)``
