@@ -92,6 +92,8 @@ def replan_rows(rounds: int) -> None:
                     return planner.replan(s1, goal, f, h, first, OFFSET)
 
                 fns[(t_f, name, mode)] = call
+    floor = fov_floor_calls(colds[(4.0, f"ground + {fov_label(FOV_ALL)} + control bounds")])
+    fns.update(floor)
     for (t_f, name), first in colds.items():
         if name != "none":
             print(
@@ -104,8 +106,54 @@ def replan_rows(rounds: int) -> None:
     print("| t_f | warm re-plan | constraints | time | ratio to unconstrained |")
     print("|---|---|---|---|---|")
     for t_f, name, mode in fns:
+        if mode == "floor":
+            continue
         b, a = res[(t_f, name, mode)], res[(t_f, "none", mode)]
         print(f"| {t_f} s | {mode} | {name} | {b * 1e3:.2f} ms | {b / a:.2f}× |")
+    print_fov_floor(res)
+
+
+def fov_floor_calls(plan) -> dict:
+    """The field of view's irreducible work in a k = 2 re-plan, timed with the
+    re-plans: the M slacks (:meth:`FieldOfView.slacks`) at the N + 1 samples and at the
+    dense check's 10 N times, on a plan's flat outputs (jitted, vmapped)."""
+    problem = facade_problem(100, t_f=4.0)
+    _, _, pts, _, cam, _ = problem.arguments()
+    vehicle = ov.vehicles.default_vehicle()
+    pts, mask = np.asarray(pts), np.ones(len(pts))
+    n = ov.MPCOptions().num_segments
+
+    def slacks(flats):
+        def one(flat):
+            state, u = vehicle.flat_to_state_and_controls(flat)
+            sample = ov.planning.ConstraintSample(flat, state, u, vehicle, cam, pts, mask)
+            return FOV_ALL.slacks(sample)
+
+        return jax.vmap(one)(flats)
+
+    fn = jax.jit(slacks)
+    out = {}
+    for label, count in (("samples", n + 1), ("dense", 10 * n)):
+        flats = jax.numpy.asarray(plan.flat_outputs(np.linspace(0.0, 4.0, count)))
+        out[(4.0, label, "floor")] = lambda f=flats: fn(f)
+    return out
+
+
+def print_fov_floor(res) -> None:
+    """The floor of the field of view's ratio: the unconstrained re-plan, what the
+    ground and the control bounds add, and the slack passes a k = 2 re-plan cannot do
+    without (two linearizations and the trial point's cost, each one pass over the
+    M features at the samples, and the dense check's pass at 10 N times)."""
+    none = res[(4.0, "none", "k = 2 real-time")]
+    gb = res[(4.0, "ground + control bounds", "k = 2 real-time")]
+    at_samples, dense = res[(4.0, "samples", "floor")], res[(4.0, "dense", "floor")]
+    floor = gb + 3 * at_samples + dense
+    print(
+        f"field of view floor, t_f = 4 s: slacks of 100 features at the 65 samples "
+        f"{at_samples * 1e3:.3f} ms, at the 640 dense times {dense * 1e3:.3f} ms; "
+        f"ground + bounds {gb * 1e3:.2f} ms + 3 × samples + dense = {floor * 1e3:.2f} ms "
+        f"= {floor / none:.2f}× the unconstrained"
+    )
 
 
 def fov_label(fov) -> str:

@@ -91,7 +91,8 @@ def write_json_atomic(path: Path, obj) -> None:
 
 def save_track(path: Path, rec) -> None:
     """A :class:`~ovs_jax.simulation.TrialRecord`'s per-re-plan and flown tracks as ``.npz``
-    (written to a temporary file, then renamed: an interrupt never leaves half a file)."""
+    (with each flown re-plan's solver status and whether it was flown, where the record
+    has them; written to a temporary file, then renamed: an interrupt never leaves half a file)."""
     tracks = dict(
         replan_times=rec.replan_times,
         pixel_error=rec.pixel_error,
@@ -101,6 +102,8 @@ def save_track(path: Path, rec) -> None:
         times=rec.times,
         positions=rec.positions,
     )
+    if rec.replan_status is not None:
+        tracks.update(replan_status=rec.replan_status, replan_ok=rec.replan_ok)
     _replace_atomically(path, lambda fh: np.savez_compressed(fh, **tracks))
 
 

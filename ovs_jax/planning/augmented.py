@@ -393,6 +393,15 @@ def update_multipliers(mult: Multipliers, g_s, g_h, options: ConstraintOptions) 
     return Multipliers(ls, ms, lh, mh, mult.tightening)
 
 
+def _penalty_cost(g_s, g_h, mult: Multipliers):
+    """``()`` the penalty terms ``Σ_rows ½ μ max(0, g + λ/μ)²`` of the inner problem at
+    the rows ``g_s (K, c)``, ``g_h (h,)`` of :func:`row_values` (backoff and
+    tightening included; exempt rows −inf) and the multipliers ``mult``."""
+    r_s, _ = _al_rows(g_s, mult.sample, mult.sample_penalty)
+    r_h, _ = _al_rows(g_h, mult.hull, mult.hull_penalty)
+    return 0.5 * (jnp.sum(r_s * r_s) + jnp.sum(r_h * r_h))
+
+
 def _max_violation(g_s, g_h):
     parts = [jnp.max(jnp.maximum(g, 0.0), initial=0.0) for g in (g_s, g_h) if g.size]
     return jnp.max(jnp.stack(parts)) if parts else jnp.zeros(())
@@ -450,13 +459,15 @@ def solve_augmented(disc, rows: ConstraintRows, config, mult0: Multipliers, prob
         info = dataclasses.replace(
             info, max_violation=jnp.max(per, initial=0.0), constraint_violation=per
         )
-        return s_new, info, mult_new, viol
+        return s_new, info, mult_new, viol, _penalty_cost(g_s, g_h, mult)
 
     if options.fixed_iterations:
-        s, info, mult, _ = outer_pass(disc.s_init, mult0)
-        return s, dataclasses.replace(info, cost=disc.cost(s)), mult
+        # J(S) = the inner solve's cost at S less its penalty terms there (the rows
+        # are at hand: no second evaluation of the cost)
+        s, info, mult, _, penalty = outer_pass(disc.s_init, mult0)
+        return s, dataclasses.replace(info, cost=info.cost - penalty), mult
 
-    s1, info1, mult1, viol1 = outer_pass(disc.s_init, mult0)
+    s1, info1, mult1, viol1, _ = outer_pass(disc.s_init, mult0)
     state0 = _Outer(
         s1, mult1, jnp.asarray(1, jnp.int32), info1.num_iterations, info1.status, viol1, info1
     )
@@ -469,7 +480,7 @@ def solve_augmented(disc, rows: ConstraintRows, config, mult0: Multipliers, prob
         )
 
     def body(c: _Outer) -> _Outer:
-        s, info, mult, viol = outer_pass(c.s, c.mult)
+        s, info, mult, viol, _ = outer_pass(c.s, c.mult)
         return _Outer(
             s, mult, c.outer + 1, c.iterations + info.num_iterations, info.status, viol, info
         )

@@ -98,13 +98,13 @@ def smallest(values, r: int):
     return jnp.stack(out)
 
 
-def _attaining(values, picked, *fields):
-    """Each of ``fields`` (``(M,)`` each) at the entries of ``values (M,)`` equal to
-    each of ``picked (r,)`` (their mean where several are: ``(r,)`` each), by one-hot
-    weighted sums."""
-    hot = (values[None, :] == picked[:, None]).astype(values.dtype)  # (r, M)
-    hot = hot / jnp.maximum(jnp.sum(hot, axis=1, keepdims=True), 1.0)
-    return tuple(jnp.sum(hot * f[None, :], axis=1) for f in fields)
+def _attaining(values, picked, fields):
+    """``fields (f, M)`` at, for each of ``picked (r,)``, the first entry of
+    ``values (M,)`` equal to it, and whether there is one: ``((f, r), (r,) bool)``, by
+    one integer min and one gather (no argmin, no one-hot sums over the M entries)."""
+    m = values.shape[0]
+    first = jnp.min(jnp.where(values[None, :] == picked[:, None], jnp.arange(m), m), axis=1)
+    return fields[:, jnp.minimum(first, m - 1)], first < m
 
 
 def _slack_gradient(cam, x, y, z, arms, s):
@@ -251,11 +251,13 @@ class FieldOfView(HashableConstraint):
         ``d = −c Y σ/Ẑ`` and ``∂P_C/∂t_C = −I``, ``∂P_C/∂θ_C = [P_C]×``:
         ``∂u = (−a, 0, −b, −bY, bX − aZ, aY)``, ``∂v = (0, −c, −d, cZ − dY, dX, −cX)``,
         ``∂Z = (0, 0, −1, −Y, X, 0)``; a slack takes the derivative of its smallest arm
-        (±∂u, ±∂v, fx ∂Z); a padded slot's is 0."""
+        (±∂u, ±∂v, fx ∂Z), the first feature's where several attain it; a padded slot's
+        is 0."""
         x, y, z, arms, s = self._arms(sample)
         values = self._selected(s)
-        real = (sample.feature_mask > 0).astype(s.dtype)
-        *picked, real = _attaining(s, values, x, y, z, *arms, real)
-        ds = _slack_gradient(sample.camera, *picked[:3], tuple(picked[3:]), values)
+        fields = jnp.stack([x, y, z, *arms, sample.feature_mask.astype(s.dtype)])
+        picked, found = _attaining(s, values, fields)
+        ds = _slack_gradient(sample.camera, *picked[:3], tuple(picked[3:8]), values)
+        real = (found & (picked[8] > 0)).astype(s.dtype)
         columns = np.asarray(sample.vehicle.pose_index)
         return -values, (-ds * real[:, None], _lift(sample)), columns

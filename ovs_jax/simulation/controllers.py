@@ -12,7 +12,9 @@ trial, given the frame's measurement, in either fidelity.
   with the vehicle's tracking controller; feature loss does not stop it.
 
 Each has ``start(t_f, frame, fixed, camera, key) -> carry``, ``act(carry, state,
-frame, i, t, t_f, key, fixed, camera) -> (carry, Flight, row, ok)`` and
+frame, i, t, t_f, key, fixed, camera) -> (carry, Flight, row, ok, status)`` (``status``:
+the re-plan's :class:`~ovs_jax.planning.SolverStatus` as int32, −1 where nothing is
+solved) and
 ``can_fly(carry) -> ()`` bool, and the static attributes ``stops_at_goal``,
 ``fails_without_features``, ``records_plans`` (what its rows hold, for
 :func:`~ovs_jax.simulation.loop.trial_record`) and ``row_shape``. They are pure and
@@ -35,11 +37,15 @@ from .velocity import ibvs_step
 
 __all__ = [
     "CONTROLLERS",
+    "NO_SOLVE",
     "IBVSController",
     "MPCController",
     "TrackController",
     "controller_for",
 ]
+
+NO_SOLVE = jnp.asarray(-1, jnp.int32)
+"""The status a controller reports for a frame without a solve (IBVS, tracking)."""
 
 
 def _plan(weights, options, fixed, frame, camera, state, horizon, previous, age):
@@ -102,7 +108,7 @@ class MPCController(NamedTuple):
         from ``state`` with the ``frame``'s goal and features and the planner's
         ``camera``; fly the new plan (the last one if the new one is not ok) for a
         re-plan period with the force noise of ``fold_in(key, i)``. Returns ``(carry,
-        Flight, planned positions (N+1, 3), ok)``."""
+        Flight, planned positions (N+1, 3), ok, the re-plan's solver status)``."""
         plan, age = carry
         horizon = jnp.maximum(t_f - t, self.options.min_horizon)
         new = _plan(self.weights, self.options, fixed, frame, camera, state, horizon, plan, age)
@@ -110,7 +116,8 @@ class MPCController(NamedTuple):
         plan = tree_where(ok, new, plan)
         age = jnp.where(ok, 0.0, age)
         flight = execute_plan(state, plan, age, jax.random.fold_in(key, i), self.options)
-        return (plan, age + self.options.replan_period), flight, plan.position, ok
+        status = new.info.status.astype(jnp.int32)
+        return (plan, age + self.options.replan_period), flight, plan.position, ok, status
 
 
 class IBVSController(NamedTuple):
@@ -137,7 +144,7 @@ class IBVSController(NamedTuple):
         under the limits of ``t_f`` (:meth:`~ovs_jax.servoing.ibvs.IBVSGains.limits`),
         flown for a re-plan period (:func:`~ovs_jax.simulation.velocity.ibvs_step`).
         Returns ``(reference velocity, Flight, a placeholder row (1, 3), a goal pose
-        was measured)``."""
+        was measured, −1)``."""
         d = jnp.linalg.norm(fixed.goal.position - fixed.start.position)
         limits = self.gains.limits(t_f, d, self.options.goal_tolerance)
         flight, reference = ibvs_step(
@@ -156,7 +163,7 @@ class IBVSController(NamedTuple):
             self.gains,
         )
         row = jnp.zeros((1, 3), state.position.dtype)
-        return reference, flight, row, jnp.asarray(frame.pose_ok)
+        return reference, flight, row, jnp.asarray(frame.pose_ok), NO_SOLVE
 
 
 class TrackController(NamedTuple):
@@ -188,7 +195,7 @@ class TrackController(NamedTuple):
     def act(self, carry, state, frame, i, t, t_f, key, fixed, camera):
         """Track the plan over frame ``i``'s period: control steps ``i S .. i S + S - 1``
         at ``t_k = k Δt_c``, the reference held past the plan's end. Returns ``(carry,
-        Flight, the plan's positions (N+1, 3), True)``."""
+        Flight, the plan's positions (N+1, 3), True, −1)``."""
         plan, forces = carry
         vehicle, s, dt = fixed.vehicle, self.options.steps_per_replan, self.options.control_period
         dtype = state.position.dtype
@@ -205,7 +212,8 @@ class TrackController(NamedTuple):
             return x1, (x1.position, u)
 
         final, (positions, controls) = jax.lax.scan(step, state, (refs, fk))
-        return carry, Flight(final, positions, controls), plan.position, jnp.asarray(True)
+        flight = Flight(final, positions, controls)
+        return carry, flight, plan.position, jnp.asarray(True), NO_SOLVE
 
 
 CONTROLLERS = ("mpc", "ibvs", "track")

@@ -148,6 +148,7 @@ def closed_loop_trial(
         jnp.zeros(r, bool),  # ok
         jnp.zeros((r, 3, 3), dtype),  # rotation
         jnp.zeros(r, jnp.int32),  # stop
+        jnp.full(r, -1, jnp.int32),  # status
     )
 
     def body(carry):

@@ -119,6 +119,7 @@ class FrameRow(NamedTuple):
     ok: jax.Array  # () the controller's update succeeded (a re-plan was ok)
     rotation: jax.Array  # (3, 3) attitude at the frame
     stop: jax.Array  # () int32 code of STOP_REASONS
+    status: jax.Array  # () int32 the re-plan's SolverStatus (-1: no solve)
 
 
 class TrialTrace(NamedTuple):
@@ -173,7 +174,7 @@ def loop_step(
     lost = frame.count < options.min_features
     if not controller.fails_without_features:
         lost = jnp.zeros_like(lost)
-    control, flight, plan_row, ok = controller.act(
+    control, flight, plan_row, ok, status = controller.act(
         loop.control, state, frame, i, t, t_f, key, fixed, camera
     )
     fail_now = active & (lost | crashed)
@@ -197,6 +198,7 @@ def loop_step(
         ok,
         state.rotation,
         jnp.where(active, reason, 0).astype(jnp.int32),
+        jnp.asarray(status, jnp.int32),
     )
     nxt = LoopState(
         i + 1,
@@ -262,6 +264,8 @@ def trial_record(
         failed=bool(failed),
         failure_time=float(failure_time) if failed else None,
         replan_failures=int((~np.asarray(rows.ok[:n_fly], bool)).sum()),
+        replan_status=np.asarray(rows.status[:n_fly], int),
+        replan_ok=np.asarray(rows.ok[:n_fly], bool),
         goal_position=np.asarray(scenario.goal.position, float),
         replan_rotations=np.asarray(rows.rotation[:n_rep]),
         effort=scenario.vehicle.effort_metrics(controls),

@@ -16,7 +16,7 @@ from ..planning.bezier import BezierSpec
 from ..planning.constraint_io import constraint_from_dict, constraint_to_dict
 from ..planning.constraints import ConstraintOptions
 from ..planning.problem import PlannerConfig, check_image_precision
-from ..planning.solver import SolverOptions
+from ..planning.solver import SolverOptions, SolverStatus
 from ..planning.trajectory import Trajectory
 from ..validation import as_float_array, check_int, check_positive
 from ..vehicles.car import Car
@@ -318,6 +318,11 @@ class TrialRecord:
     ``effort``: the vehicle's control-effort figures
     (:meth:`~ovs_jax.vehicles.FlatVehicle.effort_metrics`, for the quadrotor
     ``rms_thrust`` and ``rms_torque``; None when nothing was flown).
+    Per flown re-plan (F entries, the frames the vehicle flew after): ``replan_status``
+    ``(F,)`` the re-plan's :class:`~ovs_jax.planning.SolverStatus` code (−1: no solve,
+    e.g. IBVS) and ``replan_ok`` ``(F,)`` whether it was flown (``replan_failures``
+    counts the others; :meth:`refused_replans` says why); None in records built
+    without them.
     """
 
     method: str
@@ -341,6 +346,23 @@ class TrialRecord:
     goal_position: np.ndarray
     replan_rotations: np.ndarray
     effort: dict
+    replan_status: np.ndarray | None = None
+    replan_ok: np.ndarray | None = None
+
+    def refused_replans(self) -> dict[str, int]:
+        """``{status name: count}`` of the re-plans that were not flown (their solver
+        status: e.g. ``{"INFEASIBLE": 2}``; ``"NO_POSE"`` where the solve was fine but
+        no goal pose was measured, ``"NO_SOLVE"`` for a controller without one); ``{}``
+        when every re-plan was flown or the record has no statuses."""
+        if self.replan_status is None or self.replan_ok is None:
+            return {}
+        out: dict[str, int] = {}
+        for code, ok in zip(self.replan_status, self.replan_ok, strict=True):
+            if ok:
+                continue
+            name = _refusal_name(int(code))
+            out[name] = out.get(name, 0) + 1
+        return out
 
     def metrics(self) -> dict:
         """The ``results.json`` fields of this trial (None where a value does not exist)."""
@@ -370,6 +392,18 @@ class TrialRecord:
             "replan_failures": int(self.replan_failures),
             "min_altitude": stat(np.min, self.positions[:, 2]),
         }
+
+
+def _refusal_name(code: int) -> str:
+    """The name of a refused re-plan's status code (see :meth:`TrialRecord.refused_replans`)."""
+    if code < 0:
+        return "NO_SOLVE"
+    try:
+        name = SolverStatus(code).name
+    except ValueError:
+        return f"STATUS_{code}"
+    # a plan that converged (or ran its iterations) was refused for another reason
+    return "NO_POSE" if code in (SolverStatus.CONVERGED, SolverStatus.MAX_ITERATIONS) else name
 
 
 def _finite(value) -> float | None:

@@ -1,6 +1,7 @@
 """The ideal fidelity of the closed loop (ovs_jax.simulation.ideal): jitted batches of
 trials on ground-truth features."""
 
+import dataclasses
 import json
 import os
 import subprocess
@@ -87,6 +88,26 @@ def test_batch_with_one_start_plans_it_once_and_flies_the_same_trials():
             getattr(shared.rows, f)[:3], getattr(mixed.rows, f)[:3], rtol=1e-6, atol=1e-6
         )
     assert not np.allclose(shared.rows.positions[0], shared.rows.positions[1])  # seeds differ
+    # every flown frame records its re-plan's solver status and whether it was flown
+    seeds = [0, 1, 2, 3]
+    rec = ov.simulation.records_from_ideal(shared, ["ovs"] * 4, [3.0] * 4, seeds, sc, opts)[0]
+    assert rec.replan_status.shape == rec.replan_ok.shape == (len(rec.plan_positions),)
+    assert set(rec.replan_status.tolist()) <= {int(s) for s in ov.planning.SolverStatus}
+    assert sum(rec.refused_replans().values()) == rec.replan_failures
+
+
+def test_refused_replans_name_why():
+    rec = ov.simulation.TrialRecord(
+        *("ovs", "ideal", 3.0, 2.75, 0),
+        *([np.zeros(4)] * 3 + [np.zeros(4, int)] * 3),
+        *(np.zeros((4, 65, 3)), np.zeros(1), np.zeros((1, 3)), np.zeros((0, 4))),
+        *(False, None, 3, np.zeros(3), np.zeros((4, 3, 3)), {}),
+        replan_status=np.array([5, 1, 5, 0, -1]),
+        replan_ok=np.array([False, True, False, False, False]),
+    )
+    assert rec.refused_replans() == {"INFEASIBLE": 2, "NO_POSE": 1, "NO_SOLVE": 1}
+    bare = dataclasses.replace(rec, replan_status=None, replan_ok=None)
+    assert bare.refused_replans() == {}  # a record built without statuses
 
 
 def test_which_batches_share_their_start():
