@@ -21,12 +21,13 @@
 
 By default the process is pinned to one core (``--cores 1``).
 
-Run:  python benchmarks/constraints.py [--rounds 20] [--pc-rounds 3] [--cores 1]
+Run:  python benchmarks/constraints.py [--rounds 20] [--pc-rounds 3] [--cores 1] [--parts abc]
 """
 
 from __future__ import annotations
 
 import argparse
+import functools
 import math
 import statistics
 import time
@@ -113,10 +114,15 @@ def replan_rows(rounds: int) -> None:
     print_fov_floor(res)
 
 
+FLOOR_REPEATS = 5  # slack passes per call of the floor's longer program
+
+
 def fov_floor_calls(plan) -> dict:
     """The field of view's irreducible work in a k = 2 re-plan, timed with the
-    re-plans: the M slacks (:meth:`FieldOfView.slacks`) at the N + 1 samples and at the
-    dense check's 10 N times, on a plan's flat outputs (jitted, vmapped)."""
+    re-plans: one pass of the M slacks (:meth:`FieldOfView.slacks`) over the N + 1
+    samples and over the dense check's 10 N times of a plan, each as the marginal
+    cost of a pass inside one program (a jitted loop of 1 and of ``FLOOR_REPEATS``
+    dependent passes, so that the call's own fixed cost cancels)."""
     problem = facade_problem(100, t_f=4.0)
     _, _, pts, _, cam, _ = problem.arguments()
     vehicle = ov.vehicles.default_vehicle()
@@ -131,11 +137,18 @@ def fov_floor_calls(plan) -> dict:
 
         return jax.vmap(one)(flats)
 
-    fn = jax.jit(slacks)
+    def passes(flats, repeats):
+        def body(_, acc):  # each pass depends on the last: none is shared or dropped
+            return acc + jax.numpy.min(slacks(flats + 1e-12 * acc))
+
+        return jax.lax.fori_loop(0, repeats, body, jax.numpy.zeros((), flats.dtype))
+
     out = {}
     for label, count in (("samples", n + 1), ("dense", 10 * n)):
         flats = jax.numpy.asarray(plan.flat_outputs(np.linspace(0.0, 4.0, count)))
-        out[(4.0, label, "floor")] = lambda f=flats: fn(f)
+        for repeats in (1, FLOOR_REPEATS):
+            fn = jax.jit(functools.partial(passes, repeats=repeats))
+            out[(4.0, f"{label} x{repeats}", "floor")] = lambda f=flats, fn=fn: fn(f)
     return out
 
 
@@ -146,13 +159,18 @@ def print_fov_floor(res) -> None:
     M features at the samples, and the dense check's pass at 10 N times)."""
     none = res[(4.0, "none", "k = 2 real-time")]
     gb = res[(4.0, "ground + control bounds", "k = 2 real-time")]
-    at_samples, dense = res[(4.0, "samples", "floor")], res[(4.0, "dense", "floor")]
+
+    def per_pass(label):
+        many, one = (res[(4.0, f"{label} x{r}", "floor")] for r in (FLOOR_REPEATS, 1))
+        return (many - one) / (FLOOR_REPEATS - 1)
+
+    at_samples, dense = per_pass("samples"), per_pass("dense")
     floor = gb + 3 * at_samples + dense
     print(
-        f"field of view floor, t_f = 4 s: slacks of 100 features at the 65 samples "
-        f"{at_samples * 1e3:.3f} ms, at the 640 dense times {dense * 1e3:.3f} ms; "
-        f"ground + bounds {gb * 1e3:.2f} ms + 3 × samples + dense = {floor * 1e3:.2f} ms "
-        f"= {floor / none:.2f}× the unconstrained"
+        f"field of view floor, t_f = 4 s: one pass of the 100 features' slacks at the 65 "
+        f"samples {at_samples * 1e3:.3f} ms, at the 640 dense times {dense * 1e3:.3f} ms; "
+        f"ground + bounds {gb * 1e3:.2f} ms + 3 passes at the samples + one dense = "
+        f"{floor * 1e3:.2f} ms = {floor / none:.2f}× the unconstrained"
     )
 
 
@@ -219,15 +237,23 @@ def main():
     parser.add_argument("--rounds", type=int, default=20, help="timed calls of each re-plan")
     parser.add_argument("--pc-rounds", type=int, default=3, help="python-control solves")
     parser.add_argument("--cores", type=int, default=1, help="pin to this many cores (0: all)")
+    parser.add_argument(
+        "--parts",
+        default="abc",
+        help="parts to run: a (re-plans), b (facade lowest points), c (lane change)",
+    )
     args = parser.parse_args()
     print(pin_for_benchmark(args.cores))
     print(f"JAX {jax.__version__}, {jax.devices()}")
-    print("\n(a) warm re-plans, paper size")
-    replan_rows(args.rounds)
-    print("\n(b) lowest point of the facade plans, t_f = 4 s")
-    floor_rows()
-    print("\n(c) lane change with an obstacle")
-    lane_change_rows(args.rounds, args.pc_rounds)
+    if "a" in args.parts:
+        print("\n(a) warm re-plans, paper size")
+        replan_rows(args.rounds)
+    if "b" in args.parts:
+        print("\n(b) lowest point of the facade plans, t_f = 4 s")
+        floor_rows()
+    if "c" in args.parts:
+        print("\n(c) lane change with an obstacle")
+        lane_change_rows(args.rounds, args.pc_rounds)
 
 
 if __name__ == "__main__":

@@ -30,7 +30,6 @@ import jax
 import jax.numpy as jnp
 
 from ..planning import bezier as bz
-from ..planning.augmented import shift_multipliers
 from ..servoing.ibvs import IBVSGains
 from .mpc import Flight, ReplanInputs, execute_plan, plan_ok, replan, tree_where
 from .types import MPCOptions
@@ -77,21 +76,6 @@ def _cold_plan(controller, t_f, frame, fixed, camera):
     return dataclasses.replace(plan, control_points=cp)
 
 
-def _with_multipliers_of(kept, refused, age, options: MPCOptions):
-    """The plan ``kept`` (flown, ``age`` [s] old) with the multipliers of the re-plan
-    ``refused`` moved onto its time line (``refused`` starts ``age`` into it): the
-    augmented Lagrangian's updates accumulate across re-plans whether or not a re-plan
-    is flown (a real-time re-plan makes one; dropping those of refused re-plans would
-    start the next one from the same multipliers again). Unconstrained plans (no
-    multipliers) are returned as they are."""
-    if kept.multipliers is None or refused.multipliers is None:
-        return kept
-    moved = shift_multipliers(
-        refused.multipliers, refused.t_f, -age, kept.t_f, options.constraint_options
-    )
-    return dataclasses.replace(kept, multipliers=moved)
-
-
 class MPCController(NamedTuple):
     """OVS/PBVS in the loop: re-plan (warm) at every frame, fly the plan. The plans
     are lean (:func:`ovs_jax.simulation.mpc.lean_plan`: the loop reads their curves,
@@ -129,7 +113,7 @@ class MPCController(NamedTuple):
         horizon = jnp.maximum(t_f - t, self.options.min_horizon)
         new = _plan(self.weights, self.options, fixed, frame, camera, state, horizon, plan, age)
         ok = plan_ok(new, self.options.flight_tolerance) & frame.pose_ok
-        plan = tree_where(ok, new, _with_multipliers_of(plan, new, age, self.options))
+        plan = tree_where(ok, new, plan)
         age = jnp.where(ok, 0.0, age)
         flight = execute_plan(state, plan, age, jax.random.fold_in(key, i), self.options)
         status = new.info.status.astype(jnp.int32)

@@ -7,7 +7,6 @@ import pytest
 from problems import facade_features
 
 import ovs_jax as ov
-from ovs_jax.planning.augmented import Multipliers, shift_multipliers
 from ovs_jax.simulation import Replanner, mpc
 
 
@@ -76,28 +75,3 @@ def test_a_diverged_state_counts_as_crashed():
     opts = ov.MPCOptions()
     _, _, crashed = ov.simulation.mpc.stop_flags(nan_state, jnp.zeros(3), 0.0, 3.0, opts)
     assert bool(crashed)
-
-
-def test_a_refused_replans_multipliers_move_onto_the_flown_plan_and_back():
-    """The MPC keeps a refused re-plan's multipliers on the flown plan's time line
-    (``shift_multipliers`` with a negative offset); the next re-plan moves them
-    forward again: on the samples both plans share, back and forth gives them
-    unchanged (t_f = 3.2 s, N = 64: a 0.1 s age is two samples)."""
-    rng = np.random.default_rng(0)
-    copts = ov.planning.ConstraintOptions()
-    k, c, h = 65, 3, 12
-    mu0 = copts.initial_penalty
-    mult = Multipliers(
-        jnp.asarray(rng.random((k, c))),
-        jnp.asarray(mu0 + rng.random((k, c))),
-        jnp.asarray(rng.random(h)),
-        jnp.asarray(mu0 + rng.random(h)),
-        jnp.asarray(rng.random(1)),
-    )
-    back = shift_multipliers(mult, 3.2, -0.1, 3.2, copts)
-    forth = shift_multipliers(back, 3.2, 0.1, 3.2, copts)
-    np.testing.assert_allclose(forth.sample[: k - 2], mult.sample[: k - 2], atol=1e-12)
-    np.testing.assert_allclose(forth.sample_penalty[: k - 2], mult.sample_penalty[: k - 2])
-    np.testing.assert_allclose(np.asarray(back.sample[2:]), np.asarray(mult.sample[:-2]))
-    assert np.all(np.asarray(back.sample_penalty) >= mu0)
-    np.testing.assert_array_equal(back.tightening, mult.tightening)
