@@ -58,6 +58,7 @@ class _Record:
     replan_times = pixel_error = gt_pixel_error = times = np.zeros(3)
     num_inliers = num_visible = np.zeros(3, int)
     positions = np.zeros((3, 3))
+    replan_status = replan_ok = None
 
 
 def test_track_files_are_written_whole(tmp_path):
@@ -66,3 +67,10 @@ def test_track_files_are_written_whole(tmp_path):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["track.npz"]
     with np.load(path) as data:
         assert data["positions"].shape == (3, 3)
+        assert "replan_status" not in data.files  # a record without statuses
+    rec = _Record()
+    rec.replan_status, rec.replan_ok = np.array([0, 5]), np.array([True, False])
+    save_track(path, rec)
+    with np.load(path) as data:
+        np.testing.assert_array_equal(data["replan_status"], [0, 5])
+        np.testing.assert_array_equal(data["replan_ok"], [True, False])
