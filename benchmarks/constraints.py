@@ -21,7 +21,10 @@
 
 By default the process is pinned to one core (``--cores 1``).
 
-Run:  python benchmarks/constraints.py [--rounds 20] [--pc-rounds 3] [--cores 1] [--parts abc]
+(d) The facade plans with ``FieldOfView(5.0)`` (20 and 100 features) with one and with
+    four rows per sample (``binding``).
+
+Run:  python benchmarks/constraints.py [--rounds 20] [--pc-rounds 3] [--cores 1] [--parts abcd]
 """
 
 from __future__ import annotations
@@ -199,6 +202,27 @@ def floor_rows() -> None:
         print(f"| {h} | {z0:.3f} m | {z1:.3f} m | {status} | {ratio:.3f} |")
 
 
+def binding_rows() -> None:
+    """Facade plans with ``FieldOfView(5.0)`` (t_f = 4 s, H = 0.01) for 20 and 100
+    features with r = 1 and 4 rows per sample (``binding``): status, iterations,
+    worst violation and cost against the unconstrained plan."""
+    print("| features | binding | status | iterations | worst violation | cost ratio |")
+    print("|---|---|---|---|---|---|")
+    for m in (20, 100):
+        problem = facade_problem(m, t_f=4.0)
+        weights = ov.Weights(image=0.01)
+        free = ov.optimize_trajectory(*problem.arguments(), weights=weights)
+        for binding in (1, 4):
+            fov = FieldOfView(5.0, binding=binding)
+            traj = ov.optimize_trajectory(*problem.arguments(), weights=weights, constraints=(fov,))
+            status = ov.planning.SolverStatus(int(traj.info.status)).name
+            print(
+                f"| {m} | {binding} | {status} | {int(traj.info.num_iterations)} | "
+                f"{float(traj.info.max_violation):.1e} px | "
+                f"{float(traj.info.cost) / float(free.info.cost):.4f} |"
+            )
+
+
 def lane_change_rows(rounds: int, pc_rounds: int) -> None:
     import control
 
@@ -239,8 +263,9 @@ def main():
     parser.add_argument("--cores", type=int, default=1, help="pin to this many cores (0: all)")
     parser.add_argument(
         "--parts",
-        default="abc",
-        help="parts to run: a (re-plans), b (facade lowest points), c (lane change)",
+        default="abcd",
+        help="parts to run: a (re-plans), b (facade lowest points), c (lane change), "
+        "d (field of view rows per sample)",
     )
     args = parser.parse_args()
     print(pin_for_benchmark(args.cores))
@@ -254,6 +279,9 @@ def main():
     if "c" in args.parts:
         print("\n(c) lane change with an obstacle")
         lane_change_rows(args.rounds, args.pc_rounds)
+    if "d" in args.parts:
+        print("\n(d) field of view: rows per sample")
+        binding_rows()
 
 
 if __name__ == "__main__":

@@ -1,11 +1,13 @@
 """Perception: OpenCV features and matching (:mod:`.features`), the 4-DoF upright PnP
 with RANSAC (:mod:`.pnp`), the goal pose from images (:mod:`.goal_pose`) and the
-goal-image landmarks (:mod:`.landmarks`) (paper §II-A)."""
+goal-image landmarks (:mod:`.landmarks`) (paper §II-A), and a moving target's
+constant-turn Kalman filter (:mod:`.target_filter`)."""
 
 from . import features as features
 from . import goal_pose as goal_pose
 from . import landmarks as landmarks
 from . import pnp as pnp
+from . import target_filter as target_filter
 from .features import FeatureMatches as FeatureMatches
 from .features import ImageFeatures as ImageFeatures
 from .features import describe_image as describe_image
@@ -18,8 +20,11 @@ from .landmarks import goal_landmarks as goal_landmarks
 from .pnp import PnPResult as PnPResult
 from .pnp import PnPStatus as PnPStatus
 from .pnp import solve_pnp_4dof as solve_pnp_4dof
+from .target_filter import ConstantTurnFilter as ConstantTurnFilter
+from .target_filter import TargetEstimate as TargetEstimate
 
 __all__ = [
+    "ConstantTurnFilter",
     "FeatureMatches",
     "GoalPose",
     "GoalPoseStatus",
@@ -36,4 +41,6 @@ __all__ = [
     "match_features",
     "pnp",
     "solve_pnp_4dof",
+    "TargetEstimate",
+    "target_filter",
 ]

@@ -147,19 +147,14 @@ def linearize_rows(constraint, sample_of, flat):
 def _weighted_normal(jac, r, w):
     """``(J_wᵀ r (q,), J_wᵀ J_w (q, q))`` with ``J_w = diag(w) J`` for ``jac`` J
     ``(c, q)`` or its factors ``(inner (c, p), lift (p, q))`` (then
-    ``J_wᵀ J_w = liftᵀ (Σ_i w_i² inner_iᵀ inner_i) lift``), all as broadcast sums: under
-    ``vmap`` over the samples a batched product of small matrices runs as a loop of
-    tiny ones on CPU."""
+    ``J_wᵀ J_w = liftᵀ (inner_wᵀ inner_w) lift``). The factored form as small matrix
+    products (under ``vmap`` over the samples XLA ran them faster than broadcast sums
+    of the same products: a paper-size re-plan with the field of view 1.69× → 1.57×
+    the unconstrained one), the plain one as broadcast sums."""
     if isinstance(jac, tuple):
         inner, lift = jac
         wi = inner * w[:, None]
-        g_in = jnp.sum(wi * r[:, None], axis=0)  # (p,)
-        gram_in = jnp.sum(wi[:, :, None] * wi[:, None, :], axis=0)  # (p, p)
-        mid = jnp.sum(gram_in[:, :, None] * lift[None, :, :], axis=1)  # (p, q)
-        return (
-            jnp.sum(lift * g_in[:, None], axis=0),
-            jnp.sum(lift[:, :, None] * mid[:, None, :], axis=0),
-        )
+        return lift.T @ (wi.T @ r), lift.T @ (wi.T @ wi) @ lift
     wj = jac * w[:, None]
     return jnp.sum(wj * r[:, None], axis=0), jnp.sum(wj[:, :, None] * wj[:, None, :], axis=0)
 

@@ -98,13 +98,15 @@ def smallest(values, r: int):
     return jnp.stack(out)
 
 
-def _attaining(values, picked, fields):
-    """``fields (f, M)`` at, for each of ``picked (r,)``, the first entry of
-    ``values (M,)`` equal to it, and whether there is one: ``((f, r), (r,) bool)``, by
-    one integer min and one gather (no argmin, no one-hot sums over the M entries)."""
+def _attaining(values, picked, *fields):
+    """Each of ``fields`` (``(M,)`` each) at, for each of ``picked (r,)``, the first
+    entry of ``values (M,)`` equal to it (``(r,)`` each), and whether there is one
+    (``(r,)`` bool), by one integer min and a gather per field (no argmin, no one-hot
+    sums over the M entries, no stacked copy of the fields)."""
     m = values.shape[0]
     first = jnp.min(jnp.where(values[None, :] == picked[:, None], jnp.arange(m), m), axis=1)
-    return fields[:, jnp.minimum(first, m - 1)], first < m
+    index = jnp.minimum(first, m - 1)
+    return tuple(f[index] for f in fields), first < m
 
 
 def _slack_gradient(cam, x, y, z, arms, s):
@@ -162,12 +164,13 @@ class FieldOfView(HashableConstraint):
     Attributes:
       margin_px: [px] ≥ 0.
       min_features: k ≥ 1, or None for every (unmasked) feature. Static.
-      binding: r ≥ 1, rows per sample with every feature required. Static.
+      binding: r ≥ 1, rows per sample with every feature required (default 1: the
+        constraint alone; docs/design.md §14 compares r = 1 and 4). Static.
     """
 
     margin_px: float | jax.Array = 0.0
     min_features: int | None = dataclasses.field(default=None, metadata=dict(static=True))
-    binding: int = dataclasses.field(default=4, metadata=dict(static=True))
+    binding: int = dataclasses.field(default=1, metadata=dict(static=True))
 
     def __post_init__(self):
         margin = nonnegative_parameter("FieldOfView.margin_px", self.margin_px)
@@ -255,8 +258,7 @@ class FieldOfView(HashableConstraint):
         is 0."""
         x, y, z, arms, s = self._arms(sample)
         values = self._selected(s)
-        fields = jnp.stack([x, y, z, *arms, sample.feature_mask.astype(s.dtype)])
-        picked, found = _attaining(s, values, fields)
+        picked, found = _attaining(s, values, x, y, z, *arms, sample.feature_mask)
         ds = _slack_gradient(sample.camera, *picked[:3], tuple(picked[3:8]), values)
         real = (found & (picked[8] > 0)).astype(s.dtype)
         columns = np.asarray(sample.vehicle.pose_index)
