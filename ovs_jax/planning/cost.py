@@ -25,6 +25,7 @@ from ..compilation import cast_floats
 from ..geometry.camera import DEFAULT_NEAR, Camera, project_points_smooth, smooth_depth
 
 __all__ = [
+    "camera_frame_points",
     "SampleData",
     "image_normal",
     "image_residual",
@@ -39,7 +40,7 @@ def _sqrt(w):
     return jnp.sqrt(jnp.maximum(w, 0.0))
 
 
-def _camera_points(points_world, position, r_wc):
+def camera_frame_points(points_world, position, r_wc):
     """Components ``(X, Y, Z)`` ``(M,)`` each of ``P_C = R_WCᵀ (P - p)`` for
     ``points_world (M, 3)``, ``position (3,)``, ``r_wc = R_WB R_BC (3, 3)``, written
     as elementwise sums (a 100 × 3 by 3 × 3 matrix product per sample is mostly
@@ -84,7 +85,7 @@ def _pixel_errors(pose, vehicle, camera: Camera, points_world, goal_pixels):
     the body pose of ``pose``, in elementwise camera-frame components (no small
     matrix products, which batch poorly on CPU)."""
     position, r_wb = vehicle.body_pose(pose)
-    x, y, z = _camera_points(points_world, position, r_wb @ camera.body_to_camera)
+    x, y, z = camera_frame_points(points_world, position, r_wb @ camera.body_to_camera)
     u, v, _ = _guarded_pixels(camera, x, y, z)
     return u - goal_pixels[:, 0], v - goal_pixels[:, 1]
 
@@ -138,7 +139,7 @@ def image_normal(
                 gram_dtype,
             )
         )
-    x, y, z = _camera_points(points_world, position, r_wc)
+    x, y, z = camera_frame_points(points_world, position, r_wc)
     u, v, zs = _guarded_pixels(camera, x, y, z)
     dzs = jax.nn.sigmoid((z - DEFAULT_NEAR) / 0.05)  # dẐ/dZ
     sw = _sqrt(image_weight * feature_weights)

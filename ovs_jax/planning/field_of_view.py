@@ -23,6 +23,7 @@ import numpy as np
 from ..geometry.camera import DEFAULT_NEAR
 from ..validation import register_checked_dataclass
 from .constraints import ConstraintSample, HashableConstraint, nonnegative_parameter
+from .cost import camera_frame_points
 
 __all__ = ["FieldOfView", "kth_largest", "smallest"]
 
@@ -63,27 +64,21 @@ def kth_largest(values, k: int):
     return values[index], index
 
 
-def _camera_points(sample: ConstraintSample):
-    """Camera-frame components ``(X, Y, Z)`` ``(M,)`` each of the features, in
-    elementwise sums (a small matrix product per sample is mostly call overhead on
-    CPU)."""
+def _camera_pose(sample: ConstraintSample):
+    """``(pose (k,), position (3,), R_WC (3, 3))`` of the sample: its pose entries, the
+    body position and the camera's orientation."""
     vehicle = sample.vehicle
-    position, r_wb = vehicle.body_pose(sample.flat.reshape(-1)[vehicle.pose_index])
-    r_wc = r_wb @ sample.camera.body_to_camera
-    d = tuple(sample.points_world[:, c] - position[c] for c in range(3))
-    return tuple(d[0] * r_wc[0, i] + d[1] * r_wc[1, i] + d[2] * r_wc[2, i] for i in range(3))
+    pose = sample.flat.reshape(-1)[vehicle.pose_index]
+    position, r_wb = vehicle.body_pose(pose)
+    return pose, position, r_wb @ sample.camera.body_to_camera
 
 
-def _lift(sample: ConstraintSample):
+def _lift(sample: ConstraintSample, pose, r_wc):
     """``M (6, k)``: from the pose entries to the camera twist (t_C, θ_C),
     ``[[R_CW ∂p/∂pose], [R_CB ∂θ_B/∂pose]]`` (as in
     :func:`ovs_jax.planning.cost.image_normal`)."""
-    vehicle = sample.vehicle
-    pose = sample.flat.reshape(-1)[vehicle.pose_index]
-    _, r_wb = vehicle.body_pose(pose)
-    dp, dtheta = vehicle.body_pose_jacobian(pose)
-    r_bc = sample.camera.body_to_camera
-    return jnp.concatenate([(r_wb @ r_bc).T @ dp, r_bc.T @ dtheta], axis=0)
+    dp, dtheta = sample.vehicle.body_pose_jacobian(pose)
+    return jnp.concatenate([r_wc.T @ dp, sample.camera.body_to_camera.T @ dtheta], axis=0)
 
 
 def smallest(values, r: int):
@@ -187,12 +182,13 @@ class FieldOfView(HashableConstraint):
                     f"got {value!r}"
                 )
 
-    def _arms(self, sample: ConstraintSample):
-        """``(x, y, z, arms, s)``: the features' camera-frame components, the five arms
-        (each ``(M,)``) and the slacks s ``(M,)`` (padded slots: ±_MASKED_SLACK, + with
-        every feature required, − in the k-of-M form)."""
+    def _arms(self, sample: ConstraintSample, position, r_wc):
+        """``(x, y, z, arms, s)``: the features' camera-frame components (camera at
+        ``position``, ``r_wc``), the five arms (each ``(M,)``) and the slacks s ``(M,)``
+        (padded slots: ±_MASKED_SLACK, + with every feature required, − in the k-of-M
+        form)."""
         cam = sample.camera
-        x, y, z = _camera_points(sample)
+        x, y, z = camera_frame_points(sample.points_world, position, r_wc)
         inv = 1.0 / jnp.maximum(z, DEFAULT_NEAR)
         u, v = cam.fx * inv * x + cam.cx, cam.fy * inv * y + cam.cy
         m = self.margin_px
@@ -203,7 +199,8 @@ class FieldOfView(HashableConstraint):
 
     def slacks(self, sample: ConstraintSample):
         """``(M,)`` the slack s_i of every feature [px] (padded slots: ±1e3)."""
-        return self._arms(sample)[4]
+        _, position, r_wc = _camera_pose(sample)
+        return self._arms(sample, position, r_wc)[4]
 
     def _selected(self, s):
         """``(r,)`` the slacks the rows take (see the class docstring)."""
@@ -256,10 +253,11 @@ class FieldOfView(HashableConstraint):
         ``∂Z = (0, 0, −1, −Y, X, 0)``; a slack takes the derivative of its smallest arm
         (±∂u, ±∂v, fx ∂Z), the first feature's where several attain it; a padded slot's
         is 0."""
-        x, y, z, arms, s = self._arms(sample)
+        pose, position, r_wc = _camera_pose(sample)
+        x, y, z, arms, s = self._arms(sample, position, r_wc)
         values = self._selected(s)
         picked, found = _attaining(s, values, x, y, z, *arms, sample.feature_mask)
         ds = _slack_gradient(sample.camera, *picked[:3], tuple(picked[3:8]), values)
         real = (found & (picked[8] > 0)).astype(s.dtype)
         columns = np.asarray(sample.vehicle.pose_index)
-        return -values, (-ds * real[:, None], _lift(sample)), columns
+        return -values, (-ds * real[:, None], _lift(sample, pose, r_wc)), columns
