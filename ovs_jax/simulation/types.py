@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 import math
 from typing import Any, NamedTuple
@@ -356,13 +357,8 @@ class TrialRecord:
         when every re-plan was flown or the record has no statuses."""
         if self.replan_status is None or self.replan_ok is None:
             return {}
-        out: dict[str, int] = {}
-        for code, ok in zip(self.replan_status, self.replan_ok, strict=True):
-            if ok:
-                continue
-            name = _refusal_name(int(code))
-            out[name] = out.get(name, 0) + 1
-        return out
+        pairs = zip(self.replan_status, self.replan_ok, strict=True)
+        return dict(collections.Counter(_refusal_name(int(c)) for c, ok in pairs if not ok))
 
     def metrics(self) -> dict:
         """The ``results.json`` fields of this trial (None where a value does not exist)."""
