@@ -201,6 +201,26 @@ def build_parser() -> argparse.ArgumentParser:
         "--mode", choices=("mpc", "track"), default="mpc", help="mpc: §III; track: plan once, §IV"
     )
     sw.add_argument(
+        "--scenario",
+        choices=("paper", "moving"),
+        default="paper",
+        help="paper: the vehicle's fixed scenario (default); moving: meet a platform carried "
+        "by a car at --speeds (quadrotor, ideal fidelity, ovs and pbvs)",
+    )
+    sw.add_argument(
+        "--speeds",
+        type=_positive_float,
+        nargs="+",
+        default=None,
+        help="moving scenario: platform speeds [m/s] (default 0.5 1 2 3)",
+    )
+    sw.add_argument(
+        "--yaw-rate",
+        type=float,
+        default=0.0,
+        help="moving scenario: the car's yaw rate [rad/s] (default 0: a straight road)",
+    )
+    sw.add_argument(
         "--tf",
         type=_positive_float,
         nargs="+",

@@ -19,6 +19,12 @@ import numpy as np
 from .experiments.committed import CLEARANCE, HEADLINE, RESULT_SETS
 from .experiments.committed import command as committed_command
 from .experiments.figures import format_table, readme_with_headline
+from .experiments.moving_sweep import (
+    MOVING_SPEEDS,
+    MovingSweepConfig,
+    moving_table,
+    run_moving_sweep,
+)
 from .experiments.problems import facade_problem
 from .experiments.recording import SweepRecorder
 from .experiments.studies import run_study, study_methods
@@ -174,9 +180,44 @@ def tune(args: argparse.Namespace) -> int:
     return 0
 
 
+def moving_methods(methods) -> tuple:
+    """The moving sweep's methods for ``--methods``: ``ovs`` flies OVS with the
+    scenario's tuned H and with the paper's; ``ibvs`` is refused."""
+    if "ibvs" in methods:
+        raise ValueError("the moving scenario flies ovs and pbvs (IBVS is not supported yet)")
+    out = []
+    for m in methods:
+        out += ["ovs", "ovs_paper"] if m == "ovs" else [m]
+    return tuple(out)
+
+
+def moving_sweep(args: argparse.Namespace) -> int:
+    """``ovs sweep --scenario moving``: the moving-target sweep
+    (:func:`~ovs_jax.experiments.moving_sweep.run_moving_sweep`)."""
+    if args.vehicle != "quadrotor" or args.fidelity != "ideal" or args.mode != "mpc":
+        raise ValueError(
+            "the moving scenario runs the quadrotor in ideal fidelity with --mode mpc "
+            "(add --fidelity ideal; the rendered moving platform is not supported yet)"
+        )
+    config = MovingSweepConfig(
+        speeds=tuple(args.speeds) if args.speeds else MOVING_SPEEDS,
+        yaw_rate=args.yaw_rate,
+        methods=moving_methods(args.methods),
+        seeds=args.seeds,
+    )
+    enable_compilation_cache()
+    rows = run_moving_sweep(config, args.out, progress=not args.no_progress)
+    print(moving_table(rows, config))
+    return 0
+
+
 def sweep(args: argparse.Namespace) -> int:
     """``ovs sweep``: the closed-loop speed sweep (:func:`ovs_jax.run_sweep`)."""
     _pin_cores(args)
+    if args.scenario == "moving":
+        return moving_sweep(args)
+    if args.speeds or args.yaw_rate:
+        raise ValueError("--speeds and --yaw-rate belong to --scenario moving")
     if args.tf:
         tfs = args.tf
     elif args.vehicle == "quadrotor" and args.mode == "track":

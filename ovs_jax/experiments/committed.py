@@ -65,6 +65,18 @@ RESULT_SETS: dict[str, tuple[str, ...]] = {
         "0",
         "2",
     ),  # fmt: skip
+    "sweep_moving": ("sweep", "--scenario", "moving", "--fidelity", "ideal", "--seeds", "32"),
+    "sweep_moving_curve": (
+        "sweep",
+        "--scenario",
+        "moving",
+        "--fidelity",
+        "ideal",
+        "--seeds",
+        "32",
+        "--yaw-rate",
+        "0.2",
+    ),
 }
 """Each committed folder (under ``docs/``) and the ``ovs`` arguments that produce it
 (without ``--out``). ``iterations/*``: the rendered sweep with 4 seeds for each
@@ -72,7 +84,9 @@ warm re-plan budget, the evidence for the rendered loop's default
 (``benchmarks/replan_iterations.py`` tabulates them). ``sweep_clearance`` and
 ``studies/tradeoff_clearance``: the default sweep and the trade-off study with a hard
 0.5 m ground clearance in every plan, beside the paper's unconstrained ones. The car's
-sweeps plan within its steering limit (``--control-bounds``)."""
+sweeps plan within its steering limit (``--control-bounds``). ``sweep_moving`` and
+``sweep_moving_curve``: the moving-target sweep on the straight road and on the
+0.2 rad/s turn."""
 
 HEADLINE = "sweep"
 """The result set whose table the README shows."""

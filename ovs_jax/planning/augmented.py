@@ -44,6 +44,7 @@ from .constraints import (
     sample_rows,
 )
 from .dense_check import dense_violation, dense_worst
+from .discretization import goal_boundary
 from .solver import GaussNewton, SolverInfo, SolverStatus, structured_problem
 
 __all__ = [
@@ -506,7 +507,7 @@ def check_boundary_constraints(problem, config) -> None:
     vehicle = problem.vehicle
     order = vehicle.flat_order
     y0 = jnp.asarray(vehicle.start_boundary(problem.start, problem.start_derivatives))
-    goal = vehicle.goal_boundary(problem.goal.position, problem.goal.yaw, y0[0])
+    goal = goal_boundary(problem, y0[0], vehicle.boundary_order)
     tol = config.constraint_options.tolerance
 
     def padded(y):

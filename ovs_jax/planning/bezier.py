@@ -40,6 +40,7 @@ __all__ = [
     "derivative_fit_operator",
     "evaluate",
     "evaluate_held",
+    "evaluate_coasting",
     "fit_derivatives",
     "fit_weights",
     "particular_solution",
@@ -252,6 +253,22 @@ def evaluate_held(control_pts, times, t_f, max_order: int = 0):
         jnp.arange(max_order + 1) > 0
     )[:, None, None]
     return jnp.where(past, 0.0, out)
+
+
+def evaluate_coasting(control_pts, times, t_f, max_order: int = 0):
+    """:func:`evaluate` for a plan that ends moving (a moving goal): for ``t > t_f`` it
+    coasts at its final velocity, ``y(t) = y(t_f) + ẏ(t_f) (t - t_f)``, ``ẏ(t) = ẏ(t_f)``,
+    higher derivatives zero (at rest at the end it holds, as :func:`evaluate_held`).
+    Returns ``(max_order + 1, T, m)`` like :func:`evaluate`."""
+    times = jnp.asarray(times)
+    out = evaluate_held(control_pts, times, t_f, max_order)
+    end_velocity = evaluate(control_pts, jnp.reshape(t_f, (1,)), t_f, 1)[1, 0]  # (m,)
+    past = times > t_f * (1.0 + 1e-9)
+    coast = jnp.maximum(times - t_f, 0.0)[:, None] * end_velocity
+    out = out.at[0].add(jnp.where(past[:, None], coast, 0.0))
+    if max_order >= 1:
+        out = out.at[1].set(jnp.where(past[:, None], end_velocity, out[1]))
+    return out
 
 
 def fit_weights(

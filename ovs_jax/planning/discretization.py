@@ -22,11 +22,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ..geometry.rotations import yaw_rotation
 from . import bezier as bz
 from .cost import SampleData, sample_cost, sample_normal, sample_residual
+from .moving_goal import goal_pose_derivatives, rigid_motion
 from .problem import PlannerConfig, PlanningProblem
 
-__all__ = ["Discretization", "cold_start", "discretize", "smooth_ramp"]
+__all__ = ["Discretization", "cold_start", "discretize", "goal_boundary", "smooth_ramp"]
 
 
 def smooth_ramp(s):
@@ -46,6 +48,10 @@ class Discretization(NamedTuple):
       data: the :class:`~ovs_jax.planning.cost.SampleData` every sample shares.
       unit_basis: Φ_d B_N ``(d+1, N+1, n_free)``, a constant of the layout.
       basis_scale: ``(d+1,)`` t_f^{-d}: ``basis = basis_scale[:, None, None] * unit_basis``.
+      sample_motion: None (a goal at rest), or ``(R (N+1, 3, 3), o (N+1, 3))``: at
+        sample k a point of the moving target is at ``R_k P + o_k``
+        (:func:`~ovs_jax.planning.moving_goal.rigid_motion`); :meth:`data_at` moves
+        the features and the goal there.
     """
 
     s_init: jax.Array
@@ -56,22 +62,33 @@ class Discretization(NamedTuple):
     data: SampleData
     unit_basis: jax.Array
     basis_scale: jax.Array
+    sample_motion: tuple | None = None
+
+    def data_at(self, k) -> SampleData:
+        """The sample data of sample k: :attr:`data`, with a moving target's features
+        and goal moved to where they are at t_k (``R_k P + o_k``)."""
+        if self.sample_motion is None:
+            return self.data
+        rotation, offset = self.sample_motion[0][k], self.sample_motion[1][k]
+        data = self.data
+        return data._replace(
+            points_world=data.points_world @ rotation.T + offset,
+            goal_position=rotation @ data.goal_position + offset,
+            goal_rotation=rotation @ data.goal_rotation,
+        )
 
     def residual(self, flat, k):
         """Sample residual ``(flat (d+1, m), k) -> (r,)`` (:func:`sample_residual`)."""
-        del k
-        return sample_residual(flat, self.data)
+        return sample_residual(flat, self.data_at(k))
 
     def normal(self, flat, k, gram_dtype=None):
         """Sample normal equations ``(flat, k) -> (½‖r‖², Aᵀr, AᵀA)`` (:func:`sample_normal`;
         the image block's per-point sums in ``gram_dtype``, None: the problem's)."""
-        del k
-        return sample_normal(flat, self.data, gram_dtype)
+        return sample_normal(flat, self.data_at(k), gram_dtype)
 
     def sample_cost(self, flat, k):
         """Sample cost ``(flat, k) -> ½‖r‖²`` (:func:`sample_cost`)."""
-        del k
-        return sample_cost(flat, self.data)
+        return sample_cost(flat, self.data_at(k))
 
     def flats(self, s):
         """Flat derivatives at the samples ``(N+1, d+1, m)`` for weights S."""
@@ -85,7 +102,10 @@ class Discretization(NamedTuple):
     def cost(self, s):
         """``J = ½ h(ξ)ᵀ h(ξ)`` for weights S: ``()`` (summed per sample, the residual
         vector never formed)."""
-        return jnp.sum(jax.vmap(lambda f: sample_cost(f, self.data))(self.flats(s)))
+        if self.sample_motion is None:
+            return jnp.sum(jax.vmap(lambda f: sample_cost(f, self.data))(self.flats(s)))
+        ks = jnp.arange(self.offset.shape[0])
+        return jnp.sum(jax.vmap(self.sample_cost)(self.flats(s), ks))
 
 
 @functools.lru_cache(maxsize=64)
@@ -94,6 +114,17 @@ def _unit_basis(num_control_points, num_samples, order, spec) -> np.ndarray:
     out = bz.sample_bases(num_control_points, num_samples, order) @ np.asarray(spec.nullspace)
     out.setflags(write=False)
     return out
+
+
+def goal_boundary(problem: PlanningProblem, start_flat, order: int):
+    """The vehicle's goal boundary (``goal_boundary``) of ``problem``: at rest at its
+    goal, or, with a ``target_motion``, the goal carried to ``t_f`` with its
+    derivatives 1..``order`` (:func:`~ovs_jax.planning.moving_goal.goal_pose_derivatives`)."""
+    goal, vehicle = problem.goal, problem.vehicle
+    if problem.target_motion is None:
+        return vehicle.goal_boundary(goal.position, goal.yaw, start_flat)
+    pose = goal_pose_derivatives(problem.target_motion, goal.position, goal.yaw, problem.t_f, order)
+    return vehicle.goal_boundary(pose[0, :3], pose[0, 3], start_flat, motion=pose[1:])
 
 
 def cold_start(spec, config: PlannerConfig, k_r, s_samples, y_boundary, t_f):
@@ -120,7 +151,7 @@ def discretize(problem: PlanningProblem, config: PlannerConfig) -> Discretizatio
     order = vehicle.flat_order
     b = spec.boundary_order
     y0 = vehicle.start_boundary(problem.start, problem.start_derivatives)
-    goal = vehicle.goal_boundary(problem.goal.position, problem.goal.yaw, y0[0])
+    goal = goal_boundary(problem, y0[0], b)
     y1 = goal.flat
     y_boundary = bz.boundary_values(y0[: b + 1], y1, t_f)
     k_r = bz.particular_solution(spec, y_boundary)
@@ -128,19 +159,21 @@ def discretize(problem: PlanningProblem, config: PlannerConfig) -> Discretizatio
     s_samples = jnp.linspace(0.0, 1.0, num_segments + 1, dtype=dtype)
     times = s_samples * t_f
     warm = problem.warm_start
+    # past its end a previous plan hovers, or, meeting a moving target, coasts on
+    previous_at = bz.evaluate_held if problem.target_motion is None else bz.evaluate_coasting
     if warm is not None and warm.control_points.shape[-2] != spec.num_control_points:
         # A previous plan of another layout: its derivatives of a different degree
         # cannot be matched all at once (a lower degree fits them wildly), so fit its
         # positions with the cold start's smoothing instead (paper eq. 2).
-        y_prev = bz.evaluate_held(warm.control_points, warm.offset + times, warm.t_f, 0)[0]
+        y_prev = previous_at(warm.control_points, warm.offset + times, warm.t_f, 0)[0]
         y_prev = vehicle.align_flat(y_prev, y0[0])
         s_init = bz.fit_weights(
             spec, k_r, s_samples, y_prev, t_f, smooth_weight=config.smooth_weight
         )
     elif warm is not None:
         # Warm start: fit all derivatives 0..d of the previous plan, shifted by its
-        # offset. Past the previous plan's end it hovers (zero derivatives).
-        d_init = bz.evaluate_held(warm.control_points, warm.offset + times, warm.t_f, order)
+        # offset. Past the previous plan's end it hovers (zero derivatives) or coasts.
+        d_init = previous_at(warm.control_points, warm.offset + times, warm.t_f, order)
         d_init = d_init.at[0].set(vehicle.align_flat(d_init[0], y0[0]))
         scale = t_f ** jnp.arange(order + 1)
         targets = d_init * scale[:, None, None]  # normalized-time derivatives
@@ -160,6 +193,11 @@ def discretize(problem: PlanningProblem, config: PlannerConfig) -> Discretizatio
     basis_scale = inv_tf ** jnp.arange(order + 1, dtype=dtype)
     unit_basis = jnp.asarray(_unit_basis(nk, num_segments + 1, order, spec), dtype)
 
+    sample_motion, goal_position, goal_rotation = None, problem.goal.position, goal.rotation
+    if problem.target_motion is not None:
+        # the data of sample k moves from where the target is at the start (data_at)
+        sample_motion = jax.vmap(lambda t: rigid_motion(problem.target_motion, t))(times)
+        goal_rotation = yaw_rotation(problem.goal.yaw)
     features = problem.features
     count = jnp.sum(features.mask)
     feature_weights = features.mask / jnp.where(count > 0, count, 1.0)
@@ -167,14 +205,16 @@ def discretize(problem: PlanningProblem, config: PlannerConfig) -> Discretizatio
         weights=problem.weights,
         vehicle=vehicle,
         camera=problem.camera,
-        goal_position=problem.goal.position,
-        goal_rotation=goal.rotation,
+        goal_position=goal_position,
+        goal_rotation=goal_rotation,
         points_world=features.points,
         goal_pixels=features.pixels,
         feature_weights=feature_weights,
         time_step=t_f / num_segments,
     )
-    disc = Discretization(s_init, basis, offset, k_r, times, data, unit_basis, basis_scale)
+    disc = Discretization(
+        s_init, basis, offset, k_r, times, data, unit_basis, basis_scale, sample_motion
+    )
     if warm is not None and config.compare_cold_start:
         # Start from the better of the warm fit and the cold start (a NaN warm cost
         # picks the cold start).

@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import math
 from typing import NamedTuple
 
 import jax
@@ -34,6 +33,7 @@ from .constraints import ConstraintOptions, check_constraints
 from .cost import mean_pixel_error
 from .discretization import discretize
 from .implicit import optimal_constrained_weights, optimal_cost, optimal_weights
+from .moving_goal import TargetMotion, check_moving_constraints, check_target_motion
 from .packing import PackedLayout, pack_problem, unpack_problem
 from .problem import Features, PlannerConfig, PlanningProblem, WarmStart
 from .solver import SolverOptions, SolverStatus
@@ -45,12 +45,10 @@ __all__ = [
     "batch_axes",
     "check_planner_constants",
     "compiled_solve",
-    "final_time_for_speed",
     "optimize_trajectory",
     "pack_problem",
     "prepare",
     "solve",
-    "straight_line_distance",
     "unpack_problem",
 ]
 
@@ -59,6 +57,7 @@ def solve(problem: PlanningProblem, config: PlannerConfig) -> Trajectory:
     """One solve (no batch dims; pure and jittable). See :func:`optimize_trajectory`."""
     disc = discretize(problem, config)
     multipliers = None
+    check_moving_constraints(problem.constraints, problem.target_motion)
     if problem.constraints:
         s_opt, info, multipliers = optimal_constrained_weights(config, problem)
     else:
@@ -71,14 +70,16 @@ def solve(problem: PlanningProblem, config: PlannerConfig) -> Trajectory:
     features = problem.features
     status = info.status
     if features.points.shape[0] > 0:
+        ks = jnp.arange(disc.times.shape[0])
         img = jax.vmap(
-            lambda p, r: mean_pixel_error(
-                problem.camera, features.points, features.pixels, features.mask, p, r
+            lambda p, r, k: mean_pixel_error(
+                problem.camera, disc.data_at(k).points_world, features.pixels, features.mask, p, r
             )
-        )(st.position, st.rotation)
+        )(st.position, st.rotation, ks)
         # At the goal (the last sample, hovering there) the features must be in front
         # of the camera: their goal pixels were seen from there.
-        depth = world_to_camera(features.points, st.position[-1], st.rotation[-1], problem.camera)
+        last = disc.data_at(ks[-1]).points_world
+        depth = world_to_camera(last, st.position[-1], st.rotation[-1], problem.camera)
         in_front = jnp.any((depth[:, 2] > DEFAULT_NEAR) & (features.mask > 0))
         blind = (jnp.asarray(problem.weights.image) > 0) & ~in_front
         status = jnp.where(
@@ -129,6 +130,7 @@ _CORE_NDIMS = dict(
     warm_start=(2, 0, 0),
     constraints=_UNBATCHED,
     multipliers=(2, 2, 1, 1, 1),
+    target_motion=(1, 0, 0, 0),
 )
 
 
@@ -241,6 +243,7 @@ def optimize_trajectory(
     fixed_iterations: bool = False,
     constraints=(),
     constraint_options: ConstraintOptions | None = None,
+    target_motion: TargetMotion | None = None,
 ) -> Trajectory:
     """Optimize a dynamically feasible trajectory from ``start`` to the hover ``goal``.
 
@@ -290,6 +293,11 @@ def optimize_trajectory(
       fixed_iterations: run exactly ``max_iterations`` iterations, branch-free
         (real-time iterations; see :class:`~ovs_jax.planning.SolverOptions`): for
         batches (``vmap``) and a bounded cost per MPC tick.
+      target_motion: a :class:`~ovs_jax.planning.moving_goal.TargetMotion`: the goal
+        and the features ride on a moving target (``goal`` and ``points_world`` are
+        where they are at t = 0); the plan ends where the motion carries the goal at
+        ``t_f``, moving with it (docs/design.md §15), and ``jax.grad`` with respect to
+        its fields is the plan's sensitivity to the prediction. None: a goal at rest.
 
     Batching: a leading batch dim on ``t_f``, on the start state fields, on the
     goal fields, on ``points_world`` / ``goal_pixels`` / ``feature_mask`` or on the
@@ -333,6 +341,7 @@ def optimize_trajectory(
         fixed_iterations=fixed_iterations,
         constraints=constraints,
         constraint_options=constraint_options,
+        target_motion=target_motion,
     )
     packed = pack_problem(problem, axes)
     if packed is None:
@@ -400,6 +409,7 @@ def prepare(
     fixed_iterations: bool = False,
     constraints=(),
     constraint_options: ConstraintOptions | None = None,
+    target_motion=None,
 ) -> PreparedProblem:
     """Check the arguments of :func:`optimize_trajectory` (same meaning) and build the
     :class:`~ovs_jax.planning.PlanningProblem`, its :class:`~ovs_jax.planning.PlannerConfig`
@@ -496,6 +506,7 @@ def prepare(
         weights=weights,
         vehicle=vehicle,
         warm_start=warm_start,
+        target_motion=check_target_motion(target_motion),
     )
     polish_iterations = check_int(polish_iterations, "polish_iterations", minimum=0)
     if constraint_options is None:
@@ -506,6 +517,7 @@ def prepare(
             f"{type(constraint_options).__name__}"
         )
     constraints = check_constraints(constraints, vehicle)
+    check_moving_constraints(constraints, problem.target_motion)
     if constraints:
         problem = dataclasses.replace(problem, constraints=constraints)
         multipliers = getattr(init, "multipliers", None)
@@ -528,15 +540,3 @@ def prepare(
     if constraints:
         check_boundary_constraints(problem, config)
     return PreparedProblem(problem, config, batch_axes(problem))
-
-
-def straight_line_distance(start: State, goal: HoverGoal):
-    """``|Δp|`` between start and goal positions [m] (for ``t_f = |Δp| / s_nom``)."""
-    return jnp.linalg.norm(jnp.asarray(goal.position) - jnp.asarray(start.position), axis=-1)
-
-
-def final_time_for_speed(distance: float, nominal_speed: float) -> float:
-    """``t_f = Δp / s_nom`` (paper §II-B)."""
-    if not (nominal_speed > 0 and math.isfinite(nominal_speed)):
-        raise ValueError(f"nominal_speed must be finite and > 0, got {nominal_speed}")
-    return float(distance) / float(nominal_speed)

@@ -80,6 +80,10 @@ class PlanningProblem:
       multipliers: the augmented Lagrangian's starting
         :class:`~ovs_jax.planning.augmented.Multipliers` (a previous plan's, shifted:
         MPC), or None for λ = 0, μ = μ₀.
+      target_motion: a :class:`~ovs_jax.planning.moving_goal.TargetMotion`: the goal
+        and the features ride on a moving target (``goal`` and ``features.points``
+        are where they are at the plan's start; the plan meets the goal where the
+        motion carries it at ``t_f``, with its velocity), or None for a goal at rest.
     """
 
     start: State
@@ -93,6 +97,7 @@ class PlanningProblem:
     warm_start: WarmStart | None = None
     constraints: tuple = ()
     multipliers: Any = None
+    target_motion: Any = None
 
 
 @dataclasses.dataclass(frozen=True)

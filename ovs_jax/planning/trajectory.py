@@ -3,16 +3,17 @@
 from __future__ import annotations
 
 import dataclasses
+import math
 from typing import Any
 
 import jax
 import jax.numpy as jnp
 
-from ..vehicles.state import State
+from ..vehicles.state import HoverGoal, State
 from . import bezier as bz
 from .solver import SolverInfo
 
-__all__ = ["Trajectory"]
+__all__ = ["Trajectory", "final_time_for_speed", "straight_line_distance"]
 
 
 @jax.tree_util.register_dataclass
@@ -94,3 +95,15 @@ class Trajectory:
     def __getitem__(self, i) -> Trajectory:
         """Index a batched trajectory (from a sweep) along its leading dim."""
         return jax.tree_util.tree_map(lambda a: a[i], self)
+
+
+def straight_line_distance(start: State, goal: HoverGoal):
+    """``|Δp|`` between start and goal positions [m] (for ``t_f = |Δp| / s_nom``)."""
+    return jnp.linalg.norm(jnp.asarray(goal.position) - jnp.asarray(start.position), axis=-1)
+
+
+def final_time_for_speed(distance: float, nominal_speed: float) -> float:
+    """``t_f = Δp / s_nom`` (paper §II-B)."""
+    if not (nominal_speed > 0 and math.isfinite(nominal_speed)):
+        raise ValueError(f"nominal_speed must be finite and > 0, got {nominal_speed}")
+    return float(distance) / float(nominal_speed)

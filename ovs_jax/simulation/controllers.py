@@ -42,14 +42,20 @@ __all__ = [
     "MPCController",
     "TrackController",
     "controller_for",
+    "frame_plan",
 ]
 
 NO_SOLVE = jnp.asarray(-1, jnp.int32)
 """The status a controller reports for a frame without a solve (IBVS, tracking)."""
 
 
-def _plan(weights, options, fixed, frame, camera, state, horizon, previous, age):
-    """One (re-)plan of the loop (lean: the loop reads curves, status and positions)."""
+def frame_plan(
+    weights, options, fixed, frame, camera, state, horizon, previous, age, target_motion=None
+):
+    """One (re-)plan of the loop (lean: the loop reads curves, status and positions)
+    from ``state`` to the ``frame``'s goal with its features, over ``horizon``, warm
+    from ``previous`` flown for ``age`` (None: cold); ``target_motion``: a moving
+    target's predicted motion (:class:`~ovs_jax.planning.moving_goal.TargetMotion`)."""
     inputs = ReplanInputs(
         state=state,
         goal=frame.goal,
@@ -60,6 +66,7 @@ def _plan(weights, options, fixed, frame, camera, state, horizon, previous, age)
         vehicle=fixed.vehicle,
         previous=previous,
         age=age,
+        target_motion=target_motion,
     )
     return replan(inputs, options, lean=True)
 
@@ -69,7 +76,7 @@ def _cold_plan(controller, t_f, frame, fixed, camera):
     :class:`~ovs_jax.simulation.loop.TrialScene`) with the frame-0 goal and features;
     where no goal pose was measured its control points are NaN, so that it is not
     :func:`~ovs_jax.simulation.mpc.plan_ok` and never flown."""
-    plan = _plan(
+    plan = frame_plan(
         controller.weights, controller.options, fixed, frame, camera, fixed.start, t_f, None, 0.0
     )
     cp = jnp.where(frame.pose_ok, plan.control_points, jnp.nan)
@@ -111,7 +118,9 @@ class MPCController(NamedTuple):
         Flight, planned positions (N+1, 3), ok, the re-plan's solver status)``."""
         plan, age = carry
         horizon = jnp.maximum(t_f - t, self.options.min_horizon)
-        new = _plan(self.weights, self.options, fixed, frame, camera, state, horizon, plan, age)
+        new = frame_plan(
+            self.weights, self.options, fixed, frame, camera, state, horizon, plan, age
+        )
         ok = plan_ok(new, self.options.flight_tolerance) & frame.pose_ok
         plan = tree_where(ok, new, plan)
         age = jnp.where(ok, 0.0, age)

@@ -37,6 +37,7 @@ __all__ = [
     "records_from_ideal",
     "run_ideal_trials",
     "shared_start",
+    "stack_trees",
 ]
 
 
@@ -70,7 +71,7 @@ def shared_start(t_f, weights, seeds, errors) -> bool:
     )
 
 
-def _stack_weights(weights: list, dtype=None):
+def stack_trees(weights: list, dtype=None):
     """Stack B pytrees of the same structure leafwise (a leading batch dim)."""
     leaves = [jax.tree_util.tree_leaves(w) for w in weights]
     treedef = jax.tree_util.tree_structure(weights[0])
@@ -221,8 +222,8 @@ def _ideal_call(
     pad = (-b) % n_dev
     idx = np.concatenate([np.arange(b), np.zeros(pad, int)])
     keys = jnp.stack([jax.random.PRNGKey(int(seeds[i])) for i in idx])
-    w = None if controller == "ibvs" else _stack_weights([weights[i] for i in idx])
-    err = _stack_weights([errors[i] for i in idx], pts.dtype)
+    w = None if controller == "ibvs" else stack_trees([weights[i] for i in idx])
+    err = stack_trees([errors[i] for i in idx], pts.dtype)
     fixed = IdealScene(
         jax.tree_util.tree_map(jnp.asarray, scenario.start),
         HoverGoal(

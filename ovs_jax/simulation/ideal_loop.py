@@ -19,6 +19,8 @@ import numpy as np
 from jax.sharding import Mesh, PartitionSpec
 
 from ..compilation import batched_like
+from ..planning.moving_goal import rigid_motion
+from ..vehicles.state import HoverGoal
 from .controllers import controller_for
 from .loop import Frame, FrameRow, TrialScene, TrialTrace, loop_step, start_loop
 from .sensing import image_error, measure_landmarks, measured_pixels, planner_camera
@@ -32,6 +34,7 @@ __all__ = [
     "first_frame",
     "measure_frame",
     "measured_errors",
+    "scene_at",
     "trials_fn",
 ]
 
@@ -43,7 +46,20 @@ IdealScene = TrialScene
 """What every trial of an ideal batch shares: :class:`~ovs_jax.simulation.loop.TrialScene`."""
 
 
-def measure_frame(fixed: TrialScene, errors, key, state, i) -> Frame:
+def scene_at(fixed: TrialScene, t):
+    """The landmarks ``(M, 3)`` and the true goal (a :class:`~ovs_jax.HoverGoal`) at time
+    ``t`` [s]: those of ``fixed``, or, with a moving ``fixed.target``, where its motion
+    carries them (:func:`~ovs_jax.planning.moving_goal.rigid_motion`)."""
+    if fixed.target is None:
+        return fixed.points, fixed.goal
+    rotation, offset = rigid_motion(fixed.target, t)
+    goal = HoverGoal(
+        rotation @ fixed.goal.position + offset, fixed.goal.yaw + fixed.target.yaw_rate * t
+    )
+    return fixed.points @ rotation.T + offset, goal
+
+
+def measure_frame(fixed: TrialScene, errors, key, state, i, period=0.1) -> Frame:
     """The landmarks of ``fixed`` measured at frame ``i`` from the true pose of
     ``state`` (position (3,), rotation (3, 3)) with ``errors``
     (:func:`~ovs_jax.simulation.sensing.measure_landmarks`: pixels ``π_K(P_i; p, R)``
@@ -51,14 +67,16 @@ def measure_frame(fixed: TrialScene, errors, key, state, i) -> Frame:
     :class:`~ovs_jax.simulation.loop.Frame` (M slots, those in view unmasked; the
     failure rule counts the landmarks in view; its ``error`` is the ground truth's,
     the loop's rows get the measured one from :func:`measured_errors`); the noise of
-    frame ``i`` draws from ``fold_in(fold_in(key, SENSE_STREAM), i)``."""
+    frame ``i`` draws from ``fold_in(fold_in(key, SENSE_STREAM), i)``. A moving target
+    is seen where it is at ``t = i period`` (:func:`scene_at`)."""
     sense_key = jax.random.fold_in(jax.random.fold_in(key, SENSE_STREAM), i)
+    points, goal = scene_at(fixed, i * period)
     m = measure_landmarks(
         fixed.camera,
         errors,
-        fixed.points,
+        points,
         fixed.goal_pixels,
-        fixed.goal,
+        goal,
         state.position,
         state.rotation,
         sense_key,
@@ -79,7 +97,7 @@ def measure_frame(fixed: TrialScene, errors, key, state, i) -> Frame:
     )
 
 
-def measured_errors(rows: FrameRow, fixed: TrialScene, errors, key):
+def measured_errors(rows: FrameRow, fixed: TrialScene, errors, key, period=0.1):
     """The measured image error ``mean_{i in view} |ũ_i - p*_i|`` (noisy pixels,
     :func:`~ovs_jax.simulation.sensing.measured_pixels`, the same noise as the frame's
     measurement) of every frame of a trial's ``rows`` (frames, no batch dims), from the
@@ -92,8 +110,9 @@ def measured_errors(rows: FrameRow, fixed: TrialScene, errors, key):
 
     def one(p, rotation, i):
         sense_key = jax.random.fold_in(jax.random.fold_in(key, SENSE_STREAM), i)
+        points, _ = scene_at(fixed, i * period)
         truth, pix = measured_pixels(
-            fixed.camera, errors, fixed.points, fixed.goal_pixels, p, rotation, sense_key
+            fixed.camera, errors, points, fixed.goal_pixels, p, rotation, sense_key
         )
         return image_error(pix, fixed.goal_pixels, truth.visible)
 
@@ -101,14 +120,14 @@ def measured_errors(rows: FrameRow, fixed: TrialScene, errors, key):
     return jnp.where(jnp.isnan(rows.gt_error), jnp.nan, err)
 
 
-def first_frame(t_f, controller, key, errors, fixed: TrialScene):
+def first_frame(t_f, controller, key, errors, fixed: TrialScene, period=0.1):
     """The carry of ``controller`` at frame 0, from the frame-0 measurement
     (:func:`measure_frame` at the scene's start) and the planner's camera: for the MPC
     the cold plan over ``t_f`` (a scalar) and its age 0, for IBVS a zero reference
     velocity (3,). It depends on the seed ``key`` only through the measurement noise
     (and, for plan-once-and-track, the force noise it draws for the whole trial)."""
     camera = planner_camera(fixed.camera, errors)
-    frame = measure_frame(fixed, errors, key, fixed.start, 0)
+    frame = measure_frame(fixed, errors, key, fixed.start, 0, period)
     return controller.start(t_f, frame, fixed, camera, key)
 
 
@@ -153,7 +172,7 @@ def closed_loop_trial(
 
     def body(carry):
         loop, rows = carry
-        frame = measure_frame(fixed, errors, key, loop.state, loop.index)
+        frame = measure_frame(fixed, errors, key, loop.state, loop.index, options.replan_period)
         i = loop.index
         loop, row = loop_step(loop, frame, controller, t_f, key, fixed, camera, options)
         rows = jax.tree_util.tree_map(lambda buf, v: buf.at[i].set(v), rows, row)
@@ -166,7 +185,7 @@ def closed_loop_trial(
     loop, rows = jax.lax.while_loop(
         lambda c: c[0].active & (c[0].index < r), body, (loop0, batched_like(rows0, t_f))
     )
-    rows = rows._replace(error=measured_errors(rows, fixed, errors, key))
+    rows = rows._replace(error=measured_errors(rows, fixed, errors, key, options.replan_period))
     return TrialTrace(
         rows, loop.failed, loop.failure_time, loop.state.position, fixed.start.position
     )

@@ -63,6 +63,9 @@ class TrialScene(NamedTuple):
     goal_pixels: jax.Array  # (M, 2) their goal-image pixels
     camera: Camera  # the true camera
     vehicle: Any
+    # a moving target's true motion (TargetMotion from t = 0; points and goal are where
+    # it carries them at t = 0), or None: a static scene. Only the measurement reads it.
+    target: Any = None
 
 
 class Frame(NamedTuple):

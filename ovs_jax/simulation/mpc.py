@@ -105,6 +105,9 @@ class ReplanInputs:
       vehicle: the :class:`~ovs_jax.vehicles.FlatVehicle`.
       previous: the plan being flown (None for the first plan).
       age: ``()`` time flown on ``previous`` since it was planned [s].
+      target_motion: a moving target's predicted
+        :class:`~ovs_jax.planning.moving_goal.TargetMotion` (the goal and features
+        ride on it), or None for a goal at rest.
     """
 
     state: State
@@ -116,6 +119,7 @@ class ReplanInputs:
     vehicle: Any
     previous: Trajectory | None
     age: jax.Array
+    target_motion: Any = None
 
 
 def mpc_problem(inputs: ReplanInputs) -> PlanningProblem:
@@ -149,6 +153,7 @@ def mpc_problem(inputs: ReplanInputs) -> PlanningProblem:
         vehicle=vehicle,
         warm_start=warm,
         multipliers=None if previous is None else previous.multipliers,
+        target_motion=inputs.target_motion,
     )
 
 

@@ -113,9 +113,12 @@ class FlatVehicle(Protocol):
         the state does not fix (vehicle-specific, e.g. thrust and its rate): a pytree
         whose leaves are scalars (a leading batch dim batches the solve)."""
 
-    def goal_boundary(self, goal_position, goal_yaw, start_flat) -> GoalBoundary:
+    def goal_boundary(self, goal_position, goal_yaw, start_flat, motion=None) -> GoalBoundary:
         """The equilibrium goal's flat boundary values, angles unwrapped to within π of
-        the start's flat outputs ``start_flat (m,)``."""
+        the start's flat outputs ``start_flat (m,)``. ``motion``: None (at rest), or
+        ``(b, 4)`` the derivatives 1..b of the goal's position and yaw ``(x, y, z, γ)``
+        when the goal moves (a moving target; the planner passes it only then, so a
+        vehicle that never meets one may leave the argument out)."""
 
     def align_flat(self, values, reference) -> jax.Array:
         """Flat output values ``(..., m)`` with angular outputs unwrapped to within π of

@@ -260,10 +260,16 @@ class Car:
         rows = jnp.where(speed > 1e-3, moving, rest)
         return rows[: self.boundary_order + 1]
 
-    def goal_boundary(self, goal_position, goal_yaw, start_flat) -> GoalBoundary:
+    def goal_boundary(self, goal_position, goal_yaw, start_flat, motion=None) -> GoalBoundary:
         """At the goal (x_f, y_f) with heading γ_f: stopped, the arrival rest boundary
-        ``(p_f, 0, -a₀ h, j₀ h)``; with ``arrival_speed`` v_f > 0, ``(p_f, v_f h, 0, 0)``."""
+        ``(p_f, 0, -a₀ h, j₀ h)``; with ``arrival_speed`` v_f > 0, ``(p_f, v_f h, 0, 0)``;
+        a moving goal (``motion (b, 4)``: derivatives 1..b of (p, γ) at the goal) has
+        their (x, y) columns as rows 1..b."""
         del start_flat
+        if motion is not None:
+            p = jnp.asarray(goal_position[:2])
+            rows = jnp.concatenate([p[None], jnp.asarray(motion, p.dtype)[:, :2]])
+            return GoalBoundary(rows[: self.boundary_order + 1], yaw_rotation(goal_yaw))
         p = goal_position[:2]
         h = jnp.stack([jnp.cos(goal_yaw), jnp.sin(goal_yaw)])
         zero = jnp.zeros_like(h)

@@ -172,13 +172,19 @@ class Quadrotor:
             yaw_jerk=start.yaw_jerk,
         )
 
-    def goal_boundary(self, goal_position, goal_yaw, start_flat) -> GoalBoundary:
+    def goal_boundary(self, goal_position, goal_yaw, start_flat, motion=None) -> GoalBoundary:
         """Hover at the goal: row 0 = (p_f, γ_f) with ``γ_f`` unwrapped to within π of
-        the start heading ``start_flat[3]``, higher rows zero; R_f = Rz(γ_f)."""
+        the start heading ``start_flat[3]``, higher rows zero; R_f = Rz(γ_f). A moving
+        goal (``motion (b, 4)``: derivatives 1..b of (p, γ) at the goal, a target the
+        vehicle meets) has those as rows 1..b and ``R_f = R(ÿ_f - g, γ_f)``, the
+        attitude its acceleration needs."""
         yaw = start_flat[3] + wrap_angle(goal_yaw - start_flat[3])
+        rest = flatness.hover_flat_boundary(goal_position, yaw, self.boundary_order)
+        if motion is None:
+            return GoalBoundary(rest, yaw_rotation(yaw))
+        rows = jnp.concatenate([rest[:1], jnp.asarray(motion, rest.dtype)])
         return GoalBoundary(
-            flatness.hover_flat_boundary(goal_position, yaw, self.boundary_order),
-            yaw_rotation(yaw),
+            rows, flatness.rotation_from_flat(rows[2, :3] - self.gravity_vector, yaw)
         )
 
     def align_flat(self, values, reference):

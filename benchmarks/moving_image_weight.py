@@ -1,0 +1,79 @@
+"""Tune OVS's image weight H for the moving-target scenario on training seeds.
+
+The paper's H = 0.01 was tuned for a goal at rest. Here every candidate H flies the
+hardest cell of the moving-target sweep (the platform at 3 m/s on the straight road)
+on training seeds (100, 101, ...: disjoint from the sweep's seeds 0..31), and the
+script prints per H the failures, the meeting errors and the effort. The sweep's
+tuned weight (``ovs_jax.experiments.moving_sweep.MOVING_IMAGE_WEIGHT``) is the
+largest H without a failure. One compiled batch serves every H (the weights are data).
+
+    python benchmarks/moving_image_weight.py [--seeds 8] [--speed 3]
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+jax.config.update("jax_enable_x64", True)
+
+from ovs_jax.experiments.moving_sweep import MOVING_MIN_HORIZON, MovingSweepConfig  # noqa: E402
+from ovs_jax.experiments.scenarios import with_image_weight  # noqa: E402
+from ovs_jax.simulation.ideal import stack_trees  # noqa: E402
+from ovs_jax.simulation.moving import meeting_errors, moving_scene, moving_trials_fn  # noqa: E402
+from ovs_jax.simulation.sensing import SensorErrors  # noqa: E402
+from ovs_jax.simulation.types import MPCOptions  # noqa: E402
+from ovs_jax.vehicles.defaults import default_vehicle  # noqa: E402
+
+CANDIDATES = (0.01, 0.003, 0.001, 0.0003)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--seeds", type=int, default=8)
+    parser.add_argument("--speeds", type=float, nargs="+", default=(3.0,))
+    parser.add_argument("--min-horizon", type=float, default=MOVING_MIN_HORIZON)
+    parser.add_argument("--weights", type=float, nargs="+", default=CANDIDATES)
+    parser.add_argument("--yaw-rate", type=float, default=0.0)
+    parser.add_argument(
+        "--iterations", type=int, default=2, help="real-time iterations (0: converge)"
+    )
+    parser.add_argument("--first-seed", type=int, default=100)
+    args = parser.parse_args()
+    options = MPCOptions(min_horizon=args.min_horizon, realtime_iterations=args.iterations or None)
+    config = MovingSweepConfig(speeds=tuple(args.speeds), yaw_rate=args.yaw_rate, options=options)
+    scenario = config.scenario(args.speeds[0])
+    options = config.loop_options()
+    seeds = list(range(args.first_seed, args.first_seed + args.seeds))
+    keys = jnp.stack([jax.random.PRNGKey(s) for s in seeds])
+    errors = stack_trees([SensorErrors()] * len(seeds), jnp.result_type(float))
+    fn = moving_trials_fn(options, options.num_replans(scenario.meet_time), scenario.offset)
+    t_f = jnp.full(len(seeds), scenario.meet_time)
+    base = default_vehicle().default_weights()
+    print(
+        f"yaw rate {args.yaw_rate} rad/s, seeds {seeds[0]}..{seeds[-1]}, "
+        f"min_horizon {args.min_horizon} s, real-time iterations {args.iterations or 'converge'}"
+    )
+    print("| speed | H | failed | position at t_f (m) | velocity at t_f (m/s) | fewest |")
+    print("|---|---|---|---|---|---|")
+    for speed, h in [(v, h) for v in args.speeds for h in args.weights]:
+        scenario = config.scenario(speed)
+        fixed = moving_scene(scenario)
+        w = stack_trees([with_image_weight(base, h)] * len(seeds))
+        t0 = time.perf_counter()
+        trace = jax.tree_util.tree_map(np.asarray, fn(t_f, w, keys, errors, fixed))
+        err = meeting_errors(trace, scenario, options)
+        fewest = int(trace.rows.count[:, :].min()) if not trace.failed.any() else 0
+        print(
+            f"| {speed:g} | {h:g} | {int(trace.failed.sum())}/{len(seeds)} | "
+            f"{np.nanmean(err['position']):.3f} | {np.nanmean(err['velocity']):.3f} | "
+            f"{fewest} |  ({time.perf_counter() - t0:.1f} s)"
+        )
+
+
+if __name__ == "__main__":
+    main()

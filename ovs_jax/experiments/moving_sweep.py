@@ -1,0 +1,253 @@
+"""The moving-target sweep (``ovs sweep --scenario moving``): OVS and PBVS meet a
+platform carried by a car at several speeds, ideal fidelity, in jitted batches
+(docs/design.md §15). An edge module: it runs the batches, writes ``results.json``,
+``table.md`` and ``paths.png``.
+
+Per trial: the relative position and velocity errors at the meeting time t_f
+(:func:`~ovs_jax.simulation.moving.meeting_errors`), the rms position error while
+following, the time to meet (the first time the relative position error is below
+``meet_tolerance``), the fewest landmarks in view, failure (the loop's rule: fewer
+than ``min_features`` in view, the ground, a diverged state) and the effort.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ..simulation.ideal import stack_trees
+from ..simulation.moving import MovingScenario, meeting_errors, moving_scene, moving_trials_fn
+from ..simulation.sensing import SensorErrors
+from ..simulation.types import MPCOptions
+from ..validation import check_int, check_positive
+from ..vehicles.defaults import default_vehicle
+from .figures import METHOD_STYLES
+from .provenance import provenance_line
+from .results import results_document, write_json_atomic
+from .scenarios import with_image_weight
+
+__all__ = [
+    "MOVING_IMAGE_WEIGHT",
+    "MOVING_METHODS",
+    "MOVING_MIN_HORIZON",
+    "MOVING_SPEEDS",
+    "MovingSweepConfig",
+    "moving_table",
+    "run_moving_sweep",
+]
+
+MOVING_SPEEDS = (0.5, 1.0, 2.0, 3.0)
+"""The platform speeds of the moving-target sweep [m/s]."""
+MOVING_MIN_HORIZON = 0.3
+"""The re-planning horizon's floor for a moving target [s] (the static scenarios' is
+1 s): the plans keep the meeting time until 0.3 s before it, so the end conditions
+(the target's pose and velocity) hold at t_f (docs/design.md §15)."""
+
+MOVING_IMAGE_WEIGHT = 0.001
+"""OVS's image weight H in the moving-target scenario, tuned on training seeds
+(``benchmarks/moving_image_weight.py``: at 3 m/s, seeds 100–107, H = 0.01 and 0.003
+lost the platform in 8 of 8 trials, 0.001 and 0.0003 in none; the largest without a
+failure). The paper's H = 0.01 flies as ``ovs_paper``."""
+MOVING_METHODS = ("ovs", "ovs_paper", "pbvs")
+"""The moving sweep's methods: OVS with :data:`MOVING_IMAGE_WEIGHT`, OVS with the
+paper's weights (H = 0.01), PBVS (H = 0)."""
+METHOD_LABELS = {"ovs": "OVS (H = 0.001)", "ovs_paper": "OVS (H = 0.01)", "pbvs": "PBVS"}
+
+
+@dataclasses.dataclass(frozen=True)
+class MovingSweepConfig:
+    """What a moving-target sweep flies.
+
+    Attributes:
+      speeds: platform speeds [m/s].
+      yaw_rate: the car's yaw rate [rad/s] (0: a straight road; else a constant turn).
+      methods: of :data:`MOVING_METHODS`.
+      seeds: force-noise seeds per cell.
+      meet_time: t_f [s]; follow_time: how long the vehicle follows after it [s].
+      meet_tolerance: the relative position error that counts as met [m].
+      options: the loop's :class:`~ovs_jax.MPCOptions` (default: the defaults with
+        :data:`MOVING_MIN_HORIZON`).
+    """
+
+    speeds: tuple = MOVING_SPEEDS
+    yaw_rate: float = 0.0
+    methods: tuple = MOVING_METHODS
+    seeds: int = 32
+    meet_time: float = 4.0
+    follow_time: float = 2.0
+    meet_tolerance: float = 0.10
+    options: MPCOptions | None = None
+
+    def __post_init__(self):
+        if not self.speeds:
+            raise ValueError("MovingSweepConfig.speeds is empty")
+        for s in self.speeds:
+            check_positive(s, "MovingSweepConfig.speeds", allow_zero=True)
+        bad = [m for m in self.methods if m not in MOVING_METHODS]
+        if bad or not self.methods:
+            raise ValueError(
+                f"the moving-target sweep flies {MOVING_METHODS} (IBVS is not supported "
+                f"there yet), got {list(self.methods)}"
+            )
+        check_int(self.seeds, "MovingSweepConfig.seeds", minimum=1)
+        check_positive(self.meet_tolerance, "MovingSweepConfig.meet_tolerance")
+
+    def scenario(self, speed: float) -> MovingScenario:
+        """The :class:`~ovs_jax.simulation.moving.MovingScenario` of one speed."""
+        return MovingScenario(
+            speed=float(speed),
+            yaw_rate=float(self.yaw_rate),
+            meet_time=float(self.meet_time),
+            follow_time=float(self.follow_time),
+        )
+
+    def loop_options(self) -> MPCOptions:
+        """The loop's options: ``options`` (or the defaults with
+        :data:`MOVING_MIN_HORIZON`), the trial running ``meet_time + follow_time``."""
+        base = self.options or MPCOptions(min_horizon=MOVING_MIN_HORIZON)
+        return dataclasses.replace(base, margin=float(self.follow_time))
+
+
+def _trial_rows(trace, scenario, options, method, seeds, tolerance, vehicle) -> list[dict]:
+    """The per-trial rows of one batch (host trace, leading dim: seeds)."""
+    err = meeting_errors(trace, scenario, options, tolerance)
+    rows = []
+    for b, seed in enumerate(seeds):
+        flying = np.asarray(trace.rows.flying[b], bool)
+        n_fly = int(flying.sum())
+        controls = np.asarray(trace.rows.controls[b][:n_fly]).reshape(-1, vehicle.num_controls)
+        counts = np.asarray(trace.rows.count[b][: n_fly + 1])
+        row = {
+            "method": method,
+            "speed": float(scenario.speed),
+            "yaw_rate": float(scenario.yaw_rate),
+            "seed": int(seed),
+            "failed": bool(trace.failed[b]),
+            "failure_time": float(trace.failure_time[b]) if trace.failed[b] else None,
+            "min_features": int(counts.min()) if counts.size else 0,
+            "refused_replans": int((~np.asarray(trace.rows.ok[b][:n_fly], bool)).sum()),
+        }
+        for key, values in err.items():
+            v = float(values[b])
+            row[key] = None if not np.isfinite(v) else v
+        row.update(vehicle.effort_metrics(controls))
+        rows.append(row)
+    return rows
+
+
+def run_moving_sweep(config: MovingSweepConfig, out=None, *, progress: bool = False) -> list[dict]:
+    """Fly the sweep: per speed and method one jitted batch of ``seeds`` trials (one
+    compiled program for every speed and method: the target's motion and the weights
+    are data). Writes ``results.json``, ``table.md`` and ``paths.png`` to ``out``
+    (when given). Returns the trial rows."""
+    options = config.loop_options()
+    vehicle = default_vehicle()
+    base = vehicle.default_weights()
+    weights = {
+        "ovs": with_image_weight(base, MOVING_IMAGE_WEIGHT),
+        "ovs_paper": base,
+        "pbvs": with_image_weight(base, 0.0),
+    }
+    seeds = list(range(config.seeds))
+    keys = jnp.stack([jax.random.PRNGKey(s) for s in seeds])
+    errors = stack_trees([SensorErrors()] * len(seeds), jnp.result_type(float))
+    first = config.scenario(config.speeds[0])
+    fn = moving_trials_fn(options, options.num_replans(first.meet_time), first.offset)
+    rows, paths = [], {}
+    for speed in config.speeds:
+        scenario = config.scenario(speed)
+        fixed = moving_scene(scenario)
+        t_f = jnp.full(len(seeds), scenario.meet_time)
+        for method in config.methods:
+            w = stack_trees([weights[method]] * len(seeds))
+            trace = jax.tree_util.tree_map(np.asarray, fn(t_f, w, keys, errors, fixed))
+            rows += _trial_rows(
+                trace, scenario, options, method, seeds, config.meet_tolerance, vehicle
+            )
+            flown = np.asarray(trace.rows.positions[0]).reshape(-1, 3)
+            paths[(method, speed)] = np.concatenate([trace.start_position[0][None], flown])
+            if progress:
+                print(f"  {method} {speed} m/s: {config.seeds} trials", flush=True)
+    if out is not None:
+        out = Path(out)
+        out.mkdir(parents=True, exist_ok=True)
+        settings = dataclasses.asdict(config)
+        settings["options"] = None if config.options is None else repr(config.options)
+        write_json_atomic(out / "results.json", results_document(rows, settings=settings))
+        (out / "table.md").write_text(moving_table(rows, config) + "\n")
+        _write_paths(out / "paths.png", paths, config)
+    return rows
+
+
+STYLES = {"ovs": METHOD_STYLES["ovs"], "ovs_paper": "-.", "pbvs": METHOD_STYLES["pbvs"]}
+
+
+def _cell(values, digits: int = 3) -> str:
+    values = [v for v in values if v is not None]
+    if not values:
+        return "—"
+    return f"{np.mean(values):.{digits}f} ± {np.std(values):.{digits}f}"
+
+
+def moving_table(rows: list[dict], config: MovingSweepConfig) -> str:
+    """The sweep's Markdown table: one row per method and speed, ``mean ± std`` over
+    the seeds that did not fail before t_f; successes (no failure in the whole
+    trial), the meeting errors, the time to meet, the following error, the fewest
+    landmarks in view and the rms thrust."""
+    head = (
+        "| method | speed (m/s) | success | position error at t_f (m) | velocity error "
+        "at t_f (m/s) | time to meet (s) | following rms (m) | fewest features | "
+        "rms thrust (N) |\n|---|---|---|---|---|---|---|---|---|"
+    )
+    lines = [head]
+    for method in config.methods:
+        for speed in config.speeds:
+            cell = [r for r in rows if r["method"] == method and r["speed"] == float(speed)]
+            ok = sum(not r["failed"] for r in cell)
+            lines.append(
+                f"| {METHOD_LABELS[method]} | {speed:g} | {ok}/{len(cell)} | "
+                f"{_cell([r['position'] for r in cell])} | "
+                f"{_cell([r['velocity'] for r in cell])} | "
+                f"{_cell([r['time_to_meet'] for r in cell], 2)} | "
+                f"{_cell([r['follow_position'] for r in cell])} | "
+                f"{min(r['min_features'] for r in cell)} | "
+                f"{_cell([r['rms_thrust'] for r in cell], 2)} |"
+            )
+    road = "straight road" if config.yaw_rate == 0 else f"constant turn, {config.yaw_rate:g} rad/s"
+    lines.append(
+        f"\nIdeal fidelity, {road}, t_f = {config.meet_time:g} s, {config.seeds} seeds per "
+        f"cell, then {config.follow_time:g} s of following. {provenance_line()}"
+    )
+    return "\n".join(lines)
+
+
+def _write_paths(path: Path, paths: dict, config: MovingSweepConfig) -> None:
+    """``paths.png``: from above, seed 0's flown path of each method and speed beside
+    the platform's."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(9, 5))
+    cmap = plt.get_cmap("viridis")
+    times = np.linspace(0.0, config.meet_time + config.follow_time, 200)
+    for i, speed in enumerate(config.speeds):
+        color = cmap(i / max(len(config.speeds) - 1, 1))
+        target = config.scenario(speed).target_path(times)
+        ax.plot(target[:, 0], target[:, 1], color=color, lw=4, alpha=0.3)
+        for method in config.methods:
+            p = paths[(method, speed)]
+            ax.plot(p[:, 0], p[:, 1], STYLES[method], color=color, label=f"{method} {speed:g}")
+    ax.set_xlabel("x (m)")
+    ax.set_ylabel("y (m)")
+    ax.set_aspect("equal")
+    ax.set_title("vehicle (lines) and platform (wide) paths, seed 0")
+    ax.legend(fontsize=7, ncol=2)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)

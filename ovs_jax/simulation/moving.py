@@ -1,0 +1,332 @@
+"""Servoing to a moving target in ideal fidelity: a quadrotor meets a textured
+platform carried by a car and keeps the relative pose (docs/design.md §15).
+
+The platform is a box on the car's roof; the camera (the default front camera) sees
+its textured back face. The car drives a constant-turn path from the origin (a
+straight road at yaw rate 0; its curvature checked against the car's steering
+limit). The goal image is the back face seen from the desired relative pose
+(:class:`MovingScenario.offset`: behind the face at its centre's height, heading
+with the car).
+
+At every frame the loop (:mod:`.loop`, :func:`.ideal_loop.closed_loop_trial`)
+measures the platform's landmarks where the target is then (:func:`.ideal_loop.
+scene_at`); the goal pose estimated from them is the desired pose relative to the
+target *now*, so the target's world pose is that pose less the offset. The
+controller (:class:`TargetMPCController`) filters those poses with the
+constant-turn EKF (:class:`~ovs_jax.perception.target_filter.ConstantTurnFilter`),
+then re-plans to the goal the prediction carries to the plan's end
+(:class:`~ovs_jax.planning.moving_goal.TargetMotion`: the end moving with the
+target, the image term's landmarks moved with it at every sample). No ground truth
+reaches the controller. Past the meeting time it keeps re-planning over
+``min_horizon`` to the receding prediction (it never stops at the goal).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ..geometry.camera import Camera, in_view, project_points
+from ..geometry.rotations import yaw_rotation
+from ..perception.target_filter import ConstantTurnFilter, TargetEstimate
+from ..planning.moving_goal import TargetMotion, goal_pose_derivatives, rigid_motion
+from ..validation import check_int, check_positive
+from ..vehicles.defaults import default_vehicle
+from ..vehicles.state import HoverGoal, State
+from .controllers import MPCController, frame_plan
+from .ideal_loop import closed_loop_trial, first_frame
+from .loop import TrialScene, TrialTrace
+from .mpc import execute_plan, plan_ok, tree_where
+from .types import MPCOptions
+
+__all__ = [
+    "MovingScenario",
+    "TargetMPCController",
+    "meeting_errors",
+    "moving_scene",
+    "moving_trials_fn",
+    "platform_landmarks",
+]
+
+
+@dataclasses.dataclass(frozen=True)
+class MovingScenario:
+    """A moving-target trial (module docstring); lengths [m], angles [rad].
+
+    Attributes:
+      speed: the car's speed v [m/s] (≥ 0).
+      yaw_rate: its yaw rate ω [rad/s] (0: a straight road).
+      meet_time: t_f, when the plan meets the target [s].
+      follow_time: how long the vehicle keeps the relative pose after it [s].
+      offset: ``(3,)`` the desired vehicle position in the target's frame (x forward,
+        z up from the ground): 3 m behind the back face, at its centre's height.
+      start_offset: ``(3,)`` where the vehicle starts (at rest, heading with the car)
+        in the target's frame at t = 0.
+      box: ``(length, width, height)`` of the platform box, its ``floor`` height (the
+        car's roof) and ``num_landmarks`` points of its back face's texture.
+      bounds: ``(x_min, x_max, y_min, y_max)``: the scene's ground; the target's path
+        must stay on it.
+      wheelbase, max_steering: the car's (its curvature |ω/v| must be at most
+        tan(max_steering)/wheelbase).
+    """
+
+    speed: float = 2.0
+    yaw_rate: float = 0.0
+    meet_time: float = 4.0
+    follow_time: float = 2.0
+    offset: tuple = (-3.6, 0.0, 1.3)
+    start_offset: tuple = (-7.6, 1.0, 2.0)
+    box: tuple = (1.2, 1.2, 1.0)
+    floor: float = 0.8
+    num_landmarks: int = 60
+    bounds: tuple = (-15.0, 45.0, -30.0, 30.0)
+    wheelbase: float = 0.33
+    max_steering: float = 0.5
+
+    def __post_init__(self):
+        check_positive(self.speed, "MovingScenario.speed", allow_zero=True)
+        check_positive(self.meet_time, "MovingScenario.meet_time")
+        check_positive(self.follow_time, "MovingScenario.follow_time", allow_zero=True)
+        check_int(self.num_landmarks, "MovingScenario.num_landmarks", minimum=8)
+        for name in ("box",):
+            for v in getattr(self, name):
+                check_positive(v, f"MovingScenario.{name}")
+        if not math.isfinite(self.yaw_rate):
+            raise ValueError(f"MovingScenario.yaw_rate must be finite, got {self.yaw_rate}")
+        limit = math.tan(self.max_steering) / self.wheelbase
+        if self.speed > 0 and abs(self.yaw_rate) / self.speed > limit + 1e-12:
+            raise ValueError(
+                f"the car cannot drive a curvature of {abs(self.yaw_rate) / self.speed:.3g} "
+                f"1/m (yaw rate {self.yaw_rate} rad/s at {self.speed} m/s): its steering "
+                f"limit allows {limit:.3g} 1/m"
+            )
+        length, width, height = self.box
+        x, y, z = self.offset
+        if abs(x) <= length / 2 and abs(y) <= width / 2 and self.floor <= z <= self.floor + height:
+            raise ValueError(
+                f"the desired relative position {self.offset} is inside the platform box"
+            )
+        if x >= -length / 2:
+            raise ValueError(
+                f"the desired relative position {self.offset} must be behind the platform's "
+                f"back face (x < {-length / 2}): the camera sees that face"
+            )
+        path = self.target_path(np.linspace(0.0, self.duration, 64))
+        x0, x1, y0, y1 = self.bounds
+        out = (path[:, 0] < x0) | (path[:, 0] > x1) | (path[:, 1] < y0) | (path[:, 1] > y1)
+        if out.any():
+            t_out = float(np.linspace(0.0, self.duration, 64)[np.argmax(out)])
+            raise ValueError(
+                f"the target's path leaves the scene's ground {self.bounds} at t = "
+                f"{t_out:.2f} s (at {path[np.argmax(out)].round(2).tolist()})"
+            )
+
+    @property
+    def duration(self) -> float:
+        """A trial's length: ``meet_time + follow_time`` [s]."""
+        return float(self.meet_time + self.follow_time)
+
+    def motion(self) -> TargetMotion:
+        """The target's true motion from t = 0 (origin, heading 0)."""
+        z = np.zeros(())
+        return TargetMotion(
+            np.zeros(3), z, np.asarray(float(self.speed)), np.asarray(float(self.yaw_rate))
+        )
+
+    def target_path(self, times) -> np.ndarray:
+        """The target's reference point at ``times (T,)``: ``(T, 3)`` (host)."""
+        motion = self.motion()
+        return np.stack([np.asarray(rigid_motion(motion, float(t))[1]) for t in times])
+
+    def start(self) -> State:
+        """The vehicle's start: at rest at :attr:`start_offset`, heading 0."""
+        return State.at_rest(np.asarray(self.start_offset, float), 0.0)
+
+    def goal(self) -> HoverGoal:
+        """The desired pose at t = 0 (the target at the origin): :attr:`offset`, yaw 0."""
+        return HoverGoal(np.asarray(self.offset, float), 0.0)
+
+    def options(self, options: MPCOptions | None = None) -> MPCOptions:
+        """``options`` (default MPC options) with the trial running ``duration``: the
+        margin past the meeting time is :attr:`follow_time`."""
+        options = MPCOptions() if options is None else options
+        return dataclasses.replace(options, margin=float(self.follow_time))
+
+
+def platform_landmarks(scenario: MovingScenario, seed: int = 0) -> np.ndarray:
+    """``num_landmarks`` points of the texture of the platform's back face, in the
+    target's frame at t = 0 (the face ``x = -length/2``, ``|y| ≤ width/2``,
+    ``floor ≤ z ≤ floor + height``), drawn uniformly with ``seed`` (5 % margins):
+    ``(M, 3)``."""
+    length, width, height = scenario.box
+    rng = np.random.default_rng(seed)
+    u = rng.uniform(-0.45, 0.45, (scenario.num_landmarks, 2))
+    x = np.full(scenario.num_landmarks, -length / 2)
+    return np.stack([x, u[:, 0] * width, scenario.floor + (0.5 + u[:, 1]) * height], -1)
+
+
+def moving_scene(scenario: MovingScenario, camera: Camera | None = None, vehicle=None):
+    """The :class:`~ovs_jax.simulation.loop.TrialScene` of ``scenario``: the vehicle's
+    start, the goal pose at t = 0, the platform's landmarks at t = 0 and their goal
+    pixels (the goal image: the back face seen from the desired relative pose; every
+    landmark must be in view there), the camera, the vehicle and the target's true
+    motion (which only the measurement reads)."""
+    camera = Camera.default() if camera is None else camera
+    vehicle = default_vehicle() if vehicle is None else vehicle
+    points = platform_landmarks(scenario)
+    goal = scenario.goal()
+    proj = project_points(camera, points, goal.position, np.asarray(yaw_rotation(0.0)))
+    seen = np.asarray(in_view(camera, proj.pixels, proj.depth))
+    if not seen.all():
+        raise ValueError(
+            f"{int((~seen).sum())} of the platform's landmarks are outside the goal image "
+            f"seen from the desired relative position {scenario.offset}"
+        )
+    dtype = jnp.result_type(float)
+    return TrialScene(
+        jax.tree_util.tree_map(lambda a: jnp.asarray(a, dtype), scenario.start()),
+        HoverGoal(jnp.asarray(goal.position, dtype), jnp.asarray(0.0, dtype)),
+        jnp.asarray(points, dtype),
+        jnp.asarray(proj.pixels, dtype),
+        camera,
+        vehicle,
+        jax.tree_util.tree_map(lambda a: jnp.asarray(a, dtype), scenario.motion()),
+    )
+
+
+def _target_of_goal(goal: HoverGoal, offset):
+    """The target's world pose ``(p_x, p_y, ψ)`` whose desired relative pose is ``goal``."""
+    position = goal.position - yaw_rotation(goal.yaw) @ offset
+    return jnp.stack([position[0], position[1], goal.yaw])
+
+
+class TargetMPCController(NamedTuple):
+    """OVS/PBVS to a moving target (module docstring): the MPC controller's re-plan and
+    flight, with the filtered target's predicted motion in every plan. Its carry is
+    ``(plan, age, TargetEstimate)``."""
+
+    weights: object
+    options: MPCOptions
+    offset: jax.Array  # (3,) the desired relative position (the task, not the truth)
+    target_filter: ConstantTurnFilter = ConstantTurnFilter()
+
+    stops_at_goal = False
+    fails_without_features = True
+    records_plans = "each"
+    row_shape = MPCController.row_shape
+    can_fly = MPCController.can_fly
+
+    def _goal_and_motion(self, estimate: TargetEstimate, dtype):
+        """The goal now and the target's motion from now, from the filter's mean."""
+        x, y, psi, v, w = (estimate.mean[i] for i in range(5))
+        center = jnp.stack([x, y, jnp.zeros((), dtype)])
+        goal = HoverGoal(center + yaw_rotation(psi) @ self.offset, psi)
+        return goal, TargetMotion(center, psi, v, w)
+
+    def _replan(self, estimate, frame, fixed, camera, state, horizon, previous, age):
+        goal, motion = self._goal_and_motion(estimate, state.position.dtype)
+        frame = frame._replace(goal=goal)
+        return frame_plan(
+            self.weights, self.options, fixed, frame, camera, state, horizon, previous, age, motion
+        )
+
+    def start(self, t_f, frame, fixed, camera, key):
+        """The first belief (the frame-0 pose; speed and yaw rate 0, uncertain) and the
+        cold plan over ``t_f`` to the target it predicts (not flown without a pose)."""
+        dtype = fixed.points.dtype
+        z = _target_of_goal(frame.goal, self.offset)
+        estimate = self.target_filter.initial(z)
+        plan = self._replan(estimate, frame, fixed, camera, fixed.start, t_f, None, 0.0)
+        cp = jnp.where(frame.pose_ok, plan.control_points, jnp.nan)
+        plan = dataclasses.replace(plan, control_points=cp)
+        return plan, jnp.zeros((), dtype), estimate
+
+    def act(self, carry, state, frame, i, t, t_f, key, fixed, camera):
+        """One frame: predict the belief one period (from frame 1 on), update it with
+        the frame's target pose (where one was measured), re-plan over
+        ``max(t_f - t, min_horizon)`` to the predicted moving goal, fly for a period
+        (:meth:`~.controllers.MPCController.act`'s rules)."""
+        plan, age, estimate = carry
+        period = self.options.replan_period
+        predicted = self.target_filter.predict(estimate, period)
+        estimate = tree_where(i > 0, predicted, estimate)
+        z = _target_of_goal(frame.goal, self.offset)
+        estimate = self.target_filter.update(estimate, z, frame.pose_ok)
+        horizon = jnp.maximum(t_f - t, self.options.min_horizon)
+        new = self._replan(estimate, frame, fixed, camera, state, horizon, plan, age)
+        ok = plan_ok(new, self.options.flight_tolerance) & frame.pose_ok
+        plan = tree_where(ok, new, plan)
+        age = jnp.where(ok, 0.0, age)
+        flight = execute_plan(state, plan, age, jax.random.fold_in(key, i), self.options)
+        status = new.info.status.astype(jnp.int32)
+        return (plan, age + period, estimate), flight, plan.position, ok, status
+
+
+def moving_trials_fn(options: MPCOptions, num_replans: int, offset):
+    """The jitted batch of B moving-target trials, ``(t_f (B,), weights (B-stacked),
+    keys (B, 2), errors (B-stacked), fixed) -> TrialTrace`` (leading dim B): each
+    trial's first carry and loop under ``vmap`` (the target's true motion in
+    ``fixed.target``, one per batch)."""
+
+    def controller(weights):
+        return TargetMPCController(weights, options, jnp.asarray(offset))
+
+    def trial(t_f, weights, key, errors, fixed):
+        ctl = controller(weights)
+        carry0 = first_frame(t_f, ctl, key, errors, fixed, options.replan_period)
+        return closed_loop_trial(
+            t_f, ctl, key, errors, carry0, fixed, options=options, num_replans=num_replans
+        )
+
+    return jax.jit(jax.vmap(trial, in_axes=(0, 0, 0, 0, None)))
+
+
+def meeting_errors(
+    trace: TrialTrace, scenario: MovingScenario, options: MPCOptions, tolerance: float = 0.1
+) -> dict:
+    """The relative errors of a batch of moving-target trials (host arrays, leading dim
+    B), against the desired pose ``g(t)`` the true target carries
+    (:func:`~ovs_jax.planning.moving_goal.goal_pose_derivatives`):
+
+    * ``position``, ``velocity``: ``|p - g|`` [m] and ``|ṗ - ġ|`` [m/s] at the meeting
+      time t_f (the vehicle's velocity from central differences of its positions at
+      the control rate);
+    * ``follow_position``: the rms of ``|p - g|`` over the frames of the follow window
+      after t_f [m];
+    * ``time_to_meet``: the first time ``|p - g| <= tolerance`` [s] (None-like NaN if
+      never).
+
+    NaN where a trial failed before the time a figure needs."""
+    rows = trace.rows
+    b, r, s = np.shape(rows.positions)[:3]
+    dt = options.control_period
+    start = np.asarray(trace.start_position)[:, None]
+    flown = np.concatenate([start, np.asarray(rows.positions).reshape(b, r * s, 3)], axis=1)
+    motion, goal = scenario.motion(), scenario.goal()
+    times = dt * np.arange(flown.shape[1])
+    desired = jax.jit(
+        jax.vmap(lambda t: goal_pose_derivatives(motion, goal.position, goal.yaw, t, 1))
+    )
+    d = np.asarray(desired(jnp.asarray(times)))  # (T, 2, 4)
+    gap = np.linalg.norm(flown - d[None, :, 0, :3], axis=-1)  # (B, T)
+    k_meet = int(round(scenario.meet_time / dt))
+    vel = (flown[:, k_meet + 1] - flown[:, k_meet - 1]) / (2 * dt)
+    follow = np.arange(k_meet, flown.shape[1], s)
+    failed = np.asarray(trace.failed)
+    fail_t = np.where(failed, np.asarray(trace.failure_time), np.inf)
+    early = fail_t < scenario.meet_time
+    late = fail_t < scenario.duration
+    flew = times[None, :] <= np.minimum(fail_t, scenario.duration)[:, None]
+    within = (gap <= tolerance) & flew
+    met = within.any(axis=1)
+    return {
+        "position": np.where(early, np.nan, gap[:, k_meet]),
+        "velocity": np.where(early, np.nan, np.linalg.norm(vel - d[k_meet, 1, :3], axis=-1)),
+        "follow_position": np.where(late, np.nan, np.sqrt(np.mean(gap[:, follow] ** 2, axis=-1))),
+        "time_to_meet": np.where(met, times[np.argmax(within, axis=1)], np.nan),
+    }

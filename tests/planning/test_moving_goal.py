@@ -1,0 +1,142 @@
+"""Plans to a moving goal (ovs_jax.planning.moving_goal): the target's rigid motion,
+the non-rest end boundary, and gradients with respect to the predicted motion."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from problems import SMALL_DIFFERENTIABLE, START, facade_features
+
+import ovs_jax as ov
+from ovs_jax.geometry.rotations import yaw_rotation
+from ovs_jax.perception.target_filter import constant_turn_motion
+from ovs_jax.planning import FieldOfView
+from ovs_jax.planning.moving_goal import TargetMotion, goal_pose_derivatives, rigid_motion
+
+GOAL = ov.HoverGoal(np.array([8.0, 2.0, 2.0]), 0.0)
+T_F = 3.6
+
+
+def motion(speed=2.0, yaw_rate=0.0):
+    return TargetMotion(
+        jnp.array([9.0, 2.0, 0.0]), jnp.asarray(0.3), jnp.asarray(speed), jnp.asarray(yaw_rate)
+    )
+
+
+def test_rigid_motion_is_the_constant_turn():
+    """The reference point follows the filter's exact constant turn, an attached point
+    turns with it, and the goal's derivatives are those of its path (central FD)."""
+    m = motion(1.5, 0.4)
+    for t in (0.0, 0.7, 2.5):
+        rotation, offset = rigid_motion(m, t)
+        mean = jnp.array([9.0, 2.0, 0.3, 1.5, 0.4])
+        want = constant_turn_motion(mean, t)
+        np.testing.assert_allclose(rotation @ m.center + offset, [*want[:2], 0.0], atol=1e-12)
+        np.testing.assert_allclose(rotation, yaw_rotation(0.4 * t), atol=1e-15)
+    d = goal_pose_derivatives(m, GOAL.position, GOAL.yaw, 1.3, 3)
+    h = 1e-4
+    fd = (
+        goal_pose_derivatives(m, GOAL.position, GOAL.yaw, 1.3 + h, 0)[0]
+        - goal_pose_derivatives(m, GOAL.position, GOAL.yaw, 1.3 - h, 0)[0]
+    ) / (2 * h)
+    np.testing.assert_allclose(d[1], fd, atol=1e-7)
+    np.testing.assert_allclose(d[1, 3], 0.4)  # yaw rate
+    straight = goal_pose_derivatives(motion(2.0), GOAL.position, GOAL.yaw, 1.0, 2)
+    np.testing.assert_allclose(straight[1, :3], [2 * np.cos(0.3), 2 * np.sin(0.3), 0.0])
+    np.testing.assert_allclose(straight[2], 0.0, atol=1e-12)
+
+
+@pytest.fixture(scope="module")
+def small_features():
+    return facade_features(20)
+
+
+@pytest.fixture(scope="module")
+def plan_fn(small_features, camera):
+    pts, pix = small_features
+
+    def plan(speed, yaw_rate):
+        return ov.optimize_trajectory(
+            START,
+            GOAL,
+            pts,
+            pix,
+            camera,
+            T_F,
+            target_motion=motion(speed, yaw_rate),
+            **SMALL_DIFFERENTIABLE,
+        )
+
+    return jax.jit(plan)
+
+
+@pytest.mark.parametrize("yaw_rate", [0.0, 0.3])
+def test_plan_meets_the_moving_goal(plan_fn, yaw_rate):
+    """The plan ends where the motion carries the goal at t_f, with its velocity and yaw
+    rate (the boundary conditions, exact), and its features ride with the target (on
+    the straight road the plan's image error at the end is the goal pose's: zero)."""
+    traj = plan_fn(jnp.asarray(2.0), jnp.asarray(yaw_rate))
+    assert int(traj.info.status) == ov.SolverStatus.CONVERGED
+    want = goal_pose_derivatives(motion(2.0, yaw_rate), GOAL.position, GOAL.yaw, T_F, 1)
+    np.testing.assert_allclose(traj.position[-1], want[0, :3], atol=1e-8)
+    np.testing.assert_allclose(traj.velocity[-1], want[1, :3], atol=1e-8)
+    omega_world = traj.rotation[-1] @ traj.angular_velocity[-1]
+    np.testing.assert_allclose(omega_world, [0.0, 0.0, yaw_rate], atol=1e-8)
+    if yaw_rate == 0.0:  # level at the end: the goal image's pose exactly
+        assert float(traj.image_error[-1]) < 1e-6
+    else:  # banked into the turn (its centripetal acceleration): the view rolls a little
+        assert float(traj.image_error[-1]) < 20.0
+    # a target at rest gives the static plan
+    rest = plan_fn(jnp.asarray(0.0), jnp.asarray(0.0))
+    np.testing.assert_allclose(rest.position[-1], [8.0, 2.0, 2.0], atol=1e-9)
+
+
+def test_gradient_wrt_predicted_velocity_matches_fd(small_features, camera):
+    """``jax.grad`` of the plan's image error with respect to the target's predicted
+    speed and yaw rate, through the solve (implicit rule), against central
+    differences of polished solves: within 1e-4 relative."""
+    pts, pix = small_features
+
+    def loss(speed, yaw_rate):
+        t = ov.optimize_trajectory(
+            START,
+            GOAL,
+            pts,
+            pix,
+            camera,
+            T_F,
+            target_motion=motion(speed, yaw_rate),
+            polish_iterations=2,
+            **SMALL_DIFFERENTIABLE,
+        )
+        return 1e-4 * jnp.mean(t.image_error**2) + jnp.mean(t.thrust**2)
+
+    vg = jax.jit(jax.value_and_grad(loss, argnums=(0, 1)))
+    x0 = (2.0, 0.1)
+    _, grads = vg(*map(jnp.asarray, x0))
+    for i, step in enumerate((1e-4, 1e-4)):
+        up, down = list(x0), list(x0)
+        up[i] += step
+        down[i] -= step
+        fd = (float(vg(*map(jnp.asarray, up))[0]) - float(vg(*map(jnp.asarray, down))[0])) / (
+            2 * step
+        )
+        assert float(grads[i]) == pytest.approx(fd, rel=1e-4), i
+    assert float(grads[0]) > 0  # a faster target costs more thrust to meet
+
+
+def test_bad_target_motion(small_features, camera):
+    pts, pix = small_features
+    args = (START, GOAL, pts, pix, camera, T_F)
+    bad = TargetMotion(jnp.zeros(3), 0.0, jnp.nan, 0.0)
+    with pytest.raises(ValueError, match="target_motion.speed"):
+        ov.optimize_trajectory(*args, target_motion=bad, **SMALL_DIFFERENTIABLE)
+    with pytest.raises(TypeError, match="TargetMotion"):
+        ov.optimize_trajectory(*args, target_motion=(1.0, 2.0), **SMALL_DIFFERENTIABLE)
+    with pytest.raises(ValueError, match="moving target"):
+        ov.optimize_trajectory(
+            *args,
+            target_motion=motion(),
+            constraints=(FieldOfView(5.0),),
+            **SMALL_DIFFERENTIABLE,
+        )

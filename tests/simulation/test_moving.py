@@ -1,0 +1,92 @@
+"""The moving-target scenario (ovs_jax.simulation.moving): its checks, and one short
+batch of ideal trials that meets the platform and follows it."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from ovs_jax.experiments.moving_sweep import MOVING_IMAGE_WEIGHT, MovingSweepConfig
+from ovs_jax.experiments.scenarios import with_image_weight
+from ovs_jax.simulation.ideal import stack_trees
+from ovs_jax.simulation.ideal_loop import scene_at
+from ovs_jax.simulation.moving import (
+    MovingScenario,
+    meeting_errors,
+    moving_scene,
+    moving_trials_fn,
+    platform_landmarks,
+)
+from ovs_jax.simulation.sensing import SensorErrors
+from ovs_jax.vehicles.defaults import default_vehicle
+
+
+def test_scenario_checks():
+    with pytest.raises(ValueError, match="leaves the scene"):
+        MovingScenario(speed=15.0)
+    with pytest.raises(ValueError, match="steering limit"):
+        MovingScenario(speed=0.5, yaw_rate=1.5)
+    with pytest.raises(ValueError, match="inside the platform"):
+        MovingScenario(offset=(0.0, 0.0, 1.2))
+    with pytest.raises(ValueError, match="behind the platform"):
+        MovingScenario(offset=(2.0, 0.0, 1.3))
+    with pytest.raises(ValueError, match="num_landmarks"):  # a platform without texture
+        MovingScenario(num_landmarks=0)
+    with pytest.raises(ValueError, match="outside the goal image"):
+        moving_scene(MovingScenario(offset=(-0.8, 0.0, 1.3)))
+    with pytest.raises(ValueError, match="ovs_paper"):
+        MovingSweepConfig(methods=("ibvs",))
+
+
+def test_landmarks_ride_with_the_target():
+    """The landmarks lie on the back face, and the scene at t moves them (and the goal)
+    rigidly with the target's true motion."""
+    sc = MovingScenario(speed=2.0, yaw_rate=0.1)
+    pts = platform_landmarks(sc)
+    np.testing.assert_allclose(pts[:, 0], -sc.box[0] / 2)
+    fixed = moving_scene(sc)
+    moved, goal = scene_at(fixed, 1.5)
+    d0 = np.linalg.norm(np.asarray(fixed.points) - np.asarray(fixed.goal.position), axis=-1)
+    d1 = np.linalg.norm(np.asarray(moved) - np.asarray(goal.position), axis=-1)
+    np.testing.assert_allclose(d1, d0, atol=1e-12)
+    np.testing.assert_allclose(float(goal.yaw), 0.15, atol=1e-12)
+    centre = sc.target_path([1.5])[0]
+    assert np.linalg.norm(centre[:2]) == pytest.approx(2.0 * 1.5, rel=1e-2)
+
+
+@pytest.fixture(scope="module")
+def short_trials():
+    """Two ideal trials of OVS (the scenario's H) meeting the platform at 1 m/s after
+    3 s, then following it for 0.5 s: one compiled batch for the module."""
+    config = MovingSweepConfig(speeds=(1.0,), meet_time=3.0, follow_time=0.5)
+    scenario = config.scenario(1.0)
+    options = config.loop_options()
+    fn = moving_trials_fn(options, options.num_replans(scenario.meet_time), scenario.offset)
+    w = with_image_weight(default_vehicle().default_weights(), MOVING_IMAGE_WEIGHT)
+    seeds = [0, 1]
+    trace = fn(
+        jnp.full(2, scenario.meet_time),
+        stack_trees([w] * 2),
+        jnp.stack([jax.random.PRNGKey(s) for s in seeds]),
+        stack_trees([SensorErrors()] * 2, jnp.result_type(float)),
+        moving_scene(scenario),
+    )
+    return jax.tree_util.tree_map(np.asarray, trace), scenario, options
+
+
+def test_trials_meet_and_follow_the_platform(short_trials):
+    """Each trial meets the platform at t_f (relative position within 0.1 m) and keeps
+    the relative pose while following (rms within 0.05 m), with every landmark in
+    view at the meeting; it flies the whole trial (the loop never stops at a moving
+    goal) without failing."""
+    trace, scenario, options = short_trials
+    assert not trace.failed.any()
+    err = meeting_errors(trace, scenario, options)
+    assert np.all(err["position"] < 0.10), err["position"]
+    assert np.all(err["velocity"] < 0.3), err["velocity"]
+    assert np.all(err["follow_position"] < 0.05), err["follow_position"]
+    assert np.all(err["time_to_meet"] <= scenario.meet_time + 1e-9)
+    k_meet = int(round(scenario.meet_time / options.replan_period))
+    assert np.all(trace.rows.count[:, k_meet] == scenario.num_landmarks)
+    assert np.all(trace.rows.flying[:, :-1])
+    assert np.all(trace.rows.count >= options.min_features)
