@@ -1,4 +1,5 @@
-"""Tune OVS's image weight H for the moving-target scenario on training seeds.
+"""Tune OVS's image weight H (and the horizon floor) for the moving-target scenario on
+training seeds.
 
 The paper's H = 0.01 was tuned for a goal at rest. Here every candidate H flies the
 hardest cell of the moving-target sweep (the platform at 3 m/s on the straight road)
@@ -7,7 +8,8 @@ script prints per H the failures, the meeting errors and the effort. The sweep's
 tuned weight (``ovs_jax.experiments.moving_sweep.MOVING_IMAGE_WEIGHT``) is the
 largest H without a failure. One compiled batch serves every H (the weights are data).
 
-    python benchmarks/moving_image_weight.py [--seeds 8] [--speed 3]
+    python benchmarks/moving_image_weight.py [--speeds 1 2 3] [--seeds 16]
+        [--weights 0.01 0.001 0] [--min-horizon 0.3] [--yaw-rate 0] [--noise 1]
 """
 
 from __future__ import annotations
@@ -23,6 +25,7 @@ jax.config.update("jax_enable_x64", True)
 
 from ovs_jax.experiments.moving_sweep import MOVING_MIN_HORIZON, MovingSweepConfig  # noqa: E402
 from ovs_jax.experiments.scenarios import with_image_weight  # noqa: E402
+from ovs_jax.planning.constraints import vehicle_control_bounds  # noqa: E402
 from ovs_jax.simulation.ideal import stack_trees  # noqa: E402
 from ovs_jax.simulation.moving import meeting_errors, moving_scene, moving_trials_fn  # noqa: E402
 from ovs_jax.simulation.sensing import SensorErrors  # noqa: E402
@@ -43,8 +46,17 @@ def main() -> None:
         "--iterations", type=int, default=2, help="real-time iterations (0: converge)"
     )
     parser.add_argument("--first-seed", type=int, default=100)
+    parser.add_argument("--noise", type=float, default=1.0, help="force noise σ [N]")
+    parser.add_argument(
+        "--control-bounds", action="store_true", help="plan within the thrust and tilt limits"
+    )
     args = parser.parse_args()
-    options = MPCOptions(min_horizon=args.min_horizon, realtime_iterations=args.iterations or None)
+    options = MPCOptions(
+        min_horizon=args.min_horizon,
+        realtime_iterations=args.iterations or None,
+        force_noise_std=args.noise,
+        constraints=(vehicle_control_bounds(default_vehicle()),) if args.control_bounds else (),
+    )
     config = MovingSweepConfig(speeds=tuple(args.speeds), yaw_rate=args.yaw_rate, options=options)
     scenario = config.scenario(args.speeds[0])
     options = config.loop_options()
@@ -56,7 +68,8 @@ def main() -> None:
     base = default_vehicle().default_weights()
     print(
         f"yaw rate {args.yaw_rate} rad/s, seeds {seeds[0]}..{seeds[-1]}, "
-        f"min_horizon {args.min_horizon} s, real-time iterations {args.iterations or 'converge'}"
+        f"force noise {args.noise} N, min_horizon {args.min_horizon} s, "
+        f"real-time iterations {args.iterations or 'converge'}"
     )
     print("| speed | H | failed | position at t_f (m) | velocity at t_f (m/s) | fewest |")
     print("|---|---|---|---|---|---|")

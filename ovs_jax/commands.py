@@ -182,9 +182,7 @@ def tune(args: argparse.Namespace) -> int:
 
 def moving_methods(methods) -> tuple:
     """The moving sweep's methods for ``--methods``: ``ovs`` flies OVS with the
-    scenario's tuned H and with the paper's; ``ibvs`` is refused."""
-    if "ibvs" in methods:
-        raise ValueError("the moving scenario flies ovs and pbvs (IBVS is not supported yet)")
+    scenario's tuned H and with the paper's."""
     out = []
     for m in methods:
         out += ["ovs", "ovs_paper"] if m == "ovs" else [m]

@@ -65,7 +65,19 @@ RESULT_SETS: dict[str, tuple[str, ...]] = {
         "0",
         "2",
     ),  # fmt: skip
-    "sweep_moving": ("sweep", "--scenario", "moving", "--fidelity", "ideal", "--seeds", "32"),
+    "sweep_moving": (
+        "sweep",
+        "--scenario",
+        "moving",
+        "--fidelity",
+        "ideal",
+        "--seeds",
+        "32",
+        "--methods",
+        "ovs",
+        "pbvs",
+        "ibvs",
+    ),
     "sweep_moving_curve": (
         "sweep",
         "--scenario",
@@ -76,6 +88,10 @@ RESULT_SETS: dict[str, tuple[str, ...]] = {
         "32",
         "--yaw-rate",
         "0.2",
+        "--methods",
+        "ovs",
+        "pbvs",
+        "ibvs",
     ),
 }
 """Each committed folder (under ``docs/``) and the ``ovs`` arguments that produce it

@@ -52,10 +52,15 @@ MOVING_IMAGE_WEIGHT = 0.001
 (``benchmarks/moving_image_weight.py``: at 3 m/s, seeds 100–107, H = 0.01 and 0.003
 lost the platform in 8 of 8 trials, 0.001 and 0.0003 in none; the largest without a
 failure). The paper's H = 0.01 flies as ``ovs_paper``."""
-MOVING_METHODS = ("ovs", "ovs_paper", "pbvs")
+MOVING_METHODS = ("ovs", "ovs_paper", "pbvs", "ibvs")
 """The moving sweep's methods: OVS with :data:`MOVING_IMAGE_WEIGHT`, OVS with the
-paper's weights (H = 0.01), PBVS (H = 0)."""
-METHOD_LABELS = {"ovs": "OVS (H = 0.001)", "ovs_paper": "OVS (H = 0.01)", "pbvs": "PBVS"}
+paper's weights (H = 0.01), PBVS (H = 0), IBVS with the target's velocity fed forward."""
+METHOD_LABELS = {
+    "ovs": "OVS (H = 0.001)",
+    "ovs_paper": "OVS (H = 0.01)",
+    "pbvs": "PBVS",
+    "ibvs": "IBVS + feedforward",
+}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -90,8 +95,7 @@ class MovingSweepConfig:
         bad = [m for m in self.methods if m not in MOVING_METHODS]
         if bad or not self.methods:
             raise ValueError(
-                f"the moving-target sweep flies {MOVING_METHODS} (IBVS is not supported "
-                f"there yet), got {list(self.methods)}"
+                f"the moving-target sweep flies {MOVING_METHODS}, got {list(self.methods)}"
             )
         check_int(self.seeds, "MovingSweepConfig.seeds", minimum=1)
         check_positive(self.meet_tolerance, "MovingSweepConfig.meet_tolerance")
@@ -151,12 +155,16 @@ def run_moving_sweep(config: MovingSweepConfig, out=None, *, progress: bool = Fa
         "ovs": with_image_weight(base, MOVING_IMAGE_WEIGHT),
         "ovs_paper": base,
         "pbvs": with_image_weight(base, 0.0),
+        "ibvs": base,  # unused by IBVS (the batch's signature)
     }
     seeds = list(range(config.seeds))
     keys = jnp.stack([jax.random.PRNGKey(s) for s in seeds])
     errors = stack_trees([SensorErrors()] * len(seeds), jnp.result_type(float))
     first = config.scenario(config.speeds[0])
-    fn = moving_trials_fn(options, options.num_replans(first.meet_time), first.offset)
+    num_replans = options.num_replans(first.meet_time)
+    fns = {
+        kind: moving_trials_fn(options, num_replans, first.offset, kind) for kind in ("mpc", "ibvs")
+    }
     rows, paths = [], {}
     for speed in config.speeds:
         scenario = config.scenario(speed)
@@ -164,6 +172,7 @@ def run_moving_sweep(config: MovingSweepConfig, out=None, *, progress: bool = Fa
         t_f = jnp.full(len(seeds), scenario.meet_time)
         for method in config.methods:
             w = stack_trees([weights[method]] * len(seeds))
+            fn = fns["ibvs" if method == "ibvs" else "mpc"]
             trace = jax.tree_util.tree_map(np.asarray, fn(t_f, w, keys, errors, fixed))
             rows += _trial_rows(
                 trace, scenario, options, method, seeds, config.meet_tolerance, vehicle
@@ -183,7 +192,7 @@ def run_moving_sweep(config: MovingSweepConfig, out=None, *, progress: bool = Fa
     return rows
 
 
-STYLES = {"ovs": METHOD_STYLES["ovs"], "ovs_paper": "-.", "pbvs": METHOD_STYLES["pbvs"]}
+STYLES = {**METHOD_STYLES, "ovs_paper": "-."}
 
 
 def _cell(values, digits: int = 3) -> str:

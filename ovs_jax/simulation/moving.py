@@ -35,17 +35,20 @@ from ..geometry.camera import Camera, in_view, project_points
 from ..geometry.rotations import yaw_rotation
 from ..perception.target_filter import ConstantTurnFilter, TargetEstimate
 from ..planning.moving_goal import TargetMotion, goal_pose_derivatives, rigid_motion
+from ..servoing.ibvs import IBVSGains, ibvs_command, normalized_goal_features, virtual_features
 from ..validation import check_int, check_positive
 from ..vehicles.defaults import default_vehicle
 from ..vehicles.state import HoverGoal, State
-from .controllers import MPCController, frame_plan
+from .controllers import NO_SOLVE, MPCController, frame_plan
 from .ideal_loop import closed_loop_trial, first_frame
 from .loop import TrialScene, TrialTrace
 from .mpc import execute_plan, plan_ok, tree_where
 from .types import MPCOptions
+from .velocity import fly_velocity
 
 __all__ = [
     "MovingScenario",
+    "TargetIBVSController",
     "TargetMPCController",
     "meeting_errors",
     "moving_scene",
@@ -267,13 +270,86 @@ class TargetMPCController(NamedTuple):
         return (plan, age + period, estimate), flight, plan.position, ok, status
 
 
-def moving_trials_fn(options: MPCOptions, num_replans: int, offset):
-    """The jitted batch of B moving-target trials, ``(t_f (B,), weights (B-stacked),
-    keys (B, 2), errors (B-stacked), fixed) -> TrialTrace`` (leading dim B): each
-    trial's first carry and loop under ``vmap`` (the target's true motion in
-    ``fixed.target``, one per batch)."""
+class TargetIBVSController(NamedTuple):
+    """IBVS to a moving target: the IBVS law's command (:func:`~ovs_jax.servoing.ibvs.
+    ibvs_command`, the limits of ``t_f`` over the measured start distance) plus the
+    filtered target's velocity and yaw rate fed forward, flown by
+    :func:`~ovs_jax.simulation.velocity.fly_velocity`. Its carry is ``(reference
+    velocity (3,), TargetEstimate, start distance ())``."""
+
+    options: MPCOptions
+    offset: jax.Array
+    target_filter: ConstantTurnFilter = ConstantTurnFilter()
+    gains: IBVSGains = IBVSGains()
+
+    stops_at_goal = False
+    fails_without_features = True
+    records_plans = "none"
+    row_shape = (1, 3)
+
+    def start(self, t_f, frame, fixed, camera, key):
+        """A zero reference velocity, the first belief, the measured start distance."""
+        z = _target_of_goal(frame.goal, self.offset)
+        distance = jnp.linalg.norm(frame.goal.position - fixed.start.position)
+        return jnp.zeros(3, fixed.points.dtype), self.target_filter.initial(z), distance
+
+    def can_fly(self, carry):
+        """IBVS always has a command."""
+        return jnp.asarray(True)
+
+    def act(self, carry, state, frame, i, t, t_f, key, fixed, camera):
+        """One frame: the belief predicted and updated as the MPC's is, the IBVS command
+        of the frame's pixels, depths and goal pixels (rotated into W by the heading)
+        plus the target's predicted velocity and yaw rate, flown for a period."""
+        v_ref, estimate, distance = carry
+        predicted = self.target_filter.predict(estimate, self.options.replan_period)
+        estimate = tree_where(i > 0, predicted, estimate)
+        z = _target_of_goal(frame.goal, self.offset)
+        estimate = self.target_filter.update(estimate, z, frame.pose_ok)
+        limits = self.gains.limits(t_f, distance, self.options.goal_tolerance)
+        s, depth = virtual_features(camera, frame.pixels, frame.depth, state.rotation)
+        s_goal = normalized_goal_features(camera, frame.goal_pixels)
+        v_g, rate = ibvs_command(
+            s,
+            depth,
+            s_goal,
+            frame.mask,
+            camera.body_to_camera,
+            limits,
+            self.gains,
+            t + self.options.replan_period,
+        )
+        psi, v, w = estimate.mean[2], estimate.mean[3], estimate.mean[4]
+        zero = jnp.zeros((), psi.dtype)
+        target_velocity = jnp.stack([v * jnp.cos(psi), v * jnp.sin(psi), zero])
+        yaw = jnp.arctan2(state.rotation[1, 0], state.rotation[0, 0])
+        v_cmd = yaw_rotation(yaw) @ v_g + target_velocity
+        flight, v_ref = fly_velocity(
+            state,
+            v_ref,
+            v_cmd,
+            rate + w,
+            limits.max_acceleration,
+            jax.random.fold_in(key, i),
+            fixed.vehicle,
+            self.options,
+        )
+        row = jnp.zeros((1, 3), state.position.dtype)
+        return (v_ref, estimate, distance), flight, row, jnp.asarray(frame.pose_ok), NO_SOLVE
+
+
+def moving_trials_fn(options: MPCOptions, num_replans: int, offset, method: str = "mpc"):
+    """The jitted batch of B moving-target trials of ``method`` (``"mpc"``: OVS/PBVS by
+    their weights, :class:`TargetMPCController`; ``"ibvs"``: :class:`TargetIBVSController`,
+    the weights unused), ``(t_f (B,), weights (B-stacked), keys (B, 2), errors
+    (B-stacked), fixed) -> TrialTrace`` (leading dim B): each trial's first carry and
+    loop under ``vmap`` (the target's true motion in ``fixed.target``, one per batch)."""
+    if method not in ("mpc", "ibvs"):
+        raise ValueError(f"method must be 'mpc' or 'ibvs', got {method!r}")
 
     def controller(weights):
+        if method == "ibvs":
+            return TargetIBVSController(options, jnp.asarray(offset))
         return TargetMPCController(weights, options, jnp.asarray(offset))
 
     def trial(t_f, weights, key, errors, fixed):

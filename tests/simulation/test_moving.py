@@ -35,7 +35,7 @@ def test_scenario_checks():
     with pytest.raises(ValueError, match="outside the goal image"):
         moving_scene(MovingScenario(offset=(-0.8, 0.0, 1.3)))
     with pytest.raises(ValueError, match="ovs_paper"):
-        MovingSweepConfig(methods=("ibvs",))
+        MovingSweepConfig(methods=("track",))
 
 
 def test_landmarks_ride_with_the_target():
