@@ -11,6 +11,7 @@ nav:
   - Hard constraints: constraints.md
   - Sweeps on many cores and clusters: parallel.md
   - Studies (noise, calibration, IBVS, trade-off): studies.md
+  - A moving target: moving.md
   - Benchmarks: benchmarks.md
   - API reference:
       - Top level: api/index.md

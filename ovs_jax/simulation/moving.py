@@ -300,7 +300,8 @@ class TargetIBVSController(NamedTuple):
     def act(self, carry, state, frame, i, t, t_f, key, fixed, camera):
         """One frame: the belief predicted and updated as the MPC's is, the IBVS command
         of the frame's pixels, depths and goal pixels (rotated into W by the heading)
-        plus the target's predicted velocity and yaw rate, flown for a period."""
+        plus the desired pose's velocity and the target's yaw rate from the belief,
+        flown for a period."""
         v_ref, estimate, distance = carry
         predicted = self.target_filter.predict(estimate, self.options.replan_period)
         estimate = tree_where(i > 0, predicted, estimate)
@@ -321,7 +322,11 @@ class TargetIBVSController(NamedTuple):
         )
         psi, v, w = estimate.mean[2], estimate.mean[3], estimate.mean[4]
         zero = jnp.zeros((), psi.dtype)
-        target_velocity = jnp.stack([v * jnp.cos(psi), v * jnp.sin(psi), zero])
+        # the desired point's velocity: the target's, plus ω ẑ × its lever arm R_z(ψ) offset
+        arm = yaw_rotation(psi) @ self.offset
+        target_velocity = jnp.stack(
+            [v * jnp.cos(psi) - w * arm[1], v * jnp.sin(psi) + w * arm[0], zero]
+        )
         yaw = jnp.arctan2(state.rotation[1, 0], state.rotation[0, 0])
         v_cmd = yaw_rotation(yaw) @ v_g + target_velocity
         flight, v_ref = fly_velocity(
