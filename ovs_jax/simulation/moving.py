@@ -34,6 +34,7 @@ import numpy as np
 from ..geometry.camera import Camera, in_view, project_points
 from ..geometry.rotations import yaw_rotation
 from ..perception.target_filter import ConstantTurnFilter, TargetEstimate
+from ..planning import bezier as bz
 from ..planning.moving_goal import TargetMotion, goal_pose_derivatives, rigid_motion
 from ..servoing.ibvs import IBVSGains, ibvs_command, normalized_goal_features, virtual_features
 from ..validation import check_int, check_positive
@@ -210,19 +211,29 @@ def _target_of_goal(goal: HoverGoal, offset):
 
 class TargetMPCController(NamedTuple):
     """OVS/PBVS to a moving target (module docstring): the MPC controller's re-plan and
-    flight, with the filtered target's predicted motion in every plan. Its carry is
-    ``(plan, age, TargetEstimate)``."""
+    flight, with the filtered target's predicted motion in every plan; a re-plan that
+    is not ok, or tilts the body past ``max_tilt``, is not flown (the last good plan
+    goes on). Its carry is ``(plan, age, TargetEstimate)``."""
 
     weights: object
     options: MPCOptions
     offset: jax.Array  # (3,) the desired relative position (the task, not the truth)
     target_filter: ConstantTurnFilter = ConstantTurnFilter()
+    max_tilt: float = math.pi / 3  # a plan tilting the body further is not flown [rad]
 
     stops_at_goal = False
     fails_without_features = True
     records_plans = "each"
     row_shape = MPCController.row_shape
     can_fly = MPCController.can_fly
+
+    def _upright(self, plan, vehicle):
+        """The plan keeps the body within ``max_tilt`` of upright at its samples
+        (``R_33 ≥ cos(max_tilt)``): a plan that does not (a short re-plan near the
+        meeting can ask for a flip) is not flown: ``()`` bool."""
+        flat = bz.evaluate(plan.control_points, plan.times, plan.t_f, vehicle.flat_order)
+        state, _ = vehicle.flat_to_state_and_controls(jnp.moveaxis(flat, 0, 1))
+        return jnp.all(state.rotation[:, 2, 2] >= jnp.cos(self.max_tilt))
 
     def _goal_and_motion(self, estimate: TargetEstimate, dtype):
         """The goal now and the target's motion from now, from the filter's mean."""
@@ -263,6 +274,7 @@ class TargetMPCController(NamedTuple):
         horizon = jnp.maximum(t_f - t, self.options.min_horizon)
         new = self._replan(estimate, frame, fixed, camera, state, horizon, plan, age)
         ok = plan_ok(new, self.options.flight_tolerance) & frame.pose_ok
+        ok = ok & self._upright(new, fixed.vehicle)
         plan = tree_where(ok, new, plan)
         age = jnp.where(ok, 0.0, age)
         flight = execute_plan(state, plan, age, jax.random.fold_in(key, i), self.options)
