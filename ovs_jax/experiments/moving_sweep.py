@@ -45,13 +45,14 @@ MOVING_SPEEDS = (0.5, 1.0, 2.0, 3.0)
 MOVING_MIN_HORIZON = 0.3
 """The re-planning horizon's floor for a moving target [s] (the static scenarios' is
 1 s): the plans keep the meeting time until 0.3 s before it, so the end conditions
-(the target's pose and velocity) hold at t_f (docs/design.md §15)."""
+(the target's pose and velocity) hold at t_f; of 0.3, 0.6 and 1 s on the training
+seeds the one with the smallest meeting errors (docs/design.md §15)."""
 
 MOVING_IMAGE_WEIGHT = 0.001
 """OVS's image weight H in the moving-target scenario, tuned on training seeds
-(``benchmarks/moving_image_weight.py``: at 3 m/s, seeds 100–107, H = 0.01 and 0.003
-lost the platform in 8 of 8 trials, 0.001 and 0.0003 in none; the largest without a
-failure). The paper's H = 0.01 flies as ``ovs_paper``."""
+(``benchmarks/moving_image_weight.py``: seeds 100–115 at 1, 2 and 3 m/s; of 0.01,
+0.003, 0.001 and 0.0003 the one that lost the platform in none of the 48 trials).
+The paper's H = 0.01 flies as ``ovs_paper``."""
 MOVING_METHODS = ("ovs", "ovs_paper", "pbvs", "ibvs")
 """The moving sweep's methods: OVS with :data:`MOVING_IMAGE_WEIGHT`, OVS with the
 paper's weights (H = 0.01), PBVS (H = 0), IBVS with the target's velocity fed forward."""
