@@ -204,7 +204,7 @@ def moving_sweep(args: argparse.Namespace) -> int:
         seeds=args.seeds,
     )
     enable_compilation_cache()
-    rows = run_moving_sweep(config, args.out, progress=not args.no_progress)
+    rows = run_moving_sweep(config, args.out, progress=not args.no_progress, rerun=args.rerun)
     print(moving_table(rows, config))
     return 0
 

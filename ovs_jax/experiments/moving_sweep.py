@@ -27,6 +27,7 @@ from ..validation import check_int, check_positive
 from ..vehicles.defaults import default_vehicle
 from .figures import METHOD_STYLES
 from .provenance import provenance_line
+from .recording import TIMELINE
 from .results import results_document, write_json_atomic
 from .scenarios import with_image_weight
 
@@ -38,6 +39,7 @@ __all__ = [
     "MovingSweepConfig",
     "moving_table",
     "run_moving_sweep",
+    "write_moving_recording",
 ]
 
 MOVING_SPEEDS = (0.5, 1.0, 2.0, 3.0)
@@ -144,11 +146,15 @@ def _trial_rows(trace, scenario, options, method, seeds, tolerance, vehicle) -> 
     return rows
 
 
-def run_moving_sweep(config: MovingSweepConfig, out=None, *, progress: bool = False) -> list[dict]:
+def run_moving_sweep(
+    config: MovingSweepConfig, out=None, *, progress: bool = False, rerun=None
+) -> list[dict]:
     """Fly the sweep: per speed and method one jitted batch of ``seeds`` trials (one
     compiled program for every speed and method: the target's motion and the weights
     are data). Writes ``results.json``, ``table.md`` and ``paths.png`` to ``out``
-    (when given). Returns the trial rows."""
+    (when given) and a Rerun recording of seed 0's flights beside the platform's to
+    ``rerun`` (a ``.rrd`` path, when given: :func:`write_moving_recording`). Returns
+    the trial rows."""
     options = config.loop_options()
     vehicle = default_vehicle()
     base = vehicle.default_weights()
@@ -190,6 +196,8 @@ def run_moving_sweep(config: MovingSweepConfig, out=None, *, progress: bool = Fa
         write_json_atomic(out / "results.json", results_document(rows, settings=settings))
         (out / "table.md").write_text(moving_table(rows, config) + "\n")
         _write_paths(out / "paths.png", paths, config)
+    if rerun is not None:
+        write_moving_recording(rerun, paths, config, options.control_period)
     return rows
 
 
@@ -261,3 +269,49 @@ def _write_paths(path: Path, paths: dict, config: MovingSweepConfig) -> None:
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
+
+
+def write_moving_recording(path, paths: dict, config: MovingSweepConfig, dt: float) -> None:
+    """A Rerun recording (``.rrd`` at ``path``) of a moving sweep: per speed the
+    platform's path (``world/platform_<v>/path``, static) and its box along the
+    timeline ``sim_time`` (``world/platform_<v>/box``), and per method seed 0's flown
+    path (``world/<method>_<v>/flown``) and position (``.../vehicle``); ``paths``
+    maps ``(method, speed)`` to the flown positions ``(K, 3)`` at the control period
+    ``dt`` [s]."""
+    import rerun as rr
+
+    rec = rr.RecordingStream("ovs_jax_moving")
+    rec.save(str(path))
+    rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
+    colors = {"ovs": [30, 120, 255], "ovs_paper": [120, 60, 220], "pbvs": [255, 140, 0]}
+    step = max(int(round(0.1 / dt)), 1)
+    for speed in config.speeds:
+        scenario = config.scenario(speed)
+        length, width, height = scenario.box
+        times = np.arange(0.0, scenario.duration + 1e-9, 0.1)
+        target = scenario.target_path(times)
+        lift = np.array([0.0, 0.0, scenario.floor + height / 2])
+        name = f"world/platform_{speed:g}"
+        rec.log(f"{name}/path", rr.LineStrips3D([target], colors=[120, 120, 120]), static=True)
+        for t, c in zip(times, target, strict=True):
+            rec.set_time(TIMELINE, duration=float(t))
+            yaw = float(scenario.yaw_rate) * float(t)
+            rec.log(
+                f"{name}/box",
+                rr.Boxes3D(
+                    centers=[c + lift],
+                    half_sizes=[[length / 2, width / 2, height / 2]],
+                    rotation_axis_angles=[rr.RotationAxisAngle(axis=[0, 0, 1], radians=yaw)],
+                    colors=[200, 200, 200],
+                ),
+            )
+        for method in config.methods:
+            flown = paths[(method, speed)]
+            entity = f"world/{method}_{speed:g}"
+            color = colors.get(method, [0, 160, 0])
+            rec.log(f"{entity}/flown", rr.LineStrips3D([flown], colors=color), static=True)
+            for k in range(0, flown.shape[0], step):
+                rec.set_time(TIMELINE, duration=float(k * dt))
+                rec.log(f"{entity}/vehicle", rr.Points3D([flown[k]], colors=color, radii=0.15))
+    rec.flush()
+    rec.disconnect()

@@ -31,9 +31,10 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["SweepRecorder", "recorded_entities", "trial_name"]
+__all__ = ["TIMELINE", "SweepRecorder", "recorded_entities", "trial_name"]
 
 TIMELINE = "sim_time"
+"""The recordings' timeline: seconds since the trial start."""
 
 
 def trial_name(method: str, t_f: float, seed: int) -> str:
