@@ -18,7 +18,8 @@ then re-plans to the goal the prediction carries to the plan's end
 (:class:`~ovs_jax.planning.moving_goal.TargetMotion`: the end moving with the
 target, the image term's landmarks moved with it at every sample). No ground truth
 reaches the controller. Past the meeting time it keeps re-planning over
-``min_horizon`` to the receding prediction (it never stops at the goal).
+``min_horizon`` to the receding prediction (it never stops at the goal). The IBVS
+baseline (:class:`TargetIBVSController`) feeds the prediction's velocity forward.
 """
 
 from __future__ import annotations
@@ -283,11 +284,12 @@ class TargetMPCController(NamedTuple):
 
 
 class TargetIBVSController(NamedTuple):
-    """IBVS to a moving target: the IBVS law's command (:func:`~ovs_jax.servoing.ibvs.
-    ibvs_command`, the limits of ``t_f`` over the measured start distance) plus the
-    filtered target's velocity and yaw rate fed forward, flown by
-    :func:`~ovs_jax.simulation.velocity.fly_velocity`. Its carry is ``(reference
-    velocity (3,), TargetEstimate, start distance ())``."""
+    """IBVS to a moving target: the command of
+    :func:`~ovs_jax.servoing.ibvs.ibvs_command` (the limits of ``t_f`` over the
+    measured start distance) plus, fed forward from the filter's belief, the desired
+    pose's velocity ``v (cos ψ, sin ψ, 0) + ω ẑ × R_z(ψ) offset`` and the target's
+    yaw rate ω, flown by :func:`~ovs_jax.simulation.velocity.fly_velocity`. Its
+    carry is ``(reference velocity (3,), TargetEstimate, start distance ())``."""
 
     options: MPCOptions
     offset: jax.Array
