@@ -9,9 +9,11 @@ import pytest
 from ovs_jax.experiments.moving_sweep import MOVING_IMAGE_WEIGHT, MovingSweepConfig
 from ovs_jax.experiments.scenarios import with_image_weight
 from ovs_jax.simulation.ideal import stack_trees
-from ovs_jax.simulation.ideal_loop import scene_at
+from ovs_jax.simulation.ideal_loop import measure_frame, scene_at
 from ovs_jax.simulation.moving import (
     MovingScenario,
+    TargetIBVSController,
+    TargetMPCController,
     meeting_errors,
     moving_scene,
     moving_trials_fn,
@@ -90,3 +92,51 @@ def test_trials_meet_and_follow_the_platform(short_trials):
     assert np.all(trace.rows.count[:, k_meet] == scenario.num_landmarks)
     assert np.all(trace.rows.flying[:, :-1])
     assert np.all(trace.rows.count >= options.min_features)
+
+
+def test_no_ground_truth_reaches_the_controllers():
+    """The controllers act on a frame and a scene without the target's true motion
+    (``fixed.target`` None): traced with :func:`jax.eval_shape`, they never read it."""
+    sc = MovingScenario(speed=1.0)
+    options = MovingSweepConfig().loop_options()
+    fixed = moving_scene(sc)
+    blind = fixed._replace(target=None)
+    frame = measure_frame(fixed, SensorErrors(), jax.random.PRNGKey(0), fixed.start, 0)
+    w = with_image_weight(default_vehicle().default_weights(), MOVING_IMAGE_WEIGHT)
+    key = jax.random.PRNGKey(1)
+    for ctl in (
+        TargetMPCController(w, options, jnp.asarray(sc.offset)),
+        TargetIBVSController(options, jnp.asarray(sc.offset)),
+    ):
+        carry = jax.eval_shape(lambda c=ctl: c.start(3.0, frame, blind, fixed.camera, key))
+        carry = jax.tree_util.tree_map(lambda s: jnp.zeros(s.shape, s.dtype), carry)
+        out = jax.eval_shape(
+            lambda c=ctl, carry=carry: c.act(
+                carry, fixed.start, frame, 1, 0.1, 3.0, key, blind, fixed.camera
+            )
+        )
+        assert out[1].positions.shape == (options.steps_per_replan, 3)
+
+
+def test_ibvs_follows_the_platform():
+    """IBVS with the desired pose's velocity fed forward follows a 0.5 m/s platform
+    without losing it (one trial, a short meeting time)."""
+    config = MovingSweepConfig(speeds=(0.5,), meet_time=3.0, follow_time=0.5)
+    scenario = config.scenario(0.5)
+    options = config.loop_options()
+    fn = moving_trials_fn(options, options.num_replans(scenario.meet_time), scenario.offset, "ibvs")
+    w = default_vehicle().default_weights()
+    trace = fn(
+        jnp.full(1, scenario.meet_time),
+        stack_trees([w]),
+        jax.random.PRNGKey(0)[None],
+        stack_trees([SensorErrors()], jnp.result_type(float)),
+        moving_scene(scenario),
+    )
+    trace = jax.tree_util.tree_map(np.asarray, trace)
+    assert not trace.failed.any()
+    err = meeting_errors(trace, scenario, options)
+    assert err["follow_position"][0] < 0.3, err
+    assert np.all(trace.rows.count >= options.min_features)
+    with pytest.raises(ValueError, match="method"):
+        moving_trials_fn(options, 10, scenario.offset, "track")
