@@ -27,6 +27,9 @@ __all__ = [
     "command",
 ]
 
+_MOVING_SWEEP = ("sweep", "--scenario", "moving", "--fidelity", "ideal", "--seeds", "32")
+_MOVING_SWEEP += ("--methods", "ovs", "pbvs", "ibvs")
+
 RESULT_SETS: dict[str, tuple[str, ...]] = {
     "sweep": ("sweep",),
     "sweep_clearance": ("sweep", "--clearance", "0.5"),
@@ -65,34 +68,8 @@ RESULT_SETS: dict[str, tuple[str, ...]] = {
         "0",
         "2",
     ),  # fmt: skip
-    "sweep_moving": (
-        "sweep",
-        "--scenario",
-        "moving",
-        "--fidelity",
-        "ideal",
-        "--seeds",
-        "32",
-        "--methods",
-        "ovs",
-        "pbvs",
-        "ibvs",
-    ),
-    "sweep_moving_curve": (
-        "sweep",
-        "--scenario",
-        "moving",
-        "--fidelity",
-        "ideal",
-        "--seeds",
-        "32",
-        "--yaw-rate",
-        "0.2",
-        "--methods",
-        "ovs",
-        "pbvs",
-        "ibvs",
-    ),
+    "sweep_moving": _MOVING_SWEEP,
+    "sweep_moving_curve": (*_MOVING_SWEEP, "--yaw-rate", "0.2"),
 }
 """Each committed folder (under ``docs/``) and the ``ovs`` arguments that produce it
 (without ``--out``). ``iterations/*``: the rendered sweep with 4 seeds for each

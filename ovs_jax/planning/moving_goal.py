@@ -29,6 +29,7 @@ from .field_of_view import FieldOfView
 
 __all__ = [
     "TargetMotion",
+    "carried_goal",
     "check_moving_constraints",
     "check_target_motion",
     "goal_pose_derivatives",
@@ -69,17 +70,23 @@ def rigid_motion(motion: TargetMotion, t):
     return rotation, center - rotation @ motion.center
 
 
+def carried_goal(motion: TargetMotion, goal_position, goal_yaw, t):
+    """The goal pose ``(position (3,), yaw ())`` the target carries to ``t`` [s] from
+    ``goal_position (3,)``, ``goal_yaw ()`` at the plan's start:
+    ``(R(t) g₀ + o(t), γ₀ + ω t)`` (:func:`rigid_motion`)."""
+    rotation, offset = rigid_motion(motion, t)
+    return rotation @ goal_position + offset, goal_yaw + motion.yaw_rate * t
+
+
 def goal_pose_derivatives(motion: TargetMotion, goal_position, goal_yaw, t, order: int):
     """The goal pose carried by the target, ``g(t) = (R(t) g₀ + o(t), γ₀ + ω t)``
-    (:func:`rigid_motion`; ``goal_position (3,)``, ``goal_yaw ()`` at the plan's start),
+    (:func:`carried_goal`; ``goal_position (3,)``, ``goal_yaw ()`` at the plan's start),
     and its time derivatives at ``t``: ``(order + 1, 4)``, row j = dʲg/dtʲ (nested
     ``jax.jacfwd`` in t: exact)."""
 
     def pose(s):
-        rotation, offset = rigid_motion(motion, s)
-        return jnp.concatenate(
-            [rotation @ goal_position + offset, (goal_yaw + motion.yaw_rate * s)[None]]
-        )
+        position, yaw = carried_goal(motion, goal_position, goal_yaw, s)
+        return jnp.concatenate([position, yaw[None]])
 
     rows, fn = [], pose
     for _ in range(order + 1):

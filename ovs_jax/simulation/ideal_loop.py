@@ -19,7 +19,7 @@ import numpy as np
 from jax.sharding import Mesh, PartitionSpec
 
 from ..compilation import batched_like
-from ..planning.moving_goal import rigid_motion
+from ..planning.moving_goal import carried_goal, rigid_motion
 from ..vehicles.state import HoverGoal
 from .controllers import controller_for
 from .loop import Frame, FrameRow, TrialScene, TrialTrace, loop_step, start_loop
@@ -53,13 +53,11 @@ def scene_at(fixed: TrialScene, t):
     if fixed.target is None:
         return fixed.points, fixed.goal
     rotation, offset = rigid_motion(fixed.target, t)
-    goal = HoverGoal(
-        rotation @ fixed.goal.position + offset, fixed.goal.yaw + fixed.target.yaw_rate * t
-    )
+    goal = HoverGoal(*carried_goal(fixed.target, fixed.goal.position, fixed.goal.yaw, t))
     return fixed.points @ rotation.T + offset, goal
 
 
-def measure_frame(fixed: TrialScene, errors, key, state, i, period=0.1) -> Frame:
+def measure_frame(fixed: TrialScene, errors, key, state, i, period) -> Frame:
     """The landmarks of ``fixed`` measured at frame ``i`` from the true pose of
     ``state`` (position (3,), rotation (3, 3)) with ``errors``
     (:func:`~ovs_jax.simulation.sensing.measure_landmarks`: pixels ``π_K(P_i; p, R)``
@@ -97,11 +95,12 @@ def measure_frame(fixed: TrialScene, errors, key, state, i, period=0.1) -> Frame
     )
 
 
-def measured_errors(rows: FrameRow, fixed: TrialScene, errors, key, period=0.1):
+def measured_errors(rows: FrameRow, fixed: TrialScene, errors, key, period):
     """The measured image error ``mean_{i in view} |ũ_i - p*_i|`` (noisy pixels,
     :func:`~ovs_jax.simulation.sensing.measured_pixels`, the same noise as the frame's
     measurement) of every frame of a trial's ``rows`` (frames, no batch dims), from the
-    pose at each frame (the start, then the end of the previous frame's flight); NaN
+    pose at each frame ``i`` (at ``t = i period``, ``period`` the re-plan period [s]:
+    where a moving target is then) (the start, then the end of the previous frame's flight); NaN
     where the ground-truth error is (past the stop). Computed after the loop, from its
     rows, so that the loop's program is the same with or without it (an extra reader
     of the measured pixels inside it changes XLA's fusion, and the trials' last digits)."""
@@ -120,12 +119,13 @@ def measured_errors(rows: FrameRow, fixed: TrialScene, errors, key, period=0.1):
     return jnp.where(jnp.isnan(rows.gt_error), jnp.nan, err)
 
 
-def first_frame(t_f, controller, key, errors, fixed: TrialScene, period=0.1):
+def first_frame(t_f, controller, key, errors, fixed: TrialScene, period):
     """The carry of ``controller`` at frame 0, from the frame-0 measurement
     (:func:`measure_frame` at the scene's start) and the planner's camera: for the MPC
     the cold plan over ``t_f`` (a scalar) and its age 0, for IBVS a zero reference
     velocity (3,). It depends on the seed ``key`` only through the measurement noise
-    (and, for plan-once-and-track, the force noise it draws for the whole trial)."""
+    (and, for plan-once-and-track, the force noise it draws for the whole trial).
+    ``period``: the re-plan period [s] (:func:`measure_frame`)."""
     camera = planner_camera(fixed.camera, errors)
     frame = measure_frame(fixed, errors, key, fixed.start, 0, period)
     return controller.start(t_f, frame, fixed, camera, key)
@@ -211,9 +211,8 @@ def trials_fn(
     otherwise per trial under ``vmap``."""
 
     def first(t_f, weights, key, errors, fixed):
-        return first_frame(
-            t_f, controller_for(method, weights, options, num_replans), key, errors, fixed
-        )
+        ctl = controller_for(method, weights, options, num_replans)
+        return first_frame(t_f, ctl, key, errors, fixed, options.replan_period)
 
     def trial(t_f, weights, key, errors, carry0, fixed):
         return closed_loop_trial(

@@ -156,12 +156,6 @@ class MovingScenario:
         """The desired pose at t = 0 (the target at the origin): :attr:`offset`, yaw 0."""
         return HoverGoal(np.asarray(self.offset, float), 0.0)
 
-    def options(self, options: MPCOptions | None = None) -> MPCOptions:
-        """``options`` (default MPC options) with the trial running ``duration``: the
-        margin past the meeting time is :attr:`follow_time`."""
-        options = MPCOptions() if options is None else options
-        return dataclasses.replace(options, margin=float(self.follow_time))
-
 
 def platform_landmarks(scenario: MovingScenario, seed: int = 0) -> np.ndarray:
     """``num_landmarks`` points of the texture of the platform's back face, in the

@@ -51,23 +51,25 @@ def small_features():
     return facade_features(20)
 
 
+def moving_plan(features, camera, speed, yaw_rate, **kwargs):
+    """The small plan from START to GOAL over T_F with the goal on ``motion``."""
+    pts, pix = features
+    return ov.optimize_trajectory(
+        START,
+        GOAL,
+        pts,
+        pix,
+        camera,
+        T_F,
+        target_motion=motion(speed, yaw_rate),
+        **SMALL_DIFFERENTIABLE,
+        **kwargs,
+    )
+
+
 @pytest.fixture(scope="module")
 def plan_fn(small_features, camera):
-    pts, pix = small_features
-
-    def plan(speed, yaw_rate):
-        return ov.optimize_trajectory(
-            START,
-            GOAL,
-            pts,
-            pix,
-            camera,
-            T_F,
-            target_motion=motion(speed, yaw_rate),
-            **SMALL_DIFFERENTIABLE,
-        )
-
-    return jax.jit(plan)
+    return jax.jit(lambda speed, yaw_rate: moving_plan(small_features, camera, speed, yaw_rate))
 
 
 @pytest.mark.parametrize("yaw_rate", [0.0, 0.3])
@@ -95,20 +97,9 @@ def test_gradient_wrt_predicted_velocity_matches_fd(small_features, camera):
     """``jax.grad`` of the plan's image error with respect to the target's predicted
     speed and yaw rate, through the solve (implicit rule), against central
     differences of polished solves: within 1e-4 relative."""
-    pts, pix = small_features
 
     def loss(speed, yaw_rate):
-        t = ov.optimize_trajectory(
-            START,
-            GOAL,
-            pts,
-            pix,
-            camera,
-            T_F,
-            target_motion=motion(speed, yaw_rate),
-            polish_iterations=2,
-            **SMALL_DIFFERENTIABLE,
-        )
+        t = moving_plan(small_features, camera, speed, yaw_rate, polish_iterations=2)
         return 1e-4 * jnp.mean(t.image_error**2) + jnp.mean(t.thrust**2)
 
     vg = jax.jit(jax.value_and_grad(loss, argnums=(0, 1)))

@@ -101,7 +101,9 @@ def test_no_ground_truth_reaches_the_controllers():
     options = MovingSweepConfig().loop_options()
     fixed = moving_scene(sc)
     blind = fixed._replace(target=None)
-    frame = measure_frame(fixed, SensorErrors(), jax.random.PRNGKey(0), fixed.start, 0)
+    frame = measure_frame(
+        fixed, SensorErrors(), jax.random.PRNGKey(0), fixed.start, 0, options.replan_period
+    )
     w = with_image_weight(default_vehicle().default_weights(), MOVING_IMAGE_WEIGHT)
     key = jax.random.PRNGKey(1)
     for ctl in (
