@@ -229,10 +229,14 @@ CONTROLLERS = ("mpc", "ibvs", "track")
 """What flies a trial: the re-planning MPC (OVS, PBVS), IBVS, or plan once and track."""
 
 
-def controller_for(controller: str, weights, options: MPCOptions, num_replans: int = 0):
+def controller_for(controller, weights, options: MPCOptions, num_replans: int = 0):
     """What flies a trial (static: ``"mpc"`` for OVS and PBVS with these weights,
     ``"ibvs"`` (weights ignored), ``"track"`` (plan once with these weights, tracked for
-    ``num_replans - 1`` periods))."""
+    ``num_replans - 1`` periods)), or a controller of the user's: ``controller`` a
+    hashable callable ``(weights, options, num_replans) -> controller`` (e.g. the
+    moving target's, :class:`~ovs_jax.simulation.moving.TargetControllerSpec`)."""
+    if callable(controller):
+        return controller(weights, options, num_replans)
     if controller == "ibvs":
         return IBVSController(IBVSGains(), options)
     if controller == "track":

@@ -50,6 +50,7 @@ from .velocity import fly_velocity
 
 __all__ = [
     "MovingScenario",
+    "TargetControllerSpec",
     "TargetIBVSController",
     "TargetMPCController",
     "meeting_errors",
@@ -351,22 +352,40 @@ class TargetIBVSController(NamedTuple):
         return (v_ref, estimate, distance), flight, row, jnp.asarray(frame.pose_ok), NO_SOLVE
 
 
+@dataclasses.dataclass(frozen=True)
+class TargetControllerSpec:
+    """The moving target's controller as the loops build it (hashable, static in the
+    compiled loops; :func:`~ovs_jax.simulation.controllers.controller_for`):
+    ``spec(weights, options, num_replans)`` is a :class:`TargetMPCController` (OVS or
+    PBVS by the weights) for ``method="mpc"``, a :class:`TargetIBVSController`
+    (weights unused) for ``"ibvs"``; ``offset``: the desired relative position (3,)."""
+
+    method: str
+    offset: tuple
+
+    def __post_init__(self):
+        if self.method not in ("mpc", "ibvs"):
+            raise ValueError(f"method must be 'mpc' or 'ibvs', got {self.method!r}")
+        if len(self.offset) != 3 or not all(math.isfinite(x) for x in self.offset):
+            raise ValueError(f"offset must be 3 finite numbers, got {self.offset!r}")
+
+    def __call__(self, weights, options: MPCOptions, num_replans: int = 0):
+        """The controller of these weights and options."""
+        if self.method == "ibvs":
+            return TargetIBVSController(options, jnp.asarray(self.offset))
+        return TargetMPCController(weights, options, jnp.asarray(self.offset))
+
+
 def moving_trials_fn(options: MPCOptions, num_replans: int, offset, method: str = "mpc"):
     """The jitted batch of B moving-target trials of ``method`` (``"mpc"``: OVS/PBVS by
     their weights, :class:`TargetMPCController`; ``"ibvs"``: :class:`TargetIBVSController`,
     the weights unused), ``(t_f (B,), weights (B-stacked), keys (B, 2), errors
     (B-stacked), fixed) -> TrialTrace`` (leading dim B): each trial's first carry and
     loop under ``vmap`` (the target's true motion in ``fixed.target``, one per batch)."""
-    if method not in ("mpc", "ibvs"):
-        raise ValueError(f"method must be 'mpc' or 'ibvs', got {method!r}")
-
-    def controller(weights):
-        if method == "ibvs":
-            return TargetIBVSController(options, jnp.asarray(offset))
-        return TargetMPCController(weights, options, jnp.asarray(offset))
+    spec = TargetControllerSpec(method, tuple(float(x) for x in offset))
 
     def trial(t_f, weights, key, errors, fixed):
-        ctl = controller(weights)
+        ctl = spec(weights, options, num_replans)
         carry0 = first_frame(t_f, ctl, key, errors, fixed, options.replan_period)
         return closed_loop_trial(
             t_f, ctl, key, errors, carry0, fixed, options=options, num_replans=num_replans

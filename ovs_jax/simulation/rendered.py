@@ -26,11 +26,13 @@ from ..perception.features import ImageFeatures, describe_image
 from ..perception.goal_pose import GoalPose, GoalPoseStatus, estimate_goal_pose
 from ..perception.landmarks import Landmarks
 from ..perception.pnp import gravity_from_body
+from ..planning.moving_goal import rigid_motion
 from ..planning.problem import Features
 from ..validation import check_positive
 from ..vehicles.state import HoverGoal, State
 from ..world.render import Render, Renderer
 from .controllers import CONTROLLERS, controller_for
+from .ideal_loop import scene_at
 from .loop import STOP_REASONS, Frame, TrialScene, loop_step, start_loop, trial_record
 from .mpc import cast_leaves, landmark_view_jit
 from .sensing import SensorErrors, planner_camera
@@ -39,6 +41,7 @@ from .types import MPCOptions, ReplanEvent, Scenario, TrialRecord, check_trial_i
 __all__ = [
     "RenderedSensor",
     "pack_frame",
+    "fly_rendered",
     "pose_in_world",
     "run_rendered_trial",
     "sense_rendered",
@@ -67,6 +70,7 @@ def sense_rendered(
     min_inliers: int,
     seed: int,
     errors: SensorErrors | None = None,
+    body_pose=None,
 ):
     """Render the true view of the pose (``position`` ``(3,)``, ``rotation`` ``(3, 3)``)
     and estimate the goal pose from it (roll and pitch from the true attitude, as from
@@ -77,7 +81,9 @@ def sense_rendered(
     Returns ``(view, pose, error)`` with
     ``error`` the authors' image error: the mean pixel distance of the inlier pairs
     (NaN without inliers). A non-finite pose (a diverged flight) gives a blank view and
-    a NONFINITE :class:`~ovs_jax.perception.GoalPose`."""
+    a NONFINITE :class:`~ovs_jax.perception.GoalPose`. ``body_pose``: where the
+    renderer's rigid body (a moving target) is drawn, ``(R (3, 3), t (3,))``
+    (:class:`~ovs_jax.world.Renderer`)."""
     r, position = np.asarray(rotation), np.asarray(position)
     if not (np.all(np.isfinite(position)) and np.all(np.isfinite(r))):  # a diverged flight
         h, w = camera.height, camera.width
@@ -88,7 +94,7 @@ def sense_rendered(
             np.full((h, w), -1, np.int32),
         )
         return blank, GoalPose.failure(GoalPoseStatus.NONFINITE), float("nan")
-    view = renderer(position, r)
+    view = renderer(position, r) if body_pose is None else renderer(position, r, body_pose)
     _, roll, pitch = yaw_roll_pitch(r)
     errors = SensorErrors() if errors is None else errors
     depth = view.depth
@@ -245,6 +251,19 @@ def run_rendered_trial(
         detector=detector,
         max_features=max_features,
     )
+    rows, loop = fly_rendered(sensor, controller, weights, options, t_f, seed, observer)
+    return sensor.record(rows, loop, scenario, options, method=method, t_f=t_f)
+
+
+def fly_rendered(sensor, controller, weights, options: MPCOptions, t_f: float, seed: int, observer):
+    """The rendered loop's frames (a Python loop; the host senses, the step is
+    compiled): frame ``i`` senses from the loop's state (``sensor(state, i)``), the
+    first frame starts the controller (``controller``: a name of
+    :data:`~ovs_jax.simulation.controllers.CONTROLLERS` or a hashable callable,
+    :func:`~ovs_jax.simulation.controllers.controller_for`), every frame runs
+    :func:`~ovs_jax.simulation.loop.loop_step`, until the trial stops or after
+    ``options.num_replans(t_f)`` frames. ``observer(ReplanEvent)`` is called every
+    frame. Returns ``(rows (host FrameRow per frame), the last LoopState)``."""
     fixed, camera = sensor.fixed, sensor.camera
     static = dict(controller=controller, options=options, num_replans=options.num_replans(t_f))
     weights = None if controller == "ibvs" else cast_leaves(weights, jnp.result_type(float))
@@ -261,7 +280,7 @@ def run_rendered_trial(
             observer(sensor.event(i, state, view, pose, loop, rows[-1], options))
         if rows[-1].stop:
             break
-    return sensor.record(rows, loop, scenario, options, method=method, t_f=t_f)
+    return rows, loop
 
 
 @dataclasses.dataclass
@@ -285,9 +304,18 @@ class RenderedSensor:
     seed: int
     rng: np.random.Generator
     plans: str
+    period: float  # the re-plan period [s]: frame i is seen at t = i period
 
     def __call__(self, state: State, i: int):
-        """The view, goal pose and :class:`~ovs_jax.simulation.loop.Frame` of frame ``i``."""
+        """The view, goal pose and :class:`~ovs_jax.simulation.loop.Frame` of frame ``i``
+        (a moving target, ``fixed.target``, drawn and projected where it is at
+        ``t = i period``: :func:`~ovs_jax.simulation.ideal_loop.scene_at`)."""
+        fixed = self.fixed
+        points, body_pose = fixed.points, None
+        if fixed.target is not None:
+            rotation, offset = rigid_motion(fixed.target, i * self.period)
+            body_pose = (np.asarray(rotation), np.asarray(offset))
+            points, _ = scene_at(fixed, i * self.period)
         view, pose, err = sense_rendered(
             self.renderer,
             state.position,
@@ -299,10 +327,10 @@ class RenderedSensor:
             min_inliers=self.min_inliers,
             seed=self.seed * 100_003 + i,
             errors=self.errors,
+            body_pose=body_pose,
         )
-        fixed = self.fixed
         seen = landmark_view_jit(
-            fixed.camera, fixed.points, fixed.goal_pixels, state.position, state.rotation
+            fixed.camera, points, fixed.goal_pixels, state.position, state.rotation
         )
         return view, pose, pack_frame(pose, err, seen, state, self.camera, self.capacity, self.rng)
 
@@ -391,4 +419,5 @@ class RenderedSensor:
             seed=int(seed),
             rng=np.random.default_rng(int(seed)),
             plans=controller_for(controller, None, options).records_plans,
+            period=options.replan_period,
         )

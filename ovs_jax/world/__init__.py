@@ -9,6 +9,7 @@ from .render import SceneArrays as SceneArrays
 from .render import scene_arrays as scene_arrays
 from .scene import Scene as Scene
 from .scene import SceneError as SceneError
+from .scene import combine_scenes as combine_scenes
 from .scene import load_scene as load_scene
 from .scene import packaged_scene_path as packaged_scene_path
 
@@ -18,6 +19,7 @@ __all__ = [
     "Scene",
     "SceneArrays",
     "SceneError",
+    "combine_scenes",
     "load_scene",
     "packaged_scene_path",
     "render",

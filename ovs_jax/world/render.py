@@ -26,7 +26,7 @@ import numpy as np
 
 from ..geometry.camera import DEFAULT_NEAR, Camera
 from ..validation import as_float_array, check_rotation
-from .scene import Scene
+from .scene import Scene, combine_scenes
 
 __all__ = [
     "MAX_RENDER_PIXELS",
@@ -34,6 +34,7 @@ __all__ = [
     "Render",
     "Renderer",
     "SceneArrays",
+    "move_body",
     "render",
     "render_jit",
     "scene_arrays",
@@ -274,6 +275,30 @@ def _render_core(scene: SceneArrays, camera: Camera, position, rotation) -> Rend
 render_jit = jax.jit(_render_core)
 
 
+def move_body(scene: SceneArrays, body, rotation, offset) -> SceneArrays:
+    """The scene with its rigid body's quads moved: quad q with ``body[q]`` goes to
+    ``o_q → R o_q + t``, ``e_u → R e_u``, ``e_v → R e_v``, ``n → R n`` (its Gram matrix
+    does not change); the others stay. ``body`` ``(Q,)`` bool, ``rotation`` ``(3, 3)``
+    R, ``offset`` ``(3,)`` t. Pure and jittable (a moving target drawn per frame)."""
+    dtype = scene.origins.dtype
+    rotation, offset = jnp.asarray(rotation, dtype), jnp.asarray(offset, dtype)
+    mask = jnp.asarray(body, bool)[:, None]
+    turn = lambda x: jnp.where(mask, x @ rotation.T, x)  # noqa: E731
+    return dataclasses.replace(
+        scene,
+        origins=jnp.where(mask, scene.origins @ rotation.T + offset, scene.origins),
+        edge_u=turn(scene.edge_u),
+        edge_v=turn(scene.edge_v),
+        normals=turn(scene.normals),
+    )
+
+
+@jax.jit
+def _render_moved(scene, body, body_rotation, body_offset, camera, position, rotation) -> Render:
+    """:func:`render_jit` of the scene with its body moved (:func:`move_body`)."""
+    return _render_core(move_body(scene, body, body_rotation, body_offset), camera, position, rotation)
+
+
 def render(scene: SceneArrays, camera: Camera, position, rotation) -> Render:
     """Render the camera view of a body pose (jitted; vmap over poses for batches).
 
@@ -324,23 +349,47 @@ def _checked_pose(position, rotation):
 class Renderer:
     """A float32 renderer of one scene for one camera, on host values:
     ``renderer(position (3,), rotation (3, 3))`` → :class:`Render` of NumPy arrays.
-    The closed loop's sensor."""
+    The closed loop's sensor.
 
-    def __init__(self, scene: Scene, camera: Camera):
-        if not isinstance(scene, Scene):
-            raise TypeError(f"scene must be an ovs_jax.world.Scene, got {type(scene).__name__}")
+    ``body``: a second :class:`~ovs_jax.world.Scene` (a rigid body, e.g. the moving
+    target's platform, in its own frame) drawn with the static ``scene``, at the pose
+    ``body_pose=(R (3, 3), t (3,))`` of each call (a point P of the body is drawn at
+    ``R P + t``; :func:`move_body`)."""
+
+    def __init__(self, scene: Scene, camera: Camera, body: Scene | None = None):
+        for name, value in (("scene", scene), ("body", body)):
+            if not isinstance(value, Scene) and not (name == "body" and value is None):
+                raise TypeError(
+                    f"{name} must be an ovs_jax.world.Scene, got {type(value).__name__}"
+                )
         _check_camera(camera)
-        self._scene = scene_arrays(scene, jnp.float32)
+        combined = scene if body is None else combine_scenes(scene, body)
+        self._scene = scene_arrays(combined, jnp.float32)
+        self._body = None
+        if body is not None:
+            self._body = jnp.arange(len(combined.names)) >= len(scene.names)
         self._camera = jax.tree_util.tree_map(lambda a: jnp.asarray(a, jnp.float32), camera)
 
-    def __call__(self, position, rotation) -> Render:
+    def __call__(self, position, rotation, body_pose=None) -> Render:
         """Render the view from body pose ``(position (3,), R_WB (3, 3))`` (checked:
-        finite, R a rotation); NumPy arrays."""
+        finite, R a rotation), the rigid body (when the renderer has one) at
+        ``body_pose = (R (3, 3), t (3,))`` (identity when None); NumPy arrays."""
         position, rotation = _checked_pose(position, rotation)
-        out = render_jit(
-            self._scene,
-            self._camera,
-            jnp.asarray(position, jnp.float32),
-            jnp.asarray(rotation, jnp.float32),
-        )
+        f32 = lambda a: jnp.asarray(a, jnp.float32)  # noqa: E731
+        if self._body is None:
+            if body_pose is not None:
+                raise ValueError("body_pose given, but this renderer has no body")
+            out = render_jit(self._scene, self._camera, f32(position), f32(rotation))
+        else:
+            body_r, body_t = (np.eye(3), np.zeros(3)) if body_pose is None else body_pose
+            body_t, body_r = _checked_pose(body_t, body_r)
+            out = _render_moved(
+                self._scene,
+                self._body,
+                f32(body_r),
+                f32(body_t),
+                self._camera,
+                f32(position),
+                f32(rotation),
+            )
         return jax.tree_util.tree_map(np.asarray, out)

@@ -41,9 +41,12 @@ __all__ = [
     "DEFAULT_SCENE",
     "LIMITS",
     "PACKAGED_SCENES",
+    "PLATFORM_SCENE",
+    "ROAD_SCENE",
     "STREET_SCENE",
     "Scene",
     "SceneError",
+    "combine_scenes",
     "load_scene",
     "packaged_scene_path",
 ]
@@ -55,7 +58,13 @@ DEFAULT_SCENE = "default.json"
 """The quadrotor's packaged scene (docs/design.md §6)."""
 STREET_SCENE = "street.json"
 """The car's packaged scene: a street at ground level (docs/design.md §10)."""
-PACKAGED_SCENES = (DEFAULT_SCENE, STREET_SCENE)
+ROAD_SCENE = "road.json"
+"""The moving-target scenario's static scene: a long road between houses
+(docs/design.md §15)."""
+PLATFORM_SCENE = "platform.json"
+"""The moving target: the textured platform box on the car, in the target's frame
+at t = 0 (docs/design.md §15)."""
+PACKAGED_SCENES = (DEFAULT_SCENE, STREET_SCENE, ROAD_SCENE, PLATFORM_SCENE)
 
 
 def packaged_scene_path(name: str = DEFAULT_SCENE) -> Path:
@@ -372,4 +381,24 @@ def load_scene(path: str | Path | None = None, *, allow_paths=()) -> Scene:
         tex_names,
         _mip_pyramid(images),
         sky / 255.0,
+    )
+
+
+def combine_scenes(*scenes: Scene) -> Scene:
+    """One scene holding the quads of ``scenes`` in order (their textures appended, a
+    later scene's texture indices shifted by the textures before it; the first
+    scene's sky). Quad ``q`` of ``scenes[k]`` becomes quad ``Q_0 + … + Q_{k-1} + q``."""
+    if not scenes or not all(isinstance(s, Scene) for s in scenes):
+        raise TypeError("combine_scenes takes one or more ovs_jax.world.Scene")
+    shifts = np.cumsum([0] + [len(s.texture_names) for s in scenes[:-1]])
+    return Scene(
+        tuple(n for s in scenes for n in s.names),
+        np.concatenate([s.origins for s in scenes]),
+        np.concatenate([s.u for s in scenes]),
+        np.concatenate([s.v for s in scenes]),
+        np.concatenate([s.texture_index + k for s, k in zip(scenes, shifts, strict=True)]),
+        np.concatenate([s.repeat for s in scenes]),
+        tuple(n for s in scenes for n in s.texture_names),
+        tuple(np.concatenate(levels) for levels in zip(*(s.mip_levels for s in scenes))),
+        scenes[0].sky,
     )
