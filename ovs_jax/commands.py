@@ -192,16 +192,14 @@ def moving_methods(methods) -> tuple:
 def moving_sweep(args: argparse.Namespace) -> int:
     """``ovs sweep --scenario moving``: the moving-target sweep
     (:func:`~ovs_jax.experiments.moving_sweep.run_moving_sweep`)."""
-    if args.vehicle != "quadrotor" or args.fidelity != "ideal" or args.mode != "mpc":
-        raise ValueError(
-            "the moving scenario runs the quadrotor in ideal fidelity with --mode mpc "
-            "(add --fidelity ideal; the rendered moving platform is not supported yet)"
-        )
+    if args.vehicle != "quadrotor" or args.mode != "mpc":
+        raise ValueError("the moving scenario runs the quadrotor with --mode mpc")
     config = MovingSweepConfig(
         speeds=tuple(args.speeds) if args.speeds else MOVING_SPEEDS,
         yaw_rate=args.yaw_rate,
         methods=moving_methods(args.methods),
         seeds=args.seeds,
+        fidelity=args.fidelity,
     )
     enable_compilation_cache()
     rows = run_moving_sweep(config, args.out, progress=not args.no_progress, rerun=args.rerun)

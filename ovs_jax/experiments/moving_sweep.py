@@ -1,6 +1,6 @@
 """The moving-target sweep (``ovs sweep --scenario moving``): OVS and PBVS meet a
-platform carried by a car at several speeds, ideal fidelity, in jitted batches
-(docs/design.md §15). An edge module: it runs the batches, writes ``results.json``,
+platform carried by a car at several speeds (docs/design.md §15): in ideal fidelity
+in jitted batches, in rendered fidelity one trial at a time. An edge module: it runs the batches, writes ``results.json``,
 ``table.md`` and ``paths.png``.
 
 Per trial: the relative position and velocity errors at the meeting time t_f
@@ -21,6 +21,11 @@ import numpy as np
 
 from ..simulation.ideal import stack_trees
 from ..simulation.moving import MovingScenario, meeting_errors, moving_scene, moving_trials_fn
+from ..simulation.moving_rendered import (
+    platform_goal_image,
+    run_rendered_moving_trial,
+)
+from ..simulation.moving_rendered import moving_renderer
 from ..simulation.sensing import SensorErrors
 from ..simulation.types import MPCOptions
 from ..validation import check_int, check_positive
@@ -77,6 +82,9 @@ class MovingSweepConfig:
       seeds: force-noise seeds per cell.
       meet_time: t_f [s]; follow_time: how long the vehicle follows after it [s].
       meet_tolerance: the relative position error that counts as met [m].
+      fidelity: ``"ideal"`` (the landmarks' true projections, jitted batches) or
+        ``"rendered"`` (rendered images, OpenCV features and the RANSAC PnP, one trial
+        at a time: :func:`~ovs_jax.simulation.moving_rendered.run_rendered_moving_trial`).
       options: the loop's :class:`~ovs_jax.MPCOptions` (default: the defaults with
         :data:`MOVING_MIN_HORIZON`).
     """
@@ -88,6 +96,7 @@ class MovingSweepConfig:
     meet_time: float = 4.0
     follow_time: float = 2.0
     meet_tolerance: float = 0.10
+    fidelity: str = "ideal"
     options: MPCOptions | None = None
 
     def __post_init__(self):
@@ -102,6 +111,10 @@ class MovingSweepConfig:
             )
         check_int(self.seeds, "MovingSweepConfig.seeds", minimum=1)
         check_positive(self.meet_tolerance, "MovingSweepConfig.meet_tolerance")
+        if self.fidelity not in ("ideal", "rendered"):
+            raise ValueError(
+                f"MovingSweepConfig.fidelity must be 'ideal' or 'rendered', got {self.fidelity!r}"
+            )
 
     def scenario(self, speed: float) -> MovingScenario:
         """The :class:`~ovs_jax.simulation.moving.MovingScenario` of one speed."""
@@ -165,29 +178,16 @@ def run_moving_sweep(
         "ibvs": base,  # unused by IBVS (the batch's signature)
     }
     seeds = list(range(config.seeds))
-    keys = jnp.stack([jax.random.PRNGKey(s) for s in seeds])
-    errors = stack_trees([SensorErrors()] * len(seeds), jnp.result_type(float))
     first = config.scenario(config.speeds[0])
-    num_replans = options.num_replans(first.meet_time)
-    fns = {
-        kind: moving_trials_fn(options, num_replans, first.offset, kind) for kind in ("mpc", "ibvs")
-    }
+    fly = _rendered_batches if config.fidelity == "rendered" else _ideal_batches
     rows, paths = [], {}
-    for speed in config.speeds:
+    for speed, method, trace in fly(config, options, weights, seeds, first):
         scenario = config.scenario(speed)
-        fixed = moving_scene(scenario)
-        t_f = jnp.full(len(seeds), scenario.meet_time)
-        for method in config.methods:
-            w = stack_trees([weights[method]] * len(seeds))
-            fn = fns["ibvs" if method == "ibvs" else "mpc"]
-            trace = jax.tree_util.tree_map(np.asarray, fn(t_f, w, keys, errors, fixed))
-            rows += _trial_rows(
-                trace, scenario, options, method, seeds, config.meet_tolerance, vehicle
-            )
-            flown = np.asarray(trace.rows.positions[0]).reshape(-1, 3)
-            paths[(method, speed)] = np.concatenate([trace.start_position[0][None], flown])
-            if progress:
-                print(f"  {method} {speed} m/s: {config.seeds} trials", flush=True)
+        rows += _trial_rows(trace, scenario, options, method, seeds, config.meet_tolerance, vehicle)
+        flown = np.asarray(trace.rows.positions[0]).reshape(-1, 3)
+        paths[(method, speed)] = np.concatenate([trace.start_position[0][None], flown])
+        if progress:
+            print(f"  {method} {speed} m/s: {config.seeds} trials", flush=True)
     if out is not None:
         out = Path(out)
         out.mkdir(parents=True, exist_ok=True)
@@ -199,6 +199,49 @@ def run_moving_sweep(
     if rerun is not None:
         write_moving_recording(rerun, paths, config, options.control_period)
     return rows
+
+
+def _ideal_batches(config, options, weights, seeds, first):
+    """Per speed and method, the host trace of one jitted batch of the seeds' trials
+    (one compiled program for all: the target's motion and the weights are data)."""
+    keys = jnp.stack([jax.random.PRNGKey(s) for s in seeds])
+    errors = stack_trees([SensorErrors()] * len(seeds), jnp.result_type(float))
+    num_replans = options.num_replans(first.meet_time)
+    fns = {
+        kind: moving_trials_fn(options, num_replans, first.offset, kind) for kind in ("mpc", "ibvs")
+    }
+    for speed in config.speeds:
+        scenario = config.scenario(speed)
+        fixed = moving_scene(scenario)
+        t_f = jnp.full(len(seeds), scenario.meet_time)
+        for method in config.methods:
+            w = stack_trees([weights[method]] * len(seeds))
+            fn = fns["ibvs" if method == "ibvs" else "mpc"]
+            yield speed, method, jax.tree_util.tree_map(np.asarray, fn(t_f, w, keys, errors, fixed))
+
+
+def _rendered_batches(config, options, weights, seeds, first):
+    """Per speed and method, the seeds' rendered trials (one at a time, one renderer and
+    goal image for all) stacked as one host trace."""
+    renderer = moving_renderer()
+    goal_image = platform_goal_image(first)
+    for speed in config.speeds:
+        scenario = config.scenario(speed)
+        for method in config.methods:
+            kind = "ibvs" if method == "ibvs" else "mpc"
+            traces = [
+                run_rendered_moving_trial(
+                    scenario,
+                    weights[method],
+                    seed,
+                    method=kind,
+                    options=options,
+                    renderer=renderer,
+                    goal_image=goal_image,
+                )
+                for seed in seeds
+            ]
+            yield speed, method, jax.tree_util.tree_map(lambda *a: np.stack(a), *traces)
 
 
 STYLES = {**METHOD_STYLES, "ovs_paper": "-."}
@@ -237,7 +280,7 @@ def moving_table(rows: list[dict], config: MovingSweepConfig) -> str:
             )
     road = "straight road" if config.yaw_rate == 0 else f"constant turn, {config.yaw_rate:g} rad/s"
     lines.append(
-        f"\nIdeal fidelity, {road}, t_f = {config.meet_time:g} s, {config.seeds} seeds per "
+        f"\n{config.fidelity.capitalize()} fidelity, {road}, t_f = {config.meet_time:g} s, {config.seeds} seeds per "
         f"cell, then {config.follow_time:g} s of following. {provenance_line()}"
     )
     return "\n".join(lines)

@@ -125,3 +125,29 @@ def test_render_refuses_a_pose_that_is_not_a_rotation(arrays, camera, scene):
         ov.world.render.render(arrays, big, GOAL, np.eye(3))
     with pytest.raises(ValueError, match="renderer draws at most"):
         ov.world.Renderer(scene, big)
+
+
+def test_a_moved_body_renders_as_the_scene_moved_on_the_host(scene, camera):
+    """A rigid body drawn at (R, t) per call (Renderer(body=...), move_body) is the
+    scene with the body's quads moved on the host: the same depths and quads seen."""
+    import dataclasses
+
+    platform = ov.load_scene(ov.world.packaged_scene_path("platform.json"))
+    rot = np.asarray(ov.geometry.yaw_rotation(0.3))
+    shift = np.array([6.0, 1.5, 0.0])
+    moved = dataclasses.replace(
+        platform, origins=platform.origins @ rot.T + shift, u=platform.u @ rot.T, v=platform.v @ rot.T
+    )
+    host = ov.world.Renderer(ov.world.combine_scenes(scene, moved), camera)
+    pose = (np.array([2.0, 0.5, 1.4]), np.asarray(ov.geometry.yaw_rotation(0.2)))
+    want = host(*pose)
+    got = ov.world.Renderer(scene, camera, body=platform)(*pose, body_pose=(rot, shift))
+    body = got.quad >= len(scene.names)
+    assert body.mean() > 0.05  # the platform fills part of the view
+    assert np.mean(got.quad == want.quad) > 0.999
+    same = got.quad == want.quad
+    np.testing.assert_allclose(got.depth[same & body], want.depth[same & body], rtol=1e-4)
+    with pytest.raises(ValueError, match="has no body"):
+        host(*pose, body_pose=(rot, shift))
+    with pytest.raises(ValueError, match="rotation"):
+        ov.world.Renderer(scene, camera, body=platform)(*pose, body_pose=(2 * rot, shift))
