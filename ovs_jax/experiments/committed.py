@@ -70,6 +70,19 @@ RESULT_SETS: dict[str, tuple[str, ...]] = {
     ),  # fmt: skip
     "sweep_moving": _MOVING_SWEEP,
     "sweep_moving_curve": (*_MOVING_SWEEP, "--yaw-rate", "0.2"),
+    "sweep_moving_rendered": (
+        "sweep",
+        "--scenario",
+        "moving",
+        "--fidelity",
+        "rendered",
+        "--seeds",
+        "8",
+        "--methods",
+        "ovs",
+        "pbvs",
+        "ibvs",
+    ),  # fmt: skip
 }
 """Each committed folder (under ``docs/``) and the ``ovs`` arguments that produce it
 (without ``--out``). ``iterations/*``: the rendered sweep with 4 seeds for each
@@ -79,7 +92,8 @@ warm re-plan budget, the evidence for the rendered loop's default
 0.5 m ground clearance in every plan, beside the paper's unconstrained ones. The car's
 sweeps plan within its steering limit (``--control-bounds``). ``sweep_moving`` and
 ``sweep_moving_curve``: the moving-target sweep on the straight road and on the
-0.2 rad/s turn."""
+0.2 rad/s turn; ``sweep_moving_rendered``: the straight road in rendered fidelity,
+8 seeds per cell."""
 
 HEADLINE = "sweep"
 """The result set whose table the README shows."""

@@ -1,7 +1,7 @@
 """The moving-target sweep (``ovs sweep --scenario moving``): OVS and PBVS meet a
 platform carried by a car at several speeds (docs/design.md §15): in ideal fidelity
-in jitted batches, in rendered fidelity one trial at a time. An edge module: it runs the batches, writes ``results.json``,
-``table.md`` and ``paths.png``.
+in jitted batches, in rendered fidelity one trial at a time. An edge module: it runs
+the trials, writes ``results.json``, ``table.md`` and ``paths.png``.
 
 Per trial: the relative position and velocity errors at the meeting time t_f
 (:func:`~ovs_jax.simulation.moving.meeting_errors`), the rms position error while
@@ -22,10 +22,10 @@ import numpy as np
 from ..simulation.ideal import stack_trees
 from ..simulation.moving import MovingScenario, meeting_errors, moving_scene, moving_trials_fn
 from ..simulation.moving_rendered import (
+    moving_renderer,
     platform_goal_image,
     run_rendered_moving_trial,
 )
-from ..simulation.moving_rendered import moving_renderer
 from ..simulation.sensing import SensorErrors
 from ..simulation.types import MPCOptions
 from ..validation import check_int, check_positive
@@ -280,8 +280,9 @@ def moving_table(rows: list[dict], config: MovingSweepConfig) -> str:
             )
     road = "straight road" if config.yaw_rate == 0 else f"constant turn, {config.yaw_rate:g} rad/s"
     lines.append(
-        f"\n{config.fidelity.capitalize()} fidelity, {road}, t_f = {config.meet_time:g} s, {config.seeds} seeds per "
-        f"cell, then {config.follow_time:g} s of following. {provenance_line()}"
+        f"\n{config.fidelity.capitalize()} fidelity, {road}, t_f = {config.meet_time:g} s, "
+        f"{config.seeds} seeds per cell, then {config.follow_time:g} s of following. "
+        f"{provenance_line()}"
     )
     return "\n".join(lines)
 

@@ -296,7 +296,8 @@ def move_body(scene: SceneArrays, body, rotation, offset) -> SceneArrays:
 @jax.jit
 def _render_moved(scene, body, body_rotation, body_offset, camera, position, rotation) -> Render:
     """:func:`render_jit` of the scene with its body moved (:func:`move_body`)."""
-    return _render_core(move_body(scene, body, body_rotation, body_offset), camera, position, rotation)
+    moved = move_body(scene, body, body_rotation, body_offset)
+    return _render_core(moved, camera, position, rotation)
 
 
 def render(scene: SceneArrays, camera: Camera, position, rotation) -> Render:

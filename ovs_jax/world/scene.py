@@ -399,6 +399,6 @@ def combine_scenes(*scenes: Scene) -> Scene:
         np.concatenate([s.texture_index + k for s, k in zip(scenes, shifts, strict=True)]),
         np.concatenate([s.repeat for s in scenes]),
         tuple(n for s in scenes for n in s.texture_names),
-        tuple(np.concatenate(levels) for levels in zip(*(s.mip_levels for s in scenes))),
+        tuple(np.concatenate(lv) for lv in zip(*(s.mip_levels for s in scenes), strict=True)),
         scenes[0].sky,
     )

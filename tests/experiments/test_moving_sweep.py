@@ -19,15 +19,20 @@ DOCS = Path(__file__).resolve().parents[2] / "docs"
 
 
 @pytest.mark.parametrize(
-    ("folder", "yaw_rate"), [("sweep_moving", 0.0), ("sweep_moving_curve", 0.2)]
+    ("folder", "yaw_rate", "fidelity", "seeds"),
+    [
+        ("sweep_moving", 0.0, "ideal", 32),
+        ("sweep_moving_curve", 0.2, "ideal", 32),
+        ("sweep_moving_rendered", 0.0, "rendered", 8),
+    ],
 )
-def test_committed_tables_are_their_results(folder, yaw_rate):
+def test_committed_tables_are_their_results(folder, yaw_rate, fidelity, seeds):
     """Each committed moving-sweep table is :func:`moving_table` of its results.json
-    (every row; the provenance line aside), and the results hold 32 seeds per method
-    and speed."""
+    (every row and the fidelity; the provenance aside), and the results hold every
+    seed per method and speed."""
     body = json.loads((DOCS / folder / "results.json").read_text())
     rows = body["trials"]
-    config = MovingSweepConfig(yaw_rate=yaw_rate)
+    config = MovingSweepConfig(yaw_rate=yaw_rate, seeds=seeds, fidelity=fidelity)
     want = [line for line in moving_table(rows, config).splitlines() if line.startswith("|")]
     got = [
         line
@@ -35,10 +40,12 @@ def test_committed_tables_are_their_results(folder, yaw_rate):
         if line.startswith("|")
     ]
     assert got == want
+    note = (DOCS / folder / "table.md").read_text()
+    assert f"{fidelity.capitalize()} fidelity" in note
     for method in MOVING_METHODS:
         for speed in config.speeds:
             cell = [r for r in rows if r["method"] == method and r["speed"] == speed]
-            assert sorted(r["seed"] for r in cell) == list(range(32))
+            assert sorted(r["seed"] for r in cell) == list(range(seeds))
 
 
 def test_recording_holds_the_paths(tmp_path):

@@ -9,13 +9,13 @@ import pytest
 
 from ovs_jax.experiments.moving_sweep import MOVING_IMAGE_WEIGHT, MovingSweepConfig
 from ovs_jax.experiments.scenarios import with_image_weight
+from ovs_jax.geometry.camera import Camera
 from ovs_jax.simulation.moving import MovingScenario, TargetControllerSpec, meeting_errors
 from ovs_jax.simulation.moving_rendered import (
     moving_renderer,
     platform_goal_image,
     run_rendered_moving_trial,
 )
-from ovs_jax.geometry.camera import Camera
 from ovs_jax.vehicles.defaults import default_vehicle
 from ovs_jax.world import Renderer, load_scene, packaged_scene_path
 from ovs_jax.world.scene import PLATFORM_SCENE
@@ -29,9 +29,7 @@ def trial():
     options = config.loop_options()
     weights = with_image_weight(default_vehicle().default_weights(), MOVING_IMAGE_WEIGHT)
     frames = []
-    trace = run_rendered_moving_trial(
-        SCENARIO, weights, 0, options=options, observer=frames.append
-    )
+    trace = run_rendered_moving_trial(SCENARIO, weights, 0, options=options, observer=frames.append)
     return trace, options, frames
 
 

@@ -136,7 +136,10 @@ def test_a_moved_body_renders_as_the_scene_moved_on_the_host(scene, camera):
     rot = np.asarray(ov.geometry.yaw_rotation(0.3))
     shift = np.array([6.0, 1.5, 0.0])
     moved = dataclasses.replace(
-        platform, origins=platform.origins @ rot.T + shift, u=platform.u @ rot.T, v=platform.v @ rot.T
+        platform,
+        origins=platform.origins @ rot.T + shift,
+        u=platform.u @ rot.T,
+        v=platform.v @ rot.T,
     )
     host = ov.world.Renderer(ov.world.combine_scenes(scene, moved), camera)
     pose = (np.array([2.0, 0.5, 1.4]), np.asarray(ov.geometry.yaw_rotation(0.2)))
