@@ -34,7 +34,11 @@ import numpy as np
 
 from ..geometry.camera import Camera, in_view, project_points
 from ..geometry.rotations import yaw_rotation
-from ..perception.target_filter import ConstantTurnFilter, TargetEstimate
+from ..perception.target_filter import (
+    ConstantTurnFilter,
+    TargetEstimate,
+    world_pose_of_target,
+)
 from ..planning import bezier as bz
 from ..planning.moving_goal import TargetMotion, goal_pose_derivatives, rigid_motion
 from ..servoing.ibvs import IBVSGains, ibvs_command, normalized_goal_features, virtual_features
@@ -200,9 +204,10 @@ def moving_scene(scenario: MovingScenario, camera: Camera | None = None, vehicle
 
 
 def _target_of_goal(goal: HoverGoal, offset):
-    """The target's world pose ``(p_x, p_y, ψ)`` whose desired relative pose is ``goal``."""
-    position = goal.position - yaw_rotation(goal.yaw) @ offset
-    return jnp.stack([position[0], position[1], goal.yaw])
+    """The target's world pose ``(p_x, p_y, ψ)`` whose desired relative pose is ``goal``:
+    the target seen from the goal at ``-offset``, heading with it
+    (:func:`~ovs_jax.perception.target_filter.world_pose_of_target`)."""
+    return world_pose_of_target(goal.position, goal.yaw, -offset, jnp.zeros_like(goal.yaw))
 
 
 class TargetMPCController(NamedTuple):
