@@ -10,6 +10,7 @@ largest H without a failure. One compiled batch serves every H (the weights are 
 
     python benchmarks/moving_image_weight.py [--speeds 1 2 3] [--seeds 16]
         [--weights 0.01 0.001 0] [--min-horizon 0.3] [--yaw-rate 0] [--noise 1]
+        [--meeting hold|recede|shrink]
 """
 
 from __future__ import annotations
@@ -50,6 +51,12 @@ def main() -> None:
     parser.add_argument(
         "--control-bounds", action="store_true", help="plan within the thrust and tilt limits"
     )
+    parser.add_argument(
+        "--meeting",
+        choices=("hold", "recede", "shrink"),
+        default="hold",
+        help="the rule in the last min_horizon before t_f (TargetMPCController.meeting)",
+    )
     args = parser.parse_args()
     options = MPCOptions(
         min_horizon=args.min_horizon,
@@ -63,16 +70,25 @@ def main() -> None:
     seeds = list(range(args.first_seed, args.first_seed + args.seeds))
     keys = jnp.stack([jax.random.PRNGKey(s) for s in seeds])
     errors = stack_trees([SensorErrors()] * len(seeds), jnp.result_type(float))
-    fn = moving_trials_fn(options, options.num_replans(scenario.meet_time), scenario.offset)
+    fn = moving_trials_fn(
+        options,
+        options.num_replans(scenario.meet_time),
+        scenario.offset,
+        meeting=args.meeting,
+    )
     t_f = jnp.full(len(seeds), scenario.meet_time)
     base = default_vehicle().default_weights()
     print(
         f"yaw rate {args.yaw_rate} rad/s, seeds {seeds[0]}..{seeds[-1]}, "
         f"force noise {args.noise} N, min_horizon {args.min_horizon} s, "
-        f"real-time iterations {args.iterations or 'converge'}"
+        f"real-time iterations {args.iterations or 'converge'}, "
+        f"meeting rule {args.meeting}"
     )
-    print("| speed | H | failed | position at t_f (m) | velocity at t_f (m/s) | fewest |")
-    print("|---|---|---|---|---|---|")
+    print(
+        "| speed | H | failed | position at t_f (m) | velocity at t_f (m/s) | "
+        "velocity ≤ 0.10 m/s | largest velocity error (m/s) | fewest |"
+    )
+    print("|---|---|---|---|---|---|---|---|")
     for speed, h in [(v, h) for v in args.speeds for h in args.weights]:
         scenario = config.scenario(speed)
         fixed = moving_scene(scenario)
@@ -84,7 +100,8 @@ def main() -> None:
         print(
             f"| {speed:g} | {h:g} | {int(trace.failed.sum())}/{len(seeds)} | "
             f"{np.nanmean(err['position']):.3f} | {np.nanmean(err['velocity']):.3f} | "
-            f"{fewest} |  ({time.perf_counter() - t0:.1f} s)"
+            f"{int(np.sum(err['velocity'] <= 0.10))}/{len(seeds)} | "
+            f"{np.nanmax(err['velocity']):.3f} | {fewest} |  ({time.perf_counter() - t0:.1f} s)"
         )
 
 

@@ -53,6 +53,7 @@ from .types import MPCOptions
 from .velocity import fly_velocity
 
 __all__ = [
+    "MEETING_RULES",
     "MovingScenario",
     "TargetControllerSpec",
     "TargetIBVSController",
@@ -210,6 +211,11 @@ def _target_of_goal(goal: HoverGoal, offset):
     return world_pose_of_target(goal.position, goal.yaw, -offset, jnp.zeros_like(goal.yaw))
 
 
+MEETING_RULES = ("hold", "recede", "shrink")
+"""What :class:`TargetMPCController` does in the last ``min_horizon`` before t_f (its
+``meeting``; :meth:`TargetMPCController.act`)."""
+
+
 class TargetMPCController(NamedTuple):
     """OVS/PBVS to a moving target (module docstring): the MPC controller's re-plan and
     flight, with the filtered target's predicted motion in every plan; a re-plan that
@@ -221,6 +227,7 @@ class TargetMPCController(NamedTuple):
     offset: jax.Array  # (3,) the desired relative position (the task, not the truth)
     target_filter: ConstantTurnFilter = ConstantTurnFilter()
     max_tilt: float = math.pi / 3  # a plan tilting the body further is not flown [rad]
+    meeting: str = "hold"  # the rule in the last min_horizon before t_f (act)
 
     stops_at_goal = False
     fails_without_features = True
@@ -265,22 +272,35 @@ class TargetMPCController(NamedTuple):
         """One frame: predict the belief one period (from frame 1 on), update it with
         the frame's target pose (where one was measured), re-plan over
         ``max(t_f - t, min_horizon)`` to the predicted moving goal, fly for a period
-        (:meth:`~.controllers.MPCController.act`'s rules)."""
+        (:meth:`~.controllers.MPCController.act`'s rules). In the last ``min_horizon``
+        before t_f a re-plan over the floor would end after t_f, its end conditions
+        no longer at the meeting; ``meeting`` says what happens there: ``"hold"``
+        (the default) flies on the plan that ends at t_f (the frame's update counts as
+        ok), ``"recede"`` flies the re-plans over ``min_horizon``, ``"shrink"``
+        re-plans over ``t_f - t`` (down to one period; docs/design.md §15 compares
+        them)."""
         plan, age, estimate = carry
         period = self.options.replan_period
         predicted = self.target_filter.predict(estimate, period)
         estimate = tree_where(i > 0, predicted, estimate)
         z = _target_of_goal(frame.goal, self.offset)
         estimate = self.target_filter.update(estimate, z, frame.pose_ok)
-        horizon = jnp.maximum(t_f - t, self.options.min_horizon)
+        eps = 1e-6 * period
+        min_h = self.options.min_horizon
+        before = t < t_f - eps
+        horizon = jnp.maximum(t_f - t, min_h)
+        if self.meeting == "shrink":
+            horizon = jnp.where(before, t_f - t, horizon)
         new = self._replan(estimate, frame, fixed, camera, state, horizon, plan, age)
         ok = plan_ok(new, self.options.flight_tolerance) & frame.pose_ok
         ok = ok & self._upright(new, fixed.vehicle)
-        plan = tree_where(ok, new, plan)
-        age = jnp.where(ok, 0.0, age)
+        hold = (self.meeting == "hold") & before & (t_f - t < min_h - eps)
+        fly_new = ok & ~hold
+        plan = tree_where(fly_new, new, plan)
+        age = jnp.where(fly_new, 0.0, age)
         flight = execute_plan(state, plan, age, jax.random.fold_in(key, i), self.options)
         status = new.info.status.astype(jnp.int32)
-        return (plan, age + period, estimate), flight, plan.position, ok, status
+        return (plan, age + period, estimate), flight, plan.position, ok | hold, status
 
 
 class TargetIBVSController(NamedTuple):
@@ -363,14 +383,18 @@ class TargetControllerSpec:
     compiled loops; :func:`~ovs_jax.simulation.controllers.controller_for`):
     ``spec(weights, options, num_replans)`` is a :class:`TargetMPCController` (OVS or
     PBVS by the weights) for ``method="mpc"``, a :class:`TargetIBVSController`
-    (weights unused) for ``"ibvs"``; ``offset``: the desired relative position (3,)."""
+    (weights unused) for ``"ibvs"``; ``offset``: the desired relative position (3,);
+    ``meeting``: the MPC's rule before t_f (:data:`MEETING_RULES`)."""
 
     method: str
     offset: tuple
+    meeting: str = "hold"  # TargetMPCController's rule
 
     def __post_init__(self):
         if self.method not in ("mpc", "ibvs"):
             raise ValueError(f"method must be 'mpc' or 'ibvs', got {self.method!r}")
+        if self.meeting not in MEETING_RULES:
+            raise ValueError(f"meeting must be one of {MEETING_RULES}, got {self.meeting!r}")
         if len(self.offset) != 3 or not all(math.isfinite(x) for x in self.offset):
             raise ValueError(f"offset must be 3 finite numbers, got {self.offset!r}")
 
@@ -378,16 +402,19 @@ class TargetControllerSpec:
         """The controller of these weights and options."""
         if self.method == "ibvs":
             return TargetIBVSController(options, jnp.asarray(self.offset))
-        return TargetMPCController(weights, options, jnp.asarray(self.offset))
+        return TargetMPCController(weights, options, jnp.asarray(self.offset), meeting=self.meeting)
 
 
-def moving_trials_fn(options: MPCOptions, num_replans: int, offset, method: str = "mpc"):
+def moving_trials_fn(
+    options: MPCOptions, num_replans: int, offset, method: str = "mpc", meeting: str = "hold"
+):
     """The jitted batch of B moving-target trials of ``method`` (``"mpc"``: OVS/PBVS by
     their weights, :class:`TargetMPCController`; ``"ibvs"``: :class:`TargetIBVSController`,
     the weights unused), ``(t_f (B,), weights (B-stacked), keys (B, 2), errors
     (B-stacked), fixed) -> TrialTrace`` (leading dim B): each trial's first carry and
-    loop under ``vmap`` (the target's true motion in ``fixed.target``, one per batch)."""
-    spec = TargetControllerSpec(method, tuple(float(x) for x in offset))
+    loop under ``vmap`` (the target's true motion in ``fixed.target``, one per batch).
+    ``meeting``: the MPC's rule before t_f (:data:`MEETING_RULES`)."""
+    spec = TargetControllerSpec(method, tuple(float(x) for x in offset), meeting)
 
     def trial(t_f, weights, key, errors, fixed):
         ctl = spec(weights, options, num_replans)
