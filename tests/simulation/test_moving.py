@@ -12,6 +12,7 @@ from ovs_jax.simulation.ideal import stack_trees
 from ovs_jax.simulation.ideal_loop import measure_frame, scene_at
 from ovs_jax.simulation.moving import (
     MovingScenario,
+    TargetControllerSpec,
     TargetIBVSController,
     TargetMPCController,
     meeting_errors,
@@ -92,6 +93,21 @@ def test_trials_meet_and_follow_the_platform(short_trials):
     assert np.all(trace.rows.count[:, k_meet] == scenario.num_landmarks)
     assert np.all(trace.rows.flying[:, :-1])
     assert np.all(trace.rows.count >= options.min_features)
+
+
+def test_the_plan_that_ends_at_the_meeting_flies_to_it(short_trials):
+    """The meeting rule "hold": the re-plan 0.3 s before t_f (horizon 0.3 s, ending at
+    t_f) flies on through the two frames after it (their 0.3 s re-plans would end
+    after t_f), counted ok; at t_f the vehicle re-plans again."""
+    trace, scenario, options = short_trials
+    k = int(round(scenario.meet_time / options.replan_period))
+    plans = trace.rows.plan
+    np.testing.assert_array_equal(plans[:, k - 2], plans[:, k - 3])
+    np.testing.assert_array_equal(plans[:, k - 1], plans[:, k - 3])
+    assert not np.array_equal(plans[:, k], plans[:, k - 1])
+    assert trace.rows.ok[:, k - 3 : k].all()
+    with pytest.raises(ValueError, match="meeting must be one of"):
+        TargetControllerSpec("mpc", scenario.offset, "wait")
 
 
 def test_no_ground_truth_reaches_the_controllers():
