@@ -45,6 +45,7 @@ from .constraints import (
 )
 from .dense_check import dense_violation, dense_worst
 from .discretization import goal_boundary
+from .moving_goal import rigid_motion
 from .solver import GaussNewton, SolverInfo, SolverStatus, structured_problem
 
 __all__ = [
@@ -80,18 +81,17 @@ class Multipliers:
     tightening: jax.Array
 
 
-def constraint_sample(problem, flat) -> ConstraintSample:
-    """The :class:`ConstraintSample` of one flat sample ``(d+1, m)`` of ``problem``."""
+def constraint_sample(problem, flat, pose=None) -> ConstraintSample:
+    """The :class:`ConstraintSample` of one flat sample ``(d+1, m)`` of ``problem``; a
+    moving target's features where its motion carries them then, ``pose = (R (3, 3),
+    o (3,))`` (:func:`~ovs_jax.planning.moving_goal.rigid_motion`: ``R P + o``)."""
     vehicle = problem.vehicle
     state, controls = vehicle.flat_to_state_and_controls(flat)
+    points = problem.features.points
+    if pose is not None:
+        points = points @ pose[0].T + pose[1]
     return ConstraintSample(
-        flat,
-        state,
-        controls,
-        vehicle,
-        problem.camera,
-        problem.features.points,
-        problem.features.mask,
+        flat, state, controls, vehicle, problem.camera, points, problem.features.mask
     )
 
 
@@ -99,13 +99,13 @@ class ConstraintRows(NamedTuple):
     """The rows of a problem's constraints as functions of the solver's variables.
 
     Attributes:
-      sample: ``flat (d+1, m) -> (c,)`` the sample rows.
-      dense: ``flats (T, d+1, m) -> (n_c,)`` per constraint its worst violation on the
-        grid (:func:`dense_worst`; 0 for the constraints with hull rows: those imply
-        theirs at every t).
+      sample: ``(flat (d+1, m), k) -> (c,)`` the sample rows at sample k.
+      dense: ``(flats (T, d+1, m), times (T,)) -> (n_c,)`` per constraint its worst
+        violation on the grid (:func:`dense_worst`; 0 for the constraints with hull
+        rows: those imply theirs at every t).
       hull: ``S (n_free, m) -> (h,)`` the hull rows on the control points the start
         does not fix.
-      linearized: ``flat -> ((start, g, jac, columns), ...)`` for each constraint with
+      linearized: ``(flat, k) -> ((start, g, jac, columns), ...)`` for each constraint with
         sample rows: where its rows start in the sample rows, the rows ``g (c_j,)``
         and their Jacobian ``jac (c_j, q)`` w.r.t. the entries ``columns (q,)`` of
         ``flat.reshape(-1)`` (None: all of them); see :func:`linearize_rows`.
@@ -179,25 +179,34 @@ def _placed(values, columns, n: int):
 
 
 def constraint_rows(problem, disc, spec) -> ConstraintRows:
-    """:class:`ConstraintRows` of ``problem.constraints`` on its discretization."""
+    """:class:`ConstraintRows` of ``problem.constraints`` on its discretization (a
+    moving target's features moved to each sample's and each grid time's place)."""
     constraints = problem.constraints
     fixed = spec.boundary_order + 1
+    motion = problem.target_motion
 
-    def sample_of(flat):
-        return constraint_sample(problem, flat)
+    def sample_of(flat, pose=None):
+        return constraint_sample(problem, flat, pose)
 
-    def sample(flat):
-        return sample_rows(constraints, sample_of(flat))
+    def at_sample(k):
+        if disc.sample_motion is None:
+            return None
+        return disc.sample_motion[0][k], disc.sample_motion[1][k]
 
-    def dense(flats):
+    def sample(flat, k):
+        return sample_rows(constraints, sample_of(flat, at_sample(k)))
+
+    def dense(flats, times):
         if not constraints:
             return jnp.zeros((0,), flats.dtype)
+        grid, of = flats, sample_of
+        if motion is not None:  # the grid carries each time's motion (a pytree)
+            grid = (flats, *jax.vmap(lambda t: rigid_motion(motion, t))(times))
+            of = lambda g: sample_of(g[0], g[1:])  # noqa: E731
         # a constraint with hull rows is guaranteed by them at every t: the grid
         # checks the others
         zero = jnp.zeros((), flats.dtype)
-        worst = [
-            zero if has_hull_rows(c) else dense_worst(c, sample_of, flats) for c in constraints
-        ]
+        worst = [zero if has_hull_rows(c) else dense_worst(c, of, grid) for c in constraints]
         return jnp.stack(worst)
 
     def hull(s):
@@ -213,9 +222,9 @@ def constraint_rows(problem, disc, spec) -> ConstraintRows:
     hull_sizes = sizes(lambda c: lambda k: hull_rows((c,), k, fixed), cp0)
     starts = np.cumsum((0,) + sample_sizes)[:-1]
 
-    def linearized(flat):
+    def linearized(flat, k):
         return tuple(
-            (int(start), *linearize_rows(c, sample_of, flat))
+            (int(start), *linearize_rows(c, lambda f: sample_of(f, at_sample(k)), flat))
             for c, start, size in zip(constraints, starts, sample_sizes, strict=True)
             if size
         )
@@ -288,7 +297,7 @@ def augmented_problem(disc, rows: ConstraintRows, mult: Multipliers, config, bac
     row_backoff = backoff + per_row(rows.sample_sizes, mult.tightening)
 
     def al_sample(flat, k):
-        g = rows.sample(flat) + row_backoff
+        g = rows.sample(flat, k) + row_backoff
         r, w = _al_rows(g, mult.sample[k], mult.sample_penalty[k], jnp.full(g.shape, k > 0))
         return g, r, w
 
@@ -297,7 +306,7 @@ def augmented_problem(disc, rows: ConstraintRows, mult: Multipliers, config, bac
         n = flat.size
         # per constraint: its rows' AL residuals and their Jacobian on the flat
         # entries the rows depend on, placed into the (n,) and (n, n) terms
-        for start, g, jac, columns in rows.linearized(flat):
+        for start, g, jac, columns in rows.linearized(flat, k):
             part = slice(start, start + g.shape[0])
             r, w = _al_rows(
                 g + row_backoff[part],
@@ -366,7 +375,8 @@ def per_constraint_max(sizes: tuple, g):
 def row_values(disc, rows: ConstraintRows, s, backoff=0.0, sample_backoff=0.0):
     """``(g_sample (K, c), g_hull (h,))`` at S plus ``backoff`` (and on the sample rows
     ``sample_backoff``, a scalar or ``(c,)``; the rows at t = 0 set to −inf: exempt)."""
-    g_s = jax.vmap(rows.sample)(disc.flats(s)) + backoff + sample_backoff
+    flats = disc.flats(s)
+    g_s = jax.vmap(rows.sample)(flats, jnp.arange(flats.shape[0])) + backoff + sample_backoff
     g_s = g_s.at[0].set(-jnp.inf)
     g_h = rows.hull(s) + backoff
     return g_s, g_h
@@ -514,8 +524,10 @@ def check_boundary_constraints(problem, config) -> None:
         y = jnp.asarray(y)
         return jnp.concatenate([y, jnp.zeros((order + 1 - y.shape[0], y.shape[1]), y.dtype)])
 
-    for end, flat in (("start", padded(y0)), ("goal", padded(goal.flat))):
-        sample = constraint_sample(problem, flat)
+    moving = problem.target_motion
+    at_goal = None if moving is None else rigid_motion(moving, problem.t_f)
+    for end, flat, pose in (("start", padded(y0), None), ("goal", padded(goal.flat), at_goal)):
+        sample = constraint_sample(problem, flat, pose)
         for c in problem.constraints:
             g = sample_rows((c,), sample, dense=True)
             if g.size and float(jnp.max(g)) > tol:

@@ -27,12 +27,15 @@ def _dense_basis(num_control_points: int, num_times: int, order: int) -> np.ndar
 
 def dense_worst(constraint, sample_of, flats):
     """``()`` the worst violation ``max(0, g)`` of a constraint's dense rows over the
-    samples ``flats (T, d+1, m)``: its own ``dense_worst(sample_of, flats)`` when it has
-    one (e.g. a cheap test that proves 0 before an expensive exact value), else the
-    largest of its ``dense_rows`` (or ``rows``) at every sample."""
+    grid ``flats``: the samples ``(T, d+1, m)``, or for a moving target a pytree of
+    them and each time's motion (leading axis T; ``sample_of`` takes one element):
+    its own ``dense_worst(sample_of, flats)`` when it has one (e.g. a cheap test that
+    proves 0 before an expensive exact value), else the largest of its
+    ``dense_rows`` (or ``rows``) at every sample."""
     own = getattr(constraint, "dense_worst", None)
+    dtype = jax.tree_util.tree_leaves(flats)[0].dtype
     if callable(own):
-        return jnp.asarray(own(sample_of, flats), flats.dtype)
+        return jnp.asarray(own(sample_of, flats), dtype)
     g = jax.vmap(lambda f: sample_rows((constraint,), sample_of(f), dense=True))(flats)
     return jnp.max(jnp.maximum(g, 0.0), initial=0.0)
 
@@ -47,4 +50,5 @@ def dense_violation(problem, config, rows, control_points):
     basis = _dense_basis(control_points.shape[0], copts.dense_factor * config.num_segments, order)
     scale = problem.t_f ** -jnp.arange(order + 1, dtype=control_points.dtype)
     flats = jnp.einsum("dtl,lj->tdj", jnp.asarray(basis, control_points.dtype), control_points)
-    return rows.dense(flats * scale[None, :, None])
+    times = problem.t_f * jnp.asarray(np.linspace(0.0, 1.0, basis.shape[1] + 1)[1:])
+    return rows.dense(flats * scale[None, :, None], times.astype(control_points.dtype))

@@ -223,8 +223,9 @@ class FieldOfView(HashableConstraint):
         return -self._selected(s)
 
     def dense_worst(self, sample_of, flats):
-        """``()`` the worst violation over the samples ``flats (T, d+1, m)``
-        (``sample_of``: flat -> ConstraintSample): ``max(0, max_t −min_i s_i)``; with
+        """``()`` the worst violation over the grid ``flats`` (leading axis T: the
+        samples ``(T, d+1, m)``, or a pytree with each time's motion; ``sample_of``:
+        one element -> ConstraintSample): ``max(0, max_t −min_i s_i)``; with
         ``min_features = k``, 0 when at least k slacks are ≥ 0 at every sample (then
         s_[k] ≥ 0 everywhere), else the exact ``max_t max(0, −s_[k])``, by
         :func:`kth_largest` at every sample (only then, outside ``vmap``)."""

@@ -208,7 +208,8 @@ def _cost_and_active_rows(w, problem, config, mult, disc=None):
     disc = discretize(problem, config) if disc is None else disc
     rows = constraint_rows(problem, disc, config.spec)
     on_s, on_h = _active(mult)
-    g_s = jax.vmap(rows.sample)(disc.flats(w))
+    flats = disc.flats(w)
+    g_s = jax.vmap(rows.sample)(flats, jnp.arange(flats.shape[0]))
     active = jnp.concatenate(
         [jnp.where(on_s, g_s, 0.0).reshape(-1), jnp.where(on_h, rows.hull(w), 0.0)]
     )

@@ -25,12 +25,10 @@ import jax.numpy as jnp
 
 from ..geometry.rotations import yaw_rotation
 from ..validation import as_float_array
-from .field_of_view import FieldOfView
 
 __all__ = [
     "TargetMotion",
     "carried_goal",
-    "check_moving_constraints",
     "check_target_motion",
     "goal_pose_derivatives",
     "rigid_motion",
@@ -109,13 +107,3 @@ def check_target_motion(motion):
         as_float_array(motion.speed, "target_motion.speed", (), batch=True),
         as_float_array(motion.yaw_rate, "target_motion.yaw_rate", (), batch=True),
     )
-
-
-def check_moving_constraints(constraints, target_motion) -> None:
-    """``ValueError`` for a :class:`~ovs_jax.planning.FieldOfView` on a moving target's
-    plan (its rows read the features where they are at the plan's start)."""
-    if target_motion is not None and any(isinstance(c, FieldOfView) for c in constraints):
-        raise ValueError(
-            "FieldOfView does not support a moving target (its rows read the features "
-            "where they are at the plan's start); the image term rides with the target"
-        )

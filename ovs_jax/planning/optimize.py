@@ -33,7 +33,7 @@ from .constraints import ConstraintOptions, check_constraints
 from .cost import mean_pixel_error
 from .discretization import discretize
 from .implicit import optimal_constrained_weights, optimal_cost, optimal_weights
-from .moving_goal import TargetMotion, check_moving_constraints, check_target_motion
+from .moving_goal import TargetMotion, check_target_motion
 from .packing import PackedLayout, pack_problem, unpack_problem
 from .problem import Features, PlannerConfig, PlanningProblem, WarmStart
 from .solver import SolverOptions, SolverStatus
@@ -57,7 +57,6 @@ def solve(problem: PlanningProblem, config: PlannerConfig) -> Trajectory:
     """One solve (no batch dims; pure and jittable). See :func:`optimize_trajectory`."""
     disc = discretize(problem, config)
     multipliers = None
-    check_moving_constraints(problem.constraints, problem.target_motion)
     if problem.constraints:
         s_opt, info, multipliers = optimal_constrained_weights(config, problem)
     else:
@@ -517,7 +516,6 @@ def prepare(
             f"{type(constraint_options).__name__}"
         )
     constraints = check_constraints(constraints, vehicle)
-    check_moving_constraints(constraints, problem.target_motion)
     if constraints:
         problem = dataclasses.replace(problem, constraints=constraints)
         multipliers = getattr(init, "multipliers", None)

@@ -8,6 +8,7 @@ import pytest
 from problems import SMALL_DIFFERENTIABLE, START, facade_features
 
 import ovs_jax as ov
+from ovs_jax.experiments.scenarios import with_image_weight
 from ovs_jax.geometry.rotations import yaw_rotation
 from ovs_jax.perception.target_filter import constant_turn_motion
 from ovs_jax.planning import FieldOfView
@@ -124,10 +125,43 @@ def test_bad_target_motion(small_features, camera):
         ov.optimize_trajectory(*args, target_motion=bad, **SMALL_DIFFERENTIABLE)
     with pytest.raises(TypeError, match="TargetMotion"):
         ov.optimize_trajectory(*args, target_motion=(1.0, 2.0), **SMALL_DIFFERENTIABLE)
-    with pytest.raises(ValueError, match="moving target"):
-        ov.optimize_trajectory(
-            *args,
-            target_motion=motion(),
-            constraints=(FieldOfView(5.0),),
-            **SMALL_DIFFERENTIABLE,
-        )
+
+
+def test_field_of_view_rides_with_the_target(small_features, camera):
+    """FieldOfView on a moving target's plan reads the features where the motion
+    carries them at each sample and grid time: the plan keeps 10 of them 10 px inside
+    the image on a fine grid (recomputed here with the features moved), where the
+    unconstrained plan loses them by over 100 px; read where they were at the start,
+    the same plan would violate it."""
+    from ovs_jax.planning import bezier as bz
+    from ovs_jax.planning.augmented import constraint_sample
+    from ovs_jax.planning.problem import Features
+    from ovs_jax.vehicles.defaults import default_vehicle
+
+    pts, pix = small_features
+    vehicle = default_vehicle()
+    weights = with_image_weight(vehicle.default_weights(), 0.0)
+    fov = FieldOfView(10.0, min_features=10)
+    m = motion(1.0, 0.3)
+    kwargs = dict(weights=weights, target_motion=m, **SMALL_DIFFERENTIABLE)
+    free = ov.optimize_trajectory(START, GOAL, pts, pix, camera, T_F, **kwargs)
+    plan = ov.optimize_trajectory(START, GOAL, pts, pix, camera, T_F, constraints=(fov,), **kwargs)
+    assert int(plan.info.status) == 0 and float(plan.info.max_violation) <= 1e-6
+    view = type("View", (), {})()  # what constraint_sample reads of a problem
+    view.vehicle, view.camera = vehicle, camera
+    view.features = Features(jnp.asarray(pts), jnp.asarray(pix), jnp.ones(len(pts)))
+    times = np.linspace(0.0, T_F, 145)[1:]
+
+    def kth_slack(traj, moved):
+        flats = bz.evaluate(traj.control_points, jnp.asarray(times), T_F, vehicle.flat_order)
+        flats = jnp.moveaxis(flats, 0, 1)
+        worst = np.inf
+        for flat, t in zip(flats, times, strict=True):
+            pose = rigid_motion(m, t) if moved else None
+            s = np.sort(np.asarray(fov.slacks(constraint_sample(view, flat, pose))))[::-1]
+            worst = min(worst, s[9])
+        return worst
+
+    assert kth_slack(free, True) < -100.0
+    assert kth_slack(plan, True) >= -1e-3
+    assert kth_slack(plan, False) < -10.0
