@@ -10,7 +10,7 @@ largest H without a failure. One compiled batch serves every H (the weights are 
 
     python benchmarks/moving_image_weight.py [--speeds 1 2 3] [--seeds 16]
         [--weights 0.01 0.001 0] [--min-horizon 0.3] [--yaw-rate 0] [--noise 1]
-        [--meeting hold|recede|shrink]
+        [--meeting hold|recede|shrink] [--follow-horizon 1.0]
 """
 
 from __future__ import annotations
@@ -57,6 +57,12 @@ def main() -> None:
         default="hold",
         help="the rule in the last min_horizon before t_f (TargetMPCController.meeting)",
     )
+    parser.add_argument(
+        "--follow-horizon",
+        type=float,
+        default=None,
+        help="re-plan horizon after t_f [s] (TargetMPCController.follow_horizon)",
+    )
     args = parser.parse_args()
     options = MPCOptions(
         min_horizon=args.min_horizon,
@@ -75,6 +81,7 @@ def main() -> None:
         options.num_replans(scenario.meet_time),
         scenario.offset,
         meeting=args.meeting,
+        follow_horizon=args.follow_horizon,
     )
     t_f = jnp.full(len(seeds), scenario.meet_time)
     base = default_vehicle().default_weights()
@@ -82,13 +89,13 @@ def main() -> None:
         f"yaw rate {args.yaw_rate} rad/s, seeds {seeds[0]}..{seeds[-1]}, "
         f"force noise {args.noise} N, min_horizon {args.min_horizon} s, "
         f"real-time iterations {args.iterations or 'converge'}, "
-        f"meeting rule {args.meeting}"
+        f"meeting rule {args.meeting}, follow horizon {args.follow_horizon}"
     )
     print(
         "| speed | H | failed | position at t_f (m) | velocity at t_f (m/s) | "
-        "velocity ≤ 0.10 m/s | largest velocity error (m/s) | fewest |"
+        "velocity ≤ 0.10 m/s | largest velocity error (m/s) | following rms (m) | fewest |"
     )
-    print("|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|")
     for speed, h in [(v, h) for v in args.speeds for h in args.weights]:
         scenario = config.scenario(speed)
         fixed = moving_scene(scenario)
@@ -101,7 +108,8 @@ def main() -> None:
             f"| {speed:g} | {h:g} | {int(trace.failed.sum())}/{len(seeds)} | "
             f"{np.nanmean(err['position']):.3f} | {np.nanmean(err['velocity']):.3f} | "
             f"{int(np.sum(err['velocity'] <= 0.10))}/{len(seeds)} | "
-            f"{np.nanmax(err['velocity']):.3f} | {fewest} |  ({time.perf_counter() - t0:.1f} s)"
+            f"{np.nanmax(err['velocity']):.3f} | {np.nanmean(err['follow_position']):.3f} | "
+            f"{fewest} |  ({time.perf_counter() - t0:.1f} s)"
         )
 
 

@@ -228,6 +228,7 @@ class TargetMPCController(NamedTuple):
     target_filter: ConstantTurnFilter = ConstantTurnFilter()
     max_tilt: float = math.pi / 3  # a plan tilting the body further is not flown [rad]
     meeting: str = "hold"  # the rule in the last min_horizon before t_f (act)
+    follow_horizon: float | None = None  # re-plan horizon after t_f (None: min_horizon)
 
     stops_at_goal = False
     fails_without_features = True
@@ -278,7 +279,8 @@ class TargetMPCController(NamedTuple):
         (the default) flies on the plan that ends at t_f (the frame's update counts as
         ok), ``"recede"`` flies the re-plans over ``min_horizon``, ``"shrink"``
         re-plans over ``t_f - t`` (down to one period; docs/design.md §15 compares
-        them)."""
+        them). From t_f on the re-plans run over ``follow_horizon`` (None: the
+        floor)."""
         plan, age, estimate = carry
         period = self.options.replan_period
         predicted = self.target_filter.predict(estimate, period)
@@ -289,6 +291,8 @@ class TargetMPCController(NamedTuple):
         min_h = self.options.min_horizon
         before = t < t_f - eps
         horizon = jnp.maximum(t_f - t, min_h)
+        if self.follow_horizon is not None:
+            horizon = jnp.where(before, horizon, self.follow_horizon)
         if self.meeting == "shrink":
             horizon = jnp.where(before, t_f - t, horizon)
         new = self._replan(estimate, frame, fixed, camera, state, horizon, plan, age)
@@ -384,11 +388,13 @@ class TargetControllerSpec:
     ``spec(weights, options, num_replans)`` is a :class:`TargetMPCController` (OVS or
     PBVS by the weights) for ``method="mpc"``, a :class:`TargetIBVSController`
     (weights unused) for ``"ibvs"``; ``offset``: the desired relative position (3,);
-    ``meeting``: the MPC's rule before t_f (:data:`MEETING_RULES`)."""
+    ``meeting``: the MPC's rule before t_f (:data:`MEETING_RULES`); ``follow_horizon``:
+    its re-plan horizon after t_f [s] (None: ``options.min_horizon``)."""
 
     method: str
     offset: tuple
-    meeting: str = "hold"  # TargetMPCController's rule
+    meeting: str = "hold"  # TargetMPCController's rules
+    follow_horizon: float | None = None
 
     def __post_init__(self):
         if self.method not in ("mpc", "ibvs"):
@@ -397,6 +403,8 @@ class TargetControllerSpec:
             raise ValueError(f"meeting must be one of {MEETING_RULES}, got {self.meeting!r}")
         if len(self.offset) != 3 or not all(math.isfinite(x) for x in self.offset):
             raise ValueError(f"offset must be 3 finite numbers, got {self.offset!r}")
+        if self.follow_horizon is not None:
+            check_positive(self.follow_horizon, "follow_horizon")
 
     def __call__(self, weights, options: MPCOptions, num_replans: int = 0):
         """The controller of these weights and options."""
@@ -405,16 +413,14 @@ class TargetControllerSpec:
         return TargetMPCController(weights, options, jnp.asarray(self.offset), meeting=self.meeting)
 
 
-def moving_trials_fn(
-    options: MPCOptions, num_replans: int, offset, method: str = "mpc", meeting: str = "hold"
-):
+def moving_trials_fn(options: MPCOptions, num_replans: int, offset, method="mpc", **rules):
     """The jitted batch of B moving-target trials of ``method`` (``"mpc"``: OVS/PBVS by
     their weights, :class:`TargetMPCController`; ``"ibvs"``: :class:`TargetIBVSController`,
     the weights unused), ``(t_f (B,), weights (B-stacked), keys (B, 2), errors
     (B-stacked), fixed) -> TrialTrace`` (leading dim B): each trial's first carry and
     loop under ``vmap`` (the target's true motion in ``fixed.target``, one per batch).
-    ``meeting``: the MPC's rule before t_f (:data:`MEETING_RULES`)."""
-    spec = TargetControllerSpec(method, tuple(float(x) for x in offset), meeting)
+    ``rules``: the MPC's ``meeting`` and ``follow_horizon`` (:class:`TargetControllerSpec`)."""
+    spec = TargetControllerSpec(method, tuple(float(x) for x in offset), **rules)
 
     def trial(t_f, weights, key, errors, fixed):
         ctl = spec(weights, options, num_replans)

@@ -108,6 +108,8 @@ def test_the_plan_that_ends_at_the_meeting_flies_to_it(short_trials):
     assert trace.rows.ok[:, k - 3 : k].all()
     with pytest.raises(ValueError, match="meeting must be one of"):
         TargetControllerSpec("mpc", scenario.offset, "wait")
+    with pytest.raises(ValueError, match="follow_horizon"):
+        TargetControllerSpec("mpc", scenario.offset, follow_horizon=-1.0)
 
 
 def test_no_ground_truth_reaches_the_controllers():
