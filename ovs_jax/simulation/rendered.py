@@ -40,8 +40,8 @@ from .types import MPCOptions, ReplanEvent, Scenario, TrialRecord, check_trial_i
 
 __all__ = [
     "RenderedSensor",
-    "pack_frame",
     "fly_rendered",
+    "pack_frame",
     "pose_in_world",
     "run_rendered_trial",
     "sense_rendered",
