@@ -20,6 +20,8 @@ target, the image term's landmarks moved with it at every sample). No ground tru
 reaches the controller. Past the meeting time it keeps re-planning over
 ``min_horizon`` to the receding prediction (it never stops at the goal). The IBVS
 baseline (:class:`TargetIBVSController`) feeds the prediction's velocity forward.
+The rendered fidelity (:mod:`.moving_rendered`) drives the same controllers from
+rendered images.
 """
 
 from __future__ import annotations
