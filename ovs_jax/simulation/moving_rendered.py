@@ -29,7 +29,7 @@ from ..world.scene import PLATFORM_SCENE, ROAD_SCENE, Scene, load_scene, package
 from .loop import FrameRow, TrialTrace
 from .moving import MovingScenario, TargetControllerSpec, moving_scene
 from .rendered import RenderedSensor, fly_rendered
-from .sensing import SensorErrors, planner_camera
+from .sensing import SensorErrors
 from .types import MPCOptions
 
 __all__ = [
@@ -127,7 +127,6 @@ def run_rendered_moving_trial(
         raise TypeError(f"scenario must be a MovingScenario, got {type(scenario).__name__}")
     if not isinstance(options, MPCOptions):
         raise TypeError(f"options must be an ovs_jax.MPCOptions, got {type(options).__name__}")
-    errors = SensorErrors() if errors is None else errors
     fixed = moving_scene(scenario)
     renderer = moving_renderer(fixed.camera) if renderer is None else renderer
     if goal_image is None:
@@ -135,20 +134,17 @@ def run_rendered_moving_trial(
             scenario, fixed.camera, detector=detector, max_features=max_features
         )
     spec = TargetControllerSpec(method, tuple(float(x) for x in scenario.offset))
-    sensor = RenderedSensor(
-        renderer=renderer,
-        goal_image=goal_image,
-        fixed=fixed,
-        camera=planner_camera(fixed.camera, errors),
-        errors=errors,
+    sensor = RenderedSensor.build(
+        renderer,
+        goal_image,
+        fixed,
+        errors,
+        options,
+        seed,
+        spec,
         detector=detector,
         max_features=max_features,
-        min_inliers=options.min_features,
         capacity=options.max_features,
-        seed=int(seed),
-        rng=np.random.default_rng(int(seed)),
-        plans=spec(None, options).records_plans,
-        period=options.replan_period,
     )
     t_f = float(scenario.meet_time)
     rows, loop = fly_rendered(sensor, spec, weights, options, t_f, seed, observer)

@@ -385,13 +385,6 @@ class RenderedSensor:
         lm_pts, lm_pix = check_trial_inputs(
             scenario, landmarks, [] if controller == "ibvs" else weights
         )
-        errors = SensorErrors() if errors is None else errors
-        if not isinstance(errors, SensorErrors):
-            raise TypeError(f"errors must be an ovs_jax.SensorErrors, got {type(errors).__name__}")
-        if not isinstance(renderer, Renderer):
-            raise TypeError(
-                f"renderer must be an ovs_jax.world.Renderer, got {type(renderer).__name__}"
-            )
         if not isinstance(goal_image, ImageFeatures):
             goal_image = describe_image(goal_image, detector=detector, max_features=max_features)
         dtype = jnp.result_type(float)
@@ -406,16 +399,57 @@ class RenderedSensor:
             scenario.vehicle,
         )
         track = controller == "track"
+        return cls.build(
+            renderer,
+            goal_image,
+            fixed,
+            errors,
+            options,
+            seed,
+            controller,
+            detector=detector,
+            max_features=max_features,
+            capacity=max(max_features or 0, 1000) if track else options.max_features,
+        )
+
+    @classmethod
+    def build(
+        cls,
+        renderer,
+        goal_image,
+        fixed: TrialScene,
+        errors,
+        options: MPCOptions,
+        seed: int,
+        controller,
+        *,
+        detector,
+        max_features,
+        capacity: int,
+    ) -> RenderedSensor:
+        """The sensor of a trial of ``fixed`` flown by ``controller`` (a name or a spec,
+        :func:`~.controllers.controller_for`) with ``options`` (the failure rule's
+        ``min_features``, the re-plan period), the front end's ``errors`` (None: none;
+        the planner's camera from them), RNG from ``seed``. TypeError for an
+        ``errors`` that is not a :class:`SensorErrors` or a ``renderer`` that is not a
+        :class:`~ovs_jax.world.Renderer`."""
+        errors = SensorErrors() if errors is None else errors
+        if not isinstance(errors, SensorErrors):
+            raise TypeError(f"errors must be an ovs_jax.SensorErrors, got {type(errors).__name__}")
+        if not isinstance(renderer, Renderer):
+            raise TypeError(
+                f"renderer must be an ovs_jax.world.Renderer, got {type(renderer).__name__}"
+            )
         return cls(
             renderer=renderer,
             goal_image=goal_image,
             fixed=fixed,
-            camera=planner_camera(scenario.camera, errors),
+            camera=planner_camera(fixed.camera, errors),
             errors=errors,
             detector=detector,
             max_features=max_features,
             min_inliers=options.min_features,
-            capacity=max(max_features or 0, 1000) if track else options.max_features,
+            capacity=capacity,
             seed=int(seed),
             rng=np.random.default_rng(int(seed)),
             plans=controller_for(controller, None, options).records_plans,

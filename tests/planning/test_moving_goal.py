@@ -143,9 +143,8 @@ def test_field_of_view_rides_with_the_target(small_features, camera):
     weights = with_image_weight(vehicle.default_weights(), 0.0)
     fov = FieldOfView(10.0, min_features=10)
     m = motion(1.0, 0.3)
-    kwargs = dict(weights=weights, target_motion=m, **SMALL_DIFFERENTIABLE)
-    free = ov.optimize_trajectory(START, GOAL, pts, pix, camera, T_F, **kwargs)
-    plan = ov.optimize_trajectory(START, GOAL, pts, pix, camera, T_F, constraints=(fov,), **kwargs)
+    free = moving_plan(small_features, camera, 1.0, 0.3, weights=weights)
+    plan = moving_plan(small_features, camera, 1.0, 0.3, weights=weights, constraints=(fov,))
     assert int(plan.info.status) == 0 and float(plan.info.max_violation) <= 1e-6
     view = type("View", (), {})()  # what constraint_sample reads of a problem
     view.vehicle, view.camera = vehicle, camera
