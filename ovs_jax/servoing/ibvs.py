@@ -47,13 +47,14 @@ import jax.numpy as jnp
 
 from ..geometry.camera import Camera, pixels_to_camera
 from ..geometry.rotations import yaw_rotation
-from ..validation import check_positive
+from ..validation import check_positive, register_checked_dataclass
 
 __all__ = [
     "IBVSGains",
     "IBVSLimits",
     "ibvs_command",
     "interaction_matrix",
+    "floored_norm",
     "normalized_goal_features",
     "speed_envelope",
     "virtual_features",
@@ -65,24 +66,31 @@ SEPTIC_PEAK_ACCELERATION = 7.513188
 """Peak of |s̈| of the same profile (times d/t_f²)."""
 
 
+@register_checked_dataclass
 @dataclasses.dataclass(frozen=True)
 class IBVSGains:
-    """The IBVS law's constants (static: hashable).
+    """The IBVS law's constants (hashable, and a pytree of four scalar leaves: a trial's
+    gains may be traced, e.g. differentiated by
+    :func:`~ovs_jax.simulation.differentiable.closed_loop_objective` or batched one per
+    trial by :func:`~ovs_jax.simulation.run_ideal_trials`).
 
     Attributes:
       speed_ratio: v_max = speed_ratio · d / t_f (default: the septic profile's peak).
       acceleration_ratio: a_max = acceleration_ratio · d / t_f² (same).
       max_yaw_rate: r_max [rad/s].
       damping: ε of the least-squares solve, relative to the trace of ΣLᵀL.
+      gain_ratio: λ = gain_ratio · ln(max(d / tol, e)) / t_f (default 1: the error
+        decays to the goal tolerance over t_f).
     """
 
     speed_ratio: float = SEPTIC_PEAK_SPEED
     acceleration_ratio: float = SEPTIC_PEAK_ACCELERATION
     max_yaw_rate: float = 1.0
     damping: float = 1e-6
+    gain_ratio: float = 1.0
 
     def __post_init__(self):
-        for name in ("speed_ratio", "acceleration_ratio", "max_yaw_rate"):
+        for name in ("speed_ratio", "acceleration_ratio", "max_yaw_rate", "gain_ratio"):
             check_positive(getattr(self, name), f"IBVSGains.{name}")
         check_positive(self.damping, "IBVSGains.damping", allow_zero=True)
 
@@ -92,7 +100,7 @@ class IBVSGains:
         t_f = jnp.asarray(t_f)
         rate = jnp.log(jnp.maximum(distance / goal_tolerance, math.e))
         return IBVSLimits(
-            gain=rate / t_f,
+            gain=self.gain_ratio * rate / t_f,
             max_speed=self.speed_ratio * distance / t_f,
             max_acceleration=self.acceleration_ratio * distance / t_f**2,
             max_yaw_rate=jnp.full_like(t_f, self.max_yaw_rate),
@@ -162,6 +170,13 @@ def interaction_matrix(s, z, r_bc):
     return jnp.concatenate([l_v @ r_bc.T, (l_w @ a)[..., None]], -1)
 
 
+def floored_norm(x, floor=1e-12):
+    """``max(‖x‖, floor)`` for ``x (..., n)`` with a finite derivative everywhere: the
+    root of ``max(‖x‖², floor²)`` (``jnp.linalg.norm``'s derivative at x = 0 is 0/0,
+    NaN even under a ``maximum``: the IBVS command and its rate limiter start at 0)."""
+    return jnp.sqrt(jnp.maximum(jnp.sum(x * x, -1), floor * floor))
+
+
 def ibvs_command(s, z, s_goal, mask, r_bc, limits: IBVSLimits, gains: IBVSGains, t=None):
     """The IBVS velocity command (module doc): ``(v_G (3,), r ())`` from the features
     ``s (M, 2)``, depths ``z (M,)``, goal features ``s_goal (M, 2)`` and the in-view
@@ -175,12 +190,11 @@ def ibvs_command(s, z, s_goal, mask, r_bc, limits: IBVSLimits, gains: IBVSGains,
     b = jnp.einsum("mki,mk->i", lmat, e)
     reg = gains.damping * (jnp.trace(a) + 1e-12) * jnp.eye(4, dtype=s.dtype)
     u = -limits.gain * jnp.linalg.solve(a + reg, b)
-    speed = jnp.linalg.norm(u[:3])
     max_speed = limits.max_speed if t is None else speed_envelope(limits, t)
     scale = jnp.minimum(
         1.0,
         jnp.minimum(
-            max_speed / jnp.maximum(speed, 1e-12),
+            max_speed / floored_norm(u[:3]),
             limits.max_yaw_rate / jnp.maximum(jnp.abs(u[3]), 1e-12),
         ),
     )

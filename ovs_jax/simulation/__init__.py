@@ -7,10 +7,13 @@ re-plan and one flown interval, pure and jittable), :mod:`.ideal` (ground-truth
 features, whole batches jitted), :mod:`.rendered` (images, OpenCV, RANSAC),
 :mod:`.tracking` (plan once, then track), :mod:`.replanner` (the prepared re-planner
 for a caller's own loop), :mod:`.sensing` (the measurement errors of the ideal loop),
-:mod:`.velocity` (flying the IBVS baseline's velocity commands).
+:mod:`.velocity` (flying the IBVS baseline's velocity commands), :mod:`.differentiable`
+(a whole trial as a differentiable function of its parameters) and :mod:`.tuning`
+(closed-loop tuning with a budget of trial evaluations).
 """
 
 from . import controllers as controllers
+from . import differentiable as differentiable
 from . import ideal as ideal
 from . import loop as loop
 from . import mpc as mpc
@@ -18,6 +21,7 @@ from . import rendered as rendered
 from . import replanner as replanner
 from . import sensing as sensing
 from . import tracking as tracking
+from . import tuning as tuning
 from . import types as types
 from . import velocity as velocity
 from .ideal import records_from_ideal as records_from_ideal
@@ -41,6 +45,7 @@ __all__ = [
     "SensorErrors",
     "TrialRecord",
     "controllers",
+    "differentiable",
     "ideal",
     "loop",
     "mpc",
@@ -52,6 +57,7 @@ __all__ = [
     "run_tracking_trial",
     "sensing",
     "tracking",
+    "tuning",
     "types",
     "velocity",
 ]

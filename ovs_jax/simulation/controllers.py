@@ -86,10 +86,12 @@ def _cold_plan(controller, t_f, frame, fixed, camera):
 class MPCController(NamedTuple):
     """OVS/PBVS in the loop: re-plan (warm) at every frame, fly the plan. The plans
     are lean (:func:`ovs_jax.simulation.mpc.lean_plan`: the loop reads their curves,
-    status and positions, so XLA drops the rest of their work)."""
+    status and positions, so XLA drops the rest of their work). ``min_horizon``: the
+    horizon's floor [s] as a (possibly traced) value; None: ``options.min_horizon``."""
 
     weights: object
     options: MPCOptions
+    min_horizon: object = None
 
     stops_at_goal = True
     fails_without_features = True
@@ -117,7 +119,8 @@ class MPCController(NamedTuple):
         re-plan period with the force noise of ``fold_in(key, i)``. Returns ``(carry,
         Flight, planned positions (N+1, 3), ok, the re-plan's solver status)``."""
         plan, age = carry
-        horizon = jnp.maximum(t_f - t, self.options.min_horizon)
+        floor = self.options.min_horizon if self.min_horizon is None else self.min_horizon
+        horizon = jnp.maximum(t_f - t, floor)
         new = frame_plan(
             self.weights, self.options, fixed, frame, camera, state, horizon, plan, age
         )
@@ -231,14 +234,16 @@ CONTROLLERS = ("mpc", "ibvs", "track")
 
 def controller_for(controller, weights, options: MPCOptions, num_replans: int = 0):
     """What flies a trial (static: ``"mpc"`` for OVS and PBVS with these weights,
-    ``"ibvs"`` (weights ignored), ``"track"`` (plan once with these weights, tracked for
+    ``"ibvs"`` (``weights``: its :class:`~ovs_jax.servoing.IBVSGains`, None for the
+    defaults), ``"track"`` (plan once with these weights, tracked for
     ``num_replans - 1`` periods)), or a controller of the user's: ``controller`` a
     hashable callable ``(weights, options, num_replans) -> controller`` (e.g. the
     moving target's, :class:`~ovs_jax.simulation.moving.TargetControllerSpec`)."""
     if callable(controller):
         return controller(weights, options, num_replans)
     if controller == "ibvs":
-        return IBVSController(IBVSGains(), options)
+        gains = weights if isinstance(weights, IBVSGains) else IBVSGains()
+        return IBVSController(gains, options)
     if controller == "track":
         steps = options.steps_per_replan * max(int(num_replans) - 1, 1)
         return TrackController(weights, options, steps)

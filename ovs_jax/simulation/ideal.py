@@ -22,6 +22,7 @@ import numpy as np
 
 from ..compilation import cast_floats, compile_lowered
 from ..perception.landmarks import Landmarks
+from ..servoing.ibvs import IBVSGains
 from ..validation import as_float_array, check_int, check_positive
 from ..vehicles.state import HoverGoal
 from .controllers import CONTROLLERS, controller_for
@@ -34,6 +35,7 @@ __all__ = [
     "IdealScene",
     "IdealTrace",
     "compile_ideal_trials",
+    "ideal_scene",
     "records_from_ideal",
     "run_ideal_trials",
     "shared_start",
@@ -68,6 +70,23 @@ def shared_start(t_f, weights, seeds, errors) -> bool:
         and same(list(weights))
         and same(list(errors))
         and (noiseless or len(set(int(s) for s in seeds)) == 1)
+    )
+
+
+def ideal_scene(scenario: Scenario, points, goal_pixels) -> IdealScene:
+    """The :class:`IdealScene` of ``scenario`` with the checked landmarks ``points
+    (M, 3)`` and their goal pixels ``(M, 2)`` (:func:`~ovs_jax.simulation.check_trial_inputs`):
+    the start, the true goal, the camera and the vehicle, as JAX values."""
+    return IdealScene(
+        jax.tree_util.tree_map(jnp.asarray, scenario.start),
+        HoverGoal(
+            jnp.asarray(scenario.goal.position, points.dtype),
+            jnp.asarray(scenario.goal.yaw, points.dtype),
+        ),
+        points,
+        goal_pixels,
+        scenario.camera,
+        scenario.vehicle,
     )
 
 
@@ -106,7 +125,7 @@ def run_ideal_trials(
       landmarks: :class:`Landmarks` (the features; ground-truth projections).
       t_f: ``(B,)`` final times [s] (> 0).
       weights: B cost weights of the vehicle (OVS or ``Weights.pbvs()`` per trial);
-        None for IBVS.
+        for IBVS None (its default gains) or B :class:`~ovs_jax.servoing.IBVSGains`.
       seeds: ``(B,)`` ints, the noise seeds (force noise; measurement noise from a
         separate stream of the same seed).
       errors: the measurement errors (:class:`~ovs_jax.simulation.sensing.SensorErrors`):
@@ -160,6 +179,21 @@ def _precision(single: bool):
     return jax.enable_x64(False) if single else contextlib.nullcontext()
 
 
+def _ibvs_gains(gains, b: int) -> list:
+    """IBVS trials' gains: None (the defaults for all), or B of them, each an
+    :class:`~ovs_jax.servoing.IBVSGains` (None: the defaults); the defaults for all
+    stay None (the static program of the committed sweeps)."""
+    if gains is None:
+        return [None] * b
+    gains = list(gains)
+    if all(g is None for g in gains):
+        return gains
+    bad = [type(g).__name__ for g in gains if g is not None and not isinstance(g, IBVSGains)]
+    if bad:
+        raise TypeError(f"IBVS trials take IBVSGains (or None) as weights, got {bad[0]}")
+    return [IBVSGains() if g is None else g for g in gains]
+
+
 def _check_errors(errors, b: int) -> list[SensorErrors]:
     if errors is None:
         return [SensorErrors()] * b
@@ -204,7 +238,7 @@ def _ideal_call(
                 f"{type(scenario.vehicle).__name__}"
             )
         pts, gpix = check_trial_inputs(scenario, landmarks, [])
-        weights = [None] * b
+        weights = _ibvs_gains(weights, b)
     else:
         weights = list(weights)
         pts, gpix = check_trial_inputs(scenario, landmarks, weights)
@@ -222,19 +256,13 @@ def _ideal_call(
     pad = (-b) % n_dev
     idx = np.concatenate([np.arange(b), np.zeros(pad, int)])
     keys = jnp.stack([jax.random.PRNGKey(int(seeds[i])) for i in idx])
-    w = None if controller == "ibvs" else stack_trees([weights[i] for i in idx])
+    if all(x is None for x in weights):  # IBVS with its default gains, static
+        w = None
+    else:
+        dtype = pts.dtype if controller == "ibvs" else None  # gains: Python floats
+        w = stack_trees([weights[i] for i in idx], dtype)
     err = stack_trees([errors[i] for i in idx], pts.dtype)
-    fixed = IdealScene(
-        jax.tree_util.tree_map(jnp.asarray, scenario.start),
-        HoverGoal(
-            jnp.asarray(scenario.goal.position, pts.dtype),
-            jnp.asarray(scenario.goal.yaw, pts.dtype),
-        ),
-        pts,
-        gpix,
-        scenario.camera,
-        scenario.vehicle,
-    )
+    fixed = ideal_scene(scenario, pts, gpix)
     shared = shared_start(t_f, weights, seeds, errors)
     if controller == "track":  # its first carry holds the seed's force noise
         shared = shared and len({int(x) for x in seeds}) == 1

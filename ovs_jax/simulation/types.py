@@ -84,6 +84,11 @@ class MPCOptions:
         augmented-Lagrangian update. A plan that ends INFEASIBLE is not flown (the
         loop keeps the last plan, as for any re-plan that is not ok).
       constraint_options: their :class:`~ovs_jax.planning.ConstraintOptions`.
+      polish_iterations: exact-Newton steps after every plan's Gauss–Newton solve
+        (``PlannerConfig.polish_iterations``; 0: none). A differentiated plan polishes
+        anyway; giving the forward run the same steps makes its value the function
+        whose gradient the implicit rule returns (closed-loop gradients checked by
+        finite differences: :func:`~ovs_jax.simulation.differentiable.tight_options`).
       flight_tolerance: an INFEASIBLE re-plan whose worst violation is at most this
         (in the rows' units: m, px, N, rad) is still flown. A real-time re-plan makes
         one multiplier update and often ends a fraction of a millimetre outside; not
@@ -116,6 +121,7 @@ class MPCOptions:
     constraints: tuple = ()
     constraint_options: ConstraintOptions = ConstraintOptions()
     flight_tolerance: float = 0.01
+    polish_iterations: int = 0
 
     def __post_init__(self):
         for name in (
@@ -140,6 +146,7 @@ class MPCOptions:
         check_int(self.warm_iterations, "MPCOptions.warm_iterations", minimum=1)
         if self.realtime_iterations is not None:
             check_int(self.realtime_iterations, "MPCOptions.realtime_iterations", minimum=0)
+        check_int(self.polish_iterations, "MPCOptions.polish_iterations", minimum=0)
         check_image_precision(self.warm_image_precision, "MPCOptions.warm_image_precision")
         check_positive(self.flight_tolerance, "MPCOptions.flight_tolerance", allow_zero=True)
         if not isinstance(self.constraints, tuple):
@@ -156,13 +163,16 @@ class MPCOptions:
 
     def to_dict(self) -> dict:
         """The options as JSON-able values (``results.json``'s settings); the
-        constraint fields only when there are constraints (so an unconstrained
-        configuration reads as before)."""
+        constraint fields only when there are constraints and ``polish_iterations``
+        only when nonzero (so a configuration without them reads as before)."""
         out = {
             f.name: getattr(self, f.name)
             for f in dataclasses.fields(self)
-            if f.name not in ("constraints", "constraint_options", "flight_tolerance")
+            if f.name
+            not in ("constraints", "constraint_options", "flight_tolerance", "polish_iterations")
         }
+        if self.polish_iterations:
+            out["polish_iterations"] = self.polish_iterations
         if self.constraints:
             out["constraints"] = [constraint_to_dict(c) for c in self.constraints]
             out["constraint_options"] = dataclasses.asdict(self.constraint_options)
@@ -222,6 +232,7 @@ class MPCOptions:
             1e-3,
             image_precision=precision,
             constraint_options=self.constraint_options,
+            polish_iterations=self.polish_iterations,
         )
 
 

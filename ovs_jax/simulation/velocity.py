@@ -23,6 +23,7 @@ from ..geometry.rotations import yaw_rotation
 from ..servoing.ibvs import (
     IBVSGains,
     IBVSLimits,
+    floored_norm,
     ibvs_command,
     normalized_goal_features,
     virtual_features,
@@ -53,7 +54,7 @@ def fly_velocity(
         t, fk = inputs
         dv = v_cmd - v
         limit = max_acceleration * dt
-        dv = dv * jnp.minimum(1.0, limit / jnp.maximum(jnp.linalg.norm(dv), 1e-12))
+        dv = dv * jnp.minimum(1.0, limit / floored_norm(dv))
         v1 = v + dv
         ref = jnp.zeros((order + 1, 4), dtype)
         ref = ref.at[0, :3].set(x.position).at[0, 3].set(yaw0 + yaw_rate * t)

@@ -30,12 +30,27 @@ from __future__ import annotations
 import dataclasses
 from typing import Any, ClassVar
 
+import jax.numpy as jnp
 import numpy as np
 
 from .protocol import body_pose_jacobian
 from .state import HoverGoal, State
 
-__all__ = ["FlatVehicleBase", "SweepScenario"]
+__all__ = ["WEIGHT_FLOOR", "FlatVehicleBase", "SweepScenario", "sqrt_weight"]
+
+
+WEIGHT_FLOOR = 1e-200
+"""Added under :func:`sqrt_weight`'s root: a row of weight 0 is ``1e-100 e`` rather than
+0, so that ``d(r²)/dw = e²`` is finite there (``2 √w e · e / (2 √w)`` is 0 · ∞ at
+w = 0). For any weight above ~1e-184 the sum rounds to the weight itself: the rows of
+nonzero weights are bit-identical to ``√w e``."""
+
+
+def sqrt_weight(w):
+    """``sqrt(max(w, 0) + WEIGHT_FLOOR)``: the factor of a weighted residual row
+    (:data:`WEIGHT_FLOOR`: the cost ``r² = (w + 1e-200) e²`` has the derivative ``e²``
+    in w at w = 0, the right derivative of ``w e²``, where ``√w e`` squared has NaN)."""
+    return jnp.sqrt(jnp.where(w >= 0.0, w, 0.0) + WEIGHT_FLOOR)
 
 
 @dataclasses.dataclass(frozen=True)

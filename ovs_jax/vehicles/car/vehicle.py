@@ -28,6 +28,7 @@ from ...validation import (
     read_only,
     register_checked_dataclass,
 )
+from ..base import sqrt_weight
 from ..protocol import CostRowStructure, GoalBoundary, body_pose_jacobian
 from ..state import State
 from . import flatness as fl
@@ -37,10 +38,6 @@ __all__ = ["Car", "CarControls", "CarStart", "CarTrackingGains", "CarWeights"]
 
 def _vec(default):
     return dataclasses.field(default_factory=lambda: np.asarray(default, dtype=float))
-
-
-def _sqrt(w):
-    return jnp.sqrt(jnp.maximum(w, 0.0))
 
 
 @register_checked_dataclass
@@ -290,12 +287,12 @@ class Car:
         del goal_rotation
         speed, _, curvature, steering, _ = fl.flat_components(flat, self.wheelbase)
         w = weights
-        s_u, s_p = _sqrt(w.control), _sqrt(w.position)
-        s_a, s_v = _sqrt(w.acceleration), _sqrt(w.velocity)
+        s_u, s_p = sqrt_weight(w.control), sqrt_weight(w.position)
+        s_a, s_v = sqrt_weight(w.acceleration), sqrt_weight(w.velocity)
         return (
             s_u[0] * (speed - w.control_reference[0]),
             s_u[1] * (steering - w.control_reference[1]),
-            _sqrt(w.steering_bound_weight)
+            sqrt_weight(w.steering_bound_weight)
             * self.wheelbase
             * jnp.maximum(jnp.abs(curvature) - jnp.tan(self.max_steering) / self.wheelbase, 0.0),
             *(s_p[i] * (flat[..., 0, i] - goal_position[i]) for i in range(2)),
@@ -305,7 +302,7 @@ class Car:
 
     def diagonal_scales(self, weights: CarWeights):
         """``sqrt(Q_p)`` ``(2,)``: the position rows' derivatives."""
-        return _sqrt(weights.position)
+        return sqrt_weight(weights.position)
 
     def start_from_plan(self, flat) -> CarStart:
         """Body-frame p̈ and p⃛ of a plan at a re-planning instant, ``flat (b+1, 2)``

@@ -16,6 +16,7 @@ from __future__ import annotations
 import jax.numpy as jnp
 import numpy as np
 
+from ..base import WEIGHT_FLOOR, sqrt_weight
 from .flatness import flat_map_components, torque_components
 from .weights import Weights
 
@@ -24,16 +25,12 @@ __all__ = [
     "DIAGONAL_ROWS",
     "DYNAMIC_INDEX",
     "POSE_INDEX",
+    "WEIGHT_FLOOR",
     "control_state_residual",
     "control_state_rows",
     "diagonal_scales",
     "sqrt_weight",
 ]
-
-
-def sqrt_weight(w):
-    """``sqrt(max(w, 0))``: the factor of a weighted residual row."""
-    return jnp.sqrt(jnp.maximum(w, 0.0))
 
 
 POSE_INDEX = np.array([0, 1, 2, 8, 9, 10, 3])

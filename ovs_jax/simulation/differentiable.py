@@ -1,0 +1,229 @@
+"""A whole closed-loop trial as a differentiable function of its parameters.
+
+:func:`closed_loop_objective` runs one ideal-fidelity trial (no batch dims) for a
+fixed number of frames — a ``lax.scan`` over :func:`~ovs_jax.simulation.loop.loop_step`,
+each frame under ``jax.checkpoint`` so that reverse mode stores one loop state per
+frame and recomputes the frame's inside — and returns a scalar objective of the
+flight. ``jax.grad`` of it differentiates, with respect to the :class:`LoopParams`
+(the cost weights, the horizon floor, the vehicle's parameters, the IBVS gains):
+
+* every re-plan by the implicit rule at its optimum
+  (:func:`~ovs_jax.planning.implicit.optimal_weights`; no solver iteration is
+  differentiated), through the plan's dependence on the state, the measured goal and
+  features, and the previous plan (the start derivatives it fixes);
+* the flight (RK4 under the trial's fixed force noise), the measurement (the
+  landmarks' projections) and the objective by ordinary AD.
+
+The implicit rule is the derivative of the *converged* plan: differentiate a trial
+flown with :func:`tight_options` (re-plans to convergence, polished by exact Newton
+steps), whose forward value is then the function the gradient belongs to.
+
+The objective (:class:`ClosedLoopObjective`) is
+
+    J = c_img · (1/R) Σ_i e_i  +  c_eff · (1/R) Σ_i 1[flying_i] (1/S) Σ_k ‖u_ik − u_rest‖²
+
+with ``e_i`` the ground-truth image error ``mean_{j in view} ‖π(P_j; x_i) − p*_j‖`` [px]
+at frame i (0 where no landmark is in view), ``u_ik`` the applied controls and
+``u_rest`` the vehicle's controls at rest. A trial that fails (the loop's rule) has
+``J = c_fail``, a constant: its gradient is zero, and :class:`ClosedLoopValue` says
+it failed. The discrete events (a landmark entering or leaving the view, the stop
+and failure rules) make J piecewise smooth; the gradient is that of the piece the
+trial is on.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from ..planning.implicit import DIFFERENTIATION_POLISH
+from ..servoing.ibvs import IBVSGains
+from ..validation import check_int, check_positive
+from .controllers import IBVSController, MPCController
+from .ideal_loop import first_frame, measure_frame
+from .loop import TrialScene, loop_step, start_loop
+from .sensing import planner_camera
+from .types import MPCOptions
+
+__all__ = [
+    "DIFFERENTIABLE_METHODS",
+    "ClosedLoopObjective",
+    "ClosedLoopValue",
+    "LoopParams",
+    "closed_loop_objective",
+    "rest_controls",
+    "tight_options",
+]
+
+DIFFERENTIABLE_METHODS = ("mpc", "ibvs")
+"""The controllers a differentiable trial flies: the MPC re-planner (OVS, PBVS by
+their weights) and IBVS."""
+
+
+class LoopParams(NamedTuple):
+    """What a differentiable trial is differentiated with respect to (a pytree).
+
+    Attributes:
+      weights: the MPC's cost weights (OVS, PBVS); ignored by IBVS.
+      gains: the IBVS :class:`~ovs_jax.servoing.IBVSGains`; ignored by the MPC.
+      min_horizon: the re-plans' horizon floor [s] ``()`` (the MPC option that is
+        continuous: ``horizon = max(t_f − t, min_horizon)``); None: the options'.
+      vehicle: the vehicle's parameters (its pytree leaves: for the quadrotor mass
+        and inertia), planned with and flown; None: the scene's.
+    """
+
+    weights: Any = None
+    gains: Any = None
+    min_horizon: Any = None
+    vehicle: Any = None
+
+
+@dataclasses.dataclass(frozen=True)
+class ClosedLoopObjective:
+    """The mix of the closed-loop objective J (module doc; static).
+
+    Attributes:
+      image: ``c_img`` per px of mean ground-truth image error.
+      effort: ``c_eff`` per unit of mean squared control deviation from rest (the
+        quadrotor's controls: τ [N·m] and T [N]).
+      failure: ``c_fail``, the objective of a failed trial [in J's units].
+    """
+
+    image: float = 1.0
+    effort: float = 1.0
+    failure: float = 1000.0
+
+    def __post_init__(self):
+        for name in ("image", "effort", "failure"):
+            check_positive(getattr(self, name), f"ClosedLoopObjective.{name}", allow_zero=True)
+
+
+class ClosedLoopValue(NamedTuple):
+    """The objective's parts (``()`` each): ``image_error`` [px] and ``effort`` (the
+    two means of J), ``failed`` and ``failure_time`` [s] (NaN unless failed), the
+    ``final_error`` ``‖p(R Δt) − p_f‖`` [m] and the frames ``flown``."""
+
+    image_error: jax.Array
+    effort: jax.Array
+    failed: jax.Array
+    failure_time: jax.Array
+    final_error: jax.Array
+    flown: jax.Array
+
+
+def tight_options(options: MPCOptions | None = None) -> MPCOptions:
+    """``options`` (default :class:`~ovs_jax.MPCOptions`) with the re-plans of a
+    trial whose gradient is checked or followed: every warm re-plan iterates to
+    convergence (``realtime_iterations=None``) in float64 (``warm_image_precision``),
+    to ``rtol`` ≤ 1e-10 within ≥ 30 iterations, then ≥ 3 exact-Newton steps
+    (``polish_iterations``), so that the forward run is the function whose derivative
+    the implicit rule returns. With the loop's rtol (1e-3), 10 warm iterations and 2
+    Newton steps, the 3 s paper-size trial's gradient missed central differences by
+    25–500 % (the solves stop short of the optimum the rule assumes); with these, by
+    ≤ 1e-4 (``benchmarks/closed_loop_gradient.py``)."""
+    options = MPCOptions() if options is None else options
+    return dataclasses.replace(
+        options,
+        realtime_iterations=None,
+        warm_image_precision="float64",
+        rtol=min(options.rtol, TIGHT_RTOL),
+        warm_iterations=max(options.warm_iterations, TIGHT_ITERATIONS),
+        polish_iterations=max(options.polish_iterations, TIGHT_POLISH, DIFFERENTIATION_POLISH),
+    )
+
+
+TIGHT_RTOL, TIGHT_ITERATIONS, TIGHT_POLISH = 1e-10, 30, 3
+""":func:`tight_options`' solver settings: relative tolerance, warm iterations, Newton
+polishing steps (≥ the implicit rule's own
+:data:`~ovs_jax.planning.implicit.DIFFERENTIATION_POLISH`)."""
+
+
+def rest_controls(vehicle, dtype=jnp.float64) -> jax.Array:
+    """``u_rest (n_u,)``: the vehicle's controls at rest (flat outputs constant; for
+    the quadrotor ``(0, 0, 0, m g)``), from its flatness map."""
+    flat = jnp.zeros((vehicle.flat_order + 1, vehicle.flat_dim), dtype)
+    return vehicle.flat_to_state_and_controls(flat)[1]
+
+
+def _controller(method: str, params: LoopParams, options: MPCOptions):
+    if method == "mpc":
+        if params.weights is None:
+            raise ValueError("an MPC trial differentiates its weights: LoopParams.weights is None")
+        return MPCController(params.weights, options, params.min_horizon)
+    if method == "ibvs":
+        gains = IBVSGains() if params.gains is None else params.gains
+        return IBVSController(gains, options)
+    raise ValueError(f"method must be one of {DIFFERENTIABLE_METHODS}, got {method!r}")
+
+
+def closed_loop_objective(
+    params: LoopParams,
+    t_f,
+    key,
+    errors,
+    fixed: TrialScene,
+    *,
+    method: str,
+    options: MPCOptions,
+    num_frames: int,
+    objective: ClosedLoopObjective = ClosedLoopObjective(),
+) -> tuple[jax.Array, ClosedLoopValue]:
+    """The closed-loop objective J (module doc) of one ideal trial of ``num_frames``
+    frames (``t = 0 .. (R−1) Δt``) and its parts: ``(J (), ClosedLoopValue)``. Pure,
+    jittable and differentiable in ``params`` (``jax.value_and_grad(...,
+    has_aux=True)``) and ``t_f``; ``method``, ``options``, ``num_frames`` and
+    ``objective`` are static.
+
+    Args:
+      params: :class:`LoopParams`.
+      t_f: ``()`` the trial's final time [s].
+      key: the trial's PRNG key (force noise; measurement noise from its stream).
+      errors: the measurement :class:`~ovs_jax.simulation.SensorErrors`.
+      fixed: the :class:`~ovs_jax.simulation.loop.TrialScene` (a static scene).
+      method: ``"mpc"`` or ``"ibvs"``.
+      options: the loop's :class:`~ovs_jax.MPCOptions` (:func:`tight_options` for
+        gradients that match finite differences).
+      num_frames: R, the frames flown (the trial may stop earlier: then the state
+        stays where it stopped).
+    """
+    r = check_int(num_frames, "num_frames", minimum=1)
+    if fixed.target is not None:
+        raise ValueError("closed_loop_objective flies a static scene (TrialScene.target None)")
+    if params.vehicle is not None:
+        fixed = fixed._replace(vehicle=params.vehicle)
+    ctl = _controller(method, params, options)
+    camera = planner_camera(fixed.camera, errors)
+    period = options.replan_period
+    dtype = fixed.points.dtype
+    u_rest = rest_controls(fixed.vehicle, dtype)
+    carry0 = first_frame(t_f, ctl, key, errors, fixed, period)
+
+    def frame_cost(loop, _):
+        frame = measure_frame(fixed, errors, key, loop.state, loop.index, period)
+        seen = frame.truth
+        gap = jnp.where(seen.visible[:, None], jnp.nan_to_num(seen.pixels) - fixed.goal_pixels, 1.0)
+        dist = jnp.where(seen.visible, jnp.sqrt(jnp.sum(gap * gap, -1)), 0.0)
+        image = jnp.sum(dist) / jnp.maximum(seen.count, 1)
+        loop, row = loop_step(loop, frame, ctl, t_f, key, fixed, camera, options)
+        du = row.controls - u_rest
+        effort = jnp.where(row.flying, jnp.mean(jnp.sum(du * du, -1)), 0.0)
+        return loop, (image, effort, row.flying)
+
+    loop, (image, effort, flying) = jax.lax.scan(
+        jax.checkpoint(frame_cost), start_loop(carry0, fixed), None, length=r
+    )
+    image_error, mean_effort = jnp.mean(image), jnp.mean(effort)
+    success = objective.image * image_error + objective.effort * mean_effort
+    value = jnp.where(loop.failed, jnp.asarray(objective.failure, dtype), success)
+    parts = ClosedLoopValue(
+        image_error,
+        mean_effort,
+        loop.failed,
+        loop.failure_time,
+        jnp.linalg.norm(loop.state.position - fixed.goal.position),
+        jnp.sum(flying),
+    )
+    return value, parts

@@ -1,0 +1,236 @@
+"""Closed-loop tuning of a method's parameters with a budget of trial evaluations.
+
+A method's tunable parameters are log-multipliers ``θ (k,)`` of its defaults
+(:data:`PARAMETER_NAMES`): ``p = p_default · exp(θ)``, θ = 0 the defaults. The
+training objective is the mean closed-loop objective
+(:func:`~ovs_jax.simulation.differentiable.closed_loop_objective`) over a batch of
+B training trials (final times × seeds), one ``vmap``-ped, jitted call. Two tuners
+spend the same number of trial evaluations (one trial's value, or its value and
+gradient, counts one):
+
+* :func:`tune_by_gradient` — Adam (optax) on θ with the batch's mean gradient
+  (per trial; a failed trial contributes its constant penalty and no gradient);
+* :func:`tune_by_search` — a derivative-free (1+1) evolution strategy on θ
+  (Gaussian steps, the one-fifth success rule for the step size).
+
+Each returns the best θ it evaluated (by training objective) and its history.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from ..servoing.ibvs import IBVSGains
+from ..validation import check_int, check_positive
+from .differentiable import ClosedLoopObjective, LoopParams, closed_loop_objective
+from .types import MPCOptions
+
+__all__ = [
+    "PARAMETER_NAMES",
+    "TUNED_METHODS",
+    "TuningResult",
+    "loop_params",
+    "training_objective",
+    "tune_by_gradient",
+    "tune_by_search",
+]
+
+TUNED_METHODS = ("ovs", "pbvs", "ibvs")
+"""The methods a closed-loop tuning tunes (OVS and PBVS: the MPC with and without
+the image term; IBVS)."""
+
+PARAMETER_NAMES = {
+    "ovs": ("control_torque", "control_thrust", "velocity", "angular_velocity", "image"),
+    "pbvs": ("control_torque", "control_thrust", "velocity", "angular_velocity"),
+    "ibvs": ("gain_ratio", "speed_ratio", "acceleration_ratio", "max_yaw_rate"),
+}
+"""Each method's tuned parameters, one log-multiplier each: the MPC's torque weights
+``R_τ`` (the three together) and thrust weight ``R_T``, ``Q_v``, ``Q_ω`` (three each
+together) and OVS's image weight H; the IBVS gain ratio and its speed, acceleration
+and yaw-rate envelopes (:class:`~ovs_jax.servoing.IBVSGains`). (The horizon floor is
+differentiable too, :class:`~ovs_jax.simulation.differentiable.LoopParams`, but it is
+a static option of the sweeps' compiled loop, so it is not tuned here.)"""
+
+
+def _check_method(method: str) -> str:
+    if method not in TUNED_METHODS:
+        raise ValueError(f"method must be one of {TUNED_METHODS}, got {method!r}")
+    return method
+
+
+def loop_params(method: str, theta, weights) -> LoopParams:
+    """The :class:`~ovs_jax.simulation.differentiable.LoopParams` of ``method`` at
+    log-multipliers ``theta (k,)`` (``k = len(PARAMETER_NAMES[method])``) of its
+    defaults: ``weights`` (the vehicle's OVS weights, or PBVS's: image 0; ignored by
+    IBVS, whose defaults are :class:`~ovs_jax.servoing.IBVSGains()`). The horizon floor
+    stays the loop options'. Pure and differentiable in ``theta``."""
+    names = PARAMETER_NAMES[_check_method(method)]
+    theta = jnp.asarray(theta)
+    if theta.shape != (len(names),):
+        raise ValueError(f"theta must have shape ({len(names)},) for {method}, got {theta.shape}")
+    scale = dict(zip(names, jnp.exp(theta), strict=True))
+    if method == "ibvs":
+        g = IBVSGains()
+        gains = IBVSGains(
+            speed_ratio=g.speed_ratio * scale["speed_ratio"],
+            acceleration_ratio=g.acceleration_ratio * scale["acceleration_ratio"],
+            max_yaw_rate=g.max_yaw_rate * scale["max_yaw_rate"],
+            damping=g.damping,
+            gain_ratio=g.gain_ratio * scale["gain_ratio"],
+        )
+        return LoopParams(gains=gains)
+    control = jnp.asarray(weights.control)
+    control = control * jnp.stack([scale["control_torque"]] * 3 + [scale["control_thrust"]])
+    changes = dict(
+        control=control,
+        velocity=jnp.asarray(weights.velocity) * scale["velocity"],
+        angular_velocity=jnp.asarray(weights.angular_velocity) * scale["angular_velocity"],
+    )
+    if "image" in scale:
+        changes["image"] = jnp.asarray(weights.image) * scale["image"]
+    w = _with_leaves(weights, changes)
+    return LoopParams(weights=w)
+
+
+def _with_leaves(weights, changes):
+    """``weights`` with the fields ``changes`` replaced by (possibly traced) values,
+    rebuilt through its pytree (which skips the constructor's checks of concrete
+    values)."""
+    paths, treedef = jax.tree_util.tree_flatten_with_path(weights)
+    leaves = [changes.get(getattr(path[0], "name", None), leaf) for path, leaf in paths]
+    return jax.tree_util.tree_unflatten(treedef, leaves)
+
+
+def training_objective(
+    method: str,
+    weights,
+    options: MPCOptions,
+    fixed,
+    errors,
+    *,
+    num_frames: int,
+    objective: ClosedLoopObjective | None = None,
+    gradient: bool,
+):
+    """The jitted training objective of ``method``: ``(theta (k,), t_f (B,), keys (B, 2))
+    -> (J (B,), parts, dJ/dθ (B, k), nonfinite (B,))`` with ``gradient``, else ``(J (B,),
+    parts)``: one closed-loop trial per (t_f, key) (``vmap``), each J and its gradient
+    apart. A failed trial has its constant J and a zero gradient; a trial that did
+    not fail but whose gradient is not finite has a zero gradient too and is flagged
+    in ``nonfinite`` (:func:`tune_by_gradient` counts them): never a NaN step."""
+    mpc = "ibvs" if _check_method(method) == "ibvs" else "mpc"
+    objective = ClosedLoopObjective() if objective is None else objective
+
+    def one(theta, t_f, key):
+        params = loop_params(method, theta, weights)
+        return closed_loop_objective(
+            params,
+            t_f,
+            key,
+            errors,
+            fixed,
+            method=mpc,
+            options=options,
+            num_frames=num_frames,
+            objective=objective,
+        )
+
+    if not gradient:
+        return jax.jit(jax.vmap(one, in_axes=(None, 0, 0)))
+
+    def with_gradient(theta, t_f, key):
+        (value, parts), grad = jax.value_and_grad(one, has_aux=True)(theta, t_f, key)
+        finite = jnp.all(jnp.isfinite(grad))
+        return value, parts, jnp.where(parts.failed | ~finite, 0.0, grad), ~parts.failed & ~finite
+
+    return jax.jit(jax.vmap(with_gradient, in_axes=(None, 0, 0)))
+
+
+class TuningResult(NamedTuple):
+    """A tuning's outcome: the best ``theta (k,)`` evaluated and its training
+    objective ``best``; per evaluated θ (in order) ``history`` (mean J), ``failures``
+    (failed training trials) and ``thetas (E, k)``; ``evaluations``: trial evaluations
+    spent; ``nonfinite``: trials (that did not fail) whose gradient was not finite and
+    was left out (the gradient tuner; 0 for the search)."""
+
+    theta: np.ndarray
+    best: float
+    history: list
+    failures: list
+    thetas: np.ndarray
+    evaluations: int
+    nonfinite: int = 0
+
+
+def _steps(budget: int, batch: int) -> int:
+    budget = check_int(budget, "budget", minimum=1)
+    if budget < batch:
+        raise ValueError(f"budget ({budget}) must cover one batch of {batch} training trials")
+    return budget // batch
+
+
+def tune_by_gradient(fn, k: int, t_f, keys, *, budget: int, learning_rate: float = 0.2):
+    """Adam on θ from 0: ``budget // B`` steps, each one value-and-gradient call of
+    ``fn`` (:func:`training_objective` with ``gradient=True``) on the B training
+    trials ``(t_f (B,), keys (B, 2))``; the mean over trials of J and of dJ/dθ.
+    Returns a :class:`TuningResult`."""
+    check_positive(learning_rate, "learning_rate")
+    steps = _steps(budget, len(t_f))
+    opt = optax.adam(learning_rate)
+    theta = jnp.zeros(k)
+    state = opt.init(theta)
+    history, failures, thetas = [], [], []
+    nonfinite = 0
+    for _ in range(steps):
+        value, parts, grad, bad = fn(theta, t_f, keys)
+        history.append(float(jnp.mean(value)))
+        failures.append(int(jnp.sum(parts.failed)))
+        nonfinite += int(jnp.sum(bad))
+        thetas.append(np.asarray(theta))
+        updates, state = opt.update(jnp.mean(grad, 0), state)
+        theta = optax.apply_updates(theta, updates)
+    return _result(history, failures, thetas, steps * len(t_f), nonfinite)
+
+
+def tune_by_search(fn, k: int, t_f, keys, *, budget: int, step: float = 0.5, seed: int = 0):
+    """A (1+1) evolution strategy on θ from 0: ``budget // B`` evaluations of ``fn``
+    (:func:`training_objective` with ``gradient=False``) on the B training trials, the
+    first at θ = 0; each later candidate ``θ_best + σ z``, ``z ~ N(0, I)``
+    (``numpy.random.default_rng(seed)``), replaces the best when its mean J is lower;
+    ``σ`` (from ``step``) grows by ``e^{1/3}`` on a success and shrinks by
+    ``e^{-1/12}`` otherwise (the one-fifth rule). Returns a :class:`TuningResult`."""
+    check_positive(step, "step")
+    steps = _steps(budget, len(t_f))
+    rng = np.random.default_rng(seed)
+    best_theta, best, sigma = np.zeros(k), np.inf, float(step)
+    history, failures, thetas = [], [], []
+    for i in range(steps):
+        theta = best_theta if i == 0 else best_theta + sigma * rng.standard_normal(k)
+        value, parts = fn(jnp.asarray(theta), t_f, keys)
+        mean = float(jnp.mean(value))
+        history.append(mean)
+        failures.append(int(jnp.sum(parts.failed)))
+        thetas.append(np.asarray(theta))
+        if i > 0:
+            sigma *= np.exp(1.0 / 3.0) if mean < best else np.exp(-1.0 / 12.0)
+        if mean < best:
+            best_theta, best = theta, mean
+    return _result(history, failures, thetas, steps * len(t_f))
+
+
+def _result(history, failures, thetas, evaluations, nonfinite=0) -> TuningResult:
+    i = int(np.argmin(history))
+    return TuningResult(
+        np.asarray(thetas[i]),
+        history[i],
+        history,
+        failures,
+        np.stack(thetas),
+        evaluations,
+        nonfinite,
+    )
