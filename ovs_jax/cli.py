@@ -159,8 +159,8 @@ def build_parser() -> argparse.ArgumentParser:
         "--tf",
         type=_positive_float,
         nargs="+",
-        default=[3.6, 3.2, 2.8],
-        help="final times of the batch [s]",
+        default=None,
+        help="final times of the batch [s] (default 3.6 3.2 2.8; closed loop: 4.0 2.8)",
     )
     tune.add_argument("--budget", type=_positive_float, default=6.5, help="RMS thrust budget [N]")
     tune.add_argument("--steps", type=positive, default=5, help="optax adam steps")
@@ -178,9 +178,54 @@ def build_parser() -> argparse.ArgumentParser:
         "--segments", type=_at_least(2), default=64, help="cost samples N along the plan"
     )
     tune.add_argument("--seed", type=int, default=0, help="seed of the synthetic features")
+    loop = tune.add_argument_group(
+        "closed loop",
+        "--closed-loop: tune OVS, PBVS and IBVS on whole ideal trials (--tf: training "
+        "final times) with the same trial budget, then sweep held-out seeds",
+    )
+    loop.add_argument("--closed-loop", action="store_true", help="tune on closed-loop trials")
+    loop.add_argument(
+        "--methods", nargs="+", default=["ovs", "pbvs", "ibvs"], help="methods to tune"
+    )
+    loop.add_argument(
+        "--trials",
+        type=positive,
+        default=16,
+        help="trial evaluations per method and tuner (a multiple of tf × training seeds)",
+    )
+    loop.add_argument(
+        "--training-seeds",
+        type=int,
+        nargs="+",
+        default=[100],
+        help="training seeds (disjoint from the held-out 0..N-1)",
+    )
+    loop.add_argument("--frames", type=positive, default=30, help="frames of a training trial")
+    loop.add_argument(
+        "--workers", type=positive, default=1, help="processes (methods tuned in parallel)"
+    )
+    loop.add_argument(
+        "--held-out-seeds", type=int, default=32, help="held-out sweep seeds (0: none)"
+    )
+    loop.add_argument("--out", default="tuned", help="output folder (closed loop)")
+    loop.add_argument(
+        "--overwrite", action="store_true", help="replace an existing parameters.json"
+    )
+    loop.add_argument(
+        "--resume",
+        action="store_true",
+        help="keep the methods an existing parameters.json (same settings) holds",
+    )
     sw = sub.add_parser(
         "sweep",
         help="closed-loop OVS vs PBVS over speeds (paper Tables I–II; III with --mode track)",
+    )
+    sw.add_argument(
+        "--tuned",
+        default=None,
+        metavar="FILE",
+        help="fly the methods' tuned parameters of FILE (ovs tune --closed-loop's "
+        "parameters.json; ideal fidelity) instead of the defaults",
     )
     sw.add_argument(
         "--vehicle",
@@ -306,6 +351,13 @@ def build_parser() -> argparse.ArgumentParser:
         "study",
         help="Monte Carlo studies: pixel noise, depth noise, calibration error, the "
         "effort-visibility trade-off (OVS, PBVS and IBVS over speeds)",
+    )
+    st.add_argument(
+        "--tuned",
+        default=None,
+        metavar="FILE",
+        help="fly the methods' tuned parameters of FILE (ovs tune --closed-loop's "
+        "parameters.json; ideal fidelity) instead of the defaults",
     )
     st.add_argument(
         "name",

@@ -16,6 +16,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from .experiments.closed_loop import ClosedLoopTuning, run_closed_loop_tuning
 from .experiments.committed import CLEARANCE, HEADLINE, RESULT_SETS
 from .experiments.committed import command as committed_command
 from .experiments.figures import format_table, readme_with_headline
@@ -144,18 +145,23 @@ def render_view(args: argparse.Namespace) -> int:
 
 
 def tune(args: argparse.Namespace) -> int:
-    """``ovs tune``: tune the OVS weights with optax through the implicit gradients."""
+    """``ovs tune``: tune the OVS weights with optax through the implicit gradients;
+    with ``--closed-loop``, tune OVS, PBVS and IBVS on closed-loop trials
+    (:func:`tune_closed_loop`)."""
+    if args.closed_loop:
+        return tune_closed_loop(args)
     problem = facade_problem(args.features, args.seed)
     m = args.features
+    tf = args.tf or [3.6, 3.2, 2.8]
     print(
-        f"tuning H{' and R_T' if args.thrust_weight else ''} on t_f = {args.tf} s, "
+        f"tuning H{' and R_T' if args.thrust_weight else ''} on t_f = {tf} s, "
         f"{m} synthetic facade features, RMS thrust budget {args.budget} N, "
         f"{args.steps} optax adam steps (lr {args.lr})"
     )
     print("(the first step compiles the solve and its gradient: minutes)", file=sys.stderr)
     res = tune_weights(
         *problem.arguments()[:5],
-        np.asarray(args.tf, float),
+        np.asarray(tf, float),
         thrust_budget=args.budget,
         steps=args.steps,
         learning_rate=args.lr,
@@ -177,6 +183,36 @@ def tune(args: argparse.Namespace) -> int:
         f"after:  H = {float(res.weights.image):.5f}, "
         f"R_T = {float(np.asarray(res.weights.control)[3]):.4f}"
     )
+    return 0
+
+
+def tune_closed_loop(args: argparse.Namespace) -> int:
+    """``ovs tune --closed-loop``:
+    :func:`~ovs_jax.experiments.closed_loop.run_closed_loop_tuning`."""
+    config = ClosedLoopTuning(
+        methods=tuple(args.methods),
+        **({} if args.tf is None else {"final_times": tuple(args.tf)}),
+        seeds=tuple(args.training_seeds),
+        budget=args.trials,
+        num_frames=args.frames,
+        learning_rate=args.lr,
+        held_out_seeds=args.held_out_seeds,
+        workers=args.workers,
+    )
+    print(
+        f"closed-loop tuning of {', '.join(config.methods)}: {config.batch} training trials "
+        f"(t_f {list(config.final_times)} s × seeds {list(config.seeds)}), {config.budget} "
+        f"trial evaluations per method and tuner; held-out seeds 0..{config.held_out_seeds - 1}"
+    )
+    if (Path(args.out) / "parameters.json").exists() and not (args.overwrite or args.resume):
+        raise ValueError(
+            f"{args.out}/parameters.json exists: pass --overwrite to replace it or --resume"
+        )
+    print("(each method compiles its trial and its gradient first: minutes)", file=sys.stderr)
+    run_closed_loop_tuning(config, args.out, resume=args.resume)
+    print(f"wrote {Path(args.out) / 'parameters.json'}")
+    if config.held_out_seeds:
+        print((Path(args.out) / "table.md").read_text())
     return 0
 
 
@@ -211,6 +247,8 @@ def sweep(args: argparse.Namespace) -> int:
     """``ovs sweep``: the closed-loop speed sweep (:func:`ovs_jax.run_sweep`)."""
     _pin_cores(args)
     if args.scenario == "moving":
+        if args.tuned:
+            raise ValueError("--tuned flies the static scenario's sweep, not --scenario moving")
         return moving_sweep(args)
     if args.speeds or args.yaw_rate:
         raise ValueError("--speeds and --yaw-rate belong to --scenario moving")
@@ -237,6 +275,7 @@ def sweep(args: argparse.Namespace) -> int:
         allow_paths=tuple(args.allow_path),
         workers=_sweep_workers(args, len(tfs) * len(args.methods) * args.seeds),
         cluster=args.cluster,
+        tuned=args.tuned,
     )
     recorder = None
     if args.rerun:
@@ -321,6 +360,7 @@ def study(args: argparse.Namespace) -> int:
         batch_size=args.batch_size,
         devices=args.devices,
         workers=_sweep_workers(args, num_trials),
+        tuned=args.tuned,
         **({"options": MPCOptions.for_fidelity(args.fidelity, **changes)} if changes else {}),
     )
     print(

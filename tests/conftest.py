@@ -38,6 +38,7 @@ def quadrotor():
 
 SLOW_FILES_FIRST = (
     "test_committed_results.py",
+    "simulation/test_differentiable.py",
     "planning/test_research_tuning.py",
     "planning/test_research.py",
     "experiments/test_sweep.py",

@@ -20,6 +20,7 @@ from pathlib import Path
 
 import pytest
 
+from ovs_jax.experiments.closed_loop import held_out_table
 from ovs_jax.experiments.committed import (
     CLEARANCE,
     CLEARANCE_MARKERS,
@@ -27,6 +28,7 @@ from ovs_jax.experiments.committed import (
     README_MARKERS,
 )
 from ovs_jax.experiments.figures import clearance_table, headline_table
+from ovs_jax.experiments.parameters import load_parameters
 from ovs_jax.experiments.sweep import SweepConfig, config_from_settings, run_sweep
 from ovs_jax.runtime import available_cpus
 from ovs_jax.simulation import SensorErrors
@@ -160,3 +162,23 @@ def test_a_committed_rendered_trial_reproduces(name, tmp_path):
     assert config.fidelity == "rendered"
     rows = _run(config, tmp_path / "trial")
     _same_trial(rows[stored["method"], stored["t_f"], stored["seed"]], stored)
+
+
+def test_the_committed_tuning_is_its_results_with_one_budget():
+    """docs/tuning: the table is the held-out sweeps' results, every method and tuner
+    spent the stated budget, the training seeds are not held-out seeds, and the
+    tuned sweep flew the file's parameters."""
+    root = DOCS / "tuning"
+    doc = json.loads((root / "parameters.json").read_text(encoding="utf-8"))
+    summary = doc["tuning"]
+    default, tuned = _load("tuning/default")["trials"], _load("tuning/tuned")["trials"]
+    assert (root / "table.md").read_text(encoding="utf-8") == held_out_table(
+        default, tuned, summary
+    )
+    for entry in summary["methods"].values():
+        assert {t["evaluations"] for t in entry["tuners"].values()} == {summary["budget"]}
+    held_out = {r["seed"] for r in default}
+    assert held_out == set(range(32)) and not held_out & set(summary["training_seeds"])
+    params = load_parameters(root / "parameters.json")
+    assert set(params) == {"ovs", "pbvs", "ibvs"}
+    assert _load("tuning/tuned")["settings"]["tuned_parameters"] == doc["methods"]

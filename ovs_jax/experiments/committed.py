@@ -83,6 +83,8 @@ RESULT_SETS: dict[str, tuple[str, ...]] = {
         "pbvs",
         "ibvs",
     ),  # fmt: skip
+    "tuning": ("tune", "--closed-loop", "--workers", "2"),
+    "studies/noise_tuned": ("study", "noise", "--tuned", "docs/tuning/parameters.json"),
 }
 """Each committed folder (under ``docs/``) and the ``ovs`` arguments that produce it
 (without ``--out``). ``iterations/*``: the rendered sweep with 4 seeds for each
@@ -93,7 +95,10 @@ warm re-plan budget, the evidence for the rendered loop's default
 sweeps plan within its steering limit (``--control-bounds``). ``sweep_moving`` and
 ``sweep_moving_curve``: the moving-target sweep on the straight road and on the
 0.2 rad/s turn; ``sweep_moving_rendered``: the straight road in rendered fidelity,
-8 seeds per cell."""
+8 seeds per cell. ``tuning``: OVS, PBVS and IBVS tuned on closed-loop trials with one
+budget (``parameters.json``), and the held-out ideal sweeps with their default and
+tuned parameters; ``studies/noise_tuned``: the noise study flying them (after
+``tuning``, whose file it reads)."""
 
 HEADLINE = "sweep"
 """The result set whose table the README shows."""

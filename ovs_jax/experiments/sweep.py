@@ -35,6 +35,7 @@ from ..world.scene import (
 )
 from .dispatch import check_workers, run_tasks
 from .figures import write_figures, write_table
+from .parameters import check_tuned_sweep, load_parameters, tuned_settings
 from .progress import SweepProgress
 from .results import ResultStore, save_track, track_file_name
 from .scenarios import (
@@ -58,6 +59,7 @@ __all__ = [
     "config_from_settings",
     "run_sweep",
     "run_sweep_task",
+    "sweep_inputs",
     "sweep_settings",
 ]
 
@@ -86,6 +88,9 @@ class SweepConfig:
         (:class:`~ovs_jax.simulation.SensorErrors`: pixel and depth noise, a wrong
         camera calibration; default none).
       image_weight: OVS's image weight H (None: the vehicle's default).
+      tuned: a tuned-parameters file (``ovs tune --closed-loop``;
+        :mod:`ovs_jax.experiments.parameters`): its methods fly its weights and
+        gains instead of the defaults (quadrotor, ideal fidelity, mpc mode).
       final_times: t_f values [s]; ``s_nom = |Δp| / t_f`` (None: the vehicle's
         seven, :data:`PAPER_FINAL_TIMES` or :data:`CAR_FINAL_TIMES`).
       methods: subset of ``("ovs", "pbvs", "ibvs")`` (IBVS: quadrotor, mpc mode;
@@ -128,6 +133,7 @@ class SweepConfig:
     vehicle: str = "quadrotor"
     errors: SensorErrors = dataclasses.field(default_factory=SensorErrors)
     image_weight: float | None = None
+    tuned: str | None = None
 
     def __post_init__(self):
         if self.fidelity not in FIDELITIES:
@@ -162,6 +168,9 @@ class SweepConfig:
             math.isfinite(float(self.image_weight)) and float(self.image_weight) >= 0
         ):
             raise ValueError(f"image_weight must be finite and >= 0, got {self.image_weight}")
+        if self.tuned is not None:
+            check_tuned_sweep(self.tuned, self.vehicle, self.fidelity, self.mode)
+            object.__setattr__(self, "tuned", str(self.tuned))
         tfs = tuple(float(t) for t in self.final_times)
         if not tfs or not all(math.isfinite(t) and t > 0 for t in tfs):
             raise ValueError(f"final_times must be finite and > 0, got {self.final_times}")
@@ -232,6 +241,13 @@ def _setting(config: SweepConfig) -> _Setting:
         config.detector if rendered else None,
         config.max_features if rendered else None,
     )
+
+
+def sweep_inputs(config: SweepConfig):
+    """``(Scenario, Landmarks)`` of ``config``: its vehicle's scenario and the goal
+    image's landmarks in its scene (what an ideal trial of the sweep measures)."""
+    st = _setting(config)
+    return st.scenario, st.landmarks
 
 
 def _scene_path(config: SweepConfig):
@@ -325,10 +341,14 @@ def run_sweep_task(config: SweepConfig, trials, observers=None) -> list[TrialRec
 
 
 def _weights(st: _Setting, config: SweepConfig) -> dict:
-    """Each method's cost weights (OVS with the sweep's image weight, if it sets one)."""
-    if config.image_weight is None:
-        return st.weights
-    return {**st.weights, "ovs": with_image_weight(st.weights["ovs"], config.image_weight)}
+    """Each method's cost weights (OVS with the sweep's image weight, if it sets one),
+    or IBVS gains (None: the defaults); a tuned file's replace them."""
+    weights = dict(st.weights)
+    if config.tuned is not None:
+        weights.update(load_parameters(config.tuned))
+    if config.image_weight is not None:
+        weights["ovs"] = with_image_weight(weights["ovs"], config.image_weight)
+    return weights
 
 
 def _ideal_batch(st: _Setting, config: SweepConfig, trials, weights, controller):
@@ -341,7 +361,7 @@ def _ideal_batch(st: _Setting, config: SweepConfig, trials, weights, controller)
         st.scenario,
         st.landmarks,
         [t for _, t, _ in padded],
-        None if controller == "ibvs" else [weights[m] for m, _, _ in padded],
+        [weights[m] for m, _, _ in padded],
         [s for _, _, s in padded],
         errors=config.errors,
         controller=controller,
@@ -375,6 +395,7 @@ def sweep_settings(config: SweepConfig) -> dict:
         "allow_paths": list(config.allow_paths),
         "errors": config.errors.as_dict(),
         "image_weight": config.image_weight,
+        **({} if config.tuned is None else tuned_settings(config.tuned)),
     }
 
 
@@ -393,6 +414,7 @@ def config_from_settings(settings: dict, **overrides) -> SweepConfig:
         allow_paths=tuple(s["allow_paths"]),
         errors=SensorErrors(**s["errors"]),
         image_weight=s["image_weight"],
+        tuned=s.get("tuned"),
     )
     if s["fidelity"] == "rendered":
         fields.update(detector=s["detector"], max_features=s["max_features"])

@@ -1,0 +1,339 @@
+"""``ovs tune --closed-loop``: tune OVS, PBVS and IBVS on closed-loop trials with one
+budget, then compare them on held-out seeds (an edge module: file I/O, progress).
+
+For each method, both tuners of :mod:`ovs_jax.simulation.tuning` (Adam on the
+closed-loop gradient, and a derivative-free (1+1) evolution strategy) spend the same
+number of training-trial evaluations on the same objective
+(:class:`~ovs_jax.simulation.differentiable.ClosedLoopObjective`) over training
+seeds disjoint from the held-out ones; the method's tuned parameters are those of
+the tuner with the lower training objective. They are written to
+``parameters.json`` (:mod:`.parameters`), and the ideal speed sweep runs on the
+held-out seeds with the defaults (``default/``) and with them (``tuned/``);
+``table.md`` puts each method's tuned row beside its default row.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import json
+import sys
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ..runtime import prepare_worker
+from ..servoing.ibvs import IBVSGains
+from ..simulation.differentiable import ClosedLoopObjective, tight_options
+from ..simulation.ideal import ideal_scene
+from ..simulation.sensing import SensorErrors
+from ..simulation.tuning import (
+    PARAMETER_NAMES,
+    TUNED_METHODS,
+    loop_params,
+    training_objective,
+    tune_by_gradient,
+    tune_by_search,
+)
+from ..simulation.types import MPCOptions, check_trial_inputs
+from ..validation import check_int
+from ..vehicles.quadrotor.weights import Weights
+from .dispatch import run_tasks
+from .parameters import parameters_from_dict, parameters_to_dict, save_parameters
+from .scenarios import PAPER_FINAL_TIMES, with_image_weight
+from .sweep import SweepConfig, run_sweep, sweep_inputs
+
+__all__ = [
+    "TUNERS",
+    "ClosedLoopTuning",
+    "held_out_table",
+    "run_closed_loop_tuning",
+    "sweep_scene",
+    "tune_method",
+]
+
+TUNERS = ("gradient", "search")
+"""Adam on the closed-loop gradient; the derivative-free (1+1) evolution strategy."""
+
+
+@dataclasses.dataclass(frozen=True)
+class ClosedLoopTuning:
+    """What :func:`run_closed_loop_tuning` runs.
+
+    Attributes:
+      methods: subset of ``("ovs", "pbvs", "ibvs")``.
+      final_times: training t_f [s] (the paper's slowest and fastest by default).
+      seeds: training seeds (disjoint from the held-out seeds ``0 .. held_out_seeds-1``).
+      budget: trial evaluations per method and tuner (a value, or a value and its
+        gradient, counts one); a multiple of ``len(final_times) · len(seeds)``.
+      num_frames: frames of a training trial (at 10 Hz).
+      learning_rate: Adam's step on the log-multipliers.
+      search_step: the evolution strategy's first step σ.
+      objective: the :class:`~ovs_jax.simulation.differentiable.ClosedLoopObjective`.
+      held_out_seeds: seeds of the held-out sweeps (0: no held-out sweep).
+      options: the training trials' loop options (default
+        :func:`~ovs_jax.simulation.differentiable.tight_options`: converged,
+        polished re-plans, so that the gradient is that of the objective evaluated).
+      workers: processes, each pinned to its own CPU: the methods are tuned in
+        parallel, and the held-out sweeps use them too (1: this process).
+    """
+
+    methods: tuple[str, ...] = TUNED_METHODS
+    final_times: tuple[float, ...] = (4.0, 2.8)
+    seeds: tuple[int, ...] = (100,)
+    budget: int = 16
+    num_frames: int = 30
+    learning_rate: float = 0.3
+    search_step: float = 0.5
+    objective: ClosedLoopObjective = ClosedLoopObjective()
+    held_out_seeds: int = 32
+    options: MPCOptions = dataclasses.field(default_factory=tight_options)
+    workers: int = 1
+
+    def __post_init__(self):
+        bad = [m for m in self.methods if m not in TUNED_METHODS]
+        if bad or not self.methods:
+            raise ValueError(
+                f"methods must be a non-empty subset of {TUNED_METHODS}, got {self.methods}"
+            )
+        object.__setattr__(self, "methods", tuple(self.methods))
+        object.__setattr__(self, "final_times", tuple(float(t) for t in self.final_times))
+        object.__setattr__(self, "seeds", tuple(int(s) for s in self.seeds))
+        if not self.final_times or not self.seeds:
+            raise ValueError("final_times and seeds must not be empty")
+        held = check_int(self.held_out_seeds, "held_out_seeds", minimum=0)
+        if any(0 <= s < held for s in self.seeds):
+            raise ValueError(
+                f"training seeds {self.seeds} overlap the held-out seeds 0..{held - 1}"
+            )
+        batch = self.batch
+        if check_int(self.budget, "budget", minimum=1) % batch:
+            raise ValueError(
+                f"budget ({self.budget}) must be a multiple of the {batch} training trials "
+                "(final_times × seeds)"
+            )
+        check_int(self.num_frames, "num_frames", minimum=1)
+
+    @property
+    def batch(self) -> int:
+        """Training trials per evaluation of θ."""
+        return len(self.final_times) * len(self.seeds)
+
+
+def _base(method: str, scenario) -> object:
+    """What ``method`` flies by default: the vehicle's weights (OVS), with H = 0
+    (PBVS), or the IBVS gains."""
+    weights = scenario.vehicle.default_weights()
+    if method == "pbvs":
+        return with_image_weight(weights, 0.0)
+    return IBVSGains() if method == "ibvs" else weights
+
+
+def _concrete(method: str, theta, base):
+    """The host :class:`~ovs_jax.Weights` or :class:`~ovs_jax.servoing.IBVSGains` at θ."""
+    params = loop_params(method, jnp.asarray(theta), base)
+    if method == "ibvs":
+        g = params.gains
+        return IBVSGains(**{f.name: float(getattr(g, f.name)) for f in dataclasses.fields(g)})
+    w = params.weights
+    return Weights(**{f.name: np.asarray(getattr(w, f.name)) for f in dataclasses.fields(w)})
+
+
+def sweep_scene():
+    """``(Scenario, IdealScene)`` of the quadrotor's ideal sweep: the default scenario
+    and the goal image's landmarks in its scene, as one ideal trial measures them."""
+    scenario, landmarks = sweep_inputs(SweepConfig(fidelity="ideal"))
+    pts, gpix = check_trial_inputs(scenario, landmarks, [])
+    return scenario, ideal_scene(scenario, pts, gpix)
+
+
+def tune_method(config: ClosedLoopTuning, method: str) -> tuple[str, dict, dict]:
+    """Tune one method of ``config`` with both tuners (in whatever process: a picklable
+    task of :func:`run_closed_loop_tuning`). Returns ``(method, its tuned parameters
+    as in parameters.json, its summary: each tuner's histories, the chosen one)``."""
+    scenario, fixed = sweep_scene()
+    t_f = jnp.asarray([t for t in config.final_times for _ in config.seeds])
+    keys = jnp.stack([jax.random.PRNGKey(s) for _ in config.final_times for s in config.seeds])
+    base = _base(method, scenario)
+    k = len(PARAMETER_NAMES[method])
+    runs = {}
+    for tuner in TUNERS:
+        start = time.perf_counter()
+        fn = training_objective(
+            method,
+            base,
+            config.options,
+            fixed,
+            SensorErrors(),
+            num_frames=config.num_frames,
+            objective=config.objective,
+            gradient=tuner == "gradient",
+        )
+        if tuner == "gradient":
+            res = tune_by_gradient(
+                fn, k, t_f, keys, budget=config.budget, learning_rate=config.learning_rate
+            )
+        else:
+            res = tune_by_search(fn, k, t_f, keys, budget=config.budget, step=config.search_step)
+        runs[tuner] = {
+            "best": res.best,
+            "theta": res.theta.tolist(),
+            "history": res.history,
+            "failures": res.failures,
+            "nonfinite_gradients": res.nonfinite,
+            "evaluations": res.evaluations,
+            "wall_s": time.perf_counter() - start,
+        }
+        print(
+            f"{method} {tuner}: training J {res.history[0]:.2f} -> best {res.best:.2f} "
+            f"({res.evaluations} trial evaluations, {runs[tuner]['wall_s']:.0f} s)",
+            file=sys.stderr,
+            flush=True,
+        )
+    chosen = min(TUNERS, key=lambda t: runs[t]["best"])
+    tuned = _concrete(method, runs[chosen]["theta"], base)
+    summary = {
+        "parameters": list(PARAMETER_NAMES[method]),
+        "chosen": chosen,
+        "default_objective": runs["gradient"]["history"][0],
+        "tuners": runs,
+    }
+    return method, parameters_to_dict({method: tuned})[method], summary
+
+
+def _settings(config: ClosedLoopTuning) -> dict:
+    """What every method's tuning depends on besides the method (a resumed
+    ``parameters.json`` must have been written with the same)."""
+    return dict(
+        objective=dataclasses.asdict(config.objective),
+        budget=config.budget,
+        training_final_times=list(config.final_times),
+        training_seeds=list(config.seeds),
+        num_frames=config.num_frames,
+        learning_rate=config.learning_rate,
+        search_step=config.search_step,
+        options=config.options.to_dict(),
+    )
+
+
+def _resumed(config: ClosedLoopTuning, path: Path) -> tuple[dict, dict]:
+    """The methods of ``config`` already tuned in ``path`` (values, summaries)."""
+    doc = json.loads(path.read_text())
+    summary = doc.get("tuning", {})
+    if {k: summary.get(k) for k in _settings(config)} != json.loads(json.dumps(_settings(config))):
+        raise ValueError(f"{path} was tuned with other settings: cannot resume it")
+    done = [m for m in config.methods if m in doc.get("methods", {})]
+    return {m: doc["methods"][m] for m in done}, {m: summary["methods"][m] for m in done}
+
+
+def run_closed_loop_tuning(
+    config: ClosedLoopTuning, out_dir, *, progress: bool = True, resume: bool = False
+) -> dict:
+    """Tune every method of ``config`` with both tuners (:func:`tune_method`; the
+    methods on ``config.workers`` processes), write ``parameters.json``, then
+    (``held_out_seeds`` > 0) the held-out ideal sweeps ``default/`` and ``tuned/``
+    and ``table.md`` into ``out_dir``. With ``resume``, the methods an existing
+    ``parameters.json`` of the same settings holds are kept and the others tuned
+    (each method's tuning depends only on the method and the settings). Returns the
+    tuning summary (what ``parameters.json`` holds under ``"tuning"``).
+
+    Raises:
+      RuntimeError: a method's tuning raised (its traceback in the message).
+      ValueError: ``resume`` with a ``parameters.json`` of other settings.
+    """
+    out = Path(out_dir)
+    tuned, summary = {}, {"methods": {}}
+    if resume and (out / "parameters.json").exists():
+        tuned, summary["methods"] = _resumed(config, out / "parameters.json")
+    todo = [m for m in config.methods if m not in tuned]
+    outcomes = run_tasks(
+        functools.partial(tune_method, config),
+        todo,
+        workers=max(1, min(config.workers, len(todo))),
+        setup=prepare_worker,
+    )
+    for outcome in outcomes:
+        if outcome.error is not None:
+            raise RuntimeError(f"tuning {outcome.task} failed:\n{outcome.error}")
+        method, values, entry = outcome.value
+        tuned[method] = values
+        summary["methods"][method] = entry
+    summary["methods"] = {m: summary["methods"][m] for m in config.methods}
+    summary.update(_settings(config))
+    values = parameters_from_dict({m: tuned[m] for m in config.methods})
+    path = save_parameters(out / "parameters.json", values, summary)
+    if config.held_out_seeds:
+        sweeps = {}
+        for name, file in (("default", None), ("tuned", str(path))):
+            cfg = SweepConfig(
+                fidelity="ideal",
+                methods=config.methods,
+                seeds=config.held_out_seeds,
+                final_times=PAPER_FINAL_TIMES,
+                tuned=file,
+                workers=config.workers,
+            )
+            sweeps[name] = run_sweep(cfg, out / name, overwrite=True, progress=progress)
+        (out / "table.md").write_text(held_out_table(sweeps["default"], sweeps["tuned"], summary))
+    return summary
+
+
+_DIGITS = {"avg_gt_pixel_error": 1, "final_position_error": 2, "rms_thrust": 2, "rms_torque": 3}
+
+
+def _cell(rows, key):
+    vals = [r[key] for r in rows if not r["failed"] and r.get(key) is not None]
+    if not vals:
+        return "–"
+    d = _DIGITS[key]
+    return f"{np.mean(vals):.{d}f} ± {np.std(vals):.{d}f}"
+
+
+def held_out_table(default: list, tuned: list, summary: dict) -> str:
+    """The held-out comparison as Markdown: per method its default and its tuned row
+    at every speed: success [%], the trials' average ground-truth image error [px],
+    final position error [m], RMS thrust [N] and RMS torque [N·m] (mean ± std over
+    the trials that did not fail)."""
+    speeds = sorted({r["s_nom"] for r in default})
+    head = "| method | parameters | " + " | ".join(f"{s:.2f}" for s in speeds) + " |"
+    lines = [
+        "Held-out ideal sweep (seeds 0–"
+        f"{max(r['seed'] for r in default)}), default against tuned parameters; "
+        f"training: seeds {summary['training_seeds']}, t_f {summary['training_final_times']} s, "
+        f"{summary['budget']} trial evaluations per method and tuner.",
+        "",
+    ]
+    for key, title in (
+        ("success", "success (%)"),
+        ("avg_gt_pixel_error", "avg image error (px)"),
+        ("final_position_error", "final position error (m)"),
+        ("rms_thrust", "RMS thrust (N)"),
+        ("rms_torque", "RMS torque (N·m)"),
+    ):
+        lines += [f"**{title}** (columns: s_nom, m/s)", "", head, "|" + "---|" * (len(speeds) + 2)]
+        for method in summary["methods"]:
+            for name, rows in (("default", default), ("tuned", tuned)):
+                cells = []
+                for s in speeds:
+                    cell = [r for r in rows if r["method"] == method and r["s_nom"] == s]
+                    if key == "success":
+                        ok = sum(not r["failed"] for r in cell)
+                        cells.append(f"{100 * ok / max(len(cell), 1):.0f}")
+                    else:
+                        cells.append(_cell(cell, key))
+                lines.append(f"| {method} | {name} | " + " | ".join(cells) + " |")
+        lines.append("")
+    lines.append("| method | tuner chosen | training J, default → tuned | evaluations |")
+    lines.append("|---|---|---|---|")
+    for method, m in summary["methods"].items():
+        runs = m["tuners"]
+        best = runs[m["chosen"]]
+        evals = " / ".join(f"{t} {runs[t]['evaluations']}" for t in runs)
+        lines.append(
+            f"| {method} | {m['chosen']} | {m['default_objective']:.2f} → {best['best']:.2f} | "
+            f"{evals} |"
+        )
+    return "\n".join(lines) + "\n"

@@ -1,0 +1,163 @@
+"""Gradients of a whole closed-loop trial (ovs_jax.simulation.differentiable) against
+central finite differences of the same trial, on a small problem (3 frames, 20
+landmarks, n_k = 12, N = 16) with tight re-plans."""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import ovs_jax as ov
+from ovs_jax.experiments.problems import facade_features
+from ovs_jax.simulation import differentiable as dl
+from ovs_jax.simulation.ideal import ideal_scene
+from ovs_jax.simulation.types import check_trial_inputs
+
+FRAMES, M = 3, 20
+T_F = 3.0
+STEPS = (1e-2, 1e-3, 1e-4)  # relative steps of the central differences
+STEPS0 = (1e-3, 1e-4, 1e-5)  # absolute steps at a zero weight
+
+
+def _scene(points, pixels):
+    sc = ov.Scenario.default()
+    lm = ov.perception.Landmarks(points, pixels)
+    pts, gpix = check_trial_inputs(sc, lm, [])
+    return ideal_scene(sc, pts, gpix)
+
+
+@pytest.fixture(scope="module")
+def setup():
+    options = dl.tight_options(
+        ov.MPCOptions(num_control_points=12, num_segments=16, max_features=M)
+    )
+    fixed = _scene(*facade_features(M))
+    key = jax.random.PRNGKey(0)
+    errors = ov.SensorErrors()
+
+    def objective(method):
+        def f(params, scene):
+            return dl.closed_loop_objective(
+                params, T_F, key, errors, scene, method=method, options=options, num_frames=FRAMES
+            )
+
+        return jax.jit(f), jax.jit(jax.value_and_grad(f, has_aux=True))
+
+    return fixed, objective("mpc"), objective("ibvs")
+
+
+def _mpc_params(**weights):
+    w = ov.Weights(**weights)
+    # a horizon floor above t_f - t from frame 1 on: its derivative is not zero
+    return dl.LoopParams(weights=w, min_horizon=jnp.asarray(2.95), vehicle=ov.Quadrotor())
+
+
+def _fd_error(fn, params, put, x, ad, steps):
+    """The smallest relative error of ``ad`` against the finite differences of J at
+    the ``steps`` (relative to |x|; absolute at x = 0): central, or at x = 0 (a weight
+    cannot go below 0) the second-order one-sided ``(-3 J(0) + 4 J(h) - J(2h)) / 2h``.
+    Several steps: the converged solves stop on a tolerance, which leaves J noisy at
+    ~1e-9, and large steps meet J's curvature."""
+
+    def j(v):
+        return float(fn(put(params, v))[0])
+
+    errors = []
+    for r in steps:
+        h = r * abs(x) if x else r
+        if x:
+            fd = (j(x + h) - j(x - h)) / (2 * h)
+        else:
+            fd = (-3 * j(0.0) + 4 * j(h) - j(2 * h)) / (2 * h)
+        errors.append(abs(fd - ad) / max(abs(fd), 1e-12))
+    return min(errors)
+
+
+def test_mpc_trial_gradient_matches_central_differences(setup):
+    """The implicit gradient of every re-plan and AD through the flight: a weight, the
+    image weight, the horizon floor and the vehicle's mass, each to 1e-4 relative;
+    the zero-weight position term has a finite gradient that matches one-sided
+    differences."""
+    fixed, (fwd, grad), _ = setup
+    params = _mpc_params()
+    (value, parts), g = grad(params, fixed)
+    assert not bool(parts.failed) and int(parts.flown) == FRAMES and np.isfinite(float(value))
+    assert np.all(np.isfinite(np.concatenate([np.ravel(x) for x in jax.tree.leaves(g)])))
+    w = params.weights
+
+    def weight(name, i):
+        def put(p, x):
+            arr = np.array(getattr(w, name), float)
+            arr.flat[i] = x
+            return p._replace(weights=dataclasses.replace(w, **{name: arr}))
+
+        return put
+
+    checks = [
+        (weight("image", 0), float(w.image), float(g.weights.image)),
+        (weight("control", 3), float(w.control[3]), float(g.weights.control[3])),
+        (weight("velocity", 2), float(w.velocity[2]), float(g.weights.velocity[2])),
+        (lambda p, x: p._replace(min_horizon=jnp.asarray(x)), 2.95, float(g.min_horizon)),
+        (
+            lambda p, x: p._replace(vehicle=dataclasses.replace(p.vehicle, mass=x)),
+            float(params.vehicle.mass),
+            float(g.vehicle.mass),
+        ),
+    ]
+    for put, x, ad in checks:
+        assert _fd_error(lambda p: fwd(p, fixed), params, put, x, ad, STEPS) <= 1e-4, (x, ad)
+    # position weight 0: the right derivative (the cost is w e², w >= 0), finite
+    ad = float(g.weights.position[0])
+    assert np.isfinite(ad)
+    assert (
+        _fd_error(lambda p: fwd(p, fixed), params, weight("position", 0), 0.0, ad, STEPS0) <= 1e-4
+    )
+
+
+def test_ibvs_trial_gradient_matches_central_differences(setup):
+    fixed, _, (fwd, grad) = setup
+    gains = ov.servoing.IBVSGains()
+    params = dl.LoopParams(gains=gains)
+    (value, parts), g = grad(params, fixed)
+    assert not bool(parts.failed)
+    for name in ("gain_ratio", "speed_ratio", "acceleration_ratio"):
+        x = float(getattr(gains, name))
+
+        def put(p, v, name=name):
+            return p._replace(gains=dataclasses.replace(gains, **{name: v}))
+
+        ad = float(getattr(g.gains, name))
+        assert _fd_error(lambda p: fwd(p, fixed), params, put, x, ad, STEPS) <= 1e-4, (name, ad)
+
+
+def test_failed_trial_has_the_penalty_and_a_zero_gradient(setup):
+    """Landmarks behind the camera: the trial fails at frame 0; J is the failure
+    penalty and its gradient is finite (zero), never NaN."""
+    _, (_, grad), _ = setup
+    pts = np.array([[-30.0, y, z] for y in np.linspace(-3, 3, 10) for z in (1.0, 3.0)])
+    fixed = _scene(pts, np.full((M, 2), 300.0))
+    (value, parts), g = grad(_mpc_params(), fixed)
+    assert bool(parts.failed) and float(parts.failure_time) == 0.0
+    assert float(value) == dl.ClosedLoopObjective().failure
+    leaves = np.concatenate([np.ravel(x) for x in jax.tree.leaves(g)])
+    assert np.all(np.isfinite(leaves)) and np.all(leaves == 0.0)
+
+
+def test_bad_configuration_is_refused():
+    with pytest.raises(ValueError, match="ClosedLoopObjective.image"):
+        dl.ClosedLoopObjective(image=-1.0)
+    fixed = _scene(*facade_features(M))
+    for method, match in (("mpc", "LoopParams.weights"), ("track", "method")):
+        with pytest.raises(ValueError, match=match):
+            dl.closed_loop_objective(
+                dl.LoopParams(),
+                T_F,
+                jax.random.PRNGKey(0),
+                ov.SensorErrors(),
+                fixed,
+                method=method,
+                options=ov.MPCOptions(),
+                num_frames=2,
+            )

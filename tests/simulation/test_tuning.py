@@ -1,0 +1,145 @@
+"""Closed-loop tuning (ovs_jax.simulation.tuning, ovs_jax.experiments.closed_loop and
+.parameters): the tuners on a known objective, the parameter maps, the files, the
+configuration's errors. (The tuning of real trials is `ovs tune --closed-loop`;
+its gradients are checked in test_differentiable.py.)"""
+
+import json
+from typing import NamedTuple
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import ovs_jax as ov
+from ovs_jax.experiments.closed_loop import ClosedLoopTuning, held_out_table
+from ovs_jax.experiments.parameters import load_parameters, save_parameters
+from ovs_jax.experiments.sweep import SweepConfig, sweep_settings
+from ovs_jax.simulation import tuning as tn
+
+
+class _Parts(NamedTuple):
+    failed: jnp.ndarray
+
+
+TARGET = jnp.array([0.5, -0.3])
+
+
+def _quadratic(gradient: bool):
+    """A stand-in for a batch of B = 2 trials: J_b(θ) = ‖θ - c‖² + b, the trial b = 1
+    'failed' (its gradient is zero, as the real objective's)."""
+
+    def fn(theta, t_f, keys):
+        d = theta - TARGET
+        value = jnp.sum(d * d) + jnp.arange(2.0)
+        parts = _Parts(jnp.array([False, True]))
+        if not gradient:
+            return value, parts
+        return value, parts, jnp.stack([2 * d, jnp.zeros(2)]), jnp.array([False, False])
+
+    return fn
+
+
+def test_both_tuners_spend_the_budget_and_return_the_best_evaluated():
+    t_f, keys = jnp.ones(2), jnp.zeros((2, 2), jnp.uint32)
+    grad = tn.tune_by_gradient(_quadratic(True), 2, t_f, keys, budget=40, learning_rate=0.1)
+    search = tn.tune_by_search(_quadratic(False), 2, t_f, keys, budget=40, step=0.3, seed=1)
+    for res in (grad, search):
+        assert res.evaluations == 40 and len(res.history) == 20
+        assert res.best == min(res.history) and res.history[0] == pytest.approx(0.34 + 0.5)
+        assert res.failures == [1] * 20
+        i = int(np.argmin(res.history))
+        np.testing.assert_array_equal(res.theta, res.thetas[i])
+        assert res.best - 0.5 < 0.2 * 0.34  # both found the way down (0.5: the floor)
+    with pytest.raises(ValueError, match="budget"):
+        tn.tune_by_gradient(_quadratic(True), 2, t_f, keys, budget=1)
+
+
+def test_loop_params_at_zero_are_the_defaults_and_scale_by_exp_theta():
+    w = ov.Weights()
+    p = tn.loop_params("ovs", jnp.zeros(5), w)
+    for name in ("control", "velocity", "angular_velocity", "image"):
+        np.testing.assert_allclose(getattr(p.weights, name), getattr(w, name))
+    assert p.min_horizon is None  # the loop's own floor
+    theta = jnp.array([np.log(2.0), 0, 0, 0, np.log(0.5)])
+    p = tn.loop_params("ovs", theta, w)
+    np.testing.assert_allclose(p.weights.control, [6e4, 6e4, 6e4, 0.8])
+    np.testing.assert_allclose(p.weights.image, 0.005)
+    g = tn.loop_params("ibvs", jnp.array([np.log(3.0), 0, 0, 0]), None).gains
+    assert float(g.gain_ratio) == pytest.approx(3.0) and float(g.speed_ratio) == 2.1875
+    with pytest.raises(ValueError, match="shape"):
+        tn.loop_params("pbvs", jnp.zeros(5), w)
+    with pytest.raises(ValueError, match="method"):
+        tn.loop_params("lqr", jnp.zeros(2), w)
+
+
+def test_parameters_file_round_trips_and_bad_files_are_refused(tmp_path):
+    tuned = {
+        "ovs": ov.Weights(image=0.02),
+        "ibvs": ov.servoing.IBVSGains(gain_ratio=1.5),
+    }
+    path = save_parameters(tmp_path / "parameters.json", tuned, {"budget": 96})
+    back = load_parameters(path)
+    assert back["ibvs"] == tuned["ibvs"]
+    np.testing.assert_allclose(back["ovs"].image, 0.02)
+    np.testing.assert_allclose(back["ovs"].control, tuned["ovs"].control)
+    with pytest.raises(FileNotFoundError, match="tuned-parameters"):
+        load_parameters(tmp_path / "missing.json")
+    (tmp_path / "bad.json").write_text(json.dumps({"version": 7}))
+    with pytest.raises(ValueError, match="version-1"):
+        load_parameters(tmp_path / "bad.json")
+    doc = json.loads(path.read_text())
+    doc["methods"]["ovs"]["weights"]["image"] = -1.0
+    (tmp_path / "neg.json").write_text(json.dumps(doc))
+    with pytest.raises(ValueError, match="image"):
+        load_parameters(tmp_path / "neg.json")
+    # a sweep flies them, and its settings record them
+    cfg = SweepConfig(fidelity="ideal", tuned=str(path))
+    assert sweep_settings(cfg)["tuned_parameters"]["ibvs"]["gains"]["gain_ratio"] == 1.5
+    assert "tuned" not in sweep_settings(SweepConfig(fidelity="ideal"))
+    with pytest.raises(ValueError, match="ideal"):
+        SweepConfig(fidelity="rendered", tuned=str(path))
+
+
+def test_closed_loop_tuning_configuration_errors():
+    with pytest.raises(ValueError, match="overlap"):
+        ClosedLoopTuning(seeds=(3, 100))
+    with pytest.raises(ValueError, match="multiple"):
+        ClosedLoopTuning(budget=50, seeds=(100, 101, 102))
+    with pytest.raises(ValueError, match="methods"):
+        ClosedLoopTuning(methods=("lqr",))
+    assert ClosedLoopTuning().batch == 2
+
+
+def test_held_out_table_puts_each_tuned_row_beside_its_default():
+    def rows(err):
+        return [
+            {
+                "method": "ovs",
+                "s_nom": 2.0,
+                "seed": s,
+                "failed": s == 0,
+                "avg_gt_pixel_error": err + s,
+                "rms_torque": 0.01,
+            }
+            for s in range(3)
+        ]
+
+    summary = {
+        "training_seeds": [100],
+        "training_final_times": [3.0],
+        "budget": 12,
+        "methods": {
+            "ovs": {
+                "chosen": "gradient",
+                "default_objective": 50.0,
+                "tuners": {
+                    "gradient": {"best": 40.0, "evaluations": 12},
+                    "search": {"best": 45.0, "evaluations": 12},
+                },
+            }
+        },
+    }
+    table = held_out_table(rows(10.0), rows(5.0), summary)
+    assert "| ovs | default | 67 |" in table and "| ovs | tuned | 67 |" in table
+    assert "| ovs | default | 11.5 ± 0.5 |" in table and "| ovs | tuned | 6.5 ± 0.5 |" in table
+    assert "50.00 → 40.00" in table and "gradient 12 / search 12" in table
