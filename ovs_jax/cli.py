@@ -200,7 +200,12 @@ def build_parser() -> argparse.ArgumentParser:
         default=[100],
         help="training seeds (disjoint from the held-out 0..N-1)",
     )
-    loop.add_argument("--frames", type=positive, default=30, help="frames of a training trial")
+    loop.add_argument(
+        "--frames",
+        type=positive,
+        default=None,
+        help="frames of a training trial (default: enough to reach the largest --tf)",
+    )
     loop.add_argument(
         "--workers", type=positive, default=1, help="processes (methods tuned in parallel)"
     )

@@ -69,7 +69,9 @@ class ClosedLoopTuning:
       seeds: training seeds (disjoint from the held-out seeds ``0 .. held_out_seeds-1``).
       budget: trial evaluations per method and tuner (a value, or a value and its
         gradient, counts one); a multiple of ``len(final_times) · len(seeds)``.
-      num_frames: frames of a training trial (at 10 Hz).
+      num_frames: frames of a training trial (at the re-plan rate); None: enough to
+        reach the largest t_f, ``⌈max t_f / Δt⌉``, which the objective's arrival term
+        (``objective.goal > 0``) requires.
       learning_rate: Adam's step on the log-multipliers.
       search_step: the evolution strategy's first step σ.
       objective: the :class:`~ovs_jax.simulation.differentiable.ClosedLoopObjective`.
@@ -85,7 +87,7 @@ class ClosedLoopTuning:
     final_times: tuple[float, ...] = (4.0, 2.8)
     seeds: tuple[int, ...] = (100,)
     budget: int = 16
-    num_frames: int = 30
+    num_frames: int | None = None
     learning_rate: float = 0.3
     search_step: float = 0.5
     objective: ClosedLoopObjective = ClosedLoopObjective()
@@ -115,7 +117,16 @@ class ClosedLoopTuning:
                 f"budget ({self.budget}) must be a multiple of the {batch} training trials "
                 "(final_times × seeds)"
             )
-        check_int(self.num_frames, "num_frames", minimum=1)
+        period = self.options.replan_period
+        reach = int(np.ceil(max(self.final_times) / period - 1e-9))
+        if self.num_frames is None:
+            object.__setattr__(self, "num_frames", reach)
+        frames = check_int(self.num_frames, "num_frames", minimum=1)
+        if self.objective.goal > 0 and frames < reach:
+            raise ValueError(
+                f"num_frames ({frames}) must reach the largest t_f ({max(self.final_times)} s:"
+                f" {reach} frames at {period} s) for the objective's arrival term (goal > 0)"
+            )
 
     @property
     def batch(self) -> int:

@@ -85,6 +85,12 @@ RESULT_SETS: dict[str, tuple[str, ...]] = {
     ),  # fmt: skip
     "tuning": ("tune", "--closed-loop", "--workers", "2"),
     "studies/noise_tuned": ("study", "noise", "--tuned", "docs/tuning/parameters.json"),
+    "studies/calibration_tuned": (
+        "study",
+        "calibration",
+        "--tuned",
+        "docs/tuning/parameters.json",
+    ),  # fmt: skip
 }
 """Each committed folder (under ``docs/``) and the ``ovs`` arguments that produce it
 (without ``--out``). ``iterations/*``: the rendered sweep with 4 seeds for each
@@ -97,8 +103,8 @@ sweeps plan within its steering limit (``--control-bounds``). ``sweep_moving`` a
 0.2 rad/s turn; ``sweep_moving_rendered``: the straight road in rendered fidelity,
 8 seeds per cell. ``tuning``: OVS, PBVS and IBVS tuned on closed-loop trials with one
 budget (``parameters.json``), and the held-out ideal sweeps with their default and
-tuned parameters; ``studies/noise_tuned``: the noise study flying them (after
-``tuning``, whose file it reads)."""
+tuned parameters; ``studies/noise_tuned`` and ``studies/calibration_tuned``: the noise
+and calibration studies flying them (after ``tuning``, whose file they read)."""
 
 HEADLINE = "sweep"
 """The result set whose table the README shows."""

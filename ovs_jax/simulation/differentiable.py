@@ -21,10 +21,13 @@ steps), whose forward value is then the function the gradient belongs to.
 The objective (:class:`ClosedLoopObjective`) is
 
     J = c_img · (1/R) Σ_i e_i  +  c_eff · (1/R) Σ_i 1[flying_i] (1/S) Σ_k ‖u_ik − u_rest‖²
+        + c_goal · ‖p(R Δt) − p_f‖
 
 with ``e_i`` the ground-truth image error ``mean_{j in view} ‖π(P_j; x_i) − p*_j‖`` [px]
-at frame i (0 where no landmark is in view), ``u_ik`` the applied controls and
-``u_rest`` the vehicle's controls at rest. A trial that fails (the loop's rule) has
+at frame i (0 where no landmark is in view), ``u_ik`` the applied controls,
+``u_rest`` the vehicle's controls at rest and ``p(R Δt) − p_f`` the position error
+at the end of the R frames (the arrival term: without it a controller that hovers
+short of the goal scores well on image error and effort). A trial that fails (the loop's rule) has
 ``J = c_fail``, a constant: its gradient is zero, and :class:`ClosedLoopValue` says
 it failed. The discrete events (a landmark entering or leaving the view, the stop
 and failure rules) make J piecewise smooth; the gradient is that of the piece the
@@ -40,7 +43,7 @@ import jax
 import jax.numpy as jnp
 
 from ..planning.implicit import DIFFERENTIATION_POLISH
-from ..servoing.ibvs import IBVSGains
+from ..servoing.ibvs import IBVSGains, floored_norm
 from ..validation import check_int, check_positive
 from .controllers import IBVSController, MPCController
 from .ideal_loop import first_frame, measure_frame
@@ -90,14 +93,17 @@ class ClosedLoopObjective:
       effort: ``c_eff`` per unit of mean squared control deviation from rest (the
         quadrotor's controls: τ [N·m] and T [N]).
       failure: ``c_fail``, the objective of a failed trial [in J's units].
+      goal: ``c_goal`` per m of the position error at the end of the frames flown
+        (fly the trial to its t_f for it to measure arrival).
     """
 
     image: float = 1.0
     effort: float = 1.0
     failure: float = 1000.0
+    goal: float = 100.0
 
     def __post_init__(self):
-        for name in ("image", "effort", "failure"):
+        for name in ("image", "effort", "failure", "goal"):
             check_positive(getattr(self, name), f"ClosedLoopObjective.{name}", allow_zero=True)
 
 
@@ -216,14 +222,14 @@ def closed_loop_objective(
         jax.checkpoint(frame_cost), start_loop(carry0, fixed), None, length=r
     )
     image_error, mean_effort = jnp.mean(image), jnp.mean(effort)
-    success = objective.image * image_error + objective.effort * mean_effort
+    final_error = floored_norm(loop.state.position - fixed.goal.position)
+    success = (
+        objective.image * image_error
+        + objective.effort * mean_effort
+        + objective.goal * final_error
+    )
     value = jnp.where(loop.failed, jnp.asarray(objective.failure, dtype), success)
     parts = ClosedLoopValue(
-        image_error,
-        mean_effort,
-        loop.failed,
-        loop.failure_time,
-        jnp.linalg.norm(loop.state.position - fixed.goal.position),
-        jnp.sum(flying),
+        image_error, mean_effort, loop.failed, loop.failure_time, final_error, jnp.sum(flying)
     )
     return value, parts

@@ -71,7 +71,7 @@ def _fd_error(fn, params, put, x, ad, steps):
             fd = (j(x + h) - j(x - h)) / (2 * h)
         else:
             fd = (-3 * j(0.0) + 4 * j(h) - j(2 * h)) / (2 * h)
-        errors.append(abs(fd - ad) / max(abs(fd), 1e-12))
+        errors.append(abs(fd - ad) / max(abs(fd), 1e-9))  # 1e-9: J's noise floor
     return min(errors)
 
 
@@ -84,6 +84,9 @@ def test_mpc_trial_gradient_matches_central_differences(setup):
     params = _mpc_params()
     (value, parts), g = grad(params, fixed)
     assert not bool(parts.failed) and int(parts.flown) == FRAMES and np.isfinite(float(value))
+    o = dl.ClosedLoopObjective()  # J is the stated mix of its parts, arrival included
+    mix = o.image * parts.image_error + o.effort * parts.effort + o.goal * parts.final_error
+    assert float(value) == pytest.approx(float(mix), rel=1e-12) and float(parts.final_error) > 0
     assert np.all(np.isfinite(np.concatenate([np.ravel(x) for x in jax.tree.leaves(g)])))
     w = params.weights
 
@@ -122,6 +125,8 @@ def test_ibvs_trial_gradient_matches_central_differences(setup):
     params = dl.LoopParams(gains=gains)
     (value, parts), g = grad(params, fixed)
     assert not bool(parts.failed)
+    # (gain_ratio: the command is on its speed envelope for these 3 frames, so its
+    # derivative is 0, and AD must say so too)
     for name in ("gain_ratio", "speed_ratio", "acceleration_ratio"):
         x = float(getattr(gains, name))
 

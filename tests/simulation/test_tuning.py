@@ -108,6 +108,12 @@ def test_closed_loop_tuning_configuration_errors():
     with pytest.raises(ValueError, match="methods"):
         ClosedLoopTuning(methods=("lqr",))
     assert ClosedLoopTuning().batch == 2
+    # the arrival term needs trials that reach the largest t_f (4.0 s: 40 frames)
+    assert ClosedLoopTuning().num_frames == 40
+    with pytest.raises(ValueError, match="arrival"):
+        ClosedLoopTuning(num_frames=30)
+    no_goal = ov.simulation.differentiable.ClosedLoopObjective(goal=0.0)
+    assert ClosedLoopTuning(num_frames=30, objective=no_goal).num_frames == 30
 
 
 def test_held_out_table_puts_each_tuned_row_beside_its_default():
