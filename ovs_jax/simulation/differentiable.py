@@ -48,7 +48,7 @@ from ..validation import check_int, check_positive
 from .controllers import IBVSController, MPCController
 from .ideal_loop import first_frame, measure_frame
 from .loop import TrialScene, loop_step, start_loop
-from .sensing import planner_camera
+from .sensing import image_error, planner_camera
 from .types import MPCOptions
 
 __all__ = [
@@ -210,9 +210,7 @@ def closed_loop_objective(
     def frame_cost(loop, _):
         frame = measure_frame(fixed, errors, key, loop.state, loop.index, period)
         seen = frame.truth
-        gap = jnp.where(seen.visible[:, None], jnp.nan_to_num(seen.pixels) - fixed.goal_pixels, 1.0)
-        dist = jnp.where(seen.visible, jnp.sqrt(jnp.sum(gap * gap, -1)), 0.0)
-        image = jnp.sum(dist) / jnp.maximum(seen.count, 1)
+        image = image_error(seen.pixels, fixed.goal_pixels, seen.visible, empty=0.0)
         loop, row = loop_step(loop, frame, ctl, t_f, key, fixed, camera, options)
         du = row.controls - u_rest
         effort = jnp.where(row.flying, jnp.mean(jnp.sum(du * du, -1)), 0.0)
@@ -221,15 +219,13 @@ def closed_loop_objective(
     loop, (image, effort, flying) = jax.lax.scan(
         jax.checkpoint(frame_cost), start_loop(carry0, fixed), None, length=r
     )
-    image_error, mean_effort = jnp.mean(image), jnp.mean(effort)
+    mean_image, mean_effort = jnp.mean(image), jnp.mean(effort)
     final_error = floored_norm(loop.state.position - fixed.goal.position)
     success = (
-        objective.image * image_error
-        + objective.effort * mean_effort
-        + objective.goal * final_error
+        objective.image * mean_image + objective.effort * mean_effort + objective.goal * final_error
     )
     value = jnp.where(loop.failed, jnp.asarray(objective.failure, dtype), success)
     parts = ClosedLoopValue(
-        image_error, mean_effort, loop.failed, loop.failure_time, final_error, jnp.sum(flying)
+        mean_image, mean_effort, loop.failed, loop.failure_time, final_error, jnp.sum(flying)
     )
     return value, parts

@@ -133,13 +133,16 @@ def measured_pixels(
     return truth, pix
 
 
-def image_error(pixels, goal_pixels, mask):
+def image_error(pixels, goal_pixels, mask, empty=jnp.nan):
     """The image error ``mean_{i: mask_i} |u_i - p*_i|`` of pixels ``(M, 2)`` against
-    their goal pixels ``(M, 2)`` over the ``(M,)`` mask: ``()``, NaN when the mask is
-    empty. Pure, jittable."""
+    their goal pixels ``(M, 2)`` over the ``(M,)`` mask: ``()``, ``empty`` (default
+    NaN) when the mask is empty. Pure, jittable and differentiable: the pixels outside
+    the mask (NaN behind the camera) are replaced before the norm, so that they give
+    no NaN to the gradient."""
     count = jnp.sum(mask)
-    dist = jnp.where(mask, jnp.linalg.norm(pixels - goal_pixels, axis=-1), 0.0)
-    return jnp.where(count > 0, jnp.sum(dist) / jnp.maximum(count, 1), jnp.nan)
+    gap = jnp.where(mask[:, None], jnp.nan_to_num(pixels) - goal_pixels, 1.0)
+    dist = jnp.where(mask, jnp.sqrt(jnp.sum(gap * gap, -1)), 0.0)
+    return jnp.where(count > 0, jnp.sum(dist) / jnp.maximum(count, 1), empty)
 
 
 def measure_landmarks(
