@@ -18,7 +18,7 @@ that the forward run is the function whose gradient the implicit rule returns).
   relative error of the best step (the converged solves stop on a tolerance, which
   leaves J noisy at ~1e-9 absolute, and large steps meet J's curvature).
 
-    python benchmarks/closed_loop_gradient.py [--frames 30] [--rounds 5] [--no-fd]
+    python benchmarks/closed_loop_gradient.py [--frames 30] [--rounds 5] [--no-fd] [--goal 100]
 """
 
 from __future__ import annotations
@@ -55,6 +55,12 @@ def main() -> None:
     parser.add_argument("--warm-iterations", type=int, default=None)
     parser.add_argument("--polish", type=int, default=None, help="Newton polishing steps")
     parser.add_argument("--only", nargs="*", default=None, help="parameters to check")
+    parser.add_argument(
+        "--goal",
+        type=float,
+        default=dl.ClosedLoopObjective().goal,
+        help="the objective's arrival weight c_goal [per m]",
+    )
     args = parser.parse_args()
     if hasattr(os, "sched_setaffinity"):
         os.sched_setaffinity(0, {sorted(os.sched_getaffinity(0))[0]})
@@ -85,6 +91,7 @@ def main() -> None:
             method="mpc",
             options=options,
             num_frames=args.frames,
+            objective=dl.ClosedLoopObjective(goal=args.goal),
         )
 
     t0 = time.perf_counter()
@@ -100,7 +107,8 @@ def main() -> None:
     value, parts = fwd(params)
     print(
         f"J = {float(value):.4f} (image {float(parts.image_error):.2f} px, effort "
-        f"{float(parts.effort):.3f}, failed {bool(parts.failed)}, frames {int(parts.flown)})"
+        f"{float(parts.effort):.3f}, final error {float(parts.final_error):.3f} m, c_goal "
+        f"{args.goal:g}, failed {bool(parts.failed)}, frames {int(parts.flown)})"
     )
     times = {"forward": [], "value_and_grad": []}
     for _ in range(args.rounds):
