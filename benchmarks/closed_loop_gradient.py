@@ -15,8 +15,9 @@ that the forward run is the function whose gradient the implicit rule returns).
   the vehicle's mass), the central difference at steps ``h = r |x|``, r ∈ {1e-2,
   1e-3, 1e-4, 1e-5} (a zero weight: second-order one-sided differences at h = 1e-6
   .. 1e-3); the
-  relative error of the best step (the converged solves stop on a tolerance, which
-  leaves J noisy at ~1e-9 absolute, and large steps meet J's curvature).
+  relative error of the best step (J is noisy at ~1e-10 absolute, and large steps
+  meet J's curvature; at the two largest steps the Richardson extrapolation
+  ``(4 D(h/2) − D(h)) / 3`` cancels the curvature term, step "R h").
 
     python benchmarks/closed_loop_gradient.py [--frames 30] [--rounds 5] [--no-fd] [--goal 100]
 """
@@ -43,6 +44,11 @@ from ovs_jax.simulation.types import MPCOptions  # noqa: E402
 
 STEPS = (1e-2, 1e-3, 1e-4, 1e-5)
 ZERO_STEPS = (1e-3, 1e-4, 1e-5, 1e-6)
+RICHARDSON_STEPS = 2
+"""At the two largest steps, also the Richardson extrapolation ``(4 D(h/2) − D(h)) / 3``
+of the O(h²) difference D: it cancels the curvature term, so that a step large
+enough to stand above J's rounding noise (~1e-10 absolute on J ~ 10³) is also
+accurate."""
 
 
 def main() -> None:
@@ -160,21 +166,28 @@ def main() -> None:
     print("parameter              x        dJ/dx (AD)    best FD       rel. error  step")
     worst = 0.0
     for label, (put, x, ad) in checks.items():
-        best = None
-        for r in ZERO_STEPS if x == 0 else STEPS:
-            h = r if x == 0 else r * abs(x)
-            if x == 0:  # second order, one-sided: a weight cannot go below 0
+
+        def difference(h, put=put, x=x):
+            """Central at x, or (a weight cannot go below 0) the second-order one-sided
+            difference at x = 0: both O(h²)."""
+            if x == 0:
                 j1, j2 = float(fwd(put(params, h))[0]), float(fwd(put(params, 2 * h))[0])
-                fd = (-3 * float(value) + 4 * j1 - j2) / (2 * h)
-            else:
-                fd = (float(fwd(put(params, x + h))[0]) - float(fwd(put(params, x - h))[0])) / (
-                    2 * h
-                )
-            err = abs(fd - ad) / max(abs(fd), 1e-12)
-            if best is None or err < best[0]:
-                best = (err, fd, r)
+                return (-3 * float(value) + 4 * j1 - j2) / (2 * h)
+            return (float(fwd(put(params, x + h))[0]) - float(fwd(put(params, x - h))[0])) / (2 * h)
+
+        best = None
+        for k, r in enumerate(ZERO_STEPS if x == 0 else STEPS):
+            h = r if x == 0 else r * abs(x)
+            fd = difference(h)
+            candidates = [(fd, f"{r:g}")]
+            if k < RICHARDSON_STEPS:  # (4 D(h/2) - D(h)) / 3: O(h⁴) at the large steps
+                candidates.append(((4 * difference(h / 2) - fd) / 3, f"R {r:g}"))
+            for value_fd, step in candidates:
+                err = abs(value_fd - ad) / max(abs(value_fd), 1e-12)
+                if best is None or err < best[0]:
+                    best = (err, value_fd, step)
         worst = max(worst, best[0])
-        print(f"{label:18s} {x:10.4g} {ad:13.6g} {best[1]:13.6g} {best[0]:11.2e}  {best[2]:g}")
+        print(f"{label:18s} {x:10.4g} {ad:13.6g} {best[1]:13.6g} {best[0]:11.2e}  {best[2]}")
     print(f"worst relative error: {worst:.2e}")
 
 
