@@ -43,9 +43,9 @@ import jax
 import jax.numpy as jnp
 
 from ..planning.implicit import DIFFERENTIATION_POLISH
-from ..servoing.ibvs import IBVSGains, floored_norm
+from ..servoing.ibvs import floored_norm
 from ..validation import check_int, check_positive
-from .controllers import IBVSController, MPCController
+from .controllers import controller_for
 from .ideal_loop import first_frame, measure_frame
 from .loop import TrialScene, loop_step, start_loop
 from .sensing import image_error, planner_camera
@@ -155,14 +155,15 @@ def rest_controls(vehicle, dtype=jnp.float64) -> jax.Array:
 
 
 def _controller(method: str, params: LoopParams, options: MPCOptions):
-    if method == "mpc":
-        if params.weights is None:
-            raise ValueError("an MPC trial differentiates its weights: LoopParams.weights is None")
-        return MPCController(params.weights, options, params.min_horizon)
+    """The loop's controller of ``method`` (:func:`~ovs_jax.simulation.controllers.controller_for`)
+    flying ``params``: the MPC with its (possibly traced) horizon floor, or IBVS."""
+    if method not in DIFFERENTIABLE_METHODS:
+        raise ValueError(f"method must be one of {DIFFERENTIABLE_METHODS}, got {method!r}")
     if method == "ibvs":
-        gains = IBVSGains() if params.gains is None else params.gains
-        return IBVSController(gains, options)
-    raise ValueError(f"method must be one of {DIFFERENTIABLE_METHODS}, got {method!r}")
+        return controller_for("ibvs", params.gains, options)
+    if params.weights is None:
+        raise ValueError("an MPC trial differentiates its weights: LoopParams.weights is None")
+    return controller_for("mpc", params.weights, options)._replace(min_horizon=params.min_horizon)
 
 
 def closed_loop_objective(

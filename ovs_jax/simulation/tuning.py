@@ -18,6 +18,7 @@ Each returns the best θ it evaluated (by training objective) and its history.
 
 from __future__ import annotations
 
+import dataclasses
 from typing import NamedTuple
 
 import jax
@@ -76,14 +77,9 @@ def loop_params(method: str, theta, weights) -> LoopParams:
     scale = dict(zip(names, jnp.exp(theta), strict=True))
     if method == "ibvs":
         g = IBVSGains()
-        gains = IBVSGains(
-            speed_ratio=g.speed_ratio * scale["speed_ratio"],
-            acceleration_ratio=g.acceleration_ratio * scale["acceleration_ratio"],
-            max_yaw_rate=g.max_yaw_rate * scale["max_yaw_rate"],
-            damping=g.damping,
-            gain_ratio=g.gain_ratio * scale["gain_ratio"],
+        return LoopParams(
+            gains=dataclasses.replace(g, **{n: getattr(g, n) * scale[n] for n in names})
         )
-        return LoopParams(gains=gains)
     control = jnp.asarray(weights.control)
     control = control * jnp.stack([scale["control_torque"]] * 3 + [scale["control_thrust"]])
     changes = dict(
