@@ -75,6 +75,16 @@ def _vehicle(text: str) -> str:
     return text
 
 
+def _non_negative_float(text: str) -> float:
+    try:
+        x = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be a number, got {text!r}") from None
+    if not (math.isfinite(x) and x >= 0):
+        raise argparse.ArgumentTypeError(f"must be finite and >= 0, got {text}")
+    return x
+
+
 def _positive_float(text: str) -> float:
     try:
         x = float(text)
@@ -92,399 +102,353 @@ class _Parser(argparse.ArgumentParser):
         self.exit(2, f"ovs: error: {message} (see '{self.prog} --help')\n")
 
 
-def _clearance_argument(parser) -> None:
-    parser.add_argument(
-        "--clearance",
+_positive = _at_least(1)
+_METHODS = ("ovs", "pbvs", "ibvs")
+
+
+def _opt(flags, help: str, **kwargs) -> tuple:
+    """One option of a table below: ``(flags, add_argument keyword arguments)``."""
+    return ((flags,) if isinstance(flags, str) else tuple(flags)), {**kwargs, "help": help}
+
+
+_EXPERIMENT = (
+    _opt(
+        "--vehicle",
+        "quadrotor (the paper's scenario), car (the street scene) or "
+        "package.module:ClassName: your own flat vehicle and its sweep_scenario() "
+        "(docs/vehicles.md)",
+        type=_vehicle,
+        default="quadrotor",
+    ),
+    _opt(
+        "--fidelity",
+        "rendered: images, OpenCV features, RANSAC PnP; ideal: ground-truth landmark "
+        "projections in jitted batches (default: sweep rendered, study ideal)",
+        choices=("rendered", "ideal"),
+    ),
+    _opt(
+        "--tf",
+        "final times [s] (default the vehicle's: 4.0 3.8 3.6 3.4 3.2 3.0 2.8; track: 6.0 "
+        "5.0 4.0 3.5; car: 8.0 7.0 6.0 5.0 4.0 3.5 3.0)",
         type=_positive_float,
-        default=None,
+        nargs="+",
+    ),
+    _opt(
+        "--methods",
+        "methods to fly (sweep: ovs pbvs; study: ovs pbvs ibvs, tradeoff: ovs; ibvs flies "
+        "the quadrotor in mpc mode)",
+        nargs="+",
+        choices=_METHODS,
+    ),
+    _opt("--seeds", "force-noise seeds per cell (sweep 1, study 32)", type=_positive),
+    _opt(
+        "--tuned",
+        "fly the tuned parameters of FILE (ovs tune --closed-loop's parameters.json; "
+        "quadrotor, ideal fidelity, mpc mode); every flown method must be in it",
+        metavar="FILE",
+    ),
+    _opt(
+        "--clearance",
+        "plan with a hard ground clearance: every plan keeps z(t) >= METRES for all t "
+        "(ovs_jax.planning.MinAltitude; default none: the paper's unconstrained plans)",
+        type=_positive_float,
         metavar="METRES",
-        help="plan with a hard ground clearance: every plan keeps z(t) >= METRES for all "
-        "t (ovs_jax.planning.MinAltitude; default: none, the paper's unconstrained plans)",
-    )
-    parser.add_argument(
+    ),
+    _opt(
         "--control-bounds",
+        "plan within the vehicle's own control limits as hard constraints "
+        "(ovs_jax.planning.constraints.vehicle_control_bounds)",
         action="store_true",
-        help="plan within the vehicle's own control limits as hard constraints "
-        "(ovs_jax.planning.constraints.vehicle_control_bounds: the car's steering angle; "
-        "the quadrotor's thrust range and tilt)",
-    )
+    ),
+    _opt("--out", "output folder (default ./sweep; study: ./study_NAME)"),
+    _opt(
+        "--workers",
+        "worker processes, each on its own core: N or 'auto' (default: one per core for "
+        "rendered trials; 1 for ideal ones and with --rerun)",
+        type=_workers,
+        default="auto",
+    ),
+    _opt("--devices", "ideal fidelity: 1, N or 'all' JAX devices", type=_devices, default=1),
+    _opt(
+        "--batch-size",
+        "ideal fidelity: trials per jitted call (default 32 per device)",
+        type=_positive,
+    ),
+    _opt("--no-progress", "no progress bar", action="store_true"),
+    _opt(
+        "--cores", "pin the process to this many CPU cores (0: all)", type=_at_least(0), default=0
+    ),
+)
+"""The options ``ovs sweep`` and ``ovs study`` share (their parent parser)."""
+
+_SCENE = (
+    _opt("--scene", "scene JSON file (default: the packaged one)"),
+    _opt(
+        "--allow-path",
+        "a folder the scene's textures may also come from (besides the scene file's own "
+        "folder); repeatable",
+        action="append",
+        default=[],
+        metavar="DIR",
+    ),
+)
+
+_DEMO = (
+    _opt("--tf", "final time [s] (default 3.0)", type=_positive_float, default=3.0),
+    _opt("--features", "number of synthetic facade features", type=_positive, default=100),
+    _opt("--rows", "rows of the printed table", type=_positive, default=9),
+    _opt("--seed", "seed of the synthetic features", type=int, default=0),
+)
+
+_RENDER = (
+    _opt(
+        "--position",
+        "body position [m] (default: the goal)",
+        type=float,
+        nargs=3,
+        default=[8.0, 2.0, 2.0],
+        metavar=("X", "Y", "Z"),
+    ),
+    _opt("--yaw", "yaw [deg]", type=float, default=0.0),
+    _opt("--roll", "roll [deg]", type=float, default=0.0),
+    _opt("--pitch", "body pitch [deg]", type=float, default=0.0),
+    _opt("--camera-pitch", "camera mount pitch [deg] (0 front, 90 down)", type=float, default=0.0),
+    _opt("--out", "output PNG (depth written beside it)", default="view.png"),
+)
+
+_TUNE_BOTH = (
+    _opt(
+        "--tf",
+        "training final times [s] (default 3.6 3.2 2.8; closed loop: 4.0 2.8)",
+        type=_positive_float,
+        nargs="+",
+    ),
+    _opt("--lr", "adam learning rate (log-weights)", type=_positive_float, default=0.3),
+)
+
+TUNE_PLANNER_DEFAULTS = dict(
+    budget=6.5, steps=5, features=50, control_points=20, segments=64, seed=0
+)
+"""``ovs tune`` without ``--closed-loop``: the defaults of its own options."""
+_TUNE_PLANNER = (
+    _opt("--budget", "RMS thrust budget [N] (default 6.5)", type=_positive_float),
+    _opt("--steps", "optax adam steps (default 5)", type=_positive),
+    _opt("--thrust-weight", "also tune R_T", action="store_true"),
+    _opt("--features", "number of synthetic facade features (default 50)", type=_positive),
+    _opt("--control-points", "Bézier control points n_k (default 20)", type=_at_least(9)),
+    _opt("--segments", "cost samples N along the plan (default 64)", type=_at_least(2)),
+    _opt("--seed", "seed of the synthetic features (default 0)", type=int),
+)
+
+TUNE_LOOP_DEFAULTS = dict(
+    methods=["ovs", "pbvs", "ibvs"],
+    trials=16,
+    training_seeds=[100],
+    frames=None,
+    workers=1,
+    held_out_seeds=32,
+    out="tuned",
+)
+"""``ovs tune --closed-loop``: the defaults of its own options."""
+_TUNE_LOOP = (
+    _opt(
+        "--closed-loop",
+        "tune OVS, PBVS and IBVS on whole ideal trials with the same trial budget, then "
+        "sweep held-out seeds",
+        action="store_true",
+    ),
+    _opt("--methods", "methods to tune (default ovs pbvs ibvs)", nargs="+"),
+    _opt(
+        "--trials",
+        "trial evaluations per method and tuner, a multiple of tf × training seeds (16)",
+        type=_positive,
+    ),
+    _opt(
+        "--training-seeds", "training seeds, disjoint from the held-out (100)", type=int, nargs="+"
+    ),
+    _opt("--frames", "frames of a training trial (default: to the largest --tf)", type=_positive),
+    _opt("--workers", "processes, methods tuned in parallel (default 1)", type=_positive),
+    _opt("--held-out-seeds", "held-out sweep seeds (default 32; 0: none)", type=int),
+    _opt("--out", "output folder (default tuned)"),
+)
+
+_SWEEP = (
+    _opt(
+        "--mode",
+        "mpc: re-plan at 10 Hz (§III); track: plan once and track (§IV)",
+        choices=("mpc", "track"),
+        default="mpc",
+    ),
+    _opt(
+        "--scenario",
+        "paper: the vehicle's fixed scenario (default); moving: meet a platform carried "
+        "by a car (quadrotor, mpc mode, both fidelities, ovs pbvs ibvs; docs/moving.md)",
+        choices=("paper", "moving"),
+        default="paper",
+    ),
+    _opt(
+        "--speeds",
+        "moving scenario: platform speeds [m/s] (default 0.5 1 2 3)",
+        type=_non_negative_float,
+        nargs="+",
+    ),
+    _opt(
+        "--yaw-rate",
+        "moving scenario: the car's yaw rate [rad/s] (default 0: a straight road)",
+        type=float,
+    ),
+    _opt(
+        "--cluster",
+        "run the trials on a Dask cluster: 'local' (one started here, of --workers "
+        "processes) or a scheduler address (pip install 'ovs_jax[cluster]')",
+        metavar="ADDRESS",
+    ),
+    _opt("--noise", "force noise σ [N] (default 1)", type=float, default=1.0),
+    _opt(
+        "--iterations",
+        "warm re-plans: K real-time iterations (exactly K, branch-free) or 'converge' (to "
+        "the tolerance, at most 10); default: rendered converge, ideal 2",
+        type=_iterations,
+    ),
+    _opt(
+        "--detector",
+        "rendered fidelity: OpenCV keypoints (default sift; orb is faster)",
+        choices=("sift", "orb"),
+    ),
+    _opt(
+        "--max-features",
+        "rendered fidelity: keypoints per image (default 1000; 0: unlimited)",
+        type=_at_least(0),
+    ),
+    _opt("--rerun", "write a Rerun recording", metavar="FILE.rrd"),
+)
+
+_STUDY = (
+    _opt(
+        "name",
+        "noise: pixel noise σ (px); depth: relative depth noise (%%); calibration: focal "
+        "length (%%) and principal point (px) errors; tradeoff: OVS's image weight H",
+        choices=("noise", "depth", "calibration", "tradeoff"),
+    ),
+    _opt(
+        "--levels",
+        "the swept values (noise: σ px, default 0 0.5 1 2 4; depth: %%, default 0 2 5 10; "
+        "tradeoff: H, default 0 1e-4 3e-4 1e-3 3e-3 1e-2 3e-2 1e-1)",
+        type=float,
+        nargs="+",
+    ),
+    _opt(
+        "--focal-errors",
+        "calibration: focal-length errors %%, each with both signs (default 0 2 5 10)",
+        type=float,
+        nargs="+",
+    ),
+    _opt(
+        "--principal-errors",
+        "calibration: principal-point errors px, each with both signs (default 0 5 10)",
+        type=float,
+        nargs="+",
+    ),
+)
+
+_REGENERATE = (
+    _opt(
+        "sets",
+        f"which result sets (default all: {', '.join(RESULT_SETS)})",
+        nargs="*",
+        metavar="SET",
+    ),
+    _opt("--root", "the folder of the result sets (default docs)", default="docs"),
+    _opt("--readme", "the README whose result tables are rewritten", default="README.md"),
+    _opt("--list", "print each set's command and run nothing", action="store_true"),
+)
+
+
+def _add(parser, options) -> argparse.ArgumentParser:
+    """Add the ``options`` (a table of :func:`_opt`) to ``parser`` (or a group); returns it."""
+    for flags, kwargs in options:
+        parser.add_argument(*flags, **kwargs)
+    return parser
+
+
+def _resume_or_overwrite(parser, what: str) -> None:
+    """``--resume`` and ``--overwrite``, which exclude each other."""
+    again = parser.add_mutually_exclusive_group()
+    again.add_argument("--resume", action="store_true", help=f"continue the same {what} in --out")
+    again.add_argument("--overwrite", action="store_true", help=f"replace the {what} in --out")
 
 
 def build_parser() -> argparse.ArgumentParser:
-    """The argument parser of ``ovs``."""
+    """The argument parser of ``ovs``: one subcommand per job (its name in
+    ``args.command``, set with ``set_defaults``); ``sweep`` and ``study`` share their
+    experiment options through a parent parser, ``--resume`` and ``--overwrite``
+    exclude each other."""
     parser = _Parser(
         prog="ovs",
         description="Optimal visual servoing (Sheckells et al., IROS 2016) in JAX: plan, "
         "render, tune and run the paper's speed sweep.",
     )
-    parser.add_argument(
-        "--version", action="version", version=f"ovs {importlib.metadata.version('ovs_jax')}"
-    )
-    parser.add_argument(
-        "--debug", action="store_true", help="show the Python traceback of an error"
-    )
+    version = f"ovs {importlib.metadata.version('ovs_jax')}"
+    parser.add_argument("--version", action="version", version=version)
+    parser.add_argument("--debug", action="store_true", help="show the traceback of an error")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
-    positive = _at_least(1)
-    demo = sub.add_parser("demo", help="plan OVS and PBVS trajectories to a goal and print them")
-    demo.add_argument(
-        "--tf", type=_positive_float, default=3.0, help="final time [s] (default 3.0)"
+
+    def parent(options, resume=False):  # a fresh one per command: parents share actions
+        p = _add(argparse.ArgumentParser(add_help=False), options)
+        if resume:
+            _resume_or_overwrite(p, "run")
+        return p
+
+    def command(name: str, help: str, options=(), parents=()) -> argparse.ArgumentParser:
+        p = _add(sub.add_parser(name, help=help, parents=list(parents)), options)
+        p.set_defaults(command=name)
+        return p
+
+    command("demo", "plan OVS and PBVS trajectories to a goal and print them", _DEMO)
+    command("render", "render the camera view of a pose in the scene", _RENDER, [parent(_SCENE)])
+    tune = command(
+        "tune",
+        "tune weights with optax: the planner's (implicit gradients) or, with "
+        "--closed-loop, OVS, PBVS and IBVS on closed-loop trials",
+        _TUNE_BOTH,
     )
-    demo.add_argument(
-        "--features", type=positive, default=100, help="number of synthetic facade features"
-    )
-    demo.add_argument("--rows", type=positive, default=9, help="rows of the printed table")
-    demo.add_argument("--seed", type=int, default=0, help="seed of the synthetic features")
-    ren = sub.add_parser("render", help="render the camera view of a pose in the scene")
-    ren.add_argument(
-        "--position",
-        type=float,
-        nargs=3,
-        default=[8.0, 2.0, 2.0],
-        metavar=("X", "Y", "Z"),
-        help="body position [m] (default: the goal)",
-    )
-    ren.add_argument("--yaw", type=float, default=0.0, help="yaw [deg]")
-    ren.add_argument("--roll", type=float, default=0.0, help="roll [deg]")
-    ren.add_argument("--pitch", type=float, default=0.0, help="body pitch [deg]")
-    ren.add_argument(
-        "--camera-pitch",
-        type=float,
-        default=0.0,
-        help="camera mount pitch [deg] (0 front, 90 down)",
-    )
-    _scene_options(ren)
-    ren.add_argument("--out", default="view.png", help="output PNG (depth written beside it)")
-    tune = sub.add_parser("tune", help="tune the OVS weights with optax (implicit gradients)")
-    tune.add_argument(
-        "--tf",
-        type=_positive_float,
-        nargs="+",
-        default=None,
-        help="final times of the batch [s] (default 3.6 3.2 2.8; closed loop: 4.0 2.8)",
-    )
-    tune.add_argument("--budget", type=_positive_float, default=6.5, help="RMS thrust budget [N]")
-    tune.add_argument("--steps", type=positive, default=5, help="optax adam steps")
-    tune.add_argument(
-        "--lr", type=_positive_float, default=0.3, help="adam learning rate (log-weights)"
-    )
-    tune.add_argument("--thrust-weight", action="store_true", help="also tune R_T")
-    tune.add_argument(
-        "--features", type=positive, default=50, help="number of synthetic facade features"
-    )
-    tune.add_argument(
-        "--control-points", type=_at_least(9), default=20, help="Bézier control points n_k"
-    )
-    tune.add_argument(
-        "--segments", type=_at_least(2), default=64, help="cost samples N along the plan"
-    )
-    tune.add_argument("--seed", type=int, default=0, help="seed of the synthetic features")
-    loop = tune.add_argument_group(
-        "closed loop",
-        "--closed-loop: tune OVS, PBVS and IBVS on whole ideal trials (--tf: training "
-        "final times) with the same trial budget, then sweep held-out seeds",
-    )
-    loop.add_argument("--closed-loop", action="store_true", help="tune on closed-loop trials")
-    loop.add_argument(
-        "--methods", nargs="+", default=["ovs", "pbvs", "ibvs"], help="methods to tune"
-    )
-    loop.add_argument(
-        "--trials",
-        type=positive,
-        default=16,
-        help="trial evaluations per method and tuner (a multiple of tf × training seeds)",
-    )
-    loop.add_argument(
-        "--training-seeds",
-        type=int,
-        nargs="+",
-        default=[100],
-        help="training seeds (disjoint from the held-out 0..N-1)",
-    )
-    loop.add_argument(
-        "--frames",
-        type=positive,
-        default=None,
-        help="frames of a training trial (default: enough to reach the largest --tf)",
-    )
-    loop.add_argument(
-        "--workers", type=positive, default=1, help="processes (methods tuned in parallel)"
-    )
-    loop.add_argument(
-        "--held-out-seeds", type=int, default=32, help="held-out sweep seeds (0: none)"
-    )
-    loop.add_argument("--out", default="tuned", help="output folder (closed loop)")
-    loop.add_argument(
-        "--overwrite", action="store_true", help="replace an existing parameters.json"
-    )
-    loop.add_argument(
-        "--resume",
-        action="store_true",
-        help="keep the methods an existing parameters.json (same settings) holds",
-    )
-    sw = sub.add_parser(
+    _add(tune.add_argument_group("the planner's weights (without --closed-loop)"), _TUNE_PLANNER)
+    loop = _add(tune.add_argument_group("closed loop (--closed-loop)"), _TUNE_LOOP)
+    _resume_or_overwrite(loop, "tuning")
+    sweep = command(
         "sweep",
-        help="closed-loop OVS vs PBVS over speeds (paper Tables I–II; III with --mode track)",
+        "closed-loop OVS vs PBVS over speeds (paper Tables I–II; III with --mode track; "
+        "--scenario moving: meet a moving platform)",
+        _SWEEP,
+        [parent(_EXPERIMENT, resume=True), parent(_SCENE)],
     )
-    sw.add_argument(
-        "--tuned",
-        default=None,
-        metavar="FILE",
-        help="fly the methods' tuned parameters of FILE (ovs tune --closed-loop's "
-        "parameters.json; ideal fidelity) instead of the defaults",
-    )
-    sw.add_argument(
-        "--vehicle",
-        type=_vehicle,
-        default="quadrotor",
-        help="quadrotor: the paper's scenario; car: the kinematic car in the street scene "
-        "(its own speeds, 1.0-2.75 m/s); package.module:ClassName: your own flat vehicle "
-        "and its sweep_scenario() (docs/vehicles.md) (default quadrotor)",
-    )
-    sw.add_argument(
-        "--fidelity",
-        choices=("rendered", "ideal"),
-        default="rendered",
-        help="rendered: images, OpenCV features, RANSAC PnP (the paper's setup); ideal: "
-        "ground-truth landmark projections, all trials in jitted batches (default rendered)",
-    )
-    sw.add_argument(
-        "--mode", choices=("mpc", "track"), default="mpc", help="mpc: §III; track: plan once, §IV"
-    )
-    sw.add_argument(
-        "--scenario",
-        choices=("paper", "moving"),
-        default="paper",
-        help="paper: the vehicle's fixed scenario (default); moving: meet a platform carried "
-        "by a car at --speeds (quadrotor, ideal fidelity, ovs and pbvs)",
-    )
-    sw.add_argument(
-        "--speeds",
-        type=_positive_float,
-        nargs="+",
-        default=None,
-        help="moving scenario: platform speeds [m/s] (default 0.5 1 2 3)",
-    )
-    sw.add_argument(
-        "--yaw-rate",
-        type=float,
-        default=0.0,
-        help="moving scenario: the car's yaw rate [rad/s] (default 0: a straight road)",
-    )
-    sw.add_argument(
-        "--tf",
-        type=_positive_float,
-        nargs="+",
-        default=None,
-        help="final times [s] (default: 4.0 3.8 3.6 3.4 3.2 3.0 2.8; track: 6.0 5.0 4.0 3.5; "
-        "car: 8.0 7.0 6.0 5.0 4.0 3.5 3.0)",
-    )
-    sw.add_argument(
-        "--methods",
-        nargs="+",
-        choices=("ovs", "pbvs", "ibvs"),
-        default=["ovs", "pbvs"],
-        help="which methods to fly (default ovs pbvs; ibvs: the image-based baseline, "
-        "quadrotor and mpc mode only)",
-    )
-    sw.add_argument("--seeds", type=positive, default=1, help="force-noise seeds per cell")
-    sw.add_argument("--out", default="sweep", help="output folder (default ./sweep)")
-    sw.add_argument("--resume", action="store_true", help="continue the sweep in --out")
-    sw.add_argument(
-        "--overwrite", action="store_true", help="replace the sweep in --out (its results.json)"
-    )
-    sw.add_argument(
-        "--workers",
-        type=_workers,
-        default="auto",
-        help="worker processes, each on its own core: N, or 'auto' (default: one per core "
-        "for rendered trials; 1 for ideal ones, which are jitted batches or cheap, and "
-        "with --rerun, whose camera views are logged in this process)",
-    )
-    sw.add_argument(
-        "--cluster",
-        default=None,
-        metavar="ADDRESS",
-        help="run the trials on a Dask cluster: 'local' (one started here, of --workers "
-        "processes) or a scheduler address such as tcp://host:8786 (pip install "
-        "'ovs_jax[cluster]')",
-    )
-    sw.add_argument("--noise", type=float, default=1.0, help="force noise σ [N] (default 1)")
-    _clearance_argument(sw)
-    sw.add_argument(
-        "--iterations",
-        type=_iterations,
-        default=None,
-        help="warm re-plans: K real-time iterations (exactly K, branch-free) or 'converge' "
-        "(to the tolerance, at most 10); default: the fidelity's (rendered: converge; "
-        "ideal: 2)",
-    )
-    sw.add_argument(
-        "--detector",
-        choices=("sift", "orb"),
-        default="sift",
-        help="rendered fidelity: OpenCV keypoints (default sift; orb is faster)",
-    )
-    sw.add_argument(
-        "--max-features",
-        type=_at_least(0),
-        default=1000,
-        help="keypoints per image (0: unlimited)",
-    )
-    sw.add_argument(
-        "--devices",
-        type=_devices,
-        default=1,
-        help="ideal fidelity: 1, N or 'all' JAX devices",
-    )
-    sw.add_argument(
-        "--batch-size",
-        type=positive,
-        default=None,
-        help="ideal fidelity: trials per jitted call (default 32 per device)",
-    )
-    _scene_options(sw)
-    sw.add_argument("--rerun", default=None, metavar="FILE.rrd", help="write a Rerun recording")
-    sw.add_argument("--no-progress", action="store_true", help="no progress bar")
-    sw.add_argument(
-        "--cores",
-        type=_at_least(0),
-        default=0,
-        help="pin the process to this many CPU cores (0: all; 1 is faster for the "
-        "rendered loop's small per-frame programs on 2-core machines)",
-    )
-    st = sub.add_parser(
+    sweep.set_defaults(seeds=1, fidelity="rendered")
+    study = command(
         "study",
-        help="Monte Carlo studies: pixel noise, depth noise, calibration error, the "
-        "effort-visibility trade-off (OVS, PBVS and IBVS over speeds)",
+        "Monte Carlo studies over speeds: pixel noise, depth noise, calibration error, "
+        "the effort-visibility trade-off (OVS, PBVS and IBVS)",
+        _STUDY,
+        [parent(_EXPERIMENT, resume=True)],
     )
-    st.add_argument(
-        "--tuned",
-        default=None,
-        metavar="FILE",
-        help="fly the methods' tuned parameters of FILE (ovs tune --closed-loop's "
-        "parameters.json; ideal fidelity) instead of the defaults",
-    )
-    st.add_argument(
-        "name",
-        choices=("noise", "depth", "calibration", "tradeoff"),
-        help="noise: pixel noise σ (px); depth: relative depth noise (%%); calibration: "
-        "focal length (%%) and principal point (px) errors; tradeoff: OVS's image weight H",
-    )
-    st.add_argument(
-        "--levels",
-        type=float,
-        nargs="+",
-        default=None,
-        help="the swept values (noise: σ px, default 0 0.5 1 2 4; depth: %%, default 0 2 5 "
-        "10; tradeoff: H, default 0 1e-4 3e-4 1e-3 3e-3 1e-2 3e-2 1e-1)",
-    )
-    st.add_argument(
-        "--focal-errors",
-        type=float,
-        nargs="+",
-        default=None,
-        help="calibration: focal-length errors %%, each with both signs (default 0 2 5 10)",
-    )
-    st.add_argument(
-        "--principal-errors",
-        type=float,
-        nargs="+",
-        default=None,
-        help="calibration: principal-point errors px, each with both signs (default 0 5 10)",
-    )
-    st.add_argument("--seeds", type=positive, default=32, help="seeds per cell (default 32)")
-    _clearance_argument(st)
-    st.add_argument(
-        "--tf",
-        type=_positive_float,
-        nargs="+",
-        default=None,
-        help="final times [s] (default the paper's 4.0 3.8 3.6 3.4 3.2 3.0 2.8)",
-    )
-    st.add_argument(
-        "--methods",
-        nargs="+",
-        choices=("ovs", "pbvs", "ibvs"),
-        default=None,
-        help="default ovs pbvs ibvs (tradeoff: ovs)",
-    )
-    st.add_argument(
-        "--fidelity",
-        choices=("rendered", "ideal"),
-        default="ideal",
-        help="ideal (default): jitted batches; rendered: images and OpenCV (spot checks)",
-    )
-    st.add_argument(
-        "--vehicle",
-        type=_vehicle,
-        default="quadrotor",
-        help="quadrotor (default), car or package.module:ClassName (as for ovs sweep; IBVS "
-        "flies the quadrotor only)",
-    )
-    st.add_argument("--out", default=None, help="output folder (default ./study_NAME)")
-    st.add_argument("--resume", action="store_true", help="continue the study in --out")
-    st.add_argument("--overwrite", action="store_true", help="run the study in --out again")
-    st.add_argument(
-        "--batch-size",
-        type=positive,
-        default=None,
-        help="ideal fidelity: trials per jitted call (default 32 per device)",
-    )
-    st.add_argument(
-        "--workers",
-        type=_workers,
-        default="auto",
-        help="worker processes (default: one per core for rendered trials, 1 for ideal)",
-    )
-    st.add_argument(
-        "--devices", type=_devices, default=1, help="ideal fidelity: 1, N or 'all' JAX devices"
-    )
-    st.add_argument("--no-progress", action="store_true", help="no progress bar")
-    st.add_argument(
-        "--cores",
-        type=_at_least(0),
-        default=0,
-        help="pin the process to this many CPU cores (0: all)",
-    )
-    reg = sub.add_parser(
+    study.set_defaults(seeds=32, fidelity="ideal")
+    reg = command(
         "regenerate",
-        help="run again the commands of the result folders the repository commits "
-        "(docs/sweep, docs/sweep_track, docs/sweep_car*, docs/studies/*) and rewrite the "
-        "README's headline table from docs/sweep",
+        "run again the commands of the result folders the repository commits (docs/...) "
+        "and rewrite the README's result tables from them",
+        _REGENERATE,
     )
-    reg.add_argument(
-        "sets",
-        nargs="*",
-        metavar="SET",
-        help=f"which result sets (default all: {', '.join(RESULT_SETS)})",
-    )
-    reg.add_argument("--root", default="docs", help="the folder of the result sets (default docs)")
-    reg.add_argument(
-        "--readme", default="README.md", help="the README whose headline table is rewritten"
-    )
-    reg.add_argument("--list", action="store_true", help="print each set's command and run nothing")
     reg.set_defaults(parser=parser)  # each set's command is parsed by this parser
     return parser
-
-
-def _scene_options(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--scene", default=None, help="scene JSON file (default: the packaged one)")
-    parser.add_argument(
-        "--allow-path",
-        action="append",
-        default=[],
-        metavar="DIR",
-        help="a folder the scene's textures may also come from (besides the scene "
-        "file's own folder); repeatable",
-    )
 
 
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the ``ovs`` console script.
 
-    Returns the exit status: 0 on success, 2 on bad input (one ``ovs: error: ...``
-    line on stderr; ``--debug`` shows the traceback instead), 130 after Ctrl-C
-    (SIGINT; finished sweep trials are on disk, ``--resume`` continues).
+    Returns the exit status: 0 on success, 1 when trials raised (each error's line on
+    stderr, ``ovs: trial failed: ...``; the trials that ran are written), 2 on bad
+    input (one ``ovs: error: ...`` line on stderr; ``--debug`` shows the traceback
+    instead), 130 after Ctrl-C (SIGINT; finished sweep trials are on disk,
+    ``--resume`` continues).
     """
     args = build_parser().parse_args(argv)
     note = "interrupted (finished sweep trials are on disk; --resume continues)"
@@ -498,6 +462,13 @@ def main(argv: list[str] | None = None) -> int:
         jax.config.update("jax_enable_x64", True)
         try:
             return int(commands.COMMANDS[args.command](args))
+        except commands.TrialsRaised as exc:
+            if args.debug:
+                raise
+            for line in exc.lines():
+                print(f"ovs: trial failed: {line}", file=sys.stderr)
+            print(f"ovs: error: {' '.join(str(exc).split(';')[0].split())}", file=sys.stderr)
+            return 1
         except commands.USER_ERRORS as exc:
             if args.debug:
                 raise

@@ -8,6 +8,7 @@ An edge module: it calls the library and prints; every command runs in float64
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import math
 import os
 import sys
@@ -16,24 +17,22 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from .experiments.closed_loop import ClosedLoopTuning, run_closed_loop_tuning
+from .cli import TUNE_LOOP_DEFAULTS, TUNE_PLANNER_DEFAULTS
+from .experiments.closed_loop import ClosedLoopTuning, run_closed_loop_tuning, tuning_settings
 from .experiments.committed import CLEARANCE, HEADLINE, RESULT_SETS
 from .experiments.committed import command as committed_command
 from .experiments.figures import format_table, readme_with_headline
-from .experiments.moving_sweep import (
-    MOVING_SPEEDS,
-    MovingSweepConfig,
-    moving_table,
-    run_moving_sweep,
-)
+from .experiments.moving_sweep import MOVING_SPEEDS, moving_loop_options, moving_table
 from .experiments.problems import facade_problem
 from .experiments.recording import SweepRecorder
-from .experiments.studies import run_study, study_methods
+from .experiments.results import TrialsRaised
+from .experiments.studies import plan_study, run_study_plan, study_methods
 from .experiments.sweep import (
     TRACK_FINAL_TIMES,
     SweepConfig,
     default_final_times,
     run_sweep,
+    sweep_settings,
     with_image_weight,
 )
 from .geometry.camera import Camera
@@ -50,6 +49,9 @@ from .world.scene import load_scene
 __all__ = [
     "COMMANDS",
     "USER_ERRORS",
+    "Plan",
+    "TrialsRaised",
+    "plan",
     "demo",
     "regenerate",
     "render_view",
@@ -144,30 +146,204 @@ def render_view(args: argparse.Namespace) -> int:
     return 0
 
 
+@dataclasses.dataclass(frozen=True)
+class Plan:
+    """What a command will run, validated before any work (:func:`plan`).
+
+    Attributes:
+      kind: the result set it writes (:data:`~ovs_jax.experiments.folders.KINDS`).
+      out: its output folder.
+      settings: what its results depend on, as ``results.json`` records them.
+      execution: how it runs (workers, devices, cores, ...), recorded beside them.
+      config: the validated configuration
+        (:class:`~ovs_jax.experiments.SweepConfig`, a study's
+        :class:`~ovs_jax.experiments.studies.StudyPlan`, a
+        :class:`~ovs_jax.experiments.closed_loop.ClosedLoopTuning`).
+    """
+
+    kind: str
+    out: str
+    settings: dict
+    execution: dict
+    config: object
+
+
+def _given(args, names) -> list[str]:
+    """The options of ``names`` (dests) that the command line set (not None/False)."""
+    return [
+        "--" + n.replace("_", "-") for n in names if getattr(args, n, None) not in (None, False)
+    ]
+
+
+def _refuse(given: list[str], why: str) -> None:
+    if given:
+        raise ValueError(f"{', '.join(given)}: {why}")
+
+
+def plan(args: argparse.Namespace) -> Plan:
+    """The :class:`Plan` of ``ovs sweep``, ``ovs study`` or ``ovs tune --closed-loop``:
+    every option either applied (and so in the plan's settings or execution) or
+    refused here, before any trial, with a one-line ``ValueError`` naming it."""
+    if args.command == "sweep":
+        return _sweep_plan(args)
+    if args.command == "study":
+        return _study_plan(args)
+    if args.command == "tune" and args.closed_loop:
+        return _tuning_plan(args)
+    raise ValueError(f"ovs {args.command} writes no result set")
+
+
+def _execution(args, num_trials: int) -> dict:
+    return {
+        "workers": _sweep_workers(args, num_trials),
+        "cores": args.cores,
+        "progress": not args.no_progress,
+        **({"rerun": args.rerun} if getattr(args, "rerun", None) else {}),
+    }
+
+
+def _sweep_plan(args) -> Plan:
+    moving = args.scenario == "moving"
+    if args.fidelity == "ideal":
+        _refuse(_given(args, ["detector", "max_features"]), "rendered-fidelity options")
+    if args.mode == "track":
+        _refuse(_given(args, ["iterations"]), "track mode plans once (no warm re-plans)")
+    if moving:
+        scenario_options = dict(speeds=args.speeds, yaw_rate=args.yaw_rate or 0.0)
+        changes = {"force_noise_std": args.noise, **_constraint_changes(args)}
+        if args.iterations is not None:
+            it = args.iterations
+            changes["realtime_iterations"] = None if it == "converge" else it
+        options = moving_loop_options(**changes)
+        tfs = args.tf
+    else:
+        _refuse(_given(args, ["speeds", "yaw_rate"]), "belong to --scenario moving")
+        scenario_options = {}
+        options = _loop_options(args)
+        if args.tf:
+            tfs = args.tf
+        elif args.vehicle == "quadrotor" and args.mode == "track":
+            tfs = TRACK_FINAL_TIMES
+        else:
+            tfs = default_final_times(args.vehicle)
+    methods = tuple(args.methods or ("ovs", "pbvs"))
+    num_trials = (len(tfs) if tfs else len(args.speeds or MOVING_SPEEDS)) * len(methods)
+    workers = _sweep_workers(args, num_trials * args.seeds)
+    config = SweepConfig(
+        vehicle=args.vehicle,
+        fidelity=args.fidelity,
+        mode=args.mode,
+        final_times=None if tfs is None else tuple(tfs),
+        methods=methods,
+        seeds=args.seeds,
+        scene=args.scene,
+        detector=args.detector or "sift",
+        max_features=_max_features(args.max_features),
+        options=options,
+        devices=args.devices,
+        batch_size=args.batch_size,
+        allow_paths=tuple(args.allow_path),
+        workers=1 if moving and args.workers == "auto" else workers,
+        cluster=args.cluster,
+        tuned=args.tuned,
+        scenario=args.scenario,
+        **scenario_options,
+    )
+    kind = "moving-sweep" if moving else "sweep"
+    execution = {**_execution(args, num_trials * args.seeds), **config.execution()}
+    return Plan(kind, args.out or "sweep", sweep_settings(config), execution, config)
+
+
+def _max_features(value):
+    """``--max-features``: None (the default 1000), 0 (unlimited: None) or a count."""
+    if value is None:
+        return 1000
+    return None if value == 0 else value
+
+
+def _study_plan(args) -> Plan:
+    tfs = tuple(args.tf) if args.tf else default_final_times(args.vehicle)
+    methods = None if args.methods is None else tuple(args.methods)
+    num_trials = len(tfs) * len(study_methods(args.name, methods, args.vehicle)) * args.seeds
+    changes = _constraint_changes(args)  # without them the study keeps its defaults
+    workers = _sweep_workers(args, num_trials)
+    study = plan_study(
+        args.name,
+        seeds=args.seeds,
+        final_times=tfs,
+        vehicle=args.vehicle,
+        fidelity=args.fidelity,
+        methods=methods,
+        values=args.levels,
+        focal_errors=args.focal_errors,
+        principal_errors=args.principal_errors,
+        batch_size=args.batch_size,
+        devices=args.devices,
+        workers=workers,
+        tuned=args.tuned,
+        **({"options": MPCOptions.for_fidelity(args.fidelity, **changes)} if changes else {}),
+    )
+    execution = {**_execution(args, num_trials), **study.configs[0].execution()}
+    return Plan("study", args.out or f"study_{args.name}", study.settings, execution, study)
+
+
+def _tuning_plan(args) -> Plan:
+    _refuse(
+        _given(args, ["budget", "steps", "thrust_weight", "features", "control_points",
+                      "segments", "seed"]),
+        "options of the planner's tuning (ovs tune without --closed-loop)",
+    )  # fmt: skip
+    v = {
+        k: d if getattr(args, k) is None else getattr(args, k)
+        for k, d in TUNE_LOOP_DEFAULTS.items()
+    }
+    config = ClosedLoopTuning(
+        methods=tuple(v["methods"]),
+        **({} if args.tf is None else {"final_times": tuple(args.tf)}),
+        seeds=tuple(v["training_seeds"]),
+        budget=v["trials"],
+        num_frames=v["frames"],
+        learning_rate=args.lr,
+        held_out_seeds=v["held_out_seeds"],
+        workers=v["workers"],
+    )
+    settings = {**tuning_settings(config), "methods": list(config.methods)}
+    execution = {"workers": config.workers, "held_out_seeds": config.held_out_seeds}
+    return Plan("tuning", v["out"], settings, execution, config)
+
+
 def tune(args: argparse.Namespace) -> int:
     """``ovs tune``: tune the OVS weights with optax through the implicit gradients;
     with ``--closed-loop``, tune OVS, PBVS and IBVS on closed-loop trials
     (:func:`tune_closed_loop`)."""
     if args.closed_loop:
         return tune_closed_loop(args)
-    problem = facade_problem(args.features, args.seed)
-    m = args.features
+    given = _given(
+        args, ["methods", "trials", "training_seeds", "frames", "workers", "held_out_seeds",
+               "out", "overwrite", "resume"],
+    )  # fmt: skip
+    _refuse(given, "options of the closed-loop tuning (ovs tune --closed-loop)")
+    v = {
+        k: d if getattr(args, k) is None else getattr(args, k)
+        for k, d in TUNE_PLANNER_DEFAULTS.items()
+    }
+    problem = facade_problem(v["features"], v["seed"])
     tf = args.tf or [3.6, 3.2, 2.8]
     print(
         f"tuning H{' and R_T' if args.thrust_weight else ''} on t_f = {tf} s, "
-        f"{m} synthetic facade features, RMS thrust budget {args.budget} N, "
-        f"{args.steps} optax adam steps (lr {args.lr})"
+        f"{v['features']} synthetic facade features, RMS thrust budget {v['budget']} N, "
+        f"{v['steps']} optax adam steps (lr {args.lr})"
     )
     print("(the first step compiles the solve and its gradient: minutes)", file=sys.stderr)
     res = tune_weights(
         *problem.arguments()[:5],
         np.asarray(tf, float),
-        thrust_budget=args.budget,
-        steps=args.steps,
+        thrust_budget=v["budget"],
+        steps=v["steps"],
         learning_rate=args.lr,
         tune_thrust_weight=args.thrust_weight,
-        num_control_points=args.control_points,
-        num_segments=args.segments,
+        num_control_points=v["control_points"],
+        num_segments=v["segments"],
     )
     print("step  objective  max err[px]  worst RMS T[N]        H       R_T")
     for i, h in enumerate(res.history):
@@ -188,110 +364,52 @@ def tune(args: argparse.Namespace) -> int:
 
 def tune_closed_loop(args: argparse.Namespace) -> int:
     """``ovs tune --closed-loop``:
-    :func:`~ovs_jax.experiments.closed_loop.run_closed_loop_tuning`."""
-    config = ClosedLoopTuning(
-        methods=tuple(args.methods),
-        **({} if args.tf is None else {"final_times": tuple(args.tf)}),
-        seeds=tuple(args.training_seeds),
-        budget=args.trials,
-        num_frames=args.frames,
-        learning_rate=args.lr,
-        held_out_seeds=args.held_out_seeds,
-        workers=args.workers,
-    )
+    :func:`~ovs_jax.experiments.closed_loop.run_closed_loop_tuning` (its output folder
+    claimed before any work)."""
+    p = plan(args)
+    config = p.config
     print(
         f"closed-loop tuning of {', '.join(config.methods)}: {config.batch} training trials "
         f"(t_f {list(config.final_times)} s × seeds {list(config.seeds)}), {config.budget} "
         f"trial evaluations per method and tuner; held-out seeds 0..{config.held_out_seeds - 1}"
     )
-    if (Path(args.out) / "parameters.json").exists() and not (args.overwrite or args.resume):
-        raise ValueError(
-            f"{args.out}/parameters.json exists: pass --overwrite to replace it or --resume"
-        )
     print("(each method compiles its trial and its gradient first: minutes)", file=sys.stderr)
-    run_closed_loop_tuning(config, args.out, resume=args.resume)
-    print(f"wrote {Path(args.out) / 'parameters.json'}")
+    run_closed_loop_tuning(config, p.out, resume=args.resume, overwrite=args.overwrite)
+    print(f"wrote {Path(p.out) / 'parameters.json'}")
     if config.held_out_seeds:
-        print((Path(args.out) / "table.md").read_text())
-    return 0
-
-
-def moving_methods(methods) -> tuple:
-    """The moving sweep's methods for ``--methods``: ``ovs`` flies OVS with the
-    scenario's tuned H and with the paper's."""
-    out = []
-    for m in methods:
-        out += ["ovs", "ovs_paper"] if m == "ovs" else [m]
-    return tuple(out)
-
-
-def moving_sweep(args: argparse.Namespace) -> int:
-    """``ovs sweep --scenario moving``: the moving-target sweep
-    (:func:`~ovs_jax.experiments.moving_sweep.run_moving_sweep`)."""
-    if args.vehicle != "quadrotor" or args.mode != "mpc":
-        raise ValueError("the moving scenario runs the quadrotor with --mode mpc")
-    config = MovingSweepConfig(
-        speeds=tuple(args.speeds) if args.speeds else MOVING_SPEEDS,
-        yaw_rate=args.yaw_rate,
-        methods=moving_methods(args.methods),
-        seeds=args.seeds,
-        fidelity=args.fidelity,
-    )
-    enable_compilation_cache()
-    rows = run_moving_sweep(config, args.out, progress=not args.no_progress, rerun=args.rerun)
-    print(moving_table(rows, config))
+        print((Path(p.out) / "table.md").read_text())
     return 0
 
 
 def sweep(args: argparse.Namespace) -> int:
-    """``ovs sweep``: the closed-loop speed sweep (:func:`ovs_jax.run_sweep`)."""
+    """``ovs sweep``: the closed-loop speed sweep (:func:`ovs_jax.run_sweep`), the
+    moving platform's with ``--scenario moving``; validated first (:func:`plan`)."""
+    p = plan(args)
+    config = p.config
     _pin_cores(args)
-    if args.scenario == "moving":
-        if args.tuned:
-            raise ValueError("--tuned flies the static scenario's sweep, not --scenario moving")
-        return moving_sweep(args)
-    if args.speeds or args.yaw_rate:
-        raise ValueError("--speeds and --yaw-rate belong to --scenario moving")
-    if args.tf:
-        tfs = args.tf
-    elif args.vehicle == "quadrotor" and args.mode == "track":
-        tfs = TRACK_FINAL_TIMES
-    else:
-        tfs = default_final_times(args.vehicle)
     enable_compilation_cache()  # workers and later runs load what this one compiles
-    config = SweepConfig(
-        vehicle=args.vehicle,
-        fidelity=args.fidelity,
-        mode=args.mode,
-        final_times=tuple(tfs),
-        methods=tuple(args.methods),
-        seeds=args.seeds,
-        scene=args.scene,
-        detector=args.detector,
-        max_features=None if args.max_features == 0 else args.max_features,
-        options=_loop_options(args),
-        devices=args.devices,
-        batch_size=args.batch_size,
-        allow_paths=tuple(args.allow_path),
-        workers=_sweep_workers(args, len(tfs) * len(args.methods) * args.seeds),
-        cluster=args.cluster,
-        tuned=args.tuned,
-    )
     recorder = None
     if args.rerun:
-        recorder = SweepRecorder(args.rerun)
-    rows = run_sweep(
-        config,
-        args.out,
-        resume=args.resume,
-        overwrite=args.overwrite,
-        progress=not args.no_progress,
-        recorder=recorder,
-    )
-    if recorder is not None:
-        recorder.close()
-    print(format_table(rows, config.mode))
-    print(f"wrote {args.out}/results.json, table.md, image_error.png, trajectories.png")
+        recorder = args.rerun if config.scenario == "moving" else SweepRecorder(args.rerun)
+    try:
+        rows = run_sweep(
+            config,
+            p.out,
+            resume=args.resume,
+            overwrite=args.overwrite,
+            progress=not args.no_progress,
+            recorder=recorder,
+            execution=p.execution,
+        )
+    finally:
+        if isinstance(recorder, SweepRecorder):
+            recorder.close()
+    if config.scenario == "moving":
+        print(moving_table(rows, config.moving_config()))
+        print(f"wrote {p.out}/results.json, table.md, paths.png")
+    else:
+        print(format_table(rows, config.mode))
+        print(f"wrote {p.out}/results.json, table.md, image_error.png, trajectories.png")
     if args.rerun:
         print(f"wrote {args.rerun} (open it with: rerun {args.rerun})")
     return 0
@@ -335,36 +453,21 @@ def _constraint_changes(args) -> dict:
 
 
 def study(args: argparse.Namespace) -> int:
-    """``ovs study NAME``: a Monte Carlo study (:func:`ovs_jax.experiments.run_study`)."""
+    """``ovs study NAME``: a Monte Carlo study (:func:`ovs_jax.experiments.run_study`),
+    validated first (:func:`plan`)."""
+    p = plan(args)
     _pin_cores(args)
     enable_compilation_cache()
-    tfs = tuple(args.tf) if args.tf else default_final_times(args.vehicle)
-    methods = None if args.methods is None else tuple(args.methods)
-    num_trials = len(tfs) * len(study_methods(args.name, methods, args.vehicle)) * args.seeds
-    out = args.out or f"study_{args.name}"
-    changes = _constraint_changes(args)  # without them the study keeps its defaults
-    rows = run_study(
-        args.name,
-        out,
-        seeds=args.seeds,
-        final_times=tfs,
-        vehicle=args.vehicle,
-        fidelity=args.fidelity,
-        methods=methods,
-        values=args.levels,
-        focal_errors=args.focal_errors,
-        principal_errors=args.principal_errors,
+    rows = run_study_plan(
+        p.config,
+        p.out,
         resume=args.resume,
         overwrite=args.overwrite,
         progress=not args.no_progress,
-        batch_size=args.batch_size,
-        devices=args.devices,
-        workers=_sweep_workers(args, num_trials),
-        tuned=args.tuned,
-        **({"options": MPCOptions.for_fidelity(args.fidelity, **changes)} if changes else {}),
+        execution=p.execution,
     )
     print(
-        f"{len(rows)} trials; wrote {out}/results.json, table.md, success_rate.png, "
+        f"{len(rows)} trials; wrote {p.out}/results.json, table.md, success_rate.png, "
         "image_error.png"
         + (", pareto_thrust.png, pareto_torque.png" if args.name == "tradeoff" else "")
     )

@@ -42,6 +42,7 @@ from ..simulation.types import MPCOptions, check_trial_inputs
 from ..validation import check_int
 from ..vehicles.quadrotor.weights import Weights
 from .dispatch import run_tasks
+from .folders import claim_result_folder
 from .parameters import parameters_from_dict, parameters_to_dict, save_parameters
 from .scenarios import PAPER_FINAL_TIMES, with_image_weight
 from .sweep import SweepConfig, run_sweep, sweep_inputs
@@ -53,6 +54,7 @@ __all__ = [
     "run_closed_loop_tuning",
     "sweep_scene",
     "tune_method",
+    "tuning_settings",
 ]
 
 TUNERS = ("gradient", "search")
@@ -215,10 +217,11 @@ def tune_method(config: ClosedLoopTuning, method: str) -> tuple[str, dict, dict]
     return method, parameters_to_dict({method: tuned})[method], summary
 
 
-def _settings(config: ClosedLoopTuning) -> dict:
+def tuning_settings(config: ClosedLoopTuning) -> dict:
     """What every method's tuning depends on besides the method (a resumed
     ``parameters.json`` must have been written with the same)."""
     return dict(
+        vehicle="quadrotor",
         objective=dataclasses.asdict(config.objective),
         budget=config.budget,
         training_final_times=list(config.final_times),
@@ -234,14 +237,20 @@ def _resumed(config: ClosedLoopTuning, path: Path) -> tuple[dict, dict]:
     """The methods of ``config`` already tuned in ``path`` (values, summaries)."""
     doc = json.loads(path.read_text())
     summary = doc.get("tuning", {})
-    if {k: summary.get(k) for k in _settings(config)} != json.loads(json.dumps(_settings(config))):
+    expected = json.loads(json.dumps(tuning_settings(config)))
+    if {k: summary.get(k) for k in expected} != expected:
         raise ValueError(f"{path} was tuned with other settings: cannot resume it")
     done = [m for m in config.methods if m in doc.get("methods", {})]
     return {m: doc["methods"][m] for m in done}, {m: summary["methods"][m] for m in done}
 
 
 def run_closed_loop_tuning(
-    config: ClosedLoopTuning, out_dir, *, progress: bool = True, resume: bool = False
+    config: ClosedLoopTuning,
+    out_dir,
+    *,
+    progress: bool = True,
+    resume: bool = False,
+    overwrite: bool = False,
 ) -> dict:
     """Tune every method of ``config`` with both tuners (:func:`tune_method`; the
     methods on ``config.workers`` processes), write ``parameters.json``, then
@@ -251,13 +260,29 @@ def run_closed_loop_tuning(
     (each method's tuning depends only on the method and the settings). Returns the
     tuning summary (what ``parameters.json`` holds under ``"tuning"``).
 
+    The output folder is claimed before any work
+    (:func:`~ovs_jax.experiments.folders.claim_result_folder`): it must be writable,
+    and a folder holding a result set is written into only with ``overwrite`` (which
+    replaces it) or ``resume`` (same settings).
+
     Raises:
       RuntimeError: a method's tuning raised (its traceback in the message).
-      ValueError: ``resume`` with a ``parameters.json`` of other settings.
+      ValueError: ``out_dir`` holds a result set and neither ``resume`` nor
+        ``overwrite``; ``resume`` of a ``parameters.json`` of other settings.
+      OSError: ``out_dir`` cannot be written.
     """
-    out = Path(out_dir)
+    settings = json.loads(json.dumps(tuning_settings(config), allow_nan=False))
+    claim = claim_result_folder(
+        out_dir,
+        "tuning",
+        settings,
+        resume=resume and (Path(out_dir) / "parameters.json").exists(),
+        overwrite=overwrite,
+        result_file="parameters.json",
+    )
+    out = claim.out
     tuned, summary = {}, {"methods": {}}
-    if resume and (out / "parameters.json").exists():
+    if claim.resumed:
         tuned, summary["methods"] = _resumed(config, out / "parameters.json")
     todo = [m for m in config.methods if m not in tuned]
     outcomes = run_tasks(
@@ -273,9 +298,9 @@ def run_closed_loop_tuning(
         tuned[method] = values
         summary["methods"][method] = entry
     summary["methods"] = {m: summary["methods"][m] for m in config.methods}
-    summary.update(_settings(config))
+    summary.update(tuning_settings(config))
     values = parameters_from_dict({m: tuned[m] for m in config.methods})
-    path = save_parameters(out / "parameters.json", values, summary)
+    path = save_parameters(out / "parameters.json", values, summary, settings)
     if config.held_out_seeds:
         sweeps = {}
         for name, file in (("default", None), ("tuned", str(path))):

@@ -42,6 +42,7 @@ __all__ = [
     "MOVING_MIN_HORIZON",
     "MOVING_SPEEDS",
     "MovingSweepConfig",
+    "moving_loop_options",
     "moving_table",
     "run_moving_sweep",
     "write_moving_recording",
@@ -86,7 +87,9 @@ class MovingSweepConfig:
         ``"rendered"`` (rendered images, OpenCV features and the RANSAC PnP, one trial
         at a time: :func:`~ovs_jax.simulation.moving_rendered.run_rendered_moving_trial`).
       options: the loop's :class:`~ovs_jax.MPCOptions` (default: the defaults with
-        :data:`MOVING_MIN_HORIZON`).
+        :data:`MOVING_MIN_HORIZON`, :func:`moving_loop_options`).
+      errors: the measurement errors of every trial (:class:`~ovs_jax.SensorErrors`).
+      detector, max_features: the rendered fidelity's feature front end.
     """
 
     speeds: tuple = MOVING_SPEEDS
@@ -98,6 +101,9 @@ class MovingSweepConfig:
     meet_tolerance: float = 0.10
     fidelity: str = "ideal"
     options: MPCOptions | None = None
+    errors: SensorErrors = dataclasses.field(default_factory=SensorErrors)
+    detector: str = "sift"
+    max_features: int | None = 1000
 
     def __post_init__(self):
         if not self.speeds:
@@ -128,8 +134,31 @@ class MovingSweepConfig:
     def loop_options(self) -> MPCOptions:
         """The loop's options: ``options`` (or the defaults with
         :data:`MOVING_MIN_HORIZON`), the trial running ``meet_time + follow_time``."""
-        base = self.options or MPCOptions(min_horizon=MOVING_MIN_HORIZON)
+        base = self.options or moving_loop_options()
         return dataclasses.replace(base, margin=float(self.follow_time))
+
+    def settings(self) -> dict:
+        """What the sweep's results depend on (``results.json``'s settings)."""
+        return {
+            "speeds": [float(v) for v in self.speeds],
+            "yaw_rate": float(self.yaw_rate),
+            "methods": list(self.methods),
+            "seeds": int(self.seeds),
+            "meet_time": float(self.meet_time),
+            "follow_time": float(self.follow_time),
+            "meet_tolerance": float(self.meet_tolerance),
+            "fidelity": self.fidelity,
+            "options": self.loop_options().to_dict(),
+            "errors": self.errors.as_dict(),
+            "detector": self.detector if self.fidelity == "rendered" else None,
+            "max_features": self.max_features if self.fidelity == "rendered" else None,
+        }
+
+
+def moving_loop_options(**changes) -> MPCOptions:
+    """The moving scenario's loop options: the defaults with the horizon floor
+    :data:`MOVING_MIN_HORIZON`, and ``changes``."""
+    return MPCOptions(**{"min_horizon": MOVING_MIN_HORIZON, **changes})
 
 
 def _trial_rows(trace, scenario, options, method, seeds, tolerance, vehicle) -> list[dict]:
@@ -160,14 +189,21 @@ def _trial_rows(trace, scenario, options, method, seeds, tolerance, vehicle) -> 
 
 
 def run_moving_sweep(
-    config: MovingSweepConfig, out=None, *, progress: bool = False, rerun=None
+    config: MovingSweepConfig,
+    out=None,
+    *,
+    progress: bool = False,
+    rerun=None,
+    execution: dict | None = None,
 ) -> list[dict]:
     """Fly the sweep: per speed and method one jitted batch of ``seeds`` trials (one
     compiled program for every speed and method: the target's motion and the weights
     are data). Writes ``results.json``, ``table.md`` and ``paths.png`` to ``out``
     (when given) and a Rerun recording of seed 0's flights beside the platform's to
-    ``rerun`` (a ``.rrd`` path, when given: :func:`write_moving_recording`). Returns
-    the trial rows."""
+    ``rerun`` (a ``.rrd`` path, when given: :func:`write_moving_recording`);
+    ``execution`` is recorded in ``results.json``. Returns the trial rows (the output
+    folder is not checked here: :func:`ovs_jax.run_sweep` with ``scenario="moving"``
+    claims it first)."""
     options = config.loop_options()
     vehicle = default_vehicle()
     base = vehicle.default_weights()
@@ -191,9 +227,10 @@ def run_moving_sweep(
     if out is not None:
         out = Path(out)
         out.mkdir(parents=True, exist_ok=True)
-        settings = dataclasses.asdict(config)
-        settings["options"] = None if config.options is None else repr(config.options)
-        write_json_atomic(out / "results.json", results_document(rows, settings=settings))
+        doc = results_document(
+            rows, settings=config.settings(), kind="moving-sweep", execution=execution
+        )
+        write_json_atomic(out / "results.json", doc)
         (out / "table.md").write_text(moving_table(rows, config) + "\n")
         _write_paths(out / "paths.png", paths, config)
     if rerun is not None:
@@ -205,7 +242,7 @@ def _ideal_batches(config, options, weights, seeds, first):
     """Per speed and method, the host trace of one jitted batch of the seeds' trials
     (one compiled program for all: the target's motion and the weights are data)."""
     keys = jnp.stack([jax.random.PRNGKey(s) for s in seeds])
-    errors = stack_trees([SensorErrors()] * len(seeds), jnp.result_type(float))
+    errors = stack_trees([config.errors] * len(seeds), jnp.result_type(float))
     num_replans = options.num_replans(first.meet_time)
     fns = {
         kind: moving_trials_fn(options, num_replans, first.offset, kind) for kind in ("mpc", "ibvs")
@@ -224,7 +261,9 @@ def _rendered_batches(config, options, weights, seeds, first):
     """Per speed and method, the seeds' rendered trials (one at a time, one renderer and
     goal image for all) stacked as one host trace."""
     renderer = moving_renderer()
-    goal_image = platform_goal_image(first)
+    goal_image = platform_goal_image(
+        first, detector=config.detector, max_features=config.max_features
+    )
     for speed in config.speeds:
         scenario = config.scenario(speed)
         for method in config.methods:
@@ -238,6 +277,9 @@ def _rendered_batches(config, options, weights, seeds, first):
                     options=options,
                     renderer=renderer,
                     goal_image=goal_image,
+                    errors=config.errors,
+                    detector=config.detector,
+                    max_features=config.max_features,
                 )
                 for seed in seeds
             ]

@@ -54,17 +54,22 @@ def parameters_to_dict(methods: dict) -> dict:
     return out
 
 
-def save_parameters(path, methods: dict, tuning: dict) -> Path:
-    """Write ``methods`` (:func:`parameters_to_dict`) and ``tuning`` (how they were
-    obtained: objective, budget, seeds, histories) to ``path`` as JSON."""
+def save_parameters(path, methods: dict, tuning: dict, settings: dict | None = None) -> Path:
+    """Write ``methods`` (:func:`parameters_to_dict`), ``tuning`` (how they were
+    obtained: objective, budget, seeds, histories) and the run's ``settings`` (what a
+    resumed run must share; :mod:`.folders`) to ``path`` as JSON, atomically."""
+    from .results import write_json_atomic
+
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     doc = {
         "version": PARAMETERS_VERSION,
+        "kind": "tuning",
         "methods": parameters_to_dict(methods),
         "tuning": tuning,
+        **({} if settings is None else {"settings": settings}),
     }
-    path.write_text(json.dumps(doc, indent=1, allow_nan=False) + "\n")
+    write_json_atomic(path, doc)
     return path
 
 
@@ -85,31 +90,64 @@ def load_parameters(path) -> dict:
         raise ValueError(f"{path} is not JSON: {e}") from None
     if not isinstance(doc, dict) or doc.get("version") != PARAMETERS_VERSION:
         raise ValueError(f"{path} is not a version-{PARAMETERS_VERSION} tuned-parameters file")
-    return parameters_from_dict(doc.get("methods", {}), str(path))
+    if "methods" not in doc:
+        raise ValueError(f'{path}: a tuned-parameters file without "methods"')
+    return parameters_from_dict(doc["methods"], str(path))
 
 
 def parameters_from_dict(methods: dict, where: str = "parameters") -> dict:
-    """Inverse of :func:`parameters_to_dict` (checked by the constructors)."""
+    """Inverse of :func:`parameters_to_dict` (checked by the constructors).
+
+    Raises:
+      ValueError: ``methods`` is not ``{method: {"weights": {...}}}`` or
+        ``{method: {"gains": {...}}}``, names an unknown field, or holds a value the
+        constructors refuse (one line naming the method)."""
+    if not isinstance(methods, dict):
+        raise ValueError(
+            f'{where}: "methods" must be an object {{method: {{"weights"|"gains": {{...}}}}}}, '
+            f"got a JSON {type(methods).__name__}"
+        )
     out = {}
     for method, entry in methods.items():
-        if "gains" in entry:
-            out[method] = IBVSGains(**entry["gains"])
-        elif "weights" in entry:
-            out[method] = Weights(**{k: np.asarray(v) for k, v in entry["weights"].items()})
-        else:
+        kind = next(
+            (k for k in ("gains", "weights") if isinstance(entry, dict) and k in entry), None
+        )
+        if kind is None or not isinstance(entry[kind], dict):
             raise ValueError(f"{where}: method {method!r} has neither weights nor gains")
+        try:
+            if kind == "gains":
+                out[method] = IBVSGains(**entry["gains"])
+            else:
+                out[method] = Weights(**{k: np.asarray(v) for k, v in entry["weights"].items()})
+        except (TypeError, ValueError) as exc:
+            raise ValueError(f"{where}: method {method!r}: bad {kind} ({exc})") from None
+        if method != "ibvs" and kind != "weights" or method == "ibvs" and kind != "gains":
+            want = "gains" if method == "ibvs" else "weights"
+            raise ValueError(f"{where}: method {method!r} needs {want}, the file holds {kind}")
     return out
 
 
-def check_tuned_sweep(path, vehicle: str, fidelity: str, mode: str) -> None:
+def check_tuned_sweep(path, vehicle: str, fidelity: str, mode: str, methods=()) -> None:
     """Raise unless a sweep of ``vehicle``, ``fidelity`` and ``mode`` can fly the tuned
-    parameters of ``path`` (the quadrotor's ideal mpc sweep) and the file loads."""
+    parameters of ``path`` (the quadrotor's ideal mpc sweep), the file loads, was
+    tuned for that vehicle, and holds an entry for every method in ``methods`` (a
+    method without one would fly its defaults unannounced)."""
     if (vehicle, fidelity, mode) != ("quadrotor", "ideal", "mpc"):
         raise ValueError(
-            "tuned parameters fly the quadrotor's ideal mpc sweep, not "
+            "--tuned parameters fly the quadrotor's ideal mpc sweep, not "
             f"vehicle={vehicle!r}, fidelity={fidelity!r}, mode={mode!r}"
         )
-    load_parameters(path)
+    tuned = load_parameters(path)
+    doc = json.loads(Path(path).read_text())
+    tuned_vehicle = (doc.get("tuning") or {}).get("vehicle", "quadrotor")
+    if tuned_vehicle != vehicle:
+        raise ValueError(f"--tuned {path}: tuned for vehicle {tuned_vehicle!r}, not {vehicle!r}")
+    missing = [m for m in methods if m not in tuned]
+    if missing:
+        raise ValueError(
+            f"--tuned {path}: no tuned parameters for {', '.join(missing)} (it holds "
+            f"{', '.join(tuned) or 'none'}); fly those methods without --tuned or tune them"
+        )
 
 
 def tuned_settings(path) -> dict:

@@ -20,6 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .folders import kind_of, settings_difference
 from .provenance import provenance
 
 __all__ = [
@@ -27,6 +28,7 @@ __all__ = [
     "RESULT_FIELDS",
     "ResultStore",
     "ResultsFile",
+    "TrialsRaised",
     "load_results",
     "load_results_file",
     "results_document",
@@ -127,7 +129,16 @@ def load_track(out_dir, method: str, t_f: float, seed: int) -> dict | None:
 
 
 def _checksum(body: dict) -> str:
-    fields = ("format", "settings", "provenance", "trials", "errors")
+    fields = (
+        "format",
+        "kind",
+        "complete",
+        "settings",
+        "execution",
+        "provenance",
+        "trials",
+        "errors",
+    )
     canonical = json.dumps(
         {k: body[k] for k in fields if k in body},
         sort_keys=True,
@@ -137,14 +148,28 @@ def _checksum(body: dict) -> str:
     return "sha256:" + hashlib.sha256(canonical.encode()).hexdigest()
 
 
-def results_document(trials, errors=(), settings=None) -> dict:
+def results_document(
+    trials,
+    errors=(),
+    settings=None,
+    *,
+    kind: str = "sweep",
+    complete: bool = True,
+    execution: dict | None = None,
+) -> dict:
     """The JSON object of a ``results.json``: ``trials`` (rows), ``errors`` (entries
-    with :data:`ERROR_FIELDS`), ``settings`` (a JSON-able dict), the
+    with :data:`ERROR_FIELDS`), ``settings`` (a JSON-able dict), the result set's
+    ``kind`` (:data:`~ovs_jax.experiments.folders.KINDS`), whether its run has
+    finished (``complete``; False while it is written trial by trial), how it was
+    executed (``execution``: workers, devices, ...; not compared on resume), the
     :func:`~ovs_jax.experiments.provenance.provenance` of this process and their
     checksum."""
     body = {
         "format": RESULTS_FORMAT,
+        "kind": kind,
+        "complete": bool(complete),
         "settings": {} if settings is None else settings,
+        **({} if execution is None else {"execution": execution}),
         "provenance": provenance(),
         "trials": list(trials),
         "errors": list(errors),
@@ -155,12 +180,16 @@ def results_document(trials, errors=(), settings=None) -> dict:
 
 @dataclasses.dataclass(frozen=True)
 class ResultsFile:
-    """A loaded ``results.json``: ``settings``, ``done`` (trial key → row) and
-    ``errors`` (trial key → error entry)."""
+    """A loaded ``results.json``: ``settings``, ``done`` (trial key → row),
+    ``errors`` (trial key → error entry), its ``kind`` and whether its run finished
+    (``complete``; files written before these were recorded: their kind from the
+    settings, complete)."""
 
     settings: dict
     done: dict
     errors: dict
+    kind: str = "sweep"
+    complete: bool = True
 
 
 def load_results_file(path) -> ResultsFile:
@@ -216,7 +245,7 @@ def load_results_file(path) -> ResultsFile:
         if key in done or key in errors:
             raise ValueError(f"{path}: error entry {i} repeats {key[:3]}")
         errors[key] = t
-    return ResultsFile(settings, done, errors)
+    return ResultsFile(settings, done, errors, kind_of(data), bool(data.get("complete", True)))
 
 
 def _key_of(entry: dict, path: Path, what: str) -> tuple:
@@ -234,6 +263,30 @@ def load_results(path) -> dict[tuple, dict]:
     return load_results_file(path).done
 
 
+class TrialsRaised(RuntimeError):
+    """Trials of a run raised (each recorded with its traceback in ``results.json``'s
+    ``"errors"``; ``--resume`` runs them again). Raised after the run has written its
+    files: ``rows`` are the trials that ran, ``errors`` the error entries
+    (:data:`ERROR_FIELDS`), :meth:`lines` each error's last line."""
+
+    def __init__(self, rows, errors, path=None):
+        self.rows, self.errors, self.path = list(rows), list(errors), path
+        where = f' (tracebacks in {path}, "errors")' if path is not None else ""
+        super().__init__(
+            f"{len(self.errors)} trial(s) raised{where}; --resume runs them again: "
+            + "; ".join(self.lines()[:3])
+        )
+
+    def lines(self) -> list[str]:
+        """``"method t_f=... seed N: <the exception's line>"`` per error."""
+        out = []
+        for e in self.errors:
+            text = str(e.get("error", "")).strip().splitlines()
+            last = text[-1] if text else "error"
+            out.append(f"{e.get('method')} t_f={e.get('t_f')} seed {e.get('seed')}: {last}")
+        return out
+
+
 class ResultStore:
     """The ``results.json`` of one sweep, written by one writer (the sweep's driver):
     after every finished trial the whole file is written to a temporary name and
@@ -249,14 +302,31 @@ class ResultStore:
         ``(method, t_f, seed)``; a resumed file must hold the same.
       resume: keep the file's finished trials (its errors are run again).
       overwrite: replace an existing file (without ``resume``).
+      kind: the result set's kind (recorded; a resumed file must be of it).
+      execution: how the run is executed (recorded, not compared).
 
     Raises:
       ValueError: the file exists and neither ``resume`` nor ``overwrite`` is set; it
         is damaged (:func:`load_results_file`); or its settings differ (named).
     """
 
-    def __init__(self, path, trials, fidelity, mode, settings, *, resume, overwrite):
+    def __init__(
+        self,
+        path,
+        trials,
+        fidelity,
+        mode,
+        settings,
+        *,
+        resume,
+        overwrite,
+        kind="sweep",
+        execution=None,
+    ):
         self.path = Path(path)
+        self.kind = kind
+        self.execution = None if execution is None else json.loads(json.dumps(execution))
+        self.complete = False
         self.trials, self.fidelity, self.mode = list(trials), fidelity, mode
         self.settings = json.loads(json.dumps(settings, allow_nan=False))
         self.done: dict = {}
@@ -264,17 +334,16 @@ class ResultStore:
         if self.path.exists():
             if resume:
                 old = load_results_file(self.path)
-                differ = sorted(
-                    k
-                    for k in set(old.settings) | set(self.settings)
-                    if old.settings.get(k) != self.settings.get(k)
-                )
+                if old.kind != kind:
+                    raise ValueError(
+                        f"{self.path}: holds a {old.kind} result set, not a {kind}: resume "
+                        "continues only the same experiment"
+                    )
+                differ = settings_difference(old.settings, self.settings)
                 if differ:
                     raise ValueError(
-                        f"{self.path}: written by a sweep with other settings ({', '.join(differ)}"
-                        f": {[old.settings.get(k) for k in differ]} there, "
-                        f"{[self.settings.get(k) for k in differ]} here); resume it with the "
-                        "same settings or use another output folder"
+                        f"{self.path}: written by a sweep with other settings ({differ}); "
+                        "resume it with the same settings or use another output folder"
                     )
                 self.done.update(old.done)
                 self.errors.update(old.errors)
@@ -322,4 +391,17 @@ class ResultStore:
         own = set(keys)
         errors = [self.errors[k] for k in keys if k in self.errors]
         errors += [v for k, v in self.errors.items() if k not in own]
-        write_json_atomic(self.path, results_document(self.rows(), errors, self.settings))
+        doc = results_document(
+            self.rows(),
+            errors,
+            self.settings,
+            kind=self.kind,
+            complete=self.complete,
+            execution=self.execution,
+        )
+        write_json_atomic(self.path, doc)
+
+    def finish(self) -> None:
+        """Mark the set complete (its run has ended) and write the file."""
+        self.complete = True
+        self.save()

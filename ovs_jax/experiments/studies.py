@@ -36,15 +36,19 @@ import numpy as np
 
 from ..simulation.sensing import SensorErrors
 from .figures import METHOD_STYLES, format_table, pixel_error_definition
+from .folders import claim_result_folder
 from .provenance import provenance, provenance_line
-from .results import write_json_atomic
-from .sweep import SweepConfig, default_final_times, run_sweep
+from .results import TrialsRaised, write_json_atomic
+from .sweep import SweepConfig, default_final_times, run_sweep, sweep_settings
 
 __all__ = [
     "STUDIES",
     "STUDY_FORMAT",
     "StudyLevel",
+    "StudyPlan",
+    "plan_study",
     "run_study",
+    "run_study_plan",
     "study_levels",
     "study_methods",
 ]
@@ -233,9 +237,66 @@ def run_study(
       The study's trial dicts (each with its ``level``, ``level_value`` and the
       sweep's fields).
 
+    The output folder is claimed before any trial
+    (:func:`~ovs_jax.experiments.folders.claim_result_folder`): a folder that holds a
+    result set is written into only with ``overwrite`` or, with ``resume``, when it
+    holds this same study (name, levels, seeds, speeds, methods, loop settings).
+    ``results.json`` says ``"complete": false`` until the last level has run.
+
     Raises:
-      ValueError: bad levels or options (before any trial runs); ``results.json``
-        exists without ``resume`` or ``overwrite``.
+      ValueError: bad levels or options (before any trial runs); the folder holds a
+        result set without ``resume`` or ``overwrite``, or ``resume`` of another
+        experiment (the differing settings named).
+      TrialsRaised: some trials raised (after every level ran; the others are kept
+        and written).
+    """
+    study = plan_study(
+        name,
+        seeds=seeds,
+        final_times=final_times,
+        fidelity=fidelity,
+        methods=methods,
+        vehicle=vehicle,
+        values=values,
+        focal_errors=focal_errors,
+        principal_errors=principal_errors,
+        **sweep_options,
+    )
+    return run_study_plan(study, out_dir, resume=resume, overwrite=overwrite, progress=progress)
+
+
+@dataclasses.dataclass(frozen=True)
+class StudyPlan:
+    """A validated study (:func:`plan_study`): its ``name``, ``levels``
+    (:class:`StudyLevel`), ``methods``, one :class:`~ovs_jax.experiments.SweepConfig`
+    per level (``configs``) and the ``settings`` its ``results.json`` records."""
+
+    name: str
+    levels: tuple
+    methods: tuple
+    configs: tuple
+    settings: dict
+
+
+def plan_study(
+    name: str,
+    *,
+    seeds: int = 32,
+    final_times=None,
+    fidelity: str = "ideal",
+    methods=None,
+    vehicle: str = "quadrotor",
+    values=None,
+    focal_errors=None,
+    principal_errors=None,
+    **sweep_options,
+) -> StudyPlan:
+    """Validate study ``name`` (the arguments of :func:`run_study`) and build its
+    :class:`StudyPlan`, running nothing: every level's sweep configuration is built
+    (and so checked) here.
+
+    Raises:
+      ValueError: bad levels, methods or sweep options (named).
     """
     levels = study_levels(
         name, values, focal_errors=focal_errors, principal_errors=principal_errors
@@ -255,24 +316,67 @@ def run_study(
         )
         for lv in levels
     ]
-    out = Path(out_dir)
-    if out.exists() and not out.is_dir():
-        raise ValueError(f"the output folder {out} is a file")
-    if (out / "results.json").exists() and not (resume or overwrite):
-        raise ValueError(
-            f"{out / 'results.json'} exists: pass resume=True (--resume) to continue the "
-            "study or overwrite=True (--overwrite) to run it again"
-        )
-    rows, seconds = [], {}
+    settings = {
+        "study": name,
+        "vehicle": vehicle,
+        "fidelity": fidelity,
+        "seeds": int(seeds),
+        "final_times": [float(t) for t in final_times],
+        "methods": list(methods),
+        "levels": [
+            {"key": lv.key, "label": lv.label, "value": lv.value, **lv.errors.as_dict()}
+            for lv in levels
+        ],
+        "sweep": sweep_settings(configs[0]) | {"errors": None, "image_weight": None},
+    }
+    return StudyPlan(name, tuple(levels), tuple(methods), tuple(configs), settings)
+
+
+def run_study_plan(
+    study: StudyPlan,
+    out_dir,
+    *,
+    resume: bool = False,
+    overwrite: bool = False,
+    progress: bool = True,
+    execution: dict | None = None,
+) -> list[dict]:
+    """Run a :class:`StudyPlan` into ``out_dir`` (:func:`run_study`; ``execution`` is
+    recorded in ``results.json``)."""
+    name, levels, methods, configs = study.name, study.levels, study.methods, study.configs
+    settings = study.settings
+    claim = claim_result_folder(out_dir, "study", settings, resume=resume, overwrite=overwrite)
+    out = claim.out
+
+    def document(rows, errors, seconds, complete):
+        return {
+            "format": STUDY_FORMAT,
+            "kind": "study",
+            "complete": complete,
+            "settings": settings,
+            "provenance": provenance(),
+            "seconds": seconds,  # wall time of each level in this run (the first compiles)
+            **({} if execution is None else {"execution": execution}),
+            "trials": rows,
+            "errors": errors,
+        }
+
+    if not claim.resumed:  # marked incomplete until the last level has run
+        write_json_atomic(out / "results.json", document([], [], {}, False))
+    rows, errors, seconds = [], [], {}
     for i, (lv, config) in enumerate(zip(levels, configs, strict=True)):
         started = time.perf_counter()
         if progress:
             sys.stderr.write(f"{name} study, level {i + 1}/{len(levels)}: {lv.label}\n")
         level_dir = out / "levels" / lv.key
         again = resume and (level_dir / "results.json").exists()
-        level_rows = run_sweep(
-            config, level_dir, resume=again, overwrite=overwrite, progress=progress
-        )
+        try:
+            level_rows = run_sweep(
+                config, level_dir, resume=again, progress=progress, execution=execution
+            )
+        except TrialsRaised as exc:
+            level_rows = exc.rows
+            errors += [{**e, "level": lv.key} for e in exc.errors]
         seconds[lv.key] = round(time.perf_counter() - started, 1)
         for row in level_rows:
             rows.append(
@@ -285,28 +389,12 @@ def run_study(
                     "image_weight": lv.image_weight,
                 }
             )
-    settings = {
-        "study": name,
-        "vehicle": vehicle,
-        "fidelity": fidelity,
-        "seeds": int(seeds),
-        "final_times": [float(t) for t in final_times],
-        "methods": list(methods),
-        "levels": [
-            {"key": lv.key, "label": lv.label, "value": lv.value, **lv.errors.as_dict()}
-            for lv in levels
-        ],
-    }
-    doc = {
-        "format": STUDY_FORMAT,
-        "settings": settings,
-        "provenance": provenance(),
-        "seconds": seconds,  # wall time of each level in this run (the first compiles)
-        "trials": rows,
-    }
-    write_json_atomic(out / "results.json", doc)
-    (out / "table.md").write_text(format_study_table(name, rows, levels, methods, configs[0]))
-    write_study_figures(out, name, rows, levels, methods)
+    write_json_atomic(out / "results.json", document(rows, errors, seconds, True))
+    if rows:  # a study whose trials all raised writes no table and no figures
+        (out / "table.md").write_text(format_study_table(name, rows, levels, methods, configs[0]))
+        write_study_figures(out, name, rows, levels, methods)
+    if errors:
+        raise TrialsRaised(rows, errors, out / "results.json")
     return rows
 
 

@@ -22,6 +22,7 @@ import numpy as np
 from ..geometry.rotations import yaw_rotation
 from ..perception.features import DETECTORS, check_max_features, describe_image
 from ..perception.landmarks import goal_landmarks
+from ..planning.constraints import check_constraints
 from ..runtime import prepare_worker
 from ..simulation.ideal import records_from_ideal, run_ideal_trials
 from ..simulation.rendered import run_rendered_trial
@@ -35,9 +36,16 @@ from ..world.scene import (
 )
 from .dispatch import check_workers, run_tasks
 from .figures import write_figures, write_table
+from .folders import claim_result_folder
+from .moving_sweep import (
+    MOVING_SPEEDS,
+    MovingSweepConfig,
+    moving_loop_options,
+    run_moving_sweep,
+)
 from .parameters import check_tuned_sweep, load_parameters, tuned_settings
 from .progress import SweepProgress
-from .results import ResultStore, save_track, track_file_name
+from .results import ResultStore, TrialsRaised, save_track, track_file_name
 from .scenarios import (
     CAR_FINAL_TIMES,
     PAPER_FINAL_TIMES,
@@ -134,19 +142,36 @@ class SweepConfig:
     errors: SensorErrors = dataclasses.field(default_factory=SensorErrors)
     image_weight: float | None = None
     tuned: str | None = None
+    scenario: str = "paper"
+    speeds: tuple[float, ...] | None = None
+    yaw_rate: float = 0.0
 
     def __post_init__(self):
         if self.fidelity not in FIDELITIES:
             raise ValueError(f"fidelity must be one of {FIDELITIES}, got {self.fidelity!r}")
+        if self.scenario not in SCENARIOS:
+            raise ValueError(f"scenario must be one of {SCENARIOS}, got {self.scenario!r}")
+        if self.scenario == "moving":
+            self._check_moving()
+        elif self.speeds is not None or self.yaw_rate != 0:
+            raise ValueError(
+                "speeds (--speeds) and yaw_rate (--yaw-rate) belong to the moving scenario "
+                "(--scenario moving)"
+            )
         if self.options is None:
-            object.__setattr__(self, "options", MPCOptions.for_fidelity(self.fidelity))
+            default = (
+                moving_loop_options()
+                if self.scenario == "moving"
+                else MPCOptions.for_fidelity(self.fidelity)
+            )
+            object.__setattr__(self, "options", default)
         if self.vehicle not in VEHICLES:  # a bad --vehicle is a one-line error, here
             scenario = Scenario.for_vehicle(self.vehicle)
             vehicle = scenario.vehicle
             check_vehicle_shapes(
                 vehicle, vehicle.default_weights(), vehicle.hover_start(scenario.start)
             )
-        if self.final_times is None:
+        if self.final_times is None and self.scenario == "paper":
             object.__setattr__(self, "final_times", default_final_times(self.vehicle))
         if self.mode not in MODES:
             raise ValueError(f"mode must be one of {MODES}, got {self.mode!r}")
@@ -169,12 +194,13 @@ class SweepConfig:
         ):
             raise ValueError(f"image_weight must be finite and >= 0, got {self.image_weight}")
         if self.tuned is not None:
-            check_tuned_sweep(self.tuned, self.vehicle, self.fidelity, self.mode)
+            check_tuned_sweep(self.tuned, self.vehicle, self.fidelity, self.mode, self.methods)
             object.__setattr__(self, "tuned", str(self.tuned))
-        tfs = tuple(float(t) for t in self.final_times)
-        if not tfs or not all(math.isfinite(t) and t > 0 for t in tfs):
-            raise ValueError(f"final_times must be finite and > 0, got {self.final_times}")
-        object.__setattr__(self, "final_times", tfs)
+        if self.final_times is not None:
+            tfs = tuple(float(t) for t in self.final_times)
+            if not tfs or not all(math.isfinite(t) and t > 0 for t in tfs):
+                raise ValueError(f"final_times must be finite and > 0, got {self.final_times}")
+            object.__setattr__(self, "final_times", tfs)
         object.__setattr__(self, "methods", tuple(self.methods))
         if int(self.seeds) < 1:
             raise ValueError(f"seeds must be >= 1, got {self.seeds}")
@@ -183,6 +209,17 @@ class SweepConfig:
         if self.detector not in DETECTORS:
             raise ValueError(f"detector must be one of {DETECTORS}, got {self.detector!r}")
         check_max_features(self.max_features)
+        if self.fidelity == "ideal" and (self.detector, self.max_features) != ("sift", 1000):
+            raise ValueError(
+                "detector (--detector) and max_features (--max-features) choose the rendered "
+                "fidelity's OpenCV front end; the ideal fidelity measures ground-truth "
+                "landmarks"
+            )
+        if self.fidelity == "rendered" and (self.devices != 1 or self.batch_size is not None):
+            raise ValueError(
+                "devices (--devices) and batch_size (--batch-size) shape the ideal "
+                "fidelity's jitted batches; rendered trials run one at a time (--workers)"
+            )
         if self.devices != "all" and (
             isinstance(self.devices, bool)
             or not isinstance(self.devices, int)
@@ -202,12 +239,151 @@ class SweepConfig:
                 "pip install 'ovs_jax[cluster]'"
             )
         object.__setattr__(self, "cluster", cluster)
+        if self.scenario == "paper":
+            check_scenario_constraints(
+                self.options.constraints, Scenario.for_vehicle(self.vehicle), self.final_times
+            )
+        else:
+            moving = self.moving_config()  # checks each speed's platform motion
+            for speed in self.speeds:
+                moving.scenario(speed)
+
+    def _check_moving(self) -> None:
+        """Refuse, in one line naming the option, what the moving scenario does not fly
+        (its own vehicle, speeds, meeting time, weights and packaged scene)."""
+        speeds = MOVING_SPEEDS if self.speeds is None else tuple(self.speeds)
+        if not speeds or not all(math.isfinite(float(v)) and float(v) >= 0 for v in speeds):
+            raise ValueError(f"speeds must be finite and >= 0, got {self.speeds}")
+        object.__setattr__(self, "speeds", tuple(float(v) for v in speeds))
+        if not math.isfinite(float(self.yaw_rate)):
+            raise ValueError(f"yaw_rate must be finite, got {self.yaw_rate}")
+        refused = {
+            "vehicle (--vehicle)": self.vehicle != "quadrotor",
+            "mode (--mode)": self.mode != "mpc",
+            "tuned (--tuned)": self.tuned is not None,
+            "final_times (--tf)": self.final_times is not None,
+            "image_weight": self.image_weight is not None,
+            "scene (--scene) and allow_paths (--allow-path)": bool(
+                self.scene is not None or self.allow_paths
+            ),
+            "devices (--devices) and batch_size (--batch-size)": bool(
+                self.devices != 1 or self.batch_size is not None
+            ),
+            "workers (--workers) and cluster (--cluster)": bool(
+                self.workers != 1 or self.cluster is not None
+            ),
+            "constraints (--clearance, --control-bounds)": bool(
+                self.options is not None and self.options.constraints
+            ),
+        }
+        why = {
+            "vehicle (--vehicle)": "it flies the quadrotor",
+            "mode (--mode)": "it re-plans (mpc)",
+            "tuned (--tuned)": "tuned files hold the static scenario's parameters",
+            "final_times (--tf)": "the platform is met at t_f = 4 s; sweep --speeds instead",
+            "image_weight": "it flies OVS at H = 0.001 and at the paper's H",
+            "scene (--scene) and allow_paths (--allow-path)": "it flies its packaged road",
+            "devices (--devices) and batch_size (--batch-size)": "one batch per speed and method",
+            "workers (--workers) and cluster (--cluster)": "its trials run in this process",
+            "constraints (--clearance, --control-bounds)": "its loop plans without hard "
+            "constraints",
+        }
+        for name, bad in refused.items():
+            if bad:
+                raise ValueError(f"{name} does not apply to the moving scenario: {why[name]}")
+
+    def execution(self) -> dict:
+        """How the trials run (recorded in ``results.json`` beside the settings; their
+        results do not depend on it): workers, cluster, devices, batch size."""
+        return {
+            "workers": int(self.workers),
+            "cluster": self.cluster,
+            "devices": self.devices,
+            "batch_size": self.batch_size,
+        }
 
     def trials(self) -> list[tuple[str, float, int]]:
-        """All (method, t_f, seed) of the sweep, in run order."""
+        """All (method, t_f, seed) of the sweep, in run order (the paper scenario's;
+        the moving scenario's trials are (method, speed, seed):
+        :meth:`moving_config`)."""
+        if self.scenario == "moving":
+            return [
+                (m, v, s)
+                for v in self.speeds
+                for m in moving_methods(self.methods)
+                for s in range(self.seeds)
+            ]
         return [
             (m, t, s) for t in self.final_times for m in self.methods for s in range(self.seeds)
         ]
+
+    def moving_config(self) -> MovingSweepConfig:
+        """The moving scenario's :class:`~ovs_jax.experiments.moving_sweep.MovingSweepConfig`
+        (``ovs`` flies OVS with the moving scenario's H and with the paper's)."""
+        if self.scenario != "moving":
+            raise ValueError("moving_config is the moving scenario's")
+        return MovingSweepConfig(
+            speeds=self.speeds,
+            yaw_rate=float(self.yaw_rate),
+            methods=moving_methods(self.methods),
+            seeds=int(self.seeds),
+            fidelity=self.fidelity,
+            options=self.options,
+            errors=self.errors,
+            detector=self.detector,
+            max_features=self.max_features,
+        )
+
+
+SCENARIOS = ("paper", "moving")
+"""The sweep's scenarios: the vehicle's fixed one (the paper's, the car's, a user's
+``sweep_scenario()``) and the moving platform (docs/moving.md)."""
+
+
+def moving_methods(methods) -> tuple:
+    """The moving sweep's methods for ``methods``: ``ovs`` flies OVS with the
+    scenario's tuned H and with the paper's (``ovs_paper``)."""
+    out = []
+    for m in methods:
+        out += ["ovs", "ovs_paper"] if m == "ovs" else [m]
+    return tuple(out)
+
+
+def check_scenario_constraints(constraints, scenario: Scenario, final_times) -> None:
+    """Refuse, before any trial, hard constraints that the scenario's vehicle cannot
+    take or that its start or goal violates (no plan could meet them: the boundary
+    conditions fix those points). Feature constraints (``FieldOfView``) depend on
+    each re-plan's measured features and are checked by each solve.
+
+    Raises:
+      ValueError: naming the constraint and why (``MinAltitude needs a vehicle with
+        an altitude flat output``; ``MinAltitude is violated at the start by ...``).
+    """
+    if not constraints:
+        return
+    from ..planning.field_of_view import FieldOfView
+    from ..planning.optimize import prepare
+
+    vehicle = scenario.vehicle
+    try:
+        check_constraints(tuple(constraints), vehicle)
+        geometric = tuple(c for c in constraints if not isinstance(c, FieldOfView))
+        if geometric:
+            weights = with_image_weight(vehicle.default_weights(), 0.0)
+            prepare(
+                scenario.start,
+                scenario.goal,
+                np.zeros((0, 3)),
+                np.zeros((0, 2)),
+                scenario.camera,
+                float(min(final_times)),
+                weights=weights,
+                vehicle=vehicle,
+                start_derivatives=vehicle.hover_start(scenario.start),
+                constraints=geometric,
+            )
+    except ValueError as exc:
+        raise ValueError(f"constraints (--clearance, --control-bounds): {exc}") from None
 
 
 IDEAL_CHUNK = 32
@@ -381,8 +557,12 @@ def _ideal_batch(st: _Setting, config: SweepConfig, trials, weights, controller)
 
 
 def sweep_settings(config: SweepConfig) -> dict:
-    """What a sweep's per-trial results depend on besides ``(method, t_f, seed)``
-    (a resumed ``results.json`` must have been written with the same)."""
+    """What a sweep's results depend on: its per-trial settings besides ``(method,
+    t_f, seed)`` and its ``"plan"`` (methods, final times, seeds); a resumed
+    ``results.json`` must have been written with the same. The moving scenario's:
+    :meth:`~ovs_jax.experiments.moving_sweep.MovingSweepConfig.settings`."""
+    if config.scenario == "moving":
+        return {"scenario": "moving", **config.moving_config().settings()}
     return {
         "vehicle": config.vehicle,
         "fidelity": config.fidelity,
@@ -396,6 +576,11 @@ def sweep_settings(config: SweepConfig) -> dict:
         "errors": config.errors.as_dict(),
         "image_weight": config.image_weight,
         **({} if config.tuned is None else tuned_settings(config.tuned)),
+        "plan": {
+            "methods": list(config.methods),
+            "final_times": list(config.final_times),
+            "seeds": int(config.seeds),
+        },
     }
 
 
@@ -404,6 +589,10 @@ def config_from_settings(settings: dict, **overrides) -> SweepConfig:
     ``results.json``'s ``"settings"``), with ``overrides`` (e.g. ``final_times``,
     ``methods``, ``seeds``, ``workers``): to run again trials of a stored sweep."""
     s = dict(settings)
+    if s.get("scenario") == "moving" or "speeds" in s:
+        raise ValueError(
+            "config_from_settings rebuilds a static scenario's sweep, not a moving one"
+        )
     fields = dict(
         vehicle=s["vehicle"],
         fidelity=s["fidelity"],
@@ -430,6 +619,7 @@ def run_sweep(
     progress: bool = True,
     recorder=None,
     on_trial: Callable[[dict], None] | None = None,
+    execution: dict | None = None,
 ) -> list[dict]:
     """Run the sweep and write ``results.json``, ``table.md``, ``image_error.png``,
     ``trajectories.png`` (and ``tracks/``) into ``out_dir``.
@@ -451,26 +641,45 @@ def run_sweep(
       recorder: optional Rerun recorder (:class:`ovs_jax.experiments.recording.SweepRecorder`);
         the re-plans' camera views are recorded only when the trials run in this process.
       on_trial: called with each trial's result dict after it is written.
+      execution: how the run is executed (recorded in ``results.json``'s
+        ``"execution"``; default :meth:`SweepConfig.execution`).
 
     Returns:
       The list of trial dicts of ``results.json`` (sorted like :meth:`SweepConfig.trials`).
 
+    The output folder is claimed first (:func:`~ovs_jax.experiments.folders.claim_result_folder`):
+    a folder holding a result set is written into only with ``overwrite`` (which
+    removes that set's files) or ``resume`` (the same kind of set, the same
+    settings and planned trials). With ``config.scenario == "moving"`` the moving
+    platform's sweep runs (:meth:`SweepConfig.moving_config`; rows keyed by speed).
+
     Raises:
-      ValueError: ``out_dir`` is a file; ``results.json`` exists without ``resume`` or
-        ``overwrite``, is damaged or hand-edited, or holds a sweep of other settings.
+      ValueError: ``out_dir`` is a file; it holds a result set without ``resume`` or
+        ``overwrite``; its ``results.json`` is damaged or hand-edited, or of another
+        kind or other settings.
+      OSError: ``out_dir`` cannot be written.
+      TrialsRaised: some trials raised (after every other trial ran and the files
+        were written; its ``rows`` are the trials that ran, its ``errors`` the
+        entries of ``results.json``'s ``"errors"``).
     """
-    out = Path(out_dir)
-    if out.exists() and not out.is_dir():
-        raise ValueError(f"the output folder {out} is a file")
+    settings = sweep_settings(config)
+    kind = "moving-sweep" if config.scenario == "moving" else "sweep"
+    claim = claim_result_folder(out_dir, kind, settings, resume=resume, overwrite=overwrite)
+    out = claim.out
+    execution = config.execution() if execution is None else dict(execution)
+    if config.scenario == "moving":
+        return _run_moving(config, out, progress=progress, recorder=recorder, execution=execution)
     fid, mode = config.fidelity, config.mode
     store = ResultStore(
         out / "results.json",
         config.trials(),
         fid,
         mode,
-        sweep_settings(config),
-        resume=resume,
-        overwrite=overwrite,
+        settings,
+        resume=claim.resumed,
+        overwrite=False,
+        kind=kind,
+        execution=execution,
     )
     _scene(_scene_path(config), config.allow_paths)  # a bad scene fails first (loaded once)
     todo = store.todo()
@@ -536,12 +745,23 @@ def run_sweep(
         if close is not None:
             close()
     rows = store.rows()
-    store.save()
-    write_table(out / "table.md", rows, config)
-    write_figures(out, rows, st.scenario, st.landmarks)
+    store.finish()
+    if rows:
+        write_table(out / "table.md", rows, config)
+        write_figures(out, rows, st.scenario, st.landmarks)
     if store.errors:
-        bar.note(
-            f'{len(store.errors)} trials raised (tracebacks in {store.path}, "errors"); '
-            "--resume runs them again"
-        )
+        raise TrialsRaised(rows, list(store.errors.values()), store.path)
     return rows
+
+
+def _run_moving(
+    config: SweepConfig, out: Path, *, progress: bool, recorder, execution: dict
+) -> list[dict]:
+    """The moving scenario's sweep (:func:`~ovs_jax.experiments.moving_sweep.run_moving_sweep`)
+    into the claimed folder ``out``; ``recorder``: a ``.rrd`` path or a
+    :class:`~ovs_jax.experiments.recording.SweepRecorder` (its path is used)."""
+    moving = config.moving_config()
+    rerun = getattr(recorder, "path", recorder)
+    if recorder is not None and hasattr(recorder, "close"):
+        recorder.close()  # the moving sweep writes its own recording to that path
+    return run_moving_sweep(moving, out, progress=progress, rerun=rerun, execution=execution)

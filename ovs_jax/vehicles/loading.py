@@ -28,9 +28,10 @@ def load_vehicle(spec: str):
     from the installed packages or the current folder.
 
     Raises:
-      ValueError: a malformed spec, a module that does not import, no such class, a
-        class that cannot be built without arguments, or not a flat vehicle (the
-        members it lacks named).
+      ValueError: a malformed spec, a module that does not import (a syntax error, a
+        failing import: one line naming the file and line), no such name, a name that
+        is not a class, a class that cannot be built without arguments, or not a flat
+        vehicle (the members it lacks named).
     """
     problem = vehicle_spec_error(spec)
     if problem:
@@ -40,11 +41,24 @@ def load_vehicle(spec: str):
         sys.path.append(os.getcwd())  # a module beside the user, as `python -m` finds it
     try:
         module = importlib.import_module(module_name)
-    except ImportError as exc:
-        raise ValueError(f"vehicle {spec!r}: cannot import {module_name!r} ({exc})") from exc
-    cls = getattr(module, name, None)
-    if not isinstance(cls, type):
+    except SyntaxError as exc:
+        where = f"{exc.filename}, line {exc.lineno}" if exc.filename else module_name
+        raise ValueError(
+            f"vehicle {spec!r}: {module_name!r} does not import: syntax error at {where} "
+            f"({exc.msg})"
+        ) from None
+    except Exception as exc:  # noqa: BLE001 - the user's module, named in one line
+        first = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
+        raise ValueError(
+            f"vehicle {spec!r}: cannot import {module_name!r} ({type(exc).__name__}: {first})"
+        ) from None
+    if not hasattr(module, name):
         raise ValueError(f"vehicle {spec!r}: {module_name!r} has no class {name!r}")
+    cls = getattr(module, name)
+    if not isinstance(cls, type):
+        raise ValueError(
+            f"vehicle {spec!r}: {module_name}.{name} is a {type(cls).__name__}, not a class"
+        )
     try:
         vehicle = cls()
     except Exception as exc:  # noqa: BLE001 - the user's constructor, named
