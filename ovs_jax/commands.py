@@ -22,6 +22,7 @@ from .experiments.closed_loop import ClosedLoopTuning, run_closed_loop_tuning, t
 from .experiments.committed import CLEARANCE, HEADLINE, RESULT_SETS
 from .experiments.committed import command as committed_command
 from .experiments.figures import format_table, readme_with_headline
+from .experiments.folders import check_writable_folder
 from .experiments.moving_sweep import MOVING_SPEEDS, moving_loop_options, moving_table
 from .experiments.problems import facade_problem
 from .experiments.recording import SweepRecorder
@@ -190,11 +191,24 @@ def plan(args: argparse.Namespace) -> Plan:
         return _study_plan(args)
     if args.command == "tune" and args.closed_loop:
         return _tuning_plan(args)
+    if args.command == "tune":
+        _check_planner_tuning(args)
     raise ValueError(f"ovs {args.command} writes no result set")
+
+
+def _check_planner_tuning(args) -> None:
+    """``ovs tune`` without ``--closed-loop`` refuses the closed-loop options."""
+    given = _given(
+        args, ["methods", "trials", "training_seeds", "frames", "workers", "held_out_seeds",
+               "out", "overwrite", "resume"],
+    )  # fmt: skip
+    _refuse(given, "options of the closed-loop tuning (ovs tune --closed-loop)")
 
 
 def _execution(args, num_trials: int) -> dict:
     return {
+        "resume": bool(args.resume),
+        "overwrite": bool(args.overwrite),
         "workers": _sweep_workers(args, num_trials),
         "cores": args.cores,
         "progress": not args.no_progress,
@@ -308,7 +322,11 @@ def _tuning_plan(args) -> Plan:
         workers=v["workers"],
     )
     settings = {**tuning_settings(config), "methods": list(config.methods)}
-    execution = {"workers": config.workers, "held_out_seeds": config.held_out_seeds}
+    execution = {
+        "workers": config.workers,
+        "resume": bool(args.resume),
+        "overwrite": bool(args.overwrite),
+    }
     return Plan("tuning", v["out"], settings, execution, config)
 
 
@@ -318,11 +336,7 @@ def tune(args: argparse.Namespace) -> int:
     (:func:`tune_closed_loop`)."""
     if args.closed_loop:
         return tune_closed_loop(args)
-    given = _given(
-        args, ["methods", "trials", "training_seeds", "frames", "workers", "held_out_seeds",
-               "out", "overwrite", "resume"],
-    )  # fmt: skip
-    _refuse(given, "options of the closed-loop tuning (ovs tune --closed-loop)")
+    _check_planner_tuning(args)
     v = {
         k: d if getattr(args, k) is None else getattr(args, k)
         for k, d in TUNE_PLANNER_DEFAULTS.items()
@@ -368,6 +382,7 @@ def tune_closed_loop(args: argparse.Namespace) -> int:
     claimed before any work)."""
     p = plan(args)
     config = p.config
+    check_writable_folder(p.out)  # before any work (the run claims it in full)
     print(
         f"closed-loop tuning of {', '.join(config.methods)}: {config.batch} training trials "
         f"(t_f {list(config.final_times)} s × seeds {list(config.seeds)}), {config.budget} "
@@ -448,7 +463,11 @@ def _constraint_changes(args) -> dict:
     if getattr(args, "clearance", None) is not None:
         constraints.append(MinAltitude(args.clearance))
     if getattr(args, "control_bounds", False):
-        constraints.append(vehicle_control_bounds(Scenario.for_vehicle(args.vehicle).vehicle))
+        try:
+            bounds = vehicle_control_bounds(Scenario.for_vehicle(args.vehicle).vehicle)
+        except (TypeError, ValueError) as exc:
+            raise ValueError(f"--control-bounds: {exc}") from None
+        constraints.append(bounds)
     return {"constraints": tuple(constraints)} if constraints else {}
 
 

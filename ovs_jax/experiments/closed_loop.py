@@ -230,6 +230,7 @@ def tuning_settings(config: ClosedLoopTuning) -> dict:
         learning_rate=config.learning_rate,
         search_step=config.search_step,
         options=config.options.to_dict(),
+        held_out_seeds=config.held_out_seeds,
     )
 
 

@@ -188,12 +188,12 @@ def claim_result_folder(
     if overwrite:
         remove_artefacts(out)
         return FolderClaim(out, False, None)
-    if resume and kind == "sweep" and existing == path:
+    doc = _read(existing)
+    there = kind_of(doc)
+    if resume and kind == "sweep" and there in ("sweep", None) and existing == path:
         from .results import load_results_file  # its checks: damaged, edited, incomplete
 
         load_results_file(existing)
-    doc = _read(existing)
-    there = kind_of(doc)
     if not resume:
         raise ValueError(
             f"{existing} exists: resume that {there or 'earlier'} run (--resume) or replace "

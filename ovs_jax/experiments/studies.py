@@ -133,7 +133,10 @@ def study_levels(
         raise ValueError(f"unknown study {name!r}; the studies are {sorted(STUDIES)}")
     if name == "calibration":
         if values is not None:
-            raise ValueError("calibration takes --focal-errors and --principal-errors")
+            raise ValueError(
+                "levels (--levels): the calibration study takes --focal-errors and "
+                "--principal-errors"
+            )
         focal = _signed(DEFAULT_FOCAL_ERRORS if focal_errors is None else focal_errors, "focal")
         principal = _signed(
             DEFAULT_PRINCIPAL_ERRORS if principal_errors is None else principal_errors,

@@ -215,11 +215,6 @@ class SweepConfig:
                 "fidelity's OpenCV front end; the ideal fidelity measures ground-truth "
                 "landmarks"
             )
-        if self.fidelity == "rendered" and (self.devices != 1 or self.batch_size is not None):
-            raise ValueError(
-                "devices (--devices) and batch_size (--batch-size) shape the ideal "
-                "fidelity's jitted batches; rendered trials run one at a time (--workers)"
-            )
         if self.devices != "all" and (
             isinstance(self.devices, bool)
             or not isinstance(self.devices, int)
@@ -228,6 +223,11 @@ class SweepConfig:
             raise ValueError(
                 f"devices must be 'all' or a count in 1..{jax.device_count()} (the JAX "
                 f"devices here), got {self.devices!r}"
+            )
+        if self.fidelity == "rendered" and (self.devices != 1 or self.batch_size is not None):
+            raise ValueError(
+                "devices (--devices) and batch_size (--batch-size) shape the ideal "
+                "fidelity's jitted batches; rendered trials run one at a time (--workers)"
             )
         if int(self.num_landmarks) < 1:
             raise ValueError(f"num_landmarks must be >= 1, got {self.num_landmarks}")

@@ -361,8 +361,17 @@ def derivative_fit_operator(spec: BezierSpec, num_samples: int, max_order: int) 
 
 
 def checked_final_time(t_f, name: str = "t_f"):
-    """Validate a final time (scalar or batch): finite and > 0."""
+    """Validate a final time: a scalar or a ``(B,)`` batch with B ≥ 1, finite and > 0.
+
+    Raises:
+      ValueError: an empty or zero-size ``t_f``, or a value
+        that is not finite and > 0 (named ``name``)."""
     t_f = as_float_array(t_f, name)
+    if t_f.size == 0:
+        raise ValueError(
+            f"{name} is empty (shape {tuple(t_f.shape)}): give a final time [s] > 0 "
+            "or a (B,) batch of them, B >= 1"
+        )
     check_positive(t_f, name)
     return t_f
 

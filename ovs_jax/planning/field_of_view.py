@@ -182,6 +182,17 @@ class FieldOfView(HashableConstraint):
                     f"got {value!r}"
                 )
 
+    def check_features(self, num_features: int) -> None:
+        """Refuse ``min_features = k`` above the ``num_features`` feature slots a
+        problem gives: the k-th largest slack of fewer than k features cannot hold
+        (``ValueError`` naming both counts)."""
+        if self.min_features is not None and self.min_features > int(num_features):
+            raise ValueError(
+                f"FieldOfView.min_features = {self.min_features} but the problem has "
+                f"{int(num_features)} features: at least {self.min_features} in view can "
+                "never hold"
+            )
+
     def _arms(self, sample: ConstraintSample, position, r_wc):
         """``(x, y, z, arms, s)``: the features' camera-frame components (camera at
         ``position``, ``r_wc``), the five arms (each ``(M,)``) and the slacks s ``(M,)``

@@ -516,6 +516,10 @@ def prepare(
             f"{type(constraint_options).__name__}"
         )
     constraints = check_constraints(constraints, vehicle)
+    for c in constraints:  # e.g. FieldOfView(min_features=k) with fewer than k features
+        check_features = getattr(c, "check_features", None)
+        if check_features is not None:
+            check_features(num_features)
     if constraints:
         problem = dataclasses.replace(problem, constraints=constraints)
         multipliers = getattr(init, "multipliers", None)
