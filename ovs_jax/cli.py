@@ -226,10 +226,6 @@ _TUNE_BOTH = (
     _opt("--lr", "adam learning rate (log-weights)", type=_positive_float, default=0.3),
 )
 
-TUNE_PLANNER_DEFAULTS = dict(
-    budget=6.5, steps=5, features=50, control_points=20, segments=64, seed=0
-)
-"""``ovs tune`` without ``--closed-loop``: the defaults of its own options."""
 _TUNE_PLANNER = (
     _opt("--budget", "RMS thrust budget [N] (default 6.5)", type=_positive_float),
     _opt("--steps", "optax adam steps (default 5)", type=_positive),
@@ -240,16 +236,6 @@ _TUNE_PLANNER = (
     _opt("--seed", "seed of the synthetic features (default 0)", type=int),
 )
 
-TUNE_LOOP_DEFAULTS = dict(
-    methods=["ovs", "pbvs", "ibvs"],
-    trials=16,
-    training_seeds=[100],
-    frames=None,
-    workers=1,
-    held_out_seeds=32,
-    out="tuned",
-)
-"""``ovs tune --closed-loop``: the defaults of its own options."""
 _TUNE_LOOP = (
     _opt(
         "--closed-loop",

@@ -171,7 +171,7 @@ def test_ctrl_c_exits_130_at_once_while_loading_or_compiling(tmp_path, delay):
     ],
 )
 def test_workers_auto_is_one_per_core_for_rendered_trials(argv, trials, expected):
-    from ovs_jax.commands import _sweep_workers
+    from ovs_jax.experiments.plans import sweep_workers as _sweep_workers
 
     assert _sweep_workers(build_parser().parse_args(["sweep", *argv]), trials) == expected
 

@@ -22,14 +22,20 @@ from .results import load_track
 
 __all__ = [
     "METHOD_STYLES",
+    "PAPER_IMAGE_WEIGHT",
     "format_table",
     "headline_table",
+    "mean_and_std",
     "pixel_error_definition",
     "readme_with_headline",
+    "success_rate",
     "write_figures",
+    "write_study_figures",
     "write_table",
 ]
 
+PAPER_IMAGE_WEIGHT = 0.01
+"""The authors' H (docs/design.md §4), marked in the trade-off figures."""
 METHOD_STYLES = {"ovs": "-", "pbvs": "--", "ibvs": ":"}
 """The line style of each method in every figure."""
 
@@ -311,3 +317,127 @@ def readme_with_headline(readme_text: str, results_json, clearance_json=None) ->
             text, CLEARANCE_MARKERS, clearance_table(results_json, clearance_json)
         )
     return text
+
+
+def success_rate(rows) -> float:
+    """The fraction of ``rows`` (trial dicts) that did not fail (NaN for none)."""
+    return float(np.mean([not r["failed"] for r in rows])) if rows else float("nan")
+
+
+def mean_and_std(rows, field):
+    """``(mean, sample std)`` of ``field`` over the ``rows`` that did not fail and have
+    it (NaN, NaN for none; std 0 for one)."""
+    vals = np.asarray([r[field] for r in rows if not r["failed"] and r[field] is not None], float)
+    if vals.size == 0:
+        return float("nan"), float("nan")
+    return float(vals.mean()), float(vals.std(ddof=1)) if vals.size > 1 else 0.0
+
+
+def write_study_figures(out_dir, name, rows, levels, methods) -> None:
+    """The study's figures (module doc)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    out = Path(out_dir)
+    speeds = sorted({r["s_nom"] for r in rows})
+    cmap = plt.get_cmap("viridis")
+    color = {lv.key: cmap(i / max(len(levels) - 1, 1)) for i, lv in enumerate(levels)}
+
+    def cells(m, lv):
+        return [
+            [r for r in rows if r["method"] == m and r["level"] == lv.key and r["s_nom"] == s]
+            for s in speeds
+        ]
+
+    fig, axes = plt.subplots(
+        1, len(methods), figsize=(4.5 * len(methods), 3.8), squeeze=False, sharex=True
+    )
+    for ax, m in zip(axes[0], methods, strict=True):
+        for lv in levels:
+            ax.plot(
+                speeds,
+                [100 * success_rate(c) for c in cells(m, lv)],
+                METHOD_STYLES[m],
+                marker="o",
+                color=color[lv.key],
+                label=lv.label,
+            )
+        ax.set_title(m.upper())
+        ax.set_xlabel("nominal speed (m/s)")
+        ax.set_ylim(-5, 105)
+        ax.grid(alpha=0.3)
+    axes[0][0].set_ylabel("success rate (%)")
+    axes[0][-1].legend(fontsize=7)
+    fig.suptitle(f"{name} study: trials that kept the features and reached the end")
+    fig.tight_layout()
+    fig.savefig(out / "success_rate.png", dpi=110)
+    plt.close(fig)
+
+    fig, axes = plt.subplots(
+        2, len(methods), figsize=(4.5 * len(methods), 7), squeeze=False, sharex=True, sharey="row"
+    )
+    for j, m in enumerate(methods):
+        for i, field in enumerate(("avg_gt_pixel_error", "max_gt_pixel_error")):
+            ax = axes[i][j]
+            for lv in levels:
+                st = np.asarray([mean_and_std(c, field) for c in cells(m, lv)])
+                ax.errorbar(
+                    speeds,
+                    st[:, 0],
+                    yerr=st[:, 1],
+                    fmt=METHOD_STYLES[m],
+                    marker="o",
+                    ms=3,
+                    capsize=2,
+                    color=color[lv.key],
+                    label=lv.label,
+                )
+            ax.set_title(f"{m.upper()}: {'average' if i == 0 else 'maximum'} GT image error")
+            ax.set_xlabel("nominal speed (m/s)")
+            ax.grid(alpha=0.3)
+        axes[0][j].set_ylabel("px (mean ± std, trials that did not fail)")
+    axes[0][-1].legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(out / "image_error.png", dpi=110)
+    plt.close(fig)
+    if name == "tradeoff":
+        for effort, title in (("rms_thrust", "RMS thrust (N)"), ("rms_torque", "RMS torque (N·m)")):
+            _pareto(plt, out / f"pareto_{effort.split('_')[1]}.png", rows, levels, effort, title)
+
+
+def _pareto(plt, path, rows, levels, effort, title) -> None:
+    """Average and maximum image error against ``effort``, one panel per speed, one
+    point per H (the paper's H starred)."""
+    tfs = sorted({r["t_f"] for r in rows}, reverse=True)
+    cols = min(4, len(tfs))
+    nrow = math.ceil(len(tfs) / cols)
+    fig, axes = plt.subplots(nrow, cols, figsize=(4 * cols, 3.4 * nrow), squeeze=False)
+    for ax, t in zip(axes.flat, tfs, strict=False):
+        for field, marker, label in (
+            ("avg_gt_pixel_error", "o", "average"),
+            ("max_gt_pixel_error", "^", "maximum"),
+        ):
+            pts = []
+            for lv in levels:
+                sel = [r for r in rows if r["t_f"] == t and r["level"] == lv.key]
+                pts.append((mean_and_std(sel, effort)[0], mean_and_std(sel, field)[0], lv.value))
+            pts = np.asarray(pts)
+            ax.plot(pts[:, 0], pts[:, 1], "-", marker=marker, ms=4, label=f"{label} error")
+            for x, y, h in pts:
+                ax.annotate(f"{h:g}", (x, y), fontsize=6, xytext=(2, 2), textcoords="offset points")
+                if np.isclose(h, PAPER_IMAGE_WEIGHT):
+                    ax.plot([x], [y], "*", color="red", ms=12)
+        s_nom = next(r["s_nom"] for r in rows if r["t_f"] == t)
+        ax.set_title(f"t_f = {t:g} s ({s_nom:.2f} m/s)")
+        ax.set_xlabel(title)
+        ax.grid(alpha=0.3)
+    for ax in axes.flat[len(tfs) :]:
+        ax.axis("off")
+    axes[0][0].set_ylabel("GT image error (px)")
+    axes[0][0].legend(fontsize=7)
+    fig.suptitle("OVS effort against visibility; labels: H; red star: the paper's H = 0.01")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)

@@ -153,6 +153,7 @@ def claim_result_folder(
     overwrite: bool,
     result_file: str = "results.json",
     option: str = "--out",
+    check=None,
 ) -> FolderClaim:
     """Claim ``out`` for a result set of ``kind`` and ``settings`` (JSON-able; what the
     results depend on, the planned trials included), before any work.
@@ -165,6 +166,8 @@ def claim_result_folder(
       overwrite: replace an existing set (its :data:`ARTEFACTS` are removed).
       result_file: the set's result file in ``out``.
       option: the option that named ``out`` (in messages).
+      check: called with the result file's path before it is resumed (it raises on a
+        damaged file, e.g. :func:`~ovs_jax.experiments.results.load_results_file`).
 
     Returns:
       A :class:`FolderClaim`.
@@ -190,10 +193,8 @@ def claim_result_folder(
         return FolderClaim(out, False, None)
     doc = _read(existing)
     there = kind_of(doc)
-    if resume and kind == "sweep" and there in ("sweep", None) and existing == path:
-        from .results import load_results_file  # its checks: damaged, edited, incomplete
-
-        load_results_file(existing)
+    if resume and check is not None and there in (kind, None) and existing == path:
+        check(existing)  # e.g. load_results_file: damaged, edited, incomplete
     if not resume:
         raise ValueError(
             f"{existing} exists: resume that {there or 'earlier'} run (--resume) or replace "

@@ -17,6 +17,7 @@ import numpy as np
 
 from ..servoing.ibvs import IBVSGains
 from ..vehicles.quadrotor.weights import Weights
+from .results import write_json_atomic
 
 __all__ = [
     "PARAMETERS_VERSION",
@@ -58,8 +59,6 @@ def save_parameters(path, methods: dict, tuning: dict, settings: dict | None = N
     """Write ``methods`` (:func:`parameters_to_dict`), ``tuning`` (how they were
     obtained: objective, budget, seeds, histories) and the run's ``settings`` (what a
     resumed run must share; :mod:`.folders`) to ``path`` as JSON, atomically."""
-    from .results import write_json_atomic
-
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     doc = {

@@ -30,16 +30,19 @@ import dataclasses
 import math
 import sys
 import time
-from pathlib import Path
-
-import numpy as np
 
 from ..simulation.sensing import SensorErrors
-from .figures import METHOD_STYLES, format_table, pixel_error_definition
+from .figures import (
+    format_table,
+    pixel_error_definition,
+    success_rate,
+    write_study_figures,
+)
 from .folders import claim_result_folder
 from .provenance import provenance, provenance_line
 from .results import TrialsRaised, write_json_atomic
-from .sweep import SweepConfig, default_final_times, run_sweep, sweep_settings
+from .scenarios import default_final_times
+from .sweep import SweepConfig, run_sweep, sweep_settings
 
 __all__ = [
     "STUDIES",
@@ -71,8 +74,6 @@ DEFAULT_FOCAL_ERRORS = (0.0, 2.0, 5.0, 10.0)
 """Calibration study: focal-length errors [%], each applied with both signs."""
 DEFAULT_PRINCIPAL_ERRORS = (0.0, 5.0, 10.0)
 """Calibration study: principal-point errors [px], each applied with both signs."""
-PAPER_IMAGE_WEIGHT = 0.01
-"""The authors' H (docs/design.md §4), marked in the trade-off figures."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -401,10 +402,6 @@ def run_study_plan(
     return rows
 
 
-def _success(rows) -> float:
-    return float(np.mean([not r["failed"] for r in rows])) if rows else float("nan")
-
-
 def format_study_table(name, rows, levels, methods, config) -> str:
     """``table.md`` of a study: success rates (level × speed, per method), then each
     level's sweep table (mean ± std over the seeds that did not fail)."""
@@ -437,127 +434,10 @@ def format_study_table(name, rows, levels, methods, config) -> str:
                 sel = [
                     r for r in rows if r["level"] == lv.key and r["method"] == m and r["t_f"] == t
                 ]
-                cells.append(f"{100 * _success(sel):.0f} %" if sel else "–")
+                cells.append(f"{100 * success_rate(sel):.0f} %" if sel else "–")
             lines.append("| " + " | ".join(cells) + " |")
         lines.append("")
     for lv in levels:
         sel = [r for r in rows if r["level"] == lv.key]
         lines += [f"## {lv.label}", "", format_table(sel, "mpc")]
     return "\n".join(lines)
-
-
-def _stats(rows, field):
-    vals = np.asarray([r[field] for r in rows if not r["failed"] and r[field] is not None], float)
-    if vals.size == 0:
-        return float("nan"), float("nan")
-    return float(vals.mean()), float(vals.std(ddof=1)) if vals.size > 1 else 0.0
-
-
-def write_study_figures(out_dir, name, rows, levels, methods) -> None:
-    """The study's figures (module doc)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    out = Path(out_dir)
-    speeds = sorted({r["s_nom"] for r in rows})
-    cmap = plt.get_cmap("viridis")
-    color = {lv.key: cmap(i / max(len(levels) - 1, 1)) for i, lv in enumerate(levels)}
-
-    def cells(m, lv):
-        return [
-            [r for r in rows if r["method"] == m and r["level"] == lv.key and r["s_nom"] == s]
-            for s in speeds
-        ]
-
-    fig, axes = plt.subplots(
-        1, len(methods), figsize=(4.5 * len(methods), 3.8), squeeze=False, sharex=True
-    )
-    for ax, m in zip(axes[0], methods, strict=True):
-        for lv in levels:
-            ax.plot(
-                speeds,
-                [100 * _success(c) for c in cells(m, lv)],
-                METHOD_STYLES[m],
-                marker="o",
-                color=color[lv.key],
-                label=lv.label,
-            )
-        ax.set_title(m.upper())
-        ax.set_xlabel("nominal speed (m/s)")
-        ax.set_ylim(-5, 105)
-        ax.grid(alpha=0.3)
-    axes[0][0].set_ylabel("success rate (%)")
-    axes[0][-1].legend(fontsize=7)
-    fig.suptitle(f"{name} study: trials that kept the features and reached the end")
-    fig.tight_layout()
-    fig.savefig(out / "success_rate.png", dpi=110)
-    plt.close(fig)
-
-    fig, axes = plt.subplots(
-        2, len(methods), figsize=(4.5 * len(methods), 7), squeeze=False, sharex=True, sharey="row"
-    )
-    for j, m in enumerate(methods):
-        for i, field in enumerate(("avg_gt_pixel_error", "max_gt_pixel_error")):
-            ax = axes[i][j]
-            for lv in levels:
-                st = np.asarray([_stats(c, field) for c in cells(m, lv)])
-                ax.errorbar(
-                    speeds,
-                    st[:, 0],
-                    yerr=st[:, 1],
-                    fmt=METHOD_STYLES[m],
-                    marker="o",
-                    ms=3,
-                    capsize=2,
-                    color=color[lv.key],
-                    label=lv.label,
-                )
-            ax.set_title(f"{m.upper()}: {'average' if i == 0 else 'maximum'} GT image error")
-            ax.set_xlabel("nominal speed (m/s)")
-            ax.grid(alpha=0.3)
-        axes[0][j].set_ylabel("px (mean ± std, trials that did not fail)")
-    axes[0][-1].legend(fontsize=7)
-    fig.tight_layout()
-    fig.savefig(out / "image_error.png", dpi=110)
-    plt.close(fig)
-    if name == "tradeoff":
-        for effort, title in (("rms_thrust", "RMS thrust (N)"), ("rms_torque", "RMS torque (N·m)")):
-            _pareto(plt, out / f"pareto_{effort.split('_')[1]}.png", rows, levels, effort, title)
-
-
-def _pareto(plt, path, rows, levels, effort, title) -> None:
-    """Average and maximum image error against ``effort``, one panel per speed, one
-    point per H (the paper's H starred)."""
-    tfs = sorted({r["t_f"] for r in rows}, reverse=True)
-    cols = min(4, len(tfs))
-    nrow = math.ceil(len(tfs) / cols)
-    fig, axes = plt.subplots(nrow, cols, figsize=(4 * cols, 3.4 * nrow), squeeze=False)
-    for ax, t in zip(axes.flat, tfs, strict=False):
-        for field, marker, label in (
-            ("avg_gt_pixel_error", "o", "average"),
-            ("max_gt_pixel_error", "^", "maximum"),
-        ):
-            pts = []
-            for lv in levels:
-                sel = [r for r in rows if r["t_f"] == t and r["level"] == lv.key]
-                pts.append((_stats(sel, effort)[0], _stats(sel, field)[0], lv.value))
-            pts = np.asarray(pts)
-            ax.plot(pts[:, 0], pts[:, 1], "-", marker=marker, ms=4, label=f"{label} error")
-            for x, y, h in pts:
-                ax.annotate(f"{h:g}", (x, y), fontsize=6, xytext=(2, 2), textcoords="offset points")
-                if np.isclose(h, PAPER_IMAGE_WEIGHT):
-                    ax.plot([x], [y], "*", color="red", ms=12)
-        s_nom = next(r["s_nom"] for r in rows if r["t_f"] == t)
-        ax.set_title(f"t_f = {t:g} s ({s_nom:.2f} m/s)")
-        ax.set_xlabel(title)
-        ax.grid(alpha=0.3)
-    for ax in axes.flat[len(tfs) :]:
-        ax.axis("off")
-    axes[0][0].set_ylabel("GT image error (px)")
-    axes[0][0].legend(fontsize=7)
-    fig.suptitle("OVS effort against visibility; labels: H; red star: the paper's H = 0.01")
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)

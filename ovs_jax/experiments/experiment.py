@@ -1,0 +1,407 @@
+"""One experiment description: :class:`SweepConfig`, what a sweep (and every level
+of a study) flies — the scenario (the vehicle's fixed one or the moving platform),
+controller and mode, fidelity, constraints, parameters (defaults or a tuned file),
+seeds and final times or speeds — validated as a whole when it is built, so that
+every combination is either applied (and recorded by :func:`sweep_settings` in
+``results.json``) or refused before the first trial with a one-line error naming
+the option.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import importlib.util
+import math
+
+import jax
+import numpy as np
+
+from ..perception.features import DETECTORS, check_max_features
+from ..planning.constraints import check_constraints
+from ..planning.field_of_view import FieldOfView
+from ..planning.optimize import prepare
+from ..simulation.sensing import SensorErrors
+from ..simulation.types import VEHICLES, MPCOptions, Scenario
+from ..vehicles.protocol import check_vehicle_shapes
+from .dispatch import check_workers
+from .moving_sweep import MOVING_SPEEDS, MovingSweepConfig, moving_loop_options
+from .parameters import check_tuned_sweep, tuned_settings
+from .scenarios import default_final_times, with_image_weight
+
+__all__ = [
+    "DEFAULT_METHODS",
+    "FIDELITIES",
+    "METHODS",
+    "MODES",
+    "SCENARIOS",
+    "SweepConfig",
+    "check_scenario_constraints",
+    "config_from_settings",
+    "moving_methods",
+    "sweep_settings",
+]
+
+METHODS = ("ovs", "pbvs", "ibvs")
+"""OVS and PBVS (the planner with and without its image term) and the IBVS baseline
+(quadrotor, MPC mode)."""
+DEFAULT_METHODS = ("ovs", "pbvs")
+FIDELITIES = ("rendered", "ideal")
+MODES = ("mpc", "track")
+
+
+@dataclasses.dataclass(frozen=True)
+class SweepConfig:
+    """What :func:`run_sweep` runs.
+
+    Attributes:
+      fidelity: ``"rendered"`` (images, OpenCV, RANSAC) or ``"ideal"`` (jitted,
+        ground-truth landmark projections).
+      mode: ``"mpc"`` (re-plan at 10 Hz, paper §III) or ``"track"`` (plan once,
+        track with a velocity controller with position feedback, paper §IV).
+      vehicle: ``"quadrotor"`` (the paper's scenario), ``"car"`` (the car scenario
+        in the street scene, docs/design.md §10) or a user's vehicle
+        ``"package.module:ClassName"`` (its ``sweep_scenario()``: start, goal, final
+        times, scene; docs/vehicles.md).
+      errors: the measurement errors of every trial
+        (:class:`~ovs_jax.simulation.SensorErrors`: pixel and depth noise, a wrong
+        camera calibration; default none).
+      image_weight: OVS's image weight H (None: the vehicle's default).
+      tuned: a tuned-parameters file (``ovs tune --closed-loop``;
+        :mod:`ovs_jax.experiments.parameters`): its methods fly its weights and
+        gains instead of the defaults (quadrotor, ideal fidelity, mpc mode).
+      final_times: t_f values [s]; ``s_nom = |Δp| / t_f`` (None: the vehicle's
+        seven, :data:`PAPER_FINAL_TIMES` or :data:`CAR_FINAL_TIMES`).
+      methods: subset of ``("ovs", "pbvs", "ibvs")`` (IBVS: quadrotor, mpc mode;
+        :mod:`ovs_jax.servoing.ibvs`).
+      seeds: number of force-noise seeds per (method, t_f) (seeds 0..n-1).
+      scene: scene JSON path (None: the vehicle's packaged scene).
+      detector, max_features: feature front end (rendered fidelity).
+      options: :class:`~ovs_jax.MPCOptions` (None: the fidelity's defaults,
+        :meth:`~ovs_jax.MPCOptions.for_fidelity`: the rendered loop re-plans to
+        convergence, the ideal one with 2 real-time iterations).
+      devices: ideal fidelity: 1, a count or ``"all"`` (shard trials over devices).
+      batch_size: ideal fidelity: trials per jitted call (None: :data:`IDEAL_CHUNK`
+        per device); results are written after each call.
+      num_landmarks: goal-image landmarks (ground-truth error; ideal features).
+      allow_paths: folders the scene's ``"file"`` textures may also come from
+        (:func:`ovs_jax.load_scene`).
+      workers: worker processes on this machine, each pinned to its own CPU (1: in
+        this process). A trial's result depends only on its own seed, so it is the
+        same whatever the number of workers.
+      cluster: None, ``"local"`` (a Dask cluster of ``workers`` processes started
+        here) or the address of a Dask scheduler (e.g. ``"tcp://10.0.0.5:8786"``);
+        needs the ``cluster`` extra (:mod:`ovs_jax.experiments.dispatch`).
+    """
+
+    fidelity: str = "rendered"
+    mode: str = "mpc"
+    final_times: tuple[float, ...] | None = None
+    methods: tuple[str, ...] = DEFAULT_METHODS
+    seeds: int = 1
+    scene: str | None = None
+    detector: str = "sift"
+    max_features: int | None = 1000
+    options: MPCOptions | None = None
+    devices: int | str = 1
+    batch_size: int | None = None
+    num_landmarks: int = 100
+    allow_paths: tuple[str, ...] = ()
+    workers: int = 1
+    cluster: str | None = None
+    vehicle: str = "quadrotor"
+    errors: SensorErrors = dataclasses.field(default_factory=SensorErrors)
+    image_weight: float | None = None
+    tuned: str | None = None
+    scenario: str = "paper"
+    speeds: tuple[float, ...] | None = None
+    yaw_rate: float = 0.0
+
+    def __post_init__(self):
+        if self.fidelity not in FIDELITIES:
+            raise ValueError(f"fidelity must be one of {FIDELITIES}, got {self.fidelity!r}")
+        if self.scenario not in SCENARIOS:
+            raise ValueError(f"scenario must be one of {SCENARIOS}, got {self.scenario!r}")
+        if self.scenario == "moving":
+            self._check_moving()
+        elif self.speeds is not None or self.yaw_rate != 0:
+            raise ValueError(
+                "speeds (--speeds) and yaw_rate (--yaw-rate) belong to the moving scenario "
+                "(--scenario moving)"
+            )
+        if self.options is None:
+            default = (
+                moving_loop_options()
+                if self.scenario == "moving"
+                else MPCOptions.for_fidelity(self.fidelity)
+            )
+            object.__setattr__(self, "options", default)
+        if self.vehicle not in VEHICLES:  # a bad --vehicle is a one-line error, here
+            scenario = Scenario.for_vehicle(self.vehicle)
+            vehicle = scenario.vehicle
+            check_vehicle_shapes(
+                vehicle, vehicle.default_weights(), vehicle.hover_start(scenario.start)
+            )
+        if self.final_times is None and self.scenario == "paper":
+            object.__setattr__(self, "final_times", default_final_times(self.vehicle))
+        if self.mode not in MODES:
+            raise ValueError(f"mode must be one of {MODES}, got {self.mode!r}")
+        bad = [m for m in self.methods if m not in METHODS]
+        if bad or not self.methods:
+            raise ValueError(f"methods must be a non-empty subset of {METHODS}, got {self.methods}")
+        if "ibvs" in self.methods and (self.vehicle != "quadrotor" or self.mode != "mpc"):
+            raise ValueError(
+                "ibvs runs for the quadrotor in mpc mode (a velocity command at every "
+                f"frame), not for vehicle={self.vehicle!r}, mode={self.mode!r}"
+            )
+        if not isinstance(self.errors, SensorErrors):
+            raise TypeError(
+                f"errors must be an ovs_jax.SensorErrors, got {type(self.errors).__name__}"
+            )
+        if self.mode == "track" and self.errors != SensorErrors():
+            raise ValueError("measurement errors are modelled in mpc mode, not in track mode")
+        if self.image_weight is not None and not (
+            math.isfinite(float(self.image_weight)) and float(self.image_weight) >= 0
+        ):
+            raise ValueError(f"image_weight must be finite and >= 0, got {self.image_weight}")
+        if self.tuned is not None:
+            check_tuned_sweep(self.tuned, self.vehicle, self.fidelity, self.mode, self.methods)
+            object.__setattr__(self, "tuned", str(self.tuned))
+        if self.final_times is not None:
+            tfs = tuple(float(t) for t in self.final_times)
+            if not tfs or not all(math.isfinite(t) and t > 0 for t in tfs):
+                raise ValueError(f"final_times must be finite and > 0, got {self.final_times}")
+            object.__setattr__(self, "final_times", tfs)
+        object.__setattr__(self, "methods", tuple(self.methods))
+        if int(self.seeds) < 1:
+            raise ValueError(f"seeds must be >= 1, got {self.seeds}")
+        if self.batch_size is not None and int(self.batch_size) < 1:
+            raise ValueError(f"batch_size must be >= 1 or None, got {self.batch_size}")
+        if self.detector not in DETECTORS:
+            raise ValueError(f"detector must be one of {DETECTORS}, got {self.detector!r}")
+        check_max_features(self.max_features)
+        if self.fidelity == "ideal" and (self.detector, self.max_features) != ("sift", 1000):
+            raise ValueError(
+                "detector (--detector) and max_features (--max-features) choose the rendered "
+                "fidelity's OpenCV front end; the ideal fidelity measures ground-truth "
+                "landmarks"
+            )
+        if self.devices != "all" and (
+            isinstance(self.devices, bool)
+            or not isinstance(self.devices, int)
+            or not 1 <= self.devices <= jax.device_count()
+        ):
+            raise ValueError(
+                f"devices must be 'all' or a count in 1..{jax.device_count()} (the JAX "
+                f"devices here), got {self.devices!r}"
+            )
+        if self.fidelity == "rendered" and (self.devices != 1 or self.batch_size is not None):
+            raise ValueError(
+                "devices (--devices) and batch_size (--batch-size) shape the ideal "
+                "fidelity's jitted batches; rendered trials run one at a time (--workers)"
+            )
+        if int(self.num_landmarks) < 1:
+            raise ValueError(f"num_landmarks must be >= 1, got {self.num_landmarks}")
+        object.__setattr__(self, "allow_paths", tuple(str(p) for p in self.allow_paths))
+        _, cluster = check_workers(self.workers, self.cluster)
+        if cluster is not None and importlib.util.find_spec("distributed") is None:
+            raise ValueError(
+                "cluster needs Dask distributed, which is not installed: "
+                "pip install 'ovs_jax[cluster]'"
+            )
+        object.__setattr__(self, "cluster", cluster)
+        if self.scenario == "paper":
+            check_scenario_constraints(
+                self.options.constraints, Scenario.for_vehicle(self.vehicle), self.final_times
+            )
+        else:
+            moving = self.moving_config()  # checks each speed's platform motion
+            for speed in self.speeds:
+                moving.scenario(speed)
+
+    def _check_moving(self) -> None:
+        """Refuse, in one line naming the option, what the moving scenario does not fly
+        (its own vehicle, speeds, meeting time, weights and packaged scene)."""
+        speeds = MOVING_SPEEDS if self.speeds is None else tuple(self.speeds)
+        if not speeds or not all(math.isfinite(float(v)) and float(v) >= 0 for v in speeds):
+            raise ValueError(f"speeds must be finite and >= 0, got {self.speeds}")
+        object.__setattr__(self, "speeds", tuple(float(v) for v in speeds))
+        if not math.isfinite(float(self.yaw_rate)):
+            raise ValueError(f"yaw_rate must be finite, got {self.yaw_rate}")
+        refused = {
+            "vehicle (--vehicle)": self.vehicle != "quadrotor",
+            "mode (--mode)": self.mode != "mpc",
+            "tuned (--tuned)": self.tuned is not None,
+            "final_times (--tf)": self.final_times is not None,
+            "image_weight": self.image_weight is not None,
+            "scene (--scene) and allow_paths (--allow-path)": bool(
+                self.scene is not None or self.allow_paths
+            ),
+            "devices (--devices) and batch_size (--batch-size)": bool(
+                self.devices != 1 or self.batch_size is not None
+            ),
+            "workers (--workers) and cluster (--cluster)": bool(
+                self.workers != 1 or self.cluster is not None
+            ),
+            "constraints (--clearance, --control-bounds)": bool(
+                self.options is not None and self.options.constraints
+            ),
+        }
+        why = {
+            "vehicle (--vehicle)": "it flies the quadrotor",
+            "mode (--mode)": "it re-plans (mpc)",
+            "tuned (--tuned)": "tuned files hold the static scenario's parameters",
+            "final_times (--tf)": "the platform is met at t_f = 4 s; sweep --speeds instead",
+            "image_weight": "it flies OVS at H = 0.001 and at the paper's H",
+            "scene (--scene) and allow_paths (--allow-path)": "it flies its packaged road",
+            "devices (--devices) and batch_size (--batch-size)": "one batch per speed and method",
+            "workers (--workers) and cluster (--cluster)": "its trials run in this process",
+            "constraints (--clearance, --control-bounds)": "its loop plans without hard "
+            "constraints",
+        }
+        for name, bad in refused.items():
+            if bad:
+                raise ValueError(f"{name} does not apply to the moving scenario: {why[name]}")
+
+    def execution(self) -> dict:
+        """How the trials run (recorded in ``results.json`` beside the settings; their
+        results do not depend on it): workers, cluster, devices, batch size."""
+        return {
+            "workers": int(self.workers),
+            "cluster": self.cluster,
+            "devices": self.devices,
+            "batch_size": self.batch_size,
+        }
+
+    def trials(self) -> list[tuple[str, float, int]]:
+        """All (method, t_f, seed) of the sweep, in run order (the paper scenario's;
+        the moving scenario's trials are (method, speed, seed):
+        :meth:`moving_config`)."""
+        if self.scenario == "moving":
+            return [
+                (m, v, s)
+                for v in self.speeds
+                for m in moving_methods(self.methods)
+                for s in range(self.seeds)
+            ]
+        return [
+            (m, t, s) for t in self.final_times for m in self.methods for s in range(self.seeds)
+        ]
+
+    def moving_config(self) -> MovingSweepConfig:
+        """The moving scenario's :class:`~ovs_jax.experiments.moving_sweep.MovingSweepConfig`
+        (``ovs`` flies OVS with the moving scenario's H and with the paper's)."""
+        if self.scenario != "moving":
+            raise ValueError("moving_config is the moving scenario's")
+        return MovingSweepConfig(
+            speeds=self.speeds,
+            yaw_rate=float(self.yaw_rate),
+            methods=moving_methods(self.methods),
+            seeds=int(self.seeds),
+            fidelity=self.fidelity,
+            options=self.options,
+            errors=self.errors,
+            detector=self.detector,
+            max_features=self.max_features,
+        )
+
+
+SCENARIOS = ("paper", "moving")
+"""The sweep's scenarios: the vehicle's fixed one (the paper's, the car's, a user's
+``sweep_scenario()``) and the moving platform (docs/moving.md)."""
+
+
+def moving_methods(methods) -> tuple:
+    """The moving sweep's methods for ``methods``: ``ovs`` flies OVS with the
+    scenario's tuned H and with the paper's (``ovs_paper``)."""
+    out = []
+    for m in methods:
+        out += ["ovs", "ovs_paper"] if m == "ovs" else [m]
+    return tuple(out)
+
+
+def check_scenario_constraints(constraints, scenario: Scenario, final_times) -> None:
+    """Refuse, before any trial, hard constraints that the scenario's vehicle cannot
+    take or that its start or goal violates (no plan could meet them: the boundary
+    conditions fix those points). Feature constraints (``FieldOfView``) depend on
+    each re-plan's measured features and are checked by each solve.
+
+    Raises:
+      ValueError: naming the constraint and why (``MinAltitude needs a vehicle with
+        an altitude flat output``; ``MinAltitude is violated at the start by ...``).
+    """
+    if not constraints:
+        return
+    vehicle = scenario.vehicle
+    try:
+        check_constraints(tuple(constraints), vehicle)
+        geometric = tuple(c for c in constraints if not isinstance(c, FieldOfView))
+        if geometric:
+            weights = with_image_weight(vehicle.default_weights(), 0.0)
+            prepare(
+                scenario.start,
+                scenario.goal,
+                np.zeros((0, 3)),
+                np.zeros((0, 2)),
+                scenario.camera,
+                float(min(final_times)),
+                weights=weights,
+                vehicle=vehicle,
+                start_derivatives=vehicle.hover_start(scenario.start),
+                constraints=geometric,
+            )
+    except ValueError as exc:
+        raise ValueError(f"constraints (--clearance, --control-bounds): {exc}") from None
+
+
+def sweep_settings(config: SweepConfig) -> dict:
+    """What a sweep's results depend on: its per-trial settings besides ``(method,
+    t_f, seed)`` and its ``"plan"`` (methods, final times, seeds); a resumed
+    ``results.json`` must have been written with the same. The moving scenario's:
+    :meth:`~ovs_jax.experiments.moving_sweep.MovingSweepConfig.settings`."""
+    if config.scenario == "moving":
+        return {"scenario": "moving", **config.moving_config().settings()}
+    return {
+        "vehicle": config.vehicle,
+        "fidelity": config.fidelity,
+        "mode": config.mode,
+        "options": config.options.to_dict(),
+        "scene": config.scene,
+        "detector": config.detector if config.fidelity == "rendered" else None,
+        "max_features": config.max_features if config.fidelity == "rendered" else None,
+        "num_landmarks": config.num_landmarks,
+        "allow_paths": list(config.allow_paths),
+        "errors": config.errors.as_dict(),
+        "image_weight": config.image_weight,
+        **({} if config.tuned is None else tuned_settings(config.tuned)),
+        "plan": {
+            "methods": list(config.methods),
+            "final_times": list(config.final_times),
+            "seeds": int(config.seeds),
+        },
+    }
+
+
+def config_from_settings(settings: dict, **overrides) -> SweepConfig:
+    """The :class:`SweepConfig` whose :func:`sweep_settings` are ``settings`` (a
+    ``results.json``'s ``"settings"``), with ``overrides`` (e.g. ``final_times``,
+    ``methods``, ``seeds``, ``workers``): to run again trials of a stored sweep."""
+    s = dict(settings)
+    if s.get("scenario") == "moving" or "speeds" in s:
+        raise ValueError(
+            "config_from_settings rebuilds a static scenario's sweep, not a moving one"
+        )
+    fields = dict(
+        vehicle=s["vehicle"],
+        fidelity=s["fidelity"],
+        mode=s["mode"],
+        options=MPCOptions.from_dict(s["options"]),
+        scene=s["scene"],
+        num_landmarks=s["num_landmarks"],
+        allow_paths=tuple(s["allow_paths"]),
+        errors=SensorErrors(**s["errors"]),
+        image_weight=s["image_weight"],
+        tuned=s.get("tuned"),
+    )
+    if s["fidelity"] == "rendered":
+        fields.update(detector=s["detector"], max_features=s["max_features"])
+    return SweepConfig(**{**fields, **overrides})
