@@ -71,3 +71,46 @@ def test_a_vehicle_whose_tables_disagree_with_its_maps_is_refused(tmp_path, monk
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1
     assert "Unicycle.cost_structure disagrees with jax.jacfwd" in err and "entry 4" in err
+
+
+DESIGN = DOC.parent / "design.md"
+PACKAGE = DOC.parents[1] / "ovs_jax"
+
+
+def _layout_block() -> str:
+    text = DESIGN.read_text(encoding="utf-8")
+    section = text.split("## 8. Layout", 1)[1].split("\n## ", 1)[0]
+    return re.findall(r"```\n(.*?)```", section, re.S)[0]
+
+
+def test_the_design_notes_layout_lists_every_module_of_the_package():
+    """Each module appears in the layout block, on the lines of its top package (or,
+    for a top-level module, as the first word of a line)."""
+    block = _layout_block()
+    groups, current = {}, None
+    for line in block.splitlines():
+        if line and not line[0].isspace():
+            current = line.split()[0]
+            groups[current] = line
+        elif current is not None:
+            groups[current] += " " + line
+    listed = []
+    for path in sorted(PACKAGE.rglob("*.py")):
+        parts = path.relative_to(PACKAGE).with_suffix("").parts
+        if parts[-1] == "__init__":
+            continue
+        if len(parts) == 1:
+            ok = parts[0] in groups
+        else:
+            words = set(re.findall(r"[A-Za-z_]+", groups.get(parts[0] + "/", "")))
+            ok = all(p in words for p in parts[1:])
+        if not ok:
+            listed.append("/".join(parts))
+    assert not listed, f"docs/design.md §8 does not list: {listed}"
+
+
+def test_the_design_notes_are_short_and_describe_the_design_not_runs():
+    text = DESIGN.read_text(encoding="utf-8")
+    assert len(text) <= 30_000, len(text)
+    dated = re.findall(r"20\d\d-\d\d-\d\d|\d\d:\d\d UTC|since the .* run|[Rr]uns of ", text)
+    assert not dated, dated
