@@ -84,8 +84,9 @@ def _layout_block() -> str:
 
 
 def test_the_design_notes_layout_lists_every_module_of_the_package():
-    """Each module appears in the layout block, on the lines of its top package (or,
-    for a top-level module, as the first word of a line)."""
+    """Each module appears in the layout block, outside the parentheses (which hold
+    descriptions), on the lines of its top package (or, for a top-level module, as the
+    first word of a line)."""
     block = _layout_block()
     groups, current = {}, None
     for line in block.splitlines():
@@ -102,7 +103,8 @@ def test_the_design_notes_layout_lists_every_module_of_the_package():
         if len(parts) == 1:
             ok = parts[0] in groups
         else:
-            words = set(re.findall(r"[A-Za-z_]+", groups.get(parts[0] + "/", "")))
+            names = re.sub(r"\([^()]*\)", "", groups.get(parts[0] + "/", ""))
+            words = set(re.findall(r"[A-Za-z_]+", names))
             ok = all(p in words for p in parts[1:])
         if not ok:
             listed.append("/".join(parts))
