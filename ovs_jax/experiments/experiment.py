@@ -18,15 +18,13 @@ import numpy as np
 
 from ..perception.features import DETECTORS, check_max_features
 from ..planning.constraints import check_constraints
-from ..planning.field_of_view import FieldOfView
-from ..planning.optimize import prepare
 from ..simulation.sensing import SensorErrors
 from ..simulation.types import VEHICLES, MPCOptions, Scenario
 from ..vehicles.protocol import check_vehicle_shapes
 from .dispatch import check_workers
 from .moving_sweep import MOVING_SPEEDS, MovingSweepConfig, moving_loop_options
 from .parameters import check_tuned_sweep, tuned_settings
-from .scenarios import default_final_times, with_image_weight
+from .scenarios import default_final_times
 
 __all__ = [
     "DEFAULT_METHODS",
@@ -320,10 +318,13 @@ def moving_methods(methods) -> tuple:
 
 
 def check_scenario_constraints(constraints, scenario: Scenario, final_times) -> None:
-    """Refuse, before any trial, hard constraints that the scenario's vehicle cannot
-    take or that its start or goal violates (no plan could meet them: the boundary
-    conditions fix those points). Feature constraints (``FieldOfView``) depend on
-    each re-plan's measured features and are checked by each solve.
+    """Refuse, before any trial and without compiling anything, hard constraints that
+    the scenario's vehicle cannot take (each constraint's ``check``) or that its start
+    or goal position violates (the constraints with a host-side
+    ``position_violation``: ``MinAltitude``, ``Cylinder``, ``Box``): no plan could
+    meet them, the boundary conditions fix those points. What depends on a plan's
+    controls or its measured features (``ControlBounds``, ``FieldOfView``) is
+    checked by each solve (``optimize_trajectory`` refuses a violating start).
 
     Raises:
       ValueError: naming the constraint and why (``MinAltitude needs a vehicle with
@@ -331,26 +332,23 @@ def check_scenario_constraints(constraints, scenario: Scenario, final_times) -> 
     """
     if not constraints:
         return
-    vehicle = scenario.vehicle
     try:
-        check_constraints(tuple(constraints), vehicle)
-        geometric = tuple(c for c in constraints if not isinstance(c, FieldOfView))
-        if geometric:
-            weights = with_image_weight(vehicle.default_weights(), 0.0)
-            prepare(
-                scenario.start,
-                scenario.goal,
-                np.zeros((0, 3)),
-                np.zeros((0, 2)),
-                scenario.camera,
-                float(min(final_times)),
-                weights=weights,
-                vehicle=vehicle,
-                start_derivatives=vehicle.hover_start(scenario.start),
-                constraints=geometric,
-            )
-    except ValueError as exc:
+        check_constraints(tuple(constraints), scenario.vehicle)
+    except (TypeError, ValueError) as exc:
         raise ValueError(f"constraints (--clearance, --control-bounds): {exc}") from None
+    ends = (("start", scenario.start.position), ("goal", scenario.goal.position))
+    for c in constraints:
+        violation = getattr(c, "position_violation", None)
+        if violation is None:
+            continue
+        for end, position in ends:
+            excess = violation(np.asarray(position, float))
+            if excess > 1e-6:
+                raise ValueError(
+                    f"constraints (--clearance, --control-bounds): {type(c).__name__} is "
+                    f"violated at the {end} by {excess:.4g}: no plan can meet it, the "
+                    f"{end} is fixed"
+                )
 
 
 def sweep_settings(config: SweepConfig) -> dict:

@@ -216,6 +216,11 @@ class MinAltitude(HashableConstraint):
         if isinstance(p, bool) or not isinstance(p, int) or p < 1:
             raise ValueError(f"MinAltitude.subdivisions must be an int >= 1, got {p!r}")
 
+    def position_violation(self, position) -> float:
+        """Host-side ``height − z`` at a ``(3,)`` position (> 0: violated), to refuse
+        a start or goal before any solve."""
+        return float(np.asarray(self.height) - np.asarray(position, float)[2])
+
     def check(self, vehicle) -> None:
         """The vehicle must fly: its flat outputs (x, y, z, …) carry an altitude."""
         if vehicle.flat_dim < 3:
@@ -266,6 +271,12 @@ class Cylinder(HashableConstraint):
         clearance = nonnegative_parameter("Cylinder.clearance", self.clearance)
         object.__setattr__(self, "clearance", clearance)
 
+    def position_violation(self, position) -> float:
+        """Host-side inflated radius minus the horizontal distance at a ``(3,)``
+        position (> 0: violated)."""
+        d = np.asarray(position, float)[:2] - np.asarray(self.center_xy, float)
+        return float(np.asarray(self.radius + self.clearance) - np.linalg.norm(d))
+
     def rows(self, sample: ConstraintSample):
         """``(1,)`` the inflated radius minus the horizontal distance to the axis."""
         d = sample.state.position[:2] - self.center_xy
@@ -299,6 +310,13 @@ class Box(HashableConstraint):
         object.__setattr__(self, "half_extents", half)
         clearance = nonnegative_parameter("Box.clearance", self.clearance)
         object.__setattr__(self, "clearance", clearance)
+
+    def position_violation(self, position) -> float:
+        """Host-side clearance minus the signed distance at a ``(3,)`` position
+        (> 0: violated)."""
+        q = np.abs(np.asarray(position, float) - self.center) - self.half_extents
+        sd = np.linalg.norm(np.maximum(q, 0.0)) + min(float(np.max(q)), 0.0)
+        return float(np.asarray(self.clearance) - sd)
 
     def rows(self, sample: ConstraintSample):
         """``(1,)`` clearance minus the signed distance to the box."""
