@@ -34,6 +34,7 @@ import time
 import jax
 import jax.numpy as jnp
 import numpy as np
+from report import report
 
 jax.config.update("jax_enable_x64", True)
 
@@ -196,4 +197,5 @@ def _weight_groups(weights) -> list[str]:
 
 
 if __name__ == "__main__":
-    main()
+    with report("closed_loop_gradient"):
+        main()

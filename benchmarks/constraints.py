@@ -36,6 +36,7 @@ import statistics
 import time
 
 import jax
+from report import report
 
 jax.config.update("jax_enable_x64", True)
 import numpy as np  # noqa: E402
@@ -285,4 +286,5 @@ def main():
 
 
 if __name__ == "__main__":
-    main()
+    with report("constraints"):
+        main()

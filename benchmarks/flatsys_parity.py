@@ -24,6 +24,7 @@ import statistics
 import time
 
 import jax
+from report import report
 
 jax.config.update("jax_enable_x64", True)
 import numpy as np  # noqa: E402
@@ -139,4 +140,5 @@ def replan_times(rounds: int):
 
 
 if __name__ == "__main__":
-    main()
+    with report("flatsys_parity"):
+        main()

@@ -27,6 +27,7 @@ import time
 from pathlib import Path
 
 import jax
+from report import report
 
 jax.config.update("jax_enable_x64", True)
 import cv2  # noqa: E402
@@ -122,4 +123,5 @@ def main():
 
 
 if __name__ == "__main__":
-    main()
+    with report("pnp"):
+        main()

@@ -13,6 +13,7 @@ import statistics
 import time
 
 import jax
+from report import report
 
 jax.config.update("jax_enable_x64", True)
 import jax.numpy as jnp  # noqa: E402
@@ -58,4 +59,5 @@ def main():
 
 
 if __name__ == "__main__":
-    main()
+    with report("render"):
+        main()

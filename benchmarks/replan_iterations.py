@@ -14,6 +14,8 @@ import json
 import statistics
 from pathlib import Path
 
+from report import report
+
 VARIANTS = (("k = 1", "k1"), ("k = 2", "k2"), ("k = 3", "k3"), ("converged", "converge"))
 
 
@@ -62,4 +64,6 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    with report("replan_iterations"):
+        status = main()
+    raise SystemExit(status)

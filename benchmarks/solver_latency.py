@@ -48,6 +48,7 @@ import statistics
 import time
 
 import jax
+from report import report
 
 jax.config.update("jax_enable_x64", True)
 import jax.numpy as jnp  # noqa: E402
@@ -303,4 +304,5 @@ def _scipy(disc, y0, target) -> _Row:
 
 
 if __name__ == "__main__":
-    main()
+    with report("solver_latency"):
+        main()

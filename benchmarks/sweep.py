@@ -43,6 +43,7 @@ import time
 from pathlib import Path
 
 import jax
+from report import report
 
 jax.config.update("jax_enable_x64", True)
 
@@ -370,4 +371,5 @@ def main():
 
 
 if __name__ == "__main__":
-    main()
+    with report("sweep"):
+        main()

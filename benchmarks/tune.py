@@ -14,6 +14,8 @@ from __future__ import annotations
 import argparse
 import sys
 
+from report import report
+
 from ovs_jax.cli import main
 
 if __name__ == "__main__":
@@ -22,7 +24,8 @@ if __name__ == "__main__":
     args = parser.parse_args()
     import time
 
-    t0 = time.perf_counter()
-    code = main(["tune", "--steps", str(args.steps), "--thrust-weight"])
-    print(f"total wall time (including compilation): {time.perf_counter() - t0:.1f} s")
+    with report("tune"):
+        t0 = time.perf_counter()
+        code = main(["tune", "--steps", str(args.steps), "--thrust-weight"])
+        print(f"total wall time (including compilation): {time.perf_counter() - t0:.1f} s")
     sys.exit(code)

@@ -116,3 +116,46 @@ def test_the_design_notes_are_short_and_describe_the_design_not_runs():
     assert len(text) <= 30_000, len(text)
     dated = re.findall(r"20\d\d-\d\d-\d\d|\d\d:\d\d UTC|since the .* run|[Rr]uns of ", text)
     assert not dated, dated
+
+
+BENCHMARKS = DOC.parents[1] / "benchmarks"
+
+
+def test_benchmark_figures_are_written_by_their_scripts():
+    """docs/benchmarks.md holds no table typed by hand: every table or fenced report
+    lies inside a ``<!-- bench:NAME -->`` section, and each section has the script
+    that writes it (``benchmarks/NAME.py``, run inside ``report("NAME")``)."""
+    text = (DOC.parent / "benchmarks.md").read_text(encoding="utf-8")
+    sections = re.findall(r"<!-- bench:(\w+) -->(.*?)<!-- /bench:\1 -->", text, re.S)
+    names = [n for n, _ in sections]
+    assert len(set(names)) == len(names) >= 10
+    outside = re.sub(r"<!-- bench:(\w+) -->.*?<!-- /bench:\1 -->", "", text, flags=re.S)
+    assert not re.findall(r"^\|.*\|$", outside, re.M), "a table typed outside a section"
+    for name, body in sections:
+        script = BENCHMARKS / f"{name}.py"
+        assert script.is_file(), name
+        assert f'report("{name}")' in script.read_text(), name
+        if "```" in body:  # a written section carries its stamp
+            assert f"Written by `python benchmarks/{name}.py" in body and "commit" in body
+    scripts = {p.stem for p in BENCHMARKS.glob("*.py")} - {"report"}
+    assert scripts <= set(names), scripts - set(names)
+
+
+def test_a_benchmark_report_replaces_its_section_with_a_stamp(tmp_path):
+    import sys
+
+    sys.path.insert(0, str(BENCHMARKS))
+    try:
+        from report import publish
+    finally:
+        sys.path.remove(str(BENCHMARKS))
+    doc = tmp_path / "b.md"
+    doc.write_text("a\n<!-- bench:x -->\nold\n<!-- /bench:x -->\nb\n")
+    publish("x", "| 1 | 2 |\n", "python benchmarks/x.py --rounds 2", doc)
+    text = doc.read_text()
+    assert "old" not in text and "| 1 | 2 |" in text and text.startswith("a\n")
+    assert "Written by `python benchmarks/x.py --rounds 2` on " in text and "commit" in text
+    import pytest
+
+    with pytest.raises(ValueError, match="no section"):
+        publish("y", "z", "cmd", doc)
