@@ -56,13 +56,13 @@ def main() -> None:
         "--meeting",
         choices=("hold", "recede", "shrink"),
         default="hold",
-        help="the rule in the last min_horizon before t_f (TargetMPCController.meeting)",
+        help="the rule in the last min_horizon before t_f (MovingTarget.meeting)",
     )
     parser.add_argument(
         "--follow-horizon",
         type=float,
         default=None,
-        help="re-plan horizon after t_f [s] (TargetMPCController.follow_horizon)",
+        help="re-plan horizon after t_f [s] (MovingTarget.follow_horizon)",
     )
     args = parser.parse_args()
     options = MPCOptions(

@@ -170,7 +170,7 @@ def claim_result_folder(
         damaged file, e.g. :func:`~ovs_jax.experiments.results.load_results_file`).
 
     Returns:
-      A :class:`FolderClaim`.
+      A :class:`FolderClaim` (the folder exists from here on).
 
     Raises:
       ValueError: ``resume`` and ``overwrite`` both; ``out`` is a file; it holds a
@@ -183,6 +183,7 @@ def claim_result_folder(
     if resume and overwrite:
         raise ValueError("--resume and --overwrite exclude each other")
     out = check_writable_folder(out, option)
+    out.mkdir(parents=True, exist_ok=True)  # the run starts now: its folder exists
     path = out / result_file
     others = [p for p in (out / name for name in ("results.json", "parameters.json")) if p.exists()]
     if not others:

@@ -71,13 +71,22 @@ def frame_plan(
     return replan(inputs, options, lean=True)
 
 
-def _cold_plan(controller, t_f, frame, fixed, camera):
+def _cold_plan(controller, t_f, frame, fixed, camera, target_motion=None):
     """The first plan of a trial: cold, over ``t_f``, from the start of ``fixed`` (a
     :class:`~ovs_jax.simulation.loop.TrialScene`) with the frame-0 goal and features;
     where no goal pose was measured its control points are NaN, so that it is not
     :func:`~ovs_jax.simulation.mpc.plan_ok` and never flown."""
     plan = frame_plan(
-        controller.weights, controller.options, fixed, frame, camera, fixed.start, t_f, None, 0.0
+        controller.weights,
+        controller.options,
+        fixed,
+        frame,
+        camera,
+        fixed.start,
+        t_f,
+        None,
+        0.0,
+        target_motion,
     )
     cp = jnp.where(frame.pose_ok, plan.control_points, jnp.nan)
     return dataclasses.replace(plan, control_points=cp)
@@ -87,15 +96,32 @@ class MPCController(NamedTuple):
     """OVS/PBVS in the loop: re-plan (warm) at every frame, fly the plan. The plans
     are lean (:func:`ovs_jax.simulation.mpc.lean_plan`: the loop reads their curves,
     status and positions, so XLA drops the rest of their work). ``min_horizon``: the
-    horizon's floor [s] as a (possibly traced) value; None: ``options.min_horizon``."""
+    horizon's floor [s] as a (possibly traced) value; None: ``options.min_horizon``.
+
+    ``goal_source``: where the goal comes from. None: the frame's measured goal pose,
+    at rest (the static scenarios; the carry is ``(plan, age)``). Otherwise an object
+    that keeps a belief about a moving goal (the moving target's filter,
+    :class:`~ovs_jax.simulation.moving.MovingTarget`), with ``initial(frame, dtype)
+    -> belief``, ``update(belief, frame, i, period) -> belief``, ``goal(belief, frame)
+    -> (frame, TargetMotion)`` (the frame with the goal the belief predicts, and the
+    goal's motion for the plan), ``horizon(horizon, t, t_f, floor, period)`` and
+    ``accept(plan, ok, t, t_f, floor, period, vehicle) -> (fly, ok)`` (its own rules
+    for which re-plans fly), and ``stops_at_goal``; the carry is then ``(plan, age,
+    belief)``. Everything else — the cold plan, the horizon floor, keeping the last
+    good plan, the flight — is this controller's, for every scenario."""
 
     weights: object
     options: MPCOptions
     min_horizon: object = None
+    goal_source: object = None
 
-    stops_at_goal = True
     fails_without_features = True
     records_plans = "each"
+
+    @property
+    def stops_at_goal(self) -> bool:
+        """A goal at rest is reached and the trial stops; a moving one is followed."""
+        return self.goal_source is None or bool(self.goal_source.stops_at_goal)
 
     @property
     def row_shape(self):
@@ -104,8 +130,14 @@ class MPCController(NamedTuple):
 
     def start(self, t_f, frame, fixed, camera, key):
         """The carry of the first frame: the cold plan over ``t_f`` (:func:`_cold_plan`)
-        and its age 0."""
-        return (_cold_plan(self, t_f, frame, fixed, camera), jnp.zeros((), fixed.points.dtype))
+        and its age 0 (and, with a ``goal_source``, its first belief, the cold plan
+        going to the goal that belief predicts)."""
+        age = jnp.zeros((), fixed.points.dtype)
+        if self.goal_source is None:
+            return (_cold_plan(self, t_f, frame, fixed, camera), age)
+        belief = self.goal_source.initial(frame, fixed.points.dtype)
+        goal_frame, motion = self.goal_source.goal(belief, frame)
+        return (_cold_plan(self, t_f, goal_frame, fixed, camera, motion), age, belief)
 
     def can_fly(self, carry):
         """A good plan exists (the first one or a later re-plan: only good ones replace
@@ -116,20 +148,33 @@ class MPCController(NamedTuple):
         """One frame at time ``t``: re-plan (warm, over ``max(t_f - t, min_horizon)``)
         from ``state`` with the ``frame``'s goal and features and the planner's
         ``camera``; fly the new plan (the last one if the new one is not ok) for a
-        re-plan period with the force noise of ``fold_in(key, i)``. Returns ``(carry,
-        Flight, planned positions (N+1, 3), ok, the re-plan's solver status)``."""
-        plan, age = carry
+        re-plan period with the force noise of ``fold_in(key, i)``. With a
+        ``goal_source`` its belief is updated with the frame first, the plan goes to
+        the goal it predicts (moving with it), and its rules may change the horizon
+        and which re-plans fly. Returns ``(carry, Flight, planned positions (N+1, 3),
+        ok, the re-plan's solver status)``."""
+        plan, age = carry[0], carry[1]
+        period = self.options.replan_period
         floor = self.options.min_horizon if self.min_horizon is None else self.min_horizon
+        source, motion, belief = self.goal_source, None, ()
+        if source is not None:
+            belief = (source.update(carry[2], frame, i, period),)
+            frame, motion = source.goal(belief[0], frame)
         horizon = jnp.maximum(t_f - t, floor)
+        if source is not None:
+            horizon = source.horizon(horizon, t, t_f, floor, period)
         new = frame_plan(
-            self.weights, self.options, fixed, frame, camera, state, horizon, plan, age
+            self.weights, self.options, fixed, frame, camera, state, horizon, plan, age, motion
         )
         ok = plan_ok(new, self.options.flight_tolerance) & frame.pose_ok
-        plan = tree_where(ok, new, plan)
-        age = jnp.where(ok, 0.0, age)
+        fly = ok
+        if source is not None:
+            fly, ok = source.accept(new, ok, t, t_f, floor, period, fixed.vehicle)
+        plan = tree_where(fly, new, plan)
+        age = jnp.where(fly, 0.0, age)
         flight = execute_plan(state, plan, age, jax.random.fold_in(key, i), self.options)
         status = new.info.status.astype(jnp.int32)
-        return (plan, age + self.options.replan_period), flight, plan.position, ok, status
+        return (plan, age + period, *belief), flight, plan.position, ok, status
 
 
 class IBVSController(NamedTuple):

@@ -12,9 +12,10 @@ At every frame the loop (:mod:`.loop`, :func:`.ideal_loop.closed_loop_trial`)
 measures the platform's landmarks where the target is then (:func:`.ideal_loop.
 scene_at`); the goal pose estimated from them is the desired pose relative to the
 target *now*, so the target's world pose is that pose less the offset. The
-controller (:class:`TargetMPCController`) filters those poses with the
-constant-turn EKF (:class:`~ovs_jax.perception.target_filter.ConstantTurnFilter`),
-then re-plans to the goal the prediction carries to the plan's end
+controller — :class:`~.controllers.MPCController` itself, with :class:`MovingTarget`
+as its goal source — filters those poses with the constant-turn EKF
+(:class:`~ovs_jax.perception.target_filter.ConstantTurnFilter`), then re-plans to the
+goal the prediction carries to the plan's end
 (:class:`~ovs_jax.planning.moving_goal.TargetMotion`: the end moving with the
 target, the image term's landmarks moved with it at every sample). No ground truth
 reaches the controller. Past the meeting time it keeps re-planning over
@@ -47,10 +48,10 @@ from ..servoing.ibvs import IBVSGains, ibvs_command, normalized_goal_features, v
 from ..validation import check_int, check_positive
 from ..vehicles.defaults import default_vehicle
 from ..vehicles.state import HoverGoal, State
-from .controllers import NO_SOLVE, MPCController, frame_plan
+from .controllers import NO_SOLVE, MPCController
 from .ideal_loop import closed_loop_trial, first_frame
 from .loop import TrialScene, TrialTrace
-from .mpc import execute_plan, plan_ok, tree_where
+from .mpc import tree_where
 from .types import MPCOptions
 from .velocity import fly_velocity
 
@@ -58,8 +59,8 @@ __all__ = [
     "MEETING_RULES",
     "MovingScenario",
     "TargetControllerSpec",
+    "MovingTarget",
     "TargetIBVSController",
-    "TargetMPCController",
     "meeting_errors",
     "moving_scene",
     "moving_trials_fn",
@@ -214,99 +215,78 @@ def _target_of_goal(goal: HoverGoal, offset):
 
 
 MEETING_RULES = ("hold", "recede", "shrink")
-"""What :class:`TargetMPCController` does in the last ``min_horizon`` before t_f (its
-``meeting``; :meth:`TargetMPCController.act`)."""
+"""What the MPC does in the last ``min_horizon`` before t_f (:class:`MovingTarget`'s
+``meeting``; :meth:`MovingTarget.horizon`, :meth:`MovingTarget.accept`)."""
 
 
-class TargetMPCController(NamedTuple):
-    """OVS/PBVS to a moving target (module docstring): the MPC controller's re-plan and
-    flight, with the filtered target's predicted motion in every plan; a re-plan that
-    is not ok, or tilts the body past ``max_tilt``, is not flown (the last good plan
-    goes on). Its carry is ``(plan, age, TargetEstimate)``."""
+class MovingTarget(NamedTuple):
+    """The goal source of :class:`~.controllers.MPCController` for a moving target
+    (module docstring): the constant-turn filter's belief about the target, updated
+    with the target pose each frame's goal pose implies, gives the goal now and the
+    target's motion for the plan; its rules say which re-plans fly. No ground truth
+    reaches it.
 
-    weights: object
-    options: MPCOptions
-    offset: jax.Array  # (3,) the desired relative position (the task, not the truth)
+    Attributes:
+      offset: ``(3,)`` the desired relative position (the task, not the truth).
+      target_filter: the :class:`~ovs_jax.perception.target_filter.ConstantTurnFilter`.
+      max_tilt: a re-plan that tilts the body further than this at a sample is not
+        flown [rad] (a short re-plan near the meeting can ask for a flip).
+      meeting: the rule in the last ``min_horizon`` before t_f (:data:`MEETING_RULES`;
+        :meth:`horizon`, :meth:`accept`).
+      follow_horizon: the re-plan horizon after t_f [s] (None: the floor).
+    """
+
+    offset: jax.Array
     target_filter: ConstantTurnFilter = ConstantTurnFilter()
-    max_tilt: float = math.pi / 3  # a plan tilting the body further is not flown [rad]
-    meeting: str = "hold"  # the rule in the last min_horizon before t_f (act)
-    follow_horizon: float | None = None  # re-plan horizon after t_f (None: min_horizon)
+    max_tilt: float = math.pi / 3
+    meeting: str = "hold"
+    follow_horizon: float | None = None
 
     stops_at_goal = False
-    fails_without_features = True
-    records_plans = "each"
-    row_shape = MPCController.row_shape
-    can_fly = MPCController.can_fly
 
-    def _upright(self, plan, vehicle):
-        """The plan keeps the body within ``max_tilt`` of upright at its samples
-        (``R_33 ≥ cos(max_tilt)``): a plan that does not (a short re-plan near the
-        meeting can ask for a flip) is not flown: ``()`` bool."""
-        flat = bz.evaluate(plan.control_points, plan.times, plan.t_f, vehicle.flat_order)
-        state, _ = vehicle.flat_to_state_and_controls(jnp.moveaxis(flat, 0, 1))
-        return jnp.all(state.rotation[:, 2, 2] >= jnp.cos(self.max_tilt))
+    def initial(self, frame, dtype):
+        """The first belief: the frame-0 target pose, speed and yaw rate 0 (uncertain)."""
+        return self.target_filter.initial(_target_of_goal(frame.goal, self.offset))
 
-    def _goal_and_motion(self, estimate: TargetEstimate, dtype):
-        """The goal now and the target's motion from now, from the filter's mean."""
-        x, y, psi, v, w = (estimate.mean[i] for i in range(5))
-        center = jnp.stack([x, y, jnp.zeros((), dtype)])
+    def update(self, belief, frame, i, period):
+        """The belief predicted one ``period`` (from frame 1 on), then updated with the
+        frame's target pose where one was measured (only predicted otherwise)."""
+        predicted = self.target_filter.predict(belief, period)
+        belief = tree_where(i > 0, predicted, belief)
+        z = _target_of_goal(frame.goal, self.offset)
+        return self.target_filter.update(belief, z, frame.pose_ok)
+
+    def goal(self, belief: TargetEstimate, frame):
+        """``(frame, motion)``: the frame with the goal the belief's mean predicts now
+        (the offset from the target, heading with it), and the target's motion from
+        now (:class:`~ovs_jax.planning.moving_goal.TargetMotion`)."""
+        x, y, psi, v, w = (belief.mean[i] for i in range(5))
+        center = jnp.stack([x, y, jnp.zeros((), x.dtype)])
         goal = HoverGoal(center + yaw_rotation(psi) @ self.offset, psi)
-        return goal, TargetMotion(center, psi, v, w)
+        return frame._replace(goal=goal), TargetMotion(center, psi, v, w)
 
-    def _replan(self, estimate, frame, fixed, camera, state, horizon, previous, age):
-        goal, motion = self._goal_and_motion(estimate, state.position.dtype)
-        frame = frame._replace(goal=goal)
-        return frame_plan(
-            self.weights, self.options, fixed, frame, camera, state, horizon, previous, age, motion
-        )
-
-    def start(self, t_f, frame, fixed, camera, key):
-        """The first belief (the frame-0 pose; speed and yaw rate 0, uncertain) and the
-        cold plan over ``t_f`` to the target it predicts (not flown without a pose)."""
-        dtype = fixed.points.dtype
-        z = _target_of_goal(frame.goal, self.offset)
-        estimate = self.target_filter.initial(z)
-        plan = self._replan(estimate, frame, fixed, camera, fixed.start, t_f, None, 0.0)
-        cp = jnp.where(frame.pose_ok, plan.control_points, jnp.nan)
-        plan = dataclasses.replace(plan, control_points=cp)
-        return plan, jnp.zeros((), dtype), estimate
-
-    def act(self, carry, state, frame, i, t, t_f, key, fixed, camera):
-        """One frame: predict the belief one period (from frame 1 on), update it with
-        the frame's target pose (where one was measured), re-plan over
-        ``max(t_f - t, min_horizon)`` to the predicted moving goal, fly for a period
-        (:meth:`~.controllers.MPCController.act`'s rules). In the last ``min_horizon``
-        before t_f a re-plan over the floor would end after t_f, its end conditions
-        no longer at the meeting; ``meeting`` says what happens there: ``"hold"``
-        (the default) flies on the plan that ends at t_f (the frame's update counts as
-        ok), ``"recede"`` flies the re-plans over ``min_horizon``, ``"shrink"``
-        re-plans over ``t_f - t`` (down to one period; docs/design.md §15 compares
-        them). From t_f on the re-plans run over ``follow_horizon`` (None: the
-        floor)."""
-        plan, age, estimate = carry
-        period = self.options.replan_period
-        predicted = self.target_filter.predict(estimate, period)
-        estimate = tree_where(i > 0, predicted, estimate)
-        z = _target_of_goal(frame.goal, self.offset)
-        estimate = self.target_filter.update(estimate, z, frame.pose_ok)
-        eps = 1e-6 * period
-        min_h = self.options.min_horizon
-        before = t < t_f - eps
-        horizon = jnp.maximum(t_f - t, min_h)
+    def horizon(self, horizon, t, t_f, floor, period):
+        """The re-plan horizon: ``max(t_f - t, floor)`` as given before t_f (``"shrink"``:
+        ``t_f - t``), ``follow_horizon`` after it when set."""
+        before = t < t_f - 1e-6 * period
         if self.follow_horizon is not None:
             horizon = jnp.where(before, horizon, self.follow_horizon)
         if self.meeting == "shrink":
             horizon = jnp.where(before, t_f - t, horizon)
-        new = self._replan(estimate, frame, fixed, camera, state, horizon, plan, age)
-        ok = plan_ok(new, self.options.flight_tolerance) & frame.pose_ok
-        ok = ok & self._upright(new, fixed.vehicle)
-        hold = (self.meeting == "hold") & before & (t_f - t < min_h - eps)
-        fly_new = ok & ~hold
-        plan = tree_where(fly_new, new, plan)
-        age = jnp.where(fly_new, 0.0, age)
-        flight = execute_plan(state, plan, age, jax.random.fold_in(key, i), self.options)
-        status = new.info.status.astype(jnp.int32)
-        return (plan, age + period, estimate), flight, plan.position, ok | hold, status
+        return horizon
+
+    def accept(self, plan, ok, t, t_f, floor, period, vehicle):
+        """``(fly, ok)``: a re-plan flies when it is ok, keeps the body within
+        ``max_tilt`` of upright, and — with ``"hold"`` — is not one of the last
+        ``floor`` before t_f, where the plan that ends at t_f flies on (those frames
+        count as ok)."""
+        eps = 1e-6 * period
+        flat = bz.evaluate(plan.control_points, plan.times, plan.t_f, vehicle.flat_order)
+        state, _ = vehicle.flat_to_state_and_controls(jnp.moveaxis(flat, 0, 1))
+        ok = ok & jnp.all(state.rotation[:, 2, 2] >= jnp.cos(self.max_tilt))
+        before = t < t_f - eps
+        hold = (self.meeting == "hold") & before & (t_f - t < floor - eps)
+        return ok & ~hold, ok | hold
 
 
 class TargetIBVSController(NamedTuple):
@@ -318,8 +298,7 @@ class TargetIBVSController(NamedTuple):
     carry is ``(reference velocity (3,), TargetEstimate, start distance ())``."""
 
     options: MPCOptions
-    offset: jax.Array
-    target_filter: ConstantTurnFilter = ConstantTurnFilter()
+    target: MovingTarget
     gains: IBVSGains = IBVSGains()
 
     stops_at_goal = False
@@ -329,9 +308,9 @@ class TargetIBVSController(NamedTuple):
 
     def start(self, t_f, frame, fixed, camera, key):
         """A zero reference velocity, the first belief, the measured start distance."""
-        z = _target_of_goal(frame.goal, self.offset)
+        dtype = fixed.points.dtype
         distance = jnp.linalg.norm(frame.goal.position - fixed.start.position)
-        return jnp.zeros(3, fixed.points.dtype), self.target_filter.initial(z), distance
+        return jnp.zeros(3, dtype), self.target.initial(frame, dtype), distance
 
     def can_fly(self, carry):
         """IBVS always has a command."""
@@ -343,10 +322,7 @@ class TargetIBVSController(NamedTuple):
         plus the desired pose's velocity and the target's yaw rate from the belief,
         flown for a period."""
         v_ref, estimate, distance = carry
-        predicted = self.target_filter.predict(estimate, self.options.replan_period)
-        estimate = tree_where(i > 0, predicted, estimate)
-        z = _target_of_goal(frame.goal, self.offset)
-        estimate = self.target_filter.update(estimate, z, frame.pose_ok)
+        estimate = self.target.update(estimate, frame, i, self.options.replan_period)
         limits = self.gains.limits(t_f, distance, self.options.goal_tolerance)
         s, depth = virtual_features(camera, frame.pixels, frame.depth, state.rotation)
         s_goal = normalized_goal_features(camera, frame.goal_pixels)
@@ -363,7 +339,7 @@ class TargetIBVSController(NamedTuple):
         psi, v, w = estimate.mean[2], estimate.mean[3], estimate.mean[4]
         zero = jnp.zeros((), psi.dtype)
         # the desired point's velocity: the target's, plus ω ẑ × its lever arm R_z(ψ) offset
-        arm = yaw_rotation(psi) @ self.offset
+        arm = yaw_rotation(psi) @ self.target.offset
         target_velocity = jnp.stack(
             [v * jnp.cos(psi) - w * arm[1], v * jnp.sin(psi) + w * arm[0], zero]
         )
@@ -387,15 +363,16 @@ class TargetIBVSController(NamedTuple):
 class TargetControllerSpec:
     """The moving target's controller as the loops build it (hashable, static in the
     compiled loops; :func:`~ovs_jax.simulation.controllers.controller_for`):
-    ``spec(weights, options, num_replans)`` is a :class:`TargetMPCController` (OVS or
-    PBVS by the weights) for ``method="mpc"``, a :class:`TargetIBVSController`
+    ``spec(weights, options, num_replans)`` is the
+    :class:`~.controllers.MPCController` (OVS or PBVS by the weights) with a
+    :class:`MovingTarget` goal source for ``method="mpc"``, a :class:`TargetIBVSController`
     (weights unused) for ``"ibvs"``; ``offset``: the desired relative position (3,);
     ``meeting``: the MPC's rule before t_f (:data:`MEETING_RULES`); ``follow_horizon``:
     its re-plan horizon after t_f [s] (None: ``options.min_horizon``)."""
 
     method: str
     offset: tuple
-    meeting: str = "hold"  # TargetMPCController's rules
+    meeting: str = "hold"  # MovingTarget's rules
     follow_horizon: float | None = None
 
     def __post_init__(self):
@@ -409,15 +386,19 @@ class TargetControllerSpec:
             check_positive(self.follow_horizon, "follow_horizon")
 
     def __call__(self, weights, options: MPCOptions, num_replans: int = 0):
-        """The controller of these weights and options."""
+        """The controller of these weights and options: the MPC with the moving target
+        as its goal source, or the moving target's IBVS."""
+        target = MovingTarget(
+            jnp.asarray(self.offset), meeting=self.meeting, follow_horizon=self.follow_horizon
+        )
         if self.method == "ibvs":
-            return TargetIBVSController(options, jnp.asarray(self.offset))
-        return TargetMPCController(weights, options, jnp.asarray(self.offset), meeting=self.meeting)
+            return TargetIBVSController(options, target)
+        return MPCController(weights, options, goal_source=target)
 
 
 def moving_trials_fn(options: MPCOptions, num_replans: int, offset, method="mpc", **rules):
     """The jitted batch of B moving-target trials of ``method`` (``"mpc"``: OVS/PBVS by
-    their weights, :class:`TargetMPCController`; ``"ibvs"``: :class:`TargetIBVSController`,
+    their weights, the MPC with a :class:`MovingTarget`; ``"ibvs"``: :class:`TargetIBVSController`,
     the weights unused), ``(t_f (B,), weights (B-stacked), keys (B, 2), errors
     (B-stacked), fixed) -> TrialTrace`` (leading dim B): each trial's first carry and
     loop under ``vmap`` (the target's true motion in ``fixed.target``, one per batch).

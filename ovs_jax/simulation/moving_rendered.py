@@ -10,7 +10,7 @@ frame (:func:`~ovs_jax.planning.moving_goal.rigid_motion`). The goal image is th
 platform alone (sky behind it) seen from the desired relative pose. Each frame the
 rendered loop (:func:`~ovs_jax.simulation.rendered.fly_rendered`) renders the true
 view + depth, estimates the goal pose against the goal image and packs the inliers
-as the loop's frame; the moving controllers (:class:`~.moving.TargetMPCController`,
+as the loop's frame; the moving controllers (the MPC with :class:`~.moving.MovingTarget`,
 :class:`~.moving.TargetIBVSController`) read it as they read the ideal frames: no
 ground truth reaches them (the true target only draws the image and scores the
 landmarks' ground-truth view). The loop's options are the ideal moving loop's

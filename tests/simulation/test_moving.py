@@ -8,13 +8,14 @@ import pytest
 
 from ovs_jax.experiments.moving_sweep import MOVING_IMAGE_WEIGHT, MovingSweepConfig
 from ovs_jax.experiments.scenarios import with_image_weight
+from ovs_jax.simulation.controllers import MPCController
 from ovs_jax.simulation.ideal import stack_trees
 from ovs_jax.simulation.ideal_loop import measure_frame, scene_at
 from ovs_jax.simulation.moving import (
     MovingScenario,
+    MovingTarget,
     TargetControllerSpec,
     TargetIBVSController,
-    TargetMPCController,
     meeting_errors,
     moving_scene,
     moving_trials_fn,
@@ -125,8 +126,8 @@ def test_no_ground_truth_reaches_the_controllers():
     w = with_image_weight(default_vehicle().default_weights(), MOVING_IMAGE_WEIGHT)
     key = jax.random.PRNGKey(1)
     for ctl in (
-        TargetMPCController(w, options, jnp.asarray(sc.offset)),
-        TargetIBVSController(options, jnp.asarray(sc.offset)),
+        MPCController(w, options, goal_source=MovingTarget(jnp.asarray(sc.offset))),
+        TargetIBVSController(options, MovingTarget(jnp.asarray(sc.offset))),
     ):
         carry = jax.eval_shape(lambda c=ctl: c.start(3.0, frame, blind, fixed.camera, key))
         carry = jax.tree_util.tree_map(lambda s: jnp.zeros(s.shape, s.dtype), carry)

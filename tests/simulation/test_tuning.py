@@ -93,11 +93,11 @@ def test_parameters_file_round_trips_and_bad_files_are_refused(tmp_path):
     with pytest.raises(ValueError, match="image"):
         load_parameters(tmp_path / "neg.json")
     # a sweep flies them, and its settings record them
-    cfg = SweepConfig(fidelity="ideal", tuned=str(path))
+    cfg = SweepConfig(fidelity="ideal", methods=("ovs", "ibvs"), tuned=str(path))
     assert sweep_settings(cfg)["tuned_parameters"]["ibvs"]["gains"]["gain_ratio"] == 1.5
     assert "tuned" not in sweep_settings(SweepConfig(fidelity="ideal"))
     with pytest.raises(ValueError, match="ideal"):
-        SweepConfig(fidelity="rendered", tuned=str(path))
+        SweepConfig(fidelity="rendered", methods=("ovs", "ibvs"), tuned=str(path))
 
 
 def test_closed_loop_tuning_configuration_errors():
