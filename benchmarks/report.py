@@ -48,7 +48,8 @@ class _Tee(io.TextIOBase):
 
 def machine() -> str:
     """One line: CPU model, the cores this process may run on (after any pinning),
-    Python and JAX versions."""
+    Python and JAX versions, and the machine's load average (other work running
+    beside the benchmark slows it)."""
     model = platform.processor() or platform.machine()
     try:
         for line in Path("/proc/cpuinfo").read_text().splitlines():
@@ -67,9 +68,13 @@ def machine() -> str:
         jax_version = f", JAX {jax.__version__} ({jax.default_backend()})"
     except ImportError:  # pragma: no cover
         jax_version = ""
+    try:
+        load = f", load average {os.getloadavg()[0]:.1f} at the end"
+    except OSError:  # pragma: no cover
+        load = ""
     return (
         f"{model}, {cores} of {os.cpu_count()} cores, Python {platform.python_version()}"
-        f"{jax_version}"
+        f"{jax_version}{load}"
     )
 
 
