@@ -32,7 +32,6 @@
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import os
 import resource
@@ -359,7 +358,7 @@ def main():
         if args.float32:
             variants["float32"] = (options, True)
         if args.image_float64:
-            exact = dataclasses.replace(options, warm_image_precision="float64")
+            exact = options.replace(warm_image_precision="float64")
             variants["image-float64"] = (exact, False)
         runs = ideal(sc, landmarks, args.seeds, devices, variants)
         if args.float32:

@@ -135,7 +135,7 @@ class MovingSweepConfig:
         """The loop's options: ``options`` (or the defaults with
         :data:`MOVING_MIN_HORIZON`), the trial running ``meet_time + follow_time``."""
         base = self.options or moving_loop_options()
-        return dataclasses.replace(base, margin=float(self.follow_time))
+        return base.replace(margin=float(self.follow_time))
 
     def settings(self) -> dict:
         """What the sweep's results depend on (``results.json``'s settings)."""

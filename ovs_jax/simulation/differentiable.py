@@ -131,8 +131,7 @@ def tight_options(options: MPCOptions | None = None) -> MPCOptions:
     25–500 % (the solves stop short of the optimum the rule assumes); with these, by
     ≤ 1e-4 (``benchmarks/closed_loop_gradient.py``)."""
     options = MPCOptions() if options is None else options
-    return dataclasses.replace(
-        options,
+    return options.replace(
         realtime_iterations=None,
         warm_image_precision="float64",
         rtol=min(options.rtol, TIGHT_RTOL),

@@ -1,5 +1,6 @@
-"""The closed loop's configuration and records: :class:`MPCOptions`,
-:class:`Scenario`, :class:`ReplanEvent` and :class:`TrialRecord`."""
+"""The closed loop's scenario and records: :class:`Scenario`, :class:`ReplanEvent` and
+:class:`TrialRecord`; its configuration :class:`MPCOptions` (in parts) is
+:mod:`.options`'s, re-exported here."""
 
 from __future__ import annotations
 
@@ -13,18 +14,15 @@ import numpy as np
 
 from ..geometry.camera import Camera
 from ..perception.landmarks import Landmarks
-from ..planning.bezier import BezierSpec
-from ..planning.constraint_io import constraint_from_dict, constraint_to_dict
-from ..planning.constraints import ConstraintOptions
-from ..planning.problem import PlannerConfig, check_image_precision
-from ..planning.solver import SolverOptions, SolverStatus
+from ..planning.solver import SolverStatus
 from ..planning.trajectory import Trajectory
-from ..validation import as_float_array, check_int, check_positive
+from ..validation import as_float_array
 from ..vehicles.car import Car
 from ..vehicles.defaults import default_vehicle
 from ..vehicles.loading import load_vehicle
 from ..vehicles.protocol import FlatVehicle, check_vehicle_shapes, is_flat_vehicle
 from ..vehicles.state import HoverGoal, State
+from .options import MPCOptions
 
 __all__ = [
     "VEHICLES",
@@ -37,203 +35,6 @@ __all__ = [
 
 VEHICLES = ("quadrotor", "car")
 """The vehicles with a fixed scenario (:meth:`Scenario.for_vehicle`)."""
-
-
-@dataclasses.dataclass(frozen=True)
-class MPCOptions:
-    """Configuration of the closed loop (static: hashable, a jit cache key).
-
-    Attributes:
-      replan_period: re-plan interval [s] (paper: 10 Hz).
-      control_period: control/integration step [s] (paper: 500 Hz); must divide
-        ``replan_period``.
-      force_noise_std: σ of the external force noise [N] (paper: 1 N).
-      margin: a trial runs at most ``t_f + margin`` [s].
-      min_horizon: floor of the re-planning horizon [s].
-      cold_iterations, warm_iterations: Gauss–Newton caps of the first plan and
-        of warm-started re-plans.
-      rtol: relative cost-decrease tolerance of the solver.
-      goal_tolerance, speed_tolerance: convergence: ``|p - p_f| <`` [m] and
-        ``|v| <`` [m/s].
-      min_features: failure below this many features at a re-plan (docs/design.md §6: 8).
-      ground_clearance: failure when the altitude drops below this [m].
-      max_features: features passed to the planner per re-plan (a random subset
-        of the inliers when there are more; padded slots are masked).
-      num_control_points, num_segments: n_k and N of the plans (paper: 20, 64).
-      realtime_iterations: k real-time iterations per warm re-plan: exactly k
-        Gauss–Newton/LM iterations from the warm start, branch-free
-        (``SolverOptions.fixed_iterations``); None iterates to ``rtol`` with at most
-        ``warm_iterations``. The first (cold) plan always iterates to convergence.
-        Default 2, the ideal fidelity's: in the ideal sweep with 32 seeds, k = 2 had
-        the same failures as converged re-plans and OVS mean image errors 0.1–4.1 px
-        above them, at a fraction of the time. The rendered and tracking loops
-        default to None (:meth:`for_fidelity`): there a re-plan is a small part of a
-        frame's time (rendering and features are most of it), and in the rendered
-        sweep with 4 seeds converged re-plans gave OVS lower mean image errors than
-        k = 1, 2 or 3 at every speed, with the same failures (docs/benchmarks.md).
-      warm_image_precision: ``PlannerConfig.image_precision`` of the warm re-plans
-        (the cold plan stays in float64): the image term's per-point sums of their
-        normal equations. Default "float32": in the ideal sweep with 32 seeds it
-        gave the same failures and cell means as "float64" (to 0.05 px; trial
-        errors within 1e-5 px), batches ran 1.17–1.21× and a paper-size re-plan
-        3–13 % faster (docs/benchmarks.md). "float64" for the exact arithmetic.
-      constraints: hard constraints of every plan (:mod:`ovs_jax.planning.constraints`,
-        hashable: e.g. ``(MinAltitude(0.5),)``, a planned ground clearance); ``()``:
-        the paper's unconstrained plans. Each re-plan starts from the previous
-        plan's multipliers, shifted in time; a real-time re-plan makes one
-        augmented-Lagrangian update. A plan that ends INFEASIBLE is not flown (the
-        loop keeps the last plan, as for any re-plan that is not ok).
-      constraint_options: their :class:`~ovs_jax.planning.ConstraintOptions`.
-      polish_iterations: exact-Newton steps after every plan's Gauss–Newton solve
-        (``PlannerConfig.polish_iterations``; 0: none). A differentiated plan polishes
-        anyway; giving the forward run the same steps makes its value the function
-        whose gradient the implicit rule returns (closed-loop gradients checked by
-        finite differences: :func:`~ovs_jax.simulation.differentiable.tight_options`).
-      flight_tolerance: an INFEASIBLE re-plan whose worst violation is at most this
-        (in the rows' units: m, px, N, rad) is still flown. A real-time re-plan makes
-        one multiplier update and often ends a fraction of a millimetre outside; not
-        flying it would fly the previous plan open loop (its feedforward controls
-        under the force noise), which in the ideal trade-off study took the vehicle
-        from 0.5 m down to 0.12 m. Default 0.01 (a centimetre under the tracking
-        error of the force noise). The rendered loop (converged re-plans,
-        :meth:`for_fidelity`) uses 0: a converged re-plan that ends INFEASIBLE has
-        spent its outer passes at large penalties and can be wild elsewhere (one
-        flown at 0.01 diverged).
-    """
-
-    replan_period: float = 0.1
-    control_period: float = 0.002
-    force_noise_std: float = 1.0
-    margin: float = 1.0
-    min_horizon: float = 1.0
-    cold_iterations: int = 50
-    warm_iterations: int = 10
-    rtol: float = 1e-3
-    goal_tolerance: float = 0.1
-    speed_tolerance: float = 0.1
-    min_features: int = 8
-    ground_clearance: float = 0.05
-    max_features: int = 100
-    num_control_points: int = 20
-    num_segments: int = 64
-    realtime_iterations: int | None = 2
-    warm_image_precision: str = "float32"
-    constraints: tuple = ()
-    constraint_options: ConstraintOptions = ConstraintOptions()
-    flight_tolerance: float = 0.01
-    polish_iterations: int = 0
-
-    def __post_init__(self):
-        for name in (
-            "replan_period",
-            "control_period",
-            "min_horizon",
-            "goal_tolerance",
-            "speed_tolerance",
-        ):
-            check_positive(getattr(self, name), f"MPCOptions.{name}")
-        for name in ("force_noise_std", "margin"):
-            check_positive(getattr(self, name), f"MPCOptions.{name}", allow_zero=True)
-        ratio = self.replan_period / self.control_period
-        if abs(ratio - round(ratio)) > 1e-9 or round(ratio) < 1:
-            raise ValueError(
-                f"MPCOptions.control_period ({self.control_period}) must divide "
-                f"replan_period ({self.replan_period})"
-            )
-        check_int(self.min_features, "MPCOptions.min_features", minimum=1)
-        check_int(self.max_features, "MPCOptions.max_features", minimum=1)
-        check_int(self.cold_iterations, "MPCOptions.cold_iterations", minimum=1)
-        check_int(self.warm_iterations, "MPCOptions.warm_iterations", minimum=1)
-        if self.realtime_iterations is not None:
-            check_int(self.realtime_iterations, "MPCOptions.realtime_iterations", minimum=0)
-        check_int(self.polish_iterations, "MPCOptions.polish_iterations", minimum=0)
-        check_image_precision(self.warm_image_precision, "MPCOptions.warm_image_precision")
-        check_positive(self.flight_tolerance, "MPCOptions.flight_tolerance", allow_zero=True)
-        if not isinstance(self.constraints, tuple):
-            object.__setattr__(self, "constraints", tuple(self.constraints))
-        for c in self.constraints:
-            try:
-                hash(c)
-            except TypeError:
-                raise TypeError(
-                    f"MPCOptions.constraints must be hashable (a static loop setting): "
-                    f"{type(c).__name__} is not; subclass "
-                    "ovs_jax.planning.constraints.HashableConstraint"
-                ) from None
-
-    def to_dict(self) -> dict:
-        """The options as JSON-able values (``results.json``'s settings); the
-        constraint fields only when there are constraints and ``polish_iterations``
-        only when nonzero (so a configuration without them reads as before)."""
-        out = {
-            f.name: getattr(self, f.name)
-            for f in dataclasses.fields(self)
-            if f.name
-            not in ("constraints", "constraint_options", "flight_tolerance", "polish_iterations")
-        }
-        if self.polish_iterations:
-            out["polish_iterations"] = self.polish_iterations
-        if self.constraints:
-            out["constraints"] = [constraint_to_dict(c) for c in self.constraints]
-            out["constraint_options"] = dataclasses.asdict(self.constraint_options)
-            out["flight_tolerance"] = self.flight_tolerance
-        return out
-
-    @classmethod
-    def from_dict(cls, values: dict) -> MPCOptions:
-        """Inverse of :meth:`to_dict`."""
-        values = dict(values)
-        if "constraints" in values:
-            values["constraints"] = tuple(constraint_from_dict(c) for c in values["constraints"])
-        if "constraint_options" in values:
-            values["constraint_options"] = ConstraintOptions(**values["constraint_options"])
-        return cls(**values)
-
-    @classmethod
-    def for_fidelity(cls, fidelity: str, **changes) -> MPCOptions:
-        """The default options of a fidelity's loop, with ``changes``: ``"ideal"``
-        re-plans with 2 real-time iterations, ``"rendered"`` (and the tracking loop)
-        to convergence (``realtime_iterations=None``; see the attribute) and flies no
-        INFEASIBLE re-plan (``flight_tolerance=0``)."""
-        if fidelity not in ("ideal", "rendered"):
-            raise ValueError(f"fidelity must be 'ideal' or 'rendered', got {fidelity!r}")
-        if fidelity == "rendered":
-            changes = {"realtime_iterations": None, "flight_tolerance": 0.0, **changes}
-        return cls(**changes)
-
-    @property
-    def steps_per_replan(self) -> int:
-        """Control steps between re-plans (50 at 10 Hz / 500 Hz)."""
-        return round(self.replan_period / self.control_period)
-
-    @property
-    def max_history(self) -> int:
-        """Entries of a plan's ``cost_history`` in the loop: the largest iteration budget + 1."""
-        return max(self.cold_iterations, self.warm_iterations, self.realtime_iterations or 0) + 1
-
-    def num_replans(self, t_f: float) -> int:
-        """Re-plans of a trial that runs its full ``t_f + margin``."""
-        return math.ceil((float(t_f) + self.margin) / self.replan_period - 1e-9) + 1
-
-    def planner_config(self, vehicle, warm: bool) -> PlannerConfig:
-        """The solver's static configuration for a cold or warm-started plan of ``vehicle``."""
-        realtime = warm and self.realtime_iterations is not None
-        if realtime:
-            iterations = self.realtime_iterations
-        else:
-            iterations = self.warm_iterations if warm else self.cold_iterations
-        opts = SolverOptions(max_iterations=iterations, rtol=self.rtol, fixed_iterations=realtime)
-        spec = BezierSpec(self.num_control_points, vehicle.boundary_order, vehicle.flat_dim)
-        precision = self.warm_image_precision if warm else "float64"
-        return PlannerConfig(
-            spec,
-            self.num_segments,
-            opts,
-            1e-3,
-            image_precision=precision,
-            constraint_options=self.constraint_options,
-            polish_iterations=self.polish_iterations,
-        )
 
 
 @dataclasses.dataclass(frozen=True)
