@@ -202,20 +202,14 @@ def run_study(
     name: str,
     out_dir,
     *,
-    seeds: int = 32,
-    final_times=None,
-    fidelity: str = "ideal",
-    methods=None,
-    vehicle: str = "quadrotor",
-    values=None,
-    focal_errors=None,
-    principal_errors=None,
     resume: bool = False,
     overwrite: bool = False,
     progress: bool = True,
-    **sweep_options,
+    **study,
 ) -> list[dict]:
-    """Run study ``name`` into ``out_dir`` (module doc).
+    """Run study ``name`` into ``out_dir`` (module doc): :func:`plan_study` with
+    ``study`` (the arguments below but the folder's and the progress bar's), then
+    :func:`run_study_plan`.
 
     Args:
       name: ``"noise"``, ``"depth"``, ``"calibration"`` or ``"tradeoff"``.
@@ -254,19 +248,8 @@ def run_study(
       TrialsRaised: some trials raised (after every level ran; the others are kept
         and written).
     """
-    study = plan_study(
-        name,
-        seeds=seeds,
-        final_times=final_times,
-        fidelity=fidelity,
-        methods=methods,
-        vehicle=vehicle,
-        values=values,
-        focal_errors=focal_errors,
-        principal_errors=principal_errors,
-        **sweep_options,
-    )
-    return run_study_plan(study, out_dir, resume=resume, overwrite=overwrite, progress=progress)
+    plan = plan_study(name, **study)
+    return run_study_plan(plan, out_dir, resume=resume, overwrite=overwrite, progress=progress)
 
 
 @dataclasses.dataclass(frozen=True)

@@ -170,3 +170,23 @@ def test_a_vehicle_module_that_does_not_load_is_one_line(
     with pytest.raises(ValueError, match=match) as info:
         load_vehicle(spec)
     assert "\n" not in str(info.value)
+
+
+def test_a_study_resumes_only_itself_through_the_command_line(tmp_path, capsys):
+    """``ovs study depth --resume`` into a noise study's folder, and ``--seeds 1`` into
+    a 2-seed study, are refused before any trial and leave the file as it is."""
+    from ovs_jax.cli import build_parser
+    from ovs_jax.experiments.plans import plan
+
+    out = tmp_path / "noise"
+    noise = plan(build_parser().parse_args(["study", "noise", "--seeds", "2"]))
+    _write(out / "results.json", {"format": "ovs_jax.study-results/1", "kind": "study",
+                                  "settings": noise.settings, "trials": []})  # fmt: skip
+    before = (out / "results.json").read_text()
+    for argv, differing in (
+        (["study", "depth", "--seeds", "2"], "study: 'noise' there, 'depth' here"),
+        (["study", "noise", "--seeds", "1"], "seeds: 2 there, 1 here"),
+    ):
+        (line,) = _error_line(capsys, [*argv, "--resume", "--out", str(out)])
+        assert differing in line, line
+    assert (out / "results.json").read_text() == before
