@@ -200,7 +200,9 @@ of every seed as it was."""
 def trials_fn(
     options: MPCOptions, num_replans: int, num_devices: int, method: str, shared_start: bool
 ):
-    """The jitted batch of B trials of ``method`` (``"mpc"``, ``"ibvs"`` or ``"track"``;
+    """The jitted batch of B trials of ``method`` (``"mpc"``, ``"ibvs"``, ``"track"`` or
+    a hashable controller spec such as the moving target's
+    :class:`~ovs_jax.simulation.moving.TargetControllerSpec`;
     :func:`~ovs_jax.simulation.controllers.controller_for`), ``(t_f (B,),
     weights (B-stacked), keys (B, 2), errors (B-stacked), fixed) -> IdealTrace``
     (leading dim B; sharded over ``num_devices`` JAX devices when > 1).

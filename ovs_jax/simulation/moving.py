@@ -49,7 +49,7 @@ from ..validation import check_int, check_positive
 from ..vehicles.defaults import default_vehicle
 from ..vehicles.state import HoverGoal, State
 from .controllers import NO_SOLVE, MPCController
-from .ideal_loop import closed_loop_trial, first_frame
+from .ideal_loop import trials_fn
 from .loop import TrialScene, TrialTrace
 from .mpc import tree_where
 from .types import MPCOptions
@@ -397,22 +397,15 @@ class TargetControllerSpec:
 
 
 def moving_trials_fn(options: MPCOptions, num_replans: int, offset, method="mpc", **rules):
-    """The jitted batch of B moving-target trials of ``method`` (``"mpc"``: OVS/PBVS by
+    """The jitted batch of B moving-target trials of ``method`` — the static scenarios'
+    :func:`~.ideal_loop.trials_fn` with the moving target's controller — (``"mpc"``: OVS/PBVS by
     their weights, the MPC with a :class:`MovingTarget`; ``"ibvs"``: :class:`TargetIBVSController`,
     the weights unused), ``(t_f (B,), weights (B-stacked), keys (B, 2), errors
     (B-stacked), fixed) -> TrialTrace`` (leading dim B): each trial's first carry and
     loop under ``vmap`` (the target's true motion in ``fixed.target``, one per batch).
     ``rules``: the MPC's ``meeting`` and ``follow_horizon`` (:class:`TargetControllerSpec`)."""
     spec = TargetControllerSpec(method, tuple(float(x) for x in offset), **rules)
-
-    def trial(t_f, weights, key, errors, fixed):
-        ctl = spec(weights, options, num_replans)
-        carry0 = first_frame(t_f, ctl, key, errors, fixed, options.replan_period)
-        return closed_loop_trial(
-            t_f, ctl, key, errors, carry0, fixed, options=options, num_replans=num_replans
-        )
-
-    return jax.jit(jax.vmap(trial, in_axes=(0, 0, 0, 0, None)))
+    return trials_fn(options, num_replans, 1, spec, shared_start=False)
 
 
 def meeting_errors(
