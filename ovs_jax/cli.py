@@ -103,7 +103,7 @@ class _Parser(argparse.ArgumentParser):
 
 
 _positive = _at_least(1)
-_METHODS = ("ovs", "pbvs", "ibvs")
+_METHODS = ("ovs", "pbvs", "pbvs-fov", "ibvs")
 
 
 def _opt(flags, help: str, **kwargs) -> tuple:

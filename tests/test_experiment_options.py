@@ -179,3 +179,19 @@ def test_the_reported_combinations(argv, match):
         assert kind == "applied" and result.settings["tuned"] == TUNED
     else:
         assert kind == "refused" and match in result, result
+
+
+def test_pbvs_with_a_hard_field_of_view_is_a_method_of_the_sweep_and_the_studies():
+    from ovs_jax.experiments.experiment import FOV_CONSTRAINT, method_options
+
+    kind, p = _outcome(["sweep", "--fidelity", "ideal", "--methods", "pbvs", "pbvs-fov"])
+    assert kind == "applied"
+    (recorded,) = p.settings["method_constraints"]["pbvs-fov"]
+    assert recorded["type"] == "FieldOfView" and recorded["min_features"] == 16
+    flown = method_options(p.config.options, "pbvs-fov")
+    assert flown.constraints == (*p.config.options.constraints, FOV_CONSTRAINT)
+    assert method_options(p.config.options, "pbvs") is p.config.options
+    kind, p = _outcome(["study", "noise", "--methods", "ovs", "pbvs-fov"])
+    assert kind == "applied" and "method_constraints" in p.settings["sweep"]
+    kind, line = _outcome(["sweep", "--scenario", "moving", "--methods", "pbvs-fov"])
+    assert kind == "refused" and "pbvs-fov" in line

@@ -33,6 +33,17 @@ _MOVING_SWEEP += ("--methods", "ovs", "pbvs", "ibvs")
 RESULT_SETS: dict[str, tuple[str, ...]] = {
     "sweep": ("sweep",),
     "sweep_clearance": ("sweep", "--clearance", "0.5"),
+    "sweep_fov": (
+        "sweep",
+        "--fidelity",
+        "ideal",
+        "--seeds",
+        "32",
+        "--methods",
+        "ovs",
+        "pbvs",
+        "pbvs-fov",
+    ),  # fmt: skip
     "sweep_track": ("sweep", "--mode", "track"),
     "sweep_car": (
         "sweep",
@@ -97,7 +108,9 @@ RESULT_SETS: dict[str, tuple[str, ...]] = {
 warm re-plan budget, the evidence for the rendered loop's default
 (``benchmarks/replan_iterations.py`` tabulates them). ``sweep_clearance`` and
 ``studies/tradeoff_clearance``: the default sweep and the trade-off study with a hard
-0.5 m ground clearance in every plan, beside the paper's unconstrained ones. The car's
+0.5 m ground clearance in every plan, beside the paper's unconstrained ones.
+``sweep_fov``: the ideal sweep with 32 seeds of OVS, PBVS and PBVS with a hard
+field-of-view constraint (``pbvs-fov``). The car's
 sweeps plan within its steering limit (``--control-bounds``). ``sweep_moving`` and
 ``sweep_moving_curve``: the moving-target sweep on the straight road and on the
 0.2 rad/s turn; ``sweep_moving_rendered``: the straight road in rendered fidelity,

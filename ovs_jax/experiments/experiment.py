@@ -17,7 +17,9 @@ import jax
 import numpy as np
 
 from ..perception.features import DETECTORS, check_max_features
+from ..planning.constraint_io import constraint_to_dict
 from ..planning.constraints import check_constraints
+from ..planning.field_of_view import FieldOfView
 from ..simulation.sensing import SensorErrors
 from ..simulation.types import VEHICLES, MPCOptions, Scenario
 from ..vehicles.protocol import check_vehicle_shapes
@@ -29,19 +31,40 @@ from .scenarios import default_final_times
 __all__ = [
     "DEFAULT_METHODS",
     "FIDELITIES",
+    "FOV_CONSTRAINT",
+    "FOV_METHOD",
     "METHODS",
     "MODES",
     "SCENARIOS",
     "SweepConfig",
     "check_scenario_constraints",
     "config_from_settings",
+    "method_options",
     "moving_methods",
     "sweep_settings",
 ]
 
-METHODS = ("ovs", "pbvs", "ibvs")
-"""OVS and PBVS (the planner with and without its image term) and the IBVS baseline
-(quadrotor, MPC mode)."""
+METHODS = ("ovs", "pbvs", "pbvs-fov", "ibvs")
+"""OVS and PBVS (the planner with and without its image term), PBVS with a hard
+field-of-view constraint (:data:`FOV_CONSTRAINT`) and the IBVS baseline (quadrotor,
+MPC mode)."""
+FOV_METHOD = "pbvs-fov"
+"""PBVS whose every plan keeps features in view as a hard constraint: the paper's
+question sharpened — is OVS's soft image term better than a hard visibility rule?"""
+FOV_CONSTRAINT = FieldOfView(margin_px=10.0, min_features=16)
+"""The constraint :data:`FOV_METHOD` adds to every plan, fixed before any of its
+results: at least 16 of the planner's features (twice the failure rule's 8) at least
+10 px (RANSAC's inlier threshold) inside the image, at every time of the plan."""
+
+
+def method_options(options: MPCOptions, method: str) -> MPCOptions:
+    """The loop options ``method`` flies with: ``options``, plus
+    :data:`FOV_CONSTRAINT` among the constraints for :data:`FOV_METHOD`."""
+    if method != FOV_METHOD:
+        return options
+    return options.replace(constraints=(*options.constraints, FOV_CONSTRAINT))
+
+
 DEFAULT_METHODS = ("ovs", "pbvs")
 FIDELITIES = ("rendered", "ideal")
 MODES = ("mpc", "track")
@@ -69,7 +92,8 @@ class SweepConfig:
         gains instead of the defaults (quadrotor, ideal fidelity, mpc mode).
       final_times: t_f values [s]; ``s_nom = |Δp| / t_f`` (None: the vehicle's
         seven, :data:`PAPER_FINAL_TIMES` or :data:`CAR_FINAL_TIMES`).
-      methods: subset of ``("ovs", "pbvs", "ibvs")`` (IBVS: quadrotor, mpc mode;
+      methods: subset of :data:`METHODS` (``pbvs-fov``: PBVS with
+        :data:`FOV_CONSTRAINT`; IBVS: quadrotor, mpc mode;
         :mod:`ovs_jax.servoing.ibvs`).
       seeds: number of force-noise seeds per (method, t_f) (seeds 0..n-1).
       scene: scene JSON path (None: the vehicle's packaged scene).
@@ -243,6 +267,7 @@ class SweepConfig:
             "constraints (--clearance, --control-bounds)": bool(
                 self.options is not None and self.options.constraints
             ),
+            "methods (--methods pbvs-fov)": FOV_METHOD in self.methods,
         }
         why = {
             "vehicle (--vehicle)": "it flies the quadrotor",
@@ -255,6 +280,7 @@ class SweepConfig:
             "workers (--workers) and cluster (--cluster)": "its trials run in this process",
             "constraints (--clearance, --control-bounds)": "its loop plans without hard "
             "constraints",
+            "methods (--methods pbvs-fov)": "its loop plans without hard constraints",
         }
         for name, bad in refused.items():
             if bad:
@@ -371,6 +397,11 @@ def sweep_settings(config: SweepConfig) -> dict:
         "errors": config.errors.as_dict(),
         "image_weight": config.image_weight,
         **({} if config.tuned is None else tuned_settings(config.tuned)),
+        **(
+            {"method_constraints": {FOV_METHOD: [constraint_to_dict(FOV_CONSTRAINT)]}}
+            if FOV_METHOD in config.methods
+            else {}
+        ),
         "plan": {
             "methods": list(config.methods),
             "final_times": list(config.final_times),

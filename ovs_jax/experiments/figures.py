@@ -36,7 +36,7 @@ __all__ = [
 
 PAPER_IMAGE_WEIGHT = 0.01
 """The authors' H (docs/design.md §4), marked in the trade-off figures."""
-METHOD_STYLES = {"ovs": "-", "pbvs": "--", "ibvs": ":"}
+METHOD_STYLES = {"ovs": "-", "pbvs": "--", "pbvs-fov": "-.", "ibvs": ":"}
 """The line style of each method in every figure."""
 
 _COLUMNS_MPC = (
@@ -81,7 +81,7 @@ def format_table(rows: list[dict], mode: str = "mpc") -> str:
     """Markdown tables of a sweep's trial dicts (see module doc)."""
     effort = tuple(c for c in _EFFORT_COLUMNS if rows and c[1] in rows[0])
     columns = _COLUMNS_TRACK if mode == "track" else _COLUMNS_MPC + effort
-    methods = [m for m in ("ovs", "pbvs", "ibvs") if any(r["method"] == m for r in rows)]
+    methods = [m for m in METHOD_STYLES if any(r["method"] == m for r in rows)]
     tfs = sorted({r["t_f"] for r in rows}, reverse=True)
     lines = []
     groups = [columns[:2], columns[2:4], columns[4:]] if mode != "track" else [columns]
@@ -241,7 +241,7 @@ def headline_table(results_json) -> str:
     every seed failed."""
     doc = json.loads(Path(results_json).read_text(encoding="utf-8"))
     rows = doc["trials"]
-    methods = [m for m in ("ovs", "pbvs", "ibvs") if any(r["method"] == m for r in rows)]
+    methods = [m for m in METHOD_STYLES if any(r["method"] == m for r in rows)]
     head = ["t_f (s)", "s_nom (m/s)"]
     for title, _, _, unit in _HEADLINE_COLUMNS:
         head += [f"{title} {m.upper()}{unit if i == 0 else ''}" for i, m in enumerate(methods)]

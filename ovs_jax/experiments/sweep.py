@@ -33,12 +33,14 @@ from .dispatch import run_tasks
 from .experiment import (
     DEFAULT_METHODS,
     FIDELITIES,
+    FOV_METHOD,
     METHODS,
     MODES,
     SCENARIOS,
     SweepConfig,
     check_scenario_constraints,
     config_from_settings,
+    method_options,
     moving_methods,
     sweep_settings,
 )
@@ -153,6 +155,7 @@ def _build_setting(
         goal_features = describe_image(goal_view.bgr, detector=detector, max_features=max_features)
     ovs_weights = scenario.vehicle.default_weights()
     weights = {"ovs": ovs_weights, "pbvs": with_image_weight(ovs_weights, 0.0)}
+    weights[FOV_METHOD] = weights["pbvs"]
     weights["ibvs"] = None
     return _Setting(scenario, scene, renderer, goal_view, landmarks, goal_features, weights)
 
@@ -177,17 +180,23 @@ def run_sweep_task(config: SweepConfig, trials, observers=None) -> list[TrialRec
     if config.fidelity == "ideal":
         out = {}
         planned = "track" if config.mode == "track" else "mpc"
-        for controller, group in (
-            (planned, [t for t in trials if t[0] != "ibvs"]),
-            ("ibvs", [t for t in trials if t[0] == "ibvs"]),
+        for controller, fov, group in (
+            (planned, False, [t for t in trials if t[0] not in ("ibvs", FOV_METHOD)]),
+            (planned, True, [t for t in trials if t[0] == FOV_METHOD]),
+            ("ibvs", False, [t for t in trials if t[0] == "ibvs"]),
         ):
-            if group:
-                recs = _ideal_batch(st, config, group, weights, controller)
+            if group:  # one compiled program per controller and loop options
+                group_options = method_options(opts, FOV_METHOD) if fov else opts
+                recs = _ideal_batch(st, config, group, weights, controller, group_options)
                 out.update(zip(group, recs, strict=True))
         return [out[t] for t in trials]
-    front_end = dict(options=opts, detector=config.detector, max_features=config.max_features)
     records = []
     for method, t_f, seed in trials:
+        front_end = dict(
+            options=method_options(opts, method),
+            detector=config.detector,
+            max_features=config.max_features,
+        )
         args = (
             st.scenario,
             st.renderer,
@@ -219,10 +228,10 @@ def _weights(st: _Setting, config: SweepConfig) -> dict:
     return weights
 
 
-def _ideal_batch(st: _Setting, config: SweepConfig, trials, weights, controller):
-    """Ideal trials of one controller (``"mpc"``, ``"ibvs"`` or ``"track"``) as one
-    jitted batch, padded to ``batch_size`` so that every batch has one compiled shape."""
-    opts = config.options
+def _ideal_batch(st: _Setting, config: SweepConfig, trials, weights, controller, opts):
+    """Ideal trials of one controller (``"mpc"``, ``"ibvs"`` or ``"track"``) and loop
+    options ``opts`` as one jitted batch, padded to ``batch_size`` so that every batch
+    has one compiled shape."""
     bs = max(config.batch_size or len(trials), len(trials))
     padded = trials + [trials[-1]] * (bs - len(trials))  # fixed shapes: one compile
     trace = run_ideal_trials(
