@@ -19,12 +19,12 @@ from report import report
 from ovs_jax.cli import main
 
 if __name__ == "__main__":
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--steps", type=int, default=5)
-    args = parser.parse_args()
     import time
 
-    with report("tune"):
+    with report("tune"):  # takes --write off the command line first
+        parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+        parser.add_argument("--steps", type=int, default=5)
+        args = parser.parse_args()
         t0 = time.perf_counter()
         code = main(["tune", "--steps", str(args.steps), "--thrust-weight"])
         print(f"total wall time (including compilation): {time.perf_counter() - t0:.1f} s")
