@@ -40,23 +40,22 @@ __all__ = [
 KINDS = ("sweep", "moving-sweep", "study", "tuning")
 """The kinds of result set a folder can hold."""
 
-ARTEFACTS = (
-    "results.json",
-    "table.md",
-    "parameters.json",
-    "image_error.png",
-    "trajectories.png",
-    "paths.png",
-    "success_rate.png",
-    "pareto_thrust.png",
-    "pareto_torque.png",
-    "tuners.png",
-    "tracks",
-    "levels",
-    "default",
-    "tuned",
-)
-"""The files and folders a result set of any kind writes (removed on ``overwrite``)."""
+ARTEFACTS = {
+    "sweep": ("results.json", "table.md", "image_error.png", "trajectories.png", "tracks"),
+    "moving-sweep": ("results.json", "table.md", "paths.png"),
+    "study": (
+        "results.json",
+        "table.md",
+        "success_rate.png",
+        "image_error.png",
+        "pareto_thrust.png",
+        "pareto_torque.png",
+        "levels",
+    ),
+    "tuning": ("parameters.json", "table.md", "default", "tuned"),
+}
+"""The files and folders each kind of result set writes: what ``overwrite`` removes
+of the set it replaces (nothing else in the folder is touched)."""
 
 _STUDY_FORMAT = "ovs_jax.study-results/1"
 
@@ -163,7 +162,8 @@ def claim_result_folder(
       kind: one of :data:`KINDS`.
       settings: compared with an existing set's ``"settings"`` on ``resume``.
       resume: continue an existing set of the same kind and settings.
-      overwrite: replace an existing set (its :data:`ARTEFACTS` are removed).
+      overwrite: replace an existing set (the :data:`ARTEFACTS` of its kind are
+        removed).
       result_file: the set's result file in ``out``.
       option: the option that named ``out`` (in messages).
       check: called with the result file's path before it is resumed (it raises on a
@@ -190,7 +190,12 @@ def claim_result_folder(
         return FolderClaim(out, False, None)
     existing = path if path.exists() else others[0]
     if overwrite:
-        remove_artefacts(out)
+        try:
+            there = kind_of(_read(existing))
+        except ValueError:  # a damaged file: replaced, the rest left as it is
+            there = None
+        remove_artefacts(out, there)
+        existing.unlink(missing_ok=True)
         return FolderClaim(out, False, None)
     doc = _read(existing)
     there = kind_of(doc)
@@ -221,10 +226,10 @@ def claim_result_folder(
     return FolderClaim(out, True, doc)
 
 
-def remove_artefacts(out: Path) -> None:
-    """Remove the files and folders of :data:`ARTEFACTS` in ``out`` (an overwritten
-    result set), nothing else."""
-    for name in ARTEFACTS:
+def remove_artefacts(out: Path, kind: str | None) -> None:
+    """Remove the files and folders a result set of ``kind`` writes
+    (:data:`ARTEFACTS`) from ``out``, nothing else (None: nothing)."""
+    for name in ARTEFACTS.get(kind, ()):
         p = Path(out) / name
         if p.is_dir() and not p.is_symlink():
             shutil.rmtree(p)

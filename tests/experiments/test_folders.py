@@ -61,12 +61,14 @@ def test_resume_continues_only_the_same_experiment(tmp_path):
 
 
 def test_overwrite_removes_the_earlier_sets_files_and_nothing_else(tmp_path):
-    for name in ("results.json", "table.md", "trajectories.png", "notes.txt"):
-        (tmp_path / name).write_text("{}")
-    (tmp_path / "tracks").mkdir()
-    (tmp_path / "tracks" / "a.npz").write_bytes(b"")
+    _write(tmp_path / "results.json", results_document([], settings={"plan": {}}))
+    for name in ("table.md", "trajectories.png", "notes.txt"):
+        (tmp_path / name).write_text("x")
+    for folder in ("tracks", "default"):  # the sweep's tracks; a folder of the user's
+        (tmp_path / folder).mkdir()
+        (tmp_path / folder / "a.npz").write_bytes(b"")
     claim_result_folder(tmp_path, "moving-sweep", {}, resume=False, overwrite=True)
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["notes.txt"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["default", "notes.txt"]
 
 
 def test_an_unwritable_output_is_refused_before_any_work(tmp_path, capsys):
