@@ -20,6 +20,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..simulation.ideal import stack_trees
+from ..simulation.loop import trial_record
 from ..simulation.moving import MovingScenario, meeting_errors, moving_scene, moving_trials_fn
 from ..simulation.moving_rendered import (
     moving_renderer,
@@ -43,6 +44,8 @@ __all__ = [
     "MOVING_SPEEDS",
     "MovingSweepConfig",
     "moving_loop_options",
+    "moving_records",
+    "moving_row",
     "moving_table",
     "run_moving_sweep",
     "write_moving_recording",
@@ -161,31 +164,57 @@ def moving_loop_options(**changes) -> MPCOptions:
     return MPCOptions(**{"min_horizon": MOVING_MIN_HORIZON, **changes})
 
 
-def _trial_rows(trace, scenario, options, method, seeds, tolerance, vehicle) -> list[dict]:
-    """The per-trial rows of one batch (host trace, leading dim: seeds)."""
+def moving_records(trace, scenario, options, method, seeds, tolerance, fidelity) -> list:
+    """The :class:`~ovs_jax.simulation.TrialRecord` s of one batch of moving-target
+    trials (host trace, leading dim: seeds), built as every trial's record is
+    (:func:`~ovs_jax.simulation.loop.trial_record`, against the scenario's
+    :meth:`~ovs_jax.simulation.moving.MovingScenario.meeting_scenario`), with the
+    meeting errors (:func:`~ovs_jax.simulation.moving.meeting_errors`; None where a
+    value does not exist) as their ``extra`` metrics."""
     err = meeting_errors(trace, scenario, options, tolerance)
-    rows = []
+    static = scenario.meeting_scenario()
+    plans = "none" if method == "ibvs" else "each"
+    records = []
     for b, seed in enumerate(seeds):
-        flying = np.asarray(trace.rows.flying[b], bool)
-        n_fly = int(flying.sum())
-        controls = np.asarray(trace.rows.controls[b][:n_fly]).reshape(-1, vehicle.num_controls)
-        counts = np.asarray(trace.rows.count[b][: n_fly + 1])
-        row = {
-            "method": method,
-            "speed": float(scenario.speed),
-            "yaw_rate": float(scenario.yaw_rate),
-            "seed": int(seed),
-            "failed": bool(trace.failed[b]),
-            "failure_time": float(trace.failure_time[b]) if trace.failed[b] else None,
-            "min_features": int(counts.min()) if counts.size else 0,
-            "refused_replans": int((~np.asarray(trace.rows.ok[b][:n_fly], bool)).sum()),
+        rows = jax.tree_util.tree_map(lambda a, b=b: np.asarray(a[b]), trace.rows)
+        rec = trial_record(
+            rows,
+            bool(trace.failed[b]),
+            trace.failure_time[b],
+            trace.start_position[b],
+            method=method,
+            fidelity=fidelity,
+            t_f=scenario.meet_time,
+            seed=seed,
+            scenario=static,
+            options=options,
+            plans=plans,
+        )
+        rec.extra = {
+            key: (float(values[b]) if np.isfinite(float(values[b])) else None)
+            for key, values in err.items()
         }
-        for key, values in err.items():
-            v = float(values[b])
-            row[key] = None if not np.isfinite(v) else v
-        row.update(vehicle.effort_metrics(controls))
-        rows.append(row)
-    return rows
+        records.append(rec)
+    return records
+
+
+def moving_row(rec, scenario) -> dict:
+    """A moving-target trial's ``results.json`` row from its record: method, platform
+    speed and yaw rate, seed, failure, the fewest features counted, the re-plans not
+    flown, the meeting errors and the effort."""
+    counts = np.asarray(rec.num_inliers)
+    return {
+        "method": rec.method,
+        "speed": float(scenario.speed),
+        "yaw_rate": float(scenario.yaw_rate),
+        "seed": int(rec.seed),
+        "failed": bool(rec.failed),
+        "failure_time": rec.failure_time,
+        "min_features": int(counts.min()) if counts.size else 0,
+        "refused_replans": int(rec.replan_failures),
+        **rec.extra,
+        **rec.effort,
+    }
 
 
 def run_moving_sweep(
@@ -219,7 +248,10 @@ def run_moving_sweep(
     rows, paths = [], {}
     for speed, method, trace in fly(config, options, weights, seeds, first):
         scenario = config.scenario(speed)
-        rows += _trial_rows(trace, scenario, options, method, seeds, config.meet_tolerance, vehicle)
+        records = moving_records(
+            trace, scenario, options, method, seeds, config.meet_tolerance, config.fidelity
+        )
+        rows += [moving_row(rec, scenario) for rec in records]
         flown = np.asarray(trace.rows.positions[0]).reshape(-1, 3)
         paths[(method, speed)] = np.concatenate([trace.start_position[0][None], flown])
         if progress:

@@ -52,7 +52,7 @@ from .controllers import NO_SOLVE, MPCController
 from .ideal_loop import trials_fn
 from .loop import TrialScene, TrialTrace
 from .mpc import tree_where
-from .types import MPCOptions
+from .types import MPCOptions, Scenario
 from .velocity import fly_velocity
 
 __all__ = [
@@ -160,6 +160,17 @@ class MovingScenario:
     def start(self) -> State:
         """The vehicle's start: at rest at :attr:`start_offset`, heading 0."""
         return State.at_rest(np.asarray(self.start_offset, float), 0.0)
+
+    def meeting_scenario(self) -> Scenario:
+        """The trial as a static :class:`~ovs_jax.Scenario` (what a
+        :class:`~ovs_jax.simulation.TrialRecord` is built with): the start, the desired
+        pose the true target carries to the meeting time ``meet_time`` (heading
+        with it), the default camera and quadrotor."""
+        goal = self.goal()
+        flat = goal_pose_derivatives(self.motion(), goal.position, goal.yaw, self.meet_time, 0)
+        pose = np.asarray(flat)[0]
+        meeting = HoverGoal(pose[:3], float(pose[3]))
+        return Scenario(self.start(), meeting, Camera.default(), default_vehicle())
 
     def goal(self) -> HoverGoal:
         """The desired pose at t = 0 (the target at the origin): :attr:`offset`, yaw 0."""

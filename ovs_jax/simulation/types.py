@@ -135,7 +135,8 @@ class TrialRecord:
     ``(F,)`` the re-plan's :class:`~ovs_jax.planning.SolverStatus` code (−1: no solve,
     e.g. IBVS) and ``replan_ok`` ``(F,)`` whether it was flown (``replan_failures``
     counts the others; :meth:`refused_replans` says why); None in records built
-    without them.
+    without them. ``extra``: a scenario's own per-trial figures (the moving target's
+    meeting errors), added to :meth:`metrics`.
     """
 
     method: str
@@ -161,6 +162,7 @@ class TrialRecord:
     effort: dict
     replan_status: np.ndarray | None = None
     replan_ok: np.ndarray | None = None
+    extra: dict = dataclasses.field(default_factory=dict)
 
     def refused_replans(self) -> dict[str, int]:
         """``{status name: count}`` of the re-plans that were not flown (their solver
@@ -199,6 +201,7 @@ class TrialRecord:
             "duration": float(self.times[-1]),
             "replan_failures": int(self.replan_failures),
             "min_altitude": stat(np.min, self.positions[:, 2]),
+            **self.extra,
         }
 
 
