@@ -161,3 +161,25 @@ def test_ibvs_follows_the_platform():
     assert np.all(trace.rows.count >= options.min_features)
     with pytest.raises(ValueError, match="method"):
         moving_trials_fn(options, 10, scenario.offset, "track")
+
+
+def test_moving_trials_are_trial_records_with_their_meeting_errors(short_trials):
+    """A moving trial's record is the loop's TrialRecord (built against the meeting
+    scenario), its meeting errors in ``extra`` and in its metrics; the sweep's row is
+    made of it."""
+    from ovs_jax.experiments.moving_sweep import moving_records, moving_row
+
+    trace, scenario, options = short_trials
+    records = moving_records(trace, scenario, options, "ovs", [0, 1], 0.1, "ideal")
+    err = meeting_errors(trace, scenario, options)
+    static = scenario.meeting_scenario()
+    meet = scenario.target_path([scenario.meet_time])[0]
+    assert np.linalg.norm(static.goal.position[:2] - meet[:2]) < 4.0  # behind the platform
+    for b, rec in enumerate(records):
+        assert rec.extra["position"] == pytest.approx(err["position"][b])
+        assert rec.metrics()["time_to_meet"] == rec.extra["time_to_meet"]
+        assert rec.t_f == scenario.meet_time and not rec.failed
+        row = moving_row(rec, scenario)
+        assert row["speed"] == 1.0 and row["refused_replans"] == rec.replan_failures
+        assert row["min_features"] == int(np.min(trace.rows.count[b][: len(rec.num_inliers)]))
+        assert set(rec.effort) <= set(row)
