@@ -19,8 +19,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ..simulation.ideal import stack_trees
-from ..simulation.loop import trial_record
+from ..simulation.ideal import records_from_ideal, stack_trees
 from ..simulation.moving import MovingScenario, meeting_errors, moving_scene, moving_trials_fn
 from ..simulation.moving_rendered import (
     moving_renderer,
@@ -172,29 +171,22 @@ def moving_records(trace, scenario, options, method, seeds, tolerance, fidelity)
     meeting errors (:func:`~ovs_jax.simulation.moving.meeting_errors`; None where a
     value does not exist) as their ``extra`` metrics."""
     err = meeting_errors(trace, scenario, options, tolerance)
-    static = scenario.meeting_scenario()
-    plans = "none" if method == "ibvs" else "each"
-    records = []
-    for b, seed in enumerate(seeds):
-        rows = jax.tree_util.tree_map(lambda a, b=b: np.asarray(a[b]), trace.rows)
-        rec = trial_record(
-            rows,
-            bool(trace.failed[b]),
-            trace.failure_time[b],
-            trace.start_position[b],
-            method=method,
-            fidelity=fidelity,
-            t_f=scenario.meet_time,
-            seed=seed,
-            scenario=static,
-            options=options,
-            plans=plans,
-        )
+    b = len(seeds)
+    records = records_from_ideal(
+        trace,
+        [method] * b,
+        [scenario.meet_time] * b,
+        list(seeds),
+        scenario.meeting_scenario(),
+        options,
+        controller="ibvs" if method == "ibvs" else "mpc",
+        fidelity=fidelity,
+    )
+    for i, rec in enumerate(records):
         rec.extra = {
-            key: (float(values[b]) if np.isfinite(float(values[b])) else None)
+            key: (float(values[i]) if np.isfinite(float(values[i])) else None)
             for key, values in err.items()
         }
-        records.append(rec)
     return records
 
 

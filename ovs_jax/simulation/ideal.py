@@ -337,12 +337,14 @@ def records_from_ideal(
     scenario: Scenario,
     options: MPCOptions,
     controller: str = "mpc",
+    fidelity: str = "ideal",
 ) -> list[TrialRecord]:
     """Split a batched :class:`IdealTrace` of ``controller``'s trials (as in
     :func:`run_ideal_trials`) into per-trial :class:`TrialRecord` s
     (:func:`~ovs_jax.simulation.loop.trial_record`; the frames after a trial stopped are
     dropped). ``methods``, ``t_f``, ``seeds``: each trial's method name, final time and
-    seed."""
+    seed; ``fidelity``: what the records say (a stacked batch of rendered trials is
+    split the same way)."""
     plans = controller_for(controller, None, options).records_plans
     out = []
     for b, method in enumerate(methods):
@@ -354,7 +356,7 @@ def records_from_ideal(
                 trace.failure_time[b],
                 trace.start_position[b],
                 method=method,
-                fidelity="ideal",
+                fidelity=fidelity,
                 t_f=t_f[b],
                 seed=seeds[b],
                 scenario=scenario,
