@@ -22,6 +22,7 @@ nav:
       - perception: api/perception.md
       - world: api/world.md
       - servoing: api/servoing.md
+      - robot: api/robot.md
       - simulation: api/simulation.md
       - experiments: api/experiments.md
 exclude_docs: |

@@ -8,7 +8,8 @@ depending only on the ones before it:
 :mod:`~ovs_jax.geometry` → :mod:`~ovs_jax.vehicles` → :mod:`~ovs_jax.planning`,
 :mod:`~ovs_jax.perception`, :mod:`~ovs_jax.world`, :mod:`~ovs_jax.servoing` →
 :mod:`~ovs_jax.simulation` →
-:mod:`~ovs_jax.experiments`.
+:mod:`~ovs_jax.experiments`; :mod:`~ovs_jax.robot` holds the frame conventions of
+autopilots.
 """
 
 import importlib
@@ -21,6 +22,7 @@ if TYPE_CHECKING:  # for type checkers and IDEs; at run time the names load on f
     from . import geometry as geometry
     from . import perception as perception
     from . import planning as planning
+    from . import robot as robot
     from . import servoing as servoing
     from . import simulation as simulation
     from . import vehicles as vehicles
@@ -54,6 +56,7 @@ _STAGES = frozenset(
         "geometry",
         "perception",
         "planning",
+        "robot",
         "servoing",
         "simulation",
         "vehicles",
@@ -134,6 +137,7 @@ __all__ = [
     "optimize_trajectory",
     "perception",
     "planning",
+    "robot",
     "run_study",
     "run_sweep",
     "servoing",
