@@ -113,7 +113,7 @@ def test_the_design_notes_layout_lists_every_module_of_the_package():
 
 def test_the_design_notes_are_short_and_describe_the_design_not_runs():
     text = DESIGN.read_text(encoding="utf-8")
-    assert len(text) <= 30_000, len(text)
+    assert len(text.encode("utf-8")) <= 30_000, len(text.encode("utf-8"))  # bytes
     dated = re.findall(r"20\d\d-\d\d-\d\d|\d\d:\d\d UTC|since the .* run|[Rr]uns of ", text)
     assert not dated, dated
 
@@ -159,3 +159,9 @@ def test_a_benchmark_report_replaces_its_section_with_a_stamp(tmp_path):
 
     with pytest.raises(ValueError, match="no section"):
         publish("y", "z", "cmd", doc)
+
+
+def test_the_readme_stays_short():
+    """The README speaks to users in at most 10,000 bytes; details live in docs/."""
+    size = len((DOC.parents[1] / "README.md").read_bytes())
+    assert size <= 10_000, size
