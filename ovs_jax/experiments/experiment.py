@@ -249,42 +249,53 @@ class SweepConfig:
         object.__setattr__(self, "speeds", tuple(float(v) for v in speeds))
         if not math.isfinite(float(self.yaw_rate)):
             raise ValueError(f"yaw_rate must be finite, got {self.yaw_rate}")
-        refused = {
-            "vehicle (--vehicle)": self.vehicle != "quadrotor",
-            "mode (--mode)": self.mode != "mpc",
-            "tuned (--tuned)": self.tuned is not None,
-            "final_times (--tf)": self.final_times is not None,
-            "image_weight": self.image_weight is not None,
-            "scene (--scene) and allow_paths (--allow-path)": bool(
-                self.scene is not None or self.allow_paths
+        refusals = (  # (what, does it apply, why not)
+            ("vehicle (--vehicle)", self.vehicle != "quadrotor", "it flies the quadrotor"),
+            ("mode (--mode)", self.mode != "mpc", "it re-plans (mpc)"),
+            (
+                "tuned (--tuned)",
+                self.tuned is not None,
+                "tuned files hold the static scenario's parameters",
             ),
-            "devices (--devices) and batch_size (--batch-size)": bool(
-                self.devices != 1 or self.batch_size is not None
+            (
+                "final_times (--tf)",
+                self.final_times is not None,
+                "the platform is met at t_f = 4 s; sweep --speeds instead",
             ),
-            "workers (--workers) and cluster (--cluster)": bool(
-                self.workers != 1 or self.cluster is not None
+            (
+                "image_weight",
+                self.image_weight is not None,
+                "it flies OVS at H = 0.001 and at the paper's H",
             ),
-            "constraints (--clearance, --control-bounds)": bool(
-                self.options is not None and self.options.constraints
+            (
+                "scene (--scene) and allow_paths (--allow-path)",
+                self.scene is not None or bool(self.allow_paths),
+                "it flies its packaged road",
             ),
-            "methods (--methods pbvs-fov)": FOV_METHOD in self.methods,
-        }
-        why = {
-            "vehicle (--vehicle)": "it flies the quadrotor",
-            "mode (--mode)": "it re-plans (mpc)",
-            "tuned (--tuned)": "tuned files hold the static scenario's parameters",
-            "final_times (--tf)": "the platform is met at t_f = 4 s; sweep --speeds instead",
-            "image_weight": "it flies OVS at H = 0.001 and at the paper's H",
-            "scene (--scene) and allow_paths (--allow-path)": "it flies its packaged road",
-            "devices (--devices) and batch_size (--batch-size)": "one batch per speed and method",
-            "workers (--workers) and cluster (--cluster)": "its trials run in this process",
-            "constraints (--clearance, --control-bounds)": "its loop plans without hard "
-            "constraints",
-            "methods (--methods pbvs-fov)": "its loop plans without hard constraints",
-        }
-        for name, bad in refused.items():
+            (
+                "devices (--devices) and batch_size (--batch-size)",
+                self.devices != 1 or self.batch_size is not None,
+                "one batch per speed and method",
+            ),
+            (
+                "workers (--workers) and cluster (--cluster)",
+                self.workers != 1 or self.cluster is not None,
+                "its trials run in this process",
+            ),
+            (
+                "constraints (--clearance, --control-bounds)",
+                self.options is not None and bool(self.options.constraints),
+                "its loop plans without hard constraints",
+            ),
+            (
+                "methods (--methods pbvs-fov)",
+                FOV_METHOD in self.methods,
+                "its loop plans without hard constraints",
+            ),
+        )
+        for name, bad, why in refusals:
             if bad:
-                raise ValueError(f"{name} does not apply to the moving scenario: {why[name]}")
+                raise ValueError(f"{name} does not apply to the moving scenario: {why}")
 
     def execution(self) -> dict:
         """How the trials run (recorded in ``results.json`` beside the settings; their
