@@ -26,6 +26,7 @@ from .experiments.plans import (
     Plan,
     check_planner_tuning,
     plan,
+    with_defaults,
 )
 from .experiments.problems import facade_problem
 from .experiments.recording import SweepRecorder
@@ -151,10 +152,7 @@ def tune(args: argparse.Namespace) -> int:
     if args.closed_loop:
         return tune_closed_loop(args)
     check_planner_tuning(args)
-    v = {
-        k: d if getattr(args, k) is None else getattr(args, k)
-        for k, d in TUNE_PLANNER_DEFAULTS.items()
-    }
+    v = with_defaults(args, TUNE_PLANNER_DEFAULTS)
     problem = facade_problem(v["features"], v["seed"])
     tf = args.tf or [3.6, 3.2, 2.8]
     print(

@@ -28,6 +28,7 @@ __all__ = [
     "check_planner_tuning",
     "plan",
     "sweep_workers",
+    "with_defaults",
 ]
 
 
@@ -98,11 +99,14 @@ def plan(args: argparse.Namespace) -> Plan:
 
 def check_planner_tuning(args) -> None:
     """``ovs tune`` without ``--closed-loop`` refuses the closed-loop options."""
-    given = _given(
-        args, ["methods", "trials", "training_seeds", "frames", "workers", "held_out_seeds",
-               "out", "overwrite", "resume"],
-    )  # fmt: skip
+    given = _given(args, [*TUNE_LOOP_DEFAULTS, "overwrite", "resume"])
     _refuse(given, "options of the closed-loop tuning (ovs tune --closed-loop)")
+
+
+def with_defaults(args, defaults: dict) -> dict:
+    """The values of ``defaults``' options: the command line's where it set them (not
+    None), else the default."""
+    return {k: d if getattr(args, k) is None else getattr(args, k) for k, d in defaults.items()}
 
 
 def _execution(args, num_trials: int) -> dict:
@@ -124,16 +128,12 @@ def _sweep_plan(args) -> Plan:
         _refuse(_given(args, ["iterations"]), "track mode plans once (no warm re-plans)")
     if moving:
         scenario_options = dict(speeds=args.speeds, yaw_rate=args.yaw_rate or 0.0)
-        changes = {"force_noise_std": args.noise, **_constraint_changes(args)}
-        if args.iterations is not None:
-            it = args.iterations
-            changes["realtime_iterations"] = None if it == "converge" else it
-        options = moving_loop_options(**changes)
+        options = moving_loop_options(**_loop_changes(args))
         tfs = args.tf
     else:
         _refuse(_given(args, ["speeds", "yaw_rate"]), "belong to --scenario moving")
         scenario_options = {}
-        options = _loop_options(args)
+        options = MPCOptions.for_fidelity(args.fidelity, **_loop_changes(args))
         if args.tf:
             tfs = args.tf
         elif args.vehicle == "quadrotor" and args.mode == "track":
@@ -203,14 +203,10 @@ def _study_plan(args) -> Plan:
 
 def _tuning_plan(args) -> Plan:
     _refuse(
-        _given(args, ["budget", "steps", "thrust_weight", "features", "control_points",
-                      "segments", "seed"]),
+        _given(args, [*TUNE_PLANNER_DEFAULTS, "thrust_weight"]),
         "options of the planner's tuning (ovs tune without --closed-loop)",
-    )  # fmt: skip
-    v = {
-        k: d if getattr(args, k) is None else getattr(args, k)
-        for k, d in TUNE_LOOP_DEFAULTS.items()
-    }
+    )
+    v = with_defaults(args, TUNE_LOOP_DEFAULTS)
     config = ClosedLoopTuning(
         methods=tuple(v["methods"]),
         **({} if args.tf is None else {"final_times": tuple(args.tf)}),
@@ -247,13 +243,15 @@ def sweep_workers(args, num_trials: int) -> int:
     return max(1, min(cores, num_trials))
 
 
-def _loop_options(args) -> MPCOptions:
-    """The sweep's :class:`MPCOptions` from ``--fidelity``, ``--noise`` and
-    ``--iterations`` (default: the fidelity's, :meth:`MPCOptions.for_fidelity`)."""
+def _loop_changes(args) -> dict:
+    """The sweep's :class:`MPCOptions` changes from ``--noise``, ``--iterations``,
+    ``--clearance`` and ``--control-bounds`` (applied to the scenario's defaults:
+    :meth:`MPCOptions.for_fidelity`, or the moving target's
+    :func:`~ovs_jax.experiments.moving_sweep.moving_loop_options`)."""
     changes = {"force_noise_std": args.noise, **_constraint_changes(args)}
     if args.iterations is not None:
         changes["realtime_iterations"] = None if args.iterations == "converge" else args.iterations
-    return MPCOptions.for_fidelity(args.fidelity, **changes)
+    return changes
 
 
 def _constraint_changes(args) -> dict:
