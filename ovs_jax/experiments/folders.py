@@ -88,9 +88,10 @@ def settings_difference(old: dict, new: dict) -> str:
     return "; ".join(f"{k}: {old.get(k)!r} there, {new.get(k)!r} here" for k in keys)
 
 
-def check_writable_folder(path, option: str = "--out") -> Path:
+def check_writable_folder(path, option: str = "--out", *, keep: bool = False) -> Path:
     """Check, before any work, that ``path`` is (or can be made) a writable folder:
-    create it (with its parents) and a probe file in it, then remove what was made.
+    create it (with its parents) and a probe file in it, then remove the probe and —
+    unless ``keep`` (the run starts now) — the folders it made.
 
     Raises:
       ValueError: ``path`` is a file.
@@ -114,7 +115,7 @@ def check_writable_folder(path, option: str = "--out") -> Path:
     finally:
         if probe is not None and probe.exists():
             probe.unlink()
-        for p in reversed(made):
+        for p in [] if keep else reversed(made):
             try:
                 p.rmdir()
             except OSError:  # pragma: no cover - something else wrote into it meanwhile
@@ -124,13 +125,11 @@ def check_writable_folder(path, option: str = "--out") -> Path:
 
 @dataclasses.dataclass(frozen=True)
 class FolderClaim:
-    """What :func:`claim_result_folder` found: ``out`` (the folder), ``resumed`` (an
-    earlier set of the same experiment is continued), ``document`` (its result file's
-    JSON, or None)."""
+    """What :func:`claim_result_folder` found: ``out`` (the folder) and ``resumed`` (an
+    earlier set of the same experiment is continued)."""
 
     out: Path
     resumed: bool
-    document: dict | None
 
 
 def _read(path: Path) -> dict:
@@ -182,12 +181,11 @@ def claim_result_folder(
         raise ValueError(f"kind must be one of {KINDS}, got {kind!r}")
     if resume and overwrite:
         raise ValueError("--resume and --overwrite exclude each other")
-    out = check_writable_folder(out, option)
-    out.mkdir(parents=True, exist_ok=True)  # the run starts now: its folder exists
+    out = check_writable_folder(out, option, keep=True)  # the run starts now
     path = out / result_file
     others = [p for p in (out / name for name in ("results.json", "parameters.json")) if p.exists()]
     if not others:
-        return FolderClaim(out, False, None)
+        return FolderClaim(out, False)
     existing = path if path.exists() else others[0]
     if overwrite:
         try:
@@ -196,7 +194,7 @@ def claim_result_folder(
             there = None
         remove_artefacts(out, there)
         existing.unlink(missing_ok=True)
-        return FolderClaim(out, False, None)
+        return FolderClaim(out, False)
     doc = _read(existing)
     there = kind_of(doc)
     if resume and check is not None and there in (kind, None) and existing == path:
@@ -223,7 +221,7 @@ def claim_result_folder(
             f"{existing}: written by a {kind} with other settings ({diff}); --resume "
             "continues only the same experiment: use the same settings or another folder"
         )
-    return FolderClaim(out, True, doc)
+    return FolderClaim(out, True)
 
 
 def remove_artefacts(out: Path, kind: str | None) -> None:
