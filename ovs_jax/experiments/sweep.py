@@ -180,15 +180,13 @@ def run_sweep_task(config: SweepConfig, trials, observers=None) -> list[TrialRec
     if config.fidelity == "ideal":
         out = {}
         planned = "track" if config.mode == "track" else "mpc"
-        for controller, fov, group in (
-            (planned, False, [t for t in trials if t[0] not in ("ibvs", FOV_METHOD)]),
-            (planned, True, [t for t in trials if t[0] == FOV_METHOD]),
-            ("ibvs", False, [t for t in trials if t[0] == "ibvs"]),
-        ):
-            if group:  # one compiled program per controller and loop options
-                group_options = method_options(opts, FOV_METHOD) if fov else opts
-                recs = _ideal_batch(st, config, group, weights, controller, group_options)
-                out.update(zip(group, recs, strict=True))
+        groups = {}  # one jitted batch per controller and loop options
+        for t in trials:
+            controller = "ibvs" if t[0] == "ibvs" else planned
+            groups.setdefault((controller, method_options(opts, t[0])), []).append(t)
+        for (controller, group_options), group in groups.items():
+            recs = _ideal_batch(st, config, group, weights, controller, group_options)
+            out.update(zip(group, recs, strict=True))
         return [out[t] for t in trials]
     records = []
     for method, t_f, seed in trials:
