@@ -24,10 +24,19 @@ from report import report
 
 jax.config.update("jax_enable_x64", True)
 
-from ovs_jax.experiments.moving_sweep import MOVING_IMAGE_WEIGHT, MovingSweepConfig  # noqa: E402
-from ovs_jax.experiments.scenarios import with_image_weight  # noqa: E402
+from ovs_jax.experiments.scenarios import (  # noqa: E402
+    MOVING_IMAGE_WEIGHT,
+    moving_loop_options,
+    with_image_weight,
+)
 from ovs_jax.simulation.ideal import stack_trees  # noqa: E402
-from ovs_jax.simulation.moving import meeting_errors, moving_scene, moving_trials_fn  # noqa: E402
+from ovs_jax.simulation.ideal_loop import trials_fn  # noqa: E402
+from ovs_jax.simulation.moving import (  # noqa: E402
+    MovingScenario,
+    TargetControllerSpec,
+    meeting_errors,
+    moving_scene,
+)
 from ovs_jax.simulation.sensing import SensorErrors  # noqa: E402
 from ovs_jax.vehicles.defaults import default_vehicle  # noqa: E402
 
@@ -40,12 +49,12 @@ def main() -> None:
     args = parser.parse_args()
     if hasattr(os, "sched_setaffinity"):
         os.sched_setaffinity(0, {sorted(os.sched_getaffinity(0))[0]})
-    config = MovingSweepConfig(speeds=(args.speed,))
-    scenario = config.scenario(args.speed)
-    options = config.loop_options()
+    options = moving_loop_options()
+    scenario = MovingScenario(speed=args.speed, follow_time=options.margin)
     fixed = moving_scene(scenario)
     b = args.trials
-    fn = moving_trials_fn(options, options.num_replans(scenario.meet_time), scenario.offset)
+    spec = TargetControllerSpec("mpc", scenario.offset)
+    fn = trials_fn(options, options.num_replans(scenario.meet_time), 1, spec, shared_start=False)
     w = with_image_weight(default_vehicle().default_weights(), MOVING_IMAGE_WEIGHT)
     dtype = jnp.result_type(float)
 

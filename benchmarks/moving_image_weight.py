@@ -5,7 +5,7 @@ The paper's H = 0.01 was tuned for a goal at rest. Here every candidate H flies 
 hardest cell of the moving-target sweep (the platform at 3 m/s on the straight road)
 on training seeds (100, 101, ...: disjoint from the sweep's seeds 0..31), and the
 script prints per H the failures, the meeting errors and the effort. The sweep's
-tuned weight (``ovs_jax.experiments.moving_sweep.MOVING_IMAGE_WEIGHT``) is the
+tuned weight (``ovs_jax.experiments.scenarios.MOVING_IMAGE_WEIGHT``) is the
 largest H without a failure. One compiled batch serves every H (the weights are data).
 
     python benchmarks/moving_image_weight.py [--speeds 1 2 3] [--seeds 16]
@@ -25,11 +25,20 @@ from report import report
 
 jax.config.update("jax_enable_x64", True)
 
-from ovs_jax.experiments.moving_sweep import MOVING_MIN_HORIZON, MovingSweepConfig  # noqa: E402
-from ovs_jax.experiments.scenarios import with_image_weight  # noqa: E402
+from ovs_jax.experiments.scenarios import (  # noqa: E402
+    MOVING_FOLLOW_TIME,
+    MOVING_MIN_HORIZON,
+    with_image_weight,
+)
 from ovs_jax.planning.constraints import vehicle_control_bounds  # noqa: E402
 from ovs_jax.simulation.ideal import stack_trees  # noqa: E402
-from ovs_jax.simulation.moving import meeting_errors, moving_scene, moving_trials_fn  # noqa: E402
+from ovs_jax.simulation.ideal_loop import trials_fn  # noqa: E402
+from ovs_jax.simulation.moving import (  # noqa: E402
+    MovingScenario,
+    TargetControllerSpec,
+    meeting_errors,
+    moving_scene,
+)
 from ovs_jax.simulation.sensing import SensorErrors  # noqa: E402
 from ovs_jax.simulation.types import MPCOptions  # noqa: E402
 from ovs_jax.vehicles.defaults import default_vehicle  # noqa: E402
@@ -67,23 +76,23 @@ def main() -> None:
     args = parser.parse_args()
     options = MPCOptions(
         min_horizon=args.min_horizon,
+        margin=MOVING_FOLLOW_TIME,
         realtime_iterations=args.iterations or None,
         force_noise_std=args.noise,
         constraints=(vehicle_control_bounds(default_vehicle()),) if args.control_bounds else (),
     )
-    config = MovingSweepConfig(speeds=tuple(args.speeds), yaw_rate=args.yaw_rate, options=options)
-    scenario = config.scenario(args.speeds[0])
-    options = config.loop_options()
+
+    def scenario_at(speed):
+        return MovingScenario(speed=speed, yaw_rate=args.yaw_rate, follow_time=options.margin)
+
+    scenario = scenario_at(args.speeds[0])
     seeds = list(range(args.first_seed, args.first_seed + args.seeds))
     keys = jnp.stack([jax.random.PRNGKey(s) for s in seeds])
     errors = stack_trees([SensorErrors()] * len(seeds), jnp.result_type(float))
-    fn = moving_trials_fn(
-        options,
-        options.num_replans(scenario.meet_time),
-        scenario.offset,
-        meeting=args.meeting,
-        follow_horizon=args.follow_horizon,
+    spec = TargetControllerSpec(
+        "mpc", scenario.offset, meeting=args.meeting, follow_horizon=args.follow_horizon
     )
+    fn = trials_fn(options, options.num_replans(scenario.meet_time), 1, spec, shared_start=False)
     t_f = jnp.full(len(seeds), scenario.meet_time)
     base = default_vehicle().default_weights()
     print(
@@ -98,7 +107,7 @@ def main() -> None:
     )
     print("|---|---|---|---|---|---|---|---|---|")
     for speed, h in [(v, h) for v in args.speeds for h in args.weights]:
-        scenario = config.scenario(speed)
+        scenario = scenario_at(speed)
         fixed = moving_scene(scenario)
         w = stack_trees([with_image_weight(base, h)] * len(seeds))
         t0 = time.perf_counter()

@@ -18,9 +18,8 @@ import numpy as np
 from .experiments.closed_loop import run_closed_loop_tuning
 from .experiments.committed import CLEARANCE, HEADLINE, RESULT_SETS
 from .experiments.committed import command as committed_command
-from .experiments.figures import format_table, readme_with_headline
+from .experiments.figures import format_table, moving_table, readme_with_headline
 from .experiments.folders import check_writable_folder
-from .experiments.moving_sweep import moving_table
 from .experiments.plans import (
     TUNE_PLANNER_DEFAULTS,
     Plan,
@@ -232,7 +231,7 @@ def sweep(args: argparse.Namespace) -> int:
         if isinstance(recorder, SweepRecorder):
             recorder.close()
     if config.scenario == "moving":
-        print(moving_table(rows, config.moving_config()))
+        print(moving_table(rows, config))
         print(f"wrote {p.out}/results.json, table.md, paths.png")
     else:
         print(format_table(rows, config.mode))

@@ -20,13 +20,20 @@ from ..perception.features import DETECTORS, check_max_features
 from ..planning.constraint_io import constraint_to_dict
 from ..planning.constraints import check_constraints
 from ..planning.field_of_view import FieldOfView
+from ..simulation.moving import MovingScenario
 from ..simulation.sensing import SensorErrors
 from ..simulation.types import VEHICLES, MPCOptions, Scenario
 from ..vehicles.protocol import check_vehicle_shapes
 from .dispatch import check_workers
-from .moving_sweep import MOVING_SPEEDS, MovingSweepConfig, moving_loop_options
 from .parameters import check_tuned_sweep, tuned_settings
-from .scenarios import default_final_times
+from .scenarios import (
+    MOVING_MEET_TIME,
+    MOVING_MEET_TOLERANCE,
+    MOVING_SPEEDS,
+    default_final_times,
+    moving_loop_options,
+    moving_methods,
+)
 
 __all__ = [
     "DEFAULT_METHODS",
@@ -236,9 +243,8 @@ class SweepConfig:
                 self.options.constraints, Scenario.for_vehicle(self.vehicle), self.final_times
             )
         else:
-            moving = self.moving_config()  # checks each speed's platform motion
-            for speed in self.speeds:
-                moving.scenario(speed)
+            for speed in self.speeds:  # checks each speed's platform motion
+                self.moving_scenario(speed)
 
     def _check_moving(self) -> None:
         """Refuse, in one line naming the option, what the moving scenario does not fly
@@ -278,11 +284,6 @@ class SweepConfig:
                 "one batch per speed and method",
             ),
             (
-                "workers (--workers) and cluster (--cluster)",
-                self.workers != 1 or self.cluster is not None,
-                "its trials run in this process",
-            ),
-            (
                 "constraints (--clearance, --control-bounds)",
                 self.options is not None and bool(self.options.constraints),
                 "its loop plans without hard constraints",
@@ -310,7 +311,7 @@ class SweepConfig:
     def trials(self) -> list[tuple[str, float, int]]:
         """All (method, t_f, seed) of the sweep, in run order (the paper scenario's;
         the moving scenario's trials are (method, speed, seed):
-        :meth:`moving_config`)."""
+        :meth:`moving_scenario`)."""
         if self.scenario == "moving":
             return [
                 (m, v, s)
@@ -322,36 +323,24 @@ class SweepConfig:
             (m, t, s) for t in self.final_times for m in self.methods for s in range(self.seeds)
         ]
 
-    def moving_config(self) -> MovingSweepConfig:
-        """The moving scenario's :class:`~ovs_jax.experiments.moving_sweep.MovingSweepConfig`
-        (``ovs`` flies OVS with the moving scenario's H and with the paper's)."""
+    def moving_scenario(self, speed: float) -> MovingScenario:
+        """The moving scenario's :class:`~ovs_jax.simulation.moving.MovingScenario` at
+        platform ``speed`` [m/s]: this sweep's yaw rate, met at
+        :data:`~ovs_jax.experiments.scenarios.MOVING_MEET_TIME`, followed for the
+        loop's ``margin``."""
         if self.scenario != "moving":
-            raise ValueError("moving_config is the moving scenario's")
-        return MovingSweepConfig(
-            speeds=self.speeds,
+            raise ValueError("moving_scenario is the moving scenario's")
+        return MovingScenario(
+            speed=float(speed),
             yaw_rate=float(self.yaw_rate),
-            methods=moving_methods(self.methods),
-            seeds=int(self.seeds),
-            fidelity=self.fidelity,
-            options=self.options,
-            errors=self.errors,
-            detector=self.detector,
-            max_features=self.max_features,
+            meet_time=MOVING_MEET_TIME,
+            follow_time=float(self.options.margin),
         )
 
 
 SCENARIOS = ("paper", "moving")
 """The sweep's scenarios: the vehicle's fixed one (the paper's, the car's, a user's
 ``sweep_scenario()``) and the moving platform (docs/moving.md)."""
-
-
-def moving_methods(methods) -> tuple:
-    """The moving sweep's methods for ``methods``: ``ovs`` flies OVS with the
-    scenario's tuned H and with the paper's (``ovs_paper``)."""
-    out = []
-    for m in methods:
-        out += ["ovs", "ovs_paper"] if m == "ovs" else [m]
-    return tuple(out)
 
 
 def check_scenario_constraints(constraints, scenario: Scenario, final_times) -> None:
@@ -392,9 +381,26 @@ def sweep_settings(config: SweepConfig) -> dict:
     """What a sweep's results depend on: its per-trial settings besides ``(method,
     t_f, seed)`` and its ``"plan"`` (methods, final times, seeds); a resumed
     ``results.json`` must have been written with the same. The moving scenario's:
-    :meth:`~ovs_jax.experiments.moving_sweep.MovingSweepConfig.settings`."""
+    its speeds, yaw rate, methods (:func:`moving_methods`), seeds, meeting time,
+    follow time (the loop's margin), meeting tolerance, fidelity, options, errors and
+    the rendered front end."""
     if config.scenario == "moving":
-        return {"scenario": "moving", **config.moving_config().settings()}
+        rendered = config.fidelity == "rendered"
+        return {
+            "scenario": "moving",
+            "speeds": [float(v) for v in config.speeds],
+            "yaw_rate": float(config.yaw_rate),
+            "methods": list(moving_methods(config.methods)),
+            "seeds": int(config.seeds),
+            "meet_time": MOVING_MEET_TIME,
+            "follow_time": float(config.options.margin),
+            "meet_tolerance": MOVING_MEET_TOLERANCE,
+            "fidelity": config.fidelity,
+            "options": config.options.to_dict(),
+            "errors": config.errors.as_dict(),
+            "detector": config.detector if rendered else None,
+            "max_features": config.max_features if rendered else None,
+        }
     return {
         "vehicle": config.vehicle,
         "fidelity": config.fidelity,

@@ -19,6 +19,7 @@ import numpy as np
 from .committed import CLEARANCE, CLEARANCE_MARKERS, HEADLINE, README_MARKERS
 from .provenance import provenance_line
 from .results import load_track
+from .scenarios import MOVING_METHOD_LABELS, moving_methods
 
 __all__ = [
     "METHOD_STYLES",
@@ -26,6 +27,9 @@ __all__ = [
     "format_table",
     "headline_table",
     "mean_and_std",
+    "moving_paths",
+    "moving_table",
+    "write_moving_paths",
     "pixel_error_definition",
     "readme_with_headline",
     "success_rate",
@@ -116,7 +120,11 @@ def pixel_error_definition(fidelity: str) -> str:
 
 
 def write_table(path, rows: list[dict], config) -> None:
-    """Write ``table.md`` for a sweep (header states fidelity, mode and seeds)."""
+    """Write ``table.md`` for a sweep (header states fidelity, mode and seeds; a
+    moving-target sweep's: :func:`moving_table`)."""
+    if config.scenario == "moving":
+        Path(path).write_text(moving_table(rows, config) + "\n")
+        return
     fails = [r for r in rows if r["failed"]]
     counted = "RANSAC inliers" if config.fidelity == "rendered" else "landmarks in view"
     head = (
@@ -146,7 +154,8 @@ def write_table(path, rows: list[dict], config) -> None:
 def write_figures(out_dir, rows: list[dict], scenario, landmarks) -> None:
     """``image_error.png`` (error tracks, seed 0, failures as red ×) and
     ``trajectories.png`` (flown paths, seed 0, start/goal marked: in 3D, or from
-    above for a ground vehicle)."""
+    above for a ground vehicle). A moving-target sweep's figure is
+    :func:`write_moving_paths`."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -438,6 +447,97 @@ def _pareto(plt, path, rows, levels, effort, title) -> None:
     axes[0][0].set_ylabel("GT image error (px)")
     axes[0][0].legend(fontsize=7)
     fig.suptitle("OVS effort against visibility; labels: H; red star: the paper's H = 0.01")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+_MOVING_STYLES = {**METHOD_STYLES, "ovs_paper": "-."}
+
+
+def _moving_cell(values, digits: int = 3) -> str:
+    values = [v for v in values if v is not None]
+    if not values:
+        return "—"
+    return f"{np.mean(values):.{digits}f} ± {np.std(values):.{digits}f}"
+
+
+def moving_table(rows: list[dict], config) -> str:
+    """The sweep's Markdown table: one row per method and speed, ``mean ± std`` over
+    the seeds that did not fail before t_f; successes (no failure in the whole
+    trial), the meeting errors, the time to meet, the following error, the fewest
+    landmarks in view and the rms thrust. ``config``: the sweep's
+    :class:`~ovs_jax.experiments.experiment.SweepConfig` (its speeds, methods
+    (:func:`~ovs_jax.experiments.experiment.moving_methods`), yaw rate, seeds,
+    fidelity, follow time)."""
+    head = (
+        "| method | speed (m/s) | success | position error at t_f (m) | velocity error "
+        "at t_f (m/s) | time to meet (s) | following rms (m) | fewest features | "
+        "rms thrust (N) |\n|---|---|---|---|---|---|---|---|---|"
+    )
+    lines = [head]
+    meeting = config.moving_scenario(config.speeds[0])
+    for method in moving_methods(config.methods):
+        for speed in config.speeds:
+            cell = [r for r in rows if r["method"] == method and r["speed"] == float(speed)]
+            ok = sum(not r["failed"] for r in cell)
+            lines.append(
+                f"| {MOVING_METHOD_LABELS[method]} | {speed:g} | {ok}/{len(cell)} | "
+                f"{_moving_cell([r['position'] for r in cell])} | "
+                f"{_moving_cell([r['velocity'] for r in cell])} | "
+                f"{_moving_cell([r['time_to_meet'] for r in cell], 2)} | "
+                f"{_moving_cell([r['follow_position'] for r in cell])} | "
+                f"{min(r['min_features'] for r in cell)} | "
+                f"{_moving_cell([r['rms_thrust'] for r in cell], 2)} |"
+            )
+    road = "straight road" if config.yaw_rate == 0 else f"constant turn, {config.yaw_rate:g} rad/s"
+    lines.append(
+        f"\n{config.fidelity.capitalize()} fidelity, {road}, t_f = {meeting.meet_time:g} s, "
+        f"{config.seeds} seeds per cell, then {meeting.follow_time:g} s of following. "
+        f"{provenance_line()}"
+    )
+    return "\n".join(lines)
+
+
+def moving_paths(out_dir, config) -> dict:
+    """Seed 0's flown positions ``(K, 3)`` (at the control period) of each
+    ``(method, speed)`` of a moving-target sweep, from its ``tracks/`` (those saved)."""
+    paths = {}
+    for speed in config.speeds:
+        for method in moving_methods(config.methods):
+            track = load_track(out_dir, method, speed, 0, "speed")
+            if track is not None:
+                paths[(method, speed)] = track["positions"]
+    return paths
+
+
+def write_moving_paths(path: Path, paths: dict, config) -> None:
+    """``paths.png``: from above, seed 0's flown path of each method and speed
+    (``paths``: :func:`moving_paths`) beside the platform's."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(9, 5))
+    cmap = plt.get_cmap("viridis")
+    for i, speed in enumerate(config.speeds):
+        color = cmap(i / max(len(config.speeds) - 1, 1))
+        scenario = config.moving_scenario(speed)
+        target = scenario.target_path(np.linspace(0.0, scenario.duration, 200))
+        ax.plot(target[:, 0], target[:, 1], color=color, lw=4, alpha=0.3)
+        for method in moving_methods(config.methods):
+            if (method, speed) not in paths:
+                continue
+            p = paths[(method, speed)]
+            ax.plot(
+                p[:, 0], p[:, 1], _MOVING_STYLES[method], color=color, label=f"{method} {speed:g}"
+            )
+    ax.set_xlabel("x (m)")
+    ax.set_ylabel("y (m)")
+    ax.set_aspect("equal")
+    ax.set_title("vehicle (lines) and platform (wide) paths, seed 0")
+    ax.legend(fontsize=7, ncol=2)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)

@@ -42,7 +42,7 @@ KINDS = ("sweep", "moving-sweep", "study", "tuning")
 
 ARTEFACTS = {
     "sweep": ("results.json", "table.md", "image_error.png", "trajectories.png", "tracks"),
-    "moving-sweep": ("results.json", "table.md", "paths.png"),
+    "moving-sweep": ("results.json", "table.md", "paths.png", "tracks"),
     "study": (
         "results.json",
         "table.md",

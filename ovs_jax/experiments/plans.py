@@ -17,8 +17,7 @@ from ..runtime import available_cpus
 from ..simulation.types import MPCOptions, Scenario
 from .closed_loop import ClosedLoopTuning, tuning_settings
 from .experiment import SweepConfig, sweep_settings
-from .moving_sweep import MOVING_SPEEDS, moving_loop_options
-from .scenarios import TRACK_FINAL_TIMES, default_final_times
+from .scenarios import MOVING_SPEEDS, TRACK_FINAL_TIMES, default_final_times, moving_loop_options
 from .studies import plan_study, study_methods
 
 __all__ = [
@@ -157,7 +156,7 @@ def _sweep_plan(args) -> Plan:
         devices=args.devices,
         batch_size=args.batch_size,
         allow_paths=tuple(args.allow_path),
-        workers=1 if moving and args.workers == "auto" else workers,
+        workers=workers,
         cluster=args.cluster,
         tuned=args.tuned,
         scenario=args.scenario,
@@ -247,7 +246,7 @@ def _loop_changes(args) -> dict:
     """The sweep's :class:`MPCOptions` changes from ``--noise``, ``--iterations``,
     ``--clearance`` and ``--control-bounds`` (applied to the scenario's defaults:
     :meth:`MPCOptions.for_fidelity`, or the moving target's
-    :func:`~ovs_jax.experiments.moving_sweep.moving_loop_options`)."""
+    :func:`~ovs_jax.experiments.scenarios.moving_loop_options`)."""
     changes = {"force_noise_std": args.noise, **_constraint_changes(args)}
     if args.iterations is not None:
         changes["realtime_iterations"] = None if args.iterations == "converge" else args.iterations

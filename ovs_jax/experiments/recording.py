@@ -31,7 +31,13 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["TIMELINE", "SweepRecorder", "recorded_entities", "trial_name"]
+__all__ = [
+    "TIMELINE",
+    "SweepRecorder",
+    "recorded_entities",
+    "trial_name",
+    "write_moving_recording",
+]
 
 TIMELINE = "sim_time"
 """The recordings' timeline: seconds since the trial start."""
@@ -269,3 +275,51 @@ def _seconds(v) -> float:
     if hasattr(v, "total_seconds"):
         return float(v.total_seconds())
     return float(v) * 1e-9
+
+
+def write_moving_recording(path, paths: dict, config, dt: float) -> None:
+    """A Rerun recording (``.rrd`` at ``path``) of a moving sweep: per speed the
+    platform's path (``world/platform_<v>/path``, static) and its box along the
+    timeline ``sim_time`` (``world/platform_<v>/box``), and per method seed 0's flown
+    path (``world/<method>_<v>/flown``) and position (``.../vehicle``); ``paths``
+    maps ``(method, speed)`` to the flown positions ``(K, 3)`` at the control period
+    ``dt`` [s] (:func:`~ovs_jax.experiments.figures.moving_paths`); ``config``: the
+    sweep's :class:`~ovs_jax.experiments.experiment.SweepConfig`."""
+    import rerun as rr
+
+    rec = rr.RecordingStream("ovs_jax_moving")
+    rec.save(str(path))
+    rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
+    colors = {"ovs": [30, 120, 255], "ovs_paper": [120, 60, 220], "pbvs": [255, 140, 0]}
+    step = max(int(round(0.1 / dt)), 1)
+    for speed in config.speeds:
+        scenario = config.moving_scenario(speed)
+        length, width, height = scenario.box
+        times = np.arange(0.0, scenario.duration + 1e-9, 0.1)
+        target = scenario.target_path(times)
+        lift = np.array([0.0, 0.0, scenario.floor + height / 2])
+        name = f"world/platform_{speed:g}"
+        rec.log(f"{name}/path", rr.LineStrips3D([target], colors=[120, 120, 120]), static=True)
+        for t, c in zip(times, target, strict=True):
+            rec.set_time(TIMELINE, duration=float(t))
+            yaw = float(scenario.yaw_rate) * float(t)
+            rec.log(
+                f"{name}/box",
+                rr.Boxes3D(
+                    centers=[c + lift],
+                    half_sizes=[[length / 2, width / 2, height / 2]],
+                    rotation_axis_angles=[rr.RotationAxisAngle(axis=[0, 0, 1], radians=yaw)],
+                    colors=[200, 200, 200],
+                ),
+            )
+        for (method, v), flown in paths.items():
+            if v != speed:
+                continue
+            entity = f"world/{method}_{speed:g}"
+            color = colors.get(method, [0, 160, 0])
+            rec.log(f"{entity}/flown", rr.LineStrips3D([flown], colors=color), static=True)
+            for k in range(0, flown.shape[0], step):
+                rec.set_time(TIMELINE, duration=float(k * dt))
+                rec.log(f"{entity}/vehicle", rr.Points3D([flown[k]], colors=color, radii=0.15))
+    rec.flush()
+    rec.disconnect()

@@ -33,6 +33,9 @@ __all__ = [
     "load_results_file",
     "results_document",
     "load_track",
+    "MOVING_FIELDS",
+    "axis_of",
+    "moving_row",
     "ordered_rows",
     "save_track",
     "track_file_name",
@@ -59,20 +62,73 @@ control-effort figures follow (its ``effort_metrics``: the quadrotor's ``rms_thr
 and ``rms_torque``, the car's ``rms_speed`` and ``rms_steering``), then extra fields."""
 
 
+MOVING_FIELDS = (
+    "method",
+    "speed",
+    "yaw_rate",
+    "seed",
+    "failed",
+    "failure_time",
+    "min_features",
+    "refused_replans",
+    "position",
+    "velocity",
+    "follow_position",
+    "time_to_meet",
+)
+"""The per-trial fields of a moving-target sweep's ``results.json`` (the platform's
+speed in place of t_f: :func:`axis_of`), then the vehicle's effort figures."""
+
 RESULTS_FORMAT = "ovs_jax.sweep-results/1"
 """The ``"format"`` of the ``results.json`` files this version writes and resumes."""
 
 ERROR_FIELDS = ("method", "t_f", "seed", "fidelity", "mode", "error")
+"""The fields of an error entry (a moving sweep's: ``"speed"`` in place of ``"t_f"``)."""
+
+_AXES = {"sweep": "t_f", "moving-sweep": "speed"}
+_TRACK_TAGS = {"t_f": "tf", "speed": "v"}
 
 
-def trial_key(method, t_f, seed, fidelity, mode) -> tuple:
-    """The identity of a trial in ``results.json`` (t_f rounded to 1e-6 s)."""
-    return (method, round(float(t_f), 6), int(seed), fidelity, mode)
+def axis_of(kind: str) -> str:
+    """The row field that, with method and seed, names a trial of a result set of
+    ``kind``: ``"t_f"`` (the final time; a sweep's, a study's) or ``"speed"`` (the
+    platform's speed; a moving-target sweep's)."""
+    return _AXES.get(kind, "t_f")
 
 
-def track_file_name(method, t_f, seed) -> str:
-    """The ``tracks/`` file name of a trial."""
-    return f"{method}_tf{float(t_f):.3f}_seed{int(seed)}.npz"
+def trial_key(method, value, seed, fidelity, mode) -> tuple:
+    """The identity of a trial in ``results.json``: method, its sweep's axis value
+    (t_f [s] or the platform's speed [m/s]: :func:`axis_of`, rounded to 1e-6), seed,
+    fidelity and mode."""
+    return (method, round(float(value), 6), int(seed), fidelity, mode)
+
+
+def track_file_name(method, value, seed, axis: str = "t_f") -> str:
+    """The ``tracks/`` file name of a trial (``ovs_tf3.000_seed0.npz``,
+    ``ovs_v2.000_seed0.npz`` for a moving sweep's)."""
+    return f"{method}_{_TRACK_TAGS[axis]}{float(value):.3f}_seed{int(seed)}.npz"
+
+
+def moving_row(rec) -> dict:
+    """A moving-target trial's ``results.json`` row (:data:`MOVING_FIELDS`) from its
+    :class:`~ovs_jax.simulation.TrialRecord` (whose ``extra`` holds the platform's
+    speed and yaw rate and the meeting errors): method, speed, yaw rate, seed,
+    failure, the fewest features counted, the re-plans not flown, the meeting errors
+    and the effort."""
+    counts = np.asarray(rec.num_inliers)
+    extra = dict(rec.extra)
+    return {
+        "method": rec.method,
+        "speed": extra.pop("speed"),
+        "yaw_rate": extra.pop("yaw_rate"),
+        "seed": int(rec.seed),
+        "failed": bool(rec.failed),
+        "failure_time": rec.failure_time,
+        "min_features": int(counts.min()) if counts.size else 0,
+        "refused_replans": int(rec.replan_failures),
+        **extra,
+        **rec.effort,
+    }
 
 
 def _replace_atomically(path: Path, write) -> None:
@@ -119,9 +175,9 @@ def ordered_rows(trials, done: dict, fid: str, mode: str) -> list[dict]:
     return rows
 
 
-def load_track(out_dir, method: str, t_f: float, seed: int) -> dict | None:
+def load_track(out_dir, method: str, value: float, seed: int, axis: str = "t_f") -> dict | None:
     """A trial's saved tracks (``tracks/*.npz``) as a dict of arrays, or None."""
-    path = Path(out_dir) / "tracks" / track_file_name(method, t_f, seed)
+    path = Path(out_dir) / "tracks" / track_file_name(method, value, seed, axis)
     if not path.exists():
         return None
     with np.load(path) as data:
@@ -227,31 +283,38 @@ def load_results_file(path) -> ResultsFile:
             "hand-edited or damaged results file is not resumed or overwritten; restore "
             "it, or move it away to start the sweep over"
         )
+    kind = kind_of(data)
+    axis = axis_of(kind)
+    moving = axis == "speed"
+    # a moving sweep's rows name the platform's speed; its fidelity is the set's
+    fields = MOVING_FIELDS if moving else RESULT_FIELDS
+    error_fields = tuple(axis if f == "t_f" else f for f in ERROR_FIELDS)
+    shared = {"fidelity": settings.get("fidelity"), "mode": "mpc"} if moving else {}
     done = {}
     for i, t in enumerate(data["trials"]):
-        missing = [f for f in RESULT_FIELDS if not isinstance(t, dict) or f not in t]
+        missing = [f for f in fields if not isinstance(t, dict) or f not in t]
         if missing:
             raise ValueError(f"{path}: trial {i} is incomplete: missing {missing}")
-        key = _key_of(t, path, f"trial {i}")
+        key = _key_of({**shared, **t}, axis, path, f"trial {i}")
         if key in done:
             raise ValueError(f"{path}: trial {i} repeats {key[:3]}")
         done[key] = t
     errors = {}
     for i, t in enumerate(errors_list):
-        missing = [f for f in ERROR_FIELDS if not isinstance(t, dict) or f not in t]
+        missing = [f for f in error_fields if not isinstance(t, dict) or f not in t]
         if missing:
             raise ValueError(f"{path}: error entry {i} is incomplete: missing {missing}")
-        key = _key_of(t, path, f"error entry {i}")
+        key = _key_of(t, axis, path, f"error entry {i}")
         if key in done or key in errors:
             raise ValueError(f"{path}: error entry {i} repeats {key[:3]}")
         errors[key] = t
-    return ResultsFile(settings, done, errors, kind_of(data), bool(data.get("complete", True)))
+    return ResultsFile(settings, done, errors, kind, bool(data.get("complete", True)))
 
 
-def _key_of(entry: dict, path: Path, what: str) -> tuple:
+def _key_of(entry: dict, axis: str, path: Path, what: str) -> tuple:
     try:
         return trial_key(
-            entry["method"], entry["t_f"], entry["seed"], entry["fidelity"], entry["mode"]
+            entry["method"], entry[axis], entry["seed"], entry["fidelity"], entry["mode"]
         )
     except (KeyError, TypeError, ValueError) as exc:
         raise ValueError(f"{path}: {what} has a field of the wrong type ({exc})") from exc
@@ -278,12 +341,14 @@ class TrialsRaised(RuntimeError):
         )
 
     def lines(self) -> list[str]:
-        """``"method t_f=... seed N: <the exception's line>"`` per error."""
+        """``"method t_f=... seed N: <the exception's line>"`` (a moving sweep's:
+        ``speed=...``) per error."""
         out = []
         for e in self.errors:
             text = str(e.get("error", "")).strip().splitlines()
             last = text[-1] if text else "error"
-            out.append(f"{e.get('method')} t_f={e.get('t_f')} seed {e.get('seed')}: {last}")
+            axis = "speed" if "speed" in e else "t_f"
+            out.append(f"{e.get('method')} {axis}={e.get(axis)} seed {e.get('seed')}: {last}")
         return out
 
 
@@ -295,7 +360,8 @@ class ResultStore:
 
     Args:
       path: the ``results.json``.
-      trials: the sweep's ``(method, t_f, seed)`` in run order.
+      trials: the sweep's ``(method, value, seed)`` in run order (value: t_f, or a
+        moving sweep's platform speed: :func:`axis_of` of ``kind``).
       fidelity: the sweep's fidelity (part of each trial's key).
       mode: the sweep's mode (part of each trial's key).
       settings: a JSON-able dict of what the trials' results depend on besides
@@ -324,7 +390,7 @@ class ResultStore:
         execution=None,
     ):
         self.path = Path(path)
-        self.kind = kind
+        self.kind, self.axis = kind, axis_of(kind)
         self.execution = None if execution is None else json.loads(json.dumps(execution))
         self.complete = False
         self.trials, self.fidelity, self.mode = list(trials), fidelity, mode
@@ -363,22 +429,22 @@ class ResultStore:
 
     def add(self, row: dict) -> None:
         """Record a finished trial's row and write the file."""
-        key = self.key(row["method"], row["t_f"], row["seed"])
+        key = self.key(row["method"], row[self.axis], row["seed"])
         self.done[key] = row
         self.errors.pop(key, None)
         self.save()
 
-    def add_error(self, method, t_f, seed, error: str) -> None:
+    def add_error(self, method, value, seed, error: str) -> None:
         """Record that a trial raised (``error``: its traceback) and write the file."""
-        key = self.key(method, t_f, seed)
-        self.errors[key] = dict(
-            method=method,
-            t_f=float(t_f),
-            seed=int(seed),
-            fidelity=self.fidelity,
-            mode=self.mode,
-            error=error,
-        )
+        key = self.key(method, value, seed)
+        self.errors[key] = {
+            "method": method,
+            self.axis: float(value),
+            "seed": int(seed),
+            "fidelity": self.fidelity,
+            "mode": self.mode,
+            "error": error,
+        }
         self.save()
 
     def rows(self) -> list[dict]:

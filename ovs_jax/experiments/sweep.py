@@ -12,7 +12,6 @@ from __future__ import annotations
 import dataclasses
 import functools
 from collections.abc import Callable
-from pathlib import Path
 
 import jax
 import numpy as np
@@ -22,9 +21,16 @@ from ..perception.features import describe_image
 from ..perception.landmarks import goal_landmarks
 from ..runtime import prepare_worker
 from ..simulation.ideal import records_from_ideal, run_ideal_trials
+from ..simulation.moving import MovingScenario
+from ..simulation.moving_rendered import (
+    moving_renderer,
+    platform_goal_image,
+    run_rendered_moving_trial,
+)
 from ..simulation.rendered import run_rendered_trial
 from ..simulation.tracking import run_tracking_trial
 from ..simulation.types import Scenario, TrialRecord
+from ..vehicles.defaults import default_vehicle
 from ..world.render import Renderer
 from ..world.scene import (
     load_scene,
@@ -44,18 +50,26 @@ from .experiment import (
     moving_methods,
     sweep_settings,
 )
-from .figures import write_figures, write_table
+from .figures import moving_paths, write_figures, write_moving_paths, write_table
 from .folders import claim_result_folder
-from .moving_sweep import (
-    run_moving_sweep,
-)
 from .parameters import load_parameters
 from .progress import SweepProgress
-from .results import ResultStore, TrialsRaised, load_results_file, save_track, track_file_name
+from .recording import write_moving_recording
+from .results import (
+    ResultStore,
+    TrialsRaised,
+    axis_of,
+    load_results_file,
+    moving_row,
+    save_track,
+    track_file_name,
+)
 from .scenarios import (
     CAR_FINAL_TIMES,
+    MOVING_MEET_TOLERANCE,
     PAPER_FINAL_TIMES,
     TRACK_FINAL_TIMES,
+    moving_weights,
     vehicle_scene_path,
     with_image_weight,
 )
@@ -174,8 +188,11 @@ def run_sweep_task(config: SweepConfig, trials, observers=None) -> list[TrialRec
     Returns:
       One :class:`~ovs_jax.simulation.TrialRecord` per trial, in order.
     """
+    trials = [tuple(t) for t in trials]
+    if config.scenario == "moving":
+        return _moving_task(config, trials)
     st = _setting(config)
-    opts, trials = config.options, [tuple(t) for t in trials]
+    opts = config.options
     weights = _weights(st, config)
     if config.fidelity == "ideal":
         out = {}
@@ -213,6 +230,75 @@ def run_sweep_task(config: SweepConfig, trials, observers=None) -> list[TrialRec
             )
         records.append(rec)
     return records
+
+
+@functools.lru_cache(maxsize=1)
+def _moving_front_end(detector: str, max_features):
+    """The moving world's renderer and the platform's goal image (rendered fidelity),
+    built once per process."""
+    goal = platform_goal_image(MovingScenario(), detector=detector, max_features=max_features)
+    return moving_renderer(), goal
+
+
+def _moving_task(config: SweepConfig, trials) -> list[TrialRecord]:
+    """The moving scenario's share of :func:`run_sweep_task`: ``trials`` (``(method,
+    speed, seed)``) by speed and method, in ideal fidelity as one jitted batch
+    (:func:`~ovs_jax.simulation.run_ideal_trials` of the
+    :class:`~ovs_jax.simulation.moving.MovingScenario`: one compiled program for every
+    speed and method), in rendered fidelity one trial at a time; their records carry
+    the meeting errors."""
+    weights = moving_weights(default_vehicle())
+    opts, rendered = config.options, config.fidelity == "rendered"
+    groups: dict = {}
+    for t in trials:
+        groups.setdefault((t[1], t[0]), []).append(t)
+    out = {}
+    for (speed, method), group in groups.items():
+        scenario = config.moving_scenario(speed)
+        seeds = [s for _, _, s in group]
+        controller = "ibvs" if method == "ibvs" else "mpc"
+        if rendered:
+            renderer, goal = _moving_front_end(config.detector, config.max_features)
+            runs = [
+                run_rendered_moving_trial(
+                    scenario,
+                    weights[method],
+                    seed,
+                    method=controller,
+                    options=opts,
+                    renderer=renderer,
+                    goal_image=goal,
+                    errors=config.errors,
+                    detector=config.detector,
+                    max_features=config.max_features,
+                )
+                for seed in seeds
+            ]
+            trace = jax.tree_util.tree_map(lambda *a: np.stack(a), *runs)
+        else:
+            trace = run_ideal_trials(
+                scenario,
+                None,
+                [scenario.meet_time] * len(seeds),
+                [weights[method]] * len(seeds),
+                seeds,
+                errors=config.errors,
+                controller=controller,
+                options=opts,
+            )
+        records = records_from_ideal(
+            trace,
+            [method] * len(seeds),
+            [scenario.meet_time] * len(seeds),
+            seeds,
+            scenario,
+            opts,
+            controller=controller,
+            fidelity=config.fidelity,
+            meet_tolerance=MOVING_MEET_TOLERANCE,
+        )
+        out.update(zip(group, records, strict=True))
+    return [out[t] for t in trials]
 
 
 def _weights(st: _Setting, config: SweepConfig) -> dict:
@@ -296,7 +382,10 @@ def run_sweep(
     a folder holding a result set is written into only with ``overwrite`` (which
     removes that set's files) or ``resume`` (the same kind of set, the same
     settings and planned trials). With ``config.scenario == "moving"`` the moving
-    platform's sweep runs (:meth:`SweepConfig.moving_config`; rows keyed by speed).
+    platform's trials run the same way (:meth:`SweepConfig.moving_scenario`; rows
+    keyed by speed: :func:`~ovs_jax.experiments.results.moving_row`; its figure is
+    ``paths.png``, and ``recorder`` a ``.rrd`` path or a recorder whose path is used:
+    :func:`~ovs_jax.experiments.recording.write_moving_recording`).
 
     Raises:
       ValueError: ``out_dir`` is a file; it holds a result set without ``resume`` or
@@ -308,14 +397,13 @@ def run_sweep(
         entries of ``results.json``'s ``"errors"``).
     """
     settings = sweep_settings(config)
-    kind = "moving-sweep" if config.scenario == "moving" else "sweep"
+    moving = config.scenario == "moving"
+    kind = "moving-sweep" if moving else "sweep"
     claim = claim_result_folder(
         out_dir, kind, settings, resume=resume, overwrite=overwrite, check=load_results_file
     )
     out = claim.out
     execution = config.execution() if execution is None else dict(execution)
-    if config.scenario == "moving":
-        return _run_moving(config, out, progress=progress, recorder=recorder, execution=execution)
     fid, mode = config.fidelity, config.mode
     store = ResultStore(
         out / "results.json",
@@ -328,7 +416,9 @@ def run_sweep(
         kind=kind,
         execution=execution,
     )
-    _scene(_scene_path(config), config.allow_paths)  # a bad scene fails first (loaded once)
+    axis = axis_of(kind)
+    if not moving:
+        _scene(_scene_path(config), config.allow_paths)  # a bad scene fails first (loaded once)
     todo = store.todo()
     (out / "tracks").mkdir(parents=True, exist_ok=True)
     bar = SweepProgress(len(todo), progress)
@@ -336,24 +426,38 @@ def run_sweep(
         bar.note(f"resuming: {len(config.trials()) - len(todo)} trials already done")
     if store.errors:
         bar.note(f"running again {len(store.errors)} trials that raised before")
-    bar.note("rendering the goal view and its landmarks (compiles the renderer) ...")
-    st = _setting(config)
+    rerun_path = None
+    if moving:  # the moving sweep's recording is written from its tracks at the end
+        rerun_path = getattr(recorder, "path", recorder)
+        if recorder is not None and hasattr(recorder, "close"):
+            recorder.close()
+        recorder, st = None, None
+    else:
+        bar.note("rendering the goal view and its landmarks (compiles the renderer) ...")
+        st = _setting(config)
     remote = config.workers > 1 or config.cluster is not None
     if recorder is not None and remote and fid == "rendered":
         bar.note("recording without camera views: those are logged only with one worker")
 
     def finish(rec: TrialRecord):
-        row = {**rec.metrics(), "mode": mode}
-        save_track(out / "tracks" / track_file_name(rec.method, rec.t_f, rec.seed), rec)
+        row = moving_row(rec) if moving else {**rec.metrics(), "mode": mode}
+        value = row[axis]
+        save_track(out / "tracks" / track_file_name(rec.method, value, rec.seed, axis), rec)
         store.add(row)
         if recorder is not None:
             recorder.log_trial(rec, st.scenario, st.landmarks, st.goal_view.bgr, scene=st.scene)
         if on_trial is not None:
             on_trial(row)
-        bar.update(1, f"{rec.method} t_f={rec.t_f:g} seed {rec.seed}", failed=rec.failed)
+        bar.update(1, f"{rec.method} {axis}={value:g} seed {rec.seed}", failed=rec.failed)
 
     batched = fid == "ideal"
-    if batched:
+    if batched and moving:  # one batch per speed and method (one compiled shape)
+        groups: dict = {}
+        for tr in todo:
+            groups.setdefault((tr[1], tr[0]), []).append(tr)
+        tasks = [tuple(g) for g in groups.values()]
+        what = "the moving target's ideal closed loop"
+    elif batched:
         n_dev = jax.device_count() if config.devices == "all" else int(config.devices)
         bs = config.batch_size or min(len(todo), IDEAL_CHUNK * n_dev)
         config = dataclasses.replace(config, batch_size=max(bs, 1))
@@ -382,9 +486,9 @@ def run_sweep(
                 for rec in outcome.value:
                     finish(rec)
                 continue
-            for method, t_f, seed in outcome.task:
-                store.add_error(method, t_f, seed, outcome.error)
-                bar.update(1, f"{method} t_f={t_f:g} seed {seed}: ERROR", error=True)
+            for method, value, seed in outcome.task:
+                store.add_error(method, value, seed, outcome.error)
+                bar.update(1, f"{method} {axis}={value:g} seed {seed}: ERROR", error=True)
             first_line = outcome.error.strip().splitlines()[-1]
             bar.note(f"\na task of {len(outcome.task)} trials raised: {first_line}")
     finally:
@@ -395,20 +499,13 @@ def run_sweep(
     store.finish()
     if rows:
         write_table(out / "table.md", rows, config)
-        write_figures(out, rows, st.scenario, st.landmarks)
+        if moving:
+            paths = moving_paths(out, config)
+            write_moving_paths(out / "paths.png", paths, config)
+            if rerun_path is not None:
+                write_moving_recording(rerun_path, paths, config, config.options.control_period)
+        else:
+            write_figures(out, rows, st.scenario, st.landmarks)
     if store.errors:
         raise TrialsRaised(rows, list(store.errors.values()), store.path)
     return rows
-
-
-def _run_moving(
-    config: SweepConfig, out: Path, *, progress: bool, recorder, execution: dict
-) -> list[dict]:
-    """The moving scenario's sweep (:func:`~ovs_jax.experiments.moving_sweep.run_moving_sweep`)
-    into the claimed folder ``out``; ``recorder``: a ``.rrd`` path or a
-    :class:`~ovs_jax.experiments.recording.SweepRecorder` (its path is used)."""
-    moving = config.moving_config()
-    rerun = getattr(recorder, "path", recorder)
-    if recorder is not None and hasattr(recorder, "close"):
-        recorder.close()  # the moving sweep writes its own recording to that path
-    return run_moving_sweep(moving, out, progress=progress, rerun=rerun, execution=execution)

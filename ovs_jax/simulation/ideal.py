@@ -28,6 +28,7 @@ from ..vehicles.state import HoverGoal
 from .controllers import CONTROLLERS, controller_for
 from .ideal_loop import IdealScene, IdealTrace, trials_fn
 from .loop import trial_record
+from .moving import MovingScenario, TargetControllerSpec, meeting_errors, moving_scene
 from .sensing import SensorErrors
 from .types import MPCOptions, Scenario, TrialRecord, check_trial_inputs
 
@@ -120,9 +121,16 @@ def run_ideal_trials(
     batch of 32's time); any other batch plans it per trial (a second compiled
     program for the same shapes).
 
+    A :class:`~ovs_jax.simulation.moving.MovingScenario` runs the same loop with the
+    moving target's controllers (the MPC with the target as its goal source, or the
+    target's IBVS: :class:`~ovs_jax.simulation.moving.TargetControllerSpec`),
+    measuring the platform's landmarks (``landmarks`` None); its batches plan their
+    first frame per trial.
+
     Args:
-      scenario: :class:`Scenario`.
-      landmarks: :class:`Landmarks` (the features; ground-truth projections).
+      scenario: :class:`Scenario` or :class:`~ovs_jax.simulation.moving.MovingScenario`.
+      landmarks: :class:`Landmarks` (the features; ground-truth projections); None
+        for a moving scenario.
       t_f: ``(B,)`` final times [s] (> 0).
       weights: B cost weights of the vehicle (OVS or ``Weights.pbvs()`` per trial);
         for IBVS None (its default gains) or B :class:`~ovs_jax.servoing.IBVSGains`.
@@ -231,7 +239,18 @@ def _ideal_call(
     if b == 0:
         raise ValueError("no trials: t_f is empty")
     check_positive(t_f, "t_f")
-    if controller == "ibvs":
+    moving = isinstance(scenario, MovingScenario)
+    if moving:
+        if landmarks is not None or controller == "track":
+            raise ValueError(
+                "a MovingScenario measures its platform's landmarks (landmarks=None) and "
+                f"re-plans or servos (controller 'mpc' or 'ibvs'), got controller={controller!r}"
+            )
+        fixed = moving_scene(scenario)
+        pts = fixed.points
+        weights = [None] * b if controller == "ibvs" else list(weights)
+        controller = TargetControllerSpec(controller, tuple(float(x) for x in scenario.offset))
+    elif controller == "ibvs":
         if scenario.vehicle.flat_dim != 4 or getattr(scenario.vehicle, "flat_order", 0) < 4:
             raise ValueError(
                 "IBVS flies (x, y, z, yaw) velocity commands: it needs the quadrotor, got "
@@ -262,8 +281,9 @@ def _ideal_call(
         dtype = pts.dtype if controller == "ibvs" else None  # gains: Python floats
         w = stack_trees([weights[i] for i in idx], dtype)
     err = stack_trees([errors[i] for i in idx], pts.dtype)
-    fixed = ideal_scene(scenario, pts, gpix)
-    shared = shared_start(t_f, weights, seeds, errors)
+    if not moving:
+        fixed = ideal_scene(scenario, pts, gpix)
+    shared = not moving and shared_start(t_f, weights, seeds, errors)
     if controller == "track":  # its first carry holds the seed's force noise
         shared = shared and len({int(x) for x in seeds}) == 1
     args = (t_f[idx], w, keys, err, fixed)
@@ -338,13 +358,35 @@ def records_from_ideal(
     options: MPCOptions,
     controller: str = "mpc",
     fidelity: str = "ideal",
+    meet_tolerance: float = 0.1,
 ) -> list[TrialRecord]:
     """Split a batched :class:`IdealTrace` of ``controller``'s trials (as in
     :func:`run_ideal_trials`) into per-trial :class:`TrialRecord` s
     (:func:`~ovs_jax.simulation.loop.trial_record`; the frames after a trial stopped are
     dropped). ``methods``, ``t_f``, ``seeds``: each trial's method name, final time and
     seed; ``fidelity``: what the records say (a stacked batch of rendered trials is
-    split the same way)."""
+    split the same way).
+
+    A :class:`~ovs_jax.simulation.moving.MovingScenario`'s records are built against
+    its :meth:`~ovs_jax.simulation.moving.MovingScenario.meeting_scenario` and carry
+    as ``extra`` the platform's ``speed`` and ``yaw_rate`` and the meeting errors
+    (:func:`~ovs_jax.simulation.moving.meeting_errors` with ``meet_tolerance`` [m];
+    None where a value does not exist)."""
+    extras = [{}] * len(methods)
+    if isinstance(scenario, MovingScenario):
+        err = meeting_errors(trace, scenario, options, meet_tolerance)
+        motion = {"speed": float(scenario.speed), "yaw_rate": float(scenario.yaw_rate)}
+        extras = [
+            {
+                **motion,
+                **{
+                    key: (float(v[i]) if np.isfinite(float(v[i])) else None)
+                    for key, v in err.items()
+                },
+            }
+            for i in range(len(methods))
+        ]
+        scenario = scenario.meeting_scenario()
     plans = controller_for(controller, None, options).records_plans
     out = []
     for b, method in enumerate(methods):
@@ -364,4 +406,5 @@ def records_from_ideal(
                 plans=plans,
             )
         )
+        out[-1].extra = extras[b]
     return out

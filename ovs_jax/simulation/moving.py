@@ -49,7 +49,6 @@ from ..validation import check_int, check_positive
 from ..vehicles.defaults import default_vehicle
 from ..vehicles.state import HoverGoal, State
 from .controllers import NO_SOLVE, MPCController
-from .ideal_loop import trials_fn
 from .loop import TrialScene, TrialTrace
 from .mpc import tree_where
 from .types import MPCOptions, Scenario
@@ -63,14 +62,16 @@ __all__ = [
     "TargetIBVSController",
     "meeting_errors",
     "moving_scene",
-    "moving_trials_fn",
     "platform_landmarks",
 ]
 
 
 @dataclasses.dataclass(frozen=True)
 class MovingScenario:
-    """A moving-target trial (module docstring); lengths [m], angles [rad].
+    """A moving-target trial (module docstring); lengths [m], angles [rad]. A
+    :class:`~ovs_jax.simulation.types.TrialScenario` like :class:`~ovs_jax.Scenario`:
+    ``start``, ``goal`` (the desired pose at t = 0), ``camera``, ``vehicle`` and the
+    ``goal_motion`` the goal moves with.
 
     Attributes:
       speed: the car's speed v [m/s] (≥ 0).
@@ -145,8 +146,10 @@ class MovingScenario:
         """A trial's length: ``meet_time + follow_time`` [s]."""
         return float(self.meet_time + self.follow_time)
 
-    def motion(self) -> TargetMotion:
-        """The target's true motion from t = 0 (origin, heading 0)."""
+    @property
+    def goal_motion(self) -> TargetMotion:
+        """The target's true motion from t = 0 (origin, heading 0): the goal moves
+        with it (the :class:`~ovs_jax.simulation.types.TrialScenario` protocol)."""
         z = np.zeros(())
         return TargetMotion(
             np.zeros(3), z, np.asarray(float(self.speed)), np.asarray(float(self.yaw_rate))
@@ -154,9 +157,10 @@ class MovingScenario:
 
     def target_path(self, times) -> np.ndarray:
         """The target's reference point at ``times (T,)``: ``(T, 3)`` (host)."""
-        motion = self.motion()
+        motion = self.goal_motion
         return np.stack([np.asarray(rigid_motion(motion, float(t))[1]) for t in times])
 
+    @property
     def start(self) -> State:
         """The vehicle's start: at rest at :attr:`start_offset`, heading 0."""
         return State.at_rest(np.asarray(self.start_offset, float), 0.0)
@@ -166,15 +170,26 @@ class MovingScenario:
         :class:`~ovs_jax.simulation.TrialRecord` is built with): the start, the desired
         pose the true target carries to the meeting time ``meet_time`` (heading
         with it), the default camera and quadrotor."""
-        goal = self.goal()
-        flat = goal_pose_derivatives(self.motion(), goal.position, goal.yaw, self.meet_time, 0)
+        goal = self.goal
+        flat = goal_pose_derivatives(self.goal_motion, goal.position, goal.yaw, self.meet_time, 0)
         pose = np.asarray(flat)[0]
         meeting = HoverGoal(pose[:3], float(pose[3]))
-        return Scenario(self.start(), meeting, Camera.default(), default_vehicle())
+        return Scenario(self.start, meeting, self.camera, self.vehicle)
 
+    @property
     def goal(self) -> HoverGoal:
         """The desired pose at t = 0 (the target at the origin): :attr:`offset`, yaw 0."""
         return HoverGoal(np.asarray(self.offset, float), 0.0)
+
+    @property
+    def camera(self) -> Camera:
+        """The camera on the vehicle: :meth:`~ovs_jax.Camera.default`."""
+        return Camera.default()
+
+    @property
+    def vehicle(self):
+        """The vehicle: the default quadrotor."""
+        return default_vehicle()
 
 
 def platform_landmarks(scenario: MovingScenario, seed: int = 0) -> np.ndarray:
@@ -198,7 +213,7 @@ def moving_scene(scenario: MovingScenario, camera: Camera | None = None, vehicle
     camera = Camera.default() if camera is None else camera
     vehicle = default_vehicle() if vehicle is None else vehicle
     points = platform_landmarks(scenario)
-    goal = scenario.goal()
+    goal = scenario.goal
     proj = project_points(camera, points, goal.position, np.asarray(yaw_rotation(0.0)))
     seen = np.asarray(in_view(camera, proj.pixels, proj.depth))
     if not seen.all():
@@ -208,13 +223,13 @@ def moving_scene(scenario: MovingScenario, camera: Camera | None = None, vehicle
         )
     dtype = jnp.result_type(float)
     return TrialScene(
-        jax.tree_util.tree_map(lambda a: jnp.asarray(a, dtype), scenario.start()),
+        jax.tree_util.tree_map(lambda a: jnp.asarray(a, dtype), scenario.start),
         HoverGoal(jnp.asarray(goal.position, dtype), jnp.asarray(0.0, dtype)),
         jnp.asarray(points, dtype),
         jnp.asarray(proj.pixels, dtype),
         camera,
         vehicle,
-        jax.tree_util.tree_map(lambda a: jnp.asarray(a, dtype), scenario.motion()),
+        jax.tree_util.tree_map(lambda a: jnp.asarray(a, dtype), scenario.goal_motion),
     )
 
 
@@ -407,18 +422,6 @@ class TargetControllerSpec:
         return MPCController(weights, options, goal_source=target)
 
 
-def moving_trials_fn(options: MPCOptions, num_replans: int, offset, method="mpc", **rules):
-    """The jitted batch of B moving-target trials of ``method`` — the static scenarios'
-    :func:`~.ideal_loop.trials_fn` with the moving target's controller — (``"mpc"``: OVS/PBVS by
-    their weights, the MPC with a :class:`MovingTarget`; ``"ibvs"``: :class:`TargetIBVSController`,
-    the weights unused), ``(t_f (B,), weights (B-stacked), keys (B, 2), errors
-    (B-stacked), fixed) -> TrialTrace`` (leading dim B): each trial's first carry and
-    loop under ``vmap`` (the target's true motion in ``fixed.target``, one per batch).
-    ``rules``: the MPC's ``meeting`` and ``follow_horizon`` (:class:`TargetControllerSpec`)."""
-    spec = TargetControllerSpec(method, tuple(float(x) for x in offset), **rules)
-    return trials_fn(options, num_replans, 1, spec, shared_start=False)
-
-
 def meeting_errors(
     trace: TrialTrace, scenario: MovingScenario, options: MPCOptions, tolerance: float = 0.1
 ) -> dict:
@@ -440,7 +443,7 @@ def meeting_errors(
     dt = options.control_period
     start = np.asarray(trace.start_position)[:, None]
     flown = np.concatenate([start, np.asarray(rows.positions).reshape(b, r * s, 3)], axis=1)
-    motion, goal = scenario.motion(), scenario.goal()
+    motion, goal = scenario.goal_motion, scenario.goal
     times = dt * np.arange(flown.shape[1])
     desired = jax.jit(
         jax.vmap(lambda t: goal_pose_derivatives(motion, goal.position, goal.yaw, t, 1))

@@ -1,4 +1,5 @@
-"""The closed loop's scenario and records: :class:`Scenario`, :class:`ReplanEvent` and
+"""The closed loop's scenarios and records: the :class:`TrialScenario` protocol and
+its static :class:`Scenario`, :class:`ReplanEvent` and
 :class:`TrialRecord`; its configuration :class:`MPCOptions` (in parts) is
 :mod:`.options`'s, re-exported here."""
 
@@ -7,7 +8,7 @@ from __future__ import annotations
 import collections
 import dataclasses
 import math
-from typing import Any, NamedTuple
+from typing import Any, NamedTuple, Protocol, runtime_checkable
 
 import jax.numpy as jnp
 import numpy as np
@@ -30,11 +31,40 @@ __all__ = [
     "ReplanEvent",
     "Scenario",
     "TrialRecord",
+    "TrialScenario",
     "check_trial_inputs",
 ]
 
 VEHICLES = ("quadrotor", "car")
 """The vehicles with a fixed scenario (:meth:`Scenario.for_vehicle`)."""
+
+
+@runtime_checkable
+class TrialScenario(Protocol):
+    """Where a closed-loop trial flies, whatever moves: the vehicle's ``start``
+    (:class:`~ovs_jax.State`), the ``goal`` (:class:`~ovs_jax.HoverGoal`; at t = 0
+    where it moves), the ``camera`` and the ``vehicle``, and the ``goal_motion`` the
+    goal moves with (None: a static goal; else a
+    :class:`~ovs_jax.planning.moving_goal.TargetMotion`, the goal riding rigidly with
+    it). :class:`Scenario` (the vehicles' fixed scenarios) and
+    :class:`~ovs_jax.simulation.moving.MovingScenario` (the platform on a car) are
+    its two kinds; :func:`~ovs_jax.simulation.run_ideal_trials` and
+    :func:`~ovs_jax.simulation.ideal.records_from_ideal` take either."""
+
+    @property
+    def start(self) -> State: ...
+
+    @property
+    def goal(self) -> HoverGoal: ...
+
+    @property
+    def camera(self) -> Camera: ...
+
+    @property
+    def vehicle(self) -> FlatVehicle: ...
+
+    @property
+    def goal_motion(self) -> Any: ...
 
 
 @dataclasses.dataclass(frozen=True)
@@ -57,6 +87,9 @@ class Scenario:
     goal: HoverGoal
     camera: Camera
     vehicle: FlatVehicle
+
+    goal_motion = None
+    """A static goal (the :class:`TrialScenario` protocol)."""
 
     @classmethod
     def default(cls) -> Scenario:

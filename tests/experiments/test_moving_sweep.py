@@ -7,13 +7,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from ovs_jax.experiments.moving_sweep import (
-    MOVING_METHODS,
-    MovingSweepConfig,
-    moving_table,
-    write_moving_recording,
-)
-from ovs_jax.experiments.recording import recorded_entities
+from ovs_jax.experiments.experiment import SweepConfig
+from ovs_jax.experiments.figures import moving_table
+from ovs_jax.experiments.recording import recorded_entities, write_moving_recording
+from ovs_jax.experiments.scenarios import MOVING_METHODS, moving_loop_options
 
 DOCS = Path(__file__).resolve().parents[2] / "docs"
 
@@ -32,7 +29,13 @@ def test_committed_tables_are_their_results(folder, yaw_rate, fidelity, seeds):
     seed per method and speed."""
     body = json.loads((DOCS / folder / "results.json").read_text())
     rows = body["trials"]
-    config = MovingSweepConfig(yaw_rate=yaw_rate, seeds=seeds, fidelity=fidelity)
+    config = SweepConfig(
+        scenario="moving",
+        methods=("ovs", "pbvs", "ibvs"),
+        yaw_rate=yaw_rate,
+        seeds=seeds,
+        fidelity=fidelity,
+    )
     want = [line for line in moving_table(rows, config).splitlines() if line.startswith("|")]
     got = [
         line
@@ -49,7 +52,11 @@ def test_committed_tables_are_their_results(folder, yaw_rate, fidelity, seeds):
 
 
 def test_recording_holds_the_paths(tmp_path):
-    config = MovingSweepConfig(speeds=(1.0,), methods=("ovs", "pbvs"), follow_time=0.5)
+    config = SweepConfig(
+        scenario="moving",
+        speeds=(1.0,),
+        options=moving_loop_options(margin=0.5),
+    )
     n = int(4.5 / 0.002) + 1
     line = np.stack([np.linspace(-7.6, 1.0, n), np.zeros(n), np.full(n, 1.3)], -1)
     paths = {("ovs", 1.0): line, ("pbvs", 1.0): line + 0.1}

@@ -6,10 +6,15 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from ovs_jax.experiments.moving_sweep import MOVING_IMAGE_WEIGHT, MovingSweepConfig
-from ovs_jax.experiments.scenarios import with_image_weight
+from ovs_jax.experiments.experiment import SweepConfig
+from ovs_jax.experiments.results import moving_row
+from ovs_jax.experiments.scenarios import (
+    MOVING_IMAGE_WEIGHT,
+    moving_loop_options,
+    with_image_weight,
+)
 from ovs_jax.simulation.controllers import MPCController
-from ovs_jax.simulation.ideal import stack_trees
+from ovs_jax.simulation.ideal import records_from_ideal, run_ideal_trials
 from ovs_jax.simulation.ideal_loop import measure_frame, scene_at
 from ovs_jax.simulation.moving import (
     MovingScenario,
@@ -18,7 +23,6 @@ from ovs_jax.simulation.moving import (
     TargetIBVSController,
     meeting_errors,
     moving_scene,
-    moving_trials_fn,
     platform_landmarks,
 )
 from ovs_jax.simulation.sensing import SensorErrors
@@ -38,8 +42,8 @@ def test_scenario_checks():
         MovingScenario(num_landmarks=0)
     with pytest.raises(ValueError, match="outside the goal image"):
         moving_scene(MovingScenario(offset=(-0.8, 0.0, 1.3)))
-    with pytest.raises(ValueError, match="ovs_paper"):
-        MovingSweepConfig(methods=("track",))
+    with pytest.raises(ValueError, match="methods"):
+        SweepConfig(scenario="moving", methods=("track",))
 
 
 def test_landmarks_ride_with_the_target():
@@ -62,20 +66,11 @@ def test_landmarks_ride_with_the_target():
 def short_trials():
     """Two ideal trials of OVS (the scenario's H) meeting the platform at 1 m/s after
     3 s, then following it for 0.5 s: one compiled batch for the module."""
-    config = MovingSweepConfig(speeds=(1.0,), meet_time=3.0, follow_time=0.5)
-    scenario = config.scenario(1.0)
-    options = config.loop_options()
-    fn = moving_trials_fn(options, options.num_replans(scenario.meet_time), scenario.offset)
+    scenario = MovingScenario(speed=1.0, meet_time=3.0, follow_time=0.5)
+    options = moving_loop_options(margin=0.5)
     w = with_image_weight(default_vehicle().default_weights(), MOVING_IMAGE_WEIGHT)
-    seeds = [0, 1]
-    trace = fn(
-        jnp.full(2, scenario.meet_time),
-        stack_trees([w] * 2),
-        jnp.stack([jax.random.PRNGKey(s) for s in seeds]),
-        stack_trees([SensorErrors()] * 2, jnp.result_type(float)),
-        moving_scene(scenario),
-    )
-    return jax.tree_util.tree_map(np.asarray, trace), scenario, options
+    trace = run_ideal_trials(scenario, None, [3.0, 3.0], [w, w], [0, 1], options=options)
+    return trace, scenario, options
 
 
 def test_trials_meet_and_follow_the_platform(short_trials):
@@ -117,7 +112,7 @@ def test_no_ground_truth_reaches_the_controllers():
     """The controllers act on a frame and a scene without the target's true motion
     (``fixed.target`` None): traced with :func:`jax.eval_shape`, they never read it."""
     sc = MovingScenario(speed=1.0)
-    options = MovingSweepConfig().loop_options()
+    options = moving_loop_options()
     fixed = moving_scene(sc)
     blind = fixed._replace(target=None)
     frame = measure_frame(
@@ -142,35 +137,23 @@ def test_no_ground_truth_reaches_the_controllers():
 def test_ibvs_follows_the_platform():
     """IBVS with the desired pose's velocity fed forward follows a 0.5 m/s platform
     without losing it (one trial, a short meeting time)."""
-    config = MovingSweepConfig(speeds=(0.5,), meet_time=3.0, follow_time=0.5)
-    scenario = config.scenario(0.5)
-    options = config.loop_options()
-    fn = moving_trials_fn(options, options.num_replans(scenario.meet_time), scenario.offset, "ibvs")
-    w = default_vehicle().default_weights()
-    trace = fn(
-        jnp.full(1, scenario.meet_time),
-        stack_trees([w]),
-        jax.random.PRNGKey(0)[None],
-        stack_trees([SensorErrors()], jnp.result_type(float)),
-        moving_scene(scenario),
-    )
-    trace = jax.tree_util.tree_map(np.asarray, trace)
+    scenario = MovingScenario(speed=0.5, meet_time=3.0, follow_time=0.5)
+    options = moving_loop_options(margin=0.5)
+    trace = run_ideal_trials(scenario, None, [3.0], None, [0], controller="ibvs", options=options)
     assert not trace.failed.any()
     err = meeting_errors(trace, scenario, options)
     assert err["follow_position"][0] < 0.3, err
     assert np.all(trace.rows.count >= options.min_features)
-    with pytest.raises(ValueError, match="method"):
-        moving_trials_fn(options, 10, scenario.offset, "track")
+    with pytest.raises(ValueError, match="MovingScenario measures its platform"):
+        run_ideal_trials(scenario, None, [3.0], None, [0], controller="track", options=options)
 
 
 def test_moving_trials_are_trial_records_with_their_meeting_errors(short_trials):
     """A moving trial's record is the loop's TrialRecord (built against the meeting
     scenario), its meeting errors in ``extra`` and in its metrics; the sweep's row is
     made of it."""
-    from ovs_jax.experiments.moving_sweep import moving_records, moving_row
-
     trace, scenario, options = short_trials
-    records = moving_records(trace, scenario, options, "ovs", [0, 1], 0.1, "ideal")
+    records = records_from_ideal(trace, ["ovs"] * 2, [3.0] * 2, [0, 1], scenario, options)
     err = meeting_errors(trace, scenario, options)
     static = scenario.meeting_scenario()
     meet = scenario.target_path([scenario.meet_time])[0]
@@ -179,7 +162,7 @@ def test_moving_trials_are_trial_records_with_their_meeting_errors(short_trials)
         assert rec.extra["position"] == pytest.approx(err["position"][b])
         assert rec.metrics()["time_to_meet"] == rec.extra["time_to_meet"]
         assert rec.t_f == scenario.meet_time and not rec.failed
-        row = moving_row(rec, scenario)
+        row = moving_row(rec)
         assert row["speed"] == 1.0 and row["refused_replans"] == rec.replan_failures
         assert row["min_features"] == int(np.min(trace.rows.count[b][: len(rec.num_inliers)]))
         assert set(rec.effort) <= set(row)

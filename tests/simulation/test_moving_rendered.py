@@ -7,8 +7,11 @@ import jax
 import numpy as np
 import pytest
 
-from ovs_jax.experiments.moving_sweep import MOVING_IMAGE_WEIGHT, MovingSweepConfig
-from ovs_jax.experiments.scenarios import with_image_weight
+from ovs_jax.experiments.scenarios import (
+    MOVING_IMAGE_WEIGHT,
+    moving_loop_options,
+    with_image_weight,
+)
 from ovs_jax.geometry.camera import Camera
 from ovs_jax.simulation.moving import MovingScenario, TargetControllerSpec, meeting_errors
 from ovs_jax.simulation.moving_rendered import (
@@ -25,8 +28,7 @@ SCENARIO = MovingScenario(speed=1.0, meet_time=2.0, follow_time=0.3, start_offse
 
 @pytest.fixture(scope="module")
 def trial():
-    config = MovingSweepConfig(meet_time=2.0, follow_time=0.3)
-    options = config.loop_options()
+    options = moving_loop_options(margin=0.3)
     weights = with_image_weight(default_vehicle().default_weights(), MOVING_IMAGE_WEIGHT)
     frames = []
     trace = run_rendered_moving_trial(SCENARIO, weights, 0, options=options, observer=frames.append)
@@ -70,5 +72,5 @@ def test_controller_spec_checks_its_method():
     with pytest.raises(ValueError, match="3 finite"):
         TargetControllerSpec("mpc", (0.0, float("nan"), 1.0))
     with pytest.raises(TypeError, match="MovingScenario"):
-        run_rendered_moving_trial("moving", None, 0, options=MovingSweepConfig().loop_options())
+        run_rendered_moving_trial("moving", None, 0, options=moving_loop_options())
     assert moving_renderer() is not None
