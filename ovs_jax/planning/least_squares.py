@@ -18,7 +18,7 @@ from typing import NamedTuple
 import jax.numpy as jnp
 
 from .discretization import Discretization, discretize
-from .optimize import prepare
+from .optimize import plan_arguments, prepare
 
 __all__ = ["LeastSquaresProblem", "cost", "least_squares_problem", "residual"]
 
@@ -64,7 +64,7 @@ def least_squares_problem(*args, **kwargs) -> LeastSquaresProblem:
     The structured solver minimizes the same ``½‖residual(y, args)‖²`` from the
     same ``y0`` (``optimize_trajectory(...).info.initial_cost == cost(y0, args)``).
     """
-    problem, config, axes = prepare(*args, **kwargs)
+    problem, config, axes = prepare(*plan_arguments(*args, **kwargs))
     if any(a is not None for a in axes):
         raise ValueError("least_squares_problem takes one problem, not a batch")
     disc = discretize(problem, config)

@@ -41,12 +41,15 @@ from .trajectory import Trajectory
 
 __all__ = [
     "PackedLayout",
+    "PlanRequest",
     "PreparedProblem",
+    "SolveSettings",
     "batch_axes",
     "check_planner_constants",
     "compiled_solve",
     "optimize_trajectory",
     "pack_problem",
+    "plan_arguments",
     "prepare",
     "solve",
     "unpack_problem",
@@ -317,7 +320,7 @@ def optimize_trajectory(
         refuses, e.g. a goal behind the car).
       TypeError: an argument of the wrong type.
     """
-    problem, config, axes = prepare(
+    request = PlanRequest(
         start,
         goal,
         points_world,
@@ -326,22 +329,25 @@ def optimize_trajectory(
         t_f,
         weights=weights,
         vehicle=vehicle,
-        num_control_points=num_control_points,
-        num_segments=num_segments,
-        init=init,
-        init_offset=init_offset,
-        max_iterations=max_iterations,
         feature_mask=feature_mask,
         start_derivatives=start_derivatives,
+        init=init,
+        init_offset=init_offset,
+        constraints=constraints,
+        target_motion=target_motion,
+    )
+    settings = SolveSettings(
+        num_control_points=num_control_points,
+        num_segments=num_segments,
+        max_iterations=max_iterations,
         rtol=rtol,
         jacobian=jacobian,
         smooth_weight=smooth_weight,
         polish_iterations=polish_iterations,
         fixed_iterations=fixed_iterations,
-        constraints=constraints,
         constraint_options=constraint_options,
-        target_motion=target_motion,
     )
+    problem, config, axes = prepare(request, settings)
     packed = pack_problem(problem, axes)
     if packed is None:
         leaves, treedef = jax.tree_util.tree_flatten(problem)
@@ -384,35 +390,65 @@ def check_planner_constants(camera, vehicle, weights):
     return weights
 
 
-def prepare(
-    start,
-    goal,
-    points_world,
-    goal_pixels,
-    camera,
-    t_f,
-    *,
-    weights=None,
-    vehicle=None,
-    num_control_points: int = 20,
-    num_segments: int = 64,
-    init=None,
-    init_offset=0.0,
-    max_iterations: int = 50,
-    feature_mask=None,
-    start_derivatives=None,
-    rtol: float = 1e-7,
-    jacobian: str = "exact",
-    smooth_weight: float = 1e-3,
-    polish_iterations: int = 0,
-    fixed_iterations: bool = False,
-    constraints=(),
-    constraint_options: ConstraintOptions | None = None,
-    target_motion=None,
-) -> PreparedProblem:
-    """Check the arguments of :func:`optimize_trajectory` (same meaning) and build the
-    :class:`~ovs_jax.planning.PlanningProblem`, its :class:`~ovs_jax.planning.PlannerConfig`
-    and its batch axes."""
+class PlanRequest(NamedTuple):
+    """What to plan: the problem's arguments of :func:`optimize_trajectory` (same
+    names, meanings and shapes), unchecked until :func:`prepare`."""
+
+    start: State
+    goal: HoverGoal
+    points_world: object
+    goal_pixels: object
+    camera: Camera
+    t_f: object
+    weights: object = None
+    vehicle: FlatVehicle | None = None
+    feature_mask: object = None
+    start_derivatives: object = None
+    init: Trajectory | None = None
+    init_offset: object = 0.0
+    constraints: tuple = ()
+    target_motion: TargetMotion | None = None
+
+
+class SolveSettings(NamedTuple):
+    """How to solve it: the solver's arguments of :func:`optimize_trajectory` (n_k,
+    N, the iteration budget and tolerance, the Jacobian, the cold start's smoothing,
+    polish steps, real-time iterations, the constrained solve's options)."""
+
+    num_control_points: int = 20
+    num_segments: int = 64
+    max_iterations: int = 50
+    rtol: float = 1e-7
+    jacobian: str = "exact"
+    smooth_weight: float = 1e-3
+    polish_iterations: int = 0
+    fixed_iterations: bool = False
+    constraint_options: ConstraintOptions | None = None
+
+
+def plan_arguments(*args, **kwargs) -> tuple[PlanRequest, SolveSettings]:
+    """:func:`optimize_trajectory`'s arguments (positional and keyword, the same
+    names) split into the :class:`PlanRequest` and the :class:`SolveSettings`
+    (``TypeError`` for a name that is neither)."""
+    settings = {k: kwargs.pop(k) for k in SolveSettings._fields if k in kwargs}
+    return PlanRequest(*args, **kwargs), SolveSettings(**settings)
+
+
+def prepare(request: PlanRequest, settings: SolveSettings | None = None) -> PreparedProblem:
+    """Check a :class:`PlanRequest` solved with :class:`SolveSettings` (the arguments
+    of :func:`optimize_trajectory`, same meaning; :func:`plan_arguments` splits them)
+    and build the :class:`~ovs_jax.planning.PlanningProblem`, its
+    :class:`~ovs_jax.planning.PlannerConfig` and its batch axes."""
+    if not isinstance(request, PlanRequest):
+        raise TypeError(f"request must be a PlanRequest, got {type(request).__name__}")
+    settings = SolveSettings() if settings is None else settings
+    if not isinstance(settings, SolveSettings):
+        raise TypeError(f"settings must be a SolveSettings, got {type(settings).__name__}")
+    start, goal, points_world, goal_pixels, camera, t_f = request[:6]
+    weights, vehicle, feature_mask, start_derivatives = request[6:10]
+    init, init_offset, constraints, target_motion = request[10:]
+    num_control_points, num_segments, max_iterations, rtol, jacobian = settings[:5]
+    smooth_weight, polish_iterations, fixed_iterations, constraint_options = settings[5:]
     vehicle = default_vehicle() if vehicle is None else vehicle
     if not isinstance(start, State):
         raise TypeError(f"start must be an ovs_jax.State, got {type(start).__name__}")

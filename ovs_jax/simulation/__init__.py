@@ -5,8 +5,9 @@ trial record built from its rows), :mod:`.controllers` (MPC for OVS and PBVS, IB
 plan once and track), :mod:`.types` (options, scenario, records), :mod:`.mpc` (one
 re-plan and one flown interval, pure and jittable), :mod:`.ideal` (ground-truth
 features, whole batches jitted), :mod:`.rendered` (images, OpenCV, RANSAC),
-:mod:`.tracking` (plan once, then track), :mod:`.moving` and :mod:`.moving_rendered`
-(the moving platform: a :class:`~.types.TrialScenario` whose goal moves), :mod:`.replanner` (the prepared re-planner
+:mod:`.tracking` (plan once, then track), :mod:`.moving` and
+:mod:`.moving_rendered` (the moving platform: a :class:`~.types.TrialScenario` whose
+goal moves), :mod:`.replanner` (the prepared re-planner
 for a caller's own loop), :mod:`.sensing` (the measurement errors of the ideal loop),
 :mod:`.velocity` (flying the IBVS baseline's velocity commands), :mod:`.differentiable`
 (a whole trial as a differentiable function of its parameters) and :mod:`.tuning`
@@ -27,6 +28,7 @@ from . import types as types
 from . import velocity as velocity
 from .ideal import records_from_ideal as records_from_ideal
 from .ideal import run_ideal_trials as run_ideal_trials
+from .moving import MovingScenario as MovingScenario
 from .mpc import ReplanInputs as ReplanInputs
 from .rendered import run_rendered_trial as run_rendered_trial
 from .replanner import Replanner as Replanner
@@ -35,7 +37,6 @@ from .tracking import run_tracking_trial as run_tracking_trial
 from .types import MPCOptions as MPCOptions
 from .types import ReplanEvent as ReplanEvent
 from .types import Scenario as Scenario
-from .moving import MovingScenario as MovingScenario
 from .types import TrialRecord as TrialRecord
 from .types import TrialScenario as TrialScenario
 

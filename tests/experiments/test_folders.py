@@ -127,11 +127,11 @@ def test_an_empty_final_time_is_one_line():
 def test_field_of_view_above_the_feature_count_is_refused():
     from ovs_jax.experiments.problems import facade_problem
     from ovs_jax.planning.field_of_view import FieldOfView
-    from ovs_jax.planning.optimize import prepare
+    from ovs_jax.planning.optimize import plan_arguments, prepare
 
     args = facade_problem(20, 0).arguments()
     with pytest.raises(ValueError, match="min_features = 1000 but the problem has 20"):
-        prepare(*args, constraints=(FieldOfView(min_features=1000),))
+        prepare(*plan_arguments(*args, constraints=(FieldOfView(min_features=1000),)))
 
 
 @pytest.mark.parametrize(

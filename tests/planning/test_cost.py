@@ -10,7 +10,7 @@ from problems import GOAL, START, T_F, facade_features
 import ovs_jax as ov
 from ovs_jax.planning.bezier import BezierSpec
 from ovs_jax.planning.discretization import discretize
-from ovs_jax.planning.optimize import prepare
+from ovs_jax.planning.optimize import plan_arguments, prepare
 
 
 @pytest.fixture(scope="module")
@@ -31,16 +31,18 @@ def discretized(features, camera):
         image=0.05,
     )
     prepared = prepare(
-        START,
-        ov.HoverGoal(GOAL.position, 0.3),
-        pts,
-        pix,
-        camera,
-        T_F,
-        weights=weights,
-        num_control_points=12,
-        num_segments=10,
-        max_iterations=5,
+        *plan_arguments(
+            START,
+            ov.HoverGoal(GOAL.position, 0.3),
+            pts,
+            pix,
+            camera,
+            T_F,
+            weights=weights,
+            num_control_points=12,
+            num_segments=10,
+            max_iterations=5,
+        )
     )
     prob = discretize(prepared.problem, prepared.config)
     s0 = prob.s_init + 0.1 * np.random.default_rng(0).normal(size=prob.s_init.shape)

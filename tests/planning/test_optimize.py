@@ -102,9 +102,9 @@ def test_batched_sweep_equals_loop_and_does_not_recompile(features, camera):
     _small(pts + 0.1, pix, camera, speeds * 1.1)
     assert opt.compiled_solve.cache_info().misses == misses
     problem, config, axes = opt.prepare(
-        START, GOAL, pts[:20] + 0.1, pix[:20], camera, speeds * 1.1,
-        num_control_points=12, num_segments=16, max_iterations=30,
-    )  # fmt: skip
+        opt.PlanRequest(START, GOAL, pts[:20] + 0.1, pix[:20], camera, speeds * 1.1),
+        opt.SolveSettings(num_control_points=12, num_segments=16, max_iterations=30),
+    )
     layout = opt.pack_problem(problem, axes)[0]
     assert opt.compiled_solve(axes, config, layout)._cache_size() == 1
 
