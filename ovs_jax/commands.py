@@ -18,7 +18,12 @@ import numpy as np
 from .experiments.closed_loop import run_closed_loop_tuning
 from .experiments.committed import CLEARANCE, HEADLINE, RESULT_SETS
 from .experiments.committed import command as committed_command
-from .experiments.figures import format_table, moving_table, readme_with_headline
+from .experiments.figures import (
+    format_table,
+    moving_table,
+    page_with_tables,
+    readme_with_headline,
+)
 from .experiments.folders import check_writable_folder
 from .experiments.plans import (
     TUNE_PLANNER_DEFAULTS,
@@ -276,7 +281,8 @@ def regenerate(args: argparse.Namespace) -> int:
     """``ovs regenerate``: run the command of each committed result set
     (:data:`ovs_jax.experiments.committed.RESULT_SETS`) into its folder under
     ``--root`` (each parsed by ``args.parser``, the ``ovs`` parser), then rewrite the
-    README's headline table from the sweep's results."""
+    README's headline table from the sweep's results and every marked table of the
+    docs pages (:func:`~ovs_jax.experiments.figures.page_with_tables`)."""
     names = list(args.sets) or list(RESULT_SETS)
     unknown = [n for n in names if n not in RESULT_SETS]
     if unknown:
@@ -302,6 +308,12 @@ def regenerate(args: argparse.Namespace) -> int:
         )
         readme.write_text(text)
         print(f"rewrote the result tables of {readme} from {results} and {clearance}")
+    for page in sorted(Path(args.root).glob("*.md")):
+        text = page.read_text(encoding="utf-8")
+        new = page_with_tables(text, args.root)
+        if new != text:
+            page.write_text(new, encoding="utf-8")
+            print(f"rewrote the marked result tables of {page}")
     return 0
 
 

@@ -4,6 +4,8 @@ under 100 lines, planned with and without the image term."""
 import re
 from pathlib import Path
 
+import pytest
+
 DOC = Path(__file__).resolve().parents[1] / "docs" / "vehicles.md"
 
 
@@ -165,3 +167,26 @@ def test_the_readme_stays_short():
     """The README speaks to users in at most 10,000 bytes; details live in docs/."""
     size = len((DOC.parents[1] / "README.md").read_bytes())
     assert size <= 10_000, size
+
+
+def test_marked_result_tables_are_the_committed_tables(tmp_path):
+    """Every ``<!-- table:SET -->`` section of a docs page is ``docs/SET/table.md``
+    (``ovs regenerate`` rewrites them), the moving-target page has its three, and a
+    section naming a set without a table is refused."""
+    from ovs_jax.experiments.figures import page_with_tables
+
+    docs = Path(__file__).resolve().parents[1] / "docs"
+    marked = 0
+    for page in sorted(docs.glob("*.md")):
+        text = page.read_text(encoding="utf-8")
+        marked += text.count("<!-- table:")
+        assert page_with_tables(text, docs) == text, f"{page.name}: run ovs regenerate"
+    assert marked >= 3
+    (tmp_path / "a").mkdir()
+    (tmp_path / "a" / "table.md").write_text("# title\n\n| x |\n|---|\n| 1 |\n")
+    page = "intro\n<!-- table:a -->\nstale\n<!-- /table:a -->\nend\n"
+    assert page_with_tables(page, tmp_path) == (
+        "intro\n<!-- table:a -->\n| x |\n|---|\n| 1 |\n<!-- /table:a -->\nend\n"
+    )
+    with pytest.raises(ValueError, match="does not exist"):
+        page_with_tables("<!-- table:b -->\n<!-- /table:b -->", tmp_path)
