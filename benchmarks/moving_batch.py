@@ -54,7 +54,7 @@ def main() -> None:
     fixed = moving_scene(scenario)
     b = args.trials
     spec = TargetControllerSpec("mpc", scenario.offset)
-    fn = trials_fn(options, options.num_replans(scenario.meet_time), 1, spec, shared_start=False)
+    fn = trials_fn(options.num_replans(scenario.meet_time), 1, spec, shared_start=False)
     w = with_image_weight(default_vehicle().default_weights(), MOVING_IMAGE_WEIGHT)
     dtype = jnp.result_type(float)
 
@@ -65,6 +65,7 @@ def main() -> None:
             jnp.stack([jax.random.PRNGKey(s) for s in seeds]),
             stack_trees([SensorErrors()] * len(seeds), dtype),
             fixed,
+            options,
         )
 
     batch_args = inputs(list(range(b)))

@@ -92,7 +92,7 @@ def main() -> None:
     spec = TargetControllerSpec(
         "mpc", scenario.offset, meeting=args.meeting, follow_horizon=args.follow_horizon
     )
-    fn = trials_fn(options, options.num_replans(scenario.meet_time), 1, spec, shared_start=False)
+    fn = trials_fn(options.num_replans(scenario.meet_time), 1, spec, shared_start=False)
     t_f = jnp.full(len(seeds), scenario.meet_time)
     base = default_vehicle().default_weights()
     print(
@@ -111,7 +111,7 @@ def main() -> None:
         fixed = moving_scene(scenario)
         w = stack_trees([with_image_weight(base, h)] * len(seeds))
         t0 = time.perf_counter()
-        trace = jax.tree_util.tree_map(np.asarray, fn(t_f, w, keys, errors, fixed))
+        trace = jax.tree_util.tree_map(np.asarray, fn(t_f, w, keys, errors, fixed, options))
         err = meeting_errors(trace, scenario, options)
         fewest = int(trace.rows.count[:, :].min()) if not trace.failed.any() else 0
         print(

@@ -286,26 +286,26 @@ def _ideal_call(
     shared = not moving and shared_start(t_f, weights, seeds, errors)
     if controller == "track":  # its first carry holds the seed's force noise
         shared = shared and len({int(x) for x in seeds}) == 1
-    args = (t_f[idx], w, keys, err, fixed)
+    args = (t_f[idx], w, keys, err, fixed, options)
     if single_precision:
         args = cast_floats(args, jnp.float32)
-    executable = _ideal_executable(options, int(num_replans), n_dev, controller, shared, args)
+    executable = _ideal_executable(int(num_replans), n_dev, controller, shared, args)
     return executable, args, b
 
 
 _EXECUTABLES: dict = {}
 
 
-def _ideal_executable(
-    options: MPCOptions, num_replans: int, n_dev: int, controller: str, shared: bool, args
-):
+def _ideal_executable(num_replans: int, n_dev: int, controller: str, shared: bool, args):
     """The compiled ideal sweep for this configuration and these argument shapes
-    (ahead-of-time compiled once and cached, so that compilation can be timed apart)."""
+    (ahead-of-time compiled once and cached, so that compilation can be timed apart).
+    The loop options are the last argument: their tree structure (timing, solver,
+    horizon) is part of the key, their rules are data."""
     leaves, tree = jax.tree_util.tree_flatten(args)
     avals = tuple((np.shape(a), str(getattr(a, "dtype", type(a)))) for a in leaves)
-    key = (options, num_replans, n_dev, controller, shared, tree, avals)
+    key = (num_replans, n_dev, controller, shared, tree, avals)
     if key not in _EXECUTABLES:
-        fn = trials_fn(options, num_replans, n_dev, controller, shared)
+        fn = trials_fn(num_replans, n_dev, controller, shared)
         _EXECUTABLES[key] = compile_lowered(fn.lower(*args))
     return _EXECUTABLES[key]
 

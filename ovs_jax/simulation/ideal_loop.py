@@ -197,26 +197,26 @@ force noise from ``key``), so that adding measurement errors leaves the force no
 of every seed as it was."""
 
 
-def trials_fn(
-    options: MPCOptions, num_replans: int, num_devices: int, method: str, shared_start: bool
-):
+def trials_fn(num_replans: int, num_devices: int, method: str, shared_start: bool):
     """The jitted batch of B trials of ``method`` (``"mpc"``, ``"ibvs"``, ``"track"`` or
     a hashable controller spec such as the moving target's
     :class:`~ovs_jax.simulation.moving.TargetControllerSpec`;
     :func:`~ovs_jax.simulation.controllers.controller_for`), ``(t_f (B,),
-    weights (B-stacked), keys (B, 2), errors (B-stacked), fixed) -> IdealTrace``
-    (leading dim B; sharded over ``num_devices`` JAX devices when > 1).
+    weights (B-stacked), keys (B, 2), errors (B-stacked), fixed, options) ->
+    IdealTrace`` (leading dim B; sharded over ``num_devices`` JAX devices when > 1).
+    ``options`` (:class:`~ovs_jax.MPCOptions`) is an argument: its rules (the
+    tolerances) are traced, its other parts select the compiled program.
 
     With ``shared_start`` (every trial has the same frame-0 carry, as
     :func:`ovs_jax.simulation.ideal.shared_start` decides) that carry, the MPC's cold
     plan, is computed once from the first trial, without a batch dim, and broadcast;
     otherwise per trial under ``vmap``."""
 
-    def first(t_f, weights, key, errors, fixed):
+    def first(t_f, weights, key, errors, fixed, options):
         ctl = controller_for(method, weights, options, num_replans)
         return first_frame(t_f, ctl, key, errors, fixed, options.replan_period)
 
-    def trial(t_f, weights, key, errors, carry0, fixed):
+    def trial(t_f, weights, key, errors, carry0, fixed, options):
         return closed_loop_trial(
             t_f,
             controller_for(method, weights, options, num_replans),
@@ -228,27 +228,29 @@ def trials_fn(
             num_replans=num_replans,
         )
 
-    batch = jax.vmap(trial, in_axes=(0, 0, 0, 0, 0, None))
+    batch = jax.vmap(trial, in_axes=(0, 0, 0, 0, 0, None, None))
     if num_devices > 1:
         mesh = Mesh(np.array(jax.devices()[:num_devices]), ("trials",))
         spec = PartitionSpec("trials")
         batch = jax.shard_map(
             batch,
             mesh=mesh,
-            in_specs=(spec, spec, spec, spec, spec, PartitionSpec()),
+            in_specs=(spec, spec, spec, spec, spec, PartitionSpec(), PartitionSpec()),
             out_specs=spec,
             check_vma=False,  # the solver's lax.cond branches mix shard and replicated values
         )
 
-    def run(t_f, weights, keys, errors, fixed):
+    def run(t_f, weights, keys, errors, fixed, options):
         if shared_start:
             b = t_f.shape[0]
             one = jax.tree_util.tree_map(lambda a: a[0], (t_f, weights, keys, errors))
             carry0 = jax.tree_util.tree_map(
-                lambda a: jnp.broadcast_to(a, (b, *jnp.shape(a))), first(*one, fixed)
+                lambda a: jnp.broadcast_to(a, (b, *jnp.shape(a))), first(*one, fixed, options)
             )
         else:
-            carry0 = jax.vmap(first, in_axes=(0, 0, 0, 0, None))(t_f, weights, keys, errors, fixed)
-        return batch(t_f, weights, keys, errors, carry0, fixed)
+            carry0 = jax.vmap(first, in_axes=(0, 0, 0, 0, None, None))(
+                t_f, weights, keys, errors, fixed, options
+            )
+        return batch(t_f, weights, keys, errors, carry0, fixed, options)
 
     return jax.jit(run)

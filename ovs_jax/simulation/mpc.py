@@ -212,8 +212,9 @@ def replan(inputs: ReplanInputs, options: MPCOptions, lean: bool = False) -> Tra
     return lean_plan(plan) if lean else plan
 
 
-replan_jit = jit(replan, static_argnames=("options", "lean"))
-""":func:`replan`, jitted (``options`` and ``lean`` static)."""
+replan_jit = jit(replan, static_argnames=("lean",))
+""":func:`replan`, jitted (``lean`` static; ``options`` a pytree argument whose
+timing, solver and horizon select the program)."""
 
 
 def cast_leaves(tree, dtype):

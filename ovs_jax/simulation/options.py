@@ -12,8 +12,11 @@ holds one of each.
 - :class:`RecedingHorizon` — what each plan is: its Bézier size and samples, the
   horizon's floor, the feature cap, the hard constraints.
 
-Every part is frozen and hashable (the whole is a static argument of the compiled
-loops, a jit cache key). :class:`MPCOptions` keeps the flat keyword form
+Every part is frozen and hashable. :class:`MPCOptions` is a JAX pytree whose leaves
+are the :class:`LoopRules` (the tolerances and thresholds the loop compares
+against: traced values, so a sweep at another tolerance reuses the compiled loop)
+and whose static part — timing, solver, horizon — is in its tree structure (a jit
+cache key: what changes the compiled program). :class:`MPCOptions` keeps the flat keyword form
 (``MPCOptions(min_horizon=0.3)``, ``options.replan_period``, ``options.replace(...)``)
 for every field of every part, and its parts as ``timing``, ``rules``, ``solver`` and
 ``horizon``. The presets and the serialization are functions of this module
@@ -26,6 +29,8 @@ from __future__ import annotations
 
 import dataclasses
 import math
+
+import jax
 
 from ..planning.bezier import BezierSpec
 from ..planning.constraint_io import constraint_from_dict, constraint_to_dict
@@ -179,6 +184,24 @@ class RecedingHorizon:
                 ) from None
 
 
+_RULE_FIELDS = tuple(f.name for f in dataclasses.fields(LoopRules))
+
+
+def _rules_unflatten(_, values) -> LoopRules:
+    """A :class:`LoopRules` of ``values`` (tracers inside jit: not validated again)."""
+    rules = object.__new__(LoopRules)
+    for name, value in zip(_RULE_FIELDS, values, strict=True):
+        object.__setattr__(rules, name, value)
+    return rules
+
+
+jax.tree_util.register_pytree_node(
+    LoopRules,
+    lambda r: (tuple(getattr(r, name) for name in _RULE_FIELDS), None),
+    _rules_unflatten,
+)
+
+
 _PARTS = {
     "timing": LoopTiming,
     "rules": LoopRules,
@@ -218,7 +241,8 @@ class MPCOptions:
     ``solver``, ``horizon``). Built from parts or from any of their fields by name
     (``MPCOptions(min_horizon=0.3, force_noise_std=0.0)``; the rest default); every
     field reads as an attribute; :meth:`replace` returns a changed copy. Immutable and
-    hashable (a static setting of the compiled loops).
+    hashable; a JAX pytree whose leaves are the rules (module docstring), so the
+    compiled loops take it as an argument and recompile only for the other parts.
 
     Raises:
       TypeError: an unknown field, or a part of the wrong type.
@@ -335,6 +359,23 @@ class MPCOptions:
 
 def _rebuild(timing, rules, solver, horizon) -> MPCOptions:
     return MPCOptions(timing=timing, rules=rules, solver=solver, horizon=horizon)
+
+
+def _options_unflatten(static, children) -> MPCOptions:
+    timing, solver, horizon = static
+    options = object.__new__(MPCOptions)
+    for name, part in zip(
+        ("timing", "rules", "solver", "horizon"), (timing, *children, solver, horizon), strict=True
+    ):
+        object.__setattr__(options, name, part)
+    return options
+
+
+jax.tree_util.register_pytree_node(
+    MPCOptions,
+    lambda o: ((o.rules,), (o.timing, o.solver, o.horizon)),
+    _options_unflatten,
+)
 
 
 _DEFAULT = MPCOptions()

@@ -196,14 +196,14 @@ def pack_frame(pose, error, seen, state: State, camera: Camera, capacity: int, r
     )
 
 
-@functools.partial(jit, static_argnames=("controller", "options", "num_replans"))
+@functools.partial(jit, static_argnames=("controller", "num_replans"))
 def _start(t_f, frame, key, fixed, camera, weights, *, controller, options, num_replans):
     """The loop at frame 0 (compiled): the controller's first carry from ``frame``."""
     ctrl = controller_for(controller, weights, options, num_replans)
     return start_loop(ctrl.start(t_f, frame, fixed, camera, key), fixed)
 
 
-@functools.partial(jit, static_argnames=("controller", "options", "num_replans"))
+@functools.partial(jit, static_argnames=("controller", "num_replans"))
 def _step(loop, frame, t_f, key, fixed, camera, weights, *, controller, options, num_replans):
     """:func:`~ovs_jax.simulation.loop.loop_step` of the rendered loop (compiled)."""
     ctrl = controller_for(controller, weights, options, num_replans)

@@ -94,6 +94,17 @@ def test_batch_with_one_start_plans_it_once_and_flies_the_same_trials():
     assert rec.replan_status.shape == rec.replan_ok.shape == (len(rec.plan_positions),)
     assert set(rec.replan_status.tolist()) <= {int(s) for s in ov.planning.SolverStatus}
     assert sum(rec.refused_replans().values()) == rec.replan_failures
+    # the loop's rules are data of the compiled program: stricter ones apply (every
+    # trial now lacks features at frame 0) without compiling it again
+    from ovs_jax.simulation import ideal
+
+    compiled = len(ideal._EXECUTABLES)
+    strict = opts.replace(min_features=101, goal_tolerance=0.2, ground_clearance=0.1)
+    lost = ov.simulation.run_ideal_trials(
+        sc, lm, [3.0] * 4, w, seeds, num_replans=nr, options=strict
+    )
+    assert np.all(lost.failed) and np.all(lost.failure_time == 0.0)
+    assert len(ideal._EXECUTABLES) == compiled
 
 
 def test_refused_replans_name_why():
