@@ -16,12 +16,11 @@ import cv2
 import numpy as np
 
 from .experiments.closed_loop import run_closed_loop_tuning
-from .experiments.committed import CLEARANCE, HEADLINE, RESULT_SETS
+from .experiments.committed import CLEARANCE, HEADLINE, RESULT_SETS, page_with_tables
 from .experiments.committed import command as committed_command
 from .experiments.figures import (
     format_table,
     moving_table,
-    page_with_tables,
     readme_with_headline,
 )
 from .experiments.folders import check_writable_folder

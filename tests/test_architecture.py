@@ -29,8 +29,8 @@ STAGE_RANK = {
     "perception": 3,
     "world": 3,
     "servoing": 3,
-    "robot": 3,
     "simulation": 4,
+    "robot": 5,
     "experiments": 5,
     "commands": 6,
     "cli": 7,
@@ -209,5 +209,5 @@ def test_the_top_level_is_curated():
         "vehicles",
         "world",
     }
-    assert len(names) - len(stages) <= 22
+    assert len(names) - len(stages) <= 23
     assert ovs_jax.__version__ == importlib.metadata.version("ovs_jax")

@@ -173,7 +173,7 @@ def test_marked_result_tables_are_the_committed_tables(tmp_path):
     """Every ``<!-- table:SET -->`` section of a docs page is ``docs/SET/table.md``
     (``ovs regenerate`` rewrites them), the moving-target page has its three, and a
     section naming a set without a table is refused."""
-    from ovs_jax.experiments.figures import page_with_tables
+    from ovs_jax.experiments.committed import page_with_tables
 
     docs = Path(__file__).resolve().parents[1] / "docs"
     marked = 0

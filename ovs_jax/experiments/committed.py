@@ -16,6 +16,7 @@ Standard library only (the command line reads the names before JAX loads).
 
 from __future__ import annotations
 
+import re
 from pathlib import Path
 
 __all__ = [
@@ -23,6 +24,7 @@ __all__ = [
     "CLEARANCE_MARKERS",
     "HEADLINE",
     "README_MARKERS",
+    "page_with_tables",
     "RESULT_SETS",
     "command",
 ]
@@ -138,3 +140,29 @@ def command(name: str, root="docs") -> list[str]:
     if name not in RESULT_SETS:
         raise ValueError(f"no committed result set {name!r}; the sets: {sorted(RESULT_SETS)}")
     return [*RESULT_SETS[name], "--out", str(Path(root) / name), "--overwrite"]
+
+
+_TABLE_SECTION = re.compile(
+    r"(<!-- table:(?P<name>[\w/]+) -->\n)(?P<body>.*?)(<!-- /table:(?P=name) -->)", re.S
+)
+
+
+def page_with_tables(text: str, root) -> str:
+    """``text`` (a docs page) with each section between ``<!-- table:SET -->`` and
+    ``<!-- /table:SET -->`` replaced by the committed ``root/SET/table.md`` (its
+    title line, if any, left out): the page shows the table its results wrote.
+
+    Raises:
+      ValueError: a marked set has no ``table.md``.
+    """
+
+    def body(match) -> str:
+        path = Path(root) / match["name"] / "table.md"
+        if not path.exists():
+            raise ValueError(f"{path} does not exist (a <!-- table:{match['name']} --> section)")
+        lines = path.read_text(encoding="utf-8").splitlines()
+        if lines and lines[0].startswith("# "):
+            lines = lines[1:]
+        return match[1] + "\n".join(lines).strip("\n") + "\n" + match[4]
+
+    return _TABLE_SECTION.sub(body, text)

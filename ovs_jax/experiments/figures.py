@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import json
 import math
-import re
 from pathlib import Path
 
 import numpy as np
@@ -32,7 +31,6 @@ __all__ = [
     "moving_table",
     "write_moving_paths",
     "pixel_error_definition",
-    "page_with_tables",
     "readme_with_headline",
     "success_rate",
     "write_figures",
@@ -312,32 +310,6 @@ def _replace_block(text: str, markers, table: str) -> str:
     if i < 0 or j < i:
         raise ValueError(f"the README has no {start} ... {end} block for its table")
     return text[: i + len(start)] + "\n" + table + "\n" + text[j:]
-
-
-_TABLE_SECTION = re.compile(
-    r"(<!-- table:(?P<name>[\w/]+) -->\n)(?P<body>.*?)(<!-- /table:(?P=name) -->)", re.S
-)
-
-
-def page_with_tables(text: str, root) -> str:
-    """``text`` (a docs page) with each section between ``<!-- table:SET -->`` and
-    ``<!-- /table:SET -->`` replaced by the committed ``root/SET/table.md`` (its
-    title line, if any, left out): the page shows the table its results wrote.
-
-    Raises:
-      ValueError: a marked set has no ``table.md``.
-    """
-
-    def body(match) -> str:
-        path = Path(root) / match["name"] / "table.md"
-        if not path.exists():
-            raise ValueError(f"{path} does not exist (a <!-- table:{match['name']} --> section)")
-        lines = path.read_text(encoding="utf-8").splitlines()
-        if lines and lines[0].startswith("# "):
-            lines = lines[1:]
-        return match[1] + "\n".join(lines).strip("\n") + "\n" + match[4]
-
-    return _TABLE_SECTION.sub(body, text)
 
 
 def readme_with_headline(readme_text: str, results_json, clearance_json=None) -> str:

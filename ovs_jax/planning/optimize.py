@@ -35,7 +35,15 @@ from .discretization import discretize
 from .implicit import optimal_constrained_weights, optimal_cost, optimal_weights
 from .moving_goal import TargetMotion, check_target_motion
 from .packing import PackedLayout, pack_problem, unpack_problem
-from .problem import Features, PlannerConfig, PlanningProblem, WarmStart
+from .problem import (
+    Features,
+    PlannerConfig,
+    PlanningProblem,
+    PlanRequest,
+    SolveSettings,
+    WarmStart,
+    plan_arguments,
+)
 from .solver import SolverOptions, SolverStatus
 from .trajectory import Trajectory
 
@@ -388,50 +396,6 @@ def check_planner_constants(camera, vehicle, weights):
             f"got {type(weights).__name__}"
         )
     return weights
-
-
-class PlanRequest(NamedTuple):
-    """What to plan: the problem's arguments of :func:`optimize_trajectory` (same
-    names, meanings and shapes), unchecked until :func:`prepare`."""
-
-    start: State
-    goal: HoverGoal
-    points_world: object
-    goal_pixels: object
-    camera: Camera
-    t_f: object
-    weights: object = None
-    vehicle: FlatVehicle | None = None
-    feature_mask: object = None
-    start_derivatives: object = None
-    init: Trajectory | None = None
-    init_offset: object = 0.0
-    constraints: tuple = ()
-    target_motion: TargetMotion | None = None
-
-
-class SolveSettings(NamedTuple):
-    """How to solve it: the solver's arguments of :func:`optimize_trajectory` (n_k,
-    N, the iteration budget and tolerance, the Jacobian, the cold start's smoothing,
-    polish steps, real-time iterations, the constrained solve's options)."""
-
-    num_control_points: int = 20
-    num_segments: int = 64
-    max_iterations: int = 50
-    rtol: float = 1e-7
-    jacobian: str = "exact"
-    smooth_weight: float = 1e-3
-    polish_iterations: int = 0
-    fixed_iterations: bool = False
-    constraint_options: ConstraintOptions | None = None
-
-
-def plan_arguments(*args, **kwargs) -> tuple[PlanRequest, SolveSettings]:
-    """:func:`optimize_trajectory`'s arguments (positional and keyword, the same
-    names) split into the :class:`PlanRequest` and the :class:`SolveSettings`
-    (``TypeError`` for a name that is neither)."""
-    settings = {k: kwargs.pop(k) for k in SolveSettings._fields if k in kwargs}
-    return PlanRequest(*args, **kwargs), SolveSettings(**settings)
 
 
 def prepare(request: PlanRequest, settings: SolveSettings | None = None) -> PreparedProblem:

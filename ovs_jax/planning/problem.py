@@ -3,14 +3,16 @@
 :class:`PlanningProblem` carries the data (its leaves can be traced, batched with
 ``vmap`` and differentiated); :class:`PlannerConfig` carries the static
 configuration (Bézier layout, sample count, solver options), a jit cache key.
-:func:`ovs_jax.optimize_trajectory` builds both from its arguments and checks them;
+:class:`PlanRequest` and :class:`SolveSettings` are the same as a caller gives them
+(:func:`ovs_jax.optimize_trajectory`'s arguments, unchecked); ``prepare`` checks
+them and builds both;
 the MPC loop of :mod:`ovs_jax.simulation` builds them directly.
 """
 
 from __future__ import annotations
 
 import dataclasses
-from typing import Any
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -21,7 +23,15 @@ from .bezier import BezierSpec
 from .constraints import ConstraintOptions
 from .solver import SolverOptions
 
-__all__ = ["Features", "PlannerConfig", "PlanningProblem", "WarmStart"]
+__all__ = [
+    "Features",
+    "PlanRequest",
+    "PlannerConfig",
+    "PlanningProblem",
+    "SolveSettings",
+    "WarmStart",
+    "plan_arguments",
+]
 
 
 @jax.tree_util.register_dataclass
@@ -154,3 +164,47 @@ def check_image_precision(value, name: str) -> None:
     """Raise ValueError naming ``name`` unless ``value`` is one of :data:`IMAGE_PRECISIONS`."""
     if value not in IMAGE_PRECISIONS:
         raise ValueError(f"{name} must be one of {IMAGE_PRECISIONS}, got {value!r}")
+
+
+class PlanRequest(NamedTuple):
+    """What to plan: the problem's arguments of :func:`~ovs_jax.optimize_trajectory` (same
+    names, meanings and shapes), unchecked until :func:`prepare`."""
+
+    start: State
+    goal: HoverGoal
+    points_world: object
+    goal_pixels: object
+    camera: Camera
+    t_f: object
+    weights: object = None
+    vehicle: Any = None
+    feature_mask: object = None
+    start_derivatives: object = None
+    init: Any = None
+    init_offset: object = 0.0
+    constraints: tuple = ()
+    target_motion: Any = None
+
+
+class SolveSettings(NamedTuple):
+    """How to solve it: the solver's arguments of :func:`~ovs_jax.optimize_trajectory` (n_k,
+    N, the iteration budget and tolerance, the Jacobian, the cold start's smoothing,
+    polish steps, real-time iterations, the constrained solve's options)."""
+
+    num_control_points: int = 20
+    num_segments: int = 64
+    max_iterations: int = 50
+    rtol: float = 1e-7
+    jacobian: str = "exact"
+    smooth_weight: float = 1e-3
+    polish_iterations: int = 0
+    fixed_iterations: bool = False
+    constraint_options: ConstraintOptions | None = None
+
+
+def plan_arguments(*args, **kwargs) -> tuple[PlanRequest, SolveSettings]:
+    """:func:`~ovs_jax.optimize_trajectory`'s arguments (positional and keyword, the same
+    names) split into the :class:`PlanRequest` and the :class:`SolveSettings`
+    (``TypeError`` for a name that is neither)."""
+    settings = {k: kwargs.pop(k) for k in SolveSettings._fields if k in kwargs}
+    return PlanRequest(*args, **kwargs), SolveSettings(**settings)

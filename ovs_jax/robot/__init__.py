@@ -1,7 +1,10 @@
-"""On a robot: the conventions of autopilots and robot data next to this project's
-(:mod:`.frames`: ENU↔NED world frames, FLU↔FRD body frames, in one place)."""
+"""On a robot: the streaming servo (:mod:`.servo`: camera frames and state estimates
+in, setpoints out, the simulator's loop with the vehicle in place of its flight) and
+the conventions of autopilots and robot data next to this project's (:mod:`.frames`:
+ENU↔NED world frames, FLU↔FRD body frames, in one place)."""
 
 from . import frames as frames
+from . import servo as servo
 from .frames import (
     attitude_from_ned_frd,
     attitude_to_ned_frd,
@@ -14,8 +17,12 @@ from .frames import (
     yaw_from_ned,
     yaw_to_ned,
 )
+from .servo import Servo, ServoTick, Setpoint
 
 __all__ = [
+    "Servo",
+    "ServoTick",
+    "Setpoint",
     "attitude_from_ned_frd",
     "attitude_to_ned_frd",
     "enu_to_ned",
@@ -25,6 +32,7 @@ __all__ = [
     "ned_to_enu",
     "quaternion_from_rotation",
     "rotation_from_quaternion",
+    "servo",
     "yaw_from_ned",
     "yaw_to_ned",
 ]

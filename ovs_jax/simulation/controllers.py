@@ -145,14 +145,25 @@ class MPCController(NamedTuple):
         return plan_ok(carry[0], self.options.flight_tolerance)
 
     def act(self, carry, state, frame, i, t, t_f, key, fixed, camera):
-        """One frame at time ``t``: re-plan (warm, over ``max(t_f - t, min_horizon)``)
-        from ``state`` with the ``frame``'s goal and features and the planner's
-        ``camera``; fly the new plan (the last one if the new one is not ok) for a
-        re-plan period with the force noise of ``fold_in(key, i)``. With a
+        """One frame at time ``t``: :meth:`decide`, then fly the plan it keeps for a
+        re-plan period with the force noise of ``fold_in(key, i)``. Returns ``(carry,
+        Flight, planned positions (N+1, 3), ok, the re-plan's solver status)``."""
+        (plan, age, *belief), ok, status = self.decide(
+            carry, state, frame, i, t, t_f, fixed, camera
+        )
+        flight = execute_plan(state, plan, age, jax.random.fold_in(key, i), self.options)
+        period = self.options.replan_period
+        return (plan, age + period, *belief), flight, plan.position, ok, status
+
+    def decide(self, carry, state, frame, i, t, t_f, fixed, camera):
+        """Which plan flies from frame ``i`` at time ``t`` (what a vehicle's servo runs,
+        :class:`ovs_jax.robot.Servo`): re-plan (warm, over ``max(t_f - t,
+        min_horizon)``) from ``state`` with the ``frame``'s goal and features and the
+        planner's ``camera``; the new plan when it is ok, else the last one. With a
         ``goal_source`` its belief is updated with the frame first, the plan goes to
         the goal it predicts (moving with it), and its rules may change the horizon
-        and which re-plans fly. Returns ``(carry, Flight, planned positions (N+1, 3),
-        ok, the re-plan's solver status)``."""
+        and which re-plans fly. ``carry[1]``: the age of the plan flown [s]. Returns
+        ``((plan, its age, *belief), ok, the re-plan's solver status)``."""
         plan, age = carry[0], carry[1]
         period = self.options.replan_period
         floor = self.options.min_horizon if self.min_horizon is None else self.min_horizon
@@ -172,9 +183,8 @@ class MPCController(NamedTuple):
             fly, ok = source.accept(new, ok, t, t_f, floor, period, fixed.vehicle)
         plan = tree_where(fly, new, plan)
         age = jnp.where(fly, 0.0, age)
-        flight = execute_plan(state, plan, age, jax.random.fold_in(key, i), self.options)
         status = new.info.status.astype(jnp.int32)
-        return (plan, age + period, *belief), flight, plan.position, ok, status
+        return (plan, age, *belief), ok, status
 
 
 class IBVSController(NamedTuple):

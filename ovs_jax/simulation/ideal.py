@@ -15,6 +15,7 @@ compilation, and per-trial records.
 from __future__ import annotations
 
 import contextlib
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -33,6 +34,7 @@ from .sensing import SensorErrors
 from .types import MPCOptions, Scenario, TrialRecord, check_trial_inputs
 
 __all__ = [
+    "IdealBatch",
     "IdealScene",
     "IdealTrace",
     "compile_ideal_trials",
@@ -99,6 +101,25 @@ def stack_trees(weights: list, dtype=None):
     return jax.tree_util.tree_unflatten(treedef, stacked)
 
 
+class IdealBatch(NamedTuple):
+    """A batch of ideal trials as :func:`run_ideal_trials` takes it (same names and
+    meanings): what flies (``scenario``, ``landmarks``, the B ``t_f``, ``weights`` and
+    ``seeds``, the measurement ``errors``, the ``controller`` and its ``options``) and
+    how (``devices``, ``num_replans``, ``single_precision``)."""
+
+    scenario: object
+    landmarks: object
+    t_f: object
+    weights: object
+    seeds: object
+    errors: object = None
+    controller: str = "mpc"
+    options: MPCOptions | None = None
+    devices: int | str = 1
+    num_replans: int | None = None
+    single_precision: bool = False
+
+
 def run_ideal_trials(
     scenario: Scenario,
     landmarks: Landmarks,
@@ -161,20 +182,21 @@ def run_ideal_trials(
     Raises:
       TypeError, ValueError: inputs of the wrong type, length or value.
     """
+    batch = IdealBatch(
+        scenario,
+        landmarks,
+        t_f,
+        weights,
+        seeds,
+        errors=errors,
+        controller=controller,
+        options=options,
+        devices=devices,
+        num_replans=num_replans,
+        single_precision=single_precision,
+    )
     with _precision(single_precision):
-        executable, args, b = _ideal_call(
-            scenario,
-            landmarks,
-            t_f,
-            weights,
-            seeds,
-            errors,
-            controller,
-            options,
-            devices,
-            num_replans,
-            single_precision,
-        )
+        executable, args, b = _ideal_call(batch)
         out = executable(*args)
     return jax.tree_util.tree_map(lambda a: np.asarray(a)[:b], out)
 
@@ -216,21 +238,12 @@ def _check_errors(errors, b: int) -> list[SensorErrors]:
     return errors
 
 
-def _ideal_call(
-    scenario,
-    landmarks,
-    t_f,
-    weights,
-    seeds,
-    errors,
-    controller,
-    options,
-    devices,
-    num_replans,
-    single_precision=False,
-):
-    """Validate and lay out the arguments of :func:`run_ideal_trials`; returns the
-    compiled executable, its arguments and the number of real (unpadded) trials."""
+def _ideal_call(batch: IdealBatch):
+    """Validate and lay out an :class:`IdealBatch` (the arguments of
+    :func:`run_ideal_trials`); returns the compiled executable, its arguments and the
+    number of real (unpadded) trials."""
+    scenario, landmarks, t_f, weights, seeds, errors, controller, options = batch[:8]
+    devices, num_replans, single_precision = batch[8:]
     options = MPCOptions() if options is None else options
     if controller not in CONTROLLERS:
         raise ValueError(f"controller must be one of {CONTROLLERS}, got {controller!r}")
@@ -335,17 +348,18 @@ def compile_ideal_trials(
         raise TypeError(f"shared_start must be a bool, got {type(shared_start).__name__}")
     with _precision(single_precision):
         _ideal_call(
-            scenario,
-            landmarks,
-            [1.0] * n if shared_start else [1.0 + i for i in range(n)],
-            [scenario.vehicle.default_weights()] * n,
-            [0] * n,
-            None,
-            controller,
-            options,
-            devices,
-            num_replans,
-            single_precision,
+            IdealBatch(
+                scenario,
+                landmarks,
+                [1.0] * n if shared_start else [1.0 + i for i in range(n)],
+                [scenario.vehicle.default_weights()] * n,
+                [0] * n,
+                controller=controller,
+                options=options,
+                devices=devices,
+                num_replans=num_replans,
+                single_precision=single_precision,
+            )
         )
 
 

@@ -28,7 +28,7 @@ from ..world.render import Renderer
 from ..world.scene import PLATFORM_SCENE, ROAD_SCENE, Scene, load_scene, packaged_scene_path
 from .loop import FrameRow, TrialTrace
 from .moving import MovingScenario, TargetControllerSpec, moving_scene
-from .rendered import RenderedSensor, fly_rendered
+from .rendered import FrontEnd, RenderedSensor, fly_rendered
 from .sensing import SensorErrors
 from .types import MPCOptions
 
@@ -134,17 +134,9 @@ def run_rendered_moving_trial(
             scenario, fixed.camera, detector=detector, max_features=max_features
         )
     spec = TargetControllerSpec(method, tuple(float(x) for x in scenario.offset))
+    front_end = FrontEnd(detector, max_features, errors)
     sensor = RenderedSensor.build(
-        renderer,
-        goal_image,
-        fixed,
-        errors,
-        options,
-        seed,
-        spec,
-        detector=detector,
-        max_features=max_features,
-        capacity=options.max_features,
+        renderer, goal_image, fixed, options, seed, spec, front_end, options.max_features
     )
     t_f = float(scenario.meet_time)
     rows, loop = fly_rendered(sensor, spec, weights, options, t_f, seed, observer)

@@ -14,9 +14,10 @@ holds one of each.
 
 Every part is frozen and hashable. :class:`MPCOptions` is a JAX pytree whose leaves
 are the :class:`LoopRules` (the tolerances and thresholds the loop compares
-against: traced values, so a sweep at another tolerance reuses the compiled loop)
-and whose static part — timing, solver, horizon — is in its tree structure (a jit
-cache key: what changes the compiled program). :class:`MPCOptions` keeps the flat keyword form
+against) and whose timing, solver and horizon are its tree structure: where it is
+an argument of a compiled program (the ideal batches, the re-planner) the rules are
+traced, so another tolerance reuses the program; the rendered loop's step takes it
+as a static argument. :class:`MPCOptions` keeps the flat keyword form
 (``MPCOptions(min_horizon=0.3)``, ``options.replan_period``, ``options.replace(...)``)
 for every field of every part, and its parts as ``timing``, ``rules``, ``solver`` and
 ``horizon``. The presets and the serialization are functions of this module

@@ -14,6 +14,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import math
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -39,8 +40,10 @@ from .sensing import SensorErrors, planner_camera
 from .types import MPCOptions, ReplanEvent, Scenario, TrialRecord, check_trial_inputs
 
 __all__ = [
+    "FrontEnd",
     "RenderedSensor",
     "fly_rendered",
+    "measure_image",
     "pack_frame",
     "pose_in_world",
     "run_rendered_trial",
@@ -95,14 +98,50 @@ def sense_rendered(
         )
         return blank, GoalPose.failure(GoalPoseStatus.NONFINITE), float("nan")
     view = renderer(position, r) if body_pose is None else renderer(position, r, body_pose)
-    _, roll, pitch = yaw_roll_pitch(r)
+    pose, error = measure_image(
+        view.bgr,
+        view.depth,
+        r,
+        goal_image,
+        camera,
+        detector=detector,
+        max_features=max_features,
+        min_inliers=min_inliers,
+        seed=seed,
+        errors=errors,
+    )
+    return view, pose, error
+
+
+def measure_image(
+    bgr,
+    depth,
+    rotation,
+    goal_image,
+    camera: Camera,
+    *,
+    detector,
+    max_features,
+    min_inliers: int,
+    seed: int,
+    errors: SensorErrors | None = None,
+):
+    """The goal pose measured from one camera image ``bgr (H, W, 3)`` and its metric
+    ``depth (H, W)`` seen with the body attitude ``rotation (3, 3)`` (roll and pitch
+    from it, as from an IMU) against ``goal_image`` (its
+    :class:`~ovs_jax.perception.ImageFeatures`), with ``camera`` (the one the
+    controller believes in; :func:`~ovs_jax.perception.estimate_goal_pose`).
+    ``errors``: the pixel noise goes to the matched pixels, the relative depth noise
+    multiplies every pixel of the depth map. Returns ``(pose, error)``, ``error`` the
+    authors' image error, the mean pixel distance of the inlier pairs (NaN without
+    inliers). The rendered loop and :class:`ovs_jax.robot.Servo` both measure with it."""
+    _, roll, pitch = yaw_roll_pitch(np.asarray(rotation))
     errors = SensorErrors() if errors is None else errors
-    depth = view.depth
     if float(errors.depth_noise) > 0:
         rng = np.random.default_rng([int(seed), 0xDE97])
         depth = depth * (1.0 + float(errors.depth_noise) * rng.standard_normal(depth.shape))
     pose = estimate_goal_pose(
-        view.bgr,
+        bgr,
         depth,
         goal_image,
         camera,
@@ -119,7 +158,7 @@ def sense_rendered(
         if pose.num_inliers > 0 and pose.pixels.shape[0] > 0
         else float("nan")
     )
-    return view, pose, error
+    return pose, error
 
 
 def pose_in_world(pose, state: State):
@@ -196,14 +235,14 @@ def pack_frame(pose, error, seen, state: State, camera: Camera, capacity: int, r
     )
 
 
-@functools.partial(jit, static_argnames=("controller", "num_replans"))
+@functools.partial(jit, static_argnames=("controller", "options", "num_replans"))
 def _start(t_f, frame, key, fixed, camera, weights, *, controller, options, num_replans):
     """The loop at frame 0 (compiled): the controller's first carry from ``frame``."""
     ctrl = controller_for(controller, weights, options, num_replans)
     return start_loop(ctrl.start(t_f, frame, fixed, camera, key), fixed)
 
 
-@functools.partial(jit, static_argnames=("controller", "num_replans"))
+@functools.partial(jit, static_argnames=("controller", "options", "num_replans"))
 def _step(loop, frame, t_f, key, fixed, camera, weights, *, controller, options, num_replans):
     """:func:`~ovs_jax.simulation.loop.loop_step` of the rendered loop (compiled)."""
     ctrl = controller_for(controller, weights, options, num_replans)
@@ -245,11 +284,9 @@ def run_rendered_trial(
         t_f,
         weights,
         seed,
-        errors=errors,
         controller=controller,
         options=options,
-        detector=detector,
-        max_features=max_features,
+        front_end=FrontEnd(detector, max_features, errors),
     )
     rows, loop = fly_rendered(sensor, controller, weights, options, t_f, seed, observer)
     return sensor.record(rows, loop, scenario, options, method=method, t_f=t_f)
@@ -283,6 +320,16 @@ def fly_rendered(sensor, controller, weights, options: MPCOptions, t_f: float, s
     return rows, loop
 
 
+class FrontEnd(NamedTuple):
+    """The rendered fidelity's measurement chain: the OpenCV ``detector`` and its
+    ``max_features`` keypoints per image (:func:`~ovs_jax.perception.describe_image`),
+    and the front end's :class:`~ovs_jax.SensorErrors` (None: none)."""
+
+    detector: str = "sift"
+    max_features: int | None = 1000
+    errors: SensorErrors | None = None
+
+
 @dataclasses.dataclass
 class RenderedSensor:
     """The host side of a rendered trial: at frame ``i`` from ``state``, render the
@@ -296,9 +343,7 @@ class RenderedSensor:
     goal_image: ImageFeatures
     fixed: TrialScene
     camera: Camera
-    errors: SensorErrors
-    detector: str
-    max_features: int | None
+    front_end: FrontEnd  # its errors never None here
     min_inliers: int
     capacity: int
     seed: int
@@ -322,11 +367,11 @@ class RenderedSensor:
             state.rotation,
             self.goal_image,
             self.camera,
-            detector=self.detector,
-            max_features=self.max_features,
+            detector=self.front_end.detector,
+            max_features=self.front_end.max_features,
             min_inliers=self.min_inliers,
             seed=self.seed * 100_003 + i,
-            errors=self.errors,
+            errors=self.front_end.errors,
             body_pose=body_pose,
         )
         seen = landmark_view_jit(
@@ -360,25 +405,14 @@ class RenderedSensor:
 
     @classmethod
     def prepare(
-        cls,
-        scenario,
-        renderer,
-        goal_image,
-        landmarks,
-        t_f,
-        weights,
-        seed,
-        *,
-        errors,
-        controller,
-        options,
-        detector,
-        max_features,
-    ) -> RenderedSensor:
+        cls, scenario, renderer, goal_image, landmarks, t_f, weights, seed, *, controller, options,
+        front_end: FrontEnd,
+    ) -> RenderedSensor:  # fmt: skip
         """The checked inputs of :func:`run_rendered_trial` as its sensor (TypeError or
         ValueError naming a bad one). The MPC and IBVS read up to
         ``options.max_features`` inliers per frame, plan-once-and-track every inlier of
         the first frame (up to ``max_features`` keypoints, at least 1000 slots)."""
+        detector, max_features = front_end.detector, front_end.max_features
         check_positive(t_f, "t_f")
         if controller not in CONTROLLERS:
             raise ValueError(f"controller must be one of {CONTROLLERS}, got {controller!r}")
@@ -399,40 +433,23 @@ class RenderedSensor:
             scenario.vehicle,
         )
         track = controller == "track"
+        capacity = max(max_features or 0, 1000) if track else options.max_features
         return cls.build(
-            renderer,
-            goal_image,
-            fixed,
-            errors,
-            options,
-            seed,
-            controller,
-            detector=detector,
-            max_features=max_features,
-            capacity=max(max_features or 0, 1000) if track else options.max_features,
+            renderer, goal_image, fixed, options, seed, controller, front_end, capacity
         )
 
     @classmethod
     def build(
-        cls,
-        renderer,
-        goal_image,
-        fixed: TrialScene,
-        errors,
-        options: MPCOptions,
-        seed: int,
-        controller,
-        *,
-        detector,
-        max_features,
-        capacity: int,
-    ) -> RenderedSensor:
+        cls, renderer, goal_image, fixed: TrialScene, options: MPCOptions, seed: int, controller,
+        front_end: FrontEnd, capacity: int,
+    ) -> RenderedSensor:  # fmt: skip
         """The sensor of a trial of ``fixed`` flown by ``controller`` (a name or a spec,
         :func:`~.controllers.controller_for`) with ``options`` (the failure rule's
-        ``min_features``, the re-plan period), the front end's ``errors`` (None: none;
-        the planner's camera from them), RNG from ``seed``. TypeError for an
-        ``errors`` that is not a :class:`SensorErrors` or a ``renderer`` that is not a
-        :class:`~ovs_jax.world.Renderer`."""
+        ``min_features``, the re-plan period), the ``front_end`` (:class:`FrontEnd`; the
+        planner's camera from its errors), up to ``capacity`` features a frame, RNG from
+        ``seed``. TypeError for errors that are not a :class:`SensorErrors` or a
+        ``renderer`` that is not a :class:`~ovs_jax.world.Renderer`."""
+        errors = front_end.errors
         errors = SensorErrors() if errors is None else errors
         if not isinstance(errors, SensorErrors):
             raise TypeError(f"errors must be an ovs_jax.SensorErrors, got {type(errors).__name__}")
@@ -445,9 +462,7 @@ class RenderedSensor:
             goal_image=goal_image,
             fixed=fixed,
             camera=planner_camera(fixed.camera, errors),
-            errors=errors,
-            detector=detector,
-            max_features=max_features,
+            front_end=front_end._replace(errors=errors),
             min_inliers=options.min_features,
             capacity=capacity,
             seed=int(seed),

@@ -1,0 +1,376 @@
+"""The streaming servo: "this image, this depth, this state estimate, now" in, what to
+fly out — the closed loop of the simulator with the vehicle in place of the
+simulated flight.
+
+:class:`Servo` is built once from the goal image, the camera and the vehicle, and
+compiles its programs at construction (a synthetic first tick), so the first real
+tick does not compile. Each :meth:`Servo.tick` measures the goal pose as the rendered
+loop does (:func:`~ovs_jax.simulation.rendered.measure_image`: features, ratio test,
+depth back-projection, the 4-DoF RANSAC PnP), packs the frame as the loop does
+(:func:`~ovs_jax.simulation.rendered.pack_frame`), and decides which plan flies with
+the loop's own MPC rule (:meth:`~ovs_jax.simulation.controllers.MPCController.decide`:
+a warm re-plan over ``max(t_f - t, min_horizon)``, kept only when it is ok). So what
+the rendered loop runs at a frame is what the servo runs at a tick; the loop then
+flies the plan in simulation, the vehicle flies :meth:`Servo.setpoint`.
+
+A re-plan that is not ok (no goal pose, a failed or infeasible solve) or that ends
+after the tick's deadline (default: the re-plan period) is not flown: the previous
+plan goes on, and the tick says why. Setpoints come from the plan being flown at any
+time and rate (:meth:`Servo.setpoint`; past its end the plan hovers at its goal).
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+import time
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ..compilation import jit
+from ..geometry.camera import Camera, project_points
+from ..geometry.rotations import yaw_rotation
+from ..perception.features import DETECTORS, ImageFeatures, describe_image
+from ..perception.goal_pose import GoalPose
+from ..planning import bezier as bz
+from ..planning.optimize import check_planner_constants
+from ..planning.problem import Features
+from ..planning.solver import SolverStatus
+from ..planning.trajectory import Trajectory
+from ..simulation.controllers import controller_for
+from ..simulation.loop import Frame, TrialScene
+from ..simulation.mpc import cast_leaves, plan_ok
+from ..simulation.options import MPCOptions, options_for_fidelity
+from ..simulation.rendered import measure_image, pack_frame
+from ..validation import default_float
+from ..vehicles.defaults import default_vehicle
+from ..vehicles.state import HoverGoal, State
+
+__all__ = ["Servo", "ServoTick", "Setpoint"]
+
+
+class Setpoint(NamedTuple):
+    """What to fly at time ``t`` [s] (host arrays): ``flat`` ``(d + 1, m)`` the flat
+    outputs and their first d time derivatives (the quadrotor: x, y, z, yaw and their
+    rates up to snap), the ``state`` they imply (:class:`~ovs_jax.State`: position,
+    velocity, attitude, body rates) and the vehicle's ``controls`` (the quadrotor:
+    torques [N·m] and thrust [N]), from the plan that started at ``plan_time``."""
+
+    t: float
+    flat: np.ndarray
+    state: State
+    controls: np.ndarray
+    plan_time: float
+
+
+class ServoTick(NamedTuple):
+    """What one :meth:`Servo.tick` did.
+
+    Attributes:
+      setpoint: the :class:`Setpoint` at the tick's time (None before the first plan).
+      plan: the :class:`~ovs_jax.planning.Trajectory` being flown (None before the
+        first plan); ``plan_time``: when it started [s].
+      replanned: whether this tick's plan is flown from now.
+      reason: why not (None when it is): ``"no goal pose (...)"``, ``"re-plan not ok
+        (STATUS)"`` or ``"late: ... s past the deadline"``.
+      status: the re-plan's :class:`~ovs_jax.planning.SolverStatus`.
+      pose: the measured :class:`~ovs_jax.perception.GoalPose` (in the frame G of the
+        state given).
+      timing: ``{"sense_s", "plan_s", "total_s"}`` wall times of the tick.
+    """
+
+    setpoint: Setpoint | None
+    plan: Trajectory | None
+    plan_time: float | None
+    replanned: bool
+    reason: str | None
+    status: SolverStatus
+    pose: GoalPose
+    timing: dict
+
+
+@functools.partial(jit, static_argnames=("num_replans",))
+def _cold_start(t_f, frame, fixed, camera, weights, options, *, num_replans=0):
+    """The MPC's first carry (its cold plan over ``t_f``), as the loop's frame 0."""
+    ctl = controller_for("mpc", weights, options, num_replans)
+    return ctl.start(t_f, frame, fixed, camera, jax.random.PRNGKey(0))
+
+
+@jit
+def _decide(carry, state, frame, i, t, t_f, fixed, camera, weights, options):
+    """The loop's MPC decision at frame ``i`` (:meth:`MPCController.decide`)."""
+    return controller_for("mpc", weights, options).decide(
+        carry, state, frame, i, t, t_f, fixed, camera
+    )
+
+
+@functools.partial(jit, static_argnames=("order",))
+def _sample(control_points, tau, t_f, vehicle, *, order):
+    """The flat outputs ``(order + 1, m)`` of a plan at ``tau`` (held past its end) and
+    the state and controls they imply."""
+    flat = bz.evaluate_held(control_points, jnp.reshape(tau, (1,)), t_f, order)[:, 0]
+    state, controls = vehicle.flat_to_state_and_controls(flat)
+    return flat, state, controls
+
+
+class Servo:
+    """Visual servoing of a vehicle to the view of a goal image, one camera frame at a
+    time (module docstring).
+
+    Args:
+      goal_image: the goal view, ``(H, W, 3)`` BGR or ``(H, W)`` gray ``uint8`` (the
+        camera's size), or its :class:`~ovs_jax.perception.ImageFeatures`.
+      camera: the :class:`~ovs_jax.Camera` of every image.
+      t_f: when the vehicle should arrive [s after the first tick] (> 0).
+      vehicle: the :class:`~ovs_jax.vehicles.FlatVehicle` (default: the quadrotor).
+      weights: its cost weights (default: OVS's; H = 0: PBVS).
+      options: the loop's :class:`~ovs_jax.MPCOptions` (default: the rendered loop's,
+        re-plans to convergence: :meth:`~ovs_jax.MPCOptions.for_fidelity`).
+      detector, max_features: the OpenCV front end (as the rendered fidelity's).
+      deadline: a re-plan that ends more than this after its tick started is not
+        flown [s] (default the re-plan period; ``math.inf``: never late).
+      seed: the RANSAC and feature-subset streams (the rendered trial's of that seed).
+      warm_up: compile at construction (a synthetic tick; False: at the first tick).
+
+    Raises:
+      TypeError, ValueError: a bad argument, named; a goal image of another size than
+      the camera's, or with fewer features than ``options.min_features``.
+    """
+
+    def __init__(
+        self,
+        goal_image,
+        camera: Camera,
+        *,
+        t_f: float,
+        vehicle=None,
+        weights=None,
+        options: MPCOptions | None = None,
+        detector: str = "sift",
+        max_features: int | None = 1000,
+        deadline: float | None = None,
+        seed: int = 0,
+        warm_up: bool = True,
+    ):
+        vehicle = default_vehicle() if vehicle is None else vehicle
+        weights = check_planner_constants(camera, vehicle, weights)
+        options = options_for_fidelity("rendered") if options is None else options
+        if not isinstance(options, MPCOptions):
+            raise TypeError(f"options must be an ovs_jax.MPCOptions, got {type(options).__name__}")
+        if not (isinstance(t_f, int | float) and math.isfinite(t_f) and t_f > 0):
+            raise ValueError(f"t_f must be a finite number > 0, got {t_f!r}")
+        if detector not in DETECTORS:
+            raise ValueError(f"detector must be one of {DETECTORS}, got {detector!r}")
+        deadline = options.replan_period if deadline is None else deadline
+        if not (isinstance(deadline, int | float) and deadline >= 0 and not math.isnan(deadline)):
+            raise ValueError(
+                f"deadline must be a time >= 0 [s] (inf: never late), got {deadline!r}"
+            )
+        if not isinstance(goal_image, ImageFeatures):
+            self._check_image(goal_image, "goal_image")
+            goal_image = describe_image(goal_image, detector=detector, max_features=max_features)
+        if goal_image.descriptors.shape[0] < options.min_features:
+            raise ValueError(
+                f"the goal image has {goal_image.descriptors.shape[0]} features, fewer than "
+                f"the {options.min_features} a goal pose needs (options.min_features)"
+            )
+        self.camera, self.vehicle, self.options = camera, vehicle, options
+        self.goal_features, self.t_f, self.deadline = goal_image, float(t_f), float(deadline)
+        self.detector, self.max_features, self.seed = detector, max_features, int(seed)
+        dtype = default_float()
+        self._dtype = dtype
+        self._weights = cast_leaves(weights, dtype)
+        self._t_f = np.asarray(self.t_f, dtype)
+        self.reset()
+        if warm_up:
+            self._warm_up()
+
+    def reset(self) -> None:
+        """Forget the flight: the next tick plans cold, its time is the new t = 0."""
+        self._rng = np.random.default_rng(self.seed)
+        self._plan, self._plan_time, self._t0, self._last_t, self._index = None, None, None, None, 0
+
+    # -- inputs -----------------------------------------------------------------------
+
+    def _check_image(self, image, name: str) -> None:
+        shape = (self.camera.height, self.camera.width) if hasattr(self, "camera") else None
+        a = np.asarray(image)
+        if a.dtype != np.uint8 or a.ndim not in (2, 3) or (a.ndim == 3 and a.shape[2] != 3):
+            raise ValueError(
+                f"{name} must be a (H, W, 3) BGR or (H, W) gray uint8 image, got "
+                f"{a.dtype} {a.shape}"
+            )
+        if a.size == 0:
+            raise ValueError(f"{name} is empty")
+        if shape is not None and a.shape[:2] != shape:
+            raise ValueError(
+                f"{name} is {a.shape[1]}x{a.shape[0]}, the camera {shape[1]}x{shape[0]}"
+            )
+
+    def _check_tick(self, image, depth, state, t) -> None:
+        self._check_image(image, "image")
+        d = np.asarray(depth)
+        if d.shape != np.asarray(image).shape[:2]:
+            raise ValueError(
+                f"depth {d.shape} and image {np.asarray(image).shape[:2]} sizes differ"
+            )
+        if not np.issubdtype(d.dtype, np.floating) or np.any(np.isnan(d)) or np.any(d < 0):
+            raise ValueError("depth must be metric depths [m] >= 0 (inf: none), without NaN")
+        if not isinstance(state, State):
+            raise TypeError(f"state must be an ovs_jax.State, got {type(state).__name__}")
+        state.check("state")
+        if not (isinstance(t, int | float) and math.isfinite(t)):
+            raise ValueError(f"t must be a finite time [s], got {t!r}")
+        if self._last_t is not None and t <= self._last_t:
+            raise ValueError(f"t = {t} s is not after the last tick's {self._last_t} s")
+
+    # -- the tick -----------------------------------------------------------------------
+
+    def tick(self, image, depth, state: State, t: float) -> ServoTick:
+        """One camera frame: measure the goal pose from ``image`` ``(H, W, 3)`` BGR
+        ``uint8`` and its metric ``depth (H, W)`` [m] seen from ``state`` (the
+        vehicle's estimate, in the planning frame) at time ``t`` [s] (increasing), re-plan
+        warm from the plan being flown, and fly the new plan if it is ok and on time.
+        Returns the :class:`ServoTick`."""
+        self._check_tick(image, depth, state, t)
+        start = time.perf_counter()
+        t = float(t)
+        if self._t0 is None:
+            self._t0 = t
+        i = self._index
+        state = _host(state, self._dtype)  # one program whatever arrays the caller has
+        pose, error = measure_image(
+            image,
+            np.asarray(depth, float),
+            np.asarray(state.rotation),
+            self.goal_features,
+            self.camera,
+            detector=self.detector,
+            max_features=self.max_features,
+            min_inliers=self.options.min_features,
+            seed=self.seed * 100_003 + i,
+        )
+        frame = pack_frame(
+            pose, error, None, state, self.camera, self.options.max_features, self._rng
+        )
+        sensed = time.perf_counter()
+        fixed = self._fixed(state)
+        previous, age = self._plan, 0.0
+        if previous is None:  # the first plan: cold, as the loop's frame 0
+            cold = _cold_start(self._t_f, frame, fixed, self.camera, self._weights, self.options)
+            previous = cold[0]
+        else:
+            age = t - self._plan_time
+        carry_in = (previous, jnp.asarray(age, self._dtype))
+        (plan, _), ok, status = _decide(
+            carry_in, state, frame, i, t - self._t0, self._t_f, fixed, self.camera,
+            self._weights, self.options,
+        )  # fmt: skip
+        ok, status = bool(ok), SolverStatus(int(status))
+        planned = time.perf_counter()
+        late = planned - start > self.deadline
+        reason = None
+        if not pose.ok:
+            reason = f"no goal pose ({pose.status.name})"
+        elif not ok:
+            reason = f"re-plan not ok ({status.name})"
+        elif late:
+            reason = f"late: {planned - start - self.deadline:.3f} s past the deadline"
+        replanned = reason is None
+        if replanned:
+            self._plan, self._plan_time = plan, t
+        elif self._plan is None and pose.ok and bool(plan_ok(previous)):
+            self._plan, self._plan_time = previous, t  # the cold plan flies
+        self._index += 1
+        self._last_t = t
+        return ServoTick(
+            setpoint=None if self._plan is None else self.setpoint(t),
+            plan=self._plan,
+            plan_time=self._plan_time,
+            replanned=replanned,
+            reason=reason,
+            status=status,
+            pose=pose,
+            timing={
+                "sense_s": sensed - start,
+                "plan_s": planned - sensed,
+                "total_s": time.perf_counter() - start,
+            },
+        )
+
+    def setpoint(self, t: float) -> Setpoint:
+        """The :class:`Setpoint` of the plan being flown at time ``t`` [s] (any rate;
+        before its start its first point, after its end its goal, hovering).
+
+        Raises:
+          RuntimeError: no plan yet (before the first ok tick).
+        """
+        if self._plan is None:
+            raise RuntimeError("no plan yet: the servo has not had a tick with a goal pose")
+        plan = self._plan
+        tau = np.asarray(max(float(t) - self._plan_time, 0.0), self._dtype)
+        flat, state, controls = _sample(
+            plan.control_points, tau, plan.t_f, self.vehicle, order=self.vehicle.flat_order
+        )
+        host = jax.tree_util.tree_map(np.asarray, (flat, state, controls))
+        return Setpoint(float(t), host[0], host[1], host[2], float(self._plan_time))
+
+    def _fixed(self, state: State) -> TrialScene:
+        """The loop's scene for the servo's calls: the state as the start (the cold plan
+        starts there), no landmarks (nothing here reads the truth)."""
+        zero = np.zeros((), self._dtype)
+        return TrialScene(
+            state,
+            HoverGoal(np.zeros(3, self._dtype), zero),
+            np.zeros((1, 3), self._dtype),
+            np.zeros((1, 2), self._dtype),
+            self.camera,
+            self.vehicle,
+        )
+
+    def _warm_up(self) -> None:
+        """Compile the cold plan, the re-plan and the sampling (a synthetic frame of the
+        capacity's shape: a goal 5 m ahead, features on a wall behind it)."""
+        k = self.options.max_features
+        state = _host(State.at_rest([0.0, 0.0, 2.0], 0.0), self._dtype)
+        rng = np.random.default_rng(0)
+        points = np.stack([np.full(k, 12.0), rng.uniform(-3, 3, k), rng.uniform(0.5, 3.5, k)], -1)
+        frame = _synthetic_frame(state, points, self.camera, k, self._dtype)
+        fixed = self._fixed(state)
+        carry = _cold_start(self._t_f, frame, fixed, self.camera, self._weights, self.options)
+        carry = (carry[0], jnp.asarray(0.0, self._dtype))
+        (plan, _), _, _ = _decide(
+            carry, state, frame, 0, 0.0, self._t_f, fixed, self.camera, self._weights, self.options
+        )
+        _sample(plan.control_points, np.asarray(0.0, self._dtype), plan.t_f, self.vehicle,
+                order=self.vehicle.flat_order)  # fmt: skip
+
+
+def _host(tree, dtype):
+    """Every leaf of ``tree`` a host array of ``dtype`` (no weak types)."""
+    return jax.tree_util.tree_map(lambda a: np.asarray(a, dtype), tree)
+
+
+def _synthetic_frame(state: State, points, camera: Camera, capacity: int, dtype) -> Frame:
+    """A frame whose goal is 5 m ahead of ``state`` and whose features are ``points``
+    ``(capacity, 3)`` seen from that goal (the warm-up's)."""
+    goal = np.asarray(state.position) + np.array([5.0, 0.0, 0.0])
+    proj = project_points(camera, points, goal, np.asarray(yaw_rotation(0.0)))
+    pixels = np.asarray(proj.pixels, dtype)
+    ones = np.ones(capacity, dtype)
+    return Frame(
+        goal=HoverGoal(goal.astype(dtype), np.zeros((), dtype)),
+        features=Features(points.astype(dtype), pixels, ones),
+        pixels=pixels,
+        depth=ones,
+        goal_pixels=pixels,
+        mask=np.ones(capacity, bool),
+        pose_ok=np.asarray(True),
+        count=np.asarray(capacity, np.int32),
+        error=np.asarray(0.0, dtype),
+        matches=np.asarray(capacity, np.int32),
+        truth=None,
+    )

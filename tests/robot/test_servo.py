@@ -1,0 +1,133 @@
+"""The streaming servo (ovs_jax.robot.Servo): what the rendered loop decides at a frame
+is what the servo decides at a tick of the same image, depth, state and time; it
+compiles at construction, keeps its plan when a re-plan is late or has no goal
+pose, gives setpoints at any time and refuses bad input in one line."""
+
+import math
+
+import numpy as np
+import pytest
+
+import ovs_jax as ov
+from ovs_jax.geometry.rotations import yaw_rotation
+from ovs_jax.robot import servo as servo_module
+from ovs_jax.world import Renderer, load_scene, packaged_scene_path
+from ovs_jax.world.scene import DEFAULT_SCENE
+
+FRAMES = 4  # rendered frames compared with the servo's ticks
+
+
+class _Enough(Exception):
+    """Stops the rendered trial after FRAMES frames."""
+
+
+@pytest.fixture(scope="module")
+def world():
+    scenario = ov.Scenario.default()
+    renderer = Renderer(load_scene(packaged_scene_path(DEFAULT_SCENE)), scenario.camera)
+    goal = scenario.goal
+    goal_view = renderer(np.asarray(goal.position), np.asarray(yaw_rotation(float(goal.yaw))))
+    return scenario, renderer, goal_view
+
+
+@pytest.fixture(scope="module")
+def servo(world):
+    scenario, _, goal_view = world
+    return ov.Servo(goal_view.bgr, scenario.camera, t_f=4.0, deadline=math.inf, seed=0)
+
+
+@pytest.fixture(scope="module")
+def loop_frames(world):
+    """The first FRAMES frames of a rendered OVS trial (seed 0, t_f 4 s): each frame's
+    state, view and the plan the loop flies from there."""
+    scenario, renderer, goal_view = world
+    landmarks = ov.perception.goal_landmarks(
+        goal_view.bgr, goal_view.depth, scenario.camera, scenario.goal, max_landmarks=100
+    )
+    events = []
+
+    def observe(event):
+        events.append(event)
+        if len(events) == FRAMES:
+            raise _Enough
+
+    with pytest.raises(_Enough):
+        ov.simulation.run_rendered_trial(
+            scenario, renderer, goal_view.bgr, landmarks, 4.0, ov.Weights(), 0, observer=observe
+        )
+    return events
+
+
+def test_the_servo_decides_what_the_rendered_loop_decides(servo, world, loop_frames):
+    """Fed the loop's images, depths, states and times, the servo flies the plans the
+    rendered loop flies (to 1e-8), with no compile at its first tick."""
+    _, renderer, _ = world
+    servo.reset()
+    compiled = servo_module._decide._cache_size()
+    for event in loop_frames:
+        view = renderer(np.asarray(event.state.position), np.asarray(event.state.rotation))
+        tick = servo.tick(view.bgr, view.depth, event.state, event.time)
+        assert tick.replanned and tick.reason is None and tick.pose.ok
+        np.testing.assert_allclose(
+            np.asarray(tick.plan.control_points),
+            np.asarray(event.plan.control_points),
+            rtol=1e-8,
+            atol=1e-8,
+        )
+        assert tick.plan_time == event.time
+        assert set(tick.timing) == {"sense_s", "plan_s", "total_s"}
+    assert servo_module._decide._cache_size() == compiled
+
+
+def test_setpoints_at_any_time_and_a_late_replan_keeps_the_plan(servo, world, loop_frames):
+    """Setpoints come from the plan flown, at any time (hovering past its end); a
+    re-plan past the deadline or without a goal pose is not flown, and says why."""
+    _, renderer, _ = world
+    servo.reset()
+    first = loop_frames[0]
+    view = renderer(np.asarray(first.state.position), np.asarray(first.state.rotation))
+    tick = servo.tick(view.bgr, view.depth, first.state, 0.0)
+    sp = servo.setpoint(0.0)
+    np.testing.assert_allclose(sp.state.position, first.state.position, atol=1e-9)
+    assert sp.flat.shape == (5, 4) and sp.controls.shape == (4,)
+    assert sp.controls[3] > 0  # the thrust (after the three torques)
+    end = servo.setpoint(100.0)
+    np.testing.assert_allclose(end.state.velocity, 0.0, atol=1e-9)
+    np.testing.assert_allclose(end.flat[0], servo.setpoint(50.0).flat[0])
+    servo.deadline = 0.0  # every re-plan is late
+    later = loop_frames[1]
+    view = renderer(np.asarray(later.state.position), np.asarray(later.state.rotation))
+    late = servo.tick(view.bgr, view.depth, later.state, later.time)
+    assert not late.replanned and late.reason.startswith("late:")
+    assert late.plan is tick.plan and late.plan_time == 0.0
+    servo.deadline = math.inf
+    blank = np.zeros_like(view.bgr)
+    lost = servo.tick(blank, view.depth, later.state, later.time + 0.1)
+    assert not lost.replanned and lost.reason.startswith("no goal pose")
+    assert lost.plan is tick.plan
+
+
+def test_bad_input_is_one_line(servo, world):
+    scenario, renderer, goal_view = world
+    servo.reset()
+    state = ov.State.at_rest([0.0, 0.0, 2.0], 0.0)
+    depth = goal_view.depth
+    with pytest.raises(ValueError, match="uint8 image"):
+        servo.tick(goal_view.bgr.astype(float), depth, state, 0.0)
+    with pytest.raises(ValueError, match="the camera 640x480"):
+        servo.tick(goal_view.bgr[:100], depth[:100], state, 0.0)
+    with pytest.raises(ValueError, match="sizes differ"):
+        servo.tick(goal_view.bgr, depth[:, :100], state, 0.0)
+    with pytest.raises(ValueError, match="without NaN"):
+        servo.tick(goal_view.bgr, np.full_like(depth, np.nan), state, 0.0)
+    with pytest.raises(TypeError, match="ovs_jax.State"):
+        servo.tick(goal_view.bgr, depth, "state", 0.0)
+    with pytest.raises(RuntimeError, match="no plan yet"):
+        servo.setpoint(0.0)
+    servo.tick(goal_view.bgr, depth, state, 1.0)
+    with pytest.raises(ValueError, match="not after the last tick"):
+        servo.tick(goal_view.bgr, depth, state, 1.0)
+    with pytest.raises(ValueError, match="fewer than the 8"):
+        ov.Servo(np.zeros_like(goal_view.bgr), scenario.camera, t_f=4.0, warm_up=False)
+    with pytest.raises(ValueError, match="t_f"):
+        ov.Servo(goal_view.bgr, scenario.camera, t_f=-1.0, warm_up=False)
