@@ -12,6 +12,7 @@ nav:
   - Sweeps on many cores and clusters: parallel.md
   - Studies (noise, calibration, IBVS, trade-off): studies.md
   - A moving target: moving.md
+  - On a vehicle (the servo): robot.md
   - Closed-loop gradients and tuning: tuning.md
   - Benchmarks: benchmarks.md
   - API reference:
