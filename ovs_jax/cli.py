@@ -350,6 +350,41 @@ _REGENERATE = (
 )
 
 
+_BAG = (
+    _opt(
+        "--storage",
+        "rosbag2 storage (default sqlite3)",
+        choices=("sqlite3", "mcap"),
+        default="sqlite3",
+    ),
+    _opt("--image-topic", "sensor_msgs/Image (rgb8, bgr8, mono8)", default="/camera/image"),
+    _opt("--depth-topic", "sensor_msgs/Image (32FC1 m, 16UC1 mm)", default="/camera/depth"),
+    _opt("--camera-info-topic", "sensor_msgs/CameraInfo", default="/camera/camera_info"),
+    _opt("--state-topic", "nav_msgs/Odometry or PoseStamped", default="/odom"),
+    _opt("--goal-topic", "the goal image (sensor_msgs/Image)", default="/goal/image"),
+)
+
+_RECORD = (
+    _opt("--out", "the new bag folder (default flight.bag)", default="flight.bag"),
+    _opt("--tf", "final time [s] (default 4.0)", type=_positive_float, default=4.0),
+    _opt("--method", "ovs or pbvs (default ovs)", choices=("ovs", "pbvs"), default="ovs"),
+    _opt("--seed", "force-noise seed (default 0)", type=int, default=0),
+    _opt("--frames", "stop after this many frames (default: the whole trial)", type=_positive),
+)
+
+_REPLAY = (
+    _opt("bag", "the ROS 2 bag to replay (a folder)"),
+    _opt("--out", "the new bag of the servo's outputs (default replay.bag)", default="replay.bag"),
+    _opt(
+        "--tf",
+        "final time [s] after the first frame (default 4.0)",
+        type=_positive_float,
+        default=4.0,
+    ),
+    _opt("--rerun", "also write a Rerun recording (.rrd) of the replay", metavar="RRD"),
+)
+
+
 def _add(parser, options) -> argparse.ArgumentParser:
     """Add the ``options`` (a table of :func:`_opt`) to ``parser`` (or a group); returns it."""
     for flags, kwargs in options:
@@ -417,6 +452,10 @@ def build_parser() -> argparse.ArgumentParser:
         [parent(_EXPERIMENT, resume=True)],
     )
     study.set_defaults(seeds=32, fidelity="ideal")
+    command("record", "write a rendered trial as a ROS 2 bag (images, depth, odometry, plans)",
+            _RECORD, [parent(_BAG)])  # fmt: skip
+    command("replay", "run the servo over a ROS 2 bag's frames; write its outputs to a new bag",
+            _REPLAY, [parent(_BAG)])  # fmt: skip
     reg = command(
         "regenerate",
         "run again the commands of the result folders the repository commits (docs/...) "

@@ -44,7 +44,10 @@ from .geometry.rotations import rotation_from_rpy
 from .planning.optimize import optimize_trajectory
 from .planning.research import tune_weights
 from .planning.solver import SolverStatus
+from .robot.bags import BagTopics, read_flight, replay_flight, write_flight
+from .robot.flights import rendered_flight, write_replay_recording
 from .runtime import enable_compilation_cache, limit_cpu_cores
+from .vehicles.quadrotor.weights import Weights
 from .world.render import render, scene_arrays
 from .world.scene import load_scene
 
@@ -316,12 +319,67 @@ def regenerate(args: argparse.Namespace) -> int:
     return 0
 
 
+def _topics(args: argparse.Namespace) -> BagTopics:
+    return BagTopics(
+        image=args.image_topic,
+        depth=args.depth_topic,
+        camera_info=args.camera_info_topic,
+        state=args.state_topic,
+        goal_image=args.goal_topic,
+    )
+
+
+def record(args: argparse.Namespace) -> int:
+    """``ovs record``: a rendered trial of the default scenario as a ROS 2 bag
+    (:func:`~ovs_jax.robot.flights.rendered_flight`, :func:`~ovs_jax.robot.bags.write_flight`)."""
+    out = Path(args.out)
+    if out.exists():
+        raise ValueError(f"{out} exists: a bag is written only into a new folder")
+    check_writable_folder(out.parent if str(out.parent) else Path("."))
+    enable_compilation_cache()
+    weights = Weights.pbvs() if args.method == "pbvs" else None
+    flight, _ = rendered_flight(args.tf, weights=weights, seed=args.seed, max_frames=args.frames)
+    write_flight(out, flight.camera, flight.frames, goal_image=flight.goal_image,
+                 storage=args.storage, topics=_topics(args))  # fmt: skip
+    print(
+        f"wrote {out} ({args.storage}): {len(flight.frames)} frames of {args.method} "
+        f"at t_f = {args.tf:g} s"
+    )
+    return 0
+
+
+def replay(args: argparse.Namespace) -> int:
+    """``ovs replay BAG``: the servo over a bag's frames, its goal poses, plans and
+    setpoints written to a new bag (and a Rerun recording with ``--rerun``)."""
+    out = Path(args.out)
+    if out.exists():
+        raise ValueError(f"{out} exists: a bag is written only into a new folder")
+    check_writable_folder(out.parent if str(out.parent) else Path("."))
+    enable_compilation_cache()
+    flight = read_flight(args.bag, topics=_topics(args))
+    for line in flight.dropped:
+        print(f"ovs: dropped {line}", file=sys.stderr)
+    if not flight.frames:
+        raise ValueError(f"{args.bag}: no frame with an image, its depth and a state")
+    frames, ticks = replay_flight(flight, t_f=args.tf, deadline=math.inf)
+    write_flight(out, flight.camera, frames, goal_image=flight.goal_image, storage=args.storage)
+    if args.rerun:
+        write_replay_recording(args.rerun, frames)
+    kept = [f"{f.t:.2f} s: {t.reason}" for f, t in zip(frames, ticks, strict=True) if t.reason]
+    for line in kept:
+        print(f"ovs: kept the plan at {line}", file=sys.stderr)
+    print(f"wrote {out}: {len(frames)} ticks, {len(frames) - len(kept)} re-plans flown")
+    return 0
+
+
 COMMANDS = {
     "demo": demo,
     "render": render_view,
     "tune": tune,
     "sweep": sweep,
     "study": study,
+    "record": record,
+    "replay": replay,
     "regenerate": regenerate,
 }
 """The function of each ``ovs`` command."""

@@ -1,8 +1,12 @@
 """On a robot: the streaming servo (:mod:`.servo`: camera frames and state estimates
-in, setpoints out, the simulator's loop with the vehicle in place of its flight) and
+in, setpoints out, the simulator's loop with the vehicle in place of its flight),
+recorded flights as ROS 2 bags (:mod:`.bags`; :mod:`.flights`: a rendered trial as a
+flight, a replay's Rerun recording) and
 the conventions of autopilots and robot data next to this project's (:mod:`.frames`:
 ENU↔NED world frames, FLU↔FRD body frames, in one place)."""
 
+from . import bags as bags
+from . import flights as flights
 from . import frames as frames
 from . import servo as servo
 from .frames import (
@@ -24,6 +28,8 @@ __all__ = [
     "ServoTick",
     "Setpoint",
     "attitude_from_ned_frd",
+    "bags",
+    "flights",
     "attitude_to_ned_frd",
     "enu_to_ned",
     "flu_to_frd",

@@ -49,7 +49,7 @@ from ..validation import default_float
 from ..vehicles.defaults import default_vehicle
 from ..vehicles.state import HoverGoal, State
 
-__all__ = ["Servo", "ServoTick", "Setpoint"]
+__all__ = ["Servo", "ServoTick", "Setpoint", "sample_plan"]
 
 
 class Setpoint(NamedTuple):
@@ -114,6 +114,17 @@ def _sample(control_points, tau, t_f, vehicle, *, order):
     flat = bz.evaluate_held(control_points, jnp.reshape(tau, (1,)), t_f, order)[:, 0]
     state, controls = vehicle.flat_to_state_and_controls(flat)
     return flat, state, controls
+
+
+def sample_plan(plan: Trajectory, t: float, plan_time: float, vehicle) -> Setpoint:
+    """The :class:`Setpoint` of ``plan`` (started at ``plan_time`` [s]) at time ``t``
+    [s]: its flat outputs and derivatives (held at its ends), the state and controls
+    ``vehicle`` flies them with (one compiled program per plan size)."""
+    dtype = np.asarray(plan.control_points).dtype
+    tau = np.asarray(max(float(t) - float(plan_time), 0.0), dtype)
+    out = _sample(plan.control_points, tau, plan.t_f, vehicle, order=vehicle.flat_order)
+    flat, state, controls = jax.tree_util.tree_map(np.asarray, out)
+    return Setpoint(float(t), flat, state, controls, float(plan_time))
 
 
 class Servo:
@@ -310,13 +321,7 @@ class Servo:
         """
         if self._plan is None:
             raise RuntimeError("no plan yet: the servo has not had a tick with a goal pose")
-        plan = self._plan
-        tau = np.asarray(max(float(t) - self._plan_time, 0.0), self._dtype)
-        flat, state, controls = _sample(
-            plan.control_points, tau, plan.t_f, self.vehicle, order=self.vehicle.flat_order
-        )
-        host = jax.tree_util.tree_map(np.asarray, (flat, state, controls))
-        return Setpoint(float(t), host[0], host[1], host[2], float(self._plan_time))
+        return sample_plan(self._plan, t, self._plan_time, self.vehicle)
 
     def _fixed(self, state: State) -> TrialScene:
         """The loop's scene for the servo's calls: the state as the start (the cold plan
