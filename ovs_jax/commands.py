@@ -361,8 +361,13 @@ def replay(args: argparse.Namespace) -> int:
         print(f"ovs: dropped {line}", file=sys.stderr)
     if not flight.frames:
         raise ValueError(f"{args.bag}: no frame with an image, its depth and a state")
-    frames, ticks = replay_flight(flight, t_f=args.tf, deadline=math.inf)
-    write_flight(out, flight.camera, frames, goal_image=flight.goal_image, storage=args.storage)
+    frames, ticks, events = replay_flight(flight, t_f=args.tf, deadline=math.inf)
+    for e in events:
+        print(
+            f"ovs: failsafe at {e.t:.2f} s: {e.previous} -> {e.mode} ({e.reason})", file=sys.stderr
+        )
+    write_flight(out, flight.camera, frames, goal_image=flight.goal_image, storage=args.storage,
+                 events=events)  # fmt: skip
     if args.rerun:
         write_replay_recording(args.rerun, frames)
     kept = [f"{f.t:.2f} s: {t.reason}" for f, t in zip(frames, ticks, strict=True) if t.reason]

@@ -1,11 +1,13 @@
 """On a robot: the streaming servo (:mod:`.servo`: camera frames and state estimates
 in, setpoints out, the simulator's loop with the vehicle in place of its flight),
-recorded flights as ROS 2 bags (:mod:`.bags`; :mod:`.flights`: a rendered trial as a
+a failsafe around it (:mod:`.failsafe`: hold, then land), recorded flights as ROS 2
+bags (:mod:`.bags`; :mod:`.flights`: a rendered trial as a
 flight, a replay's Rerun recording) and
 the conventions of autopilots and robot data next to this project's (:mod:`.frames`:
 ENU↔NED world frames, FLU↔FRD body frames, in one place)."""
 
 from . import bags as bags
+from . import failsafe as failsafe
 from . import flights as flights
 from . import frames as frames
 from . import servo as servo
@@ -29,6 +31,7 @@ __all__ = [
     "Setpoint",
     "attitude_from_ned_frd",
     "bags",
+    "failsafe",
     "flights",
     "attitude_to_ned_frd",
     "enu_to_ned",

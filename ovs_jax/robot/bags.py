@@ -36,6 +36,7 @@ from ..geometry.camera import Camera
 from ..geometry.rotations import yaw_rotation
 from ..simulation.rendered import pose_in_world
 from ..vehicles.state import State
+from .failsafe import Failsafe
 from .frames import quaternion_from_rotation, rotation_from_quaternion
 from .servo import Servo, Setpoint
 
@@ -65,6 +66,7 @@ class BagTopics:
     goal_pose: str = "/ovs/goal_pose"
     plan: str = "/ovs/plan"
     setpoint: str = "/ovs/setpoint"
+    failsafe: str = "/ovs/failsafe"
 
 
 class FlightFrame(NamedTuple):
@@ -315,12 +317,20 @@ def _servo_messages(frame: FlightFrame) -> list:
 
 
 def write_flight(
-    path, camera: Camera, frames, *, goal_image=None, storage: str = "sqlite3", topics=None
+    path,
+    camera: Camera,
+    frames,
+    *,
+    goal_image=None,
+    storage: str = "sqlite3",
+    topics=None,
+    events=(),
 ) -> Path:
     """Write a flight as a new ROS 2 bag at ``path`` (a folder; refused if it exists):
     per :class:`FlightFrame` its image, depth, camera info and odometry (and those of
     the servo's goal pose, plan and setpoint it has), the goal image at the first
-    frame's time. ``storage``: ``"sqlite3"`` or ``"mcap"``. Returns the path."""
+    frame's time, and each failsafe event (``events``) as a ``std_msgs/String`` on
+    ``topics.failsafe``. ``storage``: ``"sqlite3"`` or ``"mcap"``. Returns the path."""
     if storage not in STORAGES:
         raise ValueError(f"storage must be one of {STORAGES}, got {storage!r}")
     path, topics = Path(path), topics or BagTopics()
@@ -340,6 +350,7 @@ def write_flight(
         "goal_pose": "geometry_msgs/msg/PoseStamped",
         "plan": "nav_msgs/msg/Path",
         "setpoint": "trajectory_msgs/msg/MultiDOFJointTrajectory",
+        "failsafe": "std_msgs/msg/String",
     }
     with Writer(path, version=9, storage_plugin=plugin) as writer:
         conns = {
@@ -359,6 +370,9 @@ def write_flight(
             put("state", odometry_message(f.state, f.t), f.t)
             for kind, msg in _servo_messages(f):
                 put(kind, msg, f.t)
+        for e in events:
+            text = f"{e.previous} -> {e.mode}: {e.reason}"
+            put("failsafe", _msg("std_msgs/msg/String")(data=text), e.t)
     return path
 
 
@@ -442,13 +456,25 @@ def read_flight(
 
 
 def replay_flight(
-    flight: Flight, *, t_f: float, goal_image=None, camera: Camera | None = None, **servo_options
+    flight: Flight,
+    *,
+    t_f: float,
+    goal_image=None,
+    camera: Camera | None = None,
+    failsafe: dict | None = None,
+    setpoint_rate: float = 20.0,
+    **servo_options,
 ):
-    """Run a :class:`~ovs_jax.robot.Servo` (``t_f``, ``servo_options``) over a read
-    :class:`Flight` tick by tick: the goal image is the flight's (or ``goal_image``),
-    the camera its CameraInfo's (``camera``, when given, must agree with it). Returns
-    ``(frames, ticks)``: the frames with the servo's pose, plan and setpoint (write
-    them with :func:`write_flight`) and its :class:`~ovs_jax.robot.ServoTick` s.
+    """Run a :class:`~ovs_jax.robot.Servo` (``t_f``, ``servo_options``) inside a
+    :class:`~ovs_jax.robot.failsafe.Failsafe` (its options: ``failsafe``) over a read
+    :class:`Flight` tick by tick, the setpoints streamed at ``setpoint_rate`` [Hz]
+    between frames as a vehicle would ask for them (so a gap in the frames is a
+    failsafe event, as in flight). The goal image is the flight's (or
+    ``goal_image``), the camera its CameraInfo's (``camera``, when given, must agree
+    with it). Returns ``(frames, ticks, events)``: the frames with the servo's pose,
+    plan and the setpoint flown at each (write them with :func:`write_flight`), its
+    :class:`~ovs_jax.robot.ServoTick` s and the
+    :class:`~ovs_jax.robot.failsafe.FailsafeEvent` s.
 
     Raises:
       ValueError: no goal image, or a ``camera`` that disagrees with the bag's.
@@ -458,21 +484,27 @@ def replay_flight(
         raise ValueError("the bag has no goal image: pass goal_image")
     if camera is not None:
         mine = (camera.fx, camera.fy, camera.cx, camera.cy, camera.width, camera.height)
-        theirs = (flight.camera.fx, flight.camera.fy, flight.camera.cx, flight.camera.cy,
-                  flight.camera.width, flight.camera.height)  # fmt: skip
+        c = flight.camera
+        theirs = (c.fx, c.fy, c.cx, c.cy, c.width, c.height)
         if not all(
             math.isclose(float(a), float(b), rel_tol=1e-9)
             for a, b in zip(mine, theirs, strict=True)
         ):
             raise ValueError(f"the bag's CameraInfo {theirs} disagrees with the camera {mine}")
+    if not (math.isfinite(setpoint_rate) and setpoint_rate > 0):
+        raise ValueError(f"setpoint_rate must be finite and > 0 [Hz], got {setpoint_rate}")
     servo = Servo(goal, camera or flight.camera, t_f=t_f, **servo_options)
-    frames, ticks = [], []
+    guard = Failsafe(servo, **(failsafe or {}))
+    frames, ticks, previous = [], [], None
     for f in flight.frames:
-        tick = servo.tick(f.image, f.depth, f.state, f.t)
+        if previous is not None:  # the setpoints streamed between the frames
+            for t in np.arange(previous + 1.0 / setpoint_rate, f.t - 1e-9, 1.0 / setpoint_rate):
+                guard.setpoint(float(t))
+        tick = guard.tick(f.image, f.depth, f.state, f.t)
+        _, setpoint = guard.setpoint(f.t)
         ticks.append(tick)
         frames.append(
-            f._replace(
-                pose=tick.pose, plan=tick.plan, plan_time=tick.plan_time, setpoint=tick.setpoint
-            )
+            f._replace(pose=tick.pose, plan=tick.plan, plan_time=tick.plan_time, setpoint=setpoint)
         )
-    return frames, ticks
+        previous = f.t
+    return frames, ticks, list(guard.events)

@@ -312,6 +312,17 @@ class Servo:
             },
         )
 
+    @property
+    def plan(self) -> Trajectory | None:
+        """The plan being flown (None before the first ok tick); it started at
+        :attr:`plan_time` [s]."""
+        return self._plan
+
+    @property
+    def plan_time(self) -> float | None:
+        """When the plan being flown started [s]."""
+        return self._plan_time
+
     def setpoint(self, t: float) -> Setpoint:
         """The :class:`Setpoint` of the plan being flown at time ``t`` [s] (any rate;
         before its start its first point, after its end its goal, hovering).

@@ -39,7 +39,8 @@ def test_a_recorded_flight_replays_to_the_trials_goal_poses_and_plans(recorded, 
             np.testing.assert_allclose(
                 getattr(theirs.state, field), getattr(mine.state, field), atol=1e-12
             )
-    frames, ticks = bags.replay_flight(read, t_f=4.0, deadline=math.inf)
+    frames, ticks, alarms = bags.replay_flight(read, t_f=4.0, deadline=math.inf)
+    assert alarms == []  # every frame 0.1 s after the last: no failsafe
     for event, tick in zip(events, ticks, strict=True):
         assert tick.pose.num_inliers == event.pose.num_inliers
         np.testing.assert_allclose(tick.pose.position, event.pose.position, atol=1e-9)
@@ -134,3 +135,16 @@ def test_depth_in_millimetres_and_poses_read():
     state = bags.state_from_message(stamped)
     np.testing.assert_allclose(state.position, [1.0, 2.0, 3.0])
     np.testing.assert_allclose(state.velocity, 0.0)
+
+
+def test_a_gap_in_the_frames_is_a_failsafe_event(recorded, tmp_path):
+    """Frames 0.8 s apart: the setpoints streamed in between hold; the next frame's
+    state resumes the servo; the events are written to the output bag."""
+    flight, _ = recorded
+    f0, f1 = flight.frames[0], flight.frames[1]
+    gap = bags.Flight(flight.camera, flight.goal_image, [f0, f1._replace(t=0.8)], [])
+    frames, _, alarms = bags.replay_flight(gap, t_f=4.0, deadline=math.inf)
+    assert [(e.previous, e.mode) for e in alarms] == [("servo", "hold"), ("hold", "servo")]
+    assert alarms[0].t == pytest.approx(0.5) and alarms[1].t == pytest.approx(0.8)
+    out = bags.write_flight(tmp_path / "out", flight.camera, frames, events=alarms)
+    assert len(bags.read_flight(out).frames) == 2

@@ -1,0 +1,168 @@
+"""A failsafe a pilot would accept, around the streaming servo: what to fly when the
+state estimate or the goal goes missing.
+
+:class:`Failsafe` watches when the last state estimate and the last goal pose came in
+and picks the mode at every setpoint request:
+
+* ``"servo"`` — both are fresh: the servo's setpoint (:meth:`Servo.setpoint`);
+* ``"hold"`` — no state for ``hold_after`` (0.5 s): hover where the vehicle was last
+  seen, at its heading;
+* ``"land"`` — no state for ``land_after`` (2 s), or no goal pose for
+  ``goal_lost_after`` (default 3 s): descend from where it held at ``land_speed``
+  to the ground, then stay there.
+
+A mode that has escalated does not fall back on its own (a pilot re-arms: :meth:`reset`);
+``"hold"`` returns to ``"servo"`` once a state arrives again. There is always a
+setpoint (before the first plan: hold at the first state). Every change of mode is a
+:class:`FailsafeEvent`, logged (``logging``, logger ``ovs_jax.failsafe``) and kept in
+:attr:`Failsafe.events`.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ..vehicles.state import State
+from .servo import Servo, ServoTick, Setpoint
+
+__all__ = ["MODES", "Failsafe", "FailsafeEvent"]
+
+MODES = ("servo", "hold", "land")
+"""The failsafe's modes, in escalating order."""
+LOG = logging.getLogger("ovs_jax.failsafe")
+
+
+class FailsafeEvent(NamedTuple):
+    """A change of mode at time ``t`` [s]: from ``previous`` to ``mode``, and why."""
+
+    t: float
+    previous: str
+    mode: str
+    reason: str
+
+
+def _positive(x, name: str) -> float:
+    if not (isinstance(x, int | float) and math.isfinite(x) and x > 0):
+        raise ValueError(f"{name} must be a finite time or speed > 0, got {x!r}")
+    return float(x)
+
+
+class Failsafe:
+    """The failsafe around ``servo`` (module docstring).
+
+    Args:
+      servo: the :class:`~ovs_jax.robot.Servo`.
+      hold_after, land_after: seconds without a state estimate before holding and
+        before landing (0.5 and 2; ``land_after > hold_after``).
+      goal_lost_after: seconds without a goal pose before landing (3).
+      land_speed: descent rate [m/s] (0.5); ``ground``: the altitude it lands at [m].
+
+    Raises:
+      ValueError: a time or speed that is not finite and > 0, or ``land_after <=
+        hold_after``.
+    """
+
+    def __init__(
+        self,
+        servo: Servo,
+        *,
+        hold_after: float = 0.5,
+        land_after: float = 2.0,
+        goal_lost_after: float = 3.0,
+        land_speed: float = 0.5,
+        ground: float = 0.0,
+    ):
+        if not isinstance(servo, Servo):
+            raise TypeError(f"servo must be an ovs_jax.Servo, got {type(servo).__name__}")
+        if servo.vehicle.flat_dim != 4:
+            raise ValueError(
+                "the failsafe holds and lands an (x, y, z, yaw) vehicle, not a "
+                f"{type(servo.vehicle).__name__}"
+            )
+        self.servo = servo
+        self.hold_after = _positive(hold_after, "hold_after")
+        self.land_after = _positive(land_after, "land_after")
+        self.goal_lost_after = _positive(goal_lost_after, "goal_lost_after")
+        self.land_speed = _positive(land_speed, "land_speed")
+        if self.land_after <= self.hold_after:
+            raise ValueError(f"land_after ({land_after}) must be after hold_after ({hold_after})")
+        if not math.isfinite(ground):
+            raise ValueError(f"ground must be a finite altitude [m], got {ground!r}")
+        self.ground = float(ground)
+        self.reset()
+
+    def reset(self) -> None:
+        """Back to ``"servo"``, forgetting the state and goal times and the events."""
+        self.mode, self.events = "servo", []
+        self._state, self._state_t, self._goal_t = None, None, None
+        self._anchor, self._anchor_t = None, None  # where and when the hold began
+
+    def state(self, state: State, t: float) -> None:
+        """A state estimate at time ``t`` [s] (from the autopilot or the bag)."""
+        if not isinstance(state, State):
+            raise TypeError(f"state must be an ovs_jax.State, got {type(state).__name__}")
+        self._state, self._state_t = state, float(t)
+        if self._goal_t is None:
+            self._goal_t = float(t)  # the goal clock starts with the flight
+        if self.mode == "hold":
+            self._change(t, "servo", "a state estimate arrived again")
+
+    def tick(self, image, depth, state: State, t: float) -> ServoTick:
+        """The servo's tick (:meth:`Servo.tick`), with ``state`` as this time's estimate
+        and its goal pose, when measured, resetting the goal clock."""
+        self.state(state, t)
+        out = self.servo.tick(image, depth, state, t)
+        if out.pose.ok:
+            self._goal_t = float(t)
+        return out
+
+    def setpoint(self, t: float) -> tuple[str, Setpoint]:
+        """``(mode, setpoint)`` at time ``t`` [s], the mode updated first (module
+        docstring). Before any state: ``RuntimeError``."""
+        if self._state is None:
+            raise RuntimeError("no state estimate yet: nothing to hold or servo from")
+        t = float(t)
+        stale = t - self._state_t
+        if self.mode != "land":
+            if stale >= self.land_after:
+                self._change(t, "land", f"no state estimate for {stale:.2f} s")
+            elif t - self._goal_t >= self.goal_lost_after:
+                self._change(t, "land", f"no goal pose for {t - self._goal_t:.2f} s")
+            elif stale >= self.hold_after and self.mode == "servo":
+                self._change(t, "hold", f"no state estimate for {stale:.2f} s")
+        if self.mode == "servo" and self.servo.plan is not None:
+            return "servo", self.servo.setpoint(t)
+        return self.mode, self._still(t)
+
+    def _change(self, t: float, mode: str, reason: str) -> None:
+        event = FailsafeEvent(float(t), self.mode, mode, reason)
+        if mode != "servo" and self.mode == "servo":
+            self._anchor, self._anchor_t = self._state, float(t)
+        self.mode = mode
+        self.events.append(event)
+        LOG.warning("failsafe at %.3f s: %s -> %s (%s)", t, event.previous, mode, reason)
+
+    def _still(self, t: float) -> Setpoint:
+        """Hover at the anchor (the last state seen when the hold began; before the
+        first plan, the latest state), at its heading; landing, descending from it."""
+        anchor = self._anchor if self.mode != "servo" and self._anchor is not None else self._state
+        r = np.asarray(anchor.rotation)
+        yaw = math.atan2(r[1, 0], r[0, 0])
+        p = np.asarray(anchor.position, float).copy()
+        v = np.zeros(3)
+        if self.mode == "land":
+            since = t - (self._anchor_t if self._anchor_t is not None else t)
+            z = max(p[2] - self.land_speed * max(since, 0.0), self.ground)
+            v[2] = -self.land_speed if z > self.ground else 0.0
+            p[2] = z
+        flat = np.zeros((self.servo.vehicle.flat_order + 1, 4))
+        flat[0, :3], flat[0, 3], flat[1, :3] = p, yaw, v
+        state, controls = self.servo.vehicle.flat_to_state_and_controls(jnp.asarray(flat))
+        state = jax.tree_util.tree_map(np.asarray, state)
+        return Setpoint(t, flat, state, np.asarray(controls), t)
