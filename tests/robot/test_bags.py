@@ -148,3 +148,13 @@ def test_a_gap_in_the_frames_is_a_failsafe_event(recorded, tmp_path):
     assert alarms[0].t == pytest.approx(0.5) and alarms[1].t == pytest.approx(0.8)
     out = bags.write_flight(tmp_path / "out", flight.camera, frames, events=alarms)
     assert len(bags.read_flight(out).frames) == 2
+
+
+def test_record_and_replay_refuse_bad_paths_in_one_line(tmp_path, capsys):
+    from ovs_jax.cli import main
+
+    (tmp_path / "taken").mkdir()
+    assert main(["record", "--out", str(tmp_path / "taken")]) == 2
+    assert "exists: a bag is written only into a new folder" in capsys.readouterr().err
+    assert main(["replay", str(tmp_path / "nowhere"), "--out", str(tmp_path / "r")]) == 2
+    assert "no such bag" in capsys.readouterr().err
