@@ -41,6 +41,7 @@ from ..geometry.rotations import pitch_rotation, roll_rotation, yaw_rotation
 from ..validation import as_float_array, check_int, check_positive, default_float
 
 __all__ = [
+    "padded_sizes",
     "MIN_POINTS",
     "PnPResult",
     "PnPStatus",
@@ -479,6 +480,18 @@ def _bucket(n: int) -> int:
     if n > 512:
         return 1 << (n - 1).bit_length()
     return max(64, -(-n // 64) * 64)
+
+
+def padded_sizes(max_points: int) -> tuple[int, ...]:
+    """The padded sizes :func:`solve_pnp_4dof` compiles for up to ``max_points``
+    correspondences (one program each: what a caller warms up)."""
+    top = _bucket(max(int(max_points), 1))
+    sizes = [n for n in range(64, 513, 64) if n <= top]
+    n = 1024
+    while n <= top:
+        sizes.append(n)
+        n *= 2
+    return tuple(sizes)
 
 
 def solve_pnp_4dof(

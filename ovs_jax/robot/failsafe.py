@@ -107,6 +107,8 @@ class Failsafe:
         """A state estimate at time ``t`` [s] (from the autopilot or the bag)."""
         if not isinstance(state, State):
             raise TypeError(f"state must be an ovs_jax.State, got {type(state).__name__}")
+        if self._state_t is not None and float(t) <= self._state_t:
+            return  # the same estimate again (or an older one): nothing new
         self._state, self._state_t = state, float(t)
         if self._goal_t is None:
             self._goal_t = float(t)  # the goal clock starts with the flight
@@ -118,9 +120,14 @@ class Failsafe:
         and its goal pose, when measured, resetting the goal clock."""
         self.state(state, t)
         out = self.servo.tick(image, depth, state, t)
-        if out.pose.ok:
-            self._goal_t = float(t)
+        self.goal_seen(out, t)
         return out
+
+    def goal_seen(self, tick: ServoTick, t: float) -> None:
+        """A servo tick at time ``t`` [s] that ran apart (another thread): a measured
+        goal pose resets the goal clock."""
+        if tick.pose.ok:
+            self._goal_t = float(t)
 
     def setpoint(self, t: float) -> tuple[str, Setpoint]:
         """``(mode, setpoint)`` at time ``t`` [s], the mode updated first (module

@@ -70,7 +70,7 @@ def rendered_flight(
             cp = np.asarray(e.plan.control_points)
             if last is None or not np.array_equal(cp, last):
                 plan_time, last = e.time, cp  # a new plan flies from this frame
-            setpoint = sample_plan(e.plan, e.time, plan_time, vehicle)
+            setpoint = sample_plan(e.plan, plan_time, e.time, vehicle)
         frames.append(
             FlightFrame(
                 e.time, e.image, view.depth, e.state, e.pose, e.plan,

@@ -35,6 +35,7 @@ from ..geometry.camera import Camera, project_points
 from ..geometry.rotations import yaw_rotation
 from ..perception.features import DETECTORS, ImageFeatures, describe_image
 from ..perception.goal_pose import GoalPose
+from ..perception.pnp import padded_sizes, solve_pnp_4dof
 from ..planning import bezier as bz
 from ..planning.optimize import check_planner_constants
 from ..planning.problem import Features
@@ -116,7 +117,7 @@ def _sample(control_points, tau, t_f, vehicle, *, order):
     return flat, state, controls
 
 
-def sample_plan(plan: Trajectory, t: float, plan_time: float, vehicle) -> Setpoint:
+def sample_plan(plan: Trajectory, plan_time: float, t: float, vehicle) -> Setpoint:
     """The :class:`Setpoint` of ``plan`` (started at ``plan_time`` [s]) at time ``t``
     [s]: its flat outputs and derivatives (held at its ends), the state and controls
     ``vehicle`` flies them with (one compiled program per plan size)."""
@@ -202,7 +203,8 @@ class Servo:
     def reset(self) -> None:
         """Forget the flight: the next tick plans cold, its time is the new t = 0."""
         self._rng = np.random.default_rng(self.seed)
-        self._plan, self._plan_time, self._t0, self._last_t, self._index = None, None, None, None, 0
+        self._flying = None  # (plan, when it started): one attribute, read by other threads
+        self._t0, self._last_t, self._index = None, None, 0
 
     # -- inputs -----------------------------------------------------------------------
 
@@ -269,12 +271,11 @@ class Servo:
         )
         sensed = time.perf_counter()
         fixed = self._fixed(state)
-        previous, age = self._plan, 0.0
+        flying = self._flying
+        previous, age = (None, 0.0) if flying is None else (flying[0], t - flying[1])
         if previous is None:  # the first plan: cold, as the loop's frame 0
             cold = _cold_start(self._t_f, frame, fixed, self.camera, self._weights, self.options)
             previous = cold[0]
-        else:
-            age = t - self._plan_time
         carry_in = (previous, jnp.asarray(age, self._dtype))
         (plan, _), ok, status = _decide(
             carry_in, state, frame, i, t - self._t0, self._t_f, fixed, self.camera,
@@ -292,15 +293,16 @@ class Servo:
             reason = f"late: {planned - start - self.deadline:.3f} s past the deadline"
         replanned = reason is None
         if replanned:
-            self._plan, self._plan_time = plan, t
-        elif self._plan is None and pose.ok and bool(plan_ok(previous)):
-            self._plan, self._plan_time = previous, t  # the cold plan flies
+            self._flying = (plan, t)
+        elif self._flying is None and pose.ok and bool(plan_ok(previous)):
+            self._flying = (previous, t)  # the cold plan flies
+        flying = self._flying
         self._index += 1
         self._last_t = t
         return ServoTick(
-            setpoint=None if self._plan is None else self.setpoint(t),
-            plan=self._plan,
-            plan_time=self._plan_time,
+            setpoint=None if flying is None else sample_plan(*flying, t, self.vehicle),
+            plan=None if flying is None else flying[0],
+            plan_time=None if flying is None else flying[1],
             replanned=replanned,
             reason=reason,
             status=status,
@@ -316,12 +318,12 @@ class Servo:
     def plan(self) -> Trajectory | None:
         """The plan being flown (None before the first ok tick); it started at
         :attr:`plan_time` [s]."""
-        return self._plan
+        return None if self._flying is None else self._flying[0]
 
     @property
     def plan_time(self) -> float | None:
         """When the plan being flown started [s]."""
-        return self._plan_time
+        return None if self._flying is None else self._flying[1]
 
     def setpoint(self, t: float) -> Setpoint:
         """The :class:`Setpoint` of the plan being flown at time ``t`` [s] (any rate;
@@ -330,9 +332,10 @@ class Servo:
         Raises:
           RuntimeError: no plan yet (before the first ok tick).
         """
-        if self._plan is None:
+        flying = self._flying
+        if flying is None:
             raise RuntimeError("no plan yet: the servo has not had a tick with a goal pose")
-        return sample_plan(self._plan, t, self._plan_time, self.vehicle)
+        return sample_plan(*flying, t, self.vehicle)
 
     def _fixed(self, state: State) -> TrialScene:
         """The loop's scene for the servo's calls: the state as the start (the cold plan
@@ -348,11 +351,18 @@ class Servo:
         )
 
     def _warm_up(self) -> None:
-        """Compile the cold plan, the re-plan and the sampling (a synthetic frame of the
-        capacity's shape: a goal 5 m ahead, features on a wall behind it)."""
+        """Compile the PnP for every padded size up to the goal's feature count, the
+        cold plan, the re-plan and the sampling (a synthetic frame of the capacity's
+        shape: a goal 5 m ahead, features on a wall behind it)."""
+        rng = np.random.default_rng(0)
+        for size in padded_sizes(self.goal_features.descriptors.shape[0]):
+            ahead = np.stack(
+                [rng.uniform(-2, 2, size), rng.uniform(-1, 1, size), rng.uniform(4, 8, size)], -1
+            )
+            pixels = rng.uniform(0, [self.camera.width, self.camera.height], (size, 2))
+            solve_pnp_4dof(ahead, pixels, self.camera, min_inliers=self.options.min_features)
         k = self.options.max_features
         state = _host(State.at_rest([0.0, 0.0, 2.0], 0.0), self._dtype)
-        rng = np.random.default_rng(0)
         points = np.stack([np.full(k, 12.0), rng.uniform(-3, 3, k), rng.uniform(0.5, 3.5, k)], -1)
         frame = _synthetic_frame(state, points, self.camera, k, self._dtype)
         fixed = self._fixed(state)

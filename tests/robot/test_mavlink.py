@@ -1,0 +1,106 @@
+"""Offboard control over MAVLink (ovs_jax.robot.mavlink) against the project's own
+SITL quadrotor on localhost (ovs_jax.robot.sitl): heartbeat, setpoints streamed before
+the mode switch, arm and offboard acknowledged, the servo's setpoints flown; stale
+telemetry is a failsafe hold; a peer that never answers is a timeout, not a hang."""
+
+import math
+import socket
+import time
+
+import numpy as np
+import pytest
+
+import ovs_jax as ov
+from ovs_jax.geometry.rotations import yaw_rotation
+from ovs_jax.robot import frames
+from ovs_jax.robot.mavlink import Offboard, fly_offboard, setpoint_to_ned, state_from_ned
+from ovs_jax.robot.sitl import SitlQuadrotor
+from ovs_jax.world import Renderer, load_scene, packaged_scene_path
+from ovs_jax.world.scene import DEFAULT_SCENE
+
+
+def _free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_states_and_setpoints_convert_between_enu_flu_and_ned_frd():
+    r = np.asarray(yaw_rotation(0.4))
+    state = ov.State(
+        np.array([1.0, 2.0, 3.0]), np.array([0.5, -0.2, 0.1]), r, np.array([0.1, 0.2, 0.3])
+    )
+    q = np.asarray(frames.quaternion_from_rotation(frames.attitude_to_ned_frd(r)))
+    back = state_from_ned(
+        frames.enu_to_ned(state.position), frames.enu_to_ned(state.velocity), q,
+        frames.flu_to_frd(state.angular_velocity),
+    )  # fmt: skip
+    for field in ("position", "velocity", "rotation", "angular_velocity"):
+        np.testing.assert_allclose(getattr(back, field), getattr(state, field), atol=1e-12)
+    flat = np.zeros((5, 4))
+    flat[0] = [1.0, 2.0, 3.0, 0.4]
+    sp = ov.robot.Setpoint(0.0, flat, state, np.zeros(4), 0.0)
+    p, v, a, yaw = setpoint_to_ned(sp)
+    np.testing.assert_allclose(p, [2.0, 1.0, -3.0])
+    assert yaw == pytest.approx(math.pi / 2 - 0.4)
+
+
+def test_a_peer_that_never_answers_is_a_timeout():
+    link = Offboard(f"udpout:127.0.0.1:{_free_port()}", timeout=1.0)
+    start = time.monotonic()
+    with pytest.raises(TimeoutError, match="no heartbeat from udpout"):
+        link.connect()
+    assert time.monotonic() - start < 3.0
+    link.close()
+    with pytest.raises(ValueError, match="timeout"):
+        Offboard("udpout:127.0.0.1:1", timeout=0.0)
+
+
+@pytest.fixture(scope="module")
+def world():
+    scenario = ov.Scenario.default()
+    renderer = Renderer(load_scene(packaged_scene_path(DEFAULT_SCENE)), scenario.camera)
+    goal = renderer(np.asarray(scenario.goal.position), np.asarray(yaw_rotation(0.0)))
+    servo = ov.Servo(goal.bgr, scenario.camera, t_f=4.0, deadline=math.inf)
+    return renderer, servo
+
+
+def _fly(world, duration, pause_at=None):
+    """A flight of the servo through a fresh SITL quadrotor; its telemetry pauses at
+    camera frame ``pause_at``."""
+    renderer, servo = world
+    servo.reset()
+    port = _free_port()
+    sitl = SitlQuadrotor(f"udpin:127.0.0.1:{port}").start()
+    seen = []
+
+    def camera(state):  # the rendered world at the reported pose
+        seen.append(state)
+        if len(seen) == pause_at:
+            sitl.pause_telemetry()
+        view = renderer(np.asarray(state.position), np.asarray(state.rotation))
+        return view.bgr, view.depth
+
+    link = Offboard(f"udpout:127.0.0.1:{port}", timeout=10.0)
+    try:
+        log = fly_offboard(link, servo, camera, duration=duration)
+    finally:
+        sitl.stop()
+        link.close()
+    return log, sitl
+
+
+def test_the_servo_flies_the_sitl_quadrotor_offboard(world):
+    log, sitl = _fly(world, 2.5)
+    assert sitl.armed and ov.robot.mavlink.MAV.MAV_CMD_DO_SET_MODE in sitl.commands
+    assert log.setpoints >= 40 and sitl.setpoints >= 40  # 20 Hz for 3 s
+    assert sum(t.replanned for t in log.ticks) >= 3 and log.events == []
+    x = [float(np.asarray(s.position)[0]) for _, s in log.states]
+    assert x[-1] - x[0] > 0.3  # toward the goal at (8, 2, 2)
+
+
+def test_stale_telemetry_holds_and_setpoints_go_on(world):
+    log, sitl = _fly(world, 1.5, pause_at=2)
+    assert [(e.previous, e.mode) for e in log.events][:1] == [("servo", "hold")]
+    assert log.setpoints >= 30 and sitl.setpoints >= 30  # streamed through the hold
+    assert len(log.ticks) <= 4  # no tick on a stale state (10 Hz would be 15)
