@@ -385,6 +385,39 @@ _REPLAY = (
 )
 
 
+_SITL = (
+    _opt(
+        "--url",
+        "where the vehicle listens (default udpin:127.0.0.1:14580)",
+        default="udpin:127.0.0.1:14580",
+    ),
+    _opt("--duration", "seconds to run (default: until Ctrl-C)", type=_positive_float),
+)
+
+_FLY = (
+    _opt("--mavlink", "the autopilot's link, e.g. udpout:127.0.0.1:14580", required=True),
+    _opt(
+        "--tf",
+        "final time [s] after the first frame (default 4.0)",
+        type=_positive_float,
+        default=4.0,
+    ),
+    _opt("--duration", "seconds of offboard flight (default 6)", type=_positive_float, default=6.0),
+    _opt(
+        "--timeout",
+        "seconds to wait for the autopilot (default 5)",
+        type=_positive_float,
+        default=5.0,
+    ),
+    _opt(
+        "--deadline",
+        "a re-plan that ends later than this after its frame is not flown [s] (default: "
+        "the re-plan period, 0.1; 'inf': never late)",
+        type=float,
+    ),
+)
+
+
 def _add(parser, options) -> argparse.ArgumentParser:
     """Add the ``options`` (a table of :func:`_opt`) to ``parser`` (or a group); returns it."""
     for flags, kwargs in options:
@@ -456,6 +489,9 @@ def build_parser() -> argparse.ArgumentParser:
             _RECORD, [parent(_BAG)])  # fmt: skip
     command("replay", "run the servo over a ROS 2 bag's frames; write its outputs to a new bag",
             _REPLAY, [parent(_BAG)])  # fmt: skip
+    command("sitl", "run the simulated quadrotor as a MAVLink vehicle (PX4-like offboard)", _SITL)
+    command("fly", "fly the servo offboard over MAVLink, the camera the rendered world at the "
+            "reported pose", _FLY)  # fmt: skip
     reg = command(
         "regenerate",
         "run again the commands of the result folders the repository commits (docs/...) "

@@ -45,7 +45,10 @@ from .planning.optimize import optimize_trajectory
 from .planning.research import tune_weights
 from .planning.solver import SolverStatus
 from .robot.bags import BagTopics, read_flight, replay_flight, write_flight
-from .robot.flights import rendered_flight, write_replay_recording
+from .robot.flights import rendered_flight, rendered_world, write_replay_recording
+from .robot.mavlink import Offboard, fly_offboard
+from .robot.servo import Servo
+from .robot.sitl import SitlQuadrotor
 from .runtime import enable_compilation_cache, limit_cpu_cores
 from .vehicles.quadrotor.weights import Weights
 from .world.render import render, scene_arrays
@@ -377,6 +380,41 @@ def replay(args: argparse.Namespace) -> int:
     return 0
 
 
+def sitl(args: argparse.Namespace) -> int:
+    """``ovs sitl``: the simulated quadrotor as a MAVLink vehicle (:mod:`ovs_jax.robot.sitl`)."""
+    vehicle = SitlQuadrotor(args.url)
+    print(f"SITL quadrotor on {args.url} (Ctrl-C stops it)", flush=True)
+    try:
+        vehicle.run(args.duration)
+    finally:
+        vehicle.conn.close()
+    return 0
+
+
+def fly(args: argparse.Namespace) -> int:
+    """``ovs fly``: the servo flown offboard over MAVLink
+    (:func:`~ovs_jax.robot.mavlink.fly_offboard`), its camera the default scene rendered
+    at the pose the autopilot reports, its goal the default scenario's."""
+    scenario, goal_view, camera = rendered_world()
+    servo = Servo(goal_view.bgr, scenario.camera, t_f=args.tf, deadline=args.deadline)
+    link = Offboard(args.mavlink, timeout=args.timeout)
+    try:
+        log = fly_offboard(link, servo, camera, duration=args.duration)
+    finally:
+        link.close()
+    for e in log.events:
+        print(
+            f"ovs: failsafe at {e.t:.2f} s: {e.previous} -> {e.mode} ({e.reason})", file=sys.stderr
+        )
+    flown = sum(t.replanned for t in log.ticks)
+    late = sum(bool(t.reason and t.reason.startswith("late")) for t in log.ticks)
+    print(
+        f"flew {len(log.ticks)} frames: {flown} re-plans flown, {late} too late for the "
+        f"deadline (--deadline); {log.setpoints} setpoints streamed"
+    )
+    return 0
+
+
 COMMANDS = {
     "demo": demo,
     "render": render_view,
@@ -385,6 +423,8 @@ COMMANDS = {
     "study": study,
     "record": record,
     "replay": replay,
+    "sitl": sitl,
+    "fly": fly,
     "regenerate": regenerate,
 }
 """The function of each ``ovs`` command."""

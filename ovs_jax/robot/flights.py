@@ -19,11 +19,27 @@ from ..world.scene import DEFAULT_SCENE, load_scene, packaged_scene_path
 from .bags import Flight, FlightFrame
 from .servo import sample_plan
 
-__all__ = ["rendered_flight", "write_replay_recording"]
+__all__ = ["rendered_flight", "rendered_world", "write_replay_recording"]
 
 
 class _Enough(Exception):
     """Ends a rendered trial after the frames asked for."""
+
+
+def rendered_world():
+    """The default scenario's world (docs/design.md §6) for a servo: ``(scenario, the
+    goal view (a :class:`~ovs_jax.world.render.Render`), camera(state) -> (image,
+    depth))``, the camera rendering the scene at a state's pose."""
+    scenario = Scenario.default()
+    renderer = Renderer(load_scene(packaged_scene_path(DEFAULT_SCENE)), scenario.camera)
+    goal = scenario.goal
+    goal_view = renderer(np.asarray(goal.position), np.asarray(yaw_rotation(float(goal.yaw))))
+
+    def camera(state):
+        view = renderer(np.asarray(state.position), np.asarray(state.rotation))
+        return view.bgr, view.depth
+
+    return scenario, goal_view, camera
 
 
 def rendered_flight(
