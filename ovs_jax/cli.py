@@ -415,6 +415,13 @@ _FLY = (
         "the re-plan period, 0.1; 'inf': never late)",
         type=float,
     ),
+    _opt(
+        "--on-loss",
+        "the failsafe's last stage: land (default) or autopilot (stop streaming: the "
+        "autopilot's own offboard-loss failsafe)",
+        choices=("land", "autopilot"),
+        default="land",
+    ),
 )
 
 

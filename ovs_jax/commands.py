@@ -399,7 +399,9 @@ def fly(args: argparse.Namespace) -> int:
     servo = Servo(goal_view.bgr, scenario.camera, t_f=args.tf, deadline=args.deadline)
     link = Offboard(args.mavlink, timeout=args.timeout)
     try:
-        log = fly_offboard(link, servo, camera, duration=args.duration)
+        log = fly_offboard(
+            link, servo, camera, duration=args.duration, failsafe={"loss": args.on_loss}
+        )
     finally:
         link.close()
     for e in log.events:

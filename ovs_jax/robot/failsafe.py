@@ -9,7 +9,9 @@ and picks the mode at every setpoint request:
   seen, at its heading;
 * ``"land"`` — no state for ``land_after`` (2 s), or no goal pose for
   ``goal_lost_after`` (default 3 s): descend from where it held at ``land_speed``
-  to the ground, then stay there.
+  to the ground, then stay there; with ``loss="autopilot"`` the mode is
+  ``"autopilot"`` instead and there is no setpoint (None): the offboard side stops
+  streaming and the autopilot's own offboard-loss failsafe takes over.
 
 A mode that has escalated does not fall back on its own (a pilot re-arms: :meth:`reset`);
 ``"hold"`` returns to ``"servo"`` once a state arrives again. There is always a
@@ -33,7 +35,7 @@ from .servo import Servo, ServoTick, Setpoint
 
 __all__ = ["MODES", "Failsafe", "FailsafeEvent"]
 
-MODES = ("servo", "hold", "land")
+MODES = ("servo", "hold", "land", "autopilot")
 """The failsafe's modes, in escalating order."""
 LOG = logging.getLogger("ovs_jax.failsafe")
 
@@ -62,6 +64,8 @@ class Failsafe:
         before landing (0.5 and 2; ``land_after > hold_after``).
       goal_lost_after: seconds without a goal pose before landing (3).
       land_speed: descent rate [m/s] (0.5); ``ground``: the altitude it lands at [m].
+      loss: what the last stage is: ``"land"`` (this failsafe lands) or
+        ``"autopilot"`` (hand over to the autopilot's own failsafe).
 
     Raises:
       ValueError: a time or speed that is not finite and > 0, or ``land_after <=
@@ -77,6 +81,7 @@ class Failsafe:
         goal_lost_after: float = 3.0,
         land_speed: float = 0.5,
         ground: float = 0.0,
+        loss: str = "land",
     ):
         if not isinstance(servo, Servo):
             raise TypeError(f"servo must be an ovs_jax.Servo, got {type(servo).__name__}")
@@ -95,6 +100,9 @@ class Failsafe:
         if not math.isfinite(ground):
             raise ValueError(f"ground must be a finite altitude [m], got {ground!r}")
         self.ground = float(ground)
+        if loss not in ("land", "autopilot"):
+            raise ValueError(f"loss must be 'land' or 'autopilot', got {loss!r}")
+        self.last_stage = loss
         self.reset()
 
     def reset(self) -> None:
@@ -129,22 +137,26 @@ class Failsafe:
         if tick.pose.ok:
             self._goal_t = float(t)
 
-    def setpoint(self, t: float) -> tuple[str, Setpoint]:
+    def setpoint(self, t: float) -> tuple[str, Setpoint | None]:
         """``(mode, setpoint)`` at time ``t`` [s], the mode updated first (module
-        docstring). Before any state: ``RuntimeError``."""
+        docstring; the setpoint is None only in ``"autopilot"``). Before any state:
+        ``RuntimeError``."""
         if self._state is None:
             raise RuntimeError("no state estimate yet: nothing to hold or servo from")
         t = float(t)
         stale = t - self._state_t
-        if self.mode != "land":
+        last = self.last_stage
+        if self.mode != last:
             if stale >= self.land_after:
-                self._change(t, "land", f"no state estimate for {stale:.2f} s")
+                self._change(t, last, f"no state estimate for {stale:.2f} s")
             elif t - self._goal_t >= self.goal_lost_after:
-                self._change(t, "land", f"no goal pose for {t - self._goal_t:.2f} s")
+                self._change(t, last, f"no goal pose for {t - self._goal_t:.2f} s")
             elif stale >= self.hold_after and self.mode == "servo":
                 self._change(t, "hold", f"no state estimate for {stale:.2f} s")
         if self.mode == "servo" and self.servo.plan is not None:
             return "servo", self.servo.setpoint(t)
+        if self.mode == "autopilot":
+            return "autopilot", None
         return self.mode, self._still(t)
 
     def _change(self, t: float, mode: str, reason: str) -> None:

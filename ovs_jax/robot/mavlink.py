@@ -251,6 +251,10 @@ def fly_offboard(
                     latest[0] = (new, link.state_time - t0)
                     guard.state(*latest[0])
                 _, sp = guard.setpoint(time.monotonic() - t0)
+            if sp is None:  # handed over to the autopilot's own failsafe: stop streaming
+                link.heartbeat()
+                stop.wait(1.0 / setpoint_rate)
+                continue
             link.send_setpoint(sp)
             sent[0] += 1
             if sent[0] % max(int(setpoint_rate), 1) == 0:

@@ -57,12 +57,22 @@ def test_a_lost_goal_lands(guard):
     assert mode == "land" and guard.events[-1].reason.startswith("no goal pose for 3.0")
 
 
+def test_the_last_stage_can_be_the_autopilots_own_failsafe(guard):
+    handover = Failsafe(guard.servo, loss="autopilot")
+    handover.state(_at(0.0, 0.0, 2.0), 0.0)
+    assert handover.setpoint(0.6)[0] == "hold"
+    assert handover.setpoint(2.1) == ("autopilot", None)  # no setpoint: the autopilot's turn
+    assert handover.events[-1].mode == "autopilot"
+
+
 def test_bad_failsafe_options_are_refused(guard):
     servo = guard.servo
     with pytest.raises(ValueError, match="hold_after"):
         Failsafe(servo, hold_after=-1.0)
     with pytest.raises(ValueError, match="must be after hold_after"):
         Failsafe(servo, hold_after=2.0, land_after=1.0)
+    with pytest.raises(ValueError, match="'land' or 'autopilot'"):
+        Failsafe(servo, loss="crash")
     with pytest.raises(TypeError, match="ovs_jax.Servo"):
         Failsafe("servo")
     car = ov.Servo(GOAL, CAMERA, t_f=4.0, vehicle=ov.Car(), warm_up=False)
