@@ -1,29 +1,26 @@
 """Constrained 4-DoF PnP: an upright goal pose (position + yaw) with RANSAC + Gauss–Newton.
 
-Frames. The current body's gravity-aligned frame G has the current body origin
-and heading, z up (docs/design.md §1). With the IMU's roll φ and pitch θ of the
-current body, ``R_GB = Ry(θ) Rx(φ)``. A 3D point measured in the current
-camera's optical frame is ``P_G = R_GB R_BC P_C``. The goal body is upright in
-G: position t, attitude ``Rz(ψ)``; the goal camera sees
+Frames. The current body's gravity-aligned frame G has the current body origin and heading, z
+up (docs/design.md §1). With the IMU's roll φ and pitch θ of the current body, ``R_GB = Ry(θ)
+Rx(φ)``. A 3D point measured in the current camera's optical frame is ``P_G = R_GB R_BC P_C``.
+The goal body is upright in G: position t, attitude ``Rz(ψ)``; the goal camera sees
 
     Q = R_BCᵀ Rz(ψ)ᵀ (P_G - t),   p = (fx Q_x/Q_z + cx, fy Q_y/Q_z + cy).
 
-Minimal solver (upright P2P). Let d_i = R_BC K⁻¹ (p_i, 1) be the goal-pixel
-bearing in the goal body frame. With ``x = (cos ψ, sin ψ, t', 1)``,
-``t' = Rz(ψ)ᵀ t``, ``Rz(ψ)ᵀ(P - t) = M(P) x`` is linear in x, and the collinearity
-``d_i × M(P_i) x = 0`` gives two independent linear equations per point. Two
-points give 4 equations; eliminating t' (3 unknowns) with the left null vector
-of its coefficient block leaves one linear equation in (cos ψ, sin ψ), a line
-meeting the unit circle in up to two headings: up to two poses per sample.
+Minimal solver (upright P2P). Let d_i = R_BC K⁻¹ (p_i, 1) be the goal-pixel bearing in the
+goal body frame. With ``x = (cos ψ, sin ψ, t', 1)``, ``t' = Rz(ψ)ᵀ t``, ``Rz(ψ)ᵀ(P - t) =
+M(P) x`` is linear in x, and the collinearity ``d_i × M(P_i) x = 0`` gives two independent
+linear equations per point. Two points give 4 equations; eliminating t' (3 unknowns) with
+the left null vector of its coefficient block leaves one linear equation in (cos ψ, sin ψ),
+a line meeting the unit circle in up to two headings: up to two poses per sample.
 
-RANSAC scores every hypothesis (``iterations`` samples × 2 roots, all at once,
-vectorized) with the MSAC cost ``Σ min(e², τ²)``, preemptively: all on 32
-random points, the best 32 on all points (the sample indices come from a
-counter-based integer hash of the seed, inside the solve). The best pose is
-refined by Gauss–Newton (exact Jacobian by hand) on the reprojection error of
-the points within the RANSAC threshold, then once more on those within
-``NOISE_GATE`` σ̂ (σ̂ from the median inlier error), which drops outliers that
-fell inside the threshold by chance. The heading is returned in (-π, π].
+RANSAC scores every hypothesis (``iterations`` samples × 2 roots, all at once, vectorized)
+with the MSAC cost ``Σ min(e², τ²)``, preemptively: all on 32 random points, the best 32 on
+all points (the sample indices come from a counter-based integer hash of the seed, inside
+the solve). The best pose is refined by Gauss–Newton (exact Jacobian by hand) on the
+reprojection error of the points within the RANSAC threshold, then once more on those within
+``NOISE_GATE`` σ̂ (σ̂ from the median inlier error), which drops outliers that fell inside
+the threshold by chance. The heading is returned in (-π, π].
 """
 
 from __future__ import annotations
@@ -41,7 +38,6 @@ from ..geometry.rotations import pitch_rotation, roll_rotation, yaw_rotation
 from ..validation import as_float_array, check_int, check_positive, default_float
 
 __all__ = [
-    "padded_sizes",
     "MIN_POINTS",
     "PnPResult",
     "PnPStatus",
@@ -50,6 +46,7 @@ __all__ = [
     "jacobian_rows",
     "linear_rows",
     "minimal_poses",
+    "padded_sizes",
     "project_goal_camera",
     "solve_pnp_4dof",
 ]
@@ -61,7 +58,6 @@ PREEMPTIVE_POINTS = 32
 """RANSAC scores every hypothesis on this many random points first ..."""
 PREEMPTIVE_KEEP = 32
 """... and only the best this many on all points (preemptive RANSAC)."""
-
 
 NOISE_GATE = 4.0
 """Final refinement keeps points within this many noise σ̂ (P(Rayleigh > 4σ) = 3e-4) ..."""
@@ -475,23 +471,16 @@ def _unpack(out, n: int) -> PnPResult:
 
 
 def _bucket(n: int) -> int:
-    """Pad sizes to a multiple of 64 (powers of two above 512) so that varying match
-    counts reuse a few compiled shapes."""
+    """Sizes padded to a multiple of 64 (powers of two above 512): a few compiled shapes."""
     if n > 512:
         return 1 << (n - 1).bit_length()
     return max(64, -(-n // 64) * 64)
 
 
 def padded_sizes(max_points: int) -> tuple[int, ...]:
-    """The padded sizes :func:`solve_pnp_4dof` compiles for up to ``max_points``
-    correspondences (one program each: what a caller warms up)."""
+    """The padded sizes (one program each) :func:`solve_pnp_4dof` compiles up to ``max_points``."""
     top = _bucket(max(int(max_points), 1))
-    sizes = [n for n in range(64, 513, 64) if n <= top]
-    n = 1024
-    while n <= top:
-        sizes.append(n)
-        n *= 2
-    return tuple(sizes)
+    return tuple(n for n in [*range(64, 513, 64), *(1 << k for k in range(10, 31))] if n <= top)
 
 
 def solve_pnp_4dof(
