@@ -332,13 +332,27 @@ def _topics(args: argparse.Namespace) -> BagTopics:
     )
 
 
-def record(args: argparse.Namespace) -> int:
-    """``ovs record``: a rendered trial of the default scenario as a ROS 2 bag
-    (:func:`~ovs_jax.robot.flights.rendered_flight`, :func:`~ovs_jax.robot.bags.write_flight`)."""
-    out = Path(args.out)
+def _new_bag(path) -> Path:
+    """A bag's output folder, checked before any work: new, in a writable folder."""
+    out = Path(path)
     if out.exists():
         raise ValueError(f"{out} exists: a bag is written only into a new folder")
     check_writable_folder(out.parent if str(out.parent) else Path("."))
+    return out
+
+
+def _print_failsafe(events) -> None:
+    """Each failsafe event, one line on stderr."""
+    for e in events:
+        print(
+            f"ovs: failsafe at {e.t:.2f} s: {e.previous} -> {e.mode} ({e.reason})", file=sys.stderr
+        )
+
+
+def record(args: argparse.Namespace) -> int:
+    """``ovs record``: a rendered trial of the default scenario as a ROS 2 bag
+    (:func:`~ovs_jax.robot.flights.rendered_flight`, :func:`~ovs_jax.robot.bags.write_flight`)."""
+    out = _new_bag(args.out)
     enable_compilation_cache()
     weights = Weights.pbvs() if args.method == "pbvs" else None
     flight, _ = rendered_flight(args.tf, weights=weights, seed=args.seed, max_frames=args.frames)
@@ -354,10 +368,7 @@ def record(args: argparse.Namespace) -> int:
 def replay(args: argparse.Namespace) -> int:
     """``ovs replay BAG``: the servo over a bag's frames, its goal poses, plans and
     setpoints written to a new bag (and a Rerun recording with ``--rerun``)."""
-    out = Path(args.out)
-    if out.exists():
-        raise ValueError(f"{out} exists: a bag is written only into a new folder")
-    check_writable_folder(out.parent if str(out.parent) else Path("."))
+    out = _new_bag(args.out)
     enable_compilation_cache()
     flight = read_flight(args.bag, topics=_topics(args))
     for line in flight.dropped:
@@ -365,18 +376,15 @@ def replay(args: argparse.Namespace) -> int:
     if not flight.frames:
         raise ValueError(f"{args.bag}: no frame with an image, its depth and a state")
     frames, ticks, events = replay_flight(flight, t_f=args.tf, deadline=math.inf)
-    for e in events:
-        print(
-            f"ovs: failsafe at {e.t:.2f} s: {e.previous} -> {e.mode} ({e.reason})", file=sys.stderr
-        )
+    _print_failsafe(events)
     write_flight(out, flight.camera, frames, goal_image=flight.goal_image, storage=args.storage,
                  events=events)  # fmt: skip
     if args.rerun:
         write_replay_recording(args.rerun, frames)
-    kept = [f"{f.t:.2f} s: {t.reason}" for f, t in zip(frames, ticks, strict=True) if t.reason]
-    for line in kept:
-        print(f"ovs: kept the plan at {line}", file=sys.stderr)
-    print(f"wrote {out}: {len(frames)} ticks, {len(frames) - len(kept)} re-plans flown")
+    for f, t in zip(frames, ticks, strict=True):
+        if t.reason:
+            print(f"ovs: kept the plan at {f.t:.2f} s: {t.reason}", file=sys.stderr)
+    print(f"wrote {out}: {len(frames)} ticks, {sum(t.replanned for t in ticks)} re-plans flown")
     return 0
 
 
@@ -404,10 +412,7 @@ def fly(args: argparse.Namespace) -> int:
         )
     finally:
         link.close()
-    for e in log.events:
-        print(
-            f"ovs: failsafe at {e.t:.2f} s: {e.previous} -> {e.mode} ({e.reason})", file=sys.stderr
-        )
+    _print_failsafe(log.events)
     flown = sum(t.replanned for t in log.ticks)
     late = sum(bool(t.reason and t.reason.startswith("late")) for t in log.ticks)
     print(

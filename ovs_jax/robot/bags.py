@@ -35,6 +35,7 @@ from rosbags.typesys import Stores, get_typestore
 from ..geometry.camera import Camera
 from ..geometry.rotations import yaw_rotation
 from ..simulation.rendered import pose_in_world
+from ..validation import check_positive
 from ..vehicles.state import State
 from .failsafe import Failsafe
 from .frames import quaternion_from_rotation, rotation_from_quaternion
@@ -491,8 +492,7 @@ def replay_flight(
             for a, b in zip(mine, theirs, strict=True)
         ):
             raise ValueError(f"the bag's CameraInfo {theirs} disagrees with the camera {mine}")
-    if not (math.isfinite(setpoint_rate) and setpoint_rate > 0):
-        raise ValueError(f"setpoint_rate must be finite and > 0 [Hz], got {setpoint_rate}")
+    check_positive(setpoint_rate, "setpoint_rate")
     servo = Servo(goal, camera or flight.camera, t_f=t_f, **servo_options)
     guard = Failsafe(servo, **(failsafe or {}))
     frames, ticks, previous = [], [], None

@@ -30,6 +30,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ..validation import check_positive
 from ..vehicles.state import State
 from .servo import Servo, ServoTick, Setpoint
 
@@ -47,12 +48,6 @@ class FailsafeEvent(NamedTuple):
     previous: str
     mode: str
     reason: str
-
-
-def _positive(x, name: str) -> float:
-    if not (isinstance(x, int | float) and math.isfinite(x) and x > 0):
-        raise ValueError(f"{name} must be a finite time or speed > 0, got {x!r}")
-    return float(x)
 
 
 class Failsafe:
@@ -91,10 +86,14 @@ class Failsafe:
                 f"{type(servo.vehicle).__name__}"
             )
         self.servo = servo
-        self.hold_after = _positive(hold_after, "hold_after")
-        self.land_after = _positive(land_after, "land_after")
-        self.goal_lost_after = _positive(goal_lost_after, "goal_lost_after")
-        self.land_speed = _positive(land_speed, "land_speed")
+        check_positive(hold_after, "hold_after")
+        self.hold_after = float(hold_after)
+        check_positive(land_after, "land_after")
+        self.land_after = float(land_after)
+        check_positive(goal_lost_after, "goal_lost_after")
+        self.goal_lost_after = float(goal_lost_after)
+        check_positive(land_speed, "land_speed")
+        self.land_speed = float(land_speed)
         if self.land_after <= self.hold_after:
             raise ValueError(f"land_after ({land_after}) must be after hold_after ({hold_after})")
         if not math.isfinite(ground):

@@ -13,7 +13,6 @@ from ..geometry.rotations import yaw_rotation
 from ..perception.landmarks import goal_landmarks
 from ..simulation.rendered import pose_in_world, run_rendered_trial
 from ..simulation.types import Scenario
-from ..vehicles.defaults import default_vehicle
 from ..world.render import Renderer
 from ..world.scene import DEFAULT_SCENE, load_scene, packaged_scene_path
 from .bags import Flight, FlightFrame
@@ -26,14 +25,20 @@ class _Enough(Exception):
     """Ends a rendered trial after the frames asked for."""
 
 
-def rendered_world():
-    """The default scenario's world (docs/design.md §6) for a servo: ``(scenario, the
-    goal view (a :class:`~ovs_jax.world.render.Render`), camera(state) -> (image,
-    depth))``, the camera rendering the scene at a state's pose."""
+def _default_world():
+    """The default scenario, its scene's renderer and the goal view."""
     scenario = Scenario.default()
     renderer = Renderer(load_scene(packaged_scene_path(DEFAULT_SCENE)), scenario.camera)
     goal = scenario.goal
     goal_view = renderer(np.asarray(goal.position), np.asarray(yaw_rotation(float(goal.yaw))))
+    return scenario, renderer, goal_view
+
+
+def rendered_world():
+    """The default scenario's world (docs/design.md §6) for a servo: ``(scenario, the
+    goal view (a :class:`~ovs_jax.world.render.Render`), camera(state) -> (image,
+    depth))``, the camera rendering the scene at a state's pose."""
+    scenario, renderer, goal_view = _default_world()
 
     def camera(state):
         view = renderer(np.asarray(state.position), np.asarray(state.rotation))
@@ -57,11 +62,8 @@ def rendered_flight(
     and flew (the goal pose, the plan flown from that frame and when it started, the
     setpoint at the frame). ``max_frames``: stop after that many frames (None: the
     whole trial). Returns ``(flight, the loop's ReplanEvents)``."""
-    scenario = Scenario.default()
-    renderer = Renderer(load_scene(packaged_scene_path(DEFAULT_SCENE)), scenario.camera)
-    goal = scenario.goal
-    goal_view = renderer(np.asarray(goal.position), np.asarray(yaw_rotation(float(goal.yaw))))
-    landmarks = goal_landmarks(goal_view.bgr, goal_view.depth, scenario.camera, goal)
+    scenario, renderer, goal_view = _default_world()
+    landmarks = goal_landmarks(goal_view.bgr, goal_view.depth, scenario.camera, scenario.goal)
     weights = scenario.vehicle.default_weights() if weights is None else weights
     events = []
 
@@ -77,7 +79,6 @@ def rendered_flight(
         )  # fmt: skip
     except _Enough:
         pass
-    vehicle = default_vehicle()
     frames, plan_time, last = [], None, None
     for e in events:
         view = renderer(np.asarray(e.state.position), np.asarray(e.state.rotation))
@@ -86,7 +87,7 @@ def rendered_flight(
             cp = np.asarray(e.plan.control_points)
             if last is None or not np.array_equal(cp, last):
                 plan_time, last = e.time, cp  # a new plan flies from this frame
-            setpoint = sample_plan(e.plan, plan_time, e.time, vehicle)
+            setpoint = sample_plan(e.plan, plan_time, e.time, scenario.vehicle)
         frames.append(
             FlightFrame(
                 e.time, e.image, view.depth, e.state, e.pose, e.plan,

@@ -16,7 +16,6 @@ from a thread at a fixed rate while the camera frames are processed.
 from __future__ import annotations
 
 import logging
-import math
 import threading
 import time
 from typing import NamedTuple
@@ -24,6 +23,7 @@ from typing import NamedTuple
 import numpy as np
 from pymavlink import mavutil
 
+from ..validation import check_positive
 from ..vehicles.state import State
 from .failsafe import Failsafe
 from .frames import (
@@ -80,8 +80,7 @@ class Offboard:
     """
 
     def __init__(self, url: str, *, timeout: float = 5.0, system: int = 1, component: int = 191):
-        if not (isinstance(timeout, int | float) and math.isfinite(timeout) and timeout > 0):
-            raise ValueError(f"timeout must be a finite time > 0 [s], got {timeout!r}")
+        check_positive(timeout, "timeout")
         self.url, self.timeout = url, float(timeout)
         try:
             self.conn = mavutil.mavlink_connection(

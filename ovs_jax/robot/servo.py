@@ -46,7 +46,7 @@ from ..simulation.loop import Frame, TrialScene
 from ..simulation.mpc import cast_leaves, plan_ok
 from ..simulation.options import MPCOptions, options_for_fidelity
 from ..simulation.rendered import measure_image, pack_frame
-from ..validation import default_float
+from ..validation import check_positive, default_float
 from ..vehicles.defaults import default_vehicle
 from ..vehicles.state import HoverGoal, State
 
@@ -172,8 +172,7 @@ class Servo:
         options = options_for_fidelity("rendered") if options is None else options
         if not isinstance(options, MPCOptions):
             raise TypeError(f"options must be an ovs_jax.MPCOptions, got {type(options).__name__}")
-        if not (isinstance(t_f, int | float) and math.isfinite(t_f) and t_f > 0):
-            raise ValueError(f"t_f must be a finite number > 0, got {t_f!r}")
+        check_positive(t_f, "t_f")
         if detector not in DETECTORS:
             raise ValueError(f"detector must be one of {DETECTORS}, got {detector!r}")
         deadline = options.replan_period if deadline is None else deadline
@@ -181,6 +180,7 @@ class Servo:
             raise ValueError(
                 f"deadline must be a time >= 0 [s] (inf: never late), got {deadline!r}"
             )
+        self.camera = camera  # what every image, the goal's included, is checked against
         if not isinstance(goal_image, ImageFeatures):
             self._check_image(goal_image, "goal_image")
             goal_image = describe_image(goal_image, detector=detector, max_features=max_features)
@@ -189,7 +189,7 @@ class Servo:
                 f"the goal image has {goal_image.descriptors.shape[0]} features, fewer than "
                 f"the {options.min_features} a goal pose needs (options.min_features)"
             )
-        self.camera, self.vehicle, self.options = camera, vehicle, options
+        self.vehicle, self.options = vehicle, options
         self.goal_features, self.t_f, self.deadline = goal_image, float(t_f), float(deadline)
         self.detector, self.max_features, self.seed = detector, max_features, int(seed)
         dtype = default_float()
@@ -209,7 +209,7 @@ class Servo:
     # -- inputs -----------------------------------------------------------------------
 
     def _check_image(self, image, name: str) -> None:
-        shape = (self.camera.height, self.camera.width) if hasattr(self, "camera") else None
+        shape = (self.camera.height, self.camera.width)
         a = np.asarray(image)
         if a.dtype != np.uint8 or a.ndim not in (2, 3) or (a.ndim == 3 and a.shape[2] != 3):
             raise ValueError(
@@ -218,7 +218,7 @@ class Servo:
             )
         if a.size == 0:
             raise ValueError(f"{name} is empty")
-        if shape is not None and a.shape[:2] != shape:
+        if a.shape[:2] != shape:
             raise ValueError(
                 f"{name} is {a.shape[1]}x{a.shape[0]}, the camera {shape[1]}x{shape[0]}"
             )

@@ -86,7 +86,6 @@ class SitlQuadrotor:
         self._paused = threading.Event()
         self._stop = threading.Event()
         self._thread = None
-        self._lock = threading.Lock()
         _track_and_step(self.state, self._hold, 1.0 / self.rate, self.vehicle)  # compile now
 
     # -- the vehicle ---------------------------------------------------------------------
@@ -164,8 +163,7 @@ class SitlQuadrotor:
             while (msg := self.conn.recv_match(blocking=False)) is not None:
                 peer = True
                 self._handle(msg, now)
-            with self._lock:
-                self.state = _track_and_step(self.state, self._reference(now), dt, self.vehicle)
+            self.state = _track_and_step(self.state, self._reference(now), dt, self.vehicle)
             boot_ms = int((now - start) * 1e3)
             if peer and now - last_beat >= 1.0:
                 mode = PX4_OFFBOARD << 16 if self.offboard else 0

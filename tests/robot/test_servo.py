@@ -131,3 +131,5 @@ def test_bad_input_is_one_line(servo, world):
         ov.Servo(np.zeros_like(goal_view.bgr), scenario.camera, t_f=4.0, warm_up=False)
     with pytest.raises(ValueError, match="t_f"):
         ov.Servo(goal_view.bgr, scenario.camera, t_f=-1.0, warm_up=False)
+    with pytest.raises(ValueError, match="goal_image is 640x100, the camera 640x480"):
+        ov.Servo(goal_view.bgr[:100], scenario.camera, t_f=4.0, warm_up=False)
