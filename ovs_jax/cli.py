@@ -350,13 +350,16 @@ _REGENERATE = (
 )
 
 
-_BAG = (
+_STORAGE = (
     _opt(
         "--storage",
         "rosbag2 storage (default sqlite3)",
         choices=("sqlite3", "mcap"),
         default="sqlite3",
     ),
+)
+
+_TOPICS = (
     _opt("--image-topic", "sensor_msgs/Image (rgb8, bgr8, mono8)", default="/camera/image"),
     _opt("--depth-topic", "sensor_msgs/Image (32FC1 m, 16UC1 mm)", default="/camera/depth"),
     _opt("--camera-info-topic", "sensor_msgs/CameraInfo", default="/camera/camera_info"),
@@ -370,6 +373,12 @@ _RECORD = (
     _opt("--method", "ovs or pbvs (default ovs)", choices=("ovs", "pbvs"), default="ovs"),
     _opt("--seed", "force-noise seed (default 0)", type=int, default=0),
     _opt("--frames", "stop after this many frames (default: the whole trial)", type=_positive),
+    _opt(
+        "--folder",
+        "write a frame folder (PNG images, .npy depths, camera.json, times.csv; what "
+        "ovs fly --camera reads) instead of a bag",
+        action="store_true",
+    ),
 )
 
 _REPLAY = (
@@ -396,6 +405,14 @@ _SITL = (
 
 _FLY = (
     _opt("--mavlink", "the autopilot's link, e.g. udpout:127.0.0.1:14580", required=True),
+    _opt(
+        "--camera",
+        "the camera: 'rendered' (default: the default scene rendered at the reported "
+        "pose), or a ROS 2 bag or frame folder played at its own rate (its goal image and "
+        "camera; it does not see the vehicle move)",
+        default="rendered",
+        metavar="SOURCE",
+    ),
     _opt(
         "--tf",
         "final time [s] after the first frame (default 4.0)",
@@ -493,12 +510,12 @@ def build_parser() -> argparse.ArgumentParser:
     )
     study.set_defaults(seeds=32, fidelity="ideal")
     command("record", "write a rendered trial as a ROS 2 bag (images, depth, odometry, plans)",
-            _RECORD, [parent(_BAG)])  # fmt: skip
+            _RECORD, [parent(_STORAGE), parent(_TOPICS)])  # fmt: skip
     command("replay", "run the servo over a ROS 2 bag's frames; write its outputs to a new bag",
-            _REPLAY, [parent(_BAG)])  # fmt: skip
+            _REPLAY, [parent(_STORAGE), parent(_TOPICS)])  # fmt: skip
     command("sitl", "run the simulated quadrotor as a MAVLink vehicle (PX4-like offboard)", _SITL)
     command("fly", "fly the servo offboard over MAVLink, the camera the rendered world at the "
-            "reported pose", _FLY)  # fmt: skip
+            "reported pose, a ROS 2 bag or a frame folder", _FLY, [parent(_TOPICS)])  # fmt: skip
     reg = command(
         "regenerate",
         "run again the commands of the result folders the repository commits (docs/...) "

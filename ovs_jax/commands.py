@@ -45,6 +45,7 @@ from .planning.optimize import optimize_trajectory
 from .planning.research import tune_weights
 from .planning.solver import SolverStatus
 from .robot.bags import BagTopics, read_flight, replay_flight, write_flight
+from .robot.cameras import RecordedCamera, write_frame_folder
 from .robot.flights import rendered_flight, rendered_world, write_replay_recording
 from .robot.mavlink import Offboard, fly_offboard
 from .robot.servo import Servo
@@ -353,13 +354,19 @@ def record(args: argparse.Namespace) -> int:
     """``ovs record``: a rendered trial of the default scenario as a ROS 2 bag
     (:func:`~ovs_jax.robot.flights.rendered_flight`, :func:`~ovs_jax.robot.bags.write_flight`)."""
     out = _new_bag(args.out)
+    if args.folder and (args.storage != "sqlite3" or _topics(args) != BagTopics()):
+        raise ValueError("--folder writes a frame folder: --storage and the topics do not apply")
     enable_compilation_cache()
     weights = Weights.pbvs() if args.method == "pbvs" else None
     flight, _ = rendered_flight(args.tf, weights=weights, seed=args.seed, max_frames=args.frames)
-    write_flight(out, flight.camera, flight.frames, goal_image=flight.goal_image,
-                 storage=args.storage, topics=_topics(args))  # fmt: skip
+    if args.folder:
+        write_frame_folder(out, flight.camera, flight.goal_image, flight.frames)
+    else:
+        write_flight(out, flight.camera, flight.frames, goal_image=flight.goal_image,
+                     storage=args.storage, topics=_topics(args))  # fmt: skip
+    kind = "frame folder" if args.folder else args.storage
     print(
-        f"wrote {out} ({args.storage}): {len(flight.frames)} frames of {args.method} "
+        f"wrote {out} ({kind}): {len(flight.frames)} frames of {args.method} "
         f"at t_f = {args.tf:g} s"
     )
     return 0
@@ -399,12 +406,33 @@ def sitl(args: argparse.Namespace) -> int:
     return 0
 
 
+def _fly_camera(args: argparse.Namespace):
+    """``ovs fly``'s camera source: ``(camera, goal image, camera(state) -> (image,
+    depth))``, checked before anything connects."""
+    if args.camera == "rendered":
+        if _topics(args) != BagTopics():
+            raise ValueError("the topics apply to a bag camera (--camera BAG), not the rendered one")
+        scenario, goal_view, camera = rendered_world()
+        return scenario.camera, goal_view.bgr, camera
+    source = Path(args.camera)
+    if not source.exists():
+        raise ValueError(f"--camera {source}: no such bag or frame folder")
+    if (source / "camera.json").exists():
+        if _topics(args) != BagTopics():
+            raise ValueError("the topics apply to a bag camera, not a frame folder")
+        recorded = RecordedCamera.from_folder(source)
+    else:
+        recorded = RecordedCamera.from_bag(source, topics=_topics(args))
+    return recorded.camera, recorded.goal_image, recorded
+
+
 def fly(args: argparse.Namespace) -> int:
     """``ovs fly``: the servo flown offboard over MAVLink
     (:func:`~ovs_jax.robot.mavlink.fly_offboard`), its camera the default scene rendered
-    at the pose the autopilot reports, its goal the default scenario's."""
-    scenario, goal_view, camera = rendered_world()
-    servo = Servo(goal_view.bgr, scenario.camera, t_f=args.tf, deadline=args.deadline)
+    at the pose the autopilot reports (its goal the default scenario's) or a recording
+    (:class:`~ovs_jax.robot.cameras.RecordedCamera`: a bag or a frame folder)."""
+    camera_model, goal_image, camera = _fly_camera(args)
+    servo = Servo(goal_image, camera_model, t_f=args.tf, deadline=args.deadline)
     link = Offboard(args.mavlink, timeout=args.timeout)
     try:
         log = fly_offboard(

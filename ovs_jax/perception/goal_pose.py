@@ -5,9 +5,11 @@ from __future__ import annotations
 import dataclasses
 import enum
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 
-from ..geometry.camera import Camera
+from ..geometry.camera import Camera, body_to_camera_rotation
 from ..validation import check_int, check_positive
 from .features import ImageFeatures, backproject_depth, match_features, to_gray_uint8
 from .pnp import MIN_POINTS, PnPStatus, gravity_from_body, solve_pnp_4dof
@@ -87,6 +89,19 @@ class GoalPose:
             0,
             float("nan"),
         )
+
+
+_gravity_from_body = jax.jit(gravity_from_body)
+_body_to_camera = jax.jit(body_to_camera_rotation)
+
+
+def host_rotations(roll, pitch, camera: Camera):
+    """``(R_GB, R_BC)``, host ``(3, 3)`` arrays: the body attitude without its heading,
+    ``Ry(pitch) Rx(roll)`` (:func:`~ovs_jax.perception.pnp.gravity_from_body`), and the
+    camera mount ``R_BC`` (:func:`~ovs_jax.geometry.camera.body_to_camera_rotation`),
+    each one compiled call (the same XLA kernels, so the same bits, as the eager
+    functions, without their dozen op-by-op dispatches per call)."""
+    return np.asarray(_gravity_from_body(roll, pitch)), np.asarray(_body_to_camera(camera.pitch))
 
 
 def estimate_goal_pose(
@@ -188,7 +203,8 @@ def estimate_goal_pose(
     if status != PnPStatus.OK or k < min_inliers:
         out = GoalPose.failure(GoalPoseStatus.TOO_FEW_INLIERS, m, nv)
         return dataclasses.replace(out, num_inliers=k)
-    r_g_c = np.asarray(gravity_from_body(roll, pitch) @ camera.body_to_camera)
+    r_gb, r_bc = host_rotations(roll, pitch, camera)
+    r_g_c = np.asarray(jnp.matmul(r_gb, r_bc))
     pts_g = pts_c[inl] @ r_g_c.T
     return GoalPose(
         GoalPoseStatus.OK,

@@ -2,11 +2,13 @@
 in, setpoints out, the simulator's loop with the vehicle in place of its flight),
 a failsafe around it (:mod:`.failsafe`: hold, then land), recorded flights as ROS 2
 bags (:mod:`.bags`; :mod:`.flights`: a rendered trial as a
-flight, a replay's Rerun recording) and
+flight, a replay's Rerun recording), camera sources for a flown servo (:mod:`.cameras`:
+a bag or a frame folder played at its own rate) and
 the conventions of autopilots and robot data next to this project's (:mod:`.frames`:
 ENU↔NED world frames, FLU↔FRD body frames, in one place)."""
 
 from . import bags as bags
+from . import cameras as cameras
 from . import failsafe as failsafe
 from . import flights as flights
 from . import frames as frames
@@ -31,6 +33,7 @@ __all__ = [
     "Setpoint",
     "attitude_from_ned_frd",
     "bags",
+    "cameras",
     "failsafe",
     "flights",
     "attitude_to_ned_frd",

@@ -25,6 +25,7 @@ from pymavlink import mavutil
 
 from ..validation import check_positive
 from ..vehicles.state import State
+from .cameras import CameraEnded
 from .failsafe import Failsafe
 from .frames import (
     attitude_from_ned_frd,
@@ -218,7 +219,8 @@ def fly_offboard(
     """Fly ``servo`` through ``link`` for ``duration`` seconds: connect, stream hold
     setpoints for half a second, arm and switch to offboard, then every
     ``1 / frame_rate`` s read the state, take ``camera(state) -> (image, depth)`` and
-    tick the servo (inside a :class:`~ovs_jax.robot.failsafe.Failsafe` with options
+    tick the servo (a camera that raises :class:`~ovs_jax.robot.cameras.CameraEnded`,
+    a recording run out, ends the flight early) (inside a :class:`~ovs_jax.robot.failsafe.Failsafe` with options
     ``failsafe``); a thread streams the failsafe's setpoint every ``1 /
     setpoint_rate`` s throughout, whatever the ticks take (setpoints never stop while
     connected). Times are seconds since the first state.
@@ -278,7 +280,10 @@ def fly_offboard(
                 time.sleep(max(1.0 / frame_rate - (time.monotonic() - frame_start), 0.0))
                 continue
             states.append((ts, state))
-            image, depth = camera(state)
+            try:
+                image, depth = camera(state)
+            except CameraEnded:  # a recording ran out: the flight ends
+                break
             t = time.monotonic() - t0
             tick = servo.tick(image, depth, state, t)  # outside the lock: setpoints go on
             with lock:

@@ -24,9 +24,8 @@ from ..compilation import jit
 from ..geometry.camera import Camera
 from ..geometry.rotations import yaw_rotation
 from ..perception.features import ImageFeatures, describe_image
-from ..perception.goal_pose import GoalPose, GoalPoseStatus, estimate_goal_pose
+from ..perception.goal_pose import GoalPose, GoalPoseStatus, estimate_goal_pose, host_rotations
 from ..perception.landmarks import Landmarks
-from ..perception.pnp import gravity_from_body
 from ..planning.moving_goal import rigid_motion
 from ..planning.problem import Features
 from ..validation import check_positive
@@ -52,10 +51,13 @@ __all__ = [
 ]
 
 
+_yaw_rotation = jax.jit(yaw_rotation)  # host calls: one dispatch, the eager bits
+
+
 def yaw_roll_pitch(r: np.ndarray):
     """Heading, roll and pitch of ``R_WB = Rz(ψ) Ry(θ) Rx(φ)`` ``(3, 3)`` (host floats)."""
     yaw = math.atan2(r[1, 0], r[0, 0])
-    r_gb = np.asarray(yaw_rotation(-yaw)) @ r
+    r_gb = np.asarray(_yaw_rotation(-yaw)) @ r
     pitch = math.asin(float(np.clip(-r_gb[2, 0], -1.0, 1.0)))
     roll = math.atan2(r_gb[2, 1], r_gb[2, 2])
     return yaw, roll, pitch
@@ -167,7 +169,7 @@ def pose_in_world(pose, state: State):
     (K, 3), goal pixels (K, 2))``."""
     p = np.asarray(state.position)
     yaw = yaw_roll_pitch(np.asarray(state.rotation))[0]
-    rot_g = np.asarray(yaw_rotation(yaw))
+    rot_g = np.asarray(_yaw_rotation(yaw))
     return (
         p + rot_g @ pose.position,
         yaw + pose.yaw,
@@ -208,7 +210,8 @@ def pack_frame(pose, error, seen, state: State, camera: Camera, capacity: int, r
         )
         n = pix.shape[0]
         _, roll, pitch = yaw_roll_pitch(np.asarray(state.rotation))
-        r_gc = np.asarray(gravity_from_body(roll, pitch)) @ np.asarray(camera.body_to_camera)
+        r_gb, r_bc = host_rotations(roll, pitch, camera)
+        r_gc = r_gb @ r_bc
         depth = (pts_g @ r_gc)[:, 2]
     else:  # no goal pose: the controller keeps its plan (every slot masked)
         goal_p, goal_yaw = np.asarray(state.position, float), 0.0
