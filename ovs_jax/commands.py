@@ -366,8 +366,7 @@ def record(args: argparse.Namespace) -> int:
                      storage=args.storage, topics=_topics(args))  # fmt: skip
     kind = "frame folder" if args.folder else args.storage
     print(
-        f"wrote {out} ({kind}): {len(flight.frames)} frames of {args.method} "
-        f"at t_f = {args.tf:g} s"
+        f"wrote {out} ({kind}): {len(flight.frames)} frames of {args.method} at t_f = {args.tf:g} s"
     )
     return 0
 
@@ -411,7 +410,7 @@ def _fly_camera(args: argparse.Namespace):
     depth))``, checked before anything connects."""
     if args.camera == "rendered":
         if _topics(args) != BagTopics():
-            raise ValueError("the topics apply to a bag camera (--camera BAG), not the rendered one")
+            raise ValueError("the topics apply to a bag camera (--camera BAG), not the rendered")
         scenario, goal_view, camera = rendered_world()
         return scenario.camera, goal_view.bgr, camera
     source = Path(args.camera)

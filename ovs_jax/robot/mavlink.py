@@ -219,11 +219,11 @@ def fly_offboard(
     """Fly ``servo`` through ``link`` for ``duration`` seconds: connect, stream hold
     setpoints for half a second, arm and switch to offboard, then every
     ``1 / frame_rate`` s read the state, take ``camera(state) -> (image, depth)`` and
-    tick the servo (a camera that raises :class:`~ovs_jax.robot.cameras.CameraEnded`,
-    a recording run out, ends the flight early) (inside a :class:`~ovs_jax.robot.failsafe.Failsafe` with options
-    ``failsafe``); a thread streams the failsafe's setpoint every ``1 /
-    setpoint_rate`` s throughout, whatever the ticks take (setpoints never stop while
-    connected). Times are seconds since the first state.
+    tick the servo inside a :class:`~ovs_jax.robot.failsafe.Failsafe` with options
+    ``failsafe`` (a camera that raises :class:`~ovs_jax.robot.cameras.CameraEnded`,
+    a recording run out, ends the flight early); a thread streams the failsafe's
+    setpoint every ``1 / setpoint_rate`` s throughout, whatever the ticks take
+    (setpoints never stop while connected). Times are seconds since the first state.
 
     Raises:
       TimeoutError: no heartbeat, no state or no acknowledgement within the link's
