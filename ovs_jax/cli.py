@@ -39,12 +39,9 @@ def _word_or_count(word: str, count: str = "a count"):
     return parse
 
 
-_devices = _word_or_count("all")
-"""``--devices``: 'all' or a positive count."""
-_workers = _word_or_count("auto")
-"""``--workers``: 'auto' or a count ≥ 1."""
-_iterations = _word_or_count("converge", "an integer")
-"""``--iterations``: 'converge' or a real-time iteration budget ≥ 1."""
+_devices = _word_or_count("all")  # --devices: 'all' or a positive count
+_workers = _word_or_count("auto")  # --workers: 'auto' or a count >= 1
+_iterations = _word_or_count("converge", "an integer")  # a real-time iteration budget
 _iterations.__name__ = "'converge' or K >= 1"
 
 
@@ -75,24 +72,23 @@ def _vehicle(text: str) -> str:
     return text
 
 
-def _non_negative_float(text: str) -> float:
-    try:
-        x = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"must be a number, got {text!r}") from None
-    if not (math.isfinite(x) and x >= 0):
-        raise argparse.ArgumentTypeError(f"must be finite and >= 0, got {text}")
-    return x
+def _float_above(zero_allowed: bool):
+    """An argument type: a finite number > 0 (or >= 0 when ``zero_allowed``)."""
+    sign = ">=" if zero_allowed else ">"
+
+    def parse(text: str) -> float:
+        try:
+            x = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"must be a number, got {text!r}") from None
+        if not (math.isfinite(x) and (x > 0 or (zero_allowed and x == 0))):
+            raise argparse.ArgumentTypeError(f"must be finite and {sign} 0, got {text}")
+        return x
+
+    return parse
 
 
-def _positive_float(text: str) -> float:
-    try:
-        x = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"must be a number, got {text!r}") from None
-    if not (math.isfinite(x) and x > 0):
-        raise argparse.ArgumentTypeError(f"must be finite and > 0, got {text}")
-    return x
+_non_negative_float, _positive_float = _float_above(True), _float_above(False)
 
 
 class _Parser(argparse.ArgumentParser):
@@ -373,23 +369,16 @@ _RECORD = (
     _opt("--method", "ovs or pbvs (default ovs)", choices=("ovs", "pbvs"), default="ovs"),
     _opt("--seed", "force-noise seed (default 0)", type=int, default=0),
     _opt("--frames", "stop after this many frames (default: the whole trial)", type=_positive),
-    _opt(
-        "--folder",
-        "write a frame folder (PNG images, .npy depths, camera.json, times.csv; what "
-        "ovs fly --camera reads) instead of a bag",
-        action="store_true",
-    ),
+    _opt("--folder", "write a frame folder (read by fly --camera)", action="store_true"),
 )
+
+_TF_AFTER_FIRST = _opt("--tf", "final time [s] after the first frame (default 4.0)",
+                       type=_positive_float, default=4.0)  # fmt: skip
 
 _REPLAY = (
     _opt("bag", "the ROS 2 bag to replay (a folder)"),
     _opt("--out", "the new bag of the servo's outputs (default replay.bag)", default="replay.bag"),
-    _opt(
-        "--tf",
-        "final time [s] after the first frame (default 4.0)",
-        type=_positive_float,
-        default=4.0,
-    ),
+    _TF_AFTER_FIRST,
     _opt("--rerun", "also write a Rerun recording (.rrd) of the replay", metavar="RRD"),
 )
 
@@ -399,7 +388,7 @@ _SITL = (
         "--url",
         "where the vehicle listens (default udpin:127.0.0.1:14580)",
         default="udpin:127.0.0.1:14580",
-    ),
+    ),  # fmt: skip
     _opt("--duration", "seconds to run (default: until Ctrl-C)", type=_positive_float),
 )
 
@@ -413,19 +402,14 @@ _FLY = (
         default="rendered",
         metavar="SOURCE",
     ),
-    _opt(
-        "--tf",
-        "final time [s] after the first frame (default 4.0)",
-        type=_positive_float,
-        default=4.0,
-    ),
+    _TF_AFTER_FIRST,
     _opt("--duration", "seconds of offboard flight (default 6)", type=_positive_float, default=6.0),
     _opt(
         "--timeout",
         "seconds to wait for the autopilot (default 5)",
         type=_positive_float,
         default=5.0,
-    ),
+    ),  # fmt: skip
     _opt(
         "--deadline",
         "a re-plan that ends later than this after its frame is not flown [s] (default: "
@@ -532,11 +516,11 @@ def main(argv: list[str] | None = None) -> int:
     Returns the exit status: 0 on success, 1 when trials raised (each error's line on
     stderr, ``ovs: trial failed: ...``; the trials that ran are written), 2 on bad
     input (one ``ovs: error: ...`` line on stderr; ``--debug`` shows the traceback
-    instead), 130 after Ctrl-C (SIGINT; finished sweep trials are on disk,
-    ``--resume`` continues).
+    instead), 130 after Ctrl-C (SIGINT; a sweep's finished trials stay, ``--resume``).
     """
     args = build_parser().parse_args(argv)
-    note = "interrupted (finished sweep trials are on disk; --resume continues)"
+    resumable = args.command in ("sweep", "study")
+    note = "interrupted" + (" (finished trials are on disk; --resume continues)" * resumable)
     with interrupt_exits(130, note):
         # The library loads here, after the interrupt handling is in place (a Ctrl-C
         # while JAX imports would otherwise be lost in one of its callbacks).

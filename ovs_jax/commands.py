@@ -402,6 +402,13 @@ def sitl(args: argparse.Namespace) -> int:
         vehicle.run(args.duration)
     finally:
         vehicle.conn.close()
+        s = vehicle.state
+        print(
+            f"stopped at position {np.round(np.asarray(s.position), 3).tolist()} m, speed "
+            f"{float(np.linalg.norm(np.asarray(s.velocity))):.3f} m/s; {vehicle.setpoints} "
+            f"setpoints received, the longest gap {vehicle.max_setpoint_gap * 1e3:.0f} ms",
+            flush=True,
+        )
     return 0
 
 

@@ -29,6 +29,7 @@ import cv2
 import numpy as np
 
 from ..geometry.camera import Camera
+from .bags import read_flight
 
 __all__ = ["CameraEnded", "RecordedCamera", "write_frame_folder"]
 
@@ -115,8 +116,6 @@ class RecordedCamera:
           ValueError: as :func:`~ovs_jax.robot.bags.read_flight`; no goal image or no
             paired frame in the bag.
         """
-        from .bags import read_flight
-
         flight = read_flight(path, topics=topics)
         if flight.goal_image is None:
             raise ValueError(f"{path}: no goal image (the goal-image topic is empty)")

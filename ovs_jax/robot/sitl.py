@@ -80,6 +80,7 @@ class SitlQuadrotor:
         self.offboard_timeout = float(offboard_timeout)
         self.armed = self.offboard = False
         self.setpoints = 0
+        self.max_setpoint_gap = 0.0  # the longest time between two setpoints received [s]
         self.commands: list = []
         self._target = None  # (time, ref_flat (5, 4))
         self._hold = self._hold_reference()
@@ -117,6 +118,8 @@ class SitlQuadrotor:
             ref[1, :3] = np.asarray(enu_to_ned(np.array([msg.vx, msg.vy, msg.vz])))
             ref[2, :3] = np.asarray(enu_to_ned(np.array([msg.afx, msg.afy, msg.afz])))
             ref[0, 3] = float(yaw_from_ned(msg.yaw))
+            if self._target is not None:
+                self.max_setpoint_gap = max(self.max_setpoint_gap, now - self._target[0])
             self._target = (now, jnp.asarray(ref))
             self.setpoints += 1
         elif kind == "COMMAND_LONG":

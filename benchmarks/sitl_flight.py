@@ -1,0 +1,71 @@
+"""The loopback flight: ``ovs_jax.Servo`` flown offboard over MAVLink (UDP on
+localhost) against the project's SITL quadrotor (its tracking controller at 100 Hz),
+the camera the default scene rendered at the reported pose, the default scenario's
+goal (8, 2, 2) m, OVS at t_f = 4 s, no deadline; the SITL in a thread of this
+process. Per detector: where the vehicle is at the end against the sweep's stop rule
+(within 0.1 m of the goal, slower than 0.1 m/s), how high it went, the re-plans
+flown, the longest gap between setpoints the vehicle received, failsafe events. ::
+
+    python benchmarks/sitl_flight.py [--duration 7] [--write]
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import socket
+
+import jax
+import numpy as np
+from report import report
+
+jax.config.update("jax_enable_x64", True)
+
+import ovs_jax as ov  # noqa: E402
+from ovs_jax.robot.flights import rendered_world  # noqa: E402
+from ovs_jax.robot.mavlink import Offboard, fly_offboard  # noqa: E402
+from ovs_jax.robot.sitl import SitlQuadrotor  # noqa: E402
+
+
+def _free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--duration", type=float, default=7.0)
+    args = parser.parse_args()
+    scenario, goal_view, camera = rendered_world()
+    goal = np.asarray(scenario.goal.position)
+    print(f"{args.duration:g} s offboard, OVS t_f = 4 s, goal {goal.tolist()} m:")
+    print("detector | final distance [m] | final speed [m/s] | highest z [m] | lowest z [m] "
+          "| ticks | re-plans flown | ticks without a goal pose | longest setpoint gap [ms] "
+          "| failsafe events")  # fmt: skip
+    for detector in ("sift", "orb"):
+        servo = ov.Servo(goal_view.bgr, scenario.camera, t_f=4.0, deadline=math.inf,
+                         detector=detector)  # fmt: skip
+        port = _free_port()
+        sitl = SitlQuadrotor(f"udpin:127.0.0.1:{port}").start()
+        link = Offboard(f"udpout:127.0.0.1:{port}", timeout=10.0)
+        try:
+            log = fly_offboard(link, servo, camera, duration=args.duration)
+        finally:
+            sitl.stop()
+            link.close()
+        z = [float(np.asarray(s.position)[2]) for _, s in log.states]
+        final = np.asarray(sitl.state.position)
+        events = "; ".join(f"{e.mode} at {e.t:.1f} s" for e in log.events) or "none"
+        print(
+            f"{detector} | {np.linalg.norm(final - goal):.2f} | "
+            f"{np.linalg.norm(np.asarray(sitl.state.velocity)):.2f} | {max(z):.2f} | "
+            f"{min(z):.2f} | {len(log.ticks)} | {sum(t.replanned for t in log.ticks)} | "
+            f"{sum(not t.pose.ok for t in log.ticks)} | {sitl.max_setpoint_gap * 1e3:.0f} | "
+            f"{events}"
+        )
+
+
+if __name__ == "__main__":
+    with report("sitl_flight"):
+        main()
