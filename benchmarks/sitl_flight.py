@@ -2,7 +2,9 @@
 localhost) against the project's SITL quadrotor (its tracking controller at 100 Hz),
 the camera the default scene rendered at the reported pose, the default scenario's
 goal (8, 2, 2) m, OVS at t_f = 4 s, no deadline; the SITL in a thread of this
-process. Per detector: where the vehicle is at the end against the sweep's stop rule
+process. Re-plans start from the flown plan's state (``replan_from="reference"``,
+what ``ovs fly`` does) or from the estimate (``"state"``, the simulator's rule).
+Per flight: where the vehicle is at the end against the sweep's stop rule
 (within 0.1 m of the goal, slower than 0.1 m/s), how high it went, the re-plans
 flown, the longest gap between setpoints the vehicle received, failsafe events. ::
 
@@ -36,34 +38,43 @@ def _free_port() -> int:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--duration", type=float, default=7.0)
+    parser.add_argument("--repeats", type=int, default=3, help="flights per configuration")
     args = parser.parse_args()
     scenario, goal_view, camera = rendered_world()
     goal = np.asarray(scenario.goal.position)
     print(f"{args.duration:g} s offboard, OVS t_f = 4 s, goal {goal.tolist()} m:")
-    print("detector | final distance [m] | final speed [m/s] | highest z [m] | lowest z [m] "
-          "| ticks | re-plans flown | ticks without a goal pose | longest setpoint gap [ms] "
-          "| failsafe events")  # fmt: skip
-    for detector in ("sift", "orb"):
+    print("detector | re-plans from | final distance [m] | final speed [m/s] | highest z [m] "
+          "| lowest z [m] | ticks | re-plans flown | ticks without a goal pose "
+          "| longest setpoint gap [ms] | failsafe events")  # fmt: skip
+    reached = {}
+    for detector, replan_from in (("sift", "reference"), ("orb", "reference"), ("orb", "state")):
         servo = ov.Servo(goal_view.bgr, scenario.camera, t_f=4.0, deadline=math.inf,
-                         detector=detector)  # fmt: skip
-        port = _free_port()
-        sitl = SitlQuadrotor(f"udpin:127.0.0.1:{port}").start()
-        link = Offboard(f"udpout:127.0.0.1:{port}", timeout=10.0)
-        try:
-            log = fly_offboard(link, servo, camera, duration=args.duration)
-        finally:
-            sitl.stop()
-            link.close()
-        z = [float(np.asarray(s.position)[2]) for _, s in log.states]
-        final = np.asarray(sitl.state.position)
-        events = "; ".join(f"{e.mode} at {e.t:.1f} s" for e in log.events) or "none"
-        print(
-            f"{detector} | {np.linalg.norm(final - goal):.2f} | "
-            f"{np.linalg.norm(np.asarray(sitl.state.velocity)):.2f} | {max(z):.2f} | "
-            f"{min(z):.2f} | {len(log.ticks)} | {sum(t.replanned for t in log.ticks)} | "
-            f"{sum(not t.pose.ok for t in log.ticks)} | {sitl.max_setpoint_gap * 1e3:.0f} | "
-            f"{events}"
-        )
+                         detector=detector, replan_from=replan_from)  # fmt: skip
+        for _ in range(args.repeats):
+            servo.reset()
+            port = _free_port()
+            sitl = SitlQuadrotor(f"udpin:127.0.0.1:{port}").start()
+            link = Offboard(f"udpout:127.0.0.1:{port}", timeout=10.0)
+            try:
+                log = fly_offboard(link, servo, camera, duration=args.duration)
+            finally:
+                sitl.stop()
+                link.close()
+            z = [float(np.asarray(s.position)[2]) for _, s in log.states]
+            final = np.asarray(sitl.state.position)
+            distance = float(np.linalg.norm(final - goal))
+            speed = float(np.linalg.norm(np.asarray(sitl.state.velocity)))
+            ok = distance < 0.1 and speed < 0.1 and sitl.max_setpoint_gap < 0.1
+            reached.setdefault((detector, replan_from), []).append(ok)
+            events = "; ".join(f"{e.mode} at {e.t:.1f} s" for e in log.events) or "none"
+            print(
+                f"{detector} | {replan_from} | {distance:.2f} | {speed:.2f} | {max(z):.2f} | "
+                f"{min(z):.2f} | {len(log.ticks)} | {sum(t.replanned for t in log.ticks)} | "
+                f"{sum(not t.pose.ok for t in log.ticks)} | "
+                f"{sitl.max_setpoint_gap * 1e3:.0f} | {events}"
+            )
+    counts = ", ".join(f"{d} from the {r}: {sum(v)} of {len(v)}" for (d, r), v in reached.items())
+    print(f"at the goal (within 0.1 m, slower than 0.1 m/s), no setpoint gap over 100 ms: {counts}")
 
 
 if __name__ == "__main__":

@@ -10,85 +10,24 @@ from __future__ import annotations
 
 import argparse
 import importlib.metadata
-import math
 import sys
 
+from .cli_args import (
+    at_least,
+    choice,
+    devices,
+    iterations,
+    non_negative_float,
+    opt,
+    positive,
+    positive_float,
+    vehicle_spec,
+    workers,
+)
 from .experiments.committed import RESULT_SETS
 from .runtime import interrupt_exits
 
 __all__ = ["build_parser", "main"]
-
-
-def _word_or_count(word: str, count: str = "a count"):
-    """An argument type: the keyword ``word`` (returned as is) or an integer ≥ 1."""
-
-    def parse(text: str):
-        if text == word:
-            return text
-        try:
-            n = int(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(
-                f"must be {word!r} or {count} >= 1, got {text!r}"
-            ) from None
-        if n < 1:
-            raise argparse.ArgumentTypeError(f"must be {word!r} or {count} >= 1, got {n}")
-        return n
-
-    parse.__name__ = f"{word!r} or {count} >= 1"
-    return parse
-
-
-_devices = _word_or_count("all")  # --devices: 'all' or a positive count
-_workers = _word_or_count("auto")  # --workers: 'auto' or a count >= 1
-_iterations = _word_or_count("converge", "an integer")  # a real-time iteration budget
-_iterations.__name__ = "'converge' or K >= 1"
-
-
-def _at_least(minimum: int):
-    def parse(text: str) -> int:
-        try:
-            n = int(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"must be an integer, got {text!r}") from None
-        if n < minimum:
-            raise argparse.ArgumentTypeError(f"must be >= {minimum}, got {n}")
-        return n
-
-    parse.__name__ = f"integer >= {minimum}"
-    return parse
-
-
-def _vehicle(text: str) -> str:
-    """``--vehicle``: 'quadrotor', 'car' or 'package.module:ClassName' (checked here for
-    its form; the module is imported when the command runs)."""
-    if text in ("quadrotor", "car"):
-        return text
-    module, sep, name = text.partition(":")
-    if not sep or not module or not name.isidentifier():
-        raise argparse.ArgumentTypeError(
-            f"must be 'quadrotor', 'car' or 'package.module:ClassName', got {text!r}"
-        )
-    return text
-
-
-def _float_above(zero_allowed: bool):
-    """An argument type: a finite number > 0 (or >= 0 when ``zero_allowed``)."""
-    sign = ">=" if zero_allowed else ">"
-
-    def parse(text: str) -> float:
-        try:
-            x = float(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"must be a number, got {text!r}") from None
-        if not (math.isfinite(x) and (x > 0 or (zero_allowed and x == 0))):
-            raise argparse.ArgumentTypeError(f"must be finite and {sign} 0, got {text}")
-        return x
-
-    return parse
-
-
-_non_negative_float, _positive_float = _float_above(True), _float_above(False)
 
 
 class _Parser(argparse.ArgumentParser):
@@ -98,88 +37,80 @@ class _Parser(argparse.ArgumentParser):
         self.exit(2, f"ovs: error: {message} (see '{self.prog} --help')\n")
 
 
-_positive = _at_least(1)
 _METHODS = ("ovs", "pbvs", "pbvs-fov", "ibvs")
 
 
-def _opt(flags, help: str, **kwargs) -> tuple:
-    """One option of a table below: ``(flags, add_argument keyword arguments)``."""
-    return ((flags,) if isinstance(flags, str) else tuple(flags)), {**kwargs, "help": help}
-
-
 _EXPERIMENT = (
-    _opt(
+    opt(
         "--vehicle",
         "quadrotor (the paper's scenario), car (the street scene) or "
         "package.module:ClassName: your own flat vehicle and its sweep_scenario() "
         "(docs/vehicles.md)",
-        type=_vehicle,
+        type=vehicle_spec,
         default="quadrotor",
     ),
-    _opt(
+    opt(
         "--fidelity",
         "rendered: images, OpenCV features, RANSAC PnP; ideal: ground-truth landmark "
         "projections in jitted batches (default: sweep rendered, study ideal)",
         choices=("rendered", "ideal"),
     ),
-    _opt(
+    opt(
         "--tf",
         "final times [s] (default the vehicle's: 4.0 3.8 3.6 3.4 3.2 3.0 2.8; track: 6.0 "
         "5.0 4.0 3.5; car: 8.0 7.0 6.0 5.0 4.0 3.5 3.0)",
-        type=_positive_float,
+        type=positive_float,
         nargs="+",
     ),
-    _opt(
+    opt(
         "--methods",
         "methods to fly (sweep: ovs pbvs; study: ovs pbvs ibvs, tradeoff: ovs; ibvs flies "
         "the quadrotor in mpc mode)",
         nargs="+",
         choices=_METHODS,
     ),
-    _opt("--seeds", "force-noise seeds per cell (sweep 1, study 32)", type=_positive),
-    _opt(
+    opt("--seeds", "force-noise seeds per cell (sweep 1, study 32)", type=positive),
+    opt(
         "--tuned",
         "fly the tuned parameters of FILE (ovs tune --closed-loop's parameters.json; "
         "quadrotor, ideal fidelity, mpc mode); every flown method must be in it",
         metavar="FILE",
     ),
-    _opt(
+    opt(
         "--clearance",
         "plan with a hard ground clearance: every plan keeps z(t) >= METRES for all t "
         "(ovs_jax.planning.MinAltitude; default none: the paper's unconstrained plans)",
-        type=_positive_float,
+        type=positive_float,
         metavar="METRES",
     ),
-    _opt(
+    opt(
         "--control-bounds",
         "plan within the vehicle's own control limits as hard constraints "
         "(ovs_jax.planning.constraints.vehicle_control_bounds)",
         action="store_true",
     ),
-    _opt("--out", "output folder (default ./sweep; study: ./study_NAME)"),
-    _opt(
+    opt("--out", "output folder (default ./sweep; study: ./study_NAME)"),
+    opt(
         "--workers",
         "worker processes, each on its own core: N or 'auto' (default: one per core for "
         "rendered trials; 1 for ideal ones and with --rerun)",
-        type=_workers,
+        type=workers,
         default="auto",
     ),
-    _opt("--devices", "ideal fidelity: 1, N or 'all' JAX devices", type=_devices, default=1),
-    _opt(
+    opt("--devices", "ideal fidelity: 1, N or 'all' JAX devices", type=devices, default=1),
+    opt(
         "--batch-size",
         "ideal fidelity: trials per jitted call (default 32 per device)",
-        type=_positive,
+        type=positive,
     ),
-    _opt("--no-progress", "no progress bar", action="store_true"),
-    _opt(
-        "--cores", "pin the process to this many CPU cores (0: all)", type=_at_least(0), default=0
-    ),
+    opt("--no-progress", "no progress bar", action="store_true"),
+    opt("--cores", "pin the process to this many CPU cores (0: all)", type=at_least(0), default=0),
 )
 """The options ``ovs sweep`` and ``ovs study`` share (their parent parser)."""
 
 _SCENE = (
-    _opt("--scene", "scene JSON file (default: the packaged one)"),
-    _opt(
+    opt("--scene", "scene JSON file (default: the packaged one)"),
+    opt(
         "--allow-path",
         "a folder the scene's textures may also come from (besides the scene file's own "
         "folder); repeatable",
@@ -190,14 +121,14 @@ _SCENE = (
 )
 
 _DEMO = (
-    _opt("--tf", "final time [s] (default 3.0)", type=_positive_float, default=3.0),
-    _opt("--features", "number of synthetic facade features", type=_positive, default=100),
-    _opt("--rows", "rows of the printed table", type=_positive, default=9),
-    _opt("--seed", "seed of the synthetic features", type=int, default=0),
+    opt("--tf", "final time [s] (default 3.0)", type=positive_float, default=3.0),
+    opt("--features", "number of synthetic facade features", type=positive, default=100),
+    opt("--rows", "rows of the printed table", type=positive, default=9),
+    opt("--seed", "seed of the synthetic features", type=int, default=0),
 )
 
 _RENDER = (
-    _opt(
+    opt(
         "--position",
         "body position [m] (default: the goal)",
         type=float,
@@ -205,127 +136,127 @@ _RENDER = (
         default=[8.0, 2.0, 2.0],
         metavar=("X", "Y", "Z"),
     ),
-    _opt("--yaw", "yaw [deg]", type=float, default=0.0),
-    _opt("--roll", "roll [deg]", type=float, default=0.0),
-    _opt("--pitch", "body pitch [deg]", type=float, default=0.0),
-    _opt("--camera-pitch", "camera mount pitch [deg] (0 front, 90 down)", type=float, default=0.0),
-    _opt("--out", "output PNG (depth written beside it)", default="view.png"),
+    opt("--yaw", "yaw [deg]", type=float, default=0.0),
+    opt("--roll", "roll [deg]", type=float, default=0.0),
+    opt("--pitch", "body pitch [deg]", type=float, default=0.0),
+    opt("--camera-pitch", "camera mount pitch [deg] (0 front, 90 down)", type=float, default=0.0),
+    opt("--out", "output PNG (depth written beside it)", default="view.png"),
 )
 
 _TUNE_BOTH = (
-    _opt(
+    opt(
         "--tf",
         "training final times [s] (default 3.6 3.2 2.8; closed loop: 4.0 2.8)",
-        type=_positive_float,
+        type=positive_float,
         nargs="+",
     ),
-    _opt("--lr", "adam learning rate (log-weights)", type=_positive_float, default=0.3),
+    opt("--lr", "adam learning rate (log-weights)", type=positive_float, default=0.3),
 )
 
 _TUNE_PLANNER = (
-    _opt("--budget", "RMS thrust budget [N] (default 6.5)", type=_positive_float),
-    _opt("--steps", "optax adam steps (default 5)", type=_positive),
-    _opt("--thrust-weight", "also tune R_T", action="store_true"),
-    _opt("--features", "number of synthetic facade features (default 50)", type=_positive),
-    _opt("--control-points", "Bézier control points n_k (default 20)", type=_at_least(9)),
-    _opt("--segments", "cost samples N along the plan (default 64)", type=_at_least(2)),
-    _opt("--seed", "seed of the synthetic features (default 0)", type=int),
+    opt("--budget", "RMS thrust budget [N] (default 6.5)", type=positive_float),
+    opt("--steps", "optax adam steps (default 5)", type=positive),
+    opt("--thrust-weight", "also tune R_T", action="store_true"),
+    opt("--features", "number of synthetic facade features (default 50)", type=positive),
+    opt("--control-points", "Bézier control points n_k (default 20)", type=at_least(9)),
+    opt("--segments", "cost samples N along the plan (default 64)", type=at_least(2)),
+    opt("--seed", "seed of the synthetic features (default 0)", type=int),
 )
 
 _TUNE_LOOP = (
-    _opt(
+    opt(
         "--closed-loop",
         "tune OVS, PBVS and IBVS on whole ideal trials with the same trial budget, then "
         "sweep held-out seeds",
         action="store_true",
     ),
-    _opt("--methods", "methods to tune (default ovs pbvs ibvs)", nargs="+"),
-    _opt(
+    opt("--methods", "methods to tune (default ovs pbvs ibvs)", nargs="+"),
+    opt(
         "--trials",
         "trial evaluations per method and tuner, a multiple of tf × training seeds (16)",
-        type=_positive,
+        type=positive,
     ),
-    _opt(
+    opt(
         "--training-seeds", "training seeds, disjoint from the held-out (100)", type=int, nargs="+"
     ),
-    _opt("--frames", "frames of a training trial (default: to the largest --tf)", type=_positive),
-    _opt("--workers", "processes, methods tuned in parallel (default 1)", type=_positive),
-    _opt("--held-out-seeds", "held-out sweep seeds (default 32; 0: none)", type=int),
-    _opt("--out", "output folder (default tuned)"),
+    opt("--frames", "frames of a training trial (default: to the largest --tf)", type=positive),
+    opt("--workers", "processes, methods tuned in parallel (default 1)", type=positive),
+    opt("--held-out-seeds", "held-out sweep seeds (default 32; 0: none)", type=int),
+    opt("--out", "output folder (default tuned)"),
 )
 
 _SWEEP = (
-    _opt(
+    opt(
         "--mode",
         "mpc: re-plan at 10 Hz (§III); track: plan once and track (§IV)",
         choices=("mpc", "track"),
         default="mpc",
     ),
-    _opt(
+    opt(
         "--scenario",
         "paper: the vehicle's fixed scenario (default); moving: meet a platform carried "
         "by a car (quadrotor, mpc mode, both fidelities, ovs pbvs ibvs; docs/moving.md)",
         choices=("paper", "moving"),
         default="paper",
     ),
-    _opt(
+    opt(
         "--speeds",
         "moving scenario: platform speeds [m/s] (default 0.5 1 2 3)",
-        type=_non_negative_float,
+        type=non_negative_float,
         nargs="+",
     ),
-    _opt(
+    opt(
         "--yaw-rate",
         "moving scenario: the car's yaw rate [rad/s] (default 0: a straight road)",
         type=float,
     ),
-    _opt(
+    opt(
         "--cluster",
         "run the trials on a Dask cluster: 'local' (one started here, of --workers "
         "processes) or a scheduler address (pip install 'ovs_jax[cluster]')",
         metavar="ADDRESS",
     ),
-    _opt("--noise", "force noise σ [N] (default 1)", type=float, default=1.0),
-    _opt(
+    opt("--noise", "force noise σ [N] (default 1)", type=float, default=1.0),
+    opt(
         "--iterations",
         "warm re-plans: K real-time iterations (exactly K, branch-free) or 'converge' (to "
         "the tolerance, at most 10); default: rendered converge, ideal 2",
-        type=_iterations,
+        type=iterations,
     ),
-    _opt(
+    opt(
         "--detector",
         "rendered fidelity: OpenCV keypoints (default sift; orb is faster)",
         choices=("sift", "orb"),
     ),
-    _opt(
+    opt(
         "--max-features",
         "rendered fidelity: keypoints per image (default 1000; 0: unlimited)",
-        type=_at_least(0),
+        type=at_least(0),
     ),
-    _opt("--rerun", "write a Rerun recording", metavar="FILE.rrd"),
+    opt("--rerun", "write a Rerun recording", metavar="FILE.rrd"),
 )
 
 _STUDY = (
-    _opt(
+    opt(
         "name",
         "noise: pixel noise σ (px); depth: relative depth noise (%%); calibration: focal "
         "length (%%) and principal point (px) errors; tradeoff: OVS's image weight H",
         choices=("noise", "depth", "calibration", "tradeoff"),
     ),
-    _opt(
+    opt(
         "--levels",
         "the swept values (noise: σ px, default 0 0.5 1 2 4; depth: %%, default 0 2 5 10; "
         "tradeoff: H, default 0 1e-4 3e-4 1e-3 3e-3 1e-2 3e-2 1e-1)",
         type=float,
         nargs="+",
     ),
-    _opt(
+    opt(
         "--focal-errors",
         "calibration: focal-length errors %%, each with both signs (default 0 2 5 10)",
         type=float,
         nargs="+",
     ),
-    _opt(
+    opt(
         "--principal-errors",
         "calibration: principal-point errors px, each with both signs (default 0 5 10)",
         type=float,
@@ -334,20 +265,20 @@ _STUDY = (
 )
 
 _REGENERATE = (
-    _opt(
+    opt(
         "sets",
         f"which result sets (default all: {', '.join(RESULT_SETS)})",
         nargs="*",
         metavar="SET",
     ),
-    _opt("--root", "the folder of the result sets (default docs)", default="docs"),
-    _opt("--readme", "the README whose result tables are rewritten", default="README.md"),
-    _opt("--list", "print each set's command and run nothing", action="store_true"),
+    opt("--root", "the folder of the result sets (default docs)", default="docs"),
+    opt("--readme", "the README whose result tables are rewritten", default="README.md"),
+    opt("--list", "print each set's command and run nothing", action="store_true"),
 )
 
 
 _STORAGE = (
-    _opt(
+    opt(
         "--storage",
         "rosbag2 storage (default sqlite3)",
         choices=("sqlite3", "mcap"),
@@ -356,45 +287,45 @@ _STORAGE = (
 )
 
 _TOPICS = (
-    _opt("--image-topic", "sensor_msgs/Image (rgb8, bgr8, mono8)", default="/camera/image"),
-    _opt("--depth-topic", "sensor_msgs/Image (32FC1 m, 16UC1 mm)", default="/camera/depth"),
-    _opt("--camera-info-topic", "sensor_msgs/CameraInfo", default="/camera/camera_info"),
-    _opt("--state-topic", "nav_msgs/Odometry or PoseStamped", default="/odom"),
-    _opt("--goal-topic", "the goal image (sensor_msgs/Image)", default="/goal/image"),
+    opt("--image-topic", "sensor_msgs/Image (rgb8, bgr8, mono8)", default="/camera/image"),
+    opt("--depth-topic", "sensor_msgs/Image (32FC1 m, 16UC1 mm)", default="/camera/depth"),
+    opt("--camera-info-topic", "sensor_msgs/CameraInfo", default="/camera/camera_info"),
+    opt("--state-topic", "nav_msgs/Odometry or PoseStamped", default="/odom"),
+    opt("--goal-topic", "the goal image (sensor_msgs/Image)", default="/goal/image"),
 )
 
 _RECORD = (
-    _opt("--out", "the new bag folder (default flight.bag)", default="flight.bag"),
-    _opt("--tf", "final time [s] (default 4.0)", type=_positive_float, default=4.0),
-    _opt("--method", "ovs or pbvs (default ovs)", choices=("ovs", "pbvs"), default="ovs"),
-    _opt("--seed", "force-noise seed (default 0)", type=int, default=0),
-    _opt("--frames", "stop after this many frames (default: the whole trial)", type=_positive),
-    _opt("--folder", "write a frame folder (read by fly --camera)", action="store_true"),
+    opt("--out", "the new bag folder (default flight.bag)", default="flight.bag"),
+    opt("--tf", "final time [s] (default 4.0)", type=positive_float, default=4.0),
+    opt("--method", "ovs or pbvs (default ovs)", choices=("ovs", "pbvs"), default="ovs"),
+    opt("--seed", "force-noise seed (default 0)", type=int, default=0),
+    opt("--frames", "stop after this many frames (default: the whole trial)", type=positive),
+    opt("--folder", "write a frame folder (read by fly --camera)", action="store_true"),
 )
 
-_TF_AFTER_FIRST = _opt("--tf", "final time [s] after the first frame (default 4.0)",
-                       type=_positive_float, default=4.0)  # fmt: skip
+_TF_AFTER_FIRST = opt("--tf", "final time [s] after the first frame (default 4.0)",
+                       type=positive_float, default=4.0)  # fmt: skip
 
 _REPLAY = (
-    _opt("bag", "the ROS 2 bag to replay (a folder)"),
-    _opt("--out", "the new bag of the servo's outputs (default replay.bag)", default="replay.bag"),
+    opt("bag", "the ROS 2 bag to replay (a folder)"),
+    opt("--out", "the new bag of the servo's outputs (default replay.bag)", default="replay.bag"),
     _TF_AFTER_FIRST,
-    _opt("--rerun", "also write a Rerun recording (.rrd) of the replay", metavar="RRD"),
+    opt("--rerun", "also write a Rerun recording (.rrd) of the replay", metavar="RRD"),
 )
 
 
 _SITL = (
-    _opt(
+    opt(
         "--url",
         "where the vehicle listens (default udpin:127.0.0.1:14580)",
         default="udpin:127.0.0.1:14580",
     ),  # fmt: skip
-    _opt("--duration", "seconds to run (default: until Ctrl-C)", type=_positive_float),
+    opt("--duration", "seconds to run (default: until Ctrl-C)", type=positive_float),
 )
 
 _FLY = (
-    _opt("--mavlink", "the autopilot's link, e.g. udpout:127.0.0.1:14580", required=True),
-    _opt(
+    opt("--mavlink", "the autopilot's link, e.g. udpout:127.0.0.1:14580", required=True),
+    opt(
         "--camera",
         "the camera: 'rendered' (default: the default scene rendered at the reported "
         "pose), or a ROS 2 bag or frame folder played at its own rate (its goal image and "
@@ -403,31 +334,35 @@ _FLY = (
         metavar="SOURCE",
     ),
     _TF_AFTER_FIRST,
-    _opt("--duration", "seconds of offboard flight (default 6)", type=_positive_float, default=6.0),
-    _opt(
+    opt("--duration", "seconds of offboard flight (default 6)", type=positive_float, default=6.0),
+    opt(
         "--timeout",
         "seconds to wait for the autopilot (default 5)",
-        type=_positive_float,
+        type=positive_float,
         default=5.0,
     ),  # fmt: skip
-    _opt(
+    opt(
         "--deadline",
         "a re-plan that ends later than this after its frame is not flown [s] (default: "
         "the re-plan period, 0.1; 'inf': never late)",
         type=float,
     ),
-    _opt(
+    choice(
+        "--replan-from",
+        "where re-plans start: the flown plan's state or the estimate",
+        ("reference", "state"),
+    ),  # fmt: skip
+    choice(
         "--on-loss",
-        "the failsafe's last stage: land (default) or autopilot (stop streaming: the "
-        "autopilot's own offboard-loss failsafe)",
-        choices=("land", "autopilot"),
-        default="land",
-    ),
+        "the failsafe's last stage: land, or autopilot (stop streaming: "
+        "the autopilot's own offboard-loss failsafe)",
+        ("land", "autopilot"),
+    ),  # fmt: skip
 )
 
 
 def _add(parser, options) -> argparse.ArgumentParser:
-    """Add the ``options`` (a table of :func:`_opt`) to ``parser`` (or a group); returns it."""
+    """Add the ``options`` (a table of :func:`opt`) to ``parser`` (or a group); returns it."""
     for flags, kwargs in options:
         parser.add_argument(*flags, **kwargs)
     return parser

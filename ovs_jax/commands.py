@@ -438,7 +438,8 @@ def fly(args: argparse.Namespace) -> int:
     at the pose the autopilot reports (its goal the default scenario's) or a recording
     (:class:`~ovs_jax.robot.cameras.RecordedCamera`: a bag or a frame folder)."""
     camera_model, goal_image, camera = _fly_camera(args)
-    servo = Servo(goal_image, camera_model, t_f=args.tf, deadline=args.deadline)
+    servo = Servo(goal_image, camera_model, t_f=args.tf, deadline=args.deadline,
+                  replan_from=args.replan_from)  # fmt: skip
     link = Offboard(args.mavlink, timeout=args.timeout)
     try:
         log = fly_offboard(

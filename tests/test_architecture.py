@@ -23,6 +23,7 @@ STAGE_RANK = {
     "validation": 0,
     "runtime": 1,
     "compilation": 1,
+    "cli_args": 1,
     "geometry": 1,
     "vehicles": 2,
     "planning": 3,

@@ -26,13 +26,11 @@ import logging
 import math
 from typing import NamedTuple
 
-import jax
-import jax.numpy as jnp
 import numpy as np
 
 from ..validation import check_positive
 from ..vehicles.state import State
-from .servo import Servo, ServoTick, Setpoint
+from .servo import Servo, ServoTick, Setpoint, setpoint_from_flat
 
 __all__ = ["MODES", "Failsafe", "FailsafeEvent"]
 
@@ -181,6 +179,4 @@ class Failsafe:
             p[2] = z
         flat = np.zeros((self.servo.vehicle.flat_order + 1, 4))
         flat[0, :3], flat[0, 3], flat[1, :3] = p, yaw, v
-        state, controls = self.servo.vehicle.flat_to_state_and_controls(jnp.asarray(flat))
-        state = jax.tree_util.tree_map(np.asarray, state)
-        return Setpoint(t, flat, state, np.asarray(controls), t)
+        return setpoint_from_flat(t, flat, self.servo.vehicle)

@@ -34,7 +34,7 @@ from ..compilation import jit
 from ..geometry.camera import Camera, project_points
 from ..geometry.rotations import yaw_rotation
 from ..perception.features import DETECTORS, ImageFeatures, describe_image
-from ..perception.goal_pose import GoalPose
+from ..perception.goal_pose import GoalPose, host_rotations
 from ..perception.pnp import padded_sizes, solve_pnp_4dof
 from ..planning import bezier as bz
 from ..planning.optimize import check_planner_constants
@@ -45,12 +45,12 @@ from ..simulation.controllers import controller_for
 from ..simulation.loop import Frame, TrialScene
 from ..simulation.mpc import cast_leaves, plan_ok
 from ..simulation.options import MPCOptions, options_for_fidelity
-from ..simulation.rendered import measure_image, pack_frame
+from ..simulation.rendered import measure_image, pack_frame, yaw_roll_pitch
 from ..validation import check_positive, default_float
 from ..vehicles.defaults import default_vehicle
 from ..vehicles.state import HoverGoal, State
 
-__all__ = ["Servo", "ServoTick", "Setpoint", "sample_plan"]
+__all__ = ["Servo", "ServoTick", "Setpoint", "sample_plan", "setpoint_from_flat"]
 
 
 class Setpoint(NamedTuple):
@@ -117,6 +117,21 @@ def _sample(control_points, tau, t_f, vehicle, *, order):
     return flat, state, controls
 
 
+@jit
+def _flat_state(flat, vehicle):
+    """The state and controls of flat outputs ``flat (order + 1, m)``."""
+    return vehicle.flat_to_state_and_controls(flat)
+
+
+def setpoint_from_flat(t: float, flat, vehicle) -> Setpoint:
+    """The :class:`Setpoint` at time ``t`` [s] of flat outputs and derivatives ``flat``
+    ``(order + 1, m)`` (a hold or a landing: no plan, ``plan_time = t``), its state and
+    controls from ``vehicle``'s flatness map (one compiled call)."""
+    flat = np.asarray(flat, default_float())
+    state, controls = jax.tree_util.tree_map(np.asarray, _flat_state(flat, vehicle))
+    return Setpoint(float(t), flat, state, controls, float(t))
+
+
 def sample_plan(plan: Trajectory, plan_time: float, t: float, vehicle) -> Setpoint:
     """The :class:`Setpoint` of ``plan`` (started at ``plan_time`` [s]) at time ``t``
     [s]: its flat outputs and derivatives (held at its ends), the state and controls
@@ -146,6 +161,11 @@ class Servo:
         flown [s] (default the re-plan period; ``math.inf``: never late).
       seed: the RANSAC and feature-subset streams (the rendered trial's of that seed).
       warm_up: compile at construction (a synthetic tick; False: at the first tick).
+      replan_from: where a re-plan starts: ``"state"`` (the estimate, as the
+        simulator's loop, which flies the plan's controls) or ``"reference"`` (the
+        flown plan's state at the tick, for a vehicle whose own controller tracks the
+        setpoints: its tracking error is not fed back into the plan), falling back to
+        the estimate when it is more than ``reset_distance`` [m] from the reference.
 
     Raises:
       TypeError, ValueError: a bad argument, named; a goal image of another size than
@@ -166,6 +186,8 @@ class Servo:
         deadline: float | None = None,
         seed: int = 0,
         warm_up: bool = True,
+        replan_from: str = "state",
+        reset_distance: float = 0.5,
     ):
         vehicle = default_vehicle() if vehicle is None else vehicle
         weights = check_planner_constants(camera, vehicle, weights)
@@ -192,6 +214,10 @@ class Servo:
         self.vehicle, self.options = vehicle, options
         self.goal_features, self.t_f, self.deadline = goal_image, float(t_f), float(deadline)
         self.detector, self.max_features, self.seed = detector, max_features, int(seed)
+        if replan_from not in ("state", "reference"):
+            raise ValueError(f"replan_from must be 'state' or 'reference', got {replan_from!r}")
+        check_positive(reset_distance, "reset_distance")
+        self.replan_from, self.reset_distance = replan_from, float(reset_distance)
         dtype = default_float()
         self._dtype = dtype
         self._weights = cast_leaves(weights, dtype)
@@ -270,15 +296,16 @@ class Servo:
             pose, error, None, state, self.camera, self.options.max_features, self._rng
         )
         sensed = time.perf_counter()
-        fixed = self._fixed(state)
         flying = self._flying
+        origin = self._replan_origin(state, flying, t)
+        fixed = self._fixed(origin)
         previous, age = (None, 0.0) if flying is None else (flying[0], t - flying[1])
         if previous is None:  # the first plan: cold, as the loop's frame 0
             cold = _cold_start(self._t_f, frame, fixed, self.camera, self._weights, self.options)
             previous = cold[0]
         carry_in = (previous, jnp.asarray(age, self._dtype))
         (plan, _), ok, status = _decide(
-            carry_in, state, frame, i, t - self._t0, self._t_f, fixed, self.camera,
+            carry_in, origin, frame, i, t - self._t0, self._t_f, fixed, self.camera,
             self._weights, self.options,
         )  # fmt: skip
         ok, status = bool(ok), SolverStatus(int(status))
@@ -337,6 +364,16 @@ class Servo:
             raise RuntimeError("no plan yet: the servo has not had a tick with a goal pose")
         return sample_plan(*flying, t, self.vehicle)
 
+    def _replan_origin(self, state: State, flying, t: float) -> State:
+        """The state a re-plan starts from: ``state`` (the estimate), or with
+        ``replan_from="reference"`` the flown plan's state at ``t`` unless the estimate
+        is more than ``reset_distance`` from it."""
+        if self.replan_from == "state" or flying is None:
+            return state
+        reference = _host(sample_plan(*flying, t, self.vehicle).state, self._dtype)
+        off = np.linalg.norm(np.asarray(reference.position) - np.asarray(state.position))
+        return state if off > self.reset_distance else reference
+
     def _fixed(self, state: State) -> TrialScene:
         """The loop's scene for the servo's calls: the state as the start (the cold plan
         starts there), no landmarks (nothing here reads the truth)."""
@@ -373,6 +410,12 @@ class Servo:
         )
         _sample(plan.control_points, np.asarray(0.0, self._dtype), plan.t_f, self.vehicle,
                 order=self.vehicle.flat_order)  # fmt: skip
+        # The host side of a tick and of the failsafe's hold: their small programs too.
+        setpoint_from_flat(0.0, np.zeros((self.vehicle.flat_order + 1, self.vehicle.flat_dim)),
+                           self.vehicle)  # fmt: skip
+        r_gb, r_bc = host_rotations(0.0, 0.0, self.camera)
+        jnp.matmul(r_gb, r_bc)
+        yaw_roll_pitch(np.eye(3))
 
 
 def _host(tree, dtype):

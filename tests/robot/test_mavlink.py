@@ -61,7 +61,7 @@ def world():
     scenario = ov.Scenario.default()
     renderer = Renderer(load_scene(packaged_scene_path(DEFAULT_SCENE)), scenario.camera)
     goal = renderer(np.asarray(scenario.goal.position), np.asarray(yaw_rotation(0.0)))
-    servo = ov.Servo(goal.bgr, scenario.camera, t_f=4.0, deadline=math.inf)
+    servo = ov.Servo(goal.bgr, scenario.camera, t_f=4.0, deadline=math.inf, replan_from="reference")
     return renderer, servo
 
 

@@ -133,3 +133,31 @@ def test_bad_input_is_one_line(servo, world):
         ov.Servo(goal_view.bgr, scenario.camera, t_f=-1.0, warm_up=False)
     with pytest.raises(ValueError, match="goal_image is 640x100, the camera 640x480"):
         ov.Servo(goal_view.bgr[:100], scenario.camera, t_f=4.0, warm_up=False)
+
+
+def test_replans_from_the_reference_unless_the_estimate_is_far(servo, world, loop_frames):
+    """``replan_from="reference"``: a re-plan starts at the flown plan's state at the
+    tick, not at an estimate 0.3 m off it; an estimate beyond ``reset_distance`` (0.5
+    m) is planned from."""
+    _, renderer, _ = world
+    first, later = loop_frames[0], loop_frames[1]
+    views = [renderer(np.asarray(f.state.position), np.asarray(f.state.rotation))
+             for f in (first, later)]  # fmt: skip
+    servo.replan_from = "reference"
+    try:
+        for offset, expect_reference in ((0.3, True), (0.8, False)):
+            servo.reset()
+            tick = servo.tick(views[0].bgr, views[0].depth, first.state, 0.0)
+            reference = servo_module.sample_plan(tick.plan, 0.0, later.time, servo.vehicle)
+            s = later.state
+            shifted = np.asarray(s.position) + np.array([0.0, offset, 0.0])
+            moved = ov.State(shifted, s.velocity, s.rotation, s.angular_velocity)
+            out = servo.tick(views[1].bgr, views[1].depth, moved, later.time)
+            assert out.replanned, out.reason
+            start = np.asarray(out.plan.position)[0]
+            expect = reference.state.position if expect_reference else moved.position
+            np.testing.assert_allclose(start, expect, atol=1e-6)
+    finally:
+        servo.replan_from = "state"
+    with pytest.raises(ValueError, match="replan_from"):
+        ov.Servo(views[0].bgr, servo.camera, t_f=4.0, warm_up=False, replan_from="plan")
