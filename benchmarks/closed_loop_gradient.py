@@ -19,7 +19,16 @@ that the forward run is the function whose gradient the implicit rule returns).
   meet J's curvature; at the two largest steps the Richardson extrapolation
   ``(4 D(h/2) − D(h)) / 3`` cancels the curvature term, step "R h").
 
+With ``--gradient unrolled`` the trial is the loop as it flies instead: the default
+options' k = 2 real-time re-plans (``MPCOptions(gradient="unrolled")``, every solve
+differentiated through the iterations that ran; ``--image-precision float64`` makes
+the warm re-plans' image term float64, so that J is smooth enough for the finite
+differences). Each of these two reports is a section of its own.
+
     python benchmarks/closed_loop_gradient.py [--frames 30] [--rounds 5] [--no-fd] [--goal 100]
+    python benchmarks/closed_loop_gradient.py --gradient unrolled --no-checkpoint --no-fd
+    python benchmarks/closed_loop_gradient.py --gradient unrolled --image-precision float64 \
+        --min-horizon 1.05 --no-checkpoint
 """
 
 from __future__ import annotations
@@ -29,6 +38,7 @@ import dataclasses
 import os
 import resource
 import statistics
+import sys
 import time
 
 import jax
@@ -62,6 +72,10 @@ def main() -> None:
     parser.add_argument("--warm-iterations", type=int, default=None)
     parser.add_argument("--polish", type=int, default=None, help="Newton polishing steps")
     parser.add_argument("--only", nargs="*", default=None, help="parameters to check")
+    parser.add_argument("--gradient", choices=("tight", "unrolled"), default="tight")
+    parser.add_argument("--image-precision", choices=("float32", "float64"), default=None)
+    parser.add_argument("--min-horizon", type=float, default=None, help="the horizon floor [s]")
+    parser.add_argument("--no-checkpoint", action="store_true", help="no jax.checkpoint per frame")
     parser.add_argument(
         "--goal",
         type=float,
@@ -78,10 +92,15 @@ def main() -> None:
             ("rtol", args.rtol),
             ("warm_iterations", args.warm_iterations),
             ("polish_iterations", args.polish),
+            ("warm_image_precision", args.image_precision),
+            ("min_horizon", args.min_horizon),
         )
         if v is not None
     }
-    options = dl.tight_options(MPCOptions(**changes))
+    if args.gradient == "unrolled":
+        options = MPCOptions(gradient="unrolled", **changes)
+    else:
+        options = dl.tight_options(MPCOptions(**changes))
     weights = scenario.vehicle.default_weights()
     params = dl.LoopParams(
         weights=weights, min_horizon=jnp.asarray(options.min_horizon), vehicle=scenario.vehicle
@@ -99,6 +118,7 @@ def main() -> None:
             options=options,
             num_frames=args.frames,
             objective=dl.ClosedLoopObjective(goal=args.goal),
+            checkpoint=not args.no_checkpoint,
         )
 
     t0 = time.perf_counter()
@@ -106,9 +126,16 @@ def main() -> None:
     t1 = time.perf_counter()
     grad = jax.jit(jax.value_and_grad(f, has_aux=True)).lower(params).compile()
     t2 = time.perf_counter()
+    rule = (
+        f"unrolled, k = {options.realtime_iterations} real-time re-plans, warm image term "
+        f"{options.warm_image_precision}"
+        if args.gradient == "unrolled"
+        else "implicit, tight re-plans"
+    )
     print(
         f"{args.frames} frames, t_f = {args.t_f} s, {fixed.points.shape[0]} landmarks, "
-        f"n_k = {options.num_control_points}, N = {options.num_segments}; "
+        f"n_k = {options.num_control_points}, N = {options.num_segments}, {rule}, "
+        f"horizon floor {options.min_horizon:g} s, checkpointed frames {not args.no_checkpoint}; "
         f"compile: forward {t1 - t0:.0f} s, value-and-grad {t2 - t1:.0f} s"
     )
     value, parts = fwd(params)
@@ -197,5 +224,8 @@ def _weight_groups(weights) -> list[str]:
 
 
 if __name__ == "__main__":
-    with report("closed_loop_gradient"):
+    name = "closed_loop_gradient"
+    if "unrolled" in sys.argv:  # the loop as it flies (float32), or made smooth (float64)
+        name += "_unrolled" + ("_float64" if "float64" in sys.argv else "")
+    with report(name):
         main()

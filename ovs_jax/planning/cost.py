@@ -36,8 +36,18 @@ __all__ = [
 ]
 
 
+@jax.custom_jvp
 def _sqrt(w):
+    """``√max(w, 0)`` whose derivative is 0 where ``w <= 0`` (not ∞: a masked
+    feature's weight is 0, and ∞ · 0 would make the image weight's gradient NaN)."""
     return jnp.sqrt(jnp.maximum(w, 0.0))
+
+
+@_sqrt.defjvp
+def _sqrt_jvp(primals, tangents):
+    (w,), (dw,) = primals, tangents
+    root = _sqrt(w)
+    return root, jnp.where(w > 0, 0.5 / jnp.where(w > 0, root, 1.0), 0.0) * dw
 
 
 def camera_frame_points(points_world, position, r_wc):

@@ -28,6 +28,7 @@ __all__ = [
     "optimal_constrained_weights",
     "optimal_cost",
     "optimal_weights",
+    "unrolled_weights",
 ]
 
 DIFFERENTIATION_POLISH = 2
@@ -68,6 +69,22 @@ def optimal_weights(config: PlannerConfig, problem: PlanningProblem):
     weights, vehicle parameters). Returns ``(S* (n_free, m), SolverInfo)``.
     """
     disc, s, info = _gauss_newton(config, problem)
+    if config.polish_iterations > 0:
+        s, info, _ = _newton_polish(s, info, disc, config.polish_iterations)
+    return s, info
+
+
+def unrolled_weights(config: PlannerConfig, problem: PlanningProblem):
+    """``S(θ)`` as the structured Gauss–Newton solver computes it, differentiated
+    through the iterations that ran (``PlannerConfig.gradient = "unrolled"``): no
+    custom rule and no polishing beyond ``polish_iterations``, so that a derivative is
+    that of the forward computation itself. The real-time mode's exactly-k
+    ``fori_loop`` (its full-or-no step judged by Armijo, no inner search) goes through
+    reverse mode as it is; a converging solve runs its bounded, reverse-differentiable
+    form (``SolverOptions.reverse_differentiable``: the same iterations). Returns
+    ``(S (n_free, m), SolverInfo)``, the info's cost differentiable as computed."""
+    options = dataclasses.replace(config.options, reverse_differentiable=True)
+    disc, s, info = _gauss_newton(dataclasses.replace(config, options=options), problem)
     if config.polish_iterations > 0:
         s, info, _ = _newton_polish(s, info, disc, config.polish_iterations)
     return s, info

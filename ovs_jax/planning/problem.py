@@ -24,12 +24,14 @@ from .constraints import ConstraintOptions
 from .solver import SolverOptions
 
 __all__ = [
+    "GRADIENT_RULES",
     "Features",
     "PlanRequest",
     "PlannerConfig",
     "PlanningProblem",
     "SolveSettings",
     "WarmStart",
+    "check_gradient_rule",
     "plan_arguments",
 ]
 
@@ -136,6 +138,13 @@ class PlannerConfig:
         relative. Without x64 everything is float32 anyway.
       constraint_options: :class:`~ovs_jax.planning.constraints.ConstraintOptions`
         of the constrained solve (read only when the problem has constraints).
+      gradient: how the solve is differentiated (:data:`GRADIENT_RULES`):
+        ``"implicit"``, the implicit-function rule at the optimum (reverse mode; a
+        differentiated solve is polished first: :mod:`ovs_jax.planning.implicit`), or
+        ``"unrolled"``, the iterations as they ran (no custom rule, no polishing: the
+        derivative of the computation the forward pass made; reverse mode needs the
+        real-time mode's fixed iteration count, forward mode works through a
+        converging solve too). Unconstrained solves only.
     """
 
     spec: BezierSpec
@@ -146,9 +155,11 @@ class PlannerConfig:
     compare_cold_start: bool = False
     image_precision: str = "float64"
     constraint_options: ConstraintOptions = ConstraintOptions()
+    gradient: str = "implicit"
 
     def __post_init__(self):
         check_image_precision(self.image_precision, "image_precision")
+        check_gradient_rule(self.gradient, "PlannerConfig.gradient")
 
     @property
     def gram_dtype(self):
@@ -158,6 +169,15 @@ class PlannerConfig:
 
 IMAGE_PRECISIONS = ("float64", "float32")
 """The values of :attr:`PlannerConfig.image_precision`."""
+
+GRADIENT_RULES = ("implicit", "unrolled")
+"""The values of :attr:`PlannerConfig.gradient`."""
+
+
+def check_gradient_rule(value, name: str) -> None:
+    """Raise ``ValueError`` unless ``value`` is one of :data:`GRADIENT_RULES`."""
+    if value not in GRADIENT_RULES:
+        raise ValueError(f"{name} must be one of {GRADIENT_RULES}, got {value!r}")
 
 
 def check_image_precision(value, name: str) -> None:

@@ -110,6 +110,13 @@ class SolverOptions:
         unrolled into straight-line code (one copy of the iteration per step: at
         paper size k = 2 unrolled compiled 10 s longer than the rolled loop and
         ran no faster on CPU, hence 1).
+      reverse_differentiable: in the convergence mode, run the iterations as a
+        ``fori_loop`` of ``max_iterations`` passes, each a ``cond`` that steps while
+        the solve runs, and the line search as a chain of ``cond``s (the same
+        iterations and steps as the ``while_loop``s, which reverse mode cannot go
+        through), so that ``jax.grad`` differentiates the iterations that ran
+        (``PlannerConfig.gradient = "unrolled"``). Under ``vmap`` every pass and
+        every step length is evaluated.
     """
 
     max_iterations: int = 50
@@ -120,6 +127,7 @@ class SolverOptions:
     fd_step: float = 1e-6
     fixed_iterations: bool = False
     unroll_limit: int = 1
+    reverse_differentiable: bool = False
 
     def __post_init__(self):
         if self.jacobian not in ("exact", "forward_difference"):
@@ -296,9 +304,13 @@ class GaussNewton:
             trial = cost_of(s + steps[j + 1] * delta)
             return j + 1, self.armijo(trial, cost, steps[j + 1], slope), trial
 
-        idx, any_ok, new_cost = jax.lax.while_loop(
-            untried, shorter, (batched_like(jnp.asarray(0, jnp.int32), full), full_ok, full)
-        )
+        carry = (batched_like(jnp.asarray(0, jnp.int32), full), full_ok, full)
+        if self.options.reverse_differentiable:  # the same tries, as conds
+            for _ in range(steps.shape[0] - 1):
+                carry = jax.lax.cond(untried(carry), shorter, lambda c: c, carry)
+            idx, any_ok, new_cost = carry
+        else:
+            idx, any_ok, new_cost = jax.lax.while_loop(untried, shorter, carry)
         alpha = steps[idx]
         new_damping = jnp.where(
             any_ok, jnp.where(idx == 0, damping / 3.0, damping * 2.0), damping * 10.0
@@ -470,7 +482,12 @@ class GaussNewton:
                     0, k, lambda i, c: self.step(c), state, unroll=k <= options.unroll_limit
                 )
             return self.result(state)
-        state = jax.lax.while_loop(self.running, self.step, state)
+        if options.reverse_differentiable:  # the while_loop's iterations, bounded
+            state = jax.lax.fori_loop(
+                0, k, lambda i, c: jax.lax.cond(self.running(c), self.step, lambda c: c, c), state
+            )
+        else:
+            state = jax.lax.while_loop(self.running, self.step, state)
         return self.result(state)
 
 

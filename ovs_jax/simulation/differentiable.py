@@ -7,16 +7,19 @@ frame and recomputes the frame's inside — and returns a scalar objective of th
 flight. ``jax.grad`` of it differentiates, with respect to the :class:`LoopParams`
 (the cost weights, the horizon floor, the vehicle's parameters, the IBVS gains):
 
-* every re-plan by the implicit rule at its optimum
-  (:func:`~ovs_jax.planning.implicit.optimal_weights`; no solver iteration is
-  differentiated), through the plan's dependence on the state, the measured goal and
-  features, and the previous plan (the start derivatives it fixes);
+* every re-plan by the rule ``options.gradient`` names (``MPCOptions``): unrolled
+  through the iterations that ran (:func:`~ovs_jax.planning.implicit.unrolled_weights`:
+  the loop as it flies, real-time re-plans included) or the implicit rule at the
+  optimum (:func:`~ovs_jax.planning.implicit.optimal_weights`), through the plan's
+  dependence on the state, the measured goal and features, and the previous plan
+  (the start derivatives it fixes);
 * the flight (RK4 under the trial's fixed force noise), the measurement (the
   landmarks' projections) and the objective by ordinary AD.
 
 The implicit rule is the derivative of the *converged* plan: differentiate a trial
 flown with :func:`tight_options` (re-plans to convergence, polished by exact Newton
-steps), whose forward value is then the function the gradient belongs to.
+steps), whose forward value is then the function the gradient belongs to. The
+unrolled rule is exact for the loop's own settings.
 
 The objective (:class:`ClosedLoopObjective`) is
 
@@ -176,6 +179,7 @@ def closed_loop_objective(
     options: MPCOptions,
     num_frames: int,
     objective: ClosedLoopObjective = ClosedLoopObjective(),
+    checkpoint: bool = True,
 ) -> tuple[jax.Array, ClosedLoopValue]:
     """The closed-loop objective J (module doc) of one ideal trial of ``num_frames``
     frames (``t = 0 .. (R−1) Δt``) and its parts: ``(J (), ClosedLoopValue)``. Pure,
@@ -194,6 +198,9 @@ def closed_loop_objective(
         gradients that match finite differences).
       num_frames: R, the frames flown (the trial may stop earlier: then the state
         stays where it stopped).
+      checkpoint: each frame under ``jax.checkpoint`` (reverse mode stores one loop
+        state per frame and recomputes the frame); False stores every frame's
+        intermediates instead (faster, memory grows with R and the plan size).
     """
     r = check_int(num_frames, "num_frames", minimum=1)
     if fixed.target is not None:
@@ -216,9 +223,8 @@ def closed_loop_objective(
         effort = jnp.where(row.flying, jnp.mean(jnp.sum(du * du, -1)), 0.0)
         return loop, (image, effort, row.flying)
 
-    loop, (image, effort, flying) = jax.lax.scan(
-        jax.checkpoint(frame_cost), start_loop(carry0, fixed), None, length=r
-    )
+    body = jax.checkpoint(frame_cost) if checkpoint else frame_cost
+    loop, (image, effort, flying) = jax.lax.scan(body, start_loop(carry0, fixed), None, length=r)
     mean_image, mean_effort = jnp.mean(image), jnp.mean(effort)
     final_error = floored_norm(loop.state.position - fixed.goal.position)
     success = (

@@ -36,7 +36,7 @@ import jax
 from ..planning.bezier import BezierSpec
 from ..planning.constraint_io import constraint_from_dict, constraint_to_dict
 from ..planning.constraints import ConstraintOptions
-from ..planning.problem import PlannerConfig, check_image_precision
+from ..planning.problem import PlannerConfig, check_gradient_rule, check_image_precision
 from ..planning.solver import SolverOptions
 from ..validation import check_int, check_positive
 
@@ -128,6 +128,14 @@ class ReplanSolver:
         (``"float32"``: the image term's per-point sums; the cold plan stays float64).
       polish_iterations: exact-Newton steps after every plan (0: none; a
         differentiated trial needs them: ``simulation.differentiable.tight_options``).
+      gradient: how a differentiated trial differentiates its plans
+        (``PlannerConfig.gradient``): ``"unrolled"`` (the iterations as run),
+        ``"implicit"`` (the rule of the converged plan), or None (default): each
+        plan by its budget, the real-time re-plans unrolled and the converging
+        plans (the cold plan, ``realtime_iterations=None``, constrained plans) by the
+        implicit rule. ``"unrolled"`` runs converging plans in their bounded,
+        reverse-differentiable form (``SolverOptions.reverse_differentiable``: the
+        same iterations, equal up to rounding); otherwise no forward value changes.
     """
 
     cold_iterations: int = 50
@@ -136,6 +144,7 @@ class ReplanSolver:
     realtime_iterations: int | None = 2
     warm_image_precision: str = "float32"
     polish_iterations: int = 0
+    gradient: str | None = None
 
     def __post_init__(self):
         check_int(self.cold_iterations, "MPCOptions.cold_iterations", minimum=1)
@@ -144,6 +153,8 @@ class ReplanSolver:
             check_int(self.realtime_iterations, "MPCOptions.realtime_iterations", minimum=0)
         check_int(self.polish_iterations, "MPCOptions.polish_iterations", minimum=0)
         check_image_precision(self.warm_image_precision, "MPCOptions.warm_image_precision")
+        if self.gradient is not None:
+            check_gradient_rule(self.gradient, "MPCOptions.gradient")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -232,6 +243,7 @@ FIELD_ORDER = (
     "constraint_options",
     "flight_tolerance",
     "polish_iterations",
+    "gradient",
 )
 """Every field of the parts, in the order of the flat dictionary ``results.json`` records."""
 
@@ -271,6 +283,11 @@ class MPCOptions:
             elif own:
                 part = dataclasses.replace(part, **own)
             object.__setattr__(self, name, part)
+        if self.solver.gradient == "unrolled" and self.horizon.constraints:
+            raise ValueError(
+                "MPCOptions.gradient='unrolled' differentiates unconstrained plans only "
+                "(constrained plans: 'implicit' or None)"
+            )
 
     def __getattr__(self, name):
         part = _FIELD_PART.get(name)
@@ -347,6 +364,9 @@ class MPCOptions:
         opts = SolverOptions(max_iterations=iterations, rtol=s.rtol, fixed_iterations=realtime)
         spec = BezierSpec(h.num_control_points, vehicle.boundary_order, vehicle.flat_dim)
         precision = s.warm_image_precision if warm else "float64"
+        gradient = s.gradient
+        if gradient is None:
+            gradient = "unrolled" if realtime and not h.constraints else "implicit"
         return PlannerConfig(
             spec,
             h.num_segments,
@@ -355,6 +375,7 @@ class MPCOptions:
             image_precision=precision,
             constraint_options=h.constraint_options,
             polish_iterations=s.polish_iterations,
+            gradient=gradient,
         )
 
 
@@ -385,12 +406,16 @@ _DEFAULT = MPCOptions()
 def options_to_dict(options: MPCOptions) -> dict:
     """The options as the flat JSON-able dictionary ``results.json``'s settings record:
     every field in :data:`FIELD_ORDER`, the constraint fields only when there are
-    constraints and ``polish_iterations`` only when nonzero (so that a configuration
-    without them reads as before)."""
-    optional = ("constraints", "constraint_options", "flight_tolerance", "polish_iterations")
+    constraints, ``polish_iterations`` only when nonzero and ``gradient`` only when
+    set (so that a configuration without them reads as before)."""
+    optional = (
+        "constraints", "constraint_options", "flight_tolerance", "polish_iterations", "gradient"
+    )  # fmt: skip
     out = {k: getattr(options, k) for k in FIELD_ORDER if k not in optional}
     if options.polish_iterations:
         out["polish_iterations"] = options.polish_iterations
+    if options.gradient is not None:
+        out["gradient"] = options.gradient
     if options.constraints:
         out["constraints"] = [constraint_to_dict(c) for c in options.constraints]
         out["constraint_options"] = dataclasses.asdict(options.constraint_options)

@@ -9,6 +9,7 @@ from problems import GOAL, START, T_F, facade_features
 
 import ovs_jax as ov
 from ovs_jax.planning.bezier import BezierSpec
+from ovs_jax.planning.cost import image_residual
 from ovs_jax.planning.discretization import discretize
 from ovs_jax.planning.optimize import plan_arguments, prepare
 
@@ -98,3 +99,22 @@ def test_image_sums_in_float32_stay_close_to_float64(discretized):
         )
     with pytest.raises(ValueError, match="warm_image_precision"):
         ov.MPCOptions(warm_image_precision="float16")
+
+
+def test_a_masked_feature_gives_the_image_weight_a_finite_gradient(features, camera):
+    """A masked feature (weight 0) has √(H·0) = 0 in the image block; its derivative
+    in H is 0, not ∞·0 = NaN (which made the closed loop's image-weight gradient NaN
+    whenever a plan had padded feature slots)."""
+    pts, pix = features
+    pose = jnp.array([0.0, 0.0, 2.0, 0.0, 0.0, 0.0, 0.0])
+    w = jnp.array([1.0] * 4 + [0.0] * 2)
+    vehicle = ov.Quadrotor()
+
+    def cost(h):
+        r = image_residual(pose, vehicle, camera, jnp.asarray(pts[:6]), jnp.asarray(pix[:6]), w, h)
+        return jnp.sum(r * r)
+
+    g = jax.grad(cost)(0.05)
+    assert np.isfinite(float(g))
+    # J is linear in H: the gradient is J / H
+    assert float(g) == pytest.approx(float(cost(0.05)) / 0.05, rel=1e-12)

@@ -11,6 +11,7 @@ import pytest
 
 import ovs_jax as ov
 from ovs_jax.experiments.problems import facade_features
+from ovs_jax.planning.constraints import MinAltitude
 from ovs_jax.simulation import differentiable as dl
 from ovs_jax.simulation.ideal import ideal_scene
 from ovs_jax.simulation.types import check_trial_inputs
@@ -166,3 +167,72 @@ def test_bad_configuration_is_refused():
                 options=ov.MPCOptions(),
                 num_frames=2,
             )
+
+
+@pytest.fixture(scope="module")
+def unrolled():
+    """The loop as it flies: k = 2 real-time re-plans (not tight), every solve
+    differentiated through the iterations that ran; the warm image term in float64 so
+    that J is smooth enough for small difference steps."""
+    options = ov.MPCOptions(
+        num_control_points=12, num_segments=16, max_features=M, gradient="unrolled",
+        warm_image_precision="float64",
+    )  # fmt: skip
+    fixed = _scene(*facade_features(M))
+    key = jax.random.PRNGKey(0)
+
+    def f(params):
+        return dl.closed_loop_objective(
+            params, T_F, key, ov.SensorErrors(), fixed, method="mpc", options=options,
+            num_frames=FRAMES,
+        )  # fmt: skip
+
+    return jax.jit(f), jax.jit(jax.value_and_grad(f, has_aux=True)), options
+
+
+def test_unrolled_gradient_of_realtime_replans_matches_central_differences(unrolled):
+    """``gradient="unrolled"`` differentiates the k = 2 re-plans (and the cold plan's
+    iterations) as they ran: a weight, the image weight, the horizon floor and the
+    mass agree with central differences of the same loop to 1e-5 relative (measured
+    ~1e-9 at the smallest steps)."""
+    fwd, grad, options = unrolled
+    assert options.realtime_iterations == 2
+    params = _mpc_params()
+    (value, parts), g = grad(params)
+    assert not bool(parts.failed) and int(parts.flown) == FRAMES
+    assert float(value) == pytest.approx(float(fwd(params)[0]), rel=1e-12)
+    w = params.weights
+
+    def weight(name, i):
+        def put(p, x):
+            arr = np.array(getattr(w, name), float)
+            arr.flat[i] = x
+            return p._replace(weights=dataclasses.replace(w, **{name: arr}))
+
+        return put
+
+    checks = [
+        (weight("image", 0), float(w.image), float(g.weights.image)),
+        (weight("control", 3), float(w.control[3]), float(g.weights.control[3])),
+        (lambda p, x: p._replace(min_horizon=jnp.asarray(x)), 2.95, float(g.min_horizon)),
+        (
+            lambda p, x: p._replace(vehicle=dataclasses.replace(p.vehicle, mass=x)),
+            float(params.vehicle.mass),
+            float(g.vehicle.mass),
+        ),
+    ]
+    for put, x, ad in checks:
+        assert _fd_error(fwd, params, put, x, ad, (1e-4, 1e-5, 1e-6)) <= 1e-5, (x, ad)
+
+
+def test_unrolled_gradients_of_constrained_plans_are_refused():
+    with pytest.raises(ValueError, match="unconstrained plans only"):
+        ov.MPCOptions(gradient="unrolled", constraints=(MinAltitude(0.5),))
+    with pytest.raises(ValueError, match="gradient must be one of"):
+        ov.MPCOptions(gradient="exact")
+    assert (
+        ov.MPCOptions(constraints=(MinAltitude(0.5),)).planner_config(ov.Quadrotor(), True).gradient
+        == "implicit"
+    )  # None follows the budget: constrained plans implicit
+    assert ov.MPCOptions().planner_config(ov.Quadrotor(), True).gradient == "unrolled"
+    assert ov.MPCOptions().planner_config(ov.Quadrotor(), False).gradient == "implicit"
