@@ -55,6 +55,37 @@ def _mpc_params(**weights):
     return dl.LoopParams(weights=w, min_horizon=jnp.asarray(2.95), vehicle=ov.Quadrotor())
 
 
+def _weight_setter(w, name, i):
+    """``put(params, x)``: ``params`` with entry ``i`` of weight group ``name`` = x."""
+
+    def put(p, x):
+        arr = np.array(getattr(w, name), float)
+        arr.flat[i] = x
+        return p._replace(weights=dataclasses.replace(w, **{name: arr}))
+
+    return put
+
+
+def _mpc_checks(params, g, groups):
+    """``(put, x, dJ/dx)`` of entry i of each weight group in ``groups`` ((name, i)
+    pairs), the horizon floor and the vehicle's mass."""
+    w = params.weights
+    checks = [
+        (_weight_setter(w, name, i), float(np.asarray(getattr(w, name)).flat[i]),
+         float(np.asarray(getattr(g.weights, name)).flat[i]))
+        for name, i in groups
+    ]  # fmt: skip
+    return [
+        *checks,
+        (lambda p, x: p._replace(min_horizon=jnp.asarray(x)), 2.95, float(g.min_horizon)),
+        (
+            lambda p, x: p._replace(vehicle=dataclasses.replace(p.vehicle, mass=x)),
+            float(params.vehicle.mass),
+            float(g.vehicle.mass),
+        ),
+    ]
+
+
 def _fd_error(fn, params, put, x, ad, steps):
     """The smallest relative error of ``ad`` against the finite differences of J at
     the ``steps`` (relative to |x|; absolute at x = 0): central, or at x = 0 (a weight
@@ -89,35 +120,14 @@ def test_mpc_trial_gradient_matches_central_differences(setup):
     mix = o.image * parts.image_error + o.effort * parts.effort + o.goal * parts.final_error
     assert float(value) == pytest.approx(float(mix), rel=1e-12) and float(parts.final_error) > 0
     assert np.all(np.isfinite(np.concatenate([np.ravel(x) for x in jax.tree.leaves(g)])))
-    w = params.weights
-
-    def weight(name, i):
-        def put(p, x):
-            arr = np.array(getattr(w, name), float)
-            arr.flat[i] = x
-            return p._replace(weights=dataclasses.replace(w, **{name: arr}))
-
-        return put
-
-    checks = [
-        (weight("image", 0), float(w.image), float(g.weights.image)),
-        (weight("control", 3), float(w.control[3]), float(g.weights.control[3])),
-        (weight("velocity", 2), float(w.velocity[2]), float(g.weights.velocity[2])),
-        (lambda p, x: p._replace(min_horizon=jnp.asarray(x)), 2.95, float(g.min_horizon)),
-        (
-            lambda p, x: p._replace(vehicle=dataclasses.replace(p.vehicle, mass=x)),
-            float(params.vehicle.mass),
-            float(g.vehicle.mass),
-        ),
-    ]
+    checks = _mpc_checks(params, g, (("image", 0), ("control", 3), ("velocity", 2)))
     for put, x, ad in checks:
         assert _fd_error(lambda p: fwd(p, fixed), params, put, x, ad, STEPS) <= 1e-4, (x, ad)
     # position weight 0: the right derivative (the cost is w e², w >= 0), finite
     ad = float(g.weights.position[0])
     assert np.isfinite(ad)
-    assert (
-        _fd_error(lambda p: fwd(p, fixed), params, weight("position", 0), 0.0, ad, STEPS0) <= 1e-4
-    )
+    put = _weight_setter(params.weights, "position", 0)
+    assert _fd_error(lambda p: fwd(p, fixed), params, put, 0.0, ad, STEPS0) <= 1e-4
 
 
 def test_ibvs_trial_gradient_matches_central_differences(setup):
@@ -201,26 +211,7 @@ def test_unrolled_gradient_of_realtime_replans_matches_central_differences(unrol
     (value, parts), g = grad(params)
     assert not bool(parts.failed) and int(parts.flown) == FRAMES
     assert float(value) == pytest.approx(float(fwd(params)[0]), rel=1e-12)
-    w = params.weights
-
-    def weight(name, i):
-        def put(p, x):
-            arr = np.array(getattr(w, name), float)
-            arr.flat[i] = x
-            return p._replace(weights=dataclasses.replace(w, **{name: arr}))
-
-        return put
-
-    checks = [
-        (weight("image", 0), float(w.image), float(g.weights.image)),
-        (weight("control", 3), float(w.control[3]), float(g.weights.control[3])),
-        (lambda p, x: p._replace(min_horizon=jnp.asarray(x)), 2.95, float(g.min_horizon)),
-        (
-            lambda p, x: p._replace(vehicle=dataclasses.replace(p.vehicle, mass=x)),
-            float(params.vehicle.mass),
-            float(g.vehicle.mass),
-        ),
-    ]
+    checks = _mpc_checks(params, g, (("image", 0), ("control", 3)))
     for put, x, ad in checks:
         assert _fd_error(fwd, params, put, x, ad, (1e-4, 1e-5, 1e-6)) <= 1e-5, (x, ad)
 
