@@ -23,12 +23,10 @@ With ``--gradient unrolled`` the trial is the loop as it flies instead: the defa
 options' k = 2 real-time re-plans (``MPCOptions(gradient="unrolled")``, every solve
 differentiated through the iterations that ran; ``--image-precision float64`` makes
 the warm re-plans' image term float64, so that J is smooth enough for the finite
-differences). Each of these two reports is a section of its own.
+differences). ``closed_loop_gradient_unrolled.py`` and
+``closed_loop_gradient_unrolled_float64.py`` run those two and write their sections.
 
     python benchmarks/closed_loop_gradient.py [--frames 30] [--rounds 5] [--no-fd] [--goal 100]
-    python benchmarks/closed_loop_gradient.py --gradient unrolled --no-checkpoint --no-fd
-    python benchmarks/closed_loop_gradient.py --gradient unrolled --image-precision float64 \
-        --min-horizon 1.05 --no-checkpoint
 """
 
 from __future__ import annotations
@@ -38,7 +36,6 @@ import dataclasses
 import os
 import resource
 import statistics
-import sys
 import time
 
 import jax
@@ -224,8 +221,5 @@ def _weight_groups(weights) -> list[str]:
 
 
 if __name__ == "__main__":
-    name = "closed_loop_gradient"
-    if "unrolled" in sys.argv:  # the loop as it flies (float32), or made smooth (float64)
-        name += "_unrolled" + ("_float64" if "float64" in sys.argv else "")
-    with report(name):
+    with report("closed_loop_gradient"):
         main()

@@ -25,6 +25,7 @@ from .solver import SolverInfo, solve_structured
 __all__ = [
     "DIFFERENTIATION_POLISH",
     "cost_gradient",
+    "differentiable_solution",
     "optimal_constrained_weights",
     "optimal_cost",
     "optimal_weights",
@@ -296,3 +297,32 @@ def _constrained_bwd(config, residuals, cotangents):
 
 
 optimal_constrained_weights.defvjp(_constrained_fwd, _constrained_bwd)
+
+
+def differentiable_solution(config: PlannerConfig, problem: PlanningProblem):
+    """``(S, SolverInfo, multipliers)`` of ``problem``, differentiated as
+    ``config.gradient`` says: the implicit rule (:func:`optimal_weights`, constrained:
+    :func:`optimal_constrained_weights`; the info's cost J(S*; θ) by the envelope
+    theorem, :func:`optimal_cost`) or through the iterations that ran
+    (:func:`unrolled_weights`; the solver's own cost differentiated as is).
+    ``multipliers`` is None without constraints.
+
+    Raises:
+      ValueError: unrolled gradients of a constrained problem (not supported).
+    """
+    if problem.constraints and config.gradient == "unrolled":
+        raise ValueError(
+            "PlannerConfig.gradient='unrolled' differentiates unconstrained solves only; "
+            "a constrained solve is differentiated by the implicit rule"
+        )
+    multipliers = None
+    if problem.constraints:
+        s, info, multipliers = optimal_constrained_weights(config, problem)
+    elif config.gradient == "unrolled":
+        return (*unrolled_weights(config, problem), None)
+    else:
+        s, info = optimal_weights(config, problem)
+    # ∂J/∂S = 0 at S*, so dJ*/dθ = ∂J/∂θ, without a second evaluation when nothing
+    # is differentiated.
+    info = dataclasses.replace(info, cost=optimal_cost(config, info.cost, s, problem))
+    return s, info, multipliers

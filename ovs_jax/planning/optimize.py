@@ -32,12 +32,7 @@ from .augmented import (
 from .constraints import ConstraintOptions, check_constraints
 from .cost import mean_pixel_error
 from .discretization import discretize
-from .implicit import (
-    optimal_constrained_weights,
-    optimal_cost,
-    optimal_weights,
-    unrolled_weights,
-)
+from .implicit import differentiable_solution
 from .moving_goal import TargetMotion, check_target_motion
 from .packing import PackedLayout, pack_problem, unpack_problem
 from .problem import (
@@ -72,23 +67,7 @@ __all__ = [
 def solve(problem: PlanningProblem, config: PlannerConfig) -> Trajectory:
     """One solve (no batch dims; pure and jittable). See :func:`optimize_trajectory`."""
     disc = discretize(problem, config)
-    multipliers = None
-    if problem.constraints and config.gradient == "unrolled":
-        raise ValueError(
-            "PlannerConfig.gradient='unrolled' differentiates unconstrained solves only; "
-            "a constrained solve is differentiated by the implicit rule"
-        )
-    if problem.constraints:
-        s_opt, info, multipliers = optimal_constrained_weights(config, problem)
-    elif config.gradient == "unrolled":
-        s_opt, info = unrolled_weights(config, problem)
-    else:
-        s_opt, info = optimal_weights(config, problem)
-    if config.gradient == "implicit":
-        # The optimal cost, differentiable in θ (∂J/∂S = 0 at S*, so dJ*/dθ = ∂J/∂θ:
-        # the envelope theorem) without a second evaluation when nothing is
-        # differentiated. (Unrolled, the solver's own cost is differentiated as is.)
-        info = dataclasses.replace(info, cost=optimal_cost(config, info.cost, s_opt, problem))
+    s_opt, info, multipliers = differentiable_solution(config, problem)
     k_opt = bz.control_points(config.spec, s_opt, disc.k_r)
     st, controls = problem.vehicle.flat_to_state_and_controls(disc.flats(s_opt))
     features = problem.features
