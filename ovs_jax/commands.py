@@ -415,17 +415,19 @@ def sitl(args: argparse.Namespace) -> int:
 def _fly_camera(args: argparse.Namespace):
     """``ovs fly``'s camera source: ``(camera, goal image, camera(state) -> (image,
     depth))``, checked before anything connects."""
-    if args.camera == "rendered":
-        if _topics(args) != BagTopics():
-            raise ValueError("the topics apply to a bag camera (--camera BAG), not the rendered")
+    source = None if args.camera == "rendered" else Path(args.camera)
+    if source is not None and not source.exists():
+        raise ValueError(f"--camera {source}: no such bag or frame folder")
+    folder = source is not None and (source / "camera.json").exists()
+    if (source is None or folder) and _topics(args) != BagTopics():
+        raise ValueError(
+            f"the topics apply to a bag camera (--camera BAG), not the "
+            f"{'frame folder' if folder else 'rendered one'}"
+        )
+    if source is None:
         scenario, goal_view, camera = rendered_world()
         return scenario.camera, goal_view.bgr, camera
-    source = Path(args.camera)
-    if not source.exists():
-        raise ValueError(f"--camera {source}: no such bag or frame folder")
-    if (source / "camera.json").exists():
-        if _topics(args) != BagTopics():
-            raise ValueError("the topics apply to a bag camera, not a frame folder")
+    if folder:
         recorded = RecordedCamera.from_folder(source)
     else:
         recorded = RecordedCamera.from_bag(source, topics=_topics(args))

@@ -18,6 +18,8 @@ __all__ = [
     "GoalPose",
     "GoalPoseStatus",
     "estimate_goal_pose",
+    "gravity_camera_rotation",
+    "host_rotations",
 ]
 
 
@@ -102,6 +104,14 @@ def host_rotations(roll, pitch, camera: Camera):
     each one compiled call (the same XLA kernels, so the same bits, as the eager
     functions, without their dozen op-by-op dispatches per call)."""
     return np.asarray(_gravity_from_body(roll, pitch)), np.asarray(_body_to_camera(camera.pitch))
+
+
+def gravity_camera_rotation(roll, pitch, camera: Camera) -> np.ndarray:
+    """``R_GC = R_GB R_BC`` ``(3, 3)`` host array (:func:`host_rotations`; the product
+    as the eager ``@`` of JAX arrays computes it, so the bits of the goal pose's
+    points stay those of earlier releases)."""
+    r_gb, r_bc = host_rotations(roll, pitch, camera)
+    return np.asarray(jnp.matmul(r_gb, r_bc))
 
 
 def estimate_goal_pose(
@@ -203,8 +213,7 @@ def estimate_goal_pose(
     if status != PnPStatus.OK or k < min_inliers:
         out = GoalPose.failure(GoalPoseStatus.TOO_FEW_INLIERS, m, nv)
         return dataclasses.replace(out, num_inliers=k)
-    r_gb, r_bc = host_rotations(roll, pitch, camera)
-    r_g_c = np.asarray(jnp.matmul(r_gb, r_bc))
+    r_g_c = gravity_camera_rotation(roll, pitch, camera)
     pts_g = pts_c[inl] @ r_g_c.T
     return GoalPose(
         GoalPoseStatus.OK,

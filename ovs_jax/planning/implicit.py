@@ -310,16 +310,16 @@ def differentiable_solution(config: PlannerConfig, problem: PlanningProblem):
     Raises:
       ValueError: unrolled gradients of a constrained problem (not supported).
     """
-    if problem.constraints and config.gradient == "unrolled":
-        raise ValueError(
-            "PlannerConfig.gradient='unrolled' differentiates unconstrained solves only; "
-            "a constrained solve is differentiated by the implicit rule"
-        )
+    if config.gradient == "unrolled":
+        if problem.constraints:
+            raise ValueError(
+                "PlannerConfig.gradient='unrolled' differentiates unconstrained solves only; "
+                "a constrained solve is differentiated by the implicit rule"
+            )
+        return (*unrolled_weights(config, problem), None)
     multipliers = None
     if problem.constraints:
         s, info, multipliers = optimal_constrained_weights(config, problem)
-    elif config.gradient == "unrolled":
-        return (*unrolled_weights(config, problem), None)
     else:
         s, info = optimal_weights(config, problem)
     # ∂J/∂S = 0 at S*, so dJ*/dθ = ∂J/∂θ, without a second evaluation when nothing

@@ -142,9 +142,9 @@ class PlannerConfig:
         ``"implicit"``, the implicit-function rule at the optimum (reverse mode; a
         differentiated solve is polished first: :mod:`ovs_jax.planning.implicit`), or
         ``"unrolled"``, the iterations as they ran (no custom rule, no polishing: the
-        derivative of the computation the forward pass made; reverse mode needs the
-        real-time mode's fixed iteration count, forward mode works through a
-        converging solve too). Unconstrained solves only.
+        derivative of the computation the forward pass made; a converging solve runs
+        its reverse-differentiable form, ``SolverOptions.reverse_differentiable``).
+        Unconstrained solves only.
     """
 
     spec: BezierSpec

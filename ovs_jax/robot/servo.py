@@ -34,7 +34,7 @@ from ..compilation import jit
 from ..geometry.camera import Camera, project_points
 from ..geometry.rotations import yaw_rotation
 from ..perception.features import DETECTORS, ImageFeatures, describe_image
-from ..perception.goal_pose import GoalPose, host_rotations
+from ..perception.goal_pose import GoalPose, gravity_camera_rotation
 from ..perception.pnp import padded_sizes, solve_pnp_4dof
 from ..planning import bezier as bz
 from ..planning.optimize import check_planner_constants
@@ -413,8 +413,7 @@ class Servo:
         # The host side of a tick and of the failsafe's hold: their small programs too.
         setpoint_from_flat(0.0, np.zeros((self.vehicle.flat_order + 1, self.vehicle.flat_dim)),
                            self.vehicle)  # fmt: skip
-        r_gb, r_bc = host_rotations(0.0, 0.0, self.camera)
-        jnp.matmul(r_gb, r_bc)
+        gravity_camera_rotation(0.0, 0.0, self.camera)
         yaw_roll_pitch(np.eye(3))
 
 
