@@ -2,11 +2,14 @@
 construction (the compiles), then each tick's time split into sensing (features,
 ratio test, RANSAC PnP) and planning (the warm re-plan of the rendered loop's
 options), against the re-plan period it must fit and against its floor measured in the
-same run: OpenCV's ``detectAndCompute`` alone on the same frame with the same cap.
+same run: OpenCV's ``detectAndCompute`` alone on the same frame with the same cap; and
+the ORB matcher (exact Hamming two-nearest by a matrix product) against OpenCV's
+brute-force ``knnMatch`` on the same descriptors.
 
 The frames are the first frames of a rendered OVS trial of the default scenario
-(t_f = 4 s, seed 0, 640x480), fed to one ``ovs_jax.Servo`` per detector with their
-states and times; one pinned core; medians and p99 over the ticks after the first. ::
+(t_f = 4 s, seed 0, 640x480), fed to one ``ovs_jax.Servo`` per detector (and ORB also
+at a 500-feature cap) with their states and times; one pinned core; medians and p99
+over the ticks after the first. ::
 
     python benchmarks/servo_tick.py [--frames 40] [--max-features 1000] [--write]
 """
@@ -18,6 +21,7 @@ import math
 import os
 import time
 
+import cv2
 import jax
 import numpy as np
 from report import report
@@ -26,11 +30,16 @@ jax.config.update("jax_enable_x64", True)
 
 import ovs_jax as ov  # noqa: E402
 from ovs_jax.geometry.rotations import yaw_rotation  # noqa: E402
-from ovs_jax.perception.features import make_detector, to_gray_uint8  # noqa: E402
+from ovs_jax.perception.features import (  # noqa: E402
+    hamming_two_nearest,
+    make_detector,
+    to_gray_uint8,
+)
 from ovs_jax.world import Renderer, load_scene, packaged_scene_path  # noqa: E402
 from ovs_jax.world.scene import DEFAULT_SCENE  # noqa: E402
 
 DETECTORS = ("sift", "orb")
+ORB_SMALL_CAP = 500  # ORB is also timed at this feature cap
 
 
 class _Enough(Exception):
@@ -71,47 +80,61 @@ def main() -> None:
     renderer = Renderer(load_scene(packaged_scene_path(DEFAULT_SCENE)), scenario.camera)
     goal = renderer(np.asarray(scenario.goal.position), np.asarray(yaw_rotation(0.0)))
     frames = _rendered_frames(scenario, renderer, goal, args.frames)
+    contenders = [(name, args.max_features) for name in DETECTORS]
+    if args.max_features != ORB_SMALL_CAP:
+        contenders.append(("orb", ORB_SMALL_CAP))
     servos, build = {}, {}
-    for name in DETECTORS:
+    for c in contenders:
         t0 = time.perf_counter()
-        servos[name] = ov.Servo(
-            goal.bgr, scenario.camera, t_f=4.0, deadline=math.inf, detector=name,
-            max_features=args.max_features,
+        servos[c] = ov.Servo(
+            goal.bgr, scenario.camera, t_f=4.0, deadline=math.inf, detector=c[0],
+            max_features=c[1],
         )  # fmt: skip
-        build[name] = time.perf_counter() - t0
-    detectors = {name: make_detector(name, args.max_features)[0] for name in DETECTORS}
-    ticks = {name: [] for name in DETECTORS}
-    floor = {name: [] for name in DETECTORS}
-    for bgr, depth, state, t in frames:  # interleaved: each frame, each detector
+        build[c] = time.perf_counter() - t0
+    detectors = {c: make_detector(*c)[0] for c in contenders}
+    ticks = {c: [] for c in contenders}
+    floor = {c: [] for c in contenders}
+    orb, goal_orb = contenders[1], servos[contenders[1]].goal_features.descriptors
+    matchers = {"OpenCV BFMatcher knnMatch": [], "hamming_two_nearest": []}
+    for bgr, depth, state, t in frames:  # interleaved: each frame, each contender
         gray = to_gray_uint8(bgr, "image")
-        for name in DETECTORS:
+        _, desc = detectors[orb].detectAndCompute(gray, None)
+        t0 = time.perf_counter()
+        cv2.BFMatcher(cv2.NORM_HAMMING).knnMatch(desc, goal_orb, k=2)
+        t1 = time.perf_counter()
+        hamming_two_nearest(desc, goal_orb)
+        matchers["OpenCV BFMatcher knnMatch"].append(t1 - t0)
+        matchers["hamming_two_nearest"].append(time.perf_counter() - t1)
+        for c in contenders:
             t0 = time.perf_counter()
-            detectors[name].detectAndCompute(gray, None)
-            floor[name].append(time.perf_counter() - t0)
-            ticks[name].append(servos[name].tick(bgr, depth, state, t))
-    period = servos["sift"].options.replan_period
+            detectors[c].detectAndCompute(gray, None)
+            floor[c].append(time.perf_counter() - t0)
+            ticks[c].append(servos[c].tick(bgr, depth, state, t))
+    period = servos[contenders[0]].options.replan_period
     print(
         f"{len(frames)} frames {scenario.camera.width}x{scenario.camera.height}, "
-        f"max_features {args.max_features}, rendered-loop options (re-plans to "
-        f"convergence), no deadline, one pinned core; ms over the {len(frames) - 1} ticks "
-        "after the first:"
+        "rendered-loop options (re-plans to convergence), no deadline, one pinned core; "
+        f"ms over the {len(frames) - 1} ticks after the first:"
     )
-    print("detector | built [s] | first tick | sense p50 | plan p50 | tick p50 | tick p99 "
-          "| OpenCV detect alone p50 | tick p99 / detect p50 | re-plans flown")  # fmt: skip
-    for name in DETECTORS:
-        later = ticks[name][1:]
+    print("detector | max_features | built [s] | first tick | sense p50 | plan p50 "
+          "| tick p50 | tick p99 | OpenCV detect alone p50 | tick p99 / detect p50 "
+          "| re-plans flown")  # fmt: skip
+    for c in contenders:
+        later = ticks[c][1:]
         total = np.array([k.timing["total_s"] for k in later]) * 1e3
         sense = np.median([k.timing["sense_s"] for k in later]) * 1e3
         plan = np.median([k.timing["plan_s"] for k in later]) * 1e3
-        det = np.median(floor[name][1:]) * 1e3
+        det = np.median(floor[c][1:]) * 1e3
         p99 = np.percentile(total, 99)
-        flown = sum(k.replanned for k in ticks[name])
+        flown = sum(k.replanned for k in ticks[c])
         print(
-            f"{name} | {build[name]:.1f} | {ticks[name][0].timing['total_s'] * 1e3:.0f} | "
+            f"{c[0]} | {c[1]} | {build[c]:.1f} | {ticks[c][0].timing['total_s'] * 1e3:.0f} | "
             f"{sense:.1f} | {plan:.1f} | {np.median(total):.1f} | {p99:.1f} | {det:.1f} | "
             f"{p99 / det:.2f} | {flown}/{len(frames)}"
         )
     print(f"(re-plan period {period * 1e3:.0f} ms)")
+    print(f"ORB two-nearest matching at {orb[1]} features, ms p50:", ", ".join(
+        f"{k} {np.median(v) * 1e3:.2f}" for k, v in matchers.items()))  # fmt: skip
 
 
 if __name__ == "__main__":

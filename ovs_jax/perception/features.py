@@ -23,6 +23,7 @@ __all__ = [
     "backproject_depth",
     "check_max_features",
     "describe_image",
+    "hamming_two_nearest",
     "make_detector",
     "match_features",
     "to_gray_uint8",
@@ -195,14 +196,63 @@ def match_features(
     empty = FeatureMatches(np.zeros((0, 2)), np.zeros((0, 2)), np.zeros(0), n1, n2)
     if cur.descriptors is None or goal.descriptors is None or n1 == 0 or n2 < 2:
         return empty
-    pairs = cv2.BFMatcher(norm).knnMatch(cur.descriptors, goal.descriptors, k=2)
-    good = [p[0] for p in pairs if len(p) == 2 and p[0].distance < ratio * p[1].distance]
-    if not good:
+    if norm == cv2.NORM_HAMMING:
+        best, d1, d2 = hamming_two_nearest(cur.descriptors, goal.descriptors)
+        keep = d1 < ratio * d2
+        query, train, dist = np.flatnonzero(keep), best[keep], d1[keep]
+    else:
+        pairs = cv2.BFMatcher(norm).knnMatch(cur.descriptors, goal.descriptors, k=2)
+        good = [p[0] for p in pairs if len(p) == 2 and p[0].distance < ratio * p[1].distance]
+        query = [m.queryIdx for m in good]
+        train = [m.trainIdx for m in good]
+        dist = np.array([m.distance for m in good], dtype=np.float64)
+    if len(query) == 0:
         return empty
-    pix = cur.pixels[[m.queryIdx for m in good]]
-    gpix = goal.pixels[[m.trainIdx for m in good]]
-    dist = np.array([m.distance for m in good], dtype=np.float64)
-    return FeatureMatches(pix, gpix, dist, n1, n2)
+    return FeatureMatches(cur.pixels[query], goal.pixels[train], dist, n1, n2)
+
+
+def hamming_two_nearest(descriptors, goal_descriptors, *, block: int = 1024):
+    """The two nearest goal descriptors of each binary descriptor (brute force, exact).
+
+    Each ``(n, B)`` ``uint8`` row is ``8B`` bits; with bits as signs ``s ∈ {−1, +1}^{8B}``
+    the Hamming distance is ``d(a, b) = (8B − s_a · s_b) / 2``, so the distances of
+    all pairs are one float32 matrix product (exact: integers ≤ 8B), done in blocks
+    of ``block`` rows (memory ``4 · block · m`` bytes). The same distances as OpenCV's
+    ``BFMatcher(NORM_HAMMING).knnMatch(k=2)``, several times faster on one core.
+
+    Args:
+      descriptors: ``(n, B)`` uint8 (ORB: B = 32).
+      goal_descriptors: ``(m, B)`` uint8, ``m >= 2``.
+
+    Returns:
+      ``(best (n,) int index into the goal, d1 (n,), d2 (n,))`` float64: the nearest
+      and second nearest distances (``d1 <= d2``; where they tie, ``best`` is one of
+      the tied indices — a ratio test ``d1 < r d2`` rejects it either way).
+    """
+    a, g = np.asarray(descriptors), np.asarray(goal_descriptors)
+    if a.dtype != np.uint8 or g.dtype != np.uint8 or a.ndim != 2 or g.ndim != 2:
+        raise ValueError(
+            f"binary descriptors must be (n, B) uint8 arrays, got {a.dtype} {a.shape} and "
+            f"{g.dtype} {g.shape}"
+        )
+    if a.shape[1] != g.shape[1] or g.shape[0] < 2:
+        raise ValueError(
+            f"need descriptors of one width and >= 2 goal rows, got {a.shape} and {g.shape}"
+        )
+    bits = 8 * a.shape[1]
+    goal_signs = (np.unpackbits(g, axis=1).astype(np.float32) * 2 - 1).T  # a view, no copy
+    best = np.empty(a.shape[0], np.int64)
+    top = np.empty((2, a.shape[0]))
+    for lo in range(0, a.shape[0], block):
+        signs = np.unpackbits(a[lo : lo + block], axis=1).astype(np.float32) * 2 - 1
+        dot = signs @ goal_signs  # (rows, m): s_a · s_b, larger is nearer (transposed GEMM)
+        rows = np.arange(dot.shape[0])
+        i1 = np.argmax(dot, axis=1)
+        b1 = dot[rows, i1]
+        dot[rows, i1] = -np.inf
+        best[lo : lo + block] = i1
+        top[:, lo : lo + block] = (bits - np.stack([b1, dot.max(axis=1)])) / 2
+    return best, top[0], top[1]
 
 
 def backproject_depth(camera: Camera, pixels, depth_map):

@@ -35,22 +35,42 @@ short of the goal scores well on image error and effort). A trial that fails (th
 it failed. The discrete events (a landmark entering or leaving the view, the stop
 and failure rules) make J piecewise smooth; the gradient is that of the piece the
 trial is on.
+
+**Failure margins** (``ClosedLoopObjective.margins``, :class:`FailureMargins`; off by
+default). Near failure, and in a failed trial up to its failing frame, a smooth
+surrogate of the failure rules is added to J, success or not:
+
+    J += c_m · (1/R) Σ_i a_i Σ_r h(m_ri / b_r),    h(x) = max(0, 1 − x)²
+
+with ``a_i`` whether the loop is still active at frame i (the failing frame
+included) and three margins, each against its buffer ``b_r``: the soft count of
+landmarks in view over the failure rule's ``min_features``, ``ñ − n_min`` with
+``ñ = Σ_j σ(d_j / s) σ((z_j − z_near) / s_z)`` (``d_j`` the pixel distance of landmark
+j's projection inside the image border, ``z_j`` its depth, ``s`` = 2 px, ``s_z`` =
+5 cm); the altitude over the ground clearance, ``z − z_clear``; the tilt under
+``θ_max``, ``cos θ − cos θ_max`` (``cos θ = R_33``; the tilt is not a failure rule, it
+keeps the quadrotor's attitude where its camera keeps the scene). ``h`` is 0 beyond
+a buffer (J unchanged away from failure) and C¹, so a trial close to failing — or
+failed — has a gradient that points away from it.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import math
 from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
 
+from ..geometry.camera import Camera, project_points_smooth, world_to_camera
 from ..planning.implicit import DIFFERENTIATION_POLISH
 from ..servoing.ibvs import floored_norm
 from ..validation import check_int, check_positive
 from .controllers import controller_for
 from .ideal_loop import first_frame, measure_frame
 from .loop import TrialScene, loop_step, start_loop
+from .mpc import VIEW_NEAR
 from .sensing import image_error, planner_camera
 from .types import MPCOptions
 
@@ -58,6 +78,7 @@ __all__ = [
     "DIFFERENTIABLE_METHODS",
     "ClosedLoopObjective",
     "ClosedLoopValue",
+    "FailureMargins",
     "LoopParams",
     "closed_loop_objective",
     "rest_controls",
@@ -104,16 +125,97 @@ class ClosedLoopObjective:
     effort: float = 1.0
     failure: float = 1000.0
     goal: float = 100.0
+    margins: FailureMargins | None = None
 
     def __post_init__(self):
         for name in ("image", "effort", "failure", "goal"):
             check_positive(getattr(self, name), f"ClosedLoopObjective.{name}", allow_zero=True)
+        if self.margins is not None and not isinstance(self.margins, FailureMargins):
+            raise TypeError(
+                "ClosedLoopObjective.margins must be a FailureMargins or None, got "
+                f"{type(self.margins).__name__}"
+            )
+
+
+@dataclasses.dataclass(frozen=True)
+class FailureMargins:
+    """The failure rules' smooth surrogate in the closed-loop objective (module doc,
+    "Failure margins"; static).
+
+    Attributes:
+      weight: ``c_m`` per unit of the frames' mean summed hinge penalty [J's units]
+        (1000, the default ``c_fail``: a trial flown at the failure boundary from start
+        to end costs as much again as failing).
+      features: ``b_n``, the buffer of landmarks in view above ``min_features``.
+      ground: ``b_z`` [m], the buffer of altitude above the ground clearance.
+      max_tilt: ``θ_max`` [rad], the tilt the margin is measured to (0 < θ_max < π/2).
+      tilt: ``b_θ`` [rad], the buffer below ``θ_max`` where the tilt margin starts
+        (its cosine buffer is ``cos(θ_max − b_θ) − cos θ_max``; 0 < b_θ ≤ θ_max).
+    """
+
+    weight: float = 1000.0
+    features: float = 8.0
+    ground: float = 0.5
+    max_tilt: float = math.radians(60.0)
+    tilt: float = math.radians(15.0)
+
+    def __post_init__(self):
+        check_positive(self.weight, "FailureMargins.weight", allow_zero=True)
+        for name in ("features", "ground", "max_tilt", "tilt"):
+            check_positive(getattr(self, name), f"FailureMargins.{name}")
+        if not self.max_tilt < math.pi / 2 or not self.tilt <= self.max_tilt:
+            raise ValueError(
+                "FailureMargins needs 0 < tilt <= max_tilt < pi/2 [rad], got max_tilt "
+                f"{self.max_tilt}, tilt {self.tilt}"
+            )
+
+    def penalty(self, state, points, camera: Camera, options: MPCOptions) -> jax.Array:
+        """``Σ_r h(m_r / b_r)`` ``()`` at one frame: the three margins (module doc) of
+        ``state`` (position (3,), rotation (3, 3)) seen with ``camera`` looking at the
+        landmarks ``points (M, 3)``, the failure rule's ``options.min_features`` and
+        ``options.ground_clearance``. Smooth (C¹) and finite for any finite state."""
+        soft_count = jnp.sum(soft_visibility(camera, points, state.position, state.rotation))
+        cos_tilt = state.rotation[2, 2]
+        cos_max = math.cos(self.max_tilt)
+        margins = (
+            (soft_count - options.min_features) / self.features,
+            (state.position[2] - options.ground_clearance) / self.ground,
+            (cos_tilt - cos_max) / (math.cos(self.max_tilt - self.tilt) - cos_max),
+        )
+        return sum(jnp.square(jax.nn.relu(1.0 - m)) for m in margins)
+
+
+MARGIN_PIXELS, MARGIN_DEPTH = 2.0, 0.05
+"""The soft count's scales: ``s`` [px] of the image-border distance and ``s_z`` [m] of
+the depth beyond the near plane (:func:`soft_visibility`)."""
+
+
+def soft_visibility(camera: Camera, points, position, rotation) -> jax.Array:
+    """``σ(d_j / s) σ((z_j − z_near) / s_z)`` ``(M,)`` in (0, 1): a smooth in-view
+    indicator of the landmarks ``points (M, 3)`` from the body pose (``position (3,)``,
+    ``rotation (3, 3)``), ``d_j = min(u + ½, W − ½ − u, v + ½, H − ½ − v)`` the signed
+    pixel distance of the projection inside the image border (the guarded projection
+    :func:`~ovs_jax.geometry.camera.project_points_smooth`: finite behind the camera),
+    ``z_j`` the depth, ``z_near`` the true view's near plane
+    (:data:`~ovs_jax.simulation.mpc.VIEW_NEAR`), ``s``, ``s_z`` = :data:`MARGIN_PIXELS`,
+    :data:`MARGIN_DEPTH`."""
+    pix = project_points_smooth(camera, points, position, rotation)
+    depth = world_to_camera(points, position, rotation, camera)[:, 2]
+    u, v = pix[:, 0], pix[:, 1]
+    inside = jnp.minimum(
+        jnp.minimum(u + 0.5, camera.width - 0.5 - u), jnp.minimum(v + 0.5, camera.height - 0.5 - v)
+    )
+    return jax.nn.sigmoid(inside / MARGIN_PIXELS) * jax.nn.sigmoid(
+        (depth - VIEW_NEAR) / MARGIN_DEPTH
+    )
 
 
 class ClosedLoopValue(NamedTuple):
     """The objective's parts (``()`` each): ``image_error`` [px] and ``effort`` (the
     two means of J), ``failed`` and ``failure_time`` [s] (NaN unless failed), the
-    ``final_error`` ``‖p(R Δt) − p_f‖`` [m] and the frames ``flown``."""
+    ``final_error`` ``‖p(R Δt) − p_f‖`` [m], the frames ``flown`` and the failure
+    ``margin`` term ``(1/R) Σ_i a_i Σ_r h(m_ri / b_r)`` before its weight (0 without
+    :class:`FailureMargins`)."""
 
     image_error: jax.Array
     effort: jax.Array
@@ -121,6 +223,7 @@ class ClosedLoopValue(NamedTuple):
     failure_time: jax.Array
     final_error: jax.Array
     flown: jax.Array
+    margin: jax.Array
 
 
 def tight_options(options: MPCOptions | None = None) -> MPCOptions:
@@ -214,24 +317,43 @@ def closed_loop_objective(
     u_rest = rest_controls(fixed.vehicle, dtype)
     carry0 = first_frame(t_f, ctl, key, errors, fixed, period)
 
+    margins = objective.margins
+
     def frame_cost(loop, _):
         frame = measure_frame(fixed, errors, key, loop.state, loop.index, period)
         seen = frame.truth
         image = image_error(seen.pixels, fixed.goal_pixels, seen.visible, empty=0.0)
+        margin = (
+            jnp.zeros((), dtype)
+            if margins is None
+            else jnp.where(
+                loop.active, margins.penalty(loop.state, fixed.points, fixed.camera, options), 0.0
+            )
+        )
         loop, row = loop_step(loop, frame, ctl, t_f, key, fixed, camera, options)
         du = row.controls - u_rest
         effort = jnp.where(row.flying, jnp.mean(jnp.sum(du * du, -1)), 0.0)
-        return loop, (image, effort, row.flying)
+        return loop, (image, effort, row.flying, margin)
 
     body = jax.checkpoint(frame_cost) if checkpoint else frame_cost
-    loop, (image, effort, flying) = jax.lax.scan(body, start_loop(carry0, fixed), None, length=r)
+    start = start_loop(carry0, fixed)
+    loop, (image, effort, flying, margin) = jax.lax.scan(body, start, None, length=r)
     mean_image, mean_effort = jnp.mean(image), jnp.mean(effort)
     final_error = floored_norm(loop.state.position - fixed.goal.position)
     success = (
         objective.image * mean_image + objective.effort * mean_effort + objective.goal * final_error
     )
     value = jnp.where(loop.failed, jnp.asarray(objective.failure, dtype), success)
+    mean_margin = jnp.mean(margin)
+    if margins is not None:
+        value = value + margins.weight * mean_margin
     parts = ClosedLoopValue(
-        mean_image, mean_effort, loop.failed, loop.failure_time, final_error, jnp.sum(flying)
+        mean_image,
+        mean_effort,
+        loop.failed,
+        loop.failure_time,
+        final_error,
+        jnp.sum(flying),
+        mean_margin,
     )
     return value, parts

@@ -49,6 +49,7 @@ from ..vehicles.state import HoverGoal, State
 from .types import MPCOptions
 
 __all__ = [
+    "VIEW_NEAR",
     "Flight",
     "Sensed",
     "cast_leaves",
@@ -77,11 +78,15 @@ class Sensed(NamedTuple):
     error: jax.Array  # () mean |pixel - goal pixel| over visible (NaN if none)
 
 
+VIEW_NEAR = 0.1
+"""The near plane [m] of the landmarks' true view (:func:`landmark_view`)."""
+
+
 def landmark_view(camera: Camera, landmarks_points, goal_pixels, position, rotation) -> Sensed:
     """Project the landmarks into the true camera: in-view mask and the
     ground-truth image error ``mean_{i visible} |P(x, P_i) - p_i|``.
     ``(M, 3), (M, 2), (3,), (3, 3) -> Sensed``; jittable."""
-    proj = project_points(camera, landmarks_points, position, rotation, near=0.1)
+    proj = project_points(camera, landmarks_points, position, rotation, near=VIEW_NEAR)
     pix = proj.pixels
     visible = in_view(camera, pix, proj.depth)
     count = jnp.sum(visible)

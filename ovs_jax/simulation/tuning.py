@@ -116,9 +116,11 @@ def training_objective(
     """The jitted training objective of ``method``: ``(theta (k,), t_f (B,), keys (B, 2))
     -> (J (B,), parts, dJ/dθ (B, k), nonfinite (B,))`` with ``gradient``, else ``(J (B,),
     parts)``: one closed-loop trial per (t_f, key) (``vmap``), each J and its gradient
-    apart. A failed trial has its constant J and a zero gradient; a trial that did
-    not fail but whose gradient is not finite has a zero gradient too and is flagged
-    in ``nonfinite`` (:func:`tune_by_gradient` counts them): never a NaN step."""
+    apart. A failed trial has its constant J and a zero gradient — unless the
+    objective has :class:`~ovs_jax.simulation.differentiable.FailureMargins`, whose
+    surrogate gives it the gradient of its margins up to the failing frame; a trial
+    whose gradient is not finite (and that counts) has a zero gradient too and is
+    flagged in ``nonfinite`` (:func:`tune_by_gradient` counts them): never a NaN step."""
     mpc = "ibvs" if _check_method(method) == "ibvs" else "mpc"
     objective = ClosedLoopObjective() if objective is None else objective
 
@@ -139,10 +141,14 @@ def training_objective(
     if not gradient:
         return jax.jit(jax.vmap(one, in_axes=(None, 0, 0)))
 
+    surrogate = objective.margins is not None
+
     def with_gradient(theta, t_f, key):
         (value, parts), grad = jax.value_and_grad(one, has_aux=True)(theta, t_f, key)
         finite = jnp.all(jnp.isfinite(grad))
-        return value, parts, jnp.where(parts.failed | ~finite, 0.0, grad), ~parts.failed & ~finite
+        dropped = ~finite if surrogate else parts.failed | ~finite
+        counted = ~finite if surrogate else ~parts.failed & ~finite
+        return value, parts, jnp.where(dropped, 0.0, grad), counted
 
     return jax.jit(jax.vmap(with_gradient, in_axes=(None, 0, 0)))
 

@@ -48,3 +48,27 @@ def test_images_too_large_and_bad_max_features_are_refused():
         ov.perception.describe_image(np.zeros((8, 8), np.uint8), max_features=-5)
     with pytest.raises(TypeError, match="max_features"):
         ov.perception.describe_image(np.zeros((8, 8), np.uint8), max_features=2.5)
+
+
+def test_hamming_two_nearest_is_opencvs_brute_force():
+    """The matrix-product Hamming matcher gives OpenCV's knnMatch distances (and its
+    nearest index wherever the nearest is unique), in blocks or not."""
+    import cv2
+
+    rng = np.random.default_rng(3)
+    query = rng.integers(0, 256, (150, 32), dtype=np.uint8)
+    goal = rng.integers(0, 256, (120, 32), dtype=np.uint8)
+    goal[:10] = query[:10]  # exact matches (distance 0)
+    goal[10:20] = query[10:20] ^ np.uint8(1)  # one bit a byte off
+    pairs = cv2.BFMatcher(cv2.NORM_HAMMING).knnMatch(query, goal, k=2)
+    cv_d = np.array([[p[0].distance, p[1].distance] for p in pairs])
+    unique = cv_d[:, 0] < cv_d[:, 1]
+    for block in (1024, 7):
+        best, d1, d2 = ov.perception.features.hamming_two_nearest(query, goal, block=block)
+        np.testing.assert_array_equal(np.stack([d1, d2], -1), cv_d)
+        np.testing.assert_array_equal(best[unique], [p[0].trainIdx for p in pairs if
+                                                     p[0].distance < p[1].distance])  # fmt: skip
+    with pytest.raises(ValueError, match="uint8"):
+        ov.perception.features.hamming_two_nearest(query.astype(np.float32), goal)
+    with pytest.raises(ValueError, match=">= 2 goal rows"):
+        ov.perception.features.hamming_two_nearest(query, goal[:1])

@@ -227,3 +227,66 @@ def test_unrolled_gradients_of_constrained_plans_are_refused():
     )  # None follows the budget: constrained plans implicit
     assert ov.MPCOptions().planner_config(ov.Quadrotor(), True).gradient == "unrolled"
     assert ov.MPCOptions().planner_config(ov.Quadrotor(), False).gradient == "implicit"
+
+
+def test_failure_margins_are_zero_away_from_failure_and_point_away_near_it():
+    """The surrogate's three margins at one frame: 0 at a level hover 2 m up seeing
+    the facade; below the ground buffer, beyond the tilt buffer, or with the facade
+    out of view it is positive, and its gradient points away from the failure (up,
+    back to level)."""
+    fixed = _scene(*facade_features(M))
+    options, margins = ov.MPCOptions(), dl.FailureMargins()
+    start = fixed.start
+
+    def penalty(z, roll):
+        c, s = jnp.cos(roll), jnp.sin(roll)
+        rot = start.rotation @ jnp.array([[1.0, 0, 0], [0, c, -s], [0, s, c]])
+        pos = start.position.at[2].set(z)
+        return margins.penalty(start._replace(position=pos, rotation=rot), fixed.points,
+                               fixed.camera, options)  # fmt: skip
+
+    z0 = float(start.position[2])
+    assert float(penalty(z0, 0.0)) == 0.0
+    low, tilted = penalty(0.2, 0.0), penalty(z0, 0.95)
+    assert float(low) > 0 and float(tilted) > 0
+    assert float(jax.grad(penalty, 0)(0.2, 0.0)) < 0  # a higher altitude lowers it
+    assert float(jax.grad(penalty, 1)(z0, 0.95)) > 0  # less roll lowers it
+    vis = dl.soft_visibility(fixed.camera, fixed.points, start.position, start.rotation)
+    seen = ov.simulation.mpc.landmark_view(
+        fixed.camera, fixed.points, fixed.goal_pixels, start.position, start.rotation
+    )
+    np.testing.assert_allclose(np.asarray(vis) > 0.5, np.asarray(seen.visible))
+    turned = start.rotation @ jnp.diag(jnp.array([-1.0, -1.0, 1.0]))  # facing away
+    behind = dl.soft_visibility(fixed.camera, fixed.points, start.position, turned)
+    assert np.all(np.isfinite(behind)) and float(jnp.max(behind)) < 1e-6
+    with pytest.raises(ValueError, match="max_tilt"):
+        dl.FailureMargins(max_tilt=2.0)
+    with pytest.raises(TypeError, match="margins"):
+        dl.ClosedLoopObjective(margins=0.5)
+
+
+def test_failure_margin_term_is_in_j_and_its_gradient_is_exact(unrolled):
+    """With a ground buffer above the flight (the altitude margin active at every
+    frame) J is the plain J plus c_m times the margin term, and its gradient agrees
+    with central differences of the same loop."""
+    fwd_plain, _, options = unrolled
+    fixed = _scene(*facade_features(M))
+    margins = dl.FailureMargins(ground=20.0)
+    objective = dl.ClosedLoopObjective(margins=margins)
+
+    def f(params):
+        return dl.closed_loop_objective(
+            params, T_F, jax.random.PRNGKey(0), ov.SensorErrors(), fixed, method="mpc",
+            options=options, num_frames=FRAMES, objective=objective,
+        )  # fmt: skip
+
+    fwd, grad = jax.jit(f), jax.jit(jax.value_and_grad(f, has_aux=True))
+    params = _mpc_params()
+    (value, parts), g = grad(params)
+    plain, plain_parts = fwd_plain(params)
+    assert float(plain_parts.margin) == 0.0 and float(parts.margin) > 0
+    assert float(value) == pytest.approx(
+        float(plain) + margins.weight * float(parts.margin), rel=1e-12
+    )
+    put, x, ad = _mpc_checks(params, g, (("control", 3),))[0]
+    assert _fd_error(fwd, params, put, x, ad, (1e-4, 1e-5, 1e-6)) <= 1e-5, (x, ad)
