@@ -242,7 +242,7 @@ def test_failure_margins_are_zero_away_from_failure_and_point_away_near_it():
         c, s = jnp.cos(roll), jnp.sin(roll)
         rot = start.rotation @ jnp.array([[1.0, 0, 0], [0, c, -s], [0, s, c]])
         pos = start.position.at[2].set(z)
-        return margins.penalty(start._replace(position=pos, rotation=rot), fixed.points,
+        return margins.penalty(dataclasses.replace(start, position=pos, rotation=rot), fixed.points,
                                fixed.camera, options)  # fmt: skip
 
     z0 = float(start.position[2])
