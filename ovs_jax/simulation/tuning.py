@@ -11,7 +11,9 @@ gradient, counts one):
 * :func:`tune_by_gradient` — Adam (optax) on θ with the batch's mean gradient
   (per trial; a failed trial contributes its constant penalty and no gradient);
 * :func:`tune_by_search` — a derivative-free (1+1) evolution strategy on θ
-  (Gaussian steps, the one-fifth success rule for the step size).
+  (Gaussian steps, the one-fifth success rule for the step size);
+* :func:`tune_by_cma` — CMA-ES on θ (the ``cma`` package: Hansen's reference
+  implementation), generation by generation.
 
 Each returns the best θ it evaluated (by training objective) and its history.
 """
@@ -21,6 +23,7 @@ from __future__ import annotations
 import dataclasses
 from typing import NamedTuple
 
+import cma
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -37,6 +40,7 @@ __all__ = [
     "TuningResult",
     "loop_params",
     "training_objective",
+    "tune_by_cma",
     "tune_by_gradient",
     "tune_by_search",
 ]
@@ -222,6 +226,42 @@ def tune_by_search(fn, k: int, t_f, keys, *, budget: int, step: float = 0.5, see
             sigma *= np.exp(1.0 / 3.0) if mean < best else np.exp(-1.0 / 12.0)
         if mean < best:
             best_theta, best = theta, mean
+    return _result(history, failures, thetas, steps * len(t_f))
+
+
+def tune_by_cma(
+    fn, k: int, t_f, keys, *, budget: int, step: float = 0.5, seed: int = 0,
+    population: int | None = None,
+) -> TuningResult:  # fmt: skip
+    """CMA-ES on θ (``cma.CMAEvolutionStrategy``, mean 0, σ₀ = ``step``): ``budget // B``
+    evaluations of ``fn`` (:func:`training_objective` with ``gradient=False``) on the B
+    training trials, the first at θ = 0 (as :func:`tune_by_search`'s), then whole
+    generations of ``population`` candidates (default CMA's ``4 + ⌊3 ln k⌋``), each
+    told its mean J; a last generation the budget cannot fill is evaluated but not
+    told. The strategy's own randomness from ``seed`` (CMA's ``seed`` option, ``seed +
+    1``: its 0 would mean "from the clock"). Returns a :class:`TuningResult`."""
+    check_positive(step, "step")
+    steps = _steps(budget, len(t_f))
+    opts = {"seed": int(seed) + 1, "verbose": -9}
+    if population is not None:
+        opts["popsize"] = check_int(population, "population", minimum=2)
+    es = cma.CMAEvolutionStrategy(np.zeros(k), float(step), opts)
+    history, failures, thetas = [], [], []
+
+    def evaluate(theta):
+        value, parts = fn(jnp.asarray(theta), t_f, keys)
+        history.append(float(jnp.mean(value)))
+        failures.append(int(jnp.sum(parts.failed)))
+        thetas.append(np.asarray(theta, float))
+        return history[-1]
+
+    evaluate(np.zeros(k))
+    while len(history) < steps:
+        candidates = es.ask()
+        room = steps - len(history)
+        values = [evaluate(c) for c in candidates[:room]]
+        if len(values) == len(candidates):
+            es.tell(candidates, values)
     return _result(history, failures, thetas, steps * len(t_f))
 
 

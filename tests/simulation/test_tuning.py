@@ -39,19 +39,24 @@ def _quadratic(gradient: bool):
     return fn
 
 
-def test_both_tuners_spend_the_budget_and_return_the_best_evaluated():
+def test_the_tuners_spend_the_budget_and_return_the_best_evaluated():
     t_f, keys = jnp.ones(2), jnp.zeros((2, 2), jnp.uint32)
     grad = tn.tune_by_gradient(_quadratic(True), 2, t_f, keys, budget=40, learning_rate=0.1)
     search = tn.tune_by_search(_quadratic(False), 2, t_f, keys, budget=40, step=0.3, seed=1)
-    for res in (grad, search):
+    cmaes = tn.tune_by_cma(_quadratic(False), 2, t_f, keys, budget=40, step=0.3, seed=1)
+    for res in (grad, search, cmaes):
         assert res.evaluations == 40 and len(res.history) == 20
         assert res.best == min(res.history) and res.history[0] == pytest.approx(0.34 + 0.5)
         assert res.failures == [1] * 20
         i = int(np.argmin(res.history))
         np.testing.assert_array_equal(res.theta, res.thetas[i])
-        assert res.best - 0.5 < 0.2 * 0.34  # both found the way down (0.5: the floor)
+        assert res.best - 0.5 < 0.2 * 0.34  # each found the way down (0.5: the floor)
+    again = tn.tune_by_cma(_quadratic(False), 2, t_f, keys, budget=40, step=0.3, seed=1)
+    np.testing.assert_array_equal(again.thetas, cmaes.thetas)  # seeded: deterministic
     with pytest.raises(ValueError, match="budget"):
         tn.tune_by_gradient(_quadratic(True), 2, t_f, keys, budget=1)
+    with pytest.raises(ValueError, match="population"):
+        tn.tune_by_cma(_quadratic(False), 2, t_f, keys, budget=40, population=1)
 
 
 def test_loop_params_at_zero_are_the_defaults_and_scale_by_exp_theta():
