@@ -172,6 +172,12 @@ _TUNE_LOOP = (
     ),
     opt("--methods", "methods to tune (default ovs pbvs ibvs)", nargs="+"),
     opt(
+        "--tuners",
+        "tuners, each with the same budget (default gradient search)",
+        nargs="+",
+        choices=("gradient", "search", "cma"),
+    ),
+    opt(
         "--trials",
         "trial evaluations per method and tuner, a multiple of tf × training seeds (16)",
         type=positive,

@@ -72,6 +72,8 @@ def _one_line_error(capsys, argv, match):
         (["tune", "--closed-loop", "--training-seeds", "3"], "overlap the held-out"),
         (["tune", "--closed-loop", "--trials", "3"], "multiple of the 2 training trials"),
         (["tune", "--closed-loop", "--methods", "lqr"], "methods must be"),
+        (["tune", "--closed-loop", "--tuners", "cma", "cma"], "tuners must be distinct"),
+        (["tune", "--tuners", "cma"], "--tuners"),
         (["render", "--out", "view.xyz"], "cannot write this image format"),
         (["render", "--scene", "absent.json"], "scene file not found"),
         ([], "COMMAND"),

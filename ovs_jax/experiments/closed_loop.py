@@ -1,9 +1,9 @@
 """``ovs tune --closed-loop``: tune OVS, PBVS and IBVS on closed-loop trials with one
 budget, then compare them on held-out seeds (an edge module: file I/O, progress).
 
-For each method, both tuners of :mod:`ovs_jax.simulation.tuning` (Adam on the
-closed-loop gradient, and a derivative-free (1+1) evolution strategy) spend the same
-number of training-trial evaluations on the same objective
+For each method, the tuners of :mod:`ovs_jax.simulation.tuning` (by default Adam on
+the closed-loop gradient and a derivative-free (1+1) evolution strategy; CMA-ES on
+request) spend the same number of training-trial evaluations on the same objective
 (:class:`~ovs_jax.simulation.differentiable.ClosedLoopObjective`) over training
 seeds disjoint from the held-out ones; the method's tuned parameters are those of
 the tuner with the lower training objective. They are written to
@@ -35,6 +35,7 @@ from ..simulation.tuning import (
     TUNED_METHODS,
     loop_params,
     training_objective,
+    tune_by_cma,
     tune_by_gradient,
     tune_by_search,
 )
@@ -48,6 +49,7 @@ from .scenarios import PAPER_FINAL_TIMES, with_image_weight
 from .sweep import SweepConfig, run_sweep, sweep_inputs
 
 __all__ = [
+    "DEFAULT_TUNERS",
     "TUNERS",
     "ClosedLoopTuning",
     "held_out_table",
@@ -57,8 +59,11 @@ __all__ = [
     "tuning_settings",
 ]
 
-TUNERS = ("gradient", "search")
-"""Adam on the closed-loop gradient; the derivative-free (1+1) evolution strategy."""
+TUNERS = ("gradient", "search", "cma")
+"""Adam on the closed-loop gradient; the derivative-free (1+1) evolution strategy;
+CMA-ES (the ``cma`` package)."""
+DEFAULT_TUNERS = ("gradient", "search")
+"""The tuners a :class:`ClosedLoopTuning` runs unless told."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -69,13 +74,14 @@ class ClosedLoopTuning:
       methods: subset of ``("ovs", "pbvs", "ibvs")``.
       final_times: training t_f [s] (the paper's slowest and fastest by default).
       seeds: training seeds (disjoint from the held-out seeds ``0 .. held_out_seeds-1``).
+      tuners: which of :data:`TUNERS` run (default :data:`DEFAULT_TUNERS`).
       budget: trial evaluations per method and tuner (a value, or a value and its
         gradient, counts one); a multiple of ``len(final_times) · len(seeds)``.
       num_frames: frames of a training trial (at the re-plan rate); None: enough to
         reach the largest t_f, ``⌈max t_f / Δt⌉``, which the objective's arrival term
         (``objective.goal > 0``) requires.
       learning_rate: Adam's step on the log-multipliers.
-      search_step: the evolution strategy's first step σ.
+      search_step: the evolution strategies' first step σ (the (1+1)-ES and CMA-ES).
       objective: the :class:`~ovs_jax.simulation.differentiable.ClosedLoopObjective`.
       held_out_seeds: seeds of the held-out sweeps (0: no held-out sweep).
       options: the training trials' loop options (default
@@ -86,6 +92,7 @@ class ClosedLoopTuning:
     """
 
     methods: tuple[str, ...] = TUNED_METHODS
+    tuners: tuple[str, ...] = DEFAULT_TUNERS
     final_times: tuple[float, ...] = (4.0, 2.8)
     seeds: tuple[int, ...] = (100,)
     budget: int = 16
@@ -104,6 +111,10 @@ class ClosedLoopTuning:
                 f"methods must be a non-empty subset of {TUNED_METHODS}, got {self.methods}"
             )
         object.__setattr__(self, "methods", tuple(self.methods))
+        bad = [t for t in self.tuners if t not in TUNERS]
+        if bad or not self.tuners or len(set(self.tuners)) != len(self.tuners):
+            raise ValueError(f"tuners must be distinct names of {TUNERS}, got {self.tuners}")
+        object.__setattr__(self, "tuners", tuple(self.tuners))
         object.__setattr__(self, "final_times", tuple(float(t) for t in self.final_times))
         object.__setattr__(self, "seeds", tuple(int(s) for s in self.seeds))
         if not self.final_times or not self.seeds:
@@ -164,7 +175,7 @@ def sweep_scene():
 
 
 def tune_method(config: ClosedLoopTuning, method: str) -> tuple[str, dict, dict]:
-    """Tune one method of ``config`` with both tuners (in whatever process: a picklable
+    """Tune one method of ``config`` with its tuners (in whatever process: a picklable
     task of :func:`run_closed_loop_tuning`). Returns ``(method, its tuned parameters
     as in parameters.json, its summary: each tuner's histories, the chosen one)``."""
     scenario, fixed = sweep_scene()
@@ -173,7 +184,7 @@ def tune_method(config: ClosedLoopTuning, method: str) -> tuple[str, dict, dict]
     base = _base(method, scenario)
     k = len(PARAMETER_NAMES[method])
     runs = {}
-    for tuner in TUNERS:
+    for tuner in config.tuners:
         start = time.perf_counter()
         fn = training_objective(
             method,
@@ -190,7 +201,8 @@ def tune_method(config: ClosedLoopTuning, method: str) -> tuple[str, dict, dict]
                 fn, k, t_f, keys, budget=config.budget, learning_rate=config.learning_rate
             )
         else:
-            res = tune_by_search(fn, k, t_f, keys, budget=config.budget, step=config.search_step)
+            search = tune_by_cma if tuner == "cma" else tune_by_search
+            res = search(fn, k, t_f, keys, budget=config.budget, step=config.search_step)
         runs[tuner] = {
             "best": res.best,
             "theta": res.theta.tolist(),
@@ -206,12 +218,12 @@ def tune_method(config: ClosedLoopTuning, method: str) -> tuple[str, dict, dict]
             file=sys.stderr,
             flush=True,
         )
-    chosen = min(TUNERS, key=lambda t: runs[t]["best"])
+    chosen = min(config.tuners, key=lambda t: runs[t]["best"])
     tuned = _concrete(method, runs[chosen]["theta"], base)
     summary = {
         "parameters": list(PARAMETER_NAMES[method]),
         "chosen": chosen,
-        "default_objective": runs["gradient"]["history"][0],
+        "default_objective": runs[config.tuners[0]]["history"][0],  # each starts at θ = 0
         "tuners": runs,
     }
     return method, parameters_to_dict({method: tuned})[method], summary
@@ -224,6 +236,7 @@ def tuning_settings(config: ClosedLoopTuning) -> dict:
         vehicle="quadrotor",
         objective=dataclasses.asdict(config.objective),
         budget=config.budget,
+        tuners=list(config.tuners),
         training_final_times=list(config.final_times),
         training_seeds=list(config.seeds),
         num_frames=config.num_frames,
@@ -253,7 +266,7 @@ def run_closed_loop_tuning(
     resume: bool = False,
     overwrite: bool = False,
 ) -> dict:
-    """Tune every method of ``config`` with both tuners (:func:`tune_method`; the
+    """Tune every method of ``config`` with its tuners (:func:`tune_method`; the
     methods on ``config.workers`` processes), write ``parameters.json``, then
     (``held_out_seeds`` > 0) the held-out ideal sweeps ``default/`` and ``tuned/``
     and ``table.md`` into ``out_dir``. With ``resume``, the methods an existing

@@ -37,6 +37,7 @@ TUNE_PLANNER_DEFAULTS = dict(
 """``ovs tune`` without ``--closed-loop``: the defaults of its own options."""
 TUNE_LOOP_DEFAULTS = dict(
     methods=["ovs", "pbvs", "ibvs"],
+    tuners=["gradient", "search"],
     trials=16,
     training_seeds=[100],
     frames=None,
@@ -208,6 +209,7 @@ def _tuning_plan(args) -> Plan:
     v = with_defaults(args, TUNE_LOOP_DEFAULTS)
     config = ClosedLoopTuning(
         methods=tuple(v["methods"]),
+        tuners=tuple(v["tuners"]),
         **({} if args.tf is None else {"final_times": tuple(args.tf)}),
         seeds=tuple(v["training_seeds"]),
         budget=v["trials"],

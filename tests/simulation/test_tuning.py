@@ -112,6 +112,9 @@ def test_closed_loop_tuning_configuration_errors():
         ClosedLoopTuning(budget=50, seeds=(100, 101, 102))
     with pytest.raises(ValueError, match="methods"):
         ClosedLoopTuning(methods=("lqr",))
+    with pytest.raises(ValueError, match="tuners"):
+        ClosedLoopTuning(tuners=("adam",))
+    assert ClosedLoopTuning(tuners=("cma",)).tuners == ("cma",)
     assert ClosedLoopTuning().batch == 2
     # the arrival term needs trials that reach the largest t_f (4.0 s: 40 frames)
     assert ClosedLoopTuning().num_frames == 40
