@@ -1,14 +1,21 @@
 """The gradient of a minibatch of closed-loop trials in one call: the training
 objective of ``ovs tune --closed-loop`` (``ovs_jax.simulation.tuning.training_objective``,
-one ``vmap``-ped, jitted program) over B (seed, t_f) trials of the ideal default
-scenario, OVS with the loop's own re-plans (k = 2 real-time iterations differentiated
-unrolled, the cold plans by the implicit rule: ``MPCOptions()``'s default rule),
-every frame under ``jax.checkpoint`` (reverse mode stores one loop state per frame
-and trial), the seeds 100, 101, ... and the paper's seven t_f taken in turn, every
-trial flown to the largest t_f (40 frames).
+one jitted program) over B (seed, t_f) trials of the ideal default scenario, OVS
+with the loop's own re-plans (k = 2 real-time iterations differentiated unrolled,
+the cold plans by the implicit rule: ``MPCOptions()``'s default rule), the failure
+margins in the objective, the seeds 100, 101, ... and the paper's seven t_f taken
+in turn, every trial flown to the largest t_f (40 frames).
 
-Timed on both cores (XLA's own threads), the forward batch and its value-and-grad
-interleaved call by call, ``--rounds`` medians; XLA's temporaries of each program. ::
+Three ways to run the batch, timed on this machine's two cores, interleaved call by
+call, ``--rounds`` medians, with XLA's temporaries of each program:
+
+* ``vmap``, one device: every trial in one vectorised program (the baseline);
+* ``map``, sharded over two devices: each device (one per core, XLA's
+  ``--xla_force_host_platform_device_count=2``, set by this script) runs its half
+  of the trials one after the other (``lax.map``), each frame checkpointed;
+* the same without the checkpoints (each trial's whole tape, one trial at a time).
+
+and the forward batch (``vmap``) as the reference. ::
 
     python benchmarks/closed_loop_minibatch.py [--trials 32] [--rounds 3] [--write]
 """
@@ -17,6 +24,10 @@ from __future__ import annotations
 
 import argparse
 import os
+
+os.environ["XLA_FLAGS"] = (
+    os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=2"
+).strip()  # before JAX starts: one CPU device per core
 import statistics
 import time
 
@@ -48,46 +59,57 @@ def main() -> None:
     objective = ClosedLoopObjective(margins=FailureMargins())
     weights = scenario.vehicle.default_weights()
     theta = jnp.zeros(len(PARAMETER_NAMES["ovs"]))
-    programs = {}
-    compile_s = {}
-    for name, gradient in (("forward", False), ("value_and_grad", True)):
+    contenders = {
+        "forward, vmap, 1 device": dict(gradient=False),
+        "value-and-grad, vmap, 1 device": dict(gradient=True),
+        "value-and-grad, map, 2 devices": dict(gradient=True, batching="map", devices=2),
+        "value-and-grad, map, 2 devices, no checkpoints": dict(
+            gradient=True, batching="map", devices=2, checkpoint=False
+        ),
+    }
+    programs, compile_s = {}, {}
+    for name, how in contenders.items():
         fn = training_objective(
             "ovs", weights, options, fixed, SensorErrors(), num_frames=frames,
-            objective=objective, gradient=gradient,
+            objective=objective, **how,
         )  # fmt: skip
         t0 = time.perf_counter()
         programs[name] = fn.lower(theta, t_f, keys).compile()
         compile_s[name] = time.perf_counter() - t0
-    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
     print(
         f"{args.trials} ideal OVS trials (seeds 100..{99 + args.trials}, t_f the paper's seven "
         f"in turn), {frames} frames each, {fixed.points.shape[0]} landmarks, k = "
-        f"{options.realtime_iterations} real-time re-plans unrolled, checkpointed frames, "
-        f"failure margins in the objective; {cores} cores; compile: forward "
-        f"{compile_s['forward']:.0f} s, value-and-grad {compile_s['value_and_grad']:.0f} s"
+        f"{options.realtime_iterations} real-time re-plans unrolled, failure margins in the "
+        f"objective; {os.cpu_count()} cores, {jax.device_count()} JAX CPU devices; median of "
+        f"{args.rounds}, interleaved:"
     )
     times = {name: [] for name in programs}
+    outs = {}
     for _ in range(args.rounds):
         for name, fn in programs.items():
             start = time.perf_counter()
-            out = jax.block_until_ready(fn(theta, t_f, keys))
+            outs[name] = jax.block_until_ready(fn(theta, t_f, keys))
             times[name].append(time.perf_counter() - start)
-    value, parts, grad, nonfinite = out
-    med = {k: statistics.median(v) for k, v in times.items()}
-    print(
-        f"time (median of {args.rounds}): forward {med['forward']:.2f} s, value-and-grad "
-        f"{med['value_and_grad']:.2f} s ({med['value_and_grad'] / args.trials:.3f} s a trial), "
-        f"ratio {med['value_and_grad'] / med['forward']:.2f}"
-    )
+    forward = statistics.median(times["forward, vmap, 1 device"])
+    print("program | compile [s] | time [s] | per trial [s] | / forward | XLA temporaries [MiB]")
     for name, c in programs.items():
-        mem = c.memory_analysis()
-        print(f"memory {name}: XLA temporaries {mem.temp_size_in_bytes / 2**20:.1f} MiB")
-    failed = np.asarray(parts.failed)
+        med = statistics.median(times[name])
+        mem = c.memory_analysis().temp_size_in_bytes / 2**20
+        print(
+            f"{name} | {compile_s[name]:.0f} | {med:.2f} | {med / args.trials:.3f} | "
+            f"{med / forward:.1f} | {mem:.0f}"
+        )
+    base = outs["value-and-grad, vmap, 1 device"]
+    for name in list(programs)[2:]:
+        diff = float(np.max(np.abs(np.asarray(outs[name][2]) - np.asarray(base[2]))))
+        scale = float(np.max(np.abs(np.asarray(base[2]))))
+        print(f"{name}: gradients within {diff / scale:.1e} (relative) of the vmap baseline")
+    value, parts, grad, nonfinite = base
     mean_grad = np.asarray(grad).mean(0)
     print(
-        f"mean J {float(jnp.mean(value)):.2f}, failed {int(failed.sum())}/{args.trials}, "
-        f"non-finite gradients {int(np.asarray(nonfinite).sum())}, failure margin term "
-        f"{float(jnp.mean(parts.margin)):.4f}; mean dJ/dθ "
+        f"mean J {float(jnp.mean(value)):.2f}, failed {int(np.asarray(parts.failed).sum())}/"
+        f"{args.trials}, non-finite gradients {int(np.asarray(nonfinite).sum())}, failure margin "
+        f"term {float(jnp.mean(parts.margin)):.4f}; mean dJ/dθ "
         + ", ".join(f"{n} {g:+.3g}" for n, g in zip(PARAMETER_NAMES["ovs"], mean_grad, strict=True))
     )
 

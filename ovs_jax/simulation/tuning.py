@@ -28,6 +28,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
+from jax.sharding import Mesh, PartitionSpec
 
 from ..servoing.ibvs import IBVSGains
 from ..validation import check_int, check_positive
@@ -35,6 +36,7 @@ from .differentiable import ClosedLoopObjective, LoopParams, closed_loop_objecti
 from .types import MPCOptions
 
 __all__ = [
+    "BATCHINGS",
     "PARAMETER_NAMES",
     "TUNED_METHODS",
     "TuningResult",
@@ -106,6 +108,13 @@ def _with_leaves(weights, changes):
     return jax.tree_util.tree_unflatten(treedef, leaves)
 
 
+BATCHINGS = ("vmap", "map")
+"""How :func:`training_objective` runs its trials: all at once (``vmap``: one program
+over the batch, a ``lax.cond`` of one trial becoming a select of both branches over
+all of them) or one after the other (``lax.map``: each trial's own branches; with
+gradients about twice as fast per trial on one core)."""
+
+
 def training_objective(
     method: str,
     weights,
@@ -116,17 +125,33 @@ def training_objective(
     num_frames: int,
     objective: ClosedLoopObjective | None = None,
     gradient: bool,
+    batching: str = "vmap",
+    devices: int = 1,
+    checkpoint: bool = True,
 ):
     """The jitted training objective of ``method``: ``(theta (k,), t_f (B,), keys (B, 2))
     -> (J (B,), parts, dJ/dθ (B, k), nonfinite (B,))`` with ``gradient``, else ``(J (B,),
-    parts)``: one closed-loop trial per (t_f, key) (``vmap``), each J and its gradient
-    apart. A failed trial has its constant J and a zero gradient — unless the
-    objective has :class:`~ovs_jax.simulation.differentiable.FailureMargins`, whose
-    surrogate gives it the gradient of its margins up to the failing frame; a trial
-    whose gradient is not finite (and that counts) has a zero gradient too and is
-    flagged in ``nonfinite`` (:func:`tune_by_gradient` counts them): never a NaN step."""
+    parts)``: one closed-loop trial per (t_f, key), each J and its gradient apart
+    (their mean is the minibatch's). A failed trial has its constant J and a zero
+    gradient — unless the objective has
+    :class:`~ovs_jax.simulation.differentiable.FailureMargins`, whose surrogate gives
+    it the gradient of its margins up to the failing frame; a trial whose gradient is
+    not finite (and that counts) has a zero gradient too and is flagged in
+    ``nonfinite`` (:func:`tune_by_gradient` counts them): never a NaN step.
+
+    ``batching`` (:data:`BATCHINGS`): the trials under ``vmap`` or one after the other
+    (``lax.map``); ``devices``: the batch split over that many JAX devices
+    (``shard_map``; B a multiple of it; on the CPU, XLA's
+    ``--xla_force_host_platform_device_count`` makes one device per core);
+    ``checkpoint``: each frame under ``jax.checkpoint``
+    (:func:`~ovs_jax.simulation.differentiable.closed_loop_objective`)."""
     mpc = "ibvs" if _check_method(method) == "ibvs" else "mpc"
     objective = ClosedLoopObjective() if objective is None else objective
+    if batching not in BATCHINGS:
+        raise ValueError(f"batching must be one of {BATCHINGS}, got {batching!r}")
+    devices = check_int(devices, "devices", minimum=1)
+    if devices > jax.device_count():
+        raise ValueError(f"devices={devices} but JAX sees {jax.device_count()} device(s)")
 
     def one(theta, t_f, key):
         params = loop_params(method, theta, weights)
@@ -140,10 +165,8 @@ def training_objective(
             options=options,
             num_frames=num_frames,
             objective=objective,
+            checkpoint=checkpoint,
         )
-
-    if not gradient:
-        return jax.jit(jax.vmap(one, in_axes=(None, 0, 0)))
 
     surrogate = objective.margins is not None
 
@@ -154,7 +177,33 @@ def training_objective(
         counted = ~finite if surrogate else ~parts.failed & ~finite
         return value, parts, jnp.where(dropped, 0.0, grad), counted
 
-    return jax.jit(jax.vmap(with_gradient, in_axes=(None, 0, 0)))
+    trial = with_gradient if gradient else one
+    if batching == "vmap":
+        batch = jax.vmap(trial, in_axes=(None, 0, 0))
+    else:
+
+        def batch(theta, t_f, keys):
+            return jax.lax.map(lambda a: trial(theta, *a), (t_f, keys))
+
+    if devices > 1:
+        spec = PartitionSpec("trials")
+        batch = jax.shard_map(
+            batch,
+            mesh=Mesh(np.array(jax.devices()[:devices]), ("trials",)),
+            in_specs=(PartitionSpec(), spec, spec),
+            out_specs=spec,
+            check_vma=False,  # the solver's lax.cond branches mix shard and replicated values
+        )
+
+    def run(theta, t_f, keys):
+        if t_f.shape[0] != keys.shape[0] or t_f.shape[0] % devices:
+            raise ValueError(
+                f"t_f ({t_f.shape[0]},) and keys ({keys.shape[0]}, 2) must be one batch, a "
+                f"multiple of the {devices} devices"
+            )
+        return batch(theta, t_f, keys)
+
+    return jax.jit(run)
 
 
 class TuningResult(NamedTuple):
