@@ -358,6 +358,13 @@ _FLY = (
         "where re-plans start: the flown plan's state or the estimate",
         ("reference", "state"),
     ),  # fmt: skip
+    opt(
+        "--goal-jump",
+        "a goal pose whose goal lies more than this [m] from the last one flown is not "
+        "flown unless 3 in a row do (default 1; 0: every goal pose is flown)",
+        type=non_negative_float,
+        default=1.0,
+    ),
     choice(
         "--on-loss",
         "the failsafe's last stage: land, or autopilot (stop streaming: "

@@ -50,7 +50,18 @@ from ..validation import check_positive, default_float
 from ..vehicles.defaults import default_vehicle
 from ..vehicles.state import HoverGoal, State
 
-__all__ = ["Servo", "ServoTick", "Setpoint", "sample_plan", "setpoint_from_flat"]
+__all__ = [
+    "GOAL_JUMP_PATIENCE",
+    "Servo",
+    "ServoTick",
+    "Setpoint",
+    "sample_plan",
+    "setpoint_from_flat",
+]
+
+GOAL_JUMP_PATIENCE = 3
+"""Goal poses in a row beyond ``Servo(goal_jump=...)`` after which the new goal is
+taken (:class:`Servo`)."""
 
 
 class Setpoint(NamedTuple):
@@ -75,8 +86,9 @@ class ServoTick(NamedTuple):
       plan: the :class:`~ovs_jax.planning.Trajectory` being flown (None before the
         first plan); ``plan_time``: when it started [s].
       replanned: whether this tick's plan is flown from now.
-      reason: why not (None when it is): ``"no goal pose (...)"``, ``"re-plan not ok
-        (STATUS)"`` or ``"late: ... s past the deadline"``.
+      reason: why not (None when it is): ``"no goal pose (...)"``, ``"implausible goal
+        pose: ..."`` (``goal_jump``), ``"re-plan not ok (STATUS)"`` or ``"late: ... s
+        past the deadline"``.
       status: the re-plan's :class:`~ovs_jax.planning.SolverStatus`.
       pose: the measured :class:`~ovs_jax.perception.GoalPose` (in the frame G of the
         state given).
@@ -161,6 +173,11 @@ class Servo:
         flown [s] (default the re-plan period; ``math.inf``: never late).
       seed: the RANSAC and feature-subset streams (the rendered trial's of that seed).
       warm_up: compile at construction (a synthetic tick; False: at the first tick).
+      goal_jump: a goal pose whose goal (in the planning frame) lies more than this
+        [m] from the last one flown is not flown (a RANSAC consensus on wrong
+        matches); after :data:`GOAL_JUMP_PATIENCE` such poses in a row the new goal is
+        taken (the old one was wrong). None (the default, as the simulator's loop):
+        every goal pose is taken.
       replan_from: where a re-plan starts: ``"state"`` (the estimate, as the
         simulator's loop, which flies the plan's controls) or ``"reference"`` (the
         flown plan's state at the tick, for a vehicle whose own controller tracks the
@@ -188,6 +205,7 @@ class Servo:
         warm_up: bool = True,
         replan_from: str = "state",
         reset_distance: float = 0.5,
+        goal_jump: float | None = None,
     ):
         vehicle = default_vehicle() if vehicle is None else vehicle
         weights = check_planner_constants(camera, vehicle, weights)
@@ -218,6 +236,9 @@ class Servo:
             raise ValueError(f"replan_from must be 'state' or 'reference', got {replan_from!r}")
         check_positive(reset_distance, "reset_distance")
         self.replan_from, self.reset_distance = replan_from, float(reset_distance)
+        if goal_jump is not None:
+            check_positive(goal_jump, "goal_jump")
+        self.goal_jump = None if goal_jump is None else float(goal_jump)
         dtype = default_float()
         self._dtype = dtype
         self._weights = cast_leaves(weights, dtype)
@@ -231,6 +252,7 @@ class Servo:
         self._rng = np.random.default_rng(self.seed)
         self._flying = None  # (plan, when it started): one attribute, read by other threads
         self._t0, self._last_t, self._index = None, None, 0
+        self._goal, self._jumps = None, 0  # the last goal flown (planning frame), jumps since
 
     # -- inputs -----------------------------------------------------------------------
 
@@ -295,6 +317,7 @@ class Servo:
         frame = pack_frame(
             pose, error, None, state, self.camera, self.options.max_features, self._rng
         )
+        jump = self._goal_jump(pose, frame)
         sensed = time.perf_counter()
         flying = self._flying
         origin = self._replan_origin(state, flying, t)
@@ -314,6 +337,8 @@ class Servo:
         reason = None
         if not pose.ok:
             reason = f"no goal pose ({pose.status.name})"
+        elif jump is not None:
+            reason = f"implausible goal pose: its goal {jump:.2f} m from the last one flown"
         elif not ok:
             reason = f"re-plan not ok ({status.name})"
         elif late:
@@ -321,8 +346,10 @@ class Servo:
         replanned = reason is None
         if replanned:
             self._flying = (plan, t)
+            self._goal, self._jumps = np.asarray(frame.goal.position), 0
         elif self._flying is None and pose.ok and bool(plan_ok(previous)):
             self._flying = (previous, t)  # the cold plan flies
+            self._goal, self._jumps = np.asarray(frame.goal.position), 0
         flying = self._flying
         self._index += 1
         self._last_t = t
@@ -363,6 +390,18 @@ class Servo:
         if flying is None:
             raise RuntimeError("no plan yet: the servo has not had a tick with a goal pose")
         return sample_plan(*flying, t, self.vehicle)
+
+    def _goal_jump(self, pose, frame) -> float | None:
+        """How far the goal of an ok ``pose`` (its ``frame``'s, in the planning frame)
+        lies from the last goal flown when that is beyond ``goal_jump`` and fewer than
+        :data:`GOAL_JUMP_PATIENCE` poses in a row were (then counted); else None."""
+        if self.goal_jump is None or self._goal is None or not pose.ok:
+            return None
+        jump = float(np.linalg.norm(np.asarray(frame.goal.position) - self._goal))
+        if jump <= self.goal_jump:
+            return None
+        self._jumps += 1
+        return jump if self._jumps < GOAL_JUMP_PATIENCE else None
 
     def _replan_origin(self, state: State, flying, t: float) -> State:
         """The state a re-plan starts from: ``state`` (the estimate), or with

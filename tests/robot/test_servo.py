@@ -161,3 +161,30 @@ def test_replans_from_the_reference_unless_the_estimate_is_far(servo, world, loo
         servo.replan_from = "state"
     with pytest.raises(ValueError, match="replan_from"):
         ov.Servo(views[0].bgr, servo.camera, t_f=4.0, warm_up=False, replan_from="plan")
+
+
+def test_a_goal_that_jumps_is_not_flown_until_it_persists(servo, world, loop_frames):
+    """``goal_jump``: a goal pose whose goal lies 2 m from the last one flown (the
+    estimate 2 m off) keeps the plan, twice; the third in a row is taken."""
+    _, renderer, _ = world
+    first, later = loop_frames[0], loop_frames[1]
+    views = [renderer(np.asarray(f.state.position), np.asarray(f.state.rotation))
+             for f in (first, later)]  # fmt: skip
+    s = later.state
+    moved = ov.State(np.asarray(s.position) + np.array([2.0, 0.0, 0.0]), s.velocity,
+                     s.rotation, s.angular_velocity)  # fmt: skip
+    servo.goal_jump = 1.0
+    try:
+        servo.reset()
+        assert servo.tick(views[0].bgr, views[0].depth, first.state, 0.0).replanned
+        kept = servo.plan
+        reasons = [servo.tick(views[1].bgr, views[1].depth, moved, later.time + 0.01 * k)
+                   for k in range(servo_module.GOAL_JUMP_PATIENCE)]  # fmt: skip
+        for tick in reasons[:-1]:
+            assert not tick.replanned and "implausible goal pose" in tick.reason
+            assert tick.plan is kept
+        assert reasons[-1].replanned, reasons[-1].reason
+    finally:
+        servo.goal_jump = None
+    with pytest.raises(ValueError, match="goal_jump"):
+        ov.Servo(views[0].bgr, servo.camera, t_f=4.0, warm_up=False, goal_jump=-1.0)

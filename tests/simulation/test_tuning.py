@@ -6,6 +6,7 @@ its gradients are checked in test_differentiable.py.)"""
 import json
 from typing import NamedTuple
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -157,3 +158,34 @@ def test_held_out_table_puts_each_tuned_row_beside_its_default():
     assert "| ovs | default | 67 |" in table and "| ovs | tuned | 67 |" in table
     assert "| ovs | default | 11.5 ± 0.5 |" in table and "| ovs | tuned | 6.5 ± 0.5 |" in table
     assert "50.00 → 40.00" in table and "gradient 12 / search 12" in table
+
+
+def test_training_objective_runs_its_trials_by_vmap_or_one_after_the_other():
+    """The batch as one vectorised program or as a ``lax.map``: the same trials (a
+    small scene, 2 frames); a batch that is not one, or more devices than JAX has,
+    is refused."""
+    from ovs_jax.experiments.problems import facade_features
+    from ovs_jax.simulation.ideal import ideal_scene
+    from ovs_jax.simulation.types import check_trial_inputs
+
+    sc = ov.Scenario.default()
+    pts, gpix = check_trial_inputs(sc, ov.perception.Landmarks(*facade_features(20)), [])
+    fixed = ideal_scene(sc, pts, gpix)
+    options = ov.MPCOptions(num_control_points=12, num_segments=16, max_features=20)
+    t_f = jnp.asarray([3.0, 2.8])
+    keys = jnp.stack([jax.random.PRNGKey(100), jax.random.PRNGKey(101)])
+    values = {}
+    for batching in tn.BATCHINGS:
+        fn = tn.training_objective("ovs", ov.Weights(), options, fixed, ov.SensorErrors(),
+                                   num_frames=2, gradient=False, batching=batching)  # fmt: skip
+        values[batching] = fn(jnp.zeros(5), t_f, keys)[0]
+    np.testing.assert_allclose(values["map"], values["vmap"], rtol=1e-9)
+    assert values["vmap"][0] != values["vmap"][1]
+    with pytest.raises(ValueError, match="one batch"):
+        fn(jnp.zeros(5), t_f, keys[:1])
+    with pytest.raises(ValueError, match="batching"):
+        tn.training_objective("ovs", ov.Weights(), options, fixed, ov.SensorErrors(),
+                              num_frames=2, gradient=False, batching="pmap")  # fmt: skip
+    with pytest.raises(ValueError, match="devices"):
+        tn.training_objective("ovs", ov.Weights(), options, fixed, ov.SensorErrors(),
+                              num_frames=2, gradient=False, devices=64)  # fmt: skip
