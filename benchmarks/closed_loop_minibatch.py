@@ -6,10 +6,11 @@ the cold plans by the implicit rule: ``MPCOptions()``'s default rule), the failu
 margins in the objective, the seeds 100, 101, ... and the paper's seven t_f taken
 in turn, every trial flown to the largest t_f (40 frames).
 
-Three ways to run the batch, timed on this machine's two cores, interleaved call by
+Four ways to run the batch, timed on this machine's two cores, interleaved call by
 call, ``--rounds`` medians, with XLA's temporaries of each program:
 
 * ``vmap``, one device: every trial in one vectorised program (the baseline);
+* ``map``, one device: the trials one after the other (``lax.map``);
 * ``map``, sharded over two devices: each device (one per core, XLA's
   ``--xla_force_host_platform_device_count=2``, set by this script) runs its half
   of the trials one after the other (``lax.map``), each frame checkpointed;
@@ -62,6 +63,7 @@ def main() -> None:
     contenders = {
         "forward, vmap, 1 device": dict(gradient=False),
         "value-and-grad, vmap, 1 device": dict(gradient=True),
+        "value-and-grad, map, 1 device": dict(gradient=True, batching="map"),
         "value-and-grad, map, 2 devices": dict(gradient=True, batching="map", devices=2),
         "value-and-grad, map, 2 devices, no checkpoints": dict(
             gradient=True, batching="map", devices=2, checkpoint=False

@@ -178,6 +178,11 @@ _TUNE_LOOP = (
         choices=("gradient", "search", "cma"),
     ),
     opt(
+        "--batching",
+        "a training batch's trials all at once or one after the other (faster gradients)",
+        choices=("vmap", "map"),
+    ),
+    opt(
         "--trials",
         "trial evaluations per method and tuner, a multiple of tf × training seeds (16)",
         type=positive,

@@ -31,6 +31,7 @@ from ..simulation.differentiable import ClosedLoopObjective, tight_options
 from ..simulation.ideal import ideal_scene
 from ..simulation.sensing import SensorErrors
 from ..simulation.tuning import (
+    BATCHINGS,
     PARAMETER_NAMES,
     TUNED_METHODS,
     loop_params,
@@ -89,6 +90,9 @@ class ClosedLoopTuning:
         polished re-plans, so that the gradient is that of the objective evaluated).
       workers: processes, each pinned to its own CPU: the methods are tuned in
         parallel, and the held-out sweeps use them too (1: this process).
+      batching: how a training batch runs (:data:`~ovs_jax.simulation.tuning.BATCHINGS`:
+        ``"vmap"``, all at once, or ``"map"``, one after the other: with gradients
+        about twice as fast per trial; :func:`~ovs_jax.simulation.tuning.training_objective`).
     """
 
     methods: tuple[str, ...] = TUNED_METHODS
@@ -103,6 +107,7 @@ class ClosedLoopTuning:
     held_out_seeds: int = 32
     options: MPCOptions = dataclasses.field(default_factory=tight_options)
     workers: int = 1
+    batching: str = "vmap"
 
     def __post_init__(self):
         bad = [m for m in self.methods if m not in TUNED_METHODS]
@@ -115,6 +120,8 @@ class ClosedLoopTuning:
         if bad or not self.tuners or len(set(self.tuners)) != len(self.tuners):
             raise ValueError(f"tuners must be distinct names of {TUNERS}, got {self.tuners}")
         object.__setattr__(self, "tuners", tuple(self.tuners))
+        if self.batching not in BATCHINGS:
+            raise ValueError(f"batching must be one of {BATCHINGS}, got {self.batching!r}")
         object.__setattr__(self, "final_times", tuple(float(t) for t in self.final_times))
         object.__setattr__(self, "seeds", tuple(int(s) for s in self.seeds))
         if not self.final_times or not self.seeds:
@@ -195,6 +202,7 @@ def tune_method(config: ClosedLoopTuning, method: str) -> tuple[str, dict, dict]
             num_frames=config.num_frames,
             objective=config.objective,
             gradient=tuner == "gradient",
+            batching=config.batching,
         )
         if tuner == "gradient":
             res = tune_by_gradient(
@@ -242,6 +250,7 @@ def tuning_settings(config: ClosedLoopTuning) -> dict:
         num_frames=config.num_frames,
         learning_rate=config.learning_rate,
         search_step=config.search_step,
+        batching=config.batching,
         options=config.options.to_dict(),
         held_out_seeds=config.held_out_seeds,
     )

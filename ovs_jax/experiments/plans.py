@@ -38,6 +38,7 @@ TUNE_PLANNER_DEFAULTS = dict(
 TUNE_LOOP_DEFAULTS = dict(
     methods=["ovs", "pbvs", "ibvs"],
     tuners=["gradient", "search"],
+    batching="vmap",
     trials=16,
     training_seeds=[100],
     frames=None,
@@ -210,6 +211,7 @@ def _tuning_plan(args) -> Plan:
     config = ClosedLoopTuning(
         methods=tuple(v["methods"]),
         tuners=tuple(v["tuners"]),
+        batching=v["batching"],
         **({} if args.tf is None else {"final_times": tuple(args.tf)}),
         seeds=tuple(v["training_seeds"]),
         budget=v["trials"],
