@@ -202,7 +202,7 @@ def estimate_goal_pose(
         pitch=pitch,
         threshold=threshold,
         iterations=iterations,
-        min_inliers=min(min_inliers, nv),
+        min_inliers=min_inliers,  # static: one program whatever nv (nv < it: TOO_FEW_INLIERS)
         seed=seed,
     )
     status = int(res.status)

@@ -79,6 +79,25 @@ def test_goal_pose_failures_are_statuses(warped_photo):
         ov.estimate_goal_pose("current.png", depth, goal, cam)
 
 
+def test_few_valid_depths_fail_without_a_new_program(warped_photo):
+    """Fewer matches with a valid depth than ``min_inliers`` (5 of 8): TOO_FEW_INLIERS,
+    from the same compiled PnP program as every other call (``min_inliers`` is static:
+    a program per value compiled in the middle of a flight, seconds)."""
+    cam, current, depth, goal, _, _ = warped_photo
+    pixels = ov.perception.match_features(current, goal).pixels
+    few = np.full_like(depth, np.inf)
+    for u, v in np.rint(pixels[:5]).astype(int):
+        few[v, u] = depth[v, u]
+    rng = np.random.default_rng(0)  # the program of 5 points (64 slots), min_inliers = 8
+    ov.perception.solve_pnp_4dof(rng.uniform(1, 3, (5, 3)), rng.uniform(0, 300, (5, 2)), cam,
+                                 min_inliers=8)  # fmt: skip
+    core = ov.perception.pnp._pnp_core
+    programs = core._cache_size()
+    res = ov.estimate_goal_pose(current, few, goal, cam)
+    assert res.status == GoalPoseStatus.TOO_FEW_INLIERS and 3 <= res.num_valid_depth < 8
+    assert core._cache_size() == programs
+
+
 @pytest.fixture(scope="module")
 def views(camera):
     arrays = ov.world.scene_arrays(ov.load_scene())
