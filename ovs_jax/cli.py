@@ -170,7 +170,19 @@ _TUNE_LOOP = (
         "sweep held-out seeds",
         action="store_true",
     ),
-    opt("--methods", "methods to tune (default ovs pbvs ibvs)", nargs="+"),
+    opt(
+        "--methods",
+        "methods to tune (default ovs pbvs ibvs; pbvs-fov: PBVS with the hard field-of-view "
+        "constraint)",
+        nargs="+",
+        choices=_METHODS,
+    ),
+    opt(
+        "--clearance",
+        "train and sweep with a hard ground clearance of METRES in every plan (default none)",
+        type=positive_float,
+        metavar="METRES",
+    ),
     opt(
         "--tuners",
         "tuners, each with the same budget (default gradient search)",

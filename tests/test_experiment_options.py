@@ -66,6 +66,8 @@ VALUES = {
     "--training-seeds": ["101"],
     "--frames": ["45"],
     "--held-out-seeds": ["4"],
+    "--tuners": ["cma"],
+    "--batching": ["map"],
 }
 NO_VALUE = {"--help", "--version", "--debug"}
 
@@ -171,6 +173,8 @@ def test_every_option_on_every_scenario_is_applied_and_recorded_or_refused(unicy
         (["sweep", "--scenario", "moving", "--tf", "3"], "--tf"),
         (["sweep", "--fidelity", "ideal", "--tuned", TUNED, "--methods", "ovs", "ibvs"], None),
         (["tune", "--methods", "ovs"], "--methods"),
+        (["tune", "--clearance", "0.5"], "--clearance"),
+        (["tune", "--closed-loop", "--clearance", "100"], "MinAltitude is violated at the start"),
     ],
 )
 def test_the_reported_combinations(argv, match):

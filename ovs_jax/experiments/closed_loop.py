@@ -25,6 +25,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ..planning.constraints import MinAltitude
 from ..runtime import prepare_worker
 from ..servoing.ibvs import IBVSGains
 from ..simulation.differentiable import ClosedLoopObjective, tight_options
@@ -41,15 +42,17 @@ from ..simulation.tuning import (
     tune_by_search,
 )
 from ..simulation.types import MPCOptions, check_trial_inputs
-from ..validation import check_int
+from ..validation import check_int, check_positive
 from ..vehicles.quadrotor.weights import Weights
 from .dispatch import run_tasks
+from .experiment import FOV_METHOD, method_options
 from .folders import claim_result_folder
 from .parameters import parameters_from_dict, parameters_to_dict, save_parameters
 from .scenarios import PAPER_FINAL_TIMES, with_image_weight
 from .sweep import SweepConfig, run_sweep, sweep_inputs
 
 __all__ = [
+    "CLOSED_LOOP_METHODS",
     "DEFAULT_TUNERS",
     "TUNERS",
     "ClosedLoopTuning",
@@ -59,6 +62,11 @@ __all__ = [
     "tune_method",
     "tuning_settings",
 ]
+
+CLOSED_LOOP_METHODS = (*TUNED_METHODS[:2], FOV_METHOD, *TUNED_METHODS[2:])
+"""The methods a closed-loop tuning can tune: OVS, PBVS, PBVS with the hard
+field-of-view constraint (:data:`~ovs_jax.experiments.experiment.FOV_CONSTRAINT` in
+every plan, training and held-out alike; PBVS's parameters) and IBVS."""
 
 TUNERS = ("gradient", "search", "cma")
 """Adam on the closed-loop gradient; the derivative-free (1+1) evolution strategy;
@@ -72,7 +80,8 @@ class ClosedLoopTuning:
     """What :func:`run_closed_loop_tuning` runs.
 
     Attributes:
-      methods: subset of ``("ovs", "pbvs", "ibvs")``.
+      methods: subset of :data:`CLOSED_LOOP_METHODS` (default ``("ovs", "pbvs",
+        "ibvs")``).
       final_times: training t_f [s] (the paper's slowest and fastest by default).
       seeds: training seeds (disjoint from the held-out seeds ``0 .. held_out_seeds-1``).
       tuners: which of :data:`TUNERS` run (default :data:`DEFAULT_TUNERS`).
@@ -90,6 +99,9 @@ class ClosedLoopTuning:
         polished re-plans, so that the gradient is that of the objective evaluated).
       workers: processes, each pinned to its own CPU: the methods are tuned in
         parallel, and the held-out sweeps use them too (1: this process).
+      clearance: a hard ground clearance [m] in every plan, training and held-out
+        (:class:`~ovs_jax.planning.MinAltitude` among the options' constraints; None:
+        the paper's unconstrained plans).
       batching: how a training batch runs (:data:`~ovs_jax.simulation.tuning.BATCHINGS`:
         ``"vmap"``, all at once, or ``"map"``, one after the other: with gradients
         about twice as fast per trial; :func:`~ovs_jax.simulation.tuning.training_objective`).
@@ -108,18 +120,23 @@ class ClosedLoopTuning:
     options: MPCOptions = dataclasses.field(default_factory=tight_options)
     workers: int = 1
     batching: str = "vmap"
+    clearance: float | None = None
 
     def __post_init__(self):
-        bad = [m for m in self.methods if m not in TUNED_METHODS]
-        if bad or not self.methods:
+        bad = [m for m in self.methods if m not in CLOSED_LOOP_METHODS]
+        if bad or not self.methods or len(set(self.methods)) != len(self.methods):
             raise ValueError(
-                f"methods must be a non-empty subset of {TUNED_METHODS}, got {self.methods}"
+                f"methods must be distinct names of {CLOSED_LOOP_METHODS}, got {self.methods}"
             )
         object.__setattr__(self, "methods", tuple(self.methods))
         bad = [t for t in self.tuners if t not in TUNERS]
         if bad or not self.tuners or len(set(self.tuners)) != len(self.tuners):
             raise ValueError(f"tuners must be distinct names of {TUNERS}, got {self.tuners}")
         object.__setattr__(self, "tuners", tuple(self.tuners))
+        if self.clearance is not None:
+            check_positive(self.clearance, "ClosedLoopTuning.clearance")
+            object.__setattr__(self, "clearance", float(self.clearance))
+            self.held_out_config()  # a clearance the start violates is refused here
         if self.batching not in BATCHINGS:
             raise ValueError(f"batching must be one of {BATCHINGS}, got {self.batching!r}")
         object.__setattr__(self, "final_times", tuple(float(t) for t in self.final_times))
@@ -153,11 +170,48 @@ class ClosedLoopTuning:
         """Training trials per evaluation of θ."""
         return len(self.final_times) * len(self.seeds)
 
+    def constraints(self, method: str) -> tuple:
+        """The constraints every plan of ``method`` keeps beyond ``options``': the
+        clearance (if set), then for :data:`FOV_METHOD` its field of view."""
+        base = () if self.clearance is None else (MinAltitude(self.clearance),)
+        return method_options(MPCOptions(constraints=base), method).constraints
+
+    def held_out_config(self, tuned=None) -> SweepConfig:
+        """The held-out ideal sweep (the paper's seven t_f, seeds
+        ``0 .. held_out_seeds-1``, every plan under the clearance, if set), flying the
+        defaults or the parameters file ``tuned``."""
+        clearance = self.constraints("ovs")  # the sweep adds FOV_METHOD's own
+        return SweepConfig(
+            fidelity="ideal",
+            **({"options": MPCOptions.for_fidelity("ideal", constraints=clearance)}
+               if clearance else {}),
+            methods=self.methods,
+            seeds=max(self.held_out_seeds, 1),
+            final_times=PAPER_FINAL_TIMES,
+            tuned=tuned,
+            workers=self.workers,
+        )  # fmt: skip
+
+    def plan_options(self, method: str) -> MPCOptions:
+        """The training trials' loop options of ``method``: ``options`` with
+        :meth:`constraints` added."""
+        extra = self.constraints(method)
+        if not extra:
+            return self.options
+        return self.options.replace(constraints=(*self.options.constraints, *extra))
+
+
+def _tuned_as(method: str) -> str:
+    """The :mod:`ovs_jax.simulation.tuning` method whose parameters ``method`` tunes
+    (PBVS's for :data:`FOV_METHOD`, whose constraint is in its options)."""
+    return "pbvs" if method == FOV_METHOD else method
+
 
 def _base(method: str, scenario) -> object:
     """What ``method`` flies by default: the vehicle's weights (OVS), with H = 0
-    (PBVS), or the IBVS gains."""
+    (PBVS, PBVS-FOV), or the IBVS gains."""
     weights = scenario.vehicle.default_weights()
+    method = _tuned_as(method)
     if method == "pbvs":
         return with_image_weight(weights, 0.0)
     return IBVSGains() if method == "ibvs" else weights
@@ -165,6 +219,7 @@ def _base(method: str, scenario) -> object:
 
 def _concrete(method: str, theta, base):
     """The host :class:`~ovs_jax.Weights` or :class:`~ovs_jax.servoing.IBVSGains` at θ."""
+    method = _tuned_as(method)
     params = loop_params(method, jnp.asarray(theta), base)
     if method == "ibvs":
         g = params.gains
@@ -189,14 +244,14 @@ def tune_method(config: ClosedLoopTuning, method: str) -> tuple[str, dict, dict]
     t_f = jnp.asarray([t for t in config.final_times for _ in config.seeds])
     keys = jnp.stack([jax.random.PRNGKey(s) for _ in config.final_times for s in config.seeds])
     base = _base(method, scenario)
-    k = len(PARAMETER_NAMES[method])
+    k = len(PARAMETER_NAMES[_tuned_as(method)])
     runs = {}
     for tuner in config.tuners:
         start = time.perf_counter()
         fn = training_objective(
-            method,
+            _tuned_as(method),
             base,
-            config.options,
+            config.plan_options(method),
             fixed,
             SensorErrors(),
             num_frames=config.num_frames,
@@ -229,7 +284,7 @@ def tune_method(config: ClosedLoopTuning, method: str) -> tuple[str, dict, dict]
     chosen = min(config.tuners, key=lambda t: runs[t]["best"])
     tuned = _concrete(method, runs[chosen]["theta"], base)
     summary = {
-        "parameters": list(PARAMETER_NAMES[method]),
+        "parameters": list(PARAMETER_NAMES[_tuned_as(method)]),
         "chosen": chosen,
         "default_objective": runs[config.tuners[0]]["history"][0],  # each starts at θ = 0
         "tuners": runs,
@@ -251,6 +306,7 @@ def tuning_settings(config: ClosedLoopTuning) -> dict:
         learning_rate=config.learning_rate,
         search_step=config.search_step,
         batching=config.batching,
+        clearance=config.clearance,
         options=config.options.to_dict(),
         held_out_seeds=config.held_out_seeds,
     )
@@ -327,14 +383,7 @@ def run_closed_loop_tuning(
     if config.held_out_seeds:
         sweeps = {}
         for name, file in (("default", None), ("tuned", str(path))):
-            cfg = SweepConfig(
-                fidelity="ideal",
-                methods=config.methods,
-                seeds=config.held_out_seeds,
-                final_times=PAPER_FINAL_TIMES,
-                tuned=file,
-                workers=config.workers,
-            )
+            cfg = config.held_out_config(file)
             sweeps[name] = run_sweep(cfg, out / name, overwrite=True, progress=progress)
         (out / "table.md").write_text(held_out_table(sweeps["default"], sweeps["tuned"], summary))
     return summary

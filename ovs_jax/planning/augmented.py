@@ -16,7 +16,10 @@ inner solve ALTRO's per-constraint update
     λ ← max(0, λ + μ g),   μ ← min(φ μ, μ_max) where g > tolerance
 
 runs, until every row is within the tolerance or the outer budget is spent
-(:class:`~ovs_jax.planning.constraints.ConstraintOptions`). The real-time mode
+(:class:`~ovs_jax.planning.constraints.ConstraintOptions`); with
+``SolverOptions.reverse_differentiable`` the same passes run as a bounded
+``fori_loop`` of ``cond``s, which reverse mode goes through (unrolled gradients of a
+constrained plan, :func:`~ovs_jax.planning.implicit.unrolled_weights`). The real-time mode
 (``fixed_iterations``) makes one inner solve of exactly k iterations and one update,
 branch-free: the MPC loop warm-starts (λ, μ) from the previous plan, so the updates
 accumulate across re-plans. The rows at t = 0 and on the control points the start
@@ -491,7 +494,13 @@ def solve_augmented(disc, rows: ConstraintRows, config, mult0: Multipliers, prob
             s, mult, c.outer + 1, c.iterations + info.num_iterations, info.status, viol, info
         )
 
-    out = jax.lax.while_loop(cond, body, state0)
+    if options.reverse_differentiable:  # the while_loop's passes, bounded
+        out = jax.lax.fori_loop(
+            1, copts.outer_iterations, lambda i, c: jax.lax.cond(cond(c), body, lambda c: c, c),
+            state0,
+        )  # fmt: skip
+    else:
+        out = jax.lax.while_loop(cond, body, state0)
     info = dataclasses.replace(
         out.info,
         cost=disc.cost(out.s),

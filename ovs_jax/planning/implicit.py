@@ -29,6 +29,7 @@ __all__ = [
     "optimal_constrained_weights",
     "optimal_cost",
     "optimal_weights",
+    "unrolled_constrained_weights",
     "unrolled_weights",
 ]
 
@@ -89,6 +90,20 @@ def unrolled_weights(config: PlannerConfig, problem: PlanningProblem):
     if config.polish_iterations > 0:
         s, info, _ = _newton_polish(s, info, disc, config.polish_iterations)
     return s, info
+
+
+def unrolled_constrained_weights(config: PlannerConfig, problem: PlanningProblem):
+    """``(S(θ), SolverInfo, Multipliers)`` of a constrained problem as the
+    augmented-Lagrangian solve computes it (:mod:`.augmented`), differentiated through
+    the passes and iterations that ran (``PlannerConfig.gradient = "unrolled"``): the
+    inner solves' bounded, reverse-differentiable form, the multiplier and penalty
+    updates and the dense check's tightening by ordinary AD (the real-time mode: one
+    inner solve of k iterations and one update; the convergence mode: the outer
+    passes as a bounded ``fori_loop``). No polishing; ``info.cost`` is J(S) as
+    computed."""
+    options = dataclasses.replace(config.options, reverse_differentiable=True)
+    _, _, s, info, mult = _augmented(dataclasses.replace(config, options=options), problem)
+    return s, info, mult
 
 
 def _cost_hessian(disc: Discretization, s):
@@ -307,15 +322,10 @@ def differentiable_solution(config: PlannerConfig, problem: PlanningProblem):
     (:func:`unrolled_weights`; the solver's own cost differentiated as is).
     ``multipliers`` is None without constraints.
 
-    Raises:
-      ValueError: unrolled gradients of a constrained problem (not supported).
     """
     if config.gradient == "unrolled":
         if problem.constraints:
-            raise ValueError(
-                "PlannerConfig.gradient='unrolled' differentiates unconstrained solves only; "
-                "a constrained solve is differentiated by the implicit rule"
-            )
+            return unrolled_constrained_weights(config, problem)
         return (*unrolled_weights(config, problem), None)
     multipliers = None
     if problem.constraints:

@@ -135,7 +135,8 @@ class ReplanSolver:
         plans (the cold plan, ``realtime_iterations=None``, constrained plans) by the
         implicit rule. ``"unrolled"`` runs converging plans in their bounded,
         reverse-differentiable form (``SolverOptions.reverse_differentiable``: the
-        same iterations, equal up to rounding); otherwise no forward value changes.
+        same iterations and augmented-Lagrangian passes, equal up to rounding);
+        otherwise no forward value changes.
     """
 
     cold_iterations: int = 50
@@ -283,11 +284,6 @@ class MPCOptions:
             elif own:
                 part = dataclasses.replace(part, **own)
             object.__setattr__(self, name, part)
-        if self.solver.gradient == "unrolled" and self.horizon.constraints:
-            raise ValueError(
-                "MPCOptions.gradient='unrolled' differentiates unconstrained plans only "
-                "(constrained plans: 'implicit' or None)"
-            )
 
     def __getattr__(self, name):
         part = _FIELD_PART.get(name)

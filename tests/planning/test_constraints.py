@@ -326,3 +326,50 @@ def test_the_features_stay_in_view_between_the_samples():
     assert float(traj.info.max_violation) <= 1e-6
     assert worst_slack(traj) >= 5.0 - 1e-6
     assert float(traj.info.cost) <= 1.05 * float(free.info.cost)
+
+
+@pytest.fixture(scope="module")
+def unrolled_floor():
+    """A solution-dependent loss of a plan under an active 0.7 m floor and its
+    gradient, the solve differentiated through the iterations and
+    augmented-Lagrangian passes that ran (``gradient="unrolled"``): the real-time form
+    (one pass of k iterations) and the converging one (the outer passes as a bounded
+    loop). One compiled value-and-gradient per form (the differences reuse it)."""
+    from ovs_jax.planning.optimize import plan_arguments, prepare, solve
+
+    def make(**settings):
+        def loss(height, image):
+            args = plan_arguments(
+                *PROBLEM.arguments(), weights=Weights(image=image),
+                constraints=(MinAltitude(height),), **SIZE, **settings,
+            )  # fmt: skip
+            problem, config, _ = prepare(*args)
+            traj = solve(problem, dataclasses.replace(config, gradient="unrolled"))
+            value = 1e-3 * jnp.mean(traj.image_error**2) + jnp.mean(traj.position[:, 2])
+            return value, traj.multipliers
+
+        return jax.jit(jax.value_and_grad(loss, (0, 1), has_aux=True))
+
+    return {
+        "realtime": make(max_iterations=10, fixed_iterations=True),
+        "converging": make(
+            max_iterations=30, constraint_options=ConstraintOptions(outer_iterations=4)
+        ),
+    }
+
+
+@pytest.mark.parametrize("mode", ["realtime", "converging"])
+def test_unrolled_gradients_of_a_constrained_solve_match_central_differences(unrolled_floor, mode):
+    """Through an active floor (positive multipliers), d(loss)/d(floor height) and
+    d(loss)/dH agree with central differences of the same solve to 1e-5."""
+    value_and_grad = unrolled_floor[mode]
+    h0, i0 = 0.7, 0.03
+    (_, mult), ad = value_and_grad(h0, i0)
+    assert int(jnp.sum(mult.hull > 0)) > 0  # the floor is active
+    for k, (x, step) in enumerate(((h0, 1e-6), (i0, 1e-7))):
+
+        def at(v, k=k):
+            return float((value_and_grad(v, i0) if k == 0 else value_and_grad(h0, v))[0][0])
+
+        fd = (at(x + step) - at(x - step)) / (2 * step)
+        assert abs(float(ad[k]) - fd) <= 1e-5 * max(abs(fd), 1e-3), (mode, k, float(ad[k]), fd)

@@ -216,9 +216,13 @@ def test_unrolled_gradient_of_realtime_replans_matches_central_differences(unrol
         assert _fd_error(fwd, params, put, x, ad, (1e-4, 1e-5, 1e-6)) <= 1e-5, (x, ad)
 
 
-def test_unrolled_gradients_of_constrained_plans_are_refused():
-    with pytest.raises(ValueError, match="unconstrained plans only"):
-        ov.MPCOptions(gradient="unrolled", constraints=(MinAltitude(0.5),))
+def test_the_gradient_rule_follows_the_budget_unless_set():
+    """Unrolled gradients of constrained plans are there when asked for
+    (tests/planning/test_constraints.py checks them; a whole constrained trial below,
+    slow); unset, constrained plans keep the implicit rule."""
+    floor = (MinAltitude(0.5),)
+    asked = ov.MPCOptions(gradient="unrolled", constraints=floor)
+    assert asked.planner_config(ov.Quadrotor(), True).gradient == "unrolled"
     with pytest.raises(ValueError, match="gradient must be one of"):
         ov.MPCOptions(gradient="exact")
     assert (
@@ -290,3 +294,29 @@ def test_failure_margin_term_is_in_j_and_its_gradient_is_exact(unrolled):
     )
     put, x, ad = _mpc_checks(params, g, (("control", 3),))[0]
     assert _fd_error(fwd, params, put, x, ad, (1e-4, 1e-5, 1e-6)) <= 1e-5, (x, ad)
+
+
+@pytest.mark.slow
+def test_unrolled_gradient_of_a_constrained_trial_matches_central_differences():
+    """A k = 2 trial of 3 frames whose every plan keeps a 1.9 m floor, differentiated
+    through the iterations and augmented-Lagrangian passes that ran: a weight, the
+    image weight, the horizon floor and the mass agree with central differences of the
+    same loop to 1e-5 (minutes of compilation)."""
+    options = ov.MPCOptions(
+        num_control_points=12, num_segments=16, max_features=M, gradient="unrolled",
+        warm_image_precision="float64", constraints=(MinAltitude(1.9),),
+    )  # fmt: skip
+    fixed = _scene(*facade_features(M))
+
+    def f(params):
+        return dl.closed_loop_objective(
+            params, T_F, jax.random.PRNGKey(0), ov.SensorErrors(), fixed, method="mpc",
+            options=options, num_frames=FRAMES,
+        )  # fmt: skip
+
+    fwd, grad = jax.jit(f), jax.jit(jax.value_and_grad(f, has_aux=True))
+    params = _mpc_params()
+    (_, parts), g = grad(params)
+    assert not bool(parts.failed) and int(parts.flown) == FRAMES
+    for put, x, ad in _mpc_checks(params, g, (("image", 0), ("control", 3))):
+        assert _fd_error(fwd, params, put, x, ad, (1e-4, 1e-5, 1e-6)) <= 1e-5, (x, ad)

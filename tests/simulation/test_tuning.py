@@ -123,6 +123,31 @@ def test_closed_loop_tuning_configuration_errors():
         ClosedLoopTuning(num_frames=30)
     no_goal = ov.simulation.differentiable.ClosedLoopObjective(goal=0.0)
     assert ClosedLoopTuning(num_frames=30, objective=no_goal).num_frames == 30
+    with pytest.raises(ValueError, match="distinct"):
+        ClosedLoopTuning(methods=("ovs", "ovs"))
+    for bad in (0.0, -1.0, float("nan")):
+        with pytest.raises(ValueError, match="clearance"):
+            ClosedLoopTuning(clearance=bad)
+
+
+def test_pbvs_fov_and_the_clearance_apply_to_training_and_held_out_plans():
+    """PBVS-FOV tunes PBVS's parameters with its field of view in every training plan;
+    a clearance is in every plan of every method, training and held-out, and recorded."""
+    from ovs_jax.experiments.closed_loop import tuning_settings
+    from ovs_jax.experiments.experiment import FOV_CONSTRAINT
+    from ovs_jax.planning.constraints import MinAltitude
+
+    plain = ClosedLoopTuning(methods=("pbvs", "pbvs-fov"))
+    assert plain.plan_options("pbvs") == plain.options
+    assert plain.plan_options("pbvs-fov").constraints == (FOV_CONSTRAINT,)
+    assert plain.held_out_config().options == SweepConfig(fidelity="ideal").options
+    floor = ClosedLoopTuning(methods=("ovs", "pbvs-fov", "ibvs"), clearance=0.5)
+    assert floor.plan_options("ovs").constraints == (MinAltitude(0.5),)
+    assert floor.plan_options("pbvs-fov").constraints == (MinAltitude(0.5), FOV_CONSTRAINT)
+    assert floor.held_out_config().options.constraints == (MinAltitude(0.5),)
+    assert floor.held_out_config().methods == ("ovs", "pbvs-fov", "ibvs")
+    assert tuning_settings(floor)["clearance"] == 0.5
+    assert tuning_settings(plain)["clearance"] is None
 
 
 def test_held_out_table_puts_each_tuned_row_beside_its_default():
