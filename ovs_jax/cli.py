@@ -178,6 +178,12 @@ _TUNE_LOOP = (
         choices=_METHODS,
     ),
     opt(
+        "--gradient",
+        "implicit: train on tight re-plans, implicit gradients (default); unrolled: on the "
+        "loop as the sweep flies it (2 real-time iterations per re-plan), unrolled",
+        choices=("implicit", "unrolled"),
+    ),
+    opt(
         "--clearance",
         "train and sweep with a hard ground clearance of METRES in every plan (default none)",
         type=positive_float,

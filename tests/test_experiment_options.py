@@ -68,6 +68,7 @@ VALUES = {
     "--held-out-seeds": ["4"],
     "--tuners": ["cma"],
     "--batching": ["map"],
+    "--gradient": ["unrolled"],
 }
 NO_VALUE = {"--help", "--version", "--debug"}
 

@@ -54,6 +54,7 @@ from .sweep import SweepConfig, run_sweep, sweep_inputs
 __all__ = [
     "CLOSED_LOOP_METHODS",
     "DEFAULT_TUNERS",
+    "TRAINING_GRADIENTS",
     "TUNERS",
     "ClosedLoopTuning",
     "held_out_table",
@@ -72,6 +73,9 @@ TUNERS = ("gradient", "search", "cma")
 """Adam on the closed-loop gradient; the derivative-free (1+1) evolution strategy;
 CMA-ES (the ``cma`` package)."""
 DEFAULT_TUNERS = ("gradient", "search")
+TRAINING_GRADIENTS = ("implicit", "unrolled")
+"""The loops a training can fly (:attr:`ClosedLoopTuning.gradient`): tight re-plans
+under the implicit rule, or the loop as flown, unrolled."""
 """The tuners a :class:`ClosedLoopTuning` runs unless told."""
 
 
@@ -94,9 +98,14 @@ class ClosedLoopTuning:
       search_step: the evolution strategies' first step σ (the (1+1)-ES and CMA-ES).
       objective: the :class:`~ovs_jax.simulation.differentiable.ClosedLoopObjective`.
       held_out_seeds: seeds of the held-out sweeps (0: no held-out sweep).
-      options: the training trials' loop options (default
-        :func:`~ovs_jax.simulation.differentiable.tight_options`: converged,
-        polished re-plans, so that the gradient is that of the objective evaluated).
+      options: the training trials' loop options; None (default) by ``gradient``.
+      gradient: with ``options`` None, which loop the training flies and how its
+        gradient is taken (:data:`TRAINING_GRADIENTS`): ``"implicit"``, tight
+        re-plans (:func:`~ovs_jax.simulation.differentiable.tight_options`:
+        converged and polished, so that the implicit rule is the derivative of the
+        objective evaluated); ``"unrolled"``, the loop as the held-out sweeps fly it
+        (the ideal fidelity's 2 real-time iterations per re-plan), differentiated
+        through the iterations that ran.
       workers: processes, each pinned to its own CPU: the methods are tuned in
         parallel, and the held-out sweeps use them too (1: this process).
       clearance: a hard ground clearance [m] in every plan, training and held-out
@@ -117,12 +126,22 @@ class ClosedLoopTuning:
     search_step: float = 0.5
     objective: ClosedLoopObjective = ClosedLoopObjective()
     held_out_seeds: int = 32
-    options: MPCOptions = dataclasses.field(default_factory=tight_options)
+    options: MPCOptions | None = None
     workers: int = 1
     batching: str = "vmap"
     clearance: float | None = None
+    gradient: str = "implicit"
 
     def __post_init__(self):
+        if self.gradient not in TRAINING_GRADIENTS:
+            raise ValueError(f"gradient must be one of {TRAINING_GRADIENTS}, got {self.gradient!r}")
+        if self.options is None:
+            options = (
+                tight_options()
+                if self.gradient == "implicit"
+                else MPCOptions.for_fidelity("ideal", gradient="unrolled")
+            )
+            object.__setattr__(self, "options", options)
         bad = [m for m in self.methods if m not in CLOSED_LOOP_METHODS]
         if bad or not self.methods or len(set(self.methods)) != len(self.methods):
             raise ValueError(

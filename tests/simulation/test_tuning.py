@@ -125,6 +125,12 @@ def test_closed_loop_tuning_configuration_errors():
     assert ClosedLoopTuning(num_frames=30, objective=no_goal).num_frames == 30
     with pytest.raises(ValueError, match="distinct"):
         ClosedLoopTuning(methods=("ovs", "ovs"))
+    with pytest.raises(ValueError, match="gradient must be one of"):
+        ClosedLoopTuning(gradient="exact")
+    # the loop as flown (the held-out sweep's), unrolled; by default tight re-plans
+    flown = ClosedLoopTuning(gradient="unrolled").options
+    assert flown.realtime_iterations == 2 and flown.gradient == "unrolled"
+    assert ClosedLoopTuning().options == ov.simulation.differentiable.tight_options()
     for bad in (0.0, -1.0, float("nan")):
         with pytest.raises(ValueError, match="clearance"):
             ClosedLoopTuning(clearance=bad)
