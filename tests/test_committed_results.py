@@ -7,9 +7,16 @@ The trials run as ``ovs sweep`` runs them, in worker processes each pinned to on
 core before its first JAX computation: a rendered trial's last digits depend on the
 size of XLA's thread pool (its partitioned reductions), and the closed loop amplifies
 them over a flight, so a trial reproduces under the conditions its file was written
-in. A re-run trial is compared with its stored row to 1e-6 relative (room for another
-CPU's floating-point code generation over the frames these trials fly). A change that
-moves the results fails here until ``ovs regenerate`` has written them again.
+in. A re-run trial is compared with its stored row to 1e-6 relative — except an OVS
+trial's, whose warm re-plans sum the image term in float32: XLA's float32 reductions
+round differently on another x86-64 CPU and the closed loop amplifies that (measured
+between two CPUs, same packages: PBVS's rendered 4 s trial equal to 1e-10, OVS's
+1.6 % apart in average pixel error, one frame in duration, 8 mm in final position;
+under the 0.5 m floor, OVS's RMS torque — a few torque transients of a constrained
+flight — 67 % apart), so an OVS trial is held to :data:`OVS_TOLERANCE` (its outcome
+exact, its RMS torque not compared). A change that
+moves the results beyond these fails here until ``ovs regenerate`` has written them
+again.
 """
 
 import dataclasses
@@ -46,6 +53,10 @@ COMPARED = (
     "failure_time",
 )
 RTOL = 1e-6
+OVS_TOLERANCE = {"relative": 0.05, "position_m": 0.02, "time_s": 0.1 + 1e-9}
+"""An OVS trial's re-run against its stored row (module doc): pixel errors and RMS
+thrust to 5 % relative, the final position error to 2 cm, duration and failure
+time to one re-plan period; whether it failed, exactly."""
 
 
 def _load(name):
@@ -53,13 +64,24 @@ def _load(name):
 
 
 def _same_trial(row, stored):
-    """``row`` (a re-run) agrees with ``stored`` (its committed row)."""
+    """``row`` (a re-run) agrees with ``stored`` (its committed row): to :data:`RTOL`,
+    an OVS trial to :data:`OVS_TOLERANCE` (module doc)."""
     assert row["failed"] == stored["failed"], (row, stored)
-    for field in (*COMPARED, *(k for k in stored if k.startswith("rms_"))):
+    loose = stored["method"] == "ovs"
+    rms = [k for k in stored if k.startswith("rms_") and not (loose and k == "rms_torque")]
+    for field in (*COMPARED, *rms):
         a, b = row[field], stored[field]
         assert (a is None) == (b is None), field
-        if a is not None:
+        if a is None:
+            continue
+        if not loose:
             assert math.isclose(a, b, rel_tol=RTOL, abs_tol=1e-9), (field, a, b)
+        elif field in ("duration", "failure_time"):
+            assert abs(a - b) <= OVS_TOLERANCE["time_s"], (field, a, b)
+        elif field == "final_position_error":
+            assert abs(a - b) <= OVS_TOLERANCE["position_m"], (field, a, b)
+        else:
+            assert math.isclose(a, b, rel_tol=OVS_TOLERANCE["relative"]), (field, a, b)
 
 
 def _run(config, out):
