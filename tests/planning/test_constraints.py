@@ -358,7 +358,9 @@ def unrolled_floor():
     }
 
 
-@pytest.mark.parametrize("mode", ["realtime", "converging"])
+@pytest.mark.parametrize(
+    "mode", ["realtime", pytest.param("converging", marks=pytest.mark.slow)]
+)  # the converging form: minutes of compilation
 def test_unrolled_gradients_of_a_constrained_solve_match_central_differences(unrolled_floor, mode):
     """Through an active floor (positive multipliers), d(loss)/d(floor height) and
     d(loss)/dH agree with central differences of the same solve to 1e-5."""
