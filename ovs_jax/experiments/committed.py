@@ -97,6 +97,11 @@ RESULT_SETS: dict[str, tuple[str, ...]] = {
         "ibvs",
     ),  # fmt: skip
     "tuning": ("tune", "--closed-loop", "--workers", "2"),
+    "tuning_fov": (
+        "tune", "--closed-loop", "--gradient", "unrolled", "--methods", "ovs", "pbvs-fov",
+        "--tuners", "search", "cma", "--tf", "4.0", "3.4", "2.8", "--training-seeds", "100",
+        "101", "--trials", "96", "--workers", "2",
+    ),  # fmt: skip
     "studies/noise_tuned": ("study", "noise", "--tuned", "docs/tuning/parameters.json"),
     "studies/calibration_tuned": (
         "study",
@@ -118,7 +123,9 @@ sweeps plan within its steering limit (``--control-bounds``). ``sweep_moving`` a
 0.2 rad/s turn; ``sweep_moving_rendered``: the straight road in rendered fidelity,
 8 seeds per cell. ``tuning``: OVS, PBVS and IBVS tuned on closed-loop trials with one
 budget (``parameters.json``), and the held-out ideal sweeps with their default and
-tuned parameters; ``studies/noise_tuned`` and ``studies/calibration_tuned``: the noise
+tuned parameters; ``tuning_fov``: OVS against PBVS with the hard field of view,
+each tuned on the loop as flown (unrolled, 2 real-time iterations per re-plan) by the
+(1+1)-ES and CMA-ES, and their held-out sweeps; ``studies/noise_tuned`` and ``studies/calibration_tuned``: the noise
 and calibration studies flying them (after ``tuning``, whose file they read)."""
 
 HEADLINE = "sweep"
