@@ -186,14 +186,17 @@ def test_a_committed_rendered_trial_reproduces(name, tmp_path):
     _same_trial(rows[stored["method"], stored["t_f"], stored["seed"]], stored)
 
 
-def test_the_committed_tuning_is_its_results_with_one_budget():
-    """docs/tuning: the table is the held-out sweeps' results, every method and tuner
-    spent the stated budget, the training seeds are not held-out seeds, and the
-    tuned sweep flew the file's parameters."""
-    root = DOCS / "tuning"
+@pytest.mark.parametrize(
+    "name, methods", [("tuning", {"ovs", "pbvs", "ibvs"}), ("tuning_fov", {"ovs", "pbvs-fov"})]
+)
+def test_the_committed_tuning_is_its_results_with_one_budget(name, methods):
+    """docs/tuning and docs/tuning_fov: the table is the held-out sweeps' results,
+    every method and tuner spent the stated budget, the training seeds are not
+    held-out seeds, and the tuned sweep flew the file's parameters."""
+    root = DOCS / name
     doc = json.loads((root / "parameters.json").read_text(encoding="utf-8"))
     summary = doc["tuning"]
-    default, tuned = _load("tuning/default")["trials"], _load("tuning/tuned")["trials"]
+    default, tuned = _load(f"{name}/default")["trials"], _load(f"{name}/tuned")["trials"]
     assert (root / "table.md").read_text(encoding="utf-8") == held_out_table(
         default, tuned, summary
     )
@@ -202,5 +205,5 @@ def test_the_committed_tuning_is_its_results_with_one_budget():
     held_out = {r["seed"] for r in default}
     assert held_out == set(range(32)) and not held_out & set(summary["training_seeds"])
     params = load_parameters(root / "parameters.json")
-    assert set(params) == {"ovs", "pbvs", "ibvs"}
-    assert _load("tuning/tuned")["settings"]["tuned_parameters"] == doc["methods"]
+    assert set(params) == methods
+    assert _load(f"{name}/tuned")["settings"]["tuned_parameters"] == doc["methods"]
