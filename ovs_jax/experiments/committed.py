@@ -98,9 +98,58 @@ RESULT_SETS: dict[str, tuple[str, ...]] = {
     ),  # fmt: skip
     "tuning": ("tune", "--closed-loop", "--workers", "2"),
     "tuning_fov": (
-        "tune", "--closed-loop", "--gradient", "unrolled", "--methods", "ovs", "pbvs-fov",
-        "--tuners", "search", "cma", "--tf", "4.0", "3.4", "2.8", "--training-seeds", "100",
-        "101", "--trials", "96", "--workers", "2",
+        "tune",
+        "--closed-loop",
+        "--gradient",
+        "unrolled",
+        "--methods",
+        "ovs",
+        "pbvs-fov",
+        "--tuners",
+        "search",
+        "cma",
+        "--tf",
+        "4.0",
+        "3.4",
+        "2.8",
+        "--training-seeds",
+        "100",
+        "101",
+        "--trials",
+        "96",
+        "--workers",
+        "2",
+    ),  # fmt: skip
+    "tuning_fov_clearance": (
+        "tune",
+        "--closed-loop",
+        "--gradient",
+        "unrolled",
+        "--methods",
+        "ovs",
+        "pbvs-fov",
+        "--tuners",
+        "search",
+        "cma",
+        "--clearance",
+        "0.5",
+        "--training-seeds",
+        "100",
+        "101",
+        "102",
+        "103",
+        "--tf",
+        "4.0",
+        "3.8",
+        "3.6",
+        "3.4",
+        "3.2",
+        "3.0",
+        "2.8",
+        "--trials",
+        "224",
+        "--workers",
+        "2",
     ),  # fmt: skip
     "studies/noise_tuned": ("study", "noise", "--tuned", "docs/tuning/parameters.json"),
     "studies/calibration_tuned": (
@@ -125,7 +174,9 @@ sweeps plan within its steering limit (``--control-bounds``). ``sweep_moving`` a
 budget (``parameters.json``), and the held-out ideal sweeps with their default and
 tuned parameters; ``tuning_fov``: OVS against PBVS with the hard field of view,
 each tuned on the loop as flown (unrolled, 2 real-time iterations per re-plan) by the
-(1+1)-ES and CMA-ES, and their held-out sweeps; ``studies/noise_tuned`` and ``studies/calibration_tuned``: the noise
+(1+1)-ES and CMA-ES, and their held-out sweeps; ``tuning_fov_clearance``: the same
+with a hard 0.5 m ground clearance in every plan, trained on 4 seeds at all seven
+speeds; ``studies/noise_tuned`` and ``studies/calibration_tuned``: the noise
 and calibration studies flying them (after ``tuning``, whose file they read)."""
 
 HEADLINE = "sweep"
