@@ -187,7 +187,12 @@ def test_a_committed_rendered_trial_reproduces(name, tmp_path):
 
 
 @pytest.mark.parametrize(
-    "name, methods", [("tuning", {"ovs", "pbvs", "ibvs"}), ("tuning_fov", {"ovs", "pbvs-fov"})]
+    "name, methods",
+    [
+        ("tuning", {"ovs", "pbvs", "ibvs"}),
+        ("tuning_fov", {"ovs", "pbvs-fov"}),
+        ("tuning_fov_clearance", {"ovs", "pbvs-fov"}),
+    ],
 )
 def test_the_committed_tuning_is_its_results_with_one_budget(name, methods):
     """docs/tuning and docs/tuning_fov: the table is the held-out sweeps' results,
