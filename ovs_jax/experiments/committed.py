@@ -31,6 +31,9 @@ __all__ = [
 
 _MOVING_SWEEP = ("sweep", "--scenario", "moving", "--fidelity", "ideal", "--seeds", "32")
 _MOVING_SWEEP += ("--methods", "ovs", "pbvs", "ibvs")
+_FOV_TUNING = ("tune", "--closed-loop", "--gradient", "unrolled", "--workers", "2")
+_FOV_TUNING += ("--methods", "ovs", "pbvs-fov", "--tuners", "search", "cma")
+_PAPER_TF = ("4.0", "3.8", "3.6", "3.4", "3.2", "3.0", "2.8")
 
 RESULT_SETS: dict[str, tuple[str, ...]] = {
     "sweep": ("sweep",),
@@ -98,16 +101,7 @@ RESULT_SETS: dict[str, tuple[str, ...]] = {
     ),  # fmt: skip
     "tuning": ("tune", "--closed-loop", "--workers", "2"),
     "tuning_fov": (
-        "tune",
-        "--closed-loop",
-        "--gradient",
-        "unrolled",
-        "--methods",
-        "ovs",
-        "pbvs-fov",
-        "--tuners",
-        "search",
-        "cma",
+        *_FOV_TUNING,
         "--tf",
         "4.0",
         "3.4",
@@ -117,20 +111,9 @@ RESULT_SETS: dict[str, tuple[str, ...]] = {
         "101",
         "--trials",
         "96",
-        "--workers",
-        "2",
-    ),  # fmt: skip
+    ),
     "tuning_fov_clearance": (
-        "tune",
-        "--closed-loop",
-        "--gradient",
-        "unrolled",
-        "--methods",
-        "ovs",
-        "pbvs-fov",
-        "--tuners",
-        "search",
-        "cma",
+        *_FOV_TUNING,
         "--clearance",
         "0.5",
         "--training-seeds",
@@ -139,18 +122,10 @@ RESULT_SETS: dict[str, tuple[str, ...]] = {
         "102",
         "103",
         "--tf",
-        "4.0",
-        "3.8",
-        "3.6",
-        "3.4",
-        "3.2",
-        "3.0",
-        "2.8",
+        *_PAPER_TF,
         "--trials",
         "224",
-        "--workers",
-        "2",
-    ),  # fmt: skip
+    ),
     "studies/noise_tuned": ("study", "noise", "--tuned", "docs/tuning/parameters.json"),
     "studies/calibration_tuned": (
         "study",
