@@ -73,10 +73,10 @@ TUNERS = ("gradient", "search", "cma")
 """Adam on the closed-loop gradient; the derivative-free (1+1) evolution strategy;
 CMA-ES (the ``cma`` package)."""
 DEFAULT_TUNERS = ("gradient", "search")
+"""The tuners a :class:`ClosedLoopTuning` runs unless told."""
 TRAINING_GRADIENTS = ("implicit", "unrolled")
 """The loops a training can fly (:attr:`ClosedLoopTuning.gradient`): tight re-plans
 under the implicit rule, or the loop as flown, unrolled."""
-"""The tuners a :class:`ClosedLoopTuning` runs unless told."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -263,7 +263,7 @@ def tune_method(config: ClosedLoopTuning, method: str) -> tuple[str, dict, dict]
     t_f = jnp.asarray([t for t in config.final_times for _ in config.seeds])
     keys = jnp.stack([jax.random.PRNGKey(s) for _ in config.final_times for s in config.seeds])
     base = _base(method, scenario)
-    k = len(PARAMETER_NAMES[_tuned_as(method)])
+    names = PARAMETER_NAMES[_tuned_as(method)]
     runs = {}
     for tuner in config.tuners:
         start = time.perf_counter()
@@ -280,11 +280,11 @@ def tune_method(config: ClosedLoopTuning, method: str) -> tuple[str, dict, dict]
         )
         if tuner == "gradient":
             res = tune_by_gradient(
-                fn, k, t_f, keys, budget=config.budget, learning_rate=config.learning_rate
+                fn, len(names), t_f, keys, budget=config.budget, learning_rate=config.learning_rate
             )
         else:
             search = tune_by_cma if tuner == "cma" else tune_by_search
-            res = search(fn, k, t_f, keys, budget=config.budget, step=config.search_step)
+            res = search(fn, len(names), t_f, keys, budget=config.budget, step=config.search_step)
         runs[tuner] = {
             "best": res.best,
             "theta": res.theta.tolist(),
@@ -303,7 +303,7 @@ def tune_method(config: ClosedLoopTuning, method: str) -> tuple[str, dict, dict]
     chosen = min(config.tuners, key=lambda t: runs[t]["best"])
     tuned = _concrete(method, runs[chosen]["theta"], base)
     summary = {
-        "parameters": list(PARAMETER_NAMES[_tuned_as(method)]),
+        "parameters": list(names),
         "chosen": chosen,
         "default_objective": runs[config.tuners[0]]["history"][0],  # each starts at θ = 0
         "tuners": runs,

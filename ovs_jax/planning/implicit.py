@@ -85,8 +85,7 @@ def unrolled_weights(config: PlannerConfig, problem: PlanningProblem):
     reverse mode as it is; a converging solve runs its bounded, reverse-differentiable
     form (``SolverOptions.reverse_differentiable``: the same iterations). Returns
     ``(S (n_free, m), SolverInfo)``, the info's cost differentiable as computed."""
-    options = dataclasses.replace(config.options, reverse_differentiable=True)
-    disc, s, info = _gauss_newton(dataclasses.replace(config, options=options), problem)
+    disc, s, info = _gauss_newton(_reverse_differentiable(config), problem)
     if config.polish_iterations > 0:
         s, info, _ = _newton_polish(s, info, disc, config.polish_iterations)
     return s, info
@@ -101,9 +100,15 @@ def unrolled_constrained_weights(config: PlannerConfig, problem: PlanningProblem
     inner solve of k iterations and one update; the convergence mode: the outer
     passes as a bounded ``fori_loop``). No polishing; ``info.cost`` is J(S) as
     computed."""
-    options = dataclasses.replace(config.options, reverse_differentiable=True)
-    _, _, s, info, mult = _augmented(dataclasses.replace(config, options=options), problem)
+    _, _, s, info, mult = _augmented(_reverse_differentiable(config), problem)
     return s, info, mult
+
+
+def _reverse_differentiable(config: PlannerConfig) -> PlannerConfig:
+    """``config`` whose solver runs its loops in their bounded, reverse-differentiable
+    form (``SolverOptions.reverse_differentiable``)."""
+    options = dataclasses.replace(config.options, reverse_differentiable=True)
+    return dataclasses.replace(config, options=options)
 
 
 def _cost_hessian(disc: Discretization, s):

@@ -239,17 +239,15 @@ def tune_by_gradient(fn, k: int, t_f, keys, *, budget: int, learning_rate: float
     opt = optax.adam(learning_rate)
     theta = jnp.zeros(k)
     state = opt.init(theta)
-    history, failures, thetas = [], [], []
+    log = _Evaluations()
     nonfinite = 0
     for _ in range(steps):
         value, parts, grad, bad = fn(theta, t_f, keys)
-        history.append(float(jnp.mean(value)))
-        failures.append(int(jnp.sum(parts.failed)))
+        log.add(theta, value, parts)
         nonfinite += int(jnp.sum(bad))
-        thetas.append(np.asarray(theta))
         updates, state = opt.update(jnp.mean(grad, 0), state)
         theta = optax.apply_updates(theta, updates)
-    return _result(history, failures, thetas, steps * len(t_f), nonfinite)
+    return log.result(steps * len(t_f), nonfinite)
 
 
 def tune_by_search(fn, k: int, t_f, keys, *, budget: int, step: float = 0.5, seed: int = 0):
@@ -263,19 +261,15 @@ def tune_by_search(fn, k: int, t_f, keys, *, budget: int, step: float = 0.5, see
     steps = _steps(budget, len(t_f))
     rng = np.random.default_rng(seed)
     best_theta, best, sigma = np.zeros(k), np.inf, float(step)
-    history, failures, thetas = [], [], []
+    log = _Evaluations()
     for i in range(steps):
         theta = best_theta if i == 0 else best_theta + sigma * rng.standard_normal(k)
-        value, parts = fn(jnp.asarray(theta), t_f, keys)
-        mean = float(jnp.mean(value))
-        history.append(mean)
-        failures.append(int(jnp.sum(parts.failed)))
-        thetas.append(np.asarray(theta))
+        mean = log.add(theta, *fn(jnp.asarray(theta), t_f, keys))
         if i > 0:
             sigma *= np.exp(1.0 / 3.0) if mean < best else np.exp(-1.0 / 12.0)
         if mean < best:
             best_theta, best = theta, mean
-    return _result(history, failures, thetas, steps * len(t_f))
+    return log.result(steps * len(t_f))
 
 
 def tune_by_cma(
@@ -295,33 +289,43 @@ def tune_by_cma(
     if population is not None:
         opts["popsize"] = check_int(population, "population", minimum=2)
     es = cma.CMAEvolutionStrategy(np.zeros(k), float(step), opts)
-    history, failures, thetas = [], [], []
+    log = _Evaluations()
 
     def evaluate(theta):
-        value, parts = fn(jnp.asarray(theta), t_f, keys)
-        history.append(float(jnp.mean(value)))
-        failures.append(int(jnp.sum(parts.failed)))
-        thetas.append(np.asarray(theta, float))
-        return history[-1]
+        return log.add(theta, *fn(jnp.asarray(theta), t_f, keys))
 
     evaluate(np.zeros(k))
-    while len(history) < steps:
+    while len(log.history) < steps:
         candidates = es.ask()
-        room = steps - len(history)
+        room = steps - len(log.history)
         values = [evaluate(c) for c in candidates[:room]]
         if len(values) == len(candidates):
             es.tell(candidates, values)
-    return _result(history, failures, thetas, steps * len(t_f))
+    return log.result(steps * len(t_f))
 
 
-def _result(history, failures, thetas, evaluations, nonfinite=0) -> TuningResult:
-    i = int(np.argmin(history))
-    return TuningResult(
-        np.asarray(thetas[i]),
-        history[i],
-        history,
-        failures,
-        np.stack(thetas),
-        evaluations,
-        nonfinite,
-    )
+class _Evaluations:
+    """A tuner's record: per evaluation of θ the batch's mean J, its failed trials and
+    θ; :meth:`result` picks the best evaluated."""
+
+    def __init__(self):
+        self.history, self.failures, self.thetas = [], [], []
+
+    def add(self, theta, value, parts) -> float:
+        """Record one evaluation (``fn``'s outputs ``value (B,)``, ``parts``); its mean J."""
+        self.history.append(float(jnp.mean(value)))
+        self.failures.append(int(jnp.sum(parts.failed)))
+        self.thetas.append(np.asarray(theta, float))
+        return self.history[-1]
+
+    def result(self, evaluations: int, nonfinite: int = 0) -> TuningResult:
+        i = int(np.argmin(self.history))
+        return TuningResult(
+            self.thetas[i],
+            self.history[i],
+            self.history,
+            self.failures,
+            np.stack(self.thetas),
+            evaluations,
+            nonfinite,
+        )
