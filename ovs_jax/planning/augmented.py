@@ -103,9 +103,10 @@ class ConstraintRows(NamedTuple):
 
     Attributes:
       sample: ``(flat (d+1, m), k) -> (c,)`` the sample rows at sample k.
-      dense: ``(flats (T, d+1, m), times (T,)) -> (n_c,)`` per constraint its worst
-        violation on the grid (:func:`dense_worst`; 0 for the constraints with hull
-        rows: those imply theirs at every t).
+      dense: ``(flats (T+1, d+1, m), times (T+1,), control_points (n_k, m)) ->
+        (n_c,)`` per constraint its worst violation on the grid, or at every t for
+        one with ``interval_bounds`` (:func:`dense_worst`; 0 for the constraints with
+        hull rows: those imply theirs at every t).
       hull: ``S (n_free, m) -> (h,)`` the hull rows on the control points the start
         does not fix.
       linearized: ``(flat, k) -> ((start, g, jac, columns), ...)`` for each constraint with
@@ -199,7 +200,7 @@ def constraint_rows(problem, disc, spec) -> ConstraintRows:
     def sample(flat, k):
         return sample_rows(constraints, sample_of(flat, at_sample(k)))
 
-    def dense(flats, times):
+    def dense(flats, times, control_points):
         if not constraints:
             return jnp.zeros((0,), flats.dtype)
         grid, of = flats, sample_of
@@ -209,7 +210,8 @@ def constraint_rows(problem, disc, spec) -> ConstraintRows:
         # a constraint with hull rows is guaranteed by them at every t: the grid
         # checks the others
         zero = jnp.zeros((), flats.dtype)
-        worst = [zero if has_hull_rows(c) else dense_worst(c, of, grid) for c in constraints]
+        plan = (control_points, problem.t_f, problem.vehicle)
+        worst = [zero if has_hull_rows(c) else dense_worst(c, of, grid, plan) for c in constraints]
         return jnp.stack(worst)
 
     def hull(s):

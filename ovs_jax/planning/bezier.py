@@ -36,6 +36,7 @@ __all__ = [
     "boundary_values",
     "hermite_inverse",
     "checked_final_time",
+    "derivative_norm_bounds",
     "control_points",
     "derivative_fit_operator",
     "evaluate",
@@ -403,3 +404,24 @@ def subdivision_matrix(num_control_points: int, pieces: int) -> np.ndarray:
     d = np.concatenate(out)
     d.setflags(write=False)
     return d
+
+
+def derivative_norm_bounds(control_pts, t_f, order: int, columns, pieces: int = 1):
+    """``(pieces,)`` upper bounds of ``‖y^(r)(t)[columns]‖`` on each of ``pieces``
+    equal parts of [0, t_f], r = ``order``.
+
+    The r-th s-derivative of a degree-n curve is a degree-(n−r) Bézier curve with
+    control points ``D_r K`` (:func:`_difference_matrix`); each part of it (de
+    Casteljau, :func:`subdivision_matrix`) lies in the convex hull of its control
+    points, and a norm is convex, so ``‖y^(r)(t)‖ ≤ max_i ‖(D_r K)^{(j)}_i‖ / t_f^r``
+    for t in part j. ``control_pts (n_k, m)``; ``columns``: a static tuple of the
+    flat outputs that enter the norm; differentiable (the norm is smoothed by 1e-18)."""
+    n_k = control_pts.shape[0]
+    if order >= n_k:
+        return jnp.zeros((pieces,), control_pts.dtype)
+    cols = np.asarray(columns, dtype=int)
+    diff = _difference_matrix(n_k, order)
+    split = subdivision_matrix(n_k - order, pieces) @ diff
+    pts = jnp.asarray(split, control_pts.dtype) @ control_pts[:, cols]
+    norms = jnp.sqrt(jnp.sum(pts * pts, axis=-1) + 1e-18).reshape(pieces, n_k - order)
+    return jnp.max(norms, axis=1) / t_f**order

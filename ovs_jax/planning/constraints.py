@@ -37,6 +37,7 @@ from ..geometry.camera import Camera
 from ..validation import register_checked_dataclass
 from ..vehicles.state import State
 from .bezier import subdivision_matrix
+from .interval_bounds import distance_row_bounds, flat_position_columns, thrust_row_bounds
 
 __all__ = [
     "Box",
@@ -284,6 +285,19 @@ class Cylinder(HashableConstraint):
 
     dense_rows = rows
 
+    def interval_bounds(self, g, control_points, t_f, vehicle):
+        """``(T, 1)`` bounds of the row between the grid's samples ``g (T+1, 1)``
+        (:func:`~ovs_jax.planning.interval_bounds.distance_row_bounds`: the row is
+        the inflated radius less a distance to the axis, 1-Lipschitz and concave
+        with curvature 1/distance); None for a vehicle whose position is not its
+        flat outputs (then the dense grid's samples are what is checked)."""
+        columns = flat_position_columns(vehicle)
+        if columns is None:
+            return None
+        return distance_row_bounds(
+            g[:, 0], control_points, t_f, columns[:2], self.radius + self.clearance
+        )[:, None]
+
 
 @register_checked_dataclass
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -326,6 +340,17 @@ class Box(HashableConstraint):
         return jnp.reshape(self.clearance - (outside + inside), (1,))
 
     dense_rows = rows
+
+    def interval_bounds(self, g, control_points, t_f, vehicle):
+        """``(T, 1)`` bounds of the row between the grid's samples ``g (T+1, 1)``
+        (:func:`~ovs_jax.planning.interval_bounds.distance_row_bounds`: the signed
+        distance to a convex box is 1-Lipschitz and convex, with curvature at most
+        1/distance outside it); None for a vehicle whose position is not its flat
+        outputs."""
+        columns = flat_position_columns(vehicle)
+        if columns is None:
+            return None
+        return distance_row_bounds(g[:, 0], control_points, t_f, columns, self.clearance)[:, None]
 
 
 @register_checked_dataclass
@@ -416,6 +441,11 @@ class ControlBounds(HashableConstraint):
         return jnp.stack([jnp.asarray(r, sample.flat.dtype).reshape(()) for r in rows])
 
     dense_rows = rows
+
+    def interval_bounds(self, g, control_points, t_f, vehicle):
+        """``(T, r)`` the thrust rows bounded between the samples ``g (T+1, r)``, the
+        others checked at the samples (:func:`.interval_bounds.thrust_row_bounds`)."""
+        return thrust_row_bounds(self.thrust, g, control_points, t_f, vehicle)
 
 
 def constraint_name(constraint) -> str:

@@ -76,6 +76,9 @@ class FlatVehicle(Protocol):
       pose_index: ``(k,)`` entries of a flattened flat sample that the body pose
         depends on (the image term's inputs).
       cost_structure: :class:`CostRowStructure` of :meth:`cost_rows`.
+      flat_position_columns: optional, the flat outputs that are the position
+        ``(x, y[, z])`` (the others constant); with it the obstacle constraints
+        bound their rows between the dense grid's samples (a guarantee at every t).
     """
 
     flat_dim: ClassVar[int]

@@ -158,6 +158,7 @@ class Car:
     flat_order: ClassVar[int] = 3
     num_controls: ClassVar[int] = 2
     pose_index: ClassVar[np.ndarray] = _POSE_INDEX
+    flat_position_columns: ClassVar[tuple] = (0, 1)  # z: the constant camera height
     cost_structure: ClassVar[CostRowStructure] = _STRUCTURE
 
     wheelbase: float | jax.Array = 0.5

@@ -83,6 +83,7 @@ class Quadrotor:
     flat_order: ClassVar[int] = 4
     num_controls: ClassVar[int] = 4
     pose_index: ClassVar[np.ndarray] = cost_rows.POSE_INDEX
+    flat_position_columns: ClassVar[tuple] = (0, 1, 2)
     cost_structure: ClassVar[CostRowStructure] = CostRowStructure(
         cost_rows.DYNAMIC_INDEX, cost_rows.DIAGONAL_INDEX, cost_rows.DIAGONAL_ROWS
     )
@@ -128,6 +129,12 @@ class Quadrotor:
         return dataclasses.replace(self, **changes)
 
     # ------------------------------------------------------------ flat-vehicle protocol
+
+    def thrust_mass(self):
+        """m in the thrust ``T = m ‖p̈ + g e_z‖`` a plan asks for (it lets
+        :class:`~ovs_jax.planning.ControlBounds` bound its thrust rows between the
+        dense grid's samples)."""
+        return self.mass
 
     def default_weights(self) -> Weights:
         """The authors' OVS :class:`Weights` (one shared, read-only instance)."""
