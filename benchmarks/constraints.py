@@ -16,8 +16,9 @@
     the lanes (``ovs_jax.experiments.parity``): this planner with a ``Cylinder``
     constraint against ``control.flatsys.point_to_point(...,
     trajectory_constraints=[...])`` on the same Bézier basis and time points: median
-    solve time (interleaved), the input cost of each on one yardstick (trapezoid on
-    2,001 points) and the worst obstacle violation on that grid.
+    solve time (interleaved, with the unconstrained lane change and a second obstacle),
+    the input cost of each on one yardstick (trapezoid on 40,001 points) and the worst
+    obstacle violation on that grid.
 
 By default the process is pinned to one core (``--cores 1``).
 
@@ -227,11 +228,19 @@ def binding_rows() -> None:
 def lane_change_rows(rounds: int, pc_rounds: int) -> None:
     import control
 
-    obstacle = parity.OBSTACLE
-    times = np.linspace(0.0, parity.LANE_CHANGE.t_f, 2001)
+    obstacle, other = parity.OBSTACLE, parity.Obstacle((40.0, 1.0), 2.5)
+    times = np.linspace(0.0, parity.LANE_CHANGE.t_f, 40_001)
     ours = parity.solve_with_ovs_jax(obstacle=obstacle)
+    mine = parity.solve_with_ovs_jax(obstacle=other)
     u, flat = parity.ovs_jax_inputs(ours, times)
-    t_ours = interleaved({"ours": lambda: parity.solve_with_ovs_jax(obstacle=obstacle)}, rounds)
+    t_ours = interleaved(
+        {
+            "free": lambda: parity.solve_with_ovs_jax(),
+            "ours": lambda: parity.solve_with_ovs_jax(obstacle=obstacle),
+            "other": lambda: parity.solve_with_ovs_jax(obstacle=other),
+        },
+        rounds,
+    )
     theirs, t_theirs = None, []
     for _ in range(pc_rounds):
         t0 = time.perf_counter()
@@ -242,19 +251,35 @@ def lane_change_rows(rounds: int, pc_rounds: int) -> None:
     a, b = t_ours["ours"], statistics.median(t_theirs)
     print(
         f"python-control {control.__version__}; obstacle at {obstacle.center}, radius "
-        f"{obstacle.radius} m; {parity.LANE_CHANGE.num_segments + 1} time points"
+        f"{obstacle.radius} m; {parity.LANE_CHANGE.num_segments + 1} time points; cold "
+        "solves (the same zero start each call)"
     )
-    print("| planner | median time | input cost | worst violation (2,001 points) |")
-    print("|---|---|---|---|")
+    print(
+        "| planner | median time | ratio to unconstrained | input cost | "
+        "worst violation (40,001 points) |"
+    )
+    print("|---|---|---|---|---|")
+    print(f"| ovs_jax, no obstacle | {t_ours['free'] * 1e3:.1f} ms | 1.00× | – | – |")
     print(
         f"| ovs_jax (Cylinder, augmented Lagrangian) | {a * 1e3:.1f} ms | "
-        f"{parity.input_cost(u, times):.3e} | {parity.obstacle_violation(flat[:, 0]):.2e} m |"
+        f"{a / t_ours['free']:.2f}× | {parity.input_cost(u, times):.3e} | "
+        f"{parity.obstacle_violation(flat[:, 0]):.2e} m |"
+    )
+    u2, flat2 = parity.ovs_jax_inputs(mine, times)
+    print(
+        f"| ovs_jax, obstacle at {other.center}, radius {other.radius} m | "
+        f"{t_ours['other'] * 1e3:.1f} ms | {t_ours['other'] / t_ours['free']:.2f}× | "
+        f"{parity.input_cost(u2, times):.3e} | "
+        f"{parity.obstacle_violation(flat2[:, 0], other):.2e} m |"
     )
     print(
-        f"| python-control point_to_point (SLSQP) | {b:.2f} s | "
+        f"| python-control point_to_point (SLSQP) | {b:.2f} s | – | "
         f"{parity.input_cost(uu.T, times):.3e} | {parity.obstacle_violation(x[:2].T):.2e} m |"
     )
-    print(f"speed-up: {b / a:.0f}×; ovs_jax status {int(ours.info.status)}")
+    print(
+        f"speed-up: {b / a:.0f}×; ovs_jax status {int(ours.info.status)} and "
+        f"{int(mine.info.status)}"
+    )
 
 
 def main():
