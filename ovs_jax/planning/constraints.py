@@ -37,7 +37,7 @@ from ..geometry.camera import Camera
 from ..validation import register_checked_dataclass
 from ..vehicles.state import State
 from .bezier import subdivision_matrix
-from .interval_bounds import distance_row_bounds, flat_position_columns, thrust_row_bounds
+from .interval_bounds import control_row_bounds, distance_row_bounds, flat_position_columns
 
 __all__ = [
     "Box",
@@ -443,9 +443,9 @@ class ControlBounds(HashableConstraint):
     dense_rows = rows
 
     def interval_bounds(self, g, control_points, t_f, vehicle):
-        """``(T, r)`` the thrust rows bounded between the samples ``g (T+1, r)``, the
-        others checked at the samples (:func:`.interval_bounds.thrust_row_bounds`)."""
-        return thrust_row_bounds(self.thrust, g, control_points, t_f, vehicle)
+        """``(T, r)`` the quadrotor's thrust and tilt rows bounded between the samples
+        ``g (T+1, r)`` (:func:`.interval_bounds.control_row_bounds`); None for the car."""
+        return control_row_bounds(self, g, control_points, t_f, vehicle)
 
 
 def constraint_name(constraint) -> str:

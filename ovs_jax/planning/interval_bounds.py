@@ -32,7 +32,8 @@ __all__ = [
     "distance_row_bounds",
     "flat_position_columns",
     "interval_pieces",
-    "thrust_row_bounds",
+    "control_row_bounds",
+    "tilt_row_bounds",
 ]
 
 PIECES = 8  # the pieces of [0, t_f] on which the derivative hulls bound speed and acceleration
@@ -106,22 +107,56 @@ def distance_row_bounds(g, control_points, t_f, columns, reach, order=0, scale=1
     return jnp.where(outside, jnp.minimum(lipschitz, second), lipschitz)
 
 
-def thrust_row_bounds(thrust, g, control_points, t_f, vehicle):
-    """``(T, r)`` interval bounds of :class:`~ovs_jax.planning.ControlBounds`'s rows
-    ``g (T+1, r)``: its thrust rows ``T_min − T`` and ``T − T_max`` bounded between
-    the samples (:func:`distance_row_bounds` with y = ``p̈ + g e_z``, the thrust
-    ``T = m ‖y‖`` of a vehicle with ``thrust_mass()``, the quadrotor's m), its other
-    rows (tilt, the car's speed and steering) the larger of each interval's two
-    samples (the start's left out, as the grid's check leaves it): checked at the
-    samples only. None (the grid's check) without a thrust bound or for a vehicle
-    without ``thrust_mass``. ``thrust``: the ``(2,)`` bounds or None."""
-    mass_of = getattr(vehicle, "thrust_mass", None)
-    columns = flat_position_columns(vehicle)
-    if thrust is None or not callable(mass_of) or columns is None:
-        return None
+def tilt_row_bounds(g, control_points, t_f, columns, gravity):
+    """``(T,)`` upper bounds of the tilt row ``cos(tilt) − x_z/‖x‖`` (x = p̈ + g e_z,
+    the thrust's direction) on each interval of a uniform grid, its samples
+    ``g (T+1,)``.
+
+    With J, S the hull bounds of the jerk ‖ẋ‖ and the snap ‖ẍ‖ on the interval
+    and ``r = (‖x_j‖ + ‖x_{j+1}‖ − J h)/2 ≤ ‖x‖`` there: ``|∇(x_z/‖x‖)| ≤ 1/‖x‖`` and
+    ``‖∇²(x_z/‖x‖)‖ ≤ 4/‖x‖²`` give ``|f'| ≤ J/r`` and ``f'' ≥ −(S/r + 4 J²/r²)``,
+    the first- and second-order bounds of the module docstring. Where r ≤ 0 (the
+    thrust may vanish), ``cos(tilt) + 1``, the row's largest value."""
+    intervals = g.shape[0] - 1
+    h = t_f / intervals
+    pieces = min(PIECES, intervals)
+    first, last = interval_pieces(intervals, pieces)
+    jerk = bz.derivative_norm_bounds(control_points, t_f, 3, columns, pieces)
+    snap = bz.derivative_norm_bounds(control_points, t_f, 4, columns, pieces)
+    j = jnp.maximum(jerk[first], jerk[last])
+    s = jnp.maximum(snap[first], snap[last])
+    times = jnp.linspace(0.0, 1.0, intervals + 1) * t_f
+    acc = bz.evaluate(control_points[:, np.asarray(columns)], times, t_f, 2)[2]
+    x = acc.at[:, 2].add(gravity)
+    n = jnp.sqrt(jnp.sum(x * x, axis=-1))
+    r = 0.5 * (n[:-1] + n[1:] - j * h)
+    ok = r > 0
+    r = jnp.where(ok, r, 1.0)
     a, b = g[:-1], g[1:]
-    out = jnp.maximum(a, b).at[0].set(b[0])
-    m = mass_of()
-    low = distance_row_bounds(g[:, 0], control_points, t_f, columns, thrust[0] / m, 2, m)
-    high = distance_row_bounds(g[:, 1], control_points, t_f, columns, 0.0, 2, m, inside=False)
-    return out.at[:, 0].set(low).at[:, 1].set(high)
+    lipschitz = jnp.maximum(0.5 * (a + b + j / r * h), jnp.maximum(a, b))
+    second = _largest_on_interval(a, b, 0.5 * (s / r + 4.0 * j * j / (r * r)) * h * h)
+    largest = g[0] + x[0, 2] / jnp.maximum(n[0], 1e-300) + 1.0  # cos(tilt) + 1
+    return jnp.where(ok, jnp.minimum(lipschitz, second), largest)
+
+
+def control_row_bounds(bounds, g, control_points, t_f, vehicle):
+    """``(T, r)`` interval bounds of :class:`~ovs_jax.planning.ControlBounds`'s rows
+    ``g (T+1, r)`` for a vehicle with ``thrust_model() -> (m, g)`` (the thrust
+    ``T = m ‖p̈ + g e_z‖``, the quadrotor): the thrust rows ``T_min − T``, ``T − T_max``
+    (:func:`distance_row_bounds` with y = p̈ + g e_z, d = ‖y‖) and the tilt row
+    (:func:`tilt_row_bounds`) bounded between the samples. None (the grid's check)
+    for another vehicle (the car's speed and steering)."""
+    model = getattr(vehicle, "thrust_model", None)
+    columns = flat_position_columns(vehicle)
+    if not callable(model) or columns is None:
+        return None
+    m, gravity = model()
+    out, row = [], 0
+    if bounds.thrust is not None:
+        low, high = bounds.thrust[0] / m, 0.0
+        out.append(distance_row_bounds(g[:, 0], control_points, t_f, columns, low, 2, m))
+        out.append(distance_row_bounds(g[:, 1], control_points, t_f, columns, high, 2, m, False))
+        row = 2
+    if bounds.tilt is not None:
+        out.append(tilt_row_bounds(g[:, row], control_points, t_f, columns, gravity))
+    return jnp.stack(out, axis=1) if out else None

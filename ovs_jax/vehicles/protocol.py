@@ -78,7 +78,9 @@ class FlatVehicle(Protocol):
       cost_structure: :class:`CostRowStructure` of :meth:`cost_rows`.
       flat_position_columns: optional, the flat outputs that are the position
         ``(x, y[, z])`` (the others constant); with it the obstacle constraints
-        bound their rows between the dense grid's samples (a guarantee at every t).
+        bound their rows between the dense grid's samples (a guarantee at every t);
+        with a ``thrust_model() -> (m, |g|)`` (thrust ``m ‖p̈ + |g| e_z‖``) so do
+        the thrust and tilt bounds.
     """
 
     flat_dim: ClassVar[int]

@@ -10,7 +10,11 @@ import pytest
 
 from ovs_jax.experiments import parity
 from ovs_jax.planning import Box, Cylinder, SolverStatus, bezier
-from ovs_jax.planning.interval_bounds import distance_row_bounds, interval_pieces
+from ovs_jax.planning.interval_bounds import (
+    distance_row_bounds,
+    interval_pieces,
+    tilt_row_bounds,
+)
 
 INTERVALS, FINE = 40, 100  # grid intervals, fine points per interval
 T_F = 3.0
@@ -56,6 +60,8 @@ def test_the_bounds_hold_between_the_samples(curves):
         rows["box"] = box.clearance - sd
         thrust = mass * np.linalg.norm(a + [0.0, 0.0, 9.81], axis=1)
         rows["low thrust"], rows["high thrust"] = 4.0 - thrust, thrust - 9.0
+        x = a + [0.0, 0.0, 9.81]
+        rows["tilt"] = np.cos(0.4) - x[:, 2] / np.linalg.norm(x, axis=1)
         bounds = {
             "cylinder": distance_row_bounds(
                 jnp.asarray(rows["cylinder"][::FINE]), k, T_F, (0, 1), cyl.radius + cyl.clearance
@@ -76,6 +82,7 @@ def test_the_bounds_hold_between_the_samples(curves):
                 mass,
                 inside=False,
             ),
+            "tilt": tilt_row_bounds(jnp.asarray(rows["tilt"][::FINE]), k, T_F, (0, 1, 2), 9.81),
         }
         for name, values in rows.items():
             bound, true = np.asarray(bounds[name]), _between(values)

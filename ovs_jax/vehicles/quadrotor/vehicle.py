@@ -130,11 +130,11 @@ class Quadrotor:
 
     # ------------------------------------------------------------ flat-vehicle protocol
 
-    def thrust_mass(self):
-        """m in the thrust ``T = m ‖p̈ + g e_z‖`` a plan asks for (it lets
-        :class:`~ovs_jax.planning.ControlBounds` bound its thrust rows between the
-        dense grid's samples)."""
-        return self.mass
+    def thrust_model(self):
+        """``(m, |g|)`` of the thrust ``T = m ‖p̈ + |g| e_z‖`` a plan asks for (it lets
+        :class:`~ovs_jax.planning.ControlBounds` bound its thrust and tilt rows
+        between the dense grid's samples)."""
+        return self.mass, self.gravity
 
     def default_weights(self) -> Weights:
         """The authors' OVS :class:`Weights` (one shared, read-only instance)."""
