@@ -14,7 +14,7 @@ times ``t_j = j h`` can rise between two of them. For a row that is
   largest value over θ ∈ [0, 1] is taken exactly.
 
 The speed and acceleration bounds come from the convex hulls of the curve's derivative
-control points on a few pieces of [0, t_f]
+control points on 32 pieces of [0, t_f]
 (:func:`~ovs_jax.planning.bezier.derivative_norm_bounds`). The smaller of the two bounds
 holds; it exceeds the true worst value by about the sagitta of a chord ``(v h)²/(8ρ)``.
 """
@@ -36,7 +36,7 @@ __all__ = [
     "tilt_row_bounds",
 ]
 
-PIECES = 8  # the pieces of [0, t_f] on which the derivative hulls bound speed and acceleration
+PIECES = 32  # the pieces of [0, t_f] on which the derivative hulls bound speed and acceleration
 
 
 def flat_position_columns(vehicle) -> tuple | None:
