@@ -443,8 +443,9 @@ class ControlBounds(HashableConstraint):
     dense_rows = rows
 
     def interval_bounds(self, g, control_points, t_f, vehicle):
-        """``(T, r)`` the quadrotor's thrust and tilt rows bounded between the samples
-        ``g (T+1, r)`` (:func:`.interval_bounds.control_row_bounds`); None for the car."""
+        """``(T, r)`` the quadrotor's thrust and tilt rows, the car's speed rows bounded
+        between the samples ``g (T+1, r)`` (:func:`.interval_bounds.control_row_bounds`;
+        the car's steering checked at the samples); None when none is."""
         return control_row_bounds(self, g, control_points, t_f, vehicle)
 
 

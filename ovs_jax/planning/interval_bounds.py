@@ -141,22 +141,34 @@ def tilt_row_bounds(g, control_points, t_f, columns, gravity):
 
 def control_row_bounds(bounds, g, control_points, t_f, vehicle):
     """``(T, r)`` interval bounds of :class:`~ovs_jax.planning.ControlBounds`'s rows
-    ``g (T+1, r)`` for a vehicle with ``thrust_model() -> (m, g)`` (the thrust
-    ``T = m ‖p̈ + g e_z‖``, the quadrotor): the thrust rows ``T_min − T``, ``T − T_max``
-    (:func:`distance_row_bounds` with y = p̈ + g e_z, d = ‖y‖) and the tilt row
-    (:func:`tilt_row_bounds`) bounded between the samples. None (the grid's check)
-    for another vehicle (the car's speed and steering)."""
-    model = getattr(vehicle, "thrust_model", None)
+    ``g (T+1, r)``. For a vehicle with ``thrust_model() -> (m, |g|)`` (the thrust
+    ``T = m ‖p̈ + g e_z‖``, the quadrotor): the thrust rows ``T_min − T``,
+    ``T − T_max`` (:func:`distance_row_bounds` with y = p̈ + g e_z, d = ‖y‖) and the
+    tilt row (:func:`tilt_row_bounds`). For a vehicle whose speed is ``‖ṗ‖`` (the
+    car, ``flat_position_columns`` without a thrust model): the speed rows
+    (y = ṗ); its steering rows the larger of each interval's two samples (the start's
+    left out, as the grid's check leaves it): checked at the samples only. None (the
+    grid's check) when no row is bounded between the samples."""
     columns = flat_position_columns(vehicle)
-    if not callable(model) or columns is None:
+    if columns is None:
         return None
-    m, gravity = model()
-    out, row = [], 0
-    if bounds.thrust is not None:
-        low, high = bounds.thrust[0] / m, 0.0
-        out.append(distance_row_bounds(g[:, 0], control_points, t_f, columns, low, 2, m))
-        out.append(distance_row_bounds(g[:, 1], control_points, t_f, columns, high, 2, m, False))
-        row = 2
-    if bounds.tilt is not None:
-        out.append(tilt_row_bounds(g[:, row], control_points, t_f, columns, gravity))
-    return jnp.stack(out, axis=1) if out else None
+    model = getattr(vehicle, "thrust_model", None)
+    a, b = g[:-1], g[1:]
+    out = [jnp.maximum(a[:, i], b[:, i]).at[0].set(b[0, i]) for i in range(g.shape[1])]
+    bounded = False
+    if callable(model):
+        m, gravity = model()
+        row = 0
+        if bounds.thrust is not None:
+            low = bounds.thrust[0] / m
+            out[0] = distance_row_bounds(g[:, 0], control_points, t_f, columns, low, 2, m)
+            out[1] = distance_row_bounds(g[:, 1], control_points, t_f, columns, 0.0, 2, m, False)
+            row = 2
+        if bounds.tilt is not None:
+            out[row] = tilt_row_bounds(g[:, row], control_points, t_f, columns, gravity)
+        bounded = bounds.thrust is not None or bounds.tilt is not None
+    elif bounds.speed is not None:  # the speed rows come first
+        out[0] = distance_row_bounds(g[:, 0], control_points, t_f, columns, bounds.speed[0], 1)
+        out[1] = distance_row_bounds(g[:, 1], control_points, t_f, columns, 0.0, 1, 1.0, False)
+        bounded = True
+    return jnp.stack(out, axis=1) if bounded else None
