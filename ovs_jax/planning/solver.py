@@ -152,7 +152,8 @@ class SolverInfo:
         (entry 0 = initial); entries past ``num_iterations`` repeat the final cost.
       gradient_norm: ``()`` ‖Jᵀh‖ at the solution.
       max_violation: ``()`` the worst violation of the plan's constraints found (on a
-        dense grid and on the control points; 0 without constraints).
+        dense grid, or its bound between the grid's samples for a constraint with
+        ``interval_bounds``, and on the control points; 0 without constraints).
       constraint_violation: ``(n_c,)`` the worst violation of each constraint, in the
         order they were given (``(0,)`` without constraints).
     """
