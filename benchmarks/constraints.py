@@ -231,7 +231,7 @@ def lane_change_rows(rounds: int, pc_rounds: int) -> None:
     obstacle, other = parity.OBSTACLE, parity.Obstacle((40.0, 1.0), 2.5)
     times = np.linspace(0.0, parity.LANE_CHANGE.t_f, 40_001)
     ours = parity.solve_with_ovs_jax(obstacle=obstacle)
-    mine = parity.solve_with_ovs_jax(obstacle=other)
+    second = parity.solve_with_ovs_jax(obstacle=other)
     u, flat = parity.ovs_jax_inputs(ours, times)
     t_ours = interleaved(
         {
@@ -265,7 +265,7 @@ def lane_change_rows(rounds: int, pc_rounds: int) -> None:
         f"{a / t_ours['free']:.2f}× | {parity.input_cost(u, times):.3e} | "
         f"{parity.obstacle_violation(flat[:, 0]):.2e} m |"
     )
-    u2, flat2 = parity.ovs_jax_inputs(mine, times)
+    u2, flat2 = parity.ovs_jax_inputs(second, times)
     print(
         f"| ovs_jax, obstacle at {other.center}, radius {other.radius} m | "
         f"{t_ours['other'] * 1e3:.1f} ms | {t_ours['other'] / t_ours['free']:.2f}× | "
@@ -278,7 +278,7 @@ def lane_change_rows(rounds: int, pc_rounds: int) -> None:
     )
     print(
         f"speed-up: {b / a:.0f}×; ovs_jax status {int(ours.info.status)} and "
-        f"{int(mine.info.status)}"
+        f"{int(second.info.status)}"
     )
 
 

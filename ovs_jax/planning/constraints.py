@@ -37,7 +37,7 @@ from ..geometry.camera import Camera
 from ..validation import register_checked_dataclass
 from ..vehicles.state import State
 from .bezier import subdivision_matrix
-from .interval_bounds import control_row_bounds, distance_row_bounds, flat_position_columns
+from .interval_bounds import control_row_bounds, obstacle_row_bounds
 
 __all__ = [
     "Box",
@@ -291,12 +291,8 @@ class Cylinder(HashableConstraint):
         the inflated radius less a distance to the axis, 1-Lipschitz and concave
         with curvature 1/distance); None for a vehicle whose position is not its
         flat outputs (then the dense grid's samples are what is checked)."""
-        columns = flat_position_columns(vehicle)
-        if columns is None:
-            return None
-        return distance_row_bounds(
-            g[:, 0], control_points, t_f, columns[:2], self.radius + self.clearance
-        )[:, None]
+        reach = self.radius + self.clearance
+        return obstacle_row_bounds(g, control_points, t_f, vehicle, reach, planar=True)
 
 
 @register_checked_dataclass
@@ -347,10 +343,7 @@ class Box(HashableConstraint):
         distance to a convex box is 1-Lipschitz and convex, with curvature at most
         1/distance outside it); None for a vehicle whose position is not its flat
         outputs."""
-        columns = flat_position_columns(vehicle)
-        if columns is None:
-            return None
-        return distance_row_bounds(g[:, 0], control_points, t_f, columns, self.clearance)[:, None]
+        return obstacle_row_bounds(g, control_points, t_f, vehicle, self.clearance, planar=False)
 
 
 @register_checked_dataclass

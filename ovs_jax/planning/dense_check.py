@@ -39,9 +39,14 @@ def dense_worst(constraint, sample_of, flats, plan=None):
     test that proves 0 before an expensive exact value), else the largest of its
     ``dense_rows`` (or ``rows``) at the grid's samples."""
     dtype = jax.tree_util.tree_leaves(flats)[0].dtype
+
+    def rows_on(grid):
+        return jax.vmap(lambda f: sample_rows((constraint,), sample_of(f), dense=True))(grid)
+
+    g = None  # the rows on the whole grid, when the bounds asked for them
     own_bounds = getattr(constraint, "interval_bounds", None)
     if plan is not None and callable(own_bounds):
-        g = jax.vmap(lambda f: sample_rows((constraint,), sample_of(f), dense=True))(flats)
+        g = rows_on(flats)
         bounds = own_bounds(g, *plan)
         if bounds is not None:
             return jnp.max(jnp.maximum(bounds, 0.0), initial=0.0).astype(dtype)
@@ -49,7 +54,7 @@ def dense_worst(constraint, sample_of, flats, plan=None):
     own = getattr(constraint, "dense_worst", None)
     if callable(own):
         return jnp.asarray(own(sample_of, after_start), dtype)
-    g = jax.vmap(lambda f: sample_rows((constraint,), sample_of(f), dense=True))(after_start)
+    g = rows_on(after_start) if g is None else g[1:]
     return jnp.max(jnp.maximum(g, 0.0), initial=0.0)
 
 

@@ -33,6 +33,7 @@ __all__ = [
     "flat_position_columns",
     "interval_pieces",
     "control_row_bounds",
+    "obstacle_row_bounds",
     "tilt_row_bounds",
 ]
 
@@ -56,6 +57,25 @@ def interval_pieces(num_intervals: int, pieces: int) -> tuple[np.ndarray, np.nda
     first = np.minimum((j * pieces) // num_intervals, pieces - 1)
     last = np.minimum(-((-(j + 1) * pieces) // num_intervals) - 1, pieces - 1)
     return first, np.maximum(last, first)
+
+
+def _interval_norm_bounds(control_points, t_f, intervals: int, columns, orders):
+    """``(h, [(T,) per order])``: the grid's spacing and, per interval, the larger
+    of the hull bounds of ``‖y^(r)‖`` (:func:`~ovs_jax.planning.bezier.derivative_norm_bounds`)
+    on the (at most two) pieces it overlaps, for each r in ``orders``."""
+    pieces = min(PIECES, intervals)
+    first, last = interval_pieces(intervals, pieces)
+    out = []
+    for order in orders:
+        per_piece = bz.derivative_norm_bounds(control_points, t_f, order, columns, pieces)
+        out.append(jnp.maximum(per_piece[first], per_piece[last]))
+    return t_f / intervals, out
+
+
+def _lipschitz_bound(a, b, slope, h):
+    """``(a + b + slope h)/2`` (a row whose rate is at most ``slope`` between ends a, b
+    h apart), never below ``max(a, b)``."""
+    return jnp.maximum(0.5 * (a + b + slope * h), jnp.maximum(a, b))
 
 
 def _largest_on_interval(a, b, q):
@@ -88,16 +108,12 @@ def distance_row_bounds(g, control_points, t_f, columns, reach, order=0, scale=1
       order: static, the derivative of the flat outputs that y is.
       scale: ``() > 0``.
       inside: static, which of the two forms."""
-    intervals = g.shape[0] - 1
-    h = t_f / intervals
-    pieces = min(PIECES, intervals)
-    first, last = interval_pieces(intervals, pieces)
-    speed = bz.derivative_norm_bounds(control_points, t_f, order + 1, columns, pieces)
-    accel = bz.derivative_norm_bounds(control_points, t_f, order + 2, columns, pieces)
-    v = scale * jnp.maximum(speed[first], speed[last])
-    acc = scale * jnp.maximum(accel[first], accel[last])
+    h, (speed, accel) = _interval_norm_bounds(
+        control_points, t_f, g.shape[0] - 1, columns, (order + 1, order + 2)
+    )
+    v, acc = scale * speed, scale * accel
     a, b = g[:-1], g[1:]
-    lipschitz = jnp.maximum(0.5 * (a + b + v * h), jnp.maximum(a, b))
+    lipschitz = _lipschitz_bound(a, b, v, h)
     if not inside:
         return jnp.minimum(lipschitz, _largest_on_interval(a, b, 0.5 * acc * h * h))
     rho = reach - lipschitz / scale
@@ -107,7 +123,7 @@ def distance_row_bounds(g, control_points, t_f, columns, reach, order=0, scale=1
     return jnp.where(outside, jnp.minimum(lipschitz, second), lipschitz)
 
 
-def tilt_row_bounds(g, control_points, t_f, columns, gravity):
+def tilt_row_bounds(g, control_points, t_f, columns, gravity, tilt):
     """``(T,)`` upper bounds of the tilt row ``cos(tilt) − x_z/‖x‖`` (x = p̈ + g e_z,
     the thrust's direction) on each interval of a uniform grid, its samples
     ``g (T+1,)``.
@@ -116,15 +132,10 @@ def tilt_row_bounds(g, control_points, t_f, columns, gravity):
     and ``r = (‖x_j‖ + ‖x_{j+1}‖ − J h)/2 ≤ ‖x‖`` there: ``|∇(x_z/‖x‖)| ≤ 1/‖x‖`` and
     ``‖∇²(x_z/‖x‖)‖ ≤ 4/‖x‖²`` give ``|f'| ≤ J/r`` and ``f'' ≥ −(S/r + 4 J²/r²)``,
     the first- and second-order bounds of the module docstring. Where r ≤ 0 (the
-    thrust may vanish), ``cos(tilt) + 1``, the row's largest value."""
+    thrust may vanish), ``cos(tilt) + 1``, the row's largest value. ``tilt`` [rad]:
+    the bound's angle."""
     intervals = g.shape[0] - 1
-    h = t_f / intervals
-    pieces = min(PIECES, intervals)
-    first, last = interval_pieces(intervals, pieces)
-    jerk = bz.derivative_norm_bounds(control_points, t_f, 3, columns, pieces)
-    snap = bz.derivative_norm_bounds(control_points, t_f, 4, columns, pieces)
-    j = jnp.maximum(jerk[first], jerk[last])
-    s = jnp.maximum(snap[first], snap[last])
+    h, (j, s) = _interval_norm_bounds(control_points, t_f, intervals, columns, (3, 4))
     times = jnp.linspace(0.0, 1.0, intervals + 1) * t_f
     acc = bz.evaluate(control_points[:, np.asarray(columns)], times, t_f, 2)[2]
     x = acc.at[:, 2].add(gravity)
@@ -133,10 +144,9 @@ def tilt_row_bounds(g, control_points, t_f, columns, gravity):
     ok = r > 0
     r = jnp.where(ok, r, 1.0)
     a, b = g[:-1], g[1:]
-    lipschitz = jnp.maximum(0.5 * (a + b + j / r * h), jnp.maximum(a, b))
+    lipschitz = _lipschitz_bound(a, b, j / r, h)
     second = _largest_on_interval(a, b, 0.5 * (s / r + 4.0 * j * j / (r * r)) * h * h)
-    largest = g[0] + x[0, 2] / jnp.maximum(n[0], 1e-300) + 1.0  # cos(tilt) + 1
-    return jnp.where(ok, jnp.minimum(lipschitz, second), largest)
+    return jnp.where(ok, jnp.minimum(lipschitz, second), jnp.cos(tilt) + 1.0)
 
 
 def control_row_bounds(bounds, g, control_points, t_f, vehicle):
@@ -163,12 +173,27 @@ def control_row_bounds(bounds, g, control_points, t_f, vehicle):
             low = bounds.thrust[0] / m
             out[0] = distance_row_bounds(g[:, 0], control_points, t_f, columns, low, 2, m)
             out[1] = distance_row_bounds(g[:, 1], control_points, t_f, columns, 0.0, 2, m, False)
-            row = 2
+            row, bounded = 2, True
         if bounds.tilt is not None:
-            out[row] = tilt_row_bounds(g[:, row], control_points, t_f, columns, gravity)
-        bounded = bounds.thrust is not None or bounds.tilt is not None
+            out[row] = tilt_row_bounds(
+                g[:, row], control_points, t_f, columns, gravity, bounds.tilt
+            )
+            bounded = True
     elif bounds.speed is not None:  # the speed rows come first
         out[0] = distance_row_bounds(g[:, 0], control_points, t_f, columns, bounds.speed[0], 1)
         out[1] = distance_row_bounds(g[:, 1], control_points, t_f, columns, 0.0, 1, 1.0, False)
         bounded = True
     return jnp.stack(out, axis=1) if bounded else None
+
+
+def obstacle_row_bounds(g, control_points, t_f, vehicle, reach, planar: bool):
+    """``(T, 1)`` the interval bounds of an obstacle's row ``g (T+1, 1) = reach − d(p)``
+    (:class:`~ovs_jax.planning.Cylinder`: ``planar``, d the distance to its axis in
+    x, y; :class:`~ovs_jax.planning.Box`: d its signed distance), or None for a
+    vehicle whose position is not its flat outputs (then the grid's samples are what
+    is checked)."""
+    columns = flat_position_columns(vehicle)
+    if columns is None:
+        return None
+    columns = columns[:2] if planar else columns
+    return distance_row_bounds(g[:, 0], control_points, t_f, columns, reach)[:, None]

@@ -90,7 +90,9 @@ def test_the_bounds_hold_between_the_samples(curves):
             "high speed": distance_row_bounds(
                 jnp.asarray(rows["high speed"][::FINE]), k, T_F, (0, 1), 0.0, 1, 1.0, False
             ),
-            "tilt": tilt_row_bounds(jnp.asarray(rows["tilt"][::FINE]), k, T_F, (0, 1, 2), 9.81),
+            "tilt": tilt_row_bounds(
+                jnp.asarray(rows["tilt"][::FINE]), k, T_F, (0, 1, 2), 9.81, 0.4
+            ),
         }
         for name, values in rows.items():
             bound, true = np.asarray(bounds[name]), _between(values)
