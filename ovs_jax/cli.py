@@ -17,6 +17,7 @@ from .cli_args import (
     choice,
     devices,
     iterations,
+    latency,
     non_negative_float,
     opt,
     positive,
@@ -381,6 +382,13 @@ _FLY = (
         "where re-plans start: the flown plan's state or the estimate",
         ("reference", "state"),
     ),  # fmt: skip
+    opt(
+        "--latency",
+        "when a re-plan starts after its frame: 'measured' (default: the median of the "
+        "last ticks' durations; the first plan when it is ready) or a lead [s]",
+        type=latency,
+        default="measured",
+    ),
     opt(
         "--goal-jump",
         "a goal pose whose goal lies more than this [m] from the last one flown is not "

@@ -13,6 +13,7 @@ __all__ = [
     "devices",
     "float_above",
     "iterations",
+    "latency",
     "non_negative_float",
     "opt",
     "positive",
@@ -93,6 +94,14 @@ def float_above(zero_allowed: bool):
 
 
 non_negative_float, positive_float = float_above(True), float_above(False)
+
+
+def latency(text: str):
+    """``--latency``: 'measured' (returned as is) or a lead [s] >= 0."""
+    return text if text == "measured" else non_negative_float(text)
+
+
+latency.__name__ = "'measured' or seconds >= 0"
 
 
 positive = at_least(1)

@@ -441,7 +441,8 @@ def fly(args: argparse.Namespace) -> int:
     (:class:`~ovs_jax.robot.cameras.RecordedCamera`: a bag or a frame folder)."""
     camera_model, goal_image, camera = _fly_camera(args)
     servo = Servo(goal_image, camera_model, t_f=args.tf, deadline=args.deadline,
-                  replan_from=args.replan_from, goal_jump=args.goal_jump or None)  # fmt: skip
+                  replan_from=args.replan_from, goal_jump=args.goal_jump or None,
+                  latency=args.latency)  # fmt: skip
     link = Offboard(args.mavlink, timeout=args.timeout)
     try:
         log = fly_offboard(

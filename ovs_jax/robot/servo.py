@@ -15,14 +15,25 @@ flies the plan in simulation, the vehicle flies :meth:`Servo.setpoint`.
 
 A re-plan that is not ok (no goal pose, a failed or infeasible solve) or that ends
 after the tick's deadline (default: the re-plan period) is not flown: the previous
-plan goes on, and the tick says why. Setpoints come from the plan being flown at any
+plan goes on, and the tick says why.
+
+On a vehicle a re-plan is ready some time after its frame. ``latency`` says when it
+starts: at the frame's time ``t`` (0, the simulator's and a replay's rule), at ``t +
+L`` for a fixed lead ``L`` [s], or (``"measured"``) at ``t`` plus the median of the
+last five ticks' durations, and the first plan when it is ready (the vehicle holds
+its start until then). A plan starting at ``t + L`` starts from the state predicted
+there: the flown plan's (``replan_from="reference"``) or the estimate moved on at its
+velocity. Setpoints come from the plan being flown at any
 time and rate (:meth:`Servo.setpoint`; past its end the plan hovers at its goal).
 """
 
 from __future__ import annotations
 
+import collections
+import dataclasses
 import functools
 import math
+import statistics
 import time
 from typing import NamedTuple
 
@@ -62,6 +73,8 @@ __all__ = [
 GOAL_JUMP_PATIENCE = 3
 """Goal poses in a row beyond ``Servo(goal_jump=...)`` after which the new goal is
 taken (:class:`Servo`)."""
+MEASURED_TICKS = 5
+"""Ticks whose median duration is ``Servo(latency="measured")``'s lead."""
 
 
 class Setpoint(NamedTuple):
@@ -83,8 +96,9 @@ class ServoTick(NamedTuple):
 
     Attributes:
       setpoint: the :class:`Setpoint` at the tick's time (None before the first plan).
-      plan: the :class:`~ovs_jax.planning.Trajectory` being flown (None before the
-        first plan); ``plan_time``: when it started [s].
+      plan: the newest :class:`~ovs_jax.planning.Trajectory` to fly (None before the
+        first plan); ``plan_time``: when it starts [s] (after ``t`` with a lead:
+        ``Servo(latency=...)``).
       replanned: whether this tick's plan is flown from now.
       reason: why not (None when it is): ``"no goal pose (...)"``, ``"implausible goal
         pose: ..."`` (``goal_jump``), ``"re-plan not ok (STATUS)"`` or ``"late: ... s
@@ -183,6 +197,11 @@ class Servo:
         flown plan's state at the tick, for a vehicle whose own controller tracks the
         setpoints: its tracking error is not fed back into the plan), falling back to
         the estimate when it is more than ``reset_distance`` [m] from the reference.
+      latency: when a re-plan starts after its frame's time (module docstring): 0
+        (the default: at the frame), a lead [s] >= 0, or ``"measured"`` (the median
+        of the last :data:`MEASURED_TICKS` ticks' durations, the re-plan period before
+        the first; the first plan starts when it is ready: for a caller whose ``t``
+        is the wall clock in seconds, as :func:`~ovs_jax.robot.mavlink.fly_offboard`'s).
 
     Raises:
       TypeError, ValueError: a bad argument, named; a goal image of another size than
@@ -206,6 +225,7 @@ class Servo:
         replan_from: str = "state",
         reset_distance: float = 0.5,
         goal_jump: float | None = None,
+        latency: float | str = 0.0,
     ):
         vehicle = default_vehicle() if vehicle is None else vehicle
         weights = check_planner_constants(camera, vehicle, weights)
@@ -239,6 +259,12 @@ class Servo:
         if goal_jump is not None:
             check_positive(goal_jump, "goal_jump")
         self.goal_jump = None if goal_jump is None else float(goal_jump)
+        if latency != "measured" and not (
+            isinstance(latency, int | float) and math.isfinite(latency) and latency >= 0
+        ):
+            raise ValueError(f"latency must be a lead [s] >= 0 or 'measured', got {latency!r}")
+        self.latency = latency if latency == "measured" else float(latency)
+        self._durations = collections.deque(maxlen=MEASURED_TICKS)  # recent ticks [s]
         dtype = default_float()
         self._dtype = dtype
         self._weights = cast_leaves(weights, dtype)
@@ -250,7 +276,9 @@ class Servo:
     def reset(self) -> None:
         """Forget the flight: the next tick plans cold, its time is the new t = 0."""
         self._rng = np.random.default_rng(self.seed)
-        self._flying = None  # (plan, when it started): one attribute, read by other threads
+        # ((plan, when it starts), ...): the newest last, with the one before it while
+        # the newest has not started (a lead); one attribute, read by other threads
+        self._flying = ()
         self._t0, self._last_t, self._index = None, None, 0
         self._goal, self._jumps = None, 0  # the last goal flown (planning frame), jumps since
 
@@ -299,8 +327,9 @@ class Servo:
         self._check_tick(image, depth, state, t)
         start = time.perf_counter()
         t = float(t)
+        t_start = t + self._lead()  # when this tick's re-plan starts
         if self._t0 is None:
-            self._t0 = t
+            self._t0 = t_start
         i = self._index
         state = _host(state, self._dtype)  # one program whatever arrays the caller has
         pose, error = measure_image(
@@ -319,16 +348,17 @@ class Servo:
         )
         jump = self._goal_jump(pose, frame)
         sensed = time.perf_counter()
-        flying = self._flying
-        origin = self._replan_origin(state, flying, t)
+        flying = self._flown(t)
+        origin = self._replan_origin(state, flying, t, t_start)
         fixed = self._fixed(origin)
-        previous, age = (None, 0.0) if flying is None else (flying[0], t - flying[1])
+        newest = self._flying[-1] if self._flying else None
+        previous, age = (None, 0.0) if newest is None else (newest[0], t_start - newest[1])
         if previous is None:  # the first plan: cold, as the loop's frame 0
             cold = _cold_start(self._t_f, frame, fixed, self.camera, self._weights, self.options)
             previous = cold[0]
         carry_in = (previous, jnp.asarray(age, self._dtype))
         (plan, _), ok, status = _decide(
-            carry_in, origin, frame, i, t - self._t0, self._t_f, fixed, self.camera,
+            carry_in, origin, frame, i, t_start - self._t0, self._t_f, fixed, self.camera,
             self._weights, self.options,
         )  # fmt: skip
         ok, status = bool(ok), SolverStatus(int(status))
@@ -344,19 +374,25 @@ class Servo:
         elif late:
             reason = f"late: {planned - start - self.deadline:.3f} s past the deadline"
         replanned = reason is None
-        if replanned:
-            self._flying = (plan, t)
+        first = not self._flying
+        if first and self.latency == "measured":  # the vehicle holds until it is ready
+            t_start = t + (time.perf_counter() - start)
+            self._t0 = t_start
+        if replanned or (first and pose.ok and bool(plan_ok(previous))):
+            flown = plan if replanned else previous  # else the cold plan flies
+            before = self._flown(t_start)  # flies on until the new one starts
+            self._flying = ((flown, t_start),) if before is None else (before, (flown, t_start))
             self._goal, self._jumps = np.asarray(frame.goal.position), 0
-        elif self._flying is None and pose.ok and bool(plan_ok(previous)):
-            self._flying = (previous, t)  # the cold plan flies
-            self._goal, self._jumps = np.asarray(frame.goal.position), 0
-        flying = self._flying
+        if first and not self._flying:
+            self._t0 = None  # no plan yet: the next tick is the first again
+        newest = self._flying[-1] if self._flying else None
         self._index += 1
         self._last_t = t
+        self._durations.append(time.perf_counter() - start)
         return ServoTick(
-            setpoint=None if flying is None else sample_plan(*flying, t, self.vehicle),
-            plan=None if flying is None else flying[0],
-            plan_time=None if flying is None else flying[1],
+            setpoint=None if newest is None else self.setpoint(t),
+            plan=None if newest is None else newest[0],
+            plan_time=None if newest is None else newest[1],
             replanned=replanned,
             reason=reason,
             status=status,
@@ -372,24 +408,34 @@ class Servo:
     def plan(self) -> Trajectory | None:
         """The plan being flown (None before the first ok tick); it started at
         :attr:`plan_time` [s]."""
-        return None if self._flying is None else self._flying[0]
+        return self._flying[-1][0] if self._flying else None
 
     @property
     def plan_time(self) -> float | None:
         """When the plan being flown started [s]."""
-        return None if self._flying is None else self._flying[1]
+        return self._flying[-1][1] if self._flying else None
 
     def setpoint(self, t: float) -> Setpoint:
         """The :class:`Setpoint` of the plan being flown at time ``t`` [s] (any rate;
-        before its start its first point, after its end its goal, hovering).
+        a plan that starts later than ``t`` (a lead) flies after the one before it;
+        before the first plan's start its first point, after its end its goal,
+        hovering).
 
         Raises:
           RuntimeError: no plan yet (before the first ok tick).
         """
-        flying = self._flying
+        flying = self._flown(t)
         if flying is None:
             raise RuntimeError("no plan yet: the servo has not had a tick with a goal pose")
         return sample_plan(*flying, t, self.vehicle)
+
+    def _flown(self, t: float):
+        """``(plan, start)`` flown at ``t``: the newest unless it starts after ``t`` and
+        one was flying before it; None before the first plan."""
+        flying = self._flying  # read once: another thread may replace it
+        if not flying:
+            return None
+        return flying[0] if len(flying) > 1 and t < flying[-1][1] else flying[-1]
 
     def _goal_jump(self, pose, frame) -> float | None:
         """How far the goal of an ok ``pose`` (its ``frame``'s, in the planning frame)
@@ -403,15 +449,30 @@ class Servo:
         self._jumps += 1
         return jump if self._jumps < GOAL_JUMP_PATIENCE else None
 
-    def _replan_origin(self, state: State, flying, t: float) -> State:
-        """The state a re-plan starts from: ``state`` (the estimate), or with
-        ``replan_from="reference"`` the flown plan's state at ``t`` unless the estimate
-        is more than ``reset_distance`` from it."""
-        if self.replan_from == "state" or flying is None:
+    def _lead(self) -> float:
+        """How long after its frame a re-plan starts [s] (``latency``)."""
+        if self.latency != "measured":
+            return self.latency
+        if not self._durations:
+            return float(self.options.replan_period)
+        return float(statistics.median(self._durations))
+
+    def _replan_origin(self, state: State, flying, t: float, t_start: float) -> State:
+        """The state a re-plan starting at ``t_start`` starts from, ``state`` being the
+        estimate at ``t``: the estimate (moved on at its velocity to ``t_start``), or
+        with ``replan_from="reference"`` the flown plan's state at ``t_start`` unless the
+        estimate is more than ``reset_distance`` from the plan's state at ``t``."""
+        if self.replan_from == "reference" and flying is not None:
+            now = _host(sample_plan(*flying, t, self.vehicle).state, self._dtype)
+            off = np.linalg.norm(np.asarray(now.position) - np.asarray(state.position))
+            if off <= self.reset_distance:
+                if t_start == t:
+                    return now
+                return _host(sample_plan(*flying, t_start, self.vehicle).state, self._dtype)
+        if t_start == t:
             return state
-        reference = _host(sample_plan(*flying, t, self.vehicle).state, self._dtype)
-        off = np.linalg.norm(np.asarray(reference.position) - np.asarray(state.position))
-        return state if off > self.reset_distance else reference
+        moved = np.asarray(state.position) + (t_start - t) * np.asarray(state.velocity)
+        return dataclasses.replace(state, position=moved.astype(self._dtype))
 
     def _fixed(self, state: State) -> TrialScene:
         """The loop's scene for the servo's calls: the state as the start (the cold plan

@@ -188,3 +188,53 @@ def test_a_goal_that_jumps_is_not_flown_until_it_persists(servo, world, loop_fra
         servo.goal_jump = None
     with pytest.raises(ValueError, match="goal_jump"):
         ov.Servo(views[0].bgr, servo.camera, t_f=4.0, warm_up=False, goal_jump=-1.0)
+
+
+def test_a_lead_starts_replans_later_from_the_predicted_state(servo, world, loop_frames):
+    """``latency``: with a lead of 0.2 s a re-plan starts 0.2 s after its frame, from
+    the flown plan's state then (``"reference"``) or the estimate moved on at its
+    velocity (``"state"``), and the plan before it flies until it starts;
+    ``"measured"`` starts the first plan when it is ready and leads by the ticks'
+    median duration."""
+    _, renderer, _ = world
+    first, later = loop_frames[0], loop_frames[1]
+    views = [renderer(np.asarray(f.state.position), np.asarray(f.state.rotation))
+             for f in (first, later)]  # fmt: skip
+    lead = 0.2
+    try:
+        servo.latency = lead
+        for replan_from in ("reference", "state"):
+            servo.replan_from = replan_from
+            servo.reset()
+            tick = servo.tick(views[0].bgr, views[0].depth, first.state, 0.0)
+            assert tick.plan_time == lead
+            out = servo.tick(views[1].bgr, views[1].depth, later.state, later.time)
+            assert out.replanned and out.plan_time == later.time + lead, out.reason
+            start = np.asarray(out.plan.position)[0]
+            if replan_from == "reference":
+                expect = servo_module.sample_plan(tick.plan, lead, later.time + lead,
+                                                  servo.vehicle).state.position  # fmt: skip
+            else:
+                s = later.state
+                expect = np.asarray(s.position) + lead * np.asarray(s.velocity)
+            np.testing.assert_allclose(start, expect, atol=1e-6)
+            before = later.time + lead - 0.01  # the first plan still flies
+            np.testing.assert_allclose(
+                servo.setpoint(before).flat,
+                servo_module.sample_plan(tick.plan, lead, before, servo.vehicle).flat,
+            )
+            after = later.time + lead + 0.01
+            np.testing.assert_allclose(
+                servo.setpoint(after).flat,
+                servo_module.sample_plan(out.plan, out.plan_time, after, servo.vehicle).flat,
+            )
+        servo.latency = "measured"
+        servo.reset()
+        tick = servo.tick(views[0].bgr, views[0].depth, first.state, 0.0)
+        assert 0.0 < tick.plan_time <= tick.timing["total_s"] + 1e-9
+        assert servo._lead() == float(np.median(servo._durations)) > 0.0
+    finally:
+        servo.latency, servo.replan_from = 0.0, "state"
+    for bad in (-0.1, math.nan, "auto"):
+        with pytest.raises(ValueError, match="latency"):
+            ov.Servo(views[0].bgr, servo.camera, t_f=4.0, warm_up=False, latency=bad)
