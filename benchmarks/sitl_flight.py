@@ -10,7 +10,8 @@ whose goal jumps more than 1 m from the last one flown is not flown until three 
 row do (``goal_jump=1.0``, what ``ovs fly`` does); a re-plan starts at its frame
 (latency 0, the simulator's rule) or when it is ready (``latency="measured"``, what
 ``ovs fly`` does: the median of the last ticks' durations after the frame, the first
-plan when it is ready).
+plan when it is ready); every ok re-plan is flown (the simulator's rule) or only
+converged ones (``converged_only=True``, what ``ovs fly`` does).
 Per flight: where the vehicle is at the end against the sweep's stop rule
 (within 0.1 m of the goal, slower than 0.1 m/s), how high it went, the re-plans
 flown, the longest gap between setpoints the vehicle received, failsafe events. ::
@@ -37,14 +38,14 @@ from ovs_jax.robot.mavlink import Offboard, fly_offboard  # noqa: E402
 from ovs_jax.robot.sitl import SitlQuadrotor  # noqa: E402
 
 CONFIGURATIONS = (
-    ("sift", "reference", 1.0, 0.0),
-    ("sift", "reference", 1.0, "measured"),
-    ("orb", "reference", 1.0, 0.0),
-    ("orb", "reference", 1.0, "measured"),
-    ("orb", "state", 1.0, "measured"),
+    ("sift", "reference", "measured", True),
+    ("orb", "reference", "measured", True),
+    ("sift", "reference", 0.0, True),
+    ("sift", "reference", "measured", False),
 )
-"""(detector, where re-plans start, goal-jump gate [m] or None, latency) of each set of
-flights."""
+"""(detector, where re-plans start, latency, converged re-plans only) of each set of
+flights: ``ovs fly``'s defaults with either detector, then each of its two timing and
+convergence rules undone."""
 
 
 def _free_port() -> int:
@@ -107,15 +108,15 @@ def main() -> None:
     scenario, goal_view, camera = rendered_world()
     goal = np.asarray(scenario.goal.position)
     print(f"{args.duration:g} s offboard, OVS t_f = 4 s, goal {goal.tolist()} m:")
-    print("detector | re-plans from | goal jump gate [m] | latency | final distance [m] "
+    print("detector | re-plans from | latency | converged only | final distance [m] "
           "| final speed [m/s] | highest z [m] | lowest z [m] | ticks | re-plans flown "
           "| ticks without a goal pose | goal poses gated | longest setpoint gap [ms] "
           "| failsafe events")  # fmt: skip
     reached = {}
-    for detector, replan_from, jump, latency in CONFIGURATIONS:
+    for detector, replan_from, latency, converged in CONFIGURATIONS:
         servo = ov.Servo(goal_view.bgr, scenario.camera, t_f=4.0, deadline=math.inf,
-                         detector=detector, replan_from=replan_from, goal_jump=jump,
-                         latency=latency)  # fmt: skip
+                         detector=detector, replan_from=replan_from, goal_jump=1.0,
+                         latency=latency, converged_only=converged)  # fmt: skip
         for _ in range(args.repeats):
             servo.reset()
             log, vehicle = fly_against_sitl(servo, camera, args.duration)
@@ -124,20 +125,20 @@ def main() -> None:
             speed = float(np.linalg.norm(vehicle["velocity"]))
             gap = vehicle["max_setpoint_gap"]
             ok = distance < 0.1 and speed < 0.1 and gap < 0.1
-            gate = "off" if jump is None else f"{jump:g}"
             lead = latency if latency == "measured" else f"{latency:g} s"
-            reached.setdefault((detector, replan_from, gate, lead), []).append(ok)
+            only = "yes" if converged else "no"
+            reached.setdefault((detector, replan_from, lead, only), []).append(ok)
             gated = sum(bool(t.reason and t.reason.startswith("implausible")) for t in log.ticks)
             events = "; ".join(f"{e.mode} at {e.t:.1f} s" for e in log.events) or "none"
             print(
-                f"{detector} | {replan_from} | {gate} | {lead} | {distance:.2f} | {speed:.2f} | "
+                f"{detector} | {replan_from} | {lead} | {only} | {distance:.3f} | {speed:.3f} | "
                 f"{max(z):.2f} | {min(z):.2f} | {len(log.ticks)} | "
                 f"{sum(t.replanned for t in log.ticks)} | {sum(not t.pose.ok for t in log.ticks)} "
                 f"| {gated} | {gap * 1e3:.0f} | {events}"
             )
     counts = ", ".join(
-        f"{d} from the {r}, gate {g}, latency {lt}: {sum(v)} of {len(v)}"
-        for (d, r, g, lt), v in reached.items()
+        f"{d} from the {r}, latency {lt}, converged only {c}: {sum(v)} of {len(v)}"
+        for (d, r, lt, c), v in reached.items()
     )
     print(f"at the goal (within 0.1 m, slower than 0.1 m/s), no setpoint gap over 100 ms: {counts}")
 

@@ -390,6 +390,12 @@ _FLY = (
         default="measured",
     ),
     opt(
+        "--unconverged",
+        "also fly re-plans that stopped short of convergence (the simulator's rule; "
+        "default: only converged re-plans are flown)",
+        action="store_true",
+    ),
+    opt(
         "--goal-jump",
         "a goal pose whose goal lies more than this [m] from the last one flown is not "
         "flown unless 3 in a row do (default 1; 0: every goal pose is flown)",

@@ -442,7 +442,7 @@ def fly(args: argparse.Namespace) -> int:
     camera_model, goal_image, camera = _fly_camera(args)
     servo = Servo(goal_image, camera_model, t_f=args.tf, deadline=args.deadline,
                   replan_from=args.replan_from, goal_jump=args.goal_jump or None,
-                  latency=args.latency)  # fmt: skip
+                  latency=args.latency, converged_only=not args.unconverged)  # fmt: skip
     link = Offboard(args.mavlink, timeout=args.timeout)
     try:
         log = fly_offboard(

@@ -213,7 +213,7 @@ def fly_offboard(
     *,
     duration: float,
     frame_rate: float = 10.0,
-    setpoint_rate: float = 20.0,
+    setpoint_rate: float = 50.0,
     failsafe: dict | None = None,
 ) -> FlightLog:
     """Fly ``servo`` through ``link`` for ``duration`` seconds: connect, stream hold

@@ -196,7 +196,13 @@ class Servo:
         simulator's loop, which flies the plan's controls) or ``"reference"`` (the
         flown plan's state at the tick, for a vehicle whose own controller tracks the
         setpoints: its tracking error is not fed back into the plan), falling back to
-        the estimate when it is more than ``reset_distance`` [m] from the reference.
+        the estimate when it is more than ``reset_distance`` [m] from the reference
+        or its attitude more than ``reset_angle`` [rad] from the reference's (45°: a
+        reference the vehicle cannot be flying, such as one that asks for a thrust
+        pointing down, whose heading reads half a turn off).
+      converged_only: fly only re-plans that converged (not those stopped at the
+        iteration cap, which over a short horizon can swing the heading by turns;
+        False, the simulator's rule: every ok re-plan).
       latency: when a re-plan starts after its frame's time (module docstring): 0
         (the default: at the frame), a lead [s] >= 0, or ``"measured"`` (the median
         of the last :data:`MEASURED_TICKS` ticks' durations, the re-plan period before
@@ -224,8 +230,10 @@ class Servo:
         warm_up: bool = True,
         replan_from: str = "state",
         reset_distance: float = 0.5,
+        reset_angle: float = math.pi / 4,
         goal_jump: float | None = None,
         latency: float | str = 0.0,
+        converged_only: bool = False,
     ):
         vehicle = default_vehicle() if vehicle is None else vehicle
         weights = check_planner_constants(camera, vehicle, weights)
@@ -255,7 +263,9 @@ class Servo:
         if replan_from not in ("state", "reference"):
             raise ValueError(f"replan_from must be 'state' or 'reference', got {replan_from!r}")
         check_positive(reset_distance, "reset_distance")
+        check_positive(reset_angle, "reset_angle")
         self.replan_from, self.reset_distance = replan_from, float(reset_distance)
+        self.reset_angle = float(reset_angle)
         if goal_jump is not None:
             check_positive(goal_jump, "goal_jump")
         self.goal_jump = None if goal_jump is None else float(goal_jump)
@@ -264,6 +274,7 @@ class Servo:
         ):
             raise ValueError(f"latency must be a lead [s] >= 0 or 'measured', got {latency!r}")
         self.latency = latency if latency == "measured" else float(latency)
+        self.converged_only = bool(converged_only)
         self._durations = collections.deque(maxlen=MEASURED_TICKS)  # recent ticks [s]
         dtype = default_float()
         self._dtype = dtype
@@ -333,16 +344,10 @@ class Servo:
         i = self._index
         state = _host(state, self._dtype)  # one program whatever arrays the caller has
         pose, error = measure_image(
-            image,
-            np.asarray(depth, float),
-            np.asarray(state.rotation),
-            self.goal_features,
-            self.camera,
-            detector=self.detector,
-            max_features=self.max_features,
-            min_inliers=self.options.min_features,
-            seed=self.seed * 100_003 + i,
-        )
+            image, np.asarray(depth, float), np.asarray(state.rotation), self.goal_features,
+            self.camera, detector=self.detector, max_features=self.max_features,
+            min_inliers=self.options.min_features, seed=self.seed * 100_003 + i,
+        )  # fmt: skip
         frame = pack_frame(
             pose, error, None, state, self.camera, self.options.max_features, self._rng
         )
@@ -369,7 +374,7 @@ class Servo:
             reason = f"no goal pose ({pose.status.name})"
         elif jump is not None:
             reason = f"implausible goal pose: its goal {jump:.2f} m from the last one flown"
-        elif not ok:
+        elif not ok or (self.converged_only and status != SolverStatus.CONVERGED):
             reason = f"re-plan not ok ({status.name})"
         elif late:
             reason = f"late: {planned - start - self.deadline:.3f} s past the deadline"
@@ -389,20 +394,11 @@ class Servo:
         self._index += 1
         self._last_t = t
         self._durations.append(time.perf_counter() - start)
-        return ServoTick(
-            setpoint=None if newest is None else self.setpoint(t),
-            plan=None if newest is None else newest[0],
-            plan_time=None if newest is None else newest[1],
-            replanned=replanned,
-            reason=reason,
-            status=status,
-            pose=pose,
-            timing={
-                "sense_s": sensed - start,
-                "plan_s": planned - sensed,
-                "total_s": time.perf_counter() - start,
-            },
-        )
+        timing = {"sense_s": sensed - start, "plan_s": planned - sensed,
+                  "total_s": time.perf_counter() - start}  # fmt: skip
+        plan, plan_time = (None, None) if newest is None else newest
+        setpoint = None if newest is None else self.setpoint(t)
+        return ServoTick(setpoint, plan, plan_time, replanned, reason, status, pose, timing)
 
     @property
     def plan(self) -> Trajectory | None:
@@ -461,14 +457,18 @@ class Servo:
         """The state a re-plan starting at ``t_start`` starts from, ``state`` being the
         estimate at ``t``: the estimate (moved on at its velocity to ``t_start``), or
         with ``replan_from="reference"`` the flown plan's state at ``t_start`` unless the
-        estimate is more than ``reset_distance`` from the plan's state at ``t``."""
+        estimate is more than ``reset_distance`` from the plan's state at ``t`` or the
+        angle ``arccos((tr(R_refᵀ R) - 1) / 2)`` between their attitudes is more than
+        ``reset_angle``."""
         if self.replan_from == "reference" and flying is not None:
             now = _host(sample_plan(*flying, t, self.vehicle).state, self._dtype)
+            ref = now if t_start == t else _host(
+                sample_plan(*flying, t_start, self.vehicle).state, self._dtype
+            )  # fmt: skip
             off = np.linalg.norm(np.asarray(now.position) - np.asarray(state.position))
-            if off <= self.reset_distance:
-                if t_start == t:
-                    return now
-                return _host(sample_plan(*flying, t_start, self.vehicle).state, self._dtype)
+            cos = (np.trace(np.asarray(ref.rotation).T @ np.asarray(state.rotation)) - 1) / 2
+            if off <= self.reset_distance and cos >= math.cos(self.reset_angle):
+                return ref
         if t_start == t:
             return state
         moved = np.asarray(state.position) + (t_start - t) * np.asarray(state.velocity)

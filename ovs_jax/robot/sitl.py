@@ -12,13 +12,16 @@ controller tracks the latest ``SET_POSITION_TARGET_LOCAL_NED`` (position, veloci
 acceleration, yaw) with the quadrotor's tracking controller
 (:meth:`~ovs_jax.Quadrotor.tracking_control`: the flat reference's position,
 velocity and acceleration with zero jerk and snap, as PX4's position controller
-takes position, velocity and acceleration targets), integrated with RK4 at
-``rate`` in real time; otherwise it holds where it was. Telemetry can be paused
+takes position, velocity and acceleration targets, with PX4's default tilt limit of
+45° and thrust floor, :data:`PX4_GAINS`), integrated with RK4 at ``rate`` in real
+time; otherwise it holds where it was. Telemetry can be paused
 (:meth:`SitlQuadrotor.pause_telemetry`) to exercise the failsafe.
 """
 
 from __future__ import annotations
 
+import functools
+import math
 import threading
 import time
 
@@ -28,6 +31,7 @@ import numpy as np
 from pymavlink import mavutil
 
 from ..vehicles.defaults import default_vehicle
+from ..vehicles.quadrotor import TrackingGains
 from ..vehicles.state import State
 from .frames import (
     attitude_to_ned_frd,
@@ -38,15 +42,19 @@ from .frames import (
 )
 from .mavlink import PX4_OFFBOARD
 
-__all__ = ["SitlQuadrotor"]
+__all__ = ["PX4_GAINS", "SitlQuadrotor"]
 
 MAV = mavutil.mavlink
+PX4_GAINS = TrackingGains(max_tilt=math.radians(45.0), min_thrust=0.24)
+"""The SITL's tracking controller: the default gains under PX4's default limits
+(``MPC_TILTMAX_AIR`` 45°; ``MPC_THR_MIN`` 0.12 of full thrust at a hover thrust
+``MPC_THR_HOVER`` of 0.5: 0.24 of the hover thrust)."""
 
 
-@jax.jit
-def _track_and_step(state, ref_flat, dt, vehicle):
+@functools.partial(jax.jit, static_argnames=("gains",))
+def _track_and_step(state, ref_flat, dt, vehicle, gains=PX4_GAINS):
     """One control period: the tracking controller's controls, held over an RK4 step."""
-    u = vehicle.tracking_control(state, ref_flat)
+    u = vehicle.tracking_control(state, ref_flat, gains)
     return vehicle.step(state, jnp.stack([u, u, u]), dt)
 
 

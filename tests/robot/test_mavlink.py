@@ -104,3 +104,31 @@ def test_stale_telemetry_holds_and_setpoints_go_on(world):
     assert [(e.previous, e.mode) for e in log.events][:1] == [("servo", "hold")]
     assert log.setpoints >= 30 and sitl.setpoints >= 30  # streamed through the hold
     assert len(log.ticks) <= 4  # no tick on a stale state (10 Hz would be 15)
+
+
+def test_the_sitl_limits_tilt_and_thrust_as_px4():
+    """The SITL's tracking controller (PX4_GAINS): within PX4's limits the thrust is
+    the unlimited controller's; a reference far to the side and below (a free fall
+    and more) is chased tilted at most 45°, the thrust pointing up at no less than
+    0.24 of the hover thrust, where the unlimited controller turns the vehicle over."""
+    from ovs_jax.robot.sitl import PX4_GAINS
+    from ovs_jax.vehicles.quadrotor import TrackingGains
+
+    vehicle = ov.vehicles.default_vehicle()
+    at_rest = ov.State.at_rest([0.0, 0.0, 2.0], 0.0)
+    hover = vehicle.mass * float(np.linalg.norm(np.asarray(vehicle.gravity_vector)))
+    near, far = np.zeros((5, 4)), np.zeros((5, 4))
+    near[0, :3] = [0.3, 0.1, 2.2]
+    far[0, :3], far[2, 2] = [20.0, 0.0, -20.0], -15.0
+    free = TrackingGains()
+    np.testing.assert_allclose(
+        vehicle.tracking_control(at_rest, near, PX4_GAINS),
+        vehicle.tracking_control(at_rest, near, free),
+        atol=1e-12,
+    )
+    assert vehicle.tracking_control(at_rest, far, free)[3] == 0.0  # f points down: a flip
+    assert vehicle.tracking_control(at_rest, far, PX4_GAINS)[3] > 0.0
+    f = np.asarray(ov.vehicles.quadrotor.tracking._limited_thrust(
+        np.array([40.0, 0.0, -30.0]), vehicle, PX4_GAINS))  # fmt: skip
+    assert math.degrees(math.atan2(f[0], f[2])) == pytest.approx(45.0)
+    assert np.linalg.norm(f) == pytest.approx(0.24 * hover)

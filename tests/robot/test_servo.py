@@ -238,3 +238,46 @@ def test_a_lead_starts_replans_later_from_the_predicted_state(servo, world, loop
     for bad in (-0.1, math.nan, "auto"):
         with pytest.raises(ValueError, match="latency"):
             ov.Servo(views[0].bgr, servo.camera, t_f=4.0, warm_up=False, latency=bad)
+
+
+def test_converged_only_and_an_attitude_far_from_the_reference(servo, world, loop_frames,
+                                                               monkeypatch):  # fmt: skip
+    """``converged_only``: a re-plan stopped at the iteration cap is not flown (the
+    plan goes on); ``reset_angle``: a reference whose attitude is further than it from
+    the estimate's is not planned from (the estimate is)."""
+    _, renderer, _ = world
+    first, later = loop_frames[0], loop_frames[1]
+    views = [renderer(np.asarray(f.state.position), np.asarray(f.state.rotation))
+             for f in (first, later)]  # fmt: skip
+    decide = servo_module._decide
+
+    def capped(*args):
+        out, ok, _ = decide(*args)
+        return out, ok, np.int32(ov.planning.SolverStatus.MAX_ITERATIONS)
+
+    try:
+        servo.reset()
+        servo.tick(views[0].bgr, views[0].depth, first.state, 0.0)
+        kept = servo.plan
+        monkeypatch.setattr(servo_module, "_decide", capped)
+        servo.converged_only = True
+        out = servo.tick(views[1].bgr, views[1].depth, later.state, later.time)
+        assert not out.replanned and out.reason == "re-plan not ok (MAX_ITERATIONS)"
+        assert out.plan is kept
+        servo.converged_only = False
+        assert servo.tick(views[1].bgr, views[1].depth, later.state, later.time + 0.01).replanned
+        monkeypatch.setattr(servo_module, "_decide", decide)
+        servo.replan_from = "reference"
+        s = later.state
+        turned = ov.State(s.position, s.velocity, np.asarray(yaw_rotation(1.0)) @ s.rotation,
+                          s.angular_velocity)  # fmt: skip
+        for reset_angle, from_estimate in ((math.pi / 4, True), (1.5, False)):
+            servo.reset_angle = reset_angle  # the estimate is turned 1 rad off
+            servo.reset()
+            tick = servo.tick(views[0].bgr, views[0].depth, first.state, 0.0)
+            out = servo.tick(views[1].bgr, views[1].depth, turned, later.time)
+            reference = servo_module.sample_plan(tick.plan, 0.0, later.time, servo.vehicle)
+            expect = s.position if from_estimate else reference.state.position
+            np.testing.assert_allclose(np.asarray(out.plan.position)[0], expect, atol=1e-6)
+    finally:
+        servo.converged_only, servo.replan_from, servo.reset_angle = False, "state", math.pi / 4

@@ -8,6 +8,15 @@ geometric attitude controller underneath:
     τ = J (-k_R e_R - k_ω (ω - ω_r)) - Jω × ω,   e_R = ½ vee(R_dᵀ R - Rᵀ R_d),
 
 so that ``ω̇ = -k_R e_R - k_ω (ω - ω_r)``.
+
+With ``TrackingGains(max_tilt=θ)`` the thrust is limited as PX4's multicopter
+position controller limits it (``MPC_TILTMAX_AIR``, ``MPC_THR_MIN``; horizontal and
+vertical acceleration coupled, ``MPC_ACC_DECOUPLE`` off): the body z axis
+``z_d = (a_x, a_y, max(a_z + |g|, ε)) / ‖·‖`` (``a = a_cmd``) tilted at most θ from the
+vertical, the collective thrust ``T_d = m (a_z + |g|) / z_d·e_3``, at least
+``min_thrust`` · m|g|, and ``f = T_d z_d`` in place of ``m (a_cmd - g)``. Within the
+limits that is the same ``f``; beyond them a large tracking error never commands a
+thrust pointing down (a flip).
 """
 
 from __future__ import annotations
@@ -24,12 +33,16 @@ __all__ = ["TrackingGains", "tracking_control"]
 
 @dataclasses.dataclass(frozen=True)
 class TrackingGains:
-    """Gains of the tracking controller [1/s, 1/s, 1/s², 1/s]."""
+    """Gains of the tracking controller [1/s, 1/s, 1/s², 1/s]; ``max_tilt`` [rad] (None:
+    no limit) and ``min_thrust`` (a fraction of the hover thrust m|g|) limit the thrust
+    as PX4's position controller does (module docstring)."""
 
     position: float = 2.0
     velocity: float = 4.0
     attitude: float = 150.0
     rate: float = 25.0
+    max_tilt: float | None = None
+    min_thrust: float = 0.0
 
 
 def tracking_control(state, ref_flat, params, gains: TrackingGains):
@@ -41,6 +54,8 @@ def tracking_control(state, ref_flat, params, gains: TrackingGains):
     v_cmd = ref_flat[1, :3] + gains.position * (ref_flat[0, :3] - p)
     a_cmd = ref_flat[2, :3] + gains.velocity * (v_cmd - v)
     f = params.mass * (a_cmd - params.gravity_vector)
+    if gains.max_tilt is not None:
+        f = _limited_thrust(a_cmd, params, gains)
     thrust = jnp.maximum(jnp.dot(f, r[:, 2]), 0.0)
     r_d = rotation_from_flat(f / params.mass, ref_flat[0, 3])
     e_r = 0.5 * vee(r_d.T @ r - r.T @ r_d)
@@ -48,3 +63,16 @@ def tracking_control(state, ref_flat, params, gains: TrackingGains):
     w_dot = -gains.attitude * e_r - gains.rate * (w - ref_state.angular_velocity)
     tau = j @ w_dot - jnp.cross(j @ w, w)
     return jnp.concatenate([tau, thrust[None]])
+
+
+def _limited_thrust(a_cmd, params, gains: TrackingGains):
+    """The thrust vector ``(3,)`` [N] of the command ``a_cmd`` under PX4's tilt and
+    thrust limits (module docstring)."""
+    g = jnp.linalg.norm(params.gravity_vector)
+    horizontal = a_cmd[:2]
+    h = jnp.sqrt(jnp.sum(horizontal**2) + 1e-30)
+    vertical = jnp.maximum(a_cmd[2] + g, 1e-3 * g)
+    tilt = jnp.minimum(jnp.arctan2(h, vertical), gains.max_tilt)
+    z_d = jnp.concatenate([jnp.sin(tilt) * horizontal / h, jnp.cos(tilt)[None]])
+    thrust = params.mass * (a_cmd[2] + g) / z_d[2]
+    return jnp.maximum(thrust, gains.min_thrust * params.mass * g) * z_d
