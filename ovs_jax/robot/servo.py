@@ -388,8 +388,8 @@ class Servo:
             before = self._flown(t_start)  # flies on until the new one starts
             self._flying = ((flown, t_start),) if before is None else (before, (flown, t_start))
             self._goal, self._jumps = np.asarray(frame.goal.position), 0
-        if first and not self._flying:
-            self._t0 = None  # no plan yet: the next tick is the first again
+        if first and not self._flying and self.latency == "measured":
+            self._t0 = None  # no plan yet: the vehicle holds, its clock starts later
         newest = self._flying[-1] if self._flying else None
         self._index += 1
         self._last_t = t
