@@ -14,7 +14,9 @@ acceleration, yaw) with the quadrotor's tracking controller
 velocity and acceleration with zero jerk and snap, as PX4's position controller
 takes position, velocity and acceleration targets, with PX4's default tilt limit of
 45° and thrust floor, :data:`PX4_GAINS`), integrated with RK4 at ``rate`` in real
-time; otherwise it holds where it was. Telemetry can be paused
+time (a pass of its loop that comes late, its thread starved of the CPU, simulates
+every period the wall clock moved on: a vehicle's physics does not wait); otherwise
+it holds where it was. Telemetry can be paused
 (:meth:`SitlQuadrotor.pause_telemetry`) to exercise the failsafe.
 """
 
@@ -45,6 +47,9 @@ from .mavlink import PX4_OFFBOARD
 __all__ = ["PX4_GAINS", "SitlQuadrotor"]
 
 MAV = mavutil.mavlink
+MAX_CATCH_UP_STEPS = 100
+"""The most control periods one pass of the loop simulates to catch up with the wall
+clock (1 s at 100 Hz); a longer stall is dropped (:attr:`SitlQuadrotor.dropped_time`)."""
 PX4_GAINS = TrackingGains(max_tilt=math.radians(45.0), min_thrust=0.24)
 """The SITL's tracking controller: the default gains under PX4's default limits
 (``MPC_TILTMAX_AIR`` 45°; ``MPC_THR_MIN`` 0.12 of full thrust at a hover thrust
@@ -89,6 +94,7 @@ class SitlQuadrotor:
         self.armed = self.offboard = False
         self.setpoints = 0
         self.max_setpoint_gap = 0.0  # the longest time between two setpoints received [s]
+        self.dropped_time = 0.0  # wall time not simulated: stalls past MAX_CATCH_UP_STEPS [s]
         self.commands: list = []
         self._target = None  # (time, ref_flat (5, 4))
         self._hold = self._hold_reference()
@@ -165,7 +171,7 @@ class SitlQuadrotor:
         dt = 1.0 / self.rate
         start = last_tel = time.monotonic()
         last_beat = start - 1.0  # the first heartbeat as soon as a peer is seen
-        next_step = start
+        next_step = simulated = start
         peer = False
         while not self._stop.is_set():
             now = time.monotonic()
@@ -174,7 +180,16 @@ class SitlQuadrotor:
             while (msg := self.conn.recv_match(blocking=False)) is not None:
                 peer = True
                 self._handle(msg, now)
-            self.state = _track_and_step(self.state, self._reference(now), dt, self.vehicle)
+            # real time: as many steps as the wall clock moved on (a thread starved of the
+            # CPU catches up; beyond MAX_CATCH_UP_STEPS the time is dropped and counted)
+            reference, steps = self._reference(now), 0
+            while simulated + dt <= now:
+                if steps == MAX_CATCH_UP_STEPS:
+                    self.dropped_time += now - simulated
+                    simulated = now
+                    break
+                self.state = _track_and_step(self.state, reference, dt, self.vehicle)
+                simulated, steps = simulated + dt, steps + 1
             boot_ms = int((now - start) * 1e3)
             if peer and now - last_beat >= 1.0:
                 mode = PX4_OFFBOARD << 16 if self.offboard else 0
