@@ -6,6 +6,7 @@ telemetry is a failsafe hold; a peer that never answers is a timeout, not a hang
 import math
 import socket
 import time
+import types
 
 import numpy as np
 import pytest
@@ -104,6 +105,23 @@ def test_stale_telemetry_holds_and_setpoints_go_on(world):
     assert [(e.previous, e.mode) for e in log.events][:1] == [("servo", "hold")]
     assert log.setpoints >= 30 and sitl.setpoints >= 30  # streamed through the hold
     assert len(log.ticks) <= 4  # no tick on a stale state (10 Hz would be 15)
+
+
+def test_a_starved_sitl_keeps_real_time(monkeypatch):
+    """Each pass of the SITL's loop 30 ms late (three control periods; its thread
+    starved beside the servo): it still simulates one step per period of wall time."""
+    from ovs_jax.robot import sitl as module
+
+    sitl = SitlQuadrotor(f"udpin:127.0.0.1:{_free_port()}")
+    steps, step = [], module._track_and_step
+    monkeypatch.setattr(module, "_track_and_step", lambda *a: steps.append(1) or step(*a))
+    late = types.SimpleNamespace(monotonic=time.monotonic, sleep=lambda s: time.sleep(s + 0.03))
+    monkeypatch.setattr(module, "time", late)
+    start = time.monotonic()
+    sitl.run(duration=0.6)
+    elapsed = time.monotonic() - start
+    sitl.conn.close()
+    assert abs(len(steps) - elapsed * sitl.rate) <= 5 and sitl.dropped_time == 0.0
 
 
 def test_the_sitl_limits_tilt_and_thrust_as_px4():
