@@ -456,14 +456,15 @@ class Servo:
     def _replan_origin(self, state: State, flying, t: float, t_start: float) -> State:
         """The state a re-plan starting at ``t_start`` starts from, ``state`` being the
         estimate at ``t``: the estimate (moved on at its velocity to ``t_start``), or
-        with ``replan_from="reference"`` the flown plan's state at ``t_start`` unless the
+        with ``replan_from="reference"`` the state at ``t_start`` of the plan flown then
+        (a newer plan than ``flying``, flown at ``t``, may start before it) unless the
         estimate is more than ``reset_distance`` from the plan's state at ``t`` or the
         angle ``arccos((tr(R_refᵀ R) - 1) / 2)`` between their attitudes is more than
         ``reset_angle``."""
         if self.replan_from == "reference" and flying is not None:
             now = _host(sample_plan(*flying, t, self.vehicle).state, self._dtype)
-            ref = now if t_start == t else _host(
-                sample_plan(*flying, t_start, self.vehicle).state, self._dtype
+            ref = now if t_start == t else _host(  # the plan flown then (a newer one?)
+                sample_plan(*self._flown(t_start), t_start, self.vehicle).state, self._dtype
             )  # fmt: skip
             off = np.linalg.norm(np.asarray(now.position) - np.asarray(state.position))
             cos = (np.trace(np.asarray(ref.rotation).T @ np.asarray(state.rotation)) - 1) / 2

@@ -228,6 +228,13 @@ def test_a_lead_starts_replans_later_from_the_predicted_state(servo, world, loop
                 servo.setpoint(after).flat,
                 servo_module.sample_plan(out.plan, out.plan_time, after, servo.vehicle).flat,
             )
+            if replan_from == "reference":  # a tick before that plan starts, whose own
+                t = later.time + 0.05  # re-plan starts after it: from that plan then
+                third = servo.tick(views[1].bgr, views[1].depth, later.state, t)
+                assert third.replanned and t < out.plan_time < t + lead, third.reason
+                expect = servo_module.sample_plan(out.plan, out.plan_time, t + lead,
+                                                  servo.vehicle).state.position  # fmt: skip
+                np.testing.assert_allclose(np.asarray(third.plan.position)[0], expect, atol=1e-6)
         servo.latency = "measured"
         servo.reset()
         tick = servo.tick(views[0].bgr, views[0].depth, first.state, 0.0)
