@@ -14,7 +14,9 @@ plan when it is ready); every ok re-plan is flown (the simulator's rule) or only
 converged ones (``converged_only=True``, what ``ovs fly`` does).
 Per flight: where the vehicle is at the end against the sweep's stop rule
 (within 0.1 m of the goal, slower than 0.1 m/s), how high it went, the re-plans
-flown, the longest gap between setpoints the vehicle received, failsafe events. ::
+flown, the longest gap between setpoints the vehicle received (and between their
+send stamps: a gap received but not sent is the SITL process's own stall), failsafe
+events. ::
 
     python benchmarks/sitl_flight.py [--duration 7] [--write]
 """
@@ -67,6 +69,7 @@ def _sitl_process(url: str, ready, stop, results) -> None:
             "position": np.asarray(sitl.state.position).tolist(),
             "velocity": np.asarray(sitl.state.velocity).tolist(),
             "max_setpoint_gap": sitl.max_setpoint_gap,
+            "max_sent_gap": sitl.max_sent_gap,
             "setpoints": sitl.setpoints,
         }
     )
@@ -111,7 +114,7 @@ def main() -> None:
     print("detector | re-plans from | latency | converged only | final distance [m] "
           "| final speed [m/s] | highest z [m] | lowest z [m] | ticks | re-plans flown "
           "| ticks without a goal pose | goal poses gated | longest setpoint gap [ms] "
-          "| failsafe events")  # fmt: skip
+          "| longest gap as sent [ms] | failsafe events")  # fmt: skip
     reached = {}
     for detector, replan_from, latency, converged in CONFIGURATIONS:
         servo = ov.Servo(goal_view.bgr, scenario.camera, t_f=4.0, deadline=math.inf,
@@ -134,7 +137,7 @@ def main() -> None:
                 f"{detector} | {replan_from} | {lead} | {only} | {distance:.3f} | {speed:.3f} | "
                 f"{max(z):.2f} | {min(z):.2f} | {len(log.ticks)} | "
                 f"{sum(t.replanned for t in log.ticks)} | {sum(not t.pose.ok for t in log.ticks)} "
-                f"| {gated} | {gap * 1e3:.0f} | {events}"
+                f"| {gated} | {gap * 1e3:.0f} | {vehicle['max_sent_gap'] * 1e3:.0f} | {events}"
             )
     counts = ", ".join(
         f"{d} from the {r}, latency {lt}, converged only {c}: {sum(v)} of {len(v)}"

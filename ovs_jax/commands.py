@@ -406,7 +406,8 @@ def sitl(args: argparse.Namespace) -> int:
         print(
             f"stopped at position {np.round(np.asarray(s.position), 3).tolist()} m, speed "
             f"{float(np.linalg.norm(np.asarray(s.velocity))):.3f} m/s; {vehicle.setpoints} "
-            f"setpoints received, the longest gap {vehicle.max_setpoint_gap * 1e3:.0f} ms",
+            f"setpoints received, the longest gap {vehicle.max_setpoint_gap * 1e3:.0f} ms "
+            f"({vehicle.max_sent_gap * 1e3:.0f} ms as sent)",
             flush=True,
         )
     return 0

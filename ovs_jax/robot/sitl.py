@@ -95,6 +95,10 @@ class SitlQuadrotor:
         self.setpoints = 0
         self.max_setpoint_gap = 0.0  # the longest time between two setpoints received [s]
         self.dropped_time = 0.0  # wall time not simulated: stalls past MAX_CATCH_UP_STEPS [s]
+        # the longest gap between two setpoints as sent (their time_boot_ms stamps) [s]:
+        # against max_setpoint_gap, it tells a stream's gap from this loop's own stall
+        self.max_sent_gap = 0.0
+        self._sent_ms = None
         self.commands: list = []
         self._target = None  # (time, ref_flat (5, 4))
         self._hold = self._hold_reference()
@@ -134,6 +138,10 @@ class SitlQuadrotor:
             ref[0, 3] = float(yaw_from_ned(msg.yaw))
             if self._target is not None:
                 self.max_setpoint_gap = max(self.max_setpoint_gap, now - self._target[0])
+            if self._sent_ms is not None:  # (the stamps wrap at 2³² ms)
+                gap = ((msg.time_boot_ms - self._sent_ms) & 0xFFFFFFFF) * 1e-3
+                self.max_sent_gap = max(self.max_sent_gap, gap)
+            self._sent_ms = msg.time_boot_ms
             self._target = (now, jnp.asarray(ref))
             self.setpoints += 1
         elif kind == "COMMAND_LONG":

@@ -95,6 +95,7 @@ def test_the_servo_flies_the_sitl_quadrotor_offboard(world):
     log, sitl = _fly(world, 3.5)
     assert sitl.armed and ov.robot.mavlink.MAV.MAV_CMD_DO_SET_MODE in sitl.commands
     assert log.setpoints >= 100 and sitl.setpoints >= 100  # 50 Hz for 4 s
+    assert 0.0 < sitl.max_sent_gap < 1.0  # the gaps between the setpoints' send stamps
     assert sum(t.replanned for t in log.ticks) >= 3 and log.events == []
     x = [float(np.asarray(s.position)[0]) for _, s in log.states]
     assert x[-1] - x[0] > 0.3  # toward the goal at (8, 2, 2)
