@@ -463,7 +463,7 @@ class Servo:
         ``reset_angle``."""
         if self.replan_from == "reference" and flying is not None:
             now = _host(sample_plan(*flying, t, self.vehicle).state, self._dtype)
-            ref = now if t_start == t else _host(  # the plan flown then (a newer one?)
+            ref = now if t_start == t else _host(  # the plan flown at t_start
                 sample_plan(*self._flown(t_start), t_start, self.vehicle).state, self._dtype
             )  # fmt: skip
             off = np.linalg.norm(np.asarray(now.position) - np.asarray(state.position))

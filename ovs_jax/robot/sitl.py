@@ -179,7 +179,7 @@ class SitlQuadrotor:
         dt = 1.0 / self.rate
         start = last_tel = time.monotonic()
         last_beat = start - 1.0  # the first heartbeat as soon as a peer is seen
-        next_step = simulated = start
+        simulated = start  # the wall time simulated up to
         peer = False
         while not self._stop.is_set():
             now = time.monotonic()
@@ -211,8 +211,7 @@ class SitlQuadrotor:
             if peer and now - last_tel >= 1.0 / self.telemetry_rate and not self._paused.is_set():
                 self._telemetry(boot_ms)
                 last_tel = now
-            next_step += dt
-            time.sleep(max(next_step - time.monotonic(), 0.0))
+            time.sleep(max(simulated + dt - time.monotonic(), 0.0))  # till the next step
 
     def start(self) -> SitlQuadrotor:
         """Run in a background thread; returns itself."""
