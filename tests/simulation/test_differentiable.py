@@ -44,7 +44,7 @@ def setup():
                 params, T_F, key, errors, scene, method=method, options=options, num_frames=FRAMES
             )
 
-        return jax.jit(jax.value_and_grad(f, has_aux=True))  # its value is J (for the FD too)
+        return jax.jit(jax.value_and_grad(f, has_aux=True))  # its J serves the FD too
 
     return fixed, objective("mpc"), objective("ibvs")
 
@@ -86,30 +86,27 @@ def _mpc_checks(params, g, groups):
     ]
 
 
-def _fd_error(fn, params, put, x, ad, steps, tol):
-    """The relative error of ``ad`` against the finite differences of J at the first
-    of the ``steps`` (relative to |x|; absolute at x = 0) where it is within ``tol``,
-    else the smallest: central, or at x = 0 (a weight cannot go below 0) the
-    second-order one-sided ``(-3 J(0) + 4 J(h) - J(2h)) / 2h``. Several steps: the
-    converged solves stop on a tolerance, which leaves J noisy at ~1e-9, and large
-    steps meet J's curvature. ``fn(params)[0]`` is J (a value-and-grad program's
-    value will do: one compile fewer)."""
+def _assert_fd_agrees(j, params, put, x, ad, steps, tol, label):
+    """``ad`` agrees with the finite differences of ``j(params) -> J`` to ``tol``
+    (relative) at one of the ``steps`` (relative to |x|; absolute at x = 0), tried in
+    turn: central, or at x = 0 (a weight cannot go below 0) the second-order one-sided
+    ``(-3 J(0) + 4 J(h) - J(2h)) / 2h``. Several steps: the converged solves stop on a
+    tolerance, which leaves J noisy at ~1e-9, and large steps meet J's curvature."""
 
-    def j(v):
-        out = fn(put(params, v))[0]
-        return float(out[0] if isinstance(out, tuple) else out)
+    def at(v):
+        return float(j(put(params, v)))
 
     errors = []
     for r in steps:
         h = r * abs(x) if x else r
         if x:
-            fd = (j(x + h) - j(x - h)) / (2 * h)
+            fd = (at(x + h) - at(x - h)) / (2 * h)
         else:
-            fd = (-3 * j(0.0) + 4 * j(h) - j(2 * h)) / (2 * h)
+            fd = (-3 * at(0.0) + 4 * at(h) - at(2 * h)) / (2 * h)
         errors.append(abs(fd - ad) / max(abs(fd), 1e-9))  # 1e-9: J's noise floor
         if errors[-1] <= tol:
-            break
-    return min(errors)
+            return
+    raise AssertionError(f"{label}: AD {ad} against FD, relative errors {errors} > {tol}")
 
 
 def test_mpc_trial_gradient_matches_central_differences(setup):
@@ -127,12 +124,12 @@ def test_mpc_trial_gradient_matches_central_differences(setup):
     assert np.all(np.isfinite(np.concatenate([np.ravel(x) for x in jax.tree.leaves(g)])))
     checks = _mpc_checks(params, g, (("image", 0), ("control", 3), ("velocity", 2)))
     for put, x, ad in checks:
-        assert _fd_error(lambda p: grad(p, fixed), params, put, x, ad, STEPS, 1e-4) <= 1e-4, (x, ad)
+        _assert_fd_agrees(lambda p: grad(p, fixed)[0][0], params, put, x, ad, STEPS, 1e-4, x)
     # position weight 0: the right derivative (the cost is w e², w >= 0), finite
     ad = float(g.weights.position[0])
     assert np.isfinite(ad)
     put = _weight_setter(params.weights, "position", 0)
-    assert _fd_error(lambda p: grad(p, fixed), params, put, 0.0, ad, STEPS0, 1e-4) <= 1e-4
+    _assert_fd_agrees(lambda p: grad(p, fixed)[0][0], params, put, 0.0, ad, STEPS0, 1e-4, "w=0")
 
 
 def test_ibvs_trial_gradient_matches_central_differences(setup):
@@ -150,10 +147,7 @@ def test_ibvs_trial_gradient_matches_central_differences(setup):
             return p._replace(gains=dataclasses.replace(gains, **{name: v}))
 
         ad = float(getattr(g.gains, name))
-        assert _fd_error(lambda p: grad(p, fixed), params, put, x, ad, STEPS, 1e-4) <= 1e-4, (
-            name,
-            ad,
-        )
+        _assert_fd_agrees(lambda p: grad(p, fixed)[0][0], params, put, x, ad, STEPS, 1e-4, name)
 
 
 def test_failed_trial_has_the_penalty_and_a_zero_gradient(setup):
@@ -221,7 +215,7 @@ def test_unrolled_gradient_of_realtime_replans_matches_central_differences(unrol
     assert float(value) == pytest.approx(float(fwd(params)[0]), rel=1e-12)
     checks = _mpc_checks(params, g, (("image", 0), ("control", 3)))
     for put, x, ad in checks:
-        assert _fd_error(fwd, params, put, x, ad, (1e-4, 1e-5, 1e-6), 1e-5) <= 1e-5, (x, ad)
+        _assert_fd_agrees(lambda p: fwd(p)[0], params, put, x, ad, (1e-4, 1e-5, 1e-6), 1e-5, x)
 
 
 def test_the_gradient_rule_follows_the_budget_unless_set():
@@ -292,7 +286,7 @@ def test_failure_margin_term_is_in_j_and_its_gradient_is_exact(unrolled):
             options=options, num_frames=FRAMES, objective=objective,
         )  # fmt: skip
 
-    grad = jax.jit(jax.value_and_grad(f, has_aux=True))  # its value is J (for the FD too)
+    grad = jax.jit(jax.value_and_grad(f, has_aux=True))  # its J serves the FD too
     params = _mpc_params()
     (value, parts), g = grad(params)
     plain, plain_parts = fwd_plain(params)
@@ -301,7 +295,7 @@ def test_failure_margin_term_is_in_j_and_its_gradient_is_exact(unrolled):
         float(plain) + margins.weight * float(parts.margin), rel=1e-12
     )
     put, x, ad = _mpc_checks(params, g, (("control", 3),))[0]
-    assert _fd_error(grad, params, put, x, ad, (1e-4, 1e-5, 1e-6), 1e-5) <= 1e-5, (x, ad)
+    _assert_fd_agrees(lambda p: grad(p)[0][0], params, put, x, ad, (1e-4, 1e-5, 1e-6), 1e-5, x)
 
 
 @pytest.mark.slow
@@ -327,4 +321,4 @@ def test_unrolled_gradient_of_a_constrained_trial_matches_central_differences():
     (_, parts), g = grad(params)
     assert not bool(parts.failed) and int(parts.flown) == FRAMES
     for put, x, ad in _mpc_checks(params, g, (("image", 0), ("control", 3))):
-        assert _fd_error(fwd, params, put, x, ad, (1e-4, 1e-5, 1e-6), 1e-5) <= 1e-5, (x, ad)
+        _assert_fd_agrees(lambda p: fwd(p)[0], params, put, x, ad, (1e-4, 1e-5, 1e-6), 1e-5, x)
