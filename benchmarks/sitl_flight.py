@@ -11,7 +11,8 @@ row do (``goal_jump=1.0``, what ``ovs fly`` does); a re-plan starts at its frame
 (latency 0, the simulator's rule) or when it is ready (``latency="measured"``, what
 ``ovs fly`` does: the median of the last ticks' durations after the frame, the first
 plan when it is ready); every ok re-plan is flown (the simulator's rule) or only
-converged ones (``converged_only=True``, what ``ovs fly`` does).
+converged ones (``converged_only=True``, what ``ovs fly`` does); every plan keeps
+z(t) >= 0.5 m (``ovs fly --clearance 0.5``) or has no floor (``ovs fly``'s default).
 Per flight: where the vehicle is at the end against the sweep's stop rule
 (within 0.1 m of the goal, slower than 0.1 m/s), how high it went, the re-plans
 flown, the longest gap between setpoints the vehicle received (and between their
@@ -40,14 +41,16 @@ from ovs_jax.robot.mavlink import Offboard, fly_offboard  # noqa: E402
 from ovs_jax.robot.sitl import SitlQuadrotor  # noqa: E402
 
 CONFIGURATIONS = (
-    ("sift", "reference", "measured", True),
-    ("orb", "reference", "measured", True),
-    ("sift", "reference", 0.0, True),
-    ("sift", "reference", "measured", False),
+    ("sift", "reference", "measured", True, None),
+    ("orb", "reference", "measured", True, None),
+    ("sift", "reference", "measured", True, 0.5),
+    ("sift", "reference", 0.0, True, None),
+    ("sift", "reference", "measured", False, None),
 )
-"""(detector, where re-plans start, latency, converged re-plans only) of each set of
-flights: ``ovs fly``'s defaults with either detector, then each of its two timing and
-convergence rules undone."""
+"""(detector, where re-plans start, latency, converged re-plans only, ground clearance
+[m] or None) of each set of flights: ``ovs fly``'s defaults with either detector, with
+a hard 0.5 m ground clearance in every plan (``ovs fly --clearance 0.5``, the sweeps'
+clearance), then each of its two timing and convergence rules undone."""
 
 
 def _free_port() -> int:
@@ -111,15 +114,26 @@ def main() -> None:
     scenario, goal_view, camera = rendered_world()
     goal = np.asarray(scenario.goal.position)
     print(f"{args.duration:g} s offboard, OVS t_f = 4 s, goal {goal.tolist()} m:")
-    print("detector | re-plans from | latency | converged only | final distance [m] "
+    print("detector | re-plans from | latency | converged only | clearance [m] "
+          "| final distance [m] "
           "| final speed [m/s] | highest z [m] | lowest z [m] | ticks | re-plans flown "
           "| ticks without a goal pose | goal poses gated | longest setpoint gap [ms] "
           "| longest gap as sent [ms] | failsafe events")  # fmt: skip
     reached = {}
-    for detector, replan_from, latency, converged in CONFIGURATIONS:
-        servo = ov.Servo(goal_view.bgr, scenario.camera, t_f=4.0, deadline=math.inf,
-                         detector=detector, replan_from=replan_from, goal_jump=1.0,
-                         latency=latency, converged_only=converged)  # fmt: skip
+    for detector, replan_from, latency, converged, clearance in CONFIGURATIONS:
+        floor = () if clearance is None else (ov.planning.MinAltitude(clearance),)
+        servo = ov.Servo(
+            goal_view.bgr,
+            scenario.camera,
+            t_f=4.0,
+            deadline=math.inf,
+            detector=detector,
+            replan_from=replan_from,
+            goal_jump=1.0,
+            latency=latency,
+            converged_only=converged,
+            options=ov.MPCOptions.for_fidelity("rendered", constraints=floor),
+        )
         for _ in range(args.repeats):
             servo.reset()
             log, vehicle = fly_against_sitl(servo, camera, args.duration)
@@ -130,18 +144,20 @@ def main() -> None:
             ok = distance < 0.1 and speed < 0.1 and gap < 0.1
             lead = latency if latency == "measured" else f"{latency:g} s"
             only = "yes" if converged else "no"
-            reached.setdefault((detector, replan_from, lead, only), []).append(ok)
+            cl = "none" if clearance is None else f"{clearance:g}"
+            reached.setdefault((detector, replan_from, lead, only, cl), []).append(ok)
             gated = sum(bool(t.reason and t.reason.startswith("implausible")) for t in log.ticks)
             events = "; ".join(f"{e.mode} at {e.t:.1f} s" for e in log.events) or "none"
             print(
-                f"{detector} | {replan_from} | {lead} | {only} | {distance:.3f} | {speed:.3f} | "
+                f"{detector} | {replan_from} | {lead} | {only} | {cl} | {distance:.3f} | "
+                f"{speed:.3f} | "
                 f"{max(z):.2f} | {min(z):.2f} | {len(log.ticks)} | "
                 f"{sum(t.replanned for t in log.ticks)} | {sum(not t.pose.ok for t in log.ticks)} "
                 f"| {gated} | {gap * 1e3:.0f} | {vehicle['max_sent_gap'] * 1e3:.0f} | {events}"
             )
     counts = ", ".join(
-        f"{d} from the {r}, latency {lt}, converged only {c}: {sum(v)} of {len(v)}"
-        for (d, r, lt, c), v in reached.items()
+        f"{d} from the {r}, latency {lt}, converged only {c}, clearance {cl}: {sum(v)} of {len(v)}"
+        for (d, r, lt, c, cl), v in reached.items()
     )
     print(f"at the goal (within 0.1 m, slower than 0.1 m/s), no setpoint gap over 100 ms: {counts}")
 

@@ -408,6 +408,14 @@ _FLY = (
         "the autopilot's own offboard-loss failsafe)",
         ("land", "autopilot"),
     ),  # fmt: skip
+    opt(
+        "--clearance",
+        "plan with a hard ground clearance: every plan keeps z(t) >= METRES for all t, z "
+        "up from the autopilot's local origin (PX4: its home); a re-plan from below it is "
+        "not flown (default none)",
+        type=positive_float,
+        metavar="METRES",
+    ),
 )
 
 

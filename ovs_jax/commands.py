@@ -41,6 +41,7 @@ from .experiments.sweep import (
 )
 from .geometry.camera import Camera
 from .geometry.rotations import rotation_from_rpy
+from .planning.constraints import MinAltitude
 from .planning.optimize import optimize_trajectory
 from .planning.research import tune_weights
 from .planning.solver import SolverStatus
@@ -51,6 +52,8 @@ from .robot.mavlink import Offboard, fly_offboard
 from .robot.servo import Servo
 from .robot.sitl import SitlQuadrotor
 from .runtime import enable_compilation_cache, limit_cpu_cores
+from .simulation.options import MPCOptions
+from .simulation.types import Scenario
 from .vehicles.quadrotor.weights import Weights
 from .world.render import render, scene_arrays
 from .world.scene import load_scene
@@ -440,10 +443,21 @@ def fly(args: argparse.Namespace) -> int:
     (:func:`~ovs_jax.robot.mavlink.fly_offboard`), its camera the default scene rendered
     at the pose the autopilot reports (its goal the default scenario's) or a recording
     (:class:`~ovs_jax.robot.cameras.RecordedCamera`: a bag or a frame folder)."""
+    options = None
+    if args.clearance is not None:
+        constraints = (MinAltitude(args.clearance),)
+        goal = np.asarray(Scenario.default().goal.position, float)
+        if args.camera == "rendered" and constraints[0].position_violation(goal) > 1e-6:
+            raise ValueError(  # its goal is the default scenario's: no plan reaches it
+                f"--clearance {args.clearance:g}: the rendered world's goal is at z = "
+                f"{goal[2]:g} m, below it"
+            )
+        options = MPCOptions.for_fidelity("rendered", constraints=constraints)
     camera_model, goal_image, camera = _fly_camera(args)
     servo = Servo(goal_image, camera_model, t_f=args.tf, deadline=args.deadline,
                   replan_from=args.replan_from, goal_jump=args.goal_jump or None,
-                  latency=args.latency, converged_only=not args.unconverged)  # fmt: skip
+                  latency=args.latency, converged_only=not args.unconverged,
+                  options=options)  # fmt: skip
     link = Offboard(args.mavlink, timeout=args.timeout)
     try:
         log = fly_offboard(
@@ -454,9 +468,10 @@ def fly(args: argparse.Namespace) -> int:
     _print_failsafe(log.events)
     flown = sum(t.replanned for t in log.ticks)
     late = sum(bool(t.reason and t.reason.startswith("late")) for t in log.ticks)
+    floor = "" if args.clearance is None else f", every plan z >= {args.clearance:g} m"
     print(
         f"flew {len(log.ticks)} frames: {flown} re-plans flown, {late} too late for the "
-        f"deadline (--deadline); {log.setpoints} setpoints streamed"
+        f"deadline (--deadline); {log.setpoints} setpoints streamed{floor}"
     )
     return 0
 

@@ -74,6 +74,7 @@ def _one_line_error(capsys, argv, match):
         (["tune", "--closed-loop", "--methods", "lqr"], "invalid choice: 'lqr'"),
         (["tune", "--closed-loop", "--tuners", "cma", "cma"], "tuners must be distinct"),
         (["tune", "--tuners", "cma"], "--tuners"),
+        (["fly", "--mavlink", "udpout:127.0.0.1:1", "--clearance", "3"], "goal is at z = 2"),
         (["render", "--out", "view.xyz"], "cannot write this image format"),
         (["render", "--scene", "absent.json"], "scene file not found"),
         ([], "COMMAND"),

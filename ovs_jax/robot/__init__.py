@@ -1,5 +1,6 @@
 """On a robot: the streaming servo (:mod:`.servo`: camera frames and state estimates
-in, setpoints out, the simulator's loop with the vehicle in place of its flight),
+in, setpoints out, the simulator's loop with the vehicle in place of its flight;
+:mod:`.setpoints`: what to fly at a time, sampled from a plan),
 a failsafe around it (:mod:`.failsafe`: hold, then land), recorded flights as ROS 2
 bags (:mod:`.bags`; :mod:`.flights`: a rendered trial as a
 flight, a replay's Rerun recording), camera sources for a flown servo (:mod:`.cameras`:
@@ -13,6 +14,7 @@ from . import failsafe as failsafe
 from . import flights as flights
 from . import frames as frames
 from . import servo as servo
+from . import setpoints as setpoints
 from .frames import (
     attitude_from_ned_frd,
     attitude_to_ned_frd,
@@ -25,7 +27,8 @@ from .frames import (
     yaw_from_ned,
     yaw_to_ned,
 )
-from .servo import Servo, ServoTick, Setpoint
+from .servo import Servo, ServoTick
+from .setpoints import Setpoint
 
 __all__ = [
     "Servo",
@@ -45,6 +48,7 @@ __all__ = [
     "quaternion_from_rotation",
     "rotation_from_quaternion",
     "servo",
+    "setpoints",
     "yaw_from_ned",
     "yaw_to_ned",
 ]

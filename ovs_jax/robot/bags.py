@@ -39,7 +39,8 @@ from ..validation import check_positive
 from ..vehicles.state import State
 from .failsafe import Failsafe
 from .frames import quaternion_from_rotation, rotation_from_quaternion
-from .servo import Servo, Setpoint
+from .servo import Servo
+from .setpoints import Setpoint
 
 __all__ = [
     "STORAGES",

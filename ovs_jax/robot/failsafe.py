@@ -30,7 +30,8 @@ import numpy as np
 
 from ..validation import check_positive
 from ..vehicles.state import State
-from .servo import Servo, ServoTick, Setpoint, setpoint_from_flat
+from .servo import Servo, ServoTick
+from .setpoints import Setpoint, setpoint_from_flat
 
 __all__ = ["MODES", "Failsafe", "FailsafeEvent"]
 

@@ -16,7 +16,7 @@ from ..simulation.types import Scenario
 from ..world.render import Renderer
 from ..world.scene import DEFAULT_SCENE, load_scene, packaged_scene_path
 from .bags import Flight, FlightFrame
-from .servo import sample_plan
+from .setpoints import sample_plan
 
 __all__ = ["rendered_flight", "rendered_world", "write_replay_recording"]
 

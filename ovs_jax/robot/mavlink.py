@@ -35,7 +35,8 @@ from .frames import (
     rotation_from_quaternion,
     yaw_to_ned,
 )
-from .servo import Servo, Setpoint
+from .servo import Servo
+from .setpoints import Setpoint
 
 __all__ = ["PX4_OFFBOARD", "SETPOINT_MASK", "FlightLog", "Offboard", "fly_offboard"]
 

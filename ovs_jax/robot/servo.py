@@ -47,7 +47,7 @@ from ..geometry.rotations import yaw_rotation
 from ..perception.features import DETECTORS, ImageFeatures, describe_image
 from ..perception.goal_pose import GoalPose, gravity_camera_rotation
 from ..perception.pnp import padded_sizes, solve_pnp_4dof
-from ..planning import bezier as bz
+from ..planning.constraints import check_constraints, constraint_name
 from ..planning.optimize import check_planner_constants
 from ..planning.problem import Features
 from ..planning.solver import SolverStatus
@@ -60,14 +60,12 @@ from ..simulation.rendered import measure_image, pack_frame, yaw_roll_pitch
 from ..validation import check_positive, default_float
 from ..vehicles.defaults import default_vehicle
 from ..vehicles.state import HoverGoal, State
+from .setpoints import Setpoint, sample_plan, setpoint_from_flat
 
 __all__ = [
     "GOAL_JUMP_PATIENCE",
     "Servo",
     "ServoTick",
-    "Setpoint",
-    "sample_plan",
-    "setpoint_from_flat",
 ]
 
 GOAL_JUMP_PATIENCE = 3
@@ -75,20 +73,6 @@ GOAL_JUMP_PATIENCE = 3
 taken (:class:`Servo`)."""
 MEASURED_TICKS = 5
 """Ticks whose median duration is ``Servo(latency="measured")``'s lead."""
-
-
-class Setpoint(NamedTuple):
-    """What to fly at time ``t`` [s] (host arrays): ``flat`` ``(d + 1, m)`` the flat
-    outputs and their first d time derivatives (the quadrotor: x, y, z, yaw and their
-    rates up to snap), the ``state`` they imply (:class:`~ovs_jax.State`: position,
-    velocity, attitude, body rates) and the vehicle's ``controls`` (the quadrotor:
-    torques [N·m] and thrust [N]), from the plan that started at ``plan_time``."""
-
-    t: float
-    flat: np.ndarray
-    state: State
-    controls: np.ndarray
-    plan_time: float
 
 
 class ServoTick(NamedTuple):
@@ -134,41 +118,6 @@ def _decide(carry, state, frame, i, t, t_f, fixed, camera, weights, options):
     )
 
 
-@functools.partial(jit, static_argnames=("order",))
-def _sample(control_points, tau, t_f, vehicle, *, order):
-    """The flat outputs ``(order + 1, m)`` of a plan at ``tau`` (held past its end) and
-    the state and controls they imply."""
-    flat = bz.evaluate_held(control_points, jnp.reshape(tau, (1,)), t_f, order)[:, 0]
-    state, controls = vehicle.flat_to_state_and_controls(flat)
-    return flat, state, controls
-
-
-@jit
-def _flat_state(flat, vehicle):
-    """The state and controls of flat outputs ``flat (order + 1, m)``."""
-    return vehicle.flat_to_state_and_controls(flat)
-
-
-def setpoint_from_flat(t: float, flat, vehicle) -> Setpoint:
-    """The :class:`Setpoint` at time ``t`` [s] of flat outputs and derivatives ``flat``
-    ``(order + 1, m)`` (a hold or a landing: no plan, ``plan_time = t``), its state and
-    controls from ``vehicle``'s flatness map (one compiled call)."""
-    flat = np.asarray(flat, default_float())
-    state, controls = jax.tree_util.tree_map(np.asarray, _flat_state(flat, vehicle))
-    return Setpoint(float(t), flat, state, controls, float(t))
-
-
-def sample_plan(plan: Trajectory, plan_time: float, t: float, vehicle) -> Setpoint:
-    """The :class:`Setpoint` of ``plan`` (started at ``plan_time`` [s]) at time ``t``
-    [s]: its flat outputs and derivatives (held at its ends), the state and controls
-    ``vehicle`` flies them with (one compiled program per plan size)."""
-    dtype = np.asarray(plan.control_points).dtype
-    tau = np.asarray(max(float(t) - float(plan_time), 0.0), dtype)
-    out = _sample(plan.control_points, tau, plan.t_f, vehicle, order=vehicle.flat_order)
-    flat, state, controls = jax.tree_util.tree_map(np.asarray, out)
-    return Setpoint(float(t), flat, state, controls, float(plan_time))
-
-
 class Servo:
     """Visual servoing of a vehicle to the view of a goal image, one camera frame at a
     time (module docstring).
@@ -181,7 +130,9 @@ class Servo:
       vehicle: the :class:`~ovs_jax.vehicles.FlatVehicle` (default: the quadrotor).
       weights: its cost weights (default: OVS's; H = 0: PBVS).
       options: the loop's :class:`~ovs_jax.MPCOptions` (default: the rendered loop's,
-        re-plans to convergence: :meth:`~ovs_jax.MPCOptions.for_fidelity`).
+        re-plans to convergence: :meth:`~ovs_jax.MPCOptions.for_fidelity`); its hard
+        ``constraints`` hold in every plan (``(MinAltitude(0.5),)``: z(t) >= 0.5 m in
+        the state's frame), a re-plan from a start that violates one says so.
       detector, max_features: the OpenCV front end (as the rendered fidelity's).
       deadline: a re-plan that ends more than this after its tick started is not
         flown [s] (default the re-plan period; ``math.inf``: never late).
@@ -240,6 +191,10 @@ class Servo:
         options = options_for_fidelity("rendered") if options is None else options
         if not isinstance(options, MPCOptions):
             raise TypeError(f"options must be an ovs_jax.MPCOptions, got {type(options).__name__}")
+        try:
+            check_constraints(options.constraints, vehicle)
+        except (TypeError, ValueError) as exc:
+            raise type(exc)(f"options.constraints: {exc}") from None
         check_positive(t_f, "t_f")
         if detector not in DETECTORS:
             raise ValueError(f"detector must be one of {DETECTORS}, got {detector!r}")
@@ -375,7 +330,7 @@ class Servo:
         elif jump is not None:
             reason = f"implausible goal pose: its goal {jump:.2f} m from the last one flown"
         elif not ok or (self.converged_only and status != SolverStatus.CONVERGED):
-            reason = f"re-plan not ok ({status.name})"
+            reason = f"re-plan not ok ({status.name}{self._start_violation(origin)})"
         elif late:
             reason = f"late: {planned - start - self.deadline:.3f} s past the deadline"
         replanned = reason is None
@@ -445,6 +400,19 @@ class Servo:
         self._jumps += 1
         return jump if self._jumps < GOAL_JUMP_PATIENCE else None
 
+    def _start_violation(self, origin: State) -> str:
+        """``": the start violates NAME by X"`` for the first hard constraint with a
+        host-side ``position_violation`` (``MinAltitude``, ``Cylinder``, ``Box``) that
+        the re-plan's start ``origin`` violates by more than 1e-6 (no plan from there
+        can meet it: the start is fixed), else ``""``."""
+        position = np.asarray(origin.position, float)
+        for c in self.options.constraints:
+            check = getattr(c, "position_violation", None)
+            excess = None if check is None else check(position)
+            if excess is not None and excess > 1e-6:
+                return f": the start violates {constraint_name(c)} by {excess:.3g}"
+        return ""
+
     def _lead(self) -> float:
         """How long after its frame a re-plan starts [s] (``latency``)."""
         if self.latency != "measured":
@@ -509,8 +477,7 @@ class Servo:
         (plan, _), _, _ = _decide(
             carry, state, frame, 0, 0.0, self._t_f, fixed, self.camera, self._weights, self.options
         )
-        _sample(plan.control_points, np.asarray(0.0, self._dtype), plan.t_f, self.vehicle,
-                order=self.vehicle.flat_order)  # fmt: skip
+        sample_plan(plan, 0.0, 0.0, self.vehicle)
         # The host side of a tick and of the failsafe's hold: their small programs too.
         setpoint_from_flat(0.0, np.zeros((self.vehicle.flat_order + 1, self.vehicle.flat_dim)),
                            self.vehicle)  # fmt: skip

@@ -288,3 +288,46 @@ def test_converged_only_and_an_attitude_far_from_the_reference(servo, world, loo
             np.testing.assert_allclose(np.asarray(out.plan.position)[0], expect, atol=1e-6)
     finally:
         servo.converged_only, servo.replan_from, servo.reset_angle = False, "state", math.pi / 4
+
+
+FLOOR = 1.0  # [m]: the plans from the default start (z = 2 m) dip below it unconstrained
+
+
+@pytest.fixture(scope="module")
+def floored(world):
+    """A servo whose every plan keeps z(t) >= FLOOR (a hard MinAltitude)."""
+    scenario, _, goal_view = world
+    options = ov.MPCOptions.for_fidelity("rendered", constraints=(ov.planning.MinAltitude(FLOOR),))
+    return ov.Servo(goal_view.bgr, scenario.camera, t_f=4.0, deadline=math.inf, options=options)
+
+
+def _lowest(plan) -> float:
+    """The lowest z of ``plan`` over 4,001 times of [0, t_f]."""
+    tau = np.linspace(0.0, float(plan.t_f), 4001)
+    flat = ov.planning.bezier.evaluate_held(plan.control_points, tau, plan.t_f, 0)
+    return float(np.min(np.asarray(flat)[0, :, 2]))
+
+
+def test_a_clearance_keeps_every_plan_and_setpoint_above_the_floor(servo, floored, world,
+                                                                   loop_frames):  # fmt: skip
+    """With ``options.constraints = (MinAltitude(h),)`` every plan the servo flies is
+    CONVERGED with z(t) >= h at every sampled t (where the unconstrained servo's plans
+    of the same frames dip below h), and so are its setpoints; a re-plan from a state
+    below the floor is not flown and says by how much the start violates it."""
+    _, renderer, _ = world
+    servo.reset()
+    floored.reset()
+    for event in loop_frames[:2]:
+        view = renderer(np.asarray(event.state.position), np.asarray(event.state.rotation))
+        free = servo.tick(view.bgr, view.depth, event.state, event.time)
+        tick = floored.tick(view.bgr, view.depth, event.state, event.time)
+        assert free.replanned and _lowest(free.plan) < FLOOR - 0.3
+        assert tick.replanned and tick.status == ov.planning.SolverStatus.CONVERGED
+        assert _lowest(tick.plan) >= FLOOR - 1e-9
+        for t in np.linspace(event.time, event.time + 4.0, 9):
+            assert floored.setpoint(float(t)).state.position[2] >= FLOOR - 1e-9
+    low = ov.State.at_rest([0.0, 0.0, FLOOR - 0.5], 0.0)
+    view = renderer(np.asarray(low.position), np.asarray(low.rotation))
+    out = floored.tick(view.bgr, view.depth, low, 1.0)
+    assert not out.replanned
+    assert out.reason.endswith(": the start violates MinAltitude by 0.5)"), out.reason
