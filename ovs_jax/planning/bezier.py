@@ -41,6 +41,7 @@ __all__ = [
     "derivative_fit_operator",
     "evaluate",
     "evaluate_held",
+    "evaluate_held_np",
     "evaluate_coasting",
     "fit_derivatives",
     "fit_weights",
@@ -254,6 +255,21 @@ def evaluate_held(control_pts, times, t_f, max_order: int = 0):
         jnp.arange(max_order + 1) > 0
     )[:, None, None]
     return jnp.where(past, 0.0, out)
+
+
+def evaluate_held_np(control_pts: np.ndarray, t: float, t_f: float, max_order: int = 0):
+    """NumPy twin of :func:`evaluate_held` at one time ``t`` [s] (no JAX call: for a
+    host thread that must not wait on the device): ``(n_k, m)`` NumPy control points
+    -> ``(max_order + 1, m)``, entry d = ``t_f^{-d} Φ_d(clip(t/t_f, 0, 1)) K``, zero
+    for d ≥ 1 past ``t_f (1 + 1e-9)``."""
+    k = np.asarray(control_pts, np.float64)
+    s = np.clip(np.asarray([t], np.float64) / t_f, 0.0, 1.0)
+    past = t > t_f * (1.0 + 1e-9)
+    return np.stack([
+        np.zeros(k.shape[-1]) if past and d > 0
+        else (basis_matrix_np(s, k.shape[-2], d) @ k)[0] / t_f**d
+        for d in range(max_order + 1)
+    ])  # fmt: skip
 
 
 def evaluate_coasting(control_pts, times, t_f, max_order: int = 0):

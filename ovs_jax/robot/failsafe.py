@@ -139,6 +139,27 @@ class Failsafe:
         """``(mode, setpoint)`` at time ``t`` [s], the mode updated first (module
         docstring; the setpoint is None only in ``"autopilot"``). Before any state:
         ``RuntimeError``."""
+        mode = self._update(t)
+        if mode == "servo" and self.servo.plan is not None:
+            return "servo", self.servo.setpoint(t)
+        if mode == "autopilot":
+            return "autopilot", None
+        return mode, setpoint_from_flat(t, self._still(t), self.servo.vehicle)
+
+    def target(self, t: float) -> tuple[str, np.ndarray | None]:
+        """``(mode, flat)``: :meth:`setpoint`'s mode and its flat outputs and their
+        derivatives ``(order + 1, m)`` alone, in NumPy (no JAX call: what a thread
+        streaming setpoints sends, never waiting on the device's work); None only in
+        ``"autopilot"``."""
+        mode = self._update(t)
+        if mode == "servo" and (flat := self.servo.flat_setpoint(t)) is not None:
+            return "servo", flat
+        if mode == "autopilot":
+            return "autopilot", None
+        return mode, self._still(t)
+
+    def _update(self, t: float) -> str:
+        """The mode at time ``t`` [s], escalated as the state and goal clocks say."""
         if self._state is None:
             raise RuntimeError("no state estimate yet: nothing to hold or servo from")
         t = float(t)
@@ -151,11 +172,7 @@ class Failsafe:
                 self._change(t, last, f"no goal pose for {t - self._goal_t:.2f} s")
             elif stale >= self.hold_after and self.mode == "servo":
                 self._change(t, "hold", f"no state estimate for {stale:.2f} s")
-        if self.mode == "servo" and self.servo.plan is not None:
-            return "servo", self.servo.setpoint(t)
-        if self.mode == "autopilot":
-            return "autopilot", None
-        return self.mode, self._still(t)
+        return self.mode
 
     def _change(self, t: float, mode: str, reason: str) -> None:
         event = FailsafeEvent(float(t), self.mode, mode, reason)
@@ -165,9 +182,10 @@ class Failsafe:
         self.events.append(event)
         LOG.warning("failsafe at %.3f s: %s -> %s (%s)", t, event.previous, mode, reason)
 
-    def _still(self, t: float) -> Setpoint:
-        """Hover at the anchor (the last state seen when the hold began; before the
-        first plan, the latest state), at its heading; landing, descending from it."""
+    def _still(self, t: float) -> np.ndarray:
+        """The flat outputs ``(order + 1, m)`` (NumPy) of a hover at the anchor (the
+        last state seen when the hold began; before the first plan, the latest state),
+        at its heading; landing, descending from it."""
         anchor = self._anchor if self.mode != "servo" and self._anchor is not None else self._state
         r = np.asarray(anchor.rotation)
         yaw = math.atan2(r[1, 0], r[0, 0])
@@ -180,4 +198,4 @@ class Failsafe:
             p[2] = z
         flat = np.zeros((self.servo.vehicle.flat_order + 1, 4))
         flat[0, :3], flat[0, 3], flat[1, :3] = p, yaw, v
-        return setpoint_from_flat(t, flat, self.servo.vehicle)
+        return flat

@@ -1,5 +1,7 @@
-"""Frame conventions between this project and autopilots (pure JAX, batched over
-leading dimensions), in one place.
+"""Frame conventions between this project and autopilots (pure functions, batched
+over leading dimensions), in one place. NumPy arrays in, NumPy arrays out (no JAX
+call: a host thread that streams setpoints never waits on the device's work); JAX
+arrays or tracers in, JAX arrays out (jittable).
 
 This project plans in an ENU-like world W (x east, y north, z up; gravity −z) with an
 FLU body B (x forward, y left, z up) and ``R = R_WB`` (docs/design.md §1). PX4,
@@ -50,11 +52,16 @@ def _vectors(v, name):
     return as_float_array(v, name, (3,), batch=True)
 
 
+def _xp(a):
+    """The array module of a checked array: NumPy for a NumPy array, else JAX."""
+    return np if isinstance(a, np.ndarray) else jnp
+
+
 def enu_to_ned(v):
     """A world vector (position, velocity, acceleration) ENU → NED:
     ``(y, x, −z)``. ``(..., 3) -> (..., 3)``."""
     v = _vectors(v, "v")
-    return jnp.stack([v[..., 1], v[..., 0], -v[..., 2]], -1)
+    return _xp(v).stack([v[..., 1], v[..., 0], -v[..., 2]], -1)
 
 
 def ned_to_enu(v):
@@ -67,7 +74,7 @@ def flu_to_frd(v):
     """A body vector (angular velocity, body force) FLU → FRD: ``(x, −y, −z)``.
     ``(..., 3) -> (..., 3)``."""
     v = _vectors(v, "v")
-    return jnp.stack([v[..., 0], -v[..., 1], -v[..., 2]], -1)
+    return _xp(v).stack([v[..., 0], -v[..., 1], -v[..., 2]], -1)
 
 
 def frd_to_flu(v):
@@ -80,7 +87,8 @@ def attitude_to_ned_frd(rotation):
     """``R_ENU←FLU`` (this project's ``R_WB``) → ``R_NED←FRD = T_NE R T_FB``.
     ``(..., 3, 3) -> (..., 3, 3)``."""
     r = as_float_array(rotation, "rotation", (3, 3), batch=True)
-    return jnp.asarray(ENU_TO_NED, r.dtype) @ r @ jnp.asarray(FLU_TO_FRD, r.dtype)
+    xp = _xp(r)
+    return xp.asarray(ENU_TO_NED, r.dtype) @ r @ xp.asarray(FLU_TO_FRD, r.dtype)
 
 
 def attitude_from_ned_frd(rotation):
@@ -92,7 +100,10 @@ def attitude_from_ned_frd(rotation):
 def yaw_to_ned(yaw):
     """A heading from east, counter-clockwise (this project's γ) → from north,
     clockwise (NED's yaw): ``π/2 − ψ``, wrapped to [−π, π). ``(...) -> (...)``."""
-    return wrap_angle(jnp.pi / 2 - as_float_array(yaw, "yaw", (), batch=True))
+    yaw = as_float_array(yaw, "yaw", (), batch=True)
+    if isinstance(yaw, np.ndarray):  # wrap_angle's (a + π) mod 2π − π on the host
+        return (np.pi / 2 - yaw + np.pi) % (2 * np.pi) - np.pi
+    return wrap_angle(jnp.pi / 2 - yaw)
 
 
 def yaw_from_ned(yaw):
@@ -106,32 +117,33 @@ def quaternion_from_rotation(rotation):
     the largest of ``1 + tr R``, ``1 + 2R_ii − tr R`` picks the stable branch),
     ``w ≥ 0``. ``(..., 3, 3) -> (..., 4)``."""
     r = as_float_array(rotation, "rotation", (3, 3), batch=True)
+    xp = _xp(r)
     tr = r[..., 0, 0] + r[..., 1, 1] + r[..., 2, 2]
-    cands = jnp.stack(
+    cands = xp.stack(
         [
-            jnp.stack(
+            xp.stack(
                 [1 + tr, r[..., 2, 1] - r[..., 1, 2], r[..., 0, 2] - r[..., 2, 0],
                  r[..., 1, 0] - r[..., 0, 1]], -1),
-            jnp.stack(
+            xp.stack(
                 [r[..., 2, 1] - r[..., 1, 2], 1 + 2 * r[..., 0, 0] - tr,
                  r[..., 0, 1] + r[..., 1, 0], r[..., 0, 2] + r[..., 2, 0]], -1),
-            jnp.stack(
+            xp.stack(
                 [r[..., 0, 2] - r[..., 2, 0], r[..., 0, 1] + r[..., 1, 0],
                  1 + 2 * r[..., 1, 1] - tr, r[..., 1, 2] + r[..., 2, 1]], -1),
-            jnp.stack(
+            xp.stack(
                 [r[..., 1, 0] - r[..., 0, 1], r[..., 0, 2] + r[..., 2, 0],
                  r[..., 1, 2] + r[..., 2, 1], 1 + 2 * r[..., 2, 2] - tr], -1),
         ],
         -2,
     )  # fmt: skip
-    diag = jnp.stack(
+    diag = xp.stack(
         [1 + tr, 1 + 2 * r[..., 0, 0] - tr, 1 + 2 * r[..., 1, 1] - tr, 1 + 2 * r[..., 2, 2] - tr],
         -1,
     )
-    best = jnp.argmax(diag, -1)
-    q = jnp.take_along_axis(cands, best[..., None, None], -2)[..., 0, :]
-    q = q / jnp.linalg.norm(q, axis=-1, keepdims=True)
-    return jnp.where(q[..., :1] < 0, -q, q)
+    best = xp.argmax(diag, -1)
+    q = xp.take_along_axis(cands, best[..., None, None], -2)[..., 0, :]
+    q = q / xp.linalg.norm(q, axis=-1, keepdims=True)
+    return xp.where(q[..., :1] < 0, -q, q)
 
 
 def rotation_from_quaternion(quaternion):
@@ -145,13 +157,14 @@ def rotation_from_quaternion(quaternion):
     q = as_float_array(quaternion, "quaternion", (4,), batch=True)
     if isinstance(q, np.ndarray) and np.any(np.linalg.norm(q, axis=-1) < 1e-12):
         raise ValueError("quaternion: a zero quaternion is no rotation")
-    q = q / jnp.linalg.norm(q, axis=-1, keepdims=True)
+    xp = _xp(q)
+    q = q / xp.linalg.norm(q, axis=-1, keepdims=True)
     w, x, y, z = (q[..., i] for i in range(4))
-    return jnp.stack(
+    return xp.stack(
         [
-            jnp.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], -1),
-            jnp.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], -1),
-            jnp.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1),
+            xp.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], -1),
+            xp.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], -1),
+            xp.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1),
         ],
         -2,
     )

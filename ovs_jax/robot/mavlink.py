@@ -50,9 +50,9 @@ yaw used, yaw rate ignored."""
 
 
 def state_from_ned(position, velocity, quaternion, rates) -> State:
-    """The :class:`~ovs_jax.State` (ENU-like world, FLU body) of a vehicle's NED
-    position and velocity, its NED/FRD attitude quaternion ``(w, x, y, z)`` and FRD
-    body rates."""
+    """The :class:`~ovs_jax.State` (ENU-like world, FLU body; NumPy arrays, no JAX
+    call) of a vehicle's NED position and velocity, its NED/FRD attitude quaternion
+    ``(w, x, y, z)`` and FRD body rates."""
     r_ned = np.asarray(rotation_from_quaternion(np.asarray(quaternion, float)))
     return State(
         np.asarray(ned_to_enu(np.asarray(position, float))),
@@ -62,10 +62,10 @@ def state_from_ned(position, velocity, quaternion, rates) -> State:
     )
 
 
-def setpoint_to_ned(setpoint: Setpoint) -> tuple:
-    """``(position, velocity, acceleration, yaw)`` in NED of a setpoint (the flat
-    outputs' position, velocity and acceleration, and its yaw)."""
-    flat = np.asarray(setpoint.flat)
+def setpoint_to_ned(flat) -> tuple:
+    """``(position, velocity, acceleration, yaw)`` in NED of a setpoint's flat outputs
+    and derivatives ``flat (order + 1, m)`` (x, y, z, yaw; NumPy, no JAX call)."""
+    flat = np.asarray(flat, float)
     to = lambda v: np.asarray(enu_to_ned(np.asarray(v, float)))  # noqa: E731
     return to(flat[0, :3]), to(flat[1, :3]), to(flat[2, :3]), float(yaw_to_ned(flat[0, 3]))
 
@@ -148,9 +148,12 @@ class Offboard:
             return None
         return state_from_ned(self._position[0], self._position[1], *self._attitude)
 
-    def send_setpoint(self, setpoint: Setpoint) -> None:
-        """Stream one ``SET_POSITION_TARGET_LOCAL_NED`` of ``setpoint`` (thread-safe)."""
-        p, v, a, yaw = setpoint_to_ned(setpoint)
+    def send_setpoint(self, setpoint: Setpoint | np.ndarray) -> None:
+        """Stream one ``SET_POSITION_TARGET_LOCAL_NED`` of ``setpoint`` (a
+        :class:`~ovs_jax.robot.Setpoint` or its flat outputs ``(order + 1, m)``;
+        thread-safe, no JAX call)."""
+        flat = setpoint.flat if isinstance(setpoint, Setpoint) else setpoint
+        p, v, a, yaw = setpoint_to_ned(flat)
         with self._lock:
             self.conn.mav.set_position_target_local_ned_send(
                 int(time.monotonic() * 1e3) & 0xFFFFFFFF, *self.target,
@@ -252,7 +255,7 @@ def fly_offboard(
                 if new is not None:
                     latest[0] = (new, link.state_time - t0)
                     guard.state(*latest[0])
-                _, sp = guard.setpoint(time.monotonic() - t0)
+                _, sp = guard.target(time.monotonic() - t0)  # NumPy: never waits on JAX
             if sp is None:  # handed over to the autopilot's own failsafe: stop streaming
                 link.heartbeat()
                 stop.wait(1.0 / setpoint_rate)

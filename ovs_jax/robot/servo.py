@@ -47,6 +47,7 @@ from ..geometry.rotations import yaw_rotation
 from ..perception.features import DETECTORS, ImageFeatures, describe_image
 from ..perception.goal_pose import GoalPose, gravity_camera_rotation
 from ..perception.pnp import padded_sizes, solve_pnp_4dof
+from ..planning import bezier as bz
 from ..planning.constraints import check_constraints, constraint_name
 from ..planning.optimize import check_planner_constants
 from ..planning.problem import Features
@@ -341,7 +342,8 @@ class Servo:
         if replanned or (first and pose.ok and bool(plan_ok(previous))):
             flown = plan if replanned else previous  # else the cold plan flies
             before = self._flown(t_start)  # flies on until the new one starts
-            self._flying = ((flown, t_start),) if before is None else (before, (flown, t_start))
+            entry = (flown, t_start, _host_plan(flown))
+            self._flying = (entry,) if before is None else (before, entry)
             self._goal, self._jumps = np.asarray(frame.goal.position), 0
         if first and not self._flying and self.latency == "measured":
             self._t0 = None  # no plan yet: the vehicle holds, its clock starts later
@@ -351,7 +353,7 @@ class Servo:
         self._durations.append(time.perf_counter() - start)
         timing = {"sense_s": sensed - start, "plan_s": planned - sensed,
                   "total_s": time.perf_counter() - start}  # fmt: skip
-        plan, plan_time = (None, None) if newest is None else newest
+        plan, plan_time = (None, None) if newest is None else newest[:2]
         setpoint = None if newest is None else self.setpoint(t)
         return ServoTick(setpoint, plan, plan_time, replanned, reason, status, pose, timing)
 
@@ -378,11 +380,23 @@ class Servo:
         flying = self._flown(t)
         if flying is None:
             raise RuntimeError("no plan yet: the servo has not had a tick with a goal pose")
-        return sample_plan(*flying, t, self.vehicle)
+        return sample_plan(*flying[:2], t, self.vehicle)
+
+    def flat_setpoint(self, t: float) -> np.ndarray | None:
+        """The flat outputs and their derivatives ``(order + 1, m)`` of
+        :meth:`setpoint` at time ``t`` [s] without its state and controls, in NumPy
+        alone (a host copy of the plan, no JAX call: a streaming thread never waits
+        on the device's work, a re-plan or a render); None before the first plan."""
+        flying = self._flown(t)
+        if flying is None:
+            return None
+        points, t_f = flying[2]
+        tau = max(float(t) - float(flying[1]), 0.0)
+        return bz.evaluate_held_np(points, tau, t_f, self.vehicle.flat_order)
 
     def _flown(self, t: float):
-        """``(plan, start)`` flown at ``t``: the newest unless it starts after ``t`` and
-        one was flying before it; None before the first plan."""
+        """``(plan, start, its host copy)`` flown at ``t``: the newest unless it starts
+        after ``t`` and one was flying before it; None before the first plan."""
         flying = self._flying  # read once: another thread may replace it
         if not flying:
             return None
@@ -430,9 +444,9 @@ class Servo:
         angle ``arccos((tr(R_refᵀ R) - 1) / 2)`` between their attitudes is more than
         ``reset_angle``."""
         if self.replan_from == "reference" and flying is not None:
-            now = _host(sample_plan(*flying, t, self.vehicle).state, self._dtype)
+            now = _host(sample_plan(*flying[:2], t, self.vehicle).state, self._dtype)
             ref = now if t_start == t else _host(  # the plan flown at t_start
-                sample_plan(*self._flown(t_start), t_start, self.vehicle).state, self._dtype
+                sample_plan(*self._flown(t_start)[:2], t_start, self.vehicle).state, self._dtype
             )  # fmt: skip
             off = np.linalg.norm(np.asarray(now.position) - np.asarray(state.position))
             cos = (np.trace(np.asarray(ref.rotation).T @ np.asarray(state.rotation)) - 1) / 2
@@ -483,6 +497,11 @@ class Servo:
                            self.vehicle)  # fmt: skip
         gravity_camera_rotation(0.0, 0.0, self.camera)
         yaw_roll_pitch(np.eye(3))
+
+
+def _host_plan(plan: Trajectory) -> tuple:
+    """``(control points as a NumPy array, t_f as a float)`` of ``plan``."""
+    return np.asarray(plan.control_points, np.float64), float(plan.t_f)
 
 
 def _host(tree, dtype):

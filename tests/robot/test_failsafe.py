@@ -2,6 +2,7 @@
 state estimate, land after 2 s or after the goal has been lost, never without a
 setpoint, every change of mode an event."""
 
+import jax
 import numpy as np
 import pytest
 
@@ -48,6 +49,18 @@ def test_hold_then_land_without_state_estimates(guard):
     assert [e.mode for e in guard.events] == ["hold", "servo", "land"]
     guard.reset()
     assert guard.mode == "servo" and guard.events == []
+
+
+def test_the_streamed_target_is_the_setpoints_flat_outputs_without_jax(guard):
+    """``target(t)`` (what the MAVLink thread streams) has the mode and flat outputs
+    of ``setpoint(t)`` in hold and land, computed with no JAX call."""
+    guard.state(_at(1.0, 2.0, 3.0), 0.0)
+    for t in (0.4, 0.6, 2.5, 3.5):
+        with jax.transfer_guard("disallow"):
+            mode, flat = guard.target(t)
+        assert isinstance(flat, np.ndarray)
+        assert (mode, flat.tolist()) == (guard.mode, guard.setpoint(t)[1].flat.tolist())
+    assert mode == "land" and flat[0, 2] == pytest.approx(3.0 - 0.5 * (3.5 - 0.6))  # from the hold
 
 
 def test_a_lost_goal_lands(guard):

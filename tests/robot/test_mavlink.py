@@ -8,6 +8,8 @@ import socket
 import time
 import types
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -40,10 +42,33 @@ def test_states_and_setpoints_convert_between_enu_flu_and_ned_frd():
         np.testing.assert_allclose(getattr(back, field), getattr(state, field), atol=1e-12)
     flat = np.zeros((5, 4))
     flat[0] = [1.0, 2.0, 3.0, 0.4]
-    sp = ov.robot.Setpoint(0.0, flat, state, np.zeros(4), 0.0)
-    p, v, a, yaw = setpoint_to_ned(sp)
+    p, v, a, yaw = setpoint_to_ned(flat)
     np.testing.assert_allclose(p, [2.0, 1.0, -3.0])
     assert yaw == pytest.approx(math.pi / 2 - 0.4)
+
+
+def test_the_streaming_conversions_make_no_jax_call():
+    """NumPy in, NumPy out: the conversions a streaming thread makes never dispatch to
+    JAX (no transfer under ``jax.transfer_guard("disallow")``) and agree with the JAX
+    path (JAX arrays in) to 1e-15."""
+    rng = np.random.default_rng(3)
+    q = rng.normal(size=4)
+    v, flat = rng.normal(size=3), rng.normal(size=(5, 4))
+    with jax.transfer_guard("disallow"):
+        host = state_from_ned(v, 2 * v, q, 3 * v)
+        ned = setpoint_to_ned(flat)
+        r = frames.rotation_from_quaternion(q)
+        back = frames.quaternion_from_rotation(r)
+    fields = jax.tree_util.tree_leaves(host)
+    assert all(isinstance(a, np.ndarray) for a in (*fields, *ned[:3], r, back))
+    dev = [jnp.asarray(a) for a in (v, q, flat)]
+    np.testing.assert_allclose(r, frames.rotation_from_quaternion(dev[1]), atol=1e-15)
+    np.testing.assert_allclose(back, frames.quaternion_from_rotation(jnp.asarray(r)), atol=1e-15)
+    np.testing.assert_allclose(host.rotation, frames.attitude_from_ned_frd(jnp.asarray(r)),
+                               atol=1e-15)  # fmt: skip
+    np.testing.assert_allclose(host.position, frames.ned_to_enu(dev[0]), atol=1e-15)
+    np.testing.assert_allclose(host.angular_velocity, frames.frd_to_flu(3 * dev[0]), atol=1e-15)
+    np.testing.assert_allclose(ned[3], frames.yaw_to_ned(dev[2][0, 3]), atol=1e-15)
 
 
 def test_a_peer_that_never_answers_is_a_timeout():

@@ -5,6 +5,7 @@ pose, gives setpoints at any time and refuses bad input in one line."""
 
 import math
 
+import jax
 import numpy as np
 import pytest
 
@@ -94,6 +95,10 @@ def test_setpoints_at_any_time_and_a_late_replan_keeps_the_plan(servo, world, lo
     end = servo.setpoint(100.0)
     np.testing.assert_allclose(end.state.velocity, 0.0, atol=1e-9)
     np.testing.assert_allclose(end.flat[0], servo.setpoint(50.0).flat[0])
+    for t in (-1.0, 0.0, 1.3, 3.9, 100.0):  # the stream's NumPy twin of the setpoint
+        with jax.transfer_guard("disallow"):
+            flat = servo.flat_setpoint(t)
+        np.testing.assert_allclose(flat, servo.setpoint(t).flat, rtol=1e-10, atol=1e-10)
     servo.deadline = 0.0  # every re-plan is late
     later = loop_frames[1]
     view = renderer(np.asarray(later.state.position), np.asarray(later.state.rotation))
