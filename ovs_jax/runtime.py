@@ -14,11 +14,17 @@ its CPU threads (jax-ml/jax#1539).
 handler only between bytecodes of the main thread, so during an XLA compilation (C++,
 minutes) a KeyboardInterrupt waits, and one raised inside JAX's tracing machinery has
 crashed the interpreter (SIGSEGV).
+
+:func:`frozen_gc` keeps Python's full garbage collections short during a flight: a
+process that has compiled its programs holds millions of objects, and a collection of
+the oldest generation walks them all (208 ms, measured here in a loopback flight,
+holding the interpreter while no setpoint went out).
 """
 
 from __future__ import annotations
 
 import contextlib
+import gc
 import os
 import signal
 import sys
@@ -29,12 +35,37 @@ __all__ = [
     "DEFAULT_CACHE_DIR",
     "available_cpus",
     "enable_compilation_cache",
+    "frozen_gc",
     "interrupt_exits",
     "limit_cpu_cores",
     "pin_to_cpus",
     "pin_for_benchmark",
     "prepare_worker",
 ]
+
+
+_FROZEN = [0]  # the frozen_gc blocks open
+_FROZEN_LOCK = threading.Lock()
+
+
+@contextlib.contextmanager
+def frozen_gc():
+    """A block whose garbage collections skip every object alive when it began: one
+    collection, then ``gc.freeze()`` (the objects move to the permanent generation,
+    which collections ignore), ``gc.unfreeze()`` when the last open block ends (blocks
+    nest, in any thread). Objects the block makes are collected as usual."""
+    with _FROZEN_LOCK:
+        if _FROZEN[0] == 0:
+            gc.collect()
+            gc.freeze()
+        _FROZEN[0] += 1
+    try:
+        yield
+    finally:
+        with _FROZEN_LOCK:
+            _FROZEN[0] -= 1
+            if _FROZEN[0] == 0:
+                gc.unfreeze()
 
 
 def _jax_backends_started() -> bool:

@@ -40,3 +40,20 @@ def test_limit_cpu_cores_warns_after_jax_started():
         [sys.executable, "-c", code], capture_output=True, text=True, timeout=120, check=False
     )
     assert out.returncode == 0, out.stderr
+
+
+def test_frozen_gc_freezes_the_objects_alive_for_its_blocks():
+    """``frozen_gc``: the objects alive when the first block opens are frozen (a full
+    collection skips them) until the last open block ends; blocks nest."""
+    import gc
+
+    from ovs_jax.runtime import frozen_gc
+
+    assert gc.get_freeze_count() == 0
+    with frozen_gc():
+        outer = gc.get_freeze_count()
+        assert outer > 0
+        with frozen_gc():
+            assert gc.get_freeze_count() == outer  # nested: nothing moved again
+        assert gc.get_freeze_count() == outer  # the outer block still holds them
+    assert gc.get_freeze_count() == 0

@@ -23,6 +23,7 @@ from typing import NamedTuple
 import numpy as np
 from pymavlink import mavutil
 
+from ..runtime import frozen_gc
 from ..validation import check_positive
 from ..vehicles.state import State
 from .cameras import CameraEnded
@@ -227,7 +228,10 @@ def fly_offboard(
     ``failsafe`` (a camera that raises :class:`~ovs_jax.robot.cameras.CameraEnded`,
     a recording run out, ends the flight early); a thread streams the failsafe's
     setpoint every ``1 / setpoint_rate`` s throughout, whatever the ticks take
-    (setpoints never stop while connected). Times are seconds since the first state.
+    (setpoints never stop while connected), in NumPy alone (:meth:`Failsafe.target`).
+    Python's garbage collections skip the objects alive before the flight
+    (:func:`~ovs_jax.runtime.frozen_gc`: a full one walked them for 208 ms while no
+    setpoint went out). Times are seconds since the first state.
 
     Raises:
       TimeoutError: no heartbeat, no state or no acknowledgement within the link's
@@ -269,34 +273,35 @@ def fly_offboard(
 
     ticks, states = [], []
     streamer = threading.Thread(target=stream, daemon=True)
-    try:
-        link.streaming = True
-        streamer.start()
-        time.sleep(0.5)  # setpoints before the mode switch
-        link.arm()
-        link.start_offboard()
-        start = time.monotonic()
-        while time.monotonic() - start < duration:
-            frame_start = time.monotonic()
-            with lock:
-                state, ts = latest[0]
-            if states and ts <= states[-1][0]:  # no new state: the failsafe decides
+    with frozen_gc():  # no full collection walks the compiled programs' objects
+        try:
+            link.streaming = True
+            streamer.start()
+            time.sleep(0.5)  # setpoints before the mode switch
+            link.arm()
+            link.start_offboard()
+            start = time.monotonic()
+            while time.monotonic() - start < duration:
+                frame_start = time.monotonic()
+                with lock:
+                    state, ts = latest[0]
+                if states and ts <= states[-1][0]:  # no new state: the failsafe decides
+                    time.sleep(max(1.0 / frame_rate - (time.monotonic() - frame_start), 0.0))
+                    continue
+                states.append((ts, state))
+                try:
+                    image, depth = camera(state)
+                except CameraEnded:  # a recording ran out: the flight ends
+                    break
+                t = time.monotonic() - t0
+                tick = servo.tick(image, depth, state, t)  # outside the lock: setpoints go on
+                with lock:
+                    guard.goal_seen(tick, t)
+                ticks.append(tick)
                 time.sleep(max(1.0 / frame_rate - (time.monotonic() - frame_start), 0.0))
-                continue
-            states.append((ts, state))
-            try:
-                image, depth = camera(state)
-            except CameraEnded:  # a recording ran out: the flight ends
-                break
-            t = time.monotonic() - t0
-            tick = servo.tick(image, depth, state, t)  # outside the lock: setpoints go on
-            with lock:
-                guard.goal_seen(tick, t)
-            ticks.append(tick)
-            time.sleep(max(1.0 / frame_rate - (time.monotonic() - frame_start), 0.0))
-    finally:
-        stop.set()
-        if streamer.is_alive():
-            streamer.join(timeout=2.0)
-        link.streaming = False
+        finally:
+            stop.set()
+            if streamer.is_alive():
+                streamer.join(timeout=2.0)
+            link.streaming = False
     return FlightLog(ticks, list(guard.events), sent[0], states)

@@ -32,6 +32,7 @@ import jax.numpy as jnp
 import numpy as np
 from pymavlink import mavutil
 
+from ..runtime import frozen_gc
 from ..vehicles.defaults import default_vehicle
 from ..vehicles.quadrotor import TrackingGains
 from ..vehicles.state import State
@@ -175,7 +176,13 @@ class SitlQuadrotor:
     # -- the loop ------------------------------------------------------------------------
 
     def run(self, duration: float | None = None) -> None:
-        """Simulate in real time until :meth:`stop` (or for ``duration`` seconds)."""
+        """Simulate in real time until :meth:`stop` (or for ``duration`` seconds),
+        Python's garbage collections skipping the objects alive before it
+        (:func:`~ovs_jax.runtime.frozen_gc`: no long pause walks them)."""
+        with frozen_gc():
+            self._run(duration)
+
+    def _run(self, duration: float | None) -> None:
         dt = 1.0 / self.rate
         start = last_tel = time.monotonic()
         last_beat = start - 1.0  # the first heartbeat as soon as a peer is seen

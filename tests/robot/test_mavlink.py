@@ -3,6 +3,7 @@ SITL quadrotor on localhost (ovs_jax.robot.sitl): heartbeat, setpoints streamed 
 the mode switch, arm and offboard acknowledged, the servo's setpoints flown; stale
 telemetry is a failsafe hold; a peer that never answers is a timeout, not a hang."""
 
+import contextlib
 import math
 import socket
 import time
@@ -143,6 +144,7 @@ def test_a_starved_sitl_keeps_real_time(monkeypatch):
     monkeypatch.setattr(module, "_track_and_step", lambda *a: steps.append(1) or step(*a))
     late = types.SimpleNamespace(monotonic=time.monotonic, sleep=lambda s: time.sleep(s + 0.03))
     monkeypatch.setattr(module, "time", late)
+    monkeypatch.setattr(module, "frozen_gc", contextlib.nullcontext)  # time the loop alone
     start = time.monotonic()
     sitl.run(duration=0.6)
     elapsed = time.monotonic() - start
