@@ -4,6 +4,7 @@ the mode switch, arm and offboard acknowledged, the servo's setpoints flown; sta
 telemetry is a failsafe hold; a peer that never answers is a timeout, not a hang."""
 
 import contextlib
+import gc
 import math
 import socket
 import time
@@ -15,6 +16,7 @@ import numpy as np
 import pytest
 
 import ovs_jax as ov
+from ovs_jax import runtime
 from ovs_jax.geometry.rotations import yaw_rotation
 from ovs_jax.robot import frames
 from ovs_jax.robot.mavlink import Offboard, fly_offboard, setpoint_to_ned, state_from_ned
@@ -94,15 +96,18 @@ def world():
 
 def _fly(world, duration, pause_at=None):
     """A flight of the servo through a fresh SITL quadrotor; its telemetry pauses at
-    camera frame ``pause_at``."""
+    camera frame ``pause_at``. Checks that the SITL's loop and the flight both held
+    the garbage collector frozen at every frame (``runtime.frozen_gc``), and that it
+    is unfrozen after."""
     renderer, servo = world
     servo.reset()
     port = _free_port()
     sitl = SitlQuadrotor(f"udpin:127.0.0.1:{port}").start()
-    seen = []
+    seen, frozen = [], []
 
     def camera(state):  # the rendered world at the reported pose
         seen.append(state)
+        frozen.append(runtime._FROZEN[0])  # the frozen_gc blocks open: the SITL's, the flight's
         if len(seen) == pause_at:
             sitl.pause_telemetry()
         view = renderer(np.asarray(state.position), np.asarray(state.rotation))
@@ -114,6 +119,7 @@ def _fly(world, duration, pause_at=None):
     finally:
         sitl.stop()
         link.close()
+    assert set(frozen) == {2} and gc.get_freeze_count() == 0  # frozen in flight, not after
     return log, sitl
 
 
