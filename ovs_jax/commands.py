@@ -41,7 +41,7 @@ from .experiments.sweep import (
 )
 from .geometry.camera import Camera
 from .geometry.rotations import rotation_from_rpy
-from .planning.constraints import MinAltitude
+from .planning.constraints import MinAltitude, violated_at
 from .planning.optimize import optimize_trajectory
 from .planning.research import tune_weights
 from .planning.solver import SolverStatus
@@ -447,7 +447,7 @@ def fly(args: argparse.Namespace) -> int:
     if args.clearance is not None:
         constraints = (MinAltitude(args.clearance),)
         goal = np.asarray(Scenario.default().goal.position, float)
-        if args.camera == "rendered" and constraints[0].position_violation(goal) > 1e-6:
+        if args.camera == "rendered" and violated_at(constraints, goal) is not None:
             raise ValueError(  # its goal is the default scenario's: no plan reaches it
                 f"--clearance {args.clearance:g}: the rendered world's goal is at z = "
                 f"{goal[2]:g} m, below it"

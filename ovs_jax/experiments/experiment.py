@@ -14,11 +14,10 @@ import importlib.util
 import math
 
 import jax
-import numpy as np
 
 from ..perception.features import DETECTORS, check_max_features
 from ..planning.constraint_io import constraint_to_dict
-from ..planning.constraints import check_constraints
+from ..planning.constraints import check_constraints, violated_at
 from ..planning.field_of_view import FieldOfView
 from ..simulation.moving import MovingScenario
 from ..simulation.sensing import SensorErrors
@@ -364,16 +363,12 @@ def check_scenario_constraints(constraints, scenario: Scenario, final_times) -> 
         raise ValueError(f"constraints (--clearance, --control-bounds): {exc}") from None
     ends = (("start", scenario.start.position), ("goal", scenario.goal.position))
     for c in constraints:
-        violation = getattr(c, "position_violation", None)
-        if violation is None:
-            continue
         for end, position in ends:
-            excess = violation(np.asarray(position, float))
-            if excess > 1e-6:
+            if (violated := violated_at((c,), position)) is not None:
+                name, excess = violated
                 raise ValueError(
-                    f"constraints (--clearance, --control-bounds): {type(c).__name__} is "
-                    f"violated at the {end} by {excess:.4g}: no plan can meet it, the "
-                    f"{end} is fixed"
+                    f"constraints (--clearance, --control-bounds): {name} is violated at the "
+                    f"{end} by {excess:.4g}: no plan can meet it, the {end} is fixed"
                 )
 
 

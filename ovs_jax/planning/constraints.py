@@ -52,6 +52,7 @@ __all__ = [
     "hull_rows",
     "sample_rows",
     "vehicle_control_bounds",
+    "violated_at",
 ]
 
 
@@ -445,6 +446,17 @@ class ControlBounds(HashableConstraint):
 def constraint_name(constraint) -> str:
     """The constraint's ``name`` (its class name by default)."""
     return getattr(constraint, "name", type(constraint).__name__)
+
+
+def violated_at(constraints, position) -> tuple[str, float] | None:
+    """``(name, excess)`` of the first of ``constraints`` with a host-side
+    ``position_violation`` (``MinAltitude``, ``Cylinder``, ``Box``) that a ``(3,)``
+    position violates by more than 1e-6 (a fixed start or goal: no plan meets it)."""
+    for c in constraints:
+        check = getattr(c, "position_violation", None)
+        if check is not None and (excess := check(np.asarray(position, float))) > 1e-6:
+            return constraint_name(c), excess
+    return None
 
 
 def check_constraints(constraints, vehicle) -> tuple:

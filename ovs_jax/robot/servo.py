@@ -48,7 +48,7 @@ from ..perception.features import DETECTORS, ImageFeatures, describe_image
 from ..perception.goal_pose import GoalPose, gravity_camera_rotation
 from ..perception.pnp import padded_sizes, solve_pnp_4dof
 from ..planning import bezier as bz
-from ..planning.constraints import check_constraints, constraint_name
+from ..planning.constraints import check_constraints, violated_at
 from ..planning.optimize import check_planner_constants
 from ..planning.problem import Features
 from ..planning.solver import SolverStatus
@@ -419,13 +419,11 @@ class Servo:
         host-side ``position_violation`` (``MinAltitude``, ``Cylinder``, ``Box``) that
         the re-plan's start ``origin`` violates by more than 1e-6 (no plan from there
         can meet it: the start is fixed), else ``""``."""
-        position = np.asarray(origin.position, float)
-        for c in self.options.constraints:
-            check = getattr(c, "position_violation", None)
-            excess = None if check is None else check(position)
-            if excess is not None and excess > 1e-6:
-                return f": the start violates {constraint_name(c)} by {excess:.3g}"
-        return ""
+        violated = violated_at(self.options.constraints, origin.position)
+        if violated is None:
+            return ""
+        name, excess = violated
+        return f": the start violates {name} by {excess:.3g}"
 
     def _lead(self) -> float:
         """How long after its frame a re-plan starts [s] (``latency``)."""
