@@ -446,11 +446,11 @@ def fly(args: argparse.Namespace) -> int:
     options = None
     if args.clearance is not None:
         constraints = (MinAltitude(args.clearance),)
-        goal = np.asarray(Scenario.default().goal.position, float)
-        if args.camera == "rendered" and violated_at(constraints, goal) is not None:
+        goal = Scenario.default().goal.position if args.camera == "rendered" else None
+        if goal is not None and violated_at(constraints, goal) is not None:
             raise ValueError(  # its goal is the default scenario's: no plan reaches it
                 f"--clearance {args.clearance:g}: the rendered world's goal is at z = "
-                f"{goal[2]:g} m, below it"
+                f"{float(goal[2]):g} m, below it"
             )
         options = MPCOptions.for_fidelity("rendered", constraints=constraints)
     camera_model, goal_image, camera = _fly_camera(args)
