@@ -36,18 +36,15 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ..validation import is_concrete
 from . import bezier as bz
 from .constraints import (
     ConstraintOptions,
     ConstraintSample,
-    constraint_name,
     has_hull_rows,
     hull_rows,
     sample_rows,
 )
 from .dense_check import dense_violation, dense_worst
-from .discretization import goal_boundary
 from .moving_goal import rigid_motion
 from .solver import GaussNewton, SolverInfo, SolverStatus, structured_problem
 
@@ -510,39 +507,3 @@ def solve_augmented(disc, rows: ConstraintRows, config, mult0: Multipliers, prob
         initial_cost=disc.cost(disc.s_init),
     )
     return out.s, info, out.mult
-
-
-def check_boundary_constraints(problem, config) -> None:
-    """Refuse a constrained problem whose start or goal violates a constraint (by more
-    than the tolerance): no plan can meet it, the boundary conditions fix those
-    points. ``ValueError`` naming the constraint, the end and the violation. Runs on
-    concrete, unbatched problems only (a batch, or a problem being traced, is checked
-    by the solve's status instead)."""
-    leaves = jax.tree_util.tree_leaves(
-        (problem.start, problem.goal, problem.start_derivatives, problem.constraints)
-    )
-    if not all(is_concrete(leaf) for leaf in leaves) or problem.start.position.ndim != 1:
-        return
-    if problem.goal.position.ndim != 1 or jnp.ndim(problem.t_f) != 0:
-        return
-    vehicle = problem.vehicle
-    order = vehicle.flat_order
-    y0 = jnp.asarray(vehicle.start_boundary(problem.start, problem.start_derivatives))
-    goal = goal_boundary(problem, y0[0], vehicle.boundary_order)
-    tol = config.constraint_options.tolerance
-
-    def padded(y):
-        y = jnp.asarray(y)
-        return jnp.concatenate([y, jnp.zeros((order + 1 - y.shape[0], y.shape[1]), y.dtype)])
-
-    moving = problem.target_motion
-    at_goal = None if moving is None else rigid_motion(moving, problem.t_f)
-    for end, flat, pose in (("start", padded(y0), None), ("goal", padded(goal.flat), at_goal)):
-        sample = constraint_sample(problem, flat, pose)
-        for c in problem.constraints:
-            g = sample_rows((c,), sample, dense=True)
-            if g.size and float(jnp.max(g)) > tol:
-                raise ValueError(
-                    f"{constraint_name(c)} is violated at the {end} by {float(jnp.max(g)):.4g} "
-                    f"(rows g <= 0): no plan can meet it, the {end} is fixed"
-                )

@@ -25,10 +25,8 @@ from ..vehicles.defaults import default_vehicle
 from ..vehicles.protocol import FlatVehicle, check_vehicle_shapes, is_flat_vehicle
 from ..vehicles.state import HoverGoal, State
 from . import bezier as bz
-from .augmented import (
-    check_boundary_constraints,
-    shift_multipliers,
-)
+from .augmented import shift_multipliers
+from .boundary_check import check_boundary_constraints
 from .constraints import ConstraintOptions, check_constraints
 from .cost import mean_pixel_error
 from .discretization import discretize
