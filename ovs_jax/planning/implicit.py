@@ -17,7 +17,18 @@ import functools
 import jax
 import jax.numpy as jnp
 
-from .augmented import Multipliers, constraint_rows, initial_multipliers, solve_augmented
+from . import bezier as bz
+from .augmented import (
+    Multipliers,
+    _max_violation,
+    constraint_rows,
+    initial_multipliers,
+    per_constraint_max,
+    per_row,
+    row_values,
+    solve_augmented,
+)
+from .dense_check import dense_violation
 from .discretization import Discretization, discretize
 from .problem import PlannerConfig, PlanningProblem
 from .solver import SolverInfo, solve_structured
@@ -26,6 +37,7 @@ __all__ = [
     "DIFFERENTIATION_POLISH",
     "cost_gradient",
     "differentiable_solution",
+    "kkt_polish",
     "optimal_constrained_weights",
     "optimal_cost",
     "optimal_weights",
@@ -263,6 +275,83 @@ def _lagrangian(w, problem, config, mult, disc=None):
     return cost + jnp.dot(nu, active)
 
 
+def kkt_polish(s, info, mult, disc, rows, problem, config, iterations=None):
+    """Newton steps on the KKT conditions of the active rows A (λ > 0) after the
+    augmented Lagrangian, which stops once every row is within its tolerance (1e-6),
+    its multipliers still moving: ``∇J(S) + Aᵀν = 0`` and ``g_A(S) + c_A = 0`` (c the
+    backoff and tightening the solve enforces, so the active rows stay where the solve
+    put them), each step
+
+        [[H, Aᵀ], [A, 0]] [δS; ν⁺] = −[∇J; g_A + c_A]
+
+    with H the exact Hessian of the Lagrangian ``J + ν·g_A`` (:func:`_kkt_solve`).
+    A step is kept only if it lowers the KKT residual ``‖∇J + Aᵀν‖ + ‖g_A + c_A‖``,
+    keeps ν ≥ 0 and every row within the tolerance (the samples', the hull's and the
+    dense grid's); then S and the active rows' λ are those of the polished point.
+    ``iterations``: default ``config.polish_iterations``. Returns ``(S, info, mult)``
+    (the info's cost and violations at the returned S, its ``gradient_norm`` the
+    stationarity residual ``‖∇J + Aᵀν‖``)."""
+    copts = config.constraint_options
+    iterations = config.polish_iterations if iterations is None else iterations
+    n = s.size
+    on_s, on_h = _active(mult)
+    tight = per_row(rows.sample_sizes, mult.tightening) + copts.backoff
+    shift = jnp.concatenate(
+        [jnp.where(on_s, tight, 0.0).reshape(-1), jnp.where(on_h, copts.backoff, 0.0)]
+    )
+    on = jnp.concatenate([on_s.reshape(-1), on_h])
+
+    def active_rows(w):
+        return _cost_and_active_rows(w, problem, config, mult, disc)[1] + shift
+
+    def kkt(w, nu):
+        jac = jax.jacfwd(active_rows)(w).reshape(-1, n)
+        grad = jax.grad(disc.cost)(w).reshape(n)
+        g = active_rows(w)
+        return jnp.linalg.norm(grad + jac.T @ nu) + jnp.linalg.norm(g), grad, jac, g
+
+    def feasible(w):
+        g_s, g_h = row_values(disc, rows, w, copts.backoff, tight - copts.backoff)
+        dense = dense_violation(problem, config, rows, bz.control_points(config.spec, w, disc.k_r))
+        worst = _max_violation(g_s - tight, g_h - copts.backoff)
+        return jnp.maximum(worst, jnp.max(dense, initial=0.0)) <= copts.tolerance
+
+    nu0 = _cost_and_active_rows(s, problem, config, mult, disc)[2]
+
+    def step(_, carry):
+        w, nu, res = carry
+        _, grad, jac, g = kkt(w, nu)
+        hess = jax.hessian(lambda x: disc.cost(x) + jnp.dot(nu, active_rows(x)))(w)
+        hess = hess.reshape(n, n)
+        delta, nu_new = _kkt_solve(0.5 * (hess + hess.T), jac, -grad, -g)
+        new = w + delta.reshape(w.shape)
+        res_new = kkt(new, nu_new)[0]
+        ok = jnp.isfinite(res_new) & (res_new < res) & jnp.all(jnp.where(on, nu_new >= 0, True))
+        ok = ok & feasible(new)
+        return jnp.where(ok, new, w), jnp.where(ok, nu_new, nu), jnp.where(ok, res_new, res)
+
+    res0 = kkt(s, nu0)[0]
+    s, nu, _ = jax.lax.fori_loop(0, iterations, step, (s, nu0, res0))
+    _, grad, jac, _ = kkt(s, nu)
+    num_sample = mult.sample.size
+    mult = dataclasses.replace(
+        mult,
+        sample=jnp.where(on_s, nu[:num_sample].reshape(mult.sample.shape), mult.sample),
+        hull=jnp.where(on_h, nu[num_sample:], mult.hull),
+    )
+    k = bz.control_points(config.spec, s, disc.k_r)
+    per = dense_violation(problem, config, rows, k)
+    per = jnp.maximum(per, jnp.maximum(per_constraint_max(rows.hull_sizes, rows.hull(s)), 0.0))
+    info = dataclasses.replace(
+        info,
+        cost=disc.cost(s),
+        gradient_norm=jnp.linalg.norm(grad + jac.T @ nu),
+        max_violation=jnp.max(per, initial=0.0),
+        constraint_violation=per,
+    )
+    return s, info, mult
+
+
 def _constrained_hessian_and_jacobian(s, problem, config, mult):
     """The Lagrangian's exact Hessian ``(n, n)`` at S and the active rows' Jacobian
     ``(R, n)`` (sample rows then hull rows; inactive rows zero), with the
@@ -283,12 +372,19 @@ def optimal_constrained_weights(config: PlannerConfig, problem: PlanningProblem)
 
     Returns ``(S* (n_free, m), SolverInfo, Multipliers)``.
     """
-    _, _, s, info, mult = _augmented(config, problem)
+    disc, rows, s, info, mult = _augmented(config, problem)
+    if config.polish_iterations > 0:
+        s, info, mult = kkt_polish(s, info, mult, disc, rows, problem, config)
     return s, info, mult
 
 
 def _constrained_fwd(config, problem):
-    _, _, s, info, mult = _augmented(config, problem)
+    """The solve, then max(``polish_iterations``, :data:`DIFFERENTIATION_POLISH`)
+    Newton steps on its KKT conditions (:func:`kkt_polish`): the KKT rule assumes
+    them met, which the augmented Lagrangian alone meets only to its tolerance."""
+    disc, rows, s, info, mult = _augmented(config, problem)
+    iterations = max(config.polish_iterations, DIFFERENTIATION_POLISH)
+    s, info, mult = kkt_polish(s, info, mult, disc, rows, problem, config, iterations)
     return (s, info, mult), (s, mult, problem)
 
 

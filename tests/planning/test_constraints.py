@@ -179,6 +179,40 @@ def test_the_gradient_through_an_active_constraint_matches_central_differences()
         assert abs(float(grads[i]) - float(fd)) <= 1e-4 * abs(float(fd)), (i, grads[i], fd)
 
 
+def test_a_polished_constrained_solve_meets_its_kkt_conditions_and_its_solution_differentiates():
+    """With the floor active, ``polish_iterations`` Newton steps on the KKT conditions
+    make the plan a smooth function of its inputs: central differences of a quantity
+    of the solution (not the optimal cost) converge as the step shrinks and agree
+    with ``jax.grad`` through the KKT rule; the stationarity residual ‖∇J + Aᵀν‖ is
+    at round-off."""
+    times = jnp.linspace(0.0, 1.0, 101)
+
+    def spread(image, height, polish=3):
+        traj = plan(
+            (MinAltitude(height),), image=image, rtol=1e-10, max_iterations=200,
+            polish_iterations=polish,
+        )  # fmt: skip
+        flat = bezier.evaluate(traj.control_points, times * traj.t_f, traj.t_f, 0)[0]
+        return jnp.mean(jnp.sum(flat[:, :3] ** 2, axis=-1)), traj
+
+    _, rough = spread(0.03, 0.5, polish=0)
+    _, traj = spread(0.03, 0.5)
+    assert int(jnp.sum(traj.multipliers.hull > 0)) > 0  # the floor is active
+    assert int(traj.info.status) == SolverStatus.CONVERGED
+    assert float(traj.info.max_violation) == 0.0
+    assert float(traj.info.gradient_norm) < 1e-9 * float(rough.info.gradient_norm) + 1e-9
+    grads = jax.grad(lambda h, z: spread(h, z)[0], argnums=(0, 1))(0.03, 0.5)
+    for i in range(2):
+        fds = []
+        for eps in (1e-4, 1e-5):
+            hi, lo = [0.03, 0.5], [0.03, 0.5]
+            hi[i] += eps
+            lo[i] -= eps
+            fds.append(float((spread(*hi)[0] - spread(*lo)[0]) / (2 * eps)))
+        assert abs(fds[0] - fds[1]) <= 1e-3 * abs(fds[1]), (i, fds)  # differences converge
+        assert abs(float(grads[i]) - fds[1]) <= 1e-4 * abs(fds[1]), (i, grads[i], fds)
+
+
 @jax.tree_util.register_dataclass
 @dataclasses.dataclass(frozen=True)
 class MaxSpeed:
