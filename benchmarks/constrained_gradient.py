@@ -18,6 +18,7 @@ Run:  python benchmarks/constrained_gradient.py [--cores 1]
 from __future__ import annotations
 
 import argparse
+import functools
 import time
 
 import jax
@@ -31,15 +32,20 @@ from ovs_jax.experiments.problems import facade_problem  # noqa: E402
 from ovs_jax.planning import MinAltitude, bezier  # noqa: E402
 from ovs_jax.runtime import pin_for_benchmark  # noqa: E402
 
-PROBLEM = facade_problem(100, t_f=4.2)
 POINT = (0.03, 0.7, 4.2)  # H, floor height [m], t_f [s]
 NAMES = ("H", "floor height", "t_f")
 STEPS = (1e-4, 1e-5, 1e-6)
-TIMES = jnp.linspace(0.0, 1.0, 201)
+NUM_TIMES = 201
+
+
+@functools.lru_cache(maxsize=1)
+def problem():
+    """The facade problem (built after the process is pinned: no JAX work before)."""
+    return facade_problem(100, t_f=4.2)
 
 
 def solve(image, floor, t_f, polish):
-    args = list(PROBLEM.arguments())
+    args = list(problem().arguments())
     args[5] = t_f
     return ov.optimize_trajectory(
         *args,
@@ -54,7 +60,8 @@ def solve(image, floor, t_f, polish):
 def loss(image, floor, t_f, polish):
     """The mean of ‖p(t)‖² over the plan, and the plan."""
     traj = solve(image, floor, t_f, polish)
-    flat = bezier.evaluate(traj.control_points, TIMES * traj.t_f, traj.t_f, 0)[0]
+    times = jnp.linspace(0.0, 1.0, NUM_TIMES) * traj.t_f
+    flat = bezier.evaluate(traj.control_points, times, traj.t_f, 0)[0]
     return jnp.mean(jnp.sum(flat[:, :3] ** 2, axis=-1)), traj
 
 

@@ -291,6 +291,9 @@ def optimize_trajectory(
         differences: they converge S* to machine precision. When the solve is
         differentiated (``jax.grad``, ``jax.vjp``) at least
         :data:`~ovs_jax.planning.implicit.DIFFERENTIATION_POLISH` steps run anyway.
+        With ``constraints`` they are Newton steps on the KKT conditions of the
+        active rows (:func:`~ovs_jax.planning.implicit.kkt_polish`), which converge
+        the plan and its multipliers beyond the constraint tolerance.
       fixed_iterations: run exactly ``max_iterations`` iterations, branch-free
         (real-time iterations; see :class:`~ovs_jax.planning.SolverOptions`): for
         batches (``vmap``) and a bounded cost per MPC tick.
