@@ -53,6 +53,7 @@ __all__ = [
     "constraint_rows",
     "initial_multipliers",
     "linearize_rows",
+    "max_row_violation",
     "shift_multipliers",
     "solve_augmented",
 ]
@@ -410,7 +411,9 @@ def _penalty_cost(g_s, g_h, mult: Multipliers):
     return 0.5 * (jnp.sum(r_s * r_s) + jnp.sum(r_h * r_h))
 
 
-def _max_violation(g_s, g_h):
+def max_row_violation(g_s, g_h):
+    """``()`` the largest ``max(0, g)`` over the rows ``g_s (K, c)`` and ``g_h (h,)``
+    (0 without rows)."""
     parts = [jnp.max(jnp.maximum(g, 0.0), initial=0.0) for g in (g_s, g_h) if g.size]
     return jnp.max(jnp.stack(parts)) if parts else jnp.zeros(())
 
@@ -458,7 +461,7 @@ def solve_augmented(disc, rows: ConstraintRows, config, mult0: Multipliers, prob
         mult_new = dataclasses.replace(
             mult_new, tightening=mult.tightening + jnp.where(between, gap, 0.0)
         )
-        viol = jnp.maximum(_max_violation(g_plain, g_h - backoff), jnp.max(per, initial=0.0))
+        viol = jnp.maximum(max_row_violation(g_plain, g_h - backoff), jnp.max(per, initial=0.0))
         # what the plan reports: per constraint, the worst of the dense grid and of
         # its hull rows (without the backoff: 0 exactly where they hold)
         per = jnp.maximum(

@@ -20,9 +20,9 @@ import jax.numpy as jnp
 from . import bezier as bz
 from .augmented import (
     Multipliers,
-    _max_violation,
     constraint_rows,
     initial_multipliers,
+    max_row_violation,
     per_constraint_max,
     per_row,
     row_values,
@@ -313,7 +313,7 @@ def kkt_polish(s, info, mult, disc, rows, problem, config, iterations=None):
     def feasible(w):
         g_s, g_h = row_values(disc, rows, w, copts.backoff, tight - copts.backoff)
         dense = dense_violation(problem, config, rows, bz.control_points(config.spec, w, disc.k_r))
-        worst = _max_violation(g_s - tight, g_h - copts.backoff)
+        worst = max_row_violation(g_s - tight, g_h - copts.backoff)
         return jnp.maximum(worst, jnp.max(dense, initial=0.0)) <= copts.tolerance
 
     nu0 = _cost_and_active_rows(s, problem, config, mult, disc)[2]
