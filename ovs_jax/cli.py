@@ -203,11 +203,18 @@ _TUNE_LOOP = (
     ),
     opt(
         "--trials",
-        "trial evaluations per method and tuner, a multiple of tf × training seeds (16)",
+        "trial evaluations per method and tuner, a multiple of tf × training seeds or of "
+        "--minibatch (16)",
         type=positive,
     ),
     opt(
         "--training-seeds", "training seeds, disjoint from the held-out (100)", type=int, nargs="+"
+    ),
+    opt(
+        "--minibatch",
+        "trials per evaluation, drawn from tf × training seeds (a divisor of them; default: "
+        "all); each tuner's final weights are re-scored on them all",
+        type=positive,
     ),
     opt("--frames", "frames of a training trial (default: to the largest --tf)", type=positive),
     opt("--workers", "processes, methods tuned in parallel (default 1)", type=positive),

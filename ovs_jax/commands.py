@@ -210,8 +210,14 @@ def tune_closed_loop(args: argparse.Namespace) -> int:
     check_writable_folder(p.out)  # before any work (the run claims it in full)
     print(
         f"closed-loop tuning of {', '.join(config.methods)}: {config.batch} training trials "
-        f"(t_f {list(config.final_times)} s × seeds {list(config.seeds)}), {config.budget} "
-        f"trial evaluations per method and tuner; held-out seeds 0..{config.held_out_seeds - 1}"
+        f"(t_f {list(config.final_times)} s × seeds {list(config.seeds)}"
+        + ("" if config.minibatch is None else f", minibatches of {config.minibatch}")
+        + f"), {config.budget} trial evaluations per method and tuner; "
+        + (
+            f"held-out seeds 0..{config.held_out_seeds - 1}"
+            if config.held_out_seeds
+            else "no held-out sweep"
+        )
     )
     print("(each method compiles its trial and its gradient first: minutes)", file=sys.stderr)
     run_closed_loop_tuning(config, p.out, resume=args.resume, overwrite=args.overwrite)

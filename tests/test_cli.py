@@ -71,6 +71,7 @@ def _one_line_error(capsys, argv, match):
         (["sweep", "--scenario", "moving", "--tuned", "absent.json"], "--tuned"),
         (["tune", "--closed-loop", "--training-seeds", "3"], "overlap the held-out"),
         (["tune", "--closed-loop", "--trials", "3"], "multiple of the 2 training trials"),
+        (["tune", "--closed-loop", "--minibatch", "3"], "must divide the 2 training trials"),
         (["tune", "--closed-loop", "--methods", "lqr"], "invalid choice: 'lqr'"),
         (["tune", "--closed-loop", "--tuners", "cma", "cma"], "tuners must be distinct"),
         (["tune", "--tuners", "cma"], "--tuners"),

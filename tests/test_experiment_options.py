@@ -64,6 +64,7 @@ VALUES = {
     "--closed-loop": None,
     "--trials": ["32"],
     "--training-seeds": ["101"],
+    "--minibatch": ["1"],
     "--frames": ["45"],
     "--held-out-seeds": ["4"],
     "--tuners": ["cma"],

@@ -90,7 +90,12 @@ class ClosedLoopTuning:
       seeds: training seeds (disjoint from the held-out seeds ``0 .. held_out_seeds-1``).
       tuners: which of :data:`TUNERS` run (default :data:`DEFAULT_TUNERS`).
       budget: trial evaluations per method and tuner (a value, or a value and its
-        gradient, counts one); a multiple of ``len(final_times) · len(seeds)``.
+        gradient, counts one); a multiple of ``len(final_times) · len(seeds)``, or of
+        ``minibatch`` with one.
+      minibatch: None (default): every evaluation of θ runs every training trial
+        (final times × seeds); a size dividing that pool: each runs a minibatch of it
+        (:class:`~ovs_jax.simulation.tuning.Minibatches`, the same sequence for every
+        tuner), and each tuner's final estimate is re-scored on the whole pool.
       num_frames: frames of a training trial (at the re-plan rate); None: enough to
         reach the largest t_f, ``⌈max t_f / Δt⌉``, which the objective's arrival term
         (``objective.goal > 0``) requires.
@@ -131,6 +136,7 @@ class ClosedLoopTuning:
     batching: str = "vmap"
     clearance: float | None = None
     gradient: str = "implicit"
+    minibatch: int | None = None
 
     def __post_init__(self):
         if self.gradient not in TRAINING_GRADIENTS:
@@ -168,7 +174,18 @@ class ClosedLoopTuning:
                 f"training seeds {self.seeds} overlap the held-out seeds 0..{held - 1}"
             )
         batch = self.batch
-        if check_int(self.budget, "budget", minimum=1) % batch:
+        if self.minibatch is not None:
+            size = check_int(self.minibatch, "minibatch", minimum=1)
+            if size > batch or batch % size:
+                raise ValueError(
+                    f"minibatch ({size}) must divide the {batch} training trials "
+                    "(final_times × seeds)"
+                )
+            if check_int(self.budget, "budget", minimum=1) % size or self.budget < size:
+                raise ValueError(
+                    f"budget ({self.budget}) must be a multiple of the minibatch ({size})"
+                )
+        elif check_int(self.budget, "budget", minimum=1) % batch:
             raise ValueError(
                 f"budget ({self.budget}) must be a multiple of the {batch} training trials "
                 "(final_times × seeds)"
@@ -265,9 +282,9 @@ def tune_method(config: ClosedLoopTuning, method: str) -> tuple[str, dict, dict]
     base = _base(method, scenario)
     names = PARAMETER_NAMES[_tuned_as(method)]
     runs = {}
-    for tuner in config.tuners:
-        start = time.perf_counter()
-        fn = training_objective(
+
+    def objective(gradient: bool):
+        return training_objective(
             _tuned_as(method),
             base,
             config.plan_options(method),
@@ -275,16 +292,24 @@ def tune_method(config: ClosedLoopTuning, method: str) -> tuple[str, dict, dict]
             SensorErrors(),
             num_frames=config.num_frames,
             objective=config.objective,
-            gradient=tuner == "gradient",
+            gradient=gradient,
             batching=config.batching,
         )
+
+    batches = dict(budget=config.budget, minibatch=config.minibatch)
+    for tuner in config.tuners:
+        start = time.perf_counter()
+        fn = objective(tuner == "gradient")
         if tuner == "gradient":
+            # with minibatches the final θ is re-scored by a value-only call
+            score = None if config.minibatch is None else objective(False)
             res = tune_by_gradient(
-                fn, len(names), t_f, keys, budget=config.budget, learning_rate=config.learning_rate
-            )
+                fn, len(names), t_f, keys, learning_rate=config.learning_rate, score=score,
+                **batches,
+            )  # fmt: skip
         else:
             search = tune_by_cma if tuner == "cma" else tune_by_search
-            res = search(fn, len(names), t_f, keys, budget=config.budget, step=config.search_step)
+            res = search(fn, len(names), t_f, keys, step=config.search_step, **batches)
         runs[tuner] = {
             "best": res.best,
             "theta": res.theta.tolist(),
@@ -293,9 +318,10 @@ def tune_method(config: ClosedLoopTuning, method: str) -> tuple[str, dict, dict]
             "nonfinite_gradients": res.nonfinite,
             "evaluations": res.evaluations,
             "wall_s": time.perf_counter() - start,
+            **({} if res.start is None else {"start": res.start}),
         }
         print(
-            f"{method} {tuner}: training J {res.history[0]:.2f} -> best {res.best:.2f} "
+            f"{method} {tuner}: training J {res.initial:.2f} -> best {res.best:.2f} "
             f"({res.evaluations} trial evaluations, {runs[tuner]['wall_s']:.0f} s)",
             file=sys.stderr,
             flush=True,
@@ -305,7 +331,10 @@ def tune_method(config: ClosedLoopTuning, method: str) -> tuple[str, dict, dict]
     summary = {
         "parameters": list(names),
         "chosen": chosen,
-        "default_objective": runs[config.tuners[0]]["history"][0],  # each starts at θ = 0
+        # each starts at θ = 0 (with minibatches: its J over the whole pool)
+        "default_objective": runs[config.tuners[0]].get(
+            "start", runs[config.tuners[0]]["history"][0]
+        ),
         "tuners": runs,
     }
     return method, parameters_to_dict({method: tuned})[method], summary
@@ -328,6 +357,8 @@ def tuning_settings(config: ClosedLoopTuning) -> dict:
         clearance=config.clearance,
         options=config.options.to_dict(),
         held_out_seeds=config.held_out_seeds,
+        # only when set: a tuning without minibatches reads as one written before them
+        **({} if config.minibatch is None else {"minibatch": config.minibatch}),
     )
 
 

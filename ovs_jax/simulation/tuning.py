@@ -15,7 +15,9 @@ gradient, counts one):
 * :func:`tune_by_cma` — CMA-ES on θ (the ``cma`` package: Hansen's reference
   implementation), generation by generation.
 
-Each returns the best θ it evaluated (by training objective) and its history.
+Each returns the best θ it evaluated (by training objective) and its history. With
+minibatches (:class:`Minibatches`: each evaluation on its own part of the pool) each
+returns its final estimate instead, re-scored on the whole pool.
 """
 
 from __future__ import annotations
@@ -37,6 +39,7 @@ from .types import MPCOptions
 
 __all__ = [
     "BATCHINGS",
+    "Minibatches",
     "PARAMETER_NAMES",
     "TUNED_METHODS",
     "TuningResult",
@@ -208,10 +211,12 @@ def training_objective(
 
 class TuningResult(NamedTuple):
     """A tuning's outcome: the best ``theta (k,)`` evaluated and its training
-    objective ``best``; per evaluated θ (in order) ``history`` (mean J), ``failures``
-    (failed training trials) and ``thetas (E, k)``; ``evaluations``: trial evaluations
-    spent; ``nonfinite``: trials (that did not fail) whose gradient was not finite and
-    was left out (the gradient tuner; 0 for the search)."""
+    objective ``best`` (with minibatches: the tuner's final estimate and its mean J
+    over the whole pool, :func:`_pooled`); per evaluated θ (in order) ``history``
+    (mean J), ``failures`` (failed training trials) and ``thetas (E, k)``;
+    ``evaluations``: trial evaluations spent; ``nonfinite``: trials (that did not
+    fail) whose gradient was not finite and was left out (the gradient tuner; 0 for
+    the search); ``start``: with minibatches, the J of θ = 0 over the whole pool."""
 
     theta: np.ndarray
     best: float
@@ -220,6 +225,13 @@ class TuningResult(NamedTuple):
     thetas: np.ndarray
     evaluations: int
     nonfinite: int = 0
+    start: float | None = None
+
+    @property
+    def initial(self) -> float:
+        """The training objective at θ = 0 (the defaults): ``start`` with minibatches
+        (on the whole pool), else the first evaluation's."""
+        return self.history[0] if self.start is None else self.start
 
 
 def _steps(budget: int, batch: int) -> int:
@@ -229,52 +241,112 @@ def _steps(budget: int, batch: int) -> int:
     return budget // batch
 
 
-def tune_by_gradient(fn, k: int, t_f, keys, *, budget: int, learning_rate: float = 0.2):
+class Minibatches:
+    """The training trials of each evaluation of θ, from the pool ``t_f (P,)``,
+    ``keys (P, 2)``: the whole pool every time (``size`` None or P, as without
+    minibatches), or minibatches of ``size`` drawn without replacement epoch by epoch
+    (each epoch a permutation of the pool from ``numpy.random.default_rng(seed)``,
+    cut into P / size minibatches), so that every trial is used equally often.
+    Evaluation (or step, or generation) i runs minibatch i (:meth:`at`): the same
+    sequence for every tuner given the same seed. ``size`` must divide P (so the
+    pool is re-scored in calls of the same shape: :meth:`score`)."""
+
+    def __init__(self, t_f, keys, size: int | None = None, seed: int = 0):
+        self.t_f, self.keys = t_f, keys
+        self.pool = int(t_f.shape[0])
+        self.size = self.pool if size is None else check_int(size, "minibatch", minimum=1)
+        if self.size > self.pool or self.pool % self.size:
+            raise ValueError(f"minibatch ({self.size}) must divide the {self.pool} training trials")
+        self.full = self.size == self.pool
+        self._rng = np.random.default_rng(int(seed))
+        self._order: list = []
+
+    def at(self, i: int):
+        """``(t_f (size,), keys (size, 2))`` of minibatch ``i``."""
+        if self.full:
+            return self.t_f, self.keys
+        while len(self._order) <= i:
+            perm = self._rng.permutation(self.pool)
+            self._order.extend(np.split(perm, self.pool // self.size))
+        idx = jnp.asarray(self._order[i])
+        return self.t_f[idx], self.keys[idx]
+
+    def score(self, fn, theta) -> float:
+        """θ's mean J over the whole pool, in calls of ``size`` trials of ``fn`` (its
+        first output the trials' J)."""
+        values = []
+        for j in range(self.pool // self.size):
+            part = slice(j * self.size, (j + 1) * self.size)
+            values.append(np.asarray(fn(jnp.asarray(theta), self.t_f[part], self.keys[part])[0]))
+        return float(np.mean(np.concatenate(values)))
+
+
+def tune_by_gradient(
+    fn, k: int, t_f, keys, *, budget: int, learning_rate: float = 0.2,
+    minibatch: int | None = None, minibatch_seed: int = 0, score=None,
+) -> TuningResult:  # fmt: skip
     """Adam on θ from 0: ``budget // B`` steps, each one value-and-gradient call of
     ``fn`` (:func:`training_objective` with ``gradient=True``) on the B training
-    trials ``(t_f (B,), keys (B, 2))``; the mean over trials of J and of dJ/dθ.
-    Returns a :class:`TuningResult`."""
+    trials ``(t_f (B,), keys (B, 2))`` — or, with ``minibatch``, on minibatch i of
+    that pool (:class:`Minibatches`) —; the mean over trials of J and of dJ/dθ.
+    Returns a :class:`TuningResult` (with minibatches, see :func:`_pooled`)."""
     check_positive(learning_rate, "learning_rate")
-    steps = _steps(budget, len(t_f))
+    batches = Minibatches(t_f, keys, minibatch, minibatch_seed)
+    steps = _steps(budget, batches.size)
     opt = optax.adam(learning_rate)
     theta = jnp.zeros(k)
     state = opt.init(theta)
     log = _Evaluations()
     nonfinite = 0
-    for _ in range(steps):
-        value, parts, grad, bad = fn(theta, t_f, keys)
+    for i in range(steps):
+        value, parts, grad, bad = fn(theta, *batches.at(i))
         log.add(theta, value, parts)
         nonfinite += int(jnp.sum(bad))
         updates, state = opt.update(jnp.mean(grad, 0), state)
         theta = optax.apply_updates(theta, updates)
-    return log.result(steps * len(t_f), nonfinite)
+    score = fn if score is None else score
+    return _pooled(log, batches, steps * batches.size, score, theta, nonfinite)
 
 
-def tune_by_search(fn, k: int, t_f, keys, *, budget: int, step: float = 0.5, seed: int = 0):
-    """A (1+1) evolution strategy on θ from 0: ``budget // B`` evaluations of ``fn``
+def tune_by_search(
+    fn, k: int, t_f, keys, *, budget: int, step: float = 0.5, seed: int = 0,
+    minibatch: int | None = None, minibatch_seed: int = 0,
+) -> TuningResult:  # fmt: skip
+    """A (1+1) evolution strategy on θ from 0: evaluations of ``fn``
     (:func:`training_objective` with ``gradient=False``) on the B training trials, the
     first at θ = 0; each later candidate ``θ_best + σ z``, ``z ~ N(0, I)``
     (``numpy.random.default_rng(seed)``), replaces the best when its mean J is lower;
     ``σ`` (from ``step``) grows by ``e^{1/3}`` on a success and shrinks by
-    ``e^{-1/12}`` otherwise (the one-fifth rule). Returns a :class:`TuningResult`."""
+    ``e^{-1/12}`` otherwise (the one-fifth rule). Without minibatches ``budget // B``
+    evaluations; with ``minibatch`` (:class:`Minibatches`) step i compares the
+    candidate with the best re-scored on the same minibatch i (two evaluations a
+    step). Returns a :class:`TuningResult` (with minibatches, see :func:`_pooled`)."""
     check_positive(step, "step")
-    steps = _steps(budget, len(t_f))
+    batches = Minibatches(t_f, keys, minibatch, minibatch_seed)
+    _steps(budget, batches.size)
+    per_step = batches.size if batches.full else 2 * batches.size
     rng = np.random.default_rng(seed)
-    best_theta, best, sigma = np.zeros(k), np.inf, float(step)
+    best_theta, sigma = np.zeros(k), float(step)
     log = _Evaluations()
-    for i in range(steps):
-        theta = best_theta if i == 0 else best_theta + sigma * rng.standard_normal(k)
-        mean = log.add(theta, *fn(jnp.asarray(theta), t_f, keys))
-        if i > 0:
-            sigma *= np.exp(1.0 / 3.0) if mean < best else np.exp(-1.0 / 12.0)
+    best = log.add(best_theta, *fn(jnp.asarray(best_theta), *batches.at(0)))
+    spent, i = batches.size, 0
+    while spent + per_step <= budget:
+        i += 1
+        batch = batches.at(i)
+        theta = best_theta + sigma * rng.standard_normal(k)
+        if not batches.full:  # the best on this minibatch too: a fair comparison
+            best = log.add(best_theta, *fn(jnp.asarray(best_theta), *batch))
+        mean = log.add(theta, *fn(jnp.asarray(theta), *batch))
+        spent += per_step
+        sigma *= np.exp(1.0 / 3.0) if mean < best else np.exp(-1.0 / 12.0)
         if mean < best:
             best_theta, best = theta, mean
-    return log.result(steps * len(t_f))
+    return _pooled(log, batches, spent, fn, best_theta)
 
 
 def tune_by_cma(
     fn, k: int, t_f, keys, *, budget: int, step: float = 0.5, seed: int = 0,
-    population: int | None = None,
+    population: int | None = None, minibatch: int | None = None, minibatch_seed: int = 0,
 ) -> TuningResult:  # fmt: skip
     """CMA-ES on θ (``cma.CMAEvolutionStrategy``, mean 0, σ₀ = ``step``): ``budget // B``
     evaluations of ``fn`` (:func:`training_objective` with ``gradient=False``) on the B
@@ -282,26 +354,53 @@ def tune_by_cma(
     generations of ``population`` candidates (default CMA's ``4 + ⌊3 ln k⌋``), each
     told its mean J; a last generation the budget cannot fill is evaluated but not
     told. The strategy's own randomness from ``seed`` (CMA's ``seed`` option, ``seed +
-    1``: its 0 would mean "from the clock"). Returns a :class:`TuningResult`."""
+    1``: its 0 would mean "from the clock"). With ``minibatch``
+    (:class:`Minibatches`) θ = 0 runs minibatch 0 and generation g minibatch g, every
+    candidate of a generation on the same one. Returns a :class:`TuningResult` (with
+    minibatches, see :func:`_pooled`)."""
     check_positive(step, "step")
-    steps = _steps(budget, len(t_f))
+    batches = Minibatches(t_f, keys, minibatch, minibatch_seed)
+    steps = _steps(budget, batches.size)
     opts = {"seed": int(seed) + 1, "verbose": -9}
     if population is not None:
         opts["popsize"] = check_int(population, "population", minimum=2)
     es = cma.CMAEvolutionStrategy(np.zeros(k), float(step), opts)
     log = _Evaluations()
 
-    def evaluate(theta):
-        return log.add(theta, *fn(jnp.asarray(theta), t_f, keys))
+    def evaluate(theta, batch):
+        return log.add(theta, *fn(jnp.asarray(theta), *batch))
 
-    evaluate(np.zeros(k))
+    evaluate(np.zeros(k), batches.at(0))
+    generation = 0
     while len(log.history) < steps:
+        generation += 1
+        batch = batches.at(generation)
         candidates = es.ask()
         room = steps - len(log.history)
-        values = [evaluate(c) for c in candidates[:room]]
+        values = [evaluate(c, batch) for c in candidates[:room]]
         if len(values) == len(candidates):
             es.tell(candidates, values)
-    return log.result(steps * len(t_f))
+    return _pooled(log, batches, steps * batches.size, fn, es.result.xfavorite)
+
+
+def _pooled(log, batches: Minibatches, evaluations: int, score, final, nonfinite: int = 0):
+    """The tuner's :class:`TuningResult`: without minibatches the best θ evaluated
+    and its J. With them each J was on its own minibatch, and the lowest of them is
+    a lucky minibatch as often as a good θ, so the result is the tuner's own final
+    estimate ``final`` (Adam's last iterate, the (1+1)-ES's incumbent, CMA-ES's
+    mean) re-scored on the whole pool (``score``: a call like ``fn``'s, its J first;
+    :meth:`Minibatches.score`), and so is θ = 0 (``start``), both counted in
+    ``evaluations``: ``best`` and ``start`` are pooled J, comparable between tuners."""
+    result = log.result(evaluations, nonfinite)
+    if batches.full:
+        return result
+    final = np.asarray(final, float)
+    return result._replace(
+        theta=final,
+        best=batches.score(score, final),
+        start=batches.score(score, np.zeros_like(final)),
+        evaluations=evaluations + 2 * batches.pool,
+    )
 
 
 class _Evaluations:

@@ -48,6 +48,7 @@ def test_the_tuners_spend_the_budget_and_return_the_best_evaluated():
     for res in (grad, search, cmaes):
         assert res.evaluations == 40 and len(res.history) == 20
         assert res.best == min(res.history) and res.history[0] == pytest.approx(0.34 + 0.5)
+        assert res.start is None and res.initial == res.history[0]
         assert res.failures == [1] * 20
         i = int(np.argmin(res.history))
         np.testing.assert_array_equal(res.theta, res.thetas[i])
@@ -58,6 +59,58 @@ def test_the_tuners_spend_the_budget_and_return_the_best_evaluated():
         tn.tune_by_gradient(_quadratic(True), 2, t_f, keys, budget=1)
     with pytest.raises(ValueError, match="population"):
         tn.tune_by_cma(_quadratic(False), 2, t_f, keys, budget=40, population=1)
+
+
+def _offset_quadratic(gradient: bool):
+    """A stand-in for a pool of trials whose J depends on the trial:
+    J_b(θ) = ‖θ - c‖² + t_f[b] (none failed)."""
+
+    def fn(theta, t_f, keys):
+        d = theta - TARGET
+        value = jnp.sum(d * d) + t_f
+        parts = _Parts(jnp.zeros(t_f.shape, bool))
+        if not gradient:
+            return value, parts
+        grad = jnp.broadcast_to(2 * d, (t_f.shape[0], 2))
+        return value, parts, grad, jnp.zeros(t_f.shape, bool)
+
+    return fn
+
+
+def test_minibatches_cover_the_pool_and_the_tuners_rescore_their_best_on_it():
+    t_f = jnp.arange(4.0)
+    keys = jnp.stack([jnp.array([0, i], jnp.uint32) for i in range(4)])
+    batches = tn.Minibatches(t_f, keys, 2, seed=3)
+    firsts = [np.asarray(batches.at(i)[0]) for i in range(6)]
+    for epoch in range(3):  # each epoch: every trial once
+        np.testing.assert_array_equal(np.sort(np.concatenate(firsts[2 * epoch : 2 * epoch + 2])),
+                                      np.arange(4.0))  # fmt: skip
+    again = tn.Minibatches(t_f, keys, 2, seed=3)
+    np.testing.assert_array_equal(np.asarray(again.at(4)[1]), np.asarray(batches.at(4)[1]))
+    full = tn.Minibatches(t_f, keys)
+    assert full.full and full.at(7)[0] is t_f
+    with pytest.raises(ValueError, match="minibatch"):
+        tn.Minibatches(t_f, keys, 3)
+    kw = dict(budget=40, minibatch=2, minibatch_seed=1)
+    grad = tn.tune_by_gradient(_offset_quadratic(True), 2, t_f, keys, learning_rate=0.1,
+                               score=_offset_quadratic(False), **kw)  # fmt: skip
+    search = tn.tune_by_search(_offset_quadratic(False), 2, t_f, keys, step=0.3, seed=1, **kw)
+    cmaes = tn.tune_by_cma(_offset_quadratic(False), 2, t_f, keys, step=0.3, seed=1, **kw)
+    for res, spent, evaluated in ((grad, 40, 20), (search, 38, 19), (cmaes, 40, 20)):
+        assert res.evaluations == spent + 8  # the pooled re-scores (θ = 0, the result)
+        assert res.initial == res.start == pytest.approx(0.34 + 1.5)
+        assert len(res.history) == evaluated
+        d = np.asarray(res.theta) - np.asarray(TARGET)
+        assert res.best == pytest.approx(float(d @ d) + 1.5)  # its J over the whole pool
+        assert res.best - 1.5 < 0.2 * 0.34  # each found the way down
+    # the (1+1)-ES re-scores its best on each step's minibatch: the history's pairs
+    # (best, candidate) after θ = 0 on minibatch 0
+    seq = tn.Minibatches(t_f, keys, 2, seed=1)
+    firsts = [np.asarray(seq.at(i)[0]) for i in range(2)]
+    assert search.history[0] == pytest.approx(0.34 + float(np.mean(firsts[0])))
+    np.testing.assert_array_equal(search.thetas[1], np.zeros(2))
+    assert search.history[1] == pytest.approx(0.34 + float(np.mean(firsts[1])))
+    np.testing.assert_array_equal(search.theta, search.thetas[-2:][np.argmin(search.history[-2:])])
 
 
 def test_loop_params_at_zero_are_the_defaults_and_scale_by_exp_theta():
@@ -134,6 +187,17 @@ def test_closed_loop_tuning_configuration_errors():
     for bad in (0.0, -1.0, float("nan")):
         with pytest.raises(ValueError, match="clearance"):
             ClosedLoopTuning(clearance=bad)
+    # minibatches: a divisor of the pool, the budget a multiple of it, recorded when set
+    pool = dict(seeds=(100, 101, 102, 103), final_times=(4.0, 2.8))
+    assert ClosedLoopTuning(minibatch=4, budget=12, **pool).minibatch == 4
+    with pytest.raises(ValueError, match="must divide the 8 training trials"):
+        ClosedLoopTuning(minibatch=3, budget=12, **pool)
+    with pytest.raises(ValueError, match="multiple of the minibatch"):
+        ClosedLoopTuning(minibatch=4, budget=10, **pool)
+    from ovs_jax.experiments.closed_loop import tuning_settings
+
+    assert "minibatch" not in tuning_settings(ClosedLoopTuning(**pool, budget=16))
+    assert tuning_settings(ClosedLoopTuning(minibatch=4, budget=12, **pool))["minibatch"] == 4
 
 
 def test_pbvs_fov_and_the_clearance_apply_to_training_and_held_out_plans():
