@@ -390,7 +390,7 @@ def update_multipliers(mult: Multipliers, g_s, g_h, options: ConstraintOptions) 
     λ = 0 and their μ."""
 
     def one(lam, mu, g):
-        g = jnp.where(jnp.isfinite(g), g, -1e300)
+        g = jnp.where(jnp.isfinite(g), g, jnp.finfo(g.dtype).min)
         new_lam = jnp.maximum(0.0, lam + mu * g)
         new_mu = jnp.where(
             g > options.tolerance, jnp.minimum(mu * options.penalty_growth, options.max_penalty), mu

@@ -4,6 +4,7 @@ KKT gradient, the constraint protocol (small sizes: n_k = 12, N = 16, M = 20).""
 from __future__ import annotations
 
 import dataclasses
+import os
 
 import jax
 import jax.numpy as jnp
@@ -409,3 +410,32 @@ def test_unrolled_gradients_of_a_constrained_solve_match_central_differences(unr
 
         fd = (at(x + step) - at(x - step)) / (2 * step)
         assert abs(float(ad[k]) - fd) <= 1e-5 * max(abs(fd), 1e-3), (mode, k, float(ad[k]), fd)
+
+
+def test_the_multiplier_update_runs_in_float32_without_overflow():
+    """The exempt rows (g = −inf) are clamped to the dtype's own lowest value: in
+    float32 (a servo without x64, in a process of its own here) a float64 constant
+    overflowed in the cast."""
+    import subprocess
+    import sys
+
+    code = """
+import warnings
+warnings.simplefilter("error")
+import jax
+jax.config.update("jax_enable_x64", False)
+import jax.numpy as jnp
+from ovs_jax.planning import ConstraintOptions
+from ovs_jax.planning.augmented import Multipliers, update_multipliers
+z = jnp.zeros(0)
+mult = Multipliers(jnp.zeros((3, 1)), jnp.full((3, 1), 10.0), z, z, jnp.zeros(1))
+g = jnp.array([[-jnp.inf], [0.5], [-1.0]])
+out = jax.jit(update_multipliers, static_argnums=3)(mult, g, z, ConstraintOptions())
+print(out.sample.dtype, out.sample[:, 0].tolist(), out.sample_penalty[:, 0].tolist())
+"""
+    env = {k: v for k, v in os.environ.items() if k != "JAX_ENABLE_X64"}
+    run = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=120
+    )
+    assert run.returncode == 0, run.stderr[-2000:]
+    assert run.stdout.split() == ["float32", "[0.0,", "5.0,", "0.0]", "[10.0,", "100.0,", "10.0]"]
