@@ -62,6 +62,7 @@ __all__ = [
     "sweep_scene",
     "tune_method",
     "tuning_settings",
+    "write_tuning_curves",
 ]
 
 CLOSED_LOOP_METHODS = (*TUNED_METHODS[:2], FOV_METHOD, *TUNED_METHODS[2:])
@@ -318,6 +319,8 @@ def tune_method(config: ClosedLoopTuning, method: str) -> tuple[str, dict, dict]
             "nonfinite_gradients": res.nonfinite,
             "evaluations": res.evaluations,
             "wall_s": time.perf_counter() - start,
+            # per evaluation, seconds since this tuner began (its compile included)
+            "times_s": [t - start for t in res.times],
             **({} if res.start is None else {"start": res.start}),
         }
         print(
@@ -430,6 +433,7 @@ def run_closed_loop_tuning(
     summary.update(tuning_settings(config))
     values = parameters_from_dict({m: tuned[m] for m in config.methods})
     path = save_parameters(out / "parameters.json", values, summary, settings)
+    write_tuning_curves(out / "curves.png", summary)
     if config.held_out_seeds:
         sweeps = {}
         for name, file in (("default", None), ("tuned", str(path))):
@@ -437,6 +441,42 @@ def run_closed_loop_tuning(
             sweeps[name] = run_sweep(cfg, out / name, overwrite=True, progress=progress)
         (out / "table.md").write_text(held_out_table(sweeps["default"], sweeps["tuned"], summary))
     return summary
+
+
+def write_tuning_curves(path, summary: dict) -> None:
+    """The tuners' curves as a PNG: per method (a panel each) every tuner's training
+    objective J at each evaluation against the wall time it had spent (seconds since
+    the tuner began, its compile included; against the evaluation's number for a
+    summary written before times were recorded), on a log scale (a failed trial adds
+    its penalty), and each tuner's result (its ``best``: with minibatches re-scored on
+    the whole pool) as a star at its end. ``summary``: what ``parameters.json`` holds
+    under ``"tuning"``."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import matplotlib.ticker
+
+    methods = list(summary["methods"])
+    fig, axes = plt.subplots(1, len(methods), figsize=(4.5 * len(methods), 3.6), squeeze=False)
+    timed = True
+    for ax, method in zip(axes[0], methods, strict=True):
+        for tuner, run in summary["methods"][method]["tuners"].items():
+            x = run.get("times_s") or list(range(1, len(run["history"]) + 1))
+            timed = timed and bool(run.get("times_s"))
+            (line,) = ax.plot(x, run["history"], ".-", lw=0.8, label=tuner)
+            ax.plot([x[-1]], [run["best"]], "*", ms=11, color=line.get_color())
+        ax.set_yscale("log")
+        ax.yaxis.set_major_formatter(matplotlib.ticker.ScalarFormatter())
+        ax.yaxis.set_minor_formatter(matplotlib.ticker.ScalarFormatter())
+        ax.set_title(method)
+        ax.set_xlabel("wall time [s]" if timed else "evaluation")
+        ax.grid(alpha=0.3)
+    axes[0][0].set_ylabel("training J (per evaluation)")
+    axes[0][-1].legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
 
 
 _DIGITS = {"avg_gt_pixel_error": 1, "final_position_error": 2, "rms_thrust": 2, "rms_torque": 3}

@@ -52,7 +52,7 @@ ARTEFACTS = {
         "pareto_torque.png",
         "levels",
     ),
-    "tuning": ("parameters.json", "table.md", "default", "tuned"),
+    "tuning": ("parameters.json", "table.md", "curves.png", "default", "tuned"),
 }
 """The files and folders each kind of result set writes: what ``overwrite`` removes
 of the set it replaces (nothing else in the folder is touched)."""

@@ -23,6 +23,7 @@ returns its final estimate instead, re-scored on the whole pool.
 from __future__ import annotations
 
 import dataclasses
+import time
 from typing import NamedTuple
 
 import cma
@@ -216,7 +217,8 @@ class TuningResult(NamedTuple):
     (mean J), ``failures`` (failed training trials) and ``thetas (E, k)``;
     ``evaluations``: trial evaluations spent; ``nonfinite``: trials (that did not
     fail) whose gradient was not finite and was left out (the gradient tuner; 0 for
-    the search); ``start``: with minibatches, the J of θ = 0 over the whole pool."""
+    the search); ``start``: with minibatches, the J of θ = 0 over the whole pool;
+    ``times``: per evaluation, when it ended (``time.perf_counter()`` seconds)."""
 
     theta: np.ndarray
     best: float
@@ -226,6 +228,7 @@ class TuningResult(NamedTuple):
     evaluations: int
     nonfinite: int = 0
     start: float | None = None
+    times: tuple = ()
 
     @property
     def initial(self) -> float:
@@ -408,13 +411,15 @@ class _Evaluations:
     θ; :meth:`result` picks the best evaluated."""
 
     def __init__(self):
-        self.history, self.failures, self.thetas = [], [], []
+        self.history, self.failures, self.thetas, self.times = [], [], [], []
 
     def add(self, theta, value, parts) -> float:
-        """Record one evaluation (``fn``'s outputs ``value (B,)``, ``parts``); its mean J."""
+        """Record one evaluation (``fn``'s outputs ``value (B,)``, ``parts``): its mean J,
+        failures, θ and when it ended; returns its mean J."""
         self.history.append(float(jnp.mean(value)))
         self.failures.append(int(jnp.sum(parts.failed)))
         self.thetas.append(np.asarray(theta, float))
+        self.times.append(time.perf_counter())
         return self.history[-1]
 
     def result(self, evaluations: int, nonfinite: int = 0) -> TuningResult:
@@ -427,4 +432,5 @@ class _Evaluations:
             np.stack(self.thetas),
             evaluations,
             nonfinite,
+            times=tuple(self.times),
         )

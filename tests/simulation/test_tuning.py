@@ -113,6 +113,22 @@ def test_minibatches_cover_the_pool_and_the_tuners_rescore_their_best_on_it():
     np.testing.assert_array_equal(search.theta, search.thetas[-2:][np.argmin(search.history[-2:])])
 
 
+def test_the_tuners_record_when_each_evaluation_ended_and_their_curves_plot(tmp_path):
+    from ovs_jax.experiments.closed_loop import write_tuning_curves
+
+    t_f, keys = jnp.ones(2), jnp.zeros((2, 2), jnp.uint32)
+    res = tn.tune_by_search(_quadratic(False), 2, t_f, keys, budget=12, step=0.3, seed=1)
+    assert len(res.times) == len(res.history) == 6
+    assert all(b >= a for a, b in zip(res.times, res.times[1:], strict=False))
+    runs = {
+        "search": {"history": res.history, "best": res.best,
+                   "times_s": [t - res.times[0] for t in res.times]},
+        "cma": {"history": [2.0, 1.5, 1.2], "best": 1.2},  # written before times were kept
+    }  # fmt: skip
+    write_tuning_curves(tmp_path / "curves.png", {"methods": {"ovs": {"tuners": runs}}})
+    assert (tmp_path / "curves.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
 def test_loop_params_at_zero_are_the_defaults_and_scale_by_exp_theta():
     w = ov.Weights()
     p = tn.loop_params("ovs", jnp.zeros(5), w)
