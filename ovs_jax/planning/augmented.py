@@ -56,6 +56,7 @@ __all__ = [
     "max_row_violation",
     "shift_multipliers",
     "solve_augmented",
+    "with_violations",
 ]
 
 
@@ -418,6 +419,17 @@ def max_row_violation(g_s, g_h):
     return jnp.max(jnp.stack(parts)) if parts else jnp.zeros(())
 
 
+def with_violations(info: SolverInfo, dense, rows: ConstraintRows, s) -> SolverInfo:
+    """``info`` with the violations a plan reports: per constraint the worst of its
+    dense check ``dense (n_c,)`` (:func:`~.dense_check.dense_violation`) and of its
+    hull rows at S (without the backoff: 0 exactly where they hold), and their
+    largest."""
+    per = jnp.maximum(dense, jnp.maximum(per_constraint_max(rows.hull_sizes, rows.hull(s)), 0.0))
+    return dataclasses.replace(
+        info, max_violation=jnp.max(per, initial=0.0), constraint_violation=per
+    )
+
+
 class _Outer(NamedTuple):
     s: jax.Array
     mult: Multipliers
@@ -462,14 +474,7 @@ def solve_augmented(disc, rows: ConstraintRows, config, mult0: Multipliers, prob
             mult_new, tightening=mult.tightening + jnp.where(between, gap, 0.0)
         )
         viol = jnp.maximum(max_row_violation(g_plain, g_h - backoff), jnp.max(per, initial=0.0))
-        # what the plan reports: per constraint, the worst of the dense grid and of
-        # its hull rows (without the backoff: 0 exactly where they hold)
-        per = jnp.maximum(
-            per, jnp.maximum(per_constraint_max(rows.hull_sizes, rows.hull(s_new)), 0.0)
-        )
-        info = dataclasses.replace(
-            info, max_violation=jnp.max(per, initial=0.0), constraint_violation=per
-        )
+        info = with_violations(info, per, rows, s_new)
         return s_new, info, mult_new, viol, _penalty_cost(g_s, g_h, mult)
 
     if options.fixed_iterations:

@@ -23,10 +23,10 @@ from .augmented import (
     constraint_rows,
     initial_multipliers,
     max_row_violation,
-    per_constraint_max,
     per_row,
     row_values,
     solve_augmented,
+    with_violations,
 )
 from .dense_check import dense_violation
 from .discretization import Discretization, discretize
@@ -311,9 +311,8 @@ def kkt_polish(s, info, mult, disc, rows, problem, config, iterations=None):
         return jnp.linalg.norm(grad + jac.T @ nu) + jnp.linalg.norm(g), grad, jac, g
 
     def feasible(w):
-        g_s, g_h = row_values(disc, rows, w, copts.backoff, tight - copts.backoff)
+        worst = max_row_violation(*row_values(disc, rows, w))  # the plain rows, g
         dense = dense_violation(problem, config, rows, bz.control_points(config.spec, w, disc.k_r))
-        worst = max_row_violation(g_s - tight, g_h - copts.backoff)
         return jnp.maximum(worst, jnp.max(dense, initial=0.0)) <= copts.tolerance
 
     nu0 = _cost_and_active_rows(s, problem, config, mult, disc)[2]
@@ -339,17 +338,11 @@ def kkt_polish(s, info, mult, disc, rows, problem, config, iterations=None):
         sample=jnp.where(on_s, nu[:num_sample].reshape(mult.sample.shape), mult.sample),
         hull=jnp.where(on_h, nu[num_sample:], mult.hull),
     )
-    k = bz.control_points(config.spec, s, disc.k_r)
-    per = dense_violation(problem, config, rows, k)
-    per = jnp.maximum(per, jnp.maximum(per_constraint_max(rows.hull_sizes, rows.hull(s)), 0.0))
+    dense = dense_violation(problem, config, rows, bz.control_points(config.spec, s, disc.k_r))
     info = dataclasses.replace(
-        info,
-        cost=disc.cost(s),
-        gradient_norm=jnp.linalg.norm(grad + jac.T @ nu),
-        max_violation=jnp.max(per, initial=0.0),
-        constraint_violation=per,
+        info, cost=disc.cost(s), gradient_norm=jnp.linalg.norm(grad + jac.T @ nu)
     )
-    return s, info, mult
+    return s, with_violations(info, dense, rows, s), mult
 
 
 def _constrained_hessian_and_jacobian(s, problem, config, mult):
