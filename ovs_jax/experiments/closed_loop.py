@@ -182,7 +182,7 @@ class ClosedLoopTuning:
                     f"minibatch ({size}) must divide the {batch} training trials "
                     "(final_times × seeds)"
                 )
-            if check_int(self.budget, "budget", minimum=1) % size or self.budget < size:
+            if check_int(self.budget, "budget", minimum=1) % size:
                 raise ValueError(
                     f"budget ({self.budget}) must be a multiple of the minibatch ({size})"
                 )
@@ -298,6 +298,7 @@ def tune_method(config: ClosedLoopTuning, method: str) -> tuple[str, dict, dict]
         )
 
     batches = dict(budget=config.budget, minibatch=config.minibatch)
+    default_objective = None  # θ = 0's (each tuner starts there): the first tuner's
     for tuner in config.tuners:
         start = time.perf_counter()
         fn = objective(tuner == "gradient")
@@ -323,6 +324,8 @@ def tune_method(config: ClosedLoopTuning, method: str) -> tuple[str, dict, dict]
             "times_s": [t - start for t in res.times],
             **({} if res.start is None else {"start": res.start}),
         }
+        if default_objective is None:
+            default_objective = res.initial
         print(
             f"{method} {tuner}: training J {res.initial:.2f} -> best {res.best:.2f} "
             f"({res.evaluations} trial evaluations, {runs[tuner]['wall_s']:.0f} s)",
@@ -334,10 +337,7 @@ def tune_method(config: ClosedLoopTuning, method: str) -> tuple[str, dict, dict]
     summary = {
         "parameters": list(names),
         "chosen": chosen,
-        # each starts at θ = 0 (with minibatches: its J over the whole pool)
-        "default_objective": runs[config.tuners[0]].get(
-            "start", runs[config.tuners[0]]["history"][0]
-        ),
+        "default_objective": default_objective,  # with minibatches: over the whole pool
         "tuners": runs,
     }
     return method, parameters_to_dict({method: tuned})[method], summary
@@ -459,11 +459,11 @@ def write_tuning_curves(path, summary: dict) -> None:
 
     methods = list(summary["methods"])
     fig, axes = plt.subplots(1, len(methods), figsize=(4.5 * len(methods), 3.6), squeeze=False)
-    timed = True
     for ax, method in zip(axes[0], methods, strict=True):
-        for tuner, run in summary["methods"][method]["tuners"].items():
-            x = run.get("times_s") or list(range(1, len(run["history"]) + 1))
-            timed = timed and bool(run.get("times_s"))
+        runs = summary["methods"][method]["tuners"]
+        timed = all(run.get("times_s") for run in runs.values())
+        for tuner, run in runs.items():
+            x = run["times_s"] if timed else list(range(1, len(run["history"]) + 1))
             (line,) = ax.plot(x, run["history"], ".-", lw=0.8, label=tuner)
             ax.plot([x[-1]], [run["best"]], "*", ms=11, color=line.get_color())
         ax.set_yscale("log")
