@@ -46,6 +46,7 @@ from ..validation import check_int, check_positive
 from ..vehicles.quadrotor.weights import Weights
 from .dispatch import run_tasks
 from .experiment import FOV_METHOD, method_options
+from .figures import save_figure
 from .folders import claim_result_folder
 from .parameters import parameters_from_dict, parameters_to_dict, save_parameters
 from .scenarios import PAPER_FINAL_TIMES, with_image_weight
@@ -474,9 +475,7 @@ def write_tuning_curves(path, summary: dict) -> None:
         ax.grid(alpha=0.3)
     axes[0][0].set_ylabel("training J (per evaluation)")
     axes[0][-1].legend()
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    save_figure(fig, path)
 
 
 _DIGITS = {"avg_gt_pixel_error": 1, "final_position_error": 2, "rms_thrust": 2, "rms_torque": 3}

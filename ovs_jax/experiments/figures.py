@@ -32,6 +32,7 @@ __all__ = [
     "write_moving_paths",
     "pixel_error_definition",
     "readme_with_headline",
+    "save_figure",
     "success_rate",
     "write_figures",
     "write_study_figures",
@@ -61,6 +62,23 @@ _COLUMNS_TRACK = (
     ("Avg. GT pixel error (px)", "avg_gt_pixel_error", 1),
     ("Final position error (m)", "final_position_error", 2),
 )
+
+
+def save_figure(fig, path) -> None:
+    """Lay out ``fig``, write it to ``path`` (PNG, 110 dpi) and close it.
+
+    matplotlib warns when placing a ``loc="best"`` legend takes over a second, which
+    depends on the machine's load only; that warning is silenced here (the figure is
+    the same either way)."""
+    import warnings
+
+    import matplotlib.pyplot as plt
+
+    fig.tight_layout()
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message='Creating legend with loc="best"')
+        fig.savefig(path, dpi=110)
+    plt.close(fig)
 
 
 def _cell(rows: list[dict], field: str, digits: int) -> str:
@@ -198,9 +216,7 @@ def write_figures(out_dir, rows: list[dict], scenario, landmarks) -> None:
     axes[0].set_ylabel("mean pixel error (px)")
     axes[0].legend(fontsize=7, ncol=2)
     fig.suptitle("OVS (solid), PBVS (dashed), IBVS (dotted); red × = failure")
-    fig.tight_layout()
-    fig.savefig(out / "image_error.png", dpi=110)
-    plt.close(fig)
+    save_figure(fig, out / "image_error.png")
 
     # A ground vehicle (every path at one height) is drawn from above, in x and y.
     heights = [tr["positions"][:, 2] for _, tr in shown_tracks]
@@ -230,9 +246,7 @@ def write_figures(out_dir, rows: list[dict], scenario, landmarks) -> None:
         ax.set_zlabel("z (m)")
     ax.legend(fontsize=7)
     ax.set_title("flown paths (seed 0): OVS solid, PBVS dashed, IBVS dotted")
-    fig.tight_layout()
-    fig.savefig(out / "trajectories.png", dpi=110)
-    plt.close(fig)
+    save_figure(fig, out / "trajectories.png")
 
 
 _HEADLINE_COLUMNS = (
@@ -380,9 +394,7 @@ def write_study_figures(out_dir, name, rows, levels, methods) -> None:
     axes[0][0].set_ylabel("success rate (%)")
     axes[0][-1].legend(fontsize=7)
     fig.suptitle(f"{name} study: trials that kept the features and reached the end")
-    fig.tight_layout()
-    fig.savefig(out / "success_rate.png", dpi=110)
-    plt.close(fig)
+    save_figure(fig, out / "success_rate.png")
 
     fig, axes = plt.subplots(
         2, len(methods), figsize=(4.5 * len(methods), 7), squeeze=False, sharex=True, sharey="row"
@@ -408,9 +420,7 @@ def write_study_figures(out_dir, name, rows, levels, methods) -> None:
             ax.grid(alpha=0.3)
         axes[0][j].set_ylabel("px (mean ± std, trials that did not fail)")
     axes[0][-1].legend(fontsize=7)
-    fig.tight_layout()
-    fig.savefig(out / "image_error.png", dpi=110)
-    plt.close(fig)
+    save_figure(fig, out / "image_error.png")
     if name == "tradeoff":
         for effort, title in (("rms_thrust", "RMS thrust (N)"), ("rms_torque", "RMS torque (N·m)")):
             _pareto(plt, out / f"pareto_{effort.split('_')[1]}.png", rows, levels, effort, title)
@@ -447,9 +457,7 @@ def _pareto(plt, path, rows, levels, effort, title) -> None:
     axes[0][0].set_ylabel("GT image error (px)")
     axes[0][0].legend(fontsize=7)
     fig.suptitle("OVS effort against visibility; labels: H; red star: the paper's H = 0.01")
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    save_figure(fig, path)
 
 
 _MOVING_STYLES = {**METHOD_STYLES, "ovs_paper": "-."}
@@ -538,6 +546,4 @@ def write_moving_paths(path: Path, paths: dict, config) -> None:
     ax.set_aspect("equal")
     ax.set_title("vehicle (lines) and platform (wide) paths, seed 0")
     ax.legend(fontsize=7, ncol=2)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    save_figure(fig, path)
