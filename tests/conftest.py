@@ -37,19 +37,28 @@ def quadrotor():
 
 
 SLOW_FILES_FIRST = (
-    "test_committed_results.py",
     "simulation/test_differentiable.py",
-    "planning/test_research_tuning.py",
-    "planning/test_research.py",
+    "planning/test_constraints.py",
+    "test_committed_results.py",
+    "planning/test_moving_goal.py",
+    "vehicles/test_car.py",
+    "simulation/test_moving.py",
     "experiments/test_sweep.py",
     "experiments/test_studies.py",
-    "planning/test_implicit.py",
-    "simulation/test_ideal.py",
-    "simulation/test_mpc.py",
-    "vehicles/test_car.py",
-    "planning/test_least_squares.py",
     "planning/test_optimize.py",
+    "simulation/test_tuning.py",
+    "robot/test_bags.py",
+    "test_docs.py",
+    "planning/test_research.py",
+    "robot/test_servo.py",
+    "planning/test_implicit.py",
+    "planning/test_solver.py",
+    "simulation/test_mpc.py",
+    "planning/test_optimize_guards.py",
+    "simulation/test_moving_rendered.py",
     "planning/test_cost.py",
+    "simulation/test_ideal.py",
+    "planning/test_least_squares.py",
 )
 """Test files whose compilations take minutes, in decreasing order: they are handed to
 the two test workers first (``--dist loadfile --no-loadscope-reorder`` takes files in

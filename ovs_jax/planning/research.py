@@ -91,7 +91,7 @@ def optimize_final_time(
         )
         return traj.info.cost + time_weight * tf, traj
 
-    value_and_grad = jax.value_and_grad(objective, has_aux=True)
+    value_and_grad = jax.jit(jax.value_and_grad(objective, has_aux=True))  # one compile
     x = math.log(float(t_f))
     (f, traj), g = value_and_grad(x)
     f, g = float(f), float(g)
@@ -211,7 +211,7 @@ def tune_weights(
         obj, emax, rms = tuning_objective(trajs, thrust_budget)
         return obj, (emax, rms)
 
-    value_and_grad = jax.value_and_grad(loss, has_aux=True)
+    value_and_grad = jax.jit(jax.value_and_grad(loss, has_aux=True))  # one compile
     theta = jnp.array(
         [math.log(float(weights.image)), math.log(float(np.asarray(weights.control)[3]))]
     )

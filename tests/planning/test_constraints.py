@@ -155,63 +155,47 @@ def test_a_batch_of_constrained_plans_equals_the_plans_one_at_a_time():
             assert int(batch.info.status[i]) == int(one.info.status)
 
 
-def test_the_gradient_through_an_active_constraint_matches_central_differences():
-    opts = ConstraintOptions(tolerance=1e-10, backoff=0.0, outer_iterations=30)
-
-    def cost(height, t_f):
-        traj = plan(
-            (MinAltitude(height),),
-            image=0.03,
-            t_f=t_f,
-            rtol=1e-13,
-            max_iterations=100,
-            constraint_options=opts,
-        )
-        return traj.info.cost, traj
-
-    _, traj = cost(0.5, 4.0)
-    assert int(jnp.sum(traj.multipliers.hull > 0)) > 0  # the floor is active
-    grads = jax.grad(lambda h, t: cost(h, t)[0], argnums=(0, 1))(0.5, 4.0)
-    for i, eps in enumerate((1e-4, 1e-4)):
-        hi, lo = [0.5, 4.0], [0.5, 4.0]
-        hi[i] += eps
-        lo[i] -= eps
-        fd = (cost(*hi)[0] - cost(*lo)[0]) / (2 * eps)
-        assert abs(float(grads[i]) - float(fd)) <= 1e-4 * abs(float(fd)), (i, grads[i], fd)
-
-
-def test_a_polished_constrained_solve_meets_its_kkt_conditions_and_its_solution_differentiates():
+def test_a_polished_constrained_solve_meets_its_kkt_conditions_and_differentiates():
     """With the floor active, ``polish_iterations`` Newton steps on the KKT conditions
-    make the plan a smooth function of its inputs: central differences of a quantity
-    of the solution (not the optimal cost) converge as the step shrinks and agree
-    with ``jax.grad`` through the KKT rule; the stationarity residual ‖∇J + Aᵀν‖ is
-    at round-off."""
+    make the plan a smooth function of its inputs: the stationarity residual
+    ‖∇J + Aᵀν‖ is at round-off (the augmented Lagrangian alone stops near 1e-3), and
+    ``jax.jacrev`` through the KKT rule of the optimal cost (in the floor's height and
+    t_f) and of a quantity of the solution (the plan's mean ‖p‖², in the image weight
+    and the height) agrees with central differences, which themselves converge as the
+    step shrinks."""
     times = jnp.linspace(0.0, 1.0, 101)
 
-    def spread(image, height, polish=3):
+    def solve(image, height, t_f):
         traj = plan(
-            (MinAltitude(height),), image=image, rtol=1e-10, max_iterations=200,
-            polish_iterations=polish,
+            (MinAltitude(height),), image=image, t_f=t_f, rtol=1e-10, max_iterations=200,
+            polish_iterations=3,
         )  # fmt: skip
         flat = bezier.evaluate(traj.control_points, times * traj.t_f, traj.t_f, 0)[0]
-        return jnp.mean(jnp.sum(flat[:, :3] ** 2, axis=-1)), traj
+        spread = jnp.mean(jnp.sum(flat[:, :3] ** 2, axis=-1))
+        values = jnp.stack([traj.info.cost, spread])
+        info = traj.info
+        active = jnp.sum(traj.multipliers.hull > 0)
+        return values, (values, active, info.status, info.max_violation, info.gradient_norm)
 
-    _, rough = spread(0.03, 0.5, polish=0)
-    _, traj = spread(0.03, 0.5)
-    assert int(jnp.sum(traj.multipliers.hull > 0)) > 0  # the floor is active
-    assert int(traj.info.status) == SolverStatus.CONVERGED
-    assert float(traj.info.max_violation) == 0.0
-    assert float(traj.info.gradient_norm) < 1e-9 * float(rough.info.gradient_norm) + 1e-9
-    grads = jax.grad(lambda h, z: spread(h, z)[0], argnums=(0, 1))(0.03, 0.5)
-    for i in range(2):
+    # one compiled program gives the Jacobian and (its aux) the solve's values and report
+    jacobian = jax.jit(jax.jacrev(solve, argnums=(0, 1, 2), has_aux=True))
+    x0 = (0.03, 0.5, 4.0)
+    jac, (_, active, status, violation, stationarity) = jacobian(*x0)
+    assert int(active) > 0  # the floor is active
+    assert int(status) == SolverStatus.CONVERGED
+    assert float(violation) == 0.0
+    assert float(stationarity) < 1e-9
+    # (output, input): the optimal cost in the height and t_f, the mean ‖p‖² in H and the height
+    for out, i in ((0, 1), (0, 2), (1, 0), (1, 1)):
         fds = []
         for eps in (1e-4, 1e-5):
-            hi, lo = [0.03, 0.5], [0.03, 0.5]
+            hi, lo = list(x0), list(x0)
             hi[i] += eps
             lo[i] -= eps
-            fds.append(float((spread(*hi)[0] - spread(*lo)[0]) / (2 * eps)))
-        assert abs(fds[0] - fds[1]) <= 1e-3 * abs(fds[1]), (i, fds)  # differences converge
-        assert abs(float(grads[i]) - fds[1]) <= 1e-4 * abs(fds[1]), (i, grads[i], fds)
+            fds.append(float((jacobian(*hi)[1][0][out] - jacobian(*lo)[1][0][out]) / (2 * eps)))
+        ad = float(jac[i][out])
+        assert abs(fds[0] - fds[1]) <= 1e-3 * abs(fds[1]), (out, i, fds)  # differences converge
+        assert abs(ad - fds[1]) <= 1e-4 * abs(fds[1]), (out, i, ad, fds)
 
 
 @jax.tree_util.register_dataclass

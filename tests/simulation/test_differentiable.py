@@ -181,11 +181,16 @@ def test_bad_configuration_is_refused():
             )
 
 
+MARGINS = dl.FailureMargins(ground=20.0)
+"""A ground buffer above the whole flight: the altitude margin is active at every frame."""
+
+
 @pytest.fixture(scope="module")
 def unrolled():
     """The loop as it flies: k = 2 real-time re-plans (not tight), every solve
     differentiated through the iterations that ran; the warm image term in float64 so
-    that J is smooth enough for small difference steps."""
+    that J is smooth enough for small difference steps; J with the failure margins of
+    :data:`MARGINS` (one compiled value-and-grad serves the AD and the differences)."""
     options = ov.MPCOptions(
         num_control_points=12, num_segments=16, max_features=M, gradient="unrolled",
         warm_image_precision="float64",
@@ -196,26 +201,31 @@ def unrolled():
     def f(params):
         return dl.closed_loop_objective(
             params, T_F, key, ov.SensorErrors(), fixed, method="mpc", options=options,
-            num_frames=FRAMES,
+            num_frames=FRAMES, objective=dl.ClosedLoopObjective(margins=MARGINS),
         )  # fmt: skip
 
-    return jax.jit(f), jax.jit(jax.value_and_grad(f, has_aux=True)), options
+    return jax.jit(jax.value_and_grad(f, has_aux=True)), options
 
 
 def test_unrolled_gradient_of_realtime_replans_matches_central_differences(unrolled):
     """``gradient="unrolled"`` differentiates the k = 2 re-plans (and the cold plan's
-    iterations) as they ran: a weight, the image weight, the horizon floor and the
+    iterations) as they ran, failure margins included: J is the plain mix plus c_m
+    times the margin term, and a weight, the image weight, the horizon floor and the
     mass agree with central differences of the same loop to 1e-5 relative (measured
     ~1e-9 at the smallest steps)."""
-    fwd, grad, options = unrolled
+    grad, options = unrolled
     assert options.realtime_iterations == 2
     params = _mpc_params()
     (value, parts), g = grad(params)
-    assert not bool(parts.failed) and int(parts.flown) == FRAMES
-    assert float(value) == pytest.approx(float(fwd(params)[0]), rel=1e-12)
+    assert not bool(parts.failed) and int(parts.flown) == FRAMES and float(parts.margin) > 0
+    o = dl.ClosedLoopObjective()
+    plain = o.image * parts.image_error + o.effort * parts.effort + o.goal * parts.final_error
+    assert float(value) == pytest.approx(
+        float(plain) + MARGINS.weight * float(parts.margin), rel=1e-12
+    )
     checks = _mpc_checks(params, g, (("image", 0), ("control", 3)))
     for put, x, ad in checks:
-        _assert_fd_agrees(lambda p: fwd(p)[0], params, put, x, ad, (1e-4, 1e-5, 1e-6), 1e-5, x)
+        _assert_fd_agrees(lambda p: grad(p)[0][0], params, put, x, ad, (1e-4, 1e-5, 1e-6), 1e-5, x)
 
 
 def test_the_gradient_rule_follows_the_budget_unless_set():
@@ -269,33 +279,6 @@ def test_failure_margins_are_zero_away_from_failure_and_point_away_near_it():
         dl.FailureMargins(max_tilt=2.0)
     with pytest.raises(TypeError, match="margins"):
         dl.ClosedLoopObjective(margins=0.5)
-
-
-def test_failure_margin_term_is_in_j_and_its_gradient_is_exact(unrolled):
-    """With a ground buffer above the flight (the altitude margin active at every
-    frame) J is the plain J plus c_m times the margin term, and its gradient agrees
-    with central differences of the same loop."""
-    fwd_plain, _, options = unrolled
-    fixed = _scene(*facade_features(M))
-    margins = dl.FailureMargins(ground=20.0)
-    objective = dl.ClosedLoopObjective(margins=margins)
-
-    def f(params):
-        return dl.closed_loop_objective(
-            params, T_F, jax.random.PRNGKey(0), ov.SensorErrors(), fixed, method="mpc",
-            options=options, num_frames=FRAMES, objective=objective,
-        )  # fmt: skip
-
-    grad = jax.jit(jax.value_and_grad(f, has_aux=True))  # its J serves the FD too
-    params = _mpc_params()
-    (value, parts), g = grad(params)
-    plain, plain_parts = fwd_plain(params)
-    assert float(plain_parts.margin) == 0.0 and float(parts.margin) > 0
-    assert float(value) == pytest.approx(
-        float(plain) + margins.weight * float(parts.margin), rel=1e-12
-    )
-    put, x, ad = _mpc_checks(params, g, (("control", 3),))[0]
-    _assert_fd_agrees(lambda p: grad(p)[0][0], params, put, x, ad, (1e-4, 1e-5, 1e-6), 1e-5, x)
 
 
 @pytest.mark.slow
