@@ -154,12 +154,12 @@ def test_field_of_view_rides_with_the_target(small_features, camera):
     def kth_slack(traj, moved):
         flats = bz.evaluate(traj.control_points, jnp.asarray(times), T_F, vehicle.flat_order)
         flats = jnp.moveaxis(flats, 0, 1)
-        worst = np.inf
-        for flat, t in zip(flats, times, strict=True):
-            pose = rigid_motion(m, t) if moved else None
-            s = np.sort(np.asarray(fov.slacks(constraint_sample(view, flat, pose))))[::-1]
-            worst = min(worst, s[9])
-        return worst
+
+        def slacks(flat, t):  # (M,) at one grid time
+            return fov.slacks(constraint_sample(view, flat, rigid_motion(m, t) if moved else None))
+
+        s = np.sort(np.asarray(jax.jit(jax.vmap(slacks))(flats, jnp.asarray(times))), axis=1)
+        return float(s[:, ::-1][:, 9].min())  # the 10th largest slack, worst over the grid
 
     assert kth_slack(free, True) < -100.0
     assert kth_slack(plan, True) >= -1e-3
