@@ -22,6 +22,7 @@ from .cli_args import (
     opt,
     positive,
     positive_float,
+    tuner_trials,
     vehicle_spec,
     workers,
 )
@@ -215,6 +216,14 @@ _TUNE_LOOP = (
         "trials per evaluation, drawn from tf × training seeds (a divisor of them; default: "
         "all); each tuner's final weights are re-scored on them all",
         type=positive,
+    ),
+    opt(
+        "--tuner-trials",
+        "a tuner's own trial budget instead of --trials (e.g. gradient=64 search=512, for "
+        "equal wall time; the table then shows each tuner's wall time)",
+        type=tuner_trials,
+        nargs="+",
+        metavar="TUNER=N",
     ),
     opt("--frames", "frames of a training trial (default: to the largest --tf)", type=positive),
     opt("--workers", "processes, methods tuned in parallel (default 1)", type=positive),
@@ -468,30 +477,19 @@ def build_parser() -> argparse.ArgumentParser:
 
     command("demo", "plan OVS and PBVS trajectories to a goal and print them", _DEMO)
     command("render", "render the camera view of a pose in the scene", _RENDER, [parent(_SCENE)])
-    tune = command(
-        "tune",
-        "tune weights with optax: the planner's (implicit gradients) or, with "
-        "--closed-loop, OVS, PBVS and IBVS on closed-loop trials",
-        _TUNE_BOTH,
-    )
+    tune = command("tune", "tune weights with optax: the planner's (implicit gradients) or, "
+                   "with --closed-loop, OVS, PBVS and IBVS on closed-loop trials",
+                   _TUNE_BOTH)  # fmt: skip
     _add(tune.add_argument_group("the planner's weights (without --closed-loop)"), _TUNE_PLANNER)
     loop = _add(tune.add_argument_group("closed loop (--closed-loop)"), _TUNE_LOOP)
     _resume_or_overwrite(loop, "tuning")
-    sweep = command(
-        "sweep",
-        "closed-loop OVS vs PBVS over speeds (paper Tables I–II; III with --mode track; "
-        "--scenario moving: meet a moving platform)",
-        _SWEEP,
-        [parent(_EXPERIMENT, resume=True), parent(_SCENE)],
-    )
+    sweep = command("sweep", "closed-loop OVS vs PBVS over speeds (paper Tables I–II; III with "
+                    "--mode track; --scenario moving: meet a moving platform)", _SWEEP,
+                    [parent(_EXPERIMENT, resume=True), parent(_SCENE)])  # fmt: skip
     sweep.set_defaults(seeds=1, fidelity="rendered")
-    study = command(
-        "study",
-        "Monte Carlo studies over speeds: pixel noise, depth noise, calibration error, "
-        "the effort-visibility trade-off (OVS, PBVS and IBVS)",
-        _STUDY,
-        [parent(_EXPERIMENT, resume=True)],
-    )
+    study = command("study", "Monte Carlo studies over speeds: pixel noise, depth noise, "
+                    "calibration error, the effort-visibility trade-off (OVS, PBVS and IBVS)",
+                    _STUDY, [parent(_EXPERIMENT, resume=True)])  # fmt: skip
     study.set_defaults(seeds=32, fidelity="ideal")
     command("record", "write a rendered trial as a ROS 2 bag (images, depth, odometry, plans)",
             _RECORD, [parent(_STORAGE), parent(_TOPICS)])  # fmt: skip

@@ -18,6 +18,7 @@ __all__ = [
     "opt",
     "positive",
     "positive_float",
+    "tuner_trials",
     "vehicle_spec",
     "word_or_count",
     "workers",
@@ -105,6 +106,18 @@ latency.__name__ = "'measured' or seconds >= 0"
 
 
 positive = at_least(1)
+
+
+def tuner_trials(text: str) -> tuple[str, int]:
+    """``--tuner-trials``: ``TUNER=N``, a tuner's own trial budget (N >= 1), as the
+    pair ``(TUNER, N)`` (whether TUNER runs is checked with the other options)."""
+    name, sep, count = text.partition("=")
+    if not sep or not name:
+        raise argparse.ArgumentTypeError(f"must be TUNER=N (e.g. gradient=64), got {text!r}")
+    return name, positive(count)
+
+
+tuner_trials.__name__ = "TUNER=N"
 
 
 def choice(flag: str, help: str, choices: tuple) -> tuple:

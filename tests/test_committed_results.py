@@ -27,7 +27,6 @@ from pathlib import Path
 
 import pytest
 
-from ovs_jax.experiments.closed_loop import held_out_table
 from ovs_jax.experiments.committed import (
     CLEARANCE,
     CLEARANCE_MARKERS,
@@ -37,6 +36,7 @@ from ovs_jax.experiments.committed import (
 from ovs_jax.experiments.figures import clearance_table, headline_table
 from ovs_jax.experiments.parameters import load_parameters
 from ovs_jax.experiments.sweep import SweepConfig, config_from_settings, run_sweep
+from ovs_jax.experiments.tuning_report import held_out_table
 from ovs_jax.runtime import available_cpus
 from ovs_jax.simulation import SensorErrors
 

@@ -65,6 +65,7 @@ VALUES = {
     "--trials": ["32"],
     "--training-seeds": ["101"],
     "--minibatch": ["1"],
+    "--tuner-trials": ["search=32"],
     "--frames": ["45"],
     "--held-out-seeds": ["4"],
     "--tuners": ["cma"],

@@ -46,11 +46,11 @@ from ..validation import check_int, check_positive
 from ..vehicles.quadrotor.weights import Weights
 from .dispatch import run_tasks
 from .experiment import FOV_METHOD, method_options
-from .figures import save_figure
 from .folders import claim_result_folder
 from .parameters import parameters_from_dict, parameters_to_dict, save_parameters
 from .scenarios import PAPER_FINAL_TIMES, with_image_weight
 from .sweep import SweepConfig, run_sweep, sweep_inputs
+from .tuning_report import held_out_table, write_tuning_curves
 
 __all__ = [
     "CLOSED_LOOP_METHODS",
@@ -58,12 +58,10 @@ __all__ = [
     "TRAINING_GRADIENTS",
     "TUNERS",
     "ClosedLoopTuning",
-    "held_out_table",
     "run_closed_loop_tuning",
     "sweep_scene",
     "tune_method",
     "tuning_settings",
-    "write_tuning_curves",
 ]
 
 CLOSED_LOOP_METHODS = (*TUNED_METHODS[:2], FOV_METHOD, *TUNED_METHODS[2:])
@@ -94,6 +92,11 @@ class ClosedLoopTuning:
       budget: trial evaluations per method and tuner (a value, or a value and its
         gradient, counts one); a multiple of ``len(final_times) · len(seeds)``, or of
         ``minibatch`` with one.
+      tuner_budgets: ``{tuner: evaluations}`` (or its pairs) for tuners whose budget
+        is not ``budget`` (each a tuner that runs, the same multiple rule), kept as
+        pairs in the tuners' order: a gradient costs several values, so tuners
+        compared at equal wall time get their own budgets (:meth:`budget_of`;
+        recorded only when set).
       minibatch: None (default): every evaluation of θ runs every training trial
         (final times × seeds); a size dividing that pool: each runs a minibatch of it
         (:class:`~ovs_jax.simulation.tuning.Minibatches`, the same sequence for every
@@ -139,6 +142,7 @@ class ClosedLoopTuning:
     clearance: float | None = None
     gradient: str = "implicit"
     minibatch: int | None = None
+    tuner_budgets: tuple[tuple[str, int], ...] = ()
 
     def __post_init__(self):
         if self.gradient not in TRAINING_GRADIENTS:
@@ -176,22 +180,28 @@ class ClosedLoopTuning:
                 f"training seeds {self.seeds} overlap the held-out seeds 0..{held - 1}"
             )
         batch = self.batch
-        if self.minibatch is not None:
-            size = check_int(self.minibatch, "minibatch", minimum=1)
-            if size > batch or batch % size:
-                raise ValueError(
-                    f"minibatch ({size}) must divide the {batch} training trials "
-                    "(final_times × seeds)"
-                )
-            if check_int(self.budget, "budget", minimum=1) % size:
-                raise ValueError(
-                    f"budget ({self.budget}) must be a multiple of the minibatch ({size})"
-                )
-        elif check_int(self.budget, "budget", minimum=1) % batch:
+        items = self.tuner_budgets
+        items = list(items.items() if isinstance(items, dict) else items)
+        own = dict(items)
+        if len(own) != len(items) or any(t not in self.tuners for t in own):
             raise ValueError(
-                f"budget ({self.budget}) must be a multiple of the {batch} training trials "
-                "(final_times × seeds)"
+                f"tuner_budgets must name each of the tuners that run ({list(self.tuners)}) "
+                f"at most once, got {[t for t, _ in items]}"
             )
+        pairs = tuple((t, own[t]) for t in self.tuners if t in own)
+        object.__setattr__(self, "tuner_budgets", pairs)
+        unit, what = batch, f"the {batch} training trials (final_times × seeds)"
+        if self.minibatch is not None:
+            unit = check_int(self.minibatch, "minibatch", minimum=1)
+            if unit > batch or batch % unit:
+                raise ValueError(f"minibatch ({unit}) must divide {what}")
+            what = f"the minibatch ({unit})"
+        for name, value in (
+            ("budget", self.budget),
+            *((f"{t}'s budget", n) for t, n in own.items()),
+        ):
+            if check_int(value, name, minimum=1) % unit:
+                raise ValueError(f"{name} ({value}) must be a multiple of {what}")
         period = self.options.replan_period
         reach = int(np.ceil(max(self.final_times) / period - 1e-9))
         if self.num_frames is None:
@@ -202,6 +212,11 @@ class ClosedLoopTuning:
                 f"num_frames ({frames}) must reach the largest t_f ({max(self.final_times)} s:"
                 f" {reach} frames at {period} s) for the objective's arrival term (goal > 0)"
             )
+
+    def budget_of(self, tuner: str) -> int:
+        """Trial evaluations ``tuner`` spends per method: its ``tuner_budgets``
+        entry, else ``budget``."""
+        return dict(self.tuner_budgets).get(tuner, self.budget)
 
     @property
     def batch(self) -> int:
@@ -298,9 +313,9 @@ def tune_method(config: ClosedLoopTuning, method: str) -> tuple[str, dict, dict]
             batching=config.batching,
         )
 
-    batches = dict(budget=config.budget, minibatch=config.minibatch)
     default_objective = None  # θ = 0's (each tuner starts there): the first tuner's
     for tuner in config.tuners:
+        batches = dict(budget=config.budget_of(tuner), minibatch=config.minibatch)
         start = time.perf_counter()
         fn = objective(tuner == "gradient")
         if tuner == "gradient":
@@ -363,6 +378,7 @@ def tuning_settings(config: ClosedLoopTuning) -> dict:
         held_out_seeds=config.held_out_seeds,
         # only when set: a tuning without minibatches reads as one written before them
         **({} if config.minibatch is None else {"minibatch": config.minibatch}),
+        **({"tuner_budgets": dict(config.tuner_budgets)} if config.tuner_budgets else {}),
     )
 
 
@@ -442,95 +458,3 @@ def run_closed_loop_tuning(
             sweeps[name] = run_sweep(cfg, out / name, overwrite=True, progress=progress)
         (out / "table.md").write_text(held_out_table(sweeps["default"], sweeps["tuned"], summary))
     return summary
-
-
-def write_tuning_curves(path, summary: dict) -> None:
-    """The tuners' curves as a PNG: per method (a panel each) every tuner's training
-    objective J at each evaluation against the wall time it had spent (seconds since
-    the tuner began, its compile included; against the evaluation's number for a
-    summary written before times were recorded), on a log scale (a failed trial adds
-    its penalty), and each tuner's result (its ``best``: with minibatches re-scored on
-    the whole pool) as a star at its end. ``summary``: what ``parameters.json`` holds
-    under ``"tuning"``."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    import matplotlib.ticker
-
-    methods = list(summary["methods"])
-    fig, axes = plt.subplots(1, len(methods), figsize=(4.5 * len(methods), 3.6), squeeze=False)
-    for ax, method in zip(axes[0], methods, strict=True):
-        runs = summary["methods"][method]["tuners"]
-        timed = all(run.get("times_s") for run in runs.values())
-        for tuner, run in runs.items():
-            x = run["times_s"] if timed else list(range(1, len(run["history"]) + 1))
-            (line,) = ax.plot(x, run["history"], ".-", lw=0.8, label=tuner)
-            ax.plot([x[-1]], [run["best"]], "*", ms=11, color=line.get_color())
-        ax.set_yscale("log")
-        ax.yaxis.set_major_formatter(matplotlib.ticker.ScalarFormatter())
-        ax.yaxis.set_minor_formatter(matplotlib.ticker.ScalarFormatter())
-        ax.set_title(method)
-        ax.set_xlabel("wall time [s]" if timed else "evaluation")
-        ax.grid(alpha=0.3)
-    axes[0][0].set_ylabel("training J (per evaluation)")
-    axes[0][-1].legend()
-    save_figure(fig, path)
-
-
-_DIGITS = {"avg_gt_pixel_error": 1, "final_position_error": 2, "rms_thrust": 2, "rms_torque": 3}
-
-
-def _cell(rows, key):
-    vals = [r[key] for r in rows if not r["failed"] and r.get(key) is not None]
-    if not vals:
-        return "–"
-    d = _DIGITS[key]
-    return f"{np.mean(vals):.{d}f} ± {np.std(vals):.{d}f}"
-
-
-def held_out_table(default: list, tuned: list, summary: dict) -> str:
-    """The held-out comparison as Markdown: per method its default and its tuned row
-    at every speed: success [%], the trials' average ground-truth image error [px],
-    final position error [m], RMS thrust [N] and RMS torque [N·m] (mean ± std over
-    the trials that did not fail)."""
-    speeds = sorted({r["s_nom"] for r in default})
-    head = "| method | parameters | " + " | ".join(f"{s:.2f}" for s in speeds) + " |"
-    lines = [
-        "Held-out ideal sweep (seeds 0–"
-        f"{max(r['seed'] for r in default)}), default against tuned parameters; "
-        f"training: seeds {summary['training_seeds']}, t_f {summary['training_final_times']} s, "
-        f"{summary['budget']} trial evaluations per method and tuner.",
-        "",
-    ]
-    for key, title in (
-        ("success", "success (%)"),
-        ("avg_gt_pixel_error", "avg image error (px)"),
-        ("final_position_error", "final position error (m)"),
-        ("rms_thrust", "RMS thrust (N)"),
-        ("rms_torque", "RMS torque (N·m)"),
-    ):
-        lines += [f"**{title}** (columns: s_nom, m/s)", "", head, "|" + "---|" * (len(speeds) + 2)]
-        for method in summary["methods"]:
-            for name, rows in (("default", default), ("tuned", tuned)):
-                cells = []
-                for s in speeds:
-                    cell = [r for r in rows if r["method"] == method and r["s_nom"] == s]
-                    if key == "success":
-                        ok = sum(not r["failed"] for r in cell)
-                        cells.append(f"{100 * ok / max(len(cell), 1):.0f}")
-                    else:
-                        cells.append(_cell(cell, key))
-                lines.append(f"| {method} | {name} | " + " | ".join(cells) + " |")
-        lines.append("")
-    lines.append("| method | tuner chosen | training J, default → tuned | evaluations |")
-    lines.append("|---|---|---|---|")
-    for method, m in summary["methods"].items():
-        runs = m["tuners"]
-        best = runs[m["chosen"]]
-        evals = " / ".join(f"{t} {runs[t]['evaluations']}" for t in runs)
-        lines.append(
-            f"| {method} | {m['chosen']} | {m['default_objective']:.2f} → {best['best']:.2f} | "
-            f"{evals} |"
-        )
-    return "\n".join(lines) + "\n"

@@ -12,9 +12,10 @@ import numpy as np
 import pytest
 
 import ovs_jax as ov
-from ovs_jax.experiments.closed_loop import ClosedLoopTuning, held_out_table
+from ovs_jax.experiments.closed_loop import ClosedLoopTuning
 from ovs_jax.experiments.parameters import load_parameters, save_parameters
 from ovs_jax.experiments.sweep import SweepConfig, sweep_settings
+from ovs_jax.experiments.tuning_report import held_out_table
 from ovs_jax.simulation import tuning as tn
 
 
@@ -114,7 +115,7 @@ def test_minibatches_cover_the_pool_and_the_tuners_rescore_their_best_on_it():
 
 
 def test_the_tuners_record_when_each_evaluation_ended_and_their_curves_plot(tmp_path):
-    from ovs_jax.experiments.closed_loop import write_tuning_curves
+    from ovs_jax.experiments.tuning_report import write_tuning_curves
 
     t_f, keys = jnp.ones(2), jnp.zeros((2, 2), jnp.uint32)
     res = tn.tune_by_search(_quadratic(False), 2, t_f, keys, budget=12, step=0.3, seed=1)
@@ -214,6 +215,50 @@ def test_closed_loop_tuning_configuration_errors():
 
     assert "minibatch" not in tuning_settings(ClosedLoopTuning(**pool, budget=16))
     assert tuning_settings(ClosedLoopTuning(minibatch=4, budget=12, **pool))["minibatch"] == 4
+    # a tuner's own budget: a tuner that runs, once, by the same multiple rule
+    own = ClosedLoopTuning(tuners=("gradient", "search", "cma"), budget=16,
+                           tuner_budgets={"cma": 64, "gradient": 4})  # fmt: skip
+    assert own.tuner_budgets == (("gradient", 4), ("cma", 64))  # the tuners' order
+    assert [own.budget_of(t) for t in own.tuners] == [4, 16, 64]
+    assert tuning_settings(own)["tuner_budgets"] == {"gradient": 4, "cma": 64}
+    assert "tuner_budgets" not in tuning_settings(ClosedLoopTuning())
+    twice = (("search", 4), ("search", 8))
+    odd = "search's budget .5. must be a multiple of the 2"
+    for bad, match in (({"cma": 4}, "tuners that run"), (twice, "once"), ({"search": 5}, odd)):
+        with pytest.raises(ValueError, match=match):
+            ClosedLoopTuning(tuner_budgets=bad)
+    with pytest.raises(ValueError, match="search's budget .6. must be a multiple of the minibatch"):
+        ClosedLoopTuning(minibatch=4, budget=12, tuner_budgets={"search": 6}, **pool)
+
+
+def test_each_tuner_spends_its_own_budget(monkeypatch):
+    """tune_method hands each tuner its budget (``tuner_budgets``, else ``budget``)
+    and records its evaluations and wall time (the tuners themselves stubbed: what
+    they do with a budget is tested above)."""
+    from ovs_jax.experiments import closed_loop as cl
+
+    spent = {}
+
+    def fake(name):
+        def tuner(fn, k, t_f, keys, *, budget, minibatch, **kwargs):
+            spent[name] = (budget, minibatch, len(t_f))
+            theta = np.full(k, 0.1 if name == "cma" else 0.2)
+            return tn.TuningResult(theta, 10.0 - len(name), [20.0, 10.0 - len(name)], [0, 0],
+                                   np.zeros((2, k)), budget, times=(0.0, 1.0))  # fmt: skip
+
+        return tuner
+
+    monkeypatch.setattr(cl, "training_objective", lambda *a, **k: None)
+    for name in ("gradient", "search", "cma"):
+        monkeypatch.setattr(cl, f"tune_by_{name}", fake(name))
+    config = ClosedLoopTuning(methods=("pbvs",), tuners=("gradient", "search", "cma"),
+                              seeds=(100, 101), budget=8,
+                              tuner_budgets={"gradient": 4})  # fmt: skip
+    method, _, summary = cl.tune_method(config, "pbvs")
+    assert spent == {"gradient": (4, None, 4), "search": (8, None, 4), "cma": (8, None, 4)}
+    runs = summary["tuners"]
+    assert {t: r["evaluations"] for t, r in runs.items()} == {"gradient": 4, "search": 8, "cma": 8}
+    assert summary["chosen"] == "gradient" and all(r["wall_s"] >= 0 for r in runs.values())
 
 
 def test_pbvs_fov_and_the_clearance_apply_to_training_and_held_out_plans():
@@ -268,7 +313,18 @@ def test_held_out_table_puts_each_tuned_row_beside_its_default():
     table = held_out_table(rows(10.0), rows(5.0), summary)
     assert "| ovs | default | 67 |" in table and "| ovs | tuned | 67 |" in table
     assert "| ovs | default | 11.5 ± 0.5 |" in table and "| ovs | tuned | 6.5 ± 0.5 |" in table
-    assert "50.00 → 40.00" in table and "gradient 12 / search 12" in table
+    assert "50.00 → 40.00" in table and "gradient 12 / search 12 |" in table
+    assert "12 trial evaluations per method and tuner." in table
+    # tuners with budgets of their own (equal wall time): each budget and wall time
+    runs = summary["methods"]["ovs"]["tuners"]
+    runs["gradient"].update(evaluations=4, wall_s=61.2)
+    runs["search"]["wall_s"] = 58.7
+    summary.update(tuner_budgets={"gradient": 4}, tuners=["gradient", "search"], minibatch=2,
+                   training_seeds=list(range(100, 132)))  # fmt: skip
+    table = held_out_table(rows(10.0), rows(5.0), summary)
+    assert "training: seeds 100–131 (32 seeds), t_f [3.0] s, trial evaluations per method: " \
+        "gradient 4, search 12, 2 training trials each." in table  # fmt: skip
+    assert "| gradient 4 (61 s) / search 12 (59 s) |" in table
 
 
 def test_training_objective_runs_its_trials_by_vmap_or_one_after_the_other():
