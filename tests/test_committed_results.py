@@ -192,12 +192,15 @@ def test_a_committed_rendered_trial_reproduces(name, tmp_path):
         ("tuning", {"ovs", "pbvs", "ibvs"}),
         ("tuning_fov", {"ovs", "pbvs-fov"}),
         ("tuning_fov_clearance", {"ovs", "pbvs-fov"}),
+        ("tuning_minibatch", {"ovs", "pbvs", "ibvs"}),
     ],
 )
 def test_the_committed_tuning_is_its_results_with_one_budget(name, methods):
-    """docs/tuning and docs/tuning_fov: the table is the held-out sweeps' results,
-    every method and tuner spent the stated budget, the training seeds are not
-    held-out seeds, and the tuned sweep flew the file's parameters."""
+    """The committed tunings: the table is the held-out sweeps' results, every
+    method and tuner spent its stated budget (the (1+1)-ES, two evaluations a step,
+    within one step of it; with minibatches each tuner also scored θ = 0 and its
+    result on the whole pool), the training seeds are not held-out seeds, and the
+    tuned sweep flew the file's parameters."""
     root = DOCS / name
     doc = json.loads((root / "parameters.json").read_text(encoding="utf-8"))
     summary = doc["tuning"]
@@ -205,8 +208,14 @@ def test_the_committed_tuning_is_its_results_with_one_budget(name, methods):
     assert (root / "table.md").read_text(encoding="utf-8") == held_out_table(
         default, tuned, summary
     )
+    pool = len(summary["training_final_times"]) * len(summary["training_seeds"])
+    size = summary.get("minibatch") or pool
+    rescored = 2 * pool if summary.get("minibatch") else 0
+    own = summary.get("tuner_budgets", {})
     for entry in summary["methods"].values():
-        assert {t["evaluations"] for t in entry["tuners"].values()} == {summary["budget"]}
+        for tuner, run in entry["tuners"].items():
+            budget = own.get(tuner, summary["budget"])
+            assert budget - 2 * size < run["evaluations"] - rescored <= budget, (tuner, run)
     held_out = {r["seed"] for r in default}
     assert held_out == set(range(32)) and not held_out & set(summary["training_seeds"])
     params = load_parameters(root / "parameters.json")

@@ -126,6 +126,34 @@ RESULT_SETS: dict[str, tuple[str, ...]] = {
         "--trials",
         "224",
     ),
+    "tuning_minibatch": (
+        "tune",
+        "--closed-loop",
+        "--gradient",
+        "unrolled",
+        "--workers",
+        "2",
+        "--methods",
+        "ovs",
+        "pbvs",
+        "ibvs",
+        "--tuners",
+        "gradient",
+        "search",
+        "cma",
+        "--tf",
+        *_PAPER_TF,
+        "--training-seeds",
+        *(str(s) for s in range(100, 132)),
+        "--minibatch",
+        "8",
+        "--trials",
+        "1208",
+        "--tuner-trials",
+        "gradient=128",
+        "--batching",
+        "map",
+    ),
     "studies/noise_tuned": ("study", "noise", "--tuned", "docs/tuning/parameters.json"),
     "studies/calibration_tuned": (
         "study",
@@ -151,8 +179,11 @@ tuned parameters; ``tuning_fov``: OVS against PBVS with the hard field of view,
 each tuned on the loop as flown (unrolled, 2 real-time iterations per re-plan) by the
 (1+1)-ES and CMA-ES, and their held-out sweeps; ``tuning_fov_clearance``: the same
 with a hard 0.5 m ground clearance in every plan, trained on 4 seeds at all seven
-speeds; ``studies/noise_tuned`` and ``studies/calibration_tuned``: the noise
-and calibration studies flying them (after ``tuning``, whose file they read)."""
+speeds; ``tuning_minibatch``: OVS, PBVS and IBVS trained on the loop as flown over
+32 seeds at all seven speeds in minibatches of 8, the gradient, the (1+1)-ES and
+CMA-ES each with its own budget (about equal wall time); ``studies/noise_tuned``
+and ``studies/calibration_tuned``: the noise and calibration studies flying them
+(after ``tuning``, whose file they read)."""
 
 HEADLINE = "sweep"
 """The result set whose table the README shows."""
