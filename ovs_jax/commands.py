@@ -212,7 +212,9 @@ def tune_closed_loop(args: argparse.Namespace) -> int:
         f"closed-loop tuning of {', '.join(config.methods)}: {config.batch} training trials "
         f"(t_f {list(config.final_times)} s × seeds {list(config.seeds)}"
         + ("" if config.minibatch is None else f", minibatches of {config.minibatch}")
-        + f"), {config.budget} trial evaluations per method and tuner; "
+        + "), trial evaluations per method: "
+        + ", ".join(f"{t} {config.budget_of(t)}" for t in config.tuners)
+        + "; "
         + (
             f"held-out seeds 0..{config.held_out_seeds - 1}"
             if config.held_out_seeds

@@ -148,7 +148,7 @@ RESULT_SETS: dict[str, tuple[str, ...]] = {
         "--minibatch",
         "8",
         "--trials",
-        "1208",
+        "2808",
         "--tuner-trials",
         "gradient=128",
         "--batching",
