@@ -178,6 +178,10 @@ def test_every_option_on_every_scenario_is_applied_and_recorded_or_refused(unicy
         (["tune", "--methods", "ovs"], "--methods"),
         (["tune", "--clearance", "0.5"], "--clearance"),
         (["tune", "--closed-loop", "--clearance", "100"], "MinAltitude is violated at the start"),
+        # hard constraints bind plans: with IBVS alone they would change nothing
+        (["sweep", "--fidelity", "ideal", "--methods", "ibvs", "--clearance", "0.5"], "ibvs flies"),
+        (["study", "noise", "--methods", "ibvs", "--clearance", "0.5"], "ibvs flies none"),
+        (["tune", "--closed-loop", "--methods", "ibvs", "--clearance", "0.5"], "ibvs flies"),
     ],
 )
 def test_the_reported_combinations(argv, match):

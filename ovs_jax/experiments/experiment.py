@@ -241,6 +241,12 @@ class SweepConfig:
             check_scenario_constraints(
                 self.options.constraints, Scenario.for_vehicle(self.vehicle), self.final_times
             )
+            if self.options.constraints and set(self.methods) == {"ibvs"}:
+                raise ValueError(
+                    "constraints (--clearance, --control-bounds) bind plans, and ibvs flies "
+                    "none (a velocity command at every frame): run a planning method too "
+                    "or leave them out"
+                )
         else:
             for speed in self.speeds:  # checks each speed's platform motion
                 self.moving_scenario(speed)
