@@ -181,7 +181,7 @@ each tuned on the loop as flown (unrolled, 2 real-time iterations per re-plan) b
 with a hard 0.5 m ground clearance in every plan, trained on 4 seeds at all seven
 speeds; ``tuning_minibatch``: OVS, PBVS and IBVS trained on the loop as flown over
 32 seeds at all seven speeds in minibatches of 8, the gradient, the (1+1)-ES and
-CMA-ES each with its own budget (about equal wall time); ``studies/noise_tuned``
+CMA-ES each with a budget by its cost (comparable wall times); ``studies/noise_tuned``
 and ``studies/calibration_tuned``: the noise and calibration studies flying them
 (after ``tuning``, whose file they read)."""
 
