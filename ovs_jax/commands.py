@@ -49,10 +49,10 @@ from .robot.bags import BagTopics, read_flight, replay_flight, write_flight
 from .robot.cameras import RecordedCamera, write_frame_folder
 from .robot.flights import rendered_flight, rendered_world, write_replay_recording
 from .robot.mavlink import Offboard, fly_offboard
-from .robot.servo import Servo
 from .robot.sitl import SitlQuadrotor
 from .runtime import enable_compilation_cache, limit_cpu_cores
 from .simulation.options import MPCOptions
+from .simulation.servo import Servo
 from .simulation.types import Scenario
 from .vehicles.quadrotor.weights import Weights
 from .world.render import render, scene_arrays

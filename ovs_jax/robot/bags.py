@@ -34,13 +34,13 @@ from rosbags.typesys import Stores, get_typestore
 
 from ..geometry.camera import Camera
 from ..geometry.rotations import yaw_rotation
-from ..simulation.rendered import pose_in_world
+from ..planning.setpoints import Setpoint
+from ..simulation.measurement import pose_in_world
+from ..simulation.servo import Servo
 from ..validation import check_positive
 from ..vehicles.state import State
 from .failsafe import Failsafe
 from .frames import quaternion_from_rotation, rotation_from_quaternion
-from .servo import Servo
-from .setpoints import Setpoint
 
 __all__ = [
     "STORAGES",

@@ -28,10 +28,10 @@ from typing import NamedTuple
 
 import numpy as np
 
+from ..planning.setpoints import Setpoint, setpoint_from_flat
+from ..simulation.servo import Servo, ServoTick
 from ..validation import check_positive
 from ..vehicles.state import State
-from .servo import Servo, ServoTick
-from .setpoints import Setpoint, setpoint_from_flat
 
 __all__ = ["MODES", "Failsafe", "FailsafeEvent"]
 

@@ -11,12 +11,13 @@ import numpy as np
 
 from ..geometry.rotations import yaw_rotation
 from ..perception.landmarks import goal_landmarks
-from ..simulation.rendered import pose_in_world, run_rendered_trial
+from ..planning.setpoints import sample_plan
+from ..simulation.measurement import pose_in_world
+from ..simulation.rendered import run_rendered_trial
 from ..simulation.types import Scenario
 from ..world.render import Renderer
 from ..world.scene import DEFAULT_SCENE, load_scene, packaged_scene_path
 from .bags import Flight, FlightFrame
-from .setpoints import sample_plan
 
 __all__ = ["rendered_flight", "rendered_world", "write_replay_recording"]
 

@@ -23,7 +23,9 @@ from typing import NamedTuple
 import numpy as np
 from pymavlink import mavutil
 
+from ..planning.setpoints import Setpoint
 from ..runtime import frozen_gc
+from ..simulation.servo import Servo
 from ..validation import check_positive
 from ..vehicles.state import State
 from .cameras import CameraEnded
@@ -36,8 +38,6 @@ from .frames import (
     rotation_from_quaternion,
     yaw_to_ned,
 )
-from .servo import Servo
-from .setpoints import Setpoint
 
 __all__ = ["PX4_OFFBOARD", "SETPOINT_MASK", "FlightLog", "Offboard", "fly_offboard"]
 

@@ -10,6 +10,8 @@ trial, given the frame's measurement, in either fidelity.
   by :func:`ovs_jax.simulation.velocity.ibvs_step`.
 * :class:`TrackController` — plan once at frame 0 (paper §IV), then track that plan
   with the vehicle's tracking controller; feature loss does not stop it.
+* :class:`ServoFlight` — the MPC's flight when the decision is made outside the step,
+  by :class:`~ovs_jax.simulation.servo.Servo` (the rendered loop's OVS and PBVS).
 
 Each has ``start(t_f, frame, fixed, camera, key) -> carry``, ``act(carry, state,
 frame, i, t, t_f, key, fixed, camera) -> (carry, Flight, row, ok, status)`` (``status``:
@@ -40,6 +42,7 @@ __all__ = [
     "NO_SOLVE",
     "IBVSController",
     "MPCController",
+    "ServoFlight",
     "TrackController",
     "controller_for",
     "frame_plan",
@@ -185,6 +188,31 @@ class MPCController(NamedTuple):
         age = jnp.where(fly, 0.0, age)
         status = new.info.status.astype(jnp.int32)
         return (plan, age, *belief), ok, status
+
+
+class ServoFlight(NamedTuple):
+    """The MPC in a loop whose decisions a :class:`~ovs_jax.simulation.servo.Servo`
+    makes (the rendered loop's OVS and PBVS): the carry ``(plan, age, ok, status)`` is
+    the servo's plan at the frame, its age [s] (0 when the frame re-planned), whether
+    the frame's re-plan is flown and its solver status (int32); :meth:`act` flies the
+    plan for a re-plan period as :meth:`MPCController.act` does."""
+
+    options: MPCOptions
+
+    fails_without_features = True
+    stops_at_goal = True
+    records_plans = "each"
+    row_shape = MPCController.row_shape
+    can_fly = MPCController.can_fly
+
+    def act(self, carry, state, frame, i, t, t_f, key, fixed, camera):
+        """Fly the carry's plan from its age with the force noise of ``fold_in(key,
+        i)``. Returns ``((plan, age + period, ok, status), Flight, planned positions
+        (N+1, 3), ok, status)``."""
+        plan, age, ok, status = carry
+        flight = execute_plan(state, plan, age, jax.random.fold_in(key, i), self.options)
+        period = self.options.replan_period
+        return (plan, age + period, ok, status), flight, plan.position, ok, status
 
 
 class IBVSController(NamedTuple):

@@ -2,11 +2,16 @@
 
 Every re-plan: render the true view + depth (:mod:`ovs_jax.world.render`), estimate
 the goal pose from OpenCV features and the 4-DoF RANSAC PnP against the goal image
-(:func:`ovs_jax.perception.estimate_goal_pose`, roll and pitch from the true
+(:func:`~ovs_jax.simulation.measurement.measure_image`, roll and pitch from the true
 attitude, as from an IMU), move the goal and the inlier points into the world with
 the true pose, and run the closed loop's one step (:mod:`.loop`, compiled): the stop
-and failure rules, then the controller (:mod:`.controllers`) re-plans (warm) and flies
-one period. A Python loop over frames: sensing on the host, the step compiled.
+and failure rules, then the controller (:mod:`.controllers`) acts for one period.
+OVS and PBVS in a static scene are flown by a :class:`~ovs_jax.simulation.servo.Servo`:
+each rendered image is one of its ticks (measure, re-plan warm, keep the plan or
+not), and the step flies the servo's plan (:class:`~.controllers.ServoFlight`), so the
+sweeps run the code a vehicle runs. IBVS, plan-once-and-track and a moving target
+(:mod:`.moving_rendered`) measure the same way and act in the step. A Python loop
+over frames: sensing on the host, the step compiled.
 """
 
 from __future__ import annotations
@@ -22,45 +27,45 @@ import numpy as np
 
 from ..compilation import jit
 from ..geometry.camera import Camera
-from ..geometry.rotations import yaw_rotation
 from ..perception.features import ImageFeatures, describe_image
-from ..perception.goal_pose import GoalPose, GoalPoseStatus, estimate_goal_pose, host_rotations
+from ..perception.goal_pose import GoalPose, GoalPoseStatus
 from ..perception.landmarks import Landmarks
 from ..planning.moving_goal import rigid_motion
-from ..planning.problem import Features
 from ..validation import check_positive
 from ..vehicles.state import HoverGoal, State
 from ..world.render import Render, Renderer
-from .controllers import CONTROLLERS, controller_for
+from .controllers import CONTROLLERS, ServoFlight, controller_for
 from .ideal_loop import scene_at
-from .loop import STOP_REASONS, Frame, TrialScene, loop_step, start_loop, trial_record
+from .loop import STOP_REASONS, TrialScene, loop_step, start_loop, trial_record
+from .measurement import measure_image, pack_frame
 from .mpc import cast_leaves, landmark_view_jit
 from .sensing import SensorErrors, planner_camera
+from .servo import Servo, ServoTick
 from .types import MPCOptions, ReplanEvent, Scenario, TrialRecord, check_trial_inputs
 
 __all__ = [
     "FrontEnd",
     "RenderedSensor",
     "fly_rendered",
-    "measure_image",
-    "pack_frame",
-    "pose_in_world",
     "run_rendered_trial",
     "sense_rendered",
-    "yaw_roll_pitch",
 ]
 
 
-_yaw_rotation = jax.jit(yaw_rotation)  # host calls: one dispatch, the eager bits
+def _finite_pose(position, rotation) -> bool:
+    """The pose is finite (not a diverged flight)."""
+    return bool(np.all(np.isfinite(position)) and np.all(np.isfinite(rotation)))
 
 
-def yaw_roll_pitch(r: np.ndarray):
-    """Heading, roll and pitch of ``R_WB = Rz(ψ) Ry(θ) Rx(φ)`` ``(3, 3)`` (host floats)."""
-    yaw = math.atan2(r[1, 0], r[0, 0])
-    r_gb = np.asarray(_yaw_rotation(-yaw)) @ r
-    pitch = math.asin(float(np.clip(-r_gb[2, 0], -1.0, 1.0)))
-    roll = math.atan2(r_gb[2, 1], r_gb[2, 2])
-    return yaw, roll, pitch
+def _blank(camera: Camera) -> Render:
+    """The view of a diverged flight: black, no depth, no face."""
+    h, w = camera.height, camera.width
+    return Render(
+        np.zeros((h, w, 3), np.uint8),
+        np.zeros((h, w), np.uint8),
+        np.full((h, w), np.inf),
+        np.full((h, w), -1, np.int32),
+    )
 
 
 def sense_rendered(
@@ -90,15 +95,8 @@ def sense_rendered(
     renderer's rigid body (a moving target) is drawn, ``(R (3, 3), t (3,))``
     (:class:`~ovs_jax.world.Renderer`)."""
     r, position = np.asarray(rotation), np.asarray(position)
-    if not (np.all(np.isfinite(position)) and np.all(np.isfinite(r))):  # a diverged flight
-        h, w = camera.height, camera.width
-        blank = Render(
-            np.zeros((h, w, 3), np.uint8),
-            np.zeros((h, w), np.uint8),
-            np.full((h, w), np.inf),
-            np.full((h, w), -1, np.int32),
-        )
-        return blank, GoalPose.failure(GoalPoseStatus.NONFINITE), float("nan")
+    if not _finite_pose(position, r):  # a diverged flight
+        return _blank(camera), GoalPose.failure(GoalPoseStatus.NONFINITE), float("nan")
     view = renderer(position, r) if body_pose is None else renderer(position, r, body_pose)
     pose, error = measure_image(
         view.bgr,
@@ -113,129 +111,6 @@ def sense_rendered(
         errors=errors,
     )
     return view, pose, error
-
-
-def measure_image(
-    bgr,
-    depth,
-    rotation,
-    goal_image,
-    camera: Camera,
-    *,
-    detector,
-    max_features,
-    min_inliers: int,
-    seed: int,
-    errors: SensorErrors | None = None,
-):
-    """The goal pose measured from one camera image ``bgr (H, W, 3)`` and its metric
-    ``depth (H, W)`` seen with the body attitude ``rotation (3, 3)`` (roll and pitch
-    from it, as from an IMU) against ``goal_image`` (its
-    :class:`~ovs_jax.perception.ImageFeatures`), with ``camera`` (the one the
-    controller believes in; :func:`~ovs_jax.perception.estimate_goal_pose`).
-    ``errors``: the pixel noise goes to the matched pixels, the relative depth noise
-    multiplies every pixel of the depth map. Returns ``(pose, error)``, ``error`` the
-    authors' image error, the mean pixel distance of the inlier pairs (NaN without
-    inliers). The rendered loop and :class:`ovs_jax.robot.Servo` both measure with it."""
-    _, roll, pitch = yaw_roll_pitch(np.asarray(rotation))
-    errors = SensorErrors() if errors is None else errors
-    if float(errors.depth_noise) > 0:
-        rng = np.random.default_rng([int(seed), 0xDE97])
-        depth = depth * (1.0 + float(errors.depth_noise) * rng.standard_normal(depth.shape))
-    pose = estimate_goal_pose(
-        bgr,
-        depth,
-        goal_image,
-        camera,
-        roll=roll,
-        pitch=pitch,
-        detector=detector,
-        max_features=max_features,
-        min_inliers=min_inliers,
-        seed=seed,
-        pixel_noise=float(errors.pixel_noise),
-    )
-    error = (
-        float(np.mean(np.linalg.norm(pose.pixels - pose.goal_pixels, axis=-1)))
-        if pose.num_inliers > 0 and pose.pixels.shape[0] > 0
-        else float("nan")
-    )
-    return pose, error
-
-
-def pose_in_world(pose, state: State):
-    """A :class:`~ovs_jax.perception.GoalPose` (frame G of ``state``) moved into the world
-    with the state's position and heading: ``(goal position (3,), goal yaw, points
-    (K, 3), goal pixels (K, 2))``."""
-    p = np.asarray(state.position)
-    yaw = yaw_roll_pitch(np.asarray(state.rotation))[0]
-    rot_g = np.asarray(_yaw_rotation(yaw))
-    return (
-        p + rot_g @ pose.position,
-        yaw + pose.yaw,
-        p + pose.points_world @ rot_g.T,
-        pose.goal_pixels,
-    )
-
-
-def _at_most(rng, capacity: int, *arrays):
-    """The same random subset of ``capacity`` rows (in their order) of equally long
-    ``arrays``, or the arrays themselves when they are no longer."""
-    if arrays[0].shape[0] <= capacity:
-        return arrays
-    pick = np.sort(rng.choice(arrays[0].shape[0], capacity, replace=False))
-    return tuple(a[pick] for a in arrays)
-
-
-def _padded(a, capacity: int, fill=0.0):
-    """``a (n, ...)`` padded with ``fill`` rows to ``capacity`` rows."""
-    pad = np.full((capacity - a.shape[0], *a.shape[1:]), fill)
-    return np.concatenate([np.asarray(a, float).reshape(-1, *a.shape[1:]), pad])
-
-
-def pack_frame(pose, error, seen, state: State, camera: Camera, capacity: int, rng) -> Frame:
-    """The loop's :class:`~ovs_jax.simulation.loop.Frame` of a rendered measurement
-    (host arrays): the inliers of ``pose`` (a random subset of ``capacity`` when there
-    are more, drawn from ``rng``), their points moved into W with the state's position
-    and heading (the planner's features) and their depths along the optical axis of the
-    body attitude (IBVS), padded to ``capacity`` masked slots; the failure rule counts
-    the RANSAC inliers; ``error`` is the authors' image error, ``seen`` the landmarks'
-    true view."""
-    dtype = np.dtype(jnp.result_type(float))
-    n = pose.num_inliers if pose.ok else 0
-    if n:
-        goal_p, goal_yaw, pts_w, _ = pose_in_world(pose, state)
-        pix, gpix, pts_g, pts_w = _at_most(
-            rng, capacity, pose.pixels, pose.goal_pixels, pose.points_world, pts_w
-        )
-        n = pix.shape[0]
-        _, roll, pitch = yaw_roll_pitch(np.asarray(state.rotation))
-        r_gb, r_bc = host_rotations(roll, pitch, camera)
-        r_gc = r_gb @ r_bc
-        depth = (pts_g @ r_gc)[:, 2]
-    else:  # no goal pose: the controller keeps its plan (every slot masked)
-        goal_p, goal_yaw = np.asarray(state.position, float), 0.0
-        pix = gpix = np.zeros((0, 2))
-        pts_w, depth = np.zeros((0, 3)), np.zeros(0)
-    mask = np.arange(capacity) < n
-    features = Features(_padded(pts_w, capacity), _padded(gpix, capacity), mask.astype(dtype))
-    frame = Frame(
-        goal=HoverGoal(np.asarray(goal_p, dtype), np.asarray(goal_yaw, dtype)),
-        features=features,
-        pixels=_padded(pix, capacity),
-        depth=_padded(depth, capacity, 1.0),
-        goal_pixels=_padded(gpix, capacity),
-        mask=mask,
-        pose_ok=np.asarray(bool(pose.ok)),
-        count=np.asarray(pose.num_inliers, np.int32),
-        error=np.asarray(error, dtype),
-        matches=np.asarray(pose.num_matches, np.int32),
-        truth=seen,
-    )
-    return jax.tree_util.tree_map(
-        lambda a: a.astype(dtype) if isinstance(a, np.ndarray) and a.dtype.kind == "f" else a,
-        frame,
-    )
 
 
 @functools.partial(jit, static_argnames=("controller", "options", "num_replans"))
@@ -295,6 +170,12 @@ def run_rendered_trial(
     return sensor.record(rows, loop, scenario, options, method=method, t_f=t_f)
 
 
+@functools.partial(jit, static_argnames=("options",))
+def _fly(loop, frame, t_f, key, fixed, camera, *, options):
+    """:func:`~ovs_jax.simulation.loop.loop_step` flying a servo's plan (compiled)."""
+    return loop_step(loop, frame, ServoFlight(options), t_f, key, fixed, camera, options)
+
+
 def fly_rendered(sensor, controller, weights, options: MPCOptions, t_f: float, seed: int, observer):
     """The rendered loop's frames (a Python loop; the host senses, the step is
     compiled): frame ``i`` senses from the loop's state (``sensor(state, i)``), the
@@ -302,8 +183,15 @@ def fly_rendered(sensor, controller, weights, options: MPCOptions, t_f: float, s
     :data:`~ovs_jax.simulation.controllers.CONTROLLERS` or a hashable callable,
     :func:`~ovs_jax.simulation.controllers.controller_for`), every frame runs
     :func:`~ovs_jax.simulation.loop.loop_step`, until the trial stops or after
-    ``options.num_replans(t_f)`` frames. ``observer(ReplanEvent)`` is called every
-    frame. Returns ``(rows (host FrameRow per frame), the last LoopState)``."""
+    ``options.num_replans(t_f)`` frames. The MPC of a static scene is a
+    :class:`~ovs_jax.simulation.servo.Servo`'s instead (:func:`fly_servo`), unless
+    the goal image has fewer features than ``options.min_features`` (no servo can
+    be built from it; the trial fails at its first frame by the loop's rule).
+    ``observer(ReplanEvent)`` is called every frame. Returns ``(rows (host FrameRow
+    per frame), the last LoopState)``."""
+    enough = sensor.goal_image.descriptors.shape[0] >= options.min_features
+    if controller == "mpc" and sensor.fixed.target is None and enough:
+        return fly_servo(sensor, sensor.servo(weights, options, t_f), t_f, seed, observer)
     fixed, camera = sensor.fixed, sensor.camera
     static = dict(controller=controller, options=options, num_replans=options.num_replans(t_f))
     weights = None if controller == "ibvs" else cast_leaves(weights, jnp.result_type(float))
@@ -317,6 +205,39 @@ def fly_rendered(sensor, controller, weights, options: MPCOptions, t_f: float, s
         loop, row = _step(loop, frame, t_f_arr, key, fixed, camera, weights, **static)
         rows.append(jax.tree_util.tree_map(np.asarray, row))
         if observer is not None:
+            observer(sensor.event(i, state, view, pose, loop, rows[-1], options))
+        if rows[-1].stop:
+            break
+    return rows, loop
+
+
+def fly_servo(sensor, servo: Servo, t_f: float, seed: int, observer):
+    """The rendered loop of OVS or PBVS: frame ``i``'s rendered image is a tick of
+    ``servo`` at ``t = i period`` (:meth:`RenderedSensor.servo_frame`), and the
+    compiled step (:class:`~ovs_jax.simulation.controllers.ServoFlight`) applies the
+    stop and failure rules and flies the tick's plan — from its start when the tick
+    re-planned, else on from the age it has flown — or, before the first plan, the
+    tick's ``decision``, which cannot fly (the trial fails). A diverged state is not
+    ticked; the step fails the trial. Returns what :func:`fly_rendered` does."""
+    fixed, camera, options = sensor.fixed, sensor.camera, servo.options
+    dtype = jnp.result_type(float)
+    key, t_f_arr = jax.random.PRNGKey(int(seed)), np.asarray(t_f, dtype)
+    zero, rows, loop = np.zeros((), dtype), [], None
+    for i in range(options.num_replans(t_f)):
+        state = fixed.start if loop is None else loop.state
+        view, tick, frame = sensor.servo_frame(servo, state, i)
+        if tick is None:
+            control = (*loop.control[:2], np.asarray(False), np.asarray(-1, np.int32))
+        else:
+            age = zero if loop is None or tick.replanned else loop.control[1]
+            plan = tick.decision if tick.plan is None else tick.plan
+            status = np.asarray(int(tick.status), np.int32)
+            control = (plan, age, np.asarray(tick.replanned), status)
+        loop = start_loop(control, fixed) if loop is None else loop._replace(control=control)
+        loop, row = _fly(loop, frame, t_f_arr, key, fixed, camera, options=options)
+        rows.append(jax.tree_util.tree_map(np.asarray, row))
+        if observer is not None:
+            pose = GoalPose.failure(GoalPoseStatus.NONFINITE) if tick is None else tick.pose
             observer(sensor.event(i, state, view, pose, loop, rows[-1], options))
         if rows[-1].stop:
             break
@@ -381,6 +302,37 @@ class RenderedSensor:
             fixed.camera, points, fixed.goal_pixels, state.position, state.rotation
         )
         return view, pose, pack_frame(pose, err, seen, state, self.camera, self.capacity, self.rng)
+
+    def servo(self, weights, options: MPCOptions, t_f: float) -> Servo:
+        """The :class:`~ovs_jax.simulation.servo.Servo` that flies this trial's OVS or
+        PBVS: the goal image's features, the believed camera, the scene's vehicle,
+        ``weights`` and ``options``, the front end (its detector, keypoint cap and
+        errors), the trial's seed (RANSAC and feature subsets, as :meth:`__call__`'s);
+        never late (simulated time), compiled at its first tick."""
+        return Servo(
+            self.goal_image, self.camera, t_f=t_f, vehicle=self.fixed.vehicle, weights=weights,
+            options=options, detector=self.front_end.detector,
+            max_features=self.front_end.max_features, deadline=math.inf, seed=self.seed,
+            warm_up=False, errors=self.front_end.errors,
+        )  # fmt: skip
+
+    def servo_frame(self, servo: Servo, state: State, i: int):
+        """Frame ``i`` of a servo's trial: the true view of ``state``, ``servo``'s tick of
+        it at ``t = i period`` and the tick's frame with the landmarks' true view
+        (``(view, tick, frame)``); a diverged state is not ticked (tick None, a frame
+        without a goal pose)."""
+        fixed = self.fixed
+        position, rotation = np.asarray(state.position), np.asarray(state.rotation)
+        seen = landmark_view_jit(
+            fixed.camera, fixed.points, fixed.goal_pixels, state.position, state.rotation
+        )
+        if not _finite_pose(position, rotation):
+            failure = GoalPose.failure(GoalPoseStatus.NONFINITE)
+            frame = pack_frame(failure, float("nan"), seen, state, self.camera, self.capacity, None)
+            return _blank(self.camera), None, frame
+        view = self.renderer(position, rotation)
+        tick: ServoTick = servo.tick(view.bgr, view.depth, state, i * self.period)
+        return view, tick, tick.frame._replace(truth=seen)
 
     def event(self, i, state, view, pose, loop, row, options) -> ReplanEvent:
         """The :class:`~ovs_jax.simulation.ReplanEvent` of frame ``i`` (``row``: its

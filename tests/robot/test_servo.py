@@ -11,7 +11,7 @@ import pytest
 
 import ovs_jax as ov
 from ovs_jax.geometry.rotations import yaw_rotation
-from ovs_jax.robot import servo as servo_module
+from ovs_jax.simulation import servo as servo_module
 from ovs_jax.world import Renderer, load_scene, packaged_scene_path
 from ovs_jax.world.scene import DEFAULT_SCENE
 
@@ -38,30 +38,57 @@ def servo(world):
 
 
 @pytest.fixture(scope="module")
-def loop_frames(world):
+def loop_ticks(world):
     """The first FRAMES frames of a rendered OVS trial (seed 0, t_f 4 s): each frame's
-    state, view and the plan the loop flies from there."""
+    event (state, view, the plan the loop flies from there) and the ticks of the
+    servo the loop called (``Servo.tick`` wrapped)."""
     scenario, renderer, goal_view = world
     landmarks = ov.perception.goal_landmarks(
         goal_view.bgr, goal_view.depth, scenario.camera, scenario.goal, max_landmarks=100
     )
-    events = []
+    events, ticks = [], []
+    tick = servo_module.Servo.tick
 
     def observe(event):
         events.append(event)
         if len(events) == FRAMES:
             raise _Enough
 
-    with pytest.raises(_Enough):
+    def spy(self, image, depth, state, t):
+        ticks.append((t, tick(self, image, depth, state, t)))
+        return ticks[-1][1]
+
+    with pytest.MonkeyPatch.context() as patch, pytest.raises(_Enough):
+        patch.setattr(servo_module.Servo, "tick", spy)
         ov.simulation.run_rendered_trial(
             scenario, renderer, goal_view.bgr, landmarks, 4.0, ov.Weights(), 0, observer=observe
         )
-    return events
+    return events, ticks
+
+
+@pytest.fixture(scope="module")
+def loop_frames(loop_ticks):
+    """The events of :func:`loop_ticks`."""
+    return loop_ticks[0]
+
+
+def test_the_rendered_loop_flies_the_plans_of_its_servo(loop_ticks):
+    """The rendered loop's OVS is a servo: one tick per frame at t = i Δt, and the plan
+    each frame flies is the tick's, exactly; frame 0 plans cold, later ticks warm."""
+    events, ticks = loop_ticks
+    assert [t for t, _ in ticks] == [event.time for event in events]
+    for event, (_, tick) in zip(events, ticks, strict=True):
+        assert tick.replanned and tick.reason is None
+        np.testing.assert_array_equal(
+            np.asarray(event.plan.control_points), np.asarray(tick.plan.control_points)
+        )
+        assert tick.frame.count == event.pose.num_inliers and tick.pose is event.pose
 
 
 def test_the_servo_decides_what_the_rendered_loop_decides(servo, world, loop_frames):
-    """Fed the loop's images, depths, states and times, the servo flies the plans the
-    rendered loop flies (to 1e-8), with no compile at its first tick."""
+    """Fed the loop's images, depths, states and times, a servo of its own (compiled at
+    construction) flies the plans the rendered loop flies (to 1e-8), with no compile
+    at its first tick."""
     _, renderer, _ = world
     servo.reset()
     compiled = servo_module._decide._cache_size()
@@ -138,6 +165,8 @@ def test_bad_input_is_one_line(servo, world):
         ov.Servo(goal_view.bgr, scenario.camera, t_f=-1.0, warm_up=False)
     with pytest.raises(ValueError, match="goal_image is 640x100, the camera 640x480"):
         ov.Servo(goal_view.bgr[:100], scenario.camera, t_f=4.0, warm_up=False)
+    with pytest.raises(TypeError, match="errors must be an ovs_jax.SensorErrors"):
+        ov.Servo(goal_view.bgr, scenario.camera, t_f=4.0, warm_up=False, errors=0.1)
 
 
 def test_replans_from_the_reference_unless_the_estimate_is_far(servo, world, loop_frames):

@@ -1,17 +1,18 @@
 """The streaming servo: "this image, this depth, this state estimate, now" in, what to
 fly out — the closed loop of the simulator with the vehicle in place of the
-simulated flight.
+simulated flight, and what the rendered loop itself calls at every frame.
 
 :class:`Servo` is built once from the goal image, the camera and the vehicle, and
 compiles its programs at construction (a synthetic first tick), so the first real
 tick does not compile. Each :meth:`Servo.tick` measures the goal pose as the rendered
-loop does (:func:`~ovs_jax.simulation.rendered.measure_image`: features, ratio test,
+loop does (:func:`~ovs_jax.simulation.measurement.measure_image`: features, ratio test,
 depth back-projection, the 4-DoF RANSAC PnP), packs the frame as the loop does
-(:func:`~ovs_jax.simulation.rendered.pack_frame`), and decides which plan flies with
+(:func:`~ovs_jax.simulation.measurement.pack_frame`), and decides which plan flies with
 the loop's own MPC rule (:meth:`~ovs_jax.simulation.controllers.MPCController.decide`:
-a warm re-plan over ``max(t_f - t, min_horizon)``, kept only when it is ok). So what
-the rendered loop runs at a frame is what the servo runs at a tick; the loop then
-flies the plan in simulation, the vehicle flies :meth:`Servo.setpoint`.
+a warm re-plan over ``max(t_f - t, min_horizon)``, kept only when it is ok). The
+rendered loop's OVS and PBVS trials (:func:`~ovs_jax.simulation.rendered.fly_rendered`)
+hand every rendered image to a servo and fly the plan of its tick in simulation, so
+what the sweeps test is what a vehicle flies (:meth:`Servo.setpoint`).
 
 A re-plan that is not ok (no goal pose, a failed or infeasible solve) or that ends
 after the tick's deadline (default: the re-plan period) is not flown: the previous
@@ -51,17 +52,18 @@ from ..planning import bezier as bz
 from ..planning.constraints import check_constraints, violated_at
 from ..planning.optimize import check_planner_constants
 from ..planning.problem import Features
+from ..planning.setpoints import Setpoint, sample_plan, setpoint_from_flat
 from ..planning.solver import SolverStatus
 from ..planning.trajectory import Trajectory
-from ..simulation.controllers import controller_for
-from ..simulation.loop import Frame, TrialScene
-from ..simulation.mpc import cast_leaves, plan_ok
-from ..simulation.options import MPCOptions, options_for_fidelity
-from ..simulation.rendered import measure_image, pack_frame, yaw_roll_pitch
 from ..validation import check_positive, default_float
 from ..vehicles.defaults import default_vehicle
 from ..vehicles.state import HoverGoal, State
-from .setpoints import Setpoint, sample_plan, setpoint_from_flat
+from .controllers import controller_for
+from .loop import Frame, TrialScene
+from .measurement import measure_image, pack_frame, yaw_roll_pitch
+from .mpc import cast_leaves, plan_ok
+from .options import MPCOptions, options_for_fidelity
+from .sensing import SensorErrors
 
 __all__ = [
     "GOAL_JUMP_PATIENCE",
@@ -92,6 +94,13 @@ class ServoTick(NamedTuple):
       pose: the measured :class:`~ovs_jax.perception.GoalPose` (in the frame G of the
         state given).
       timing: ``{"sense_s", "plan_s", "total_s"}`` wall times of the tick.
+      frame: the measurement as the loop reads it
+        (:class:`~ovs_jax.simulation.loop.Frame`, its ``truth`` None).
+      decision: the plan the loop's MPC rule keeps at this tick
+        (:meth:`~ovs_jax.simulation.controllers.MPCController.decide`: the re-plan
+        when it is ok, else the plan before it; at the first tick the cold plan,
+        flown or not, NaN without a goal pose). The rendered loop flies ``plan``, or
+        this one (which cannot fly: the trial fails) while there is no plan.
     """
 
     setpoint: Setpoint | None
@@ -102,6 +111,8 @@ class ServoTick(NamedTuple):
     status: SolverStatus
     pose: GoalPose
     timing: dict
+    frame: Frame | None = None
+    decision: Trajectory | None = None
 
 
 @functools.partial(jit, static_argnames=("num_replans",))
@@ -160,6 +171,9 @@ class Servo:
         of the last :data:`MEASURED_TICKS` ticks' durations, the re-plan period before
         the first; the first plan starts when it is ready: for a caller whose ``t``
         is the wall clock in seconds, as :func:`~ovs_jax.robot.mavlink.fly_offboard`'s).
+      errors: simulated :class:`~ovs_jax.SensorErrors` of the front end (the pixel
+        noise on the matched pixels, the relative depth noise on every depth; the
+        rendered loop's); None, as on a vehicle: the images as they come.
 
     Raises:
       TypeError, ValueError: a bad argument, named; a goal image of another size than
@@ -186,6 +200,7 @@ class Servo:
         goal_jump: float | None = None,
         latency: float | str = 0.0,
         converged_only: bool = False,
+        errors: SensorErrors | None = None,
     ):
         vehicle = default_vehicle() if vehicle is None else vehicle
         weights = check_planner_constants(camera, vehicle, weights)
@@ -231,6 +246,9 @@ class Servo:
             raise ValueError(f"latency must be a lead [s] >= 0 or 'measured', got {latency!r}")
         self.latency = latency if latency == "measured" else float(latency)
         self.converged_only = bool(converged_only)
+        if errors is not None and not isinstance(errors, SensorErrors):
+            raise TypeError(f"errors must be an ovs_jax.SensorErrors, got {type(errors).__name__}")
+        self.errors = errors
         self._durations = collections.deque(maxlen=MEASURED_TICKS)  # recent ticks [s]
         dtype = default_float()
         self._dtype = dtype
@@ -303,6 +321,7 @@ class Servo:
             image, np.asarray(depth, float), np.asarray(state.rotation), self.goal_features,
             self.camera, detector=self.detector, max_features=self.max_features,
             min_inliers=self.options.min_features, seed=self.seed * 100_003 + i,
+            errors=self.errors,
         )  # fmt: skip
         frame = pack_frame(
             pose, error, None, state, self.camera, self.options.max_features, self._rng
@@ -322,7 +341,7 @@ class Servo:
             carry_in, origin, frame, i, t_start - self._t0, self._t_f, fixed, self.camera,
             self._weights, self.options,
         )  # fmt: skip
-        ok, status = bool(ok), SolverStatus(int(status))
+        ok, status, decision = bool(ok), SolverStatus(int(status)), plan
         planned = time.perf_counter()
         late = planned - start > self.deadline
         reason = None
@@ -355,7 +374,9 @@ class Servo:
                   "total_s": time.perf_counter() - start}  # fmt: skip
         plan, plan_time = (None, None) if newest is None else newest[:2]
         setpoint = None if newest is None else self.setpoint(t)
-        return ServoTick(setpoint, plan, plan_time, replanned, reason, status, pose, timing)
+        return ServoTick(
+            setpoint, plan, plan_time, replanned, reason, status, pose, timing, frame, decision
+        )
 
     @property
     def plan(self) -> Trajectory | None:

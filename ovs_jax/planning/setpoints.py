@@ -1,7 +1,7 @@
 """Setpoints: what a vehicle flies at a time, sampled from a plan (its flat outputs
 and derivatives at the plan's time, held at its ends) or from flat outputs given (a
 hold, a landing), with the state and controls the vehicle's flatness map gives them.
-:class:`~ovs_jax.robot.Servo`, the failsafe, the bags and the MAVLink link share them.
+:class:`~ovs_jax.simulation.servo.Servo`, the failsafe, the bags and the MAVLink link share them.
 """
 
 from __future__ import annotations
