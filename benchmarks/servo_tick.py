@@ -9,7 +9,14 @@ brute-force ``knnMatch`` on the same descriptors.
 The frames are the first frames of a rendered OVS trial of the default scenario
 (t_f = 4 s, seed 0, 640x480), fed to one ``ovs_jax.Servo`` per detector (and ORB also
 at a 500-feature cap) with their states and times; one pinned core; medians and p99
-over the ticks after the first. ::
+over the ticks after the first.
+
+(b) Whole rendered trials (OVS, t_f = 3 s, seeds 1-5, each detector): the rendered
+loop as it runs (each frame a tick of its servo, the compiled step flying the tick's
+plan) against the same loop with the MPC acting inside the compiled step (the re-plan
+and the flight in one program, as IBVS acts), interleaved trial by trial after one
+trial each to compile: wall times, their ratio and how far the two flights' average
+image errors lie apart. ::
 
     python benchmarks/servo_tick.py [--frames 40] [--max-features 1000] [--write]
 """
@@ -35,6 +42,8 @@ from ovs_jax.perception.features import (  # noqa: E402
     make_detector,
     to_gray_uint8,
 )
+from ovs_jax.simulation import rendered  # noqa: E402
+from ovs_jax.simulation.controllers import MPCController  # noqa: E402
 from ovs_jax.world import Renderer, load_scene, packaged_scene_path  # noqa: E402
 from ovs_jax.world.scene import DEFAULT_SCENE  # noqa: E402
 
@@ -67,6 +76,56 @@ def _rendered_frames(scenario, renderer, goal, count):
         pass
     views = [renderer(np.asarray(e.state.position), np.asarray(e.state.rotation)) for e in events]
     return [(v.bgr, v.depth, e.state, e.time) for v, e in zip(views, events, strict=True)]
+
+
+def _mpc_in_the_step(weights, options, num_replans):
+    """The MPC as a controller of the loop's compiled step (decide and fly in one)."""
+    return MPCController(weights, options)
+
+
+def _trial(scenario, renderer, goal, landmarks, seed, detector, fused):
+    """One rendered OVS trial (t_f 3 s): through its servo, or with the MPC in the step
+    (``fused``). Returns ``(wall time [s], its TrialRecord)``."""
+    options = ov.MPCOptions.for_fidelity("rendered")
+    t0 = time.perf_counter()
+    sensor = rendered.RenderedSensor.prepare(
+        scenario, renderer, goal, landmarks, 3.0, ov.Weights(), seed, controller="mpc",
+        options=options, front_end=rendered.FrontEnd(detector, 1000, None),
+    )  # fmt: skip
+    controller = _mpc_in_the_step if fused else "mpc"
+    rows, loop = rendered.fly_rendered(sensor, controller, ov.Weights(), options, 3.0, seed, None)
+    record = sensor.record(rows, loop, scenario, options, method="ovs", t_f=3.0)
+    return time.perf_counter() - t0, record
+
+
+def whole_trials(scenario, renderer, goal_view) -> None:
+    """(b) of the module doc."""
+    landmarks = ov.perception.goal_landmarks(
+        goal_view.bgr, goal_view.depth, scenario.camera, scenario.goal, max_landmarks=100
+    )
+    print(
+        "\n(b) rendered OVS trials, t_f = 3 s, seeds 1-5: the loop through its servo "
+        "against the MPC inside the compiled step, interleaved, after one trial each"
+    )
+    print("detector | servo loop [s] | MPC in the step [s] | ratio | simulated [s] "
+          "| avg px apart (max over seeds)")  # fmt: skip
+    for detector in DETECTORS:
+        goal = ov.perception.describe_image(goal_view.bgr, detector=detector, max_features=1000)
+        for fused in (False, True):  # compile both
+            _trial(scenario, renderer, goal, landmarks, 0, detector, fused)
+        walls, apart, sims = {False: [], True: []}, [], []
+        for seed in (1, 2, 3, 4, 5):
+            records = {}
+            for fused in (False, True) if seed % 2 else (True, False):
+                wall, records[fused] = _trial(scenario, renderer, goal, landmarks, seed,
+                                              detector, fused)  # fmt: skip
+                walls[fused].append(wall)
+            a, b = (records[f].metrics()["avg_pixel_error"] for f in (False, True))
+            apart.append(abs(a - b))
+            sims.append(records[False].times[-1])
+        servo, fused = np.median(walls[False]), np.median(walls[True])
+        print(f"{detector} | {servo:.2f} | {fused:.2f} | {servo / fused:.3f} | "
+              f"{np.median(sims):.1f} | {max(apart):.2g}")  # fmt: skip
 
 
 def main() -> None:
@@ -135,6 +194,7 @@ def main() -> None:
     print(f"(re-plan period {period * 1e3:.0f} ms)")
     print(f"ORB two-nearest matching at {orb[1]} features, ms p50:", ", ".join(
         f"{k} {np.median(v) * 1e3:.2f}" for k, v in matchers.items()))  # fmt: skip
+    whole_trials(scenario, renderer, goal)
 
 
 if __name__ == "__main__":
