@@ -44,6 +44,7 @@ from ovs_jax.perception.features import (  # noqa: E402
 )
 from ovs_jax.simulation import rendered  # noqa: E402
 from ovs_jax.simulation.controllers import MPCController  # noqa: E402
+from ovs_jax.simulation.measurement import FrontEnd  # noqa: E402
 from ovs_jax.world import Renderer, load_scene, packaged_scene_path  # noqa: E402
 from ovs_jax.world.scene import DEFAULT_SCENE  # noqa: E402
 
@@ -90,7 +91,7 @@ def _trial(scenario, renderer, goal, landmarks, seed, detector, fused):
     t0 = time.perf_counter()
     sensor = rendered.RenderedSensor.prepare(
         scenario, renderer, goal, landmarks, 3.0, ov.Weights(), seed, controller="mpc",
-        options=options, front_end=rendered.FrontEnd(detector, 1000, None),
+        options=options, front_end=FrontEnd(detector, 1000, None),
     )  # fmt: skip
     controller = _mpc_in_the_step if fused else "mpc"
     rows, loop = rendered.fly_rendered(sensor, controller, ov.Weights(), options, 3.0, seed, None)

@@ -4,7 +4,9 @@
 trial record built from its rows), :mod:`.controllers` (MPC for OVS and PBVS, IBVS,
 plan once and track), :mod:`.types` (options, scenario, records), :mod:`.mpc` (one
 re-plan and one flown interval, pure and jittable), :mod:`.ideal` (ground-truth
-features, whole batches jitted), :mod:`.rendered` (images, OpenCV, RANSAC),
+features, whole batches jitted), :mod:`.rendered` (images, OpenCV, RANSAC;
+:mod:`.measurement`: an image as the loop's measurement; :mod:`.servo`: the streaming
+servo its OVS and PBVS frames are ticks of),
 :mod:`.tracking` (plan once, then track), :mod:`.moving` and
 :mod:`.moving_rendered` (the moving platform: a :class:`~.types.TrialScenario` whose
 goal moves), :mod:`.replanner` (the prepared re-planner
@@ -18,10 +20,12 @@ from . import controllers as controllers
 from . import differentiable as differentiable
 from . import ideal as ideal
 from . import loop as loop
+from . import measurement as measurement
 from . import mpc as mpc
 from . import rendered as rendered
 from . import replanner as replanner
 from . import sensing as sensing
+from . import servo as servo
 from . import tracking as tracking
 from . import tuning as tuning
 from . import types as types
@@ -54,6 +58,7 @@ __all__ = [
     "differentiable",
     "ideal",
     "loop",
+    "measurement",
     "mpc",
     "records_from_ideal",
     "rendered",
@@ -62,6 +67,7 @@ __all__ = [
     "run_rendered_trial",
     "run_tracking_trial",
     "sensing",
+    "servo",
     "tracking",
     "tuning",
     "types",

@@ -10,6 +10,7 @@ code (NumPy and OpenCV) around small compiled calls.
 from __future__ import annotations
 
 import math
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -23,7 +24,17 @@ from ..vehicles.state import HoverGoal, State
 from .loop import Frame
 from .sensing import SensorErrors
 
-__all__ = ["measure_image", "pack_frame", "pose_in_world", "yaw_roll_pitch"]
+__all__ = ["FrontEnd", "measure_image", "pack_frame", "pose_in_world", "yaw_roll_pitch"]
+
+
+class FrontEnd(NamedTuple):
+    """The measurement chain of an image: the OpenCV ``detector`` and its
+    ``max_features`` keypoints per image (:func:`~ovs_jax.perception.describe_image`),
+    and simulated :class:`~ovs_jax.SensorErrors` (None: none)."""
+
+    detector: str = "sift"
+    max_features: int | None = 1000
+    errors: SensorErrors | None = None
 
 
 _yaw_rotation = jax.jit(yaw_rotation)  # host calls: one dispatch, the eager bits
@@ -45,23 +56,22 @@ def measure_image(
     goal_image,
     camera: Camera,
     *,
-    detector,
-    max_features,
+    front_end: FrontEnd,
     min_inliers: int,
     seed: int,
-    errors: SensorErrors | None = None,
 ):
     """The goal pose measured from one camera image ``bgr (H, W, 3)`` and its metric
     ``depth (H, W)`` seen with the body attitude ``rotation (3, 3)`` (roll and pitch
     from it, as from an IMU) against ``goal_image`` (its
     :class:`~ovs_jax.perception.ImageFeatures`), with ``camera`` (the one the
-    controller believes in; :func:`~ovs_jax.perception.estimate_goal_pose`).
-    ``errors``: the pixel noise goes to the matched pixels, the relative depth noise
-    multiplies every pixel of the depth map. Returns ``(pose, error)``, ``error`` the
+    controller believes in; :func:`~ovs_jax.perception.estimate_goal_pose`) and the
+    ``front_end``'s detector and keypoint cap. Its ``errors``: the pixel noise goes to
+    the matched pixels, the relative depth noise multiplies every pixel of the depth
+    map. Returns ``(pose, error)``, ``error`` the
     authors' image error, the mean pixel distance of the inlier pairs (NaN without
     inliers). The rendered loop and :class:`ovs_jax.robot.Servo` both measure with it."""
     _, roll, pitch = yaw_roll_pitch(np.asarray(rotation))
-    errors = SensorErrors() if errors is None else errors
+    errors = SensorErrors() if front_end.errors is None else front_end.errors
     if float(errors.depth_noise) > 0:
         rng = np.random.default_rng([int(seed), 0xDE97])
         depth = depth * (1.0 + float(errors.depth_noise) * rng.standard_normal(depth.shape))
@@ -72,8 +82,8 @@ def measure_image(
         camera,
         roll=roll,
         pitch=pitch,
-        detector=detector,
-        max_features=max_features,
+        detector=front_end.detector,
+        max_features=front_end.max_features,
         min_inliers=min_inliers,
         seed=seed,
         pixel_noise=float(errors.pixel_noise),

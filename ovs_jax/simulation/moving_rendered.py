@@ -27,8 +27,9 @@ from ..perception.features import ImageFeatures, describe_image
 from ..world.render import Renderer
 from ..world.scene import PLATFORM_SCENE, ROAD_SCENE, Scene, load_scene, packaged_scene_path
 from .loop import FrameRow, TrialTrace
+from .measurement import FrontEnd
 from .moving import MovingScenario, TargetControllerSpec, moving_scene
-from .rendered import FrontEnd, RenderedSensor, fly_rendered
+from .rendered import RenderedSensor, fly_rendered
 from .sensing import SensorErrors
 from .types import MPCOptions
 

@@ -19,7 +19,6 @@ from __future__ import annotations
 import dataclasses
 import functools
 import math
-from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -37,14 +36,13 @@ from ..world.render import Render, Renderer
 from .controllers import CONTROLLERS, ServoFlight, controller_for
 from .ideal_loop import scene_at
 from .loop import STOP_REASONS, TrialScene, loop_step, start_loop, trial_record
-from .measurement import measure_image, pack_frame
+from .measurement import FrontEnd, measure_image, pack_frame
 from .mpc import cast_leaves, landmark_view_jit
 from .sensing import SensorErrors, planner_camera
 from .servo import Servo, ServoTick
 from .types import MPCOptions, ReplanEvent, Scenario, TrialRecord, check_trial_inputs
 
 __all__ = [
-    "FrontEnd",
     "RenderedSensor",
     "fly_rendered",
     "run_rendered_trial",
@@ -75,17 +73,16 @@ def sense_rendered(
     goal_image,
     camera: Camera,
     *,
-    detector,
-    max_features,
+    front_end: FrontEnd,
     min_inliers: int,
     seed: int,
-    errors: SensorErrors | None = None,
     body_pose=None,
 ):
     """Render the true view of the pose (``position`` ``(3,)``, ``rotation`` ``(3, 3)``)
     and estimate the goal pose from it (roll and pitch from the true attitude, as from
-    an IMU) with ``camera`` (the one the controller believes in). ``errors``: the
-    pixel noise goes to the matched pixels
+    an IMU) with ``camera`` (the one the controller believes in) and the
+    ``front_end`` (:class:`~ovs_jax.simulation.measurement.FrontEnd`). Its ``errors``:
+    the pixel noise goes to the matched pixels
     (:func:`~ovs_jax.perception.estimate_goal_pose`), the relative depth noise
     multiplies every pixel of the depth map (calibration errors are in ``camera``).
     Returns ``(view, pose, error)`` with
@@ -99,17 +96,9 @@ def sense_rendered(
         return _blank(camera), GoalPose.failure(GoalPoseStatus.NONFINITE), float("nan")
     view = renderer(position, r) if body_pose is None else renderer(position, r, body_pose)
     pose, error = measure_image(
-        view.bgr,
-        view.depth,
-        r,
-        goal_image,
-        camera,
-        detector=detector,
-        max_features=max_features,
-        min_inliers=min_inliers,
-        seed=seed,
-        errors=errors,
-    )
+        view.bgr, view.depth, r, goal_image, camera, front_end=front_end,
+        min_inliers=min_inliers, seed=seed,
+    )  # fmt: skip
     return view, pose, error
 
 
@@ -244,16 +233,6 @@ def fly_servo(sensor, servo: Servo, t_f: float, seed: int, observer):
     return rows, loop
 
 
-class FrontEnd(NamedTuple):
-    """The rendered fidelity's measurement chain: the OpenCV ``detector`` and its
-    ``max_features`` keypoints per image (:func:`~ovs_jax.perception.describe_image`),
-    and the front end's :class:`~ovs_jax.SensorErrors` (None: none)."""
-
-    detector: str = "sift"
-    max_features: int | None = 1000
-    errors: SensorErrors | None = None
-
-
 @dataclasses.dataclass
 class RenderedSensor:
     """The host side of a rendered trial: at frame ``i`` from ``state``, render the
@@ -291,11 +270,9 @@ class RenderedSensor:
             state.rotation,
             self.goal_image,
             self.camera,
-            detector=self.front_end.detector,
-            max_features=self.front_end.max_features,
+            front_end=self.front_end,
             min_inliers=self.min_inliers,
             seed=self.seed * 100_003 + i,
-            errors=self.front_end.errors,
             body_pose=body_pose,
         )
         seen = landmark_view_jit(

@@ -60,7 +60,7 @@ from ..vehicles.defaults import default_vehicle
 from ..vehicles.state import HoverGoal, State
 from .controllers import controller_for
 from .loop import Frame, TrialScene
-from .measurement import measure_image, pack_frame, yaw_roll_pitch
+from .measurement import FrontEnd, measure_image, pack_frame, yaw_roll_pitch
 from .mpc import cast_leaves, plan_ok
 from .options import MPCOptions, options_for_fidelity
 from .sensing import SensorErrors
@@ -319,9 +319,8 @@ class Servo:
         state = _host(state, self._dtype)  # one program whatever arrays the caller has
         pose, error = measure_image(
             image, np.asarray(depth, float), np.asarray(state.rotation), self.goal_features,
-            self.camera, detector=self.detector, max_features=self.max_features,
+            self.camera, front_end=FrontEnd(self.detector, self.max_features, self.errors),
             min_inliers=self.options.min_features, seed=self.seed * 100_003 + i,
-            errors=self.errors,
         )  # fmt: skip
         frame = pack_frame(
             pose, error, None, state, self.camera, self.options.max_features, self._rng

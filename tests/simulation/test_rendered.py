@@ -30,8 +30,7 @@ def test_a_diverged_pose_is_sensed_as_nothing_instead_of_raising(camera):
         np.eye(3),
         np.zeros((camera.height, camera.width, 3), np.uint8),
         camera,
-        detector="orb",
-        max_features=100,
+        front_end=ov.simulation.measurement.FrontEnd("orb", 100),
         min_inliers=8,
         seed=0,
     )
