@@ -154,12 +154,12 @@ RESULT_SETS: dict[str, tuple[str, ...]] = {
         "--batching",
         "map",
     ),
-    "studies/noise_tuned": ("study", "noise", "--tuned", "docs/tuning/parameters.json"),
+    "studies/noise_tuned": ("study", "noise", "--tuned", "docs/tuning_minibatch/parameters.json"),
     "studies/calibration_tuned": (
         "study",
         "calibration",
         "--tuned",
-        "docs/tuning/parameters.json",
+        "docs/tuning_minibatch/parameters.json",
     ),  # fmt: skip
 }
 """Each committed folder (under ``docs/``) and the ``ovs`` arguments that produce it
@@ -183,7 +183,7 @@ speeds; ``tuning_minibatch``: OVS, PBVS and IBVS trained on the loop as flown ov
 32 seeds at all seven speeds in minibatches of 8, the gradient, the (1+1)-ES and
 CMA-ES each with a budget by its cost (comparable wall times); ``studies/noise_tuned``
 and ``studies/calibration_tuned``: the noise and calibration studies flying them
-(after ``tuning``, whose file they read)."""
+(after ``tuning_minibatch``, whose file they read)."""
 
 HEADLINE = "sweep"
 """The result set whose table the README shows."""
