@@ -160,7 +160,7 @@ class MPCController(NamedTuple):
 
     def decide(self, carry, state, frame, i, t, t_f, fixed, camera):
         """Which plan flies from frame ``i`` at time ``t`` (what a vehicle's servo runs,
-        :class:`ovs_jax.robot.Servo`): re-plan (warm, over ``max(t_f - t,
+        :class:`ovs_jax.simulation.servo.Servo`): re-plan (warm, over ``max(t_f - t,
         min_horizon)``) from ``state`` with the ``frame``'s goal and features and the
         planner's ``camera``; the new plan when it is ok, else the last one. With a
         ``goal_source`` its belief is updated with the frame first, the plan goes to

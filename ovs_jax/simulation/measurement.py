@@ -69,7 +69,9 @@ def measure_image(
     the matched pixels, the relative depth noise multiplies every pixel of the depth
     map. Returns ``(pose, error)``, ``error`` the
     authors' image error, the mean pixel distance of the inlier pairs (NaN without
-    inliers). The rendered loop and :class:`ovs_jax.robot.Servo` both measure with it."""
+    inliers). :class:`~ovs_jax.simulation.servo.Servo` measures with it (so the
+    rendered loop's OVS and PBVS do), and so does
+    :func:`~ovs_jax.simulation.rendered.sense_rendered` (its other controllers)."""
     _, roll, pitch = yaw_roll_pitch(np.asarray(rotation))
     errors = SensorErrors() if front_end.errors is None else front_end.errors
     if float(errors.depth_noise) > 0:
