@@ -154,9 +154,10 @@ class MPCController(NamedTuple):
         (plan, age, *belief), ok, status = self.decide(
             carry, state, frame, i, t, t_f, fixed, camera
         )
-        flight = execute_plan(state, plan, age, jax.random.fold_in(key, i), self.options)
-        period = self.options.replan_period
-        return (plan, age + period, *belief), flight, plan.position, ok, status
+        flown, flight, row, ok, status = ServoFlight(self.options).act(
+            (plan, age, ok, status), state, frame, i, t, t_f, key, fixed, camera
+        )
+        return (plan, flown[1], *belief), flight, row, ok, status
 
     def decide(self, carry, state, frame, i, t, t_f, fixed, camera):
         """Which plan flies from frame ``i`` at time ``t`` (what a vehicle's servo runs,
